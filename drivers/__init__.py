@@ -1,0 +1,1 @@
+"""Hardware abstraction: motion-capture sources and DAC/amplifier drivers."""

@@ -1,0 +1,1 @@
+"""DAC/amplifier output drivers."""

@@ -1,0 +1,1 @@
+"""The simulated world: robot plant, Vicon emulator, amplifier, loopback endpoint."""

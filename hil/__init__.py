@@ -1,0 +1,1 @@
+"""The HIL runtime: tick kernel, estimator, controller, safety, executive and tools."""

@@ -1,0 +1,1 @@
+"""Real-time executive: clocks, pacing, scheduling, timing statistics."""
