@@ -1,0 +1,176 @@
+"""Rig configuration: shipped TOML defaults, user overlays, and validation.
+
+The shipped ``configs/default.toml`` is the schema: a user file or a ``--set``
+override may only touch keys that exist there, with a value of the same type.
+Physical sanity (positive mass, non-zero inertia, ...) is checked by the rules
+below so that a bad rig file fails with one line naming the key.
+"""
+
+from __future__ import annotations
+
+import copy
+import math
+import tomllib
+from pathlib import Path
+from typing import Any
+
+import configs
+
+DEFAULT_CONFIG = configs.path("default.toml")
+
+
+class ConfigError(ValueError):
+    """A configuration problem, with the dotted key it concerns."""
+
+    def __init__(self, key: str, message: str) -> None:
+        super().__init__(f"config key '{key}': {message}")
+        self.key = key
+
+
+# Physical sanity rules: dotted key -> (kind, bound). Lists are checked element-wise.
+_RULES: dict[str, tuple[str, float | tuple[float, float]]] = {
+    "sim.dt_s": ("range", (1e-6, 1e-2)),
+    "robot.mass_kg": ("positive", 0.0),
+    "robot.inertia_kg_m2": ("positive", 0.0),
+    "robot.gravity_m_s2": ("positive", 0.0),
+    "robot.thrust_lag_per_s": ("positive", 0.0),
+    "robot.thrust_max_m_s2": ("positive", 0.0),
+    "robot.torque_max_N_m": ("positive", 0.0),
+    "plant.drag_N_s_m": ("nonneg", 0.0),
+    "plant.drag_arm_m": ("nonneg", 0.0),
+    "plant.flap_freq_hz": ("positive", 0.0),
+    "mocap.rate_hz": ("range", (1.0, 10000.0)),
+    "mocap.latency_s": ("range", (0.0, 0.1)),
+    "mocap.pos_noise_m": ("nonneg", 0.0),
+    "mocap.rot_noise_rad": ("nonneg", 0.0),
+    "mocap.loss_prob": ("range", (0.0, 1.0)),
+    "estimator.pos_cutoff_hz": ("positive", 0.0),
+    "estimator.rot_cutoff_hz": ("positive", 0.0),
+    "controller.gamma_floor_m_s2": ("positive", 0.0),
+    "adaptation.Upsilon": ("nonneg", 0.0),
+    "adaptation.Psi": ("nonneg", 0.0),
+    "adaptation.Delta": ("nonneg", 0.0),
+}
+
+_CHOICES: dict[str, tuple[str, ...]] = {
+    "sim.actuators": ("wrench", "volts"),
+    "sim.start": ("airborne", "ground"),
+    "robot.unknowns_from": ("seed", "config"),
+    "controller.kind": ("single_loop", "cascaded"),
+}
+
+
+def load_toml(path: str | Path) -> dict[str, Any]:
+    """Read one TOML file, turning parse errors into one-line ConfigErrors."""
+    p = Path(path)
+    if not p.is_file():
+        raise ConfigError(str(p), "file not found")
+    try:
+        with p.open("rb") as fh:
+            return tomllib.load(fh)
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(str(p), f"not valid TOML ({exc})") from None
+
+
+def _same_type(key: str, default: Any, value: Any) -> Any:
+    if isinstance(default, bool):
+        if not isinstance(value, bool):
+            raise ConfigError(key, f"expected true/false, got {value!r}")
+        return value
+    if isinstance(default, (int, float)):
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise ConfigError(key, f"expected a number, got {value!r}")
+        return type(default)(value) if isinstance(default, float) else value
+    if isinstance(default, str):
+        if not isinstance(value, str):
+            raise ConfigError(key, f"expected a string, got {value!r}")
+        return value
+    if isinstance(default, list):
+        if not isinstance(value, list) or len(value) != len(default):
+            raise ConfigError(key, f"expected a list of {len(default)} values, got {value!r}")
+        return [_same_type(f"{key}[{i}]", d, v) for i, (d, v) in enumerate(zip(default, value))]
+    raise ConfigError(key, f"unsupported value {value!r}")
+
+
+def overlay(base: dict[str, Any], extra: dict[str, Any], prefix: str = "") -> dict[str, Any]:
+    """Return ``base`` updated by ``extra``; unknown keys and type changes are errors."""
+    out = copy.deepcopy(base)
+    for k, v in extra.items():
+        key = f"{prefix}{k}"
+        if k not in out:
+            raise ConfigError(key, "unknown key")
+        if isinstance(out[k], dict):
+            if not isinstance(v, dict):
+                raise ConfigError(key, "expected a table")
+            out[k] = overlay(out[k], v, prefix=f"{key}.")
+        else:
+            out[k] = _same_type(key, out[k], v)
+    return out
+
+
+def parse_override(text: str) -> dict[str, Any]:
+    """Turn ``a.b.c=VALUE`` (VALUE in TOML syntax, bare words as strings) into a nested dict."""
+    if "=" not in text:
+        raise ConfigError(text, "override must look like section.key=value")
+    key, raw = text.split("=", 1)
+    key = key.strip()
+    try:
+        value = tomllib.loads(f"v = {raw.strip()}")["v"]
+    except tomllib.TOMLDecodeError:
+        value = raw.strip()
+    nested: dict[str, Any] = {}
+    cur = nested
+    parts = key.split(".")
+    for part in parts[:-1]:
+        cur = cur.setdefault(part, {})
+    cur[parts[-1]] = value
+    return nested
+
+
+def get(cfg: dict[str, Any], dotted: str) -> Any:
+    """Value at a dotted key."""
+    cur: Any = cfg
+    for part in dotted.split("."):
+        cur = cur[part]
+    return cur
+
+
+def validate(cfg: dict[str, Any]) -> dict[str, Any]:
+    """Check physical sanity and choices; return ``cfg`` unchanged when it passes."""
+    for key, (kind, bound) in _RULES.items():
+        try:
+            value = get(cfg, key)
+        except KeyError:
+            continue
+        for i, v in enumerate(value if isinstance(value, list) else [value]):
+            name = f"{key}[{i}]" if isinstance(value, list) else key
+            if not math.isfinite(v):
+                raise ConfigError(name, f"must be finite, got {v}")
+            if kind == "positive" and not v > 0:
+                raise ConfigError(name, f"must be > 0, got {v}")
+            if kind == "nonneg" and v < 0:
+                raise ConfigError(name, f"must be >= 0, got {v}")
+            if kind == "range":
+                lo, hi = bound  # type: ignore[misc]
+                if not lo <= v <= hi:
+                    raise ConfigError(name, f"must be in [{lo}, {hi}], got {v}")
+    for key, choices in _CHOICES.items():
+        try:
+            value = get(cfg, key)
+        except KeyError:
+            continue
+        if value not in choices:
+            raise ConfigError(key, f"must be one of {', '.join(choices)}; got {value!r}")
+    return cfg
+
+
+def load_config(
+    user_files: list[str | Path] | None = None, overrides: list[str] | None = None
+) -> dict[str, Any]:
+    """Defaults, then each user file, then each ``key=value`` override; validated."""
+    cfg = load_toml(DEFAULT_CONFIG)
+    for f in user_files or []:
+        cfg = overlay(cfg, load_toml(f))
+    for o in overrides or []:
+        cfg = overlay(cfg, parse_override(o))
+    return validate(cfg)
