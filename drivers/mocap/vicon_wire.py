@@ -479,7 +479,8 @@ def new_counters() -> np.ndarray:
 
 def reject_counts(counters: np.ndarray) -> dict[str, int]:
     """Reject counters by name (for reports and the ``listen`` summary line)."""
-    return {name: int(counters[code]) for code, name in zip(REJECT_CODES, REJECT_NAMES, strict=True)}
+    pairs = zip(REJECT_CODES, REJECT_NAMES, strict=True)
+    return {name: int(counters[code]) for code, name in pairs}
 
 
 def counter_summary(counters: np.ndarray) -> dict[str, int]:
