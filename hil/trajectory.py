@@ -49,7 +49,29 @@ def eval_reference(coef: np.ndarray, knots: np.ndarray, t: float, out: np.ndarra
             out[d, a] = acc
 
 
-def constant_reference(position: np.ndarray, t0: float = 0.0, t1: float = 1.0):
+@njit(cache=True)
+def eval_reference_many(
+    coef: np.ndarray, knots: np.ndarray, t: np.ndarray, out: np.ndarray
+) -> None:
+    """``out[k] = eval_reference(t[k])`` for a whole time grid (``out`` shape (N, 5, 3)).
+
+    For plots, feasibility checks and logs: one compiled call instead of N.
+    """
+    for k in range(t.shape[0]):
+        eval_reference(coef, knots, t[k], out[k])
+
+
+def sample_reference(coef: np.ndarray, knots: np.ndarray, t: np.ndarray) -> np.ndarray:
+    """r_d .. r_d^(4) on a time grid, shape (N, 5, 3) (allocates; not for the tick)."""
+    tt = np.ascontiguousarray(np.asarray(t, dtype=np.float64).reshape(-1))
+    out = np.zeros((tt.shape[0], N_DERIV, 3))
+    eval_reference_many(coef, knots, tt, out)
+    return out
+
+
+def constant_reference(
+    position: np.ndarray, t0: float = 0.0, t1: float = 1.0
+) -> tuple[np.ndarray, np.ndarray]:
     """A hover reference: one segment holding ``position``."""
     coef = np.zeros((1, 3, 10))
     coef[0, :, 0] = np.asarray(position, dtype=np.float64)
