@@ -1,0 +1,135 @@
+"""High-voltage amplifier board model: DAC codes -> channel volts, with a watchdog.
+
+Per channel and per sample (dt): code -> DAC volts -> gain (100 V/V) -> first-order
+low-pass (bandwidth of a few kHz, discretized exactly: a = 1 - exp(-2 pi f_c dt)) ->
+slew limit (V/s) -> output rails [0, V_rail]. Real boards also have a watchdog: when
+no fresh DAC update arrives within ``watchdog_timeout_s`` the board latches a trip and
+ramps every output to 0 V at ``watchdog_ramp_V_per_s`` (this is what makes a SIGKILLed
+controller safe); the trip clears only through :func:`amp_reset`.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import numpy as np
+from numba import njit
+
+A_DT = 0
+A_GAIN = 1
+A_DAC_LO = 2
+A_DAC_HI = 3
+A_CODE_MAX = 4
+A_ALPHA = 5  # first-order coefficient per sample
+A_SLEW_STEP = 6  # volts per sample
+A_RAIL = 7
+A_WD_TICKS = 8  # samples without a fresh update before the trip
+A_WD_STEP = 9  # volts per sample while tripped
+A_NCH = 10
+A_LEN = 11
+
+AS_SINCE = 0  # samples since the last fresh update
+AS_TRIPPED = 1  # 1 once the watchdog fired (latched)
+AS_Y = 2  # then n_ch output volts, then n_ch held input volts
+
+
+def amplifier_params(
+    dt: float,
+    gain: float = 100.0,
+    bandwidth_hz: float = 3000.0,
+    slew_V_per_s: float = 5.0e5,
+    rail_V: float = 300.0,
+    watchdog_timeout_s: float = 0.005,
+    watchdog_ramp_V_per_s: float = 5.0e4,
+    dac_range_V: tuple[float, float] = (0.0, 3.0),
+    dac_bits: int = 16,
+    n_channels: int = 3,
+) -> np.ndarray:
+    """Parameter array (``A_*`` indices). ``bandwidth_hz = inf`` passes samples straight."""
+    p = np.zeros(A_LEN)
+    p[A_DT] = dt
+    p[A_GAIN] = gain
+    p[A_DAC_LO], p[A_DAC_HI] = dac_range_V
+    p[A_CODE_MAX] = float((1 << dac_bits) - 1)
+    p[A_ALPHA] = 1.0 - math.exp(-2.0 * math.pi * bandwidth_hz * dt)
+    p[A_SLEW_STEP] = slew_V_per_s * dt
+    p[A_RAIL] = rail_V
+    p[A_WD_TICKS] = max(1.0, round(watchdog_timeout_s / dt))
+    p[A_WD_STEP] = watchdog_ramp_V_per_s * dt
+    p[A_NCH] = n_channels
+    return p
+
+
+def amplifier_params_from_config(cfg: dict[str, Any]) -> np.ndarray:
+    """From a full config dict (``sim.dt_s``, ``[amplifier]``, ``[dac]``)."""
+    from hil.drive import section
+
+    a, q = section(cfg, "amplifier"), section(cfg, "dac")
+    return amplifier_params(
+        float(cfg["sim"]["dt_s"]),
+        gain=float(a["gain_V_per_V"]),
+        bandwidth_hz=float(a["bandwidth_hz"]),
+        slew_V_per_s=float(a["slew_V_per_s"]),
+        rail_V=float(a["rail_V"]),
+        watchdog_timeout_s=float(a["watchdog_timeout_s"]),
+        watchdog_ramp_V_per_s=float(a["watchdog_ramp_V_per_s"]),
+        dac_range_V=(float(q["range_V"][0]), float(q["range_V"][1])),
+        dac_bits=int(q["resolution_bits"]),
+    )
+
+
+def init_amplifier_state(n_channels: int = 3) -> np.ndarray:
+    """Powered up: outputs 0 V, watchdog armed with the first update pending."""
+    return np.zeros(AS_Y + 2 * n_channels)
+
+
+def amp_reset(s: np.ndarray) -> None:
+    """Clear a latched watchdog trip (an operator action on the real board)."""
+    s[AS_TRIPPED] = 0.0
+    s[AS_SINCE] = 0.0
+
+
+@njit(cache=True)
+def amp_step(p: np.ndarray, s: np.ndarray, codes: np.ndarray, fresh: int, out: np.ndarray) -> int:
+    """Advance one sample. ``fresh`` = 1 when ``codes`` is a new DAC update this sample.
+
+    Writes the output volts to ``out`` and returns 1 while the watchdog is tripped.
+    """
+    nch = np.int64(p[A_NCH])
+    yi = AS_Y
+    ui = AS_Y + nch
+    if fresh != 0:
+        s[AS_SINCE] = 0.0
+        lo = p[A_DAC_LO]
+        k = (p[A_DAC_HI] - lo) / p[A_CODE_MAX]
+        for c in range(nch):
+            s[ui + c] = p[A_GAIN] * (lo + k * codes[c])
+    else:
+        s[AS_SINCE] += 1.0
+        if s[AS_SINCE] >= p[A_WD_TICKS]:
+            s[AS_TRIPPED] = 1.0
+    tripped = s[AS_TRIPPED] != 0.0
+    a = p[A_ALPHA]
+    ds = p[A_SLEW_STEP]
+    rail = p[A_RAIL]
+    for c in range(nch):
+        y = s[yi + c]
+        if tripped:
+            d = -y
+            if d < -p[A_WD_STEP]:
+                d = -p[A_WD_STEP]
+        else:
+            d = a * (s[ui + c] - y)
+            if d > ds:
+                d = ds
+            elif d < -ds:
+                d = -ds
+        y += d
+        if y > rail:
+            y = rail
+        elif y < 0.0:
+            y = 0.0
+        s[yi + c] = y
+        out[c] = y
+    return 1 if tripped else 0
