@@ -528,6 +528,17 @@ class RealTimeSender:
         else:
             self._own_sock = False
         self.sock = sock
+        self._warm_up()
+
+    def _warm_up(self) -> None:
+        """Load/compile the core on a scratch copy so the first real frame is on time."""
+        scratch = EmulatorState(*(a.copy() for a in self.st))
+        t = float(scratch.params[P_T0_S])
+        self.pose_fn(t, self._pos, self._rot, self._vis)
+        capture(scratch, t, self._pos, self._rot, self._vis)
+        release(scratch, np.inf, self._buf)
+        next_release_time(scratch)
+        next_frame_time(scratch)
 
     def run(self, duration_s: float, stop: Callable[[], bool] | None = None) -> int:
         """Stream for ``duration_s`` seconds (then flush what is due); return datagrams sent."""
