@@ -245,26 +245,30 @@ DEFAULT_RATE_MAX_RAD_S = 20.0
 
 
 class InfeasibleFlight(ConfigError):
-    """The planned reference asks for more than the robot can give."""
+    """The planned reference asks for more than the robot can give (``key`` = the limit)."""
 
     def __init__(
         self,
         flight: str,
         limit: str,
+        quantity: str,
         value: float,
         bound: float,
         unit: str,
         t_peak: float,
         t_first: float,
+        below: bool = False,
     ) -> None:
+        side = "below" if below else "above"
         ValueError.__init__(
             self,
-            f"flight '{flight}' is infeasible: {limit} needs {value:.4g} {unit} at "
-            f"t = {t_peak:.3f} s, beyond {bound:.4g} {unit} (first exceeded at "
-            f"t = {t_first:.3f} s)",
+            f"flight '{flight}' is infeasible: {quantity} reaches {value:.4g} {unit} at "
+            f"t = {t_peak:.3f} s, {side} the limit {limit} = {bound:.4g} {unit} "
+            f"(first at t = {t_first:.3f} s)",
         )
         self.key = limit
         self.limit = limit
+        self.quantity = quantity
         self.value = value
         self.bound = bound
         self.t_peak = t_peak
@@ -361,6 +365,7 @@ def _refuse(
     value: np.ndarray,
     bound: float,
     limit: str,
+    quantity: str,
     unit: str,
     below: bool = False,
 ) -> None:
@@ -369,27 +374,34 @@ def _refuse(
         k = int(np.argmin(value)) if below else int(np.argmax(value))
         first = int(np.argmax(bad))
         raise InfeasibleFlight(
-            flight.name, limit, float(value[k]), bound, unit, float(t[k]), float(t[first])
-        )
+            flight.name, limit, quantity, float(value[k]), bound, unit, float(t[k]),
+            float(t[first]), below,
+        )  # fmt: skip
 
 
 def check_feasible(flight: Flight, limits: FlightLimits) -> None:
     """Raise :class:`InfeasibleFlight` naming the first limit (in the order below) exceeded.
 
-    Order: tracking volume, thrust max, thrust min, tilt, angular rate, torque.
+    Order: tracking volume, thrust max, thrust min, tilt, angular rate, torque. Sampled
+    every millisecond over the manoeuvre and at every knot.
     """
     ff = feed_forward(flight, limits)
+    t = ff.t
     for a, (lo, hi) in enumerate(limits.volume_m):
         name = f"tracking volume ({'xyz'[a]})"
-        _refuse(flight, ff.t, ff.pos[:, a], hi, name, "m")
-        _refuse(flight, ff.t, ff.pos[:, a], lo, name, "m", below=True)
-    _refuse(flight, ff.t, ff.thrust, limits.thrust_max_m_s2, "thrust_max_m_s2", "m/s^2")
-    _refuse(flight, ff.t, ff.thrust, limits.thrust_min_m_s2, "thrust_min_m_s2", "m/s^2", below=True)
-    _refuse(flight, ff.t, ff.tilt, limits.tilt_max_rad, "tilt_max_rad", "rad")
-    _refuse(flight, ff.t, ff.rate, limits.rate_max_rad_s, "rate_max_rad_s", "rad/s")
+        _refuse(flight, t, ff.pos[:, a], hi, name, f"{'xyz'[a]} position", "m")
+        _refuse(flight, t, ff.pos[:, a], lo, name, f"{'xyz'[a]} position", "m", below=True)
+    _refuse(flight, t, ff.thrust, limits.thrust_max_m_s2, "thrust_max_m_s2", "thrust", "m/s^2")
+    _refuse(
+        flight, t, ff.thrust, limits.thrust_min_m_s2, "thrust_min_m_s2", "thrust", "m/s^2",
+        below=True,
+    )  # fmt: skip
+    _refuse(flight, t, ff.tilt, limits.tilt_max_rad, "tilt_max_rad", "tilt", "rad")
+    _refuse(flight, t, ff.rate, limits.rate_max_rad_s, "rate_max_rad_s", "angular rate", "rad/s")
     tx, ty, tz = limits.torque_max_N_m
-    _refuse(flight, ff.t, ff.torque_xy, min(tx, ty), "torque_max_N_m (x/y)", "N m")
-    _refuse(flight, ff.t, ff.torque_z, tz, "torque_max_N_m (z)", "N m")
+    _refuse(flight, t, ff.torque_xy, min(tx, ty), "torque_max_N_m (x/y)", "roll/pitch torque",
+            "N m")  # fmt: skip
+    _refuse(flight, t, ff.torque_z, tz, "torque_max_N_m (z)", "yaw torque", "N m")
 
 
 def peaks(flight: Flight, limits: FlightLimits | None = None) -> dict[str, float]:
