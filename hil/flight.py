@@ -240,6 +240,8 @@ def load_flight(name_or_path: str) -> Flight:
 
 # --------------------------------------------------------------------------- feasibility
 
+# Planning limits, well inside the safety trips ([safety] tilt 60 deg, 40 rad/s): the
+# feed-forward must leave room for feedback. The shipped flights peak at 0.31 rad, 2.6 rad/s.
 DEFAULT_TILT_MAX_RAD = 0.6  # ~34 deg
 DEFAULT_RATE_MAX_RAD_S = 20.0
 
@@ -293,9 +295,19 @@ class FlightLimits:
         """From a loaded rig config; ``[limits]`` (tilt_max_rad, rate_max_rad_s) optional.
 
         The thrust floor is the controller's Γ floor: below it the lateral law saturates.
+        The volume is the safety geofence when the config has one. The default tilt and
+        rate are about half the safety cut-offs, so a planned flight leaves margin for
+        feedback before the trip.
         """
         robot = cfg["robot"]
         lim = cfg.get("limits", {})
+        safety = cfg.get("safety", {})
+        volume = TRACKING_VOLUME_M
+        if "volume_min_m" in safety and "volume_max_m" in safety:
+            volume = tuple(
+                (float(lo), float(hi))
+                for lo, hi in zip(safety["volume_min_m"], safety["volume_max_m"], strict=True)
+            )
         return cls(
             thrust_max_m_s2=float(robot["thrust_max_m_s2"]),
             tilt_max_rad=float(lim.get("tilt_max_rad", DEFAULT_TILT_MAX_RAD)),
@@ -304,6 +316,7 @@ class FlightLimits:
             inertia_kg_m2=tuple(float(x) for x in robot["inertia_kg_m2"]),  # type: ignore[arg-type]
             thrust_min_m_s2=float(cfg.get("controller", {}).get("gamma_floor_m_s2", 0.0)),
             gravity_m_s2=float(robot.get("gravity_m_s2", 9.81)),
+            volume_m=volume,
         )
 
 

@@ -299,3 +299,15 @@ def test_plot_writes_png(tmp_path: Path) -> None:
     assert data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) > 10_000
     with pytest.raises(ValueError):
         plot_flight(t, pos[:, :2], ref, tmp_path / "bad.png")
+
+
+def test_limits_from_config_optional_sections() -> None:
+    cfg = load_config()
+    cfg["limits"] = {"tilt_max_rad": 0.2, "rate_max_rad_s": 3.0}
+    cfg["safety"] = {"volume_min_m": [-0.1, -0.1, 0.0], "volume_max_m": [0.1, 0.1, 0.2]}
+    lim = FlightLimits.from_config(cfg)
+    assert lim.tilt_max_rad == 0.2 and lim.rate_max_rad_s == 3.0
+    assert lim.volume_m == ((-0.1, 0.1), (-0.1, 0.1), (0.0, 0.2))
+    with pytest.raises(InfeasibleFlight) as exc:  # traj_1s goes 12 cm in x
+        check_feasible(load_flight("traj_1s"), lim)
+    assert exc.value.limit == "tracking volume (x)"
