@@ -11,7 +11,10 @@ Method (also what ``hil-bench`` reports under ``pacing``):
   jumps to the next boundary; ``overrun_fraction`` = (overruns + skipped ticks) /
   scheduled ticks;
 - cyclictest runs one SCHED_OTHER or SCHED_FIFO thread (priority as ours, -m) with
-  the same interval; it measures what our ``sleep`` strategy does.
+  the same interval; it measures what our ``sleep`` strategy does;
+- our loop runs with mlockall, GC frozen and timer slack 1 ns (cyclictest leaves
+  a SCHED_OTHER thread at the default 50 µs slack, which dominates its non-FIFO
+  numbers; under FIFO there is no slack on either side).
 
 Run: ``python benchmarks/bench_pacing.py [--quick] [--json PATH]``. Every FIFO run is
 bounded (a few seconds at most), so a spinning FIFO thread never outlives it.
@@ -95,7 +98,7 @@ def _one(strategy: str, fifo: bool, n_ticks: int, margin_ns: int, work_ns: int,
     setup = RealtimeSetup(
         cpus=[cpu] if cpu is not None else None,
         fifo_priority=FIFO_PRIORITY if fifo else None,
-        lock_memory=True, freeze_gc=True,
+        lock_memory=True, freeze_gc=True, timer_slack_ns=1,
         strategy=strategy, margin_ns=margin_ns, period_ns=PERIOD_NS,
     )
     try:
@@ -162,6 +165,7 @@ def run_pacing_bench(
             "period_us": PERIOD_NS / 1000, "seconds_per_run": per_run_s,
             "margin_us": margin_us, "work_us": work_us, "fifo_priority": FIFO_PRIORITY,
             "cpu": cpu, "overload_policy": "skip", "mlockall": True, "gc_frozen": True,
+            "timer_slack_ns": 1,
             "cyclictest": ct_notes,
         },
         "jit": jit,

@@ -108,3 +108,18 @@ def test_warning_in_apply_report_when_spin_and_fifo(tmp_path: Path) -> None:
     thr = rep["rt_throttling"]
     if rep["fifo"]["applied"] and thr["throttled"]:
         assert any("SCHED_FIFO" in w for w in rep["warnings"])
+
+
+def test_timer_slack_applies_and_restores() -> None:
+    from hil.rt.sched import get_timer_slack_ns
+
+    before = get_timer_slack_ns()
+    with RealtimeSetup(timer_slack_ns=1) as rep:
+        assert rep["timer_slack"]["applied"] is True
+        assert get_timer_slack_ns() == 1
+    assert get_timer_slack_ns() == before
+
+
+def test_invalid_timer_slack_is_reported() -> None:
+    rep = RealtimeSetup(timer_slack_ns=0).apply()
+    assert rep["timer_slack"]["applied"] is False and "ValueError" in rep["timer_slack"]["error"]

@@ -11,6 +11,11 @@ Scope: ``sched_setaffinity(0, ...)`` and ``sched_setscheduler(0, ...)`` act on t
 (threads it creates afterwards inherit the settings). ``mlockall`` and the GC are
 process-wide.
 
+Timer slack: a SCHED_OTHER thread's timer wake-ups may be deferred by its timer
+slack (50 µs by default) so the kernel can batch them; that alone makes every sleep
+wake ~50 µs late, half a tick. ``timer_slack_ns=1`` (``prctl(PR_SET_TIMERSLACK)``,
+per thread) removes it; SCHED_FIFO threads have no slack anyway.
+
 The ``SCHED_FIFO`` trap: with ``sched_rt_runtime_us < sched_rt_period_us`` (default
 950000 / 1000000) real-time tasks may use at most that share of a CPU per period; a
 thread that spins 100 % of the time is then stopped for ~50 ms each second. The
@@ -29,6 +34,8 @@ from typing import Any
 
 MCL_CURRENT = 1
 MCL_FUTURE = 2
+PR_SET_TIMERSLACK = 29
+PR_GET_TIMERSLACK = 30
 RT_RUNTIME_PATH = Path("/proc/sys/kernel/sched_rt_runtime_us")
 RT_PERIOD_PATH = Path("/proc/sys/kernel/sched_rt_period_us")
 
@@ -86,6 +93,25 @@ def _libc() -> ctypes.CDLL:
     return ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6", use_errno=True)
 
 
+def get_timer_slack_ns() -> int:
+    """The calling thread's timer slack in ns."""
+    rc = _libc().prctl(PR_GET_TIMERSLACK, 0, 0, 0, 0)
+    if rc < 0:
+        err = ctypes.get_errno()
+        raise OSError(err, os.strerror(err))
+    return int(rc)
+
+
+def _set_timer_slack(ns: int) -> None:
+    if ns < 1:
+        raise ValueError("timer slack must be >= 1 ns (0 means 'reset to the default')")
+    libc = _libc()
+    ulong = ctypes.c_ulong
+    if libc.prctl(PR_SET_TIMERSLACK, ulong(ns), ulong(0), ulong(0), ulong(0)) != 0:
+        err = ctypes.get_errno()
+        raise OSError(err, os.strerror(err))
+
+
 class RealtimeSetup:
     """Apply the loop's OS-level real-time settings, report them, and undo them.
 
@@ -99,6 +125,7 @@ class RealtimeSetup:
         fifo_priority: int | None = None,
         lock_memory: bool = False,
         freeze_gc: bool = False,
+        timer_slack_ns: int | None = None,
         strategy: str = "hybrid",
         margin_ns: int = 0,
         period_ns: int = 100_000,
@@ -107,6 +134,7 @@ class RealtimeSetup:
         self.fifo_priority = fifo_priority
         self.lock_memory = lock_memory
         self.freeze_gc = freeze_gc
+        self.timer_slack_ns = timer_slack_ns
         self.strategy = strategy
         self.margin_ns = margin_ns
         self.period_ns = period_ns
@@ -124,6 +152,8 @@ class RealtimeSetup:
             rep["mlockall"] = self._apply_mlockall()
         if self.freeze_gc:
             rep["gc"] = self._apply_gc()
+        if self.timer_slack_ns is not None:
+            rep["timer_slack"] = self._apply_timer_slack(int(self.timer_slack_ns))
         rep["rt_throttling"] = read_rt_throttling()
         fifo_on = bool(rep.get("fifo", {}).get("applied"))
         warn = throttle_warning(
@@ -131,7 +161,7 @@ class RealtimeSetup:
         )
         if warn:
             rep["warnings"].append(warn)
-        for key in ("affinity", "fifo", "mlockall", "gc"):
+        for key in ("affinity", "fifo", "mlockall", "gc", "timer_slack"):
             item = rep.get(key)
             if item and not item["applied"]:
                 rep["warnings"].append(f"{key} not applied: {item['error']}")
@@ -152,12 +182,14 @@ class RealtimeSetup:
                 elif key == "mlockall":
                     if _libc().munlockall() != 0:
                         raise OSError(ctypes.get_errno(), os.strerror(ctypes.get_errno()))
+                elif key == "timer_slack":
+                    _set_timer_slack(prev)
                 elif key == "gc":
                     gc.unfreeze()
                     if prev:
                         gc.enable()
                 out[key] = "restored"
-            except OSError as exc:
+            except (OSError, ValueError) as exc:
                 out[key] = f"restore failed: {exc}"
         return out
 
@@ -207,6 +239,19 @@ class RealtimeSetup:
             self._undo.append(("mlockall", None))
             item["applied"] = True
         except (OSError, AttributeError) as exc:
+            item["error"] = f"{type(exc).__name__}: {exc}"
+        return item
+
+    def _apply_timer_slack(self, ns: int) -> dict[str, Any]:
+        item: dict[str, Any] = {"requested": ns, "applied": False, "error": None}
+        try:
+            prev = get_timer_slack_ns()
+            item["previous"] = prev
+            _set_timer_slack(ns)
+            self._undo.append(("timer_slack", prev))
+            item["applied"] = True
+            item["now"] = get_timer_slack_ns()
+        except (OSError, ValueError, AttributeError) as exc:
             item["error"] = f"{type(exc).__name__}: {exc}"
         return item
 
