@@ -88,7 +88,8 @@ def _same_type(key: str, default: Any, value: Any) -> Any:
     if isinstance(default, list):
         if not isinstance(value, list) or len(value) != len(default):
             raise ConfigError(key, f"expected a list of {len(default)} values, got {value!r}")
-        return [_same_type(f"{key}[{i}]", d, v) for i, (d, v) in enumerate(zip(default, value))]
+        pairs = enumerate(zip(default, value, strict=True))
+        return [_same_type(f"{key}[{i}]", d, v) for i, (d, v) in pairs]
     raise ConfigError(key, f"unsupported value {value!r}")
 
 

@@ -1,0 +1,265 @@
+"""The robot plant: 6-DOF rigid body with thrust lag, the paper's unknowns and wing drag.
+
+Truth, not known to the controller (CONTROLLER.md, "Plant"):
+
+    m r''  = m Gamma (z + eps_x x - eps_y y) + m g + F_aero
+    Gamma' = gamma (T_c - T_o - Gamma)
+    J w'   = tau_c + tau_o - w x J w + tau_aero
+    R'     = R [w]x
+
+``F_aero`` is the RoboBee wing drag (``b_w`` acting at ``r_w`` above the centre of
+mass along z-hat, on the stroke-plane component of that point's velocity, as in
+Fuller et al.), optionally with the flapping-frequency ripple of thrust and
+torque that the cycle-averaged model ignores. Integrated with RK4 at the tick,
+the attitude re-orthonormalised after every step.
+
+State ``x`` (float64[PX_N]): position, velocity, R (row-major), omega (body), Gamma.
+Input ``u`` (float64[4]): commanded thrust T_c (m/s^2) and body torques (N m) as
+delivered by the actuators (ideal wrench stage or the voltage-level world).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from numba import njit
+
+from firmware_sim.rng import new_stream, uniform
+
+# --- state layout ---------------------------------------------------------------
+PX_POS = 0
+PX_VEL = 3
+PX_R = 6
+PX_OMEGA = 15
+PX_GAMMA = 18
+PX_N = 19
+
+# --- parameter layout -----------------------------------------------------------
+PP_MASS = 0
+PP_J = 1  # 3
+PP_G = 4
+PP_GAMMA_LAG = 5
+PP_EPS_X = 6
+PP_EPS_Y = 7
+PP_TAU_O = 8  # 3
+PP_T_O = 11
+PP_DRAG = 12
+PP_DRAG_ARM = 13
+PP_FLAP_ON = 14
+PP_FLAP_FREQ = 15
+PP_FLAP_THRUST = 16
+PP_FLAP_TORQUE = 17
+PP_GROUND = 18
+PP_N = 19
+
+# Stream ids of firmware_sim.rng used by the world.
+STREAM_UNKNOWNS = 1
+
+
+@dataclass(frozen=True)
+class RobotUnknowns:
+    """The paper's six unknowns for one robot (truth)."""
+
+    eps_x_rad: float
+    eps_y_rad: float
+    torque_offset_N_m: tuple[float, float, float]
+    thrust_offset_m_s2: float
+
+    def as_dict(self) -> dict[str, object]:
+        return {
+            "thrust_offset_m_s2": self.thrust_offset_m_s2,
+            "eps_x_rad": self.eps_x_rad,
+            "eps_y_rad": self.eps_y_rad,
+            "torque_offset_N_m": list(self.torque_offset_N_m),
+        }
+
+
+def draw_unknowns(cfg: dict, robot_seed: int) -> RobotUnknowns:
+    """Per-robot fabrication errors of realistic size, reproducible from ``robot_seed``."""
+    draw = cfg["robot"]["unknowns_draw"]
+    s = new_stream(robot_seed, STREAM_UNKNOWNS)
+
+    def sym(bound: float) -> float:
+        return (2.0 * uniform(s) - 1.0) * bound
+
+    eps_x = sym(draw["eps_max_rad"])
+    eps_y = sym(draw["eps_max_rad"])
+    lo, hi = draw["torque_offset_frac"]
+    taus = []
+    for tmax in cfg["robot"]["torque_max_N_m"]:
+        mag = (lo + (hi - lo) * uniform(s)) * tmax
+        taus.append(mag if uniform(s) < 0.5 else -mag)
+    t_o = sym(draw["thrust_offset_max_m_s2"])
+    return RobotUnknowns(eps_x, eps_y, (taus[0], taus[1], taus[2]), t_o)
+
+
+def unknowns_from_config(cfg: dict) -> RobotUnknowns:
+    """The unknowns written in ``[robot.unknowns]``, or drawn from ``sim.robot_seed``."""
+    if cfg["robot"]["unknowns_from"] == "config":
+        u = cfg["robot"]["unknowns"]
+        tau = u["torque_offset_N_m"]
+        return RobotUnknowns(u["eps_x_rad"], u["eps_y_rad"], (tau[0], tau[1], tau[2]),
+                             u["thrust_offset_m_s2"])
+    return draw_unknowns(cfg, int(cfg["sim"]["robot_seed"]))
+
+
+def plant_params(cfg: dict, unknowns: RobotUnknowns) -> np.ndarray:
+    """Pack the plant's true parameters for compiled code."""
+    r, pl = cfg["robot"], cfg["plant"]
+    p = np.zeros(PP_N)
+    p[PP_MASS] = r["mass_kg"]
+    p[PP_J:PP_J + 3] = r["inertia_kg_m2"]
+    p[PP_G] = r["gravity_m_s2"]
+    p[PP_GAMMA_LAG] = r["thrust_lag_per_s"]
+    p[PP_EPS_X] = unknowns.eps_x_rad
+    p[PP_EPS_Y] = unknowns.eps_y_rad
+    p[PP_TAU_O:PP_TAU_O + 3] = unknowns.torque_offset_N_m
+    p[PP_T_O] = unknowns.thrust_offset_m_s2
+    p[PP_DRAG] = pl["drag_N_s_m"]
+    p[PP_DRAG_ARM] = pl["drag_arm_m"]
+    p[PP_FLAP_ON] = 1.0 if pl["flap_oscillation"] else 0.0
+    p[PP_FLAP_FREQ] = pl["flap_freq_hz"]
+    p[PP_FLAP_THRUST] = pl["flap_thrust_ripple"]
+    p[PP_FLAP_TORQUE] = pl["flap_torque_ripple_N_m"]
+    p[PP_GROUND] = 1.0 if pl["ground"] else 0.0
+    return p
+
+
+def plant_init(position: np.ndarray, gamma: float) -> np.ndarray:
+    """Level, at rest at ``position``, with the thrust state at ``gamma``."""
+    x = np.zeros(PX_N)
+    x[PX_POS:PX_POS + 3] = position
+    x[PX_R + 0] = 1.0
+    x[PX_R + 4] = 1.0
+    x[PX_R + 8] = 1.0
+    x[PX_GAMMA] = gamma
+    return x
+
+
+@njit(cache=True)
+def plant_deriv(p: np.ndarray, x: np.ndarray, u: np.ndarray, t: float, dx: np.ndarray) -> None:
+    """Time derivative of the plant state (writes ``dx``; no allocation)."""
+    m = p[PP_MASS]
+    jx, jy, jz = p[PP_J], p[PP_J + 1], p[PP_J + 2]
+    ex, ey = p[PP_EPS_X], p[PP_EPS_Y]
+    # body axes as columns of R (row-major storage)
+    r11, r12, r13 = x[PX_R], x[PX_R + 1], x[PX_R + 2]
+    r21, r22, r23 = x[PX_R + 3], x[PX_R + 4], x[PX_R + 5]
+    r31, r32, r33 = x[PX_R + 6], x[PX_R + 7], x[PX_R + 8]
+    wx, wy, wz = x[PX_OMEGA], x[PX_OMEGA + 1], x[PX_OMEGA + 2]
+    gam = x[PX_GAMMA]
+
+    thrust = gam
+    tq_rip = 0.0
+    if p[PP_FLAP_ON] > 0.0:
+        ph = 2.0 * np.pi * p[PP_FLAP_FREQ] * t
+        thrust = gam * (1.0 + p[PP_FLAP_THRUST] * np.sin(2.0 * ph))
+        tq_rip = p[PP_FLAP_TORQUE] * np.sin(ph)
+    if thrust < 0.0:
+        thrust = 0.0
+
+    # thrust along z + eps_x x - eps_y y
+    fx = thrust * (r13 + ex * r11 - ey * r12)
+    fy = thrust * (r23 + ex * r21 - ey * r22)
+    fz = thrust * (r33 + ex * r31 - ey * r32)
+
+    # wing drag at r_w along z-hat, on the stroke-plane velocity of that point
+    bw, rw = p[PP_DRAG], p[PP_DRAG_ARM]
+    tax = 0.0
+    tay = 0.0
+    if bw > 0.0:
+        # world angular velocity w_w = R w; point velocity v + w_w x (rw z)
+        wwx = r11 * wx + r12 * wy + r13 * wz
+        wwy = r21 * wx + r22 * wy + r23 * wz
+        wwz = r31 * wx + r32 * wy + r33 * wz
+        zx, zy, zz = r13 * rw, r23 * rw, r33 * rw
+        vpx = x[PX_VEL] + wwy * zz - wwz * zy
+        vpy = x[PX_VEL + 1] + wwz * zx - wwx * zz
+        vpz = x[PX_VEL + 2] + wwx * zy - wwy * zx
+        # body-frame components; drag acts on the x, y (stroke-plane) ones
+        vbx = r11 * vpx + r21 * vpy + r31 * vpz
+        vby = r12 * vpx + r22 * vpy + r32 * vpz
+        dbx = -bw * vbx
+        dby = -bw * vby
+        fx += (r11 * dbx + r12 * dby) / m
+        fy += (r21 * dbx + r22 * dby) / m
+        fz += (r31 * dbx + r32 * dby) / m
+        # torque of a body force (dbx, dby, 0) at (0, 0, rw): rw z x F
+        tax = -rw * dby
+        tay = rw * dbx
+
+    dx[PX_POS] = x[PX_VEL]
+    dx[PX_POS + 1] = x[PX_VEL + 1]
+    dx[PX_POS + 2] = x[PX_VEL + 2]
+    dx[PX_VEL] = fx
+    dx[PX_VEL + 1] = fy
+    dx[PX_VEL + 2] = fz - p[PP_G]
+
+    # Euler: J w' = tau - w x J w
+    tx = u[1] + p[PP_TAU_O] + tax + tq_rip
+    ty = u[2] + p[PP_TAU_O + 1] + tay
+    tz = u[3] + p[PP_TAU_O + 2]
+    dx[PX_OMEGA] = (tx - (wy * jz * wz - wz * jy * wy)) / jx
+    dx[PX_OMEGA + 1] = (ty - (wz * jx * wx - wx * jz * wz)) / jy
+    dx[PX_OMEGA + 2] = (tz - (wx * jy * wy - wy * jx * wx)) / jz
+
+    # R' = R [w]x ; row i: (R_i2 wz - R_i3 wy, R_i3 wx - R_i1 wz, R_i1 wy - R_i2 wx)
+    for i in range(3):
+        a = x[PX_R + 3 * i]
+        b = x[PX_R + 3 * i + 1]
+        c = x[PX_R + 3 * i + 2]
+        dx[PX_R + 3 * i] = b * wz - c * wy
+        dx[PX_R + 3 * i + 1] = c * wx - a * wz
+        dx[PX_R + 3 * i + 2] = a * wy - b * wx
+
+    t_in = u[0] - p[PP_T_O]
+    if t_in < 0.0:
+        t_in = 0.0
+    dx[PX_GAMMA] = p[PP_GAMMA_LAG] * (t_in - gam)
+
+
+@njit(cache=True)
+def orthonormalize(x: np.ndarray) -> None:
+    """Project R back onto SO(3) (Gram-Schmidt on the columns, z-hat first)."""
+    zx, zy, zz = x[PX_R + 2], x[PX_R + 5], x[PX_R + 8]
+    n = np.sqrt(zx * zx + zy * zy + zz * zz)
+    zx, zy, zz = zx / n, zy / n, zz / n
+    xx, xy, xz = x[PX_R], x[PX_R + 3], x[PX_R + 6]
+    d = xx * zx + xy * zy + xz * zz
+    xx, xy, xz = xx - d * zx, xy - d * zy, xz - d * zz
+    n = np.sqrt(xx * xx + xy * xy + xz * xz)
+    xx, xy, xz = xx / n, xy / n, xz / n
+    yx = zy * xz - zz * xy
+    yy = zz * xx - zx * xz
+    yz = zx * xy - zy * xx
+    x[PX_R], x[PX_R + 1], x[PX_R + 2] = xx, yx, zx
+    x[PX_R + 3], x[PX_R + 4], x[PX_R + 5] = xy, yy, zy
+    x[PX_R + 6], x[PX_R + 7], x[PX_R + 8] = xz, yz, zz
+
+
+@njit(cache=True)
+def plant_step(p: np.ndarray, x: np.ndarray, u: np.ndarray, t: float, dt: float,
+               work: np.ndarray) -> None:
+    """Advance the plant by ``dt`` with RK4 (``work`` is float64[5, PX_N] scratch)."""
+    k1, k2, k3, k4, xt = work[0], work[1], work[2], work[3], work[4]
+    n = x.shape[0]
+    plant_deriv(p, x, u, t, k1)
+    for i in range(n):
+        xt[i] = x[i] + 0.5 * dt * k1[i]
+    plant_deriv(p, xt, u, t + 0.5 * dt, k2)
+    for i in range(n):
+        xt[i] = x[i] + 0.5 * dt * k2[i]
+    plant_deriv(p, xt, u, t + 0.5 * dt, k3)
+    for i in range(n):
+        xt[i] = x[i] + dt * k3[i]
+    plant_deriv(p, xt, u, t + dt, k4)
+    for i in range(n):
+        x[i] += dt / 6.0 * (k1[i] + 2.0 * k2[i] + 2.0 * k3[i] + k4[i])
+    orthonormalize(x)
+    if p[PP_GROUND] > 0.0 and x[PX_POS + 2] < 0.0:
+        # resting on the ground: no penetration, contact friction stops the body
+        x[PX_POS + 2] = 0.0
+        for i in range(3):
+            x[PX_VEL + i] = 0.0
+            x[PX_OMEGA + i] = 0.0
