@@ -2,10 +2,13 @@
 
 from __future__ import annotations
 
+import threading
+
 import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
+from numba import njit
 
 from hil.rt import histogram as H
 
@@ -106,3 +109,27 @@ def test_summary_in_us_and_merge_and_reset() -> None:
     H.hist_reset(a)
     assert H.summary(a)["count"] == 0
     assert np.array_equal(a, H.hist_new())
+
+
+@njit(nogil=True)
+def _writer(h: np.ndarray, n: int) -> None:
+    for i in range(n):
+        H.hist_record(h, (i * 7919) % 1_000_000)
+
+
+def test_readable_from_another_thread_while_recording() -> None:
+    h = H.hist_new()
+    _writer(h, 1)  # compile before timing-sensitive part
+    H.hist_reset(h)
+    n = 3_000_000
+    t = threading.Thread(target=_writer, args=(h, n))
+    t.start()
+    counts = []
+    while t.is_alive():
+        s = H.summary(h)  # plain array reads, loop keeps running (nogil)
+        counts.append(s["count"])
+        if s["count"]:
+            assert s["p50"] <= s["p99"] <= s["p999"] <= s["max"] + 1e-9
+    t.join()
+    assert counts == sorted(counts)
+    assert H.summary(h)["count"] == n == h[H.H_COUNT]
