@@ -12,8 +12,8 @@ Layout (little-endian, packed; see ``shared/design/VICON_UDP.md``)::
 Validation order (the first failing check names the reject reason):
 source allowed -> header present -> every item header inside the datagram
 (``ItemsInBlock`` overrun) -> every item body inside the datagram and an object body at
-least 72 bytes (``ItemDataSize`` overrun) -> every object's six values finite -> every
-object's |position| within the bound -> FrameNumber advancing. Values of *all* objects
+least 72 bytes (``ItemDataSize`` overrun) -> object by object, in datagram order: its six
+values finite, then its |x|, |y|, |z| within the bound -> FrameNumber advancing. Values of *all* objects
 are checked, not just the selected one: a datagram carrying garbage is not trusted.
 
 FrameNumber advance (uint32 serial arithmetic): with ``d = (new - last) mod 2**32`` a
