@@ -41,6 +41,7 @@ from hil.rt.sched import RealtimeSetup
 
 PERIOD_NS = 100_000  # 10 kHz
 FIFO_PRIORITY = 80
+SPIN_FIFO_MIN_S = 2.1  # > 2 x sched_rt_period (1 s): the throttle is always inside
 
 
 @njit(cache=True, nogil=True)
@@ -156,7 +157,12 @@ def run_pacing_bench(
             if ct else {"unavailable": reason}
         )
         for strategy in ("spin", "hybrid", "sleep"):
-            row = _one(strategy, fifo, n_ticks, margin_ns, work_ns, cpu)
+            n = n_ticks
+            if fifo and strategy == "spin":
+                # a run shorter than two RT periods can fall between two throttle
+                # windows and hide the stall; make sure one full period is inside
+                n = max(n_ticks, int(SPIN_FIFO_MIN_S * 1e9 / PERIOD_NS))
+            row = _one(strategy, fifo, n, margin_ns, work_ns, cpu)
             row["cyclictest_us"] = ct_us
             rows.append(row)
     return {
@@ -165,7 +171,7 @@ def run_pacing_bench(
             "period_us": PERIOD_NS / 1000, "seconds_per_run": per_run_s,
             "margin_us": margin_us, "work_us": work_us, "fifo_priority": FIFO_PRIORITY,
             "cpu": cpu, "overload_policy": "skip", "mlockall": True, "gc_frozen": True,
-            "timer_slack_ns": 1,
+            "timer_slack_ns": 1, "spin_fifo_min_s": SPIN_FIFO_MIN_S,
             "cyclictest": ct_notes,
         },
         "jit": jit,
