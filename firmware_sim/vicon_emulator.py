@@ -13,8 +13,10 @@ plus white position noise and a small body-frame rotation noise; an object may b
 occluded (a burst of ``occlusion_frames`` frames, omitted or repeated with its last
 pose); the whole datagram may be lost; what is sent is released at
 ``t_k + latency + U(0, jitter)``, a reordered one ``reorder_hold`` later (so its successor
-overtakes it), and a duplicate right after its original. Jitter larger than the frame
-period reorders by itself.
+overtakes it; the successor of a held datagram is never held, so that every held one
+really is overtaken unless its successor is lost: the held fraction is p / (1 + p)), and
+a duplicate right after its original. Jitter larger than the frame period reorders by
+itself.
 """
 
 from __future__ import annotations
@@ -57,6 +59,7 @@ I_BLOCK_SIZE = 2
 I_SEQ = 3  # queue insertion counter (tie-break: equal release times go out in order)
 I_OCCL_FRAMES = 4  # occlusion burst length in frames
 I_OCCL_REPEAT = 5  # 1: an occluded object is repeated with its last pose, 0: omitted
+I_PREV_HELD = 6  # 1 if the last queued datagram was held back (its successor is not)
 N_INTS = 8
 # ---- statistics (EmulatorState.stats, int64) --------------------------------------------
 S_FRAMES = 0  # camera frames produced
@@ -383,7 +386,9 @@ def capture(
         return 1
     st.slot_len[slot] = n
     rel = t_k + st.params[P_LATENCY_S] + st.params[P_JITTER_S] * j1
-    if u_reo < st.params[P_REORDER]:
+    held = st.ints[I_PREV_HELD] == 0 and u_reo < st.params[P_REORDER]
+    st.ints[I_PREV_HELD] = 1 if held else 0
+    if held:
         rel += st.params[P_REORDER_HOLD_S]
         st.stats[S_REORDERED] += 1
     _queue(st, slot, t_k, frame_no, rel)
