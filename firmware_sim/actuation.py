@@ -52,8 +52,11 @@ R_BIAS = 4
 R_LEN = 5
 
 ACTUATOR_STREAM = 7  # rng stream of the per-robot actuator-map factors
-DEFAULTS: dict[str, Any] = {"spread_frac": 0.05, "factors": [1.0, 1.0, 1.0, 1.0],
-                            "bias_gate_frac": 0.05}
+DEFAULTS: dict[str, Any] = {
+    "spread_frac": 0.05,
+    "factors": [1.0, 1.0, 1.0, 1.0],
+    "bias_gate_frac": 0.05,
+}
 
 
 def draw_factors(seed: int, spread: float) -> np.ndarray:

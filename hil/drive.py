@@ -59,6 +59,7 @@ SAT_SLEW = 1 << 10  # a channel slew-limited this tick
 SAT_BIAS = 1 << 11  # bias not at full (ramping or off): drive is not what was asked
 SAT_NONFINITE = 1 << 12  # non-finite command replaced by zero
 SAT_DAC = 1 << 13  # a code clipped to the DAC range
+SAT_ANY = (1 << 14) - 1  # any of them: the controller must not adapt this tick
 
 # ---- parameter array ---------------------------------------------------------------------
 P_DT = 0
@@ -234,7 +235,9 @@ class DriveParams:
         lo, hi = self.dac_range_V
         if not hi > lo:
             raise ValueError(f"dac range_V must be increasing, got {self.dac_range_V}")
-        if self.bias_V / self.gain > hi or lo > 0.0:
+        if lo > 0.0:
+            raise ValueError(f"dac range_V {self.dac_range_V} cannot output 0 V (the safe value)")
+        if self.bias_V / self.gain > hi:
             raise ValueError(
                 f"bias {self.bias_V} V needs {self.bias_V / self.gain:.3f} V at the DAC, "
                 f"outside its range {self.dac_range_V} through gain {self.gain}"
