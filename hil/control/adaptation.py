@@ -56,7 +56,10 @@ from hil.control.layout import (
     W_YG,
     W_YT,
 )
-from hil.estimator import ES_POS, ES_R
+from hil.estimator import ES_ACC, ES_POS, ES_R, ES_VEL
+
+# the composite term waits this many filter time constants 1/gamma after a (re)start
+PREDICTOR_SETTLE = 4.0
 
 
 @njit(cache=True)
@@ -78,15 +81,21 @@ def predictor_update(cp: np.ndarray, cs: np.ndarray, est: np.ndarray, t_c_prev: 
     alpha = 1.0 - np.exp(-gamma_lag * cp[CP_DT])
     rot = est[ES_R:ES_R + 9]
     if cs[CS_PRED_READY] == 0.0:
-        # start every filter at its steady state so no start-up transient fools the estimates
+        # Start every filter on its steady-state track of the current signal, so no
+        # start-up transient fools the estimates: for f(f(r)) of r + v t + a t^2/2 that is
+        # q1 = r - v/g + a/g^2, q2 = r - 2 v/g + 3 a/g^2, giving f^2(r'') = a at once.
         cs[CS_TF] = t_c_prev
+        ig = 1.0 / gamma_lag
         for i in range(3):
-            for base, v in ((CS_Q_R, est[ES_POS + i]), (CS_Q_Z, rot[3 * i + 2]),
-                            (CS_Q_X, t_c_prev * rot[3 * i]), (CS_Q_Y, t_c_prev * rot[3 * i + 1]),
-                            (CS_Q_TZ, t_c_prev * rot[3 * i + 2])):
-                cs[base + i] = v
-                cs[base + 3 + i] = v
-        cs[CS_PRED_READY] = 1.0
+            r, v, a = est[ES_POS + i], est[ES_VEL + i], est[ES_ACC + i]
+            cs[CS_Q_R + i] = r - v * ig + a * ig * ig
+            cs[CS_Q_R + 3 + i] = r - 2.0 * v * ig + 3.0 * a * ig * ig
+            for base, val in ((CS_Q_Z, rot[3 * i + 2]), (CS_Q_X, t_c_prev * rot[3 * i]),
+                              (CS_Q_Y, t_c_prev * rot[3 * i + 1]),
+                              (CS_Q_TZ, t_c_prev * rot[3 * i + 2])):
+                cs[base + i] = val
+                cs[base + 3 + i] = val
+    cs[CS_PRED_READY] += 1.0
     tf = cs[CS_TF] + alpha * (t_c_prev - cs[CS_TF])
     cs[CS_TF] = tf
     wm = work[W_WMAT:W_WMAT + 9]
@@ -144,13 +153,19 @@ def composite_term(wm: np.ndarray, eps: np.ndarray, min_det: float, out: np.ndar
 
 
 @njit(cache=True)
-def adapt_rates(cp: np.ndarray, s_gamma: float, s_tau: np.ndarray, rot: np.ndarray,
-                work: np.ndarray) -> None:
+def adapt_rates(cp: np.ndarray, cs: np.ndarray, s_gamma: float, s_tau: np.ndarray,
+                rot: np.ndarray, work: np.ndarray) -> None:
     """[26] a_hat' and tau_o_hat' from the regressors and the predictor (into ``work``)."""
     yg = work[W_YG:W_YG + 3]
     yt = work[W_YT:W_YT + 9]
     pred = work[W_PRED:W_PRED + 3]
-    composite_term(work[W_WMAT:W_WMAT + 9], work[W_EPS:W_EPS + 3], cp[CP_WTW_MIN_DET], pred)
+    settled = cs[CS_PRED_READY] * cp[CP_DT] * cp[CP_GAMMA_LAG] >= PREDICTOR_SETTLE
+    if settled:
+        composite_term(work[W_WMAT:W_WMAT + 9], work[W_EPS:W_EPS + 3], cp[CP_WTW_MIN_DET], pred)
+    else:
+        pred[0] = 0.0
+        pred[1] = 0.0
+        pred[2] = 0.0
     a_dot = work[W_ADOT:W_ADOT + 3]
     t_dot = work[W_TDOT:W_TDOT + 3]
     sig01 = 0.0

@@ -213,12 +213,24 @@ def altitude_regressor(rot: np.ndarray, w: np.ndarray, gam: float, c_hat: float,
 
 
 @njit(cache=True)
-def lateral_regressor(jv: np.ndarray, wz: float, l1: float, out: np.ndarray) -> None:
-    """[20] Y_tau (3 x 3, row-major): only (x, eps_x) = l1 Jx wz and (y, eps_y) = -l1 Jy wz."""
+def lateral_regressor(jv: np.ndarray, rot: np.ndarray, w: np.ndarray, rr3: np.ndarray,
+                      gam_l: float, l1: float, gamma_lag: float, out: np.ndarray) -> None:
+    """[20] Y_tau (3 x 3, row-major) with J S_tau' = -K S - S x J w - tau~_o + Y_tau a~.
+
+    The paper's entries (x, eps_x) = l1 Jx wz and (y, eps_y) = -l1 Jy wz come from
+    r_hat''' - r''' = Gamma (eps~_x x' - eps~_y y'). Because our law also feeds forward
+    Gamma' = gamma (T_c - T_o_hat - Gamma), whose error is gamma T~_o, column T_o gets
+    (x) -gamma Jx (r_r.y)/Gamma^2 and (y) +gamma Jy (r_r.x)/Gamma^2.
+    """
+    rr_x = rr3[0] * rot[0] + rr3[1] * rot[3] + rr3[2] * rot[6]
+    rr_y = rr3[0] * rot[1] + rr3[1] * rot[4] + rr3[2] * rot[7]
     for i in range(9):
         out[i] = 0.0
-    out[1] = l1 * jv[0] * wz
-    out[5] = -l1 * jv[1] * wz
+    inv2 = 1.0 / (gam_l * gam_l)
+    out[0] = -gamma_lag * jv[0] * rr_y * inv2
+    out[1] = l1 * jv[0] * w[2]
+    out[3] = gamma_lag * jv[1] * rr_x * inv2
+    out[5] = -l1 * jv[1] * w[2]
 
 
 @njit(cache=True)
@@ -300,8 +312,9 @@ def single_loop_step(cp: np.ndarray, cs: np.ndarray, est: np.ndarray, ref: np.nd
     if adapting:
         altitude_regressor(rot, w, gam, c_hat, mu, cp[CP_K_GAMMA], s_gamma, gamma_lag,
                            work[W_YG:W_YG + 3])
-        lateral_regressor(jv, w[2], cp[CP_L1], work[W_YT:W_YT + 9])
-        adapt_rates(cp, s_gamma, s_tau, rot, work)
+        lateral_regressor(jv, rot, w, rr3, gam_l, cp[CP_L1], gamma_lag,
+                          work[W_YT:W_YT + 9])
+        adapt_rates(cp, cs, s_gamma, s_tau, rot, work)
     else:
         for i in range(3):
             a_dot[i] = 0.0

@@ -1,0 +1,134 @@
+"""``hil-sim``: fly the simulated robot in lockstep (deterministic, faster than real time)."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+from hil import estimates_store, flightlog
+from hil.config import ConfigError, load_config
+
+EPILOG = """\
+examples:
+  hil-sim --flight hover --estimates none --seed 1 --json out.json
+  hil-sim --flight traj_1s --controller single_loop --log traj.npy
+  hil-sim --flight hover --set mocap.latency_s=0.008 --set sim.robot_seed=3
+
+The per-tick log (--log) is a structured .npy: np.load(path)["pos"] etc.
+Estimates persist per robot between flights (default store: %s); use
+--estimates none for a cold start that saves nothing.
+"""
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="hil-sim",
+        description="Fly one lockstep simulated HIL flight (plant + mocap + compiled kernel) "
+        "and report RMS tracking error against the paper's Table I.",
+        epilog=EPILOG % estimates_store.default_path(),
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    p.add_argument("--flight", default="hover",
+                   help="shipped flight name (hover, hover2, traj_1s, traj_1_5s, traj_2s) "
+                   "or a path to a flight TOML (default: hover)")
+    p.add_argument("--duration", type=float, help="simulated seconds (default: the flight's)")
+    p.add_argument("--seed", type=int, help="noise seed (default from config: sim.seed)")
+    p.add_argument("--robot-seed", type=int,
+                   help="draws the robot's unknown offsets (default: sim.robot_seed)")
+    p.add_argument("--controller", choices=("single_loop", "cascaded"),
+                   help="flight controller (default: controller.kind)")
+    p.add_argument("--actuators", choices=("wrench", "volts"),
+                   help="ideal wrench stage or the voltage-level drive path (default: config)")
+    p.add_argument("--estimates", default=None, metavar="none|PATH",
+                   help="initial adaptive estimates: 'none' = cold start, save nothing; PATH = "
+                   "load and save that file (default: the per-user store)")
+    p.add_argument("--config", action="append", default=[], metavar="TOML",
+                   help="rig config overlay (repeatable; keys must exist in the defaults)")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                   help="override one config key, e.g. --set mocap.latency_s=0.008")
+    p.add_argument("--json", metavar="PATH", help="write the summary as JSON")
+    p.add_argument("--log", metavar="PATH", help="write the per-tick log (.npy)")
+    p.add_argument("--quiet", action="store_true", help="print nothing but errors")
+    return p
+
+
+def _overrides(args: argparse.Namespace) -> list[str]:
+    ov = list(args.set)
+    if args.seed is not None:
+        ov.append(f"sim.seed={args.seed}")
+    if args.robot_seed is not None:
+        ov.append(f"sim.robot_seed={args.robot_seed}")
+    if args.controller:
+        ov.append(f'controller.kind="{args.controller}"')
+    if args.actuators:
+        ov.append(f'sim.actuators="{args.actuators}"')
+    return ov
+
+
+def format_summary(s: dict) -> str:
+    """The human summary printed after a flight."""
+    r = s["rms_cm"]
+    lines = [
+        f"flight {s['flight']} ({s['controller']}, {s['actuators']}), seed {s['seed']}, "
+        f"robot {s['robot']} (robot seed {s['robot_seed']})",
+        f"  RMS error  X {r['x']:.3f}  Y {r['y']:.3f}  Z {r['z']:.3f} cm   "
+        f"max {s['max_err_cm']:.3f} cm  (window {s['eval_window_s'][0]:.2f}-"
+        f"{s['eval_window_s'][1]:.2f} s)",
+    ]
+    if s.get("paper_rms_cm"):
+        pr = s["paper_rms_cm"]
+        lines.append(f"  paper      X {pr['x']:.3f}  Y {pr['y']:.3f}  Z {pr['z']:.3f} cm")
+    c = s["cutoff"]
+    lines.append("  cut-off    none" if c is None else
+                 f"  CUT-OFF    {c['cause']} at t={c['t_s']:.4f} s")
+    e, t = s["estimates"], s["truth"]
+    lines.append(f"  estimates  T_o {e['thrust_offset_m_s2']:+.3f} "
+                 f"(true {t['thrust_offset_m_s2']:+.3f}) m/s^2  eps_x {e['eps_x_rad']:+.4f} ({t['eps_x_rad']:+.4f})  "
+                 f"eps_y {e['eps_y_rad']:+.4f} ({t['eps_y_rad']:+.4f}) rad")
+    lines.append("             tau_o " + " ".join(
+        f"{a * 1e6:+.3f} ({b * 1e6:+.3f})"
+        for a, b in zip(e["torque_offset_N_m"], t["torque_offset_N_m"], strict=True)) + " uN m")
+    lines.append(f"  {s['sim_s']:.2f} s simulated in {s['wall_s']:.3f} s wall "
+                 f"(real-time factor {s['rtf']:.0f}), JIT warm-up {s['jit_s']:.2f} s")
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        from hil.flight import load_flight
+
+        cfg = load_config(args.config, _overrides(args))
+        flight = load_flight(args.flight)
+        if args.duration is not None and not args.duration > 0:
+            raise ConfigError("--duration", f"must be > 0, got {args.duration}")
+        robot = cfg["robot"]["name"]
+        store = None if args.estimates == "none" else Path(
+            args.estimates or estimates_store.default_path())
+        initial = estimates_store.load(store, robot) if store else None
+    except (ConfigError, ValueError) as exc:
+        print(f"hil-sim: error: {exc}", file=sys.stderr)
+        return 2
+
+    from hil.lockstep import fly
+
+    result = fly(cfg, flight, initial, args.duration)
+    s = result.summary
+    if args.log:
+        flightlog.save(args.log, result.rows)
+        s["log"] = str(args.log)
+    if store and s["cutoff"] is None:
+        estimates_store.save(store, robot, s["estimates"])
+        s["estimates_file"] = str(store)
+    if args.json:
+        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.json).write_text(json.dumps(s, indent=2) + "\n")
+    if not args.quiet:
+        print(format_summary(s))
+    return 0 if s["cutoff"] is None else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())
