@@ -13,8 +13,9 @@ Validation order (the first failing check names the reject reason):
 source allowed -> header present -> every item header inside the datagram
 (``ItemsInBlock`` overrun) -> every item body inside the datagram and an object body at
 least 72 bytes (``ItemDataSize`` overrun) -> object by object, in datagram order: its six
-values finite, then its |x|, |y|, |z| within the bound -> FrameNumber advancing. Values of *all* objects
-are checked, not just the selected one: a datagram carrying garbage is not trusted.
+values finite, then its |x|, |y|, |z| within the bound -> FrameNumber advancing. Values
+of *all* objects are checked, not just the selected one: a datagram carrying garbage is
+not trusted.
 
 FrameNumber advance (uint32 serial arithmetic): with ``d = (new - last) mod 2**32`` a
 frame is accepted iff ``1 <= d <= window`` (``state[ST_WINDOW]``, default ``2**31 - 1``,
@@ -26,8 +27,11 @@ jump backwards) therefore needs ``reset_state``, which the source does on reconn
 
 from __future__ import annotations
 
+import sys
+
 import numpy as np
 from numba import njit, types
+from numba.core import cgutils
 from numba.extending import intrinsic
 
 # ---- statuses returned by parse_* (negative = rejected; the value is -REJ_*) ----------
@@ -112,27 +116,68 @@ def _f64_as_u64(typingctx, x):
     return sig, codegen
 
 
-@njit(cache=True, inline="always")
-def _rd_u16(buf, off):
-    return np.int64(buf[off]) | (np.int64(buf[off + 1]) << 8)
+def _make_load(target):
+    """An intrinsic: unaligned load of a ``target`` at byte ``off`` of a uint8 array.
+
+    One machine load instead of assembling bytes; used on little-endian hosts only,
+    where the wire byte order is the native one. Callers have bounds-checked ``off``.
+    """
+
+    @intrinsic
+    def load(typingctx, buf, off):
+        sig = target(buf, off)
+
+        def codegen(context, builder, signature, args):
+            ary = context.make_array(signature.args[0])(context, builder, args[0])
+            ptr = cgutils.pointer_add(builder, ary.data, args[1])
+            lltype = context.get_value_type(target)
+            return builder.load(builder.bitcast(ptr, lltype.as_pointer()), align=1)
+
+        return sig, codegen
+
+    return load
 
 
-@njit(cache=True, inline="always")
-def _rd_u32(buf, off):
-    return (
-        np.int64(buf[off])
-        | (np.int64(buf[off + 1]) << 8)
-        | (np.int64(buf[off + 2]) << 16)
-        | (np.int64(buf[off + 3]) << 24)
-    )
+_load_u16 = _make_load(types.uint16)
+_load_u32 = _make_load(types.uint32)
+_load_f64 = _make_load(types.float64)
 
 
-@njit(cache=True, inline="always")
-def _rd_f64(buf, off):
-    v = np.uint64(0)
-    for i in range(8):
-        v |= np.uint64(buf[off + i]) << np.uint64(8 * i)
-    return _u64_as_f64(v)
+if sys.byteorder == "little":
+
+    @njit(cache=True, inline="always")
+    def _rd_u16(buf, off):
+        return np.int64(_load_u16(buf, off))
+
+    @njit(cache=True, inline="always")
+    def _rd_u32(buf, off):
+        return np.int64(_load_u32(buf, off))
+
+    @njit(cache=True, inline="always")
+    def _rd_f64(buf, off):
+        return _load_f64(buf, off)
+
+else:  # pragma: no cover - portable byte assembly for big-endian hosts
+
+    @njit(cache=True, inline="always")
+    def _rd_u16(buf, off):
+        return np.int64(buf[off]) | (np.int64(buf[off + 1]) << 8)
+
+    @njit(cache=True, inline="always")
+    def _rd_u32(buf, off):
+        return (
+            np.int64(buf[off])
+            | (np.int64(buf[off + 1]) << 8)
+            | (np.int64(buf[off + 2]) << 16)
+            | (np.int64(buf[off + 3]) << 24)
+        )
+
+    @njit(cache=True, inline="always")
+    def _rd_f64(buf, off):
+        v = np.uint64(0)
+        for i in range(8):
+            v |= np.uint64(buf[off + i]) << np.uint64(8 * i)
+        return _u64_as_f64(v)
 
 
 @njit(cache=True, inline="always")
