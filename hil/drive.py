@@ -248,6 +248,18 @@ class DriveParams:
             if not getattr(self, name) > 0:
                 raise ValueError(f"drive {name} must be > 0")
 
+    def check_dac(self, caps: Any) -> None:
+        """Refuse a driver whose range, resolution or rate differ from what we quantize for."""
+        if tuple(caps.range_v) != self.dac_range_V or caps.resolution_bits != self.dac_bits:
+            raise ValueError(
+                f"DAC driver is {caps.range_v} V / {caps.resolution_bits} bit, the drive "
+                f"synthesis was built for {self.dac_range_V} V / {self.dac_bits} bit"
+            )
+        if caps.channels < N_CH:
+            raise ValueError(f"DAC driver has {caps.channels} channels, the drive needs {N_CH}")
+        if caps.max_rate_hz < 1.0 / self.dt - 1e-6:
+            raise ValueError(f"DAC max rate {caps.max_rate_hz} Hz < tick rate {1.0 / self.dt} Hz")
+
     def to_array(self) -> np.ndarray:
         """The float64 parameter array indexed by the ``P_*`` constants."""
         p = np.zeros(P_LEN)

@@ -186,6 +186,10 @@ def test_capabilities_and_safe_codes():
     c = DacCapabilities(channels=4, range_v=(-10.0, 10.0), resolution_bits=12)
     assert c.code_max == 4095 and c.safe_codes == (2048,) * 4  # 0 V is mid-scale
     assert c.code_to_volts(c.volts_to_code(2.5)) == pytest.approx(2.5, abs=20 / 4095)
+    f = DacCapabilities.from_section(
+        {"range_V": [0.0, 3.0], "resolution_bits": 16, "max_rate_hz": 1e4}
+    )
+    assert f == DacCapabilities()
     with pytest.raises(ValueError):
         DacCapabilities(channels=3, safe_codes=(0, 0))
     with pytest.raises(ValueError):

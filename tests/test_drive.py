@@ -232,3 +232,14 @@ def test_config_rejects_a_bias_the_dac_cannot_reach():
     cfg["drive"] = {"bias_V": 350.0, "hover_amp_V": 100.0}
     with pytest.raises(ValueError, match="bias"):
         D.DriveParams.from_config(cfg)
+
+
+def test_drive_refuses_a_dac_it_was_not_built_for():
+    from drivers.dac.base import DacCapabilities
+
+    dp, _ = make()
+    dp.check_dac(DacCapabilities())
+    with pytest.raises(ValueError, match="12 bit"):
+        dp.check_dac(DacCapabilities(resolution_bits=12))
+    with pytest.raises(ValueError, match="rate"):
+        dp.check_dac(DacCapabilities(max_rate_hz=1000.0))

@@ -85,6 +85,16 @@ class DacCapabilities:
             if not 0 <= c <= self.code_max:
                 raise ValueError(f"safe code {c} outside [0, {self.code_max}]")
 
+    @classmethod
+    def from_section(cls, dac: dict, channels: int = 3) -> DacCapabilities:
+        """From a ``[dac]`` config table (``range_V``, ``resolution_bits``, ``max_rate_hz``)."""
+        return cls(
+            channels=channels,
+            range_v=(float(dac["range_V"][0]), float(dac["range_V"][1])),
+            resolution_bits=int(dac["resolution_bits"]),
+            max_rate_hz=float(dac["max_rate_hz"]),
+        )
+
     @property
     def code_max(self) -> int:
         """Largest code."""
