@@ -64,6 +64,39 @@ def binomial_ok(count, n, p, sigmas=5.0):
     return abs(count - n * p) <= sigmas * sd + 1
 
 
+@njit
+def lockstep_through_bytes(st, n_ticks, dt, pos, rot, vis, want, out_log):
+    """Emulator -> bytes -> parser inside one nopython loop, as the hil-sim kernel does."""
+    buf = np.zeros(2048, np.uint8)
+    state = np.zeros(w.N_STATE, np.int64)
+    state[w.ST_WINDOW] = w.DEFAULT_WINDOW
+    counters = np.zeros(w.N_COUNTERS, np.int64)
+    out = np.zeros(w.OUT_SIZE)
+    k = 0
+    for i in range(n_ticks):
+        t = i * dt
+        ve.capture(st, t, pos, rot, vis)
+        while True:
+            n = ve.release(st, t, buf)
+            if n <= 0:
+                break
+            if w.parse_datagram(buf, n, True, want, state, 10.0, counters, out) == w.ACCEPTED:
+                out_log[k, :] = out
+                k += 1
+    return k
+
+
+def test_lockstep_kernel_path_through_bytes_in_nopython():
+    st = ve.make_emulator(["bee"], seed=3, pos_noise_m=0.0, pos_bias_m=0.0, rot_noise_rad=0.0,
+                          loss=0.2)  # fmt: skip
+    pos, rot, vis = static_pose()
+    log = np.zeros((600, w.OUT_SIZE))
+    k = lockstep_through_bytes(st, 10000, DT, pos, rot, vis, w.name_bytes("bee"), log)
+    assert k == 500 - ve.stats_dict(st)["lost"]
+    np.testing.assert_allclose(log[:k, 0:3], np.tile(pos[0], (k, 1)), atol=1e-15)
+    np.testing.assert_allclose(log[:k, 3:12], np.tile(rot[0].ravel(), (k, 1)), atol=1e-12)
+
+
 def test_clean_stream_one_datagram_per_frame_in_order_at_the_rate():
     st = ve.make_emulator(["bee"], seed=2)
     fn, ft, t, _ = run(st, 1.0)
