@@ -85,7 +85,8 @@ def format_summary(s: dict) -> str:
                  f"  CUT-OFF    {c['cause']} at t={c['t_s']:.4f} s")
     e, t = s["estimates"], s["truth"]
     lines.append(f"  estimates  T_o {e['thrust_offset_m_s2']:+.3f} "
-                 f"(true {t['thrust_offset_m_s2']:+.3f}) m/s^2  eps_x {e['eps_x_rad']:+.4f} ({t['eps_x_rad']:+.4f})  "
+                 f"(true {t['thrust_offset_m_s2']:+.3f}) m/s^2  "
+                 f"eps_x {e['eps_x_rad']:+.4f} ({t['eps_x_rad']:+.4f})  "
                  f"eps_y {e['eps_y_rad']:+.4f} ({t['eps_y_rad']:+.4f}) rad")
     lines.append("             tau_o " + " ".join(
         f"{a * 1e6:+.3f} ({b * 1e6:+.3f})"
