@@ -236,6 +236,26 @@ def make_emulator(
     )
 
 
+_CONFIG_KEYS = (
+    "rate_hz", "block_size", "pos_noise_m", "pos_bias_m", "rot_noise_rad", "loss",
+    "duplication", "reorder", "reorder_hold_s", "occlusion", "occlusion_frames",
+    "occlusion_repeat", "latency_s", "jitter_s", "n_slots", "first_frame",
+)  # fmt: skip
+
+
+def emulator_from_config(
+    section: dict, seed: int, names: Sequence[str] | None = None, t0_s: float = 0.0
+) -> EmulatorState:
+    """Emulator from a ``[vicon]`` config section (receiver keys ignored).
+
+    ``names`` defaults to the section's ``object``; ``seed`` is the run's noise seed.
+    """
+    kw = {k: section[k] for k in _CONFIG_KEYS if k in section}
+    if names is None:
+        names = [section.get("object", "robobee")]
+    return make_emulator(names, seed=seed, t0_s=t0_s, **kw)
+
+
 def _normal_py(s: np.ndarray) -> float:
     return float(normal(s))
 

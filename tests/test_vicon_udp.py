@@ -134,6 +134,31 @@ def test_registry_connects_by_name_and_accepts_new_backends():
     assert src.wait_for_next_frame() and src.rigid_body("cf1").quaternion[0] == 1.0
 
 
+VICON_SECTION = {
+    "bind": "127.0.0.1", "port": 0, "allowlist": "127.0.0.1, 10.0.0.0/8", "object": "bee",
+    "pos_bound_m": 5.0, "frame_window": 1000, "rate_hz": 250.0, "block_size": 256,
+    "loss": 0.0, "latency_s": 0.0, "jitter_s": 0.0,
+}  # fmt: skip
+
+
+def test_one_config_section_builds_receiver_and_emulator(sender):
+    from drivers.mocap.vicon_udp import EMULATOR_KEYS
+    from firmware_sim import vicon_emulator as ve
+
+    assert set(ve._CONFIG_KEYS) == EMULATOR_KEYS  # the receiver ignores exactly these
+    st = ve.emulator_from_config(VICON_SECTION, seed=1)
+    assert st.params[ve.P_RATE_HZ] == 250.0 and st.ints[ve.I_BLOCK_SIZE] == 256
+    with mcs.connect("vicon_udp", VICON_SECTION) as src:
+        assert "10.9.8.7" in src.allowlist and "11.0.0.1" not in src.allowlist
+        assert src.state[w.ST_WINDOW] == 1000 and src.pos_bound_m == 5.0
+        pos, rot, vis = np.zeros((1, 3)), np.eye(3)[None], np.ones(1, dtype=np.bool_)
+        buf = np.zeros(512, dtype=np.uint8)
+        ve.capture(st, 0.0, pos, rot, vis)
+        n = ve.release(st, 0.0, buf)
+        sender.sendto(buf[:n].tobytes(), src.address)
+        assert src.wait_for_next_frame(2.0) and set(src.rigid_bodies) == {"bee"}
+
+
 def test_matrix_to_quaternion_matches_rotation_for_all_branches():
     rng = np.random.default_rng(1)
     for angles in [(0, 0, 0), (math.pi, 0, 0), (0, math.pi, 0), (0, 0, math.pi)] + [

@@ -48,6 +48,12 @@ def _so_timestampns() -> int | None:
 
 
 _SO_TIMESTAMPNS = _so_timestampns()
+# Keys of a [vicon] config section that configure the emulator, not the receiver.
+EMULATOR_KEYS = frozenset({
+    "rate_hz", "block_size", "pos_noise_m", "pos_bias_m", "rot_noise_rad", "loss",
+    "duplication", "reorder", "reorder_hold_s", "occlusion", "occlusion_frames",
+    "occlusion_repeat", "latency_s", "jitter_s", "n_slots", "first_frame",
+})  # fmt: skip
 _ANC_SIZE = socket.CMSG_SPACE(16) if hasattr(socket, "CMSG_SPACE") else 0
 
 
@@ -144,14 +150,20 @@ class ViconUDPSource(MotionCaptureSource):
 
     @classmethod
     def from_config(cls, config: Mapping[str, Any]) -> ViconUDPSource:
-        """Build from a config mapping (keys as the ``[vicon]`` section / keyword names)."""
+        """Build from a mapping: keyword names, or a whole ``[vicon]`` config section.
+
+        In a section, ``object`` names the one object and ``allowlist`` may be a
+        comma-separated string; the emulator's keys (``EMULATOR_KEYS``) are ignored.
+        """
         known = {
             "bind", "port", "allowlist", "objects", "pos_bound_m", "buffer_size",
             "max_objects", "kernel_timestamps", "frame_window", "repeat_is_stale",
         }  # fmt: skip
-        cfg = dict(config)
-        if "object" in cfg:  # the [vicon] section names one object
+        cfg = {k: v for k, v in config.items() if k not in EMULATOR_KEYS}
+        if "object" in cfg:
             cfg["objects"] = [cfg.pop("object")]
+        if isinstance(cfg.get("allowlist"), str):
+            cfg["allowlist"] = [e for e in cfg["allowlist"].split(",") if e.strip()]
         unknown = sorted(set(cfg) - known)
         if unknown:
             raise ValueError(f"unknown vicon_udp option(s): {', '.join(unknown)}")
