@@ -234,7 +234,7 @@ def cascaded_step(cp: np.ndarray, cs: np.ndarray, est: np.ndarray, ref: np.ndarr
                            work[W_YG:W_YG + 3])
         for i in range(9):
             work[W_YT + i] = 0.0
-        adapt_rates(cp, s_gamma, s_att, rot, work)
+        adapt_rates(cp, cs, s_gamma, s_att, rot, work)
         integrate_estimates(cp, cs, work[W_ADOT:W_ADOT + 3], work[W_TDOT:W_TDOT + 3])
     else:
         for i in range(3):
