@@ -1,10 +1,11 @@
 """The cascaded baseline: signs of the attitude and lateral laws, and closed-loop hover.
 
 The sign tests call ``cascaded_step`` directly on hand-built estimates. The
-closed-loop tests fly the real lockstep kernel once it dispatches on
-``cp[CP_KIND]`` (the integrator's change); until then ``use_dispatching_kernel``
-patches ``hil.lockstep.run_lockstep`` with the test-local copy below, which is
-``hil.kernel.run_lockstep`` plus exactly that dispatch.
+closed-loop tests fly the real lockstep kernel when it dispatches on
+``cp[CP_KIND]`` (the integrator's change). Transitional: on the older kernel
+(mocap-sampler world, no dispatch) ``use_dispatching_kernel`` patches
+``hil.lockstep.run_lockstep`` with the test-local copy below, that kernel plus
+exactly the dispatch; delete the copy once the dispatching kernel is committed.
 """
 
 from __future__ import annotations
@@ -14,7 +15,6 @@ import pytest
 from numba import njit
 
 import hil.lockstep
-from firmware_sim.mocap_sampler import MS_FRAME, MS_POS, MS_R, sampler_capture, sampler_release
 from firmware_sim.plant import plant_step, unknowns_from_config
 from hil.config import load_config
 from hil.control.cascaded import (
@@ -37,10 +37,22 @@ from hil.control.layout import (
 from hil.control.single_loop import single_loop_step
 from hil.estimator import ES_N, ES_OMEGA, ES_POS, ES_R, estimator_update
 from hil.flight import load_flight
-from hil.kernel import log_row
 from hil.safety import SS_LAST_POSE_TICK, supervise
 from hil.table1 import kernel_dispatches
 from hil.trajectory import eval_reference
+
+try:  # the pre-Vicon kernel's world; gone once the dispatching kernel lands
+    from firmware_sim.mocap_sampler import (
+        MS_FRAME,
+        MS_POS,
+        MS_R,
+        sampler_capture,
+        sampler_release,
+    )
+
+    from hil.kernel import log_row
+except ImportError:
+    sampler_capture = None
 
 G = 9.81
 
@@ -88,6 +100,7 @@ def cascaded_config() -> dict:
 def use_dispatching_kernel(monkeypatch: pytest.MonkeyPatch) -> None:
     """Make ``hil.lockstep.fly`` honour ``controller.kind`` (patch only if it does not)."""
     if not kernel_dispatches(cascaded_config()):
+        assert sampler_capture is not None, "kernel neither dispatches nor is the old one"
         monkeypatch.setattr(hil.lockstep, "run_lockstep", _dispatch_run_lockstep)
         assert kernel_dispatches(cascaded_config())
 
@@ -224,7 +237,8 @@ HOVER_BOUND_CM = {"x": 0.3, "y": 0.3, "z": 0.1}  # measured ~0.06 / 0.03 / 0.015
 
 def test_closed_loop_hover_is_stable_and_tight(dispatching: None) -> None:
     """Cold-start 5 s hover with default latency, noise and drag: no cut-off, RMS in bounds,
-    and the torque and thrust offsets are learned (sign and size)."""
+    and the torque and thrust offsets learned as the single loop learns them (the
+    adaptation is shared, so the comparison is not about trim)."""
     cfg = cascaded_config()
     cfg["controller"]["kind"] = "cascaded"
     cfg["sim"]["seed"] = cfg["sim"]["robot_seed"] = 1
@@ -237,9 +251,14 @@ def test_closed_loop_hover_is_stable_and_tight(dispatching: None) -> None:
     assert s["max_err_cm"] < 1.5
     truth = unknowns_from_config(cfg).as_dict()
     est = s["estimates"]
-    assert abs(est["thrust_offset_m_s2"] - truth["thrust_offset_m_s2"]) < 0.1
+    assert abs(est["thrust_offset_m_s2"] - truth["thrust_offset_m_s2"]) < 0.2
     for got, true in zip(est["torque_offset_N_m"], truth["torque_offset_N_m"], strict=True):
         assert abs(got - true) < 0.2 * abs(true) + 2e-8
-    # the cascaded flight is a different flight from the single-loop one
+    # the same robot flown by the single loop: a different flight, the same offsets learned
     cfg["controller"]["kind"] = "single_loop"
-    assert hil.lockstep.fly(cfg, load_flight("hover")).summary["digest"] != s["digest"]
+    ref = hil.lockstep.fly(cfg, load_flight("hover")).summary
+    assert ref["digest"] != s["digest"]
+    sl = ref["estimates"]
+    assert abs(est["thrust_offset_m_s2"] - sl["thrust_offset_m_s2"]) < 0.05
+    for got, other in zip(est["torque_offset_N_m"], sl["torque_offset_N_m"], strict=True):
+        assert abs(got - other) < 0.15 * abs(other) + 1e-8

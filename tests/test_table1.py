@@ -1,0 +1,89 @@
+"""Table I runner: the JSON shape, the single-loop meets every paper cell, the printout.
+
+One seed of all five rows for both controllers (~10 flights, ~1.5 s after warm-up).
+"""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from hil.table1 import AXES, CONTROLLERS, PAPER_FLIGHTS, aggregate, format_table, run_table1
+from tests.test_cascaded import cascaded_config, use_dispatching_kernel
+
+
+@pytest.fixture(scope="module")
+def table() -> tuple[dict, list[str]]:
+    mp = pytest.MonkeyPatch()
+    use_dispatching_kernel(mp)
+    msgs: list[str] = []
+    try:
+        result = run_table1(cascaded_config(), seeds=1, progress=msgs.append)
+    finally:
+        mp.undo()
+    return result, msgs
+
+
+def test_json_shape(table: tuple[dict, list[str]]) -> None:
+    result, _ = table
+    back = json.loads(json.dumps(result, allow_nan=False))  # strict JSON, no NaN
+    rows = back["rows"]
+    assert [(r["flight"], r["controller"]) for r in rows] == [
+        (f, c) for f in PAPER_FLIGHTS for c in CONTROLLERS]
+    for r in rows:
+        for key in ("rms_cm", "rms_cm_std", "rms_cm_max", "paper_rms_cm"):
+            assert set(r[key]) == set(AXES), key
+        assert r["seeds"] == 1 and r["cutoffs"] == 0
+        assert isinstance(r["meets_paper"], bool)
+        assert [p["seed"] for p in r["per_seed"]] == [1]
+        assert [p["robot_seed"] for p in r["per_seed"]] == [1]  # each seed its own robot
+    assert back["wall_s"] > 0
+    assert set(back["cascaded_gains"]) == {"Kp", "Kd", "K_att", "tilt_max_rad"}
+
+
+def test_single_loop_meets_every_paper_cell(table: tuple[dict, list[str]]) -> None:
+    result, _ = table
+    for r in result["rows"]:
+        if r["controller"] == "single_loop":
+            assert r["meets_paper"], r
+            assert all(r["rms_cm"][ax] <= r["paper_rms_cm"][ax] for ax in AXES)
+
+
+def test_controllers_fly_different_flights(table: tuple[dict, list[str]]) -> None:
+    """Same robot, noise and reference, different controller: the logs must differ."""
+    result, _ = table
+    by = {(r["flight"], r["controller"]): r["per_seed"][0]["digest"] for r in result["rows"]}
+    for f in PAPER_FLIGHTS:
+        assert by[(f, "single_loop")] != by[(f, "cascaded")]
+
+
+def test_progress_and_table_text(table: tuple[dict, list[str]]) -> None:
+    result, msgs = table
+    assert len(msgs) == len(PAPER_FLIGHTS) * len(CONTROLLERS)
+    assert msgs[0] == "[1/10] hover single_loop seed 1 ..."
+    assert msgs[-1] == "[10/10] traj_2s cascaded seed 1 ..."
+    text = format_table(result)
+    lines = text.splitlines()
+    for f in PAPER_FLIGHTS:
+        for c in CONTROLLERS:
+            assert sum(ln.split()[:2] == [f, c] for ln in lines) == 1, (f, c)
+    assert "(0.72)" in text and "(1.24)" in text  # the paper's cells sit beside ours
+
+
+def test_aggregate_counts_cutoffs_and_spread() -> None:
+    per = [{"rms_cm": {"x": 1.0, "y": 2.0, "z": 0.1}, "cutoff": None},
+           {"rms_cm": {"x": 3.0, "y": 2.0, "z": 0.3}, "cutoff": None},
+           {"rms_cm": {"x": float("nan"), "y": 9.0, "z": 9.0}, "cutoff": {"cause": "tilt"}}]
+    agg = aggregate(per)
+    assert agg["cutoffs"] == 1
+    assert agg["rms_cm"] == {"x": 2.0, "y": 2.0, "z": pytest.approx(0.2)}
+    assert agg["rms_cm_std"]["x"] == 1.0 and agg["rms_cm_std"]["y"] == 0.0
+    assert agg["rms_cm_max"]["x"] == 3.0
+    none = aggregate(per[2:])
+    assert none["rms_cm"]["x"] is None and none["cutoffs"] == 1
+
+
+def test_rejects_zero_seeds() -> None:
+    with pytest.raises(ValueError, match="seeds"):
+        run_table1(cascaded_config(), seeds=0, progress=None)
