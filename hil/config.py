@@ -39,11 +39,39 @@ _RULES: dict[str, tuple[str, float | tuple[float, float]]] = {
     "plant.drag_N_s_m": ("nonneg", 0.0),
     "plant.drag_arm_m": ("nonneg", 0.0),
     "plant.flap_freq_hz": ("positive", 0.0),
-    "mocap.rate_hz": ("range", (1.0, 10000.0)),
-    "mocap.latency_s": ("range", (0.0, 0.1)),
-    "mocap.pos_noise_m": ("nonneg", 0.0),
-    "mocap.rot_noise_rad": ("nonneg", 0.0),
-    "mocap.loss_prob": ("range", (0.0, 1.0)),
+    "vicon.port": ("range", (0.0, 65535.0)),
+    "vicon.pos_bound_m": ("positive", 0.0),
+    "vicon.rate_hz": ("range", (1.0, 2000.0)),
+    "vicon.latency_s": ("range", (0.0, 0.1)),
+    "vicon.jitter_s": ("range", (0.0, 0.1)),
+    "vicon.pos_noise_m": ("nonneg", 0.0),
+    "vicon.pos_bias_m": ("nonneg", 0.0),
+    "vicon.rot_noise_rad": ("nonneg", 0.0),
+    "vicon.loss": ("range", (0.0, 1.0)),
+    "vicon.duplication": ("range", (0.0, 1.0)),
+    "vicon.reorder": ("range", (0.0, 1.0)),
+    "vicon.occlusion": ("range", (0.0, 1.0)),
+    "drive.flap_freq_hz": ("range", (10.0, 1000.0)),
+    "drive.bias_V": ("positive", 0.0),
+    "drive.hover_amp_V": ("positive", 0.0),
+    "drive.slew_V_per_s": ("positive", 0.0),
+    "drive.bias_ramp_up_s": ("positive", 0.0),
+    "drive.bias_ramp_down_s": ("positive", 0.0),
+    "drive.smooth_tau_s": ("positive", 0.0),
+    "amplifier.gain_V_per_V": ("positive", 0.0),
+    "amplifier.bandwidth_hz": ("positive", 0.0),
+    "amplifier.slew_V_per_s": ("positive", 0.0),
+    "amplifier.rail_V": ("positive", 0.0),
+    "amplifier.watchdog_timeout_s": ("positive", 0.0),
+    "dac.resolution_bits": ("range", (1.0, 32.0)),
+    "dac.max_rate_hz": ("positive", 0.0),
+    "actuation.spread_frac": ("range", (0.0, 0.5)),
+    "executive.margin_us": ("nonneg", 0.0),
+    "executive.fifo_priority": ("range", (0.0, 99.0)),
+    "executive.overload_rate_limit": ("range", (0.0, 1.0)),
+    "controller.cascaded.Kp": ("positive", 0.0),
+    "controller.cascaded.Kd": ("positive", 0.0),
+    "controller.cascaded.K_att": ("positive", 0.0),
     "estimator.pos_cutoff_hz": ("positive", 0.0),
     "estimator.rot_cutoff_hz": ("positive", 0.0),
     "controller.gamma_floor_m_s2": ("positive", 0.0),
@@ -57,6 +85,9 @@ _CHOICES: dict[str, tuple[str, ...]] = {
     "sim.start": ("airborne", "ground"),
     "robot.unknowns_from": ("seed", "config"),
     "controller.kind": ("single_loop", "cascaded"),
+    "drive.update": ("wingbeat", "smooth"),
+    "executive.strategy": ("spin", "hybrid", "sleep"),
+    "executive.overload_policy": ("skip", "count"),
 }
 
 
@@ -84,6 +115,12 @@ def _same_type(key: str, default: Any, value: Any) -> Any:
     if isinstance(default, str):
         if not isinstance(value, str):
             raise ConfigError(key, f"expected a string, got {value!r}")
+        return value
+    if isinstance(default, list) and not default:
+        # an empty default (e.g. executive.cpus) takes a list of whole numbers of any length
+        if not isinstance(value, list) or not all(
+                isinstance(v, int) and not isinstance(v, bool) for v in value):
+            raise ConfigError(key, f"expected a list of whole numbers, got {value!r}")
         return value
     if isinstance(default, list):
         if not isinstance(value, list) or len(value) != len(default):

@@ -1,15 +1,21 @@
-"""The lockstep tick kernel: world and runtime advanced together, one compiled call.
+"""The tick kernel: the runtime's tick and the world's tick, and lockstep composing them.
 
-Each tick k (t = k*dt, integer tick count; no wall clock in the maths):
+``runtime_tick`` is what the rig runs every 100 us, in lockstep and in real time alike:
 
-  world:    camera capture at its frame ticks -> latency queue -> released frame
-  runtime:  estimator (held pose -> r, r', r'', R, omega) -> reference r_d..r_d^(4)
-            -> controller (T_c, tau_c) -> safety supervisor -> actuators
-  world:    plant integrates the delivered wrench over dt
-  log:      one row per tick
+    accepted pose (parsed Vicon datagram) -> estimator -> reference r_d..r_d^(4)
+    -> controller (T_c, tau_c) -> safety supervisor -> actuators -> log row
 
-All arrays are preallocated by ``hil.lockstep``; nothing here creates a Python
-object, allocates, raises or logs.
+The actuators are either the ideal wrench stage (``MODE_WRENCH``) or drive synthesis
+to DAC codes written into the driver's ring (``MODE_VOLTS``).
+
+``world_tick`` is what physics does: the amplifier and the robot's actuators turn the
+DAC codes into a wrench (or take the wrench directly), the plant integrates over dt,
+and the Vicon emulator captures the pose and queues Tracker datagrams.
+
+``run_lockstep`` interleaves them in one compiled call: every pose the runtime sees has
+been encoded to datagram bytes by the emulator and parsed back by the receiver's
+parser, so each simulated flight exercises the wire format. t = k*dt from an integer
+tick count; nothing here reads the wall clock, creates a Python object or allocates.
 """
 
 from __future__ import annotations
@@ -17,10 +23,25 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-from firmware_sim.mocap_sampler import MS_FRAME, MS_POS, MS_R, sampler_capture, sampler_release
+from drivers.dac.ring import dac_write, ring_read, write_safe
+from drivers.mocap.vicon_wire import ACCEPTED, ST_LAST_FRAME, parse_datagram
+from firmware_sim.actuation import actuation_step
+from firmware_sim.amplifier import amp_step
 from firmware_sim.plant import PX_POS, PX_R, plant_step
-from hil.control.layout import CD_ADAPTING, CD_GAMMA, CD_S_GAMMA, CD_S_TAU, CS_A_HAT, CS_TAU_HAT
+from firmware_sim.vicon_emulator import capture, release
+from hil.control.cascaded import cascaded_step
+from hil.control.layout import (
+    CD_ADAPTING,
+    CD_GAMMA,
+    CD_S_GAMMA,
+    CD_S_TAU,
+    CP_KIND,
+    CS_A_HAT,
+    CS_TAU_HAT,
+    KIND_CASCADED,
+)
 from hil.control.single_loop import single_loop_step
+from hil.drive import SAT_ANY, drive_tick
 from hil.estimator import ES_OMEGA, ES_POS, ES_VEL, estimator_update
 from hil.flightlog import (
     L_A_HAT,
@@ -42,15 +63,38 @@ from hil.flightlog import (
     L_WRENCH,
     L_ZAXIS,
 )
-from hil.safety import SS_LAST_POSE_TICK, supervise
+from hil.safety import SS_CAUSE, SS_LAST_POSE_TICK, supervise
 from hil.trajectory import eval_reference
+
+MODE_WRENCH = 0
+MODE_VOLTS = 1
+
+# runtime scratch/state (int64[RT_N])
+RT_DRIVE_SAT = 0  # drive saturation flags of the previous tick (no adaptation while set)
+RT_FRAME = 1  # frame number of the latest accepted pose (-1 before the first)
+RT_DAC_REFUSED = 2  # compiled DAC writes refused (driver not armed)
+RT_N = 4
+
+POSE_N = 12  # parsed pose: position (m), R row-major
+
+
+@njit(cache=True)
+def ingest_datagram(buf: np.ndarray, nbytes: int, source_ok: bool, want: np.ndarray,
+                    vstate: np.ndarray, pos_bound: float, vcount: np.ndarray,
+                    pose: np.ndarray, rt: np.ndarray) -> bool:
+    """Parse one datagram; True when it carried a fresh, valid pose of our object."""
+    status = parse_datagram(buf, nbytes, source_ok, want, vstate, pos_bound, vcount, pose)
+    if status == ACCEPTED:
+        rt[RT_FRAME] = vstate[ST_LAST_FRAME]
+        return True
+    return False
 
 
 @njit(cache=True)
 def log_row(row: np.ndarray, t: float, px: np.ndarray, est: np.ndarray, ref: np.ndarray,
             wrench: np.ndarray, cs: np.ndarray, diag: np.ndarray, sat: int, pose_new: bool,
             frame: float, cause: int) -> None:
-    """Fill one flight-log row (layout in hil.flightlog)."""
+    """Fill one flight-log row (layout in hil.flightlog). ``px`` is the true state if known."""
     row[L_T] = t
     for i in range(3):
         row[L_POS + i] = px[PX_POS + i]
@@ -74,38 +118,119 @@ def log_row(row: np.ndarray, t: float, px: np.ndarray, est: np.ndarray, ref: np.
 
 
 @njit(cache=True)
-def run_lockstep(k0: int, n_ticks: int, dt: float,
-                 pp: np.ndarray, px: np.ndarray, pwork: np.ndarray, u: np.ndarray,
-                 mp: np.ndarray, mcount: np.ndarray, mqueue: np.ndarray, mrelease: np.ndarray,
-                 mrng: np.ndarray, pose: np.ndarray,
+def runtime_tick(k: int, dt: float, pose_new: bool, pose: np.ndarray, rt: np.ndarray,
                  fp: np.ndarray, fs: np.ndarray, est: np.ndarray,
                  coef: np.ndarray, knots: np.ndarray, ref: np.ndarray,
                  cp: np.ndarray, cs: np.ndarray, cwork: np.ndarray, wrench: np.ndarray,
                  diag: np.ndarray, sp: np.ndarray, ss: np.ndarray, k_start: int,
-                 log: np.ndarray) -> int:
-    """Run ``n_ticks`` ticks from tick ``k0``; returns ticks executed (stops after a cut-off)."""
-    drive_sat = 0
+                 mode: int, dp: np.ndarray, dstate: np.ndarray, volts: np.ndarray,
+                 codes: np.ndarray, ring: np.ndarray, px_log: np.ndarray,
+                 row: np.ndarray) -> int:
+    """One tick of the rig from an (optionally) fresh pose to the actuators; returns the cause."""
+    if pose_new:
+        ss[SS_LAST_POSE_TICK] = k
+    t = k * dt
+    estimator_update(fp, fs, pose[0:3], pose[3:12], est)
+    eval_reference(coef, knots, t, ref)
+    allow_adapt = ss[SS_CAUSE] == 0
+    drive_sat = int(rt[RT_DRIVE_SAT])
+    if cp[CP_KIND] == KIND_CASCADED:
+        sat = cascaded_step(cp, cs, est, ref, allow_adapt, drive_sat, cwork, wrench, diag)
+    else:
+        sat = single_loop_step(cp, cs, est, ref, allow_adapt, drive_sat, cwork, wrench, diag)
+    cause = supervise(sp, ss, k, k_start, est, wrench)
+    if mode == MODE_VOLTS:
+        flags = drive_tick(dp, dstate, wrench, k, 1 if cause == 0 else 0, volts, codes)
+        rt[RT_DRIVE_SAT] = flags & SAT_ANY
+        if dac_write(ring, codes, k) < 0:
+            rt[RT_DAC_REFUSED] += 1
+    log_row(row, t, px_log, est, ref, wrench, cs, diag, sat | int(rt[RT_DRIVE_SAT]) << 2,
+            pose_new, rt[RT_FRAME], cause)
+    return cause
+
+
+@njit(cache=True)
+def world_actuators(k: int, mode: int, wrench: np.ndarray, ring: np.ndarray,
+                    cursor: np.ndarray, got: np.ndarray, ap: np.ndarray, ast: np.ndarray,
+                    vamp: np.ndarray, actp: np.ndarray, acts: np.ndarray, rec: np.ndarray,
+                    u: np.ndarray) -> None:
+    """What reaches the plant: the wrench itself, or what the DAC codes physically produce."""
+    if mode == MODE_VOLTS:
+        r = ring_read(ring, cursor, got)
+        amp_step(ap, ast, got, 0 if r == -1 else 1, vamp)
+        actuation_step(actp, acts, vamp, k, u, rec)
+    else:
+        for i in range(4):
+            u[i] = wrench[i]
+
+
+@njit(cache=True)
+def world_camera(t: float, emu, px: np.ndarray, epos: np.ndarray, erot: np.ndarray,
+                 evis: np.ndarray) -> None:
+    """The cameras see the plant: a Tracker frame is captured when one is due."""
+    for i in range(3):
+        epos[0, i] = px[PX_POS + i]
+        for j in range(3):
+            erot[0, i, j] = px[PX_R + 3 * i + j]
+    capture(emu, t, epos, erot, evis)
+
+
+@njit(cache=True)
+def run_lockstep(k0: int, n_ticks: int, dt: float, mode: int,
+                 pp: np.ndarray, px: np.ndarray, pwork: np.ndarray, u: np.ndarray,
+                 emu, epos: np.ndarray, erot: np.ndarray, evis: np.ndarray,
+                 dgram: np.ndarray, want: np.ndarray, vstate: np.ndarray, pos_bound: float,
+                 vcount: np.ndarray, pose: np.ndarray, rt: np.ndarray,
+                 fp: np.ndarray, fs: np.ndarray, est: np.ndarray,
+                 coef: np.ndarray, knots: np.ndarray, ref: np.ndarray,
+                 cp: np.ndarray, cs: np.ndarray, cwork: np.ndarray, wrench: np.ndarray,
+                 diag: np.ndarray, sp: np.ndarray, ss: np.ndarray, k_start: int,
+                 dp: np.ndarray, dstate: np.ndarray, volts: np.ndarray, codes: np.ndarray,
+                 ring: np.ndarray, wring: np.ndarray, cursor: np.ndarray, got: np.ndarray,
+                 ap: np.ndarray, ast: np.ndarray, vamp: np.ndarray, actp: np.ndarray,
+                 acts: np.ndarray, rec: np.ndarray, log: np.ndarray) -> int:
+    """Run ``n_ticks`` ticks from ``k0``; returns ticks executed (stops after a cut-off).
+
+    ``ring`` is the DAC driver's output ring the runtime writes; ``wring`` the one the
+    world reads (the same array for the loopback backend, a silent one for ``null``).
+    """
     for j in range(n_ticks):
         k = k0 + j
         t = k * dt
-        # world: the cameras see the plant; frames arrive after the transport latency
-        sampler_capture(mp, mcount, mqueue, mrelease, k, px, mrng)
-        pose_new = sampler_release(mcount, mqueue, mrelease, k, pose)
-        if pose_new:
-            ss[SS_LAST_POSE_TICK] = k
-        # runtime
-        estimator_update(fp, fs, pose[MS_POS:MS_POS + 3], pose[MS_R:MS_R + 9], est)
-        eval_reference(coef, knots, t, ref)
-        allow_adapt = ss[0] == 0
-        sat = single_loop_step(cp, cs, est, ref, allow_adapt, drive_sat, cwork, wrench, diag)
-        cause = supervise(sp, ss, k, k_start, est, wrench)
-        # actuators (ideal wrench stage)
-        for i in range(4):
-            u[i] = wrench[i]
-        log_row(log[j], t, px, est, ref, wrench, cs, diag, sat, pose_new, pose[MS_FRAME],
-                cause)
-        # world: physics over this tick
+        # world: cameras, then every datagram due by now goes through the parser
+        world_camera(t, emu, px, epos, erot, evis)
+        pose_new = False
+        while True:
+            nb = release(emu, t, dgram)
+            if nb <= 0:
+                break
+            if ingest_datagram(dgram, nb, True, want, vstate, pos_bound, vcount, pose, rt):
+                pose_new = True
+        cause = runtime_tick(k, dt, pose_new, pose, rt, fp, fs, est, coef, knots, ref, cp, cs,
+                             cwork, wrench, diag, sp, ss, k_start, mode, dp, dstate, volts,
+                             codes, ring, px, log[j])
+        if cause != 0 and mode == MODE_VOLTS:
+            write_safe(ring, k)
+        world_actuators(k, mode, wrench, wring, cursor, got, ap, ast, vamp, actp, acts, rec, u)
         plant_step(pp, px, u, t, dt, pwork)
         if cause != 0:
             return j + 1
     return n_ticks
+
+
+@njit(cache=True)
+def drive_preroll(n: int, mode: int, dp: np.ndarray, dstate: np.ndarray, wrench: np.ndarray,
+                  volts: np.ndarray, codes: np.ndarray, ring: np.ndarray, wring: np.ndarray,
+                  cursor: np.ndarray, got: np.ndarray, ap: np.ndarray, ast: np.ndarray,
+                  vamp: np.ndarray, actp: np.ndarray, acts: np.ndarray, rec: np.ndarray,
+                  u: np.ndarray) -> None:
+    """Flap at the hover command for ``n`` ticks before t = 0 (airborne start only).
+
+    Fills the amplifier's and the actuators' per-wingbeat windows, so a simulated
+    flight that starts in the air does not first drop for a wingbeat. ``n`` is a
+    whole number of wingbeats, so the phase at t = 0 continues seamlessly.
+    """
+    for k in range(n):
+        drive_tick(dp, dstate, wrench, k, 1, volts, codes)
+        dac_write(ring, codes, k)
+        world_actuators(k, mode, wrench, wring, cursor, got, ap, ast, vamp, actp, acts, rec, u)

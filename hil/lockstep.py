@@ -1,8 +1,8 @@
 """Lockstep flights: build every array from config + flight, warm the JIT, run, summarise.
 
 Lockstep is deterministic and faster than real time: one process, the plant
-advanced by dt each tick, the mocap world on its own seeded schedule, the same
-compiled kernel as the real-time rig. Same config + seed + initial estimates
+advanced by dt each tick, the Vicon emulator on its own seeded schedule, the same
+compiled runtime tick as the real-time rig. Same config + seed + initial estimates
 give a bit-identical log (compare ``digest``).
 """
 
@@ -14,25 +14,45 @@ from typing import Any
 
 import numpy as np
 
-from firmware_sim.mocap_sampler import MS_N, MS_POS, MS_R, sampler_params, sampler_state
+from drivers.dac import registry as dac_registry
+from drivers.dac import ring as dac_ring
+from drivers.dac.base import DacCapabilities
+from drivers.mocap import vicon_wire
+from firmware_sim.actuation import actuation_params_from_config, init_actuation_state
+from firmware_sim.amplifier import amplifier_params_from_config, init_amplifier_state
 from firmware_sim.plant import PX_N, RobotUnknowns, plant_init, plant_params, unknowns_from_config
-from firmware_sim.rng import new_stream
+from firmware_sim.vicon_emulator import emulator_from_config, stats_dict
 from hil import flightlog
 from hil.control.layout import (
     CD_N,
+    CS_LAST_TC,
     W_N,
     controller_params,
     controller_state,
     estimates_dict,
 )
+from hil.drive import S_BIAS, DriveParams, init_drive_state
 from hil.estimator import ES_N, estimator_params, estimator_reset, estimator_state
 from hil.flight import Flight
-from hil.kernel import run_lockstep
+from hil.kernel import (
+    MODE_VOLTS,
+    MODE_WRENCH,
+    POSE_N,
+    RT_DAC_REFUSED,
+    RT_FRAME,
+    RT_N,
+    drive_preroll,
+    run_lockstep,
+)
 from hil.safety import CAUSE_NAMES, SS_CAUSE, SS_TICK, safety_params, safety_state
 
-STREAM_MOCAP = 2  # firmware_sim.rng stream of the camera noise and loss
-
 _warm = {"done": False, "seconds": 0.0}
+
+# the order of run_lockstep's array arguments after (k0, n, dt, mode)
+_ARGS = ("pp", "px", "pwork", "u", "emu", "epos", "erot", "evis", "dgram", "want", "vstate",
+         "pos_bound", "vcount", "pose", "rt", "fp", "fs", "est", "coef", "knots", "ref", "cp",
+         "cs", "cwork", "wrench", "diag", "sp", "ss", "k_start", "dp", "dstate", "volts",
+         "codes", "ring", "world_ring", "cursor", "got", "ap", "ast", "vamp", "actp", "acts", "rec")
 
 
 @dataclass
@@ -43,49 +63,86 @@ class FlightResult:
     summary: dict[str, Any]
 
 
-def _arrays(cfg: dict, flight: Flight, unknowns: RobotUnknowns, estimates: dict | None) -> dict:
+def _dac(cfg: dict, dt: float):
+    """The configured DAC driver (configured and armed) and the ring the world reads."""
+    caps = DacCapabilities.from_section(cfg["dac"])
+    drv = dac_registry.create(cfg["dac"]["backend"], capabilities=caps,
+                              n_slots=int(cfg["dac"]["ring_slots"]))
+    drv.configure()
+    drv.arm()
+    endpoint = getattr(drv, "endpoint", None)
+    world_ring = endpoint.buf if endpoint is not None else dac_ring.new_ring(
+        caps.channels, 4, caps.safe_codes)  # a dry-run backend: nothing reaches the world
+    return drv, world_ring
+
+
+def build(cfg: dict, flight: Flight, unknowns: RobotUnknowns, estimates: dict | None) -> dict:
+    """Every array of one lockstep flight, at t = 0 (airborne at the first waypoint)."""
     dt = cfg["sim"]["dt_s"]
     g = cfg["robot"]["gravity_m_s2"]
+    vic = cfg["vicon"]
+    seed = int(cfg["sim"]["seed"])
     start = np.asarray(flight.start, dtype=np.float64)
-    mcount, mqueue, mrelease = sampler_state()
+    mode = MODE_VOLTS if cfg["sim"]["actuators"] == "volts" else MODE_WRENCH
     # airborne start: at the first waypoint, thrust state holding hover (simulation only)
     px = plant_init(start, g)
-    pose = np.zeros(MS_N)
-    pose[0] = -1.0
-    pose[MS_POS:MS_POS + 3] = start
-    pose[MS_R:MS_R + 9] = np.eye(3).ravel()
+    pose = np.zeros(POSE_N)
+    pose[0:3] = start
+    pose[3:12] = np.eye(3).ravel()
     fs = estimator_state()
-    estimator_reset(fs, pose[MS_POS:MS_POS + 3], pose[MS_R:MS_R + 9])
+    estimator_reset(fs, pose[0:3], pose[3:12])
     cs = controller_state(estimates)
-    t_o_hat = cs[0]
-    cs[38] = g + t_o_hat  # CS_LAST_TC: the hover command the robot was trimmed to
-    return dict(
-        dt=dt,
+    cs[CS_LAST_TC] = g + cs[0]  # the hover command the robot is trimmed to
+    rt = np.zeros(RT_N, np.int64)
+    rt[RT_FRAME] = -1
+    drive = DriveParams.from_config(cfg)
+    drv, world_ring = _dac(cfg, dt)
+    drive.check_dac(drv.capabilities)
+    a = dict(
+        dt=dt, mode=mode, driver=drv,
         pp=plant_params(cfg, unknowns), px=px, pwork=np.zeros((5, PX_N)), u=np.zeros(4),
-        mp=sampler_params(cfg, dt), mcount=mcount, mqueue=mqueue, mrelease=mrelease,
-        mrng=new_stream(int(cfg["sim"]["seed"]), STREAM_MOCAP), pose=pose,
+        emu=emulator_from_config(vic, seed), epos=np.zeros((1, 3)), erot=np.zeros((1, 3, 3)),
+        evis=np.ones(1, np.bool_), dgram=np.zeros(max(2048, int(vic["block_size"])), np.uint8),
+        want=vicon_wire.name_bytes(vic["object"]),
+        vstate=vicon_wire.new_state(int(vic["frame_window"]), bool(vic["repeat_is_stale"])),
+        pos_bound=float(vic["pos_bound_m"]), vcount=vicon_wire.new_counters(), pose=pose, rt=rt,
         fp=estimator_params(cfg, dt), fs=fs, est=np.zeros(ES_N),
         coef=np.ascontiguousarray(flight.coef), knots=np.ascontiguousarray(flight.knots),
         ref=np.zeros((5, 3)),
         cp=controller_params(cfg, dt), cs=cs, cwork=np.zeros(W_N), wrench=np.zeros(4),
         diag=np.zeros(CD_N),
-        sp=safety_params(cfg, dt, flight.duration_s + 1.0), ss=safety_state(),
+        sp=safety_params(cfg, dt, flight.duration_s + 1.0), ss=safety_state(), k_start=0,
+        dp=drive.to_array(), dstate=init_drive_state(), volts=np.zeros(3),
+        codes=np.zeros(3, np.int64), ring=drv.out_buf, world_ring=world_ring,
+        cursor=dac_ring.new_cursor(), got=np.zeros(3, np.int64),
+        ap=amplifier_params_from_config(cfg), ast=init_amplifier_state(3), vamp=np.zeros(3),
+        actp=actuation_params_from_config(cfg), rec=np.zeros(5),
     )
+    a["acts"] = init_actuation_state(a["actp"])
+    if mode == MODE_VOLTS:
+        # simulation-only airborne start: bias already up, wings flapping at hover
+        a["dstate"][S_BIAS] = drive.bias_V
+        hover = np.array([cs[CS_LAST_TC], 0.0, 0.0, 0.0])
+        drive_preroll(4 * drive.period_ticks, mode, a["dp"], a["dstate"], hover, a["volts"],
+                      a["codes"], a["ring"], a["world_ring"], a["cursor"], a["got"], a["ap"],
+                      a["ast"], a["vamp"], a["actp"], a["acts"], a["rec"], a["u"])
+    return a
 
 
-def _call(a: dict, k0: int, n: int, log: np.ndarray) -> int:
-    return run_lockstep(k0, n, a["dt"], a["pp"], a["px"], a["pwork"], a["u"], a["mp"],
-                        a["mcount"], a["mqueue"], a["mrelease"], a["mrng"], a["pose"], a["fp"],
-                        a["fs"], a["est"], a["coef"], a["knots"], a["ref"], a["cp"], a["cs"],
-                        a["cwork"], a["wrench"], a["diag"], a["sp"], a["ss"], 0, log)
+def run(a: dict, k0: int, n: int, log: np.ndarray) -> int:
+    """Run ``n`` lockstep ticks of the arrays ``a`` from tick ``k0`` into ``log``."""
+    return run_lockstep(k0, n, a["dt"], a["mode"], *(a[name] for name in _ARGS), log)
 
 
 def warm_up(cfg: dict, flight: Flight) -> float:
     """Compile (or load from cache) the kernel once per process; returns seconds spent."""
     if not _warm["done"]:
         t0 = time.perf_counter()
-        a = _arrays(cfg, flight, unknowns_from_config(cfg), None)
-        _call(a, 0, 2, np.zeros((2, flightlog.LOG_N)))
+        for actuators in ("wrench", "volts"):
+            c = {**cfg, "sim": {**cfg["sim"], "actuators": actuators}}
+            a = build(c, flight, unknowns_from_config(c), None)
+            run(a, 0, 2, np.zeros((2, flightlog.LOG_N)))
+            a["driver"].close()
         _warm["seconds"] = time.perf_counter() - t0
         _warm["done"] = True
     return _warm["seconds"]
@@ -106,13 +163,17 @@ def fly(cfg: dict, flight: Flight, estimates: dict | None = None,
     """Fly one lockstep flight; ``estimates`` are the initial adaptive estimates (or None)."""
     jit_s = warm_up(cfg, flight)
     unknowns = unknowns_from_config(cfg)
-    a = _arrays(cfg, flight, unknowns, estimates)
+    a = build(cfg, flight, unknowns, estimates)
     dt = a["dt"]
     sim_s = flight.duration_s if duration_s is None else float(duration_s)
     n = int(round(sim_s / dt))
     log = np.zeros((n, flightlog.LOG_N))
     t0 = time.perf_counter()
-    done = _call(a, 0, n, log)
+    try:
+        done = run(a, 0, n, log)
+    finally:
+        a["driver"].safe()
+        a["driver"].close()
     wall = time.perf_counter() - t0
     rows = log[:done]
     window = (flight.eval_window_s[0], min(flight.eval_window_s[1], sim_s))
@@ -144,5 +205,8 @@ def fly(cfg: dict, flight: Flight, estimates: dict | None = None,
         "estimates": estimates_dict(a["cs"]),
         "initial_estimates": estimates,
         "truth": unknowns.as_dict(),
+        "vicon": {"receiver": vicon_wire.counter_summary(a["vcount"]),
+                  "emulator": stats_dict(a["emu"])},
+        "dac_refused": int(a["rt"][RT_DAC_REFUSED]),
     }
     return FlightResult(rows=rows, summary=summary)

@@ -124,14 +124,17 @@ def test_regressor_identity(case):
             "torque_offset_N_m": list(np.array(tau_o) + tau_t)}
     cs = controller_state(est0)
     ex, ey = a_t[1], a_t[2]
-    coef, knots = _random_reference(rng)
-    x = random_state(rng, gamma=G + rng.normal(0, 0.5), tilt=0.05)
-    x[0:3] = 0.3 * x[0:3] + [0.0, 0.0, 0.07]
-    x[3:6] *= 0.3
     t = 0.5  # inside the reference segment, so t +- h sees the same polynomial
-    x[PX_OMEGA:PX_OMEGA + 3] *= 0.3
-    u, sat = _control(cp, cs, pp, x, t, coef, knots)
-    assert sat == 0, "the identity holds only where nothing saturates"
+    for _ in range(50):  # the identity holds only where nothing saturates: draw such a state
+        coef, knots = _random_reference(rng)
+        x = random_state(rng, gamma=G + rng.normal(0, 0.5), tilt=0.05)
+        x[0:3] = 0.3 * x[0:3] + [0.0, 0.0, 0.07]
+        x[3:6] *= 0.3
+        x[PX_OMEGA:PX_OMEGA + 3] *= 0.3
+        u, sat = _control(cp, cs, pp, x, t, coef, knots)
+        if sat == 0:
+            break
+    assert sat == 0, "no unsaturated test state found"
 
     s_g, s_tau, est, ref, rr3, gam = _surfaces(cp, pp, x, u, t, coef, knots, ex, ey)
     rot = est[ES_R:ES_R + 9]
@@ -260,12 +263,17 @@ def test_predictor_error_is_w_times_parameter_error():
 
 @pytest.mark.parametrize("robot_seed", [0, 1, 2])
 def test_estimates_converge_to_truth(robot_seed):
-    """Full rig (noise, latency, drag): tau_o, T_o, eps converge, sign included."""
+    """Full rig (noise, latency, drag, Vicon bytes): tau_o, T_o, eps converge, sign included.
+
+    Ideal actuators, so "truth" is exactly the plant's unknowns; through the voltage
+    path the estimates also absorb the robot's actuator-map error (that is their job).
+    """
     from hil.config import load_config
     from hil.flight import load_flight
     from hil.lockstep import fly
 
-    cfg = load_config(overrides=[f"sim.robot_seed={robot_seed}", f"sim.seed={robot_seed + 7}"])
+    cfg = load_config(overrides=[f"sim.robot_seed={robot_seed}", f"sim.seed={robot_seed + 7}",
+                                 'sim.actuators="wrench"'])
     res = fly(cfg, load_flight("hover"), None, duration_s=6.0).summary
     assert res["cutoff"] is None
     e, t = res["estimates"], res["truth"]

@@ -92,7 +92,7 @@ def test_estimates_none_saves_nothing(tmp_path, monkeypatch):
     (["--set", "robot.mass_kg=-1"], "robot.mass_kg"),
     (["--set", "robot.inertia_kg_m2=[0.0,1e-9,1e-9]"], "robot.inertia_kg_m2[0]"),
     (["--set", "robot.massss=1"], "robot.massss"),
-    (["--set", "mocap.loss_prob=2"], "mocap.loss_prob"),
+    (["--set", "vicon.loss=2"], "vicon.loss"),
     (["--duration", "-1"], "--duration"),
 ])
 def test_bad_input_fails_with_one_line_naming_the_key(args, key, capsys):

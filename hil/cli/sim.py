@@ -14,7 +14,7 @@ EPILOG = """\
 examples:
   hil-sim --flight hover --estimates none --seed 1 --json out.json
   hil-sim --flight traj_1s --controller single_loop --log traj.npy
-  hil-sim --flight hover --set mocap.latency_s=0.008 --set sim.robot_seed=3
+  hil-sim --flight hover --set vicon.latency_s=0.008 --set sim.robot_seed=3
 
 The per-tick log (--log) is a structured .npy: np.load(path)["pos"] etc.
 Estimates persist per robot between flights (default store: %s); use
@@ -47,7 +47,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--config", action="append", default=[], metavar="TOML",
                    help="rig config overlay (repeatable; keys must exist in the defaults)")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
-                   help="override one config key, e.g. --set mocap.latency_s=0.008")
+                   help="override one config key, e.g. --set vicon.latency_s=0.008")
     p.add_argument("--json", metavar="PATH", help="write the summary as JSON")
     p.add_argument("--log", metavar="PATH", help="write the per-tick log (.npy)")
     p.add_argument("--quiet", action="store_true", help="print nothing but errors")
