@@ -3,10 +3,11 @@
 The paper's claim is that the single-loop controller follows trajectories as well
 as it hovers; this runner puts our numbers beside the paper's on identical
 conditions so the claim is checked rather than believed. Each (flight, controller,
-seed) is one cold-start lockstep flight (``estimates=None``): ``sim.seed = seed``
-(noise) and ``sim.robot_seed = seed`` (the robot's unknowns), so each seed is a
-different robot and both controllers fly exactly the same robots, noise and
-references. RMS errors come from :func:`hil.lockstep.fly` over the flight's window
+seed) is one cold-start lockstep flight (``estimates=None``): ``sim.robot_seed =
+seed`` (the robot's unknowns) and ``sim.seed = 100 * row + seed`` (the noise), so
+each seed is a different robot, each row of the paper a different flight of it (as
+the paper's two hover flights were), and both controllers fly exactly the same
+robots, noise and references. RMS errors come from :func:`hil.lockstep.fly` over the flight's window
 (the manoeuvre plus 0.5 s either side, as in the paper).
 """
 
@@ -30,14 +31,14 @@ AXES = ("x", "y", "z")
 _PROBE_S = 0.02  # seconds flown by the dispatch probe
 
 
-def _cfg_for(cfg: dict, controller: str, seed: int) -> dict:
-    """A copy of ``cfg`` set up for one flight of the table."""
+def _cfg_for(cfg: dict, controller: str, seed: int, row: int = 0) -> dict:
+    """A copy of ``cfg`` set up for one flight of the table (row ``row`` of the paper)."""
     c = copy.deepcopy(cfg)
     c["controller"]["kind"] = controller
     if controller == "cascaded" and c["controller"].get("cascaded") is None:
         # until [controller.cascaded] ships in default.toml; the gains used are reported
         c["controller"]["cascaded"] = dict(DEFAULT_GAINS)
-    c["sim"]["seed"] = int(seed)
+    c["sim"]["seed"] = 100 * int(row) + int(seed)
     c["sim"]["robot_seed"] = int(seed)
     return c
 
@@ -104,7 +105,7 @@ def run_table1(cfg: dict, seeds: int = 3, progress: Callable[[str], None] | None
     total = len(flights) * len(controllers) * seeds
     rows: list[dict[str, Any]] = []
     i = 0
-    for name in flights:
+    for row_index, name in enumerate(flights):
         flight = loaded[name]
         paper = (dict(zip(AXES, flight.paper_rms_cm, strict=True))
                  if flight.paper_rms_cm else None)
@@ -114,7 +115,7 @@ def run_table1(cfg: dict, seeds: int = 3, progress: Callable[[str], None] | None
                 i += 1
                 if progress is not None:
                     progress(f"[{i}/{total}] {name} {ctrl} seed {seed} ...")
-                s = lockstep.fly(_cfg_for(cfg, ctrl, seed), flight, None).summary
+                s = lockstep.fly(_cfg_for(cfg, ctrl, seed, row_index), flight, None).summary
                 per_seed.append({"seed": s["seed"], "robot_seed": s["robot_seed"],
                                  "rms_cm": s["rms_cm"], "cutoff": s["cutoff"],
                                  "digest": s["digest"]})

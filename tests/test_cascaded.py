@@ -12,10 +12,9 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from numba import njit
 
 import hil.lockstep
-from firmware_sim.plant import plant_step, unknowns_from_config
+from firmware_sim.plant import unknowns_from_config
 from hil.config import load_config
 from hil.control.cascaded import (
     DEFAULT_GAINS,
@@ -28,65 +27,16 @@ from hil.control.layout import (
     CD_GAMMA,
     CD_N,
     CD_SAT,
-    CP_KIND,
-    KIND_CASCADED,
     W_N,
     controller_params,
     controller_state,
 )
 from hil.control.single_loop import single_loop_step
-from hil.estimator import ES_N, ES_OMEGA, ES_POS, ES_R, estimator_update
+from hil.estimator import ES_N, ES_OMEGA, ES_POS, ES_R
 from hil.flight import load_flight
-from hil.safety import SS_LAST_POSE_TICK, supervise
 from hil.table1 import kernel_dispatches
-from hil.trajectory import eval_reference
-
-try:  # the pre-Vicon kernel's world; gone once the dispatching kernel lands
-    from firmware_sim.mocap_sampler import (
-        MS_FRAME,
-        MS_POS,
-        MS_R,
-        sampler_capture,
-        sampler_release,
-    )
-
-    from hil.kernel import log_row
-except ImportError:
-    sampler_capture = None
 
 G = 9.81
-
-
-@njit(cache=True)
-def _dispatch_run_lockstep(k0, n_ticks, dt, pp, px, pwork, u, mp, mcount, mqueue, mrelease,
-                           mrng, pose, fp, fs, est, coef, knots, ref, cp, cs, cwork, wrench,
-                           diag, sp, ss, k_start, log):  # noqa: ANN001, ANN202 (kernel copy)
-    """hil.kernel.run_lockstep with the controller dispatch the integrator will add."""
-    drive_sat = 0
-    for j in range(n_ticks):
-        k = k0 + j
-        t = k * dt
-        sampler_capture(mp, mcount, mqueue, mrelease, k, px, mrng)
-        pose_new = sampler_release(mcount, mqueue, mrelease, k, pose)
-        if pose_new:
-            ss[SS_LAST_POSE_TICK] = k
-        estimator_update(fp, fs, pose[MS_POS:MS_POS + 3], pose[MS_R:MS_R + 9], est)
-        eval_reference(coef, knots, t, ref)
-        allow_adapt = ss[0] == 0
-        if cp[CP_KIND] == KIND_CASCADED:
-            sat = cascaded_step(cp, cs, est, ref, allow_adapt, drive_sat, cwork, wrench, diag)
-        else:
-            sat = single_loop_step(cp, cs, est, ref, allow_adapt, drive_sat, cwork, wrench,
-                                   diag)
-        cause = supervise(sp, ss, k, k_start, est, wrench)
-        for i in range(4):
-            u[i] = wrench[i]
-        log_row(log[j], t, px, est, ref, wrench, cs, diag, sat, pose_new, pose[MS_FRAME],
-                cause)
-        plant_step(pp, px, u, t, dt, pwork)
-        if cause != 0:
-            return j + 1
-    return n_ticks
 
 
 def cascaded_config() -> dict:
@@ -98,11 +48,8 @@ def cascaded_config() -> dict:
 
 
 def use_dispatching_kernel(monkeypatch: pytest.MonkeyPatch) -> None:
-    """Make ``hil.lockstep.fly`` honour ``controller.kind`` (patch only if it does not)."""
-    if not kernel_dispatches(cascaded_config()):
-        assert sampler_capture is not None, "kernel neither dispatches nor is the old one"
-        monkeypatch.setattr(hil.lockstep, "run_lockstep", _dispatch_run_lockstep)
-        assert kernel_dispatches(cascaded_config())
+    """The kernel must honour ``controller.kind`` (it dispatches in runtime_tick)."""
+    assert kernel_dispatches(cascaded_config())
 
 
 @pytest.fixture

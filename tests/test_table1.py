@@ -31,13 +31,14 @@ def test_json_shape(table: tuple[dict, list[str]]) -> None:
     rows = back["rows"]
     assert [(r["flight"], r["controller"]) for r in rows] == [
         (f, c) for f in PAPER_FLIGHTS for c in CONTROLLERS]
-    for r in rows:
+    for row_index, r in enumerate(rows):
         for key in ("rms_cm", "rms_cm_std", "rms_cm_max", "paper_rms_cm"):
             assert set(r[key]) == set(AXES), key
         assert r["seeds"] == 1 and r["cutoffs"] == 0
         assert isinstance(r["meets_paper"], bool)
-        assert [p["seed"] for p in r["per_seed"]] == [1]
-        assert [p["robot_seed"] for p in r["per_seed"]] == [1]  # each seed its own robot
+        # each seed its own robot; each paper row its own noise (a different flight)
+        assert [p["seed"] for p in r["per_seed"]] == [100 * (row_index // len(CONTROLLERS)) + 1]
+        assert [p["robot_seed"] for p in r["per_seed"]] == [1]
     assert back["wall_s"] > 0
     assert set(back["cascaded_gains"]) == {"Kp", "Kd", "K_att", "tilt_max_rad"}
 

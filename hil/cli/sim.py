@@ -50,6 +50,13 @@ def build_parser() -> argparse.ArgumentParser:
                    help="override one config key, e.g. --set vicon.latency_s=0.008")
     p.add_argument("--json", metavar="PATH", help="write the summary as JSON")
     p.add_argument("--log", metavar="PATH", help="write the per-tick log (.npy)")
+    p.add_argument("--plot", metavar="PATH.png",
+                   help="draw the paper's Fig. 6/7 layout (needs the 'plot' extra)")
+    p.add_argument("--table1", action="store_true",
+                   help="fly the paper's five Table I rows with both controllers and print "
+                   "our RMS beside the paper's (cold start; --json writes rows[])")
+    p.add_argument("--seeds", type=int, default=3,
+                   help="with --table1: seeds per row and controller (default 3)")
     p.add_argument("--quiet", action="store_true", help="print nothing but errors")
     return p
 
@@ -96,13 +103,30 @@ def format_summary(s: dict) -> str:
     return "\n".join(lines)
 
 
+def _table1(cfg: dict, args: argparse.Namespace) -> int:
+    from hil.table1 import format_table, run_table1
+
+    if args.seeds < 1:
+        print("hil-sim: error: --seeds must be >= 1", file=sys.stderr)
+        return 2
+    res = run_table1(cfg, args.seeds, progress=lambda m: print(m, file=sys.stderr, flush=True))
+    if args.json:
+        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.json).write_text(json.dumps(res, indent=2, allow_nan=False) + "\n")
+    print(format_table(res))
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
-        from hil.flight import load_flight
+        from hil.flight import FlightLimits, check_feasible, load_flight
 
         cfg = load_config(args.config, _overrides(args))
+        if args.table1:
+            return _table1(cfg, args)
         flight = load_flight(args.flight)
+        check_feasible(flight, FlightLimits.from_config(cfg))
         if args.duration is not None and not args.duration > 0:
             raise ConfigError("--duration", f"must be > 0, got {args.duration}")
         robot = cfg["robot"]["name"]
@@ -120,6 +144,16 @@ def main(argv: list[str] | None = None) -> int:
     if args.log:
         flightlog.save(args.log, result.rows)
         s["log"] = str(args.log)
+    if args.plot:
+        from hil.plot import PlotUnavailable, plot_flight
+
+        rec = flightlog.as_records(result.rows)
+        try:
+            plot_flight(rec["t"], rec["pos"], rec["ref"], args.plot,
+                        title=f"{flight.name} ({s['controller']})", window=flight.eval_window_s)
+            s["plot"] = str(args.plot)
+        except PlotUnavailable as exc:
+            print(f"hil-sim: warning: {exc}", file=sys.stderr)
     if store and s["cutoff"] is None:
         estimates_store.save(store, robot, s["estimates"])
         s["estimates_file"] = str(store)
