@@ -28,7 +28,13 @@ from drivers.mocap.vicon_wire import ACCEPTED, ST_LAST_FRAME, parse_datagram
 from firmware_sim.actuation import actuation_step
 from firmware_sim.amplifier import amp_step
 from firmware_sim.plant import PX_POS, PX_R, plant_step
-from firmware_sim.vicon_emulator import capture, release
+from firmware_sim.vicon_emulator import (
+    _EPS_T,
+    capture,
+    next_frame_time,
+    next_release_time,
+    release,
+)
 from hil.control.cascaded import cascaded_step
 from hil.control.layout import (
     CD_ADAPTING,
@@ -179,8 +185,8 @@ def world_camera(t: float, emu, px: np.ndarray, epos: np.ndarray, erot: np.ndarr
 def run_lockstep(k0: int, n_ticks: int, dt: float, mode: int,
                  pp: np.ndarray, px: np.ndarray, pwork: np.ndarray, u: np.ndarray,
                  emu, epos: np.ndarray, erot: np.ndarray, evis: np.ndarray,
-                 dgram: np.ndarray, want: np.ndarray, vstate: np.ndarray, pos_bound: float,
-                 vcount: np.ndarray, pose: np.ndarray, rt: np.ndarray,
+                 wclock: np.ndarray, dgram: np.ndarray, want: np.ndarray, vstate: np.ndarray,
+                 pos_bound: float, vcount: np.ndarray, pose: np.ndarray, rt: np.ndarray,
                  fp: np.ndarray, fs: np.ndarray, est: np.ndarray,
                  coef: np.ndarray, knots: np.ndarray, ref: np.ndarray,
                  cp: np.ndarray, cs: np.ndarray, cwork: np.ndarray, wrench: np.ndarray,
@@ -193,19 +199,27 @@ def run_lockstep(k0: int, n_ticks: int, dt: float, mode: int,
 
     ``ring`` is the DAC driver's output ring the runtime writes; ``wring`` the one the
     world reads (the same array for the loopback backend, a silent one for ``null``).
+    ``wclock`` caches (next camera frame time, next datagram release time) so the
+    emulator is only entered when it has something to do.
     """
     for j in range(n_ticks):
         k = k0 + j
         t = k * dt
         # world: cameras, then every datagram due by now goes through the parser
-        world_camera(t, emu, px, epos, erot, evis)
+        if t + _EPS_T >= wclock[0]:
+            world_camera(t, emu, px, epos, erot, evis)
+            wclock[0] = next_frame_time(emu)
+            wclock[1] = next_release_time(emu)
         pose_new = False
-        while True:
-            nb = release(emu, t, dgram)
-            if nb <= 0:
-                break
-            if ingest_datagram(dgram, nb, True, want, vstate, pos_bound, vcount, pose, rt):
-                pose_new = True
+        if t + _EPS_T >= wclock[1]:
+            while True:
+                nb = release(emu, t, dgram)
+                if nb <= 0:
+                    break
+                if ingest_datagram(dgram, nb, True, want, vstate, pos_bound, vcount, pose,
+                                   rt):
+                    pose_new = True
+            wclock[1] = next_release_time(emu)
         cause = runtime_tick(k, dt, pose_new, pose, rt, fp, fs, est, coef, knots, ref, cp, cs,
                              cwork, wrench, diag, sp, ss, k_start, mode, dp, dstate, volts,
                              codes, ring, px, log[j])

@@ -49,10 +49,12 @@ from hil.safety import CAUSE_NAMES, SS_CAUSE, SS_TICK, safety_params, safety_sta
 _warm = {"done": False, "seconds": 0.0}
 
 # the order of run_lockstep's array arguments after (k0, n, dt, mode)
-_ARGS = ("pp", "px", "pwork", "u", "emu", "epos", "erot", "evis", "dgram", "want", "vstate",
-         "pos_bound", "vcount", "pose", "rt", "fp", "fs", "est", "coef", "knots", "ref", "cp",
-         "cs", "cwork", "wrench", "diag", "sp", "ss", "k_start", "dp", "dstate", "volts",
-         "codes", "ring", "world_ring", "cursor", "got", "ap", "ast", "vamp", "actp", "acts", "rec")
+_ARGS = (
+    "pp", "px", "pwork", "u", "emu", "epos", "erot", "evis", "wclock", "dgram", "want",
+    "vstate", "pos_bound", "vcount", "pose", "rt", "fp", "fs", "est", "coef", "knots", "ref",
+    "cp", "cs", "cwork", "wrench", "diag", "sp", "ss", "k_start", "dp", "dstate", "volts",
+    "codes", "ring", "world_ring", "cursor", "got", "ap", "ast", "vamp", "actp", "acts", "rec",
+)
 
 
 @dataclass
@@ -102,7 +104,8 @@ def build(cfg: dict, flight: Flight, unknowns: RobotUnknowns, estimates: dict | 
         dt=dt, mode=mode, driver=drv,
         pp=plant_params(cfg, unknowns), px=px, pwork=np.zeros((5, PX_N)), u=np.zeros(4),
         emu=emulator_from_config(vic, seed), epos=np.zeros((1, 3)), erot=np.zeros((1, 3, 3)),
-        evis=np.ones(1, np.bool_), dgram=np.zeros(max(2048, int(vic["block_size"])), np.uint8),
+        evis=np.ones(1, np.bool_), wclock=np.zeros(2),
+        dgram=np.zeros(max(2048, int(vic["block_size"])), np.uint8),
         want=vicon_wire.name_bytes(vic["object"]),
         vstate=vicon_wire.new_state(int(vic["frame_window"]), bool(vic["repeat_is_stale"])),
         pos_bound=float(vic["pos_bound_m"]), vcount=vicon_wire.new_counters(), pose=pose, rt=rt,

@@ -13,6 +13,11 @@ import numpy as np
 from numba import njit
 
 N_DERIV = 5  # r, r', r'', r''', r''''
+MAX_COEF = 16
+
+# falling factorials i!/(i-d)! for the derivative Horner sums (a compile-time constant)
+_FALLING = np.array([[float(np.prod(np.arange(i - d + 1, i + 1))) if i >= d else 0.0
+                      for i in range(MAX_COEF)] for d in range(N_DERIV)])
 
 
 @njit(cache=True)
@@ -42,10 +47,7 @@ def eval_reference(coef: np.ndarray, knots: np.ndarray, t: float, out: np.ndarra
             acc = 0.0
             # Horner on the d-th derivative: sum_i c_i * i!/(i-d)! * tau^(i-d)
             for i in range(ncoef - 1, d - 1, -1):
-                fall = 1.0
-                for j in range(d):
-                    fall *= i - j
-                acc = acc * tau + coef[seg, a, i] * fall
+                acc = acc * tau + coef[seg, a, i] * _FALLING[d, i]
             out[d, a] = acc
 
 

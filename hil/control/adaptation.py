@@ -78,7 +78,7 @@ def predictor_update(cp: np.ndarray, cs: np.ndarray, est: np.ndarray, t_c_prev: 
     """[21]-[23] Advance the predictor filters; write W (row-major) and eps into ``work``."""
     gamma_lag = cp[CP_GAMMA_LAG]
     g = cp[CP_G]
-    alpha = 1.0 - np.exp(-gamma_lag * cp[CP_DT])
+    alpha = -np.expm1(-gamma_lag * cp[CP_DT])
     rot = est[ES_R:ES_R + 9]
     if cs[CS_PRED_READY] == 0.0:
         # Start every filter on its steady-state track of the current signal, so no
