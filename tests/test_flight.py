@@ -80,14 +80,15 @@ def test_shipped_flight_loads_and_is_feasible(name: str) -> None:
     assert 0.0 <= f.eval_window_s[0] < f.eval_window_s[1] <= f.duration_s
 
 
-@pytest.mark.parametrize("name", ["hover", "hover2"])
-def test_hover_flights(name: str) -> None:
+@pytest.mark.parametrize("name,point", [("hover", [0.0, 0.0, 0.10]),
+                                        ("hover2", [0.03, -0.03, 0.12])])
+def test_hover_flights(name: str, point: list[float]) -> None:
     f = load_flight(name)
     assert f.duration_s == pytest.approx(5.0)
     assert f.eval_window_s == (1.0, 5.0)
-    assert np.allclose(f.waypoints, [[0.0, 0.0, 0.10]])
+    assert np.allclose(f.waypoints, [point])
     ref = f.sample(np.linspace(0, 5, 101))
-    assert np.allclose(ref[:, 0], [0.0, 0.0, 0.10]) and np.all(ref[:, 1:] == 0.0)
+    assert np.allclose(ref[:, 0], point) and np.all(ref[:, 1:] == 0.0)
 
 
 @pytest.mark.parametrize("name", sorted(MANOEUVRE_S))
