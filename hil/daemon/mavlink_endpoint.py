@@ -1,0 +1,859 @@
+"""MAVLink 2 endpoint of the ``hil-run`` daemon (pymavlink), in its own thread.
+
+Why MAVLink: lab ground stations (MAVProxy, QGroundControl, MAVSDK, pymavlink scripts)
+already speak it, so they connect to the rig unmodified. Why a thread of its own that
+talks only to a :class:`~hil.daemon.vehicle.Vehicle`: nothing a ground station sends —
+a burst of parameter reads, a mission upload, garbage — may delay the 10 kHz loop;
+the endpoint never holds a lock the loop needs and never calls into it except through
+the Vehicle's non-blocking calls.
+
+Link. Default ``udpout:127.0.0.1:14550`` as in PX4/ArduPilot SITL: the daemon sends to
+where ground stations listen and they answer to the port it sends from. Any pymavlink
+connection string works (``udpin:0.0.0.0:14550``, ``tcpin:...``, a serial device). The
+parser is always MAVLink 2 (common dialect), whatever the process environment says.
+
+What it sends
+  HEARTBEAT 1 Hz   type MAV_TYPE_FLAPPING_WING, autopilot MAV_AUTOPILOT_GENERIC,
+                   base_mode / custom_mode / system_status from :mod:`hil.daemon.state`
+                   (custom_mode = state | cut-off cause << 8)
+  SYS_STATUS 1 Hz  load = loop TET/period; errors_comm = garbage + refused packets
+  ATTITUDE, LOCAL_POSITION_NED, POSITION_TARGET_LOCAL_NED (the reference) at
+                   ``telemetry_hz`` (default 20; SET_MESSAGE_INTERVAL changes it)
+  STATUSTEXT       cut-offs (CRITICAL), refusals (WARNING), transitions (INFO); texts
+                   longer than 50 chars are chunked with id/chunk_seq (MAVLink 2)
+
+Frames. Our world is z up (x forward, y left); MAVLink local is NED:
+N = x, E = −y, D = −z (velocities alike). Attitude: body (x fwd, y left, z up) →
+FRD, so roll_NED = roll, pitch_NED = −pitch, yaw_NED = −yaw (ZYX Euler); body rates
+p, −q, −r.
+
+Commands (COMMAND_LONG, also COMMAND_INT), each answered with COMMAND_ACK
+  MAV_CMD_COMPONENT_ARM_DISARM  param1=1 arm; param1=0 disarm — or, in CUTOFF, the
+                                explicit reset of the latch (TEMPORARILY_REJECTED while
+                                the cause persists); param2=21196 (force) = kill
+  MAV_CMD_NAV_TAKEOFF           param7 = altitude above the floor, m
+  MAV_CMD_NAV_LAND
+  MAV_CMD_MISSION_START         fly the uploaded mission
+  MAV_CMD_DO_FLIGHTTERMINATION  param1 > 0.5 = kill
+  MAV_CMD_PREFLIGHT_STORAGE     param1: 0 read params file, 1 write it, 2 reset defaults
+  MAV_CMD_SET_MESSAGE_INTERVAL / MAV_CMD_REQUEST_MESSAGE for the telemetry messages
+  anything else                 UNSUPPORTED
+Result codes: ACCEPTED; DENIED (refused: illegal in this state, stale pose, bad
+parameter, unsigned); TEMPORARILY_REJECTED (busy with a mission transfer, or a reset
+while the cause persists); UNSUPPORTED.
+
+Missions: vehicle side of the mission protocol — MISSION_COUNT → MISSION_REQUEST_INT
+per item (``mission_timeout_s`` each, ``mission_retries`` retries) → MISSION_ITEM_INT
+(legacy MISSION_ITEM accepted too) → MISSION_ACK; download (MISSION_REQUEST_LIST) and
+MISSION_CLEAR_ALL too. Items become a Flight by :mod:`hil.daemon.missions`; a refused
+mission gets a MISSION_ACK error plus STATUSTEXT naming the limit.
+
+Parameters: PARAM_REQUEST_LIST / PARAM_REQUEST_READ / PARAM_SET → PARAM_VALUE
+(REAL32), table and ranges in :mod:`hil.daemon.params`. A refused PARAM_SET is answered
+with the unchanged value plus a STATUSTEXT saying why.
+
+Garbage: bytes that do not parse are dropped and counted (``stats()``); for datagram
+links the parser is resynchronised at every datagram boundary, so a torn or random
+datagram cannot swallow the next good one.
+"""
+
+from __future__ import annotations
+
+import collections
+import logging
+import math
+import select
+import threading
+import time
+from collections.abc import Callable, Mapping, Sequence
+from concurrent.futures import Future
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from pymavlink import mavutil
+from pymavlink.dialects.v20 import common as mav
+
+from hil.daemon import params as P
+from hil.daemon import signing
+from hil.daemon.missions import MissionError, MissionItem, build_flight, zup_to_ned
+from hil.daemon.state import Lifecycle, State
+from hil.daemon.vehicle import Vehicle
+from hil.flight import Flight, FlightLimits
+
+log = logging.getLogger(__name__)
+
+DEFAULT_URL = "udpout:127.0.0.1:14550"
+FORCE_DISARM_MAGIC = 21196
+MAX_MISSION_ITEMS = 256
+STATUSTEXT_LEN = 50
+
+_TELEMETRY_MSGS = (
+    mav.MAVLINK_MSG_ID_ATTITUDE,
+    mav.MAVLINK_MSG_ID_LOCAL_POSITION_NED,
+    mav.MAVLINK_MSG_ID_POSITION_TARGET_LOCAL_NED,
+    mav.MAVLINK_MSG_ID_SYS_STATUS,
+    mav.MAVLINK_MSG_ID_HEARTBEAT,
+)
+# Commands a peer without a valid signature may not send while signing is on; any
+# packet is refused, but these get a COMMAND_ACK DENIED so the operator sees why.
+_COMMAND_MSGS = {mav.MAVLINK_MSG_ID_COMMAND_LONG, mav.MAVLINK_MSG_ID_COMMAND_INT}
+
+
+# --------------------------------------------------------------------------- frames
+def position_to_ned(v: Sequence[float]) -> tuple[float, float, float]:
+    """z-up world vector (x fwd, y left, z up) → NED (N = x, E = −y, D = −z)."""
+    return zup_to_ned(v[0], v[1], v[2])
+
+
+def attitude_to_ned(euler: Sequence[float]) -> tuple[float, float, float]:
+    """z-up ZYX Euler (roll, pitch, yaw) of body FLU → NED/FRD: (roll, −pitch, −yaw).
+
+    R_NED = T R T with T = diag(1, −1, −1) on both sides (world and body); conjugating
+    a rotation about y or z by T reverses its angle, one about x keeps it.
+    """
+    return float(euler[0]), -float(euler[1]), -float(euler[2])
+
+
+def rates_to_frd(rates: Sequence[float]) -> tuple[float, float, float]:
+    """Body rates FLU (p, q, r) → FRD (p, −q, −r)."""
+    return float(rates[0]), -float(rates[1]), -float(rates[2])
+
+
+def open_link(url: str, sysid: int, compid: int) -> Any:
+    """A pymavlink connection for ``url`` whose parser/encoder is MAVLink 2, common dialect.
+
+    mavutil picks v1 or v2 from the MAVLINK20 environment variable at import; replacing
+    ``conn.mav`` pins v2 (signing needs it) without touching global state.
+    """
+    conn = mavutil.mavlink_connection(url, source_system=sysid, source_component=compid)
+    conn.mav = mav.MAVLink(conn, srcSystem=sysid, srcComponent=compid, use_native=False)
+    conn.mav.robust_parsing = True
+    conn.WIRE_PROTOCOL_VERSION = "2.0"
+    conn.first_byte = False  # no auto-switch of protocol on the first byte
+    return conn
+
+
+def _to_bytes(text: str) -> bytes:
+    return text.encode("ascii", "replace")
+
+
+@dataclass
+class _Upload:
+    """A mission upload in progress (we are the requesting side)."""
+
+    count: int
+    peer: tuple[int, int]
+    mission_type: int
+    items: list[MissionItem] = field(default_factory=list)
+    deadline: float = 0.0
+    retries_left: int = 0
+
+
+class MavlinkEndpoint:
+    """The daemon's MAVLink 2 endpoint; see the module docstring for the protocol.
+
+    ``start()`` opens nothing new and returns at once; the thread serves until
+    ``stop()``. Thread-safe from outside: :meth:`statustext`, :meth:`call`,
+    :meth:`stats`, :attr:`state`.
+    """
+
+    def __init__(
+        self,
+        vehicle: Vehicle,
+        url: str = DEFAULT_URL,
+        *,
+        limits: FlightLimits | None = None,
+        cfg: Mapping[str, Any] | None = None,
+        sysid: int = 1,
+        compid: int = mav.MAV_COMP_ID_AUTOPILOT1,
+        telemetry_hz: float = 20.0,
+        heartbeat_hz: float = 1.0,
+        signing_key: bytes | None = None,
+        allow_unsigned: Sequence[int] = tuple(signing.DEFAULT_ALLOW_UNSIGNED),
+        params_file: str | Path | None = None,
+        mission_timeout_s: float = 0.5,
+        mission_retries: int = 5,
+        lifecycle: Lifecycle | None = None,
+        auto_boot: bool = True,
+        poll_s: float = 0.01,
+    ) -> None:
+        self.vehicle = vehicle
+        self.url = url
+        self.sysid, self.compid = int(sysid), int(compid)
+        self.limits = limits if limits is not None else (
+            FlightLimits.from_config(dict(cfg)) if cfg is not None else FlightLimits())
+        self.cfg = cfg
+        self.params_file = Path(params_file) if params_file is not None else None
+        self.mission_timeout_s = float(mission_timeout_s)
+        self.mission_retries = int(mission_retries)
+        self.poll_s = float(poll_s)
+        self.lifecycle = lifecycle if lifecycle is not None else Lifecycle(vehicle)
+        self._auto_boot = auto_boot
+        self.mission: Flight | None = None
+        self.mission_items: list[MissionItem] = []
+        self._upload: _Upload | None = None
+        self._intervals: dict[int, float] = {
+            mav.MAVLINK_MSG_ID_HEARTBEAT: 1.0 / heartbeat_hz,
+            mav.MAVLINK_MSG_ID_SYS_STATUS: 1.0,
+            mav.MAVLINK_MSG_ID_ATTITUDE: 1.0 / telemetry_hz,
+            mav.MAVLINK_MSG_ID_LOCAL_POSITION_NED: 1.0 / telemetry_hz,
+            mav.MAVLINK_MSG_ID_POSITION_TARGET_LOCAL_NED: 1.0 / telemetry_hz,
+        }
+        self._default_intervals = dict(self._intervals)
+        self._next_send: dict[int, float] = {}
+        self._param_queue: collections.deque[int] = collections.deque()
+        self._text_queue: collections.deque[tuple[int, str]] = collections.deque(maxlen=64)
+        self._calls: collections.deque[tuple[Callable[[Lifecycle], Any], Future]] = (
+            collections.deque())
+        self._last_cmd: tuple[tuple[Any, ...], float, int, str | None] | None = None
+        self._text_id = 0
+        self._last_unsigned_text = -1e9
+        self._stats: dict[str, int] = collections.defaultdict(int)
+        self._stats_lock = threading.Lock()
+        self.signing_stats = signing.SigningStats()
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        self._t_start = time.monotonic()
+        self._state_snapshot = self.lifecycle.state
+        self.conn = open_link(url, self.sysid, self.compid)
+        self._datagram = isinstance(self.conn, mavutil.mavudp)
+        self._plain = mav.MAVLink(None, use_native=False)  # decodes refused packets
+        self._plain.robust_parsing = True
+        self.signed = signing_key is not None
+        if signing_key is not None:
+            signing.enable(self.conn.mav, signing_key, link_id=0, allow_unsigned=allow_unsigned)
+        self._defaults = P.initial_values(cfg)
+
+    # ------------------------------------------------------------------ public
+    def start(self) -> MavlinkEndpoint:
+        """Start serving in a daemon thread; returns immediately."""
+        if self._thread is not None:
+            raise RuntimeError("endpoint already started")
+        self._thread = threading.Thread(target=self._run, name="mavlink-endpoint", daemon=True)
+        self._thread.start()
+        return self
+
+    def stop(self, timeout: float = 2.0) -> None:
+        """Stop the thread (bounded wait) and close the link."""
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(timeout)
+        try:
+            self.conn.close()
+        except OSError:
+            pass
+
+    def __enter__(self) -> MavlinkEndpoint:
+        return self.start()
+
+    def __exit__(self, *exc: object) -> None:
+        self.stop()
+
+    @property
+    def state(self) -> State:
+        """Lifecycle state as of the endpoint's last loop iteration."""
+        return self._state_snapshot
+
+    def statustext(self, text: str, severity: int = mav.MAV_SEVERITY_INFO) -> None:
+        """Queue a STATUSTEXT from any thread (sent by the endpoint thread)."""
+        self._text_queue.append((severity, text))
+
+    def call(self, fn: Callable[[Lifecycle], Any]) -> Future:
+        """Run ``fn(lifecycle)`` in the endpoint thread (the lifecycle's only thread).
+
+        The daemon uses it for transitions it originates itself, e.g.
+        ``endpoint.call(lambda lc: lc.boot())`` after JIT warm-up, or a kill on SIGTERM.
+        """
+        fut: Future = Future()
+        self._calls.append((fn, fut))
+        return fut
+
+    def stats(self) -> dict[str, int]:
+        """Counters: rx/tx packets, garbage packets/bytes, signing refusals, ..."""
+        with self._stats_lock:
+            out = dict(self._stats)
+        out["signing_refused_unsigned"] = self.signing_stats.refused_unsigned
+        out["signing_refused_bad_signature"] = self.signing_stats.refused_bad_signature
+        out["signing_refused_commands"] = self.signing_stats.refused_commands
+        return out
+
+    # ------------------------------------------------------------------ loop
+    def _count(self, key: str, n: int = 1) -> None:
+        with self._stats_lock:
+            self._stats[key] += n
+
+    def _run(self) -> None:
+        if self._auto_boot and self.lifecycle.state == State.INIT:
+            self.lifecycle.boot()
+        self._state_snapshot = self.lifecycle.state
+        next_poll = 0.0
+        while not self._stop.is_set():
+            try:
+                now = time.monotonic()
+                self._run_calls()
+                if now >= next_poll:
+                    next_poll = now + self.poll_s
+                    self._poll_lifecycle()
+                self._periodic(now)
+                self._service_upload(now)
+                self._drain_params()
+                self._drain_texts()
+                self._state_snapshot = self.lifecycle.state
+                self._receive(self._wait_s(now, next_poll))
+            except Exception:  # never let one bad packet or handler kill the link
+                log.exception("mavlink endpoint iteration failed")
+                self._count("internal_errors")
+                self._stop.wait(0.01)
+
+    def _wait_s(self, now: float, next_poll: float) -> float:
+        nxt = min([next_poll, *self._next_send.values()] or [now + 0.02])
+        if self._upload is not None:
+            nxt = min(nxt, self._upload.deadline)
+        if self._param_queue or self._text_queue or self._calls:
+            return 0.0
+        return min(0.02, max(0.0, nxt - time.monotonic()))
+
+    def _receive(self, timeout: float) -> None:
+        fd = getattr(self.conn, "fd", None)
+        if fd is not None:
+            r, _, _ = select.select([fd], [], [], timeout)
+            if not r:
+                return
+        elif timeout > 0:
+            self._stop.wait(timeout)
+        for _ in range(64):  # bounded burst per iteration so periodic sends keep time
+            data = self.conn.recv()
+            if not data:
+                return
+            if isinstance(data, str):
+                data = data.encode("latin-1")
+            self._count("rx_bytes", len(data))
+            self._feed(bytes(data))
+            if not self._datagram:
+                return
+
+    def _feed(self, data: bytes) -> None:
+        mv = self.conn.mav
+        try:
+            msgs = mv.parse_buffer(data) or []
+        except Exception:  # robust_parsing should prevent this; count, resync
+            msgs = []
+            self._count("rx_garbage_packets")
+            self._count("rx_garbage_bytes", len(data))
+            self._resync()
+        if self._datagram and mv.buf_len() > 0:
+            # A datagram is a frame boundary: leftovers are a torn or fake header.
+            self._count("rx_garbage_bytes", mv.buf_len())
+            self._count("rx_garbage_packets")
+            self._resync()
+        for m in msgs:
+            self._dispatch(m)
+
+    def _resync(self) -> None:
+        mv = self.conn.mav
+        mv.buf = bytearray()
+        mv.buf_index = 0
+        mv.expected_length = mav.HEADER_LEN_V1 + 2
+        mv.have_prefix_error = False
+
+    # ------------------------------------------------------------------ dispatch
+    def _dispatch(self, m: Any) -> None:
+        kind = m.get_type()
+        if kind == "BAD_DATA":
+            self._bad_data(m)
+            return
+        if kind == "UNKNOWN" or kind.startswith("UNKNOWN_"):
+            self._count("rx_unknown")
+            return
+        self._count("rx_packets")
+        src = (m.get_srcSystem(), m.get_srcComponent())
+        handler = self._HANDLERS.get(kind)
+        if handler is not None:
+            handler(self, m, src)
+
+    def _bad_data(self, m: Any) -> None:
+        reason = str(getattr(m, "reason", ""))
+        raw = bytes(getattr(m, "data", b""))
+        if "signature" in reason.lower():
+            msgid, was_signed = signing.classify_rejected(raw)
+            st = self.signing_stats
+            if was_signed:
+                st.refused_bad_signature += 1
+            else:
+                st.refused_unsigned += 1
+            if msgid is not None:
+                st.refused_by_msgid[msgid] = st.refused_by_msgid.get(msgid, 0) + 1
+            if msgid in _COMMAND_MSGS:
+                st.refused_commands += 1
+                self._refuse_unsigned_command(raw, was_signed)
+            return
+        self._count("rx_garbage_packets")
+        self._count("rx_garbage_bytes", len(raw))
+
+    def _refuse_unsigned_command(self, raw: bytes, was_signed: bool) -> None:
+        try:
+            cmd = self._plain.decode(bytearray(raw))
+        except Exception:
+            return
+        what = "badly signed" if was_signed else "unsigned"
+        self._ack(cmd.command, mav.MAV_RESULT_DENIED,
+                  (cmd.get_srcSystem(), cmd.get_srcComponent()))
+        now = time.monotonic()
+        if now - self._last_unsigned_text > 1.0:  # rate-limit: an attacker may flood
+            self._last_unsigned_text = now
+            self._send_text(mav.MAV_SEVERITY_WARNING,
+                            f"{what} command {cmd.command} refused: signing required")
+
+    def _for_us(self, m: Any) -> bool:
+        ts = getattr(m, "target_system", 0)
+        tc = getattr(m, "target_component", 0)
+        return ts in (0, self.sysid) and tc in (0, self.compid)
+
+    # ------------------------------------------------------------------ sending
+    def _send(self, fn: Callable[..., None], *args: Any, **kw: Any) -> None:
+        try:
+            fn(*args, **kw)
+            self._count("tx_packets")
+        except OSError:
+            self._count("tx_errors")
+
+    def _send_text(self, severity: int, text: str) -> None:
+        log.info("STATUSTEXT %d %s", severity, text)
+        data = _to_bytes(text)
+        if len(data) <= STATUSTEXT_LEN:
+            self._send(self.conn.mav.statustext_send, severity, data)
+            return
+        self._text_id = self._text_id % 65535 + 1
+        chunks = [data[i:i + STATUSTEXT_LEN] for i in range(0, len(data), STATUSTEXT_LEN)]
+        for seq, chunk in enumerate(chunks[:255]):
+            self._send(self.conn.mav.statustext_send, severity, chunk, self._text_id, seq)
+
+    def _drain_texts(self) -> None:
+        for _ in range(16):
+            if not self._text_queue:
+                return
+            sev, text = self._text_queue.popleft()
+            self._send_text(sev, text)
+
+    def _ack(self, command: int, result: int, src: tuple[int, int]) -> None:
+        self._send(self.conn.mav.command_ack_send, command, result, 0, 0, src[0], src[1])
+
+    def _time_ms(self, tm: Mapping[str, Any] | None = None) -> int:
+        t = float(tm["t"]) if tm is not None else time.monotonic() - self._t_start
+        return int(t * 1000) & 0xFFFFFFFF
+
+    def _periodic(self, now: float) -> None:
+        tm: dict[str, Any] | None = None
+        for msgid, interval in self._intervals.items():
+            if interval <= 0:
+                continue
+            due = self._next_send.get(msgid, 0.0)
+            if now < due:
+                continue
+            # keep the phase, but never try to catch up a burst after a stall
+            self._next_send[msgid] = max(due + interval, now)
+            if msgid != mav.MAVLINK_MSG_ID_HEARTBEAT and tm is None:
+                tm = self.vehicle.telemetry()
+            self._send_message(msgid, tm)
+
+    def _send_message(self, msgid: int, tm: Mapping[str, Any] | None) -> None:
+        c = self.conn.mav
+        if msgid == mav.MAVLINK_MSG_ID_HEARTBEAT:
+            base, custom, status = self.lifecycle.mavlink()
+            self._send(c.heartbeat_send, mav.MAV_TYPE_FLAPPING_WING, mav.MAV_AUTOPILOT_GENERIC,
+                       base, custom, status, 3)
+            return
+        if tm is None:
+            tm = self.vehicle.telemetry()
+        ms = self._time_ms(tm)
+        if msgid == mav.MAVLINK_MSG_ID_ATTITUDE:
+            r, p, y = attitude_to_ned(tm["euler"])
+            wr, wp, wy = rates_to_frd(tm["rates"])
+            self._send(c.attitude_send, ms, r, p, y, wr, wp, wy)
+        elif msgid == mav.MAVLINK_MSG_ID_LOCAL_POSITION_NED:
+            x, y, z = position_to_ned(tm["pos"])
+            vx, vy, vz = position_to_ned(tm["vel"])
+            self._send(c.local_position_ned_send, ms, x, y, z, vx, vy, vz)
+        elif msgid == mav.MAVLINK_MSG_ID_POSITION_TARGET_LOCAL_NED:
+            x, y, z = position_to_ned(tm["ref"])
+            mask = (mav.POSITION_TARGET_TYPEMASK_VX_IGNORE | mav.POSITION_TARGET_TYPEMASK_VY_IGNORE
+                    | mav.POSITION_TARGET_TYPEMASK_VZ_IGNORE
+                    | mav.POSITION_TARGET_TYPEMASK_AX_IGNORE
+                    | mav.POSITION_TARGET_TYPEMASK_AY_IGNORE
+                    | mav.POSITION_TARGET_TYPEMASK_AZ_IGNORE
+                    | mav.POSITION_TARGET_TYPEMASK_YAW_IGNORE
+                    | mav.POSITION_TARGET_TYPEMASK_YAW_RATE_IGNORE)
+            self._send(c.position_target_local_ned_send, ms, mav.MAV_FRAME_LOCAL_NED, mask,
+                       x, y, z, 0, 0, 0, 0, 0, 0, 0, 0)
+        elif msgid == mav.MAVLINK_MSG_ID_SYS_STATUS:
+            sensors = (mav.MAV_SYS_STATUS_SENSOR_VISION_POSITION
+                       | mav.MAV_SYS_STATUS_SENSOR_MOTOR_OUTPUTS)
+            enabled = mav.MAV_SYS_STATUS_SENSOR_VISION_POSITION | (
+                mav.MAV_SYS_STATUS_SENSOR_MOTOR_OUTPUTS if tm.get("armed") else 0)
+            health = (mav.MAV_SYS_STATUS_SENSOR_VISION_POSITION if tm.get("pose_fresh") else 0)
+            if self.lifecycle.state != State.CUTOFF:
+                health |= mav.MAV_SYS_STATUS_SENSOR_MOTOR_OUTPUTS
+            st = self.stats()
+            garbage = st.get("rx_garbage_packets", 0)
+            refused = self.signing_stats.refused
+            load = int(max(0.0, min(1.0, float(tm.get("load", 0.0)))) * 1000)
+            self._send(c.sys_status_send, sensors, enabled, health, load, 65535, -1, -1, 0,
+                       min(65535, garbage + refused), min(65535, garbage), min(65535, refused),
+                       0, 0)
+
+    # ------------------------------------------------------------------ lifecycle
+    def _run_calls(self) -> None:
+        while self._calls:
+            fn, fut = self._calls.popleft()
+            if not fut.set_running_or_notify_cancel():
+                continue
+            try:
+                res = fn(self.lifecycle)
+            except Exception as e:  # handed back to the caller
+                fut.set_exception(e)
+            else:
+                fut.set_result(res)
+                if isinstance(res, tuple) and len(res) == 2 and isinstance(res[0], bool):
+                    self._report(res, mav.MAV_SEVERITY_INFO)
+
+    def _poll_lifecycle(self) -> None:
+        for ok, why in self.lifecycle.poll():
+            if ok and self.lifecycle.state == State.CUTOFF:
+                self._report_cutoff()
+            elif ok:
+                self._send_text(mav.MAV_SEVERITY_INFO, why)
+
+    def _report_cutoff(self) -> None:
+        lc = self.lifecycle
+        t = f" at t={lc.cause_t:.3f}s" if lc.cause_t is not None else ""
+        self._send_text(mav.MAV_SEVERITY_CRITICAL, f"CUT-OFF: {lc.cause}{t}")
+
+    def _report(self, res: tuple[bool, str], severity_ok: int) -> None:
+        ok, why = res
+        if ok and self.lifecycle.state == State.CUTOFF and why.startswith("cut-off"):
+            self._report_cutoff()
+        elif ok:
+            self._send_text(severity_ok, why)
+        else:
+            self._send_text(mav.MAV_SEVERITY_WARNING, why)
+
+    # ------------------------------------------------------------------ commands
+    def _on_command_long(self, m: Any, src: tuple[int, int]) -> None:
+        if not self._for_us(m):
+            return
+        p = (m.param1, m.param2, m.param3, m.param4, m.param5, m.param6, m.param7)
+        self._command(m.command, p, src, getattr(m, "confirmation", 0))
+
+    def _on_command_int(self, m: Any, src: tuple[int, int]) -> None:
+        if not self._for_us(m):
+            return
+        p = (m.param1, m.param2, m.param3, m.param4, float(m.x), float(m.y), m.z)
+        self._command(m.command, p, src, 0)
+
+    def _command(self, command: int, p: tuple[float, ...], src: tuple[int, int],
+                 confirmation: int) -> None:
+        key = (command, p, src)
+        now = time.monotonic()
+        if (confirmation > 0 and self._last_cmd is not None and self._last_cmd[0] == key
+                and now - self._last_cmd[1] < 2.0):
+            # a retransmission of a command we already executed: repeat its ACK only
+            self._ack(command, self._last_cmd[2], src)
+            return
+        result, text = self._execute(command, p)
+        self._last_cmd = (key, now, result, text)
+        self._ack(command, result, src)
+        if text is not None:
+            if result == mav.MAV_RESULT_ACCEPTED:
+                self._report((True, text), mav.MAV_SEVERITY_INFO)
+            else:
+                self._send_text(mav.MAV_SEVERITY_WARNING, text)
+
+    def _execute(self, command: int, p: tuple[float, ...]) -> tuple[int, str | None]:
+        lc = self.lifecycle
+        ACC, DEN, TMP = (mav.MAV_RESULT_ACCEPTED, mav.MAV_RESULT_DENIED,
+                         mav.MAV_RESULT_TEMPORARILY_REJECTED)
+
+        def res(r: tuple[bool, str], refused: int = DEN) -> tuple[int, str]:
+            return (ACC if r[0] else refused), r[1]
+
+        if command == mav.MAV_CMD_COMPONENT_ARM_DISARM:
+            if p[0] == 1.0:
+                return res(lc.arm())
+            if p[0] == 0.0:
+                if int(round(p[1])) == FORCE_DISARM_MAGIC:
+                    return res(lc.kill())
+                if lc.state == State.CUTOFF:
+                    return res(lc.reset(), TMP)
+                return res(lc.disarm())
+            return DEN, f"arm/disarm: param1 must be 0 or 1, got {p[0]:g}"
+        if command == mav.MAV_CMD_DO_FLIGHTTERMINATION:
+            if p[0] > 0.5:
+                return res(lc.kill())
+            return DEN, "flight termination: param1 must be 1"
+        if command == mav.MAV_CMD_NAV_TAKEOFF:
+            alt = p[6]
+            if not (math.isfinite(alt) and alt > 0):
+                return DEN, f"takeoff: param7 (altitude, m) must be > 0, got {alt:g}"
+            return res(lc.takeoff(float(alt)))
+        if command == mav.MAV_CMD_NAV_LAND:
+            return res(lc.land())
+        if command == mav.MAV_CMD_MISSION_START:
+            if self._upload is not None:
+                return TMP, "mission start refused: upload in progress"
+            if self.mission is None:
+                return DEN, "mission start refused: no mission uploaded"
+            return res(lc.start_flight(self.mission))
+        if command == mav.MAV_CMD_PREFLIGHT_STORAGE:
+            return self._storage(int(round(p[0])))
+        if command == mav.MAV_CMD_SET_MESSAGE_INTERVAL:
+            msgid, us = int(p[0]), p[1]
+            if msgid not in self._intervals:
+                return DEN, f"message {msgid} not streamed"
+            if us == 0:
+                self._intervals[msgid] = self._default_intervals[msgid]
+            elif us < 0:
+                self._intervals[msgid] = 0.0
+            elif us < 5000:
+                return DEN, "interval below 5 ms refused"
+            else:
+                self._intervals[msgid] = us * 1e-6
+            self._next_send[msgid] = 0.0
+            return ACC, None
+        if command == mav.MAV_CMD_REQUEST_MESSAGE:
+            msgid = int(p[0])
+            if msgid not in _TELEMETRY_MSGS:
+                return mav.MAV_RESULT_UNSUPPORTED, None
+            self._send_message(msgid, None)
+            return ACC, None
+        return mav.MAV_RESULT_UNSUPPORTED, None
+
+    def _storage(self, action: int) -> tuple[int, str]:
+        ACC, DEN = mav.MAV_RESULT_ACCEPTED, mav.MAV_RESULT_DENIED
+        if action == 1:
+            if self.params_file is None:
+                return DEN, "params: no params file configured"
+            values = {s.name: v for s in self.vehicle.param_table()
+                      if (v := self.vehicle.get_param(s.name)) is not None}
+            P.save(self.params_file, values, self.cfg)
+            return ACC, f"params saved to {self.params_file}"
+        if action in (0, 2):
+            if action == 0:
+                if self.params_file is None or not self.params_file.is_file():
+                    return DEN, "params: no saved params file"
+                values = P.load_file(self.params_file)
+            else:
+                values = dict(self._defaults)
+            bad = []
+            for name, v in values.items():
+                ok, why = self.vehicle.set_param(name, v)
+                if not ok:
+                    bad.append(why)
+            self._param_queue.extend(range(len(self.vehicle.param_table())))
+            if bad:
+                return DEN, "params: " + "; ".join(bad)
+            return ACC, "params loaded" if action == 0 else "params reset to defaults"
+        return DEN, f"storage: param1 {action} unsupported (0 read, 1 write, 2 defaults)"
+
+    # ------------------------------------------------------------------ parameters
+    def _param_value(self, index: int) -> None:
+        table = self.vehicle.param_table()
+        spec = table[index]
+        v = self.vehicle.get_param(spec.name)
+        if v is None:
+            return
+        self._send(self.conn.mav.param_value_send, _to_bytes(spec.name), float(v),
+                   mav.MAV_PARAM_TYPE_REAL32, len(table), index)
+
+    def _drain_params(self) -> None:
+        for _ in range(10):  # spread a full list over loop iterations
+            if not self._param_queue:
+                return
+            self._param_value(self._param_queue.popleft())
+
+    def _index_of(self, name: str) -> int | None:
+        for i, s in enumerate(self.vehicle.param_table()):
+            if s.name == name:
+                return i
+        return None
+
+    def _on_param_request_list(self, m: Any, src: tuple[int, int]) -> None:
+        if self._for_us(m):
+            self._param_queue.extend(range(len(self.vehicle.param_table())))
+
+    def _on_param_request_read(self, m: Any, src: tuple[int, int]) -> None:
+        if not self._for_us(m):
+            return
+        n = len(self.vehicle.param_table())
+        if 0 <= m.param_index < n:
+            self._param_value(m.param_index)
+            return
+        name = P.normalize_name(m.param_id)
+        i = self._index_of(name)
+        if i is None:
+            self._send_text(mav.MAV_SEVERITY_WARNING, f"unknown parameter {name}")
+            return
+        self._param_value(i)
+
+    def _on_param_set(self, m: Any, src: tuple[int, int]) -> None:
+        if not self._for_us(m):
+            return
+        name = P.normalize_name(m.param_id)
+        i = self._index_of(name)
+        if i is None:
+            self._send_text(mav.MAV_SEVERITY_WARNING, f"unknown parameter {name}")
+            return
+        ok, why = self.vehicle.set_param(name, float(m.param_value))
+        if not ok:
+            self._send_text(mav.MAV_SEVERITY_WARNING, f"param set refused: {why}")
+        self._param_value(i)  # the value now in effect (unchanged when refused)
+
+    # ------------------------------------------------------------------ missions
+    def _mission_ack(self, src: tuple[int, int], result: int, mission_type: int = 0) -> None:
+        self._send(self.conn.mav.mission_ack_send, src[0], src[1], result, mission_type)
+
+    def _request_item(self, up: _Upload) -> None:
+        seq = len(up.items)
+        self._send(self.conn.mav.mission_request_int_send, up.peer[0], up.peer[1], seq,
+                   up.mission_type)
+        up.deadline = time.monotonic() + self.mission_timeout_s
+
+    def _on_mission_count(self, m: Any, src: tuple[int, int]) -> None:
+        if not self._for_us(m):
+            return
+        mtype = getattr(m, "mission_type", 0)
+        if mtype != mav.MAV_MISSION_TYPE_MISSION:
+            self._mission_ack(src, mav.MAV_MISSION_UNSUPPORTED, mtype)
+            return
+        if self._upload is not None and self._upload.peer != src:
+            self._mission_ack(src, mav.MAV_MISSION_DENIED, mtype)
+            self._send_text(mav.MAV_SEVERITY_WARNING, "mission upload refused: another in progress")
+            return
+        if m.count == 0:
+            self._upload = None
+            self.mission, self.mission_items = None, []
+            self._mission_ack(src, mav.MAV_MISSION_ACCEPTED, mtype)
+            return
+        if m.count > MAX_MISSION_ITEMS:
+            self._mission_ack(src, mav.MAV_MISSION_NO_SPACE, mtype)
+            self._send_text(mav.MAV_SEVERITY_WARNING,
+                            f"mission refused: {m.count} items > {MAX_MISSION_ITEMS}")
+            return
+        self._upload = _Upload(m.count, src, mtype, retries_left=self.mission_retries)
+        self._request_item(self._upload)
+
+    def _on_mission_item(self, m: Any, src: tuple[int, int], legacy: bool) -> None:
+        up = self._upload
+        if up is None or src != up.peer or not self._for_us(m):
+            return
+        if getattr(m, "mission_type", 0) != up.mission_type:
+            return
+        if m.seq != len(up.items):
+            self._count("mission_out_of_sequence")
+            self._request_item(up)  # ask again for the one we need
+            return
+        up.items.append(MissionItem.from_float(m) if legacy else MissionItem.from_int(m))
+        up.retries_left = self.mission_retries
+        if len(up.items) < up.count:
+            self._request_item(up)
+            return
+        self._upload = None
+        try:
+            flight = build_flight(up.items, self._param_or_default, self.limits)
+        except MissionError as e:
+            self._mission_ack(src, e.result)
+            self._send_text(mav.MAV_SEVERITY_WARNING, f"mission refused: {e}")
+            return
+        self.mission, self.mission_items = flight, list(up.items)
+        self._mission_ack(src, mav.MAV_MISSION_ACCEPTED)
+        self._send_text(mav.MAV_SEVERITY_INFO,
+                        f"mission: {len(flight.waypoints)} waypoints, {flight.duration_s:.2f} s")
+
+    def _on_mission_item_int(self, m: Any, src: tuple[int, int]) -> None:
+        self._on_mission_item(m, src, legacy=False)
+
+    def _on_mission_item_float(self, m: Any, src: tuple[int, int]) -> None:
+        self._on_mission_item(m, src, legacy=True)
+
+    def _param_or_default(self, name: str) -> float:
+        v = self.vehicle.get_param(name)
+        return float(v) if v is not None else P.BY_NAME[name].default
+
+    def _service_upload(self, now: float) -> None:
+        up = self._upload
+        if up is None or now < up.deadline:
+            return
+        if up.retries_left > 0:
+            up.retries_left -= 1
+            self._count("mission_retries")
+            self._request_item(up)
+            return
+        self._upload = None
+        self._mission_ack(up.peer, mav.MAV_MISSION_OPERATION_CANCELLED, up.mission_type)
+        self._send_text(mav.MAV_SEVERITY_WARNING,
+                        f"mission upload timed out waiting for item {len(up.items)}")
+
+    def _on_mission_request_list(self, m: Any, src: tuple[int, int]) -> None:
+        if not self._for_us(m):
+            return
+        mtype = getattr(m, "mission_type", 0)
+        n = len(self.mission_items) if mtype == mav.MAV_MISSION_TYPE_MISSION else 0
+        self._send(self.conn.mav.mission_count_send, src[0], src[1], n, mtype)
+
+    def _send_item(self, seq: int, src: tuple[int, int], legacy: bool) -> None:
+        if not 0 <= seq < len(self.mission_items):
+            self._mission_ack(src, mav.MAV_MISSION_INVALID_SEQUENCE)
+            return
+        it = self.mission_items[seq]
+        c = self.conn.mav
+        if legacy:
+            self._send(c.mission_item_send, src[0], src[1], seq, it.frame, it.command, 0,
+                       it.autocontinue, it.param1, it.param2, it.param3, it.param4,
+                       it.x, it.y, it.z, 0)
+        else:
+            xi, yi, zf = it.int_fields()
+            self._send(c.mission_item_int_send, src[0], src[1], seq, it.frame, it.command, 0,
+                       it.autocontinue, it.param1, it.param2, it.param3, it.param4,
+                       xi, yi, zf, 0)
+
+    def _on_mission_request_int(self, m: Any, src: tuple[int, int]) -> None:
+        if self._for_us(m):
+            self._send_item(m.seq, src, legacy=False)
+
+    def _on_mission_request(self, m: Any, src: tuple[int, int]) -> None:
+        if self._for_us(m):
+            self._send_item(m.seq, src, legacy=True)
+
+    def _on_mission_clear_all(self, m: Any, src: tuple[int, int]) -> None:
+        if not self._for_us(m):
+            return
+        self._upload = None
+        self.mission, self.mission_items = None, []
+        self._mission_ack(src, mav.MAV_MISSION_ACCEPTED, getattr(m, "mission_type", 0))
+
+    _HANDLERS: dict[str, Callable[[MavlinkEndpoint, Any, tuple[int, int]], None]] = {
+        "COMMAND_LONG": _on_command_long,
+        "COMMAND_INT": _on_command_int,
+        "PARAM_REQUEST_LIST": _on_param_request_list,
+        "PARAM_REQUEST_READ": _on_param_request_read,
+        "PARAM_SET": _on_param_set,
+        "MISSION_COUNT": _on_mission_count,
+        "MISSION_ITEM_INT": _on_mission_item_int,
+        "MISSION_ITEM": _on_mission_item_float,
+        "MISSION_REQUEST_LIST": _on_mission_request_list,
+        "MISSION_REQUEST_INT": _on_mission_request_int,
+        "MISSION_REQUEST": _on_mission_request,
+        "MISSION_CLEAR_ALL": _on_mission_clear_all,
+    }
+
+
+def telemetry_ned(tm: Mapping[str, Any]) -> dict[str, np.ndarray]:
+    """The NED values the endpoint would send for a telemetry snapshot (for tools/tests)."""
+    return {
+        "pos": np.array(position_to_ned(tm["pos"])),
+        "vel": np.array(position_to_ned(tm["vel"])),
+        "ref": np.array(position_to_ned(tm["ref"])),
+        "attitude": np.array(attitude_to_ned(tm["euler"])),
+        "rates": np.array(rates_to_frd(tm["rates"])),
+    }

@@ -1,0 +1,152 @@
+"""Mission items (MAVLink mission protocol) → a planned minimum-snap :class:`~hil.flight.Flight`.
+
+Why waypoints and not a trajectory upload: every ground station can draw and upload a
+waypoint list; the daemon then plans the same minimum-snap reference a flight file
+gives (:func:`hil.flight.flight_from_dict`) and runs the same feasibility check
+(:func:`hil.flight.check_feasible`), so what flies from a ground station is held to the
+same limits as what flies from ``configs/flights``.
+
+Accepted items
+  * ``MAV_CMD_NAV_WAYPOINT`` in ``MAV_FRAME_LOCAL_NED`` (metres from the mocap origin):
+    param1 = hold time, s. The first waypoint's hold is the hover before the manoeuvre,
+    the last one's the hover after (0 → parameter MIS_HOVER_S); intermediate holds must
+    be 0 (a minimum-snap flight passes through them; split the mission to stop).
+  * ``MAV_CMD_DO_CHANGE_SPEED``: param2 = speed, m/s, for the following legs.
+
+Coordinates. MISSION_ITEM_INT carries local x and y as int32 = metres × 1e4 (0.1 mm
+steps; the MAVLink convention for local frames) and z as float metres; legacy
+MISSION_ITEM carries all three as float metres. NED → our z-up frame:
+x = N, y = −E, z = −D (so a waypoint 10 cm above the floor has z field −0.10).
+
+Segment time for each leg = max(MIS_SEG_MIN_S, distance / speed), speed = MIS_SPEED
+unless changed by DO_CHANGE_SPEED.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+
+from pymavlink.dialects.v20 import common as mav
+
+from hil.config import ConfigError
+from hil.flight import Flight, FlightLimits, InfeasibleFlight, check_feasible, flight_from_dict
+
+INT_SCALE = 1e4  # MISSION_ITEM_INT local x, y: metres * 1e4
+
+
+@dataclass(frozen=True)
+class MissionItem:
+    """One item as received, coordinates already in metres (still NED)."""
+
+    seq: int
+    frame: int
+    command: int
+    param1: float
+    param2: float
+    param3: float
+    param4: float
+    x: float  # N, m
+    y: float  # E, m
+    z: float  # D, m
+    autocontinue: int = 1
+
+    @classmethod
+    def from_int(cls, m: object) -> MissionItem:
+        """From a MISSION_ITEM_INT message (x, y scaled by 1e4)."""
+        g = m.__getattribute__
+        return cls(g("seq"), g("frame"), g("command"), g("param1"), g("param2"), g("param3"),
+                   g("param4"), g("x") / INT_SCALE, g("y") / INT_SCALE, float(g("z")),
+                   g("autocontinue"))
+
+    @classmethod
+    def from_float(cls, m: object) -> MissionItem:
+        """From a legacy MISSION_ITEM message (float metres)."""
+        g = m.__getattribute__
+        return cls(g("seq"), g("frame"), g("command"), g("param1"), g("param2"), g("param3"),
+                   g("param4"), float(g("x")), float(g("y")), float(g("z")), g("autocontinue"))
+
+    def int_fields(self) -> tuple[int, int, float]:
+        """(x, y, z) as MISSION_ITEM_INT carries them."""
+        return round(self.x * INT_SCALE), round(self.y * INT_SCALE), float(self.z)
+
+
+class MissionError(ValueError):
+    """A mission refused; ``result`` is the MAV_MISSION_RESULT for MISSION_ACK."""
+
+    def __init__(self, result: int, message: str) -> None:
+        super().__init__(message)
+        self.result = result
+
+
+def ned_to_zup(n: float, e: float, d: float) -> list[float]:
+    """MAVLink local NED → our world frame (x forward = N, y left = −E, z up = −D)."""
+    return [float(n), -float(e), -float(d)]
+
+
+def zup_to_ned(x: float, y: float, z: float) -> tuple[float, float, float]:
+    """Our world frame (z up) → MAVLink local NED; inverse of :func:`ned_to_zup`."""
+    return float(x), -float(y), -float(z)
+
+
+def flight_table(items: Sequence[MissionItem], param: Callable[[str], float]) -> dict:
+    """The flight-file table (``waypoints_m``, ``segment_times_s``, hovers) for ``items``."""
+    speed = param("MIS_SPEED")
+    seg_min = param("MIS_SEG_MIN_S")
+    hover = param("MIS_HOVER_S")
+    wps: list[list[float]] = []
+    holds: list[tuple[int, float]] = []
+    times: list[float] = []
+    for it in items:
+        if it.command == mav.MAV_CMD_DO_CHANGE_SPEED:
+            if not (math.isfinite(it.param2) and it.param2 > 0):
+                raise MissionError(mav.MAV_MISSION_INVALID_PARAM2,
+                                   f"item {it.seq}: speed must be > 0, got {it.param2:g}")
+            speed = it.param2
+            continue
+        if it.command != mav.MAV_CMD_NAV_WAYPOINT:
+            raise MissionError(mav.MAV_MISSION_UNSUPPORTED,
+                               f"item {it.seq}: command {it.command} unsupported "
+                               f"(NAV_WAYPOINT, DO_CHANGE_SPEED only)")
+        if it.frame != mav.MAV_FRAME_LOCAL_NED:
+            raise MissionError(mav.MAV_MISSION_UNSUPPORTED_FRAME,
+                               f"item {it.seq}: frame {it.frame} unsupported (LOCAL_NED only)")
+        if not all(math.isfinite(v) for v in (it.x, it.y, it.z, it.param1)):
+            raise MissionError(mav.MAV_MISSION_INVALID, f"item {it.seq}: non-finite value")
+        if it.param1 < 0:
+            raise MissionError(mav.MAV_MISSION_INVALID_PARAM1,
+                               f"item {it.seq}: hold must be >= 0 s")
+        p = ned_to_zup(it.x, it.y, it.z)
+        if wps:
+            dist = math.dist(wps[-1], p)
+            times.append(max(seg_min, dist / speed))
+        wps.append(p)
+        holds.append((it.seq, float(it.param1)))
+    if not wps:
+        raise MissionError(mav.MAV_MISSION_INVALID, "mission has no NAV_WAYPOINT")
+    for seq, h in holds[1:-1]:
+        if h != 0:
+            raise MissionError(mav.MAV_MISSION_INVALID_PARAM1,
+                               f"item {seq}: hold at an intermediate waypoint unsupported")
+    before = holds[0][1] or hover
+    after = (holds[-1][1] if len(holds) > 1 else 0.0) or hover
+    if len(holds) == 1 and holds[0][1] > 0:
+        after = 0.0  # a single waypoint: its hold is the whole flight
+    return {"waypoints_m": wps, "segment_times_s": times,
+            "hover_before_s": before, "hover_after_s": after}
+
+
+def build_flight(items: Sequence[MissionItem], param: Callable[[str], float],
+                 limits: FlightLimits, name: str = "mission") -> Flight:
+    """Plan and check ``items``; :class:`MissionError` with the MISSION_ACK result if refused."""
+    table = flight_table(items, param)
+    try:
+        flight = flight_from_dict(table, name)
+    except ConfigError as e:
+        raise MissionError(mav.MAV_MISSION_INVALID, str(e)) from e
+    try:
+        check_feasible(flight, limits)
+    except InfeasibleFlight as e:
+        raise MissionError(mav.MAV_MISSION_INVALID, str(e)) from e
+    return flight

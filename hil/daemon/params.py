@@ -1,0 +1,270 @@
+"""The MAVLink parameter table: ≤16-character names ↔ dotted config keys, with ranges.
+
+Why a table and not "every config key": a ground station shows a flat list of
+float parameters with ≤16-character names; only gains and limits that are safe to
+change while the daemon runs belong there, each with a range wide enough for tuning
+and narrow enough that a slipped digit is refused rather than flown. Cross-parameter
+rules (the lateral sliding polynomial must stay Hurwitz, a geofence minimum below its
+maximum) are checked too, so one PARAM_SET cannot make the controller unstable.
+
+Values travel as MAV_PARAM_TYPE_REAL32, so a value is stored as the float32 the ground
+station sent (``6e-8`` arrives as ``5.99999985e-08``); the range check applies to that.
+
+=================  =======================================  ===================  =======
+name               config key                               range                unit
+=================  =======================================  ===================  =======
+SL_ALT_L1          controller.single_loop.Lambda1           [0.1, 1000]          1/s
+SL_ALT_L2          controller.single_loop.Lambda2           [0.1, 1e5]           1/s^2
+SL_K_GAMMA         controller.single_loop.K_Gamma           [0.1, 1000]          1/s
+SL_LAMBDA1         controller.single_loop.lambda1           [0.1, 1000]          1/s
+SL_LAMBDA2         controller.single_loop.lambda2           [0.1, 1e5]           1/s^2
+SL_LAMBDA3         controller.single_loop.lambda3           [0.1, 1e7]           1/s^3
+SL_KTAU_X/Y/Z      controller.single_loop.K_tau[0..2]       [0, 1e-5]            N m s
+CA_KP              controller.cascaded.Kp                   [0.1, 1e4]           1/s^2
+CA_KD              controller.cascaded.Kd                   [0.1, 1000]          1/s
+CA_K_ATT           controller.cascaded.K_att                [0.1, 1000]          1/s
+CA_TILT_MAX        controller.cascaded.tilt_max_rad         [0.01, 1.2]          rad
+SAF_STALE_S        safety.stale_pose_s                      [0.002, 1]           s
+SAF_TILT_DEG       safety.tilt_max_deg                      [1, 90]              deg
+SAF_RATE_MAX       safety.rate_max_rad_s                    [1, 200]             rad/s
+SAF_MAX_FLT_S      safety.max_flight_s                      [0.1, 3600]          s
+SAF_VMIN_X/Y/Z     safety.volume_min_m[0..2]                [-5, 5]              m
+SAF_VMAX_X/Y/Z     safety.volume_max_m[0..2]                [-5, 5]              m
+LIM_TILT_RAD       limits.tilt_max_rad                      [0.01, 1.5]          rad
+LIM_RATE_MAX       limits.rate_max_rad_s                    [0.1, 200]           rad/s
+MIS_SPEED          mavlink.mission_speed_m_s                [0.01, 2]            m/s
+MIS_SEG_MIN_S      mavlink.mission_segment_min_s            [0.05, 60]           s
+MIS_HOVER_S        mavlink.mission_hover_s                  [0, 60]              s
+LND_SPEED          mavlink.land_speed_m_s                   [0.005, 0.5]         m/s
+=================  =======================================  ===================  =======
+
+Cross rules: SL_LAMBDA1·SL_LAMBDA2 > SL_LAMBDA3 (s³ + λ1 s² + λ2 s + λ3 Hurwitz);
+SAF_VMIN_* < SAF_VMAX_* per axis. The ``mavlink.*`` keys are the daemon's own
+(proposed ``[mavlink]`` config section); when the config has no such key the default in
+this table is used.
+
+Persistence (MAV_CMD_PREFLIGHT_STORAGE): :func:`save` writes a TOML overlay of the
+dotted keys, which ``hil-run --config FILE`` (any :func:`hil.config.load_config` user
+file) loads back; :func:`load_file` reads it into parameter values.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import tempfile
+import tomllib
+from collections.abc import Mapping
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+MAX_NAME = 16  # MAVLink param_id is char[16], not necessarily NUL-terminated
+
+
+@dataclass(frozen=True)
+class ParamSpec:
+    """One parameter: its MAVLink name, where it lives in the config, and its range."""
+
+    name: str
+    key: str  # dotted config key
+    index: int | None  # element of a list-valued key, else None
+    lo: float
+    hi: float
+    default: float  # used when the config has no such key (the daemon's own keys)
+    unit: str
+    doc: str
+
+
+def _p(name: str, key: str, lo: float, hi: float, default: float, unit: str, doc: str,
+       index: int | None = None) -> ParamSpec:
+    assert len(name) <= MAX_NAME, name
+    return ParamSpec(name, key, index, lo, hi, default, unit, doc)
+
+
+_SL = "controller.single_loop."
+_CA = "controller.cascaded."
+PARAMS: tuple[ParamSpec, ...] = (
+    _p("SL_ALT_L1", _SL + "Lambda1", 0.1, 1000.0, 30.0, "1/s", "altitude surface s^2+L1 s+L2"),
+    _p("SL_ALT_L2", _SL + "Lambda2", 0.1, 1e5, 100.0, "1/s^2", "altitude surface"),
+    _p("SL_K_GAMMA", _SL + "K_Gamma", 0.1, 1000.0, 40.0, "1/s", "altitude gain"),
+    _p("SL_LAMBDA1", _SL + "lambda1", 0.1, 1000.0, 27.0, "1/s", "lateral s^3+l1 s^2+l2 s+l3"),
+    _p("SL_LAMBDA2", _SL + "lambda2", 0.1, 1e5, 243.0, "1/s^2", "lateral surface"),
+    _p("SL_LAMBDA3", _SL + "lambda3", 0.1, 1e7, 729.0, "1/s^3", "lateral surface"),
+    _p("SL_KTAU_X", _SL + "K_tau", 0.0, 1e-5, 6e-8, "N m s", "torque gain x", 0),
+    _p("SL_KTAU_Y", _SL + "K_tau", 0.0, 1e-5, 6e-8, "N m s", "torque gain y", 1),
+    _p("SL_KTAU_Z", _SL + "K_tau", 0.0, 1e-5, 2e-8, "N m s", "torque gain z", 2),
+    _p("CA_KP", _CA + "Kp", 0.1, 1e4, 100.0, "1/s^2", "cascaded lateral P"),
+    _p("CA_KD", _CA + "Kd", 0.1, 1000.0, 20.0, "1/s", "cascaded lateral D"),
+    _p("CA_K_ATT", _CA + "K_att", 0.1, 1000.0, 15.0, "1/s", "cascaded attitude loop"),
+    _p("CA_TILT_MAX", _CA + "tilt_max_rad", 0.01, 1.2, 0.5, "rad", "cascaded tilt clamp"),
+    _p("SAF_STALE_S", "safety.stale_pose_s", 0.002, 1.0, 0.05, "s", "stale-pose cut-off"),
+    _p("SAF_TILT_DEG", "safety.tilt_max_deg", 1.0, 90.0, 60.0, "deg", "tilt cut-off"),
+    _p("SAF_RATE_MAX", "safety.rate_max_rad_s", 1.0, 200.0, 40.0, "rad/s", "rate cut-off"),
+    _p("SAF_MAX_FLT_S", "safety.max_flight_s", 0.1, 3600.0, 60.0, "s", "flight-time cut-off"),
+    _p("SAF_VMIN_X", "safety.volume_min_m", -5.0, 5.0, -0.15, "m", "geofence min x", 0),
+    _p("SAF_VMIN_Y", "safety.volume_min_m", -5.0, 5.0, -0.15, "m", "geofence min y", 1),
+    _p("SAF_VMIN_Z", "safety.volume_min_m", -5.0, 5.0, -0.02, "m", "geofence min z", 2),
+    _p("SAF_VMAX_X", "safety.volume_max_m", -5.0, 5.0, 0.15, "m", "geofence max x", 0),
+    _p("SAF_VMAX_Y", "safety.volume_max_m", -5.0, 5.0, 0.15, "m", "geofence max y", 1),
+    _p("SAF_VMAX_Z", "safety.volume_max_m", -5.0, 5.0, 0.30, "m", "geofence max z", 2),
+    _p("LIM_TILT_RAD", "limits.tilt_max_rad", 0.01, 1.5, 0.6, "rad", "planning tilt limit"),
+    _p("LIM_RATE_MAX", "limits.rate_max_rad_s", 0.1, 200.0, 20.0, "rad/s", "planning rate"),
+    _p("MIS_SPEED", "mavlink.mission_speed_m_s", 0.01, 2.0, 0.2, "m/s",
+       "mission leg speed (segment time = distance / speed)"),
+    _p("MIS_SEG_MIN_S", "mavlink.mission_segment_min_s", 0.05, 60.0, 0.3, "s",
+       "shortest mission segment"),
+    _p("MIS_HOVER_S", "mavlink.mission_hover_s", 0.0, 60.0, 1.0, "s",
+       "hover before/after a mission when the waypoint's hold (param1) is 0"),
+    _p("LND_SPEED", "mavlink.land_speed_m_s", 0.005, 0.5, 0.05, "m/s", "descent speed"),
+)
+BY_NAME: dict[str, ParamSpec] = {p.name: p for p in PARAMS}
+INDEX: dict[str, int] = {p.name: i for i, p in enumerate(PARAMS)}
+
+
+def _get(cfg: Mapping[str, Any], dotted: str) -> Any:
+    cur: Any = cfg
+    for part in dotted.split("."):
+        cur = cur[part]
+    return cur
+
+
+def initial_values(cfg: Mapping[str, Any] | None) -> dict[str, float]:
+    """Parameter values from a loaded config (table defaults for keys it lacks)."""
+    out: dict[str, float] = {}
+    for p in PARAMS:
+        try:
+            v = _get(cfg or {}, p.key)
+            v = v[p.index] if p.index is not None else v
+            out[p.name] = float(v)
+        except (KeyError, IndexError, TypeError):
+            out[p.name] = p.default
+    return out
+
+
+def normalize_name(raw: str | bytes) -> str:
+    """param_id as sent (bytes or str, maybe NUL-padded) → table name (case-sensitive)."""
+    if isinstance(raw, bytes):
+        raw = raw.decode("ascii", "replace")
+    return raw.split("\x00", 1)[0].strip()
+
+
+def check_value(name: str, value: float, current: Mapping[str, float]) -> tuple[bool, str]:
+    """Whether ``name = value`` may be applied given the other ``current`` values, and why not."""
+    spec = BY_NAME.get(name)
+    if spec is None:
+        return False, f"unknown parameter {name}"
+    if not math.isfinite(value):
+        return False, f"{name}: value must be finite"
+    if not spec.lo <= value <= spec.hi:
+        return False, f"{name}={value:.6g} outside [{spec.lo:g}, {spec.hi:g}] {spec.unit}"
+    new = dict(current)
+    new[name] = value
+    l1, l2, l3 = new["SL_LAMBDA1"], new["SL_LAMBDA2"], new["SL_LAMBDA3"]
+    if name in ("SL_LAMBDA1", "SL_LAMBDA2", "SL_LAMBDA3") and not l1 * l2 > l3:
+        return False, f"{name}: needs SL_LAMBDA1*SL_LAMBDA2 > SL_LAMBDA3 (Hurwitz)"
+    for ax in "XYZ":
+        lo, hi = new[f"SAF_VMIN_{ax}"], new[f"SAF_VMAX_{ax}"]
+        if name in (f"SAF_VMIN_{ax}", f"SAF_VMAX_{ax}") and not lo < hi:
+            return False, f"{name}: needs SAF_VMIN_{ax} < SAF_VMAX_{ax}"
+    return True, "ok"
+
+
+def to_overlay(values: Mapping[str, float], base_cfg: Mapping[str, Any] | None = None
+               ) -> dict[str, Any]:
+    """Nested dict of the dotted keys for ``values`` (list keys rebuilt whole)."""
+    flat: dict[str, Any] = {}
+    for p in PARAMS:
+        if p.name not in values:
+            continue
+        v = float(values[p.name])
+        if p.index is None:
+            flat[p.key] = v
+        else:
+            if p.key not in flat:
+                try:
+                    flat[p.key] = [float(x) for x in _get(base_cfg or {}, p.key)]
+                except (KeyError, TypeError):
+                    n = 1 + max(q.index or 0 for q in PARAMS if q.key == p.key)
+                    flat[p.key] = [0.0] * n
+            flat[p.key][p.index] = v
+    nested: dict[str, Any] = {}
+    for key, v in flat.items():
+        cur = nested
+        parts = key.split(".")
+        for part in parts[:-1]:
+            cur = cur.setdefault(part, {})
+        cur[parts[-1]] = v
+    return nested
+
+
+def apply_to_config(cfg: dict[str, Any], values: Mapping[str, float]) -> dict[str, Any]:
+    """A deep copy of ``cfg`` with the parameter values written to their keys."""
+    import copy
+
+    out = copy.deepcopy(cfg)
+
+    def merge(dst: dict[str, Any], src: Mapping[str, Any]) -> None:
+        for k, v in src.items():
+            if isinstance(v, dict):
+                merge(dst.setdefault(k, {}), v)
+            else:
+                dst[k] = v
+
+    merge(out, to_overlay(values, cfg))
+    return out
+
+
+def _toml_value(v: Any) -> str:
+    if isinstance(v, list):
+        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
+    return repr(float(v))
+
+
+def _toml_lines(d: Mapping[str, Any], prefix: str = "") -> list[str]:
+    lines: list[str] = []
+    scalars = {k: v for k, v in d.items() if not isinstance(v, dict)}
+    tables = {k: v for k, v in d.items() if isinstance(v, dict)}
+    if scalars and prefix:
+        lines.append(f"[{prefix}]")
+    for k, v in scalars.items():
+        lines.append(f"{k} = {_toml_value(v)}")
+    if scalars:
+        lines.append("")
+    for k, v in tables.items():
+        lines.extend(_toml_lines(v, f"{prefix}.{k}" if prefix else k))
+    return lines
+
+
+def save(path: str | Path, values: Mapping[str, float],
+         base_cfg: Mapping[str, Any] | None = None) -> Path:
+    """Write ``values`` as a TOML config overlay, atomically (temp file + rename)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    text = "# hil-run parameters saved by MAV_CMD_PREFLIGHT_STORAGE; a config overlay\n"
+    text += "\n".join(_toml_lines(to_overlay(values, base_cfg))) + "\n"
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name + ".")
+    try:
+        with os.fdopen(fd, "w") as f:
+            f.write(text)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+    return path
+
+
+def load_file(path: str | Path) -> dict[str, float]:
+    """Parameter values found in a saved overlay (keys it lacks are simply absent)."""
+    with open(path, "rb") as f:
+        data = tomllib.load(f)
+    out: dict[str, float] = {}
+    for p in PARAMS:
+        try:
+            v = _get(data, p.key)
+            out[p.name] = float(v[p.index] if p.index is not None else v)
+        except (KeyError, IndexError, TypeError, ValueError):
+            continue
+    return out
