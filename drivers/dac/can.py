@@ -1,0 +1,371 @@
+"""The ``can`` DAC backend: waveform parameters to an amplifier board over python-can.
+
+Classic CAN cannot carry 10 kHz samples (see :mod:`drivers.dac.can_protocol` for the
+arithmetic), so this backend sends what the waveform is made of -- (V_amp, u_roll,
+u_pitch, u_yaw, bias) -- at ``rate_hz`` (1 kHz) and the board synthesises the 10 kHz
+drive. The tick never waits on Python:
+
+* the compiled tick keeps writing DAC codes into ``out_buf`` (the base ring; nothing
+  drains it here, it is lossy) and, once per tick after ``drive_tick``, calls
+  ``can_protocol.publish_setpoint(param_buf, dstate, k, raw)``, which every
+  ``every_ticks`` ticks quantises the drive state's active parameters into a second
+  small ring ``param_buf`` (same seqlock layout as :mod:`drivers.dac.ring`, 5 raw
+  channels);
+* the drain (:meth:`CanDac.poll`, on the backend's own thread in real time, called
+  between kernel chunks in lockstep) reads the newest setpoint, packs it with the hand
+  codec (byte-identical to cantools on ``configs/amp_board.dbc``) and sends one frame
+  with ``timeout=0`` -- it never blocks either; it also reads the board's STATUS
+  heartbeats and FAULT frames and the controller's error frames.
+
+Errors: bus-off / tx-timeout / missing ACK error frames, ``tx_error_limit`` failed
+sends in a row (``can.CanOperationError``: transmit buffer full, ENOBUFS, closed bus), a
+failed receive, the board reporting FAULT or disarming itself, or no heartbeat for
+``heartbeat_timeout_s`` while armed set bits in the error word ``H_ERROR`` of both rings
+(read every tick by the compiled ``driver_failed(out_buf)``, so the safety supervisor
+cuts off with cause ``driver-error``), move the driver to ERROR and run ``safe()``.
+Safe state: both rings disarmed, a DISARM command and a zero setpoint (so a board that
+misses the DISARM still drives nothing); a board that hears neither zeroes its outputs
+on its own watchdog within ``watchdog_s``.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from typing import Any
+
+import can
+import numpy as np
+
+from drivers.dac import can_protocol as P
+from drivers.dac import ring
+from drivers.dac.base import DacCapabilities, DacDriver, LifecycleState
+from drivers.dac.can_protocol import driver_failed, new_param_ring, publish_setpoint
+
+__all__ = ["CanDac", "can_kwargs", "driver_failed", "publish_setpoint", "DEFAULTS"]
+
+# the [can] config section (also read by firmware_sim.can_board)
+DEFAULTS: dict[str, Any] = {
+    "interface": "virtual",  # python-can interface; "socketcan" on a lab machine
+    "channel": "hil-amp",  # "can0" with socketcan; any name for virtual
+    "bitrate": 1_000_000,
+    "fd": False,
+    "rate_hz": 1000.0,  # SETPOINT frames per second
+    "watchdog_s": 0.005,  # board: no valid setpoint this long => outputs zero, FAULT
+    "heartbeat_s": 0.01,  # board STATUS period
+    "heartbeat_timeout_s": 0.05,  # host: no STATUS this long while armed => driver error
+    "max_seq_gap": 3,  # board: accept a SEQ jump of up to this (frames lost)
+    "tx_error_limit": 3,  # host: consecutive failed sends => driver error
+    "bus_error_limit": 10,  # host: non-fatal error frames since arm => driver error
+    "poll_s": 2e-4,  # drain thread period (real time)
+}
+
+# Linux SocketCAN error-frame classes (linux/can/error.h), as python-can reports them
+CAN_ERR_TX_TIMEOUT = 0x001
+CAN_ERR_CRTL = 0x004
+CAN_ERR_ACK = 0x020
+CAN_ERR_BUSOFF = 0x040
+CAN_ERR_CRTL_TX_PASSIVE = 0x20  # data[1] of a CRTL error frame
+
+
+def can_kwargs(cfg: dict[str, Any]) -> dict[str, Any]:
+    """Constructor kwargs of :class:`CanDac` from a full config (``[can]``, ``sim.dt_s``)."""
+    c = dict(DEFAULTS)
+    c.update(cfg.get("can", {}))
+    c["dt_s"] = float(cfg["sim"]["dt_s"])
+    c.pop("watchdog_s", None)
+    c.pop("heartbeat_s", None)
+    c.pop("max_seq_gap", None)
+    return c
+
+
+class _BusFault(Exception):
+    """A condition of the bus or the board that the driver turns into ERROR."""
+
+    def __init__(self, code: int, reason: str) -> None:
+        super().__init__(reason)
+        self.code = code
+
+
+class CanDac(DacDriver):
+    """DAC backend whose hardware is an amplifier board on a CAN bus (protocol in the DBC)."""
+
+    name = "can"
+
+    def __init__(
+        self,
+        capabilities: DacCapabilities | None = None,
+        n_slots: int = 1024,
+        interface: str = DEFAULTS["interface"],
+        channel: str = DEFAULTS["channel"],
+        bitrate: int = DEFAULTS["bitrate"],
+        fd: bool = DEFAULTS["fd"],
+        rate_hz: float = DEFAULTS["rate_hz"],
+        dt_s: float = 1e-4,
+        heartbeat_timeout_s: float = DEFAULTS["heartbeat_timeout_s"],
+        tx_error_limit: int = DEFAULTS["tx_error_limit"],
+        bus_error_limit: int = DEFAULTS["bus_error_limit"],
+        poll_s: float = DEFAULTS["poll_s"],
+        threaded: bool = True,
+        bus: can.BusABC | None = None,
+        trace: bool = False,
+        **_: object,
+    ) -> None:
+        if interface == "udp_multicast":
+            # it sends to a multicast group on the default interface, not loopback
+            raise ValueError("can: interface 'udp_multicast' is not supported; use 'virtual'")
+        every = int(round(1.0 / (float(rate_hz) * float(dt_s))))
+        if every < 1:
+            raise ValueError(f"can: rate_hz {rate_hz} above the tick rate {1.0 / dt_s}")
+        self.interface, self.channel, self.bitrate, self.fd = interface, channel, bitrate, fd
+        self.dt_s = float(dt_s)
+        self.every_ticks = every
+        self.rate_hz = 1.0 / (every * self.dt_s)
+        self.hb_timeout_ticks = int(round(heartbeat_timeout_s / self.dt_s))
+        self.tx_error_limit = int(tx_error_limit)
+        self.bus_error_limit = int(bus_error_limit)
+        self.poll_s = float(poll_s)
+        self.threaded = bool(threaded)
+        self._bus_arg = bus
+        self.bus: can.BusABC | None = None
+        self.param_buf = new_param_ring(every)
+        self._pcursor = ring.new_cursor()
+        self._praw = np.zeros(P.N_RAW, np.int64)
+        self._newest = np.zeros(P.N_RAW, np.int64)
+        self._sp_seq = 0
+        self._cmd_seq = 0
+        self._thread: threading.Thread | None = None
+        self._stop = threading.Event()
+        self.trace: list[tuple[int, int, int]] | None = [] if trace else None
+        self._reset_counters()
+        super().__init__(capabilities, n_slots=n_slots)
+
+    # -- config --------------------------------------------------------------------
+    @classmethod
+    def from_config(cls, cfg: dict[str, Any], **overrides: Any) -> CanDac:
+        """From a full config: ``[dac]`` capabilities, ``[can]`` bus and rates."""
+        kw = can_kwargs(cfg)
+        kw.update(overrides)
+        caps = DacCapabilities.from_section(cfg["dac"])
+        return cls(caps, n_slots=int(cfg["dac"].get("ring_slots", 1024)), **kw)
+
+    def _reset_counters(self) -> None:
+        self.sent = 0  # setpoint frames sent
+        self.tx_failed = 0  # sends that raised
+        self._tx_fail_run = 0
+        self.bus_errors = 0  # non-fatal error frames
+        self.status: P.Status | None = None
+        self.board_faults: dict[str, int] = {}  # FAULT frames by name -> board's count
+        self._status_tick = -(1 << 62)
+        self._arm_tick = 0
+        self._confirmed = False
+
+    # -- observation ---------------------------------------------------------------
+    @property
+    def error(self) -> int:
+        """The error word (``H_ERROR``): 0 healthy, else ``can_protocol.ERR_*`` bits."""
+        return int(self.out_buf[P.H_ERROR])
+
+    def _now_tick(self) -> int:
+        return int(max(self.out_buf[ring.H_LAST_TICK], self.param_buf[ring.H_LAST_TICK]))
+
+    # -- hooks ---------------------------------------------------------------------
+    def _on_configure(self) -> None:
+        self.out_buf[P.H_ERROR] = 0
+        self.param_buf[P.H_ERROR] = 0
+        self._reset_counters()
+        if self._bus_arg is not None:
+            self.bus = self._bus_arg
+        else:
+            self.bus = can.Bus(interface=self.interface, channel=self.channel,
+                               bitrate=self.bitrate, fd=self.fd)
+        if self.threaded:
+            self._stop.clear()
+            self._thread = threading.Thread(target=self._run, name="can-dac-drain", daemon=True)
+            self._thread.start()
+
+    def _on_arm(self) -> None:
+        self._send_command(P.CMD_CLEAR_FAULT)
+        self._send_command(P.CMD_ARM)
+        self._arm_tick = self._now_tick()
+        self._confirmed = False
+        self.bus_errors = 0
+        self._tx_fail_run = 0
+        self._pcursor[0] = self.param_buf[ring.H_WSEQ]  # nothing stale from before arm
+        self.param_buf[ring.H_ARMED] = 1
+
+    def _on_safe(self) -> None:
+        """Disarm the setpoint ring, then DISARM + a zero setpoint (signal-safe: no locks)."""
+        self.param_buf[ring.H_ARMED] = 0
+        ring.write_safe(self.param_buf, int(self.param_buf[ring.H_LAST_TICK]) + 1)
+        if self.bus is None:
+            return
+        try:
+            self._send_command(P.CMD_DISARM)
+            self._send_setpoint(np.zeros(P.N_RAW, np.int64), -1)
+        except can.CanError as exc:
+            self._set_error(P.ERR_TX)
+            if self.state is not LifecycleState.ERROR:
+                raise
+            # already failing: the board's watchdog zeroes its outputs
+            self.last_error = f"{self.last_error}; safe: {type(exc).__name__}: {exc}"
+
+    def _on_close(self) -> None:
+        self._stop.set()
+        t = self._thread
+        if t is not None and t is not threading.current_thread():
+            t.join(timeout=1.0)
+        self._thread = None
+        if self.bus is not None and self._bus_arg is None:
+            self.bus.shutdown()
+        self.bus = None
+
+    def _fail(self, op: str, exc: BaseException) -> None:
+        self._set_error(P.ERR_HOOK)
+        super()._fail(op, exc)
+
+    def reset(self) -> CanDac:
+        """ERROR -> UNCONFIGURED: stop the drain, release the bus, clear the error word."""
+        super().reset()
+        self._on_close()
+        self.out_buf[P.H_ERROR] = 0
+        self.param_buf[P.H_ERROR] = 0
+        return self
+
+    # -- frames ----------------------------------------------------------------------
+    def _send(self, can_id: int, data: bytes) -> None:
+        msg = can.Message(arbitration_id=can_id, data=data, is_extended_id=False,
+                          is_fd=self.fd)
+        self.bus.send(msg, timeout=0)  # never wait: a full queue is an error, not a stall
+
+    def _send_command(self, cmd: int) -> None:
+        self._cmd_seq = (self._cmd_seq + 1) & 0xF
+        self._send(P.ID_COMMAND, P.pack_command(self._cmd_seq, cmd))
+
+    def _send_setpoint(self, raw: np.ndarray, tick: int) -> None:
+        self._sp_seq = (self._sp_seq + 1) & 0xF
+        self._send(P.ID_SETPOINT, P.pack_setpoint(self._sp_seq, raw))
+        if self.trace is not None:
+            self.trace.append((self._sp_seq, tick, time.perf_counter_ns()))
+
+    def _set_error(self, code: int) -> None:
+        self.out_buf[P.H_ERROR] |= code
+        self.param_buf[P.H_ERROR] |= code
+
+    def _bus_fault(self, code: int, reason: str) -> None:
+        """The error path: error word first (the tick sees it next tick), then ERROR + safe."""
+        self._set_error(code)
+        self.last_error = f"{P.ERR_NAMES.get(code, code)}: {reason}"
+        self.state = LifecycleState.ERROR
+        self.safe()
+
+    def _on_rx(self, msg: can.Message, now: int) -> None:
+        if msg.is_error_frame:
+            cls = msg.arbitration_id & 0x1FFFFFFF
+            if cls & CAN_ERR_BUSOFF:
+                raise _BusFault(P.ERR_BUS_OFF, "controller is bus-off")
+            if cls & (CAN_ERR_TX_TIMEOUT | CAN_ERR_ACK):
+                raise _BusFault(P.ERR_BUS, f"error frame class 0x{cls:x} (tx timeout / no ACK)")
+            if cls & CAN_ERR_CRTL and len(msg.data) > 1 and msg.data[1] & CAN_ERR_CRTL_TX_PASSIVE:
+                raise _BusFault(P.ERR_BUS, "controller is error-passive on transmit")
+            self.bus_errors += 1
+            if self.bus_errors > self.bus_error_limit:
+                raise _BusFault(P.ERR_BUS, f"{self.bus_errors} bus error frames since arm")
+            return
+        cid = msg.arbitration_id
+        data = msg.data
+        if cid == P.ID_STATUS:
+            if len(data) != 8 or not P.check_frame(cid, data):
+                return
+            st = P.unpack_status(data)
+            self.status = st
+            self._status_tick = now
+            if self.state is LifecycleState.ACTIVE:
+                if st.state == P.ST_FAULT:
+                    raise _BusFault(P.ERR_BOARD_FAULT,
+                                    f"board reports FAULT (bits 0x{st.faults:x})")
+                if st.state == P.ST_ARMED:
+                    self._confirmed = True
+                elif self._confirmed:
+                    raise _BusFault(P.ERR_BOARD_FAULT, "board disarmed itself")
+        elif cid == P.ID_FAULT:
+            if len(data) != 8 or not P.check_frame(cid, data):
+                return
+            f = P.unpack_fault(data)
+            self.board_faults[f.name] = f.count
+            if f.code == P.F_WATCHDOG and self.state is LifecycleState.ACTIVE:
+                raise _BusFault(P.ERR_BOARD_FAULT, "board watchdog tripped")
+
+    # -- the drain -------------------------------------------------------------------
+    def poll(self) -> int:
+        """One drain step: board frames in, the newest setpoint out. Returns frames sent.
+
+        Never blocks (``recv(timeout=0)``, ``send(timeout=0)``). In real time the
+        drain thread calls it every ``poll_s``; in lockstep (``threaded=False``) the
+        executive calls it between kernel chunks, which keeps the run deterministic.
+        """
+        if self.bus is None or self.state in (LifecycleState.ERROR, LifecycleState.FINALIZED,
+                                              LifecycleState.UNCONFIGURED):
+            return 0
+        now = self._now_tick()
+        try:
+            while True:
+                msg = self.bus.recv(timeout=0)
+                if msg is None:
+                    break
+                self._on_rx(msg, now)
+            if self.state is not LifecycleState.ACTIVE:
+                return 0
+            if self.out_buf[ring.H_ARMED] == 0 or self.param_buf[ring.H_ARMED] == 0:
+                # the tick cut off (write_safe on its ring): tell the board now
+                self.safe()
+                return 0
+            if not self._confirmed and now - self._arm_tick > self.hb_timeout_ticks:
+                raise _BusFault(P.ERR_BOARD_LOST, "board did not confirm ARM")
+            if self._confirmed and now - self._status_tick > self.hb_timeout_ticks:
+                raise _BusFault(P.ERR_BOARD_LOST,
+                                f"no heartbeat for {(now - self._status_tick) * self.dt_s:.3f} s")
+            tick = -1
+            while True:  # only the freshest setpoint is worth sending
+                r = ring.ring_read(self.param_buf, self._pcursor, self._praw)
+                if r < 0:
+                    break
+                tick = r
+                self._newest[:] = self._praw
+            if tick < 0:
+                return 0
+            try:
+                self._send_setpoint(self._newest, tick)
+            except can.CanOperationError as exc:
+                self.tx_failed += 1
+                self._tx_fail_run += 1
+                if self._tx_fail_run >= self.tx_error_limit:
+                    raise _BusFault(P.ERR_TX, f"{self._tx_fail_run} sends failed: {exc}") from exc
+                return 0
+            self._tx_fail_run = 0
+            self.sent += 1
+            return 1
+        except _BusFault as f:
+            self._bus_fault(f.code, str(f))
+        except can.CanError as exc:
+            self._bus_fault(P.ERR_BUS, f"{type(exc).__name__}: {exc}")
+        return 0
+
+    def _run(self) -> None:
+        while not self._stop.is_set():
+            self.poll()
+            if self.state in (LifecycleState.ERROR, LifecycleState.FINALIZED):
+                return
+            self._stop.wait(self.poll_s)
+
+    def counters(self) -> dict[str, Any]:
+        """Drain and board-link counters (for the flight summary)."""
+        return {
+            "sent": self.sent, "tx_failed": self.tx_failed, "bus_errors": self.bus_errors,
+            "error": P.error_names(self.error), "last_error": self.last_error,
+            "board_state": P.STATE_NAMES[self.status.state] if self.status else None,
+            "board_rx_ok": self.status.rx_ok if self.status else None,
+            "board_rx_reject": self.status.rx_reject if self.status else None,
+            "board_faults": dict(self.board_faults),
+            "setpoints_refused": int(self.param_buf[ring.H_REFUSED]),
+        }

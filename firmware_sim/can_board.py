@@ -1,0 +1,512 @@
+"""Simulated amplifier board on the CAN bus: setpoint frames in, 10 kHz DAC codes out.
+
+What the firmware does (protocol in ``configs/amp_board.dbc`` / ``drivers.dac.can_protocol``):
+
+* validates every frame it receives -- DLC, CRC-8, sequence, ranges -- and counts the
+  rejects per reason (``rejects``); a rejected frame changes nothing;
+* SEQUENCE: a SETPOINT is accepted when ``(SEQ - last) mod 16`` is 1..``max_seq_gap``
+  (gaps are counted in ``lost``); a repeat or an older frame is rejected; two
+  consecutive in-order frames after a reject resynchronise; the first setpoint after
+  ARM is accepted whatever its SEQ. A COMMAND whose SEQ repeats the last one is a
+  replay and is rejected;
+* RANGE: ``V_amp <= amp_max``, ``|u_roll|``, ``|u_pitch|``, ``|u_yaw|`` within the
+  drive's clamps and ``bias <= V_b``, compared in the raw domain (see ``quantize``);
+* synthesises the waveform of DRIVE_SIGNALS.md with exactly ``hil.drive.drive_tick``'s
+  maths (phase ``2 pi (k mod N)/N`` from its own sample counter, scaled by bias/V_b,
+  per-sample slew limit, rails [0, bias], DAC codes through the amplifier gain); each
+  new setpoint is reached linearly over ``interp_ticks`` samples (one setpoint period),
+  so amplitude and offset never step inside a wingbeat; the bias additionally slews at
+  most ``bias_slew_V_per_s``;
+* WATCHDOG: armed and no valid setpoint for ``watchdog_s`` -> outputs to the safe codes
+  at once (its ring is disarmed), FAULT latched until CLEAR_FAULT;
+* reports a STATUS heartbeat every ``heartbeat_s`` and on every state change, and a
+  FAULT frame when a fault latches or a frame is rejected (at most one per reason per
+  heartbeat period, so a babbling host cannot make it flood the bus).
+
+Its outputs are a ring in the layout of :mod:`drivers.dac.ring` (3 channels: bias,
+left, right), so the loopback world's ``world_actuators`` reads it unchanged with
+``ring_read``; pass a :class:`~drivers.dac.loopback.LoopbackEndpoint` to put it in shared
+memory for a world in another process. One sample per board tick while armed; while not
+armed the ring is disarmed and readers get the safe codes.
+
+Two ways to run it: :meth:`CanBoard.step` / :meth:`CanBoard.step_until` (deterministic,
+no threads: process what is on the bus, then synthesise samples -- for lockstep) and
+:meth:`CanBoard.start` (its own thread, paced by the monotonic clock -- for real time).
+"""
+
+from __future__ import annotations
+
+import math
+import threading
+import time
+from typing import Any
+
+import can
+import numpy as np
+from numba import njit
+
+from drivers.dac import can_protocol as P
+from drivers.dac import ring
+from drivers.dac.loopback import LoopbackEndpoint
+from hil.drive import DriveParams
+
+# ---- board parameters (float64) -------------------------------------------------------
+BP_NPER = 0
+BP_VB = 1
+BP_SLEW_TICK = 2
+BP_BIAS_SLEW_TICK = 3
+BP_GAIN = 4
+BP_DAC_LO = 5
+BP_DAC_HI = 6
+BP_CODE_MAX = 7
+BP_WD_TICKS = 8
+BP_INTERP = 9
+BP_LEN = 10
+
+# ---- board state (float64) ------------------------------------------------------------
+B_K = 0  # samples synthesised so far (the board's clock)
+B_ARMED = 1
+B_SINCE = 2  # samples since the last valid setpoint
+B_TRIPPED = 3  # watchdog tripped (latched until CLEAR_FAULT)
+B_CUR = 4  # 5: V_amp, u_roll, u_pitch, u_yaw, bias (interpolated setpoint)
+B_TGT = 9  # 5: the latest valid setpoint
+B_STEP = 14  # 5: per-sample interpolation step
+B_REMAIN = 19  # interpolation samples left
+B_VL = 20  # last left / right signal volts (slew limit)
+B_VR = 21
+B_BIAS = 22  # bias volts actually output (slew-limited toward B_CUR + 4)
+B_LEN = 23
+
+
+@njit(cache=True)
+def board_apply(bs: np.ndarray, values: np.ndarray, interp: int) -> None:
+    """A valid setpoint: ramp to ``values`` over ``interp`` samples, feed the watchdog."""
+    for i in range(5):
+        bs[B_TGT + i] = values[i]
+        bs[B_STEP + i] = (values[i] - bs[B_CUR + i]) / interp
+    bs[B_REMAIN] = interp
+    bs[B_SINCE] = 0.0
+
+
+@njit(cache=True)
+def board_synth(bp: np.ndarray, bs: np.ndarray, n: int, out: np.ndarray,
+                codes: np.ndarray) -> int:
+    """Synthesise ``n`` samples into ring ``out``; returns 1 if the watchdog tripped."""
+    tripped = 0
+    nper = np.int64(bp[BP_NPER])
+    vb = bp[BP_VB]
+    dv = bp[BP_SLEW_TICK]
+    db = bp[BP_BIAS_SLEW_TICK]
+    lo = bp[BP_DAC_LO]
+    span = bp[BP_DAC_HI] - lo
+    cmax = bp[BP_CODE_MAX]
+    gain = bp[BP_GAIN]
+    for _ in range(n):
+        k = np.int64(bs[B_K])
+        bs[B_K] += 1.0
+        if bs[B_ARMED] == 0.0:
+            continue
+        bs[B_SINCE] += 1.0
+        if bs[B_SINCE] > bp[BP_WD_TICKS]:
+            bs[B_TRIPPED] = 1.0
+            bs[B_ARMED] = 0.0
+            ring.write_safe(out, k)
+            tripped = 1
+            continue
+        # setpoint interpolation
+        if bs[B_REMAIN] > 0.0:
+            bs[B_REMAIN] -= 1.0
+            for i in range(5):
+                if bs[B_REMAIN] > 0.0:
+                    bs[B_CUR + i] += bs[B_STEP + i]
+                else:
+                    bs[B_CUR + i] = bs[B_TGT + i]
+        b = bs[B_BIAS]
+        bt = bs[B_CUR + 4]
+        if bt > b + db:
+            b += db
+        elif bt < b - db:
+            b -= db
+        else:
+            b = bt
+        bs[B_BIAS] = b
+        # the waveform of hil.drive.drive_tick, same expression order (bit-identical)
+        i = k % nper
+        phi = 2.0 * math.pi * i / nper
+        s1 = math.sin(phi)
+        s2 = math.sin(2.0 * phi)
+        scale = b / vb
+        vamp = bs[B_CUR]
+        ur = bs[B_CUR + 1]
+        up = bs[B_CUR + 2]
+        uy = bs[B_CUR + 3]
+        al = vamp * (1.0 + ur)
+        ar = vamp * (1.0 - ur)
+        mid = 0.5 * vb + up
+        vl = scale * (mid + al * (s1 + uy * s2))
+        vr = scale * (mid + ar * (s1 - uy * s2))
+        prev = bs[B_VL]
+        if vl > prev + dv:
+            vl = prev + dv
+        elif vl < prev - dv:
+            vl = prev - dv
+        prev = bs[B_VR]
+        if vr > prev + dv:
+            vr = prev + dv
+        elif vr < prev - dv:
+            vr = prev - dv
+        if vl > b:
+            vl = b
+        elif vl < 0.0:
+            vl = 0.0
+        if vr > b:
+            vr = b
+        elif vr < 0.0:
+            vr = 0.0
+        bs[B_VL] = vl
+        bs[B_VR] = vr
+        for ch in range(3):
+            v = b if ch == 0 else (vl if ch == 1 else vr)
+            x = math.floor((v / gain - lo) / span * cmax + 0.5)
+            if x > cmax:
+                x = cmax
+            elif x < 0.0:
+                x = 0.0
+            codes[ch] = np.int64(x)
+        ring.dac_write(out, codes, k)
+    return tripped
+
+
+def board_params(drive: DriveParams, watchdog_s: float, interp_ticks: int,
+                 bias_slew_V_per_s: float | None = None) -> np.ndarray:
+    """Board parameter array; the waveform constants are the drive synthesis's own."""
+    p = np.zeros(BP_LEN)
+    p[BP_NPER] = drive.period_ticks
+    p[BP_VB] = drive.bias_V
+    p[BP_SLEW_TICK] = drive.slew_V_per_s * drive.dt
+    if bias_slew_V_per_s is None:
+        # twice the fastest ramp the drive commands (its ramp-down)
+        bias_slew_V_per_s = 2.0 * drive.bias_V / drive.bias_ramp_down_s
+    p[BP_BIAS_SLEW_TICK] = bias_slew_V_per_s * drive.dt
+    p[BP_GAIN] = drive.gain
+    p[BP_DAC_LO], p[BP_DAC_HI] = drive.dac_range_V
+    p[BP_CODE_MAX] = float((1 << drive.dac_bits) - 1)
+    p[BP_WD_TICKS] = max(1, round(watchdog_s / drive.dt))
+    p[BP_INTERP] = max(1, int(interp_ticks))
+    return p
+
+
+class CanBoard:
+    """The amplifier board's firmware on a python-can bus (virtual in tests and simulation)."""
+
+    def __init__(
+        self,
+        drive: DriveParams,
+        bus: can.BusABC | None = None,
+        interface: str = "virtual",
+        channel: str = "hil-amp",
+        rate_hz: float = 1000.0,
+        watchdog_s: float = 0.005,
+        heartbeat_s: float = 0.01,
+        max_seq_gap: int = 3,
+        interp_ticks: int | None = None,
+        bias_slew_V_per_s: float | None = None,
+        out: LoopbackEndpoint | np.ndarray | None = None,
+        n_slots: int = 1024,
+        trace: bool = False,
+        **_: object,
+    ) -> None:
+        if interface == "udp_multicast":
+            raise ValueError("can_board: interface 'udp_multicast' is not supported")
+        self.drive = drive
+        self.dt = drive.dt
+        every = max(1, int(round(1.0 / (rate_hz * drive.dt))))
+        self.bp = board_params(drive, watchdog_s, interp_ticks or every, bias_slew_V_per_s)
+        self.bs = np.zeros(B_LEN)
+        self.hb_ticks = max(1, int(round(heartbeat_s / drive.dt)))
+        self.max_seq_gap = int(max_seq_gap)
+        self._own_bus = bus is None
+        self.bus = bus if bus is not None else can.Bus(interface=interface, channel=channel)
+        self.endpoint: LoopbackEndpoint | None = None
+        if isinstance(out, LoopbackEndpoint):
+            self.endpoint = out
+            self.out_buf = out.buf
+        elif out is not None:
+            self.out_buf = out
+        else:
+            self.out_buf = ring.new_ring(3, n_slots, [0, 0, 0])
+        self.out_buf[ring.H_ARMED] = 0
+        # raw-domain range limits (monotone rounding: see can_protocol.quantize)
+        self.raw_max = (
+            P.quantize(P.RAW_VAMP, drive.amp_max_V),
+            P.quantize(P.RAW_UR, drive.u_roll_max),
+            P.quantize(P.RAW_UP, drive.u_pitch_max_V),
+            P.quantize(P.RAW_UY, drive.u_yaw_max),
+            P.quantize(P.RAW_BIAS, drive.bias_V),
+        )
+        self.state = P.ST_DISARMED
+        self.faults = 0  # latched fault bits (code - 1)
+        self.rejects = {name: 0 for name in P.FAULT_NAMES.values() if name != "watchdog"}
+        self.trips = 0
+        self.rx_ok = 0  # valid setpoints applied
+        self.ignored = 0  # valid setpoints while not armed, foreign IDs, error frames
+        self.lost = 0  # setpoints skipped (sequence gaps accepted)
+        self.tx_failed = 0
+        self._sp_last: int | None = None
+        self._sp_cand: int | None = None
+        self._cmd_last: int | None = None
+        self._seq = 0
+        self._fault_seq = 0
+        self._next_hb = 0
+        self._last_fault_k: dict[int, int] = {}
+        self._codes = np.zeros(3, np.int64)
+        self._vals = np.zeros(5)
+        self.trace: list[tuple[int, int, int]] | None = [] if trace else None
+        self._thread: threading.Thread | None = None
+        self._stop = threading.Event()
+        self._lock = threading.Lock()
+
+    @classmethod
+    def from_config(cls, cfg: dict[str, Any], **overrides: Any) -> CanBoard:
+        """From a full config: the drive's waveform constants and the ``[can]`` section."""
+        from drivers.dac.can import DEFAULTS
+
+        c = dict(DEFAULTS)
+        c.update(cfg.get("can", {}))
+        c.update(overrides)
+        return cls(DriveParams.from_config(cfg), **c)
+
+    # -- observation ---------------------------------------------------------------
+    @property
+    def k(self) -> int:
+        """Samples synthesised so far (the board's clock)."""
+        return int(self.bs[B_K])
+
+    @property
+    def bias_V(self) -> float:
+        return float(self.bs[B_BIAS])
+
+    @property
+    def rx_reject(self) -> int:
+        return sum(self.rejects.values())
+
+    def setpoint(self) -> tuple[float, ...]:
+        """The interpolated setpoint in use: (V_amp, u_roll, u_pitch, u_yaw, bias target)."""
+        return tuple(float(x) for x in self.bs[B_CUR : B_CUR + 5])
+
+    # -- bus out ---------------------------------------------------------------------
+    def _send(self, can_id: int, data: bytes) -> None:
+        try:
+            self.bus.send(can.Message(arbitration_id=can_id, data=data, is_extended_id=False),
+                          timeout=0)
+        except can.CanError:
+            self.tx_failed += 1  # the host notices the missing heartbeat
+
+    def _status(self) -> None:
+        self._seq = (self._seq + 1) & 0xF
+        bias_raw = min(255, int(math.floor(self.bs[B_BIAS] / P.SP_SCALE[P.RAW_BIAS] + 0.5)))
+        self._send(P.ID_STATUS, P.pack_status(self._seq, self.state, bias_raw, self.faults,
+                                              self.rx_ok, self.rx_reject))
+
+    def _fault(self, code: int, detail: int, count: int) -> None:
+        self.faults |= 1 << (code - 1)
+        last = self._last_fault_k.get(code)
+        if last is not None and self.k - last < self.hb_ticks and code != P.F_WATCHDOG:
+            return  # rate limit: one FAULT frame per reason per heartbeat period
+        self._last_fault_k[code] = self.k
+        self._fault_seq = (self._fault_seq + 1) & 0xF
+        self._send(P.ID_FAULT, P.pack_fault(self._fault_seq, self.state, code, detail, count,
+                                            self.k))
+
+    def _reject(self, code: int, detail: int = 0) -> None:
+        name = P.FAULT_NAMES[code]
+        self.rejects[name] += 1
+        self._fault(code, detail, self.rejects[name])
+
+    # -- state machine ---------------------------------------------------------------
+    def _set_state(self, st: int) -> None:
+        if st != self.state:
+            self.state = st
+            self._status()
+
+    def _arm(self) -> None:
+        bs = self.bs
+        bs[B_ARMED] = 1.0
+        bs[B_SINCE] = 0.0
+        bs[B_REMAIN] = 0.0
+        bs[B_CUR : B_CUR + 5] = 0.0
+        bs[B_TGT : B_TGT + 5] = 0.0
+        bs[B_BIAS] = 0.0
+        bs[B_VL] = bs[B_VR] = 0.0
+        self._sp_last = None
+        self._sp_cand = None
+        self.out_buf[ring.H_ARMED] = 1
+        self._set_state(P.ST_ARMED)
+
+    def _disarm(self, st: int) -> None:
+        self.bs[B_ARMED] = 0.0
+        ring.write_safe(self.out_buf, self.k)
+        self._set_state(st)
+
+    def airborne_start(self) -> None:
+        """Simulation only: bias already at V_b (as lockstep presets the drive's S_BIAS)."""
+        self.bs[B_BIAS] = self.bp[BP_VB]
+        self.bs[B_CUR + 4] = self.bs[B_TGT + 4] = self.bp[BP_VB]
+        self.bs[B_VL] = self.bs[B_VR] = 0.5 * self.bp[BP_VB]
+
+    # -- bus in ----------------------------------------------------------------------
+    def _on_command(self, data: bytes | bytearray) -> None:
+        if len(data) != P.DLC[P.ID_COMMAND]:
+            self._reject(P.F_LENGTH)
+            return
+        if not P.check_frame(P.ID_COMMAND, data):
+            self._reject(P.F_CHECKSUM)
+            return
+        _, seq, cmd = P.unpack_command(data)
+        if self._cmd_last is not None and seq == self._cmd_last:
+            self._reject(P.F_SEQUENCE, seq)
+            return
+        self._cmd_last = seq
+        if cmd == P.CMD_ARM:
+            if self.state == P.ST_FAULT:
+                self._reject(P.F_COMMAND, cmd)  # arm refused while a fault is latched
+            elif self.state != P.ST_ARMED:
+                self._arm()
+        elif cmd == P.CMD_DISARM:
+            if self.state == P.ST_ARMED:
+                self._disarm(P.ST_DISARMED)
+        elif cmd == P.CMD_CLEAR_FAULT:
+            if self.state == P.ST_FAULT:
+                self.bs[B_TRIPPED] = 0.0
+                self.faults = 0
+                self._set_state(P.ST_DISARMED)
+            else:
+                self.faults = 0
+        elif cmd != P.CMD_NOP:
+            self._reject(P.F_COMMAND, cmd)
+
+    def _on_setpoint(self, data: bytes | bytearray) -> None:
+        if len(data) != P.DLC[P.ID_SETPOINT]:
+            self._reject(P.F_LENGTH)
+            return
+        if not P.check_frame(P.ID_SETPOINT, data):
+            self._reject(P.F_CHECKSUM)
+            return
+        if self.state != P.ST_ARMED:
+            self.ignored += 1
+            return
+        _, seq, raw = P.unpack_setpoint(data)
+        last = self._sp_last
+        if last is not None:
+            d = P.seq_delta(seq, last)
+            if 1 <= d <= self.max_seq_gap:
+                self.lost += d - 1
+            elif self._sp_cand is not None and P.seq_delta(seq, self._sp_cand) == 1:
+                pass  # two consecutive in-order frames: resynchronise
+            else:
+                self._sp_cand = seq
+                self._reject(P.F_SEQUENCE, seq)
+                return
+        self._sp_last = seq
+        self._sp_cand = None
+        mx = self.raw_max
+        if (raw[P.RAW_VAMP] > mx[0] or abs(raw[P.RAW_UR]) > mx[1] or abs(raw[P.RAW_UP]) > mx[2]
+                or abs(raw[P.RAW_UY]) > mx[3] or raw[P.RAW_BIAS] > mx[4]):
+            self._reject(P.F_RANGE, seq)
+            return
+        v = self._vals
+        for i in range(P.N_RAW):
+            v[i] = raw[i] * P.SP_SCALE[i]
+        board_apply(self.bs, v, int(self.bp[BP_INTERP]))
+        self.rx_ok += 1
+        if self.trace is not None:
+            self.trace.append((seq, self.k, time.perf_counter_ns()))
+
+    def receive(self) -> int:
+        """Process every frame waiting on the bus (never blocks); returns how many."""
+        n = 0
+        while True:
+            msg = self.bus.recv(timeout=0)
+            if msg is None:
+                return n
+            n += 1
+            if msg.is_error_frame or msg.is_remote_frame:
+                self.ignored += 1
+            elif msg.arbitration_id == P.ID_SETPOINT:
+                self._on_setpoint(msg.data)
+            elif msg.arbitration_id == P.ID_COMMAND:
+                self._on_command(msg.data)
+            else:
+                self.ignored += 1
+
+    # -- stepping --------------------------------------------------------------------
+    def step(self, n: int) -> None:
+        """Deterministic: take the frames on the bus, then synthesise ``n`` samples.
+
+        Heartbeats go out on the sample grid (every ``heartbeat_s``); frames sent after
+        this call are seen by the next one, i.e. with one chunk of transport latency.
+        """
+        with self._lock:
+            self.receive()
+            done = 0
+            while done < n:
+                m = n - done
+                to_hb = self._next_hb - self.k
+                if to_hb <= 0:
+                    self._status()
+                    self._next_hb = self.k + self.hb_ticks
+                    to_hb = self.hb_ticks
+                m = min(m, to_hb)
+                if board_synth(self.bp, self.bs, m, self.out_buf, self._codes):
+                    self.trips += 1
+                    self._fault(P.F_WATCHDOG, 0, self.trips)
+                    self._set_state(P.ST_FAULT)
+                done += m
+
+    def step_until(self, k: int) -> None:
+        """Deterministic: process the bus, then synthesise samples up to (excluding) ``k``."""
+        self.step(max(0, int(k) - self.k))
+
+    def start(self, period_s: float = 5e-4) -> None:
+        """Real time: step on a thread, keeping ``k`` at the monotonic clock over dt."""
+        if self._thread is not None:
+            return
+        self._stop.clear()
+        k0 = self.k
+        t0 = time.monotonic()
+
+        def run() -> None:
+            while not self._stop.is_set():
+                target = k0 + int((time.monotonic() - t0) / self.dt)
+                self.step_until(target)
+                self._stop.wait(period_s)
+
+        self._thread = threading.Thread(target=run, name="can-board", daemon=True)
+        self._thread.start()
+
+    def stop(self) -> None:
+        """Stop the real-time thread (outputs stay as they are; the ring is not touched)."""
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(timeout=1.0)
+        self._thread = None
+
+    def close(self) -> None:
+        """Power off: stop, outputs safe, release the bus."""
+        self.stop()
+        self.bs[B_ARMED] = 0.0
+        ring.write_safe(self.out_buf, self.k)
+        if self._own_bus:
+            self.bus.shutdown()
+
+    def counters(self) -> dict[str, Any]:
+        """Frame accounting (for tests and the flight summary)."""
+        return {"state": P.STATE_NAMES[self.state], "rx_ok": self.rx_ok,
+                "rejects": dict(self.rejects), "ignored": self.ignored, "lost": self.lost,
+                "watchdog_trips": self.trips, "tx_failed": self.tx_failed, "k": self.k}
+
+    def __enter__(self) -> CanBoard:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
