@@ -1,0 +1,259 @@
+"""Simulated amplifier board: frame validation and reject counts, watchdog, status, waveform."""
+
+from __future__ import annotations
+
+import itertools
+import time
+
+import can
+import numpy as np
+import pytest
+
+from drivers.dac import can_protocol as P
+from drivers.dac import ring
+from firmware_sim.can_board import CanBoard
+from hil import drive as D
+
+CFG = {
+    "sim": {"dt_s": 1e-4, "robot_seed": 0},
+    "robot": {
+        "mass_kg": 80e-6,
+        "gravity_m_s2": 9.81,
+        "thrust_max_m_s2": 15.7,
+        "torque_max_N_m": [1.0e-6, 1.0e-6, 0.3e-6],
+        "unknowns_from": "seed",
+    },
+}
+DP = D.DriveParams.from_config(CFG)
+DB = P.load_dbc()
+HOVER_RAW = (3500, -333, 150, 125, 200)  # 70 V, -0.0999, 3 V, 0.05, 250 V
+_chan = itertools.count()
+
+
+class Host:
+    """A bare host on the bus that writes frames by hand (to corrupt them at will)."""
+
+    def __init__(self, channel: str) -> None:
+        self.bus = can.Bus(interface="virtual", channel=channel)
+        self.sp_seq = 0
+        self.cmd_seq = 0
+
+    def raw(self, can_id: int, data: bytes) -> None:
+        self.bus.send(can.Message(arbitration_id=can_id, data=data, is_extended_id=False))
+
+    def command(self, cmd: int, seq: int | None = None) -> None:
+        if seq is None:
+            self.cmd_seq = (self.cmd_seq + 1) & 0xF
+            seq = self.cmd_seq
+        self.raw(P.ID_COMMAND, P.pack_command(seq, cmd))
+
+    def setpoint(self, raw=HOVER_RAW, seq: int | None = None) -> bytes:
+        if seq is None:
+            self.sp_seq = (self.sp_seq + 1) & 0xF
+            seq = self.sp_seq
+        data = P.pack_setpoint(seq, raw)
+        self.raw(P.ID_SETPOINT, data)
+        return data
+
+    def frames(self) -> list[can.Message]:
+        out = []
+        while (m := self.bus.recv(timeout=0)) is not None:
+            out.append(m)
+        return out
+
+
+@pytest.fixture
+def rig():
+    ch = f"board-{next(_chan)}"
+    host = Host(ch)
+    board = CanBoard(DP, channel=ch)
+    yield host, board
+    board.close()
+    host.bus.shutdown()
+
+
+def armed(host: Host, board: CanBoard) -> None:
+    host.command(P.CMD_ARM)
+    board.step(0)
+    assert board.state == P.ST_ARMED
+
+
+def test_status_heartbeat_and_state_changes_decode_with_cantools(rig):
+    host, board = rig
+    board.step(1000)  # 100 ms: a heartbeat every 10 ms
+    st = [m for m in host.frames() if m.arbitration_id == P.ID_STATUS]
+    assert len(st) == 10
+    dec = DB.decode_message(P.ID_STATUS, st[-1].data)
+    assert dec["STATE"] == "DISARMED" and P.check_frame(P.ID_STATUS, st[-1].data)
+    armed(host, board)
+    st = [m for m in host.frames() if m.arbitration_id == P.ID_STATUS]
+    assert DB.decode_message(P.ID_STATUS, st[-1].data)["STATE"] == "ARMED"
+
+
+def test_bad_checksum_rejected_and_counted(rig):
+    host, board = rig
+    armed(host, board)
+    host.setpoint()
+    board.step(10)
+    good = board.rx_ok
+    data = bytearray(P.pack_setpoint(host.sp_seq + 1, (4000, 0, 0, 0, 200)))
+    data[3] ^= 0x10  # a flipped bit on the wire
+    host.raw(P.ID_SETPOINT, bytes(data))
+    bad_crc = bytearray(data)
+    bad_crc[0] ^= 0xFF
+    host.raw(P.ID_SETPOINT, bytes(bad_crc))
+    board.step(10)
+    assert board.rejects["checksum"] == 2 and board.rx_ok == good
+    assert board.setpoint()[0] == pytest.approx(70.0)  # still the last valid one
+    faults = [P.unpack_fault(m.data) for m in host.frames() if m.arbitration_id == P.ID_FAULT]
+    assert [f.name for f in faults] == ["checksum"]  # rate-limited: one per heartbeat period
+    assert DB.decode_message(P.ID_FAULT, P.pack_fault(1, 2, P.F_CHECKSUM, 0, 2, 7))["CODE"] \
+        == "CHECKSUM"
+    host.setpoint()  # the sequence goes on after corrupted frames
+    board.step(10)
+    assert board.rx_ok == good + 1
+
+
+def test_out_of_sequence_rejected_and_counted(rig):
+    host, board = rig
+    armed(host, board)
+    d1 = host.setpoint(seq=4)
+    board.step(10)
+    host.raw(P.ID_SETPOINT, d1)  # replayed / duplicated
+    host.setpoint(raw=(1000, 0, 0, 0, 200), seq=3)  # older than the last accepted
+    board.step(10)
+    assert board.rejects["sequence"] == 2 and board.rx_ok == 1
+    assert board.setpoint()[0] == pytest.approx(70.0)
+    host.setpoint(seq=6)  # one lost frame in between: accepted, counted
+    board.step(10)
+    assert board.rx_ok == 2 and board.lost == 1
+    host.setpoint(seq=15)  # a jump beyond max_seq_gap ...
+    host.setpoint(seq=0)  # ... then in order: resynchronised
+    board.step(10)
+    assert board.rejects["sequence"] == 3 and board.rx_ok == 3
+    st = P.unpack_status(_last_status(host, board))
+    assert st.rx_reject == 3 and st.rx_ok == 3
+
+
+def _last_status(host: Host, board: CanBoard) -> bytes:
+    board.step(board.hb_ticks)
+    return [m for m in host.frames() if m.arbitration_id == P.ID_STATUS][-1].data
+
+
+def test_range_and_length_violations_rejected(rig):
+    host, board = rig
+    armed(host, board)
+    lim = board.raw_max
+    host.setpoint(raw=(lim[0] + 1, 0, 0, 0, 200))  # V_amp above full-thrust amplitude
+    host.setpoint(raw=(3500, lim[1] + 1, 0, 0, 200))  # u_roll 0.3003 > 0.3
+    host.setpoint(raw=(3500, 0, -lim[2] - 1, 0, 200))  # u_pitch below -20 V
+    host.setpoint(raw=(3500, 0, 0, lim[3] + 1, 200))  # u_yaw
+    host.setpoint(raw=(3500, 0, 0, 0, lim[4] + 1))  # bias above V_b
+    host.raw(P.ID_SETPOINT, P.pack_setpoint(host.sp_seq + 1, HOVER_RAW)[:6])  # DLC 6
+    board.step(10)
+    assert board.rejects["range"] == 5 and board.rejects["length"] == 1 and board.rx_ok == 0
+    ok = [round(DP.amp_max_V / 0.02), round(0.3 / 3e-4), round(20 / 0.02), round(0.1 / 4e-4),
+          round(250 / 1.25)]
+    assert list(lim) == ok
+    ok[2] = -ok[2]
+    host.setpoint(raw=tuple(ok))  # exactly at the limits: accepted
+    board.step(10)
+    assert board.rx_ok == 1
+
+
+def test_watchdog_zeroes_outputs_after_timeout(rig):
+    host, board = rig
+    armed(host, board)
+    board.airborne_start()
+    cur, got = ring.new_cursor(), np.zeros(3, np.int64)
+    for _ in range(20):  # 20 ms of 1 kHz setpoints
+        host.setpoint()
+        board.step(10)
+    while ring.ring_read(board.out_buf, cur, got) >= 0:
+        pass
+    assert got[0] > 0 and board.state == P.ST_ARMED
+    last_valid = board.k - 10  # the last setpoint was applied at the start of that chunk
+    wd = int(board.bp[8])
+    board.step(wd - 10)  # still within the timeout: drive continues
+    assert board.out_buf[ring.H_ARMED] == 1
+    board.step(20)
+    assert board.state == P.ST_FAULT and board.trips == 1
+    assert ring.ring_read(board.out_buf, cur, got) == ring.READ_DISARMED
+    assert list(got) == [0, 0, 0]
+    assert board.out_buf[ring.H_LAST_TICK] == last_valid + wd  # the exact sample
+    f = [P.unpack_fault(m.data) for m in host.frames() if m.arbitration_id == P.ID_FAULT]
+    assert f[-1].name == "watchdog"
+    # latched: setpoints do nothing, ARM is refused until CLEAR_FAULT
+    host.setpoint()
+    host.command(P.CMD_ARM)
+    board.step(10)
+    assert board.state == P.ST_FAULT and board.rejects["command"] == 1
+    host.command(P.CMD_CLEAR_FAULT)
+    host.command(P.CMD_ARM)
+    board.step(10)
+    assert board.state == P.ST_ARMED
+
+
+def test_disarm_and_command_replay(rig):
+    host, board = rig
+    armed(host, board)
+    host.setpoint()
+    board.step(10)
+    host.command(P.CMD_DISARM)
+    board.step(10)
+    assert board.state == P.ST_DISARMED and board.out_buf[ring.H_ARMED] == 0
+    host.command(P.CMD_ARM, seq=host.cmd_seq)  # a replayed frame
+    board.step(10)
+    assert board.state == P.ST_DISARMED and board.rejects["sequence"] == 1
+    host.setpoint()
+    board.step(10)
+    assert board.ignored >= 1 and board.rx_ok == 1  # setpoints while disarmed do nothing
+
+
+def test_waveform_bit_identical_to_drive_synthesis(rig):
+    """Same parameters, same phase: the board's codes are the drive synthesis's codes."""
+    host, board = rig
+    armed(host, board)
+    board.airborne_start()
+    host.setpoint()
+    board.step(10)  # interpolation done (one setpoint period)
+    vals = P.setpoint_values(HOVER_RAW)
+    p = DP.to_array()
+    p[D.P_SMOOTH] = 1e-300  # freeze the drive's active parameters at vals
+    s = D.init_drive_state()
+    s[[D.S_VAMP, D.S_UR, D.S_UP, D.S_UY]] = vals[:4]
+    s[D.S_BIAS] = DP.bias_V
+    s[D.S_V_LEFT], s[D.S_V_RIGHT] = board.bs[20], board.bs[21]
+    w = np.zeros(4)
+    volts, codes = np.zeros(3), np.zeros(3, np.int64)
+    k0 = board.k
+    cur = ring.new_cursor()
+    cur[0] = board.out_buf[ring.H_WSEQ]
+    got = np.zeros(3, np.int64)
+    for _ in range(4 * DP.period_ticks // 10):
+        host.setpoint()  # the same setpoint again: nothing moves
+        board.step(10)
+    for k in range(k0, board.k):
+        D.drive_tick(p, s, w, k, 1, volts, codes)
+        assert ring.ring_read(board.out_buf, cur, got) == k
+        assert list(got) == list(codes)
+
+
+def test_threaded_mode_keeps_time():
+    ch = f"board-{next(_chan)}"
+    host = Host(ch)
+    board = CanBoard(DP, channel=ch)
+    try:
+        board.start(period_s=5e-4)
+        host.command(P.CMD_ARM)
+        t0 = time.monotonic()
+        while time.monotonic() - t0 < 0.2:
+            host.setpoint()
+            time.sleep(1e-3)
+        board.stop()
+        el = time.monotonic() - t0
+        assert board.state == P.ST_ARMED and board.rx_ok > 50
+        assert abs(board.k * DP.dt - el) < 0.05
+    finally:
+        board.close()
+        host.bus.shutdown()
