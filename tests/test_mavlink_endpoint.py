@@ -1,0 +1,460 @@
+"""The daemon's MAVLink 2 endpoint driven by a pymavlink client over 127.0.0.1.
+
+Each test opens a client on ``udpin:127.0.0.1:0`` (an ephemeral port) and points the
+endpoint at it with ``udpout:``, the SITL arrangement, against a SimulatedVehicle.
+Every wait is bounded (a few seconds at most).
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import time
+from collections.abc import Callable, Iterator
+from pathlib import Path
+from typing import Any
+
+import pytest
+from pymavlink.dialects.v20 import common as mav
+
+from hil.daemon import params as P
+from hil.daemon import signing
+from hil.daemon.mavlink_endpoint import MavlinkEndpoint, open_link
+from hil.daemon.missions import INT_SCALE
+from hil.daemon.state import State
+from hil.daemon.vehicle import SimulatedVehicle
+from hil.safety import CAUSE_KILL
+
+WAIT = 4.0
+
+
+class Client:
+    """A pymavlink ground station that keeps everything it received, for ordered waits."""
+
+    def __init__(self, key: bytes | None = None) -> None:
+        self.conn = open_link("udpin:127.0.0.1:0", 255, mav.MAV_COMP_ID_MISSIONPLANNER)
+        self.port = self.conn.port.getsockname()[1]
+        if key is not None:
+            self.conn.setup_signing(key, sign_outgoing=True, link_id=7)
+        self.inbox: list[Any] = []
+
+    @property
+    def mav(self) -> Any:
+        return self.conn.mav
+
+    def pump(self, timeout: float = 0.05) -> None:
+        m = self.conn.recv_match(blocking=True, timeout=timeout)
+        while m is not None:
+            if m.get_type() != "BAD_DATA":
+                self.inbox.append(m)
+            m = self.conn.recv_match(blocking=False)
+
+    def wait(self, kind: str, cond: Callable[[Any], bool] = lambda m: True,
+             timeout: float = WAIT) -> Any:
+        deadline = time.monotonic() + timeout
+        while True:
+            for i, m in enumerate(self.inbox):
+                if m.get_type() == kind and cond(m):
+                    del self.inbox[: i + 1]
+                    return m
+            if time.monotonic() > deadline:
+                raise AssertionError(f"no {kind} matching within {timeout} s")
+            self.pump()
+
+    def clear(self) -> None:
+        self.pump(0.0)
+        self.inbox.clear()
+
+    def command(self, cmd: int, *p: float, confirmation: int = 0) -> int:
+        args = list(p) + [0.0] * (7 - len(p))
+        self.mav.command_long_send(1, 1, cmd, confirmation, *args)
+        return self.wait("COMMAND_ACK", lambda m: m.command == cmd).result
+
+    def text(self, contains: str, timeout: float = WAIT) -> str:
+        return self.wait("STATUSTEXT", lambda m: contains in _text(m), timeout).text
+
+    def heartbeat(self, cond: Callable[[Any], bool] = lambda m: True) -> Any:
+        return self.wait("HEARTBEAT", cond)
+
+    def close(self) -> None:
+        self.conn.close()
+
+
+def _text(m: Any) -> str:
+    t = m.text
+    return t.decode("ascii", "replace") if isinstance(t, bytes) else str(t)
+
+
+@pytest.fixture
+def rig(tmp_path: Path) -> Iterator[Callable[..., tuple[MavlinkEndpoint, Client]]]:
+    made: list[tuple[MavlinkEndpoint, Client]] = []
+
+    def make(key: bytes | None = None, client_key: bytes | None = None, **kw: Any
+             ) -> tuple[MavlinkEndpoint, Client]:
+        client = Client(client_key)
+        vehicle = kw.pop("vehicle", None) or SimulatedVehicle(tick_s=0.001)
+        kw.setdefault("telemetry_hz", 50.0)
+        kw.setdefault("params_file", tmp_path / "params.toml")
+        ep = MavlinkEndpoint(vehicle, f"udpout:127.0.0.1:{client.port}", signing_key=key, **kw)
+        ep.start()
+        made.append((ep, client))
+        client.heartbeat()  # the client now knows where to answer
+        return ep, client
+
+    yield make
+    for ep, client in made:
+        ep.stop()
+        client.close()
+
+
+def _state(m: Any) -> State:
+    return State(m.custom_mode & 0xFF)
+
+
+def test_heartbeat_type_and_state(rig: Callable[..., tuple[MavlinkEndpoint, Client]]) -> None:
+    ep, c = rig()
+    hb = c.heartbeat()
+    assert hb.type == mav.MAV_TYPE_FLAPPING_WING
+    assert hb.autopilot == mav.MAV_AUTOPILOT_GENERIC
+    assert hb.system_status == mav.MAV_STATE_STANDBY
+    assert _state(hb) == State.STANDBY
+    assert not hb.base_mode & mav.MAV_MODE_FLAG_SAFETY_ARMED
+    assert hb.get_srcSystem() == 1 and hb.get_srcComponent() == mav.MAV_COMP_ID_AUTOPILOT1
+    assert hb._msgbuf[0] == mav.PROTOCOL_MARKER_V2  # MAVLink 2 on the wire
+    t0 = time.monotonic()
+    c.heartbeat()
+    assert time.monotonic() - t0 < 1.6  # ~1 Hz
+    c.wait("SYS_STATUS")
+    c.wait("ATTITUDE")
+    c.wait("LOCAL_POSITION_NED")
+
+
+def test_arm_refused_when_pose_stale(rig: Callable[..., tuple[MavlinkEndpoint, Client]]
+                                     ) -> None:
+    v = SimulatedVehicle(tick_s=0.001)
+    v.set_pose_fresh(False)
+    ep, c = rig(vehicle=v)
+    assert c.command(mav.MAV_CMD_COMPONENT_ARM_DISARM, 1) == mav.MAV_RESULT_DENIED
+    assert "pose stale" in c.text("arm refused")
+    assert _state(c.heartbeat()) == State.STANDBY
+    ss = c.wait("SYS_STATUS")
+    assert not ss.onboard_control_sensors_health & mav.MAV_SYS_STATUS_SENSOR_VISION_POSITION
+    v.set_pose_fresh(True)
+    assert c.command(mav.MAV_CMD_COMPONENT_ARM_DISARM, 1) == mav.MAV_RESULT_ACCEPTED
+    assert c.heartbeat(lambda m: _state(m) == State.ARMED).base_mode & (
+        mav.MAV_MODE_FLAG_SAFETY_ARMED)
+
+
+def test_telemetry_frames_are_ned(rig: Callable[..., tuple[MavlinkEndpoint, Client]]) -> None:
+    v = SimulatedVehicle(tick_s=0.001, start_pos=(0.03, 0.02, 0.0))
+    v.set_attitude(0.1, 0.2, 0.3, rates=(1.0, 2.0, 3.0))
+    ep, c = rig(vehicle=v)
+    lp = c.wait("LOCAL_POSITION_NED")
+    assert (lp.x, lp.y, lp.z) == pytest.approx((0.03, -0.02, 0.0), abs=1e-6)
+    att = c.wait("ATTITUDE")
+    assert (att.roll, att.pitch, att.yaw) == pytest.approx((0.1, -0.2, -0.3), abs=1e-5)
+    assert (att.rollspeed, att.pitchspeed, att.yawspeed) == pytest.approx((1, -2, -3), abs=1e-5)
+    # climb: z up becomes D negative, and so does the climb rate
+    assert c.command(mav.MAV_CMD_COMPONENT_ARM_DISARM, 1) == mav.MAV_RESULT_ACCEPTED
+    assert c.command(mav.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, 0.2) == mav.MAV_RESULT_ACCEPTED
+    lp = c.wait("LOCAL_POSITION_NED", lambda m: m.vz < -0.1)
+    assert lp.z < 0
+    tgt = c.wait("POSITION_TARGET_LOCAL_NED")
+    assert tgt.z == pytest.approx(-0.2, abs=1e-6) and tgt.coordinate_frame == 1
+
+
+def _upload(c: Client, items: list[tuple[float, float, float, float]],
+            frame: int = mav.MAV_FRAME_LOCAL_NED, skip_first: int = 0) -> Any:
+    """Upload (x, y, z, hold) NED waypoints the way a ground station does; the MISSION_ACK.
+
+    ``skip_first`` requests go unanswered to exercise the daemon's retries.
+    """
+    c.clear()
+    c.mav.mission_count_send(1, 1, len(items), mav.MAV_MISSION_TYPE_MISSION)
+    deadline = time.monotonic() + 2 * WAIT
+    skipped = 0
+    while time.monotonic() < deadline:
+        c.pump()
+        for i, m in enumerate(c.inbox):
+            if m.get_type() == "MISSION_ACK":
+                del c.inbox[: i + 1]
+                return m
+            if m.get_type() == "MISSION_REQUEST_INT":
+                del c.inbox[: i + 1]
+                if skipped < skip_first:
+                    skipped += 1
+                    break
+                x, y, z, hold = items[m.seq]
+                c.mav.mission_item_int_send(
+                    1, 1, m.seq, frame, mav.MAV_CMD_NAV_WAYPOINT, int(m.seq == 0), 1,
+                    hold, 0, 0, 0, round(x * INT_SCALE), round(y * INT_SCALE), z,
+                    mav.MAV_MISSION_TYPE_MISSION)
+                break
+    raise AssertionError("no MISSION_ACK")
+
+
+# traj_1s's waypoints in NED (x = N, y = -E, z = -D), short hovers
+MISSION = [(0.0, 0.0, -0.10, 0.3), (0.06, -0.08, -0.12, 0.0), (0.12, 0.0, -0.10, 0.3)]
+
+
+def test_mission_upload_fly_track_land(rig: Callable[..., tuple[MavlinkEndpoint, Client]]
+                                       ) -> None:
+    v = SimulatedVehicle(tick_s=0.001)
+    assert v.set_param("LND_SPEED", 0.25)[0]
+    ep, c = rig(vehicle=v)
+    ack = _upload(c, MISSION)
+    assert ack.type == mav.MAV_MISSION_ACCEPTED
+    assert ep.mission is not None and len(ep.mission.waypoints) == 3
+    assert ep.mission.waypoints[1] == pytest.approx([0.06, 0.08, 0.12])  # our frame, z up
+    c.text("mission: 3 waypoints")
+    # mission download returns what was uploaded
+    c.mav.mission_request_list_send(1, 1, 0)
+    assert c.wait("MISSION_COUNT").count == 3
+    c.mav.mission_request_int_send(1, 1, 1, 0)
+    it = c.wait("MISSION_ITEM_INT")
+    assert (it.seq, it.x, it.y, it.z) == (1, 600, -800, pytest.approx(-0.12))
+
+    assert c.command(mav.MAV_CMD_MISSION_START) == mav.MAV_RESULT_DENIED  # not armed
+    assert c.command(mav.MAV_CMD_COMPONENT_ARM_DISARM, 1) == mav.MAV_RESULT_ACCEPTED
+    assert c.command(mav.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, 0.10) == mav.MAV_RESULT_ACCEPTED
+    c.wait("LOCAL_POSITION_NED", lambda m: abs(m.z + 0.10) < 1e-3)
+    c.clear()
+    assert c.command(mav.MAV_CMD_MISSION_START) == mav.MAV_RESULT_ACCEPTED
+    assert _state(c.heartbeat()) == State.FLYING
+    # telemetry tracks the reference over the whole flight
+    pos: dict[int, tuple[float, float, float]] = {}
+    ref: dict[int, tuple[float, float, float]] = {}
+    deadline = time.monotonic() + ep.mission.duration_s + 1.0
+    while time.monotonic() < deadline:
+        c.pump()
+        for m in c.inbox:
+            if m.get_type() == "LOCAL_POSITION_NED":
+                pos[m.time_boot_ms] = (m.x, m.y, m.z)
+            elif m.get_type() == "POSITION_TARGET_LOCAL_NED":
+                ref[m.time_boot_ms] = (m.x, m.y, m.z)
+        c.inbox.clear()
+    both = sorted(set(pos) & set(ref))
+    assert len(both) > 30
+    err = max(math.dist(pos[k], ref[k]) for k in both)
+    assert err < 5e-3
+    assert max(ref[k][0] for k in both) == pytest.approx(0.12, abs=1e-3)  # reached N = 12 cm
+    assert min(ref[k][1] for k in both) == pytest.approx(-0.08, abs=5e-3)  # E = -8 cm
+    assert c.command(mav.MAV_CMD_NAV_LAND) == mav.MAV_RESULT_ACCEPTED
+    hb = c.heartbeat(lambda m: _state(m) == State.STANDBY)
+    assert not hb.base_mode & mav.MAV_MODE_FLAG_SAFETY_ARMED
+    assert c.wait("LOCAL_POSITION_NED").z == pytest.approx(0.0, abs=1e-4)
+
+
+def test_mission_refusals(rig: Callable[..., tuple[MavlinkEndpoint, Client]]) -> None:
+    ep, c = rig()
+    outside = [(0.0, 0.0, -0.10, 0.0), (0.25, 0.0, -0.10, 0.0)]
+    ack = _upload(c, outside)
+    assert ack.type == mav.MAV_MISSION_INVALID
+    assert "tracking volume" in _chunked_text(c, "mission refused")
+    assert ep.mission is None
+    ack = _upload(c, MISSION, frame=mav.MAV_FRAME_LOCAL_ENU)
+    assert ack.type == mav.MAV_MISSION_UNSUPPORTED_FRAME
+    # too fast: 12 cm in 0.05 s asks for far more than the robot has
+    assert ep.vehicle.set_param("MIS_SPEED", 2.0)[0]
+    assert ep.vehicle.set_param("MIS_SEG_MIN_S", 0.05)[0]
+    ack = _upload(c, MISSION)
+    assert ack.type == mav.MAV_MISSION_INVALID
+    text = _chunked_text(c, "mission refused")
+    assert "infeasible" in text and "limit" in text
+    assert ep.mission is None
+
+
+def _chunked_text(c: Client, starts: str) -> str:
+    """Reassemble a chunked STATUSTEXT (MAVLink 2 id/chunk_seq) that begins with ``starts``."""
+    first = c.wait("STATUSTEXT", lambda m: _text(m).startswith(starts))
+    parts = [_text(first)]
+    if first.id == 0:
+        return parts[0]
+    seq = 1
+    while len(parts[-1]) == 50:
+        try:
+            m = c.wait("STATUSTEXT", lambda m, s=seq: m.id == first.id and m.chunk_seq == s, 1.0)
+        except AssertionError:
+            break
+        parts.append(_text(m))
+        seq += 1
+    return "".join(parts)
+
+
+def test_mission_request_retries_and_timeout(
+        rig: Callable[..., tuple[MavlinkEndpoint, Client]]) -> None:
+    ep, c = rig(mission_timeout_s=0.1, mission_retries=3)
+    ack = _upload(c, MISSION, skip_first=2)  # two requests lost: the daemon asks again
+    assert ack.type == mav.MAV_MISSION_ACCEPTED
+    assert ep.stats()["mission_retries"] >= 2
+    c.clear()
+    c.mav.mission_count_send(1, 1, 2, 0)  # ... and then never answer
+    ack = c.wait("MISSION_ACK")
+    assert ack.type == mav.MAV_MISSION_OPERATION_CANCELLED
+    c.text("timed out")
+
+
+def _param(c: Client, name: str) -> Any:
+    c.mav.param_request_read_send(1, 1, name.encode(), -1)
+    return c.wait("PARAM_VALUE", lambda m: P.normalize_name(m.param_id) == name)
+
+
+def test_param_round_trip_range_and_persist(
+        rig: Callable[..., tuple[MavlinkEndpoint, Client]], tmp_path: Path) -> None:
+    ep, c = rig()
+    pv = _param(c, "SL_LAMBDA1")
+    assert pv.param_value == pytest.approx(27.0) and pv.param_type == mav.MAV_PARAM_TYPE_REAL32
+    assert pv.param_count == len(P.PARAMS) and pv.param_index == P.INDEX["SL_LAMBDA1"]
+    c.mav.param_set_send(1, 1, b"SL_LAMBDA1", 30.0, mav.MAV_PARAM_TYPE_REAL32)
+    assert c.wait("PARAM_VALUE").param_value == pytest.approx(30.0)
+    assert ep.vehicle.get_param("SL_LAMBDA1") == 30.0
+    # out of range: refused, value unchanged, reason said
+    c.mav.param_set_send(1, 1, b"SL_LAMBDA1", 5000.0, mav.MAV_PARAM_TYPE_REAL32)
+    assert "outside" in c.text("param set refused")
+    assert c.wait("PARAM_VALUE").param_value == pytest.approx(30.0)
+    assert _param(c, "SL_LAMBDA1").param_value == pytest.approx(30.0)
+    # a float32 gain survives the trip to float32 precision
+    c.mav.param_set_send(1, 1, b"SL_KTAU_X", 7e-8, mav.MAV_PARAM_TYPE_REAL32)
+    assert c.wait("PARAM_VALUE").param_value == pytest.approx(7e-8, rel=1e-6)
+    # the whole list, every index once
+    c.clear()
+    c.mav.param_request_list_send(1, 1)
+    seen = set()
+    while len(seen) < len(P.PARAMS):
+        seen.add(c.wait("PARAM_VALUE").param_index)
+    assert seen == set(range(len(P.PARAMS)))
+    # persist on request, as a config overlay
+    assert c.command(mav.MAV_CMD_PREFLIGHT_STORAGE, 1) == mav.MAV_RESULT_ACCEPTED
+    saved = P.load_file(tmp_path / "params.toml")
+    assert saved["SL_LAMBDA1"] == 30.0 and saved["SL_KTAU_X"] == pytest.approx(7e-8)
+    assert c.command(mav.MAV_CMD_PREFLIGHT_STORAGE, 2) == mav.MAV_RESULT_ACCEPTED  # defaults
+    assert _param(c, "SL_LAMBDA1").param_value == pytest.approx(27.0)
+    assert c.command(mav.MAV_CMD_PREFLIGHT_STORAGE, 0) == mav.MAV_RESULT_ACCEPTED  # read back
+    assert _param(c, "SL_LAMBDA1").param_value == pytest.approx(30.0)
+
+
+def test_kill_cutoff_statustext_and_reset(
+        rig: Callable[..., tuple[MavlinkEndpoint, Client]]) -> None:
+    ep, c = rig()
+    assert c.command(mav.MAV_CMD_COMPONENT_ARM_DISARM, 1) == mav.MAV_RESULT_ACCEPTED
+    assert c.command(mav.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, 0.1) == mav.MAV_RESULT_ACCEPTED
+    assert c.command(mav.MAV_CMD_COMPONENT_ARM_DISARM, 0) == mav.MAV_RESULT_DENIED  # airborne
+    assert c.command(mav.MAV_CMD_COMPONENT_ARM_DISARM, 0, 21196) == mav.MAV_RESULT_ACCEPTED
+    st = c.wait("STATUSTEXT", lambda m: "CUT-OFF: kill" in _text(m))
+    assert st.severity == mav.MAV_SEVERITY_CRITICAL
+    hb = c.heartbeat()
+    assert hb.system_status == mav.MAV_STATE_EMERGENCY and _state(hb) == State.CUTOFF
+    assert hb.custom_mode >> 8 == CAUSE_KILL
+    assert not hb.base_mode & mav.MAV_MODE_FLAG_SAFETY_ARMED
+    assert ep.vehicle.cutoff()[0] == "kill"
+    assert c.command(mav.MAV_CMD_COMPONENT_ARM_DISARM, 1) == mav.MAV_RESULT_DENIED
+    assert "reset first" in c.text("arm refused")
+    assert c.command(mav.MAV_CMD_COMPONENT_ARM_DISARM, 0) == mav.MAV_RESULT_ACCEPTED  # reset
+    assert _state(c.heartbeat()) == State.STANDBY
+
+
+def test_reset_refused_while_cause_persists(
+        rig: Callable[..., tuple[MavlinkEndpoint, Client]]) -> None:
+    v = SimulatedVehicle(tick_s=0.001)
+    ep, c = rig(vehicle=v)
+    assert c.command(mav.MAV_CMD_COMPONENT_ARM_DISARM, 1) == mav.MAV_RESULT_ACCEPTED
+    v.set_pose_fresh(False)  # mocap lost while armed: the vehicle trips stale-pose
+    assert "stale-pose" in c.text("CUT-OFF")
+    assert (c.command(mav.MAV_CMD_COMPONENT_ARM_DISARM, 0)
+            == mav.MAV_RESULT_TEMPORARILY_REJECTED)
+    v.set_pose_fresh(True)
+    assert c.command(mav.MAV_CMD_COMPONENT_ARM_DISARM, 0) == mav.MAV_RESULT_ACCEPTED
+
+
+def test_unsupported_and_retransmitted_commands(
+        rig: Callable[..., tuple[MavlinkEndpoint, Client]]) -> None:
+    ep, c = rig()
+    assert c.command(mav.MAV_CMD_DO_SET_SERVO, 1, 1500) == mav.MAV_RESULT_UNSUPPORTED
+    assert c.command(mav.MAV_CMD_COMPONENT_ARM_DISARM, 1) == mav.MAV_RESULT_ACCEPTED
+    # a ground station retransmits (confirmation 1) when it missed our ACK: same ACK again,
+    # not "already armed"
+    assert (c.command(mav.MAV_CMD_COMPONENT_ARM_DISARM, 1, confirmation=1)
+            == mav.MAV_RESULT_ACCEPTED)
+    assert c.command(mav.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, -1) == mav.MAV_RESULT_DENIED
+
+
+def test_signing_refuses_unsigned_accepts_signed(
+        rig: Callable[..., tuple[MavlinkEndpoint, Client]], tmp_path: Path) -> None:
+    keyfile = tmp_path / "mavlink.key"
+    key = signing.generate_key(keyfile)
+    assert os.stat(keyfile).st_mode & 0o777 == 0o600
+    assert signing.load_key(keyfile) == key
+    ep, c = rig(key=key, client_key=key)  # c verifies the daemon's signatures too
+    addr = ep.conn.port.getsockname()
+    arm = (1, 1, mav.MAV_CMD_COMPONENT_ARM_DISARM, 0, 1, 0, 0, 0, 0, 0, 0)
+    # a peer without the key
+    plain = mav.MAVLink(None, srcSystem=254, srcComponent=190)
+    c.conn.port.sendto(plain.command_long_encode(*arm).pack(plain), addr)
+    assert c.wait("COMMAND_ACK").result == mav.MAV_RESULT_DENIED
+    assert "unsigned command 400 refused" in c.text("signing required")
+    assert _state(c.heartbeat()) == State.STANDBY
+    # a peer with the wrong key
+    wrong = mav.MAVLink(None, srcSystem=253, srcComponent=190)
+    signing.enable(wrong, os.urandom(32), link_id=3)
+    c.conn.port.sendto(wrong.command_long_encode(*arm).pack(wrong), addr)
+    assert c.wait("COMMAND_ACK").result == mav.MAV_RESULT_DENIED
+    assert _state(c.heartbeat()) == State.STANDBY
+    st = ep.stats()
+    assert st["signing_refused_unsigned"] == 1
+    assert st["signing_refused_bad_signature"] == 1
+    assert st["signing_refused_commands"] == 2
+    # the key holder is obeyed
+    assert c.command(mav.MAV_CMD_COMPONENT_ARM_DISARM, 1) == mav.MAV_RESULT_ACCEPTED
+    assert _state(c.heartbeat(lambda m: _state(m) == State.ARMED)) == State.ARMED
+    hb = c.heartbeat()
+    assert hb._signed  # what the daemon sends is signed
+
+
+def test_key_file_formats_and_modes(tmp_path: Path) -> None:
+    key = bytes(range(32))
+    raw = tmp_path / "raw.key"
+    raw.write_bytes(key)
+    raw.chmod(0o600)
+    assert signing.load_key(raw) == key
+    hexf = tmp_path / "hex.key"
+    hexf.write_text(key.hex()[:32] + "\n" + key.hex()[32:] + "\n")
+    hexf.chmod(0o600)
+    assert signing.load_key(hexf) == key
+    hexf.chmod(0o644)
+    with pytest.raises(signing.KeyFileError, match="chmod 600"):
+        signing.load_key(hexf)
+    short = tmp_path / "short.key"
+    short.write_text("abcd")
+    short.chmod(0o600)
+    with pytest.raises(signing.KeyFileError, match="32 raw bytes"):
+        signing.load_key(short)
+    with pytest.raises(signing.KeyFileError, match="exists"):
+        signing.generate_key(raw)
+    assert signing.key_from_passphrase("robobee") == __import__("hashlib").sha256(
+        b"robobee").digest()
+
+
+def test_garbage_is_ignored_and_counted(
+        rig: Callable[..., tuple[MavlinkEndpoint, Client]]) -> None:
+    ep, c = rig()
+    addr = ep.conn.port.getsockname()
+    sock = c.conn.port
+    rnd = __import__("random").Random(3)
+    for _ in range(50):
+        sock.sendto(bytes(rnd.randrange(256) for _ in range(rnd.randrange(1, 300))), addr)
+    # a fake v2 header promising 255 bytes: must not swallow the next good datagram
+    sock.sendto(bytes([0xFD, 255, 0, 0, 0, 1, 1, 0, 0, 0]), addr)
+    pv = _param(c, "SL_LAMBDA2")
+    assert pv.param_value == pytest.approx(243.0)
+    # a good packet with its CRC broken
+    good = c.mav.param_request_read_encode(1, 1, b"SL_LAMBDA3", -1).pack(c.mav)
+    sock.sendto(good[:-1] + bytes([good[-1] ^ 0xFF]), addr)
+    st = ep.stats()
+    deadline = time.monotonic() + WAIT
+    while (st := ep.stats()).get("rx_garbage_packets", 0) < 50:
+        assert time.monotonic() < deadline, st
+        time.sleep(0.02)
+    assert st["rx_garbage_bytes"] > 1000
+    assert st.get("internal_errors", 0) == 0
+    c.heartbeat()  # link still up
+    assert c.command(mav.MAV_CMD_COMPONENT_ARM_DISARM, 1) == mav.MAV_RESULT_ACCEPTED
