@@ -69,6 +69,14 @@ LOG_DTYPE = np.dtype([(n, np.float64) if w == 1 else (n, np.float64, (w,)) for n
 assert LOG_DTYPE.itemsize == 8 * LOG_N
 
 
+def column_name(col: int) -> str:
+    """The field a flat log column belongs to (e.g. 7 -> 'pos_est')."""
+    for name, width in _FIELDS:
+        if _offsets[name] <= col < _offsets[name] + width:
+            return name
+    raise IndexError(col)
+
+
 def as_records(rows: np.ndarray) -> np.ndarray:
     """View a float64[n, LOG_N] buffer as the structured log (no copy)."""
     return np.ascontiguousarray(rows).view(LOG_DTYPE).reshape(rows.shape[0])

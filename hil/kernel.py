@@ -23,7 +23,7 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-from drivers.dac.ring import dac_write, ring_read, write_safe
+from drivers.dac.ring import READ_EMPTY, dac_write, ring_read, write_safe
 from drivers.mocap.vicon_wire import ACCEPTED, ST_LAST_FRAME, parse_datagram
 from firmware_sim.actuation import actuation_step
 from firmware_sim.amplifier import amp_step
@@ -159,15 +159,21 @@ def runtime_tick(k: int, dt: float, pose_new: bool, pose: np.ndarray, rt: np.nda
 def world_actuators(k: int, mode: int, wrench: np.ndarray, ring: np.ndarray,
                     cursor: np.ndarray, got: np.ndarray, ap: np.ndarray, ast: np.ndarray,
                     vamp: np.ndarray, actp: np.ndarray, acts: np.ndarray, rec: np.ndarray,
-                    u: np.ndarray) -> None:
-    """What reaches the plant: the wrench itself, or what the DAC codes physically produce."""
+                    u: np.ndarray) -> int:
+    """What reaches the plant: the wrench itself, or what the DAC codes physically produce.
+
+    Returns the ring read's result (a tick stamp, READ_EMPTY or READ_DISARMED), 0 in
+    wrench mode. An empty read is not a fresh update: the amplifier holds, and its
+    watchdog counts towards zeroing the outputs.
+    """
     if mode == MODE_VOLTS:
         r = ring_read(ring, cursor, got)
-        amp_step(ap, ast, got, 0 if r == -1 else 1, vamp)
+        amp_step(ap, ast, got, 0 if r == READ_EMPTY else 1, vamp)
         actuation_step(actp, acts, vamp, k, u, rec)
-    else:
-        for i in range(4):
-            u[i] = wrench[i]
+        return r
+    for i in range(4):
+        u[i] = wrench[i]
+    return 0
 
 
 @njit(cache=True)
@@ -233,18 +239,30 @@ def run_lockstep(k0: int, n_ticks: int, dt: float, mode: int,
 
 
 @njit(cache=True)
-def drive_preroll(n: int, mode: int, dp: np.ndarray, dstate: np.ndarray, wrench: np.ndarray,
-                  volts: np.ndarray, codes: np.ndarray, ring: np.ndarray, wring: np.ndarray,
-                  cursor: np.ndarray, got: np.ndarray, ap: np.ndarray, ast: np.ndarray,
-                  vamp: np.ndarray, actp: np.ndarray, acts: np.ndarray, rec: np.ndarray,
-                  u: np.ndarray) -> None:
-    """Flap at the hover command for ``n`` ticks before t = 0 (airborne start only).
+def runtime_preroll(n: int, dp: np.ndarray, dstate: np.ndarray, wrench: np.ndarray,
+                    volts: np.ndarray, codes: np.ndarray) -> None:
+    """Run drive synthesis at the hover command for ``n`` ticks before t = 0.
 
-    Fills the amplifier's and the actuators' per-wingbeat windows, so a simulated
-    flight that starts in the air does not first drop for a wingbeat. ``n`` is a
-    whole number of wingbeats, so the phase at t = 0 continues seamlessly.
+    Airborne start only (simulation): the drive's waveform state is already flapping
+    at hover when the flight starts. ``n`` is a whole number of wingbeats, so the
+    phase at t = 0 continues seamlessly.
     """
     for k in range(n):
         drive_tick(dp, dstate, wrench, k, 1, volts, codes)
-        dac_write(ring, codes, k)
-        world_actuators(k, mode, wrench, wring, cursor, got, ap, ast, vamp, actp, acts, rec, u)
+
+
+@njit(cache=True)
+def world_preroll(n: int, dp: np.ndarray, dstate: np.ndarray, wrench: np.ndarray,
+                  volts: np.ndarray, codes: np.ndarray, ap: np.ndarray, ast: np.ndarray,
+                  vamp: np.ndarray, actp: np.ndarray, acts: np.ndarray, rec: np.ndarray,
+                  u: np.ndarray) -> None:
+    """Fill the amplifier's and the actuators' per-wingbeat windows with hover flapping.
+
+    The world does this with its own copy of the drive, so a simulated flight that
+    starts in the air does not first drop for a wingbeat, in lockstep or in its own
+    process alike.
+    """
+    for k in range(n):
+        drive_tick(dp, dstate, wrench, k, 1, volts, codes)
+        amp_step(ap, ast, codes, 1, vamp)
+        actuation_step(actp, acts, vamp, k, u, rec)

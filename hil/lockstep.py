@@ -18,33 +18,15 @@ from drivers.dac import registry as dac_registry
 from drivers.dac import ring as dac_ring
 from drivers.dac.base import DacCapabilities
 from drivers.mocap import vicon_wire
-from firmware_sim.actuation import actuation_params_from_config, init_actuation_state
-from firmware_sim.amplifier import amplifier_params_from_config, init_amplifier_state
-from firmware_sim.plant import PX_N, RobotUnknowns, plant_init, plant_params, unknowns_from_config
-from firmware_sim.vicon_emulator import emulator_from_config, stats_dict
+from firmware_sim.plant import RobotUnknowns, unknowns_from_config
+from firmware_sim.vicon_emulator import stats_dict
 from hil import flightlog
-from hil.control.layout import (
-    CD_N,
-    CS_LAST_TC,
-    W_N,
-    controller_params,
-    controller_state,
-    estimates_dict,
-)
-from hil.drive import S_BIAS, DriveParams, init_drive_state
-from hil.estimator import ES_N, estimator_params, estimator_reset, estimator_state
+from hil.assembly import build_runtime, build_world
+from hil.control.layout import estimates_dict
+from hil.drive import DriveParams
 from hil.flight import Flight
-from hil.kernel import (
-    MODE_VOLTS,
-    MODE_WRENCH,
-    POSE_N,
-    RT_DAC_REFUSED,
-    RT_FRAME,
-    RT_N,
-    drive_preroll,
-    run_lockstep,
-)
-from hil.safety import CAUSE_NAMES, SS_CAUSE, SS_TICK, safety_params, safety_state
+from hil.kernel import RT_DAC_REFUSED, run_lockstep
+from hil.safety import CAUSE_NAMES, SS_CAUSE, SS_TICK
 
 _warm = {"done": False, "seconds": 0.0}
 
@@ -65,12 +47,13 @@ class FlightResult:
     summary: dict[str, Any]
 
 
-def _dac(cfg: dict, dt: float):
-    """The configured DAC driver (configured and armed) and the ring the world reads."""
+def open_dac(cfg: dict):
+    """The configured DAC driver (configured, armed) and the ring the world reads."""
     caps = DacCapabilities.from_section(cfg["dac"])
     drv = dac_registry.create(cfg["dac"]["backend"], capabilities=caps,
                               n_slots=int(cfg["dac"]["ring_slots"]))
     drv.configure()
+    DriveParams.from_config(cfg).check_dac(drv.capabilities)
     drv.arm()
     endpoint = getattr(drv, "endpoint", None)
     world_ring = endpoint.buf if endpoint is not None else dac_ring.new_ring(
@@ -80,55 +63,10 @@ def _dac(cfg: dict, dt: float):
 
 def build(cfg: dict, flight: Flight, unknowns: RobotUnknowns, estimates: dict | None) -> dict:
     """Every array of one lockstep flight, at t = 0 (airborne at the first waypoint)."""
-    dt = cfg["sim"]["dt_s"]
-    g = cfg["robot"]["gravity_m_s2"]
-    vic = cfg["vicon"]
-    seed = int(cfg["sim"]["seed"])
-    start = np.asarray(flight.start, dtype=np.float64)
-    mode = MODE_VOLTS if cfg["sim"]["actuators"] == "volts" else MODE_WRENCH
-    # airborne start: at the first waypoint, thrust state holding hover (simulation only)
-    px = plant_init(start, g)
-    pose = np.zeros(POSE_N)
-    pose[0:3] = start
-    pose[3:12] = np.eye(3).ravel()
-    fs = estimator_state()
-    estimator_reset(fs, pose[0:3], pose[3:12])
-    cs = controller_state(estimates)
-    cs[CS_LAST_TC] = g + cs[0]  # the hover command the robot is trimmed to
-    rt = np.zeros(RT_N, np.int64)
-    rt[RT_FRAME] = -1
-    drive = DriveParams.from_config(cfg)
-    drv, world_ring = _dac(cfg, dt)
-    drive.check_dac(drv.capabilities)
-    a = dict(
-        dt=dt, mode=mode, driver=drv,
-        pp=plant_params(cfg, unknowns), px=px, pwork=np.zeros((5, PX_N)), u=np.zeros(4),
-        emu=emulator_from_config(vic, seed), epos=np.zeros((1, 3)), erot=np.zeros((1, 3, 3)),
-        evis=np.ones(1, np.bool_), wclock=np.zeros(2),
-        dgram=np.zeros(max(2048, int(vic["block_size"])), np.uint8),
-        want=vicon_wire.name_bytes(vic["object"]),
-        vstate=vicon_wire.new_state(int(vic["frame_window"]), bool(vic["repeat_is_stale"])),
-        pos_bound=float(vic["pos_bound_m"]), vcount=vicon_wire.new_counters(), pose=pose, rt=rt,
-        fp=estimator_params(cfg, dt), fs=fs, est=np.zeros(ES_N),
-        coef=np.ascontiguousarray(flight.coef), knots=np.ascontiguousarray(flight.knots),
-        ref=np.zeros((5, 3)),
-        cp=controller_params(cfg, dt), cs=cs, cwork=np.zeros(W_N), wrench=np.zeros(4),
-        diag=np.zeros(CD_N),
-        sp=safety_params(cfg, dt, flight.duration_s + 1.0), ss=safety_state(), k_start=0,
-        dp=drive.to_array(), dstate=init_drive_state(), volts=np.zeros(3),
-        codes=np.zeros(3, np.int64), ring=drv.out_buf, world_ring=world_ring,
-        cursor=dac_ring.new_cursor(), got=np.zeros(3, np.int64),
-        ap=amplifier_params_from_config(cfg), ast=init_amplifier_state(3), vamp=np.zeros(3),
-        actp=actuation_params_from_config(cfg), rec=np.zeros(5),
-    )
-    a["acts"] = init_actuation_state(a["actp"])
-    if mode == MODE_VOLTS:
-        # simulation-only airborne start: bias already up, wings flapping at hover
-        a["dstate"][S_BIAS] = drive.bias_V
-        hover = np.array([cs[CS_LAST_TC], 0.0, 0.0, 0.0])
-        drive_preroll(4 * drive.period_ticks, mode, a["dp"], a["dstate"], hover, a["volts"],
-                      a["codes"], a["ring"], a["world_ring"], a["cursor"], a["got"], a["ap"],
-                      a["ast"], a["vamp"], a["actp"], a["acts"], a["rec"], a["u"])
+    drv, world_ring = open_dac(cfg)
+    a = build_runtime(cfg, flight, estimates, drv.out_buf)
+    a.update(build_world(cfg, flight, unknowns, estimates, world_ring))
+    a["driver"] = drv
     return a
 
 

@@ -1,0 +1,184 @@
+"""The loopback world as its own process: physics paced on the wall clock, as physics is.
+
+``python -m firmware_sim.world SPEC.json`` is started by ``hil-run``. It attaches the
+DAC driver's shared-memory ring, and every 100 us (half a tick after the runtime's
+deadline, so the runtime's sample for that tick is normally there):
+
+    DAC codes -> amplifier (gain, bandwidth, slew, rails, watchdog) -> the robot's
+    actuators (per-wingbeat recovery, true map) -> plant (RK4) -> Vicon emulator
+    (noise, latency, ...) -> Tracker datagrams sent over UDP to the runtime
+
+It records the truth (position, amplifier volts, delivered wrench) per tick into a
+shared array so the runtime can score the flight and verify ``outputs_safe`` from
+the world's side. If the runtime process disappears (even SIGKILL), the world keeps
+running briefly: its amplifier watchdog must zero the outputs on its own.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import sys
+import threading
+import time
+from multiprocessing import shared_memory
+
+import numpy as np
+from numba import njit
+
+from drivers.dac.loopback import LoopbackEndpoint, _attach_untracked
+from drivers.dac.ring import READ_EMPTY
+from firmware_sim.amplifier import AS_TRIPPED
+from firmware_sim.plant import PX_POS, plant_step
+from firmware_sim.vicon_emulator import _EPS_T, next_frame_time, next_release_time, release
+from hil.kernel import MODE_VOLTS, world_actuators, world_camera
+from hil.rt.net import send_to, sockaddr_in, udp_socket
+from hil.rt.pacing import tick_start_ns, wait_until
+
+# world control words (int64, shared memory)
+WC_STOP = 0
+WC_READY = 1
+WC_T0 = 2  # runtime's t0_ns; world tick k runs at t0 + k*period + period/2
+WC_TICKS = 3  # world ticks executed
+WC_EMPTY = 4  # ticks where no fresh DAC sample had arrived
+WC_SENT = 5  # datagrams sent
+WC_SEND_FAIL = 6
+WC_TRIPPED = 7  # amplifier watchdog trips seen
+WC_PID = 8
+WC_N = 12
+
+# truth columns (float64, shared memory)
+TR_POS = 0  # 3
+TR_VAMP = 3  # 3 amplifier output volts (bias, left, right)
+TR_U = 6  # 4 the wrench the actuators produced
+TR_TRIPPED = 10
+TR_N = 11
+
+
+
+@njit(cache=True, nogil=True)
+def world_loop(n_ticks: int, period_ns: int, t0_ns: int, strategy: int, margin_ns: int,
+               dt: float, mode: int, fd: int, dest: np.ndarray, wc: np.ndarray,
+               truth: np.ndarray, pp: np.ndarray, px: np.ndarray, pwork: np.ndarray,
+               u: np.ndarray, emu, epos: np.ndarray, erot: np.ndarray, evis: np.ndarray,
+               wclock: np.ndarray, dgram: np.ndarray, wring: np.ndarray, cursor: np.ndarray,
+               got: np.ndarray, ap: np.ndarray, ast: np.ndarray, vamp: np.ndarray,
+               actp: np.ndarray, acts: np.ndarray, rec: np.ndarray,
+               zero_wrench: np.ndarray) -> int:
+    """Run the world's paced ticks until ``n_ticks`` or a stop request; returns ticks run."""
+    half = period_ns // 2
+    k = 0
+    while k < n_ticks:
+        if wc[WC_STOP] != 0:
+            break
+        wait_until(tick_start_ns(t0_ns, k, period_ns) + half, strategy, margin_ns)
+        t = k * dt
+        r = world_actuators(k, mode, zero_wrench, wring, cursor, got, ap, ast, vamp, actp,
+                            acts, rec, u)
+        if r == READ_EMPTY:
+            wc[WC_EMPTY] += 1
+        plant_step(pp, px, u, t, dt, pwork)
+        if t + _EPS_T >= wclock[0]:
+            world_camera(t, emu, px, epos, erot, evis)
+            wclock[0] = next_frame_time(emu)
+            wclock[1] = next_release_time(emu)
+        if t + _EPS_T >= wclock[1]:
+            while True:
+                nb = release(emu, t, dgram)
+                if nb <= 0:
+                    break
+                if send_to(fd, dgram, nb, dest) == nb:
+                    wc[WC_SENT] += 1
+                else:
+                    wc[WC_SEND_FAIL] += 1
+            wclock[1] = next_release_time(emu)
+        row = truth[k] if k < truth.shape[0] else truth[truth.shape[0] - 1]
+        for i in range(3):
+            row[TR_POS + i] = px[PX_POS + i]
+            row[TR_VAMP + i] = vamp[i]
+        for i in range(4):
+            row[TR_U + i] = u[i]
+        row[TR_TRIPPED] = ast[AS_TRIPPED]
+        k += 1
+        wc[WC_TICKS] = k
+    return k
+
+
+def _shm_array(name: str, shape: tuple[int, ...], dtype) -> tuple[shared_memory.SharedMemory,
+                                                                  np.ndarray]:
+    shm = _attach_untracked(name)  # the creator (hil-run) owns and unlinks it
+    return shm, np.ndarray(shape, dtype, shm.buf)
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Run the world described by a JSON spec written by ``hil.realtime``."""
+    from firmware_sim.plant import RobotUnknowns
+    from hil.assembly import build_world
+    from hil.flight import load_flight
+    from hil.rt.pacing import strategy_code
+
+    argv = sys.argv[1:] if argv is None else argv
+    if len(argv) != 1:
+        print("usage: python -m firmware_sim.world SPEC.json", file=sys.stderr)
+        return 2
+    spec = json.loads(open(argv[0]).read())
+    cfg = spec["config"]
+    flight = load_flight(spec["flight"])
+    unknowns = RobotUnknowns(**{**spec["unknowns"],
+                                "torque_offset_N_m": tuple(spec["unknowns"]["torque_offset_N_m"])})
+    ep = LoopbackEndpoint.attach(spec["ring"])
+    wc_shm, wc_view = _shm_array(spec["wc"], (WC_N,), np.int64)
+    tr_shm, truth_view = _shm_array(spec["truth"], (spec["n_ticks"], TR_N), np.float64)
+    views = {"wc": wc_view, "truth": truth_view}  # released before the segments close
+    wc = views["wc"]
+    w = build_world(cfg, flight, unknowns, spec.get("estimates"), ep.buf)
+    sock = udp_socket("127.0.0.1", 0)
+    dest = sockaddr_in(spec["dest_host"], int(spec["dest_port"]))
+    dt = float(cfg["sim"]["dt_s"])
+    period = int(round(dt * 1e9))
+    strategy = strategy_code(spec.get("strategy", "hybrid"))
+    margin = int(spec.get("margin_ns", 40_000))
+    mode = MODE_VOLTS
+    zero = np.zeros(4)
+
+    def call(n: int, t0: int) -> int:
+        return world_loop(n, period, t0, strategy, margin, dt, mode, sock.fileno(), dest,
+                          views["wc"], views["truth"], w["pp"], w["px"], w["pwork"], w["u"],
+                          w["emu"], w["epos"], w["erot"], w["evis"], w["wclock"],
+                          np.zeros(2048, np.uint8),
+                          w["world_ring"], w["cursor"], w["got"], w["ap"], w["ast"], w["vamp"],
+                          w["actp"], w["acts"], w["rec"], zero)
+
+    call(0, 0)  # compile (or load from cache) before saying ready
+    wc[WC_PID] = os.getpid()
+    wc[WC_READY] = 1
+    parent = os.getppid()
+    deadline = time.monotonic() + float(spec.get("start_timeout_s", 60.0))
+    while wc[WC_T0] == 0 and wc[WC_STOP] == 0:
+        if time.monotonic() > deadline or os.getppid() != parent:
+            return 1
+        time.sleep(0.001)
+    result: list[int] = []
+    t0 = int(wc[WC_T0])
+    th = threading.Thread(target=lambda: result.append(call(int(spec["n_ticks"]), t0)),
+                          daemon=True)
+    th.start()
+    orphaned_at = None
+    while th.is_alive():
+        th.join(0.01)
+        if os.getppid() != parent and orphaned_at is None:
+            orphaned_at = time.monotonic()  # the runtime died: keep physics running briefly
+        if orphaned_at is not None and time.monotonic() - orphaned_at > spec.get(
+                "orphan_grace_s", 0.3):
+            wc[WC_STOP] = 1
+    sock.close()
+    views.clear()
+    del wc
+    tr_shm.close()
+    wc_shm.close()
+    ep.close()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

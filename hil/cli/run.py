@@ -1,0 +1,122 @@
+"""``hil-run``: fly in real time at 10 kHz against the loopback world (or real hardware)."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+from hil import estimates_store
+from hil.config import ConfigError, load_config
+
+EPILOG = """\
+examples:
+  hil-run --flight hover --duration 5 --json rt.json --log rt.npz
+  hil-run --flight traj_1_5s --set executive.strategy="spin" --set executive.fifo_priority=0
+  hil-replay rt.npz          # re-run the recorded flight offline, bit for bit
+
+Pacing, priority, affinity and the overload policy come from [executive] in the config.
+The log (--log) holds the per-tick rows, every accepted Vicon datagram with its tick,
+the config and the flight, so hil-replay can reproduce the outputs exactly.
+"""
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="hil-run",
+        description="Run the 10 kHz HIL loop in real time: Vicon UDP in, DAC codes out. "
+        "With --world loopback (default) the simulated world runs as its own process.",
+        epilog=EPILOG, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--flight", required=True,
+                   help="shipped flight name or a flight TOML path")
+    p.add_argument("--duration", type=float, help="seconds (default: the flight's)")
+    p.add_argument("--world", choices=("loopback", "none"), default="loopback",
+                   help="loopback: start the simulated world; none: real DAC + real Vicon")
+    p.add_argument("--estimates", default=None, metavar="none|PATH",
+                   help="initial adaptive estimates (as hil-sim; default: per-user store)")
+    p.add_argument("--config", action="append", default=[], metavar="TOML",
+                   help="rig config overlay (repeatable)")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                   help="override one config key")
+    p.add_argument("--json", metavar="PATH", help="write the summary as JSON")
+    p.add_argument("--log", metavar="PATH", help="write the flight recording (.npz) for replay")
+    p.add_argument("--quiet", action="store_true")
+    return p
+
+
+def format_summary(s: dict) -> str:
+    r = s["rms_cm"]
+    w, t, a = s["wake_us"], s["tet_us"], s["pose_age_us"]
+
+    def pct(d):
+        if not d or d.get("count", 0) == 0:
+            return "n/a"
+        return f"p50 {d['p50']:.1f}  p99 {d['p99']:.1f}  p99.9 {d['p999']:.1f}  max {d['max']:.1f}"
+
+    lines = [
+        f"real-time flight {s['flight']} ({s['controller']}), {s['ticks']} ticks, "
+        f"{s['wall_s']:.2f} s wall",
+        f"  RMS error  X {r['x']:.3f}  Y {r['y']:.3f}  Z {r['z']:.3f} cm   max "
+        f"{s['max_err_cm']:.3f} cm",
+        f"  wake  us   {pct(w)}",
+        f"  TET   us   {pct(t)}",
+        f"  pose age   {pct(a)}",
+        f"  overruns   {s['overruns']} (+{s['skipped']} skipped), fraction "
+        f"{s['overrun_fraction']:.2e}   pacing {s['pacing']['strategy']}, FIFO "
+        f"{s['pacing']['fifo_priority']}",
+        f"  datagrams  {s['datagrams']['received']} received, "
+        f"{s['datagrams']['denied_source']} from denied sources",
+        "  cut-off    none" if s["cutoff"] is None else
+        f"  CUT-OFF    {s['cutoff']['cause']} at t={s['cutoff']['t_s']:.4f} s",
+        f"  outputs safe at exit (seen by the world): {s['outputs_safe']}",
+    ]
+    if s["pacing"].get("throttle_warning"):
+        lines.append(f"  warning: {s['pacing']['throttle_warning']}")
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        from hil.flight import FlightLimits, check_feasible, load_flight
+
+        cfg = load_config(args.config, args.set)
+        flight = load_flight(args.flight)
+        check_feasible(flight, FlightLimits.from_config(cfg))
+        if args.duration is not None and not args.duration > 0:
+            raise ConfigError("--duration", f"must be > 0, got {args.duration}")
+        robot = cfg["robot"]["name"]
+        store = None if args.estimates == "none" else Path(
+            args.estimates or estimates_store.default_path())
+        initial = estimates_store.load(store, robot) if store else None
+    except (ConfigError, ValueError) as exc:
+        print(f"hil-run: error: {exc}", file=sys.stderr)
+        return 2
+
+    from hil.realtime import RealtimeError, fly_realtime, save_recording
+
+    say = (lambda m: None) if args.quiet else (lambda m: print(m, file=sys.stderr, flush=True))
+    try:
+        res = fly_realtime(cfg, flight, initial, args.duration, world=args.world, progress=say)
+    except RealtimeError as exc:
+        print(f"hil-run: error: {exc}", file=sys.stderr)
+        return 2
+    s = res.summary
+    if args.log:
+        save_recording(args.log, cfg, flight, initial, res)
+        s["log"] = str(args.log)
+    if store and s["cutoff"] is None and s["signal"] is None:
+        estimates_store.save(store, robot, s["estimates"])
+    if args.json:
+        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.json).write_text(json.dumps(s, indent=2, default=str) + "\n")
+    if not args.quiet:
+        print(format_summary(s))
+    if s["signal"] is not None:
+        return 0  # stopped by the operator: outputs safe, log complete
+    return 0 if s["cutoff"] is None else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())

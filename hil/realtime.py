@@ -1,0 +1,373 @@
+"""Real-time HIL flights: the runtime paced at 10 kHz against the loopback world process.
+
+``fly_realtime`` does what the rig does:
+
+1. builds the runtime (same ``hil.assembly`` as lockstep), a shared-memory loopback
+   DAC ring, and a UDP socket on loopback for the Vicon stream;
+2. starts ``python -m firmware_sim.world`` (plant + amplifier + Vicon emulator) and
+   waits until it has compiled and is ready;
+3. picks t0 on CLOCK_MONOTONIC, arms, runs the compiled loop ``hil.rt.loop.rt_loop`` on
+   its own thread under the pacing settings (affinity, SCHED_FIFO, mlockall, GC
+   frozen when configured), while the main thread handles SIGINT/SIGTERM;
+4. on every exit path (end of flight, cut-off, signal, exception) makes the outputs
+   safe, lets the world confirm it, stops the world process and waits for it;
+5. scores the flight from the world's truth and reports the timing histograms.
+
+Every accepted datagram is recorded with its tick, so ``hil-replay`` can re-run the
+flight offline and reproduce the outputs bit for bit.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import os
+import signal
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from dataclasses import dataclass
+from multiprocessing import shared_memory
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from drivers.dac import registry as dac_registry
+from drivers.dac.base import DacCapabilities
+from firmware_sim.plant import unknowns_from_config
+from firmware_sim.world import (
+    TR_N,
+    TR_POS,
+    TR_TRIPPED,
+    TR_U,
+    TR_VAMP,
+    WC_EMPTY,
+    WC_N,
+    WC_READY,
+    WC_SENT,
+    WC_STOP,
+    WC_T0,
+    WC_TICKS,
+)
+from hil import flightlog
+from hil.assembly import build_runtime
+from hil.control.layout import estimates_dict
+from hil.flight import Flight
+from hil.kernel import MODE_VOLTS
+from hil.rt import histogram
+from hil.rt.loop import (
+    CTL_CUT_K,
+    CTL_K,
+    CTL_N,
+    CTL_N_EV,
+    CTL_N_REC,
+    CTL_REC_FULL,
+    CTL_RX,
+    CTL_RX_DENIED,
+    CTL_STOP,
+    CTL_TICKS,
+    rt_loop,
+)
+from hil.rt.net import allowlist_array, udp_socket
+from hil.rt.overload import overload_new, overload_summary
+from hil.rt.pacing import strategy_code
+from hil.rt.sched import RealtimeSetup, read_rt_throttling, throttle_warning
+from hil.safety import CAUSE_NAMES, SS_CAUSE, SS_TICK
+
+START_DELAY_NS = 20_000_000  # t0 this far after the loop thread is ready
+AFTER_CUT_S = 0.06  # keep ticking after a cut-off while the bias ramps down (50 ms)
+SAFE_VOLTS = 1.0  # amplifier output below this counts as "not driven"
+
+
+class RealtimeError(RuntimeError):
+    """The rig could not be brought up (world did not start, port busy, ...)."""
+
+
+@dataclass
+class RealtimeResult:
+    rows: np.ndarray
+    summary: dict[str, Any]
+    recording: dict[str, np.ndarray]
+
+
+def _shm(n_bytes: int) -> shared_memory.SharedMemory:
+    return shared_memory.SharedMemory(create=True, size=max(8, n_bytes))
+
+
+def _rt_setup(cfg: dict) -> RealtimeSetup:
+    e = cfg["executive"]
+    prio = int(e["fifo_priority"])
+    return RealtimeSetup(cpus=list(e["cpus"]) or None, fifo_priority=prio if prio > 0 else None,
+                         lock_memory=bool(e["mlockall"]), freeze_gc=bool(e["gc_freeze"]),
+                         timer_slack_ns=int(e["timer_slack_ns"]) or None,
+                         strategy=e["strategy"], margin_ns=int(e["margin_us"] * 1000),
+                         period_ns=int(round(cfg["sim"]["dt_s"] * 1e9)))
+
+
+def _loop_args(r: dict, sock, allow, ctl, log, rec, h, ov, n_ticks, period, t0, strategy,
+               margin, after_cut):
+    return (n_ticks, period, t0, strategy, margin, after_cut, sock.fileno(), r["dgram"],
+            np.zeros(16, np.uint8), np.zeros(1, np.uint32), allow, ctl, r["want"],
+            r["vstate"], r["pos_bound"], r["vcount"], r["pose"], r["rt"], r["fp"], r["fs"],
+            r["est"], r["coef"], r["knots"], r["ref"], r["cp"], r["cs"], r["cwork"],
+            r["wrench"], r["diag"], r["sp"], r["ss"], r["mode"], r["dp"], r["dstate"],
+            r["volts"], r["codes"], r["ring"], np.zeros(32), log, rec["tick"], rec["len"],
+            rec["bytes"], rec["events"], h["wake"], h["tet"], h["age"], ov, r["dt"])
+
+
+def warm_up(cfg: dict, flight: Flight) -> float:
+    """Compile (or load from the cache) the real-time loop; seconds spent."""
+    t0 = time.perf_counter()
+    drv = dac_registry.create("null", capabilities=DacCapabilities.from_section(cfg["dac"]))
+    drv.configure()
+    r = build_runtime(cfg, flight, None, drv.out_buf)
+    with contextlib.closing(udp_socket("127.0.0.1", 0)) as sock:
+        rec = _recording(1, 8)
+        h = {k: histogram.hist_new() for k in ("wake", "tet", "age")}
+        rt_loop(*_loop_args(r, sock, allowlist_array("127.0.0.1"), np.zeros(CTL_N, np.int64),
+                            np.zeros((1, flightlog.LOG_N)), rec, h, overload_new("count"), 0,
+                            100_000, 0, 2, 0, 0))
+    drv.close()
+    return time.perf_counter() - t0
+
+
+def _recording(n_ticks: int, rate_per_tick: float, max_len: int = 2048) -> dict:
+    n = int(n_ticks * rate_per_tick) + 64
+    return {"tick": np.zeros(n, np.int64), "len": np.zeros(n, np.int64),
+            "bytes": np.zeros((n, max_len), np.uint8), "events": np.zeros((64, 3), np.int64)}
+
+
+def fly_realtime(cfg: dict, flight: Flight, estimates: dict | None = None,
+                 duration_s: float | None = None, world: str = "loopback",
+                 progress=None, stop_event: threading.Event | None = None) -> RealtimeResult:
+    """Fly ``flight`` in real time; see the module docstring for the sequence."""
+    if world not in ("loopback", "none"):
+        raise RealtimeError(f"unknown world {world!r}; use loopback or none")
+    if cfg["sim"]["actuators"] != "volts":
+        raise RealtimeError("real time runs the voltage path (sim.actuators = \"volts\")")
+    say = progress or (lambda m: None)
+    dt = cfg["sim"]["dt_s"]
+    period = int(round(dt * 1e9))
+    sim_s = flight.duration_s if duration_s is None else float(duration_s)
+    n_ticks = int(round(sim_s / dt))
+    after_cut = int(round(AFTER_CUT_S / dt))
+    e = cfg["executive"]
+    strategy = strategy_code(e["strategy"])
+    margin = int(e["margin_us"] * 1000)
+    jit_s = warm_up(cfg, flight)
+
+    caps = DacCapabilities.from_section(cfg["dac"])
+    backend = cfg["dac"]["backend"] if world == "none" else "loopback"
+    kwargs = {"shared": True} if backend == "loopback" else {}
+    drv = dac_registry.create(backend, capabilities=caps, n_slots=int(cfg["dac"]["ring_slots"]),
+                              **kwargs)
+    drv.configure()
+    r = build_runtime(cfg, flight, estimates, drv.out_buf)
+    r["drive"].check_dac(drv.capabilities)
+    vic = cfg["vicon"]
+    sock = udp_socket(vic["bind"], int(vic["port"]))
+    port = sock.getsockname()[1]
+    allow = allowlist_array(vic["allowlist"])
+    ctl = np.zeros(CTL_N, np.int64)
+    ctl[CTL_CUT_K] = -1
+    log = np.zeros((n_ticks + after_cut + 8, flightlog.LOG_N))
+    rec = _recording(n_ticks + after_cut, 2.0 * vic["rate_hz"] * dt)
+    hists = {k: histogram.hist_new() for k in ("wake", "tet", "age")}
+    ov = overload_new(e["overload_policy"], int(e["overload_max_consecutive"]),
+                      int(e["overload_rate_window_ticks"]), float(e["overload_rate_limit"]))
+    wc_shm = _shm(WC_N * 8)
+    wc = np.ndarray((WC_N,), np.int64, wc_shm.buf)
+    wc[:] = 0
+    tr_shm = _shm((n_ticks + after_cut + 600) * TR_N * 8)
+    truth = np.ndarray((n_ticks + after_cut + 600, TR_N), np.float64, tr_shm.buf)
+    truth[:] = np.nan
+    proc = None
+    spec_file = None
+    loop_result: dict[str, Any] = {}
+    old_handlers = {}
+    setup_report: dict[str, Any] = {}
+
+    def on_signal(signum, frame):  # main thread: ask the loop to stop at its next tick
+        ctl[CTL_STOP] = 1
+        loop_result.setdefault("signal", signal.Signals(signum).name)
+
+    try:
+        if world == "loopback":
+            spec = {"config": cfg, "flight": str(flight.source), "estimates": estimates,
+                    "unknowns": unknowns_from_config(cfg).as_dict(), "ring": drv.endpoint.name,
+                    "wc": wc_shm.name, "truth": tr_shm.name, "n_ticks": truth.shape[0],
+                    "dest_host": "127.0.0.1", "dest_port": port, "strategy": e["strategy"],
+                    "margin_ns": margin}
+            fd, spec_file = tempfile.mkstemp(prefix="hil-world-", suffix=".json")
+            with os.fdopen(fd, "w") as fh:
+                json.dump(spec, fh)
+            say("starting the loopback world process ...")
+            proc = subprocess.Popen([sys.executable, "-m", "firmware_sim.world", spec_file])
+            deadline = time.monotonic() + 180.0
+            while wc[WC_READY] == 0:
+                if proc.poll() is not None:
+                    raise RealtimeError(
+                        f"the world process exited early (code {proc.returncode})")
+                if time.monotonic() > deadline:
+                    raise RealtimeError("the world process did not become ready in 180 s")
+                time.sleep(0.005)
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            with contextlib.suppress(ValueError):  # not the main thread: caller handles it
+                old_handlers[sig] = signal.signal(sig, on_signal)
+        setup = _rt_setup(cfg)
+        drv.arm()
+        say(f"flying {flight.name} for {sim_s:.1f} s in real time ...")
+
+        def run() -> None:
+            nonlocal setup_report
+            setup_report = setup.apply()  # affinity, FIFO, mlockall: may take 100 ms
+            # t0 after the set-up, with time for the world (polling every 1 ms) to see it
+            t0 = time.monotonic_ns() + START_DELAY_NS
+            wc[WC_T0] = t0
+            try:
+                loop_result["rows"] = rt_loop(*_loop_args(
+                    r, sock, allow, ctl, log, rec, hists, ov, n_ticks, period, t0, strategy,
+                    margin, after_cut))
+            except BaseException as exc:  # pragma: no cover - reported below
+                loop_result["error"] = exc
+            finally:
+                setup.restore()
+
+        th = threading.Thread(target=run, name="hil-rt-loop", daemon=True)
+        wall0 = time.perf_counter()
+        th.start()
+        while th.is_alive():
+            th.join(0.05)
+            if stop_event is not None and stop_event.is_set():
+                ctl[CTL_STOP] = 1
+            if proc is not None and proc.poll() is not None and "world_died" not in loop_result:
+                loop_result["world_died"] = proc.returncode
+        wall = time.perf_counter() - wall0
+    finally:
+        # every exit path: outputs safe first, then prove it from the world's side
+        drv.safe()
+        ctl[CTL_STOP] = 1
+        for sig, h in old_handlers.items():
+            signal.signal(sig, h)
+        safe_check = None
+        if proc is not None and proc.poll() is None:
+            k_safe = int(wc[WC_TICKS])
+            time.sleep(0.03)  # let the world see the disarmed ring for a few hundred ticks
+            k_end = int(wc[WC_TICKS])
+            wc[WC_STOP] = 1
+            try:
+                proc.wait(timeout=10)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                proc.wait(timeout=10)
+            if k_end > k_safe:
+                last = truth[max(k_safe, k_end - 50):k_end]
+                safe_check = bool(np.all(np.abs(last[:, TR_VAMP:TR_VAMP + 3]) < SAFE_VOLTS)
+                                  and np.all(np.abs(last[:, TR_U]) < 1e-9))
+        sock.close()
+        if spec_file:
+            with contextlib.suppress(OSError):
+                os.unlink(spec_file)
+        drv.close()
+
+    if "error" in loop_result:
+        raise loop_result["error"]
+    n_rows = int(loop_result.get("rows", ctl[CTL_TICKS]))
+    rows = log[:n_rows]
+    truth_np = np.array(truth[: max(int(wc[WC_TICKS]), 0)])
+    world_counts = {"ticks": int(wc[WC_TICKS]), "empty_reads": int(wc[WC_EMPTY]),
+                    "sent": int(wc[WC_SENT])}
+    truth = wc = None  # drop the views into the segments before closing them
+    for seg in (tr_shm, wc_shm):
+        seg.close()
+        with contextlib.suppress(FileNotFoundError):
+            seg.unlink()
+    summary = _summary(cfg, flight, r, rows, truth_np, ctl, hists, ov, setup_report, jit_s,
+                       wall, sim_s, safe_check, world_counts, loop_result, estimates)
+    n_rec, n_ev = int(ctl[CTL_N_REC]), int(ctl[CTL_N_EV])
+    recording = {"tick": rec["tick"][:n_rec].copy(), "len": rec["len"][:n_rec].copy(),
+                 "bytes": rec["bytes"][:n_rec, : int(rec["len"][:n_rec].max(initial=0))].copy(),
+                 "events": rec["events"][:n_ev].copy()}
+    return RealtimeResult(rows=rows, summary=summary, recording=recording)
+
+
+def _summary(cfg, flight, r, rows, truth, ctl, hists, ov, setup_report, jit_s, wall, sim_s,
+             safe_check, world_counts, loop_result, estimates) -> dict[str, Any]:
+    from hil.lockstep import rms_in_window
+
+    dt = cfg["sim"]["dt_s"]
+    rec = flightlog.as_records(rows) if len(rows) else None
+    scored = rows.copy()
+    if rec is not None and len(truth):
+        # the runtime does not know the truth: score it with the world's record
+        ticks = np.rint(rec["t"] / dt).astype(np.int64)
+        ok = ticks < len(truth)
+        pos = np.full((len(rows), 3), np.nan)
+        pos[ok] = truth[ticks[ok], TR_POS:TR_POS + 3]
+        srec = flightlog.as_records(scored)
+        srec["pos"][:] = pos
+    window = (flight.eval_window_s[0], min(flight.eval_window_s[1], sim_s))
+    rms, max_err = rms_in_window(scored, window) if len(rows) else (np.full(3, np.nan), np.nan)
+    cause = int(r["ss"][SS_CAUSE])
+    cutoff = None
+    if cause:
+        cutoff = {"cause": CAUSE_NAMES[cause], "t_s": float(r["ss"][SS_TICK] * dt),
+                  "tick": int(r["ss"][SS_TICK]), "outputs_safe": safe_check}
+    ovs = overload_summary(ov)
+    e = cfg["executive"]
+    return {
+        "flight": flight.name, "controller": cfg["controller"]["kind"], "mode": "realtime",
+        "actuators": "volts", "world": "loopback" if len(truth) else "none",
+        "seed": int(cfg["sim"]["seed"]), "robot_seed": int(cfg["sim"]["robot_seed"]),
+        "robot": cfg["robot"]["name"],
+        "rms_cm": {ax: float(v * 100.0) for ax, v in zip("xyz", rms, strict=True)},
+        "max_err_cm": float(max_err * 100.0),
+        "eval_window_s": list(window),
+        "paper_rms_cm": (dict(zip("xyz", flight.paper_rms_cm, strict=True))
+                         if flight.paper_rms_cm else None),
+        "cutoff": cutoff, "outputs_safe": safe_check,
+        "ticks": int(len(rows)), "last_tick": int(ctl[CTL_K]),
+        "overruns": int(ovs.get("overruns", 0)), "skipped": int(ovs.get("skipped", 0)),
+        "overrun_fraction": float(ovs.get("overrun_fraction", 0.0)),
+        "wake_us": histogram.summary(hists["wake"]), "tet_us": histogram.summary(hists["tet"]),
+        "pose_age_us": histogram.summary(hists["age"]),
+        "pacing": {"strategy": e["strategy"], "margin_us": e["margin_us"],
+                   "fifo_priority": e["fifo_priority"], "cpus": list(e["cpus"]),
+                   "mlockall": e["mlockall"], "gc_freeze": e["gc_freeze"],
+                   "overload_policy": e["overload_policy"], "applied": setup_report,
+                   "throttle_warning": throttle_warning(
+                       read_rt_throttling(), int(e["fifo_priority"]) > 0, e["strategy"],
+                       int(e["margin_us"] * 1000), int(round(dt * 1e9)))},
+        "datagrams": {"received": int(ctl[CTL_RX]), "denied_source": int(ctl[CTL_RX_DENIED]),
+                      "recorded": int(ctl[CTL_N_REC]), "recorder_full": int(ctl[CTL_REC_FULL])},
+        "world_process": world_counts,
+        "signal": loop_result.get("signal"), "world_died": loop_result.get("world_died"),
+        "sim_s": float(len(rows) * dt), "wall_s": wall, "jit_s": jit_s,
+        "digest": flightlog.digest(rows),
+        "estimates": estimates_dict(r["cs"]), "initial_estimates": estimates,
+        "truth": unknowns_from_config(cfg).as_dict(),
+    }
+
+
+def save_recording(path: str | Path, cfg: dict, flight: Flight, estimates: dict | None,
+                   result: RealtimeResult) -> Path:
+    """One file with everything replay needs: config, flight, rows, datagrams, events."""
+    p = Path(path)
+    p.parent.mkdir(parents=True, exist_ok=True)
+    meta = {"config": cfg, "flight": str(flight.source), "estimates": estimates,
+            "summary": result.summary, "format": "robobee-hil realtime recording v1"}
+    tmp = p.with_name(p.name + ".part")
+    with tmp.open("wb") as fh:
+        np.savez(fh, rows=result.rows, rec_tick=result.recording["tick"],
+                 rec_len=result.recording["len"], rec_bytes=result.recording["bytes"],
+                 events=result.recording["events"], meta=np.frombuffer(
+                     json.dumps(meta).encode(), np.uint8))
+    tmp.replace(p)
+    return p
+
+
+__all__ = ["MODE_VOLTS", "RealtimeError", "RealtimeResult", "fly_realtime", "save_recording",
+           "TR_TRIPPED"]

@@ -1,0 +1,181 @@
+"""The real-time runtime loop: the whole 10 kHz tick, paced, in one compiled call.
+
+Per tick k (scheduled at t0 + k*period on CLOCK_MONOTONIC, integer ns):
+
+    wait until the deadline (spin | hybrid | sleep)            -> wake latency
+    drain the UDP socket: recvfrom (non-blocking), source allowlist, Vicon parser;
+        every accepted datagram is recorded with its tick index (for replay)
+    runtime_tick: estimator -> controller -> safety -> drive -> DAC ring write
+    pose age = DAC write time - receive time of the pose it used
+    TET = end - wake; overrun accounting and the overload policy
+
+The loop runs ``nogil`` on its own thread; Python keeps the main thread for signals
+and reads the histograms and counters while it runs. ``ctl`` is a small int64 array
+both sides share: the stop request, the operator kill, and the loop's progress.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numba import njit
+
+from hil.kernel import ingest_datagram, runtime_tick
+from hil.rt.clock import monotonic_ns
+from hil.rt.histogram import hist_record
+from hil.rt.net import recv_nowait, source_allowed
+from hil.rt.overload import CUTOFF, OV_ADVANCE, overload_update
+from hil.rt.pacing import tick_start_ns, wait_until
+from hil.safety import CAUSE_KILL, CAUSE_OVERLOAD, latch_external
+
+# ctl words (int64)
+CTL_STOP = 0  # set by Python: leave the loop at the next tick
+CTL_KILL = 1  # set by Python (operator kill): cut off now
+CTL_TICKS = 2  # ticks executed so far
+CTL_K = 3  # index of the last executed tick
+CTL_RX = 4  # datagrams received (any source, any content)
+CTL_RX_DENIED = 5  # datagrams from a source not on the allowlist
+CTL_REC_FULL = 6  # accepted datagrams not recorded (recorder full)
+CTL_CUT_K = 7  # tick of the cut-off, -1 none
+CTL_N_REC = 8  # accepted datagrams recorded
+CTL_N_EV = 9  # events recorded
+CTL_N = 12
+
+# event records (int64[n, 3]: tick, kind, value) replay needs besides the datagrams
+EV_CUT_BEFORE_TICK = 1  # latched before the tick ran (operator kill)
+EV_CUT_AFTER_TICK = 2  # latched after the tick ran (timing overload)
+
+
+@njit(cache=True, nogil=True)
+def rt_loop(n_ticks: int, period_ns: int, t0_ns: int, strategy: int, margin_ns: int,
+            after_cut_ticks: int, fd: int, rxbuf: np.ndarray, addr: np.ndarray,
+            addrlen: np.ndarray, allow: np.ndarray, ctl: np.ndarray,
+            want: np.ndarray, vstate: np.ndarray, pos_bound: float, vcount: np.ndarray,
+            pose: np.ndarray, rt: np.ndarray, fp: np.ndarray, fs: np.ndarray, est: np.ndarray,
+            coef: np.ndarray, knots: np.ndarray, ref: np.ndarray, cp: np.ndarray,
+            cs: np.ndarray, cwork: np.ndarray, wrench: np.ndarray, diag: np.ndarray,
+            sp: np.ndarray, ss: np.ndarray, mode: int, dp: np.ndarray, dstate: np.ndarray,
+            volts: np.ndarray, codes: np.ndarray, ring: np.ndarray, px_none: np.ndarray,
+            log: np.ndarray, rec_tick: np.ndarray, rec_len: np.ndarray, rec_bytes: np.ndarray,
+            events: np.ndarray, h_wake: np.ndarray, h_tet: np.ndarray, h_age: np.ndarray,
+            ov: np.ndarray, dt: float) -> int:
+    """Run up to ``n_ticks`` paced ticks; returns the number of log rows written.
+
+    Leaves ``after_cut_ticks`` ticks after a cut-off (outputs safe, the bias ramping
+    down), then returns. ``log`` gets one row per executed tick (t = k*dt, so skipped
+    ticks show as gaps in t).
+    """
+    k = 0
+    j = 0
+    n_rec = 0
+    n_ev = 0
+    cut_left = -1
+    rx_pending_ns = 0
+    max_len = rxbuf.shape[0]
+    while k < n_ticks and j < log.shape[0]:
+        if ctl[CTL_STOP] != 0:
+            break
+        sched = tick_start_ns(t0_ns, k, period_ns)
+        start = wait_until(sched, strategy, margin_ns)
+        pose_new = False
+        while True:
+            nb = recv_nowait(fd, rxbuf, addr, addrlen)
+            if nb < 0:
+                break
+            ctl[CTL_RX] += 1
+            t_rx = monotonic_ns()
+            ok = source_allowed(addr, allow)
+            if not ok:
+                ctl[CTL_RX_DENIED] += 1
+            if ingest_datagram(rxbuf, nb, ok, want, vstate, pos_bound, vcount, pose, rt):
+                pose_new = True
+                rx_pending_ns = t_rx
+                if n_rec < rec_tick.shape[0]:
+                    rec_tick[n_rec] = k
+                    m = nb if nb < max_len else max_len
+                    rec_len[n_rec] = m
+                    for b in range(m):
+                        rec_bytes[n_rec, b] = rxbuf[b]
+                    n_rec += 1
+                else:
+                    ctl[CTL_REC_FULL] += 1
+        if ctl[CTL_KILL] != 0 and ss[0] == 0:
+            latch_external(ss, CAUSE_KILL, k)
+            if n_ev < events.shape[0]:
+                events[n_ev, 0] = k
+                events[n_ev, 1] = EV_CUT_BEFORE_TICK
+                events[n_ev, 2] = CAUSE_KILL
+                n_ev += 1
+        cause = runtime_tick(k, dt, pose_new, pose, rt, fp, fs, est, coef, knots, ref, cp, cs,
+                             cwork, wrench, diag, sp, ss, 0, mode, dp, dstate, volts, codes,
+                             ring, px_none, log[j])
+        if pose_new:
+            hist_record(h_age, monotonic_ns() - rx_pending_ns)
+        j += 1
+        end = monotonic_ns()
+        hist_record(h_wake, start - sched)
+        hist_record(h_tet, end - start)
+        ctl[CTL_TICKS] = j
+        ctl[CTL_K] = k
+        act = overload_update(ov, sched, start, end, period_ns)
+        if act == CUTOFF and ss[0] == 0:
+            latch_external(ss, CAUSE_OVERLOAD, k)
+            if n_ev < events.shape[0]:
+                events[n_ev, 0] = k
+                events[n_ev, 1] = EV_CUT_AFTER_TICK
+                events[n_ev, 2] = CAUSE_OVERLOAD
+                n_ev += 1
+        if cause != 0 and cut_left < 0:
+            cut_left = after_cut_ticks
+            ctl[CTL_CUT_K] = k
+        if cut_left >= 0:
+            if cut_left == 0:
+                break
+            cut_left -= 1
+        adv = ov[OV_ADVANCE]
+        k += adv if adv > 0 else 1
+    ctl[CTL_N_REC] = n_rec
+    ctl[CTL_N_EV] = n_ev
+    return j
+
+
+@njit(cache=True)
+def replay_ticks(ticks: np.ndarray, rec_tick: np.ndarray, rec_len: np.ndarray,
+                 rec_bytes: np.ndarray, events: np.ndarray, n_events: int,
+                 want: np.ndarray, vstate: np.ndarray, pos_bound: float, vcount: np.ndarray,
+                 pose: np.ndarray, rt: np.ndarray, fp: np.ndarray, fs: np.ndarray,
+                 est: np.ndarray, coef: np.ndarray, knots: np.ndarray, ref: np.ndarray,
+                 cp: np.ndarray, cs: np.ndarray, cwork: np.ndarray, wrench: np.ndarray,
+                 diag: np.ndarray, sp: np.ndarray, ss: np.ndarray, mode: int, dp: np.ndarray,
+                 dstate: np.ndarray, volts: np.ndarray, codes: np.ndarray, ring: np.ndarray,
+                 px_none: np.ndarray, rxbuf: np.ndarray, log: np.ndarray,
+                 dt: float) -> int:
+    """Re-run the recorded ticks offline: the same datagrams at the same ticks.
+
+    No clock, no socket: what made the real-time run non-deterministic (arrival times,
+    overruns, operator commands) is in the recording, so the kernel's outputs must
+    come out bit for bit identical. Returns rows written.
+    """
+    r = 0
+    e = 0
+    for j in range(ticks.shape[0]):
+        k = ticks[j]
+        pose_new = False
+        while r < rec_tick.shape[0] and rec_tick[r] == k:
+            m = rec_len[r]
+            for b in range(m):
+                rxbuf[b] = rec_bytes[r, b]
+            if ingest_datagram(rxbuf, m, True, want, vstate, pos_bound, vcount, pose, rt):
+                pose_new = True
+            r += 1
+        e0 = e
+        while e < n_events and events[e, 0] == k:
+            if events[e, 1] == EV_CUT_BEFORE_TICK and ss[0] == 0:
+                latch_external(ss, events[e, 2], k)
+            e += 1
+        runtime_tick(k, dt, pose_new, pose, rt, fp, fs, est, coef, knots, ref, cp, cs, cwork,
+                     wrench, diag, sp, ss, 0, mode, dp, dstate, volts, codes, ring, px_none,
+                     log[j])
+        for i in range(e0, e):
+            if events[i, 1] == EV_CUT_AFTER_TICK and ss[0] == 0:
+                latch_external(ss, events[i, 2], k)
+    return ticks.shape[0]
