@@ -1,0 +1,266 @@
+"""CanDac backend: lifecycle over a virtual bus, the error path, cut-off ``driver-error``."""
+
+from __future__ import annotations
+
+import itertools
+import time
+
+import can
+import numpy as np
+import pytest
+from numba import njit
+
+from drivers.dac import can_protocol as P
+from drivers.dac import registry, ring
+from drivers.dac.base import DacCapabilities, LifecycleState
+from drivers.dac.can import CAN_ERR_BUSOFF, CanDac, driver_failed, publish_setpoint
+from firmware_sim.can_board import CanBoard
+from hil import drive as D
+from hil.estimator import ES_N, ES_R
+from hil.safety import (
+    CAUSE_DRIVER_ERROR,
+    CAUSE_NAMES,
+    SS_LAST_POSE_TICK,
+    latch_external,
+    safety_params,
+    safety_state,
+    supervise,
+)
+
+S = LifecycleState
+CFG = {
+    "sim": {"dt_s": 1e-4, "robot_seed": 0},
+    "robot": {
+        "mass_kg": 80e-6,
+        "gravity_m_s2": 9.81,
+        "thrust_max_m_s2": 15.7,
+        "torque_max_N_m": [1.0e-6, 1.0e-6, 0.3e-6],
+        "unknowns_from": "seed",
+    },
+    "safety": {
+        "stale_pose_s": 0.05, "volume_min_m": [-0.15, -0.15, -0.02],
+        "volume_max_m": [0.15, 0.15, 0.30], "tilt_max_deg": 60.0, "rate_max_rad_s": 40.0,
+        "max_flight_s": 60.0,
+    },
+}
+DP = D.DriveParams.from_config(CFG)
+HOVER = np.array([9.81, -0.2e-6, 0.15e-6, -0.05e-6])
+_chan = itertools.count()
+
+
+class Rig:
+    """Runtime drive synthesis + CanDac (lockstep poll) + board on one virtual channel."""
+
+    def __init__(self, board_bus_kw: dict | None = None, **dac_kw) -> None:
+        self.ch = f"dac-{next(_chan)}"
+        self.board = CanBoard(DP, bus=can.Bus(interface="virtual", channel=self.ch,
+                                               **(board_bus_kw or {})))
+        self.drv = CanDac(channel=self.ch, threaded=False, **dac_kw)
+        self.p = DP.to_array()
+        self.s = D.init_drive_state()
+        self.s[D.S_BIAS] = DP.bias_V
+        self.volts, self.codes = np.zeros(3), np.zeros(3, np.int64)
+        self.raw = np.zeros(P.N_RAW, np.int64)
+        self.k = 0
+
+    def start(self) -> Rig:
+        self.drv.configure().arm()
+        self.board.step(0)
+        self.board.airborne_start()
+        return self
+
+    def chunk(self, w=HOVER, armed: int = 1) -> None:
+        """One 1 ms chunk the way lockstep runs it: board steps, 10 ticks, drain."""
+        self.board.step(10)
+        for _ in range(10):
+            D.drive_tick(self.p, self.s, w, self.k, armed, self.volts, self.codes)
+            ring.dac_write(self.drv.out_buf, self.codes, self.k)
+            publish_setpoint(self.drv.param_buf, self.s, self.k, self.raw)
+            self.k += 1
+        self.drv.poll()
+
+    def close(self) -> None:
+        self.drv.close()
+        self.board.close()
+        self.board.bus.shutdown()
+
+
+@pytest.fixture
+def rig():
+    r = Rig()
+    yield r
+    r.close()
+
+
+def test_lifecycle_and_setpoints_reach_the_board(rig):
+    assert rig.drv.state is S.UNCONFIGURED
+    rig.start()
+    assert rig.drv.state is S.ACTIVE and rig.board.state == P.ST_ARMED
+    for _ in range(50):
+        rig.chunk()
+    rig.board.step(0)  # the board takes the last frame at its next step
+    assert rig.drv.sent == 50 and rig.board.rx_ok == 50 and rig.board.rx_reject == 0
+    assert rig.drv.status.state == P.ST_ARMED and rig.drv.error == 0
+    want = [P.quantize(i, rig.s[j]) * P.SP_SCALE[i] for i, j in enumerate((0, 1, 2, 3, 8))]
+    assert rig.board.setpoint() == pytest.approx(want, abs=1e-12)
+    rig.drv.safe()  # disarm frame + zero setpoint
+    rig.board.step(10)
+    assert rig.board.state == P.ST_DISARMED and rig.board.out_buf[ring.H_ARMED] == 0
+    assert rig.drv.state is S.INACTIVE
+    rig.drv.close()
+    assert rig.drv.state is S.FINALIZED and rig.drv.bus is None
+
+
+def test_registry_line_and_config(monkeypatch):
+    monkeypatch.setitem(registry.BUILTIN_BACKENDS, "can", "drivers.dac.can:CanDac")
+    caps = DacCapabilities()
+    drv = registry.create("can", capabilities=caps, n_slots=64, channel="reg", threaded=False)
+    assert isinstance(drv, CanDac) and drv.every_ticks == 10 and drv.rate_hz == 1000.0
+    cfg = {**CFG, "dac": {"range_V": [0.0, 3.0], "resolution_bits": 16, "max_rate_hz": 1e4},
+           "can": {"rate_hz": 2000.0, "channel": "cfg"}}
+    d2 = CanDac.from_config(cfg, threaded=False)
+    assert d2.every_ticks == 5 and d2.channel == "cfg"
+    with pytest.raises(ValueError, match="udp_multicast"):
+        CanDac(interface="udp_multicast")
+
+
+def test_bus_off_error_frame_goes_to_error_and_sets_the_word(rig):
+    rig.start()
+    for _ in range(5):
+        rig.chunk()
+    # the controller reports bus-off (SocketCAN error frame class CAN_ERR_BUSOFF)
+    rig.board.bus.send(can.Message(is_error_frame=True, arbitration_id=CAN_ERR_BUSOFF, dlc=8))
+    assert not driver_failed(rig.drv.out_buf)
+    rig.chunk()
+    assert rig.drv.state is S.ERROR and "bus-off" in rig.drv.last_error
+    assert rig.drv.error & P.ERR_BUS_OFF and driver_failed(rig.drv.out_buf)
+    assert driver_failed(rig.drv.param_buf)
+    # safe() ran: both rings disarmed, and the board got DISARM
+    assert rig.drv.out_buf[ring.H_ARMED] == 0 and rig.drv.param_buf[ring.H_ARMED] == 0
+    rig.board.step(10)
+    assert rig.board.state == P.ST_DISARMED and rig.board.out_buf[ring.H_ARMED] == 0
+    assert rig.drv.poll() == 0  # the drain stays down
+    rig.drv.reset()
+    assert rig.drv.state is S.UNCONFIGURED and rig.drv.error == 0
+
+
+def test_transmit_buffer_full_goes_to_error():
+    r = Rig(board_bus_kw={"rx_queue_size": 4}, tx_error_limit=3)
+    try:
+        r.start()
+        r.board.step(10)
+        r.drv.poll()
+        # the board stops reading: its queue fills, send(timeout=0) raises CanOperationError
+        for _ in range(20):
+            for _ in range(10):
+                D.drive_tick(r.p, r.s, HOVER, r.k, 1, r.volts, r.codes)
+                ring.dac_write(r.drv.out_buf, r.codes, r.k)
+                publish_setpoint(r.drv.param_buf, r.s, r.k, r.raw)
+                r.k += 1
+            r.drv.poll()
+            if r.drv.state is S.ERROR:
+                break
+        assert r.drv.state is S.ERROR and r.drv.error & P.ERR_TX
+        assert r.drv.tx_failed >= 3 and "sends failed" in r.drv.last_error
+        assert r.drv.out_buf[ring.H_ARMED] == 0
+        # the DISARM could not get through either: the board's watchdog makes it safe
+        r.board.bus.queue.queue.clear()
+        r.board.step(100)
+        assert r.board.state == P.ST_FAULT and r.board.out_buf[ring.H_ARMED] == 0
+    finally:
+        r.close()
+
+
+def test_closed_bus_and_lost_heartbeat_go_to_error(rig):
+    rig.start()
+    rig.chunk()
+    rig.drv.bus.shutdown()  # the interface went away under us
+    rig.chunk()
+    assert rig.drv.state is S.ERROR and rig.drv.error & P.ERR_BUS
+    r = Rig()
+    try:
+        r.start()
+        for _ in range(3):
+            r.chunk()
+        for _ in range(60):  # the board hangs: no STATUS for 60 ms > 50 ms timeout
+            for _ in range(10):
+                ring.dac_write(r.drv.out_buf, r.codes, r.k)
+                r.k += 1
+            r.drv.poll()
+        assert r.drv.state is S.ERROR and r.drv.error == P.ERR_BOARD_LOST
+    finally:
+        r.close()
+
+
+def test_board_watchdog_fault_goes_to_error(rig):
+    rig.start()
+    rig.chunk()
+    for _ in range(8):  # the drain stalls (no poll) while the board keeps time
+        rig.board.step(10)
+    rig.drv.poll()
+    assert rig.drv.state is S.ERROR and rig.drv.error & P.ERR_BOARD_FAULT
+    assert rig.drv.board_faults.get("watchdog") == 1
+
+
+def test_tick_cut_off_disarms_the_board(rig):
+    rig.start()
+    for _ in range(5):
+        rig.chunk()
+    ring.write_safe(rig.drv.out_buf, rig.k)  # what the kernel does on a cut-off
+    rig.drv.poll()
+    rig.board.step(10)
+    assert rig.drv.state is S.INACTIVE and rig.board.state == P.ST_DISARMED
+    assert rig.drv.error == 0
+
+
+@njit(cache=True)
+def _tick_safety(ring_buf, sp, ss, k, est, wrench) -> int:
+    """What runtime_tick must do: driver check, then the supervisor (see the report)."""
+    if driver_failed(ring_buf):
+        latch_external(ss, CAUSE_DRIVER_ERROR, k)
+    ss[SS_LAST_POSE_TICK] = k
+    return supervise(sp, ss, k, 0, est, wrench)
+
+
+def test_bus_error_during_flight_cuts_off_with_driver_error(rig):
+    rig.start()
+    sp, ss = safety_params(CFG, DP.dt, 10.0), safety_state()
+    est = np.zeros(ES_N)
+    est[ES_R : ES_R + 9] = np.eye(3).ravel()
+    est[2] = 0.1
+    causes = []
+    for c in range(20):
+        if c == 10:
+            rig.board.bus.send(can.Message(is_error_frame=True, arbitration_id=CAN_ERR_BUSOFF))
+        w = HOVER.copy()
+        causes.append(_tick_safety(rig.drv.out_buf, sp, ss, rig.k, est, w))
+        rig.chunk(w, armed=1 if causes[-1] == 0 else 0)
+    assert causes[:11] == [0] * 11
+    assert set(causes[11:]) == {CAUSE_DRIVER_ERROR} and CAUSE_NAMES[causes[-1]] == "driver-error"
+
+
+def test_threaded_drain_against_threaded_board():
+    ch = f"dac-{next(_chan)}"
+    board = CanBoard(DP, channel=ch)
+    drv = CanDac(channel=ch, threaded=True, poll_s=2e-4)
+    p, s = DP.to_array(), D.init_drive_state()
+    volts, codes, raw = np.zeros(3), np.zeros(3, np.int64), np.zeros(5, np.int64)
+    try:
+        board.start(period_s=5e-4)
+        drv.configure().arm()
+        t0 = time.monotonic()
+        k = 0
+        while (el := time.monotonic() - t0) < 0.3:  # a Python stand-in for the 10 kHz tick
+            while k < el / DP.dt:
+                D.drive_tick(p, s, HOVER, k, 1, volts, codes)
+                ring.dac_write(drv.out_buf, codes, k)
+                publish_setpoint(drv.param_buf, s, k, raw)
+                k += 1
+            time.sleep(2e-4)
+        assert drv.state is S.ACTIVE and drv.error == 0, drv.last_error
+        assert drv.sent > 200 and board.rx_ok > 200 and board.rx_reject == 0
+        assert drv.status is not None and drv.status.state == P.ST_ARMED
+    finally:
+        drv.close()
+        board.close()
+    assert drv.state is S.FINALIZED
