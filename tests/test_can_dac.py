@@ -258,7 +258,8 @@ def test_threaded_drain_against_threaded_board():
                 k += 1
             time.sleep(2e-4)
         assert drv.state is S.ACTIVE and drv.error == 0, drv.last_error
-        assert drv.sent > 200 and board.rx_ok > 200 and board.rx_reject == 0
+        # only the freshest setpoint is sent: under GIL contention some are superseded
+        assert drv.sent > 50 and board.rx_ok >= drv.sent - 2 and board.rx_reject == 0
         assert drv.status is not None and drv.status.state == P.ST_ARMED
     finally:
         drv.close()
