@@ -62,7 +62,7 @@ def world_loop(n_ticks: int, period_ns: int, t0_ns: int, strategy: int, margin_n
                truth: np.ndarray, pp: np.ndarray, px: np.ndarray, pwork: np.ndarray,
                u: np.ndarray, emu, epos: np.ndarray, erot: np.ndarray, evis: np.ndarray,
                wclock: np.ndarray, dgram: np.ndarray, wring: np.ndarray, cursor: np.ndarray,
-               got: np.ndarray, ap: np.ndarray, ast: np.ndarray, vamp: np.ndarray,
+               got: np.ndarray, got2: np.ndarray, ap: np.ndarray, ast: np.ndarray, vamp: np.ndarray,
                actp: np.ndarray, acts: np.ndarray, rec: np.ndarray,
                zero_wrench: np.ndarray) -> int:
     """Run the world's paced ticks until ``n_ticks`` or a stop request; returns ticks run."""
@@ -73,8 +73,8 @@ def world_loop(n_ticks: int, period_ns: int, t0_ns: int, strategy: int, margin_n
             break
         wait_until(tick_start_ns(t0_ns, k, period_ns) + half, strategy, margin_ns)
         t = k * dt
-        r = world_actuators(k, mode, zero_wrench, wring, cursor, got, ap, ast, vamp, actp,
-                            acts, rec, u)
+        r = world_actuators(k, mode, zero_wrench, wring, cursor, got, got2, ap, ast, vamp,
+                            actp, acts, rec, u)
         if r == READ_EMPTY:
             wc[WC_EMPTY] += 1
         plant_step(pp, px, u, t, dt, pwork)
@@ -146,8 +146,8 @@ def main(argv: list[str] | None = None) -> int:
                           views["wc"], views["truth"], w["pp"], w["px"], w["pwork"], w["u"],
                           w["emu"], w["epos"], w["erot"], w["evis"], w["wclock"],
                           np.zeros(2048, np.uint8),
-                          w["world_ring"], w["cursor"], w["got"], w["ap"], w["ast"], w["vamp"],
-                          w["actp"], w["acts"], w["rec"], zero)
+                          w["world_ring"], w["cursor"], w["got"], w["got2"], w["ap"],
+                          w["ast"], w["vamp"], w["actp"], w["acts"], w["rec"], zero)
 
     call(0, 0)  # compile (or load from cache) before saying ready
     wc[WC_PID] = os.getpid()

@@ -98,7 +98,7 @@ def build_world(cfg: dict, flight: Flight, unknowns: RobotUnknowns, estimates: d
         u=np.zeros(4), emu=emulator_from_config(cfg["vicon"], int(cfg["sim"]["seed"])),
         epos=np.zeros((1, 3)), erot=np.zeros((1, 3, 3)), evis=np.ones(1, np.bool_),
         wclock=np.zeros(2), world_ring=world_ring, cursor=dac_ring.new_cursor(),
-        got=np.zeros(3, np.int64), ap=amplifier_params_from_config(cfg),
+        got=np.zeros(3, np.int64), got2=np.zeros(3, np.int64), ap=amplifier_params_from_config(cfg),
         ast=init_amplifier_state(3), vamp=np.zeros(3), actp=actuation_params_from_config(cfg),
         rec=np.zeros(5),
     )

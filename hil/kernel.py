@@ -157,17 +157,29 @@ def runtime_tick(k: int, dt: float, pose_new: bool, pose: np.ndarray, rt: np.nda
 
 @njit(cache=True)
 def world_actuators(k: int, mode: int, wrench: np.ndarray, ring: np.ndarray,
-                    cursor: np.ndarray, got: np.ndarray, ap: np.ndarray, ast: np.ndarray,
-                    vamp: np.ndarray, actp: np.ndarray, acts: np.ndarray, rec: np.ndarray,
-                    u: np.ndarray) -> int:
+                    cursor: np.ndarray, got: np.ndarray, got2: np.ndarray, ap: np.ndarray,
+                    ast: np.ndarray, vamp: np.ndarray, actp: np.ndarray, acts: np.ndarray,
+                    rec: np.ndarray, u: np.ndarray) -> int:
     """What reaches the plant: the wrench itself, or what the DAC codes physically produce.
 
-    Returns the ring read's result (a tick stamp, READ_EMPTY or READ_DISARMED), 0 in
+    The DAC is sampled as a real one is: the newest sample published by now counts,
+    older unread ones are superseded, so a runtime that fell behind and caught up
+    leaves no backlog (no added latency). ``got2`` is scratch for draining. Returns
+    the read's result (the sample's tick stamp, READ_EMPTY or READ_DISARMED), 0 in
     wrench mode. An empty read is not a fresh update: the amplifier holds, and its
     watchdog counts towards zeroing the outputs.
     """
     if mode == MODE_VOLTS:
         r = ring_read(ring, cursor, got)
+        while r >= 0:
+            nxt = ring_read(ring, cursor, got2)
+            if nxt == READ_EMPTY:
+                break
+            r = nxt  # a newer sample, or READ_DISARMED with the safe codes
+            for i in range(got.shape[0]):
+                got[i] = got2[i]
+            if nxt < 0:
+                break
         amp_step(ap, ast, got, 0 if r == READ_EMPTY else 1, vamp)
         actuation_step(actp, acts, vamp, k, u, rec)
         return r
@@ -199,8 +211,8 @@ def run_lockstep(k0: int, n_ticks: int, dt: float, mode: int,
                  diag: np.ndarray, sp: np.ndarray, ss: np.ndarray, k_start: int,
                  dp: np.ndarray, dstate: np.ndarray, volts: np.ndarray, codes: np.ndarray,
                  ring: np.ndarray, wring: np.ndarray, cursor: np.ndarray, got: np.ndarray,
-                 ap: np.ndarray, ast: np.ndarray, vamp: np.ndarray, actp: np.ndarray,
-                 acts: np.ndarray, rec: np.ndarray, log: np.ndarray) -> int:
+                 got2: np.ndarray, ap: np.ndarray, ast: np.ndarray, vamp: np.ndarray,
+                 actp: np.ndarray, acts: np.ndarray, rec: np.ndarray, log: np.ndarray) -> int:
     """Run ``n_ticks`` ticks from ``k0``; returns ticks executed (stops after a cut-off).
 
     ``ring`` is the DAC driver's output ring the runtime writes; ``wring`` the one the
@@ -231,7 +243,8 @@ def run_lockstep(k0: int, n_ticks: int, dt: float, mode: int,
                              codes, ring, px, log[j])
         if cause != 0 and mode == MODE_VOLTS:
             write_safe(ring, k)
-        world_actuators(k, mode, wrench, wring, cursor, got, ap, ast, vamp, actp, acts, rec, u)
+        world_actuators(k, mode, wrench, wring, cursor, got, got2, ap, ast, vamp, actp, acts,
+                        rec, u)
         plant_step(pp, px, u, t, dt, pwork)
         if cause != 0:
             return j + 1

@@ -35,7 +35,8 @@ _ARGS = (
     "pp", "px", "pwork", "u", "emu", "epos", "erot", "evis", "wclock", "dgram", "want",
     "vstate", "pos_bound", "vcount", "pose", "rt", "fp", "fs", "est", "coef", "knots", "ref",
     "cp", "cs", "cwork", "wrench", "diag", "sp", "ss", "k_start", "dp", "dstate", "volts",
-    "codes", "ring", "world_ring", "cursor", "got", "ap", "ast", "vamp", "actp", "acts", "rec",
+    "codes", "ring", "world_ring", "cursor", "got", "got2", "ap", "ast", "vamp", "actp", "acts",
+    "rec",
 )
 
 

@@ -357,8 +357,13 @@ def save_recording(path: str | Path, cfg: dict, flight: Flight, estimates: dict 
     """One file with everything replay needs: config, flight, rows, datagrams, events."""
     p = Path(path)
     p.parent.mkdir(parents=True, exist_ok=True)
+    from hil.replay import content_digest
+
     meta = {"config": cfg, "flight": str(flight.source), "estimates": estimates,
-            "summary": result.summary, "format": "robobee-hil realtime recording v1"}
+            "summary": result.summary, "format": "robobee-hil realtime recording v1",
+            "sha256": content_digest(result.rows, result.recording["tick"],
+                                     result.recording["len"], result.recording["bytes"],
+                                     result.recording["events"])}
     tmp = p.with_name(p.name + ".part")
     with tmp.open("wb") as fh:
         np.savez(fh, rows=result.rows, rec_tick=result.recording["tick"],

@@ -10,6 +10,7 @@ same rows to the last bit; the first row that differs is reported.
 
 from __future__ import annotations
 
+import hashlib
 import json
 from dataclasses import dataclass
 from pathlib import Path
@@ -35,6 +36,16 @@ class ReplayReport:
     first_diff_t_s: float | None
     fields: list[str]
     message: str
+
+
+def content_digest(*arrays: np.ndarray) -> str:
+    """sha256 over the recording's arrays (shape, dtype and bytes of each)."""
+    h = hashlib.sha256()
+    for a in arrays:
+        a = np.ascontiguousarray(a)
+        h.update(f"{a.dtype.str}{a.shape}".encode())
+        h.update(a.tobytes())
+    return h.hexdigest()
 
 
 def load_recording(path: str | Path) -> dict:
@@ -81,7 +92,15 @@ def replay(data: dict) -> tuple[np.ndarray, ReplayReport]:
                  r["cp"], r["cs"], r["cwork"], r["wrench"], r["diag"], r["sp"], r["ss"],
                  r["mode"], r["dp"], r["dstate"], r["volts"], r["codes"], r["ring"],
                  np.zeros(32), rxbuf, out, dt)
-    return out, compare(rows, out, dt)
+    rep = compare(rows, out, dt)
+    want = meta.get("sha256")
+    got = content_digest(rows, data["rec_tick"], data["rec_len"], data["rec_bytes"],
+                         data["events"])
+    if want != got:
+        rep.identical = False
+        rep.message = ("TAMPERED: the recording's content does not match its sha256; "
+                       + rep.message)
+    return out, rep
 
 
 def compare(recorded: np.ndarray, replayed: np.ndarray, dt: float) -> ReplayReport:

@@ -1,0 +1,109 @@
+"""Real-time HIL on the loopback world: accuracy, clean shutdown, replay, signals.
+
+These run the real 10 kHz loop against the world process on this machine, so they
+assert behaviour (accuracy against lockstep, outputs safe, no orphan, bit-exact
+replay) with generous bounds, never tight timing figures: those belong to hil-bench.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+
+from hil.config import load_config
+from hil.flight import load_flight
+from hil.lockstep import fly
+from hil.realtime import fly_realtime, save_recording
+from hil.replay import load_recording, replay
+
+# No SCHED_FIFO, no cut-off on timing overload: on a shared 2-core CI machine a timing
+# cut-off would be luck, not behaviour (the overload policy has its own tests with
+# synthetic timestamps in tests/test_rt_overload.py).
+RT_SETTINGS = ["executive.fifo_priority=0", "executive.mlockall=false",
+               'executive.strategy="hybrid"', "vicon.port=0",
+               "executive.overload_max_consecutive=0", "executive.overload_rate_window_ticks=0"]
+
+
+@pytest.fixture(scope="module")
+def rt_flight(tmp_path_factory):
+    cfg = load_config(overrides=RT_SETTINGS)
+    flight = load_flight("hover")
+    res = fly_realtime(cfg, flight, None, duration_s=5.0)
+    path = tmp_path_factory.mktemp("rt") / "hover.npz"
+    save_recording(path, cfg, flight, None, res)
+    return cfg, flight, res, path
+
+
+def test_realtime_hover_holds_lockstep_accuracy(rt_flight):
+    cfg, flight, res, _ = rt_flight
+    s = res.summary
+    assert s["cutoff"] is None
+    lock = fly(cfg, flight, None, duration_s=5.0).summary
+    for ax in "xyz":
+        # within 20 % of the lockstep flight (plus 0.01 cm: the mocap's static bias floor)
+        assert s["rms_cm"][ax] <= 1.2 * lock["rms_cm"][ax] + 0.01, (ax, s["rms_cm"], lock)
+        assert s["rms_cm"][ax] <= flight.paper_rms_cm["xyz".index(ax)]
+    assert s["ticks"] > 0.9 * 50_000
+    assert s["datagrams"]["received"] > 0.9 * 2500
+    assert s["pose_age_us"]["count"] > 0
+
+
+def test_realtime_shuts_down_cleanly(rt_flight):
+    _, _, res, _ = rt_flight
+    assert res.summary["outputs_safe"] is True
+    assert res.summary["world_died"] is None
+    out = subprocess.run(["pgrep", "-f", "firmware_sim.world"], capture_output=True, text=True)
+    mine = [p for p in out.stdout.split() if int(p) != os.getpid()]
+    assert mine == [], f"orphan world processes: {mine}"
+
+
+def test_replay_reproduces_bit_for_bit_and_detects_tampering(rt_flight, tmp_path):
+    _, _, res, path = rt_flight
+    data = load_recording(path)
+    rows, rep = replay(data)
+    assert rep.identical, rep.message
+    assert np.array_equal(rows.view(np.uint64), res.rows.view(np.uint64))
+    # a changed datagram byte (inside the position) changes the outputs
+    data2 = load_recording(path)
+    data2["rec_bytes"][len(data2["rec_bytes"]) // 2, 33] ^= 0x40
+    _, rep2 = replay(data2)
+    assert not rep2.identical and "wrench" in rep2.fields or "TAMPERED" in rep2.message
+    # any edit of the file's content is caught by its digest even when it changes nothing
+    data3 = load_recording(path)
+    data3["rec_bytes"][0, 30] ^= 0x01  # a NUL padding byte of the object name
+    _, rep3 = replay(data3)
+    assert not rep3.identical and "TAMPERED" in rep3.message
+
+
+def test_sigterm_mid_flight_exits_zero_with_outputs_safe(tmp_path):
+    js = tmp_path / "s.json"
+    log = tmp_path / "s.npz"
+    cmd = [sys.executable, "-m", "hil.cli.run", "--flight", "hover", "--duration", "20",
+           "--estimates", "none", "--json", str(js), "--log", str(log), "--quiet"]
+    for s in RT_SETTINGS:
+        cmd += ["--set", s]
+    proc = subprocess.Popen(cmd)
+    deadline = time.monotonic() + 120
+    # wait until the flight is under way (the world has started), then SIGTERM
+    while time.monotonic() < deadline:
+        out = subprocess.run(["pgrep", "-f", "firmware_sim.world"], capture_output=True,
+                             text=True)
+        if out.stdout.strip():
+            break
+        time.sleep(0.2)
+    time.sleep(2.0)
+    proc.send_signal(signal.SIGTERM)
+    assert proc.wait(timeout=60) == 0
+    s = json.loads(js.read_text())
+    assert s["signal"] == "SIGTERM"
+    assert s["outputs_safe"] is True
+    assert 0 < s["ticks"] < 200_000
+    rows, rep = replay(load_recording(log))
+    assert rep.identical and len(rows) == s["ticks"]
