@@ -150,6 +150,9 @@ def main(argv: list[str] | None = None) -> int:
                           w["ast"], w["vamp"], w["actp"], w["acts"], w["rec"], zero)
 
     call(0, 0)  # compile (or load from cache) before saying ready
+    prio = int(spec.get("fifo_priority", 0))
+    # physics must not be starved by the rest of the machine either: its loop thread
+    # runs SCHED_FIFO one level below the runtime's (see run() below)
     wc[WC_PID] = os.getpid()
     wc[WC_READY] = 1
     parent = os.getppid()
@@ -160,8 +163,14 @@ def main(argv: list[str] | None = None) -> int:
         time.sleep(0.001)
     result: list[int] = []
     t0 = int(wc[WC_T0])
-    th = threading.Thread(target=lambda: result.append(call(int(spec["n_ticks"]), t0)),
-                          daemon=True)
+    def run() -> None:
+        if prio > 0:  # SCHED_FIFO applies per thread: the loop thread needs it
+            from hil.rt.sched import RealtimeSetup
+
+            RealtimeSetup(fifo_priority=prio, timer_slack_ns=1).apply()
+        result.append(call(int(spec["n_ticks"]), t0))
+
+    th = threading.Thread(target=run, daemon=True)
     th.start()
     orphaned_at = None
     while th.is_alive():

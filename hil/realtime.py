@@ -200,7 +200,8 @@ def fly_realtime(cfg: dict, flight: Flight, estimates: dict | None = None,
                     "unknowns": unknowns_from_config(cfg).as_dict(), "ring": drv.endpoint.name,
                     "wc": wc_shm.name, "truth": tr_shm.name, "n_ticks": truth.shape[0],
                     "dest_host": "127.0.0.1", "dest_port": port, "strategy": e["strategy"],
-                    "margin_ns": margin}
+                    "margin_ns": margin,
+                    "fifo_priority": max(0, int(e["fifo_priority"]) - 1)}
             fd, spec_file = tempfile.mkstemp(prefix="hil-world-", suffix=".json")
             with os.fdopen(fd, "w") as fh:
                 json.dump(spec, fh)

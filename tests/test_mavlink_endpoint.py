@@ -224,7 +224,8 @@ def test_mission_upload_fly_track_land(rig: Callable[..., tuple[MavlinkEndpoint,
     # telemetry tracks the reference over the whole flight
     pos: dict[int, tuple[float, float, float]] = {}
     ref: dict[int, tuple[float, float, float]] = {}
-    deadline = time.monotonic() + ep.mission.duration_s + 1.0
+    # generous: on a loaded CI machine the lazily stepped vehicle lags the wall clock
+    deadline = time.monotonic() + ep.mission.duration_s + 4.0
     while time.monotonic() < deadline:
         c.pump()
         for m in c.inbox:

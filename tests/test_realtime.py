@@ -23,10 +23,12 @@ from hil.lockstep import fly
 from hil.realtime import fly_realtime, save_recording
 from hil.replay import load_recording, replay
 
-# No SCHED_FIFO, no cut-off on timing overload: on a shared 2-core CI machine a timing
-# cut-off would be luck, not behaviour (the overload policy has its own tests with
-# synthetic timestamps in tests/test_rt_overload.py).
-RT_SETTINGS = ["executive.fifo_priority=0", "executive.mlockall=false",
+# SCHED_FIFO where permitted (hybrid pacing sleeps most of each period, so it cannot
+# starve the machine), and no cut-off on timing overload: on a shared 2-core CI machine
+# a timing cut-off would be luck, not behaviour (the overload policy has its own tests
+# with synthetic timestamps in tests/test_rt_overload.py).
+FIFO = 50 if os.geteuid() == 0 else 0
+RT_SETTINGS = [f"executive.fifo_priority={FIFO}", "executive.mlockall=false",
                'executive.strategy="hybrid"', "vicon.port=0",
                "executive.overload_max_consecutive=0", "executive.overload_rate_window_ticks=0"]
 
