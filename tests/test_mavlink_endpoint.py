@@ -239,7 +239,8 @@ def test_mission_upload_fly_track_land(rig: Callable[..., tuple[MavlinkEndpoint,
     err = max(math.dist(pos[k], ref[k]) for k in both)
     assert err < 5e-3
     assert max(ref[k][0] for k in both) == pytest.approx(0.12, abs=1e-3)  # reached N = 12 cm
-    assert min(ref[k][1] for k in both) == pytest.approx(-0.08, abs=5e-3)  # E = -8 cm
+    # E = -8 cm at the middle waypoint; 20 Hz telemetry samples a passing peak coarsely
+    assert min(ref[k][1] for k in both) == pytest.approx(-0.08, abs=1.5e-2)
     assert c.command(mav.MAV_CMD_NAV_LAND) == mav.MAV_RESULT_ACCEPTED
     hb = c.heartbeat(lambda m: _state(m) == State.STANDBY)
     assert not hb.base_mode & mav.MAV_MODE_FLAG_SAFETY_ARMED
