@@ -49,6 +49,24 @@ from hil.control.layout import (
 from hil.control.single_loop import single_loop_step
 from hil.drive import SAT_ANY, drive_tick
 from hil.estimator import ES_OMEGA, ES_POS, ES_VEL, estimator_update
+from hil.faults import (
+    F_SIGKILL,
+    FS_ONSET,
+    apply_disturbance,
+    apply_driver_fault,
+    apply_plant_faults,
+    apply_pose_faults,
+    camera_running,
+    flood_count,
+    flood_datagram,
+    malformed_count,
+    malformed_datagram,
+    overload_on_time,
+    runtime_alive,
+    safe_monitor_update,
+    stall_at,
+    stall_overload,
+)
 from hil.flightlog import (
     L_A_HAT,
     L_ADAPTING,
@@ -69,7 +87,16 @@ from hil.flightlog import (
     L_WRENCH,
     L_ZAXIS,
 )
-from hil.safety import SS_CAUSE, SS_LAST_POSE_TICK, supervise
+from hil.rt.overload import CUTOFF as OV_CUTOFF
+from hil.safety import (
+    SS_CAUSE,
+    SS_LAST_POSE_TICK,
+    SS_TICK,
+    check_outputs,
+    latch_overload,
+    supervise,
+    supervise_inputs,
+)
 from hil.trajectory import eval_reference
 
 MODE_WRENCH = 0
@@ -128,13 +155,19 @@ def runtime_tick(k: int, dt: float, pose_new: bool, pose: np.ndarray, rt: np.nda
                  fp: np.ndarray, fs: np.ndarray, est: np.ndarray,
                  coef: np.ndarray, knots: np.ndarray, ref: np.ndarray,
                  cp: np.ndarray, cs: np.ndarray, cwork: np.ndarray, wrench: np.ndarray,
-                 diag: np.ndarray, sp: np.ndarray, ss: np.ndarray, k_start: int,
-                 mode: int, dp: np.ndarray, dstate: np.ndarray, volts: np.ndarray,
-                 codes: np.ndarray, ring: np.ndarray, px_log: np.ndarray,
+                 diag: np.ndarray, sp: np.ndarray, ss: np.ndarray, si: np.ndarray,
+                 k_start: int, mode: int, dp: np.ndarray, dstate: np.ndarray,
+                 volts: np.ndarray, codes: np.ndarray, ring: np.ndarray, px_log: np.ndarray,
                  row: np.ndarray) -> int:
-    """One tick of the rig from an (optionally) fresh pose to the actuators; returns the cause."""
+    """One tick of the rig from an (optionally) fresh pose to the actuators; returns the cause.
+
+    Safety order: the kill and driver-error words first (a kill cuts off in the tick it
+    is seen), the state checks after the controller, the drive's own outputs last; a
+    cut-off in any of them makes this very tick write the safe codes.
+    """
     if pose_new:
         ss[SS_LAST_POSE_TICK] = k
+    supervise_inputs(ss, k, si, ring)
     t = k * dt
     estimator_update(fp, fs, pose[0:3], pose[3:12], est)
     eval_reference(coef, knots, t, ref)
@@ -148,8 +181,12 @@ def runtime_tick(k: int, dt: float, pose_new: bool, pose: np.ndarray, rt: np.nda
     if mode == MODE_VOLTS:
         flags = drive_tick(dp, dstate, wrench, k, 1 if cause == 0 else 0, volts, codes)
         rt[RT_DRIVE_SAT] = flags & SAT_ANY
-        if dac_write(ring, codes, k) < 0:
-            rt[RT_DAC_REFUSED] += 1
+        cause = check_outputs(sp, ss, k, flags, volts, codes)
+        if cause == 0:
+            if dac_write(ring, codes, k) < 0:
+                rt[RT_DAC_REFUSED] += 1
+        else:
+            write_safe(ring, k)
     log_row(row, t, px_log, est, ref, wrench, cs, diag, sat | int(rt[RT_DRIVE_SAT]) << 2,
             pose_new, rt[RT_FRAME], cause)
     return cause
@@ -200,6 +237,20 @@ def world_camera(t: float, emu, px: np.ndarray, epos: np.ndarray, erot: np.ndarr
 
 
 @njit(cache=True)
+def world_camera_faulted(t: float, k: int, emu, px: np.ndarray, epos: np.ndarray,
+                         erot: np.ndarray, evis: np.ndarray, sched: np.ndarray) -> None:
+    """The cameras see the plant, through the scheduled pose faults (teleport, NaN,
+    the emulator stopping)."""
+    for i in range(3):
+        epos[0, i] = px[PX_POS + i]
+        for j in range(3):
+            erot[0, i, j] = px[PX_R + 3 * i + j]
+    apply_pose_faults(sched, k, epos, erot)
+    if camera_running(sched, k):
+        capture(emu, t, epos, erot, evis)
+
+
+@njit(cache=True)
 def run_lockstep(k0: int, n_ticks: int, dt: float, mode: int,
                  pp: np.ndarray, px: np.ndarray, pwork: np.ndarray, u: np.ndarray,
                  emu, epos: np.ndarray, erot: np.ndarray, evis: np.ndarray,
@@ -208,47 +259,100 @@ def run_lockstep(k0: int, n_ticks: int, dt: float, mode: int,
                  fp: np.ndarray, fs: np.ndarray, est: np.ndarray,
                  coef: np.ndarray, knots: np.ndarray, ref: np.ndarray,
                  cp: np.ndarray, cs: np.ndarray, cwork: np.ndarray, wrench: np.ndarray,
-                 diag: np.ndarray, sp: np.ndarray, ss: np.ndarray, k_start: int,
-                 dp: np.ndarray, dstate: np.ndarray, volts: np.ndarray, codes: np.ndarray,
-                 ring: np.ndarray, wring: np.ndarray, cursor: np.ndarray, got: np.ndarray,
-                 got2: np.ndarray, ap: np.ndarray, ast: np.ndarray, vamp: np.ndarray,
-                 actp: np.ndarray, acts: np.ndarray, rec: np.ndarray, log: np.ndarray) -> int:
-    """Run ``n_ticks`` ticks from ``k0``; returns ticks executed (stops after a cut-off).
+                 diag: np.ndarray, sp: np.ndarray, ss: np.ndarray, si: np.ndarray,
+                 k_start: int, dp: np.ndarray, dstate: np.ndarray, volts: np.ndarray,
+                 codes: np.ndarray, ring: np.ndarray, wring: np.ndarray, cursor: np.ndarray,
+                 got: np.ndarray, got2: np.ndarray, ap: np.ndarray, ast: np.ndarray,
+                 vamp: np.ndarray, actp: np.ndarray, acts: np.ndarray, rec: np.ndarray,
+                 sched: np.ndarray, frng: np.ndarray, fbuf: np.ndarray, fforce: np.ndarray,
+                 ftorque: np.ndarray, mon: np.ndarray, ov: np.ndarray, period_ns: int,
+                 safe_v: float, post_ticks: int, lstate: np.ndarray, log: np.ndarray) -> int:
+    """Run ``n_ticks`` ticks from ``k0``; returns log rows written.
 
     ``ring`` is the DAC driver's output ring the runtime writes; ``wring`` the one the
     world reads (the same array for the loopback backend, a silent one for ``null``).
     ``wclock`` caches (next camera frame time, next datagram release time) so the
-    emulator is only entered when it has something to do.
+    emulator is only entered when it has something to do. ``sched`` is the fault
+    schedule (hil.faults); ``mon`` watches, from the world's side, that the outputs go
+    and stay safe after a cut-off (or a runtime death). After a cut-off the world
+    keeps running ``post_ticks`` ticks, the runtime latched, so the check can see it.
+    ``lstate`` (int64[4]) carries [rows written, stall ticks left, stall onset, post
+    ticks left] across chunked calls.
     """
-    for j in range(n_ticks):
-        k = k0 + j
+    j = lstate[0]
+    for jj in range(n_ticks):
+        k = k0 + jj
         t = k * dt
-        # world: cameras, then every datagram due by now goes through the parser
+        if j >= log.shape[0] or lstate[3] == 0:
+            break
+        apply_driver_fault(sched, k, ring)
+        # world: cameras (through the pose faults), the network, the runtime
         if t + _EPS_T >= wclock[0]:
-            world_camera(t, emu, px, epos, erot, evis)
+            world_camera_faulted(t, k, emu, px, epos, erot, evis, sched)
             wclock[0] = next_frame_time(emu)
             wclock[1] = next_release_time(emu)
+        s_new = stall_at(sched, k)
+        if s_new > 0:
+            lstate[1] = s_new
+            lstate[2] = k
+        alive = runtime_alive(sched, k) and lstate[1] == 0
         pose_new = False
+        if alive:
+            frame_now = vstate[ST_LAST_FRAME]
+            for _ in range(malformed_count(sched, k)):
+                nb = malformed_datagram(sched, k, frng, frame_now, fbuf)
+                ingest_datagram(fbuf, nb, True, want, vstate, pos_bound, vcount, pose, rt)
+            for _ in range(flood_count(sched, k)):
+                nb = flood_datagram(sched, k, frng, want, frame_now + 1, fbuf)
+                ingest_datagram(fbuf, nb, False, want, vstate, pos_bound, vcount, pose, rt)
         if t + _EPS_T >= wclock[1]:
             while True:
                 nb = release(emu, t, dgram)
                 if nb <= 0:
                     break
-                if ingest_datagram(dgram, nb, True, want, vstate, pos_bound, vcount, pose,
-                                   rt):
+                if alive and ingest_datagram(dgram, nb, True, want, vstate, pos_bound, vcount,
+                                             pose, rt):
                     pose_new = True
             wclock[1] = next_release_time(emu)
-        cause = runtime_tick(k, dt, pose_new, pose, rt, fp, fs, est, coef, knots, ref, cp, cs,
-                             cwork, wrench, diag, sp, ss, k_start, mode, dp, dstate, volts,
-                             codes, ring, px, log[j])
-        if cause != 0 and mode == MODE_VOLTS:
-            write_safe(ring, k)
+        if alive:
+            if lstate[2] >= 0 and lstate[1] == 0 and lstate[2] < k:
+                # the first tick after a stall: the executive sees how late it is
+                if stall_overload(ov, lstate[2], k - lstate[2], period_ns) == OV_CUTOFF:
+                    latch_overload(ss, ov, k)
+                lstate[2] = -1
+            else:
+                if overload_on_time(ov, k, period_ns) == OV_CUTOFF:
+                    latch_overload(ss, ov, k)
+            cause = runtime_tick(k, dt, pose_new, pose, rt, fp, fs, est, coef, knots, ref, cp,
+                                 cs, cwork, wrench, diag, sp, ss, si, k_start, mode, dp,
+                                 dstate, volts, codes, ring, px, log[j])
+            j += 1
+        else:
+            cause = ss[SS_CAUSE]
+            if lstate[1] > 0:
+                lstate[1] -= 1
+        # world: actuators and physics, disturbances on top
         world_actuators(k, mode, wrench, wring, cursor, got, got2, ap, ast, vamp, actp, acts,
                         rec, u)
         plant_step(pp, px, u, t, dt, pwork)
-        if cause != 0:
-            return j + 1
-    return n_ticks
+        if apply_plant_faults(sched, k, fforce, ftorque):
+            apply_disturbance(pp, px, fforce, ftorque, dt)
+        # the world's view of the outputs after a cut-off (or the runtime's death)
+        ref_tick = -1
+        if ss[SS_CAUSE] != 0:
+            ref_tick = ss[SS_TICK]
+        elif not runtime_alive(sched, k):
+            ref_tick = sched[FS_ONSET + F_SIGKILL]
+        if mode == MODE_VOLTS:
+            safe_monitor_update(mon, k, ref_tick, vamp, safe_v)
+        else:
+            safe_monitor_update(mon, k, ref_tick, u, 0.0)
+        if cause != 0 and lstate[3] < 0:
+            lstate[3] = post_ticks
+        elif lstate[3] > 0:
+            lstate[3] -= 1
+    lstate[0] = j
+    return j
 
 
 @njit(cache=True)

@@ -69,13 +69,20 @@ from hil.rt.loop import (
     CTL_RX_DENIED,
     CTL_STOP,
     CTL_TICKS,
+    EV_N,
     rt_loop,
 )
 from hil.rt.net import allowlist_array, udp_socket
 from hil.rt.overload import overload_new, overload_summary
 from hil.rt.pacing import strategy_code
 from hil.rt.sched import RealtimeSetup, read_rt_throttling, throttle_warning
-from hil.safety import CAUSE_NAMES, SS_CAUSE, SS_TICK
+from hil.safety import (
+    KILL_SIGINT,
+    KILL_SIGTERM,
+    SI_KILL,
+    cutoff_dict,
+    safety_inputs,
+)
 
 START_DELAY_NS = 20_000_000  # t0 this far after the loop thread is ready
 AFTER_CUT_S = 0.06  # keep ticking after a cut-off while the bias ramps down (50 ms)
@@ -113,7 +120,7 @@ def _loop_args(r: dict, sock, allow, ctl, log, rec, h, ov, n_ticks, period, t0, 
             np.zeros(16, np.uint8), np.zeros(1, np.uint32), allow, ctl, r["want"],
             r["vstate"], r["pos_bound"], r["vcount"], r["pose"], r["rt"], r["fp"], r["fs"],
             r["est"], r["coef"], r["knots"], r["ref"], r["cp"], r["cs"], r["cwork"],
-            r["wrench"], r["diag"], r["sp"], r["ss"], r["mode"], r["dp"], r["dstate"],
+            r["wrench"], r["diag"], r["sp"], r["ss"], r["si"], r["mode"], r["dp"], r["dstate"],
             r["volts"], r["codes"], r["ring"], np.zeros(32), log, rec["tick"], rec["len"],
             rec["bytes"], rec["events"], h["wake"], h["tet"], h["age"], ov, r["dt"])
 
@@ -124,6 +131,7 @@ def warm_up(cfg: dict, flight: Flight) -> float:
     drv = dac_registry.create("null", capabilities=DacCapabilities.from_section(cfg["dac"]))
     drv.configure()
     r = build_runtime(cfg, flight, None, drv.out_buf)
+    r["si"] = safety_inputs()
     with contextlib.closing(udp_socket("127.0.0.1", 0)) as sock:
         rec = _recording(1, 8)
         h = {k: histogram.hist_new() for k in ("wake", "tet", "age")}
@@ -137,7 +145,7 @@ def warm_up(cfg: dict, flight: Flight) -> float:
 def _recording(n_ticks: int, rate_per_tick: float, max_len: int = 2048) -> dict:
     n = int(n_ticks * rate_per_tick) + 64
     return {"tick": np.zeros(n, np.int64), "len": np.zeros(n, np.int64),
-            "bytes": np.zeros((n, max_len), np.uint8), "events": np.zeros((64, 3), np.int64)}
+            "bytes": np.zeros((n, max_len), np.uint8), "events": np.zeros((64, EV_N), np.int64)}
 
 
 def fly_realtime(cfg: dict, flight: Flight, estimates: dict | None = None,
@@ -166,6 +174,7 @@ def fly_realtime(cfg: dict, flight: Flight, estimates: dict | None = None,
                               **kwargs)
     drv.configure()
     r = build_runtime(cfg, flight, estimates, drv.out_buf)
+    r["si"] = safety_inputs()
     r["drive"].check_dac(drv.capabilities)
     vic = cfg["vicon"]
     sock = udp_socket(vic["bind"], int(vic["port"]))
@@ -190,8 +199,9 @@ def fly_realtime(cfg: dict, flight: Flight, estimates: dict | None = None,
     old_handlers = {}
     setup_report: dict[str, Any] = {}
 
-    def on_signal(signum, frame):  # main thread: ask the loop to stop at its next tick
-        ctl[CTL_STOP] = 1
+    def on_signal(signum, frame):  # main thread: a kill the next tick latches (and logs)
+        if r["si"][SI_KILL] == 0:
+            r["si"][SI_KILL] = KILL_SIGINT if signum == signal.SIGINT else KILL_SIGTERM
         loop_result.setdefault("signal", signal.Signals(signum).name)
 
     try:
@@ -312,11 +322,9 @@ def _summary(cfg, flight, r, rows, truth, ctl, hists, ov, setup_report, jit_s, w
         srec["pos"][:] = pos
     window = (flight.eval_window_s[0], min(flight.eval_window_s[1], sim_s))
     rms, max_err = rms_in_window(scored, window) if len(rows) else (np.full(3, np.nan), np.nan)
-    cause = int(r["ss"][SS_CAUSE])
-    cutoff = None
-    if cause:
-        cutoff = {"cause": CAUSE_NAMES[cause], "t_s": float(r["ss"][SS_TICK] * dt),
-                  "tick": int(r["ss"][SS_TICK]), "outputs_safe": safe_check}
+    cutoff = cutoff_dict(r["ss"], dt)
+    if cutoff is not None:
+        cutoff["outputs_safe"] = safe_check
     ovs = overload_summary(ov)
     e = cfg["executive"]
     return {

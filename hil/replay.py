@@ -22,6 +22,7 @@ from hil import flightlog
 from hil.assembly import build_runtime
 from hil.flight import load_flight
 from hil.rt.loop import replay_ticks
+from hil.safety import safety_inputs
 
 
 class RecordingError(ValueError):
@@ -77,6 +78,7 @@ def replay(data: dict) -> tuple[np.ndarray, ReplayReport]:
     out_ring = dac_ring.new_ring(3, 64, [0, 0, 0])
     out_ring[dac_ring.H_ARMED] = 1
     r = build_runtime(cfg, flight, meta.get("estimates"), out_ring)
+    si = safety_inputs()  # all clear: what the live run got from outside is in the events
     rows = data["rows"]
     ticks = np.rint(flightlog.as_records(rows)["t"] / dt).astype(np.int64)
     out = np.zeros_like(rows)
@@ -89,7 +91,7 @@ def replay(data: dict) -> tuple[np.ndarray, ReplayReport]:
                  np.ascontiguousarray(rec_bytes), data["events"].astype(np.int64),
                  len(data["events"]), r["want"], r["vstate"], r["pos_bound"], r["vcount"],
                  r["pose"], r["rt"], r["fp"], r["fs"], r["est"], r["coef"], r["knots"], r["ref"],
-                 r["cp"], r["cs"], r["cwork"], r["wrench"], r["diag"], r["sp"], r["ss"],
+                 r["cp"], r["cs"], r["cwork"], r["wrench"], r["diag"], r["sp"], r["ss"], si,
                  r["mode"], r["dp"], r["dstate"], r["volts"], r["codes"], r["ring"],
                  np.zeros(32), rxbuf, out, dt)
     rep = compare(rows, out, dt)

@@ -243,7 +243,9 @@ def test_listen_prints_json_frames_and_reject_counts(capsys):
     assert [f["frame"] for f in frames] == sorted(f["frame"] for f in frames)
     assert frames[0]["object"] == "bee" and frames[0]["position_m"] == [0.0, 0.0, 0.5]
     assert frames[0]["quaternion_wxyz"] == [1.0, 0.0, 0.0, 0.0]
-    assert summary["frames"] == 5 and summary["counters"]["short_header"] >= 5
+    # each good frame follows a short one; the listener may bind between the two of the
+    # first round, so at least 4 short ones reach it
+    assert summary["frames"] == 5 and summary["counters"]["short_header"] >= 4
 
 
 def test_listen_times_out_with_status_1(capsys):

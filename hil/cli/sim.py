@@ -55,6 +55,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--table1", action="store_true",
                    help="fly the paper's five Table I rows with both controllers and print "
                    "our RMS beside the paper's (cold start; --json writes rows[])")
+    p.add_argument("--inject", action="append", default=[], metavar="FAULT@T_S",
+                   help="inject a fault at T_S seconds (repeatable): stale-pose, flood, "
+                   "malformed, teleport, nan, flyaway, tilt, stall, sigterm, sigint, sigkill, "
+                   "driver-error; parameters as FAULT@T:key=value (see README)")
+    p.add_argument("--fault-matrix", action="store_true",
+                   help="inject every fault class in turn into a hover and print the fault "
+                   "matrix (detection condition, ticks to cut-off, outcome); --json writes it")
     p.add_argument("--seeds", type=int, default=3,
                    help="with --table1: seeds per row and controller (default 3)")
     p.add_argument("--quiet", action="store_true", help="print nothing but errors")
@@ -103,6 +110,17 @@ def format_summary(s: dict) -> str:
     return "\n".join(lines)
 
 
+def _fault_matrix(cfg: dict, args: argparse.Namespace) -> int:
+    from hil.fault_matrix import format_matrix, run_fault_matrix
+
+    res = run_fault_matrix(cfg, progress=lambda m: print(m, file=sys.stderr, flush=True))
+    if args.json:
+        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.json).write_text(json.dumps(res, indent=2) + "\n")
+    print(format_matrix(res))
+    return 0 if all(r["passed"] for r in res["rows"]) else 1
+
+
 def _table1(cfg: dict, args: argparse.Namespace) -> int:
     from hil.table1 import format_table, run_table1
 
@@ -125,6 +143,11 @@ def main(argv: list[str] | None = None) -> int:
         cfg = load_config(args.config, _overrides(args))
         if args.table1:
             return _table1(cfg, args)
+        if args.fault_matrix:
+            return _fault_matrix(cfg, args)
+        from hil.faults import parse_injections
+
+        parse_injections(args.inject, cfg["sim"]["dt_s"], cfg.get("faults"))  # fail early
         flight = load_flight(args.flight)
         check_feasible(flight, FlightLimits.from_config(cfg))
         if args.duration is not None and not args.duration > 0:
@@ -139,7 +162,7 @@ def main(argv: list[str] | None = None) -> int:
 
     from hil.lockstep import fly
 
-    result = fly(cfg, flight, initial, args.duration)
+    result = fly(cfg, flight, initial, args.duration, injections=args.inject)
     s = result.summary
     if args.log:
         flightlog.save(args.log, result.rows)

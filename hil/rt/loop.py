@@ -25,11 +25,19 @@ from hil.rt.histogram import hist_record
 from hil.rt.net import recv_nowait, source_allowed
 from hil.rt.overload import CUTOFF, OV_ADVANCE, overload_update
 from hil.rt.pacing import tick_start_ns, wait_until
-from hil.safety import CAUSE_KILL, CAUSE_OVERLOAD, latch_external
+from hil.safety import (
+    CAUSE_DRIVER_ERROR,
+    CAUSE_KILL,
+    CAUSE_OVERLOAD,
+    SS_CAUSE,
+    SS_DETAIL,
+    latch_external,
+    latch_overload,
+)
 
 # ctl words (int64)
 CTL_STOP = 0  # set by Python: leave the loop at the next tick
-CTL_KILL = 1  # set by Python (operator kill): cut off now
+CTL_SPARE = 1
 CTL_TICKS = 2  # ticks executed so far
 CTL_K = 3  # index of the last executed tick
 CTL_RX = 4  # datagrams received (any source, any content)
@@ -40,9 +48,21 @@ CTL_N_REC = 8  # accepted datagrams recorded
 CTL_N_EV = 9  # events recorded
 CTL_N = 12
 
-# event records (int64[n, 3]: tick, kind, value) replay needs besides the datagrams
-EV_CUT_BEFORE_TICK = 1  # latched before the tick ran (operator kill)
+# event records (int64[n, 4]: tick, kind, cause, detail) replay needs besides the datagrams
+EV_CUT_BEFORE_TICK = 1  # latched at the start of the tick (kill word, driver error word)
 EV_CUT_AFTER_TICK = 2  # latched after the tick ran (timing overload)
+EV_N = 4
+
+
+@njit(cache=True, nogil=True)
+def _event(events: np.ndarray, n: int, k: int, kind: int, cause: int, detail: int) -> int:
+    if n < events.shape[0]:
+        events[n, 0] = k
+        events[n, 1] = kind
+        events[n, 2] = cause
+        events[n, 3] = detail
+        return n + 1
+    return n
 
 
 @njit(cache=True, nogil=True)
@@ -53,9 +73,10 @@ def rt_loop(n_ticks: int, period_ns: int, t0_ns: int, strategy: int, margin_ns: 
             pose: np.ndarray, rt: np.ndarray, fp: np.ndarray, fs: np.ndarray, est: np.ndarray,
             coef: np.ndarray, knots: np.ndarray, ref: np.ndarray, cp: np.ndarray,
             cs: np.ndarray, cwork: np.ndarray, wrench: np.ndarray, diag: np.ndarray,
-            sp: np.ndarray, ss: np.ndarray, mode: int, dp: np.ndarray, dstate: np.ndarray,
-            volts: np.ndarray, codes: np.ndarray, ring: np.ndarray, px_none: np.ndarray,
-            log: np.ndarray, rec_tick: np.ndarray, rec_len: np.ndarray, rec_bytes: np.ndarray,
+            sp: np.ndarray, ss: np.ndarray, si: np.ndarray, mode: int, dp: np.ndarray,
+            dstate: np.ndarray, volts: np.ndarray, codes: np.ndarray, ring: np.ndarray,
+            px_none: np.ndarray, log: np.ndarray, rec_tick: np.ndarray, rec_len: np.ndarray,
+            rec_bytes: np.ndarray,
             events: np.ndarray, h_wake: np.ndarray, h_tet: np.ndarray, h_age: np.ndarray,
             ov: np.ndarray, dt: float) -> int:
     """Run up to ``n_ticks`` paced ticks; returns the number of log rows written.
@@ -98,16 +119,14 @@ def rt_loop(n_ticks: int, period_ns: int, t0_ns: int, strategy: int, margin_ns: 
                     n_rec += 1
                 else:
                     ctl[CTL_REC_FULL] += 1
-        if ctl[CTL_KILL] != 0 and ss[0] == 0:
-            latch_external(ss, CAUSE_KILL, k)
-            if n_ev < events.shape[0]:
-                events[n_ev, 0] = k
-                events[n_ev, 1] = EV_CUT_BEFORE_TICK
-                events[n_ev, 2] = CAUSE_KILL
-                n_ev += 1
+        before = ss[SS_CAUSE]
         cause = runtime_tick(k, dt, pose_new, pose, rt, fp, fs, est, coef, knots, ref, cp, cs,
-                             cwork, wrench, diag, sp, ss, 0, mode, dp, dstate, volts, codes,
-                             ring, px_none, log[j])
+                             cwork, wrench, diag, sp, ss, si, 0, mode, dp, dstate, volts,
+                             codes, ring, px_none, log[j])
+        if before == 0 and (cause == CAUSE_KILL or cause == CAUSE_DRIVER_ERROR):
+            # latched from outside the kernel's data (kill word, backend error word):
+            # replay has neither, so it gets the event
+            n_ev = _event(events, n_ev, k, EV_CUT_BEFORE_TICK, cause, ss[SS_DETAIL])
         if pose_new:
             hist_record(h_age, monotonic_ns() - rx_pending_ns)
         j += 1
@@ -117,13 +136,9 @@ def rt_loop(n_ticks: int, period_ns: int, t0_ns: int, strategy: int, margin_ns: 
         ctl[CTL_TICKS] = j
         ctl[CTL_K] = k
         act = overload_update(ov, sched, start, end, period_ns)
-        if act == CUTOFF and ss[0] == 0:
-            latch_external(ss, CAUSE_OVERLOAD, k)
-            if n_ev < events.shape[0]:
-                events[n_ev, 0] = k
-                events[n_ev, 1] = EV_CUT_AFTER_TICK
-                events[n_ev, 2] = CAUSE_OVERLOAD
-                n_ev += 1
+        if act == CUTOFF and ss[SS_CAUSE] == 0:
+            latch_overload(ss, ov, k)
+            n_ev = _event(events, n_ev, k, EV_CUT_AFTER_TICK, CAUSE_OVERLOAD, ss[SS_DETAIL])
         if cause != 0 and cut_left < 0:
             cut_left = after_cut_ticks
             ctl[CTL_CUT_K] = k
@@ -145,9 +160,9 @@ def replay_ticks(ticks: np.ndarray, rec_tick: np.ndarray, rec_len: np.ndarray,
                  pose: np.ndarray, rt: np.ndarray, fp: np.ndarray, fs: np.ndarray,
                  est: np.ndarray, coef: np.ndarray, knots: np.ndarray, ref: np.ndarray,
                  cp: np.ndarray, cs: np.ndarray, cwork: np.ndarray, wrench: np.ndarray,
-                 diag: np.ndarray, sp: np.ndarray, ss: np.ndarray, mode: int, dp: np.ndarray,
-                 dstate: np.ndarray, volts: np.ndarray, codes: np.ndarray, ring: np.ndarray,
-                 px_none: np.ndarray, rxbuf: np.ndarray, log: np.ndarray,
+                 diag: np.ndarray, sp: np.ndarray, ss: np.ndarray, si: np.ndarray, mode: int,
+                 dp: np.ndarray, dstate: np.ndarray, volts: np.ndarray, codes: np.ndarray,
+                 ring: np.ndarray, px_none: np.ndarray, rxbuf: np.ndarray, log: np.ndarray,
                  dt: float) -> int:
     """Re-run the recorded ticks offline: the same datagrams at the same ticks.
 
@@ -169,13 +184,13 @@ def replay_ticks(ticks: np.ndarray, rec_tick: np.ndarray, rec_len: np.ndarray,
             r += 1
         e0 = e
         while e < n_events and events[e, 0] == k:
-            if events[e, 1] == EV_CUT_BEFORE_TICK and ss[0] == 0:
-                latch_external(ss, events[e, 2], k)
+            if events[e, 1] == EV_CUT_BEFORE_TICK:
+                latch_external(ss, events[e, 2], k, events[e, 3])
             e += 1
         runtime_tick(k, dt, pose_new, pose, rt, fp, fs, est, coef, knots, ref, cp, cs, cwork,
-                     wrench, diag, sp, ss, 0, mode, dp, dstate, volts, codes, ring, px_none,
-                     log[j])
+                     wrench, diag, sp, ss, si, 0, mode, dp, dstate, volts, codes, ring,
+                     px_none, log[j])
         for i in range(e0, e):
-            if events[i, 1] == EV_CUT_AFTER_TICK and ss[0] == 0:
-                latch_external(ss, events[i, 2], k)
+            if events[i, 1] == EV_CUT_AFTER_TICK:
+                latch_external(ss, events[i, 2], k, events[i, 3])
     return ticks.shape[0]
