@@ -30,8 +30,25 @@ from drivers.dac.loopback import LoopbackEndpoint, _attach_untracked
 from drivers.dac.ring import READ_EMPTY
 from firmware_sim.amplifier import AS_TRIPPED
 from firmware_sim.plant import PX_POS, plant_step
-from firmware_sim.vicon_emulator import _EPS_T, next_frame_time, next_release_time, release
-from hil.kernel import MODE_VOLTS, world_actuators, world_camera
+from firmware_sim.vicon_emulator import (
+    _EPS_T,
+    F_LAST_FRAME_NUMBER,
+    I_FIRST_FRAME,
+    I_NEXT_K,
+    next_frame_time,
+    next_release_time,
+    release,
+)
+from hil.faults import (
+    apply_disturbance,
+    apply_plant_faults,
+    flood_count,
+    flood_datagram,
+    malformed_count,
+    malformed_datagram,
+)
+from hil.kernel import MODE_VOLTS, world_actuators, world_camera_faulted
+from hil.rt.clock import monotonic_ns
 from hil.rt.net import send_to, sockaddr_in, udp_socket
 from hil.rt.pacing import tick_start_ns, wait_until
 
@@ -45,6 +62,7 @@ WC_SENT = 5  # datagrams sent
 WC_SEND_FAIL = 6
 WC_TRIPPED = 7  # amplifier watchdog trips seen
 WC_PID = 8
+WC_LAST_FRESH = 9  # last world tick that read a fresh DAC sample
 WC_N = 12
 
 # truth columns (float64, shared memory)
@@ -56,16 +74,27 @@ TR_N = 11
 
 
 
+SEND_TAB = 8192  # send times by frame number modulo this (pose-to-drive latency)
+
+
 @njit(cache=True, nogil=True)
 def world_loop(n_ticks: int, period_ns: int, t0_ns: int, strategy: int, margin_ns: int,
                dt: float, mode: int, fd: int, dest: np.ndarray, wc: np.ndarray,
                truth: np.ndarray, pp: np.ndarray, px: np.ndarray, pwork: np.ndarray,
                u: np.ndarray, emu, epos: np.ndarray, erot: np.ndarray, evis: np.ndarray,
                wclock: np.ndarray, dgram: np.ndarray, wring: np.ndarray, cursor: np.ndarray,
-               got: np.ndarray, got2: np.ndarray, ap: np.ndarray, ast: np.ndarray, vamp: np.ndarray,
-               actp: np.ndarray, acts: np.ndarray, rec: np.ndarray,
-               zero_wrench: np.ndarray) -> int:
-    """Run the world's paced ticks until ``n_ticks`` or a stop request; returns ticks run."""
+               got: np.ndarray, got2: np.ndarray, ap: np.ndarray, ast: np.ndarray,
+               vamp: np.ndarray, actp: np.ndarray, acts: np.ndarray, rec: np.ndarray,
+               zero_wrench: np.ndarray, sched: np.ndarray, frng: np.ndarray,
+               fbuf: np.ndarray, fd_flood: np.ndarray, fforce: np.ndarray,
+               ftorque: np.ndarray, want: np.ndarray, sendtab: np.ndarray) -> int:
+    """Run the world's paced ticks until ``n_ticks`` or a stop request; returns ticks run.
+
+    Faults scheduled in ``sched`` (hil.faults) act here as they would in the lab: on
+    what the cameras see (teleport, NaN, the emulator stopping), on the robot (push,
+    torque), and on the network (a storm of malformed datagrams from the emulator's own
+    socket; a flood from another source address, ``fd_flood[0]``).
+    """
     half = period_ns // 2
     k = 0
     while k < n_ticks:
@@ -77,9 +106,13 @@ def world_loop(n_ticks: int, period_ns: int, t0_ns: int, strategy: int, margin_n
                             actp, acts, rec, u)
         if r == READ_EMPTY:
             wc[WC_EMPTY] += 1
+        else:
+            wc[WC_LAST_FRESH] = k
         plant_step(pp, px, u, t, dt, pwork)
+        if apply_plant_faults(sched, k, fforce, ftorque):
+            apply_disturbance(pp, px, fforce, ftorque, dt)
         if t + _EPS_T >= wclock[0]:
-            world_camera(t, emu, px, epos, erot, evis)
+            world_camera_faulted(t, k, emu, px, epos, erot, evis, sched)
             wclock[0] = next_frame_time(emu)
             wclock[1] = next_release_time(emu)
         if t + _EPS_T >= wclock[1]:
@@ -89,9 +122,19 @@ def world_loop(n_ticks: int, period_ns: int, t0_ns: int, strategy: int, margin_n
                     break
                 if send_to(fd, dgram, nb, dest) == nb:
                     wc[WC_SENT] += 1
+                    frame = np.int64(emu.info[F_LAST_FRAME_NUMBER])
+                    sendtab[frame % SEND_TAB] = monotonic_ns()
                 else:
                     wc[WC_SEND_FAIL] += 1
             wclock[1] = next_release_time(emu)
+        frame_now = (emu.ints[I_FIRST_FRAME] + emu.ints[I_NEXT_K] - 1) & 0xFFFFFFFF
+        for _ in range(malformed_count(sched, k)):
+            nb = malformed_datagram(sched, k, frng, frame_now, fbuf)
+            send_to(fd, fbuf, nb, dest)
+        if fd_flood[0] >= 0:
+            for _ in range(flood_count(sched, k)):
+                nb = flood_datagram(sched, k, frng, want, frame_now + 1, fbuf)
+                send_to(fd_flood[0], fbuf, nb, dest)
         row = truth[k] if k < truth.shape[0] else truth[truth.shape[0] - 1]
         for i in range(3):
             row[TR_POS + i] = px[PX_POS + i]
@@ -108,6 +151,31 @@ def _shm_array(name: str, shape: tuple[int, ...], dtype) -> tuple[shared_memory.
                                                                   np.ndarray]:
     shm = _attach_untracked(name)  # the creator (hil-run) owns and unlinks it
     return shm, np.ndarray(shape, dtype, shm.buf)
+
+
+def _write_report(spec: dict, cfg: dict, wc: np.ndarray, truth: np.ndarray) -> None:
+    """The world's own verdict, for when nobody is left to ask it (the runtime was killed).
+
+    Outputs are safe when, from some tick after the last fresh DAC update on, every
+    amplifier output stays below the threshold; ``safe_after_ticks`` counts from that
+    last update (what the amplifier's watchdog has to cover on its own).
+    """
+    path = spec.get("world_report")
+    if not path:
+        return
+    n = int(wc[WC_TICKS])
+    last_fresh = int(wc[WC_LAST_FRESH])
+    thr = float(cfg["safety"]["outputs_safe_V"])
+    v = np.abs(truth[:n, TR_VAMP:TR_VAMP + 3]) if n else np.zeros((0, 3))
+    high = np.nonzero(np.any(v >= thr, axis=1))[0]
+    safe_from = int(high[-1]) + 1 if len(high) else 0
+    rep = {"ticks": n, "last_fresh_tick": last_fresh, "safe_from_tick": safe_from,
+           "safe_after_ticks": safe_from - last_fresh if safe_from < n else None,
+           "final_volts": [float(x) for x in (v[-1] if n else [])],
+           "outputs_safe": bool(n and safe_from < n),
+           "watchdog_tripped": bool(n and truth[n - 1, TR_TRIPPED] > 0)}
+    with open(path, "w") as fh:
+        json.dump(rep, fh)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -133,6 +201,25 @@ def main(argv: list[str] | None = None) -> int:
     wc = views["wc"]
     w = build_world(cfg, flight, unknowns, spec.get("estimates"), ep.buf)
     sock = udp_socket("127.0.0.1", 0)
+    from drivers.mocap import vicon_wire
+    from firmware_sim.rng import new_stream
+    from hil.faults import F_FLOOD, FS_N, FS_ONSET
+
+    sched = np.asarray(spec.get("sched") or [], np.float64)
+    if sched.shape != (FS_N,):
+        from hil.faults import new_schedule
+
+        sched = new_schedule(float(cfg["sim"]["dt_s"]), cfg.get("faults"))
+    flood_sock = None
+    fd_flood = np.array([-1], np.int64)
+    if sched[FS_ONSET + F_FLOOD] >= 0:
+        # "another socket": a second source address on loopback, not on the allowlist
+        flood_sock = udp_socket("127.0.0.2", 0)
+        fd_flood[0] = flood_sock.fileno()
+    st_shm, send_view = _shm_array(spec["sendtab"], (SEND_TAB,), np.int64)
+    views_extra = {"sendtab": send_view}
+    frng = new_stream(int(cfg["sim"]["seed"]), 41)
+    want = vicon_wire.name_bytes(cfg["vicon"]["object"])
     dest = sockaddr_in(spec["dest_host"], int(spec["dest_port"]))
     dt = float(cfg["sim"]["dt_s"])
     period = int(round(dt * 1e9))
@@ -147,7 +234,9 @@ def main(argv: list[str] | None = None) -> int:
                           w["emu"], w["epos"], w["erot"], w["evis"], w["wclock"],
                           np.zeros(2048, np.uint8),
                           w["world_ring"], w["cursor"], w["got"], w["got2"], w["ap"],
-                          w["ast"], w["vamp"], w["actp"], w["acts"], w["rec"], zero)
+                          w["ast"], w["vamp"], w["actp"], w["acts"], w["rec"], zero, sched,
+                          frng, np.zeros(512, np.uint8), fd_flood, np.zeros(3), np.zeros(3),
+                          want, views_extra["sendtab"])
 
     call(0, 0)  # compile (or load from cache) before saying ready
     prio = int(spec.get("fifo_priority", 0))
@@ -181,11 +270,23 @@ def main(argv: list[str] | None = None) -> int:
                 "orphan_grace_s", 0.3):
             wc[WC_STOP] = 1
     sock.close()
+    if flood_sock is not None:
+        flood_sock.close()
+    _write_report(spec, cfg, views["wc"], views["truth"])
     views.clear()
+    views_extra.clear()
     del wc
-    tr_shm.close()
-    wc_shm.close()
+    segments = [st_shm, tr_shm, wc_shm]
+    for seg in segments:
+        seg.close()
     ep.close()
+    if orphaned_at is not None:
+        # the runtime died without cleaning up: its shared memory would leak otherwise
+        import contextlib
+
+        for name in (spec["sendtab"], spec["truth"], spec["wc"], spec["ring"]):
+            with contextlib.suppress(FileNotFoundError):
+                shared_memory.SharedMemory(name=name).unlink()
     return 0
 
 

@@ -39,6 +39,7 @@ from drivers.dac import registry as dac_registry
 from drivers.dac.base import DacCapabilities
 from firmware_sim.plant import unknowns_from_config
 from firmware_sim.world import (
+    SEND_TAB,
     TR_N,
     TR_POS,
     TR_TRIPPED,
@@ -55,11 +56,20 @@ from firmware_sim.world import (
 from hil import flightlog
 from hil.assembly import build_runtime
 from hil.control.layout import estimates_dict
+from hil.faults import (
+    FAULT_KIND,
+    FS_ONSET,
+    attribute,
+    injected,
+    new_schedule,
+    parse_injections,
+)
 from hil.flight import Flight
 from hil.kernel import MODE_VOLTS
 from hil.rt import histogram
 from hil.rt.loop import (
     CTL_CUT_K,
+    CTL_CUT_NS,
     CTL_K,
     CTL_N,
     CTL_N_EV,
@@ -98,6 +108,7 @@ class RealtimeResult:
     rows: np.ndarray
     summary: dict[str, Any]
     recording: dict[str, np.ndarray]
+    truth: np.ndarray  # the world's record per tick (firmware_sim.world TR_* columns)
 
 
 def _shm(n_bytes: int) -> shared_memory.SharedMemory:
@@ -115,14 +126,15 @@ def _rt_setup(cfg: dict) -> RealtimeSetup:
 
 
 def _loop_args(r: dict, sock, allow, ctl, log, rec, h, ov, n_ticks, period, t0, strategy,
-               margin, after_cut):
+               margin, after_cut, sched):
     return (n_ticks, period, t0, strategy, margin, after_cut, sock.fileno(), r["dgram"],
             np.zeros(16, np.uint8), np.zeros(1, np.uint32), allow, ctl, r["want"],
             r["vstate"], r["pos_bound"], r["vcount"], r["pose"], r["rt"], r["fp"], r["fs"],
             r["est"], r["coef"], r["knots"], r["ref"], r["cp"], r["cs"], r["cwork"],
             r["wrench"], r["diag"], r["sp"], r["ss"], r["si"], r["mode"], r["dp"], r["dstate"],
             r["volts"], r["codes"], r["ring"], np.zeros(32), log, rec["tick"], rec["len"],
-            rec["bytes"], rec["events"], h["wake"], h["tet"], h["age"], ov, r["dt"])
+            rec["bytes"], rec["frame"], rec["dac_ns"], rec["events"], h["wake"], h["tet"],
+            h["age"], ov, sched, r["dt"])
 
 
 def warm_up(cfg: dict, flight: Flight) -> float:
@@ -137,21 +149,96 @@ def warm_up(cfg: dict, flight: Flight) -> float:
         h = {k: histogram.hist_new() for k in ("wake", "tet", "age")}
         rt_loop(*_loop_args(r, sock, allowlist_array("127.0.0.1"), np.zeros(CTL_N, np.int64),
                             np.zeros((1, flightlog.LOG_N)), rec, h, overload_new("count"), 0,
-                            100_000, 0, 2, 0, 0))
+                            100_000, 0, 2, 0, 0, new_schedule(cfg["sim"]["dt_s"])))
     drv.close()
     return time.perf_counter() - t0
+
+
+def _signal_faults(sched: np.ndarray) -> list[tuple[int, int]]:
+    """(onset tick, signal number) of the injected sigterm/sigint/sigkill."""
+    out = []
+    for name, sig in (("sigterm", signal.SIGTERM), ("sigint", signal.SIGINT),
+                      ("sigkill", signal.SIGKILL)):
+        on = sched[FS_ONSET + FAULT_KIND[name]]
+        if on >= 0:
+            out.append((int(on), sig))
+    return out
+
+
+def pose_to_drive(frames: np.ndarray, dac_ns: np.ndarray, sendtab: np.ndarray) -> dict:
+    """Emulator sendto -> the DAC write that used the pose, in us (both CLOCK_MONOTONIC)."""
+    sent = sendtab[frames % SEND_TAB]
+    ok = (dac_ns > 0) & (sent > 0) & (dac_ns >= sent)
+    lat = (dac_ns[ok] - sent[ok]) / 1e3
+    if len(lat) == 0:
+        return {"p50": None, "p99": None, "p999": None, "max": None, "count": 0}
+    p = np.percentile(lat, [50, 99, 99.9])
+    return {"p50": float(p[0]), "p99": float(p[1]), "p999": float(p[2]),
+            "max": float(lat.max()), "count": int(len(lat))}
+
+
+def _safe_after_cut(cfg: dict, truth: np.ndarray, cut_tick: int) -> dict:
+    """From the world's record: did every amplifier output go below the threshold within
+    ``outputs_safe_s`` of the cut-off and stay there?"""
+    dt = cfg["sim"]["dt_s"]
+    thr = float(cfg["safety"]["outputs_safe_V"])
+    within = int(round(cfg["safety"]["outputs_safe_s"] / dt))
+    v = np.abs(truth[cut_tick:, TR_VAMP:TR_VAMP + 3]) if cut_tick < len(truth) else None
+    if v is None or len(v) == 0 or np.isnan(v).all():
+        return {"outputs_safe": None, "safe_after_ticks": None}
+    high = np.nonzero(np.any(~(v < thr), axis=1))[0]
+    after = int(high[-1]) + 1 if len(high) else 0
+    return {"outputs_safe": bool(after < len(v) and after <= within),
+            "safe_after_ticks": after if after < len(v) else None}
+
+
+def measure_closed_loop(cfg: dict, flight_name: str = "hover", step_m: float = 0.005,
+                        onset_s: float = 1.5, progress=None) -> dict:
+    """Closed-loop latency of the rig: a step in what the cameras see -> the actuators.
+
+    The world shifts the measured x position by ``step_m`` at ``onset_s`` (a marker
+    jump: ``teleport`` with a small offset); the pitch torque the robot's actuators
+    produce (recovered from the amplifier volts, as the robot feels it) responds after
+    camera latency, UDP, estimator, controller, drive synthesis, the DAC ring, the
+    amplifier and the per-wingbeat recovery. Reported: the time from the step to the
+    first tick where that torque leaves its pre-step band (mean +- 8 sigma over 0.5 s).
+    """
+    from hil.flight import load_flight
+
+    flight = load_flight(flight_name)
+    res = fly_realtime(cfg, flight, None, duration_s=onset_s + 0.5, progress=progress,
+                       injections=[f"teleport@{onset_s}:offset={step_m},0,0"])
+    truth = res.truth
+    dt = cfg["sim"]["dt_s"]
+    k0 = int(round(onset_s / dt))
+    tau = truth[:, TR_U + 2]
+    pre = tau[k0 - int(0.5 / dt):k0]
+    mu, sd = float(np.mean(pre)), float(np.std(pre))
+    band = 8.0 * sd + 1e-12
+    post = np.nonzero(np.abs(tau[k0:] - mu) > band)[0]
+    lat = float(post[0] * dt * 1e3) if len(post) else None
+    return {"closed_loop_ms": lat, "step_m": step_m, "band_N_m": band,
+            "pre_sigma_N_m": sd, "flight": flight_name, "cutoff": res.summary["cutoff"]}
 
 
 def _recording(n_ticks: int, rate_per_tick: float, max_len: int = 2048) -> dict:
     n = int(n_ticks * rate_per_tick) + 64
     return {"tick": np.zeros(n, np.int64), "len": np.zeros(n, np.int64),
+            "frame": np.zeros(n, np.int64), "dac_ns": np.zeros(n, np.int64),
             "bytes": np.zeros((n, max_len), np.uint8), "events": np.zeros((64, EV_N), np.int64)}
 
 
 def fly_realtime(cfg: dict, flight: Flight, estimates: dict | None = None,
                  duration_s: float | None = None, world: str = "loopback",
-                 progress=None, stop_event: threading.Event | None = None) -> RealtimeResult:
-    """Fly ``flight`` in real time; see the module docstring for the sequence."""
+                 progress=None, stop_event: threading.Event | None = None,
+                 injections: list[str] | tuple[str, ...] = (),
+                 world_report_path: str | Path | None = None) -> RealtimeResult:
+    """Fly ``flight`` in real time; see the module docstring for the sequence.
+
+    ``injections`` are ``--inject FAULT@T_S`` specs: the world applies the pose, plant
+    and network faults, the runtime loop the stall and the driver error, and a timer
+    sends this process the real SIGTERM/SIGINT/SIGKILL at its onset.
+    """
     if world not in ("loopback", "none"):
         raise RealtimeError(f"unknown world {world!r}; use loopback or none")
     if cfg["sim"]["actuators"] != "volts":
@@ -165,6 +252,7 @@ def fly_realtime(cfg: dict, flight: Flight, estimates: dict | None = None,
     e = cfg["executive"]
     strategy = strategy_code(e["strategy"])
     margin = int(e["margin_us"] * 1000)
+    sched = parse_injections(list(injections), dt, cfg.get("faults"))
     jit_s = warm_up(cfg, flight)
 
     caps = DacCapabilities.from_section(cfg["dac"])
@@ -193,6 +281,16 @@ def fly_realtime(cfg: dict, flight: Flight, estimates: dict | None = None,
     tr_shm = _shm((n_ticks + after_cut + 600) * TR_N * 8)
     truth = np.ndarray((n_ticks + after_cut + 600, TR_N), np.float64, tr_shm.buf)
     truth[:] = np.nan
+    st_shm = _shm(SEND_TAB * 8)
+    sendtab = np.ndarray((SEND_TAB,), np.int64, st_shm.buf)
+    sendtab[:] = 0
+    if world_report_path:
+        report_path = str(world_report_path)
+    else:
+        report_fd, report_path = tempfile.mkstemp(prefix="hil-world-report-", suffix=".json")
+        os.close(report_fd)
+    timers: list[threading.Timer] = []
+    t0_used = [0]
     proc = None
     spec_file = None
     loop_result: dict[str, Any] = {}
@@ -211,7 +309,9 @@ def fly_realtime(cfg: dict, flight: Flight, estimates: dict | None = None,
                     "wc": wc_shm.name, "truth": tr_shm.name, "n_ticks": truth.shape[0],
                     "dest_host": "127.0.0.1", "dest_port": port, "strategy": e["strategy"],
                     "margin_ns": margin,
-                    "fifo_priority": max(0, int(e["fifo_priority"]) - 1)}
+                    "fifo_priority": max(0, int(e["fifo_priority"]) - 1),
+                    "sched": sched.tolist(), "sendtab": st_shm.name,
+                    "world_report": report_path}
             fd, spec_file = tempfile.mkstemp(prefix="hil-world-", suffix=".json")
             with os.fdopen(fd, "w") as fh:
                 json.dump(spec, fh)
@@ -237,11 +337,12 @@ def fly_realtime(cfg: dict, flight: Flight, estimates: dict | None = None,
             setup_report = setup.apply()  # affinity, FIFO, mlockall: may take 100 ms
             # t0 after the set-up, with time for the world (polling every 1 ms) to see it
             t0 = time.monotonic_ns() + START_DELAY_NS
+            t0_used[0] = t0
             wc[WC_T0] = t0
             try:
                 loop_result["rows"] = rt_loop(*_loop_args(
                     r, sock, allow, ctl, log, rec, hists, ov, n_ticks, period, t0, strategy,
-                    margin, after_cut))
+                    margin, after_cut, sched))
             except BaseException as exc:  # pragma: no cover - reported below
                 loop_result["error"] = exc
             finally:
@@ -250,6 +351,14 @@ def fly_realtime(cfg: dict, flight: Flight, estimates: dict | None = None,
         th = threading.Thread(target=run, name="hil-rt-loop", daemon=True)
         wall0 = time.perf_counter()
         th.start()
+        while wc[WC_T0] == 0 and th.is_alive():
+            time.sleep(0.0005)
+        for onset, signum in _signal_faults(sched):
+            delay = (int(wc[WC_T0]) + onset * period - time.monotonic_ns()) / 1e9
+            tm = threading.Timer(max(0.0, delay), os.kill, (os.getpid(), signum))
+            tm.daemon = True
+            tm.start()
+            timers.append(tm)
         while th.is_alive():
             th.join(0.05)
             if stop_event is not None and stop_event.is_set():
@@ -260,6 +369,8 @@ def fly_realtime(cfg: dict, flight: Flight, estimates: dict | None = None,
     finally:
         # every exit path: outputs safe first, then prove it from the world's side
         drv.safe()
+        for tm in timers:
+            tm.cancel()
         ctl[CTL_STOP] = 1
         for sig, h in old_handlers.items():
             signal.signal(sig, h)
@@ -291,18 +402,39 @@ def fly_realtime(cfg: dict, flight: Flight, estimates: dict | None = None,
     truth_np = np.array(truth[: max(int(wc[WC_TICKS]), 0)])
     world_counts = {"ticks": int(wc[WC_TICKS]), "empty_reads": int(wc[WC_EMPTY]),
                     "sent": int(wc[WC_SENT])}
-    truth = wc = None  # drop the views into the segments before closing them
-    for seg in (tr_shm, wc_shm):
+    send_np = np.array(sendtab)
+    truth = wc = sendtab = None  # drop the views into the segments before closing them
+    try:
+        world_report = json.loads(Path(report_path).read_text() or "null")
+    except (OSError, json.JSONDecodeError):
+        world_report = None
+    if not world_report_path:
+        with contextlib.suppress(OSError):
+            os.unlink(report_path)
+    for seg in (tr_shm, wc_shm, st_shm):
         seg.close()
         with contextlib.suppress(FileNotFoundError):
             seg.unlink()
     summary = _summary(cfg, flight, r, rows, truth_np, ctl, hists, ov, setup_report, jit_s,
                        wall, sim_s, safe_check, world_counts, loop_result, estimates)
     n_rec, n_ev = int(ctl[CTL_N_REC]), int(ctl[CTL_N_EV])
+    summary["pose_to_drive_us"] = pose_to_drive(rec["frame"][:n_rec], rec["dac_ns"][:n_rec],
+                                                send_np)
+    summary["faults"] = [{"fault": f, "onset_tick": k, "t_s": k * dt}
+                         for f, k in injected(sched)]
+    summary["world_report"] = world_report
+    if summary["cutoff"] is not None:
+        summary["cutoff"].update(attribute(sched, summary["cutoff"]["cause"],
+                                           summary["cutoff"]["tick"]) or {})
+        # the world's tick at the latch's wall-clock time (a stalled tick k ends late)
+        cut_world = int((ctl[CTL_CUT_NS] - t0_used[0]) // period) if ctl[CTL_CUT_NS] else \
+            summary["cutoff"]["tick"]
+        summary["cutoff"]["world_tick"] = cut_world
+        summary["cutoff"].update(_safe_after_cut(cfg, truth_np, max(0, cut_world)))
     recording = {"tick": rec["tick"][:n_rec].copy(), "len": rec["len"][:n_rec].copy(),
                  "bytes": rec["bytes"][:n_rec, : int(rec["len"][:n_rec].max(initial=0))].copy(),
                  "events": rec["events"][:n_ev].copy()}
-    return RealtimeResult(rows=rows, summary=summary, recording=recording)
+    return RealtimeResult(rows=rows, summary=summary, recording=recording, truth=truth_np)
 
 
 def _summary(cfg, flight, r, rows, truth, ctl, hists, ov, setup_report, jit_s, wall, sim_s,

@@ -39,6 +39,13 @@ def build_parser() -> argparse.ArgumentParser:
                    help="rig config overlay (repeatable)")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                    help="override one config key")
+    p.add_argument("--inject", action="append", default=[], metavar="FAULT@T_S",
+                   help="inject a fault at T_S seconds (repeatable), as in hil-sim: "
+                   "stale-pose, flood, malformed, teleport, nan, flyaway, tilt, stall, "
+                   "sigterm, sigint, sigkill, driver-error")
+    p.add_argument("--world-report", metavar="PATH",
+                   help="where the world process writes its own verdict on the outputs "
+                   "(useful with --inject sigkill, when this process cannot report)")
     p.add_argument("--json", metavar="PATH", help="write the summary as JSON")
     p.add_argument("--log", metavar="PATH", help="write the flight recording (.npz) for replay")
     p.add_argument("--quiet", action="store_true")
@@ -86,6 +93,9 @@ def main(argv: list[str] | None = None) -> int:
         check_feasible(flight, FlightLimits.from_config(cfg))
         if args.duration is not None and not args.duration > 0:
             raise ConfigError("--duration", f"must be > 0, got {args.duration}")
+        from hil.faults import parse_injections
+
+        parse_injections(args.inject, cfg["sim"]["dt_s"], cfg.get("faults"))  # fail early
         robot = cfg["robot"]["name"]
         store = None if args.estimates == "none" else Path(
             args.estimates or estimates_store.default_path())
@@ -98,7 +108,8 @@ def main(argv: list[str] | None = None) -> int:
 
     say = (lambda m: None) if args.quiet else (lambda m: print(m, file=sys.stderr, flush=True))
     try:
-        res = fly_realtime(cfg, flight, initial, args.duration, world=args.world, progress=say)
+        res = fly_realtime(cfg, flight, initial, args.duration, world=args.world, progress=say,
+                           injections=args.inject, world_report_path=args.world_report)
     except RealtimeError as exc:
         print(f"hil-run: error: {exc}", file=sys.stderr)
         return 2

@@ -19,12 +19,14 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
+from drivers.mocap.vicon_wire import ST_LAST_FRAME
+from hil.faults import apply_driver_fault, stall_at
 from hil.kernel import ingest_datagram, runtime_tick
 from hil.rt.clock import monotonic_ns
 from hil.rt.histogram import hist_record
 from hil.rt.net import recv_nowait, source_allowed
 from hil.rt.overload import CUTOFF, OV_ADVANCE, overload_update
-from hil.rt.pacing import tick_start_ns, wait_until
+from hil.rt.pacing import spin_until, tick_start_ns, wait_until
 from hil.safety import (
     CAUSE_DRIVER_ERROR,
     CAUSE_KILL,
@@ -46,6 +48,7 @@ CTL_REC_FULL = 6  # accepted datagrams not recorded (recorder full)
 CTL_CUT_K = 7  # tick of the cut-off, -1 none
 CTL_N_REC = 8  # accepted datagrams recorded
 CTL_N_EV = 9  # events recorded
+CTL_CUT_NS = 10  # CLOCK_MONOTONIC when the cut-off latched (maps it onto the world's ticks)
 CTL_N = 12
 
 # event records (int64[n, 4]: tick, kind, cause, detail) replay needs besides the datagrams
@@ -76,13 +79,17 @@ def rt_loop(n_ticks: int, period_ns: int, t0_ns: int, strategy: int, margin_ns: 
             sp: np.ndarray, ss: np.ndarray, si: np.ndarray, mode: int, dp: np.ndarray,
             dstate: np.ndarray, volts: np.ndarray, codes: np.ndarray, ring: np.ndarray,
             px_none: np.ndarray, log: np.ndarray, rec_tick: np.ndarray, rec_len: np.ndarray,
-            rec_bytes: np.ndarray,
+            rec_bytes: np.ndarray, rec_frame: np.ndarray, rec_dac_ns: np.ndarray,
             events: np.ndarray, h_wake: np.ndarray, h_tet: np.ndarray, h_age: np.ndarray,
-            ov: np.ndarray, dt: float) -> int:
+            ov: np.ndarray, sched: np.ndarray, dt: float) -> int:
     """Run up to ``n_ticks`` paced ticks; returns the number of log rows written.
 
     Leaves ``after_cut_ticks`` ticks after a cut-off (outputs safe, the bias ramping
-    down), then returns. ``log`` gets one row per executed tick (t = k*dt, so skipped
+    down), then returns. ``sched`` is the fault schedule (hil.faults): the runtime's own
+    faults act here (a stall holds the loop; a driver error sets the ring's error word).
+    For each accepted datagram the frame number and the time of the DAC write that
+    used it are recorded (pose-to-drive latency against the sender's clock).
+    ``log`` gets one row per executed tick (t = k*dt, so skipped
     ticks show as gaps in t).
     """
     k = 0
@@ -95,9 +102,14 @@ def rt_loop(n_ticks: int, period_ns: int, t0_ns: int, strategy: int, margin_ns: 
     while k < n_ticks and j < log.shape[0]:
         if ctl[CTL_STOP] != 0:
             break
-        sched = tick_start_ns(t0_ns, k, period_ns)
-        start = wait_until(sched, strategy, margin_ns)
+        sched_ns = tick_start_ns(t0_ns, k, period_ns)
+        start = wait_until(sched_ns, strategy, margin_ns)
+        hold = stall_at(sched, k)
+        if hold > 0:  # injected stall: the loop is held, as a preempted one would be
+            spin_until(start + hold * period_ns)
+        apply_driver_fault(sched, k, ring)
         pose_new = False
+        rec_first = n_rec
         while True:
             nb = recv_nowait(fd, rxbuf, addr, addrlen)
             if nb < 0:
@@ -116,6 +128,7 @@ def rt_loop(n_ticks: int, period_ns: int, t0_ns: int, strategy: int, margin_ns: 
                     rec_len[n_rec] = m
                     for b in range(m):
                         rec_bytes[n_rec, b] = rxbuf[b]
+                    rec_frame[n_rec] = vstate[ST_LAST_FRAME]
                     n_rec += 1
                 else:
                     ctl[CTL_REC_FULL] += 1
@@ -128,20 +141,24 @@ def rt_loop(n_ticks: int, period_ns: int, t0_ns: int, strategy: int, margin_ns: 
             # replay has neither, so it gets the event
             n_ev = _event(events, n_ev, k, EV_CUT_BEFORE_TICK, cause, ss[SS_DETAIL])
         if pose_new:
-            hist_record(h_age, monotonic_ns() - rx_pending_ns)
+            t_dac = monotonic_ns()
+            hist_record(h_age, t_dac - rx_pending_ns)
+            for i in range(rec_first, n_rec):
+                rec_dac_ns[i] = t_dac
         j += 1
         end = monotonic_ns()
-        hist_record(h_wake, start - sched)
+        hist_record(h_wake, start - sched_ns)
         hist_record(h_tet, end - start)
         ctl[CTL_TICKS] = j
         ctl[CTL_K] = k
-        act = overload_update(ov, sched, start, end, period_ns)
+        act = overload_update(ov, sched_ns, start, end, period_ns)
         if act == CUTOFF and ss[SS_CAUSE] == 0:
             latch_overload(ss, ov, k)
             n_ev = _event(events, n_ev, k, EV_CUT_AFTER_TICK, CAUSE_OVERLOAD, ss[SS_DETAIL])
         if cause != 0 and cut_left < 0:
             cut_left = after_cut_ticks
             ctl[CTL_CUT_K] = k
+            ctl[CTL_CUT_NS] = end
         if cut_left >= 0:
             if cut_left == 0:
                 break

@@ -1,0 +1,84 @@
+"""Faults injected into real-time flights: the world, not the runtime, judges the outputs.
+
+Each flight is short (2-3 s) on the real loop and world process. SIGKILL is sent to a
+hil-run subprocess: nothing of ours runs after it, so the verdict comes from the world
+process's own report (its amplifier watchdog must zero the outputs).
+"""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from hil.config import load_config
+from hil.flight import load_flight
+from hil.realtime import fly_realtime
+from tests.test_realtime import RT_SETTINGS
+
+
+def _rt(spec: str, duration: float = 2.0, extra: tuple[str, ...] = ()):
+    cfg = load_config(overrides=[*RT_SETTINGS, *extra])
+    return fly_realtime(cfg, load_flight("hover"), None, duration_s=duration,
+                        injections=[spec]).summary
+
+
+@pytest.mark.parametrize("spec,cause", [("driver-error@1.0", "driver-error"),
+                                        ("teleport@1.0", "geofence"),
+                                        ("stale-pose@1.0", "stale-pose"),
+                                        ("stall@1.0", "overload")])
+def test_realtime_fault_cuts_off_with_outputs_safe_as_the_world_saw(spec, cause):
+    # a stall is judged by the executive's overload policy: switch it back on for that
+    extra = (("executive.overload_max_consecutive=10",
+              "executive.overload_rate_window_ticks=10000") if cause == "overload" else ())
+    s = _rt(spec, extra=extra)
+    c = s["cutoff"]
+    assert c is not None and c["cause"] == cause, c
+    assert c["outputs_safe"] is True, c
+    assert c["fault"] == spec.split("@")[0] and c["detect_ticks"] is not None
+    assert s["outputs_safe"] is True  # and still safe when the flight ended
+
+
+@pytest.mark.parametrize("spec,counter", [("flood@0.5", "denied_source"),
+                                          ("malformed@0.5", None)])
+def test_realtime_storms_do_not_cut_off_a_healthy_flight(spec, counter):
+    s = _rt(spec)
+    assert s["cutoff"] is None
+    for ax, bound in zip("xyz", (0.72, 0.70, 0.15), strict=True):
+        assert s["rms_cm"][ax] <= bound
+    d = s["datagrams"]
+    assert d["received"] > 3 * d["recorded"]  # the storm arrived ...
+    if counter:
+        assert d[counter] > 0  # ... and was refused by source before any parsing
+
+
+def test_sigkill_leaves_the_world_to_zero_the_outputs(tmp_path: Path):
+    report = tmp_path / "world.json"
+    cmd = [sys.executable, "-m", "hil.cli.run", "--flight", "hover", "--duration", "3",
+           "--estimates", "none", "--inject", "sigkill@1.0", "--world-report", str(report),
+           "--quiet"]
+    for s in RT_SETTINGS:
+        cmd += ["--set", s]
+    rc = subprocess.run(cmd, timeout=180).returncode
+    assert rc == -9
+    deadline = time.monotonic() + 20
+    while time.monotonic() < deadline and not (report.exists() and report.stat().st_size):
+        time.sleep(0.1)
+    w = json.loads(report.read_text())
+    cfg = load_config()
+    wd_ticks = round(cfg["amplifier"]["watchdog_timeout_s"] / cfg["sim"]["dt_s"])
+    assert w["outputs_safe"] is True and w["watchdog_tripped"] is True
+    assert w["final_volts"] == [0.0, 0.0, 0.0]
+    assert wd_ticks <= w["safe_after_ticks"] <= 3 * wd_ticks
+    deadline = time.monotonic() + 20  # the world exits on its own after its grace period
+    while time.monotonic() < deadline:
+        left = subprocess.run(["pgrep", "-f", "firmware_sim.world"], capture_output=True,
+                              text=True).stdout.split()
+        if not left:
+            break
+        time.sleep(0.1)
+    assert left == []
