@@ -1,0 +1,154 @@
+"""``hil-bench``: the latency benchmark tool (kernel, pacing, pose->drive, closed loop, RTF).
+
+Why a tool of its own: users compare our loop with their xPC rig, so the numbers have
+to come from one command, side by side in one run on their machine, with the method
+written down (README, "Benchmarks"). The measurements live in ``hil.bench``; this
+module sequences them, prints the table and writes the JSON. Progress goes to stderr,
+the table to stdout.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+from hil.rt.pacing_bench import format_table as pacing_table
+
+PARTS = ("kernel", "lockstep", "pacing", "realtime", "closed_loop")
+
+EPILOG = """\
+examples:
+  hil-bench --quick --json bench.json     # under 60 s on a 2-core machine
+  hil-bench                               # longer runs (4 s per pacing run, 10 s flight)
+  hil-bench --quick --skip realtime       # leave a part out (its keys are null)
+
+Nothing here changes the machine: cyclictest is used if installed (Debian rt-tests)
+and reported as unavailable otherwise. SCHED_FIFO runs are bounded (<= 5 s each).
+"""
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The command line (separate so the docs and tests can render it)."""
+    p = argparse.ArgumentParser(
+        prog="hil-bench",
+        description="Latency benchmarks of the HIL runtime, side by side in one run.",
+        epilog=EPILOG, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--quick", action="store_true", help="short runs (under 60 s in total)")
+    p.add_argument("--json", type=Path, metavar="PATH", help="write the results as JSON")
+    p.add_argument("--skip", action="append", default=[], choices=PARTS,
+                   help="leave a part out (repeatable)")
+    return p
+
+
+def _f(v: Any, fmt: str = ".1f") -> str:
+    """A number formatted, or '-' for a missing one."""
+    return "-" if v is None else format(v, fmt)
+
+
+def _pcts(d: dict[str, Any] | None) -> str:
+    """'p50 .. p99 .. p99.9 .. max .. (n)' of a percentile dict, or 'n/a'."""
+    if not d:
+        return "n/a"
+    return (f"p50 {_f(d.get('p50'))}  p99 {_f(d.get('p99'))}  p99.9 {_f(d.get('p999'))}  "
+            f"max {_f(d.get('max'))} µs  (n={d.get('count', '?')})")
+
+
+def format_report(res: dict[str, Any]) -> str:
+    """The human-readable table of one ``hil.bench.run_all`` result."""
+    m = res["machine"]
+    lines = [
+        f"hil-bench{' --quick' if res.get('quick') else ''}: {m['cpu_model']}, {m['cores']} "
+        f"cores, kernel {m['kernel']}, virt {m['virtualization']}, clocksource "
+        f"{m['clocksource']}, sched_rt_runtime_us {m['sched_rt_runtime_us']}, load "
+        f"{m['loadavg_at_start']}",
+        "",
+    ]
+    k = res.get("kernel")
+    if k:
+        o = k["outputs"]
+        same = ("bit-identical" if o["bit_identical"] else
+                f"same (codes/causes identical, rows within {o['max_rel_diff']:.1e} rel)"
+                if o["same_outputs"] else "DIFFERENT")
+        lines += [
+            f"kernel tick (runtime_tick, volts, DAC write incl.; {k['ticks']} ticks "
+            f"{k['flight']}, {k['controller']})",
+            f"  compiled {k['compiled_ns'] / 1000:.2f} µs (min {k['compiled_ns_min'] / 1000:.2f})"
+            f"   interpreted NumPy/Python {k['numpy_ns'] / 1000:.1f} µs   speedup "
+            f"{k['speedup']:.0f}x   outputs {same}",
+        ]
+    else:
+        lines.append("kernel tick: skipped")
+    ls = res.get("lockstep_rtf")
+    lines.append(
+        f"lockstep RTF ({ls['duration_s']:g} s {ls['flight']}, best of "
+        f"{len(ls['runs_volts'])}): wrench {ls['wrench']:.0f}   volts {ls['volts']:.0f}"
+        if ls else "lockstep RTF: skipped")
+    lines.append("")
+    if res.get("pacing"):
+        lines.append("wake latency, 100 µs period (dummy work 10 µs), beside cyclictest:")
+        lines.append(pacing_table(res))
+        ct = res.get("pacing_settings", {}).get("cyclictest", {})
+        for cls, note in ct.items():
+            if "unavailable" in note:
+                lines.append(f"  cyclictest ({cls}): unavailable: {note['unavailable']}")
+    else:
+        lines.append("pacing: skipped")
+    lines.append("")
+    rf = res.get("realtime_flight")
+    if rf:
+        lines.append(f"real-time {rf['flight']} {rf['duration_s']:g} s on the loopback world "
+                     f"({rf['pacing']['strategy']}, FIFO "
+                     f"{'yes' if rf['fifo_applied'] else 'no'}): overrun fraction "
+                     f"{rf['overrun_fraction']:.1e}, outputs safe {rf['outputs_safe']}")
+        lines.append(f"  pose->drive (sendto -> DAC write)  {_pcts(res.get('pose_to_drive_us'))}")
+        if res.get("pose_to_drive_unavailable"):
+            lines.append(f"    ({res['pose_to_drive_unavailable']})")
+        lines.append(f"  pose age (receive -> DAC write)   {_pcts(res.get('pose_age_us'))}")
+        lines.append(f"  loop wake                         {_pcts(rf['wake_us'])}")
+        lines.append(f"  loop TET                          {_pcts(rf['tet_us'])}")
+    else:
+        lines.append("real-time flight: skipped")
+    cl = res.get("closed_loop_ms")
+    lines.append("closed loop (step in the world -> actuators): "
+                 + (f"{cl} ms" if cl is not None else f"n/a ({res.get('closed_loop_reason')})"))
+    lines.append("")
+    lines.append("targets (benchmarks, not tests):")
+    for name, t in (res.get("targets") or {}).items():
+        met = {True: "met", False: "NOT met", None: "not measured"}[t.get("met")]
+        extra = {k: v for k, v in t.items() if k not in ("value", "met")}
+        lines.append(f"  {name:36} {_f(t.get('value'), '.4g'):>10}  {met}"
+                     + (f"  {extra}" if extra else ""))
+    lines.append(f"({res['seconds']['total']:.1f} s: "
+                 + ", ".join(f"{k} {v:.1f}" for k, v in res["seconds"].items() if k != "total")
+                 + ")")
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Run every part, print the table, write the JSON; 0 on success."""
+    args = build_parser().parse_args(argv)
+    from hil.bench import run_all
+
+    t0 = time.perf_counter()
+
+    def progress(msg: str) -> None:
+        print(f"[{time.perf_counter() - t0:6.1f} s] {msg}", file=sys.stderr, flush=True)
+
+    res = run_all(args.quick, progress, tuple(args.skip))
+    print(format_report(res))
+    for r in res.get("pacing") or []:
+        for w in r.get("warnings") or []:
+            print(f"warning [{r['strategy']}, fifo={r['fifo']}]: {w}", file=sys.stderr)
+    if args.json:
+        args.json.parent.mkdir(parents=True, exist_ok=True)
+        args.json.write_text(json.dumps(res, indent=2) + "\n")
+        progress(f"wrote {args.json}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
