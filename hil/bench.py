@@ -356,7 +356,7 @@ def bench_realtime(quick: bool = True, progress: Progress = _quiet,
     from hil.flight import load_flight
     from hil.realtime import fly_realtime
 
-    duration = duration_s or (2.0 if quick else 10.0)
+    duration = duration_s or (2.0 if quick else 5.0)
     cfg = load_config()
     flight = load_flight(flight_name)
     progress(f"realtime: {duration:g} s {flight_name} against the loopback world ...")
@@ -517,7 +517,9 @@ def targets(res: dict[str, Any]) -> dict[str, Any]:
 
     Each entry has the measured value, the target and ``met`` (None when the number
     was not measured). "Best strategy" is the pacing row with the lowest wake p99.9;
-    it is compared with cyclictest in the same scheduling class, in the same run.
+    it is compared with cyclictest's best p99.9 of the same run (whichever class),
+    the stricter reading: cyclictest under SCHED_OTHER carries the 50 µs default timer
+    slack, and comparing against that alone would flatter us.
     """
     out: dict[str, Any] = {}
     k = res.get("kernel") or {}
@@ -526,12 +528,13 @@ def targets(res: dict[str, Any]) -> dict[str, Any]:
     rows = [r for r in res.get("pacing") or [] if r["wake_us"].get("p999") is not None]
     if rows:
         best = min(rows, key=lambda r: r["wake_us"]["p999"])
-        ct = best.get("cyclictest_us")
+        cts = [r["cyclictest_us"] for r in rows if r.get("cyclictest_us")]
+        ct_best = min((c["p999"] for c in cts), default=None)
         out["best_wake_p999_le_cyclictest"] = {
             "strategy": best["strategy"], "fifo": best["fifo"],
             "value": best["wake_us"]["p999"],
-            "cyclictest_p999": ct["p999"] if ct else None,
-            "met": None if not ct else best["wake_us"]["p999"] <= ct["p999"],
+            "cyclictest_best_p999": ct_best,
+            "met": None if ct_best is None else best["wake_us"]["p999"] <= ct_best,
         }
         out["best_overrun_fraction_le_1e-3"] = {
             "value": best["overrun_fraction"], "met": best["overrun_fraction"] <= 1e-3}
