@@ -328,7 +328,9 @@ def bench_pacing(quick: bool = True, progress: Progress = _quiet, **kwargs: Any
     from hil.rt.pacing_bench import run_pacing_bench
 
     kwargs.setdefault("install_cyclictest", False)
-    return run_pacing_bench(quick, progress=progress, **kwargs)
+    res = run_pacing_bench(quick, progress=progress, **kwargs)
+    res["pacing_jit"] = res.pop("jit")  # top-level "jit" would read as the kernel's
+    return res
 
 
 # --------------------------------------------------------------------------- real time
