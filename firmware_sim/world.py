@@ -135,7 +135,7 @@ def world_loop(n_ticks: int, period_ns: int, t0_ns: int, strategy: int, margin_n
             for _ in range(flood_count(sched, k)):
                 nb = flood_datagram(sched, k, frng, want, frame_now + 1, fbuf)
                 send_to(fd_flood[0], fbuf, nb, dest)
-        row = truth[k] if k < truth.shape[0] else truth[truth.shape[0] - 1]
+        row = truth[k % truth.shape[0]]  # a ring: the daemon's world runs for hours
         for i in range(3):
             row[TR_POS + i] = px[PX_POS + i]
             row[TR_VAMP + i] = vamp[i]
@@ -191,7 +191,12 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     spec = json.loads(open(argv[0]).read())
     cfg = spec["config"]
-    flight = load_flight(spec["flight"])
+    if spec.get("flight_dict"):
+        from hil.flight import flight_from_dict
+
+        flight = flight_from_dict(spec["flight_dict"], spec.get("flight_name", "daemon"))
+    else:
+        flight = load_flight(spec["flight"])
     unknowns = RobotUnknowns(**{**spec["unknowns"],
                                 "torque_offset_N_m": tuple(spec["unknowns"]["torque_offset_N_m"])})
     ep = LoopbackEndpoint.attach(spec["ring"])
@@ -257,7 +262,7 @@ def main(argv: list[str] | None = None) -> int:
             from hil.rt.sched import RealtimeSetup
 
             RealtimeSetup(fifo_priority=prio, timer_slack_ns=1).apply()
-        result.append(call(int(spec["n_ticks"]), t0))
+        result.append(call(int(spec.get("world_ticks") or spec["n_ticks"]), t0))
 
     th = threading.Thread(target=run, daemon=True)
     th.start()

@@ -12,6 +12,7 @@ from __future__ import annotations
 import numpy as np
 
 from drivers.dac import ring as dac_ring
+from drivers.dac.can_protocol import N_RAW, new_param_ring
 from drivers.mocap import vicon_wire
 from firmware_sim.actuation import actuation_params_from_config, init_actuation_state
 from firmware_sim.amplifier import amplifier_params_from_config, init_amplifier_state
@@ -44,10 +45,12 @@ def _hover_wrench(cfg: dict, estimates: dict | None) -> np.ndarray:
     return np.array([cfg["robot"]["gravity_m_s2"] + t_o, 0.0, 0.0, 0.0])
 
 
-def build_runtime(cfg: dict, flight: Flight, estimates: dict | None, ring: np.ndarray) -> dict:
+def build_runtime(cfg: dict, flight: Flight, estimates: dict | None, ring: np.ndarray,
+                  pring: np.ndarray | None = None) -> dict:
     """The target side at t = 0: airborne at the first waypoint, level, trimmed to hover.
 
-    ``ring`` is the DAC driver's output ring the tick writes.
+    ``ring`` is the DAC driver's output ring the tick writes; ``pring`` its setpoint ring
+    if it has one (the ``can`` backend's ``param_buf``), else a ring that never publishes.
     """
     dt = cfg["sim"]["dt_s"]
     vic = cfg["vicon"]
@@ -59,7 +62,8 @@ def build_runtime(cfg: dict, flight: Flight, estimates: dict | None, ring: np.nd
     estimator_reset(fs, pose[0:3], pose[3:12])
     cs = controller_state(estimates)
     hover = _hover_wrench(cfg, estimates)
-    cs[CS_LAST_TC] = hover[0]  # the hover command the robot is trimmed to
+    ground = cfg["sim"]["start"] == "ground"
+    cs[CS_LAST_TC] = 0.0 if ground else hover[0]  # airborne: trimmed to hover
     rt = np.zeros(RT_N, np.int64)
     rt[RT_FRAME] = -1
     drive = DriveParams.from_config(cfg)
@@ -76,8 +80,9 @@ def build_runtime(cfg: dict, flight: Flight, estimates: dict | None, ring: np.nd
         sp=safety_params(cfg, dt, flight.duration_s + 1.0), ss=safety_state(), k_start=0,
         dp=drive.to_array(), dstate=init_drive_state(), volts=np.zeros(3),
         codes=np.zeros(3, np.int64), ring=ring,
+        pring=new_param_ring(0) if pring is None else pring, praw=np.zeros(N_RAW, np.int64),
     )
-    if r["mode"] == MODE_VOLTS:
+    if r["mode"] == MODE_VOLTS and not ground:
         # simulation-only airborne start: bias already up, the waveform flapping at hover
         r["dstate"][S_BIAS] = drive.bias_V
         runtime_preroll(PREROLL_WINGBEATS * drive.period_ticks, r["dp"], r["dstate"], hover,
@@ -93,8 +98,10 @@ def build_world(cfg: dict, flight: Flight, unknowns: RobotUnknowns, estimates: d
     """
     g = cfg["robot"]["gravity_m_s2"]
     start = np.asarray(flight.start, dtype=np.float64)
+    ground = cfg["sim"]["start"] == "ground"
     w = dict(
-        pp=plant_params(cfg, unknowns), px=plant_init(start, g), pwork=np.zeros((5, PX_N)),
+        pp=plant_params(cfg, unknowns), px=plant_init(start, 0.0 if ground else g),
+        pwork=np.zeros((5, PX_N)),
         u=np.zeros(4), emu=emulator_from_config(cfg["vicon"], int(cfg["sim"]["seed"])),
         epos=np.zeros((1, 3)), erot=np.zeros((1, 3, 3)), evis=np.ones(1, np.bool_),
         wclock=np.zeros(2), world_ring=world_ring, cursor=dac_ring.new_cursor(),
@@ -103,7 +110,7 @@ def build_world(cfg: dict, flight: Flight, unknowns: RobotUnknowns, estimates: d
         rec=np.zeros(5),
     )
     w["acts"] = init_actuation_state(w["actp"])
-    if actuator_mode(cfg) == MODE_VOLTS:
+    if actuator_mode(cfg) == MODE_VOLTS and not ground:
         drive = DriveParams.from_config(cfg)
         dstate = init_drive_state()
         dstate[S_BIAS] = drive.bias_V

@@ -106,6 +106,8 @@ class Recorder:
         flush_s: float = 0.1,
         fsync: bool = False,
         meta: Mapping[str, Any] | None = None,
+        ring: np.ndarray | None = None,
+        ctr: np.ndarray | None = None,
     ) -> None:
         if width < 1:
             raise ValueError("width must be >= 1")
@@ -120,8 +122,10 @@ class Recorder:
         self.flush_s = float(flush_s)
         self.fsync = bool(fsync)
         self.meta = dict(meta or {})
-        self.ring = np.zeros((int(ring_rows), self.width))
-        self.ctr = np.zeros(3, np.int64)
+        # a long-lived producer (the daemon's loop) may hand in its own ring; the
+        # recorder then drains from the ring's current tail
+        self.ring = ring if ring is not None else np.zeros((int(ring_rows), self.width))
+        self.ctr = ctr if ctr is not None else np.zeros(3, np.int64)
         self.rows_written = 0
         self._closed = False
         self._lock = threading.Lock()  # serialises drains (writer thread vs close)

@@ -7,6 +7,7 @@ import json
 import sys
 from pathlib import Path
 
+from drivers.dac.registry import available as dac_backends
 from hil import estimates_store
 from hil.config import ConfigError, load_config
 
@@ -28,11 +29,24 @@ def build_parser() -> argparse.ArgumentParser:
         description="Run the 10 kHz HIL loop in real time: Vicon UDP in, DAC codes out. "
         "With --world loopback (default) the simulated world runs as its own process.",
         epilog=EPILOG, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--flight", required=True,
-                   help="shipped flight name or a flight TOML path")
+    p.add_argument("--flight",
+                   help="shipped flight name or a flight TOML path; without it hil-run is "
+                   "the daemon: it idles with outputs safe and serves MAVLink until stopped")
+    p.add_argument("--mavlink", metavar="URL",
+                   help="daemon: pymavlink connection string (default [mavlink] url, "
+                   "udpout:127.0.0.1:14550 as PX4/ArduPilot SITL)")
+    p.add_argument("--mavlink-key", metavar="FILE",
+                   help="daemon: MAVLink 2 signing key file (32 bytes raw or hex, mode 0600); "
+                   "unsigned or badly signed commands are then refused")
+    p.add_argument("--log-dir", metavar="DIR",
+                   help="daemon: where each flight's crash-safe log goes (default [recorder])")
     p.add_argument("--duration", type=float, help="seconds (default: the flight's)")
     p.add_argument("--world", choices=("loopback", "none"), default="loopback",
                    help="loopback: start the simulated world; none: real DAC + real Vicon")
+    p.add_argument("--dac", choices=dac_backends(), metavar="NAME",
+                   help="DAC backend, overrides dac.backend (%(choices)s); 'can' flies "
+                   "through the simulated CAN amplifier board ([can] section; with "
+                   "--world none the real board on [can] interface/channel)")
     p.add_argument("--estimates", default=None, metavar="none|PATH",
                    help="initial adaptive estimates (as hil-sim; default: per-user store)")
     p.add_argument("--config", action="append", default=[], metavar="TOML",
@@ -83,12 +97,71 @@ def format_summary(s: dict) -> str:
     return "\n".join(lines)
 
 
+def daemon(cfg: dict, args: argparse.Namespace) -> int:
+    """Serve MAVLink until SIGTERM/SIGINT; every exit leaves the outputs safe."""
+    import signal
+    import threading
+
+    from hil.daemon.mavlink_endpoint import MavlinkEndpoint
+    from hil.daemon.rig import RigError, RigVehicle
+    from hil.daemon.signing import load_key
+
+    m = cfg["mavlink"]
+    key = load_key(args.mavlink_key or m["signing_key"]) if (
+        args.mavlink_key or m["signing_key"]) else None
+    stop = threading.Event()
+
+    def on_signal(signum, frame):
+        stop.set()
+
+    old = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+    rig = RigVehicle(cfg, world=args.world, log_dir=args.log_dir or cfg["recorder"]["directory"],
+                     world_report=args.world_report)
+    ep = None
+    try:
+        if not args.quiet:
+            print("hil-run daemon: warming up ...", file=sys.stderr, flush=True)
+        rig.start()
+        ep = MavlinkEndpoint(rig, args.mavlink or m["url"], cfg=cfg, sysid=int(m["sysid"]),
+                             compid=int(m["compid"]), telemetry_hz=float(m["telemetry_hz"]),
+                             heartbeat_hz=float(m["heartbeat_hz"]), signing_key=key,
+                             params_file=m["params_file"] or None,
+                             mission_timeout_s=float(m["mission_timeout_s"]),
+                             mission_retries=int(m["mission_retries"]), auto_boot=False)
+        ep.start()
+        ep.call(lambda lc: lc.boot()).result(timeout=5)
+        if not args.quiet:
+            print(f"hil-run daemon: serving MAVLink on {ep.url}", file=sys.stderr, flush=True)
+        while not stop.is_set():
+            stop.wait(0.2)
+            if rig.errors:
+                print(f"hil-run: error: {rig.errors[0]}", file=sys.stderr)
+                return 1
+    except RigError as exc:
+        print(f"hil-run: error: {exc}", file=sys.stderr)
+        return 2
+    finally:
+        if ep is not None:
+            ep.stop()
+        rig.close()
+        for s, h in old.items():
+            signal.signal(s, h)
+    if args.json:
+        Path(args.json).write_text(json.dumps(
+            {"stats": rig.stats(), "last_log": str(getattr(rig, "last_log", "")),
+             "cutoff": rig.cutoff()}, indent=2, default=str) + "\n")
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
         from hil.flight import FlightLimits, check_feasible, load_flight
 
-        cfg = load_config(args.config, args.set)
+        cfg = load_config(args.config, args.set + (
+            [f'dac.backend="{args.dac}"'] if args.dac else []))
+        if args.flight is None:
+            return daemon(cfg, args)
         flight = load_flight(args.flight)
         check_feasible(flight, FlightLimits.from_config(cfg))
         if args.duration is not None and not args.duration > 0:

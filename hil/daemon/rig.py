@@ -1,0 +1,510 @@
+"""The real :class:`~hil.daemon.vehicle.Vehicle`: the 10 kHz daemon loop and its world.
+
+``RigVehicle`` runs ``hil.rt.daemon_loop.daemon_loop`` on its own thread for the
+daemon's whole life and, with ``world="loopback"``, the simulated world as its own
+process (the robot sitting on the pad, on the ground). Commands from the MAVLink side
+become requests the loop serves at its next tick boundary:
+
+- arm / disarm: the DAC driver's lifecycle (outputs stay at the safe drive until a
+  flight is commanded);
+- takeoff, start_flight, land: a minimum-snap reference built here and swapped in
+  (the loop shifts it to start at the current tick); after its end the reference
+  holds its last point, so the robot hovers until the next command;
+- land ends at the floor: at touchdown (estimate within 4 mm of the floor, slow) the
+  loop goes idle, the drive ramps down, the driver is made safe;
+- kill: the kill word (cut-off in the next tick); reset: a re-arm request the loop
+  refuses while the cause persists;
+- parameters: a new config is packed into pending gain and limit arrays the loop
+  copies at one tick boundary.
+
+Every flight (takeoff to touchdown, or to a cut-off) is recorded by a crash-safe
+``hil.recorder.Recorder`` fed from the loop's ring.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import copy
+import json
+import math
+import os
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from collections.abc import Sequence
+from multiprocessing import shared_memory
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from drivers.dac import registry as dac_registry
+from drivers.dac.base import DacCapabilities, LifecycleState
+from firmware_sim.plant import unknowns_from_config
+from firmware_sim.world import SEND_TAB, TR_N, WC_N, WC_READY, WC_STOP, WC_T0
+from hil import flightlog
+from hil.assembly import build_runtime
+from hil.control.layout import controller_params
+from hil.daemon import params as P
+from hil.flight import Flight, flight_from_dict
+from hil.recorder import Recorder, flight_log_path
+from hil.rt import histogram
+from hil.rt.daemon_loop import (
+    D_ACKS,
+    D_MODE,
+    D_N,
+    D_PEND_NSEG,
+    D_REARM_RESULT,
+    D_REQ_PARAMS,
+    D_REQ_REARM,
+    D_REQ_REF,
+    D_STOP,
+    MODE_FLY,
+    MODE_IDLE,
+    SN_CAUSE,
+    SN_CUT_TICK,
+    SN_K,
+    SN_LAST_POSE,
+    SN_N,
+    SN_OMEGA,
+    SN_POS,
+    SN_R,
+    SN_REF,
+    SN_TET_NS,
+    SN_VEL,
+    daemon_loop,
+    read_snapshot,
+)
+from hil.rt.net import allowlist_array, udp_socket
+from hil.rt.overload import overload_new
+from hil.rt.pacing import strategy_code
+from hil.rt.sched import RealtimeSetup
+from hil.safety import CAUSE_NAMES, KILL_OPERATOR, SI_KILL, safety_inputs, safety_params
+
+MAX_SEG = 16
+SNAP_EVERY = 500  # 20 Hz telemetry
+TOUCHDOWN_Z = 0.004
+TAKEOFF_MIN_S = 1.0
+BIAS_SETTLE_S = 0.6  # hover on the pad while the bias ramps up before climbing
+
+
+def _quat_euler(rot: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    r = rot.reshape(3, 3)
+    w = math.sqrt(max(1e-12, 1.0 + r[0, 0] + r[1, 1] + r[2, 2])) / 2.0
+    q = np.array([w, (r[2, 1] - r[1, 2]) / (4 * w), (r[0, 2] - r[2, 0]) / (4 * w),
+                  (r[1, 0] - r[0, 1]) / (4 * w)])
+    q /= np.linalg.norm(q)
+    roll = math.atan2(r[2, 1], r[2, 2])
+    pitch = math.asin(max(-1.0, min(1.0, -r[2, 0])))
+    yaw = math.atan2(r[1, 0], r[0, 0])
+    return q, np.array([roll, pitch, yaw])
+
+
+class RigError(RuntimeError):
+    """The rig could not start."""
+
+
+class RigVehicle:
+    """The executive as a Vehicle; ``start()`` it, ``close()`` it (every exit path)."""
+
+    def __init__(self, cfg: dict, world: str = "loopback", log_dir: str | Path = "flights",
+                 pad: Sequence[float] = (0.0, 0.0, 0.0), max_hours: float = 4.0,
+                 world_report: str | Path | None = None) -> None:
+        if world not in ("loopback", "none"):
+            raise RigError(f"unknown world {world!r}")
+        self.cfg = copy.deepcopy(cfg)
+        self.cfg["sim"]["start"] = "ground"
+        self.cfg["sim"]["actuators"] = "volts"
+        self.world = world
+        self.log_dir = Path(log_dir)
+        self.pad = np.asarray(pad, np.float64)
+        self.dt = float(self.cfg["sim"]["dt_s"])
+        self.max_ticks = int(max_hours * 3600 / self.dt)
+        self.values = P.initial_values(self.cfg)
+        self._lock = threading.RLock()
+        self._armed = False
+        self._landing = False
+        self._landed = True
+        self._flight_name: str | None = None
+        self._flight_k0 = 0
+        self._rec: Recorder | None = None
+        self._proc: subprocess.Popen | None = None
+        self._thread: threading.Thread | None = None
+        self._watch: threading.Thread | None = None
+        self._closed = False
+        self._setup = None
+        self.errors: list[str] = []
+        self.world_report = str(world_report) if world_report else None
+
+    # ------------------------------------------------------------------ bring-up
+    def _pad_flight(self) -> Flight:
+        return flight_from_dict({"waypoints_m": [self.pad.tolist()], "segment_times_s": [],
+                                 "hover_before_s": 0.0, "hover_after_s": 1.0}, "pad")
+
+    def start(self, ready_timeout_s: float = 180.0) -> RigVehicle:
+        """Warm up, start the world and the loop; returns when the loop is running."""
+        cfg = self.cfg
+        e = cfg["executive"]
+        caps = DacCapabilities.from_section(cfg["dac"])
+        backend = "loopback" if self.world == "loopback" else cfg["dac"]["backend"]
+        kw = {"shared": True} if backend == "loopback" else {}
+        self.drv = dac_registry.create(backend, capabilities=caps,
+                                       n_slots=int(cfg["dac"]["ring_slots"]), **kw)
+        self.drv.configure()
+        pad = self._pad_flight()
+        r = build_runtime(cfg, pad, None, self.drv.out_buf)
+        # each flight may last safety.max_flight_s from its own start (D_K_START)
+        r["sp"][:] = safety_params(cfg, self.dt, float(cfg["safety"]["max_flight_s"]))
+        self.r = r
+        self.si = safety_inputs()
+        self.dctl = np.zeros(D_N, np.int64)
+        self.snap = np.zeros(SN_N)
+        self.coef = np.zeros((MAX_SEG, 3, 10))
+        self.knots = np.zeros(MAX_SEG + 1)
+        self.pend_coef = np.zeros_like(self.coef)
+        self.pend_knots = np.zeros_like(self.knots)
+        self.pend_cp = r["cp"].copy()
+        self.pend_sp = r["sp"].copy()
+        self.rec_ring = np.zeros((1 << 16, flightlog.LOG_N))
+        self.rec_ctr = np.zeros(3, np.int64)
+        self.h_wake = histogram.hist_new()
+        self.h_tet = histogram.hist_new()
+        self.ov = overload_new(e["overload_policy"], int(e["overload_max_consecutive"]),
+                               int(e["overload_rate_window_ticks"]),
+                               float(e["overload_rate_limit"]))
+        vic = cfg["vicon"]
+        self.sock = udp_socket(vic["bind"], int(vic["port"]))
+        self.allow = allowlist_array(vic["allowlist"])
+        self.period = int(round(self.dt * 1e9))
+        self._shm: list[shared_memory.SharedMemory] = []
+        self.wc = None
+        if self.world == "loopback":
+            self._start_world(pad)
+        self._run_loop(compile_only=True)
+        self._setup = RealtimeSetup(
+            cpus=list(e["cpus"]) or None,
+            fifo_priority=int(e["fifo_priority"]) or None, lock_memory=bool(e["mlockall"]),
+            freeze_gc=bool(e["gc_freeze"]), timer_slack_ns=int(e["timer_slack_ns"]) or None,
+            strategy=e["strategy"], margin_ns=int(e["margin_us"] * 1000), period_ns=self.period)
+        self._thread = threading.Thread(target=self._run_loop, name="hil-daemon-loop",
+                                        daemon=True)
+        self._thread.start()
+        deadline = time.monotonic() + ready_timeout_s
+        while self.snap[SN_K] < 1 and time.monotonic() < deadline:
+            if self._proc is not None and self._proc.poll() is not None:
+                raise RigError(f"the world process exited (code {self._proc.returncode})")
+            time.sleep(0.01)
+        self._watch = threading.Thread(target=self._watchdog, name="hil-daemon-watch",
+                                       daemon=True)
+        self._watch.start()
+        return self
+
+    def _start_world(self, pad: Flight) -> None:
+        wc_shm = shared_memory.SharedMemory(create=True, size=WC_N * 8)
+        tr_shm = shared_memory.SharedMemory(create=True, size=100_000 * TR_N * 8)
+        st_shm = shared_memory.SharedMemory(create=True, size=SEND_TAB * 8)
+        self._shm = [wc_shm, tr_shm, st_shm]
+        self.wc = np.ndarray((WC_N,), np.int64, wc_shm.buf)
+        self.wc[:] = 0
+        e = self.cfg["executive"]
+        spec = {"config": self.cfg, "flight_dict": {
+                    "waypoints_m": [self.pad.tolist()], "segment_times_s": [],
+                    "hover_before_s": 0.0, "hover_after_s": 1.0}, "flight_name": "pad",
+                "estimates": None, "unknowns": unknowns_from_config(self.cfg).as_dict(),
+                "ring": self.drv.endpoint.name, "wc": wc_shm.name, "truth": tr_shm.name,
+                "n_ticks": 100_000, "world_ticks": self.max_ticks,
+                "dest_host": "127.0.0.1", "dest_port": self.sock.getsockname()[1],
+                "strategy": e["strategy"], "margin_ns": int(e["margin_us"] * 1000),
+                "fifo_priority": max(0, int(e["fifo_priority"]) - 1), "sched": None,
+                "sendtab": st_shm.name, "world_report": self.world_report}
+        fd, self._spec_file = tempfile.mkstemp(prefix="hil-world-", suffix=".json")
+        with os.fdopen(fd, "w") as fh:
+            json.dump(spec, fh)
+        self._proc = subprocess.Popen([sys.executable, "-m", "firmware_sim.world",
+                                       self._spec_file])
+        deadline = time.monotonic() + 180
+        while self.wc[WC_READY] == 0:
+            if self._proc.poll() is not None:
+                raise RigError(f"the world process exited early ({self._proc.returncode})")
+            if time.monotonic() > deadline:
+                raise RigError("the world process did not become ready")
+            time.sleep(0.005)
+
+    def _run_loop(self, compile_only: bool = False) -> None:
+        r = self.r
+        e = self.cfg["executive"]
+        if compile_only:
+            dctl = np.zeros(D_N, np.int64)
+            dctl[D_STOP] = 1
+        else:
+            dctl = self.dctl
+            self._setup.apply()
+        t0 = time.monotonic_ns() + 20_000_000
+        if not compile_only and self.wc is not None:
+            self.wc[WC_T0] = t0
+        try:
+            daemon_loop(self.period, t0, strategy_code(e["strategy"]),
+                        int(e["margin_us"] * 1000), self.dt, self.sock.fileno(), r["dgram"],
+                        np.zeros(16, np.uint8), np.zeros(1, np.uint32), self.allow, dctl,
+                        self.snap, SNAP_EVERY, r["want"], r["vstate"], r["pos_bound"],
+                        r["vcount"], r["pose"], r["rt"], r["fp"], r["fs"], r["est"], self.coef,
+                        self.knots, self.pend_coef, self.pend_knots, r["ref"], r["cp"],
+                        self.pend_cp, r["cs"], r["cwork"], r["wrench"], r["diag"], r["sp"],
+                        self.pend_sp, r["ss"], self.si, r["mode"], r["dp"], r["dstate"],
+                        r["volts"], r["codes"], r["ring"], np.zeros(32),
+                        np.zeros(flightlog.LOG_N), self.rec_ring, self.rec_ctr, np.zeros(4),
+                        self.h_wake, self.h_tet, self.ov)
+        except BaseException as exc:  # pragma: no cover - reported through errors
+            self.errors.append(f"loop: {type(exc).__name__}: {exc}")
+        finally:
+            if not compile_only:
+                self._setup.restore()
+
+    # ------------------------------------------------------------------ internals
+    def _snap(self) -> np.ndarray:
+        s = read_snapshot(self.snap)
+        return s if s is not None else self.snap.copy()
+
+    def _request(self, word: int, timeout_s: float = 0.5) -> bool:
+        """Raise a request flag and wait (briefly) until the loop served it."""
+        acks = int(self.dctl[D_ACKS])
+        self.dctl[word] = 1
+        deadline = time.monotonic() + timeout_s
+        while self.dctl[D_ACKS] == acks and time.monotonic() < deadline:
+            time.sleep(0.0002)
+        return self.dctl[D_ACKS] != acks
+
+    def _swap_reference(self, flight: Flight) -> None:
+        nseg = flight.coef.shape[0]
+        if nseg > MAX_SEG:
+            raise ValueError(f"flight has {nseg} segments; at most {MAX_SEG}")
+        self.pend_coef[:nseg] = flight.coef
+        self.pend_knots[:nseg + 1] = flight.knots
+        self.dctl[D_PEND_NSEG] = nseg
+        self._request(D_REQ_REF)
+
+    def _flight_from(self, name: str, a: np.ndarray, b: np.ndarray, seg_s: float,
+                     before: float = 0.0, after: float = 0.5) -> Flight:
+        pts = [a.tolist(), b.tolist()]
+        return flight_from_dict({"waypoints_m": pts, "segment_times_s": [seg_s],
+                                 "hover_before_s": before, "hover_after_s": after}, name)
+
+    def _open_recorder(self, name: str) -> None:
+        self._close_recorder()
+        self.log_dir.mkdir(parents=True, exist_ok=True)
+        self._rec = Recorder(flight_log_path(self.log_dir, name), flightlog.LOG_N,
+                             dtype=flightlog.LOG_DTYPE, ring=self.rec_ring, ctr=self.rec_ctr,
+                             meta={"flight": name, "robot": self.cfg["robot"]["name"]})
+
+    def _close_recorder(self) -> None:
+        if self._rec is not None:
+            with contextlib.suppress(Exception):
+                self._rec.close()
+            self.last_log = self._rec.path
+            self._rec = None
+
+    def _go_idle(self) -> None:
+        self.dctl[D_MODE] = MODE_IDLE
+        self._flight_name = None
+
+    def _watchdog(self) -> None:
+        """Touchdown after a landing; flight logs closed after a cut-off."""
+        while not self._closed:
+            time.sleep(0.01)
+            with self._lock:
+                s = self._snap()
+                if self._landing and s[SN_POS + 2] < TOUCHDOWN_Z and abs(s[SN_VEL + 2]) < 0.05 \
+                        and s[SN_REF + 2] <= 1e-6:
+                    self._go_idle()  # the drive ramps down: cut at touchdown
+                    time.sleep(0.06)
+                    self.drv.safe()
+                    self._armed = False
+                    self._landing = False
+                    self._landed = True
+                    self._close_recorder()
+                elif s[SN_CAUSE] != 0 and self._rec is not None:
+                    time.sleep(0.06)
+                    self._close_recorder()
+
+    # ------------------------------------------------------------------ Vehicle
+    def pose_fresh(self) -> bool:
+        s = self._snap()
+        stale = self.cfg["safety"]["stale_pose_s"] / self.dt
+        return s[SN_K] > 0 and (s[SN_K] - s[SN_LAST_POSE]) <= stale and s[SN_LAST_POSE] > 0
+
+    def telemetry(self) -> dict[str, Any]:
+        s = self._snap()
+        q, eul = _quat_euler(s[SN_R:SN_R + 9])
+        k = int(s[SN_K])
+        return {"t": k * self.dt, "pos": s[SN_POS:SN_POS + 3].copy(),
+                "vel": s[SN_VEL:SN_VEL + 3].copy(), "quat": q, "euler": eul,
+                "rates": s[SN_OMEGA:SN_OMEGA + 3].copy(), "ref": s[SN_REF:SN_REF + 3].copy(),
+                "armed": self._armed, "landed": self._landed, "pose_fresh": self.pose_fresh(),
+                "flight": self._flight_name,
+                "flight_t": (k - self._flight_k0) * self.dt if self._flight_name else 0.0,
+                "load": float(s[SN_TET_NS]) / self.period}
+
+    def arm(self) -> tuple[bool, str]:
+        with self._lock:
+            if self.cutoff() is not None:
+                return False, f"cut off ({self.cutoff()[0]})"
+            if not self.pose_fresh():
+                return False, "pose stale"
+            if self._armed:
+                return False, "already armed"
+            if self.drv.state is not LifecycleState.INACTIVE:
+                self.drv.safe()
+            self.drv.arm()
+            self._armed = True
+            return True, "armed"
+
+    def disarm(self) -> tuple[bool, str]:
+        with self._lock:
+            s = self._snap()
+            if self.dctl[D_MODE] == MODE_FLY and s[SN_POS + 2] > 0.005:
+                return False, f"airborne (z = {s[SN_POS + 2]:.3f} m)"
+            self._go_idle()
+            self.drv.safe()
+            self._armed = False
+            self._close_recorder()
+            return True, "disarmed"
+
+    def kill(self) -> tuple[bool, str]:
+        self.si[SI_KILL] = KILL_OPERATOR
+        with self._lock:
+            self._armed = False
+            self._landing = False
+        return True, "killed"
+
+    def takeoff(self, altitude_m: float) -> tuple[bool, str]:
+        with self._lock:
+            if not self._armed:
+                return False, "not armed"
+            top = float(self.cfg["safety"]["volume_max_m"][2])
+            if not 0.0 < altitude_m < top:
+                return False, f"altitude {altitude_m:.3f} m outside (0, {top:g}) m"
+            s = self._snap()
+            a = s[SN_POS:SN_POS + 3].copy()
+            b = np.array([a[0], a[1], altitude_m])
+            seg = max(TAKEOFF_MIN_S, 10.0 * abs(altitude_m - a[2]))
+            a[2] = max(a[2], 0.0)
+            fl = self._flight_from("takeoff", a, b, seg, before=BIAS_SETTLE_S)
+            self._open_recorder("takeoff")
+            self._swap_reference(fl)
+            self._flight_k0 = int(self._snap()[SN_K])
+            self._flight_name = "takeoff"
+            self.dctl[D_MODE] = MODE_FLY
+            self._landed = False
+            self._landing = False
+            return True, "taking off"
+
+    def land(self) -> tuple[bool, str]:
+        with self._lock:
+            if not self._armed or self.dctl[D_MODE] != MODE_FLY:
+                return False, "not flying"
+            s = self._snap()
+            a = s[SN_POS:SN_POS + 3].copy()
+            speed = float(self.values.get("LND_SPEED", 0.05))
+            seg = max(0.5, a[2] / max(speed, 1e-3))
+            fl = self._flight_from("land", a, np.array([a[0], a[1], 0.0]), seg, after=2.0)
+            self._swap_reference(fl)
+            self._flight_name = "land"
+            self._landing = True
+            return True, "landing"
+
+    def start_flight(self, flight: Flight) -> tuple[bool, str]:
+        with self._lock:
+            if not self._armed or self.dctl[D_MODE] != MODE_FLY:
+                return False, "not flying: take off first"
+            s = self._snap()
+            d = float(np.linalg.norm(s[SN_POS:SN_POS + 3] - flight.start))
+            if d > 0.02:
+                return False, (f"{d * 100:.1f} cm from the flight's start "
+                               f"{np.round(flight.start, 3).tolist()}: fly there first")
+            self._swap_reference(flight)
+            self._flight_k0 = int(self._snap()[SN_K])
+            self._flight_name = flight.name
+            return True, f"flying {flight.name}"
+
+    def cutoff(self) -> tuple[str, float] | None:
+        s = self._snap()
+        c = int(s[SN_CAUSE])
+        return None if c == 0 else (CAUSE_NAMES[c], float(s[SN_CUT_TICK]) * self.dt)
+
+    def reset_cutoff(self) -> tuple[bool, str]:
+        with self._lock:
+            if self.cutoff() is None:
+                return True, "no cut-off latched"
+            self.si[SI_KILL] = 0  # the operator's reset is what clears a kill
+            self._request(D_REQ_REARM)
+            if self.dctl[D_REARM_RESULT] != 1:
+                return False, f"refused: {self.cutoff()[0]} still true"
+            self._go_idle()
+            self.drv.safe()
+            self._armed = False
+            return True, "cut-off cleared"
+
+    def param_table(self) -> Sequence[P.ParamSpec]:
+        return P.PARAMS
+
+    def get_param(self, name: str) -> float | None:
+        return self.values.get(name)
+
+    def set_param(self, name: str, value: float) -> tuple[bool, str]:
+        with self._lock:
+            ok, why = P.check_value(name, float(value), self.values)
+            if not ok:
+                return False, why
+            values = {**self.values, name: float(value)}
+            cfg = P.apply_to_config(copy.deepcopy(self.cfg), values)
+            self.pend_cp[:] = controller_params(cfg, self.dt)
+            self.pend_sp[:] = safety_params(cfg, self.dt, float(cfg["safety"]["max_flight_s"]))
+            if not self._request(D_REQ_PARAMS):
+                return False, "the loop did not take the parameters"
+            self.values = values
+            self.cfg = cfg
+            return True, "applied at a tick boundary"
+
+    # ------------------------------------------------------------------ shutdown
+    def stats(self) -> dict[str, Any]:
+        from hil.rt.overload import overload_summary
+
+        return {"wake_us": histogram.summary(self.h_wake),
+                "tet_us": histogram.summary(self.h_tet), **overload_summary(self.ov)}
+
+    def close(self) -> None:
+        """Every exit path: cut off if flying, outputs safe, log closed, world stopped."""
+        if self._closed:
+            return
+        self._closed = True
+        if self.dctl[D_MODE] == MODE_FLY and self.cutoff() is None:
+            self.si[SI_KILL] = KILL_OPERATOR  # a shutdown mid-flight is a kill
+            time.sleep(0.06)  # the latched ticks ramp the bias down and get logged
+        self._go_idle()
+        with contextlib.suppress(Exception):
+            self.drv.safe()
+        time.sleep(0.03)
+        self.dctl[D_STOP] = 1
+        if self._thread is not None:
+            self._thread.join(timeout=5)
+        self._close_recorder()
+        if self.wc is not None:
+            self.wc[WC_STOP] = 1
+        if self._proc is not None:
+            try:
+                self._proc.wait(timeout=10)
+            except subprocess.TimeoutExpired:
+                self._proc.kill()
+                self._proc.wait(timeout=10)
+        self.sock.close()
+        self.wc = None
+        for seg in self._shm:
+            seg.close()
+            with contextlib.suppress(FileNotFoundError):
+                seg.unlink()
+        with contextlib.suppress(Exception):
+            self.drv.close()
+        with contextlib.suppress(OSError, AttributeError):
+            os.unlink(self._spec_file)

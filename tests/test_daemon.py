@@ -1,0 +1,189 @@
+"""The daemon: the real 10 kHz loop and world process, driven by a pymavlink client.
+
+One rig for the module (start-up compiles and starts the world once): heartbeat,
+parameters, a whole mission (arm, take off, upload, fly, telemetry tracks the
+reference, land at touchdown with the drive cut), a kill mid-flight and its reset.
+Arm refusal with a stale pose uses a rig without a world. SIGTERM to a daemon
+subprocess mid-flight must leave the outputs safe (the world's own report), the
+flight log complete and readable, and exit 0.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+from pymavlink.dialects.v20 import common as mav
+
+from hil import recorder
+from hil.config import load_config
+from hil.daemon.mavlink_endpoint import MavlinkEndpoint
+from hil.daemon.rig import RigVehicle
+from hil.daemon.state import State
+from hil.safety import CAUSE_NAMES
+from tests.test_mavlink_endpoint import MISSION, Client, _state, _upload
+
+FIFO = 50 if os.geteuid() == 0 else 0
+SETTINGS = [f"executive.fifo_priority={FIFO}", "executive.mlockall=false", "vicon.port=0",
+            "executive.overload_max_consecutive=0", "executive.overload_rate_window_ticks=0"]
+
+
+@pytest.fixture(scope="module")
+def daemon(tmp_path_factory):
+    logs = tmp_path_factory.mktemp("flights")
+    cfg = load_config(overrides=SETTINGS)
+    rig = RigVehicle(cfg, log_dir=logs).start()
+    client = Client()
+    ep = MavlinkEndpoint(rig, f"udpout:127.0.0.1:{client.port}", cfg=cfg, telemetry_hz=20.0,
+                         params_file=logs / "params.toml")
+    ep.start()
+    client.heartbeat()
+    yield rig, ep, client, logs
+    ep.stop()
+    rig.close()
+    client.close()
+
+
+def _until(cond, timeout: float, step: float = 0.05) -> bool:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if cond():
+            return True
+        time.sleep(step)
+    return False
+
+
+def test_heartbeat_and_standby(daemon):
+    rig, _, c, _ = daemon
+    hb = c.heartbeat()
+    assert hb.type == mav.MAV_TYPE_FLAPPING_WING and _state(hb) == State.STANDBY
+    assert rig.pose_fresh()  # the world's Vicon stream reaches the loop
+
+
+def test_parameter_round_trip_with_range_check(daemon):
+    _, _, c, _ = daemon
+    c.clear()
+    c.mav.param_set_send(1, 1, b"SL_K_GAMMA", 35.0, mav.MAV_PARAM_TYPE_REAL32)
+    assert c.wait("PARAM_VALUE", lambda m: m.param_id == "SL_K_GAMMA").param_value == 35.0
+    c.mav.param_set_send(1, 1, b"SL_K_GAMMA", -5.0, mav.MAV_PARAM_TYPE_REAL32)  # out of range
+    c.mav.param_request_read_send(1, 1, b"SL_K_GAMMA", -1)
+    vals = [c.wait("PARAM_VALUE", lambda m: m.param_id == "SL_K_GAMMA").param_value
+            for _ in range(2)]
+    assert vals[-1] == 35.0  # the refused value changed nothing
+    c.mav.param_set_send(1, 1, b"SL_K_GAMMA", 40.0, mav.MAV_PARAM_TYPE_REAL32)
+    assert c.wait("PARAM_VALUE", lambda m: m.param_id == "SL_K_GAMMA").param_value == 40.0
+
+
+def test_mission_flight_tracks_the_reference_and_lands(daemon):
+    rig, ep, c, logs = daemon
+    assert c.command(mav.MAV_CMD_COMPONENT_ARM_DISARM, 1) == mav.MAV_RESULT_ACCEPTED
+    assert c.command(mav.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, 0.10) == \
+        mav.MAV_RESULT_ACCEPTED
+    assert _until(lambda: abs(rig.telemetry()["pos"][2] - 0.10) < 0.003, 6.0)
+    assert _upload(c, MISSION).type == mav.MAV_MISSION_ACCEPTED
+    assert c.command(mav.MAV_CMD_MISSION_START) == mav.MAV_RESULT_ACCEPTED
+    err = []
+    t0 = time.monotonic()
+    while time.monotonic() - t0 < ep.mission.duration_s:
+        t = rig.telemetry()
+        err.append(float(np.linalg.norm(t["pos"] - t["ref"])))
+        time.sleep(0.02)
+    assert rig.cutoff() is None
+    # RMS well under the paper's trajectory errors (~1 cm); snapshots lag the reference a bit
+    assert np.sqrt(np.mean(np.square(err))) < 0.01
+    assert abs(rig.telemetry()["pos"][0] - 0.12) < 0.005  # reached the last waypoint
+    assert c.command(mav.MAV_CMD_NAV_LAND) == mav.MAV_RESULT_ACCEPTED
+    assert _until(lambda: rig.telemetry()["landed"], 10.0)
+    t = rig.telemetry()
+    assert t["pos"][2] < 0.005 and not t["armed"]
+    hb = c.heartbeat(lambda m: _state(m) == State.STANDBY)
+    assert not hb.base_mode & mav.MAV_MODE_FLAG_SAFETY_ARMED
+    log = recorder.load(rig.last_log)  # one crash-safe file per flight
+    assert len(log) > 50_000 and log["pos_est"][-1][2] < 0.005
+    assert np.all(np.diff(np.rint(log["t"] / 1e-4)) >= 1)
+
+
+def test_kill_mid_flight_cuts_off_with_statustext_and_reset_needs_a_clear_cause(daemon):
+    rig, _, c, _ = daemon
+    assert c.command(mav.MAV_CMD_COMPONENT_ARM_DISARM, 1) == mav.MAV_RESULT_ACCEPTED
+    assert c.command(mav.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, 0.08) == \
+        mav.MAV_RESULT_ACCEPTED
+    assert _until(lambda: rig.telemetry()["pos"][2] > 0.05, 6.0)
+    c.clear()
+    assert c.command(mav.MAV_CMD_COMPONENT_ARM_DISARM, 0, 21196) == mav.MAV_RESULT_ACCEPTED
+    c.text("kill")
+    assert _until(lambda: rig.cutoff() is not None, 1.0)
+    assert rig.cutoff()[0] == "kill"
+    hb = c.heartbeat(lambda m: _state(m) == State.CUTOFF)
+    assert hb.system_status == mav.MAV_STATE_EMERGENCY
+    assert _until(lambda: rig.telemetry()["pos"][2] < 0.005, 3.0)  # fell to the floor
+    log = recorder.load(rig.last_log)
+    assert log["cutoff"][-1] == CAUSE_NAMES.index("kill")
+    # the operator's reset clears the kill; the robot is on the floor, so it re-arms
+    assert c.command(mav.MAV_CMD_COMPONENT_ARM_DISARM, 0) == mav.MAV_RESULT_ACCEPTED
+    assert _until(lambda: rig.cutoff() is None, 2.0)
+
+
+def test_arm_refused_when_pose_is_stale(tmp_path):
+    cfg = load_config(overrides=SETTINGS)
+    rig = RigVehicle(cfg, world="none", log_dir=tmp_path).start()
+    c = Client()
+    ep = MavlinkEndpoint(rig, f"udpout:127.0.0.1:{c.port}", cfg=cfg)
+    ep.start()
+    try:
+        c.heartbeat()
+        assert not rig.pose_fresh()
+        assert c.command(mav.MAV_CMD_COMPONENT_ARM_DISARM, 1) == mav.MAV_RESULT_DENIED
+        assert "stale" in c.text("stale")
+    finally:
+        ep.stop()
+        rig.close()
+        c.close()
+
+
+def test_sigterm_mid_flight_leaves_outputs_safe_log_complete_exit_zero(tmp_path: Path):
+    report = tmp_path / "world.json"
+    c = Client()
+    cmd = [sys.executable, "-m", "hil.cli.run", "--mavlink", f"udpout:127.0.0.1:{c.port}",
+           "--log-dir", str(tmp_path), "--world-report", str(report), "--quiet"]
+    for s in SETTINGS:
+        cmd += ["--set", s]
+    proc = subprocess.Popen(cmd)
+    try:
+        deadline = time.monotonic() + 240  # the daemon warms up (JIT, world) before it talks
+        up = False
+        while not up and time.monotonic() < deadline and proc.poll() is None:
+            try:
+                c.heartbeat()
+                up = True
+            except AssertionError:
+                continue
+        assert up, "the daemon never sent a heartbeat"
+        # the first Vicon frames arrive just after the first heartbeat: a ground station
+        # retries an arm refused for a stale pose
+        assert _until(lambda: c.command(mav.MAV_CMD_COMPONENT_ARM_DISARM, 1)
+                      == mav.MAV_RESULT_ACCEPTED, 10.0, step=0.2)
+        assert c.command(mav.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, 0.10) == \
+            mav.MAV_RESULT_ACCEPTED
+        c.wait("LOCAL_POSITION_NED", lambda m: m.z < -0.06, timeout=10)
+        proc.send_signal(signal.SIGTERM)
+        assert proc.wait(timeout=60) == 0
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+        c.close()
+    w = json.loads(report.read_text())
+    assert w["outputs_safe"] is True and w["final_volts"] == [0.0, 0.0, 0.0]
+    logs = sorted(tmp_path.glob("*-takeoff.npy"))
+    assert logs
+    log = np.load(logs[-1])  # one numpy call
+    assert len(log) > 1000 and log["cutoff"][-1] == CAUSE_NAMES.index("kill")
+    meta = recorder.read_sidecar(logs[-1])
+    assert meta is None or meta.get("closed", True)
