@@ -252,6 +252,7 @@ class CanBoard:
         self.ignored = 0  # valid setpoints while not armed, foreign IDs, error frames
         self.lost = 0  # setpoints skipped (sequence gaps accepted)
         self.tx_failed = 0
+        self.skipped = 0  # real time: samples a late thread did not synthesise (start())
         self._sp_last: int | None = None
         self._sp_cand: int | None = None
         self._cmd_last: int | None = None
@@ -348,11 +349,22 @@ class CanBoard:
         ring.write_safe(self.out_buf, self.k)
         self._set_state(st)
 
-    def airborne_start(self) -> None:
-        """Simulation only: bias already at V_b (as lockstep presets the drive's S_BIAS)."""
+    def airborne_start(self, setpoint=None) -> None:
+        """Simulation only: bias already at V_b (as lockstep presets the drive's S_BIAS).
+
+        ``setpoint`` (V_amp, u_roll, u_pitch, u_yaw, bias), e.g. the prerolled drive's
+        quantised parameters, is taken as already reached, so a flight that starts in the
+        air does not ramp its amplitude up from zero first. Call after ARM.
+        """
         self.bs[B_BIAS] = self.bp[BP_VB]
         self.bs[B_CUR + 4] = self.bs[B_TGT + 4] = self.bp[BP_VB]
         self.bs[B_VL] = self.bs[B_VR] = 0.5 * self.bp[BP_VB]
+        if setpoint is not None:
+            for i in range(5):
+                self.bs[B_CUR + i] = self.bs[B_TGT + i] = float(setpoint[i])
+            self.bs[B_REMAIN] = 0.0
+            self.bs[B_SINCE] = 0.0
+            self.bs[B_BIAS] = self.bs[B_CUR + 4]
 
     # -- bus in ----------------------------------------------------------------------
     def _on_command(self, data: bytes | bytearray) -> None:
@@ -467,17 +479,35 @@ class CanBoard:
         """Deterministic: process the bus, then synthesise samples up to (excluding) ``k``."""
         self.step(max(0, int(k) - self.k))
 
-    def start(self, period_s: float = 5e-4) -> None:
-        """Real time: step on a thread, keeping ``k`` at the monotonic clock over dt."""
+    def start(self, period_s: float = 5e-4, t0_ns: int | None = None) -> None:
+        """Real time: step on a thread, keeping ``k`` at the monotonic clock over dt.
+
+        ``t0_ns`` (CLOCK_MONOTONIC ns, e.g. the runtime's t0) is when sample ``k`` of
+        now is due; until then the thread only takes frames off the bus (the watchdog
+        does not run before the first sample). Default: now.
+
+        A thread that wakes late (the interpreter busy elsewhere) does not synthesise
+        the samples it missed: firmware runs on its own clock, and a burst of past
+        samples, none of which could have heard a frame, would only trip the watchdog
+        for the simulation's sake. It skips ahead to one setpoint period before now
+        (``skipped`` counts the samples not synthesised); the watchdog still counts
+        every sample it does synthesise.
+        """
         if self._thread is not None:
             return
         self._stop.clear()
         k0 = self.k
-        t0 = time.monotonic()
+        t0 = time.monotonic() if t0_ns is None else t0_ns * 1e-9
+        backlog = int(self.bp[BP_INTERP])
 
         def run() -> None:
             while not self._stop.is_set():
                 target = k0 + int((time.monotonic() - t0) / self.dt)
+                with self._lock:
+                    late = target - self.k - backlog
+                    if late > 0:
+                        self.bs[B_K] += late
+                        self.skipped += late
                 self.step_until(target)
                 self._stop.wait(period_s)
 
@@ -503,7 +533,8 @@ class CanBoard:
         """Frame accounting (for tests and the flight summary)."""
         return {"state": P.STATE_NAMES[self.state], "rx_ok": self.rx_ok,
                 "rejects": dict(self.rejects), "ignored": self.ignored, "lost": self.lost,
-                "watchdog_trips": self.trips, "tx_failed": self.tx_failed, "k": self.k}
+                "watchdog_trips": self.trips, "tx_failed": self.tx_failed, "k": self.k,
+                "skipped": self.skipped}
 
     def __enter__(self) -> CanBoard:
         return self

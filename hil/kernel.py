@@ -23,6 +23,7 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
+from drivers.dac.can_protocol import publish_setpoint
 from drivers.dac.ring import READ_EMPTY, dac_write, ring_read, write_safe
 from drivers.mocap.vicon_wire import ACCEPTED, ST_LAST_FRAME, parse_datagram
 from firmware_sim.actuation import actuation_step
@@ -158,12 +159,18 @@ def runtime_tick(k: int, dt: float, pose_new: bool, pose: np.ndarray, rt: np.nda
                  diag: np.ndarray, sp: np.ndarray, ss: np.ndarray, si: np.ndarray,
                  k_start: int, mode: int, dp: np.ndarray, dstate: np.ndarray,
                  volts: np.ndarray, codes: np.ndarray, ring: np.ndarray, px_log: np.ndarray,
-                 row: np.ndarray) -> int:
+                 row: np.ndarray, pring=None, praw=None) -> int:
     """One tick of the rig from an (optionally) fresh pose to the actuators; returns the cause.
 
     Safety order: the kill and driver-error words first (a kill cuts off in the tick it
     is seen), the state checks after the controller, the drive's own outputs last; a
     cut-off in any of them makes this very tick write the safe codes.
+
+    ``pring``/``praw``: the backend's setpoint ring and an int64[5] scratch
+    (``drivers.dac.can_protocol``): while not cut off, the drive's waveform parameters
+    are published into it every ``pring[H_PUB_EVERY]`` ticks (the ``can`` backend's
+    drain sends them). Other backends hand in ``new_param_ring(0)``, which publishes
+    nothing; omitted (None), the call is compiled out.
     """
     if pose_new:
         ss[SS_LAST_POSE_TICK] = k
@@ -185,6 +192,8 @@ def runtime_tick(k: int, dt: float, pose_new: bool, pose: np.ndarray, rt: np.nda
         if cause == 0:
             if dac_write(ring, codes, k) < 0:
                 rt[RT_DAC_REFUSED] += 1
+            if pring is not None:
+                publish_setpoint(pring, dstate, k, praw)
         else:
             write_safe(ring, k)
     log_row(row, t, px_log, est, ref, wrench, cs, diag, sat | int(rt[RT_DRIVE_SAT]) << 2,
@@ -266,7 +275,8 @@ def run_lockstep(k0: int, n_ticks: int, dt: float, mode: int,
                  vamp: np.ndarray, actp: np.ndarray, acts: np.ndarray, rec: np.ndarray,
                  sched: np.ndarray, frng: np.ndarray, fbuf: np.ndarray, fforce: np.ndarray,
                  ftorque: np.ndarray, mon: np.ndarray, ov: np.ndarray, period_ns: int,
-                 safe_v: float, post_ticks: int, lstate: np.ndarray, log: np.ndarray) -> int:
+                 safe_v: float, post_ticks: int, lstate: np.ndarray, log: np.ndarray,
+                 pring=None, praw=None) -> int:
     """Run ``n_ticks`` ticks from ``k0``; returns log rows written.
 
     ``ring`` is the DAC driver's output ring the runtime writes; ``wring`` the one the
@@ -277,7 +287,7 @@ def run_lockstep(k0: int, n_ticks: int, dt: float, mode: int,
     and stay safe after a cut-off (or a runtime death). After a cut-off the world
     keeps running ``post_ticks`` ticks, the runtime latched, so the check can see it.
     ``lstate`` (int64[4]) carries [rows written, stall ticks left, stall onset, post
-    ticks left] across chunked calls.
+    ticks left] across chunked calls. ``pring``/``praw`` go to ``runtime_tick``.
     """
     j = lstate[0]
     for jj in range(n_ticks):
@@ -325,7 +335,7 @@ def run_lockstep(k0: int, n_ticks: int, dt: float, mode: int,
                     latch_overload(ss, ov, k)
             cause = runtime_tick(k, dt, pose_new, pose, rt, fp, fs, est, coef, knots, ref, cp,
                                  cs, cwork, wrench, diag, sp, ss, si, k_start, mode, dp,
-                                 dstate, volts, codes, ring, px, log[j])
+                                 dstate, volts, codes, ring, px, log[j], pring, praw)
             j += 1
         else:
             cause = ss[SS_CAUSE]

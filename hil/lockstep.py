@@ -4,6 +4,15 @@ Lockstep is deterministic and faster than real time: one process, the plant
 advanced by dt each tick, the Vicon emulator on its own seeded schedule, the same
 compiled runtime tick as the real-time rig. Same config + seed + initial estimates
 give a bit-identical log (compare ``digest``).
+
+With ``dac.backend = "can"`` the DAC codes reach the world through the CAN amplifier
+board's simulation (``firmware_sim.can_board``) on a python-can ``virtual`` bus of its
+own: the kernel publishes the waveform parameters into the driver's setpoint ring, the
+driver's drain (``CanDac.poll``) sends the newest one every 1 ms, the board validates
+it, synthesises the 10 kHz waveform and writes its own ring, which the world reads.
+That stays deterministic: no threads; per tick the board synthesises the sample of
+that tick and then the kernel runs it (the world samples the newest DAC sample each
+tick, so the board must not run ahead of it), and the drain runs between 1 ms chunks.
 """
 
 from __future__ import annotations
@@ -11,6 +20,7 @@ from __future__ import annotations
 import os
 import signal
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
@@ -25,6 +35,7 @@ from firmware_sim.rng import new_stream
 from firmware_sim.vicon_emulator import stats_dict
 from hil import flightlog
 from hil.assembly import build_runtime, build_world
+from hil.can_rig import board_airborne, open_can
 from hil.control.layout import estimates_dict
 from hil.drive import DriveParams
 from hil.faults import (
@@ -63,8 +74,22 @@ class FlightResult:
 
 
 def open_dac(cfg: dict):
-    """The configured DAC driver (configured, armed) and the ring the world reads."""
+    """The configured DAC driver (configured, armed) and the ring the world reads.
+
+    For ``can`` the world reads the simulated board's ring; the board is
+    ``driver.sim_board`` (lockstep: no threads, see ``run_can``).
+    """
     caps = DacCapabilities.from_section(cfg["dac"])
+    if cfg["dac"]["backend"] == "can":
+        if cfg["sim"]["actuators"] != "volts":
+            raise ValueError('dac.backend "can" drives the voltage path: needs '
+                             'sim.actuators = "volts"')
+        drv, board = open_can(cfg, threaded=False)
+        drv.configure()
+        DriveParams.from_config(cfg).check_dac(drv.capabilities)
+        drv.arm()
+        drv.sim_board = board
+        return drv, board.out_buf
     drv = dac_registry.create(cfg["dac"]["backend"], capabilities=caps,
                               n_slots=int(cfg["dac"]["ring_slots"]))
     drv.configure()
@@ -83,12 +108,19 @@ def build(cfg: dict, flight: Flight, unknowns: RobotUnknowns, estimates: dict | 
     ``injections`` are ``--inject FAULT@T_S`` specs (hil.faults).
     """
     drv, world_ring = open_dac(cfg)
-    a = build_runtime(cfg, flight, estimates, drv.out_buf)
-    a.update(build_world(cfg, flight, unknowns, estimates, world_ring))
+    board = getattr(drv, "sim_board", None)
+    try:
+        a = build_runtime(cfg, flight, estimates, drv.out_buf, getattr(drv, "param_buf", None))
+        a.update(build_world(cfg, flight, unknowns, estimates, world_ring))
+        if board is not None:
+            board_airborne(board, a["dstate"], drv.param_buf)
+    except BaseException:
+        close_dac(drv)
+        raise
     dt = cfg["sim"]["dt_s"]
     e, sf = cfg["executive"], cfg["safety"]
     a.update(
-        driver=drv, si=safety_inputs(),
+        driver=drv, board=board, si=safety_inputs(),
         sched=parse_injections(list(injections), dt, cfg.get("faults")),
         frng=new_stream(int(cfg["sim"]["seed"]), STREAM_FAULTS),
         fbuf=np.zeros(512, np.uint8), fforce=np.zeros(3), ftorque=np.zeros(3),
@@ -102,27 +134,70 @@ def build(cfg: dict, flight: Flight, unknowns: RobotUnknowns, estimates: dict | 
     return a
 
 
+def close_dac(drv) -> None:
+    """Outputs safe, the driver closed, then its simulated board (if any)."""
+    drv.safe()
+    drv.close()
+    board = getattr(drv, "sim_board", None)
+    if board is not None:
+        board.close()
+
+
+def _step(a: dict, k0: int, n: int, log: np.ndarray) -> int:
+    args = [a[name] for name in _ARGS]
+    return run_lockstep(k0, n, a["dt"], a["mode"], *args, log, a["pring"], a["praw"])
+
+
 def run(a: dict, k0: int, n: int, log: np.ndarray) -> int:
     """Run ``n`` lockstep ticks of the arrays ``a`` from tick ``k0`` into ``log``.
 
     Split at every injected SIGINT/SIGTERM onset: the real signal is sent to this
     process with the kill-word handler installed, as an operator's Ctrl-C would be.
-    Returns the log rows written.
+    Returns the log rows written. (The ``can`` backend's flights go through
+    ``run_can``, which calls this one tick at a time.)
     """
     onsets = [(t, c) for t, c in signal_onsets(a["sched"]) if k0 <= t < k0 + n]
     if not onsets:
-        return run_lockstep(k0, n, a["dt"], a["mode"], *(a[name] for name in _ARGS), log)
+        return _step(a, k0, n, log)
     restore = install_kill_signals(a["si"])
     try:
         k = k0
         for onset, code in onsets:
-            run_lockstep(k, onset - k, a["dt"], a["mode"], *(a[name] for name in _ARGS), log)
+            _step(a, k, onset - k, log)
             os.kill(os.getpid(), signal.SIGINT if code == KILL_SIGINT else signal.SIGTERM)
             k = onset
-        return run_lockstep(k, k0 + n - k, a["dt"], a["mode"], *(a[name] for name in _ARGS),
-                            log)
+        return _step(a, k, k0 + n - k, log)
     finally:
         restore()
+
+
+def run_can(a: dict, k0: int, n: int, log: np.ndarray,
+            chunk_hook: Callable[[dict, int], None] | None = None) -> int:
+    """Lockstep through the CAN board: ``n`` ticks from ``k0``.
+
+    Per tick: the board takes what is on the bus and synthesises that tick's sample,
+    then the kernel runs the tick (the world reads the board's ring); after every
+    setpoint period (``can.rate_hz``: 10 ticks = 1 ms by default) the driver's drain
+    polls (board frames in, the newest setpoint out).
+    So a setpoint the tick publishes at the end of a chunk reaches the board at the
+    start of the next one. ``chunk_hook(a, k)`` runs before each chunk (tests use it to
+    put error frames on the bus). Stops early when the kernel is done (log full, or
+    the post-cut-off ticks run). Returns rows written.
+    """
+    drv, board, lstate = a["driver"], a["board"], a["lstate"]
+    chunk = drv.every_ticks
+    k, end = k0, k0 + n
+    while k < end:
+        if chunk_hook is not None:
+            chunk_hook(a, k)
+        for _ in range(min(chunk, end - k)):
+            board.step(1)
+            run(a, k, 1, log)
+            k += 1
+            if lstate[3] == 0 or lstate[0] >= log.shape[0]:
+                return int(lstate[0])
+        drv.poll()
+    return int(lstate[0])
 
 
 def warm_up(cfg: dict, flight: Flight) -> float:
@@ -130,7 +205,9 @@ def warm_up(cfg: dict, flight: Flight) -> float:
     if not _warm["done"]:
         t0 = time.perf_counter()
         for actuators in ("wrench", "volts"):
-            c = {**cfg, "sim": {**cfg["sim"], "actuators": actuators}}
+            # the kernel's types do not depend on the backend: compile on loopback
+            c = {**cfg, "sim": {**cfg["sim"], "actuators": actuators},
+                 "dac": {**cfg["dac"], "backend": "loopback"}}
             a = build(c, flight, unknowns_from_config(c), None)
             run(a, 0, 2, np.zeros((2, flightlog.LOG_N)))
             a["driver"].close()
@@ -150,9 +227,12 @@ def rms_in_window(rows: np.ndarray, window: tuple[float, float]) -> tuple[np.nda
 
 
 def fly(cfg: dict, flight: Flight, estimates: dict | None = None,
-        duration_s: float | None = None, injections: list[str] | tuple[str, ...] = ()
-        ) -> FlightResult:
-    """Fly one lockstep flight; ``estimates`` are the initial adaptive estimates (or None)."""
+        duration_s: float | None = None, injections: list[str] | tuple[str, ...] = (),
+        chunk_hook: Callable[[dict, int], None] | None = None) -> FlightResult:
+    """Fly one lockstep flight; ``estimates`` are the initial adaptive estimates (or None).
+
+    ``chunk_hook``: with the ``can`` backend, called before every 1 ms chunk (``run_can``).
+    """
     jit_s = warm_up(cfg, flight)
     unknowns = unknowns_from_config(cfg)
     a = build(cfg, flight, unknowns, estimates, injections)
@@ -162,10 +242,16 @@ def fly(cfg: dict, flight: Flight, estimates: dict | None = None,
     log = np.zeros((n, flightlog.LOG_N))
     t0 = time.perf_counter()
     try:
-        done = run(a, 0, n, log)
+        if a["board"] is not None:
+            done = run_can(a, 0, n, log, chunk_hook)
+        else:
+            done = run(a, 0, n, log)
     finally:
-        a["driver"].safe()
-        a["driver"].close()
+        can_counters = None
+        if a["board"] is not None:
+            a["driver"].poll()  # the board's last frames (a fault it reported)
+            can_counters = {"driver": a["driver"].counters(), "board": a["board"].counters()}
+        close_dac(a["driver"])
     wall = time.perf_counter() - t0
     rows = log[:done]
     window = (flight.eval_window_s[0], min(flight.eval_window_s[1], sim_s))
@@ -213,5 +299,8 @@ def fly(cfg: dict, flight: Flight, estimates: dict | None = None,
         "faults": [{"fault": f, "onset_tick": k, "t_s": k * dt}
                    for f, k in injected(a["sched"])],
         "world_outputs_safe": world_safe,
+        "dac": cfg["dac"]["backend"],
     }
+    if can_counters is not None:
+        summary["can"] = can_counters
     return FlightResult(rows=rows, summary=summary)

@@ -134,7 +134,7 @@ def _loop_args(r: dict, sock, allow, ctl, log, rec, h, ov, n_ticks, period, t0, 
             r["wrench"], r["diag"], r["sp"], r["ss"], r["si"], r["mode"], r["dp"], r["dstate"],
             r["volts"], r["codes"], r["ring"], np.zeros(32), log, rec["tick"], rec["len"],
             rec["bytes"], rec["frame"], rec["dac_ns"], rec["events"], h["wake"], h["tet"],
-            h["age"], ov, sched, r["dt"])
+            h["age"], ov, sched, r["dt"], r["pring"], r["praw"])
 
 
 def warm_up(cfg: dict, flight: Flight) -> float:
@@ -256,12 +256,30 @@ def fly_realtime(cfg: dict, flight: Flight, estimates: dict | None = None,
     jit_s = warm_up(cfg, flight)
 
     caps = DacCapabilities.from_section(cfg["dac"])
-    backend = cfg["dac"]["backend"] if world == "none" else "loopback"
-    kwargs = {"shared": True} if backend == "loopback" else {}
-    drv = dac_registry.create(backend, capabilities=caps, n_slots=int(cfg["dac"]["ring_slots"]),
-                              **kwargs)
+    board = None  # the simulated CAN amplifier board (dac.backend "can", loopback world)
+    if cfg["dac"]["backend"] == "can":
+        # threaded drain; with the loopback world the board runs in this process on its
+        # own thread and its outputs go to the world process through a loopback endpoint
+        from drivers.dac.can import CanDac
+        from drivers.dac.loopback import LoopbackEndpoint
+        from hil.can_rig import board_airborne, open_can
+
+        if world == "loopback":
+            world_ep = LoopbackEndpoint.create(n_channels=caps.channels,
+                                               n_slots=int(cfg["dac"]["ring_slots"]),
+                                               safe_codes=list(caps.safe_codes))
+            drv, board = open_can(cfg, threaded=True, out=world_ep)
+        else:
+            world_ep = None
+            drv = CanDac.from_config(cfg, threaded=True)
+    else:
+        backend = cfg["dac"]["backend"] if world == "none" else "loopback"
+        kwargs = {"shared": True} if backend == "loopback" else {}
+        drv = dac_registry.create(backend, capabilities=caps,
+                                  n_slots=int(cfg["dac"]["ring_slots"]), **kwargs)
+        world_ep = getattr(drv, "endpoint", None)
     drv.configure()
-    r = build_runtime(cfg, flight, estimates, drv.out_buf)
+    r = build_runtime(cfg, flight, estimates, drv.out_buf, getattr(drv, "param_buf", None))
     r["si"] = safety_inputs()
     r["drive"].check_dac(drv.capabilities)
     vic = cfg["vicon"]
@@ -305,7 +323,7 @@ def fly_realtime(cfg: dict, flight: Flight, estimates: dict | None = None,
     try:
         if world == "loopback":
             spec = {"config": cfg, "flight": str(flight.source), "estimates": estimates,
-                    "unknowns": unknowns_from_config(cfg).as_dict(), "ring": drv.endpoint.name,
+                    "unknowns": unknowns_from_config(cfg).as_dict(), "ring": world_ep.name,
                     "wc": wc_shm.name, "truth": tr_shm.name, "n_ticks": truth.shape[0],
                     "dest_host": "127.0.0.1", "dest_port": port, "strategy": e["strategy"],
                     "margin_ns": margin,
@@ -330,6 +348,8 @@ def fly_realtime(cfg: dict, flight: Flight, estimates: dict | None = None,
                 old_handlers[sig] = signal.signal(sig, on_signal)
         setup = _rt_setup(cfg)
         drv.arm()
+        if board is not None:  # takes the ARM; the prerolled hover setpoint already reached
+            board_airborne(board, r["dstate"], drv.param_buf)
         say(f"flying {flight.name} for {sim_s:.1f} s in real time ...")
 
         def run() -> None:
@@ -353,6 +373,8 @@ def fly_realtime(cfg: dict, flight: Flight, estimates: dict | None = None,
         th.start()
         while wc[WC_T0] == 0 and th.is_alive():
             time.sleep(0.0005)
+        if board is not None and wc[WC_T0] != 0:  # the board's sample clock starts at t0
+            board.start(period_s=dt, t0_ns=int(wc[WC_T0]))
         for onset, signum in _signal_faults(sched):
             delay = (int(wc[WC_T0]) + onset * period - time.monotonic_ns()) / 1e9
             tm = threading.Timer(max(0.0, delay), os.kill, (os.getpid(), signum))
@@ -393,7 +415,13 @@ def fly_realtime(cfg: dict, flight: Flight, estimates: dict | None = None,
         if spec_file:
             with contextlib.suppress(OSError):
                 os.unlink(spec_file)
+        can_counters = None
+        if board is not None:
+            can_counters = {"driver": drv.counters(), "board": board.counters()}
         drv.close()
+        if board is not None:  # after the driver: its DISARM reached the board first
+            board.close()
+            world_ep.close()  # owner: unlinks the segment (the world process has exited)
 
     if "error" in loop_result:
         raise loop_result["error"]
@@ -417,6 +445,9 @@ def fly_realtime(cfg: dict, flight: Flight, estimates: dict | None = None,
             seg.unlink()
     summary = _summary(cfg, flight, r, rows, truth_np, ctl, hists, ov, setup_report, jit_s,
                        wall, sim_s, safe_check, world_counts, loop_result, estimates)
+    summary["dac"] = cfg["dac"]["backend"]
+    if can_counters is not None:
+        summary["can"] = can_counters
     n_rec, n_ev = int(ctl[CTL_N_REC]), int(ctl[CTL_N_EV])
     summary["pose_to_drive_us"] = pose_to_drive(rec["frame"][:n_rec], rec["dac_ns"][:n_rec],
                                                 send_np)

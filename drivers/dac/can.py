@@ -69,10 +69,17 @@ CAN_ERR_CRTL_TX_PASSIVE = 0x20  # data[1] of a CRTL error frame
 
 
 def can_kwargs(cfg: dict[str, Any]) -> dict[str, Any]:
-    """Constructor kwargs of :class:`CanDac` from a full config (``[can]``, ``sim.dt_s``)."""
+    """Constructor kwargs of :class:`CanDac` from a full config (``[can]``, ``sim.dt_s``).
+
+    With the drive's ``smooth`` update rule the setpoints carry the drive's targets and
+    the board's ramp does the smoothing (``can_protocol.publish_setpoint``); with the
+    ``wingbeat`` rule the parameters in effect (they change at wingbeat boundaries).
+    """
     c = dict(DEFAULTS)
     c.update(cfg.get("can", {}))
     c["dt_s"] = float(cfg["sim"]["dt_s"])
+    smooth = cfg.get("drive", {}).get("update", "wingbeat") == "smooth"
+    c["setpoint_source"] = "target" if smooth else "active"
     c.pop("watchdog_s", None)
     c.pop("heartbeat_s", None)
     c.pop("max_seq_gap", None)
@@ -109,6 +116,7 @@ class CanDac(DacDriver):
         threaded: bool = True,
         bus: can.BusABC | None = None,
         trace: bool = False,
+        setpoint_source: str = "active",
         **_: object,
     ) -> None:
         if interface == "udp_multicast":
@@ -128,7 +136,12 @@ class CanDac(DacDriver):
         self.threaded = bool(threaded)
         self._bus_arg = bus
         self.bus: can.BusABC | None = None
-        self.param_buf = new_param_ring(every)
+        if setpoint_source not in ("active", "target"):
+            raise ValueError(f"can: setpoint_source must be 'active' or 'target', "
+                             f"got {setpoint_source!r}")
+        self.setpoint_source = setpoint_source
+        self.param_buf = new_param_ring(
+            every, source=P.PUB_TARGET if setpoint_source == "target" else P.PUB_ACTIVE)
         self._pcursor = ring.new_cursor()
         self._praw = np.zeros(P.N_RAW, np.int64)
         self._newest = np.zeros(P.N_RAW, np.int64)

@@ -294,6 +294,9 @@ def bus_load(rate_hz: float, frame_bits: int = 135, bitrate: float = 1e6) -> flo
 # the setpoint ring (``param_buf``).
 H_ERROR = 9  # driver error word: 0 healthy, else ERR_* bits (the tick cuts off on != 0)
 H_PUB_EVERY = 10  # setpoint ring: publish every this many ticks (0: never, other backends)
+H_PUB_SRC = 11  # setpoint ring: drive-state word of V_amp (then u_roll, u_pitch, u_yaw) to send
+PUB_ACTIVE = 0  # hil.drive S_VAMP..S_UY: the waveform parameters in effect this tick
+PUB_TARGET = 4  # hil.drive S_TGT_VAMP..S_TGT_UY: the latest command, before the drive's smoothing
 
 ERR_BUS_OFF = 1 << 0  # controller reported bus-off
 ERR_TX = 1 << 1  # transmit failed (buffer full / no buffer space) tx_error_limit times
@@ -330,10 +333,15 @@ def _q(x: float, sc: float, lo: int, hi: int) -> int:
 
 @njit(cache=True)
 def publish_setpoint(pring: np.ndarray, s: np.ndarray, k: int, raw: np.ndarray) -> int:
-    """Publish the drive state's active waveform parameters every H_PUB_EVERY ticks.
+    """Publish the drive state's waveform parameters every H_PUB_EVERY ticks.
 
     Call once per tick right after ``drive_tick`` (``s`` is its state array;
-    S_VAMP, S_UR, S_UP, S_UY, S_BIAS = 0, 1, 2, 3, 8). Publishes on the last tick of
+    S_VAMP, S_UR, S_UP, S_UY, S_BIAS = 0, 1, 2, 3, 8). ``pring[H_PUB_SRC]`` picks the
+    words: PUB_ACTIVE (0) the parameters in effect, PUB_TARGET (4) the command they
+    are smoothed towards (S_TGT_* = 4..7) -- with the drive's ``smooth`` update the
+    board's ramp over one setpoint period then does the smoothing, instead of
+    ramping an already smoothed, sampled value (which adds about a millisecond).
+    Publishes on the last tick of
     each period (``k % every == every - 1``) so the drain sends the freshest value;
     ``raw`` is an int64[5] scratch. Returns the ring sequence, or -1 when not due,
     when ``every`` is 0 (non-CAN backends hand in a dummy ring) or when the ring is
@@ -344,10 +352,11 @@ def publish_setpoint(pring: np.ndarray, s: np.ndarray, k: int, raw: np.ndarray) 
         return -1
     if pring[H_ARMED] == 0:
         return dac_write(pring, raw, k)  # refused and counted
-    raw[0] = _q(s[0], _SC0, _LO0, _HI0)
-    raw[1] = _q(s[1], _SC1, _LO1, _HI1)
-    raw[2] = _q(s[2], _SC2, _LO2, _HI2)
-    raw[3] = _q(s[3], _SC3, _LO3, _HI3)
+    o = PUB_TARGET if pring[H_PUB_SRC] == PUB_TARGET else PUB_ACTIVE
+    raw[0] = _q(s[o], _SC0, _LO0, _HI0)
+    raw[1] = _q(s[o + 1], _SC1, _LO1, _HI1)
+    raw[2] = _q(s[o + 2], _SC2, _LO2, _HI2)
+    raw[3] = _q(s[o + 3], _SC3, _LO3, _HI3)
     raw[4] = _q(s[8], _SC4, _LO4, _HI4)
     return dac_write(pring, raw, k)
 
@@ -362,11 +371,15 @@ def driver_failed(buf: np.ndarray) -> bool:
     return buf[H_ERROR] != 0
 
 
-def new_param_ring(every: int = 0, n_slots: int = 64) -> np.ndarray:
+def new_param_ring(every: int = 0, n_slots: int = 64, source: int = PUB_ACTIVE) -> np.ndarray:
     """A setpoint ring (5 raw channels) publishing every ``every`` ticks (0: never).
 
     Non-CAN backends hand the kernel ``new_param_ring(0)`` so the call is a no-op.
+    ``source``: PUB_ACTIVE or PUB_TARGET (see ``publish_setpoint``).
     """
+    if source not in (PUB_ACTIVE, PUB_TARGET):
+        raise ValueError(f"setpoint source must be PUB_ACTIVE or PUB_TARGET, got {source}")
     buf = ring.new_ring(N_RAW, n_slots, [0] * N_RAW)
     buf[H_PUB_EVERY] = int(every)
+    buf[H_PUB_SRC] = int(source)
     return buf

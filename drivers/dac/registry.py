@@ -23,6 +23,7 @@ ENTRY_POINT_GROUP = "hil.dac_drivers"
 BUILTIN_BACKENDS: dict[str, str] = {
     "null": "drivers.dac.null:NullDac",
     "loopback": "drivers.dac.loopback:LoopbackDac",
+    "can": "drivers.dac.can:CanDac",
 }
 
 

@@ -7,6 +7,7 @@ import json
 import sys
 from pathlib import Path
 
+from drivers.dac.registry import available as dac_backends
 from hil import estimates_store, flightlog
 from hil.config import ConfigError, load_config
 
@@ -15,6 +16,7 @@ examples:
   hil-sim --flight hover --estimates none --seed 1 --json out.json
   hil-sim --flight traj_1s --controller single_loop --log traj.npy
   hil-sim --flight hover --set vicon.latency_s=0.008 --set sim.robot_seed=3
+  hil-sim --flight hover --dac can      # through the CAN amplifier board's simulation
 
 The per-tick log (--log) is a structured .npy: np.load(path)["pos"] etc.
 Estimates persist per robot between flights (default store: %s); use
@@ -41,6 +43,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="flight controller (default: controller.kind)")
     p.add_argument("--actuators", choices=("wrench", "volts"),
                    help="ideal wrench stage or the voltage-level drive path (default: config)")
+    p.add_argument("--dac", choices=dac_backends(), metavar="NAME",
+                   help="DAC backend, overrides dac.backend (%(choices)s); 'can' sends the "
+                   "waveform parameters over a python-can virtual bus to the simulated "
+                   "amplifier board ([can] section), which drives the world")
     p.add_argument("--estimates", default=None, metavar="none|PATH",
                    help="initial adaptive estimates: 'none' = cold start, save nothing; PATH = "
                    "load and save that file (default: the per-user store)")
@@ -78,6 +84,8 @@ def _overrides(args: argparse.Namespace) -> list[str]:
         ov.append(f'controller.kind="{args.controller}"')
     if args.actuators:
         ov.append(f'sim.actuators="{args.actuators}"')
+    if args.dac:
+        ov.append(f'dac.backend="{args.dac}"')
     return ov
 
 
@@ -105,6 +113,12 @@ def format_summary(s: dict) -> str:
     lines.append("             tau_o " + " ".join(
         f"{a * 1e6:+.3f} ({b * 1e6:+.3f})"
         for a, b in zip(e["torque_offset_N_m"], t["torque_offset_N_m"], strict=True)) + " uN m")
+    if s.get("can"):
+        d, b = s["can"]["driver"], s["can"]["board"]
+        lines.append(f"  CAN        {d['sent']} setpoints sent, board {b['state']}: "
+                     f"{b['rx_ok']} ok, {sum(b['rejects'].values())} rejected, "
+                     f"{b['watchdog_trips']} watchdog trips; errors "
+                     f"{', '.join(d['error']) or 'none'}")
     lines.append(f"  {s['sim_s']:.2f} s simulated in {s['wall_s']:.3f} s wall "
                  f"(real-time factor {s['rtf']:.0f}), JIT warm-up {s['jit_s']:.2f} s")
     return "\n".join(lines)
@@ -148,6 +162,13 @@ def main(argv: list[str] | None = None) -> int:
         from hil.faults import parse_injections
 
         parse_injections(args.inject, cfg["sim"]["dt_s"], cfg.get("faults"))  # fail early
+        if cfg["dac"]["backend"] == "can":
+            if cfg["sim"]["actuators"] != "volts":
+                raise ConfigError("dac.backend", '"can" drives the voltage path; needs '
+                                  'sim.actuators = "volts"')
+            if cfg["can"]["interface"] == "udp_multicast":
+                raise ConfigError("can.interface", "udp_multicast is not supported (it "
+                                  "leaves this machine); use virtual or socketcan")
         flight = load_flight(args.flight)
         check_feasible(flight, FlightLimits.from_config(cfg))
         if args.duration is not None and not args.duration > 0:

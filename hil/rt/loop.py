@@ -81,8 +81,10 @@ def rt_loop(n_ticks: int, period_ns: int, t0_ns: int, strategy: int, margin_ns: 
             px_none: np.ndarray, log: np.ndarray, rec_tick: np.ndarray, rec_len: np.ndarray,
             rec_bytes: np.ndarray, rec_frame: np.ndarray, rec_dac_ns: np.ndarray,
             events: np.ndarray, h_wake: np.ndarray, h_tet: np.ndarray, h_age: np.ndarray,
-            ov: np.ndarray, sched: np.ndarray, dt: float) -> int:
+            ov: np.ndarray, sched: np.ndarray, dt: float, pring=None, praw=None) -> int:
     """Run up to ``n_ticks`` paced ticks; returns the number of log rows written.
+
+    ``pring``/``praw``: the DAC backend's setpoint ring and scratch (see runtime_tick).
 
     Leaves ``after_cut_ticks`` ticks after a cut-off (outputs safe, the bias ramping
     down), then returns. ``sched`` is the fault schedule (hil.faults): the runtime's own
@@ -135,7 +137,7 @@ def rt_loop(n_ticks: int, period_ns: int, t0_ns: int, strategy: int, margin_ns: 
         before = ss[SS_CAUSE]
         cause = runtime_tick(k, dt, pose_new, pose, rt, fp, fs, est, coef, knots, ref, cp, cs,
                              cwork, wrench, diag, sp, ss, si, 0, mode, dp, dstate, volts,
-                             codes, ring, px_none, log[j])
+                             codes, ring, px_none, log[j], pring, praw)
         if before == 0 and (cause == CAUSE_KILL or cause == CAUSE_DRIVER_ERROR):
             # latched from outside the kernel's data (kill word, backend error word):
             # replay has neither, so it gets the event
