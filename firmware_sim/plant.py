@@ -26,6 +26,7 @@ import numpy as np
 from numba import njit
 
 from firmware_sim.rng import new_stream, uniform
+from hil.rotation import orthonormal_frame
 
 # --- state layout ---------------------------------------------------------------
 PX_POS = 0
@@ -222,17 +223,8 @@ def plant_deriv(p: np.ndarray, x: np.ndarray, u: np.ndarray, t: float, dx: np.nd
 @njit(cache=True)
 def orthonormalize(x: np.ndarray) -> None:
     """Project R back onto SO(3) (Gram-Schmidt on the columns, z-hat first)."""
-    zx, zy, zz = x[PX_R + 2], x[PX_R + 5], x[PX_R + 8]
-    n = np.sqrt(zx * zx + zy * zy + zz * zz)
-    zx, zy, zz = zx / n, zy / n, zz / n
-    xx, xy, xz = x[PX_R], x[PX_R + 3], x[PX_R + 6]
-    d = xx * zx + xy * zy + xz * zz
-    xx, xy, xz = xx - d * zx, xy - d * zy, xz - d * zz
-    n = np.sqrt(xx * xx + xy * xy + xz * xz)
-    xx, xy, xz = xx / n, xy / n, xz / n
-    yx = zy * xz - zz * xy
-    yy = zz * xx - zx * xz
-    yz = zx * xy - zy * xx
+    xx, xy, xz, yx, yy, yz, zx, zy, zz = orthonormal_frame(
+        x[PX_R + 2], x[PX_R + 5], x[PX_R + 8], x[PX_R], x[PX_R + 3], x[PX_R + 6])
     x[PX_R], x[PX_R + 1], x[PX_R + 2] = xx, yx, zx
     x[PX_R + 3], x[PX_R + 4], x[PX_R + 5] = xy, yy, zy
     x[PX_R + 6], x[PX_R + 7], x[PX_R + 8] = xz, yz, zz

@@ -20,6 +20,8 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
+from hil.rotation import orthonormal_frame
+
 ES_POS = 0
 ES_VEL = 3
 ES_ACC = 6
@@ -106,17 +108,8 @@ def estimator_update(fp: np.ndarray, fs: np.ndarray, pos: np.ndarray, rot: np.nd
         est[ES_VEL + i] = fs[i, 1]
         est[ES_ACC + i] = fs[i, 2]
     # filtered R: orthonormalise (z first, then x) for use as the attitude
-    zx, zy, zz = fs[3 + 2, 0], fs[3 + 5, 0], fs[3 + 8, 0]
-    n = np.sqrt(zx * zx + zy * zy + zz * zz)
-    zx, zy, zz = zx / n, zy / n, zz / n
-    xx, xy, xz = fs[3 + 0, 0], fs[3 + 3, 0], fs[3 + 6, 0]
-    d = xx * zx + xy * zy + xz * zz
-    xx, xy, xz = xx - d * zx, xy - d * zy, xz - d * zz
-    n = np.sqrt(xx * xx + xy * xy + xz * xz)
-    xx, xy, xz = xx / n, xy / n, xz / n
-    yx = zy * xz - zz * xy
-    yy = zz * xx - zx * xz
-    yz = zx * xy - zy * xx
+    xx, xy, xz, yx, yy, yz, zx, zy, zz = orthonormal_frame(
+        fs[3 + 2, 0], fs[3 + 5, 0], fs[3 + 8, 0], fs[3 + 0, 0], fs[3 + 3, 0], fs[3 + 6, 0])
     est[ES_R + 0], est[ES_R + 1], est[ES_R + 2] = xx, yx, zx
     est[ES_R + 3], est[ES_R + 4], est[ES_R + 5] = xy, yy, zy
     est[ES_R + 6], est[ES_R + 7], est[ES_R + 8] = xz, yz, zz

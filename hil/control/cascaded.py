@@ -52,16 +52,12 @@ from hil.control.layout import (
     CP_GAMMA_LAG,
     CP_K_GAMMA,
     CP_K_TAU,
-    CP_LAMBDA1,
-    CP_LAMBDA2,
     CP_MIN_AIRBORNE_TICKS,
-    CP_THRUST_MAX,
     CP_TORQUE_MAX,
     CS_A_HAT,
     CS_AIRBORNE_TICKS,
     CS_LAST_TC,
     CS_TAU_HAT,
-    SAT_THRUST,
     SAT_TORQUE,
     W_ADOT,
     W_TDOT,
@@ -69,13 +65,10 @@ from hil.control.layout import (
     W_YT,
 )
 from hil.control.single_loop import (
-    altitude_law,
-    altitude_mu,
     altitude_regressor,
-    altitude_surface,
+    altitude_step,
     clamp,
     measured_thrust,
-    thrust_projection,
 )
 from hil.estimator import ES_ACC, ES_OMEGA, ES_POS, ES_R, ES_VEL
 
@@ -185,14 +178,7 @@ def cascaded_step(cp: np.ndarray, cs: np.ndarray, est: np.ndarray, ref: np.ndarr
     airborne = gam >= cp[CP_GAMMA_FLOOR]
 
     # altitude: the single-loop law [6], [14]
-    s_gamma, dzr_dd = altitude_surface(est, ref, cp[CP_LAMBDA1], cp[CP_LAMBDA2])
-    mu = altitude_mu(rot, w, gam, ex, ey, dzr_dd)
-    c_hat = thrust_projection(rot, ex, ey)
-    t_raw = altitude_law(t_o_hat, gam, c_hat, mu, s_gamma, cp[CP_K_GAMMA], gamma_lag)
-    sat = 0
-    t_c = clamp(t_raw, 0.0, cp[CP_THRUST_MAX])
-    if t_c != t_raw:
-        sat |= SAT_THRUST
+    t_c, sat, s_gamma, mu, c_hat = altitude_step(cp, est, ref, rot, w, gam, t_o_hat, ex, ey)
 
     # predictor [21]-[23] on the thrust actually commanded last tick
     predictor_update(cp, cs, est, cs[CS_LAST_TC], work)

@@ -252,6 +252,21 @@ def clamp(v: float, lo: float, hi: float) -> float:
 
 
 @njit(cache=True)
+def altitude_step(cp: np.ndarray, est: np.ndarray, ref: np.ndarray, rot: np.ndarray,
+                  w: np.ndarray, gam: float, t_o_hat: float, ex: float, ey: float):
+    """The altitude half of a tick, shared by both controllers: [6] and [14], clamped.
+
+    Returns (T_c, saturation bits, S_Gamma, mu, c_hat).
+    """
+    s_gamma, dzr_dd = altitude_surface(est, ref, cp[CP_LAMBDA1], cp[CP_LAMBDA2])
+    mu = altitude_mu(rot, w, gam, ex, ey, dzr_dd)
+    c_hat = thrust_projection(rot, ex, ey)
+    t_raw = altitude_law(t_o_hat, gam, c_hat, mu, s_gamma, cp[CP_K_GAMMA], cp[CP_GAMMA_LAG])
+    t_c = clamp(t_raw, 0.0, cp[CP_THRUST_MAX])
+    return t_c, (SAT_THRUST if t_c != t_raw else 0), s_gamma, mu, c_hat
+
+
+@njit(cache=True)
 def single_loop_step(cp: np.ndarray, cs: np.ndarray, est: np.ndarray, ref: np.ndarray,
                      allow_adapt: bool, drive_sat: int, work: np.ndarray, out: np.ndarray,
                      diag: np.ndarray) -> int:
@@ -276,14 +291,7 @@ def single_loop_step(cp: np.ndarray, cs: np.ndarray, est: np.ndarray, ref: np.nd
     gam_l = gam if airborne else floor
 
     # altitude [6], [14]
-    s_gamma, dzr_dd = altitude_surface(est, ref, cp[CP_LAMBDA1], cp[CP_LAMBDA2])
-    mu = altitude_mu(rot, w, gam, ex, ey, dzr_dd)
-    c_hat = thrust_projection(rot, ex, ey)
-    t_raw = altitude_law(t_o_hat, gam, c_hat, mu, s_gamma, cp[CP_K_GAMMA], gamma_lag)
-    sat = 0
-    t_c = clamp(t_raw, 0.0, cp[CP_THRUST_MAX])
-    if t_c != t_raw:
-        sat |= SAT_THRUST
+    t_c, sat, s_gamma, mu, c_hat = altitude_step(cp, est, ref, rot, w, gam, t_o_hat, ex, ey)
 
     # predictor [21]-[23] on the thrust actually commanded last tick
     predictor_update(cp, cs, est, cs[CS_LAST_TC], work)
