@@ -49,6 +49,8 @@ from drivers.dac import can_protocol as P
 from drivers.dac import ring
 from drivers.dac.loopback import LoopbackEndpoint
 from hil.drive import DriveParams
+from hil.rt.clock import monotonic_ns
+from hil.rt.pacing import wait_until
 
 # ---- board parameters (float64) -------------------------------------------------------
 BP_NPER = 0
@@ -177,6 +179,80 @@ def board_synth(bp: np.ndarray, bs: np.ndarray, n: int, out: np.ndarray,
     return tripped
 
 
+# ---- real-time mailbox (float64): Python (bus side) -> the compiled paced loop ---------
+MB_SEQ = 0  # seqlock: odd while the bus side writes the setpoint
+MB_VALUES = 1  # 5: the latest valid setpoint
+MB_CMD = 6  # command word: 1 arm, 2 disarm (the loop performs it and clears it)
+MB_STOP = 7
+MB_TRIPS = 8  # loop: watchdog trips seen
+MB_K = 9  # loop: samples synthesised
+MB_SKIPPED = 10  # loop: samples a late wake skipped
+MB_N = 12
+CMD_NONE, CMD_ARM_RT, CMD_DISARM_RT = 0, 1, 2
+
+
+@njit(cache=True)
+def board_arm(bs: np.ndarray, out: np.ndarray) -> None:
+    """ARM (the state half of ``CanBoard._arm``), done by whoever writes the ring."""
+    bs[B_ARMED] = 1.0
+    bs[B_SINCE] = 0.0
+    bs[B_REMAIN] = 0.0
+    for i in range(5):
+        bs[B_CUR + i] = 0.0
+        bs[B_TGT + i] = 0.0
+    bs[B_BIAS] = 0.0
+    bs[B_VL] = 0.0
+    bs[B_VR] = 0.0
+    out[ring.H_ARMED] = 1
+
+
+@njit(cache=True, nogil=True)
+def board_rt_loop(bp: np.ndarray, bs: np.ndarray, out: np.ndarray, codes: np.ndarray,
+                  mb: np.ndarray, vals: np.ndarray, t0_ns: int, period_ns: int,
+                  strategy: int, margin_ns: int, offset_ns: int) -> int:
+    """The board's firmware clock: one sample per tick, paced on CLOCK_MONOTONIC.
+
+    Runs ``nogil`` on its own thread so the 10 kHz synthesis never waits for Python; the
+    bus side hands it each valid setpoint through the seqlocked mailbox and its ARM /
+    DISARM through the command word, so the output ring keeps a single writer. Sample k
+    is made at t0 + k period + ``offset_ns`` (after the runtime's tick, before the
+    world reads it). Returns samples synthesised.
+    """
+    last_seq = mb[MB_SEQ]
+    n = 0
+    while mb[MB_STOP] == 0.0:
+        k = np.int64(bs[B_K])
+        # a late wake skips the samples it missed (firmware keeps its own clock; a burst
+        # of past samples, none of which could have heard a frame, would only starve
+        # the watchdog), counted in MB_SKIPPED
+        late = (monotonic_ns() - t0_ns - offset_ns) // period_ns - k
+        if late > 1:
+            bs[B_K] += late
+            mb[MB_SKIPPED] += late
+            k += late
+        wait_until(t0_ns + k * period_ns + offset_ns, strategy, margin_ns)
+        cmd = np.int64(mb[MB_CMD])
+        if cmd == CMD_ARM_RT:
+            board_arm(bs, out)
+            mb[MB_CMD] = 0.0
+        elif cmd == CMD_DISARM_RT:
+            bs[B_ARMED] = 0.0
+            ring.write_safe(out, k)
+            mb[MB_CMD] = 0.0
+        s1 = mb[MB_SEQ]
+        if s1 != last_seq and np.int64(s1) % 2 == 0:
+            for i in range(5):
+                vals[i] = mb[MB_VALUES + i]
+            if mb[MB_SEQ] == s1:
+                board_apply(bs, vals, np.int64(bp[BP_INTERP]))
+                last_seq = s1
+        if board_synth(bp, bs, 1, out, codes):
+            mb[MB_TRIPS] += 1.0
+        n += 1
+        mb[MB_K] = bs[B_K]
+    return n
+
+
 def board_params(drive: DriveParams, watchdog_s: float, interp_ticks: int,
                  bias_slew_V_per_s: float | None = None) -> np.ndarray:
     """Board parameter array; the waveform constants are the drive synthesis's own."""
@@ -264,8 +340,12 @@ class CanBoard:
         self._vals = np.zeros(5)
         self.trace: list[tuple[int, int, int]] | None = [] if trace else None
         self._thread: threading.Thread | None = None
+        self._rt_thread: threading.Thread | None = None
         self._stop = threading.Event()
         self._lock = threading.Lock()
+        self.mb = np.zeros(MB_N)  # real-time mailbox (start())
+        self._rt = False
+        self._trips_seen = 0
 
     @classmethod
     def from_config(cls, cfg: dict[str, Any], **overrides: Any) -> CanBoard:
@@ -331,6 +411,12 @@ class CanBoard:
             self._status()
 
     def _arm(self) -> None:
+        if self._rt:  # the compiled loop owns the ring: it performs the ARM
+            self._sp_last = None
+            self._sp_cand = None
+            self.mb[MB_CMD] = CMD_ARM_RT
+            self._set_state(P.ST_ARMED)
+            return
         bs = self.bs
         bs[B_ARMED] = 1.0
         bs[B_SINCE] = 0.0
@@ -345,6 +431,10 @@ class CanBoard:
         self._set_state(P.ST_ARMED)
 
     def _disarm(self, st: int) -> None:
+        if self._rt:
+            self.mb[MB_CMD] = CMD_DISARM_RT
+            self._set_state(st)
+            return
         self.bs[B_ARMED] = 0.0
         ring.write_safe(self.out_buf, self.k)
         self._set_state(st)
@@ -429,7 +519,13 @@ class CanBoard:
         v = self._vals
         for i in range(P.N_RAW):
             v[i] = raw[i] * P.SP_SCALE[i]
-        board_apply(self.bs, v, int(self.bp[BP_INTERP]))
+        if self._rt:  # hand it to the compiled loop (seqlock: odd while writing)
+            mb = self.mb
+            mb[MB_SEQ] += 1.0
+            mb[MB_VALUES:MB_VALUES + 5] = v
+            mb[MB_SEQ] += 1.0
+        else:
+            board_apply(self.bs, v, int(self.bp[BP_INTERP]))
         self.rx_ok += 1
         if self.trace is not None:
             self.trace.append((seq, self.k, time.perf_counter_ns()))
@@ -479,47 +575,80 @@ class CanBoard:
         """Deterministic: process the bus, then synthesise samples up to (excluding) ``k``."""
         self.step(max(0, int(k) - self.k))
 
-    def start(self, period_s: float = 5e-4, t0_ns: int | None = None) -> None:
-        """Real time: step on a thread, keeping ``k`` at the monotonic clock over dt.
+    def start(self, period_s: float = 5e-4, t0_ns: int | None = None,
+              fifo_priority: int = 0, strategy: str = "sleep") -> None:
+        """Real time: the firmware's clock on its own compiled ``nogil`` thread.
 
-        ``t0_ns`` (CLOCK_MONOTONIC ns, e.g. the runtime's t0) is when sample ``k`` of
-        now is due; until then the thread only takes frames off the bus (the watchdog
-        does not run before the first sample). Default: now.
-
-        A thread that wakes late (the interpreter busy elsewhere) does not synthesise
-        the samples it missed: firmware runs on its own clock, and a burst of past
-        samples, none of which could have heard a frame, would only trip the watchdog
-        for the simulation's sake. It skips ahead to one setpoint period before now
-        (``skipped`` counts the samples not synthesised); the watchdog still counts
-        every sample it does synthesise.
+        Sample k is synthesised at ``t0_ns`` + k dt + dt/4 on CLOCK_MONOTONIC (between
+        the runtime's tick and the world's read), one per tick, so a busy interpreter
+        cannot leave holes in the 10 kHz output. A Python thread takes the frames off
+        the bus every ``period_s`` (validation, sequence, range: as in lockstep) and
+        hands each valid setpoint to the compiled loop through a seqlocked mailbox; it
+        also sends the heartbeats and reports watchdog trips. ``fifo_priority`` > 0
+        runs the compiled thread at SCHED_FIFO.
         """
         if self._thread is not None:
             return
-        self._stop.clear()
-        k0 = self.k
-        t0 = time.monotonic() if t0_ns is None else t0_ns * 1e-9
-        backlog = int(self.bp[BP_INTERP])
+        from hil.rt.pacing import strategy_code
+        from hil.rt.sched import RealtimeSetup
 
-        def run() -> None:
+        self.warm()  # compiled before the clock starts (cheap when cached)
+        self._stop.clear()
+        self.mb[MB_STOP] = 0.0
+        t0 = time.monotonic_ns() if t0_ns is None else int(t0_ns)
+        period_ns = int(round(self.dt * 1e9))
+        # the board's clock: sample B_K is due at t0 + B_K * period
+        self.bs[B_K] = float(max(self.bs[B_K], (time.monotonic_ns() - t0) // period_ns, 0))
+        self._rt = True
+        code = strategy_code(strategy)
+        vals = np.zeros(5)
+
+        def run_rt() -> None:
+            if fifo_priority > 0:
+                RealtimeSetup(fifo_priority=fifo_priority, timer_slack_ns=1).apply()
+            board_rt_loop(self.bp, self.bs, self.out_buf, self._codes, self.mb, vals, t0,
+                          period_ns, code, 20_000, period_ns // 4)
+
+        def run_bus() -> None:
+            next_hb = time.monotonic()
+            hb_s = self.hb_ticks * self.dt
             while not self._stop.is_set():
-                target = k0 + int((time.monotonic() - t0) / self.dt)
                 with self._lock:
-                    late = target - self.k - backlog
-                    if late > 0:
-                        self.bs[B_K] += late
-                        self.skipped += late
-                self.step_until(target)
+                    self.receive()
+                    now = time.monotonic()
+                    if now >= next_hb:
+                        self._status()
+                        next_hb = now + hb_s
+                    trips = int(self.mb[MB_TRIPS])
+                    if trips > self._trips_seen:
+                        self._trips_seen = trips
+                        self.trips += 1
+                        self._fault(P.F_WATCHDOG, 0, self.trips)
+                        self._set_state(P.ST_FAULT)
                 self._stop.wait(period_s)
 
-        self._thread = threading.Thread(target=run, name="can-board", daemon=True)
+        self._rt_thread = threading.Thread(target=run_rt, name="can-board-rt", daemon=True)
+        self._rt_thread.start()
+        self._thread = threading.Thread(target=run_bus, name="can-board-bus", daemon=True)
         self._thread.start()
 
+    def warm(self) -> None:
+        """Compile (or load from the cache) the real-time loop before any clock starts."""
+        stop = np.zeros(MB_N)
+        stop[MB_STOP] = 1.0
+        board_rt_loop(self.bp, self.bs.copy(), ring.new_ring(3, 4, [0, 0, 0]),
+                      self._codes.copy(), stop, np.zeros(5), 0, 100_000, 2, 0, 0)
+
     def stop(self) -> None:
-        """Stop the real-time thread (outputs stay as they are; the ring is not touched)."""
+        """Stop the real-time threads (outputs stay as they are; the ring is not touched)."""
         self._stop.set()
-        if self._thread is not None:
-            self._thread.join(timeout=1.0)
+        self.mb[MB_STOP] = 1.0
+        for th in (self._thread, self._rt_thread):
+            if th is not None:
+                th.join(timeout=1.0)
         self._thread = None
+        self._rt_thread = None
+        self._rt = False
 
     def close(self) -> None:
         """Power off: stop, outputs safe, release the bus."""
@@ -534,7 +663,7 @@ class CanBoard:
         return {"state": P.STATE_NAMES[self.state], "rx_ok": self.rx_ok,
                 "rejects": dict(self.rejects), "ignored": self.ignored, "lost": self.lost,
                 "watchdog_trips": self.trips, "tx_failed": self.tx_failed, "k": self.k,
-                "skipped": self.skipped}
+                "skipped": self.skipped + int(self.mb[MB_SKIPPED])}
 
     def __enter__(self) -> CanBoard:
         return self

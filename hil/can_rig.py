@@ -44,6 +44,8 @@ def open_can(cfg: dict, threaded: bool, out=None):
     # compile (or load from the cache) the board's synthesis now, not in its first step
     board_synth(board.bp, board.bs.copy(), 0, ring.new_ring(3, 4, [0, 0, 0]),
                 np.zeros(3, np.int64))
+    if threaded:
+        board.warm()  # and its real-time loop
     return drv, board
 
 

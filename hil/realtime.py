@@ -374,7 +374,9 @@ def fly_realtime(cfg: dict, flight: Flight, estimates: dict | None = None,
         while wc[WC_T0] == 0 and th.is_alive():
             time.sleep(0.0005)
         if board is not None and wc[WC_T0] != 0:  # the board's sample clock starts at t0
-            board.start(period_s=dt, t0_ns=int(wc[WC_T0]))
+            # the bus side polls every 0.5 ms; the synthesis has its own paced thread
+            board.start(period_s=5e-4, t0_ns=int(wc[WC_T0]),
+                        fifo_priority=max(0, int(e["fifo_priority"]) - 2))
         for onset, signum in _signal_faults(sched):
             delay = (int(wc[WC_T0]) + onset * period - time.monotonic_ns()) / 1e9
             tm = threading.Timer(max(0.0, delay), os.kill, (os.getpid(), signum))

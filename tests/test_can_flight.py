@@ -149,18 +149,13 @@ def test_hover_through_can_within_20_percent_of_loopback():
 
 @pytest.fixture(scope="module")
 def rt_can(tmp_path_factory):
-    """One real-time ``hil-run --flight hover --dac can`` of 4 s.
-
-    SCHED_OTHER (fifo_priority 0), unlike tests/test_realtime.py: the board simulation
-    and the driver's drain are Python threads in the runtime's process, and on this
-    2-core machine the runtime's and the world's SCHED_FIFO loops (hybrid pacing spins
-    the last 40 us of every period) starve them -- the board's watchdog or the host's
-    heartbeat timeout then cuts the flight off (driver-error) within 50 ms.
-    """
+    """One real-time ``hil-run --flight hover --dac can`` of 4 s, at the real-time tests'
+    settings (SCHED_FIFO where permitted). The board's 10 kHz synthesis runs on its own
+    compiled paced thread; only the bus side (frames, heartbeats) is Python."""
     js = tmp_path_factory.mktemp("rtcan") / "rt.json"
     args = ["--flight", "hover", "--dac", "can", "--duration", "4", "--estimates", "none",
             "--json", str(js), "--quiet"]
-    for s_ in [*RT_SETTINGS, "executive.fifo_priority=0"]:
+    for s_ in RT_SETTINGS:
         args += ["--set", s_]
     rc = run_main(args)
     return rc, json.loads(js.read_text())
@@ -180,10 +175,6 @@ def test_realtime_hover_through_can(rt_can):
         assert s["rms_cm"][ax] <= flight.paper_rms_cm["xyz".index(ax)], s["rms_cm"]
 
 
-@pytest.mark.xfail(strict=False, reason="real time through the Python board thread: it "
-                   "cannot synthesise one sample per 100 us tick (wakes every ~200 us, "
-                   "~50 % of the world's reads find no fresh sample), the held samples "
-                   "distort the waveform's harmonics; measured ~0.2 cm RMS vs ~0.03 cm")
 def test_realtime_hover_through_can_within_20_percent_of_loopback(rt_can):
     _, s = rt_can
     lock = fly(load_config(overrides=RT_SETTINGS), load_flight("hover"), None,
