@@ -588,10 +588,11 @@ DETECTION: tuple[Detection, ...] = (
               "geofence", ("rate", "tilt")),
     Detection("nan", "non-finite frames rejected (REJ_NON_FINITE), so the pose goes stale",
               "stale-pose", ("non-finite",)),
-    Detection("flyaway", "estimate leaves the tracking volume (or the robot tips over "
-              "fighting the push first)", "geofence", ("tilt", "rate")),
+    Detection("flyaway", "estimate leaves the tracking volume (or the robot tips over, or "
+              "falls behind its reference, fighting the push first)", "geofence",
+              ("tilt", "rate", "tracking-error")),
     Detection("tilt", "any body rate > rate_max_rad_s, or z-axis tilt > tilt_max_deg", "rate",
-              ("tilt",)),
+              ("tilt", "tracking-error")),
     Detection("stall", "executive overload policy CUTOFF when the loop resumes "
               "(world: amplifier watchdog trips if the stall >= watchdog_timeout_s)",
               "overload"),

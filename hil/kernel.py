@@ -94,6 +94,7 @@ from hil.safety import (
     SS_LAST_POSE_TICK,
     SS_TICK,
     check_outputs,
+    check_tracking,
     latch_overload,
     supervise,
     supervise_inputs,
@@ -184,7 +185,11 @@ def runtime_tick(k: int, dt: float, pose_new: bool, pose: np.ndarray, rt: np.nda
         sat = cascaded_step(cp, cs, est, ref, allow_adapt, drive_sat, cwork, wrench, diag)
     else:
         sat = single_loop_step(cp, cs, est, ref, allow_adapt, drive_sat, cwork, wrench, diag)
-    cause = supervise(sp, ss, k, k_start, est, wrench)
+    supervise(sp, ss, k, k_start, est, wrench)
+    cause = check_tracking(sp, ss, k, est, ref)
+    if cause != 0:
+        for i in range(4):
+            wrench[i] = 0.0
     if mode == MODE_VOLTS:
         flags = drive_tick(dp, dstate, wrench, k, 1 if cause == 0 else 0, volts, codes)
         rt[RT_DRIVE_SAT] = flags & SAT_ANY

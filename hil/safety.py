@@ -62,9 +62,11 @@ CAUSE_OVERLOAD = 7
 CAUSE_MAX_TIME = 8
 CAUSE_KILL = 9
 CAUSE_DRIVER_ERROR = 10
+CAUSE_TRACKING = 11  # the robot cannot hold its reference (lost lift, starved loop, ...)
 
 CAUSE_NAMES = ("none", "stale-pose", "geofence", "tilt", "rate", "non-finite",
-               "actuator-limit", "overload", "max-flight-time", "kill", "driver-error")
+               "actuator-limit", "overload", "max-flight-time", "kill", "driver-error",
+               "tracking-error")
 
 # The DAC ring's driver-error header word (word 9; ring.py uses 0..8, HDR = 16): a backend
 # that fails a write sets non-zero error bits there and clears them only once it has
@@ -112,6 +114,8 @@ DEFAULT_SAT_FLAGS = ("rail", "slew", "u_roll", "u_pitch", "u_yaw")
 DEFAULTS: dict[str, Any] = {
     "actuator_sat_s": 0.05,
     "actuator_sat_flags": list(DEFAULT_SAT_FLAGS),
+    "max_tracking_error_m": 0.05,
+    "tracking_error_s": 0.1,
 }
 
 # parameters (float64[SP_N])
@@ -124,6 +128,8 @@ SP_MAX_TICKS = 9
 SP_SAT_TICKS = 10  # consecutive saturated ticks that cut off (0 = check off)
 SP_SAT_MASK = 11  # SAT_* bits that count as saturation (integer valued)
 SP_CODE_MAX = 12  # highest valid DAC code
+SP_TRACK_ERR = 13  # |r_est - r_d| beyond this (m) ...
+SP_TRACK_TICKS = 14  # ... for this many consecutive ticks cuts off (0 = check off)
 SP_N = 16
 
 # state (int64[SS_N])
@@ -135,7 +141,8 @@ SS_SAT_RUN = 4  # current run of consecutive saturated ticks (kept counting when
 SS_OUT_BAD = 5  # NF_* of the latest check_outputs (0 = last outputs were finite/in range)
 SS_SAT_FLAGS = 6  # masked SAT bits of the latest check_outputs
 SS_REARMS = 7  # successful re-arms (diagnostics)
-SS_N = 8
+SS_TRACK_RUN = 8  # current run of ticks with the tracking error beyond the limit
+SS_N = 10
 
 # external inputs (int64[SI_N]), each word with one writer outside the tick
 SI_KILL = 0  # command side / signal handler: KILL_* (non-zero = kill)
@@ -169,6 +176,8 @@ def safety_params(cfg: dict, dt: float, max_flight_s: float) -> np.ndarray:
     p[SP_SAT_MASK] = sat_mask(s["actuator_sat_flags"])
     bits = int(cfg.get("dac", {}).get("resolution_bits", 16))
     p[SP_CODE_MAX] = (1 << bits) - 1
+    p[SP_TRACK_ERR] = s["max_tracking_error_m"]
+    p[SP_TRACK_TICKS] = round(s["tracking_error_s"] / dt) if s["tracking_error_s"] > 0 else 0
     return p
 
 
@@ -304,6 +313,31 @@ def check_outputs(sp: np.ndarray, ss: np.ndarray, k: int, flags: int, volts: np.
 
 
 @njit(cache=True)
+def check_tracking(sp: np.ndarray, ss: np.ndarray, k: int, est: np.ndarray,
+                   ref: np.ndarray) -> int:
+    """Latch CAUSE_TRACKING when the estimate stays too far from the reference.
+
+    The geofence cannot see a robot that sinks onto the floor inside the volume (lost
+    lift, a starved loop): what it can see is that the robot no longer follows its
+    reference. The error must persist ``SP_TRACK_TICKS`` so a single bad estimate or a
+    fast manoeuvre's lag does not trip it. Returns the latched cause.
+    """
+    if sp[SP_TRACK_TICKS] <= 0:
+        return ss[SS_CAUSE]
+    d2 = 0.0
+    for i in range(3):
+        e = est[ES_POS + i] - ref[0, i]
+        d2 += e * e
+    if d2 > sp[SP_TRACK_ERR] * sp[SP_TRACK_ERR]:
+        ss[SS_TRACK_RUN] += 1
+    else:
+        ss[SS_TRACK_RUN] = 0
+    if ss[SS_CAUSE] == CAUSE_NONE and ss[SS_TRACK_RUN] >= sp[SP_TRACK_TICKS]:
+        _latch(ss, CAUSE_TRACKING, 0, k)
+    return ss[SS_CAUSE]
+
+
+@njit(cache=True)
 def latch_external(ss: np.ndarray, cause: int, k: int, detail: int = 0) -> None:
     """Latch a cause detected outside the checks (operator kill, overload, driver error)."""
     _latch(ss, cause, detail, k)
@@ -360,6 +394,8 @@ def persisting(sp: np.ndarray, ss: np.ndarray, k: int, k_start: int, est: np.nda
         why.append(f"non-finite {NF_NAMES[int(ss[SS_OUT_BAD])]}")
     if ss[SS_SAT_RUN] > 0:
         why.append("actuator-limit")
+    if latched == CAUSE_TRACKING and ss[SS_TRACK_RUN] > 0:
+        why.append("tracking-error")
     return why
 
 

@@ -153,3 +153,23 @@ def test_bad_inject_specs_fail_with_one_line(spec, capsys):
     assert sim_main(["--inject", spec, "--estimates", "none"]) == 2
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1 and "inject" in err
+
+
+def test_a_robot_sinking_onto_the_floor_is_cut_off_for_tracking_error():
+    """Pushed down beyond its thrust margin, it lands inside the geofence: the tracking
+    check (estimate beyond max_tracking_error_m from the reference for tracking_error_s)
+    must cut off, or the drive would stay on at full thrust on the floor."""
+    cfg, rows, s = _fly(f"flyaway@{ONSET}:force=0,0,-8e-4", duration=2.5)
+    rec, ticks, i = _assert_safe_and_complete(s, rows, "tracking-error")
+    err = np.linalg.norm(rec["pos_est"] - rec["ref"], axis=1)
+    over = err > cfg["safety"]["max_tracking_error_m"]
+    run = round(cfg["safety"]["tracking_error_s"] / DT)
+    # the cut-off tick is the first one ending a run of `run` consecutive ticks over
+    assert np.all(over[i - run + 1:i + 1]) and not np.all(over[i - run:i + 1])
+    assert rec["pos"][i][2] < 0.06  # it really was sinking
+
+
+def test_fast_trajectories_do_not_trip_the_tracking_check():
+    for name in ("traj_1s", "traj_1_5s"):
+        s = fly(load_config(), load_flight(name), None).summary
+        assert s["cutoff"] is None, (name, s["cutoff"])

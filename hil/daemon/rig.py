@@ -437,11 +437,11 @@ class RigVehicle:
         with self._lock:
             if self.cutoff() is None:
                 return True, "no cut-off latched"
+            self._go_idle()  # no controller runs against a stale reference while we re-arm
             self.si[SI_KILL] = 0  # the operator's reset is what clears a kill
             self._request(D_REQ_REARM)
             if self.dctl[D_REARM_RESULT] != 1:
                 return False, f"refused: {self.cutoff()[0]} still true"
-            self._go_idle()
             self.drv.safe()
             self._armed = False
             return True, "cut-off cleared"

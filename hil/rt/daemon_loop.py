@@ -37,7 +37,9 @@ from hil.safety import (
     SI_KILL,
     SS_CAUSE,
     SS_LAST_POSE_TICK,
+    SS_SAT_RUN,
     SS_TICK,
+    SS_TRACK_RUN,
     check_conditions,
     latch_overload,
 )
@@ -152,6 +154,8 @@ def daemon_loop(period_ns: int, t0_ns: int, strategy: int, margin_ns: int, dt: f
             else:
                 ss[SS_CAUSE] = 0
                 ss[SS_TICK] = -1
+                ss[SS_TRACK_RUN] = 0  # runs counted while latched start afresh
+                ss[SS_SAT_RUN] = 0
                 dctl[D_REARM_RESULT] = 1
             dctl[D_REQ_REARM] = 0
             dctl[D_ACKS] += 1
