@@ -42,7 +42,6 @@ from firmware_sim.world import (
     SEND_TAB,
     TR_N,
     TR_POS,
-    TR_TRIPPED,
     TR_U,
     TR_VAMP,
     WC_EMPTY,
@@ -65,7 +64,6 @@ from hil.faults import (
     parse_injections,
 )
 from hil.flight import Flight
-from hil.kernel import MODE_VOLTS
 from hil.rt import histogram
 from hil.rt.loop import (
     CTL_CUT_K,
@@ -96,7 +94,6 @@ from hil.safety import (
 
 START_DELAY_NS = 20_000_000  # t0 this far after the loop thread is ready
 AFTER_CUT_S = 0.06  # keep ticking after a cut-off while the bias ramps down (50 ms)
-SAFE_VOLTS = 1.0  # amplifier output below this counts as "not driven"
 
 
 class RealtimeError(RuntimeError):
@@ -411,7 +408,8 @@ def fly_realtime(cfg: dict, flight: Flight, estimates: dict | None = None,
                 proc.wait(timeout=10)
             if k_end > k_safe:
                 last = truth[max(k_safe, k_end - 50):k_end]
-                safe_check = bool(np.all(np.abs(last[:, TR_VAMP:TR_VAMP + 3]) < SAFE_VOLTS)
+                thr = float(cfg["safety"]["outputs_safe_V"])
+                safe_check = bool(np.all(np.abs(last[:, TR_VAMP:TR_VAMP + 3]) < thr)
                                   and np.all(np.abs(last[:, TR_U]) < 1e-9))
         sock.close()
         if spec_file:
@@ -546,7 +544,3 @@ def save_recording(path: str | Path, cfg: dict, flight: Flight, estimates: dict 
                      json.dumps(meta).encode(), np.uint8))
     tmp.replace(p)
     return p
-
-
-__all__ = ["MODE_VOLTS", "RealtimeError", "RealtimeResult", "fly_realtime", "save_recording",
-           "TR_TRIPPED"]

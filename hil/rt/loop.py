@@ -39,7 +39,7 @@ from hil.safety import (
 
 # ctl words (int64)
 CTL_STOP = 0  # set by Python: leave the loop at the next tick
-CTL_SPARE = 1
+CTL_RESERVED = 1  # unused (was the kill request; kills go through the safety inputs)
 CTL_TICKS = 2  # ticks executed so far
 CTL_K = 3  # index of the last executed tick
 CTL_RX = 4  # datagrams received (any source, any content)
