@@ -53,6 +53,7 @@ from hil.estimator import ES_OMEGA, ES_POS, ES_VEL, estimator_update
 from hil.faults import (
     F_SIGKILL,
     FS_ONSET,
+    N_FAULTS,
     apply_disturbance,
     apply_driver_fault,
     apply_plant_faults,
@@ -295,24 +296,34 @@ def run_lockstep(k0: int, n_ticks: int, dt: float, mode: int,
     ticks left] across chunked calls. ``pring``/``praw`` go to ``runtime_tick``.
     """
     j = lstate[0]
+    faulty = False  # nothing injected: the fault hooks are skipped (they cost ~20 % RTF)
+    for i in range(N_FAULTS):
+        if sched[FS_ONSET + i] >= 0:
+            faulty = True
     for jj in range(n_ticks):
         k = k0 + jj
         t = k * dt
         if j >= log.shape[0] or lstate[3] == 0:
             break
-        apply_driver_fault(sched, k, ring)
+        if faulty:
+            apply_driver_fault(sched, k, ring)
         # world: cameras (through the pose faults), the network, the runtime
         if t + _EPS_T >= wclock[0]:
-            world_camera_faulted(t, k, emu, px, epos, erot, evis, sched)
+            if faulty:
+                world_camera_faulted(t, k, emu, px, epos, erot, evis, sched)
+            else:
+                world_camera(t, emu, px, epos, erot, evis)
             wclock[0] = next_frame_time(emu)
             wclock[1] = next_release_time(emu)
-        s_new = stall_at(sched, k)
-        if s_new > 0:
-            lstate[1] = s_new
-            lstate[2] = k
-        alive = runtime_alive(sched, k) and lstate[1] == 0
+        alive = True
+        if faulty:
+            s_new = stall_at(sched, k)
+            if s_new > 0:
+                lstate[1] = s_new
+                lstate[2] = k
+            alive = runtime_alive(sched, k) and lstate[1] == 0
         pose_new = False
-        if alive:
+        if alive and faulty:
             frame_now = vstate[ST_LAST_FRAME]
             for _ in range(malformed_count(sched, k)):
                 nb = malformed_datagram(sched, k, frng, frame_now, fbuf)
@@ -330,7 +341,10 @@ def run_lockstep(k0: int, n_ticks: int, dt: float, mode: int,
                     pose_new = True
             wclock[1] = next_release_time(emu)
         if alive:
-            if lstate[2] >= 0 and lstate[1] == 0 and lstate[2] < k:
+            if not faulty:
+                if overload_on_time(ov, k, period_ns) == OV_CUTOFF:
+                    latch_overload(ss, ov, k)
+            elif lstate[2] >= 0 and lstate[1] == 0 and lstate[2] < k:
                 # the first tick after a stall: the executive sees how late it is
                 if stall_overload(ov, lstate[2], k - lstate[2], period_ns) == OV_CUTOFF:
                     latch_overload(ss, ov, k)
@@ -350,18 +364,19 @@ def run_lockstep(k0: int, n_ticks: int, dt: float, mode: int,
         world_actuators(k, mode, wrench, wring, cursor, got, got2, ap, ast, vamp, actp, acts,
                         rec, u)
         plant_step(pp, px, u, t, dt, pwork)
-        if apply_plant_faults(sched, k, fforce, ftorque):
+        if faulty and apply_plant_faults(sched, k, fforce, ftorque):
             apply_disturbance(pp, px, fforce, ftorque, dt)
         # the world's view of the outputs after a cut-off (or the runtime's death)
         ref_tick = -1
         if ss[SS_CAUSE] != 0:
             ref_tick = ss[SS_TICK]
-        elif not runtime_alive(sched, k):
+        elif faulty and not runtime_alive(sched, k):
             ref_tick = sched[FS_ONSET + F_SIGKILL]
-        if mode == MODE_VOLTS:
-            safe_monitor_update(mon, k, ref_tick, vamp, safe_v)
-        else:
-            safe_monitor_update(mon, k, ref_tick, u, 0.0)
+        if ref_tick >= 0:
+            if mode == MODE_VOLTS:
+                safe_monitor_update(mon, k, ref_tick, vamp, safe_v)
+            else:
+                safe_monitor_update(mon, k, ref_tick, u, 0.0)
         if cause != 0 and lstate[3] < 0:
             lstate[3] = post_ticks
         elif lstate[3] > 0:

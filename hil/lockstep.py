@@ -278,6 +278,8 @@ def fly(cfg: dict, flight: Flight, estimates: dict | None = None,
         "seed": int(cfg["sim"]["seed"]),
         "robot_seed": int(cfg["sim"]["robot_seed"]),
         "robot": cfg["robot"]["name"],
+        "start": ("airborne at the first waypoint (simulation only)"
+                  if cfg["sim"]["start"] == "airborne" else "on the ground"),
         "rms_cm": {ax: float(v * 100.0) for ax, v in zip("xyz", rms, strict=True)},
         "max_err_cm": max_err * 100.0,
         "eval_window_s": list(window),

@@ -94,7 +94,7 @@ def format_summary(s: dict) -> str:
     r = s["rms_cm"]
     lines = [
         f"flight {s['flight']} ({s['controller']}, {s['actuators']}), seed {s['seed']}, "
-        f"robot {s['robot']} (robot seed {s['robot_seed']})",
+        f"robot {s['robot']} (robot seed {s['robot_seed']}), start {s['start']}",
         f"  RMS error  X {r['x']:.3f}  Y {r['y']:.3f}  Z {r['z']:.3f} cm   "
         f"max {s['max_err_cm']:.3f} cm  (window {s['eval_window_s'][0]:.2f}-"
         f"{s['eval_window_s'][1]:.2f} s)",
