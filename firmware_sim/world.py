@@ -51,6 +51,7 @@ from hil.kernel import MODE_VOLTS, world_actuators, world_camera_faulted
 from hil.rt.clock import monotonic_ns
 from hil.rt.net import send_to, sockaddr_in, udp_socket
 from hil.rt.pacing import tick_start_ns, wait_until
+from hil.unmanaged import unmanaged
 
 # world control words (int64, shared memory)
 WC_STOP = 0
@@ -95,6 +96,38 @@ def world_loop(n_ticks: int, period_ns: int, t0_ns: int, strategy: int, margin_n
     torque), and on the network (a storm of malformed datagrams from the emulator's own
     socket; a flood from another source address, ``fd_flood[0]``).
     """
+    # caller-owned arrays, alive for the whole call: no refcount traffic downstream
+    dest = unmanaged(dest)
+    wc = unmanaged(wc)
+    truth = unmanaged(truth)
+    pp = unmanaged(pp)
+    px = unmanaged(px)
+    pwork = unmanaged(pwork)
+    u = unmanaged(u)
+    epos = unmanaged(epos)
+    erot = unmanaged(erot)
+    evis = unmanaged(evis)
+    wclock = unmanaged(wclock)
+    dgram = unmanaged(dgram)
+    wring = unmanaged(wring)
+    cursor = unmanaged(cursor)
+    got = unmanaged(got)
+    got2 = unmanaged(got2)
+    ap = unmanaged(ap)
+    ast = unmanaged(ast)
+    vamp = unmanaged(vamp)
+    actp = unmanaged(actp)
+    acts = unmanaged(acts)
+    rec = unmanaged(rec)
+    zero_wrench = unmanaged(zero_wrench)
+    sched = unmanaged(sched)
+    frng = unmanaged(frng)
+    fbuf = unmanaged(fbuf)
+    fd_flood = unmanaged(fd_flood)
+    fforce = unmanaged(fforce)
+    ftorque = unmanaged(ftorque)
+    want = unmanaged(want)
+    sendtab = unmanaged(sendtab)
     half = period_ns // 2
     k = 0
     while k < n_ticks:

@@ -101,6 +101,7 @@ from hil.safety import (
     supervise_inputs,
 )
 from hil.trajectory import eval_reference
+from hil.unmanaged import unmanaged
 
 MODE_WRENCH = 0
 MODE_VOLTS = 1
@@ -295,6 +296,60 @@ def run_lockstep(k0: int, n_ticks: int, dt: float, mode: int,
     ``lstate`` (int64[4]) carries [rows written, stall ticks left, stall onset, post
     ticks left] across chunked calls. ``pring``/``praw`` go to ``runtime_tick``.
     """
+    # the caller owns every array for the whole call: drop the refcount traffic
+    # (hil/unmanaged.py; halves what every compiled call costs)
+    pp = unmanaged(pp)
+    px = unmanaged(px)
+    pwork = unmanaged(pwork)
+    u = unmanaged(u)
+    epos = unmanaged(epos)
+    erot = unmanaged(erot)
+    evis = unmanaged(evis)
+    wclock = unmanaged(wclock)
+    dgram = unmanaged(dgram)
+    want = unmanaged(want)
+    vstate = unmanaged(vstate)
+    vcount = unmanaged(vcount)
+    pose = unmanaged(pose)
+    rt = unmanaged(rt)
+    fp = unmanaged(fp)
+    fs = unmanaged(fs)
+    est = unmanaged(est)
+    coef = unmanaged(coef)
+    knots = unmanaged(knots)
+    ref = unmanaged(ref)
+    cp = unmanaged(cp)
+    cs = unmanaged(cs)
+    cwork = unmanaged(cwork)
+    wrench = unmanaged(wrench)
+    diag = unmanaged(diag)
+    sp = unmanaged(sp)
+    ss = unmanaged(ss)
+    si = unmanaged(si)
+    dp = unmanaged(dp)
+    dstate = unmanaged(dstate)
+    volts = unmanaged(volts)
+    codes = unmanaged(codes)
+    ring = unmanaged(ring)
+    wring = unmanaged(wring)
+    cursor = unmanaged(cursor)
+    got = unmanaged(got)
+    got2 = unmanaged(got2)
+    ap = unmanaged(ap)
+    ast = unmanaged(ast)
+    vamp = unmanaged(vamp)
+    actp = unmanaged(actp)
+    acts = unmanaged(acts)
+    rec = unmanaged(rec)
+    sched = unmanaged(sched)
+    frng = unmanaged(frng)
+    fbuf = unmanaged(fbuf)
+    fforce = unmanaged(fforce)
+    ftorque = unmanaged(ftorque)
+    mon = unmanaged(mon)
+    ov = unmanaged(ov)
+    lstate = unmanaged(lstate)
+    log = unmanaged(log)
     j = lstate[0]
     faulty = False  # nothing injected: the fault hooks are skipped (they cost ~20 % RTF)
     for i in range(N_FAULTS):

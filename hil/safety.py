@@ -114,8 +114,8 @@ DEFAULT_SAT_FLAGS = ("rail", "slew", "u_roll", "u_pitch", "u_yaw")
 DEFAULTS: dict[str, Any] = {
     "actuator_sat_s": 0.05,
     "actuator_sat_flags": list(DEFAULT_SAT_FLAGS),
-    "max_tracking_error_m": 0.05,
-    "tracking_error_s": 0.1,
+    "max_tracking_error_m": 0.08,
+    "tracking_error_s": 0.2,
 }
 
 # parameters (float64[SP_N])

@@ -166,7 +166,7 @@ def test_a_robot_sinking_onto_the_floor_is_cut_off_for_tracking_error():
     run = round(cfg["safety"]["tracking_error_s"] / DT)
     # the cut-off tick is the first one ending a run of `run` consecutive ticks over
     assert np.all(over[i - run + 1:i + 1]) and not np.all(over[i - run:i + 1])
-    assert rec["pos"][i][2] < 0.06  # it really was sinking
+    assert rec["pos"][i][2] < 0.03  # it really was sinking
 
 
 def test_fast_trajectories_do_not_trip_the_tracking_check():

@@ -43,6 +43,7 @@ from hil.safety import (
     check_conditions,
     latch_overload,
 )
+from hil.unmanaged import unmanaged
 
 # dctl words
 D_STOP = 0
@@ -120,6 +121,49 @@ def daemon_loop(period_ns: int, t0_ns: int, strategy: int, margin_ns: int, dt: f
                 rec_ring: np.ndarray, rec_ctr: np.ndarray, zero_wrench: np.ndarray,
                 h_wake: np.ndarray, h_tet: np.ndarray, ov: np.ndarray) -> int:
     """Run until ``dctl[D_STOP]``; returns ticks executed."""
+    # caller-owned arrays, alive for the whole call: no refcount traffic downstream
+    rxbuf = unmanaged(rxbuf)
+    addr = unmanaged(addr)
+    addrlen = unmanaged(addrlen)
+    allow = unmanaged(allow)
+    dctl = unmanaged(dctl)
+    snap = unmanaged(snap)
+    want = unmanaged(want)
+    vstate = unmanaged(vstate)
+    vcount = unmanaged(vcount)
+    pose = unmanaged(pose)
+    rt = unmanaged(rt)
+    fp = unmanaged(fp)
+    fs = unmanaged(fs)
+    est = unmanaged(est)
+    coef = unmanaged(coef)
+    knots = unmanaged(knots)
+    pend_coef = unmanaged(pend_coef)
+    pend_knots = unmanaged(pend_knots)
+    ref = unmanaged(ref)
+    cp = unmanaged(cp)
+    pend_cp = unmanaged(pend_cp)
+    cs = unmanaged(cs)
+    cwork = unmanaged(cwork)
+    wrench = unmanaged(wrench)
+    diag = unmanaged(diag)
+    sp = unmanaged(sp)
+    pend_sp = unmanaged(pend_sp)
+    ss = unmanaged(ss)
+    si = unmanaged(si)
+    dp = unmanaged(dp)
+    dstate = unmanaged(dstate)
+    volts = unmanaged(volts)
+    codes = unmanaged(codes)
+    ring = unmanaged(ring)
+    px_none = unmanaged(px_none)
+    row = unmanaged(row)
+    rec_ring = unmanaged(rec_ring)
+    rec_ctr = unmanaged(rec_ctr)
+    zero_wrench = unmanaged(zero_wrench)
+    h_wake = unmanaged(h_wake)
+    h_tet = unmanaged(h_tet)
+    ov = unmanaged(ov)
     k = 0
     n = 0
     tet = 0

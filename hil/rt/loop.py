@@ -36,6 +36,7 @@ from hil.safety import (
     latch_external,
     latch_overload,
 )
+from hil.unmanaged import unmanaged
 
 # ctl words (int64)
 CTL_STOP = 0  # set by Python: leave the loop at the next tick
@@ -94,6 +95,49 @@ def rt_loop(n_ticks: int, period_ns: int, t0_ns: int, strategy: int, margin_ns: 
     ``log`` gets one row per executed tick (t = k*dt, so skipped
     ticks show as gaps in t).
     """
+    # caller-owned arrays, alive for the whole call: no refcount traffic downstream
+    rxbuf = unmanaged(rxbuf)
+    addr = unmanaged(addr)
+    addrlen = unmanaged(addrlen)
+    allow = unmanaged(allow)
+    ctl = unmanaged(ctl)
+    want = unmanaged(want)
+    vstate = unmanaged(vstate)
+    vcount = unmanaged(vcount)
+    pose = unmanaged(pose)
+    rt = unmanaged(rt)
+    fp = unmanaged(fp)
+    fs = unmanaged(fs)
+    est = unmanaged(est)
+    coef = unmanaged(coef)
+    knots = unmanaged(knots)
+    ref = unmanaged(ref)
+    cp = unmanaged(cp)
+    cs = unmanaged(cs)
+    cwork = unmanaged(cwork)
+    wrench = unmanaged(wrench)
+    diag = unmanaged(diag)
+    sp = unmanaged(sp)
+    ss = unmanaged(ss)
+    si = unmanaged(si)
+    dp = unmanaged(dp)
+    dstate = unmanaged(dstate)
+    volts = unmanaged(volts)
+    codes = unmanaged(codes)
+    ring = unmanaged(ring)
+    px_none = unmanaged(px_none)
+    log = unmanaged(log)
+    rec_tick = unmanaged(rec_tick)
+    rec_len = unmanaged(rec_len)
+    rec_bytes = unmanaged(rec_bytes)
+    rec_frame = unmanaged(rec_frame)
+    rec_dac_ns = unmanaged(rec_dac_ns)
+    events = unmanaged(events)
+    h_wake = unmanaged(h_wake)
+    h_tet = unmanaged(h_tet)
+    h_age = unmanaged(h_age)
+    ov = unmanaged(ov)
+    sched = unmanaged(sched)
     k = 0
     j = 0
     n_rec = 0

@@ -1,0 +1,37 @@
+"""Unmanaged array views for the compiled hot loops.
+
+Every call of a compiled function with array arguments costs atomic reference-count
+traffic (numba's ``NRT_incref``/``NRT_decref`` on each array's meminfo), which in the
+10 kHz tick outweighs the arithmetic of most small equation functions. The top-level
+loops hold arrays owned by their Python caller for the whole call, so they can re-wrap
+them once as views without a meminfo: downstream, the generated refcount calls see a
+null pointer and return at once. Only for arrays that outlive the compiled call.
+"""
+
+from __future__ import annotations
+
+from numba import types
+from numba.core import cgutils
+from numba.extending import intrinsic
+
+
+@intrinsic
+def unmanaged(typingctx, arr):
+    """The same array (data, shape, strides) with no meminfo and no parent."""
+    if not isinstance(arr, types.Array):
+        return None
+    sig = arr(arr)
+
+    def codegen(context, builder, signature, args):
+        src = context.make_array(arr)(context, builder, args[0])
+        dst = context.make_array(arr)(context, builder)
+        dst.meminfo = cgutils.get_null_value(dst.meminfo.type)
+        dst.parent = cgutils.get_null_value(dst.parent.type)
+        dst.nitems = src.nitems
+        dst.itemsize = src.itemsize
+        dst.data = src.data
+        dst.shape = src.shape
+        dst.strides = src.strides
+        return dst._getvalue()
+
+    return sig, codegen
