@@ -46,7 +46,7 @@ from hil.faults import (
     malformed_count,
     malformed_datagram,
 )
-from hil.kernel import MODE_VOLTS, camera_when_due, world_actuators
+from hil.kernel import MODE_VOLTS, camera_frame, world_actuators
 from hil.rt.clock import monotonic_ns
 from hil.rt.net import send_to, sockaddr_in, udp_socket
 from hil.rt.pacing import tick_start_ns, wait_until
@@ -143,7 +143,8 @@ def world_loop(n_ticks: int, period_ns: int, t0_ns: int, strategy: int, margin_n
         plant_step(pp, px, u, t, dt, pwork)
         if apply_plant_faults(sched, k, fforce, ftorque):
             apply_disturbance(pp, px, fforce, ftorque, dt)
-        camera_when_due(t, k, emu, px, epos, erot, evis, sched, True, wclock)
+        if t + _EPS_T >= wclock[0]:
+            camera_frame(t, k, emu, px, epos, erot, evis, sched, True, wclock)
         if t + _EPS_T >= wclock[1]:
             while True:
                 nb = release(emu, t, dgram)

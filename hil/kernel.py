@@ -267,22 +267,22 @@ def world_camera_faulted(t: float, k: int, emu, px: np.ndarray, epos: np.ndarray
 
 
 @njit(cache=True)
-def camera_when_due(t: float, k: int, emu, px: np.ndarray, epos: np.ndarray,
-                    erot: np.ndarray, evis: np.ndarray, sched: np.ndarray, faulty: bool,
-                    wclock: np.ndarray) -> None:
-    """Capture a Tracker frame if one is due, and refresh the cached emulator clocks.
+def camera_frame(t: float, k: int, emu, px: np.ndarray, epos: np.ndarray, erot: np.ndarray,
+                 evis: np.ndarray, sched: np.ndarray, faulty: bool,
+                 wclock: np.ndarray) -> None:
+    """Capture the due Tracker frame and refresh the cached emulator clocks.
 
-    ``wclock`` holds (next camera frame time, next datagram release time), so the
-    emulator (whose array-tuple state is costly to enter) is only called when it has
-    something to do. With ``faulty`` the pose faults of ``sched`` apply.
+    Call only when ``t + _EPS_T >= wclock[0]``: ``wclock`` holds (next camera frame
+    time, next datagram release time) precisely so that the emulator, whose array-tuple
+    state costs ~0.8 us to pass into any call, is entered only when it has something to
+    do. With ``faulty`` the pose faults of ``sched`` apply.
     """
-    if t + _EPS_T >= wclock[0]:
-        if faulty:
-            world_camera_faulted(t, k, emu, px, epos, erot, evis, sched)
-        else:
-            world_camera(t, emu, px, epos, erot, evis)
-        wclock[0] = next_frame_time(emu)
-        wclock[1] = next_release_time(emu)
+    if faulty:
+        world_camera_faulted(t, k, emu, px, epos, erot, evis, sched)
+    else:
+        world_camera(t, emu, px, epos, erot, evis)
+    wclock[0] = next_frame_time(emu)
+    wclock[1] = next_release_time(emu)
 
 
 @njit(cache=True)
@@ -382,7 +382,8 @@ def run_lockstep(k0: int, n_ticks: int, dt: float, mode: int,
         if faulty:
             apply_driver_fault(sched, k, ring)
         # world: cameras (through the pose faults), the network, the runtime
-        camera_when_due(t, k, emu, px, epos, erot, evis, sched, faulty, wclock)
+        if t + _EPS_T >= wclock[0]:
+            camera_frame(t, k, emu, px, epos, erot, evis, sched, faulty, wclock)
         alive = True
         if faulty:
             s_new = stall_at(sched, k)
