@@ -49,8 +49,7 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     fifo = 50 if os.geteuid() == 0 else 0
     cfg = load_config(overrides=[f"executive.fifo_priority={fifo}", "executive.mlockall=false",
-                                 "vicon.port=0", "executive.overload_max_consecutive=0",
-                                 "executive.overload_rate_window_ticks=0"])
+                                 "vicon.port=0"])
     rig = RigVehicle(cfg, log_dir="/tmp/hil-bench-flights").start()
     rows = []
     try:

@@ -576,7 +576,8 @@ class CanBoard:
         self.step(max(0, int(k) - self.k))
 
     def start(self, period_s: float = 5e-4, t0_ns: int | None = None,
-              fifo_priority: int = 0, strategy: str = "sleep") -> None:
+              fifo_priority: int = 0, strategy: str = "sleep",
+              cpus: list[int] | None = None) -> None:
         """Real time: the firmware's clock on its own compiled ``nogil`` thread.
 
         Sample k is synthesised at ``t0_ns`` + k dt + dt/4 on CLOCK_MONOTONIC (between
@@ -585,7 +586,8 @@ class CanBoard:
         the bus every ``period_s`` (validation, sequence, range: as in lockstep) and
         hands each valid setpoint to the compiled loop through a seqlocked mailbox; it
         also sends the heartbeats and reports watchdog trips. ``fifo_priority`` > 0
-        runs the compiled thread at SCHED_FIFO.
+        runs the compiled thread at SCHED_FIFO; ``cpus`` pins both threads (off the
+        runtime's CPU, hil.rt.placement).
         """
         if self._thread is not None:
             return
@@ -604,12 +606,14 @@ class CanBoard:
         vals = np.zeros(5)
 
         def run_rt() -> None:
-            if fifo_priority > 0:
-                RealtimeSetup(fifo_priority=fifo_priority, timer_slack_ns=1).apply()
+            RealtimeSetup(cpus=cpus, fifo_priority=fifo_priority or None,
+                          timer_slack_ns=1).apply()
             board_rt_loop(self.bp, self.bs, self.out_buf, self._codes, self.mb, vals, t0,
                           period_ns, code, 20_000, period_ns // 4)
 
         def run_bus() -> None:
+            if cpus:
+                RealtimeSetup(cpus=cpus).apply()
             next_hb = time.monotonic()
             hb_s = self.hb_ticks * self.dt
             while not self._stop.is_set():

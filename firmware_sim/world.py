@@ -135,7 +135,7 @@ def world_loop(n_ticks: int, period_ns: int, t0_ns: int, strategy: int, margin_n
         wait_until(tick_start_ns(t0_ns, k, period_ns) + half, strategy, margin_ns)
         t = k * dt
         r = world_actuators(k, mode, zero_wrench, wring, cursor, got, got2, ap, ast, vamp,
-                            actp, acts, rec, u)
+                            actp, acts, rec, u, k)
         if r == READ_EMPTY:
             wc[WC_EMPTY] += 1
         else:
@@ -273,6 +273,9 @@ def main(argv: list[str] | None = None) -> int:
                           frng, np.zeros(512, np.uint8), fd_flood, np.zeros(3), np.zeros(3),
                           want, views_extra["sendtab"])
 
+    cpus = spec.get("cpus")
+    if cpus:  # off the runtime's CPU (hil.rt.placement); threads made later inherit it
+        os.sched_setaffinity(0, [int(c) for c in cpus])
     call(0, 0)  # compile (or load from cache) before saying ready
     prio = int(spec.get("fifo_priority", 0))
     # physics must not be starved by the rest of the machine either: its loop thread

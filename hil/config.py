@@ -68,7 +68,11 @@ _RULES: dict[str, tuple[str, float | tuple[float, float]]] = {
     "actuation.spread_frac": ("range", (0.0, 0.5)),
     "executive.margin_us": ("nonneg", 0.0),
     "executive.fifo_priority": ("range", (0.0, 99.0)),
-    "executive.overload_rate_limit": ("range", (0.0, 1.0)),
+    "executive.overload_waveform_error": ("range", (0.0, 1.0)),
+    "executive.overload_max_hold_s": ("range", (0.0, 1.0)),
+    "executive.overload_window_s": ("range", (0.0, 1000.0)),
+    "executive.overload_max_count": ("nonneg", 0.0),
+    "executive.preflight_s": ("range", (0.0, 60.0)),
     "controller.cascaded.Kp": ("positive", 0.0),
     "controller.cascaded.Kd": ("positive", 0.0),
     "controller.cascaded.K_att": ("positive", 0.0),
@@ -86,7 +90,9 @@ _CHOICES: dict[str, tuple[str, ...]] = {
     "robot.unknowns_from": ("seed", "config"),
     "controller.kind": ("single_loop", "cascaded"),
     "drive.update": ("wingbeat", "smooth"),
-    "executive.strategy": ("spin", "hybrid", "sleep"),
+    "executive.strategy": ("auto", "spin", "hybrid", "sleep"),
+    "executive.world_strategy": ("spin", "hybrid", "sleep"),
+    "executive.placement": ("auto", "none"),
     "executive.overload_policy": ("skip", "count"),
 }
 

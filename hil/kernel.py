@@ -24,7 +24,14 @@ import numpy as np
 from numba import njit
 
 from drivers.dac.can_protocol import publish_setpoint
-from drivers.dac.ring import READ_EMPTY, dac_write, ring_read, write_safe
+from drivers.dac.ring import (
+    READ_DISARMED,
+    READ_EMPTY,
+    dac_write,
+    ring_peek_tick,
+    ring_read,
+    write_safe,
+)
 from drivers.mocap.vicon_wire import ACCEPTED, ST_LAST_FRAME, parse_datagram
 from firmware_sim.actuation import actuation_step
 from firmware_sim.amplifier import amp_step
@@ -212,19 +219,31 @@ def runtime_tick(k: int, dt: float, pose_new: bool, pose: np.ndarray, rt: np.nda
 def world_actuators(k: int, mode: int, wrench: np.ndarray, ring: np.ndarray,
                     cursor: np.ndarray, got: np.ndarray, got2: np.ndarray, ap: np.ndarray,
                     ast: np.ndarray, vamp: np.ndarray, actp: np.ndarray, acts: np.ndarray,
-                    rec: np.ndarray, u: np.ndarray) -> int:
+                    rec: np.ndarray, u: np.ndarray, stamp_max: int = -1) -> int:
     """What reaches the plant: the wrench itself, or what the DAC codes physically produce.
 
     The DAC is sampled as a real one is: the newest sample published by now counts,
     older unread ones are superseded, so a runtime that fell behind and caught up
-    leaves no backlog (no added latency). ``got2`` is scratch for draining. Returns
-    the read's result (the sample's tick stamp, READ_EMPTY or READ_DISARMED), 0 in
-    wrench mode. An empty read is not a fresh update: the amplifier holds, and its
-    watchdog counts towards zeroing the outputs.
+    leaves no backlog (no added latency). ``stamp_max`` >= 0 takes only samples
+    stamped up to that tick: a world process that wakes late then still applies the
+    sample that was due at its tick, not a later one, so its own wake latency changes
+    nothing it computes (lockstep passes -1: every sample there is due). ``got2`` is
+    scratch for draining. Returns the read's result (the sample's tick stamp,
+    READ_EMPTY or READ_DISARMED), 0 in wrench mode. An empty read is not a fresh
+    update: the amplifier holds, and its watchdog counts towards zeroing the outputs.
     """
     if mode == MODE_VOLTS:
-        r = ring_read(ring, cursor, got)
+        if stamp_max >= 0:
+            nxt = ring_peek_tick(ring, cursor)
+            r = ring_read(ring, cursor, got) if (nxt == READ_DISARMED or
+                                                 0 <= nxt <= stamp_max) else READ_EMPTY
+        else:
+            r = ring_read(ring, cursor, got)
         while r >= 0:
+            if stamp_max >= 0:
+                nxt = ring_peek_tick(ring, cursor)
+                if nxt >= 0 and nxt > stamp_max:
+                    break
             nxt = ring_read(ring, cursor, got2)
             if nxt == READ_EMPTY:
                 break

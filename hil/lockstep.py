@@ -48,7 +48,7 @@ from hil.faults import (
 )
 from hil.flight import Flight
 from hil.kernel import MODE_VOLTS, RT_DAC_REFUSED, run_lockstep
-from hil.rt.overload import overload_new
+from hil.rt.overload import overload_from_config
 from hil.safety import KILL_SIGINT, cutoff_dict, install_kill_signals, safety_inputs
 
 _warm = {"done": False, "seconds": 0.0}
@@ -118,15 +118,14 @@ def build(cfg: dict, flight: Flight, unknowns: RobotUnknowns, estimates: dict | 
         close_dac(drv)
         raise
     dt = cfg["sim"]["dt_s"]
-    e, sf = cfg["executive"], cfg["safety"]
+    sf = cfg["safety"]
     a.update(
         driver=drv, board=board, si=safety_inputs(),
         sched=parse_injections(list(injections), dt, cfg.get("faults")),
         frng=new_stream(int(cfg["sim"]["seed"]), STREAM_FAULTS),
         fbuf=np.zeros(512, np.uint8), fforce=np.zeros(3), ftorque=np.zeros(3),
         mon=safe_monitor_new(),
-        ov=overload_new(e["overload_policy"], int(e["overload_max_consecutive"]),
-                        int(e["overload_rate_window_ticks"]), float(e["overload_rate_limit"])),
+        ov=overload_from_config(cfg),
         period_ns=int(round(dt * 1e9)), safe_v=float(sf["outputs_safe_V"]),
         post_ticks=int(round(sf["post_cutoff_s"] / dt)),
         lstate=np.array([0, 0, -1, -1], np.int64),

@@ -81,9 +81,10 @@ from hil.rt.loop import (
     rt_loop,
 )
 from hil.rt.net import allowlist_array, udp_socket
-from hil.rt.overload import overload_new, overload_summary
-from hil.rt.pacing import strategy_code
-from hil.rt.sched import RealtimeSetup, read_rt_throttling, throttle_warning
+from hil.rt.overload import overload_from_config, overload_new, overload_summary
+from hil.rt.placement import plan as placement_plan
+from hil.rt.preflight import PacingPlan, plan_pacing, rt_setup, world_pacing
+from hil.rt.sched import read_rt_throttling, throttle_warning
 from hil.safety import (
     KILL_SIGINT,
     KILL_SIGTERM,
@@ -110,16 +111,6 @@ class RealtimeResult:
 
 def _shm(n_bytes: int) -> shared_memory.SharedMemory:
     return shared_memory.SharedMemory(create=True, size=max(8, n_bytes))
-
-
-def _rt_setup(cfg: dict) -> RealtimeSetup:
-    e = cfg["executive"]
-    prio = int(e["fifo_priority"])
-    return RealtimeSetup(cpus=list(e["cpus"]) or None, fifo_priority=prio if prio > 0 else None,
-                         lock_memory=bool(e["mlockall"]), freeze_gc=bool(e["gc_freeze"]),
-                         timer_slack_ns=int(e["timer_slack_ns"]) or None,
-                         strategy=e["strategy"], margin_ns=int(e["margin_us"] * 1000),
-                         period_ns=int(round(cfg["sim"]["dt_s"] * 1e9)))
 
 
 def _loop_args(r: dict, sock, allow, ctl, log, rec, h, ov, n_ticks, period, t0, strategy,
@@ -247,8 +238,8 @@ def fly_realtime(cfg: dict, flight: Flight, estimates: dict | None = None,
     n_ticks = int(round(sim_s / dt))
     after_cut = int(round(AFTER_CUT_S / dt))
     e = cfg["executive"]
-    strategy = strategy_code(e["strategy"])
-    margin = int(e["margin_us"] * 1000)
+    where = placement_plan(e)
+    plan: PacingPlan | None = None
     sched = parse_injections(list(injections), dt, cfg.get("faults"))
     jit_s = warm_up(cfg, flight)
 
@@ -288,8 +279,7 @@ def fly_realtime(cfg: dict, flight: Flight, estimates: dict | None = None,
     log = np.zeros((n_ticks + after_cut + 8, flightlog.LOG_N))
     rec = _recording(n_ticks + after_cut, 2.0 * vic["rate_hz"] * dt)
     hists = {k: histogram.hist_new() for k in ("wake", "tet", "age")}
-    ov = overload_new(e["overload_policy"], int(e["overload_max_consecutive"]),
-                      int(e["overload_rate_window_ticks"]), float(e["overload_rate_limit"]))
+    ov = overload_from_config(cfg)
     wc_shm = _shm(WC_N * 8)
     wc = np.ndarray((WC_N,), np.int64, wc_shm.buf)
     wc[:] = 0
@@ -322,9 +312,7 @@ def fly_realtime(cfg: dict, flight: Flight, estimates: dict | None = None,
             spec = {"config": cfg, "flight": str(flight.source), "estimates": estimates,
                     "unknowns": unknowns_from_config(cfg).as_dict(), "ring": world_ep.name,
                     "wc": wc_shm.name, "truth": tr_shm.name, "n_ticks": truth.shape[0],
-                    "dest_host": "127.0.0.1", "dest_port": port, "strategy": e["strategy"],
-                    "margin_ns": margin,
-                    "fifo_priority": max(0, int(e["fifo_priority"]) - 1),
+                    "dest_host": "127.0.0.1", "dest_port": port, **world_pacing(cfg, where),
                     "sched": sched.tolist(), "sendtab": st_shm.name,
                     "world_report": report_path}
             fd, spec_file = tempfile.mkstemp(prefix="hil-world-", suffix=".json")
@@ -343,7 +331,11 @@ def fly_realtime(cfg: dict, flight: Flight, estimates: dict | None = None,
         for sig in (signal.SIGINT, signal.SIGTERM):
             with contextlib.suppress(ValueError):  # not the main thread: caller handles it
                 old_handlers[sig] = signal.signal(sig, on_signal)
-        setup = _rt_setup(cfg)
+        plan = plan_pacing(cfg, progress=say)  # may refuse: the finally below cleans up
+        if plan.check is not None:
+            say(plan.check.verdict)
+        strategy, margin = plan.strategy_code, plan.margin_ns
+        setup = rt_setup(cfg, plan)
         drv.arm()
         if board is not None:  # takes the ARM; the prerolled hover setpoint already reached
             board_airborne(board, r["dstate"], drv.param_buf)
@@ -373,7 +365,8 @@ def fly_realtime(cfg: dict, flight: Flight, estimates: dict | None = None,
         if board is not None and wc[WC_T0] != 0:  # the board's sample clock starts at t0
             # the bus side polls every 0.5 ms; the synthesis has its own paced thread
             board.start(period_s=5e-4, t0_ns=int(wc[WC_T0]),
-                        fifo_priority=max(0, int(e["fifo_priority"]) - 2))
+                        fifo_priority=max(0, int(e["fifo_priority"]) - 2),
+                        cpus=plan.placement.world)
         for onset, signum in _signal_faults(sched):
             delay = (int(wc[WC_T0]) + onset * period - time.monotonic_ns()) / 1e9
             tm = threading.Timer(max(0.0, delay), os.kill, (os.getpid(), signum))
@@ -444,7 +437,7 @@ def fly_realtime(cfg: dict, flight: Flight, estimates: dict | None = None,
         with contextlib.suppress(FileNotFoundError):
             seg.unlink()
     summary = _summary(cfg, flight, r, rows, truth_np, ctl, hists, ov, setup_report, jit_s,
-                       wall, sim_s, safe_check, world_counts, loop_result, estimates)
+                       wall, sim_s, safe_check, world_counts, loop_result, estimates, plan)
     summary["dac"] = cfg["dac"]["backend"]
     if can_counters is not None:
         summary["can"] = can_counters
@@ -469,7 +462,7 @@ def fly_realtime(cfg: dict, flight: Flight, estimates: dict | None = None,
 
 
 def _summary(cfg, flight, r, rows, truth, ctl, hists, ov, setup_report, jit_s, wall, sim_s,
-             safe_check, world_counts, loop_result, estimates) -> dict[str, Any]:
+             safe_check, world_counts, loop_result, estimates, plan) -> dict[str, Any]:
     from hil.lockstep import rms_in_window
 
     dt = cfg["sim"]["dt_s"]
@@ -488,8 +481,10 @@ def _summary(cfg, flight, r, rows, truth, ctl, hists, ov, setup_report, jit_s, w
     cutoff = cutoff_dict(r["ss"], dt)
     if cutoff is not None:
         cutoff["outputs_safe"] = safe_check
-    ovs = overload_summary(ov)
+    dt_ns = int(round(dt * 1e9))
+    ovs = overload_summary(ov, dt_ns)
     e = cfg["executive"]
+    pacing = plan.pacing if plan is not None else None
     return {
         "flight": flight.name, "controller": cfg["controller"]["kind"], "mode": "realtime",
         "actuators": "volts", "world": "loopback" if len(truth) else "none",
@@ -506,13 +501,20 @@ def _summary(cfg, flight, r, rows, truth, ctl, hists, ov, setup_report, jit_s, w
         "overrun_fraction": float(ovs.get("overrun_fraction", 0.0)),
         "wake_us": histogram.summary(hists["wake"]), "tet_us": histogram.summary(hists["tet"]),
         "pose_age_us": histogram.summary(hists["age"]),
-        "pacing": {"strategy": e["strategy"], "margin_us": e["margin_us"],
-                   "fifo_priority": e["fifo_priority"], "cpus": list(e["cpus"]),
+        "overload": ovs,
+        "pacing": {"strategy": pacing.strategy if pacing else None,
+                   "margin_us": pacing.margin_us if pacing else None,
+                   "fifo_priority": pacing.fifo_priority if pacing else None,
+                   "configured": {"strategy": e["strategy"], "margin_us": e["margin_us"],
+                                  "fifo_priority": e["fifo_priority"]},
+                   "placement": plan.placement.as_dict() if plan else None,
                    "mlockall": e["mlockall"], "gc_freeze": e["gc_freeze"],
                    "overload_policy": e["overload_policy"], "applied": setup_report,
                    "throttle_warning": throttle_warning(
-                       read_rt_throttling(), int(e["fifo_priority"]) > 0, e["strategy"],
-                       int(e["margin_us"] * 1000), int(round(dt * 1e9)))},
+                       read_rt_throttling(), bool(pacing and pacing.fifo_priority > 0),
+                       pacing.strategy if pacing else "hybrid",
+                       int((pacing.margin_us if pacing else 0) * 1000), dt_ns)},
+        "preflight": plan.check.as_dict() if plan and plan.check else None,
         "datagrams": {"received": int(ctl[CTL_RX]), "denied_source": int(ctl[CTL_RX_DENIED]),
                       "recorded": int(ctl[CTL_N_REC]), "recorder_full": int(ctl[CTL_REC_FULL])},
         "world_process": world_counts,

@@ -140,12 +140,10 @@ def test_apply_plant_faults_and_disturbance():
 def test_stall_feeds_the_overload_policy():
     s = F.parse_injections(["stall@0.1"], DT)  # default 150 ticks
     assert F.stall_at(s, 999) == 0 and F.stall_at(s, 1000) == 150
-    ex = CFG["executive"]
     period = round(DT * 1e9)
 
     def ov_new():
-        return OV.overload_new(ex["overload_policy"], ex["overload_max_consecutive"],
-                               ex["overload_rate_window_ticks"], ex["overload_rate_limit"])
+        return OV.overload_from_config(CFG)
 
     ov = ov_new()
     for k in range(1000):
@@ -153,11 +151,12 @@ def test_stall_feeds_the_overload_policy():
     assert F.stall_overload(ov, 1000, 150, period) == OV.CUTOFF
     ss = S.safety_state()
     assert S.latch_overload(ss, ov, 1000 + 150) == S.CAUSE_OVERLOAD
-    assert ss[S.SS_DETAIL] == OV.CAUSE_RATE
-    # a stall shorter than the policy's budget is only counted (skipped ticks)
+    assert ss[S.SS_DETAIL] == OV.CAUSE_HOLD  # 15 ms > the 4 ms hold limit
+    # a stall the rule tolerates (2 ms: a short hold, a small waveform error) is counted
     ov = ov_new()
-    assert F.stall_overload(ov, 0, 50, period) == OV.SKIP
-    assert ov[OV.OV_ADVANCE] == 51
+    F.overload_on_time(ov, 0, period)
+    assert F.stall_overload(ov, 1, 20, period) == OV.SKIP
+    assert ov[OV.OV_ADVANCE] == 21 and ov[OV.OV_SKIPPED] == 20
 
 
 def test_driver_fault_sets_ring_word_and_cuts_off():

@@ -1,7 +1,10 @@
-"""Overrun accounting and every overload-policy transition, on synthetic timestamps."""
+"""Overrun accounting and every transition of the overload rule, on synthetic timestamps."""
 
 from __future__ import annotations
 
+import math
+
+import numpy as np
 import pytest
 
 from hil.rt import overload as O
@@ -17,7 +20,7 @@ def tick(s, k: int, late_by: int, t0: int = 1_000_000, wake: int = 2_000) -> int
 
 
 def test_on_time_ticks_continue_and_count() -> None:
-    s = O.overload_new("skip", max_consecutive=3, rate_window=100, rate_limit=0.05)
+    s = O.overload_new("skip", max_hold_ns=3 * P, window=100, error_max=0.05)
     for k in range(50):
         assert tick(s, k, late_by=-10_000) == O.CONTINUE
         assert s[O.OV_ADVANCE] == 1
@@ -61,7 +64,7 @@ def test_count_policy_never_skips() -> None:
 
 
 def test_consecutive_counter_resets_on_an_on_time_tick() -> None:
-    s = O.overload_new("count", max_consecutive=0)
+    s = O.overload_new("count")
     for k in range(4):
         tick(s, k, late_by=10)
     assert s[O.OV_CONSEC] == 4
@@ -69,77 +72,150 @@ def test_consecutive_counter_resets_on_an_on_time_tick() -> None:
     assert s[O.OV_CONSEC] == 0 and s[O.OV_MAX_CONSEC_SEEN] == 4 and s[O.OV_OVERRUNS] == 4
 
 
+@pytest.mark.parametrize(("late_by", "cut"), [(9 * P, False), (9 * P + 1, True)])
+def test_hold_rule_cuts_off_one_stall_longer_than_the_limit(late_by: int, cut: bool) -> None:
+    # limit 10 periods; tick 0 writes at its deadline, tick 1 at 2P + late_by: a gap of
+    # P + late_by between the two DAC writes
+    s = O.overload_new("skip", max_hold_ns=10 * P)
+    assert tick(s, 0, late_by=0) == O.CONTINUE
+    a = tick(s, 1, late_by=late_by)
+    assert (a == O.CUTOFF) == cut
+    summ = O.overload_summary(s)
+    assert summ["cutoff"] == ("max_hold" if cut else "none")
+    assert summ["max_hold_ms"] == pytest.approx((P + late_by) / 1e6)
+    assert summ["limits"]["max_hold_ms"] == pytest.approx(1.0)
+
+
 @pytest.mark.parametrize("policy", ["count", "skip"])
-def test_cutoff_after_n_consecutive_overruns_latches(policy: str) -> None:
-    s = O.overload_new(policy, max_consecutive=3)
-    k = 0
-    for expect_cut in (False, False, True):
-        a = tick(s, k, late_by=10)
-        assert (a == O.CUTOFF) == expect_cut
-        k += s[O.OV_ADVANCE]
+def test_a_latched_cutoff_stays_latched_and_counts_nothing(policy: str) -> None:
+    s = O.overload_new(policy, max_hold_ns=3 * P)
+    tick(s, 0, late_by=0)
+    assert tick(s, 1, late_by=3 * P) == O.CUTOFF
     summ = O.overload_summary(s)
-    assert summ["cutoff"] == "consecutive_overruns" and summ["cutoff_tick"] == 3
-    # latched: even an on-time tick returns CUTOFF and is not counted
-    assert tick(s, k, late_by=-50_000) == O.CUTOFF
-    assert s[O.OV_TICKS] == 3
-    O.overload_reset(s)  # explicit re-arm keeps the parameters
-    assert tick(s, 0, late_by=-50_000) == O.CONTINUE
-    assert s[O.OV_MAX_CONSEC] == 3
+    assert summ["cutoff"] == "max_hold" and summ["cutoff_tick"] == 2
+    assert tick(s, 9, late_by=-50_000) == O.CUTOFF  # even on time
+    assert s[O.OV_TICKS] == 2
 
 
-def test_two_overruns_separated_by_an_on_time_tick_do_not_cut_off() -> None:
-    s = O.overload_new("skip", max_consecutive=2)
+def test_rearm_clears_the_judgement_and_keeps_the_counts() -> None:
+    s = O.overload_new("skip", max_hold_ns=2 * P, window=100, error_max=0.5)
+    tick(s, 0, 0)
+    assert tick(s, 1, 2 * P) == O.CUTOFF
+    O.overload_rearm(s)
+    summ = O.overload_summary(s)
+    assert summ["cutoff"] == "none" and summ["overruns"] == 1 and summ["rearms"] == 1
+    assert s[O.OV_WIN_SUM] == 0
+    assert tick(s, 5, -10) == O.CONTINUE  # judged afresh: no gap from before the re-arm
+    O.overload_reset(s)  # reset also forgets the counts, keeps the parameters
+    assert O.overload_summary(s)["overruns"] == 0 and s[O.OV_MAX_HOLD] == 2 * P
+
+
+def test_two_late_ticks_separated_by_an_on_time_tick_are_two_short_holds() -> None:
+    s = O.overload_new("skip", max_hold_ns=2 * P)
     assert tick(s, 0, 10) == O.SKIP
-    assert tick(s, 2, -10) == O.CONTINUE
-    assert tick(s, 3, 10) == O.SKIP
+    assert tick(s, 2, -10) == O.CONTINUE  # gap 2P - 20
+    assert tick(s, 3, 10) == O.SKIP  # gap P + 20
     assert O.overload_summary(s)["cutoff"] == "none"
 
 
-def test_rate_cutoff_over_a_sliding_window() -> None:
-    # window 100 ticks, limit 5 % -> cut off at the 6th missed deadline in 100 ticks
-    s = O.overload_new("count", max_consecutive=0, rate_window=100, rate_limit=0.05)
-    assert s[O.OV_RATE_MAX] == 5
+def test_lag_is_charged_per_period_midpoint_before_the_write() -> None:
+    s = O.overload_new("count", window=1000, error_max=1.0)
+    tick(s, 0, -P + 3_000)  # on time: written 3 us into its period
+    tick(s, 1, -P + 3_000)
+    assert s[O.OV_WIN_SUM] == 0
+    tick(s, 2, -P // 2 + 1_000)  # woke late, written after its own midpoint: lag 1
+    assert s[O.OV_WIN_SUM] == 1
+    tick(s, 3, 10)  # ended just after its deadline: period 3 still showed sample 2
+    assert s[O.OV_WIN_SUM] == 2
+    tick(s, 4, -P + 3_000)  # count policy: caught up before period 4's midpoint
+    assert s[O.OV_WIN_SUM] == 2
+    s2 = O.overload_new("skip", window=1000, error_max=1.0)
+    tick(s2, 0, -P + 3_000)
+    tick(s2, 1, late_by=4 * P + 1)  # written 5P + 1 after its start: periods 1..5 lag 1..5
+    assert s2[O.OV_WIN_SUM] == 15 and s2[O.OV_ADVANCE] == 6
+    tick(s2, 7, -P + 3_000)  # the skipped period 6 still showed sample 1: lag 5
+    assert s2[O.OV_WIN_SUM] == 20 and O.overload_summary(s2)["max_lag_ticks"] == 5
+
+
+def test_isolated_lags_within_the_limit_never_cut_off_and_the_window_forgets() -> None:
+    step = 2 * math.pi / 83
+    s = O.overload_new("count", window=100, error_max=0.05, phase_step=step)
+    lim = int(s[O.OV_SUM_MAX])
+    assert lim == math.floor(0.05 * 100 / step)  # 65 lagged periods per 100
     k = 0
-    for i in range(5):  # 5 isolated overruns, 10 ticks apart: at the limit, not above
-        assert tick(s, k, 10) == O.CONTINUE, i
+    for _ in range(50):  # every other tick written after its midpoint: 50 per window
+        assert tick(s, k, -P // 2 + 1_000) == O.CONTINUE
+        assert tick(s, k + 1, -P + 3_000) == O.CONTINUE
+        k += 2
+    assert s[O.OV_WIN_SUM] == 50 <= lim
+    for _ in range(200):  # the window slides: on-time ticks push the lags out
+        tick(s, k, -P + 3_000)
         k += 1
-        for _ in range(9):
-            assert tick(s, k, -10) == O.CONTINUE
-            k += 1
-    assert s[O.OV_WIN_COUNT] == 5
-    assert tick(s, k, 10) == O.CUTOFF
-    assert O.overload_summary(s)["cutoff"] == "overrun_rate"
+    assert s[O.OV_WIN_SUM] == 0
+    cut = False
+    for _ in range(40):  # stalls of 3 periods (lag 1+2+3, then 3 for the skipped one)
+        cut = cut or tick(s, k, 2 * P + 1) == O.CUTOFF
+        k += int(s[O.OV_ADVANCE])
+        cut = cut or tick(s, k, -P + 3_000) == O.CUTOFF
+        k += 1
+    assert cut and O.overload_summary(s)["cutoff"] == "waveform_error"
 
 
-def test_rate_window_forgets_old_overruns() -> None:
-    s = O.overload_new("count", rate_window=10, rate_limit=0.2)  # > 2 in 10 ticks
+def test_a_stall_longer_than_the_window_keeps_only_its_newest_lags() -> None:
+    s = O.overload_new("skip", window=10, error_max=1.0)
+    tick(s, 0, -P + 3_000)
+    assert tick(s, 1, late_by=1_000 * P) == O.CUTOFF  # lags up to 1001 >> limit
+    assert s[O.OV_SKIPPED] == 1_000
+    assert s[O.OV_WIN_SUM] == sum(range(992, 1002))
+
+
+def test_xpc_count_rule_halts_after_n_overruns_since_armed() -> None:
+    s = O.overload_new("skip", max_count=3)
     k = 0
-    for _ in range(50):  # one overrun every 5 ticks = 2 per window: never above
-        assert tick(s, k, 10) == O.CONTINUE
+    for i in range(3):
+        a = tick(s, k, 10)
+        k += s[O.OV_ADVANCE]
+        tick(s, k, -10)
         k += 1
-        for _ in range(4):
-            assert tick(s, k, -10) == O.CONTINUE
-            k += 1
-        assert s[O.OV_WIN_COUNT] <= 2
-    assert O.overload_summary(s)["cutoff"] == "none"
+        assert (a == O.CUTOFF) == (i == 2)
+    assert O.overload_summary(s)["cutoff"] == "overrun_count"
 
 
-def test_skipped_ticks_count_as_missed_deadlines_in_the_rate_window() -> None:
-    s = O.overload_new("skip", rate_window=1000, rate_limit=0.01)  # > 10 in 1000
-    assert tick(s, 0, late_by=5 * P + 1) == O.SKIP  # 1 overrun + 6 skipped = 7
-    assert s[O.OV_WIN_COUNT] == 7
-    k = int(s[O.OV_ADVANCE])
-    assert tick(s, k, late_by=3 * P + 1) == O.CUTOFF  # 7 + 1 + 4 = 12 > 10
-    summ = O.overload_summary(s)
-    assert summ["cutoff"] == "overrun_rate"
-    assert summ["overruns"] == 2 and summ["skipped"] == 10
-    assert summ["overrun_fraction"] == pytest.approx(12 / 12)
-
-
-def test_a_stall_longer_than_the_window_saturates_it() -> None:
-    s = O.overload_new("skip", rate_window=10, rate_limit=1.0)  # never above 10/10
-    assert tick(s, 0, late_by=1_000 * P) == O.SKIP
-    assert s[O.OV_WIN_COUNT] == 10 and s[O.OV_SKIPPED] == 1_000
+@pytest.mark.parametrize("seed", [1, 2, 3])
+def test_the_waveform_error_metric_matches_a_lagged_sinusoid(seed: int) -> None:
+    """The metric against the real thing: a wingbeat-rate sinusoid sampled at 10 kHz,
+    with random stalls of 1-8 periods (skip policy), output as the DAC would output it
+    at each period's midpoint; the windowed fundamental's error is compared with what
+    the rule computed from the same tick timings."""
+    rng = np.random.default_rng(seed)
+    n_per, window = 83, 1000
+    step = 2 * math.pi / n_per
+    s = O.overload_new("skip", window=window + 50, error_max=1.0, phase_step=step)
+    phase0 = rng.uniform(0, 2 * math.pi)
+    t0 = 1_000_000
+    writes = []  # (write time, sample index)
+    k = 0
+    while k < window:
+        late = (int(rng.integers(0, 8)) * P + 1) if rng.random() < 0.03 else -P + 3_000
+        end = t0 + k * P + P + late
+        writes.append((end, k))
+        O.overload_update(s, t0 + k * P, t0 + k * P, end, P)
+        k += int(s[O.OV_ADVANCE])
+    out = np.empty(window)
+    j, cur = 0, -1
+    for b in range(window):
+        mid = t0 + b * P + P // 2
+        while j < len(writes) and writes[j][0] <= mid:
+            cur = writes[j][1]
+            j += 1
+        out[b] = math.sin(step * cur + phase0)
+    t = np.arange(window)
+    true = np.sin(step * t + phase0)
+    basis = np.exp(-1j * (step * t + phase0))
+    err = abs(2 / window * np.sum((out - true) * basis))
+    metric = step * float(s[O.OV_WIN_SUM]) / window
+    assert s[O.OV_SKIPPED] > 30
+    assert 0.6 * metric < err < 1.4 * metric, (err, metric)
 
 
 def test_overrun_fraction_counts_missed_deadlines_per_scheduled_tick() -> None:
@@ -154,10 +230,28 @@ def test_overrun_fraction_counts_missed_deadlines_per_scheduled_tick() -> None:
     assert k == 1002
 
 
+def test_defaults_from_the_shipped_config() -> None:
+    from hil.config import load_config
+
+    cfg = load_config()
+    s = O.overload_from_config(cfg)
+    lim = O.overload_summary(s)["limits"]
+    assert s[O.OV_POLICY] == O.POLICY_SKIP
+    assert lim["window_ms"] == pytest.approx(1e3 * cfg["executive"]["overload_window_s"])
+    assert lim["max_hold_ms"] == pytest.approx(1e3 * cfg["executive"]["overload_max_hold_s"])
+    assert lim["waveform_error"] == pytest.approx(cfg["executive"]["overload_waveform_error"],
+                                                  rel=0.01)
+    assert O.waveform_phase_step(120.0, 1e-4) == pytest.approx(2 * math.pi / 83)
+
+
 def test_invalid_parameters_are_rejected() -> None:
     with pytest.raises(ValueError, match="unknown overload policy"):
         O.overload_new("drop")
     with pytest.raises(ValueError):
-        O.overload_new("skip", rate_window=10, rate_limit=1.5)
+        O.overload_new("skip", window=10, error_max=1.5)
     with pytest.raises(ValueError):
-        O.overload_new("skip", max_consecutive=-1)
+        O.overload_new("skip", max_hold_ns=-1)
+    with pytest.raises(ValueError, match="window"):
+        O.overload_new("skip", window=O.MAX_WINDOW + 1)
+    with pytest.raises(ValueError):
+        O.overload_new("skip", window=10, error_max=0.1, phase_step=0.0)

@@ -187,6 +187,31 @@ def write_safe(buf: np.ndarray, tick: int) -> None:
 
 
 @njit(cache=True)
+def ring_peek_tick(buf: np.ndarray, cursor: np.ndarray) -> int:
+    """The tick stamp of the next unread complete sample, without consuming it.
+
+    READ_EMPTY when nothing new is complete (or the slot is being rewritten),
+    READ_DISARMED when not armed, and 0 ("due") when the position was overwritten, so
+    the ``ring_read`` that follows skips to the oldest sample still held. Lets a
+    consumer that runs late take only the samples due by its own tick.
+    """
+    if buf[H_ARMED] == 0:
+        return READ_DISARMED
+    n_ch = buf[H_NCH]
+    n = cursor[0]
+    base = HDR + n_ch + (n % buf[H_NSLOTS]) * (S_CODES + n_ch)
+    s1 = buf[base + S_SEQ]
+    acquire_fence()
+    if s1 != 2 * n + 2:
+        return READ_EMPTY if s1 < 2 * n + 2 else 0
+    tick = buf[base + S_TICK]
+    acquire_fence()
+    if buf[base + S_SEQ] != s1:
+        return READ_EMPTY
+    return tick
+
+
+@njit(cache=True)
 def ring_read(buf: np.ndarray, cursor: np.ndarray, out: np.ndarray) -> int:
     """Copy the next unread sample into ``out``; returns its tick stamp.
 

@@ -17,7 +17,11 @@ examples:
   hil-run --flight traj_1_5s --set executive.strategy="spin" --set executive.fifo_priority=0
   hil-replay rt.npz          # re-run the recorded flight offline, bit for bit
 
-Pacing, priority, affinity and the overload policy come from [executive] in the config.
+Before arming, a pre-flight check (about 1 s; executive.preflight_s) measures this
+machine's wake latency under the flight's scheduling, picks the pacing (hybrid with a
+margin from the measured tail, or spin where sleeping cannot hold the period) and
+refuses to arm, exit 2, when nothing holds the overload rule. hil-run --check runs it
+alone. Priority, placement and the overload rule come from [executive] in the config.
 The log (--log) holds the per-tick rows, every accepted Vicon datagram with its tick,
 the config and the flight, so hil-replay can reproduce the outputs exactly.
 """
@@ -60,6 +64,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--world-report", metavar="PATH",
                    help="where the world process writes its own verdict on the outputs "
                    "(useful with --inject sigkill, when this process cannot report)")
+    p.add_argument("--check", action="store_true",
+                   help="run the pre-flight latency check alone: measure this machine's "
+                   "wake latency with the configured pacing, print the verdict and the "
+                   "pacing it would fly with; exit 2 if nothing holds the period")
     p.add_argument("--json", metavar="PATH", help="write the summary as JSON")
     p.add_argument("--log", metavar="PATH", help="write the flight recording (.npz) for replay")
     p.add_argument("--quiet", action="store_true")
@@ -84,8 +92,11 @@ def format_summary(s: dict) -> str:
         f"  TET   us   {pct(t)}",
         f"  pose age   {pct(a)}",
         f"  overruns   {s['overruns']} (+{s['skipped']} skipped), fraction "
-        f"{s['overrun_fraction']:.2e}   pacing {s['pacing']['strategy']}, FIFO "
-        f"{s['pacing']['fifo_priority']}",
+        f"{s['overrun_fraction']:.2e}   pacing {s['pacing']['strategy']}"
+        + (f" (margin {s['pacing']['margin_us']:.0f} us)"
+           if s['pacing']['strategy'] == "hybrid" else "")
+        + f", FIFO {s['pacing']['fifo_priority']}",
+        overload_line(s.get("overload")),
         f"  datagrams  {s['datagrams']['received']} received, "
         f"{s['datagrams']['denied_source']} from denied sources",
         "  cut-off    none" if s["cutoff"] is None else
@@ -97,6 +108,43 @@ def format_summary(s: dict) -> str:
     return "\n".join(lines)
 
 
+def overload_line(ov: dict | None) -> str:
+    """The overload rule's two physical figures against their limits."""
+    if not ov:
+        return "  overload   n/a"
+    lim = ov["limits"]
+    hold = f"{lim['max_hold_ms']:.1f}" if lim["max_hold_ms"] else "off"
+    err = f"{lim['waveform_error']:.1%}" if lim["waveform_error"] else "off"
+    return (f"  overload   longest DAC hold {ov['max_hold_ms']:.1f} ms (limit {hold}), "
+            f"drive error {ov['max_waveform_error']:.2%} per {lim['window_ms']:.0f} ms "
+            f"(limit {err})")
+
+
+def check_only(cfg: dict, args: argparse.Namespace) -> int:
+    """hil-run --check: the pre-flight check alone."""
+    from hil.rt.placement import plan as placement_plan
+    from hil.rt.preflight import run_check
+
+    say = (lambda m: None) if args.quiet else (lambda m: print(m, file=sys.stderr, flush=True))
+    where = placement_plan(cfg["executive"])
+    dur = float(cfg["executive"]["preflight_s"]) or 1.0
+    res = run_check(cfg, where.runtime, duration_s=dur, progress=say)
+    print(res.verdict)
+    for c in res.candidates:
+        wake = c.get("wake_us") or {}
+        print(f"  {c['strategy']:6} margin {c['margin_us']:4.0f} us  FIFO {c['fifo_priority']:2}  "
+              f"wake p99.9 {wake.get('p999') or float('nan'):7.1f} us  missed "
+              f"{c['overrun_fraction']:.1e}  {'holds' if c['holds'] else c['why']}")
+    print(f"  placement: runtime on CPUs {where.runtime}, world on {where.world}")
+    if res.refusal:
+        print(res.refusal, file=sys.stderr)
+    if args.json:
+        Path(args.json).write_text(json.dumps({"preflight": res.as_dict(),
+                                               "placement": where.as_dict()},
+                                              indent=2, default=str) + "\n")
+    return 0 if res.ok else 2
+
+
 def daemon(cfg: dict, args: argparse.Namespace) -> int:
     """Serve MAVLink until SIGTERM/SIGINT; every exit leaves the outputs safe."""
     import signal
@@ -105,6 +153,7 @@ def daemon(cfg: dict, args: argparse.Namespace) -> int:
     from hil.daemon.mavlink_endpoint import MavlinkEndpoint
     from hil.daemon.rig import RigError, RigVehicle
     from hil.daemon.signing import load_key
+    from hil.rt.preflight import PreflightRefused
 
     m = cfg["mavlink"]
     key = load_key(args.mavlink_key or m["signing_key"]) if (
@@ -115,8 +164,9 @@ def daemon(cfg: dict, args: argparse.Namespace) -> int:
         stop.set()
 
     old = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+    say = (lambda m: None) if args.quiet else (lambda m: print(m, file=sys.stderr, flush=True))
     rig = RigVehicle(cfg, world=args.world, log_dir=args.log_dir or cfg["recorder"]["directory"],
-                     world_report=args.world_report)
+                     world_report=args.world_report, progress=say)
     ep = None
     try:
         if not args.quiet:
@@ -137,7 +187,7 @@ def daemon(cfg: dict, args: argparse.Namespace) -> int:
             if rig.errors:
                 print(f"hil-run: error: {rig.errors[0]}", file=sys.stderr)
                 return 1
-    except RigError as exc:
+    except (RigError, PreflightRefused) as exc:
         print(f"hil-run: error: {exc}", file=sys.stderr)
         return 2
     finally:
@@ -160,6 +210,8 @@ def main(argv: list[str] | None = None) -> int:
 
         cfg = load_config(args.config, args.set + (
             [f'dac.backend="{args.dac}"'] if args.dac else []))
+        if args.check:
+            return check_only(cfg, args)
         if args.flight is None:
             return daemon(cfg, args)
         flight = load_flight(args.flight)
@@ -178,13 +230,17 @@ def main(argv: list[str] | None = None) -> int:
         return 2
 
     from hil.realtime import RealtimeError, fly_realtime, save_recording
+    from hil.rt.preflight import PreflightRefused
 
     say = (lambda m: None) if args.quiet else (lambda m: print(m, file=sys.stderr, flush=True))
     try:
         res = fly_realtime(cfg, flight, initial, args.duration, world=args.world, progress=say,
                            injections=args.inject, world_report_path=args.world_report)
-    except RealtimeError as exc:
+    except (RealtimeError, PreflightRefused) as exc:
         print(f"hil-run: error: {exc}", file=sys.stderr)
+        if args.json and isinstance(exc, PreflightRefused):
+            Path(args.json).write_text(json.dumps({"preflight": exc.result.as_dict()},
+                                                  indent=2, default=str) + "\n")
         return 2
     s = res.summary
     if args.log:

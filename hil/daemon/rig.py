@@ -78,9 +78,9 @@ from hil.rt.daemon_loop import (
     read_snapshot,
 )
 from hil.rt.net import allowlist_array, udp_socket
-from hil.rt.overload import overload_new
-from hil.rt.pacing import strategy_code
-from hil.rt.sched import RealtimeSetup
+from hil.rt.overload import overload_from_config
+from hil.rt.placement import plan as placement_plan
+from hil.rt.preflight import plan_pacing, rt_setup, world_pacing
 from hil.safety import CAUSE_NAMES, KILL_OPERATOR, SI_KILL, safety_inputs, safety_params
 
 MAX_SEG = 16
@@ -111,9 +111,10 @@ class RigVehicle:
 
     def __init__(self, cfg: dict, world: str = "loopback", log_dir: str | Path = "flights",
                  pad: Sequence[float] = (0.0, 0.0, 0.0), max_hours: float = 4.0,
-                 world_report: str | Path | None = None) -> None:
+                 world_report: str | Path | None = None, progress=None) -> None:
         if world not in ("loopback", "none"):
             raise RigError(f"unknown world {world!r}")
+        self.progress = progress or (lambda m: None)
         self.cfg = copy.deepcopy(cfg)
         self.cfg["sim"]["start"] = "ground"
         self.cfg["sim"]["actuators"] = "volts"
@@ -146,7 +147,6 @@ class RigVehicle:
     def start(self, ready_timeout_s: float = 180.0) -> RigVehicle:
         """Warm up, start the world and the loop; returns when the loop is running."""
         cfg = self.cfg
-        e = cfg["executive"]
         caps = DacCapabilities.from_section(cfg["dac"])
         backend = "loopback" if self.world == "loopback" else cfg["dac"]["backend"]
         kw = {"shared": True} if backend == "loopback" else {}
@@ -171,9 +171,7 @@ class RigVehicle:
         self.rec_ctr = np.zeros(3, np.int64)
         self.h_wake = histogram.hist_new()
         self.h_tet = histogram.hist_new()
-        self.ov = overload_new(e["overload_policy"], int(e["overload_max_consecutive"]),
-                               int(e["overload_rate_window_ticks"]),
-                               float(e["overload_rate_limit"]))
+        self.ov = overload_from_config(cfg)
         vic = cfg["vicon"]
         self.sock = udp_socket(vic["bind"], int(vic["port"]))
         self.allow = allowlist_array(vic["allowlist"])
@@ -183,11 +181,12 @@ class RigVehicle:
         if self.world == "loopback":
             self._start_world(pad)
         self._run_loop(compile_only=True)
-        self._setup = RealtimeSetup(
-            cpus=list(e["cpus"]) or None,
-            fifo_priority=int(e["fifo_priority"]) or None, lock_memory=bool(e["mlockall"]),
-            freeze_gc=bool(e["gc_freeze"]), timer_slack_ns=int(e["timer_slack_ns"]) or None,
-            strategy=e["strategy"], margin_ns=int(e["margin_us"] * 1000), period_ns=self.period)
+        # measured with the world up and idle; refusing raises PreflightRefused (exit 2)
+        self.plan = plan_pacing(cfg, progress=self.progress)
+        if self.plan.check is not None:
+            self.progress(self.plan.check.verdict)
+        self._setup = rt_setup(cfg, self.plan)
+        self.world_cpus = self.plan.placement.world
         self._thread = threading.Thread(target=self._run_loop, name="hil-daemon-loop",
                                         daemon=True)
         self._thread.start()
@@ -216,8 +215,7 @@ class RigVehicle:
                 "ring": self.drv.endpoint.name, "wc": wc_shm.name, "truth": tr_shm.name,
                 "n_ticks": 100_000, "world_ticks": self.max_ticks,
                 "dest_host": "127.0.0.1", "dest_port": self.sock.getsockname()[1],
-                "strategy": e["strategy"], "margin_ns": int(e["margin_us"] * 1000),
-                "fifo_priority": max(0, int(e["fifo_priority"]) - 1), "sched": None,
+                **world_pacing(self.cfg, placement_plan(e)), "sched": None,
                 "sendtab": st_shm.name, "world_report": self.world_report}
         fd, self._spec_file = tempfile.mkstemp(prefix="hil-world-", suffix=".json")
         with os.fdopen(fd, "w") as fh:
@@ -234,7 +232,6 @@ class RigVehicle:
 
     def _run_loop(self, compile_only: bool = False) -> None:
         r = self.r
-        e = self.cfg["executive"]
         if compile_only:
             dctl = np.zeros(D_N, np.int64)
             dctl[D_STOP] = 1
@@ -245,8 +242,9 @@ class RigVehicle:
         if not compile_only and self.wc is not None:
             self.wc[WC_T0] = t0
         try:
-            daemon_loop(self.period, t0, strategy_code(e["strategy"]),
-                        int(e["margin_us"] * 1000), self.dt, self.sock.fileno(), r["dgram"],
+            plan = getattr(self, "plan", None)
+            daemon_loop(self.period, t0, plan.strategy_code if plan else 2,
+                        plan.margin_ns if plan else 0, self.dt, self.sock.fileno(), r["dgram"],
                         np.zeros(16, np.uint8), np.zeros(1, np.uint32), self.allow, dctl,
                         self.snap, SNAP_EVERY, r["want"], r["vstate"], r["pos_bound"],
                         r["vcount"], r["pose"], r["rt"], r["fp"], r["fs"], r["est"], self.coef,

@@ -31,7 +31,14 @@ from hil.recorder import ring_push
 from hil.rt.clock import monotonic_ns
 from hil.rt.histogram import hist_record
 from hil.rt.net import recv_nowait, source_allowed
-from hil.rt.overload import CUTOFF, OV_ADVANCE, OV_OVERRUNS, overload_update
+from hil.rt.overload import (
+    CUTOFF,
+    OV_ADVANCE,
+    OV_CAUSE,
+    OV_OVERRUNS,
+    overload_rearm,
+    overload_update,
+)
 from hil.rt.pacing import tick_start_ns, wait_until
 from hil.safety import (
     SI_KILL,
@@ -182,6 +189,7 @@ def daemon_loop(period_ns: int, t0_ns: int, strategy: int, margin_ns: int, dt: f
                 knots[s] = pend_knots[s] + t_now  # the new flight's t = 0 is now
             dctl[D_NSEG] = nseg
             dctl[D_K_START] = k
+            overload_rearm(ov)  # a new flight is judged on its own ticks
             dctl[D_REQ_REF] = 0
             dctl[D_ACKS] += 1
         if dctl[D_REQ_PARAMS] == 1:
@@ -200,6 +208,7 @@ def daemon_loop(period_ns: int, t0_ns: int, strategy: int, margin_ns: int, dt: f
                 ss[SS_TICK] = -1
                 ss[SS_TRACK_RUN] = 0  # runs counted while latched start afresh
                 ss[SS_SAT_RUN] = 0
+                overload_rearm(ov)
                 dctl[D_REARM_RESULT] = 1
             dctl[D_REQ_REARM] = 0
             dctl[D_ACKS] += 1
@@ -241,6 +250,10 @@ def daemon_loop(period_ns: int, t0_ns: int, strategy: int, margin_ns: int, dt: f
         act = overload_update(ov, sched, start, end, period_ns)
         if act == CUTOFF and ss[SS_CAUSE] == 0 and dctl[D_MODE] == MODE_FLY:
             latch_overload(ss, ov, k)
+        elif ov[OV_CAUSE] != 0 and dctl[D_MODE] != MODE_FLY:
+            # idle: nothing is driven, so a late tick harms nothing; keep judging afresh
+            # (late ticks stay counted) instead of latching a cut-off for the next flight
+            overload_rearm(ov)
         if k % snap_every == 0:
             _publish(snap, k, est, ref, ss, dctl[D_MODE], tet, ov[OV_OVERRUNS], wrench)
         adv = ov[OV_ADVANCE]

@@ -1,25 +1,41 @@
-"""Overrun accounting and the overload policy, evaluated once per tick in compiled code.
+"""Overrun accounting and the overload rule, evaluated once per tick in compiled code.
 
 Definitions (integer ns, per tick):
 - the tick was scheduled at ``scheduled``; its deadline is the next tick's start,
   ``scheduled + period``;
 - it *overran* when it ended strictly after that deadline (``end > scheduled + period``);
+  its DAC sample came late, so the DAC held the previous one;
 - with policy ``skip`` an overrunning tick does not make the loop run the late
   ticks back to back: the loop jumps to the first tick boundary at or after ``end``.
   The ticks jumped over are *skipped* (never executed; each is a missed deadline);
 - with policy ``count`` the loop only counts and runs the next tick at once (it
   catches up, each late tick then overruns in turn until it has caught up).
 
-Cut-off (latched, the loop must drive outputs safe and stop): after
-``max_consecutive`` consecutive overrunning ticks, or when the number of missed
-deadlines (overruns + skipped) among the last ``rate_window`` scheduled ticks
-exceeds ``rate_limit * rate_window``. 0 disables either rule.
+The cut-off is judged on what a late tick does to the robot, not on a bare rate
+(docs/realtime.md derives the defaults):
+
+- **hold**: the time between two DAC writes (one tick's end to the next's). Cut off
+  when the DAC held one sample longer than ``max_hold_ns`` (default 4 ms: half a
+  wingbeat, under the amplifier's 5 ms watchdog).
+- **waveform error**: in period ``b`` the DAC should output sample ``b``; after a
+  late tick it still outputs an older one, ``lag`` periods old. Lagging a sinusoid of
+  ``N`` ticks per cycle by ``lag`` ticks for one tick moves its fundamental by about
+  ``w*dt * lag / window`` of its amplitude over a window (``w*dt = 2 pi / N``, the
+  phase step per tick), so the window's lag sum gives the drive's waveform error.
+  Cut off when it exceeds ``error_max`` (default 3 % over 0.1 s, the controller's
+  response time). A run of ``g`` missed deadlines lags ``1 + 2 + ... + g``.
+- **count** (xPC Target's "overloads allowed before halting"): cut off after
+  ``max_count`` overruns since the rule was armed; 0 = unlimited.
+
+Late ticks are always counted and reported, whether or not any rule is on.
 
 State: one int64 array (``overload_new``), parameters first, then counters, then
-the window ring (one 0/1 slot per scheduled tick). Readable from another thread.
+the window ring (one weight per scheduled tick). Readable from another thread.
 """
 
 from __future__ import annotations
+
+import math
 
 import numpy as np
 from numba import njit
@@ -36,56 +52,103 @@ POLICIES: dict[str, int] = {"count": POLICY_COUNT, "skip": POLICY_SKIP}
 
 # Cut-off causes (state[OV_CAUSE]).
 CAUSE_NONE = 0
-CAUSE_CONSECUTIVE = 1
-CAUSE_RATE = 2
-CAUSE_NAMES: dict[int, str] = {0: "none", 1: "consecutive_overruns", 2: "overrun_rate"}
+CAUSE_HOLD = 1
+CAUSE_WAVEFORM = 2
+CAUSE_COUNT = 3
+CAUSE_NAMES: dict[int, str] = {0: "none", 1: "max_hold", 2: "waveform_error",
+                               3: "overrun_count"}
 
 # Parameters.
 OV_POLICY = 0
-OV_MAX_CONSEC = 1  # 0 = no consecutive cut-off
-OV_WINDOW = 2  # ticks in the rate window (0 = no rate cut-off)
-OV_RATE_MAX = 3  # cut off when missed deadlines in the window > this
-# Counters.
-OV_TICKS = 4  # ticks executed (calls to overload_update)
-OV_OVERRUNS = 5  # executed ticks that ended after their deadline
-OV_SKIPPED = 6  # ticks never executed because of skip
-OV_CONSEC = 7  # current run of consecutive overrunning ticks
-OV_MAX_CONSEC_SEEN = 8
-OV_ADVANCE = 9  # ticks to advance k by after the last update (1 unless skipping)
-OV_WIN_COUNT = 10  # missed deadlines currently in the window
-OV_WIN_POS = 11  # next ring slot to overwrite
-OV_WIN_FILL = 12  # slots filled so far (<= window)
-OV_CAUSE = 13
-OV_CUTOFF_TICK = 14  # OV_TICKS value when the cut-off latched (-1 = none)
-OV_LAST_LATE_NS = 15  # end - deadline of the last tick (negative = slack)
-OV_MAX_LATE_NS = 16  # worst end - deadline seen
-OV_MAX_TET_NS = 17  # worst end - start seen
-OV_HEADER = 24
+OV_MAX_HOLD = 1  # ns: cut off when the DAC held one sample longer (0 = off)
+OV_WINDOW = 2  # periods in the waveform-error window (0 = off)
+OV_SUM_MAX = 3  # cut off when the window's lag sum is larger
+OV_MAX_COUNT = 4  # cut off after this many overruns since armed (0 = off)
+OV_PHASE_NRAD = 5  # w*dt in nano-radians (reporting the error in fractions)
+# Counters (since the state was made).
+OV_TICKS = 6  # ticks executed (calls to overload_update)
+OV_OVERRUNS = 7  # executed ticks that ended after their deadline
+OV_SKIPPED = 8  # ticks never executed because of skip
+OV_CONSEC = 9  # current run of consecutive overrunning executed ticks
+OV_MAX_CONSEC_SEEN = 10
+OV_ADVANCE = 11  # ticks to advance k by after the last update (1 unless skipping)
+OV_LAG = 12  # the DAC's lag (periods) at the last accounted period
+OV_MAX_LAG_SEEN = 13
+OV_WIN_SUM = 14  # lag sum currently in the window
+OV_MAX_WIN_SUM_SEEN = 15
+OV_WIN_POS = 16  # next ring slot to overwrite
+OV_WIN_FILL = 17  # slots filled so far (<= window)
+OV_ARMED_OVERRUNS = 18  # overruns since the rule was (re-)armed
+OV_CAUSE = 19
+OV_CUTOFF_TICK = 20  # OV_TICKS value when the cut-off latched (-1 = none)
+OV_LAST_LATE_NS = 21  # end - deadline of the last tick (negative = slack)
+OV_MAX_LATE_NS = 22  # worst end - deadline seen
+OV_MAX_TET_NS = 23  # worst end - start seen
+OV_REARMS = 24  # times the rule was re-armed (a new flight, idle, re-arm)
+OV_PREV_END = 25  # end of the previous executed tick (its DAC write), 0 = none yet
+OV_HOLD_NS = 26  # the last gap between two DAC writes
+OV_MAX_HOLD_SEEN = 27
+OV_LAST_PERIOD = 28  # absolute index of the last executed tick's period
+OV_NEXT_PERIOD = 29  # first absolute period whose lag is not yet in the window
+OV_HEADER = 32
+
+MAX_WINDOW = 10_000_000  # ticks (1000 s at 10 kHz): the ring is sized from it
+
+
+def waveform_phase_step(flap_freq_hz: float, dt: float) -> float:
+    """``w*dt`` of the drive waveform: 2 pi over the whole ticks per wingbeat."""
+    if not (flap_freq_hz > 0 and dt > 0):
+        raise ValueError("flap frequency and dt must be > 0")
+    n = max(1, int(round(1.0 / (flap_freq_hz * dt))))
+    return 2.0 * math.pi / n
 
 
 def overload_new(
     policy: str = "skip",
-    max_consecutive: int = 0,
-    rate_window: int = 0,
-    rate_limit: float = 0.0,
+    max_hold_ns: int = 0,
+    window: int = 0,
+    error_max: float = 0.0,
+    phase_step: float = 2.0 * math.pi / 83,
+    max_count: int = 0,
 ) -> np.ndarray:
-    """Overload state for the loop (allocate before it starts), from config values.
+    """Overload state for the loop (allocate before it starts).
 
-    ``rate_limit`` is a fraction (1e-3 = one missed deadline per thousand ticks);
-    the rate cut-off fires when more than ``floor(rate_limit * rate_window)``
-    deadlines were missed in the last ``rate_window`` ticks.
+    ``error_max`` is the waveform error allowed over ``window`` ticks, as a fraction
+    of the stroke amplitude; ``phase_step`` is the drive's ``w*dt`` (rad per tick).
     """
     if policy not in POLICIES:
         raise ValueError(f"unknown overload policy {policy!r}; one of {sorted(POLICIES)}")
-    if max_consecutive < 0 or rate_window < 0 or not 0.0 <= rate_limit <= 1.0:
-        raise ValueError("max_consecutive, rate_window >= 0 and 0 <= rate_limit <= 1")
-    s = np.zeros(OV_HEADER + rate_window, dtype=np.int64)
+    if max_hold_ns < 0 or max_count < 0:
+        raise ValueError("max_hold_ns and max_count must be >= 0")
+    if not 0 <= window <= MAX_WINDOW:
+        raise ValueError(f"the overload window must be 0..{MAX_WINDOW} ticks, got {window}")
+    if not (math.isfinite(error_max) and 0.0 <= error_max <= 1.0):
+        raise ValueError(f"error_max must be in [0, 1], got {error_max}")
+    if not (math.isfinite(phase_step) and 0.0 < phase_step <= math.pi):
+        raise ValueError(f"phase_step must be in (0, pi], got {phase_step}")
+    s = np.zeros(OV_HEADER + window, dtype=np.int64)
     s[OV_POLICY] = POLICIES[policy]
-    s[OV_MAX_CONSEC] = max_consecutive
-    s[OV_WINDOW] = rate_window
-    s[OV_RATE_MAX] = int(np.floor(rate_limit * rate_window + 1e-9))
+    s[OV_MAX_HOLD] = max_hold_ns
+    s[OV_WINDOW] = window if error_max > 0 else 0
+    s[OV_SUM_MAX] = int(math.floor(error_max * window / phase_step + 1e-9))
+    s[OV_MAX_COUNT] = max_count
+    s[OV_PHASE_NRAD] = int(round(phase_step * 1e9))
     overload_reset(s)
     return s
+
+
+def overload_from_config(cfg: dict) -> np.ndarray:
+    """The overload state from ``[executive]`` and the drive's wingbeat (``[drive]``)."""
+    e = cfg["executive"]
+    dt = float(cfg["sim"]["dt_s"])
+    return overload_new(
+        e["overload_policy"],
+        max_hold_ns=int(round(float(e["overload_max_hold_s"]) * 1e9)),
+        window=int(round(float(e["overload_window_s"]) / dt)),
+        error_max=float(e["overload_waveform_error"]),
+        phase_step=waveform_phase_step(float(cfg["drive"]["flap_freq_hz"]), dt),
+        max_count=int(e["overload_max_count"]),
+    )
 
 
 @njit(cache=True, nogil=True)
@@ -99,20 +162,74 @@ def overload_reset(s: np.ndarray) -> None:
 
 
 @njit(cache=True, nogil=True)
-def _window_push(s: np.ndarray, missed: int) -> None:
+def overload_rearm(s: np.ndarray) -> None:
+    """Judge afresh from now (a new flight, a re-arm, ticks with nothing driven):
+    clear the window, the runs and the latch; keep the counters of what happened."""
+    for i in range(OV_HEADER, s.shape[0]):
+        s[i] = 0
+    s[OV_WIN_SUM] = 0
+    s[OV_WIN_POS] = 0
+    s[OV_WIN_FILL] = 0
+    s[OV_LAG] = 0
+    s[OV_PREV_END] = 0
+    s[OV_CONSEC] = 0
+    s[OV_ARMED_OVERRUNS] = 0
+    s[OV_CAUSE] = CAUSE_NONE
+    s[OV_CUTOFF_TICK] = -1
+    s[OV_ADVANCE] = 1
+    s[OV_REARMS] += 1
+
+
+@njit(cache=True, nogil=True)
+def _window_push(s: np.ndarray, weight: int) -> None:
     w = s[OV_WINDOW]
     if w == 0:
         return
     pos = s[OV_WIN_POS]
     old = s[OV_HEADER + pos]
-    s[OV_WIN_COUNT] += missed - old
-    s[OV_HEADER + pos] = missed
+    s[OV_WIN_SUM] += weight - old
+    s[OV_HEADER + pos] = weight
     pos += 1
     if pos == w:
         pos = 0
     s[OV_WIN_POS] = pos
     if s[OV_WIN_FILL] < w:
         s[OV_WIN_FILL] += 1
+    if s[OV_WIN_SUM] > s[OV_MAX_WIN_SUM_SEEN]:
+        s[OV_MAX_WIN_SUM_SEEN] = s[OV_WIN_SUM]
+
+
+@njit(cache=True, nogil=True)
+def _account_lag(s: np.ndarray, scheduled_ns: int, end_ns: int, period_ns: int) -> None:
+    """Push the DAC's lag for every period whose midpoint passed before this tick's write.
+
+    Period ``b`` (absolute index ``scheduled // period``) should output sample ``b``;
+    what it outputs is judged at its midpoint, where the loopback world samples the
+    DAC. Until this tick's write at ``end`` the DAC holds the previous executed tick's
+    sample, so every midpoint before ``end`` not yet accounted lags ``b - previous``
+    periods. An on-time tick (written before its own midpoint) adds lag 0 for the
+    period before it; a skipped stretch is charged to the tick that ends it.
+    """
+    this = scheduled_ns // period_ns
+    d = end_ns - scheduled_ns - period_ns // 2
+    first = this + ((d + period_ns - 1) // period_ns if d > 0 else 0)  # midpoint >= end
+    started = s[OV_PREV_END] != 0
+    prev = s[OV_LAST_PERIOD] if started else this - 1
+    b = s[OV_NEXT_PERIOD] if started else this
+    w = s[OV_WINDOW]
+    if w > 0 and first - b > w:
+        b = first - w  # beyond a full window only the newest periods can still be in it
+    lag = s[OV_LAG]
+    while b < first:
+        lag = b - prev
+        _window_push(s, lag)
+        if lag > s[OV_MAX_LAG_SEEN]:
+            s[OV_MAX_LAG_SEEN] = lag
+        b += 1
+    if b > s[OV_NEXT_PERIOD] or not started:
+        s[OV_NEXT_PERIOD] = b
+    s[OV_LAST_PERIOD] = this
+    s[OV_LAG] = lag
 
 
 @njit(cache=True, nogil=True)
@@ -137,7 +254,7 @@ def overload_update(
     """Account one executed tick and return CONTINUE, SKIP or CUTOFF.
 
     After the call, the loop's next tick index is ``k + s[OV_ADVANCE]``. Once a
-    cut-off has latched every later call returns CUTOFF (``overload_reset`` re-arms).
+    cut-off has latched every later call returns CUTOFF (``overload_rearm`` re-arms).
     """
     if s[OV_CAUSE] != CAUSE_NONE:
         s[OV_ADVANCE] = 1
@@ -151,35 +268,39 @@ def overload_update(
     if late > s[OV_MAX_LATE_NS]:
         s[OV_MAX_LATE_NS] = late
 
+    if s[OV_PREV_END] != 0:
+        hold = end_ns - s[OV_PREV_END]
+        s[OV_HOLD_NS] = hold
+        if hold > s[OV_MAX_HOLD_SEEN]:
+            s[OV_MAX_HOLD_SEEN] = hold
+    else:
+        s[OV_HOLD_NS] = period_ns
+    _account_lag(s, scheduled_ns, end_ns, period_ns)
+    s[OV_PREV_END] = end_ns
+
     action = CONTINUE
     s[OV_ADVANCE] = 1
     if late > 0:
         s[OV_OVERRUNS] += 1
+        s[OV_ARMED_OVERRUNS] += 1
         s[OV_CONSEC] += 1
         if s[OV_CONSEC] > s[OV_MAX_CONSEC_SEEN]:
             s[OV_MAX_CONSEC_SEEN] = s[OV_CONSEC]
-        _window_push(s, 1)
         if s[OV_POLICY] == POLICY_SKIP:
             skipped = missed_boundaries(scheduled_ns, end_ns, period_ns)
             if skipped > 0:
                 s[OV_SKIPPED] += skipped
                 s[OV_ADVANCE] = 1 + skipped
-                # each skipped tick is a missed deadline in the window too; beyond
-                # a full window the ring is all ones anyway
-                n = skipped
-                if n > s[OV_WINDOW]:
-                    n = s[OV_WINDOW]
-                for _ in range(n):
-                    _window_push(s, 1)
                 action = SKIP
     else:
         s[OV_CONSEC] = 0
-        _window_push(s, 0)
 
-    if s[OV_MAX_CONSEC] > 0 and s[OV_CONSEC] >= s[OV_MAX_CONSEC]:
-        s[OV_CAUSE] = CAUSE_CONSECUTIVE
-    elif s[OV_WINDOW] > 0 and s[OV_WIN_COUNT] > s[OV_RATE_MAX]:
-        s[OV_CAUSE] = CAUSE_RATE
+    if s[OV_MAX_HOLD] > 0 and s[OV_HOLD_NS] > s[OV_MAX_HOLD]:
+        s[OV_CAUSE] = CAUSE_HOLD
+    elif s[OV_WINDOW] > 0 and s[OV_WIN_SUM] > s[OV_SUM_MAX]:
+        s[OV_CAUSE] = CAUSE_WAVEFORM
+    elif s[OV_MAX_COUNT] > 0 and s[OV_ARMED_OVERRUNS] >= s[OV_MAX_COUNT]:
+        s[OV_CAUSE] = CAUSE_COUNT
     if s[OV_CAUSE] != CAUSE_NONE:
         s[OV_CUTOFF_TICK] = s[OV_TICKS]
         s[OV_ADVANCE] = 1
@@ -187,7 +308,17 @@ def overload_update(
     return action
 
 
-def overload_summary(s: np.ndarray) -> dict[str, int | float | str]:
+def waveform_error(s: np.ndarray, weight_sum: int | None = None) -> float:
+    """The window's waveform error (fraction of the stroke amplitude) for a weight sum
+    (default: the window now)."""
+    w = int(s[OV_WINDOW])
+    if w == 0:
+        return 0.0
+    total = int(s[OV_WIN_SUM]) if weight_sum is None else int(weight_sum)
+    return float(s[OV_PHASE_NRAD]) * 1e-9 * total / w
+
+
+def overload_summary(s: np.ndarray, period_ns: int = 100_000) -> dict[str, int | float | str]:
     """Counters as a dict (copy first; safe while the loop runs).
 
     ``overrun_fraction`` = missed deadlines / scheduled ticks
@@ -202,8 +333,18 @@ def overload_summary(s: np.ndarray) -> dict[str, int | float | str]:
         "skipped": skipped,
         "overrun_fraction": (overruns + skipped) / scheduled if scheduled else 0.0,
         "max_consecutive": int(c[OV_MAX_CONSEC_SEEN]),
+        "max_lag_ticks": int(c[OV_MAX_LAG_SEEN]),
+        "max_hold_ms": int(c[OV_MAX_HOLD_SEEN]) / 1e6,
+        "max_waveform_error": waveform_error(c, int(c[OV_MAX_WIN_SUM_SEEN])),
         "max_late_us": float(c[OV_MAX_LATE_NS]) / 1e3 if ticks else 0.0,
         "max_tet_us": float(c[OV_MAX_TET_NS]) / 1e3,
         "cutoff": CAUSE_NAMES[int(c[OV_CAUSE])],
         "cutoff_tick": int(c[OV_CUTOFF_TICK]),
+        "rearms": int(c[OV_REARMS]),
+        "limits": {
+            "max_hold_ms": int(c[OV_MAX_HOLD]) / 1e6 if c[OV_MAX_HOLD] else None,
+            "waveform_error": (waveform_error(c, int(c[OV_SUM_MAX])) if c[OV_WINDOW] else None),
+            "window_ms": int(c[OV_WINDOW]) * period_ns / 1e6,
+            "max_count": int(c[OV_MAX_COUNT]) or None,
+        },
     }
