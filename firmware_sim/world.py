@@ -63,6 +63,7 @@ WC_SEND_FAIL = 6
 WC_TRIPPED = 7  # amplifier watchdog trips seen
 WC_PID = 8
 WC_LAST_FRESH = 9  # last world tick that read a fresh DAC sample
+WC_MAX_LATE = 10  # the world's own worst wake lateness, ns (a starved world stalls physics)
 WC_N = 12
 
 # truth columns (float64, shared memory)
@@ -132,7 +133,10 @@ def world_loop(n_ticks: int, period_ns: int, t0_ns: int, strategy: int, margin_n
     while k < n_ticks:
         if wc[WC_STOP] != 0:
             break
-        wait_until(tick_start_ns(t0_ns, k, period_ns) + half, strategy, margin_ns)
+        due = tick_start_ns(t0_ns, k, period_ns) + half
+        late = wait_until(due, strategy, margin_ns) - due
+        if late > wc[WC_MAX_LATE]:
+            wc[WC_MAX_LATE] = late
         t = k * dt
         r = world_actuators(k, mode, zero_wrench, wring, cursor, got, got2, ap, ast, vamp,
                             actp, acts, rec, u, k)

@@ -45,8 +45,16 @@ def _hover_wrench(cfg: dict, estimates: dict | None) -> np.ndarray:
     return np.array([cfg["robot"]["gravity_m_s2"] + t_o, 0.0, 0.0, 0.0])
 
 
+def flight_time_limit_s(flight: Flight, duration_s: float | None = None) -> float:
+    """The max-flight-time cut-off of one flight: one second past what was asked for
+    (the flight file's length, or a longer ``--duration`` that holds the last waypoint);
+    never beyond ``safety.max_flight_s`` (applied in ``safety_params``)."""
+    asked = flight.duration_s if duration_s is None else max(flight.duration_s, duration_s)
+    return float(asked) + 1.0
+
+
 def build_runtime(cfg: dict, flight: Flight, estimates: dict | None, ring: np.ndarray,
-                  pring: np.ndarray | None = None) -> dict:
+                  pring: np.ndarray | None = None, duration_s: float | None = None) -> dict:
     """The target side at t = 0: airborne at the first waypoint, level, trimmed to hover.
 
     ``ring`` is the DAC driver's output ring the tick writes; ``pring`` its setpoint ring
@@ -77,7 +85,8 @@ def build_runtime(cfg: dict, flight: Flight, estimates: dict | None, ring: np.nd
         coef=np.ascontiguousarray(flight.coef), knots=np.ascontiguousarray(flight.knots),
         ref=np.zeros((5, 3)), cp=controller_params(cfg, dt), cs=cs, cwork=np.zeros(W_N),
         wrench=np.zeros(4), diag=np.zeros(CD_N),
-        sp=safety_params(cfg, dt, flight.duration_s + 1.0), ss=safety_state(), k_start=0,
+        sp=safety_params(cfg, dt, flight_time_limit_s(flight, duration_s)), ss=safety_state(),
+        k_start=0,
         dp=drive.to_array(), dstate=init_drive_state(), volts=np.zeros(3),
         codes=np.zeros(3, np.int64), ring=ring,
         pring=new_param_ring(0) if pring is None else pring, praw=np.zeros(N_RAW, np.int64),

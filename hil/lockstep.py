@@ -102,7 +102,7 @@ def open_dac(cfg: dict):
 
 
 def build(cfg: dict, flight: Flight, unknowns: RobotUnknowns, estimates: dict | None,
-          injections: list[str] | tuple[str, ...] = ()) -> dict:
+          injections: list[str] | tuple[str, ...] = (), duration_s: float | None = None) -> dict:
     """Every array of one lockstep flight, at t = 0 (airborne at the first waypoint).
 
     ``injections`` are ``--inject FAULT@T_S`` specs (hil.faults).
@@ -110,7 +110,8 @@ def build(cfg: dict, flight: Flight, unknowns: RobotUnknowns, estimates: dict | 
     drv, world_ring = open_dac(cfg)
     board = getattr(drv, "sim_board", None)
     try:
-        a = build_runtime(cfg, flight, estimates, drv.out_buf, getattr(drv, "param_buf", None))
+        a = build_runtime(cfg, flight, estimates, drv.out_buf, getattr(drv, "param_buf", None),
+                          duration_s=duration_s)
         a.update(build_world(cfg, flight, unknowns, estimates, world_ring))
         if board is not None:
             board_airborne(board, a["dstate"], drv.param_buf)
@@ -215,6 +216,15 @@ def warm_up(cfg: dict, flight: Flight) -> float:
     return _warm["seconds"]
 
 
+def eval_window(flight: Flight, sim_s: float) -> tuple[float, float]:
+    """The RMS window: the flight's (its manoeuvre +- 0.5 s), cut at a shorter
+    ``--duration``, or stretched over the held last waypoint of a longer one."""
+    w0, w1 = flight.eval_window_s
+    if sim_s > flight.duration_s:
+        return (w0, sim_s)
+    return (w0, min(w1, sim_s))
+
+
 def rms_in_window(rows: np.ndarray, window: tuple[float, float]) -> tuple[np.ndarray, float]:
     """RMS (per axis) and max of the true position error inside the evaluation window."""
     rec = flightlog.as_records(rows)
@@ -234,7 +244,7 @@ def fly(cfg: dict, flight: Flight, estimates: dict | None = None,
     """
     jit_s = warm_up(cfg, flight)
     unknowns = unknowns_from_config(cfg)
-    a = build(cfg, flight, unknowns, estimates, injections)
+    a = build(cfg, flight, unknowns, estimates, injections, duration_s)
     dt = a["dt"]
     sim_s = flight.duration_s if duration_s is None else float(duration_s)
     n = int(round(sim_s / dt))
@@ -253,7 +263,7 @@ def fly(cfg: dict, flight: Flight, estimates: dict | None = None,
         close_dac(a["driver"])
     wall = time.perf_counter() - t0
     rows = log[:done]
-    window = (flight.eval_window_s[0], min(flight.eval_window_s[1], sim_s))
+    window = eval_window(flight, sim_s)
     rms, max_err = rms_in_window(rows, window)
     cutoff = cutoff_dict(a["ss"], dt)
     sf = cfg["safety"]

@@ -45,6 +45,7 @@ from firmware_sim.world import (
     TR_U,
     TR_VAMP,
     WC_EMPTY,
+    WC_MAX_LATE,
     WC_N,
     WC_READY,
     WC_SENT,
@@ -267,7 +268,8 @@ def fly_realtime(cfg: dict, flight: Flight, estimates: dict | None = None,
                                   n_slots=int(cfg["dac"]["ring_slots"]), **kwargs)
         world_ep = getattr(drv, "endpoint", None)
     drv.configure()
-    r = build_runtime(cfg, flight, estimates, drv.out_buf, getattr(drv, "param_buf", None))
+    r = build_runtime(cfg, flight, estimates, drv.out_buf, getattr(drv, "param_buf", None),
+                      duration_s=sim_s)
     r["si"] = safety_inputs()
     r["drive"].check_dac(drv.capabilities)
     vic = cfg["vicon"]
@@ -422,7 +424,7 @@ def fly_realtime(cfg: dict, flight: Flight, estimates: dict | None = None,
     rows = log[:n_rows]
     truth_np = np.array(truth[: max(int(wc[WC_TICKS]), 0)])
     world_counts = {"ticks": int(wc[WC_TICKS]), "empty_reads": int(wc[WC_EMPTY]),
-                    "sent": int(wc[WC_SENT])}
+                    "sent": int(wc[WC_SENT]), "max_late_ms": int(wc[WC_MAX_LATE]) / 1e6}
     send_np = np.array(sendtab)
     truth = wc = sendtab = None  # drop the views into the segments before closing them
     try:
@@ -463,7 +465,7 @@ def fly_realtime(cfg: dict, flight: Flight, estimates: dict | None = None,
 
 def _summary(cfg, flight, r, rows, truth, ctl, hists, ov, setup_report, jit_s, wall, sim_s,
              safe_check, world_counts, loop_result, estimates, plan) -> dict[str, Any]:
-    from hil.lockstep import rms_in_window
+    from hil.lockstep import eval_window, rms_in_window
 
     dt = cfg["sim"]["dt_s"]
     rec = flightlog.as_records(rows) if len(rows) else None
@@ -476,7 +478,7 @@ def _summary(cfg, flight, r, rows, truth, ctl, hists, ov, setup_report, jit_s, w
         pos[ok] = truth[ticks[ok], TR_POS:TR_POS + 3]
         srec = flightlog.as_records(scored)
         srec["pos"][:] = pos
-    window = (flight.eval_window_s[0], min(flight.eval_window_s[1], sim_s))
+    window = eval_window(flight, sim_s)
     rms, max_err = rms_in_window(scored, window) if len(rows) else (np.full(3, np.nan), np.nan)
     cutoff = cutoff_dict(r["ss"], dt)
     if cutoff is not None:
@@ -519,7 +521,8 @@ def _summary(cfg, flight, r, rows, truth, ctl, hists, ov, setup_report, jit_s, w
                       "recorded": int(ctl[CTL_N_REC]), "recorder_full": int(ctl[CTL_REC_FULL])},
         "world_process": world_counts,
         "signal": loop_result.get("signal"), "world_died": loop_result.get("world_died"),
-        "sim_s": float(len(rows) * dt), "wall_s": wall, "jit_s": jit_s,
+        "sim_s": float(len(rows) * dt), "duration_s": float(sim_s), "wall_s": wall,
+        "jit_s": jit_s,
         "digest": flightlog.digest(rows),
         "estimates": estimates_dict(r["cs"]), "initial_estimates": estimates,
         "truth": unknowns_from_config(cfg).as_dict(),

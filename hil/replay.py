@@ -77,7 +77,8 @@ def replay(data: dict) -> tuple[np.ndarray, ReplayReport]:
     dt = cfg["sim"]["dt_s"]
     out_ring = dac_ring.new_ring(3, 64, [0, 0, 0])
     out_ring[dac_ring.H_ARMED] = 1
-    r = build_runtime(cfg, flight, meta.get("estimates"), out_ring)
+    asked = (meta.get("summary") or {}).get("duration_s")  # the max-flight-time it flew with
+    r = build_runtime(cfg, flight, meta.get("estimates"), out_ring, duration_s=asked)
     si = safety_inputs()  # all clear: what the live run got from outside is in the events
     rows = data["rows"]
     ticks = np.rint(flightlog.as_records(rows)["t"] / dt).astype(np.int64)

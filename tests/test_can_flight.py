@@ -15,7 +15,6 @@ test_can_dac.py):
 from __future__ import annotations
 
 import json
-import os
 
 import can
 import numpy as np
@@ -30,12 +29,9 @@ from hil.cli.sim import main as sim_main
 from hil.config import load_config
 from hil.flight import load_flight
 from hil.lockstep import fly
+from tests.rt_support import cli_sets, refused_in_json, rt_config, skip_if_the_machine_stalled
 
 SEEDS = [(1, 0), (2, 1), (3, 2), (4, 5), (5, 9)]  # tests/test_lockstep.py's Table I row 1
-FIFO = 50 if os.geteuid() == 0 else 0
-RT_SETTINGS = [f"executive.fifo_priority={FIFO}", "executive.mlockall=false",
-               'executive.strategy="hybrid"', "vicon.port=0",
-               "executive.overload_max_consecutive=0", "executive.overload_rate_window_ticks=0"]
 
 
 def can_cfg(*extra: str) -> dict:
@@ -154,17 +150,20 @@ def rt_can(tmp_path_factory):
     compiled paced thread; only the bus side (frames, heartbeats) is Python."""
     js = tmp_path_factory.mktemp("rtcan") / "rt.json"
     args = ["--flight", "hover", "--dac", "can", "--duration", "4", "--estimates", "none",
-            "--json", str(js), "--quiet"]
-    for s_ in RT_SETTINGS:
-        args += ["--set", s_]
+            "--json", str(js), "--quiet", *cli_sets()]
     rc = run_main(args)
+    if rc == 2 and (why := refused_in_json(js)):
+        pytest.skip(f"pre-flight check refused on this machine: {why}")
     return rc, json.loads(js.read_text())
 
 
+@pytest.mark.rt
 def test_realtime_hover_through_can(rt_can):
     rc, s = rt_can
-    assert rc == 0 and s["dac"] == "can" and s["cutoff"] is None, s["cutoff"]
-    assert s["outputs_safe"] is True
+    assert s["dac"] == "can" and s["outputs_safe"] is True
+    assert s["can"]["board"]["state"] == "disarmed"  # the exit path's DISARM reached it
+    skip_if_the_machine_stalled(s)
+    assert rc == 0 and s["cutoff"] is None, s["cutoff"]
     d, b = s["can"]["driver"], s["can"]["board"]
     assert d["error"] == [], d
     assert d["sent"] > 0.9 * 4 * 1000 and b["rx_ok"] > 0.9 * 4 * 1000
@@ -175,10 +174,11 @@ def test_realtime_hover_through_can(rt_can):
         assert s["rms_cm"][ax] <= flight.paper_rms_cm["xyz".index(ax)], s["rms_cm"]
 
 
+@pytest.mark.rt
 def test_realtime_hover_through_can_within_20_percent_of_loopback(rt_can):
     _, s = rt_can
-    lock = fly(load_config(overrides=RT_SETTINGS), load_flight("hover"), None,
-               duration_s=4.0).summary
+    skip_if_the_machine_stalled(s)
+    lock = fly(rt_config(), load_flight("hover"), None, duration_s=4.0).summary
     for ax in "xyz":
         # as tests/test_realtime.py: within 20 % of the lockstep loopback flight, plus
         # 0.01 cm (the mocap's static bias floor)

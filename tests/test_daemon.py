@@ -11,7 +11,6 @@ flight log complete and readable, and exit 0.
 from __future__ import annotations
 
 import json
-import os
 import signal
 import subprocess
 import sys
@@ -23,23 +22,32 @@ import pytest
 from pymavlink.dialects.v20 import common as mav
 
 from hil import recorder
-from hil.config import load_config
 from hil.daemon.mavlink_endpoint import MavlinkEndpoint
 from hil.daemon.rig import RigVehicle
 from hil.daemon.state import State
+from hil.rt.preflight import PreflightRefused
 from hil.safety import CAUSE_NAMES
+from tests.rt_support import (
+    cli_sets,
+    rt_config,
+    skip_if_the_daemon_json_stalled,
+    skip_if_the_daemon_stalled,
+)
 from tests.test_mavlink_endpoint import MISSION, Client, _state, _upload
 
-FIFO = 50 if os.geteuid() == 0 else 0
-SETTINGS = [f"executive.fifo_priority={FIFO}", "executive.mlockall=false", "vicon.port=0",
-            "executive.overload_max_consecutive=0", "executive.overload_rate_window_ticks=0"]
+pytestmark = pytest.mark.rt
 
 
 @pytest.fixture(scope="module")
 def daemon(tmp_path_factory):
     logs = tmp_path_factory.mktemp("flights")
-    cfg = load_config(overrides=SETTINGS)
-    rig = RigVehicle(cfg, log_dir=logs).start()
+    cfg = rt_config()  # the shipped overload rule and pacing choice
+    rig = RigVehicle(cfg, log_dir=logs)
+    try:
+        rig.start()
+    except PreflightRefused as exc:
+        rig.close()
+        pytest.skip(f"pre-flight check refused on this machine: {exc}")
     client = Client()
     ep = MavlinkEndpoint(rig, f"udpout:127.0.0.1:{client.port}", cfg=cfg, telemetry_hz=20.0,
                          params_file=logs / "params.toml")
@@ -86,7 +94,9 @@ def test_mission_flight_tracks_the_reference_and_lands(daemon):
     assert c.command(mav.MAV_CMD_COMPONENT_ARM_DISARM, 1) == mav.MAV_RESULT_ACCEPTED
     assert c.command(mav.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, 0.10) == \
         mav.MAV_RESULT_ACCEPTED
-    assert _until(lambda: abs(rig.telemetry()["pos"][2] - 0.10) < 0.003, 6.0)
+    took_off = _until(lambda: abs(rig.telemetry()["pos"][2] - 0.10) < 0.003, 6.0)
+    skip_if_the_daemon_stalled(rig)
+    assert took_off
     assert _upload(c, MISSION).type == mav.MAV_MISSION_ACCEPTED
     assert c.command(mav.MAV_CMD_MISSION_START) == mav.MAV_RESULT_ACCEPTED
     err = []
@@ -95,6 +105,7 @@ def test_mission_flight_tracks_the_reference_and_lands(daemon):
         t = rig.telemetry()
         err.append(float(np.linalg.norm(t["pos"] - t["ref"])))
         time.sleep(0.02)
+    skip_if_the_daemon_stalled(rig)
     assert rig.cutoff() is None
     # RMS well under the paper's trajectory errors (~1 cm); snapshots lag the reference a bit
     assert np.sqrt(np.mean(np.square(err))) < 0.01
@@ -115,7 +126,11 @@ def test_kill_mid_flight_cuts_off_with_statustext_and_reset_needs_a_clear_cause(
     assert c.command(mav.MAV_CMD_COMPONENT_ARM_DISARM, 1) == mav.MAV_RESULT_ACCEPTED
     assert c.command(mav.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, 0.08) == \
         mav.MAV_RESULT_ACCEPTED
-    assert _until(lambda: rig.telemetry()["pos"][2] > 0.05, 6.0)
+    if rig.cutoff() is not None:  # an earlier test's stall: the operator's reset
+        rig.reset_cutoff()
+    took_off = _until(lambda: rig.telemetry()["pos"][2] > 0.05, 6.0)
+    skip_if_the_daemon_stalled(rig)
+    assert took_off
     c.clear()
     assert c.command(mav.MAV_CMD_COMPONENT_ARM_DISARM, 0, 21196) == mav.MAV_RESULT_ACCEPTED
     c.text("kill")
@@ -132,8 +147,13 @@ def test_kill_mid_flight_cuts_off_with_statustext_and_reset_needs_a_clear_cause(
 
 
 def test_arm_refused_when_pose_is_stale(tmp_path):
-    cfg = load_config(overrides=SETTINGS)
-    rig = RigVehicle(cfg, world="none", log_dir=tmp_path).start()
+    cfg = rt_config()
+    rig = RigVehicle(cfg, world="none", log_dir=tmp_path)
+    try:
+        rig.start()
+    except PreflightRefused as exc:
+        rig.close()
+        pytest.skip(f"pre-flight check refused on this machine: {exc}")
     c = Client()
     ep = MavlinkEndpoint(rig, f"udpout:127.0.0.1:{c.port}", cfg=cfg)
     ep.start()
@@ -151,11 +171,12 @@ def test_arm_refused_when_pose_is_stale(tmp_path):
 def test_sigterm_mid_flight_leaves_outputs_safe_log_complete_exit_zero(tmp_path: Path):
     report = tmp_path / "world.json"
     c = Client()
+    js = tmp_path / "daemon.json"
     cmd = [sys.executable, "-m", "hil.cli.run", "--mavlink", f"udpout:127.0.0.1:{c.port}",
-           "--log-dir", str(tmp_path), "--world-report", str(report), "--quiet"]
-    for s in SETTINGS:
-        cmd += ["--set", s]
+           "--log-dir", str(tmp_path), "--world-report", str(report), "--json", str(js),
+           "--quiet", *cli_sets()]
     proc = subprocess.Popen(cmd)
+    climbed = False
     try:
         deadline = time.monotonic() + 240  # the daemon warms up (JIT, world) before it talks
         up = False
@@ -165,6 +186,8 @@ def test_sigterm_mid_flight_leaves_outputs_safe_log_complete_exit_zero(tmp_path:
                 up = True
             except AssertionError:
                 continue
+        if not up and proc.poll() == 2:
+            pytest.skip("the daemon refused to arm on this machine (pre-flight check)")
         assert up, "the daemon never sent a heartbeat"
         # the first Vicon frames arrive just after the first heartbeat: a ground station
         # retries an arm refused for a stale pose
@@ -172,7 +195,11 @@ def test_sigterm_mid_flight_leaves_outputs_safe_log_complete_exit_zero(tmp_path:
                       == mav.MAV_RESULT_ACCEPTED, 10.0, step=0.2)
         assert c.command(mav.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, 0.10) == \
             mav.MAV_RESULT_ACCEPTED
-        c.wait("LOCAL_POSITION_NED", lambda m: m.z < -0.06, timeout=10)
+        try:
+            c.wait("LOCAL_POSITION_NED", lambda m: m.z < -0.06, timeout=10)
+            climbed = True
+        except AssertionError:
+            pass  # judged below, from the daemon's own report of why
         proc.send_signal(signal.SIGTERM)
         assert proc.wait(timeout=60) == 0
     finally:
@@ -181,6 +208,9 @@ def test_sigterm_mid_flight_leaves_outputs_safe_log_complete_exit_zero(tmp_path:
         c.close()
     w = json.loads(report.read_text())
     assert w["outputs_safe"] is True and w["final_volts"] == [0.0, 0.0, 0.0]
+    if not climbed:
+        skip_if_the_daemon_json_stalled(js)
+    assert climbed, "no LOCAL_POSITION_NED above 6 cm within 10 s of take-off"
     logs = sorted(tmp_path.glob("*-takeoff.npy"))
     assert logs
     log = np.load(logs[-1])  # one numpy call

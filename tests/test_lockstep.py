@@ -113,3 +113,27 @@ def test_cli_entry_point_help():
     out = subprocess.run([sys.executable, "-m", "hil.cli.sim", "--help"], capture_output=True,
                          text=True, timeout=60)
     assert out.returncode == 0 and "--estimates" in out.stdout and "--flight" in out.stdout
+
+
+def test_a_duration_longer_than_the_flight_holds_the_last_waypoint():
+    """--duration past the flight file's end: the reference holds the last waypoint, the
+    max-flight-time limit follows the duration asked for, and the RMS window says it
+    was stretched over the hold."""
+    from hil.assembly import flight_time_limit_s
+    from hil.config import load_config
+    from hil.flight import load_flight
+    from hil.lockstep import fly
+
+    cfg = load_config()
+    flight = load_flight("hover")
+    extra = flight.duration_s + 3.0
+    res = fly(cfg, flight, None, duration_s=extra)
+    s = res.summary
+    assert s["cutoff"] is None, s["cutoff"]
+    assert s["eval_window_s"] == [flight.eval_window_s[0], extra]
+    assert flight_time_limit_s(flight, extra) == extra + 1.0
+    assert flight_time_limit_s(flight, 1.0) == flight.duration_s + 1.0  # never shorter
+    for ax, bound in zip("xyz", flight.paper_rms_cm, strict=True):
+        assert s["rms_cm"][ax] <= bound
+    short = fly(cfg, flight, None, duration_s=2.0).summary
+    assert short["eval_window_s"][1] == 2.0 and short["cutoff"] is None

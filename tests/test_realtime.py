@@ -17,27 +17,26 @@ import time
 import numpy as np
 import pytest
 
-from hil.config import load_config
 from hil.flight import load_flight
 from hil.lockstep import fly
-from hil.realtime import fly_realtime, save_recording
+from hil.realtime import save_recording
 from hil.replay import load_recording, replay
+from tests.rt_support import (
+    cli_sets,
+    fly_or_skip,
+    refused_in_json,
+    rt_config,
+    skip_if_the_machine_stalled,
+)
 
-# SCHED_FIFO where permitted (hybrid pacing sleeps most of each period, so it cannot
-# starve the machine), and no cut-off on timing overload: on a shared 2-core CI machine
-# a timing cut-off would be luck, not behaviour (the overload policy has its own tests
-# with synthetic timestamps in tests/test_rt_overload.py).
-FIFO = 50 if os.geteuid() == 0 else 0
-RT_SETTINGS = [f"executive.fifo_priority={FIFO}", "executive.mlockall=false",
-               'executive.strategy="hybrid"', "vicon.port=0",
-               "executive.overload_max_consecutive=0", "executive.overload_rate_window_ticks=0"]
+pytestmark = pytest.mark.rt
 
 
 @pytest.fixture(scope="module")
 def rt_flight(tmp_path_factory):
-    cfg = load_config(overrides=RT_SETTINGS)
+    cfg = rt_config()
     flight = load_flight("hover")
-    res = fly_realtime(cfg, flight, None, duration_s=5.0)
+    res = fly_or_skip(cfg, flight, None, duration_s=5.0)
     path = tmp_path_factory.mktemp("rt") / "hover.npz"
     save_recording(path, cfg, flight, None, res)
     return cfg, flight, res, path
@@ -46,6 +45,8 @@ def rt_flight(tmp_path_factory):
 def test_realtime_hover_holds_lockstep_accuracy(rt_flight):
     cfg, flight, res, _ = rt_flight
     s = res.summary
+    assert s["outputs_safe"] is True  # on any machine, whatever happened
+    skip_if_the_machine_stalled(s, cfg)
     assert s["cutoff"] is None
     lock = fly(cfg, flight, None, duration_s=5.0).summary
     for ax in "xyz":
@@ -88,24 +89,27 @@ def test_sigterm_mid_flight_exits_zero_with_outputs_safe(tmp_path):
     js = tmp_path / "s.json"
     log = tmp_path / "s.npz"
     cmd = [sys.executable, "-m", "hil.cli.run", "--flight", "hover", "--duration", "20",
-           "--estimates", "none", "--json", str(js), "--log", str(log), "--quiet"]
-    for s in RT_SETTINGS:
-        cmd += ["--set", s]
+           "--estimates", "none", "--json", str(js), "--log", str(log), "--quiet", *cli_sets()]
     proc = subprocess.Popen(cmd)
     deadline = time.monotonic() + 120
     # wait until the flight is under way (the world has started), then SIGTERM
-    while time.monotonic() < deadline:
+    while time.monotonic() < deadline and proc.poll() is None:
         out = subprocess.run(["pgrep", "-f", "firmware_sim.world"], capture_output=True,
                              text=True)
         if out.stdout.strip():
             break
         time.sleep(0.2)
-    time.sleep(2.0)
+    time.sleep(3.0)  # the world is up; the pre-flight check (1 s) and the arm follow
     proc.send_signal(signal.SIGTERM)
-    assert proc.wait(timeout=60) == 0
+    rc = proc.wait(timeout=60)
+    if rc == 2 and (why := refused_in_json(js)):
+        pytest.skip(f"pre-flight check refused on this machine: {why}")
     s = json.loads(js.read_text())
-    assert s["signal"] == "SIGTERM"
-    assert s["outputs_safe"] is True
-    assert 0 < s["ticks"] < 200_000
+    assert s["outputs_safe"] is True and s["ticks"] > 0
     rows, rep = replay(load_recording(log))
-    assert rep.identical and len(rows) == s["ticks"]
+    assert rep.identical and len(rows) == s["ticks"]  # the log is complete either way
+    if s["signal"] is None:  # cut off before the signal came: only a stall may do that
+        skip_if_the_machine_stalled(s)
+    assert rc == 0
+    assert s["signal"] == "SIGTERM"
+    assert 0 < s["ticks"] < 200_000

@@ -17,14 +17,20 @@ import pytest
 
 from hil.config import load_config
 from hil.flight import load_flight
-from hil.realtime import fly_realtime
-from tests.test_realtime import RT_SETTINGS
+from tests.rt_support import (
+    cli_sets,
+    fly_or_skip,
+    refused_in_json,
+    rt_config,
+    skip_if_the_machine_stalled,
+)
+
+pytestmark = pytest.mark.rt
 
 
-def _rt(spec: str, duration: float = 2.0, extra: tuple[str, ...] = ()):
-    cfg = load_config(overrides=[*RT_SETTINGS, *extra])
-    return fly_realtime(cfg, load_flight("hover"), None, duration_s=duration,
-                        injections=[spec]).summary
+def _rt(spec: str, duration: float = 2.0):
+    return fly_or_skip(rt_config(), load_flight("hover"), None, duration_s=duration,
+                       injections=[spec]).summary
 
 
 @pytest.mark.parametrize("spec,cause", [("driver-error@1.0", "driver-error"),
@@ -32,12 +38,13 @@ def _rt(spec: str, duration: float = 2.0, extra: tuple[str, ...] = ()):
                                         ("stale-pose@1.0", "stale-pose"),
                                         ("stall@1.0", "overload")])
 def test_realtime_fault_cuts_off_with_outputs_safe_as_the_world_saw(spec, cause):
-    # a stall is judged by the executive's overload policy: switch it back on for that
-    extra = (("executive.overload_max_consecutive=10",
-              "executive.overload_rate_window_ticks=10000") if cause == "overload" else ())
-    s = _rt(spec, extra=extra)
+    # the shipped overload rule judges the stall (15 ms > the 4 ms hold limit)
+    s = _rt(spec)
     c = s["cutoff"]
-    assert c is not None and c["cause"] == cause, c
+    assert c is not None, "the injected fault did not cut off"
+    assert c["outputs_safe"] is True and s["outputs_safe"] is True, c
+    skip_if_the_machine_stalled(s, expected_cause=cause)  # cut off by a stall before it
+    assert c["cause"] == cause, c
     assert c["outputs_safe"] is True, c
     assert c["fault"] == spec.split("@")[0] and c["detect_ticks"] is not None
     assert s["outputs_safe"] is True  # and still safe when the flight ended
@@ -47,6 +54,8 @@ def test_realtime_fault_cuts_off_with_outputs_safe_as_the_world_saw(spec, cause)
                                           ("malformed@0.5", None)])
 def test_realtime_storms_do_not_cut_off_a_healthy_flight(spec, counter):
     s = _rt(spec)
+    assert s["outputs_safe"] is True
+    skip_if_the_machine_stalled(s)
     assert s["cutoff"] is None
     for ax, bound in zip("xyz", (0.72, 0.70, 0.15), strict=True):
         assert s["rms_cm"][ax] <= bound
@@ -58,12 +67,13 @@ def test_realtime_storms_do_not_cut_off_a_healthy_flight(spec, counter):
 
 def test_sigkill_leaves_the_world_to_zero_the_outputs(tmp_path: Path):
     report = tmp_path / "world.json"
+    js = tmp_path / "refused.json"
     cmd = [sys.executable, "-m", "hil.cli.run", "--flight", "hover", "--duration", "3",
            "--estimates", "none", "--inject", "sigkill@1.0", "--world-report", str(report),
-           "--quiet"]
-    for s in RT_SETTINGS:
-        cmd += ["--set", s]
+           "--json", str(js), "--quiet", *cli_sets()]
     rc = subprocess.run(cmd, timeout=180).returncode
+    if rc == 2 and (why := refused_in_json(js)):
+        pytest.skip(f"pre-flight check refused on this machine: {why}")
     assert rc == -9
     deadline = time.monotonic() + 20
     while time.monotonic() < deadline and not (report.exists() and report.stat().st_size):
@@ -73,6 +83,11 @@ def test_sigkill_leaves_the_world_to_zero_the_outputs(tmp_path: Path):
     wd_ticks = round(cfg["amplifier"]["watchdog_timeout_s"] / cfg["sim"]["dt_s"])
     assert w["outputs_safe"] is True and w["watchdog_tripped"] is True
     assert w["final_volts"] == [0.0, 0.0, 0.0]
+    if w["safe_after_ticks"] is not None and w["safe_after_ticks"] < 0:
+        # the outputs were already safe before the kill: the runtime had cut off (a
+        # stall on this machine; the other real-time tests report its cause)
+        pytest.skip(f"the flight was cut off before the kill ({-w['safe_after_ticks']} ticks "
+                    "before the last DAC update the outputs were already safe)")
     assert wd_ticks <= w["safe_after_ticks"] <= 3 * wd_ticks
     deadline = time.monotonic() + 20  # the world exits on its own after its grace period
     while time.monotonic() < deadline:

@@ -43,7 +43,7 @@ import numpy as np
 from drivers.dac import registry as dac_registry
 from drivers.dac.base import DacCapabilities, LifecycleState
 from firmware_sim.plant import unknowns_from_config
-from firmware_sim.world import SEND_TAB, TR_N, WC_N, WC_READY, WC_STOP, WC_T0
+from firmware_sim.world import SEND_TAB, TR_N, WC_MAX_LATE, WC_N, WC_READY, WC_STOP, WC_T0
 from hil import flightlog
 from hil.assembly import build_runtime
 from hil.control.layout import controller_params
@@ -469,8 +469,11 @@ class RigVehicle:
     def stats(self) -> dict[str, Any]:
         from hil.rt.overload import overload_summary
 
+        world_late = (int(self.wc[WC_MAX_LATE]) / 1e6) if self.wc is not None else None
         return {"wake_us": histogram.summary(self.h_wake),
-                "tet_us": histogram.summary(self.h_tet), **overload_summary(self.ov)}
+                "tet_us": histogram.summary(self.h_tet), **overload_summary(self.ov),
+                "world_max_late_ms": world_late,
+                "pacing": self.plan.as_dict() if getattr(self, "plan", None) else None}
 
     def close(self) -> None:
         """Every exit path: cut off if flying, outputs safe, log closed, world stopped."""

@@ -164,7 +164,8 @@ def overload_reset(s: np.ndarray) -> None:
 @njit(cache=True, nogil=True)
 def overload_rearm(s: np.ndarray) -> None:
     """Judge afresh from now (a new flight, a re-arm, ticks with nothing driven):
-    clear the window, the runs and the latch; keep the counters of what happened."""
+    clear the window, the latch and the worst hold/lag/error (reported per armed
+    stretch); keep the counts of overruns and skipped ticks."""
     for i in range(OV_HEADER, s.shape[0]):
         s[i] = 0
     s[OV_WIN_SUM] = 0
@@ -172,6 +173,9 @@ def overload_rearm(s: np.ndarray) -> None:
     s[OV_WIN_FILL] = 0
     s[OV_LAG] = 0
     s[OV_PREV_END] = 0
+    s[OV_MAX_HOLD_SEEN] = 0  # the worst figures are reported per armed stretch
+    s[OV_MAX_LAG_SEEN] = 0
+    s[OV_MAX_WIN_SUM_SEEN] = 0
     s[OV_CONSEC] = 0
     s[OV_ARMED_OVERRUNS] = 0
     s[OV_CAUSE] = CAUSE_NONE

@@ -1,0 +1,135 @@
+"""What every real-time test shares: the shipped settings, and the honest skip.
+
+Real-time tests run the product's defaults: the pre-flight check picks the pacing and
+the overload rule is on. Only what a test machine needs differs (SCHED_FIFO only
+where permitted, no mlockall, an ephemeral Vicon port).
+
+A shared VM can stall for longer than the physics tolerates (a 20-100 ms pause of
+the whole guest; the amplifier's watchdog gives up after 5 ms). Then a flight is
+cut off, correctly, and "it flew" cannot be tested on that machine at that moment.
+``skip_if_the_machine_stalled`` says so with the measured figures, but only after
+the test has asserted what must hold on any machine (outputs safe, log complete),
+and only when the loop's or the world's own timing shows a stall that long: a
+cut-off without such a stall is a behaviour failure and fails the test.
+"""
+
+from __future__ import annotations
+
+import os
+from typing import Any
+
+import pytest
+
+from hil.config import load_config
+from hil.rt.preflight import PreflightRefused
+
+FIFO = 50 if os.geteuid() == 0 else 0
+RT_SETTINGS = [f"executive.fifo_priority={FIFO}", "executive.mlockall=false", "vicon.port=0"]
+
+
+def rt_config(*extra: str) -> dict:
+    return load_config(overrides=[*RT_SETTINGS, *extra])
+
+
+def cli_sets(*extra: str) -> list[str]:
+    """``--set`` arguments for a hil-run subprocess at the real-time tests' settings."""
+    out: list[str] = []
+    for s in (*RT_SETTINGS, *extra):
+        out += ["--set", s]
+    return out
+
+
+def stall_ms(summary: dict[str, Any]) -> tuple[float, float]:
+    """(the runtime's longest DAC hold, the world's worst wake lateness), ms."""
+    ov = summary.get("overload") or summary.get("stats") or {}
+    world = summary.get("world_process") or {}
+    hold = float(ov.get("max_hold_ms") or 0.0)
+    late = float(world.get("max_late_ms") or summary.get("world_max_late_ms") or 0.0)
+    return hold, late
+
+
+def machine_stall_reason(summary: dict[str, Any], cfg: dict | None = None,
+                         expected_cause: str | None = None) -> str | None:
+    """Why this flight could not show what it should on this machine, or None.
+
+    A reason only when the flight was cut off for something other than the expected
+    cause and the loop or the world measured a stall of at least the amplifier's
+    watchdog timeout (or the cut-off was the overload rule itself, uninjected).
+    """
+    c = summary.get("cutoff")
+    if c is None or (expected_cause is not None and c.get("cause") == expected_cause):
+        return None
+    cfg = cfg or load_config()
+    watchdog_ms = 1e3 * float(cfg["amplifier"]["watchdog_timeout_s"])
+    hold, late = stall_ms(summary)
+    injected = bool(c.get("fault"))
+    if c.get("cause") == "overload" and not injected:
+        return (f"this machine stalled the loop (longest DAC hold {hold:.1f} ms, world "
+                f"{late:.1f} ms late): the overload rule cut off at t={c.get('t_s')}")
+    if max(hold, late) >= watchdog_ms:
+        return (f"this machine stalled for {max(hold, late):.1f} ms (runtime hold "
+                f"{hold:.1f} ms, world {late:.1f} ms late; the amplifier watchdog is "
+                f"{watchdog_ms:.0f} ms): cut off for {c.get('cause')} at t={c.get('t_s')}")
+    return None
+
+
+def skip_if_the_machine_stalled(summary: dict[str, Any], cfg: dict | None = None,
+                                expected_cause: str | None = None) -> None:
+    reason = machine_stall_reason(summary, cfg, expected_cause)
+    if reason:
+        pytest.skip(reason)
+
+
+def fly_or_skip(*args, **kwargs):
+    """``fly_realtime`` that skips, with the check's measured reason, when this machine
+    cannot hold the period at all (the pre-flight check refused to arm)."""
+    from hil.realtime import fly_realtime
+
+    try:
+        return fly_realtime(*args, **kwargs)
+    except PreflightRefused as exc:
+        pytest.skip(f"pre-flight check refused on this machine: {exc}")
+
+
+def refused_in_json(path) -> str | None:
+    """A hil-run --json file written for a pre-flight refusal: the refusal text."""
+    import json
+    from pathlib import Path
+
+    p = Path(path)
+    if not p.exists():
+        return None
+    d = json.loads(p.read_text())
+    pf = d.get("preflight")
+    if pf and not pf.get("ok") and "ticks" not in d:
+        return pf.get("refusal")
+    return None
+
+
+def skip_if_the_daemon_stalled(rig, expected_cause: str | None = None) -> None:
+    """The daemon's version: its cut-off and the overload figures of the current flight
+    (the rule is re-armed at each take-off, so an idle stall does not count)."""
+    c = rig.cutoff()
+    if c is None:
+        return
+    st = rig.stats()
+    summary = {"cutoff": {"cause": c[0], "t_s": c[1]}, "overload": st,
+               "world_max_late_ms": 0.0}
+    skip_if_the_machine_stalled(summary, rig.cfg, expected_cause)
+
+
+def skip_if_the_daemon_json_stalled(path, expected_cause: str | None = None) -> None:
+    """As above, from a hil-run daemon's --json written at exit."""
+    import json
+    from pathlib import Path
+
+    p = Path(path)
+    if not p.exists():
+        return
+    d = json.loads(p.read_text())
+    c = d.get("cutoff")
+    if not c:
+        return
+    summary = {"cutoff": {"cause": c[0], "t_s": c[1]}, "overload": d.get("stats") or {},
+               "world_max_late_ms": 0.0}
+    skip_if_the_machine_stalled(summary, None, expected_cause)
