@@ -242,7 +242,9 @@ def test_waveform_bit_identical_to_drive_synthesis(rig):
 def test_threaded_mode_keeps_time():
     ch = f"board-{next(_chan)}"
     host = Host(ch)
-    board = CanBoard(DP, channel=ch)
+    # the host here is a Python loop: a shared VM's pause can outlast the 5 ms watchdog,
+    # which is tested deterministically elsewhere; this test is about the clock
+    board = CanBoard(DP, channel=ch, watchdog_s=0.2)
     try:
         board.start(period_s=5e-4)
         host.command(P.CMD_ARM)

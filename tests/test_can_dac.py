@@ -241,8 +241,11 @@ def test_bus_error_during_flight_cuts_off_with_driver_error(rig):
 
 def test_threaded_drain_against_threaded_board():
     ch = f"dac-{next(_chan)}"
-    board = CanBoard(DP, channel=ch)
-    drv = CanDac(channel=ch, threaded=True, poll_s=2e-4)
+    # about the two threads passing frames: the stand-in tick below is Python (GIL, and
+    # a shared VM's pauses), which cannot promise the 5 ms board watchdog; the watchdogs
+    # have their own deterministic tests (lockstep poll)
+    board = CanBoard(DP, channel=ch, watchdog_s=0.2)
+    drv = CanDac(channel=ch, threaded=True, poll_s=2e-4, heartbeat_timeout_s=0.5)
     p, s = DP.to_array(), D.init_drive_state()
     volts, codes, raw = np.zeros(3), np.zeros(3, np.int64), np.zeros(5, np.int64)
     try:

@@ -74,6 +74,8 @@ def test_sigkill_leaves_the_world_to_zero_the_outputs(tmp_path: Path):
     rc = subprocess.run(cmd, timeout=180).returncode
     if rc == 2 and (why := refused_in_json(js)):
         pytest.skip(f"pre-flight check refused on this machine: {why}")
+    if rc == 1:  # the flight ended, cut off, before the kill came: only a stall may do that
+        skip_if_the_machine_stalled(json.loads(js.read_text()))
     assert rc == -9
     deadline = time.monotonic() + 20
     while time.monotonic() < deadline and not (report.exists() and report.stat().st_size):

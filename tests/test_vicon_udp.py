@@ -188,7 +188,7 @@ def plain_struct_reader(data: bytes) -> tuple[int, list[tuple]]:
     return frame, items
 
 
-def test_stream_datagrams_decode_with_a_plain_struct_reader():
+def test_stream_datagrams_decode_with_a_plain_struct_reader(capsys):
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as rx:
         rx.bind(("127.0.0.1", 0))
         rx.settimeout(5.0)
@@ -207,7 +207,11 @@ def test_stream_datagrams_decode_with_a_plain_struct_reader():
                 frames.append(plain_struct_reader(data))
     assert 20 <= len(frames) <= 41
     numbers = [f for f, _ in frames]
-    assert numbers == list(range(len(numbers)))
+    report = json.loads(capsys.readouterr().err.strip().splitlines()[-1])
+    # consecutive frame numbers, except where the emulator reported a frame it skipped
+    # (its pacing woke a whole frame late: a shared machine pausing)
+    assert numbers == sorted(set(numbers)) and numbers[0] == 0
+    assert numbers[-1] + 1 - len(numbers) <= report["skipped"]
     for _, items in frames:
         item_id, size, name, x, y, z, rx_, ry, rz = items[0]
         assert (item_id, size, name.rstrip(b"\0")) == (0, 72, b"bee")
