@@ -333,6 +333,20 @@ def bench_pacing(quick: bool = True, progress: Progress = _quiet, **kwargs: Any
     return res
 
 
+def bench_preflight(progress: Progress = _quiet) -> dict[str, Any]:
+    """The pre-flight check's verdict, as ``hil-run`` would see it, in the same run as the
+    pacing rows and cyclictest (compare the chosen pacing's missed fraction with
+    cyclictest's fraction of wakes later than the period minus the tick's work)."""
+    from hil.config import load_config
+    from hil.rt.placement import plan as placement_plan
+    from hil.rt.preflight import run_check
+
+    cfg = load_config(overrides=["executive.mlockall=false"])
+    where = placement_plan(cfg["executive"])
+    res = run_check(cfg, where.runtime, progress=progress)
+    return {"preflight": {**res.as_dict(), "placement": where.as_dict()}}
+
+
 # --------------------------------------------------------------------------- real time
 
 
@@ -357,12 +371,17 @@ def bench_realtime(quick: bool = True, progress: Progress = _quiet,
     from hil.config import load_config
     from hil.flight import load_flight
     from hil.realtime import fly_realtime
+    from hil.rt.preflight import PreflightRefused
 
     duration = duration_s or (2.0 if quick else 5.0)
     cfg = load_config()
     flight = load_flight(flight_name)
     progress(f"realtime: {duration:g} s {flight_name} against the loopback world ...")
-    s = fly_realtime(cfg, flight, None, duration_s=duration).summary
+    try:
+        s = fly_realtime(cfg, flight, None, duration_s=duration).summary
+    except PreflightRefused as exc:
+        return {"pose_to_drive_us": None, "pose_age_us": None, "realtime_flight": None,
+                "pose_to_drive_unavailable": f"pre-flight check refused: {exc}"}
     p2d = s.get("pose_to_drive_us")
     out: dict[str, Any] = {
         "pose_to_drive_us": _pct(p2d) if p2d else None,
@@ -374,7 +393,8 @@ def bench_realtime(quick: bool = True, progress: Progress = _quiet,
             "skipped": s["skipped"], "cutoff": s["cutoff"], "outputs_safe": s["outputs_safe"],
             "rms_cm": s["rms_cm"], "datagrams": s["datagrams"],
             "pacing": {k: s["pacing"][k] for k in ("strategy", "margin_us", "fifo_priority",
-                                                   "cpus", "throttle_warning")},
+                                                   "placement", "throttle_warning")},
+            "overload": s.get("overload"),
             "fifo_applied": bool(s["pacing"]["applied"].get("fifo", {}).get("applied", False)),
         },
     }
@@ -578,6 +598,8 @@ def run_all(quick: bool = True, progress: Progress = _quiet,
     part("lockstep", lambda: {"lockstep_rtf": bench_lockstep_rtf(progress)})
     res["pacing"] = []
     part("pacing", lambda: bench_pacing(quick, progress))
+    res["preflight"] = None
+    part("preflight", lambda: bench_preflight(progress))
     res["pose_to_drive_us"] = None
     res["pose_age_us"] = None
     part("realtime", lambda: bench_realtime(quick, progress))

@@ -142,8 +142,12 @@ def test_json_has_the_documented_keys(tiny_parts: None, tmp_path: Path,
         assert {"p50", "p99", "p999", "max"} <= set(row["wake_us"])
         ct = row["cyclictest_us"]
         assert ct is None or {"p50", "p99", "p999", "max"} <= set(ct)
+    assert res["preflight"]["verdict"].startswith("pre-flight check:")
     p2d = res["pose_to_drive_us"]
-    assert p2d is not None, res.get("pose_to_drive_unavailable")
+    why = res.get("pose_to_drive_unavailable") or ""
+    if p2d is None and why.startswith("pre-flight check refused"):
+        pytest.skip(why)  # this machine cannot hold the period now (measured, in the text)
+    assert p2d is not None, why
     assert p2d["count"] > 0
     _check_pct(p2d)
     assert res["pose_age_us"]["count"] > 0  # reported beside it, under its own key

@@ -18,7 +18,7 @@ from typing import Any
 
 from hil.rt.pacing_bench import format_table as pacing_table
 
-PARTS = ("kernel", "lockstep", "pacing", "realtime", "closed_loop")
+PARTS = ("kernel", "lockstep", "pacing", "preflight", "realtime", "closed_loop")
 
 EPILOG = """\
 examples:
@@ -97,6 +97,20 @@ def format_report(res: dict[str, Any]) -> str:
                 lines.append(f"  cyclictest ({cls}): unavailable: {note['unavailable']}")
     else:
         lines.append("pacing: skipped")
+    pf = res.get("preflight")
+    if pf:
+        lines.append(pf["verdict"])
+        chosen = pf.get("pacing")
+        picked = next((c for c in pf["candidates"] if c.get("holds")), None)
+        ct_late = [r["cyclictest_us"].get("late_fraction") for r in res.get("pacing") or []
+                   if r.get("cyclictest_us") and r["fifo"]]
+        ct_txt = f"{ct_late[0]:.1e}" if ct_late and ct_late[0] is not None else "n/a"
+        if chosen and picked:
+            lines.append(f"  chosen {chosen['strategy']} missed {picked['overrun_fraction']:.1e} "
+                         f"of deadlines; cyclictest (FIFO) woke later than period - work "
+                         f"for {ct_txt} of its wakes")
+        elif pf.get("refusal"):
+            lines.append(f"  {pf['refusal']}")
     lines.append("")
     rf = res.get("realtime_flight")
     if rf:

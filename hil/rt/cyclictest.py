@@ -82,6 +82,17 @@ def parse_histogram(text: str) -> dict[str, Any]:
     return {"buckets": buckets, **summary}
 
 
+def late_fraction(stats: dict[str, Any], threshold_us: float) -> float | None:
+    """Fraction of cyclictest's wakes later than ``threshold_us`` (overflows included):
+    what a loop that needs ``period - work`` of slack would have missed."""
+    buckets = stats.get("buckets")
+    n = int(stats.get("count") or 0)
+    if not buckets or n == 0:
+        return None
+    late = sum(c for v, c in buckets.items() if v > threshold_us)
+    return (late + int(stats.get("overflows") or 0)) / n
+
+
 def histogram_percentiles(parsed: dict[str, Any]) -> dict[str, float | int | None]:
     """p50/p99/p999/max in µs from a parsed histogram (nearest rank).
 
@@ -157,6 +168,7 @@ def run_cyclictest(
         return None, "cyclictest produced no samples"
     stats["min"] = parsed["min"]
     stats["avg"] = parsed["avg"]
+    stats["buckets"] = parsed["buckets"]
     stats["fifo"] = fifo_priority is not None
     stats["interval_us"] = interval_us
     stats["command"] = " ".join(cmd)

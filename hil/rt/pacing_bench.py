@@ -36,7 +36,7 @@ from numba import njit
 from hil.rt import histogram as H
 from hil.rt import overload as O
 from hil.rt.clock import monotonic_ns
-from hil.rt.cyclictest import run_cyclictest
+from hil.rt.cyclictest import late_fraction, run_cyclictest
 from hil.rt.pacing import STRATEGIES, spin_until, tick_start_ns, wait_until
 from hil.rt.sched import RealtimeSetup
 
@@ -173,6 +173,8 @@ def run_pacing_bench(
                 fifo_priority=FIFO_PRIORITY if fifo else None, cpu=cpu, install=install,
             )
             ct_us = None if ct is None else {k: ct[k] for k in ("p50", "p99", "p999", "max")}
+            if ct is not None:  # what a loop with period - work of slack would miss
+                ct_us["late_fraction"] = late_fraction(ct, (PERIOD_NS - work_ns) / 1e3)
             ct_notes["fifo" if fifo else "other"] = (
                 {"count": ct["count"], "overflows": ct["overflows"], "command": ct["command"]}
                 if ct else {"unavailable": reason}
