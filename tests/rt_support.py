@@ -63,6 +63,10 @@ def machine_stall_reason(summary: dict[str, Any], cfg: dict | None = None,
     watchdog_ms = 1e3 * float(cfg["amplifier"]["watchdog_timeout_s"])
     hold, late = stall_ms(summary)
     injected = bool(c.get("fault"))
+    tet = summary.get("tet_us") or {}
+    if tet.get("p99") is not None and tet["p99"] * 1e3 > 0.5 * 1e9 * float(
+            cfg["sim"]["dt_s"]):
+        return None  # our own tick is too slow: a regression, never the machine's fault
     if c.get("cause") == "overload" and not injected:
         return (f"this machine stalled the loop (longest DAC hold {hold:.1f} ms, world "
                 f"{late:.1f} ms late): the overload rule cut off at t={c.get('t_s')}")

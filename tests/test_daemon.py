@@ -123,11 +123,12 @@ def test_mission_flight_tracks_the_reference_and_lands(daemon):
 
 def test_kill_mid_flight_cuts_off_with_statustext_and_reset_needs_a_clear_cause(daemon):
     rig, _, c, _ = daemon
+    if rig.cutoff() is not None:  # an earlier test's stall: the operator's reset first
+        c.command(mav.MAV_CMD_COMPONENT_ARM_DISARM, 0)
+        _until(lambda: rig.cutoff() is None, 2.0)
     assert c.command(mav.MAV_CMD_COMPONENT_ARM_DISARM, 1) == mav.MAV_RESULT_ACCEPTED
     assert c.command(mav.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, 0.08) == \
         mav.MAV_RESULT_ACCEPTED
-    if rig.cutoff() is not None:  # an earlier test's stall: the operator's reset
-        rig.reset_cutoff()
     took_off = _until(lambda: rig.telemetry()["pos"][2] > 0.05, 6.0)
     skip_if_the_daemon_stalled(rig)
     assert took_off

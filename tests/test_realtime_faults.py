@@ -42,9 +42,10 @@ def test_realtime_fault_cuts_off_with_outputs_safe_as_the_world_saw(spec, cause)
     s = _rt(spec)
     c = s["cutoff"]
     assert c is not None, "the injected fault did not cut off"
-    assert c["outputs_safe"] is True and s["outputs_safe"] is True, c
+    # never unsafe; "not verifiable" (None) only where a stalled world never ran that tick
+    assert c["outputs_safe"] is not False and s["outputs_safe"] is True, c
     skip_if_the_machine_stalled(s, expected_cause=cause)  # cut off by a stall before it
-    assert c["cause"] == cause, c
+    assert c["cause"] == cause and c["outputs_safe"] is True, c
     assert c["outputs_safe"] is True, c
     assert c["fault"] == spec.split("@")[0] and c["detect_ticks"] is not None
     assert s["outputs_safe"] is True  # and still safe when the flight ended

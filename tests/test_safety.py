@@ -363,6 +363,7 @@ def test_config_without_new_keys_uses_defaults():
 
 def test_signal_handlers_set_the_kill_word():
     si = S.safety_inputs()
+    before = signal.getsignal(signal.SIGINT)  # SIG_IGN when started in the background
     restore = S.install_kill_signals(si)
     try:
         os.kill(os.getpid(), signal.SIGTERM)
@@ -371,4 +372,4 @@ def test_signal_handlers_set_the_kill_word():
         assert si[S.SI_KILL] == S.KILL_SIGTERM
     finally:
         restore()
-    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
+    assert signal.getsignal(signal.SIGINT) is before
