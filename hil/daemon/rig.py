@@ -297,11 +297,12 @@ class RigVehicle:
                              meta={"flight": name, "robot": self.cfg["robot"]["name"]})
 
     def _close_recorder(self) -> None:
-        if self._rec is not None:
+        # the watchdog thread and close() may both get here: take the recorder once
+        rec, self._rec = self._rec, None
+        if rec is not None:
             with contextlib.suppress(Exception):
-                self._rec.close()
-            self.last_log = self._rec.path
-            self._rec = None
+                rec.close()
+            self.last_log = rec.path
 
     def _go_idle(self) -> None:
         self.dctl[D_MODE] = MODE_IDLE
