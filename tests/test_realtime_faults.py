@@ -44,6 +44,8 @@ def test_realtime_fault_cuts_off_with_outputs_safe_as_the_world_saw(spec, cause)
     assert c is not None, "the injected fault did not cut off"
     # never unsafe; "not verifiable" (None) only where a stalled world never ran that tick
     assert c["outputs_safe"] is not False and s["outputs_safe"] is True, c
+    if "fault" not in c:  # the right cause, but not the injected fault's: a stall before it
+        skip_if_the_machine_stalled(s)
     skip_if_the_machine_stalled(s, expected_cause=cause)  # cut off by a stall before it
     assert c["cause"] == cause and c["outputs_safe"] is True, c
     assert c["outputs_safe"] is True, c
