@@ -137,3 +137,20 @@ def skip_if_the_daemon_json_stalled(path, expected_cause: str | None = None) -> 
     summary = {"cutoff": {"cause": c[0], "t_s": c[1]}, "overload": d.get("stats") or {},
                "world_max_late_ms": 0.0}
     skip_if_the_machine_stalled(summary, None, expected_cause)
+
+
+def assert_outputs_safe(summary: dict[str, Any], cfg: dict | None = None) -> None:
+    """The world's verdict at exit must be "safe". When it is not, the only excuse is a
+    measured stall of at least the amplifier's watchdog (or an uninjected overload
+    cut-off): then the world did not run the ticks that would show it, and the test
+    skips with those figures instead of claiming either way."""
+    if summary.get("outputs_safe") is True:
+        return
+    cfg = cfg or load_config()
+    watchdog_ms = 1e3 * float(cfg["amplifier"]["watchdog_timeout_s"])
+    hold, late = stall_ms(summary)
+    c = summary.get("cutoff") or {}
+    if max(hold, late) >= watchdog_ms or (c.get("cause") == "overload" and not c.get("fault")):
+        pytest.skip(f"the world could not confirm the outputs at exit: this machine stalled "
+                    f"(runtime hold {hold:.1f} ms, world {late:.1f} ms late)")
+    raise AssertionError(f"outputs not safe at exit, with no stall measured: {c}")

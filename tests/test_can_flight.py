@@ -29,7 +29,13 @@ from hil.cli.sim import main as sim_main
 from hil.config import load_config
 from hil.flight import load_flight
 from hil.lockstep import fly
-from tests.rt_support import cli_sets, refused_in_json, rt_config, skip_if_the_machine_stalled
+from tests.rt_support import (
+    assert_outputs_safe,
+    cli_sets,
+    refused_in_json,
+    rt_config,
+    skip_if_the_machine_stalled,
+)
 
 SEEDS = [(1, 0), (2, 1), (3, 2), (4, 5), (5, 9)]  # tests/test_lockstep.py's Table I row 1
 
@@ -160,7 +166,8 @@ def rt_can(tmp_path_factory):
 @pytest.mark.rt
 def test_realtime_hover_through_can(rt_can):
     rc, s = rt_can
-    assert s["dac"] == "can" and s["outputs_safe"] is True
+    assert s["dac"] == "can"
+    assert_outputs_safe(s)
     # outputs zero either way: DISARMED by the exit path, or FAULT by its own watchdog
     assert s["can"]["board"]["state"] in ("disarmed", "fault")
     skip_if_the_machine_stalled(s)

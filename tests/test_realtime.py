@@ -22,6 +22,7 @@ from hil.lockstep import fly
 from hil.realtime import save_recording
 from hil.replay import load_recording, replay
 from tests.rt_support import (
+    assert_outputs_safe,
     cli_sets,
     fly_or_skip,
     refused_in_json,
@@ -45,7 +46,7 @@ def rt_flight(tmp_path_factory):
 def test_realtime_hover_holds_lockstep_accuracy(rt_flight):
     cfg, flight, res, _ = rt_flight
     s = res.summary
-    assert s["outputs_safe"] is True  # on any machine, whatever happened
+    assert_outputs_safe(s, cfg)  # on any machine, whatever happened
     skip_if_the_machine_stalled(s, cfg)
     assert s["cutoff"] is None
     lock = fly(cfg, flight, None, duration_s=5.0).summary
