@@ -338,12 +338,9 @@ def bench_preflight(progress: Progress = _quiet) -> dict[str, Any]:
     pacing rows and cyclictest (compare the chosen pacing's missed fraction with
     cyclictest's fraction of wakes later than the period minus the tick's work)."""
     from hil.config import load_config
-    from hil.rt.placement import plan as placement_plan
-    from hil.rt.preflight import run_check
+    from hil.rt.preflight import check_machine
 
-    cfg = load_config(overrides=["executive.mlockall=false"])
-    where = placement_plan(cfg["executive"])
-    res = run_check(cfg, where.runtime, progress=progress)
+    res, where = check_machine(load_config(), progress=progress)
     return {"preflight": {**res.as_dict(), "placement": where.as_dict()}}
 
 

@@ -216,6 +216,15 @@ def runtime_tick(k: int, dt: float, pose_new: bool, pose: np.ndarray, rt: np.nda
 
 
 @njit(cache=True)
+def _due(ring: np.ndarray, cursor: np.ndarray, stamp_max: int) -> bool:
+    """May the next unread sample be applied at tick ``stamp_max`` (-1: any tick)?"""
+    if stamp_max < 0:
+        return True
+    nxt = ring_peek_tick(ring, cursor)
+    return nxt == READ_DISARMED or 0 <= nxt <= stamp_max
+
+
+@njit(cache=True)
 def world_actuators(k: int, mode: int, wrench: np.ndarray, ring: np.ndarray,
                     cursor: np.ndarray, got: np.ndarray, got2: np.ndarray, ap: np.ndarray,
                     ast: np.ndarray, vamp: np.ndarray, actp: np.ndarray, acts: np.ndarray,
@@ -233,17 +242,8 @@ def world_actuators(k: int, mode: int, wrench: np.ndarray, ring: np.ndarray,
     update: the amplifier holds, and its watchdog counts towards zeroing the outputs.
     """
     if mode == MODE_VOLTS:
-        if stamp_max >= 0:
-            nxt = ring_peek_tick(ring, cursor)
-            r = ring_read(ring, cursor, got) if (nxt == READ_DISARMED or
-                                                 0 <= nxt <= stamp_max) else READ_EMPTY
-        else:
-            r = ring_read(ring, cursor, got)
-        while r >= 0:
-            if stamp_max >= 0:
-                nxt = ring_peek_tick(ring, cursor)
-                if nxt >= 0 and nxt > stamp_max:
-                    break
+        r = ring_read(ring, cursor, got) if _due(ring, cursor, stamp_max) else READ_EMPTY
+        while r >= 0 and _due(ring, cursor, stamp_max):
             nxt = ring_read(ring, cursor, got2)
             if nxt == READ_EMPTY:
                 break

@@ -333,7 +333,7 @@ def fly_realtime(cfg: dict, flight: Flight, estimates: dict | None = None,
         for sig in (signal.SIGINT, signal.SIGTERM):
             with contextlib.suppress(ValueError):  # not the main thread: caller handles it
                 old_handlers[sig] = signal.signal(sig, on_signal)
-        plan = plan_pacing(cfg, progress=say)  # may refuse: the finally below cleans up
+        plan = plan_pacing(cfg, where, progress=say)  # may refuse: the finally cleans up
         if plan.check is not None:
             say(plan.check.verdict)
         strategy, margin = plan.strategy_code, plan.margin_ns

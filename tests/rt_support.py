@@ -48,6 +48,16 @@ def stall_ms(summary: dict[str, Any]) -> tuple[float, float]:
     return hold, late
 
 
+def _stall_figures(summary: dict[str, Any], cfg: dict) -> tuple[float, float, float]:
+    """(runtime's longest hold, world's worst lateness, the amplifier watchdog), ms."""
+    hold, late = stall_ms(summary)
+    return hold, late, 1e3 * float(cfg["amplifier"]["watchdog_timeout_s"])
+
+
+def _uninjected_overload(cutoff: dict[str, Any]) -> bool:
+    return cutoff.get("cause") == "overload" and not cutoff.get("fault")
+
+
 def machine_stall_reason(summary: dict[str, Any], cfg: dict | None = None,
                          expected_cause: str | None = None) -> str | None:
     """Why this flight could not show what it should on this machine, or None.
@@ -60,14 +70,12 @@ def machine_stall_reason(summary: dict[str, Any], cfg: dict | None = None,
     if c is None or (expected_cause is not None and c.get("cause") == expected_cause):
         return None
     cfg = cfg or load_config()
-    watchdog_ms = 1e3 * float(cfg["amplifier"]["watchdog_timeout_s"])
-    hold, late = stall_ms(summary)
-    injected = bool(c.get("fault"))
+    hold, late, watchdog_ms = _stall_figures(summary, cfg)
     tet = summary.get("tet_us") or {}
     if tet.get("p99") is not None and tet["p99"] * 1e3 > 0.5 * 1e9 * float(
             cfg["sim"]["dt_s"]):
         return None  # our own tick is too slow: a regression, never the machine's fault
-    if c.get("cause") == "overload" and not injected:
+    if _uninjected_overload(c):
         return (f"this machine stalled the loop (longest DAC hold {hold:.1f} ms, world "
                 f"{late:.1f} ms late): the overload rule cut off at t={c.get('t_s')}")
     if max(hold, late) >= watchdog_ms:
@@ -110,16 +118,19 @@ def refused_in_json(path) -> str | None:
     return None
 
 
+def _daemon_summary(cutoff: tuple | list, stats: dict[str, Any]) -> dict[str, Any]:
+    """A daemon's (cause, t_s) cut-off and its stats, shaped as a flight summary. The
+    world's lateness is left out: it counts from the daemon's start, idle included."""
+    return {"cutoff": {"cause": cutoff[0], "t_s": cutoff[1]}, "overload": stats,
+            "world_max_late_ms": 0.0}
+
+
 def skip_if_the_daemon_stalled(rig, expected_cause: str | None = None) -> None:
     """The daemon's version: its cut-off and the overload figures of the current flight
     (the rule is re-armed at each take-off, so an idle stall does not count)."""
     c = rig.cutoff()
-    if c is None:
-        return
-    st = rig.stats()
-    summary = {"cutoff": {"cause": c[0], "t_s": c[1]}, "overload": st,
-               "world_max_late_ms": 0.0}
-    skip_if_the_machine_stalled(summary, rig.cfg, expected_cause)
+    if c is not None:
+        skip_if_the_machine_stalled(_daemon_summary(c, rig.stats()), rig.cfg, expected_cause)
 
 
 def skip_if_the_daemon_json_stalled(path, expected_cause: str | None = None) -> None:
@@ -132,11 +143,9 @@ def skip_if_the_daemon_json_stalled(path, expected_cause: str | None = None) -> 
         return
     d = json.loads(p.read_text())
     c = d.get("cutoff")
-    if not c:
-        return
-    summary = {"cutoff": {"cause": c[0], "t_s": c[1]}, "overload": d.get("stats") or {},
-               "world_max_late_ms": 0.0}
-    skip_if_the_machine_stalled(summary, None, expected_cause)
+    if c:
+        skip_if_the_machine_stalled(_daemon_summary(c, d.get("stats") or {}), None,
+                                    expected_cause)
 
 
 def assert_outputs_safe(summary: dict[str, Any], cfg: dict | None = None) -> None:
@@ -146,11 +155,9 @@ def assert_outputs_safe(summary: dict[str, Any], cfg: dict | None = None) -> Non
     skips with those figures instead of claiming either way."""
     if summary.get("outputs_safe") is True:
         return
-    cfg = cfg or load_config()
-    watchdog_ms = 1e3 * float(cfg["amplifier"]["watchdog_timeout_s"])
-    hold, late = stall_ms(summary)
+    hold, late, watchdog_ms = _stall_figures(summary, cfg or load_config())
     c = summary.get("cutoff") or {}
-    if max(hold, late) >= watchdog_ms or (c.get("cause") == "overload" and not c.get("fault")):
+    if max(hold, late) >= watchdog_ms or _uninjected_overload(c):
         pytest.skip(f"the world could not confirm the outputs at exit: this machine stalled "
                     f"(runtime hold {hold:.1f} ms, world {late:.1f} ms late)")
     raise AssertionError(f"outputs not safe at exit, with no stall measured: {c}")

@@ -122,13 +122,11 @@ def overload_line(ov: dict | None) -> str:
 
 def check_only(cfg: dict, args: argparse.Namespace) -> int:
     """hil-run --check: the pre-flight check alone."""
-    from hil.rt.placement import plan as placement_plan
-    from hil.rt.preflight import run_check
+    from hil.rt.preflight import check_machine
 
     say = (lambda m: None) if args.quiet else (lambda m: print(m, file=sys.stderr, flush=True))
-    where = placement_plan(cfg["executive"])
     dur = float(cfg["executive"]["preflight_s"]) or 1.0
-    res = run_check(cfg, where.runtime, duration_s=dur, progress=say)
+    res, where = check_machine(cfg, duration_s=dur, progress=say)
     print(res.verdict)
     for c in res.candidates:
         wake = c.get("wake_us") or {}

@@ -79,6 +79,7 @@ from hil.rt.daemon_loop import (
 )
 from hil.rt.net import allowlist_array, udp_socket
 from hil.rt.overload import overload_from_config
+from hil.rt.pacing import SLEEP
 from hil.rt.placement import plan as placement_plan
 from hil.rt.preflight import plan_pacing, rt_setup, world_pacing
 from hil.safety import CAUSE_NAMES, KILL_OPERATOR, SI_KILL, safety_inputs, safety_params
@@ -178,15 +179,15 @@ class RigVehicle:
         self.period = int(round(self.dt * 1e9))
         self._shm: list[shared_memory.SharedMemory] = []
         self.wc = None
+        self.where = placement_plan(cfg["executive"])
         if self.world == "loopback":
             self._start_world(pad)
         self._run_loop(compile_only=True)
         # measured with the world up and idle; refusing raises PreflightRefused (exit 2)
-        self.plan = plan_pacing(cfg, progress=self.progress)
+        self.plan = plan_pacing(cfg, self.where, progress=self.progress)
         if self.plan.check is not None:
             self.progress(self.plan.check.verdict)
         self._setup = rt_setup(cfg, self.plan)
-        self.world_cpus = self.plan.placement.world
         self._thread = threading.Thread(target=self._run_loop, name="hil-daemon-loop",
                                         daemon=True)
         self._thread.start()
@@ -207,7 +208,6 @@ class RigVehicle:
         self._shm = [wc_shm, tr_shm, st_shm]
         self.wc = np.ndarray((WC_N,), np.int64, wc_shm.buf)
         self.wc[:] = 0
-        e = self.cfg["executive"]
         spec = {"config": self.cfg, "flight_dict": {
                     "waypoints_m": [self.pad.tolist()], "segment_times_s": [],
                     "hover_before_s": 0.0, "hover_after_s": 1.0}, "flight_name": "pad",
@@ -215,7 +215,7 @@ class RigVehicle:
                 "ring": self.drv.endpoint.name, "wc": wc_shm.name, "truth": tr_shm.name,
                 "n_ticks": 100_000, "world_ticks": self.max_ticks,
                 "dest_host": "127.0.0.1", "dest_port": self.sock.getsockname()[1],
-                **world_pacing(self.cfg, placement_plan(e)), "sched": None,
+                **world_pacing(self.cfg, self.where), "sched": None,
                 "sendtab": st_shm.name, "world_report": self.world_report}
         fd, self._spec_file = tempfile.mkstemp(prefix="hil-world-", suffix=".json")
         with os.fdopen(fd, "w") as fh:
@@ -243,7 +243,7 @@ class RigVehicle:
             self.wc[WC_T0] = t0
         try:
             plan = getattr(self, "plan", None)
-            daemon_loop(self.period, t0, plan.strategy_code if plan else 2,
+            daemon_loop(self.period, t0, plan.strategy_code if plan else SLEEP,
                         plan.margin_ns if plan else 0, self.dt, self.sock.fileno(), r["dgram"],
                         np.zeros(16, np.uint8), np.zeros(1, np.uint32), self.allow, dctl,
                         self.snap, SNAP_EVERY, r["want"], r["vstate"], r["pos_bound"],

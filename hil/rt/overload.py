@@ -22,7 +22,7 @@ The cut-off is judged on what a late tick does to the robot, not on a bare rate
   ``N`` ticks per cycle by ``lag`` ticks for one tick moves its fundamental by about
   ``w*dt * lag / window`` of its amplitude over a window (``w*dt = 2 pi / N``, the
   phase step per tick), so the window's lag sum gives the drive's waveform error.
-  Cut off when it exceeds ``error_max`` (default 3 % over 0.1 s, the controller's
+  Cut off when it exceeds ``error_max`` (default 10 % over 0.1 s, the controller's
   response time). A run of ``g`` missed deadlines lags ``1 + 2 + ... + g``.
 - **count** (xPC Target's "overloads allowed before halting"): cut off after
   ``max_count`` overruns since the rule was armed; 0 = unlimited.
@@ -230,8 +230,7 @@ def _account_lag(s: np.ndarray, scheduled_ns: int, end_ns: int, period_ns: int) 
         if lag > s[OV_MAX_LAG_SEEN]:
             s[OV_MAX_LAG_SEEN] = lag
         b += 1
-    if b > s[OV_NEXT_PERIOD] or not started:
-        s[OV_NEXT_PERIOD] = b
+    s[OV_NEXT_PERIOD] = b
     s[OV_LAST_PERIOD] = this
     s[OV_LAG] = lag
 

@@ -239,11 +239,19 @@ class PacingPlan:
                 "preflight": self.check.as_dict() if self.check else None}
 
 
-def plan_pacing(cfg: dict, progress=None) -> PacingPlan:
-    """Place the loops, run the pre-flight check (unless ``preflight_s`` is 0) and return
-    the pacing to fly with; raises PreflightRefused when nothing holds."""
+def check_machine(cfg: dict, duration_s: float | None = None,
+                  progress=None) -> tuple[CheckResult, Placement]:
+    """The check as a flight would run it, on the CPU the placement gives the loop."""
+    where = placement_plan(cfg["executive"])
+    return run_check(cfg, where.runtime, duration_s, progress), where
+
+
+def plan_pacing(cfg: dict, where: Placement | None = None, progress=None) -> PacingPlan:
+    """Run the pre-flight check (unless ``preflight_s`` is 0) for the loops placed at
+    ``where`` (default: ``executive``'s placement) and return the pacing to fly with;
+    raises PreflightRefused when nothing holds."""
     e = cfg["executive"]
-    where = placement_plan(e)
+    where = where or placement_plan(e)
     if float(e["preflight_s"]) <= 0:
         strategy = "hybrid" if e["strategy"] == "auto" else e["strategy"]
         pacing = Pacing(strategy, float(e["margin_us"]), int(e["fifo_priority"]))
@@ -266,9 +274,8 @@ def rt_setup(cfg: dict, plan: PacingPlan) -> RealtimeSetup:
                          period_ns=int(round(cfg["sim"]["dt_s"] * 1e9)))
 
 
-def world_pacing(cfg: dict, plan_or_where: PacingPlan | Placement) -> dict[str, Any]:
+def world_pacing(cfg: dict, where: Placement) -> dict[str, Any]:
     """The world process's spec entries for pacing: its strategy, CPUs and priority."""
     e = cfg["executive"]
-    where = plan_or_where.placement if isinstance(plan_or_where, PacingPlan) else plan_or_where
     return {"strategy": e["world_strategy"], "margin_ns": int(e["margin_us"] * 1000),
             "fifo_priority": max(0, int(e["fifo_priority"]) - 1), "cpus": where.world}
