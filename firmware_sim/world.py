@@ -200,14 +200,18 @@ def _write_report(spec: dict, cfg: dict, wc: np.ndarray, truth: np.ndarray) -> N
     n = int(wc[WC_TICKS])
     last_fresh = int(wc[WC_LAST_FRESH])
     thr = float(cfg["safety"]["outputs_safe_V"])
-    v = np.abs(truth[:n, TR_VAMP:TR_VAMP + 3]) if n else np.zeros((0, 3))
+    # truth is a ring (the daemon's world outlives it): tick t is row t % rows, and only
+    # the newest ``rows`` ticks are still there
+    first = max(0, n - truth.shape[0])
+    rows = np.arange(first, n) % truth.shape[0]
+    v = np.abs(truth[rows, TR_VAMP:TR_VAMP + 3])
     high = np.nonzero(np.any(v >= thr, axis=1))[0]
-    safe_from = int(high[-1]) + 1 if len(high) else 0
+    safe_from = first + int(high[-1]) + 1 if len(high) else first
     rep = {"ticks": n, "last_fresh_tick": last_fresh, "safe_from_tick": safe_from,
            "safe_after_ticks": safe_from - last_fresh if safe_from < n else None,
            "final_volts": [float(x) for x in (v[-1] if n else [])],
            "outputs_safe": bool(n and safe_from < n),
-           "watchdog_tripped": bool(n and truth[n - 1, TR_TRIPPED] > 0)}
+           "watchdog_tripped": bool(n and truth[rows[-1], TR_TRIPPED] > 0)}
     with open(path, "w") as fh:
         json.dump(rep, fh)
 
