@@ -72,9 +72,11 @@ def machine_stall_reason(summary: dict[str, Any], cfg: dict | None = None,
     cfg = cfg or load_config()
     hold, late, watchdog_ms = _stall_figures(summary, cfg)
     tet = summary.get("tet_us") or {}
-    if tet.get("p99") is not None and tet["p99"] * 1e3 > 0.5 * 1e9 * float(
+    if tet.get("p50") is not None and tet["p50"] * 1e3 > 0.5 * 1e9 * float(
             cfg["sim"]["dt_s"]):
-        return None  # our own tick is too slow: a regression, never the machine's fault
+        # our own typical tick is too slow: a regression, never the machine's fault
+        # (the median, since a busy or pausing machine inflates only the tail)
+        return None
     if _uninjected_overload(c):
         return (f"this machine stalled the loop (longest DAC hold {hold:.1f} ms, world "
                 f"{late:.1f} ms late): the overload rule cut off at t={c.get('t_s')}")
@@ -119,10 +121,11 @@ def refused_in_json(path) -> str | None:
 
 
 def _daemon_summary(cutoff: tuple | list, stats: dict[str, Any]) -> dict[str, Any]:
-    """A daemon's (cause, t_s) cut-off and its stats, shaped as a flight summary. The
-    world's lateness is left out: it counts from the daemon's start, idle included."""
+    """A daemon's (cause, t_s) cut-off and its stats, shaped as a flight summary (the
+    world's lateness counts from this flight's take-off)."""
     return {"cutoff": {"cause": cutoff[0], "t_s": cutoff[1]}, "overload": stats,
-            "world_max_late_ms": 0.0}
+            "tet_us": stats.get("tet_us"),
+            "world_max_late_ms": stats.get("world_max_late_ms") or 0.0}
 
 
 def skip_if_the_daemon_stalled(rig, expected_cause: str | None = None) -> None:

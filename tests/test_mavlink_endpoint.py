@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import math
 import os
+import socket
 import time
 from collections.abc import Callable, Iterator
 from pathlib import Path
@@ -34,6 +35,9 @@ class Client:
     def __init__(self, key: bytes | None = None) -> None:
         self.conn = open_link("udpin:127.0.0.1:0", 255, mav.MAV_COMP_ID_MISSIONPLANNER)
         self.port = self.conn.port.getsockname()[1]
+        # a test may not read for seconds while telemetry streams in: a full receive
+        # buffer drops what arrives next (the very ACK a command waits for)
+        self.conn.port.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4 << 20)
         if key is not None:
             self.conn.setup_signing(key, sign_outgoing=True, link_id=7)
         self.inbox: list[Any] = []
@@ -52,13 +56,17 @@ class Client:
     def wait(self, kind: str, cond: Callable[[Any], bool] = lambda m: True,
              timeout: float = WAIT) -> Any:
         deadline = time.monotonic() + timeout
+        seen: Any = None
         while True:
             for i, m in enumerate(self.inbox):
-                if m.get_type() == kind and cond(m):
-                    del self.inbox[: i + 1]
-                    return m
+                if m.get_type() == kind:
+                    seen = m
+                    if cond(m):
+                        del self.inbox[: i + 1]
+                        return m
             if time.monotonic() > deadline:
-                raise AssertionError(f"no {kind} matching within {timeout} s")
+                raise AssertionError(f"no {kind} matching within {timeout} s"
+                                     f" (last {kind} seen: {seen})")
             self.pump()
 
     def clear(self) -> None:
@@ -67,6 +75,7 @@ class Client:
 
     def command(self, cmd: int, *p: float, confirmation: int = 0) -> int:
         args = list(p) + [0.0] * (7 - len(p))
+        self.pump(0.0)  # empty the socket first so the answer has room
         self.mav.command_long_send(1, 1, cmd, confirmation, *args)
         return self.wait("COMMAND_ACK", lambda m: m.command == cmd).result
 

@@ -391,6 +391,8 @@ class RigVehicle:
             a[2] = max(a[2], 0.0)
             fl = self._flight_from("takeoff", a, b, seg, before=BIAS_SETTLE_S)
             self._open_recorder("takeoff")
+            if self.wc is not None:
+                self.wc[WC_MAX_LATE] = 0  # the world's lateness is judged per flight
             self._swap_reference(fl)
             self._flight_k0 = int(self._snap()[SN_K])
             self._flight_name = "takeoff"
