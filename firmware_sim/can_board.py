@@ -11,12 +11,13 @@ What the firmware does (protocol in ``configs/amp_board.dbc`` / ``drivers.dac.ca
   replay and is rejected;
 * RANGE: ``V_amp <= amp_max``, ``|u_roll|``, ``|u_pitch|``, ``|u_yaw|`` within the
   drive's clamps and ``bias <= V_b``, compared in the raw domain (see ``quantize``);
-* synthesises the waveform of DRIVE_SIGNALS.md with exactly ``hil.drive.drive_tick``'s
-  maths (phase ``2 pi (k mod N)/N`` from its own sample counter, scaled by bias/V_b,
-  per-sample slew limit, rails [0, bias], DAC codes through the amplifier gain); each
-  new setpoint is reached linearly over ``interp_ticks`` samples (one setpoint period),
-  so amplitude and offset never step inside a wingbeat; the bias additionally slews at
-  most ``bias_slew_V_per_s``;
+* synthesises the waveform (docs/drive_signals.md) with the one waveform function
+  there is, ``drivers.dac.waveform.synth_sample``, which the runtime's
+  ``hil.drive.drive_tick`` calls too (phase ``2 pi (k mod N)/N`` from its own sample
+  counter, scaled by bias/V_b, per-sample slew limit, rails [0, bias], DAC codes
+  through the amplifier gain); each new setpoint is reached linearly over
+  ``interp_ticks`` samples (one setpoint period), so amplitude and offset never step
+  inside a wingbeat; the bias additionally slews at most ``bias_slew_V_per_s``;
 * WATCHDOG: armed and no valid setpoint for ``watchdog_s`` -> outputs to the safe codes
   at once (its ring is disarmed), FAULT latched until CLEAR_FAULT;
 * reports a STATUS heartbeat every ``heartbeat_s`` and on every state change, and a
@@ -47,23 +48,18 @@ from numba import njit
 
 from drivers.dac import can_protocol as P
 from drivers.dac import ring
+from drivers.dac import waveform as WF
 from drivers.dac.loopback import LoopbackEndpoint
+from drivers.dac.waveform import synth_sample
 from hil.drive import DriveParams
 from hil.rt.clock import monotonic_ns
 from hil.rt.pacing import wait_until
 
-# ---- board parameters (float64) -------------------------------------------------------
-BP_NPER = 0
-BP_VB = 1
-BP_SLEW_TICK = 2
-BP_BIAS_SLEW_TICK = 3
-BP_GAIN = 4
-BP_DAC_LO = 5
-BP_DAC_HI = 6
-BP_CODE_MAX = 7
-BP_WD_TICKS = 8
-BP_INTERP = 9
-BP_LEN = 10
+# ---- board parameters (float64): the waveform's block (drivers.dac.waveform) first ----
+BP_BIAS_SLEW_TICK = WF.WF_LEN
+BP_WD_TICKS = WF.WF_LEN + 1
+BP_INTERP = WF.WF_LEN + 2
+BP_LEN = WF.WF_LEN + 3
 
 # ---- board state (float64) ------------------------------------------------------------
 B_K = 0  # samples synthesised so far (the board's clock)
@@ -93,16 +89,15 @@ def board_apply(bs: np.ndarray, values: np.ndarray, interp: int) -> None:
 @njit(cache=True)
 def board_synth(bp: np.ndarray, bs: np.ndarray, n: int, out: np.ndarray,
                 codes: np.ndarray) -> int:
-    """Synthesise ``n`` samples into ring ``out``; returns 1 if the watchdog tripped."""
+    """Synthesise ``n`` samples into ring ``out``; returns 1 if the watchdog tripped.
+
+    Each sample is ``drivers.dac.waveform.synth_sample`` -- the runtime's drive calls the
+    same function -- at the board's own phase ``k mod N`` with the interpolated setpoint
+    and the slew-limited bias; the clamp flags it returns have no one to go to here.
+    """
     tripped = 0
-    nper = np.int64(bp[BP_NPER])
-    vb = bp[BP_VB]
-    dv = bp[BP_SLEW_TICK]
+    nper = np.int64(bp[WF.WF_NPER])
     db = bp[BP_BIAS_SLEW_TICK]
-    lo = bp[BP_DAC_LO]
-    span = bp[BP_DAC_HI] - lo
-    cmax = bp[BP_CODE_MAX]
-    gain = bp[BP_GAIN]
     for _ in range(n):
         k = np.int64(bs[B_K])
         bs[B_K] += 1.0
@@ -132,49 +127,13 @@ def board_synth(bp: np.ndarray, bs: np.ndarray, n: int, out: np.ndarray,
         else:
             b = bt
         bs[B_BIAS] = b
-        # the waveform of hil.drive.drive_tick, same expression order (bit-identical)
-        i = k % nper
-        phi = 2.0 * math.pi * i / nper
-        s1 = math.sin(phi)
-        s2 = math.sin(2.0 * phi)
-        scale = b / vb
-        vamp = bs[B_CUR]
-        ur = bs[B_CUR + 1]
-        up = bs[B_CUR + 2]
-        uy = bs[B_CUR + 3]
-        al = vamp * (1.0 + ur)
-        ar = vamp * (1.0 - ur)
-        mid = 0.5 * vb + up
-        vl = scale * (mid + al * (s1 + uy * s2))
-        vr = scale * (mid + ar * (s1 - uy * s2))
-        prev = bs[B_VL]
-        if vl > prev + dv:
-            vl = prev + dv
-        elif vl < prev - dv:
-            vl = prev - dv
-        prev = bs[B_VR]
-        if vr > prev + dv:
-            vr = prev + dv
-        elif vr < prev - dv:
-            vr = prev - dv
-        if vl > b:
-            vl = b
-        elif vl < 0.0:
-            vl = 0.0
-        if vr > b:
-            vr = b
-        elif vr < 0.0:
-            vr = 0.0
+        _, vl, vr, cb, cl, cr = synth_sample(bp, k % nper, b, bs[B_CUR], bs[B_CUR + 1],
+                                             bs[B_CUR + 2], bs[B_CUR + 3], bs[B_VL], bs[B_VR])
         bs[B_VL] = vl
         bs[B_VR] = vr
-        for ch in range(3):
-            v = b if ch == 0 else (vl if ch == 1 else vr)
-            x = math.floor((v / gain - lo) / span * cmax + 0.5)
-            if x > cmax:
-                x = cmax
-            elif x < 0.0:
-                x = 0.0
-            codes[ch] = np.int64(x)
+        codes[WF.CH_BIAS] = cb
+        codes[WF.CH_LEFT] = cl
+        codes[WF.CH_RIGHT] = cr
         ring.dac_write(out, codes, k)
     return tripped
 
@@ -257,16 +216,12 @@ def board_params(drive: DriveParams, watchdog_s: float, interp_ticks: int,
                  bias_slew_V_per_s: float | None = None) -> np.ndarray:
     """Board parameter array; the waveform constants are the drive synthesis's own."""
     p = np.zeros(BP_LEN)
-    p[BP_NPER] = drive.period_ticks
-    p[BP_VB] = drive.bias_V
-    p[BP_SLEW_TICK] = drive.slew_V_per_s * drive.dt
+    WF.pack_params(p, drive.period_ticks, drive.bias_V, drive.slew_V_per_s * drive.dt,
+                   drive.gain, drive.dac_range_V, drive.dac_bits)
     if bias_slew_V_per_s is None:
         # twice the fastest ramp the drive commands (its ramp-down)
         bias_slew_V_per_s = 2.0 * drive.bias_V / drive.bias_ramp_down_s
     p[BP_BIAS_SLEW_TICK] = bias_slew_V_per_s * drive.dt
-    p[BP_GAIN] = drive.gain
-    p[BP_DAC_LO], p[BP_DAC_HI] = drive.dac_range_V
-    p[BP_CODE_MAX] = float((1 << drive.dac_bits) - 1)
     p[BP_WD_TICKS] = max(1, round(watchdog_s / drive.dt))
     p[BP_INTERP] = max(1, int(interp_ticks))
     return p
@@ -446,9 +401,9 @@ class CanBoard:
         quantised parameters, is taken as already reached, so a flight that starts in the
         air does not ramp its amplitude up from zero first. Call after ARM.
         """
-        self.bs[B_BIAS] = self.bp[BP_VB]
-        self.bs[B_CUR + 4] = self.bs[B_TGT + 4] = self.bp[BP_VB]
-        self.bs[B_VL] = self.bs[B_VR] = 0.5 * self.bp[BP_VB]
+        self.bs[B_BIAS] = self.bp[WF.WF_VB]
+        self.bs[B_CUR + 4] = self.bs[B_TGT + 4] = self.bp[WF.WF_VB]
+        self.bs[B_VL] = self.bs[B_VR] = 0.5 * self.bp[WF.WF_VB]
         if setpoint is not None:
             for i in range(5):
                 self.bs[B_CUR + i] = self.bs[B_TGT + i] = float(setpoint[i])

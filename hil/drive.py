@@ -32,11 +32,14 @@ from typing import Any
 import numpy as np
 from numba import njit
 
+from drivers.dac import waveform as WF
+from drivers.dac.waveform import synth_sample
+
 # ---- channels (DAC order) --------------------------------------------------------
-CH_BIAS = 0
-CH_LEFT = 1
-CH_RIGHT = 2
-N_CH = 3
+CH_BIAS = WF.CH_BIAS
+CH_LEFT = WF.CH_LEFT
+CH_RIGHT = WF.CH_RIGHT
+N_CH = WF.N_CH
 
 # ---- wrench / waveform parameter indices -------------------------------------------
 W_T = 0
@@ -54,51 +57,51 @@ SAT_U_ROLL = 1 << 5  # waveform ratio clamps
 SAT_U_PITCH = 1 << 6
 SAT_U_YAW = 1 << 7
 SAT_GAMMA_FLOOR = 1 << 8  # T_c below gamma_floor with torque asked: torques scaled down
-SAT_RAIL = 1 << 9  # a signal clipped to [0, bias]
-SAT_SLEW = 1 << 10  # a channel slew-limited this tick
+SAT_RAIL = WF.WF_RAIL  # (1 << 9) a signal clipped to [0, bias]
+SAT_SLEW = WF.WF_SLEW  # (1 << 10) a channel slew-limited this tick
 SAT_BIAS = 1 << 11  # bias not at full (ramping or off): drive is not what was asked
 SAT_NONFINITE = 1 << 12  # non-finite command replaced by zero
-SAT_DAC = 1 << 13  # a code clipped to the DAC range
+SAT_DAC = WF.WF_DAC  # (1 << 13) a code clipped to the DAC range
 SAT_ANY = (1 << 14) - 1  # any of them: the controller must not adapt this tick
 
-# ---- parameter array ---------------------------------------------------------------------
-P_DT = 0
-P_NPER = 1  # ticks per wingbeat (integer valued)
-P_VB = 2  # full bias voltage
-P_C_T = 3
-P_C_R = 4
-P_C_P = 5
-P_C_Y = 6
-P_MASS = 7
-P_T_MAX = 8
-P_TAU_MAX_X = 9
-P_TAU_MAX_Y = 10
-P_TAU_MAX_Z = 11
-P_GAMMA_FLOOR = 12
-P_UR_MAX = 13
-P_UP_MAX = 14  # volts
-P_UY_MAX = 15
-P_VAMP_MAX = 16
-P_SLEW_TICK = 17  # volts per tick
-P_BIAS_UP_TICK = 18  # volts per tick
-P_BIAS_DOWN_TICK = 19
-P_SMOOTH = 20  # 0: latch at wingbeat boundaries; else first-order coefficient per tick
-P_GAIN = 21  # amplifier V/V
-P_DAC_LO = 22
-P_DAC_HI = 23
-P_CODE_MAX = 24
-P_LEN = 25
+# ---- parameter array: the waveform's block (drivers.dac.waveform) first ---------------
+P_NPER = WF.WF_NPER  # ticks per wingbeat (integer valued)
+P_VB = WF.WF_VB  # full bias voltage
+P_SLEW_TICK = WF.WF_SLEW_TICK  # volts per tick
+P_GAIN = WF.WF_GAIN  # amplifier V/V
+P_DAC_LO = WF.WF_DAC_LO
+P_DAC_HI = WF.WF_DAC_HI
+P_CODE_MAX = WF.WF_CODE_MAX
+P_DT = WF.WF_LEN
+P_C_T = WF.WF_LEN + 1
+P_C_R = WF.WF_LEN + 2
+P_C_P = WF.WF_LEN + 3
+P_C_Y = WF.WF_LEN + 4
+P_MASS = WF.WF_LEN + 5
+P_T_MAX = WF.WF_LEN + 6
+P_TAU_MAX_X = WF.WF_LEN + 7
+P_TAU_MAX_Y = WF.WF_LEN + 8
+P_TAU_MAX_Z = WF.WF_LEN + 9
+P_GAMMA_FLOOR = WF.WF_LEN + 10
+P_UR_MAX = WF.WF_LEN + 11
+P_UP_MAX = WF.WF_LEN + 12  # volts
+P_UY_MAX = WF.WF_LEN + 13
+P_VAMP_MAX = WF.WF_LEN + 14
+P_BIAS_UP_TICK = WF.WF_LEN + 15  # volts per tick
+P_BIAS_DOWN_TICK = WF.WF_LEN + 16
+P_SMOOTH = WF.WF_LEN + 17  # 0: latch at wingbeat boundaries; else first-order coefficient
+P_LEN = WF.WF_LEN + 18
 
-# ---- state array ----------------------------------------------------------------------------
-S_VAMP = 0  # active waveform parameters
-S_UR = 1
-S_UP = 2
-S_UY = 3
-S_TGT_VAMP = 4  # targets from the latest command
-S_TGT_UR = 5
-S_TGT_UP = 6
-S_TGT_UY = 7
-S_BIAS = 8  # bias level, volts
+# ---- state array: the waveform state's words (drivers.dac.waveform) first -------------
+S_VAMP = WF.WS_ACTIVE  # active waveform parameters
+S_UR = WF.WS_ACTIVE + 1
+S_UP = WF.WS_ACTIVE + 2
+S_UY = WF.WS_ACTIVE + 3
+S_TGT_VAMP = WF.WS_TARGET  # targets from the latest command
+S_TGT_UR = WF.WS_TARGET + 1
+S_TGT_UP = WF.WS_TARGET + 2
+S_TGT_UY = WF.WS_TARGET + 3
+S_BIAS = WF.WS_BIAS  # bias level, volts
 S_V_BIAS = 9  # last output volts per channel (amplifier output)
 S_V_LEFT = 10
 S_V_RIGHT = 11
@@ -263,9 +266,9 @@ class DriveParams:
     def to_array(self) -> np.ndarray:
         """The float64 parameter array indexed by the ``P_*`` constants."""
         p = np.zeros(P_LEN)
+        WF.pack_params(p, self.period_ticks, self.bias_V, self.slew_V_per_s * self.dt,
+                       self.gain, self.dac_range_V, self.dac_bits)
         p[P_DT] = self.dt
-        p[P_NPER] = self.period_ticks
-        p[P_VB] = self.bias_V
         p[P_C_T], p[P_C_R], p[P_C_P], p[P_C_Y] = self.c_T, self.c_r, self.c_p, self.c_y
         p[P_MASS] = self.mass_kg
         p[P_T_MAX] = self.thrust_max
@@ -273,15 +276,11 @@ class DriveParams:
         p[P_GAMMA_FLOOR] = self.gamma_floor
         p[P_UR_MAX], p[P_UP_MAX], p[P_UY_MAX] = self.u_roll_max, self.u_pitch_max_V, self.u_yaw_max
         p[P_VAMP_MAX] = self.amp_max_V
-        p[P_SLEW_TICK] = self.slew_V_per_s * self.dt
         p[P_BIAS_UP_TICK] = self.bias_V / self.bias_ramp_up_s * self.dt
         p[P_BIAS_DOWN_TICK] = self.bias_V / self.bias_ramp_down_s * self.dt
         p[P_SMOOTH] = (
             0.0 if self.update == "wingbeat" else 1.0 - math.exp(-self.dt / self.smooth_tau_s)
         )
-        p[P_GAIN] = self.gain
-        p[P_DAC_LO], p[P_DAC_HI] = self.dac_range_V
-        p[P_CODE_MAX] = float((1 << self.dac_bits) - 1)
         return p
 
     def as_dict(self) -> dict[str, Any]:
@@ -398,61 +397,17 @@ def drive_tick(
     s[S_BIAS] = b
     if b < vb:
         flags |= SAT_BIAS
-    # 4. waveform, scaled by the bias level
-    phi = 2.0 * math.pi * i / n
-    s1 = math.sin(phi)
-    s2 = math.sin(2.0 * phi)
-    scale = b / vb
-    al = s[S_VAMP] * (1.0 + s[S_UR])
-    ar = s[S_VAMP] * (1.0 - s[S_UR])
-    mid = 0.5 * vb + s[S_UP]
-    vl = scale * (mid + al * (s1 + s[S_UY] * s2))
-    vr = scale * (mid + ar * (s1 - s[S_UY] * s2))
-    # 5. slew limit, then rails [0, bias] (rails win)
-    dv = p[P_SLEW_TICK]
-    prev = s[S_V_LEFT]
-    if vl > prev + dv:
-        vl = prev + dv
-        flags |= SAT_SLEW
-    elif vl < prev - dv:
-        vl = prev - dv
-        flags |= SAT_SLEW
-    prev = s[S_V_RIGHT]
-    if vr > prev + dv:
-        vr = prev + dv
-        flags |= SAT_SLEW
-    elif vr < prev - dv:
-        vr = prev - dv
-        flags |= SAT_SLEW
-    if vl > b:
-        vl = b
-        flags |= SAT_RAIL
-    elif vl < 0.0:
-        vl = 0.0
-        flags |= SAT_RAIL
-    if vr > b:
-        vr = b
-        flags |= SAT_RAIL
-    elif vr < 0.0:
-        vr = 0.0
-        flags |= SAT_RAIL
+    # 4.-5. the waveform at phase i scaled by the bias level, slew limit, rails [0, bias],
+    # DAC codes: the one waveform (drivers.dac.waveform), the CAN board's too
+    f, vl, vr, cb, cl, cr = synth_sample(p, i, b, s[S_VAMP], s[S_UR], s[S_UP], s[S_UY],
+                                         s[S_V_LEFT], s[S_V_RIGHT])
     s[S_V_BIAS] = b
     s[S_V_LEFT] = vl
     s[S_V_RIGHT] = vr
     volts[CH_BIAS] = b
     volts[CH_LEFT] = vl
     volts[CH_RIGHT] = vr
-    # DAC codes through the amplifier gain
-    lo = p[P_DAC_LO]
-    span = p[P_DAC_HI] - lo
-    cmax = p[P_CODE_MAX]
-    for ch in range(3):
-        x = math.floor((volts[ch] / p[P_GAIN] - lo) / span * cmax + 0.5)
-        if x > cmax:
-            x = cmax
-            flags |= SAT_DAC
-        elif x < 0.0:
-            x = 0.0
-            flags |= SAT_DAC
-        codes[ch] = np.int64(x)
-    return flags
+    codes[CH_BIAS] = cb
+    codes[CH_LEFT] = cl
+    codes[CH_RIGHT] = cr
+    return flags | f

@@ -11,6 +11,7 @@ import pytest
 
 from drivers.dac import can_protocol as P
 from drivers.dac import ring
+from firmware_sim import can_board as cb
 from firmware_sim.can_board import CanBoard
 from hil import drive as D
 
@@ -223,7 +224,7 @@ def test_waveform_bit_identical_to_drive_synthesis(rig):
     s = D.init_drive_state()
     s[[D.S_VAMP, D.S_UR, D.S_UP, D.S_UY]] = vals[:4]
     s[D.S_BIAS] = DP.bias_V
-    s[D.S_V_LEFT], s[D.S_V_RIGHT] = board.bs[20], board.bs[21]
+    s[D.S_V_LEFT], s[D.S_V_RIGHT] = board.bs[cb.B_VL], board.bs[cb.B_VR]
     w = np.zeros(4)
     volts, codes = np.zeros(3), np.zeros(3, np.int64)
     k0 = board.k

@@ -44,7 +44,13 @@ H_LAST_TICK = 5  # tick stamp of the newest published sample
 H_ARMED = 6  # 1 while the driver is ACTIVE; consumers output safe codes when 0
 H_REFUSED = 7  # compiled writes refused because the ring was not armed
 H_SAFE_COUNT = 8  # how many times safe() ran (diagnostics)
-HDR = 16  # header words (room to grow)
+# The driver-health word, any backend's: a backend that fails (a bus error, a lost
+# board, a failed hook) sets non-zero error bits here, in its own meaning (the ``can``
+# backend's ERR_* bits, drivers.dac.can_protocol), and clears them only once it has
+# recovered. The tick reads it every tick (the safety supervisor) and latches the cut-off
+# cause ``driver-error`` while it is non-zero; a backend that never fails leaves it 0.
+H_DRIVER_ERROR = 9
+HDR = 16  # header words (room to grow; 10 and 11 are a parameter ring's, drivers.dac.waveform)
 
 S_SEQ = 0
 S_TICK = 1
@@ -163,6 +169,12 @@ def dac_write(buf: np.ndarray, codes: np.ndarray, tick: int) -> int:
     release_fence()
     buf[H_WSEQ] = n + 1
     return n
+
+
+@njit(cache=True)
+def driver_failed(buf: np.ndarray) -> bool:
+    """True when the driver owning ring ``buf`` has set its health word (H_DRIVER_ERROR)."""
+    return buf[H_DRIVER_ERROR] != 0
 
 
 @njit(cache=True)
