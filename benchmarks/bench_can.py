@@ -27,7 +27,8 @@ import numpy as np
 
 from drivers.dac import can_protocol as P
 from drivers.dac import ring
-from drivers.dac.can import CanDac, publish_setpoint
+from drivers.dac.can import CanDac
+from drivers.dac.waveform import publish_params
 from firmware_sim import actuation as X
 from firmware_sim import amplifier as A
 from firmware_sim.can_board import CanBoard
@@ -86,7 +87,7 @@ def step_response(k_step: int, n: int, chunk: int = 10) -> np.ndarray:
             out[0, k] = wr[0]
             D.drive_tick(p, s[1], w, k, 1, volts, codes)
             ring.dac_write(drv.out_buf, codes, k)
-            publish_setpoint(drv.param_buf, s[1], k, raw)
+            publish_params(drv.param_buf, s[1], k, raw)
             r = ring.ring_read(board.out_buf, cursor, got)
             ap, ast, xp, xs = worlds[1]
             A.amp_step(ap, ast, got, 0 if r == -1 else 1, vo)
@@ -131,7 +132,7 @@ def rt_transport(seconds: float, poll_s: float = 2e-4, board_period_s: float = 5
         while k < el / DP.dt:
             s[D.S_VAMP] = 60.0 + (k // 10) % 20
             ring.dac_write(drv.out_buf, codes, k)
-            if publish_setpoint(drv.param_buf, s, k, raw) >= 0:
+            if publish_params(drv.param_buf, s, k, raw) >= 0:
                 pub[k] = time.perf_counter_ns()
             k += 1
         time.sleep(1e-4)
@@ -203,7 +204,7 @@ def cost() -> dict:
         board.step(10)
         t_step += time.perf_counter() - t
         s[D.S_VAMP] = 60.0 + c % 20
-        publish_setpoint(drv.param_buf, s, c * 10 + 9, raw)
+        publish_params(drv.param_buf, s, c * 10 + 9, raw)
         t = time.perf_counter()
         drv.poll()
         t_poll += time.perf_counter() - t

@@ -398,15 +398,17 @@ class CanBoard:
         """Simulation only: bias already at V_b (as lockstep presets the drive's S_BIAS).
 
         ``setpoint`` (V_amp, u_roll, u_pitch, u_yaw, bias), e.g. the prerolled drive's
-        quantised parameters, is taken as already reached, so a flight that starts in the
-        air does not ramp its amplitude up from zero first. Call after ARM.
+        waveform parameters, quantised here as a SETPOINT frame carries them, is taken as
+        already reached, so a flight that starts in the air does not ramp its amplitude
+        up from zero first. Call after ARM.
         """
         self.bs[B_BIAS] = self.bp[WF.WF_VB]
         self.bs[B_CUR + 4] = self.bs[B_TGT + 4] = self.bp[WF.WF_VB]
         self.bs[B_VL] = self.bs[B_VR] = 0.5 * self.bp[WF.WF_VB]
         if setpoint is not None:
+            values = P.setpoint_values([P.quantize(i, float(x)) for i, x in enumerate(setpoint)])
             for i in range(5):
-                self.bs[B_CUR + i] = self.bs[B_TGT + i] = float(setpoint[i])
+                self.bs[B_CUR + i] = self.bs[B_TGT + i] = values[i]
             self.bs[B_REMAIN] = 0.0
             self.bs[B_SINCE] = 0.0
             self.bs[B_BIAS] = self.bs[B_CUR + 4]
@@ -591,8 +593,13 @@ class CanBoard:
         self._thread = threading.Thread(target=run_bus, name="can-board-bus", daemon=True)
         self._thread.start()
 
-    def warm(self) -> None:
-        """Compile (or load from the cache) the real-time loop before any clock starts."""
+    def warm(self, realtime: bool = True) -> None:
+        """Compile (or load from the cache) the synthesis, and with ``realtime`` the
+        real-time loop, before any clock starts."""
+        board_synth(self.bp, self.bs.copy(), 0, ring.new_ring(3, 4, [0, 0, 0]),
+                    self._codes.copy())
+        if not realtime:
+            return
         stop = np.zeros(MB_N)
         stop[MB_STOP] = 1.0
         board_rt_loop(self.bp, self.bs.copy(), ring.new_ring(3, 4, [0, 0, 0]),

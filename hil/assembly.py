@@ -12,7 +12,7 @@ from __future__ import annotations
 import numpy as np
 
 from drivers.dac import ring as dac_ring
-from drivers.dac.can_protocol import N_RAW, new_param_ring
+from drivers.dac.waveform import N_PARAMS, new_param_ring
 from drivers.mocap import vicon_wire
 from firmware_sim.actuation import actuation_params_from_config, init_actuation_state
 from firmware_sim.amplifier import amplifier_params_from_config, init_amplifier_state
@@ -57,8 +57,9 @@ def build_runtime(cfg: dict, flight: Flight, estimates: dict | None, ring: np.nd
                   pring: np.ndarray | None = None, duration_s: float | None = None) -> dict:
     """The target side at t = 0: airborne at the first waypoint, level, trimmed to hover.
 
-    ``ring`` is the DAC driver's output ring the tick writes; ``pring`` its setpoint ring
-    if it has one (the ``can`` backend's ``param_buf``), else a ring that never publishes.
+    ``ring`` is the DAC driver's output ring the tick writes; ``pring`` its parameter
+    ring if it has one (``DacDriver.param_buf``: a backend whose board synthesises the
+    waveform itself), else a ring that never publishes.
     """
     dt = cfg["sim"]["dt_s"]
     vic = cfg["vicon"]
@@ -89,7 +90,7 @@ def build_runtime(cfg: dict, flight: Flight, estimates: dict | None, ring: np.nd
         k_start=0,
         dp=drive.to_array(), dstate=init_drive_state(), volts=np.zeros(3),
         codes=np.zeros(3, np.int64), ring=ring,
-        pring=new_param_ring(0) if pring is None else pring, praw=np.zeros(N_RAW, np.int64),
+        pring=new_param_ring(0) if pring is None else pring, praw=np.zeros(N_PARAMS, np.int64),
     )
     if r["mode"] == MODE_VOLTS and not ground:
         # simulation-only airborne start: bias already up, the waveform flapping at hover

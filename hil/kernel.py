@@ -23,7 +23,6 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-from drivers.dac.can_protocol import publish_setpoint
 from drivers.dac.ring import (
     READ_DISARMED,
     READ_EMPTY,
@@ -32,6 +31,7 @@ from drivers.dac.ring import (
     ring_read,
     write_safe,
 )
+from drivers.dac.waveform import publish_params
 from drivers.mocap.vicon_wire import ACCEPTED, ST_LAST_FRAME, parse_datagram
 from firmware_sim.actuation import actuation_step
 from firmware_sim.amplifier import amp_step
@@ -176,11 +176,12 @@ def runtime_tick(k: int, dt: float, pose_new: bool, pose: np.ndarray, rt: np.nda
     is seen), the state checks after the controller, the drive's own outputs last; a
     cut-off in any of them makes this very tick write the safe codes.
 
-    ``pring``/``praw``: the backend's setpoint ring and an int64[5] scratch
-    (``drivers.dac.can_protocol``): while not cut off, the drive's waveform parameters
-    are published into it every ``pring[H_PUB_EVERY]`` ticks (the ``can`` backend's
-    drain sends them). Other backends hand in ``new_param_ring(0)``, which publishes
-    nothing; omitted (None), the call is compiled out.
+    ``pring``/``praw``: the backend's parameter ring (``DacDriver.param_buf``) and an
+    int64[5] scratch (``drivers.dac.waveform``): while not cut off, the drive's waveform
+    parameters are published into it every ``pring[H_PUB_EVERY]`` ticks, for a backend
+    whose board synthesises the waveform itself (its drain sends them). Backends that
+    take samples hand in ``new_param_ring(0)``, which publishes nothing; omitted
+    (None), the call is compiled out.
     """
     if pose_new:
         ss[SS_LAST_POSE_TICK] = k
@@ -207,7 +208,7 @@ def runtime_tick(k: int, dt: float, pose_new: bool, pose: np.ndarray, rt: np.nda
             if dac_write(ring, codes, k) < 0:
                 rt[RT_DAC_REFUSED] += 1
             if pring is not None:
-                publish_setpoint(pring, dstate, k, praw)
+                publish_params(pring, dstate, k, praw)
         else:
             write_safe(ring, k)
     log_row(row, t, px_log, est, ref, wrench, cs, diag, sat | int(rt[RT_DRIVE_SAT]) << 2,

@@ -5,14 +5,16 @@ advanced by dt each tick, the Vicon emulator on its own seeded schedule, the sam
 compiled runtime tick as the real-time rig. Same config + seed + initial estimates
 give a bit-identical log (compare ``digest``).
 
-With ``dac.backend = "can"`` the DAC codes reach the world through the CAN amplifier
-board's simulation (``firmware_sim.can_board``) on a python-can ``virtual`` bus of its
-own: the kernel publishes the waveform parameters into the driver's setpoint ring, the
-driver's drain (``CanDac.poll``) sends the newest one every 1 ms, the board validates
-it, synthesises the 10 kHz waveform and writes its own ring, which the world reads.
-That stays deterministic: no threads; per tick the board synthesises the sample of
-that tick and then the kernel runs it (the world samples the newest DAC sample each
-tick, so the board must not run ahead of it), and the drain runs between 1 ms chunks.
+With a backend whose hardware is a board of its own (``DacDriver.sim_board``; the
+``can`` backend: ``dac.backend = "can"``) the DAC codes reach the world through that
+board's simulation (``firmware_sim.can_board``, on a python-can ``virtual`` bus of its
+own): the kernel publishes the waveform parameters into the driver's parameter ring,
+the driver's drain (``poll``) sends the newest one every ``every_ticks`` (1 ms), the
+board validates it, synthesises the 10 kHz waveform and writes its own ring, which the
+world reads. That stays deterministic: no threads; per tick the board synthesises the
+sample of that tick and then the kernel runs it (the world samples the newest DAC
+sample each tick, so the board must not run ahead of it), and the drain runs between
+chunks (``run_with_board``).
 """
 
 from __future__ import annotations
@@ -28,14 +30,14 @@ import numpy as np
 
 from drivers.dac import registry as dac_registry
 from drivers.dac import ring as dac_ring
-from drivers.dac.base import DacCapabilities
+from drivers.dac.loopback import LoopbackDac
 from drivers.mocap import vicon_wire
 from firmware_sim.plant import RobotUnknowns, unknowns_from_config
 from firmware_sim.rng import new_stream
 from firmware_sim.vicon_emulator import stats_dict
 from hil import flightlog
 from hil.assembly import build_runtime, build_world
-from hil.can_rig import board_airborne, open_can
+from hil.can_rig import board_airborne, open_with_board
 from hil.control.layout import estimates_dict
 from hil.drive import DriveParams
 from hil.faults import (
@@ -74,31 +76,28 @@ class FlightResult:
 
 
 def open_dac(cfg: dict):
-    """The configured DAC driver (configured, armed) and the ring the world reads.
+    """The configured DAC driver (configured, armed), the ring the world reads, the board.
 
-    For ``can`` the world reads the simulated board's ring; the board is
-    ``driver.sim_board`` (lockstep: no threads, see ``run_can``).
+    A backend with a simulated board (``DacDriver.sim_board``): the world reads the
+    board's ring (lockstep: no threads, see ``run_with_board``); else the driver's own
+    endpoint, or a silent ring for a dry-run backend. The board is None without one.
     """
-    caps = DacCapabilities.from_section(cfg["dac"])
-    if cfg["dac"]["backend"] == "can":
-        if cfg["sim"]["actuators"] != "volts":
-            raise ValueError('dac.backend "can" drives the voltage path: needs '
-                             'sim.actuators = "volts"')
-        drv, board = open_can(cfg, threaded=False)
-        drv.configure()
-        DriveParams.from_config(cfg).check_dac(drv.capabilities)
-        drv.arm()
-        drv.sim_board = board
-        return drv, board.out_buf
-    drv = dac_registry.create(cfg["dac"]["backend"], capabilities=caps,
-                              n_slots=int(cfg["dac"]["ring_slots"]))
+    cls = dac_registry.driver_class(cfg["dac"]["backend"])
+    cls.check_config(cfg)
+    board = None
+    if cls.sim_board is not None:
+        drv, board = open_with_board(cfg, threaded=False)
+        world_ring = board.out_buf
+    else:
+        drv = cls.from_config(cfg)
+        caps = drv.capabilities
+        endpoint = getattr(drv, "endpoint", None)
+        world_ring = endpoint.buf if endpoint is not None else dac_ring.new_ring(
+            caps.channels, 4, caps.safe_codes)  # a dry-run backend: nothing reaches the world
     drv.configure()
     DriveParams.from_config(cfg).check_dac(drv.capabilities)
     drv.arm()
-    endpoint = getattr(drv, "endpoint", None)
-    world_ring = endpoint.buf if endpoint is not None else dac_ring.new_ring(
-        caps.channels, 4, caps.safe_codes)  # a dry-run backend: nothing reaches the world
-    return drv, world_ring
+    return drv, world_ring, board
 
 
 def build(cfg: dict, flight: Flight, unknowns: RobotUnknowns, estimates: dict | None,
@@ -107,16 +106,15 @@ def build(cfg: dict, flight: Flight, unknowns: RobotUnknowns, estimates: dict | 
 
     ``injections`` are ``--inject FAULT@T_S`` specs (hil.faults).
     """
-    drv, world_ring = open_dac(cfg)
-    board = getattr(drv, "sim_board", None)
+    drv, world_ring, board = open_dac(cfg)
     try:
-        a = build_runtime(cfg, flight, estimates, drv.out_buf, getattr(drv, "param_buf", None),
+        a = build_runtime(cfg, flight, estimates, drv.out_buf, drv.param_buf,
                           duration_s=duration_s)
         a.update(build_world(cfg, flight, unknowns, estimates, world_ring))
         if board is not None:
             board_airborne(board, a["dstate"], drv.param_buf)
     except BaseException:
-        close_dac(drv)
+        close_dac(drv, board)
         raise
     dt = cfg["sim"]["dt_s"]
     sf = cfg["safety"]
@@ -134,11 +132,10 @@ def build(cfg: dict, flight: Flight, unknowns: RobotUnknowns, estimates: dict | 
     return a
 
 
-def close_dac(drv) -> None:
+def close_dac(drv, board=None) -> None:
     """Outputs safe, the driver closed, then its simulated board (if any)."""
     drv.safe()
     drv.close()
-    board = getattr(drv, "sim_board", None)
     if board is not None:
         board.close()
 
@@ -153,8 +150,8 @@ def run(a: dict, k0: int, n: int, log: np.ndarray) -> int:
 
     Split at every injected SIGINT/SIGTERM onset: the real signal is sent to this
     process with the kill-word handler installed, as an operator's Ctrl-C would be.
-    Returns the log rows written. (The ``can`` backend's flights go through
-    ``run_can``, which calls this one tick at a time.)
+    Returns the log rows written. (Flights through a simulated board go through
+    ``run_with_board``, which calls this one tick at a time.)
     """
     onsets = [(t, c) for t, c in signal_onsets(a["sched"]) if k0 <= t < k0 + n]
     if not onsets:
@@ -171,14 +168,14 @@ def run(a: dict, k0: int, n: int, log: np.ndarray) -> int:
         restore()
 
 
-def run_can(a: dict, k0: int, n: int, log: np.ndarray,
-            chunk_hook: Callable[[dict, int], None] | None = None) -> int:
-    """Lockstep through the CAN board: ``n`` ticks from ``k0``.
+def run_with_board(a: dict, k0: int, n: int, log: np.ndarray,
+                   chunk_hook: Callable[[dict, int], None] | None = None) -> int:
+    """Lockstep through the backend's simulated board: ``n`` ticks from ``k0``.
 
-    Per tick: the board takes what is on the bus and synthesises that tick's sample,
+    Per tick: the board takes what is on its link and synthesises that tick's sample,
     then the kernel runs the tick (the world reads the board's ring); after every
-    setpoint period (``can.rate_hz``: 10 ticks = 1 ms by default) the driver's drain
-    polls (board frames in, the newest setpoint out).
+    ``driver.every_ticks`` (``can``: the setpoint period, ``can.rate_hz``, 10 ticks =
+    1 ms by default) the driver's drain polls (board frames in, the newest setpoint out).
     So a setpoint the tick publishes at the end of a chunk reaches the board at the
     start of the next one. ``chunk_hook(a, k)`` runs before each chunk (tests use it to
     put error frames on the bus). Stops early when the kernel is done (log full, or
@@ -207,7 +204,7 @@ def warm_up(cfg: dict, flight: Flight) -> float:
         for actuators in ("wrench", "volts"):
             # the kernel's types do not depend on the backend: compile on loopback
             c = {**cfg, "sim": {**cfg["sim"], "actuators": actuators},
-                 "dac": {**cfg["dac"], "backend": "loopback"}}
+                 "dac": {**cfg["dac"], "backend": LoopbackDac.name}}
             a = build(c, flight, unknowns_from_config(c), None)
             run(a, 0, 2, np.zeros((2, flightlog.LOG_N)))
             a["driver"].close()
@@ -240,7 +237,8 @@ def fly(cfg: dict, flight: Flight, estimates: dict | None = None,
         chunk_hook: Callable[[dict, int], None] | None = None) -> FlightResult:
     """Fly one lockstep flight; ``estimates`` are the initial adaptive estimates (or None).
 
-    ``chunk_hook``: with the ``can`` backend, called before every 1 ms chunk (``run_can``).
+    ``chunk_hook``: through a simulated board (the ``can`` backend), called before every
+    drain period's chunk (``run_with_board``).
     """
     jit_s = warm_up(cfg, flight)
     unknowns = unknowns_from_config(cfg)
@@ -252,15 +250,15 @@ def fly(cfg: dict, flight: Flight, estimates: dict | None = None,
     t0 = time.perf_counter()
     try:
         if a["board"] is not None:
-            done = run_can(a, 0, n, log, chunk_hook)
+            done = run_with_board(a, 0, n, log, chunk_hook)
         else:
             done = run(a, 0, n, log)
     finally:
-        can_counters = None
+        link = None
         if a["board"] is not None:
             a["driver"].poll()  # the board's last frames (a fault it reported)
-            can_counters = {"driver": a["driver"].counters(), "board": a["board"].counters()}
-        close_dac(a["driver"])
+            link = {"driver": a["driver"].counters(), "board": a["board"].counters()}
+        close_dac(a["driver"], a["board"])
     wall = time.perf_counter() - t0
     rows = log[:done]
     window = eval_window(flight, sim_s)
@@ -312,6 +310,6 @@ def fly(cfg: dict, flight: Flight, estimates: dict | None = None,
         "world_outputs_safe": world_safe,
         "dac": cfg["dac"]["backend"],
     }
-    if can_counters is not None:
-        summary["can"] = can_counters
+    if link is not None:  # the driver-board link's counters, under the backend's name
+        summary[a["driver"].name] = link
     return FlightResult(rows=rows, summary=summary)

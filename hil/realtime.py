@@ -37,6 +37,7 @@ import numpy as np
 
 from drivers.dac import registry as dac_registry
 from drivers.dac.base import DacCapabilities
+from drivers.dac.loopback import LoopbackDac, LoopbackEndpoint
 from firmware_sim.plant import unknowns_from_config
 from firmware_sim.world import (
     SEND_TAB,
@@ -55,6 +56,7 @@ from firmware_sim.world import (
 )
 from hil import flightlog
 from hil.assembly import build_runtime
+from hil.can_rig import board_airborne, open_with_board
 from hil.control.layout import estimates_dict
 from hil.faults import (
     FAULT_KIND,
@@ -245,31 +247,24 @@ def fly_realtime(cfg: dict, flight: Flight, estimates: dict | None = None,
     jit_s = warm_up(cfg, flight)
 
     caps = DacCapabilities.from_section(cfg["dac"])
-    board = None  # the simulated CAN amplifier board (dac.backend "can", loopback world)
-    if cfg["dac"]["backend"] == "can":
-        # threaded drain; with the loopback world the board runs in this process on its
-        # own thread and its outputs go to the world process through a loopback endpoint
-        from drivers.dac.can import CanDac
-        from drivers.dac.loopback import LoopbackEndpoint
-        from hil.can_rig import board_airborne, open_can
-
-        if world == "loopback":
-            world_ep = LoopbackEndpoint.create(n_channels=caps.channels,
-                                               n_slots=int(cfg["dac"]["ring_slots"]),
-                                               safe_codes=list(caps.safe_codes))
-            drv, board = open_can(cfg, threaded=True, out=world_ep)
-        else:
-            world_ep = None
-            drv = CanDac.from_config(cfg, threaded=True)
-    else:
-        backend = cfg["dac"]["backend"] if world == "none" else "loopback"
-        kwargs = {"shared": True} if backend == "loopback" else {}
-        drv = dac_registry.create(backend, capabilities=caps,
-                                  n_slots=int(cfg["dac"]["ring_slots"]), **kwargs)
-        world_ep = getattr(drv, "endpoint", None)
+    backend = dac_registry.driver_class(cfg["dac"]["backend"])
+    backend.check_config(cfg)
+    board = None  # the backend's simulated board (DacDriver.sim_board), loopback world
+    if world == "loopback" and backend.sim_board is not None:
+        # threaded drain; the board runs in this process on its own thread and its
+        # outputs go to the world process through a loopback endpoint
+        world_ep = LoopbackEndpoint.create(n_channels=caps.channels,
+                                           n_slots=int(cfg["dac"]["ring_slots"]),
+                                           safe_codes=list(caps.safe_codes))
+        drv, board = open_with_board(cfg, threaded=True, out=world_ep)
+    elif world == "loopback":  # the world process reads the ring: in shared memory
+        drv = LoopbackDac.from_config(cfg, shared=True)
+        world_ep = drv.endpoint
+    else:  # real hardware: the configured backend (its drain on its own thread)
+        drv = backend.from_config(cfg)
+        world_ep = None
     drv.configure()
-    r = build_runtime(cfg, flight, estimates, drv.out_buf, getattr(drv, "param_buf", None),
-                      duration_s=sim_s)
+    r = build_runtime(cfg, flight, estimates, drv.out_buf, drv.param_buf, duration_s=sim_s)
     r["si"] = safety_inputs()
     r["drive"].check_dac(drv.capabilities)
     vic = cfg["vicon"]
@@ -410,9 +405,9 @@ def fly_realtime(cfg: dict, flight: Flight, estimates: dict | None = None,
         if spec_file:
             with contextlib.suppress(OSError):
                 os.unlink(spec_file)
-        can_counters = None
+        link = None
         if board is not None:
-            can_counters = {"driver": drv.counters(), "board": board.counters()}
+            link = {"driver": drv.counters(), "board": board.counters()}
         drv.close()
         if board is not None:  # after the driver: its DISARM reached the board first
             board.close()
@@ -441,8 +436,8 @@ def fly_realtime(cfg: dict, flight: Flight, estimates: dict | None = None,
     summary = _summary(cfg, flight, r, rows, truth_np, ctl, hists, ov, setup_report, jit_s,
                        wall, sim_s, safe_check, world_counts, loop_result, estimates, plan)
     summary["dac"] = cfg["dac"]["backend"]
-    if can_counters is not None:
-        summary["can"] = can_counters
+    if link is not None:  # the driver-board link's counters, under the backend's name
+        summary[drv.name] = link
     n_rec, n_ev = int(ctl[CTL_N_REC]), int(ctl[CTL_N_EV])
     summary["pose_to_drive_us"] = pose_to_drive(rec["frame"][:n_rec], rec["dac_ns"][:n_rec],
                                                 send_np)

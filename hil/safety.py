@@ -32,7 +32,7 @@ from typing import Any
 import numpy as np
 from numba import njit
 
-from drivers.dac.can_protocol import H_ERROR as CAN_H_ERROR
+from drivers.dac.ring import H_DRIVER_ERROR
 from hil.drive import (
     SAT_DAC,
     SAT_GAMMA_FLOOR,
@@ -68,12 +68,10 @@ CAUSE_NAMES = ("none", "stale-pose", "geofence", "tilt", "rate", "non-finite",
                "actuator-limit", "overload", "max-flight-time", "kill", "driver-error",
                "tracking-error")
 
-# The DAC ring's driver-error header word (word 9; ring.py uses 0..8, HDR = 16): a backend
-# that fails a write sets non-zero error bits there and clears them only once it has
-# recovered; the tick latches CAUSE_DRIVER_ERROR while it is non-zero. The CAN backend
-# defines it (can_protocol.H_ERROR); backends that never fail leave it 0. Should move to
-# drivers/dac/ring.py as a backend-agnostic header word (same value).
-H_DRIVER_ERROR = CAN_H_ERROR
+# ``ring[H_DRIVER_ERROR]`` (drivers.dac.ring) is the DAC ring's driver-health word, any
+# backend's: a backend that fails sets non-zero error bits there (their meaning is the
+# backend's) and clears them only once it has recovered; the tick latches
+# CAUSE_DRIVER_ERROR while it is non-zero. Backends that never fail leave it 0.
 
 # Kill word values (``si[SI_KILL]``): who asked. Any non-zero value cuts off; the value
 # is kept as the cut-off's detail so the report says which exit path fired.

@@ -25,7 +25,8 @@ import numpy as np
 
 from drivers.dac import can_protocol as P
 from drivers.dac import ring
-from drivers.dac.can import CanDac, publish_setpoint
+from drivers.dac.can import CanDac
+from drivers.dac.waveform import publish_params
 from firmware_sim import actuation as X
 from firmware_sim import amplifier as A
 from firmware_sim.can_board import CanBoard
@@ -95,7 +96,7 @@ def fly_both(wfun, n_chunks: int, chunk: int = 10):
                 # CAN: the kernel writes its ring and publishes the setpoint ...
                 D.drive_tick(p, s_can, w, k, 1, volts, codes)
                 ring.dac_write(drv.out_buf, codes, k)
-                publish_setpoint(drv.param_buf, s_can, k, raw)
+                publish_params(drv.param_buf, s_can, k, raw)
                 # ... and the world reads the board's ring exactly as world_actuators does
                 r = ring.ring_read(board.out_buf, cursor, got)
                 ap, ast, xp, xs = w_can

@@ -13,7 +13,9 @@ from numba import njit
 from drivers.dac import can_protocol as P
 from drivers.dac import registry, ring
 from drivers.dac.base import DacCapabilities, LifecycleState
-from drivers.dac.can import CAN_ERR_BUSOFF, CanDac, driver_failed, publish_setpoint
+from drivers.dac.can import CAN_ERR_BUSOFF, CanDac
+from drivers.dac.ring import driver_failed
+from drivers.dac.waveform import publish_params
 from firmware_sim.can_board import CanBoard
 from hil import drive as D
 from hil.estimator import ES_N, ES_R
@@ -75,7 +77,7 @@ class Rig:
         for _ in range(10):
             D.drive_tick(self.p, self.s, w, self.k, armed, self.volts, self.codes)
             ring.dac_write(self.drv.out_buf, self.codes, self.k)
-            publish_setpoint(self.drv.param_buf, self.s, self.k, self.raw)
+            publish_params(self.drv.param_buf, self.s, self.k, self.raw)
             self.k += 1
         self.drv.poll()
 
@@ -155,7 +157,7 @@ def test_transmit_buffer_full_goes_to_error():
             for _ in range(10):
                 D.drive_tick(r.p, r.s, HOVER, r.k, 1, r.volts, r.codes)
                 ring.dac_write(r.drv.out_buf, r.codes, r.k)
-                publish_setpoint(r.drv.param_buf, r.s, r.k, r.raw)
+                publish_params(r.drv.param_buf, r.s, r.k, r.raw)
                 r.k += 1
             r.drv.poll()
             if r.drv.state is S.ERROR:
@@ -257,7 +259,7 @@ def test_threaded_drain_against_threaded_board():
             while k < el / DP.dt:
                 D.drive_tick(p, s, HOVER, k, 1, volts, codes)
                 ring.dac_write(drv.out_buf, codes, k)
-                publish_setpoint(drv.param_buf, s, k, raw)
+                publish_params(drv.param_buf, s, k, raw)
                 k += 1
             time.sleep(2e-4)
         assert drv.state is S.ACTIVE and drv.error == 0, drv.last_error

@@ -20,9 +20,9 @@ import can
 import numpy as np
 import pytest
 
-from drivers.dac import can_protocol as P
 from drivers.dac import registry
 from drivers.dac.can import CAN_ERR_ACK, CAN_ERR_BUSOFF, DEFAULTS
+from drivers.dac.waveform import H_PUB_EVERY
 from hil import flightlog
 from hil.cli.run import main as run_main
 from hil.cli.sim import main as sim_main
@@ -117,7 +117,7 @@ def test_board_watchdog_fault_mid_flight_is_a_driver_error():
 
     def silence(a, k):  # from k_stop on the tick publishes nothing for the drain to send
         if k == k_stop:
-            a["driver"].param_buf[P.H_PUB_EVERY] = 0
+            a["driver"].param_buf[H_PUB_EVERY] = 0
 
     res = fly(cfg, load_flight("hover"), None, duration_s=1.0, chunk_hook=silence)
     c = res.summary["cutoff"]

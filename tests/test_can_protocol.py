@@ -102,34 +102,18 @@ def test_physical_encoding_agrees_with_cantools_scaling():
     assert P.pack_setpoint(5, raw) == cantools_frame(SETPOINT, {"SEQ": 5, **vals}, scaling=True)
 
 
-def test_compiled_publisher_quantizes_like_python():
-    pr = P.new_param_ring(every=10)
-    pr[ring.H_ARMED] = 1
-    raw = np.zeros(P.N_RAW, np.int64)
+def test_drain_encoder_quantizes_like_python():
+    # the tick publishes the waveform's parameters exactly (drivers.dac.waveform); the
+    # drain encodes them to SETPOINT fields: as quantize, with non-finite -> 0
     rnd = np.random.default_rng(4)
-    cur = ring.new_cursor()
-    got = np.zeros(P.N_RAW, np.int64)
-    for k in range(2000):
-        s = np.zeros(12)
-        s[[0, 1, 2, 3, 8]] = rnd.uniform([-1, -0.4, -25, -0.15, -5], [170, 0.4, 25, 0.15, 330])
-        seq = P.publish_setpoint(pr, s, k, raw)
-        if k % 10 != 9:
-            assert seq == -1
-            continue
-        assert ring.ring_read(pr, cur, got) == k
-        want = [P.quantize(i, s[j]) for i, j in enumerate((0, 1, 2, 3, 8))]
-        assert list(got) == want
-    s = np.full(12, np.nan)
-    assert P.publish_setpoint(pr, s, 9, raw) >= 0 and list(raw) == [0] * 5  # non-finite -> 0
-    pr[ring.H_ARMED] = 0
-    refused = pr[ring.H_REFUSED]
-    assert P.publish_setpoint(pr, s, 19, raw) == -1 and pr[ring.H_REFUSED] == refused + 1
-    dummy = P.new_param_ring(0)  # other backends: never publishes
-    dummy[ring.H_ARMED] = 1
-    assert all(P.publish_setpoint(dummy, s, k, raw) == -1 for k in range(30))
-    assert not P.driver_failed(dummy)
-    dummy[P.H_ERROR] = P.ERR_BUS_OFF
-    assert P.driver_failed(dummy)
+    raw = np.zeros(P.N_RAW, np.int64)
+    for _ in range(2000):
+        v = rnd.uniform([-1, -0.4, -25, -0.15, -5], [170, 0.4, 25, 0.15, 330])
+        P.encode_setpoint(v, raw)
+        assert list(raw) == [P.quantize(i, float(v[i])) for i in range(P.N_RAW)]
+    P.encode_setpoint(np.full(P.N_RAW, np.nan), raw)
+    assert list(raw) == [0] * P.N_RAW
+    assert P.H_ERROR == ring.H_DRIVER_ERROR  # CAN's error bits live in the health word
 
 
 def test_quantize_is_monotone_at_the_limits():

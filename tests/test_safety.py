@@ -219,7 +219,8 @@ def test_kill_latches_in_the_same_tick_and_persists_until_cleared():
 def test_driver_error_word_latches_and_persists_until_backend_clears():
     from drivers.dac import can_protocol
 
-    assert S.H_DRIVER_ERROR == can_protocol.H_ERROR == 9 and S.H_DRIVER_ERROR < R.HDR
+    # the ring's backend-agnostic health word; CAN names it H_ERROR (its ERR_* bits)
+    assert S.H_DRIVER_ERROR == R.H_DRIVER_ERROR == can_protocol.H_ERROR == 9 < R.HDR
     used = {v for n, v in vars(R).items() if n.startswith("H_") and n != "H_DRIVER_ERROR"}
     assert S.H_DRIVER_ERROR not in used and max(used) == S.H_DRIVER_ERROR - 1
     ring = R.new_ring(3, 4, [0, 0, 0])

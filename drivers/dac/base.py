@@ -34,6 +34,27 @@ the drive synthesis: 0 = bias, 1 = left signal, 2 = right signal.
 
 Hooks a backend overrides (all optional): ``_on_configure``, ``_on_arm``,
 ``_on_safe`` (must be signal-safe: bounded, no locks), ``_on_close``.
+
+What a backend declares, so that nothing outside the registry branches on its name
+(the rig, the executives and the CLIs ask these instead):
+
+- ``needs_voltage_path``: the backend only makes sense with drive synthesis
+  (``sim.actuators = "volts"``); :meth:`check_config` refuses other combinations with
+  the config key to change, as does a backend's own override (the ``can`` backend's
+  interface);
+- ``param_buf``: a backend whose hardware synthesises the waveform itself takes the
+  waveform's parameters, not samples: the tick publishes them into this second ring
+  (``drivers.dac.waveform``; None for backends that take samples), and the backend's
+  Python side (``poll``, every ``every_ticks`` ticks when the executive drives it, as
+  lockstep does) sends them on. The ring's driver-health word
+  (``drivers.dac.ring.H_DRIVER_ERROR``) is how any backend tells the tick it failed;
+- ``sim_board``: ``"module:Class"`` of the simulated board that stands in for the
+  backend's hardware in simulation (resolved by the rig, ``hil.can_rig``, never
+  imported by the driver layer), with :meth:`sim_link` the constructor arguments that
+  connect driver and board (for ``can``: one python-can channel per flight); None
+  when the world reads ``out_buf`` itself, or nothing;
+- :meth:`counters` and :meth:`describe`: the backend's link counters for the flight
+  summary and its one-line human form.
 """
 
 from __future__ import annotations
@@ -58,6 +79,14 @@ class LifecycleState(enum.Enum):
 
 class DriverStateError(RuntimeError):
     """An operation not allowed in the driver's current lifecycle state."""
+
+
+class BackendConfigError(ValueError):
+    """A configuration the backend cannot run, with the dotted key it concerns."""
+
+    def __init__(self, key: str, message: str) -> None:
+        super().__init__(f"config key '{key}': {message}")  # as hil.config.ConfigError
+        self.key = key
 
 
 @dataclass(frozen=True)
@@ -116,6 +145,10 @@ class DacDriver:
     """Base class of every DAC backend; subclasses override the ``_on_*`` hooks."""
 
     name = "base"
+    needs_voltage_path: bool = False
+    param_buf: np.ndarray | None = None
+    sim_board: str | None = None
+    every_ticks: int = 1
 
     def __init__(self, capabilities: DacCapabilities | None = None, n_slots: int = 1024) -> None:
         self.capabilities = capabilities or DacCapabilities()
@@ -124,6 +157,26 @@ class DacDriver:
         self._tick = 0
         self._write_codes = np.zeros(self.capabilities.channels, np.int64)
         self.out_buf = self._allocate_ring(n_slots)
+
+    # -- config --------------------------------------------------------------------
+    @classmethod
+    def from_config(cls, cfg: dict, **overrides) -> DacDriver:
+        """From a full config: ``[dac]`` capabilities and ring size; kwargs on top."""
+        return cls(DacCapabilities.from_section(cfg["dac"]),
+                   n_slots=int(cfg["dac"]["ring_slots"]), **overrides)
+
+    @classmethod
+    def check_config(cls, cfg: dict) -> None:
+        """Refuse a configuration this backend cannot run (:class:`BackendConfigError`)."""
+        if cls.needs_voltage_path and cfg["sim"]["actuators"] != "volts":
+            raise BackendConfigError(
+                "dac.backend", f'"{cls.name}" drives the voltage path; needs '
+                'sim.actuators = "volts"')
+
+    @classmethod
+    def sim_link(cls, cfg: dict) -> dict:
+        """Constructor kwargs shared by this driver and its simulated board (``sim_board``)."""
+        return {}
 
     # -- buffer --------------------------------------------------------------------
     def _allocate_ring(self, n_slots: int) -> np.ndarray:
@@ -255,6 +308,22 @@ class DacDriver:
         base = ring.HDR + n_ch + (n % int(buf[ring.H_NSLOTS])) * ring.slot_words(n_ch)
         out[:] = buf[base + ring.S_CODES : base + ring.S_CODES + n_ch]
         return out
+
+    def poll(self) -> int:
+        """One step of the backend's Python side, when the executive drives it (lockstep).
+
+        Never blocks. The base backends have none: 0.
+        """
+        return 0
+
+    def counters(self) -> dict:
+        """The backend's link counters for the flight summary (none here)."""
+        return {}
+
+    @classmethod
+    def describe(cls, link: dict) -> str | None:
+        """One line for the human flight summary from ``{"driver": .., "board": ..}``."""
+        return None
 
     @property
     def write_count(self) -> int:

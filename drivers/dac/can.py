@@ -7,22 +7,24 @@ drive. The tick never waits on Python:
 
 * the compiled tick keeps writing DAC codes into ``out_buf`` (the base ring; nothing
   drains it here, it is lossy) and, once per tick after ``drive_tick``, calls
-  ``can_protocol.publish_setpoint(param_buf, dstate, k, raw)``, which every
-  ``every_ticks`` ticks quantises the drive state's active parameters into a second
-  small ring ``param_buf`` (same seqlock layout as :mod:`drivers.dac.ring`, 5 raw
-  channels);
+  ``drivers.dac.waveform.publish_params(param_buf, dstate, k, raw)``, which every
+  ``every_ticks`` ticks publishes the drive state's waveform parameters, exactly, into
+  this backend's parameter ring ``param_buf`` (same seqlock layout as
+  :mod:`drivers.dac.ring`, 5 channels) -- the tick knows nothing of CAN;
 * the drain (:meth:`CanDac.poll`, on the backend's own thread in real time, called
-  between kernel chunks in lockstep) reads the newest setpoint, packs it with the hand
-  codec (byte-identical to cantools on ``configs/amp_board.dbc``) and sends one frame
-  with ``timeout=0`` -- it never blocks either; it also reads the board's STATUS
-  heartbeats and FAULT frames and the controller's error frames.
+  between kernel chunks in lockstep) reads the newest parameters, quantises them to the
+  SETPOINT's fields (``can_protocol.encode_setpoint``), packs them with the hand codec
+  (byte-identical to cantools on ``configs/amp_board.dbc``) and sends one frame with
+  ``timeout=0`` -- it never blocks either; it also reads the board's STATUS heartbeats
+  and FAULT frames and the controller's error frames.
 
 Errors: bus-off / tx-timeout / missing ACK error frames, ``tx_error_limit`` failed
 sends in a row (``can.CanOperationError``: transmit buffer full, ENOBUFS, closed bus), a
 failed receive, the board reporting FAULT or disarming itself, or no heartbeat for
-``heartbeat_timeout_s`` while armed set bits in the error word ``H_ERROR`` of both rings
-(read every tick by the compiled ``driver_failed(out_buf)``, so the safety supervisor
-cuts off with cause ``driver-error``), move the driver to ERROR and run ``safe()``.
+``heartbeat_timeout_s`` while armed set ``can_protocol.ERR_*`` bits in the driver-health
+word (``drivers.dac.ring.H_DRIVER_ERROR``) of both rings (read every tick by the safety
+supervisor, as for any backend, so it cuts off with cause ``driver-error``), move the
+driver to ERROR and run ``safe()``.
 Safe state: both rings disarmed, a DISARM command and a zero setpoint (so a board that
 misses the DISARM still drives nothing); a board that hears neither zeroes its outputs
 on its own watchdog within ``watchdog_s``.
@@ -30,6 +32,8 @@ on its own watchdog within ``watchdog_s``.
 
 from __future__ import annotations
 
+import itertools
+import os
 import threading
 import time
 from typing import Any
@@ -39,10 +43,10 @@ import numpy as np
 
 from drivers.dac import can_protocol as P
 from drivers.dac import ring
-from drivers.dac.base import DacCapabilities, DacDriver, LifecycleState
-from drivers.dac.can_protocol import driver_failed, new_param_ring, publish_setpoint
+from drivers.dac.base import BackendConfigError, DacCapabilities, DacDriver, LifecycleState
+from drivers.dac.waveform import PUB_ACTIVE, PUB_TARGET, new_param_ring, param_values
 
-__all__ = ["CanDac", "can_kwargs", "driver_failed", "publish_setpoint", "DEFAULTS"]
+__all__ = ["CanDac", "can_kwargs", "DEFAULTS"]
 
 # the [can] config section (also read by firmware_sim.can_board)
 DEFAULTS: dict[str, Any] = {
@@ -60,6 +64,8 @@ DEFAULTS: dict[str, Any] = {
     "poll_s": 2e-4,  # drain thread period (real time)
 }
 
+_sim_channels = itertools.count()  # sim_link: one virtual channel per simulated flight
+
 # Linux SocketCAN error-frame classes (linux/can/error.h), as python-can reports them
 CAN_ERR_TX_TIMEOUT = 0x001
 CAN_ERR_CRTL = 0x004
@@ -72,7 +78,7 @@ def can_kwargs(cfg: dict[str, Any]) -> dict[str, Any]:
     """Constructor kwargs of :class:`CanDac` from a full config (``[can]``, ``sim.dt_s``).
 
     With the drive's ``smooth`` update rule the setpoints carry the drive's targets and
-    the board's ramp does the smoothing (``can_protocol.publish_setpoint``); with the
+    the board's ramp does the smoothing (``drivers.dac.waveform.publish_params``); with the
     ``wingbeat`` rule the parameters in effect (they change at wingbeat boundaries).
     """
     c = dict(DEFAULTS)
@@ -98,6 +104,8 @@ class CanDac(DacDriver):
     """DAC backend whose hardware is an amplifier board on a CAN bus (protocol in the DBC)."""
 
     name = "can"
+    needs_voltage_path = True  # it carries the drive's waveform parameters
+    sim_board = "firmware_sim.can_board:CanBoard"  # the board's firmware, simulated
 
     def __init__(
         self,
@@ -141,10 +149,12 @@ class CanDac(DacDriver):
                              f"got {setpoint_source!r}")
         self.setpoint_source = setpoint_source
         self.param_buf = new_param_ring(
-            every, source=P.PUB_TARGET if setpoint_source == "target" else P.PUB_ACTIVE)
+            every, source=PUB_TARGET if setpoint_source == "target" else PUB_ACTIVE)
         self._pcursor = ring.new_cursor()
         self._praw = np.zeros(P.N_RAW, np.int64)
         self._newest = np.zeros(P.N_RAW, np.int64)
+        self._newest_values = param_values(self._newest)  # a float64 view of it
+        self._sp_raw = np.zeros(P.N_RAW, np.int64)
         self._sp_seq = 0
         self._cmd_seq = 0
         self._thread: threading.Thread | None = None
@@ -162,6 +172,40 @@ class CanDac(DacDriver):
         caps = DacCapabilities.from_section(cfg["dac"])
         return cls(caps, n_slots=int(cfg["dac"].get("ring_slots", 1024)), **kw)
 
+    @classmethod
+    def check_config(cls, cfg: dict[str, Any]) -> None:
+        """The voltage path (as every parameter backend), and an interface on this machine."""
+        super().check_config(cfg)
+        if cfg.get("can", {}).get("interface") == "udp_multicast":
+            raise BackendConfigError("can.interface", "udp_multicast is not supported (it "
+                                     "leaves this machine); use virtual or socketcan")
+
+    @classmethod
+    def sim_link(cls, cfg: dict[str, Any]) -> dict[str, Any]:
+        """The bus channel of one simulated flight, for driver and board alike.
+
+        On python-can's ``virtual`` interface every bus of a channel name in the process
+        is connected, so each simulated flight gets a channel of its own; a real
+        interface keeps the configured channel.
+        """
+        c = cfg.get("can", {})
+        chan = str(c.get("channel", DEFAULTS["channel"]))
+        if c.get("interface", DEFAULTS["interface"]) == "virtual":
+            chan = f"{chan}-{os.getpid()}-{next(_sim_channels)}"
+        return {"channel": chan}
+
+    @classmethod
+    def describe(cls, link: dict[str, Any]) -> str | None:
+        """The human summary line of a flight's ``{"driver": .., "board": ..}`` counters."""
+        d, b = link["driver"], link.get("board")
+        if b is None:
+            return (f"CAN        {d['sent']} setpoints sent; errors "
+                    f"{', '.join(d['error']) or 'none'}")
+        return (f"CAN        {d['sent']} setpoints sent, board {b['state']}: "
+                f"{b['rx_ok']} ok, {sum(b['rejects'].values())} rejected, "
+                f"{b['watchdog_trips']} watchdog trips; errors "
+                f"{', '.join(d['error']) or 'none'}")
+
     def _reset_counters(self) -> None:
         self.sent = 0  # setpoint frames sent
         self.tx_failed = 0  # sends that raised
@@ -176,17 +220,19 @@ class CanDac(DacDriver):
     # -- observation ---------------------------------------------------------------
     @property
     def error(self) -> int:
-        """The error word (``H_ERROR``): 0 healthy, else ``can_protocol.ERR_*`` bits."""
-        return int(self.out_buf[P.H_ERROR])
+        """The driver-health word: 0 healthy, else ``can_protocol.ERR_*`` bits."""
+        return int(self.out_buf[ring.H_DRIVER_ERROR])
 
     def _now_tick(self) -> int:
         return int(max(self.out_buf[ring.H_LAST_TICK], self.param_buf[ring.H_LAST_TICK]))
 
     # -- hooks ---------------------------------------------------------------------
     def _on_configure(self) -> None:
-        self.out_buf[P.H_ERROR] = 0
-        self.param_buf[P.H_ERROR] = 0
+        self.out_buf[ring.H_DRIVER_ERROR] = 0
+        self.param_buf[ring.H_DRIVER_ERROR] = 0
         self._reset_counters()
+        # the drain's encoder compiled (or loaded from the cache) now, not in its first send
+        P.encode_setpoint(self._newest_values, self._sp_raw)
         if self._bus_arg is not None:
             self.bus = self._bus_arg
         else:
@@ -241,8 +287,8 @@ class CanDac(DacDriver):
         """ERROR -> UNCONFIGURED: stop the drain, release the bus, clear the error word."""
         super().reset()
         self._on_close()
-        self.out_buf[P.H_ERROR] = 0
-        self.param_buf[P.H_ERROR] = 0
+        self.out_buf[ring.H_DRIVER_ERROR] = 0
+        self.param_buf[ring.H_DRIVER_ERROR] = 0
         return self
 
     # -- frames ----------------------------------------------------------------------
@@ -262,8 +308,8 @@ class CanDac(DacDriver):
             self.trace.append((self._sp_seq, tick, time.perf_counter_ns()))
 
     def _set_error(self, code: int) -> None:
-        self.out_buf[P.H_ERROR] |= code
-        self.param_buf[P.H_ERROR] |= code
+        self.out_buf[ring.H_DRIVER_ERROR] |= code
+        self.param_buf[ring.H_DRIVER_ERROR] |= code
 
     def _bus_fault(self, code: int, reason: str) -> None:
         """The error path: error word first (the tick sees it next tick), then ERROR + safe."""
@@ -347,8 +393,9 @@ class CanDac(DacDriver):
                 self._newest[:] = self._praw
             if tick < 0:
                 return 0
+            P.encode_setpoint(self._newest_values, self._sp_raw)
             try:
-                self._send_setpoint(self._newest, tick)
+                self._send_setpoint(self._sp_raw, tick)
             except can.CanOperationError as exc:
                 self.tx_failed += 1
                 self._tx_fail_run += 1

@@ -57,8 +57,7 @@ from pathlib import Path
 import numpy as np
 from numba import njit
 
-from drivers.dac import ring
-from drivers.dac.ring import H_ARMED, dac_write
+from drivers.dac.ring import H_DRIVER_ERROR, driver_failed  # noqa: F401  (driver_failed: re-export)
 
 DBC_PATH = Path(__file__).resolve().parents[2] / "configs" / "amp_board.dbc"
 
@@ -288,16 +287,10 @@ def bus_load(rate_hz: float, frame_bits: int = 135, bitrate: float = 1e6) -> flo
     return rate_hz * frame_bits / bitrate
 
 
-# ---- the compiled side: what the 10 kHz tick calls ---------------------------------------
-# Header words this backend adds to the ring layout of drivers.dac.ring (HDR = 16 leaves
-# words 9..15 free; ring.py uses 0..8). They live in both the code ring (``out_buf``) and
-# the setpoint ring (``param_buf``).
-H_ERROR = 9  # driver error word: 0 healthy, else ERR_* bits (the tick cuts off on != 0)
-H_PUB_EVERY = 10  # setpoint ring: publish every this many ticks (0: never, other backends)
-H_PUB_SRC = 11  # setpoint ring: drive-state word of V_amp (then u_roll, u_pitch, u_yaw) to send
-PUB_ACTIVE = 0  # hil.drive S_VAMP..S_UY: the waveform parameters in effect this tick
-PUB_TARGET = 4  # hil.drive S_TGT_VAMP..S_TGT_UY: the latest command, before the drive's smoothing
-
+# ---- the error word ----------------------------------------------------------------------
+# The backend's error bits go into the rings' driver-health word (drivers.dac.ring
+# H_DRIVER_ERROR, read by the tick for any backend); these are what they mean for CAN.
+H_ERROR = H_DRIVER_ERROR
 ERR_BUS_OFF = 1 << 0  # controller reported bus-off
 ERR_TX = 1 << 1  # transmit failed (buffer full / no buffer space) tx_error_limit times
 ERR_BUS = 1 << 2  # bus error frames, failed receive, bus state ERROR
@@ -332,54 +325,15 @@ def _q(x: float, sc: float, lo: int, hi: int) -> int:
 
 
 @njit(cache=True)
-def publish_setpoint(pring: np.ndarray, s: np.ndarray, k: int, raw: np.ndarray) -> int:
-    """Publish the drive state's waveform parameters every H_PUB_EVERY ticks.
+def encode_setpoint(values: np.ndarray, raw: np.ndarray) -> None:
+    """Raw SETPOINT codes (RAW_* order) of the waveform parameters ``values``.
 
-    Call once per tick right after ``drive_tick`` (``s`` is its state array;
-    S_VAMP, S_UR, S_UP, S_UY, S_BIAS = 0, 1, 2, 3, 8). ``pring[H_PUB_SRC]`` picks the
-    words: PUB_ACTIVE (0) the parameters in effect, PUB_TARGET (4) the command they
-    are smoothed towards (S_TGT_* = 4..7) -- with the drive's ``smooth`` update the
-    board's ramp over one setpoint period then does the smoothing, instead of
-    ramping an already smoothed, sampled value (which adds about a millisecond).
-    Publishes on the last tick of
-    each period (``k % every == every - 1``) so the drain sends the freshest value;
-    ``raw`` is an int64[5] scratch. Returns the ring sequence, or -1 when not due,
-    when ``every`` is 0 (non-CAN backends hand in a dummy ring) or when the ring is
-    disarmed (counted in its H_REFUSED). Never blocks, never allocates.
+    ``values`` are the five parameters as the tick published them into the driver's
+    parameter ring (``drivers.dac.waveform.publish_params``: V_amp, u_roll, u_pitch,
+    u_yaw, bias); like :func:`quantize`, but a non-finite value encodes as 0.
     """
-    every = pring[H_PUB_EVERY]
-    if every <= 0 or k % every != every - 1:
-        return -1
-    if pring[H_ARMED] == 0:
-        return dac_write(pring, raw, k)  # refused and counted
-    o = PUB_TARGET if pring[H_PUB_SRC] == PUB_TARGET else PUB_ACTIVE
-    raw[0] = _q(s[o], _SC0, _LO0, _HI0)
-    raw[1] = _q(s[o + 1], _SC1, _LO1, _HI1)
-    raw[2] = _q(s[o + 2], _SC2, _LO2, _HI2)
-    raw[3] = _q(s[o + 3], _SC3, _LO3, _HI3)
-    raw[4] = _q(s[8], _SC4, _LO4, _HI4)
-    return dac_write(pring, raw, k)
-
-
-@njit(cache=True)
-def driver_failed(buf: np.ndarray) -> bool:
-    """True when the driver owning ring ``buf`` has set its error word (H_ERROR).
-
-    The tick calls it every tick and on True latches cause ``driver-error``; rings of
-    backends that never fail keep the word at 0, so the check is backend-agnostic.
-    """
-    return buf[H_ERROR] != 0
-
-
-def new_param_ring(every: int = 0, n_slots: int = 64, source: int = PUB_ACTIVE) -> np.ndarray:
-    """A setpoint ring (5 raw channels) publishing every ``every`` ticks (0: never).
-
-    Non-CAN backends hand the kernel ``new_param_ring(0)`` so the call is a no-op.
-    ``source``: PUB_ACTIVE or PUB_TARGET (see ``publish_setpoint``).
-    """
-    if source not in (PUB_ACTIVE, PUB_TARGET):
-        raise ValueError(f"setpoint source must be PUB_ACTIVE or PUB_TARGET, got {source}")
-    buf = ring.new_ring(N_RAW, n_slots, [0] * N_RAW)
-    buf[H_PUB_EVERY] = int(every)
-    buf[H_PUB_SRC] = int(source)
-    return buf
+    raw[RAW_VAMP] = _q(values[0], _SC0, _LO0, _HI0)
+    raw[RAW_UR] = _q(values[1], _SC1, _LO1, _HI1)
+    raw[RAW_UP] = _q(values[2], _SC2, _LO2, _HI2)
+    raw[RAW_UY] = _q(values[3], _SC3, _LO3, _HI3)
+    raw[RAW_BIAS] = _q(values[4], _SC4, _LO4, _HI4)

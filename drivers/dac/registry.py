@@ -74,6 +74,15 @@ def driver_class(name: str) -> type[DacDriver]:
     return cls
 
 
+def sim_board_class(name: str) -> type | None:
+    """The simulated board backend ``name`` declares (``DacDriver.sim_board``), or None.
+
+    Imported only here, when a rig asks: the driver layer names its board, never imports it.
+    """
+    target = driver_class(name).sim_board
+    return None if target is None else _load_target(target)
+
+
 def create(name: str, **kwargs: Any) -> DacDriver:
     """Instantiate backend ``name`` (UNCONFIGURED); kwargs go to its constructor."""
     return driver_class(name)(**kwargs)

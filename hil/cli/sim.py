@@ -7,6 +7,7 @@ import json
 import sys
 from pathlib import Path
 
+from drivers.dac import registry as dac_registry
 from drivers.dac.registry import available as dac_backends
 from hil import estimates_store, flightlog
 from hil.config import ConfigError, load_config
@@ -113,12 +114,11 @@ def format_summary(s: dict) -> str:
     lines.append("             tau_o " + " ".join(
         f"{a * 1e6:+.3f} ({b * 1e6:+.3f})"
         for a, b in zip(e["torque_offset_N_m"], t["torque_offset_N_m"], strict=True)) + " uN m")
-    if s.get("can"):
-        d, b = s["can"]["driver"], s["can"]["board"]
-        lines.append(f"  CAN        {d['sent']} setpoints sent, board {b['state']}: "
-                     f"{b['rx_ok']} ok, {sum(b['rejects'].values())} rejected, "
-                     f"{b['watchdog_trips']} watchdog trips; errors "
-                     f"{', '.join(d['error']) or 'none'}")
+    link = s.get(s.get("dac", ""))  # a backend's driver-board link counters, if any
+    if link:
+        line = dac_registry.driver_class(s["dac"]).describe(link)
+        if line:
+            lines.append(f"  {line}")
     lines.append(f"  {s['sim_s']:.2f} s simulated in {s['wall_s']:.3f} s wall "
                  f"(real-time factor {s['rtf']:.0f}), JIT warm-up {s['jit_s']:.2f} s")
     return "\n".join(lines)
@@ -162,13 +162,7 @@ def main(argv: list[str] | None = None) -> int:
         from hil.faults import parse_injections
 
         parse_injections(args.inject, cfg["sim"]["dt_s"], cfg.get("faults"))  # fail early
-        if cfg["dac"]["backend"] == "can":
-            if cfg["sim"]["actuators"] != "volts":
-                raise ConfigError("dac.backend", '"can" drives the voltage path; needs '
-                                  'sim.actuators = "volts"')
-            if cfg["can"]["interface"] == "udp_multicast":
-                raise ConfigError("can.interface", "udp_multicast is not supported (it "
-                                  "leaves this machine); use virtual or socketcan")
+        dac_registry.driver_class(cfg["dac"]["backend"]).check_config(cfg)
         flight = load_flight(args.flight)
         check_feasible(flight, FlightLimits.from_config(cfg))
         if args.duration is not None and not args.duration > 0:
@@ -177,7 +171,7 @@ def main(argv: list[str] | None = None) -> int:
         store = None if args.estimates == "none" else Path(
             args.estimates or estimates_store.default_path())
         initial = estimates_store.load(store, robot) if store else None
-    except (ConfigError, ValueError) as exc:
+    except (ConfigError, ValueError, dac_registry.UnknownDriverError) as exc:
         print(f"hil-sim: error: {exc}", file=sys.stderr)
         return 2
 

@@ -42,6 +42,7 @@ import numpy as np
 
 from drivers.dac import registry as dac_registry
 from drivers.dac.base import DacCapabilities, LifecycleState
+from drivers.dac.loopback import LoopbackDac
 from firmware_sim.plant import unknowns_from_config
 from firmware_sim.world import SEND_TAB, TR_N, WC_MAX_LATE, WC_N, WC_READY, WC_STOP, WC_T0
 from hil import flightlog
@@ -148,11 +149,12 @@ class RigVehicle:
     def start(self, ready_timeout_s: float = 180.0) -> RigVehicle:
         """Warm up, start the world and the loop; returns when the loop is running."""
         cfg = self.cfg
-        caps = DacCapabilities.from_section(cfg["dac"])
-        backend = "loopback" if self.world == "loopback" else cfg["dac"]["backend"]
-        kw = {"shared": True} if backend == "loopback" else {}
-        self.drv = dac_registry.create(backend, capabilities=caps,
-                                       n_slots=int(cfg["dac"]["ring_slots"]), **kw)
+        if self.world == "loopback":  # the world process reads the ring: in shared memory
+            self.drv = LoopbackDac.from_config(cfg, shared=True)
+        else:
+            self.drv = dac_registry.create(
+                cfg["dac"]["backend"], capabilities=DacCapabilities.from_section(cfg["dac"]),
+                n_slots=int(cfg["dac"]["ring_slots"]))
         self.drv.configure()
         pad = self._pad_flight()
         r = build_runtime(cfg, pad, None, self.drv.out_buf)

@@ -85,7 +85,7 @@ def rt_loop(n_ticks: int, period_ns: int, t0_ns: int, strategy: int, margin_ns: 
             ov: np.ndarray, sched: np.ndarray, dt: float, pring=None, praw=None) -> int:
     """Run up to ``n_ticks`` paced ticks; returns the number of log rows written.
 
-    ``pring``/``praw``: the DAC backend's setpoint ring and scratch (see runtime_tick).
+    ``pring``/``praw``: the DAC backend's parameter ring and scratch (see runtime_tick).
 
     Leaves ``after_cut_ticks`` ticks after a cut-off (outputs safe, the bias ramping
     down), then returns. ``sched`` is the fault schedule (hil.faults): the runtime's own
