@@ -2,7 +2,7 @@
 
 The controller's output ``w = (T_c, tau_x, tau_y, tau_z)`` (T_c in m/s^2, torques in
 N m) leaves the runtime as what the hardware takes: the bias and the two signal
-voltages of DRIVE_SIGNALS.md, quantized to DAC codes through the amplifier gain.
+voltages of docs/drive_signals.md, quantized to DAC codes through the amplifier gain.
 
 Per tick (:func:`drive_tick`, compiled, no allocation):
 
@@ -17,7 +17,13 @@ Per tick (:func:`drive_tick`, compiled, no allocation):
    phase comes from the integer tick count, f = 1/(N dt) ~ 120 Hz), scaled by the
    bias level ``b / V_b`` so signals stay inside [0, bias] while the bias ramps up
    on arm and down on disarm or cut-off;
-5. rail clamp [0, bias], per-tick slew limit, then DAC codes.
+5. per-tick slew limit, rail clamp [0, bias], then DAC codes.
+
+Steps 4 and 5 are the waveform itself, ``drivers.dac.waveform.synth_sample``: the one
+function that makes drive samples, which the CAN amplifier board's simulation
+(``firmware_sim.can_board``) calls too. The parameter array starts with its block
+(``P_NPER`` .. ``P_CODE_MAX`` are ``WF_*``), and the state array with the words a
+parameter backend is sent (``S_VAMP`` .. ``S_UY``, ``S_TGT_*``, ``S_BIAS``).
 
 The returned flag word says which clamp acted (``SAT_*`` bits); the controller must
 not adapt while it is non-zero.
