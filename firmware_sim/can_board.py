@@ -11,7 +11,7 @@ What the firmware does (protocol in ``configs/amp_board.dbc`` / ``drivers.dac.ca
   replay and is rejected;
 * RANGE: ``V_amp <= amp_max``, ``|u_roll|``, ``|u_pitch|``, ``|u_yaw|`` within the
   drive's clamps and ``bias <= V_b``, compared in the raw domain (see ``quantize``);
-* synthesises the waveform of DRIVE_SIGNALS.md with exactly ``hil.drive.drive_tick``'s
+* synthesises the waveform of docs/drive_signals.md with exactly ``hil.drive.drive_tick``'s
   maths (phase ``2 pi (k mod N)/N`` from its own sample counter, scaled by bias/V_b,
   per-sample slew limit, rails [0, bias], DAC codes through the amplifier gain); each
   new setpoint is reached linearly over ``interp_ticks`` samples (one setpoint period),

@@ -1,6 +1,6 @@
 """The robot plant: 6-DOF rigid body with thrust lag, the paper's unknowns and wing drag.
 
-Truth, not known to the controller (CONTROLLER.md, "Plant"):
+Truth, not known to the controller (docs/controller.md, "Plant"):
 
     m r''  = m Gamma (z + eps_x x - eps_y y) + m g + F_aero
     Gamma' = gamma (T_c - T_o - Gamma)

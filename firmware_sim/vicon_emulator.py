@@ -150,7 +150,7 @@ def make_emulator(
 ) -> EmulatorState:
     """Build an emulator for the named objects; one-line ValueError on a bad setting.
 
-    Defaults follow VICON_UDP.md: 500 Hz, ~0.15 mm static error (``pos_bias_m``, drawn
+    Defaults follow docs/vicon_udp.md: 500 Hz, ~0.15 mm static error (``pos_bias_m``, drawn
     once per object), < 0.025 mm jitter (``pos_noise_m`` std). Rates are probabilities
     per frame (occlusion: per object, onset of a burst). ``reorder_hold_s`` defaults to
     1.5 frame periods.

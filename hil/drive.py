@@ -2,7 +2,7 @@
 
 The controller's output ``w = (T_c, tau_x, tau_y, tau_z)`` (T_c in m/s^2, torques in
 N m) leaves the runtime as what the hardware takes: the bias and the two signal
-voltages of DRIVE_SIGNALS.md, quantized to DAC codes through the amplifier gain.
+voltages of docs/drive_signals.md, quantized to DAC codes through the amplifier gain.
 
 Per tick (:func:`drive_tick`, compiled, no allocation):
 

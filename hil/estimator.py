@@ -8,7 +8,7 @@ filtered value and its first two derivatives, so acceleration is proper (no
 numeric differentiation of noise) and the same code serves r, r', r'' and
 R, R', R''. The filter is discretised exactly (zero-order hold) at set-up.
 
-From R and R': omega_x = z.y', omega_y = x.z', omega_z = y.x' (CONTROLLER.md),
+From R and R': omega_x = z.y', omega_y = x.z', omega_z = y.x' (docs/controller.md),
 and omega_z' = y'.x' + y.x''.
 
 Estimate layout (float64[ES_N]): r, r', r'', R (row-major, orthonormalised),

@@ -5,7 +5,7 @@ path, the fault at 1.5 s) and reports for each: the detection condition, the cut
 cause, ticks from onset to cut-off (against the closed-form expectation where the
 detection is pure timing), whether the world saw the outputs go safe in time, and for
 the storms that must *not* cut off a healthy flight, the rejects counted and the RMS
-error kept. The README's table is this command's output.
+error kept. The table in docs/safety.md is this command's output.
 """
 
 from __future__ import annotations
@@ -73,7 +73,7 @@ def run_fault_matrix(cfg: dict, progress: Callable[[str], None] | None = None,
 
 
 def format_matrix(res: dict[str, Any]) -> str:
-    """A Markdown table (the README's fault matrix)."""
+    """A Markdown table (the fault matrix of docs/safety.md)."""
     lines = [f"Fault matrix: lockstep {res['flight']}, fault injected at {res['onset_s']} s",
              "",
              "| fault | detection condition | cause | ticks to cut-off (expected) | outcome | ok |",

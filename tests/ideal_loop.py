@@ -1,6 +1,6 @@
 """Test harness: the controller on the noise-free plant, fed the true state.
 
-"Ideal closed loop" of CONTROLLER.md: plant = controller's model (no drag, no
+"Ideal closed loop" of docs/controller.md: plant = controller's model (no drag, no
 noise, no latency), the estimate built from the plant state and its exact
 derivative, so the Lyapunov and regressor identities can be checked.
 """

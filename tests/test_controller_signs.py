@@ -1,4 +1,4 @@
-"""The three tests of CONTROLLER.md that settle the signs the seed's text garbles.
+"""The three tests of docs/controller.md that settle the signs the seed's text garbles.
 
 1. Regressor identity: on the noise-free plant, finite differences of S_Gamma and
    J S_tau match -K S + Y a~ (+ the stated second-order term), and fail with the

@@ -310,7 +310,7 @@ def test_reset_state_accepts_a_restarted_tracker():
 
 # ---- property: never crashes, never accepts a malformed datagram --------------------------------
 def reference_status(data: bytes, bound_m: float, want: bytes) -> tuple[int, tuple | None]:
-    """An independent, plain-struct statement of VICON_UDP.md's format rules."""
+    """An independent, plain-struct statement of docs/vicon_udp.md's format rules."""
     if len(data) < 5:
         return -w.REJ_SHORT, None
     _, count = HDR.unpack_from(data)

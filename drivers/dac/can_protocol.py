@@ -13,7 +13,7 @@ counter, checksum, heartbeat or arbitration headroom), and two samples do not fi
 8 bytes. So the bus carries what the waveform is made of -- (V_amp, u_roll, u_pitch,
 u_yaw, bias target) -- one 8-byte SETPOINT frame at 1 kHz (1,000 x 135 bit = 13.5 %
 worst-case load; heartbeats add 0.14 %), and the board synthesises the 10 kHz
-waveform of DRIVE_SIGNALS.md itself. The parameters change on the controller's time
+waveform of docs/drive_signals.md itself. The parameters change on the controller's time
 scale (ms), not the sample's, so nothing is lost; a lost frame costs one 1 ms update,
 not 1 ms of drive. CAN FD (64-byte payload, e.g. 5 Mbit/s data phase) could carry
 10 samples per frame at 1 kHz, but needs FD on both ends, adds 1 ms of batching

@@ -3,7 +3,7 @@
 The lockstep kernel calls these from inside its own ``@njit`` loop and the real-time
 receiver calls them per datagram, so everything here is plain nopython code over
 preallocated arrays: no Python object, no allocation, no exception per datagram.
-Layout (little-endian, packed; see ``shared/design/VICON_UDP.md``)::
+Layout (little-endian, packed; see ``docs/vicon_udp.md``)::
 
     header  '<IB'        FrameNumber, ItemsInBlock                      5 bytes
     object  '<BH24s6d'   ItemID=0, ItemDataSize=72, name, mm xyz, rad XYZ  75 bytes

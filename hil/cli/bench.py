@@ -2,7 +2,7 @@
 
 Why a tool of its own: users compare our loop with their xPC rig, so the numbers have
 to come from one command, side by side in one run on their machine, with the method
-written down (README, "Benchmarks"). The measurements live in ``hil.bench``; this
+written down (docs/benchmarks.md). The measurements live in ``hil.bench``; this
 module sequences them, prints the table and writes the JSON. Progress goes to stderr,
 the table to stdout.
 """

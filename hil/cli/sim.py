@@ -64,7 +64,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--inject", action="append", default=[], metavar="FAULT@T_S",
                    help="inject a fault at T_S seconds (repeatable): stale-pose, flood, "
                    "malformed, teleport, nan, flyaway, tilt, stall, sigterm, sigint, sigkill, "
-                   "driver-error; parameters as FAULT@T:key=value (see README)")
+                   "driver-error; parameters as FAULT@T:key=value (see docs/safety.md)")
     p.add_argument("--fault-matrix", action="store_true",
                    help="inject every fault class in turn into a hover and print the fault "
                    "matrix (detection condition, ticks to cut-off, outcome); --json writes it")

@@ -1,6 +1,6 @@
 """The single-loop adaptive flight controller (Chirarattananon, Ma, Wood, ICRA 2014).
 
-Each function is one equation of CONTROLLER.md (paper numbers in brackets); the
+Each function is one equation of docs/controller.md (paper numbers in brackets); the
 signs are the ones derived there and proven by tests/test_controller_signs.py.
 Conventions: R = [x y z] body axes as columns (row-major storage, R_ij = R[3i+j]
 with 1-based names below), omega in the body frame, g = (0, 0, -g), the torque
@@ -165,7 +165,7 @@ def lateral_surface(rot: np.ndarray, w: np.ndarray, rr3: np.ndarray, gam_l: floa
 def lateral_surface_rate(rot: np.ndarray, w: np.ndarray, wz_dot: float, rr3: np.ndarray,
                          drr3: np.ndarray, gam_l: float, gam_dot: float, ex: float, ey: float,
                          dex: float, dey: float, out: np.ndarray) -> None:
-    """d/dt b (estimated): the feed-forward the torque law cancels (CONTROLLER.md)."""
+    """d/dt b (estimated): the feed-forward the torque law cancels (docs/controller.md)."""
     rr_x = rr3[0] * rot[0] + rr3[1] * rot[3] + rr3[2] * rot[6]
     rr_y = rr3[0] * rot[1] + rr3[1] * rot[4] + rr3[2] * rot[7]
     d_rr_x = drr3[0] * rot[0] + drr3[1] * rot[3] + drr3[2] * rot[6]

@@ -8,7 +8,7 @@ Key file: 32 bytes, either raw (exactly 32 bytes) or 64 hex digits (whitespace
 ignored). It must not be readable by group or others (like ssh keys): a key others
 can read is refused. :func:`generate_key` creates one with mode 0600.
 
-Link setup (documented for the README):
+Link setup (also in docs/daemon.md):
 
 * daemon: ``[mavlink] signing_key = "/etc/robobee-hil/mavlink.key"`` (or
   ``hil-run --mavlink-key FILE``); create it with
