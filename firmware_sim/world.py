@@ -211,7 +211,8 @@ def _write_report(spec: dict, cfg: dict, wc: np.ndarray, truth: np.ndarray) -> N
            "safe_after_ticks": safe_from - last_fresh if safe_from < n else None,
            "final_volts": [float(x) for x in (v[-1] if n else [])],
            "outputs_safe": bool(n and safe_from < n),
-           "watchdog_tripped": bool(n and truth[rows[-1], TR_TRIPPED] > 0)}
+           "watchdog_tripped": bool(n and truth[rows[-1], TR_TRIPPED] > 0),
+           "pid": os.getpid()}  # so a test can tell this world from another run's
     with open(path, "w") as fh:
         json.dump(rep, fh)
 

@@ -28,6 +28,7 @@ import sys
 import tempfile
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from multiprocessing import shared_memory
 from pathlib import Path
@@ -100,6 +101,16 @@ AFTER_CUT_S = 0.06  # keep ticking after a cut-off while the bias ramps down (50
 
 class RealtimeError(RuntimeError):
     """The rig could not be brought up (world did not start, port busy, ...)."""
+
+
+class FlightStopped(RuntimeError):
+    """SIGINT/SIGTERM came before the arm (world start-up, pre-flight check): nothing was
+    driven, so there is no flight to finish; the rig is taken down and this is raised."""
+
+    def __init__(self, signal_name: str, world_pid: int | None) -> None:
+        super().__init__(f"stopped by {signal_name} before arming (outputs never driven)")
+        self.signal = signal_name
+        self.world_pid = world_pid
 
 
 @dataclass
@@ -217,12 +228,24 @@ def _recording(n_ticks: int, rate_per_tick: float, max_len: int = 2048) -> dict:
             "bytes": np.zeros((n, max_len), np.uint8), "events": np.zeros((64, EV_N), np.int64)}
 
 
+def _release(*segments: shared_memory.SharedMemory) -> None:
+    for seg in segments:
+        seg.close()
+        with contextlib.suppress(FileNotFoundError):
+            seg.unlink()
+
+
 def fly_realtime(cfg: dict, flight: Flight, estimates: dict | None = None,
                  duration_s: float | None = None, world: str = "loopback",
                  progress=None, stop_event: threading.Event | None = None,
                  injections: list[str] | tuple[str, ...] = (),
-                 world_report_path: str | Path | None = None) -> RealtimeResult:
+                 world_report_path: str | Path | None = None,
+                 pending_signal: Callable[[], str | None] | None = None) -> RealtimeResult:
     """Fly ``flight`` in real time; see the module docstring for the sequence.
+
+    ``pending_signal`` reports a SIGINT/SIGTERM the caller caught before this flight
+    could take over the handlers (during the JIT warm-up): it becomes a kill the first
+    tick latches, so the operator's stop is never lost and never flies.
 
     ``injections`` are ``--inject FAULT@T_S`` specs: the world applies the pose, plant
     and network faults, the runtime loop the stall and the driver error, and a timer
@@ -296,6 +319,7 @@ def fly_realtime(cfg: dict, flight: Flight, estimates: dict | None = None,
     else:
         report_fd, report_path = tempfile.mkstemp(prefix="hil-world-report-", suffix=".json")
         os.close(report_fd)
+    completed = False  # False in the finally: an exception is leaving, free the segments
     timers: list[threading.Timer] = []
     t0_used = [0]
     proc = None
@@ -310,6 +334,14 @@ def fly_realtime(cfg: dict, flight: Flight, estimates: dict | None = None,
         loop_result.setdefault("signal", signal.Signals(signum).name)
 
     try:
+        # before the world starts: a signal while it starts or while the pre-flight check
+        # runs is a kill the first tick latches (outputs never driven, summary and log
+        # written), not the default action that would skip every clean-up below
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            with contextlib.suppress(ValueError):  # not the main thread: caller handles it
+                old_handlers[sig] = signal.signal(sig, on_signal)
+        if pending_signal is not None and (early := pending_signal()):
+            on_signal(signal.Signals[early], None)
         if world == "loopback":
             spec = {"config": cfg, "flight": str(flight.source), "estimates": estimates,
                     "unknowns": unknowns_from_config(cfg).as_dict(), "ring": world_ep.name,
@@ -324,16 +356,17 @@ def fly_realtime(cfg: dict, flight: Flight, estimates: dict | None = None,
             proc = subprocess.Popen([sys.executable, "-m", "firmware_sim.world", spec_file])
             deadline = time.monotonic() + 180.0
             while wc[WC_READY] == 0:
+                if "signal" in loop_result:
+                    raise FlightStopped(loop_result["signal"], proc.pid)
                 if proc.poll() is not None:
                     raise RealtimeError(
                         f"the world process exited early (code {proc.returncode})")
                 if time.monotonic() > deadline:
                     raise RealtimeError("the world process did not become ready in 180 s")
                 time.sleep(0.005)
-        for sig in (signal.SIGINT, signal.SIGTERM):
-            with contextlib.suppress(ValueError):  # not the main thread: caller handles it
-                old_handlers[sig] = signal.signal(sig, on_signal)
         plan = plan_pacing(cfg, where, progress=say)  # may refuse: the finally cleans up
+        if "signal" in loop_result:
+            raise FlightStopped(loop_result["signal"], proc.pid if proc else None)
         if plan.check is not None:
             say(plan.check.verdict)
         strategy, margin = plan.strategy_code, plan.margin_ns
@@ -382,6 +415,7 @@ def fly_realtime(cfg: dict, flight: Flight, estimates: dict | None = None,
             if proc is not None and proc.poll() is not None and "world_died" not in loop_result:
                 loop_result["world_died"] = proc.returncode
         wall = time.perf_counter() - wall0
+        completed = True
     finally:
         # every exit path: outputs safe first, then prove it from the world's side
         drv.safe()
@@ -417,6 +451,12 @@ def fly_realtime(cfg: dict, flight: Flight, estimates: dict | None = None,
         if board is not None:  # after the driver: its DISARM reached the board first
             board.close()
             world_ep.close()  # owner: unlinks the segment (the world process has exited)
+        if not completed:  # nothing reads them now: no /dev/shm left behind by a refusal
+            truth = wc = sendtab = None
+            _release(tr_shm, wc_shm, st_shm)
+            if not world_report_path:
+                with contextlib.suppress(OSError):
+                    os.unlink(report_path)
 
     if "error" in loop_result:
         raise loop_result["error"]
@@ -424,7 +464,8 @@ def fly_realtime(cfg: dict, flight: Flight, estimates: dict | None = None,
     rows = log[:n_rows]
     truth_np = np.array(truth[: max(int(wc[WC_TICKS]), 0)])
     world_counts = {"ticks": int(wc[WC_TICKS]), "empty_reads": int(wc[WC_EMPTY]),
-                    "sent": int(wc[WC_SENT]), "max_late_ms": int(wc[WC_MAX_LATE]) / 1e6}
+                    "sent": int(wc[WC_SENT]), "max_late_ms": int(wc[WC_MAX_LATE]) / 1e6,
+                    "pid": proc.pid if proc is not None else None}
     send_np = np.array(sendtab)
     truth = wc = sendtab = None  # drop the views into the segments before closing them
     try:
@@ -434,10 +475,7 @@ def fly_realtime(cfg: dict, flight: Flight, estimates: dict | None = None,
     if not world_report_path:
         with contextlib.suppress(OSError):
             os.unlink(report_path)
-    for seg in (tr_shm, wc_shm, st_shm):
-        seg.close()
-        with contextlib.suppress(FileNotFoundError):
-            seg.unlink()
+    _release(tr_shm, wc_shm, st_shm)
     summary = _summary(cfg, flight, r, rows, truth_np, ctl, hists, ov, setup_report, jit_s,
                        wall, sim_s, safe_check, world_counts, loop_result, estimates, plan)
     summary["dac"] = cfg["dac"]["backend"]

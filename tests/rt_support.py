@@ -164,3 +164,15 @@ def assert_outputs_safe(summary: dict[str, Any], cfg: dict | None = None) -> Non
         pytest.skip(f"the world could not confirm the outputs at exit: this machine stalled "
                     f"(runtime hold {hold:.1f} ms, world {late:.1f} ms late)")
     raise AssertionError(f"outputs not safe at exit, with no stall measured: {c}")
+
+
+def process_alive(pid: int) -> bool:
+    """A live process (a zombie awaiting its reaper counts as gone); tests check their
+    own world process by pid, since another run's may share the machine."""
+    from pathlib import Path
+
+    try:
+        status = Path(f"/proc/{pid}/status").read_text()
+    except OSError:
+        return False
+    return "zombie" not in status.lower()

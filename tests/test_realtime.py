@@ -8,11 +8,11 @@ replay) with generous bounds, never tight timing figures: those belong to hil-be
 from __future__ import annotations
 
 import json
-import os
 import signal
 import subprocess
 import sys
 import time
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -25,6 +25,7 @@ from tests.rt_support import (
     assert_outputs_safe,
     cli_sets,
     fly_or_skip,
+    process_alive,
     refused_in_json,
     rt_config,
     skip_if_the_machine_stalled,
@@ -63,9 +64,9 @@ def test_realtime_shuts_down_cleanly(rt_flight):
     _, _, res, _ = rt_flight
     assert res.summary["outputs_safe"] is True
     assert res.summary["world_died"] is None
-    out = subprocess.run(["pgrep", "-f", "firmware_sim.world"], capture_output=True, text=True)
-    mine = [p for p in out.stdout.split() if int(p) != os.getpid()]
-    assert mine == [], f"orphan world processes: {mine}"
+    pid = res.summary["world_process"]["pid"]  # this flight's world, not another run's
+    assert pid is not None and not process_alive(pid), f"orphan world process {pid}"
+
 
 
 def test_replay_reproduces_bit_for_bit_and_detects_tampering(rt_flight, tmp_path):
@@ -86,7 +87,10 @@ def test_replay_reproduces_bit_for_bit_and_detects_tampering(rt_flight, tmp_path
     assert not rep3.identical and "TAMPERED" in rep3.message
 
 
-def test_sigterm_mid_flight_exits_zero_with_outputs_safe(tmp_path):
+@pytest.mark.parametrize("after_world_s", [0.0, 3.0], ids=["while-starting", "mid-flight"])
+def test_sigterm_exits_zero_with_outputs_safe(tmp_path, after_world_s):
+    """SIGTERM as the world process starts (before the check and the arm) or mid-flight:
+    exit 0, the summary and a complete log written, outputs safe."""
     js = tmp_path / "s.json"
     log = tmp_path / "s.npz"
     cmd = [sys.executable, "-m", "hil.cli.run", "--flight", "hover", "--duration", "20",
@@ -95,17 +99,22 @@ def test_sigterm_mid_flight_exits_zero_with_outputs_safe(tmp_path):
     deadline = time.monotonic() + 120
     # wait until the flight is under way (the world has started), then SIGTERM
     while time.monotonic() < deadline and proc.poll() is None:
-        out = subprocess.run(["pgrep", "-f", "firmware_sim.world"], capture_output=True,
-                             text=True)
+        out = subprocess.run(["pgrep", "-P", str(proc.pid), "-f", "firmware_sim.world"],
+                             capture_output=True, text=True)  # our own world only
         if out.stdout.strip():
             break
         time.sleep(0.2)
-    time.sleep(3.0)  # the world is up; the pre-flight check (1 s) and the arm follow
+    time.sleep(after_world_s)  # 3 s: the pre-flight check (1 s) and the arm have followed
     proc.send_signal(signal.SIGTERM)
-    rc = proc.wait(timeout=60)
+    rc = proc.wait(timeout=180)  # a loaded machine starts the world slowly
     if rc == 2 and (why := refused_in_json(js)):
         pytest.skip(f"pre-flight check refused on this machine: {why}")
     s = json.loads(js.read_text())
+    if s.get("stopped_before_arming"):  # it came before the arm: nothing to fly or log
+        assert rc == 0 and s["signal"] == "SIGTERM"
+        assert not process_alive(s["world_process"]["pid"])
+        assert not log.exists()
+        return
     assert s["outputs_safe"] is True and s["ticks"] > 0
     rows, rep = replay(load_recording(log))
     assert rep.identical and len(rows) == s["ticks"]  # the log is complete either way
@@ -114,3 +123,27 @@ def test_sigterm_mid_flight_exits_zero_with_outputs_safe(tmp_path):
     assert rc == 0
     assert s["signal"] == "SIGTERM"
     assert 0 < s["ticks"] < 200_000
+
+
+def test_a_refused_arm_leaves_no_shared_memory_behind(monkeypatch):
+    """The pre-flight refusal is an exception path: every segment this flight made is
+    unlinked (an over-tight hold limit, under one period, makes every machine refuse)."""
+    import hil.realtime as realtime
+    from hil.flight import load_flight
+    from hil.rt.preflight import PreflightRefused
+
+    made: list[str] = []
+    real = realtime._shm
+
+    def recording(n_bytes: int):
+        seg = real(n_bytes)
+        made.append(seg.name)
+        return seg
+
+    monkeypatch.setattr(realtime, "_shm", recording)
+    cfg = rt_config("executive.overload_max_hold_s=0.00005")
+    with pytest.raises(PreflightRefused):
+        realtime.fly_realtime(cfg, load_flight("hover"), None, 1.0)
+    assert len(made) == 3
+    left = [n for n in made if Path(f"/dev/shm/{n.lstrip('/')}").exists()]
+    assert left == [], f"shared memory left behind: {left}"

@@ -21,6 +21,7 @@ from tests.rt_support import (
     assert_outputs_safe,
     cli_sets,
     fly_or_skip,
+    process_alive,
     refused_in_json,
     rt_config,
     skip_if_the_machine_stalled,
@@ -97,10 +98,6 @@ def test_sigkill_leaves_the_world_to_zero_the_outputs(tmp_path: Path):
                     "before the last DAC update the outputs were already safe)")
     assert wd_ticks <= w["safe_after_ticks"] <= 3 * wd_ticks
     deadline = time.monotonic() + 20  # the world exits on its own after its grace period
-    while time.monotonic() < deadline:
-        left = subprocess.run(["pgrep", "-f", "firmware_sim.world"], capture_output=True,
-                              text=True).stdout.split()
-        if not left:
-            break
+    while time.monotonic() < deadline and process_alive(w["pid"]):  # this run's world, no other
         time.sleep(0.1)
-    assert left == []
+    assert not process_alive(w["pid"]), f"world process {w['pid']} outlived its grace period"

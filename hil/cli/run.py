@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import signal
 import sys
 from pathlib import Path
 
@@ -227,13 +228,35 @@ def main(argv: list[str] | None = None) -> int:
         print(f"hil-run: error: {exc}", file=sys.stderr)
         return 2
 
-    from hil.realtime import RealtimeError, fly_realtime, save_recording
+    say = (lambda m: None) if args.quiet else (lambda m: print(m, file=sys.stderr, flush=True))
+    # SIGINT/SIGTERM outside the flight's own handlers (JIT warm-up before it; saving the
+    # log and summary after it) is deferred, never the default death that loses them
+    caught: list[str] = []
+    old = {sig: signal.signal(sig, lambda n, f: caught.append(signal.Signals(n).name))
+           for sig in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        return _fly_and_save(args, cfg, flight, initial, store, robot, say, caught)
+    finally:
+        for sig, h in old.items():
+            signal.signal(sig, h)
+
+
+def _fly_and_save(args, cfg: dict, flight, initial, store, robot: str, say,
+                  caught: list[str]) -> int:
+    from hil.realtime import FlightStopped, RealtimeError, fly_realtime, save_recording
     from hil.rt.preflight import PreflightRefused
 
-    say = (lambda m: None) if args.quiet else (lambda m: print(m, file=sys.stderr, flush=True))
     try:
         res = fly_realtime(cfg, flight, initial, args.duration, world=args.world, progress=say,
-                           injections=args.inject, world_report_path=args.world_report)
+                           injections=args.inject, world_report_path=args.world_report,
+                           pending_signal=lambda: caught[0] if caught else None)
+    except FlightStopped as exc:
+        print(f"hil-run: {exc}", file=sys.stderr)
+        if args.json:
+            Path(args.json).write_text(json.dumps(
+                {"signal": exc.signal, "stopped_before_arming": True,
+                 "world_process": {"pid": exc.world_pid}}, indent=2) + "\n")
+        return 0
     except (RealtimeError, PreflightRefused) as exc:
         print(f"hil-run: error: {exc}", file=sys.stderr)
         if args.json and isinstance(exc, PreflightRefused):
@@ -244,6 +267,8 @@ def main(argv: list[str] | None = None) -> int:
     if args.log:
         save_recording(args.log, cfg, flight, initial, res)
         s["log"] = str(args.log)
+    if caught and s["signal"] is None:
+        s["signal_after_flight"] = caught[0]  # came while the flight was being saved
     if store and s["cutoff"] is None and s["signal"] is None:
         estimates_store.save(store, robot, s["estimates"])
     if args.json:
@@ -251,7 +276,7 @@ def main(argv: list[str] | None = None) -> int:
         Path(args.json).write_text(json.dumps(s, indent=2, default=str) + "\n")
     if not args.quiet:
         print(format_summary(s))
-    if s["signal"] is not None:
+    if s["signal"] is not None or (caught and s["cutoff"] is None):
         return 0  # stopped by the operator: outputs safe, log complete
     return 0 if s["cutoff"] is None else 1
 
