@@ -371,7 +371,9 @@ def bench_realtime(quick: bool = True, progress: Progress = _quiet,
     from hil.rt.preflight import PreflightRefused
 
     duration = duration_s or (2.0 if quick else 5.0)
-    cfg = load_config()
+    # its own loopback world: an ephemeral port, so a daemon holding the lab's Vicon
+    # port (or another bench) does not stop the benchmark
+    cfg = load_config(overrides=["vicon.port=0"])
     flight = load_flight(flight_name)
     progress(f"realtime: {duration:g} s {flight_name} against the loopback world ...")
     try:
@@ -430,7 +432,7 @@ def bench_closed_loop(quick: bool = True, progress: Progress = _quiet,
     flight: Any = flight_name if second == "flight_name" else load_flight(flight_name)
     progress("closed loop: position step through the loopback world ...")
     try:
-        res = fn(load_config(), flight, **kwargs)
+        res = fn(load_config(overrides=["vicon.port=0"]), flight, **kwargs)
     except Exception as exc:  # noqa: BLE001 - a failed measurement is reported, not fatal
         return {"closed_loop_ms": None,
                 "closed_loop_reason": f"measure_closed_loop failed: {type(exc).__name__}: {exc}"}
