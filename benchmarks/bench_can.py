@@ -32,26 +32,23 @@ from firmware_sim import actuation as X
 from firmware_sim import amplifier as A
 from firmware_sim.can_board import CanBoard
 from hil import drive as D
+from hil.config import load_config
 
-CFG = {
-    "sim": {"dt_s": 1e-4},
-    "robot": {
-        "mass_kg": 80e-6,
-        "gravity_m_s2": 9.81,
-        "thrust_max_m_s2": 15.7,
-        "torque_max_N_m": [1.0e-6, 1.0e-6, 0.3e-6],
-    },
-    "drive": {"update": "smooth"},
-}
+CFG = load_config()  # the shipped config (drive.update = "smooth")
 DP = D.DriveParams.from_config(CFG)
 N = DP.period_ticks
 G = 9.81
 _chan = itertools.count()
+# The figures quoted in the README were measured with the setpoints carrying the drive's
+# active (already smoothed) parameters; the shipped smooth rule sends its targets
+# (CanConfig.setpoint_source = "target"), which removes most of the added delay.
+SOURCE = "active"
 
 
 def _world():
-    ap = A.amplifier_params(DP.dt, bandwidth_hz=3000.0)
-    xp = X.actuation_params((DP.c_T, DP.c_r, DP.c_p, DP.c_y), DP.mass_kg, N, DP.bias_V)
+    ap = A.amplifier_params_from_config(CFG)
+    xp = X.actuation_params((DP.c_T, DP.c_r, DP.c_p, DP.c_y), DP.mass_kg, N, DP.bias_V,
+                            bias_gate_frac=CFG["actuation"]["bias_gate_frac"])
     return ap, A.init_amplifier_state(), xp, X.init_actuation_state(xp)
 
 
@@ -59,7 +56,7 @@ def step_response(k_step: int, n: int, chunk: int = 10) -> np.ndarray:
     """Recovered thrust per tick, [loopback, can], for a step at tick ``k_step``."""
     ch = f"bench-{next(_chan)}"
     board = CanBoard(DP, channel=ch)
-    drv = CanDac(channel=ch, threaded=False)
+    drv = CanDac.from_config(CFG, channel=ch, threaded=False, setpoint_source=SOURCE)
     drv.configure().arm()
     board.step(0)
     board.airborne_start()
@@ -117,7 +114,8 @@ def rt_transport(seconds: float, poll_s: float = 2e-4, board_period_s: float = 5
     """Wall-clock publish -> applied latency, CAN (threads) and loopback (reader thread)."""
     ch = f"bench-rt-{next(_chan)}"
     board = CanBoard(DP, channel=ch, trace=True)
-    drv = CanDac(channel=ch, threaded=True, poll_s=poll_s, trace=True)
+    drv = CanDac.from_config(CFG, channel=ch, threaded=True, poll_s=poll_s, trace=True,
+                             setpoint_source=SOURCE)
     s = D.init_drive_state()
     s[D.S_BIAS] = DP.bias_V
     raw = np.zeros(P.N_RAW, np.int64)
@@ -191,7 +189,7 @@ def cost() -> dict:
     """Microseconds per 1 ms chunk of CanDac.poll and CanBoard.step(10) (lockstep)."""
     ch = f"bench-cost-{next(_chan)}"
     board = CanBoard(DP, channel=ch)
-    drv = CanDac(channel=ch, threaded=False)
+    drv = CanDac.from_config(CFG, channel=ch, threaded=False, setpoint_source=SOURCE)
     drv.configure().arm()
     board.step(0)
     s = D.init_drive_state()

@@ -26,16 +26,11 @@ from drivers.dac.ring import dac_write
 from firmware_sim import actuation as X
 from firmware_sim import amplifier as A
 from hil import drive as D
+from hil.config import load_config
 
-CFG = {
-    "sim": {"dt_s": 1e-4},
-    "robot": {
-        "mass_kg": 80e-6,
-        "gravity_m_s2": 9.81,
-        "thrust_max_m_s2": 15.7,
-        "torque_max_N_m": [1.0e-6, 1.0e-6, 0.3e-6],
-    },
-}
+# the shipped config; this benchmark's drive latches at wingbeat boundaries unless asked
+CFG = load_config(overrides=['drive.update="wingbeat"'])
+GATE = CFG["actuation"]["bias_gate_frac"]
 
 
 @njit(cache=True)
@@ -57,7 +52,7 @@ def _world_loop(ap, ast, xp, xs, codes, vo, wr, rec, n):
 
 
 def _setup(update="wingbeat"):
-    cfg = dict(CFG, drive={"update": update})
+    cfg = dict(CFG, drive={**CFG["drive"], "update": update})
     dp = D.DriveParams.from_config(cfg)
     p, s = dp.to_array(), D.init_drive_state()
     drv = LoopbackDac(DacCapabilities(channels=3)).configure().arm()
@@ -100,8 +95,9 @@ def bench_runtime(n: int, repeats: int = 5) -> dict[str, float]:
 
 def bench_world(n: int) -> float:
     dp = D.DriveParams.from_config(CFG)
-    ap = A.amplifier_params(dp.dt)
-    xp = X.actuation_params((dp.c_T, dp.c_r, dp.c_p, dp.c_y), dp.mass_kg, dp.period_ticks, 250.0)
+    ap = A.amplifier_params_from_config(CFG)
+    xp = X.actuation_params((dp.c_T, dp.c_r, dp.c_p, dp.c_y), dp.mass_kg, dp.period_ticks, 250.0,
+                            bias_gate_frac=GATE)
     ast, xs = A.init_amplifier_state(), X.init_actuation_state(xp)
     codes = np.array([54613, 30000, 30000], np.int64)
     args = (ap, ast, xp, xs, codes, np.zeros(3), np.zeros(4), np.zeros(X.R_LEN))
@@ -120,8 +116,9 @@ def step_latency(update: str) -> dict[str, float]:
         p, s = p0.copy(), D.init_drive_state()
         s[D.S_BIAS] = s[D.S_V_BIAS] = 250.0
         s[D.S_V_LEFT] = s[D.S_V_RIGHT] = 125.0
-        ap = A.amplifier_params(dp.dt)
-        xp = X.actuation_params((dp.c_T, dp.c_r, dp.c_p, dp.c_y), dp.mass_kg, n_per, 250.0)
+        ap = A.amplifier_params_from_config(CFG)
+        xp = X.actuation_params((dp.c_T, dp.c_r, dp.c_p, dp.c_y), dp.mass_kg, n_per, 250.0,
+                                bias_gate_frac=GATE)
         ast, xs = A.init_amplifier_state(), X.init_actuation_state(xp)
         volts, codes, vo = np.zeros(3), np.zeros(3, np.int64), np.zeros(3)
         wr, rec = np.zeros(4), np.zeros(X.R_LEN)

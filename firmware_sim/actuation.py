@@ -23,12 +23,14 @@ is the plant's actuator input (the plant adds thrust lag, offsets, misalignment)
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 from numba import njit
 
 from firmware_sim import rng
+from hil.config import require, section
 
 AC_N = 0  # samples per wingbeat
 AC_C_T = 1  # true coefficients
@@ -52,11 +54,6 @@ R_BIAS = 4
 R_LEN = 5
 
 ACTUATOR_STREAM = 7  # rng stream of the per-robot actuator-map factors
-DEFAULTS: dict[str, Any] = {
-    "spread_frac": 0.05,
-    "factors": [1.0, 1.0, 1.0, 1.0],
-    "bias_gate_frac": 0.05,
-}
 
 
 def draw_factors(seed: int, spread: float) -> np.ndarray:
@@ -70,17 +67,22 @@ def actuation_params(
     mass_kg: float,
     period_ticks: int,
     bias_V: float,
+    *,
+    bias_gate_frac: float,
     factors=None,
     seed: int | None = None,
-    spread: float = 0.05,
-    bias_gate_frac: float = 0.05,
+    spread: float | None = None,
 ) -> np.ndarray:
     """Parameter array: nominal ``coeffs`` (c_T, c_r, c_p, c_y) times the robot's factors.
 
     ``factors`` explicit, else drawn from ``seed`` (uniform 1 +- ``spread``), else 1.
     """
-    if factors is None:
-        factors = draw_factors(seed, spread) if seed is not None else np.ones(4)
+    if factors is None and seed is not None:
+        if spread is None:
+            raise ValueError("actuation_params: a seed needs the spread to draw factors with")
+        factors = draw_factors(seed, spread)
+    elif factors is None:
+        factors = np.ones(4)
     f = np.asarray(factors, dtype=np.float64)
     n = int(period_ticks)
     p = np.zeros(AC_LEN + 4 * n)
@@ -96,22 +98,44 @@ def actuation_params(
     return p
 
 
+@dataclass(frozen=True)
+class ActuationConfig:
+    """The robot's true actuator map settings (``[actuation]``, and where factors come from)."""
+
+    spread_frac: float
+    factors: tuple[float, float, float, float]
+    bias_gate_frac: float
+    unknowns_from: str  # robot.unknowns_from: "config" uses ``factors``, "seed" draws them
+    robot_seed: int
+
+    @classmethod
+    def from_config(cls, cfg: dict[str, Any]) -> ActuationConfig:
+        """From a full loaded config; a missing key is a ``ConfigError`` naming it."""
+        a = section(cfg, "actuation")
+        f = [float(x) for x in a["factors"]]
+        return cls(
+            spread_frac=float(a["spread_frac"]),
+            factors=(f[0], f[1], f[2], f[3]),
+            bias_gate_frac=float(a["bias_gate_frac"]),
+            unknowns_from=str(require(cfg, "robot.unknowns_from")),
+            robot_seed=int(require(cfg, "sim.robot_seed")),
+        )
+
+
 def actuation_params_from_config(cfg: dict[str, Any], seed: int | None = None) -> np.ndarray:
     """From a full config: nominal map of ``DriveParams``, factors per ``robot.unknowns_from``."""
     from hil.drive import DriveParams
 
     d = DriveParams.from_config(cfg)
-    a = dict(DEFAULTS)
-    a.update(cfg.get("actuation", {}))
-    if cfg["robot"].get("unknowns_from", "seed") == "config":
-        factors, seed = a["factors"], None
+    a = ActuationConfig.from_config(cfg)
+    if a.unknowns_from == "config":
+        factors, seed = list(a.factors), None
     else:
         factors = None
-        seed = int(cfg["sim"].get("robot_seed", 0)) if seed is None else seed
+        seed = a.robot_seed if seed is None else seed
     return actuation_params(
         (d.c_T, d.c_r, d.c_p, d.c_y), d.mass_kg, d.period_ticks, d.bias_V,
-        factors=factors, seed=seed, spread=float(a["spread_frac"]),
-        bias_gate_frac=float(a["bias_gate_frac"]),
+        factors=factors, seed=seed, spread=a.spread_frac, bias_gate_frac=a.bias_gate_frac,
     )  # fmt: skip
 
 

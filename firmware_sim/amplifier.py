@@ -11,10 +11,13 @@ controller safe); the trip clears only through :func:`amp_reset`.
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 from numba import njit
+
+from hil.config import require, section
 
 A_DT = 0
 A_GAIN = 1
@@ -36,14 +39,15 @@ AS_Y = 2  # then n_ch output volts, then n_ch held input volts
 
 def amplifier_params(
     dt: float,
-    gain: float = 100.0,
-    bandwidth_hz: float = 3000.0,
-    slew_V_per_s: float = 5.0e5,
-    rail_V: float = 300.0,
-    watchdog_timeout_s: float = 0.005,
-    watchdog_ramp_V_per_s: float = 5.0e4,
-    dac_range_V: tuple[float, float] = (0.0, 3.0),
-    dac_bits: int = 16,
+    *,
+    gain: float,
+    bandwidth_hz: float,
+    slew_V_per_s: float,
+    rail_V: float,
+    watchdog_timeout_s: float,
+    watchdog_ramp_V_per_s: float,
+    dac_range_V: tuple[float, float],
+    dac_bits: int,
     n_channels: int = 3,
 ) -> np.ndarray:
     """Parameter array (``A_*`` indices). ``bandwidth_hz = inf`` passes samples straight."""
@@ -61,22 +65,51 @@ def amplifier_params(
     return p
 
 
-def amplifier_params_from_config(cfg: dict[str, Any]) -> np.ndarray:
-    """From a full config dict (``sim.dt_s``, ``[amplifier]``, ``[dac]``)."""
-    from hil.drive import section
+@dataclass(frozen=True)
+class AmplifierParams:
+    """The amplifier model's settings; :meth:`to_array` packs them (``A_*`` indices)."""
 
-    a, q = section(cfg, "amplifier"), section(cfg, "dac")
-    return amplifier_params(
-        float(cfg["sim"]["dt_s"]),
-        gain=float(a["gain_V_per_V"]),
-        bandwidth_hz=float(a["bandwidth_hz"]),
-        slew_V_per_s=float(a["slew_V_per_s"]),
-        rail_V=float(a["rail_V"]),
-        watchdog_timeout_s=float(a["watchdog_timeout_s"]),
-        watchdog_ramp_V_per_s=float(a["watchdog_ramp_V_per_s"]),
-        dac_range_V=(float(q["range_V"][0]), float(q["range_V"][1])),
-        dac_bits=int(q["resolution_bits"]),
-    )
+    dt: float
+    gain: float
+    bandwidth_hz: float
+    slew_V_per_s: float
+    rail_V: float
+    watchdog_timeout_s: float
+    watchdog_ramp_V_per_s: float
+    dac_range_V: tuple[float, float]
+    dac_bits: int
+    n_channels: int = 3
+
+    @classmethod
+    def from_config(cls, cfg: dict[str, Any]) -> AmplifierParams:
+        """From a full loaded config (``sim.dt_s``, ``[amplifier]``, ``[dac]``); a missing
+        key is a ``ConfigError`` naming it."""
+        a, q = section(cfg, "amplifier"), section(cfg, "dac")
+        return cls(
+            dt=float(require(cfg, "sim.dt_s")),
+            gain=float(a["gain_V_per_V"]),
+            bandwidth_hz=float(a["bandwidth_hz"]),
+            slew_V_per_s=float(a["slew_V_per_s"]),
+            rail_V=float(a["rail_V"]),
+            watchdog_timeout_s=float(a["watchdog_timeout_s"]),
+            watchdog_ramp_V_per_s=float(a["watchdog_ramp_V_per_s"]),
+            dac_range_V=(float(q["range_V"][0]), float(q["range_V"][1])),
+            dac_bits=int(q["resolution_bits"]),
+        )
+
+    def to_array(self) -> np.ndarray:
+        return amplifier_params(
+            self.dt, gain=self.gain, bandwidth_hz=self.bandwidth_hz,
+            slew_V_per_s=self.slew_V_per_s, rail_V=self.rail_V,
+            watchdog_timeout_s=self.watchdog_timeout_s,
+            watchdog_ramp_V_per_s=self.watchdog_ramp_V_per_s, dac_range_V=self.dac_range_V,
+            dac_bits=self.dac_bits, n_channels=self.n_channels,
+        )  # fmt: skip
+
+
+def amplifier_params_from_config(cfg: dict[str, Any]) -> np.ndarray:
+    """Parameter array from a full config (``sim.dt_s``, ``[amplifier]``, ``[dac]``)."""
+    return AmplifierParams.from_config(cfg).to_array()
 
 
 def init_amplifier_state(n_channels: int = 3) -> np.ndarray:

@@ -36,6 +36,7 @@ no threads: process what is on the bus, then synthesise samples -- for lockstep)
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import threading
 import time
@@ -47,6 +48,7 @@ from numba import njit
 
 from drivers.dac import can_protocol as P
 from drivers.dac import ring
+from drivers.dac.can import CanConfig
 from drivers.dac.loopback import LoopbackEndpoint
 from hil.drive import DriveParams
 from hil.rt.clock import monotonic_ns
@@ -279,19 +281,21 @@ class CanBoard:
         self,
         drive: DriveParams,
         bus: can.BusABC | None = None,
-        interface: str = "virtual",
-        channel: str = "hil-amp",
-        rate_hz: float = 1000.0,
-        watchdog_s: float = 0.005,
-        heartbeat_s: float = 0.01,
-        max_seq_gap: int = 3,
+        config: CanConfig | None = None,
         interp_ticks: int | None = None,
         bias_slew_V_per_s: float | None = None,
         out: LoopbackEndpoint | np.ndarray | None = None,
         n_slots: int = 1024,
         trace: bool = False,
-        **_: object,
+        **overrides: Any,
     ) -> None:
+        """``config`` (default: the shipped one, ``CanConfig.shipped()``) with ``overrides``
+        of its fields (``channel=``, ``watchdog_s=``, ...); the board reads the bus keys,
+        ``rate_hz``, ``watchdog_s``, ``heartbeat_s`` and ``max_seq_gap``."""
+        c = dataclasses.replace(config if config is not None else CanConfig.shipped(),
+                                **overrides)
+        interface, channel, rate_hz = c.interface, c.channel, c.rate_hz
+        watchdog_s, heartbeat_s, max_seq_gap = c.watchdog_s, c.heartbeat_s, c.max_seq_gap
         if interface == "udp_multicast":
             raise ValueError("can_board: interface 'udp_multicast' is not supported")
         self.drive = drive
@@ -349,13 +353,9 @@ class CanBoard:
 
     @classmethod
     def from_config(cls, cfg: dict[str, Any], **overrides: Any) -> CanBoard:
-        """From a full config: the drive's waveform constants and the ``[can]`` section."""
-        from drivers.dac.can import DEFAULTS
-
-        c = dict(DEFAULTS)
-        c.update(cfg.get("can", {}))
-        c.update(overrides)
-        return cls(DriveParams.from_config(cfg), **c)
+        """From a full config: the drive's waveform constants and the ``[can]`` section;
+        ``overrides`` are constructor arguments (``out=``) or ``CanConfig`` fields."""
+        return cls(DriveParams.from_config(cfg), config=CanConfig.from_config(cfg), **overrides)
 
     # -- observation ---------------------------------------------------------------
     @property

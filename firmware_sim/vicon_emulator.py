@@ -23,8 +23,8 @@ from __future__ import annotations
 
 import socket
 import time
-from collections.abc import Callable, Sequence
-from typing import NamedTuple
+from collections.abc import Callable, Mapping, Sequence
+from typing import Any, NamedTuple
 
 import numpy as np
 from numba import njit
@@ -38,6 +38,7 @@ from drivers.mocap.vicon_wire import (
     name_bytes,
 )
 from firmware_sim.rng import new_stream, normal, uniform
+from hil.config import Section
 
 # ---- parameter indices (EmulatorState.params, float64) ---------------------------------
 P_RATE_HZ = 0
@@ -238,21 +239,24 @@ def make_emulator(
 
 _CONFIG_KEYS = (
     "rate_hz", "block_size", "pos_noise_m", "pos_bias_m", "rot_noise_rad", "loss",
-    "duplication", "reorder", "reorder_hold_s", "occlusion", "occlusion_frames",
-    "occlusion_repeat", "latency_s", "jitter_s", "n_slots", "first_frame",
+    "duplication", "reorder", "occlusion", "occlusion_frames", "occlusion_repeat",
+    "latency_s", "jitter_s", "n_slots",
 )  # fmt: skip
 
 
 def emulator_from_config(
-    section: dict, seed: int, names: Sequence[str] | None = None, t0_s: float = 0.0
+    section: Mapping[str, Any], seed: int, names: Sequence[str] | None = None,
+    t0_s: float = 0.0,
 ) -> EmulatorState:
-    """Emulator from a ``[vicon]`` config section (receiver keys ignored).
+    """Emulator from the ``[vicon]`` table of a loaded config (receiver keys ignored).
 
-    ``names`` defaults to the section's ``object``; ``seed`` is the run's noise seed.
+    Every emulator key must be there (a missing one is a ``ConfigError`` naming it);
+    ``names`` defaults to the table's ``object``; ``seed`` is the run's noise seed.
     """
-    kw = {k: section[k] for k in _CONFIG_KEYS if k in section}
+    v = section if isinstance(section, Section) else Section(section, "vicon")
+    kw = {k: v[k] for k in _CONFIG_KEYS}
     if names is None:
-        names = [section.get("object", "robobee")]
+        names = [v["object"]]
     return make_emulator(names, seed=seed, t0_s=t0_s, **kw)
 
 

@@ -250,9 +250,9 @@ def main(argv: list[str] | None = None) -> int:
 
     sched = np.asarray(spec.get("sched") or [], np.float64)
     if sched.shape != (FS_N,):
-        from hil.faults import new_schedule
+        from hil.faults import FaultDefaults, new_schedule
 
-        sched = new_schedule(float(cfg["sim"]["dt_s"]), cfg.get("faults"))
+        sched = new_schedule(float(cfg["sim"]["dt_s"]), FaultDefaults.from_config(cfg))
     flood_sock = None
     fd_flood = np.array([-1], np.int64)
     if sched[FS_ONSET + F_FLOOD] >= 0:

@@ -17,14 +17,15 @@ import numpy as np
 
 from drivers.dac import can_protocol as P
 from drivers.dac import ring
+from hil.config import section
 
 _channels = itertools.count()
 
 def can_channel(cfg: dict) -> str:
     """The bus channel of one simulated flight: made unique in this process on virtual."""
-    c = cfg.get("can", {})
-    chan = str(c.get("channel", "hil-amp"))
-    if c.get("interface", "virtual") == "virtual":
+    c = section(cfg, "can")
+    chan = str(c["channel"])
+    if c["interface"] == "virtual":
         chan = f"{chan}-{os.getpid()}-{next(_channels)}"
     return chan
 

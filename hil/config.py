@@ -1,16 +1,24 @@
 """Rig configuration: shipped TOML defaults, user overlays, and validation.
 
-The shipped ``configs/default.toml`` is the schema: a user file or a ``--set``
-override may only touch keys that exist there, with a value of the same type.
-Physical sanity (positive mass, non-zero inertia, ...) is checked by the rules
-below so that a bad rig file fails with one line naming the key.
+The shipped ``configs/default.toml`` is the schema and the only source of defaults:
+a user file or a ``--set`` override may only touch keys that exist there, with a
+value of the same type. Physical sanity (positive mass, non-zero inertia, ...) is
+checked by the rules below so that a bad rig file fails with one line naming the key.
+
+Consumers read the full loaded config through typed ``from_config`` constructors
+using :func:`section` / :func:`require`: a missing key is a :class:`ConfigError`
+naming it, never a silent fallback. Code with no caller's config (tools, tests,
+a constructor argument left out) takes the shipped value with :func:`shipped`.
+See docs/configuration.md.
 """
 
 from __future__ import annotations
 
 import copy
+import functools
 import math
 import tomllib
+from collections.abc import Iterator, Mapping
 from pathlib import Path
 from typing import Any
 
@@ -177,6 +185,59 @@ def get(cfg: dict[str, Any], dotted: str) -> Any:
     for part in dotted.split("."):
         cur = cur[part]
     return cur
+
+
+_MISSING = ("missing from the config (every key is in configs/default.toml: "
+            "build the config with hil.config.load_config())")
+
+
+def require(cfg: Mapping[str, Any], dotted: str) -> Any:
+    """Value at a dotted key of a full config; a missing key is a ConfigError naming it."""
+    cur: Any = cfg
+    for part in dotted.split("."):
+        if not isinstance(cur, Mapping) or part not in cur:
+            raise ConfigError(dotted, _MISSING)
+        cur = cur[part]
+    return cur
+
+
+class Section(Mapping[str, Any]):
+    """Read-only view of one table whose item access names the dotted key when missing."""
+
+    def __init__(self, data: Mapping[str, Any], name: str) -> None:
+        self._data, self._name = data, name
+
+    def __getitem__(self, key: str) -> Any:
+        if key not in self._data:
+            raise ConfigError(f"{self._name}.{key}", _MISSING)
+        v = self._data[key]
+        return Section(v, f"{self._name}.{key}") if isinstance(v, Mapping) else v
+
+    def __iter__(self) -> Iterator[str]:
+        return iter(self._data)
+
+    def __len__(self) -> int:
+        return len(self._data)
+
+
+def section(cfg: Mapping[str, Any], name: str) -> Section:
+    """The table ``name`` (dotted for a subtable) of a full config, read strictly."""
+    table = require(cfg, name)
+    if not isinstance(table, Mapping):
+        raise ConfigError(name, "expected a table")
+    return Section(table, name)
+
+
+@functools.cache
+def _shipped() -> dict[str, Any]:
+    return load_config()
+
+
+def shipped(dotted: str | None = None) -> Any:
+    """The shipped default (``configs/default.toml``) at a dotted key, or the whole shipped
+    config, for callers without a config (tools, tests, a constructor argument left out).
+    A fresh copy each call."""
+    return copy.deepcopy(_shipped() if dotted is None else require(_shipped(), dotted))
 
 
 def validate(cfg: dict[str, Any]) -> dict[str, Any]:

@@ -32,6 +32,8 @@ from typing import Any
 import numpy as np
 from numba import njit
 
+from hil.config import require, section
+
 # ---- channels (DAC order) --------------------------------------------------------
 CH_BIAS = 0
 CH_LEFT = 1
@@ -104,49 +106,6 @@ S_V_LEFT = 10
 S_V_RIGHT = 11
 S_LEN = 12
 
-DEFAULTS: dict[str, dict[str, Any]] = {
-    "drive": {
-        "flap_freq_hz": 120.0,
-        "bias_V": 250.0,
-        "hover_amp_V": 70.0,
-        "roll_ratio_at_max": 0.2,
-        "pitch_offset_at_max_V": 10.0,
-        "yaw_ratio_at_max": 0.08,
-        "u_roll_max": 0.3,
-        "u_pitch_max_V": 20.0,
-        "u_yaw_max": 0.1,
-        "gamma_floor_m_s2": 4.9,
-        "slew_V_per_s": 1.5e5,
-        "bias_ramp_up_s": 0.5,
-        "bias_ramp_down_s": 0.05,
-        "update": "wingbeat",
-        "smooth_tau_s": 1e-3,
-    },
-    "amplifier": {
-        "gain_V_per_V": 100.0,
-        "bandwidth_hz": 3000.0,
-        "slew_V_per_s": 5.0e5,
-        "rail_V": 300.0,
-        "watchdog_timeout_s": 0.005,
-        "watchdog_ramp_V_per_s": 5.0e4,
-    },
-    "dac": {
-        "backend": "loopback",
-        "range_V": [0.0, 3.0],
-        "resolution_bits": 16,
-        "max_rate_hz": 10000.0,
-        "ring_slots": 1024,
-    },
-}
-
-
-def section(cfg: dict[str, Any], name: str) -> dict[str, Any]:
-    """``cfg[name]`` over this module's defaults (so a config without it still works)."""
-    out = dict(DEFAULTS[name])
-    out.update(cfg.get(name, {}))
-    return out
-
-
 def period_ticks(flap_freq_hz: float, dt: float) -> int:
     """Whole ticks per wingbeat: the drive and the world both use exactly this period."""
     n = int(round(1.0 / (flap_freq_hz * dt)))
@@ -194,10 +153,13 @@ class DriveParams:
 
     @classmethod
     def from_config(cls, cfg: dict[str, Any]) -> DriveParams:
-        """From a full config dict (``sim``, ``robot``, and ``drive``/``amplifier``/``dac``)."""
+        """From a full loaded config (``sim``, ``robot``, ``drive``, ``amplifier``, ``dac``).
+
+        A missing key is a ``ConfigError`` naming it (defaults: configs/default.toml).
+        """
         d, a, q = section(cfg, "drive"), section(cfg, "amplifier"), section(cfg, "dac")
-        robot = cfg["robot"]
-        dt = float(cfg["sim"]["dt_s"])
+        robot = section(cfg, "robot")
+        dt = float(require(cfg, "sim.dt_s"))
         g, m = float(robot["gravity_m_s2"]), float(robot["mass_kg"])
         tmax = [float(x) for x in robot["torque_max_N_m"]]
         v_h = float(d["hover_amp_V"])

@@ -47,6 +47,7 @@ from drivers.mocap.vicon_wire import (
 )
 from firmware_sim.plant import PP_J, PP_MASS, PX_OMEGA, PX_VEL
 from firmware_sim.rng import uniform
+from hil.config import section
 from hil.rt.overload import overload_update
 from hil.safety import H_DRIVER_ERROR, KILL_SIGINT, KILL_SIGTERM
 
@@ -96,20 +97,44 @@ FLOOD_REJECT = REJ_SOURCE
 MAL_DATAGRAM_BYTES = HEADER_SIZE + OBJECT_ITEM_SIZE  # every generator fits in 80 bytes
 OUT_OF_BOUND_MM = 1.0e9  # 1000 km: beyond any pos_bound_m
 
-# Defaults of the proposed [faults] config table (parameters a spec may override).
-DEFAULTS: dict[str, Any] = {
-    "teleport_offset_m": [0.3, 0.0, 0.0],  # leaves the 0.3 m volume from anywhere inside
-    "flyaway_force_N": [2.0e-3, 0.0, 0.0],  # ~2.5 g on 80 mg: beyond the lateral authority
-    "flyaway_s": 0.0,  # 0 = until the end
-    "tilt_torque_N_m": [3.0e-6, 0.0, 0.0],  # 3x the roll authority (1e-6 N m)
-    "tilt_s": 0.0,
-    "stall_s": 0.015,  # 150 ticks: past the default overload rate limit (100 in 1 s)
-    "flood_rate_hz": 2.0e4,  # 2 foreign datagrams per tick
-    "flood_s": 0.0,
-    "malformed_rate_hz": 5.0e3,  # one bad datagram every other tick
-    "malformed_s": 0.0,
-    "driver_error_code": 1,
-}
+@dataclass(frozen=True)
+class FaultDefaults:
+    """The ``[faults]`` table: each fault's parameters when its spec does not give them."""
+
+    teleport_offset_m: tuple[float, float, float]
+    flyaway_force_N: tuple[float, float, float]
+    flyaway_s: float  # 0 = until the end
+    tilt_torque_N_m: tuple[float, float, float]
+    tilt_s: float
+    stall_s: float
+    flood_rate_hz: float
+    flood_s: float
+    malformed_rate_hz: float
+    malformed_s: float
+    driver_error_code: int
+
+    @classmethod
+    def from_config(cls, cfg: dict[str, Any]) -> FaultDefaults:
+        """From a full loaded config; a missing key is a ``ConfigError`` naming it."""
+        f = section(cfg, "faults")
+
+        def vec(key: str) -> tuple[float, float, float]:
+            x, y, z = (float(v) for v in f[key])
+            return (x, y, z)
+
+        return cls(
+            teleport_offset_m=vec("teleport_offset_m"),
+            flyaway_force_N=vec("flyaway_force_N"),
+            flyaway_s=float(f["flyaway_s"]),
+            tilt_torque_N_m=vec("tilt_torque_N_m"),
+            tilt_s=float(f["tilt_s"]),
+            stall_s=float(f["stall_s"]),
+            flood_rate_hz=float(f["flood_rate_hz"]),
+            flood_s=float(f["flood_s"]),
+            malformed_rate_hz=float(f["malformed_rate_hz"]),
+            malformed_s=float(f["malformed_s"]),
+            driver_error_code=int(f["driver_error_code"]),
+        )
 
 
 class FaultSpecError(ValueError):
@@ -144,23 +169,23 @@ def _dur_ticks(s: float, dt: float) -> int:
     return -1 if s <= 0 else max(1, round(s / dt))
 
 
-def new_schedule(dt: float, defaults: dict[str, Any] | None = None) -> np.ndarray:
+def new_schedule(dt: float, faults: FaultDefaults) -> np.ndarray:
     """An empty schedule (nothing injected) carrying the ``[faults]`` default parameters."""
-    d = {**DEFAULTS, **(defaults or {})}
+    d = faults
     s = np.zeros(FS_N)
     s[FS_ONSET:FS_ONSET + N_FAULTS] = -1.0
     s[FS_DUR:FS_DUR + N_FAULTS] = -1.0
-    s[FS_TELEPORT:FS_TELEPORT + 3] = d["teleport_offset_m"]
-    s[FS_PUSH:FS_PUSH + 3] = d["flyaway_force_N"]
-    s[FS_TORQUE:FS_TORQUE + 3] = d["tilt_torque_N_m"]
-    s[FS_DUR + F_FLYAWAY] = _dur_ticks(d["flyaway_s"], dt)
-    s[FS_DUR + F_TILT] = _dur_ticks(d["tilt_s"], dt)
-    s[FS_DUR + F_STALL] = max(1, round(d["stall_s"] / dt))
-    s[FS_FLOOD_RATE] = d["flood_rate_hz"] * dt
-    s[FS_DUR + F_FLOOD] = _dur_ticks(d["flood_s"], dt)
-    s[FS_MALFORMED_RATE] = d["malformed_rate_hz"] * dt
-    s[FS_DUR + F_MALFORMED] = _dur_ticks(d["malformed_s"], dt)
-    s[FS_DRIVER_CODE] = int(d["driver_error_code"])
+    s[FS_TELEPORT:FS_TELEPORT + 3] = d.teleport_offset_m
+    s[FS_PUSH:FS_PUSH + 3] = d.flyaway_force_N
+    s[FS_TORQUE:FS_TORQUE + 3] = d.tilt_torque_N_m
+    s[FS_DUR + F_FLYAWAY] = _dur_ticks(d.flyaway_s, dt)
+    s[FS_DUR + F_TILT] = _dur_ticks(d.tilt_s, dt)
+    s[FS_DUR + F_STALL] = max(1, round(d.stall_s / dt))
+    s[FS_FLOOD_RATE] = d.flood_rate_hz * dt
+    s[FS_DUR + F_FLOOD] = _dur_ticks(d.flood_s, dt)
+    s[FS_MALFORMED_RATE] = d.malformed_rate_hz * dt
+    s[FS_DUR + F_MALFORMED] = _dur_ticks(d.malformed_s, dt)
+    s[FS_DRIVER_CODE] = d.driver_error_code
     return s
 
 
@@ -226,9 +251,9 @@ def add_fault(sched: np.ndarray, spec: str, dt: float) -> int:
 
 
 def parse_injections(specs: list[str] | tuple[str, ...], dt: float,
-                     defaults: dict[str, Any] | None = None) -> np.ndarray:
+                     faults: FaultDefaults) -> np.ndarray:
     """The schedule for a list of ``--inject`` specs (empty list: nothing injected)."""
-    sched = new_schedule(dt, defaults)
+    sched = new_schedule(dt, faults)
     for spec in specs:
         add_fault(sched, spec, dt)
     return sched
@@ -617,7 +642,7 @@ def expected_ticks(fault: str, cfg: dict, sched: np.ndarray | None = None
     stale = round(cfg["safety"]["stale_pose_s"] / dt)
     v = cfg["vicon"]
     lat = math.ceil(v["latency_s"] / dt - 1e-9)
-    jit = math.ceil(v.get("jitter_s", 0.0) / dt - 1e-9)
+    jit = math.ceil(v["jitter_s"] / dt - 1e-9)
     per = math.ceil(1.0 / (v["rate_hz"] * dt) - 1e-9)
     if fault in ("stale-pose", "nan"):
         # last good frame captured in (onset - per, onset - 1], accepted lat (+jitter) later
@@ -626,7 +651,7 @@ def expected_ticks(fault: str, cfg: dict, sched: np.ndarray | None = None
         return (0, 1)
     if fault == "stall":
         s = int(sched[FS_DUR + F_STALL]) if sched is not None else max(
-            1, round(DEFAULTS["stall_s"] / dt))
+            1, round(cfg["faults"]["stall_s"] / dt))
         return (s, s + 1)
     if fault == "sigkill":
         wd = math.ceil(cfg["amplifier"]["watchdog_timeout_s"] / dt - 1e-9)

@@ -13,14 +13,14 @@ rate or torque exceeds the robot's limits, saying which limit and when.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 import configs
-from hil.config import ConfigError, load_toml
+from hil.config import ConfigError, load_toml, require, section, shipped
 from hil.min_snap import plan_min_snap
 from hil.trajectory import constant_reference, sample_reference
 
@@ -240,12 +240,6 @@ def load_flight(name_or_path: str) -> Flight:
 
 # --------------------------------------------------------------------------- feasibility
 
-# Planning limits, well inside the safety trips ([safety] tilt 60 deg, 40 rad/s): the
-# feed-forward must leave room for feedback. The shipped flights peak at 0.31 rad, 2.6 rad/s.
-DEFAULT_TILT_MAX_RAD = 0.6  # ~34 deg
-DEFAULT_RATE_MAX_RAD_S = 20.0
-
-
 class InfeasibleFlight(ConfigError):
     """The planned reference asks for more than the robot can give (``key`` = the limit)."""
 
@@ -279,45 +273,46 @@ class InfeasibleFlight(ConfigError):
 
 @dataclass(frozen=True)
 class FlightLimits:
-    """What the robot can do; the caller builds this from the rig config."""
+    """What the robot can do; built from the rig config by :meth:`from_config`."""
 
-    thrust_max_m_s2: float = 15.7
-    tilt_max_rad: float = DEFAULT_TILT_MAX_RAD
-    rate_max_rad_s: float = DEFAULT_RATE_MAX_RAD_S
-    torque_max_N_m: tuple[float, float, float] = (1.0e-6, 1.0e-6, 0.3e-6)
-    inertia_kg_m2: tuple[float, float, float] = (1.42e-9, 1.34e-9, 0.45e-9)
-    thrust_min_m_s2: float = 0.0
-    gravity_m_s2: float = 9.81
-    volume_m: tuple[tuple[float, float], ...] = field(default=TRACKING_VOLUME_M)
+    thrust_max_m_s2: float
+    tilt_max_rad: float
+    rate_max_rad_s: float
+    torque_max_N_m: tuple[float, float, float]
+    inertia_kg_m2: tuple[float, float, float]
+    thrust_min_m_s2: float
+    gravity_m_s2: float
+    volume_m: tuple[tuple[float, float], ...]
 
     @classmethod
     def from_config(cls, cfg: dict[str, Any]) -> FlightLimits:
-        """From a loaded rig config; ``[limits]`` (tilt_max_rad, rate_max_rad_s) optional.
+        """From a full loaded rig config; a missing key is a ``ConfigError`` naming it.
 
-        The thrust floor is the controller's Γ floor: below it the lateral law saturates.
-        The volume is the safety geofence when the config has one. The default tilt and
-        rate are about half the safety cut-offs, so a planned flight leaves margin for
-        feedback before the trip.
+        The planning limits ``[limits]`` (tilt, rate) are about half the safety cut-offs
+        (the shipped flights peak at 0.31 rad, 2.6 rad/s), so a planned flight leaves
+        margin for feedback before the trip. The thrust floor is the controller's Γ
+        floor: below it the lateral law saturates. The volume is the safety geofence.
         """
-        robot = cfg["robot"]
-        lim = cfg.get("limits", {})
-        safety = cfg.get("safety", {})
-        volume = TRACKING_VOLUME_M
-        if "volume_min_m" in safety and "volume_max_m" in safety:
-            volume = tuple(
-                (float(lo), float(hi))
-                for lo, hi in zip(safety["volume_min_m"], safety["volume_max_m"], strict=True)
-            )
+        robot, lim, safety = section(cfg, "robot"), section(cfg, "limits"), section(cfg, "safety")
+        volume = tuple(
+            (float(lo), float(hi))
+            for lo, hi in zip(safety["volume_min_m"], safety["volume_max_m"], strict=True)
+        )
         return cls(
             thrust_max_m_s2=float(robot["thrust_max_m_s2"]),
-            tilt_max_rad=float(lim.get("tilt_max_rad", DEFAULT_TILT_MAX_RAD)),
-            rate_max_rad_s=float(lim.get("rate_max_rad_s", DEFAULT_RATE_MAX_RAD_S)),
+            tilt_max_rad=float(lim["tilt_max_rad"]),
+            rate_max_rad_s=float(lim["rate_max_rad_s"]),
             torque_max_N_m=tuple(float(x) for x in robot["torque_max_N_m"]),  # type: ignore[arg-type]
             inertia_kg_m2=tuple(float(x) for x in robot["inertia_kg_m2"]),  # type: ignore[arg-type]
-            thrust_min_m_s2=float(cfg.get("controller", {}).get("gamma_floor_m_s2", 0.0)),
-            gravity_m_s2=float(robot.get("gravity_m_s2", 9.81)),
+            thrust_min_m_s2=float(require(cfg, "controller.gamma_floor_m_s2")),
+            gravity_m_s2=float(robot["gravity_m_s2"]),
             volume_m=volume,
         )
+
+    @classmethod
+    def shipped(cls) -> FlightLimits:
+        """The limits of the shipped config (configs/default.toml), for callers without one."""
+        return cls.from_config(shipped())
 
 
 @dataclass(frozen=True)
@@ -419,7 +414,7 @@ def check_feasible(flight: Flight, limits: FlightLimits) -> None:
 
 def peaks(flight: Flight, limits: FlightLimits | None = None) -> dict[str, float]:
     """Peak feed-forward demands of a flight (for reports and the README)."""
-    ff = feed_forward(flight, limits or FlightLimits())
+    ff = feed_forward(flight, limits or FlightLimits.shipped())
     return {
         "speed_m_s": float(ff.speed.max()),
         "accel_m_s2": float(ff.accel.max()),

@@ -39,6 +39,7 @@ from hil.can_rig import board_airborne, open_can
 from hil.control.layout import estimates_dict
 from hil.drive import DriveParams
 from hil.faults import (
+    FaultDefaults,
     attribute,
     injected,
     outputs_safe,
@@ -122,7 +123,7 @@ def build(cfg: dict, flight: Flight, unknowns: RobotUnknowns, estimates: dict | 
     sf = cfg["safety"]
     a.update(
         driver=drv, board=board, si=safety_inputs(),
-        sched=parse_injections(list(injections), dt, cfg.get("faults")),
+        sched=parse_injections(list(injections), dt, FaultDefaults.from_config(cfg)),
         frng=new_stream(int(cfg["sim"]["seed"]), STREAM_FAULTS),
         fbuf=np.zeros(512, np.uint8), fforce=np.zeros(3), ftorque=np.zeros(3),
         mon=safe_monitor_new(),

@@ -59,6 +59,7 @@ from hil.control.layout import estimates_dict
 from hil.faults import (
     FAULT_KIND,
     FS_ONSET,
+    FaultDefaults,
     attribute,
     injected,
     new_schedule,
@@ -138,7 +139,8 @@ def warm_up(cfg: dict, flight: Flight) -> float:
         h = {k: histogram.hist_new() for k in ("wake", "tet", "age")}
         rt_loop(*_loop_args(r, sock, allowlist_array("127.0.0.1"), np.zeros(CTL_N, np.int64),
                             np.zeros((1, flightlog.LOG_N)), rec, h, overload_new("count"), 0,
-                            100_000, 0, 2, 0, 0, new_schedule(cfg["sim"]["dt_s"])))
+                            100_000, 0, 2, 0, 0, new_schedule(cfg["sim"]["dt_s"],
+                                                                FaultDefaults.from_config(cfg))))
     drv.close()
     return time.perf_counter() - t0
 
@@ -241,7 +243,7 @@ def fly_realtime(cfg: dict, flight: Flight, estimates: dict | None = None,
     e = cfg["executive"]
     where = placement_plan(e)
     plan: PacingPlan | None = None
-    sched = parse_injections(list(injections), dt, cfg.get("faults"))
+    sched = parse_injections(list(injections), dt, FaultDefaults.from_config(cfg))
     jit_s = warm_up(cfg, flight)
 
     caps = DacCapabilities.from_section(cfg["dac"])

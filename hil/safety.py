@@ -27,12 +27,14 @@ from __future__ import annotations
 
 import signal
 from collections.abc import Callable, Iterable
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 from numba import njit
 
 from drivers.dac.can_protocol import H_ERROR as CAN_H_ERROR
+from hil.config import require, section
 from hil.drive import (
     SAT_DAC,
     SAT_GAMMA_FLOOR,
@@ -108,16 +110,6 @@ SAT_FLAG_BITS: dict[str, int] = {
     "tau_z": SAT_TAU_Z,
     "dac": SAT_DAC,
 }
-DEFAULT_SAT_FLAGS = ("rail", "slew", "u_roll", "u_pitch", "u_yaw")
-
-# Defaults for the keys this module adds to [safety] (used when the config lacks them).
-DEFAULTS: dict[str, Any] = {
-    "actuator_sat_s": 0.05,
-    "actuator_sat_flags": list(DEFAULT_SAT_FLAGS),
-    "max_tracking_error_m": 0.08,
-    "tracking_error_s": 0.2,
-}
-
 # parameters (float64[SP_N])
 SP_STALE_TICKS = 0
 SP_BOX_LO = 1  # 3
@@ -160,25 +152,70 @@ def sat_mask(names: Iterable[str]) -> int:
     return mask
 
 
+@dataclass(frozen=True)
+class SafetyConfig:
+    """The ``[safety]`` limits the supervisor enforces (and the DAC's code range)."""
+
+    stale_pose_s: float
+    volume_min_m: tuple[float, float, float]
+    volume_max_m: tuple[float, float, float]
+    tilt_max_deg: float
+    rate_max_rad_s: float
+    max_flight_s: float
+    actuator_sat_s: float  # 0 = check off
+    actuator_sat_flags: tuple[str, ...]
+    max_tracking_error_m: float
+    tracking_error_s: float  # 0 = check off
+    dac_resolution_bits: int
+
+    @classmethod
+    def from_config(cls, cfg: dict[str, Any]) -> SafetyConfig:
+        """From a full loaded config; a missing key is a ``ConfigError`` naming it."""
+        s = section(cfg, "safety")
+
+        def vec(key: str) -> tuple[float, float, float]:
+            x, y, z = (float(v) for v in s[key])
+            return (x, y, z)
+
+        c = cls(
+            stale_pose_s=float(s["stale_pose_s"]),
+            volume_min_m=vec("volume_min_m"),
+            volume_max_m=vec("volume_max_m"),
+            tilt_max_deg=float(s["tilt_max_deg"]),
+            rate_max_rad_s=float(s["rate_max_rad_s"]),
+            max_flight_s=float(s["max_flight_s"]),
+            actuator_sat_s=float(s["actuator_sat_s"]),
+            actuator_sat_flags=tuple(str(n) for n in s["actuator_sat_flags"]),
+            max_tracking_error_m=float(s["max_tracking_error_m"]),
+            tracking_error_s=float(s["tracking_error_s"]),
+            dac_resolution_bits=int(require(cfg, "dac.resolution_bits")),
+        )
+        if c.actuator_sat_s < 0:
+            raise ValueError("safety.actuator_sat_s must be >= 0 (0 = off)")
+        sat_mask(c.actuator_sat_flags)  # unknown flag names fail here
+        return c
+
+    def to_array(self, dt: float, max_flight_s: float) -> np.ndarray:
+        """Packed for compiled code; the flight's own ``max_flight_s`` caps the config's."""
+        p = np.zeros(SP_N)
+        p[SP_STALE_TICKS] = round(self.stale_pose_s / dt)
+        p[SP_BOX_LO:SP_BOX_LO + 3] = self.volume_min_m
+        p[SP_BOX_HI:SP_BOX_HI + 3] = self.volume_max_m
+        p[SP_TILT_COS] = np.cos(np.radians(self.tilt_max_deg))
+        p[SP_RATE_MAX] = self.rate_max_rad_s
+        p[SP_MAX_TICKS] = round(min(max_flight_s, self.max_flight_s) / dt)
+        p[SP_SAT_TICKS] = round(self.actuator_sat_s / dt)
+        p[SP_SAT_MASK] = sat_mask(self.actuator_sat_flags)
+        p[SP_CODE_MAX] = (1 << self.dac_resolution_bits) - 1
+        p[SP_TRACK_ERR] = self.max_tracking_error_m
+        p[SP_TRACK_TICKS] = (round(self.tracking_error_s / dt)
+                             if self.tracking_error_s > 0 else 0)
+        return p
+
+
 def safety_params(cfg: dict, dt: float, max_flight_s: float) -> np.ndarray:
     """Pack ``[safety]`` (plus the flight's own maximum time) for compiled code."""
-    s = {**DEFAULTS, **cfg["safety"]}
-    p = np.zeros(SP_N)
-    p[SP_STALE_TICKS] = round(s["stale_pose_s"] / dt)
-    p[SP_BOX_LO:SP_BOX_LO + 3] = s["volume_min_m"]
-    p[SP_BOX_HI:SP_BOX_HI + 3] = s["volume_max_m"]
-    p[SP_TILT_COS] = np.cos(np.radians(s["tilt_max_deg"]))
-    p[SP_RATE_MAX] = s["rate_max_rad_s"]
-    p[SP_MAX_TICKS] = round(min(max_flight_s, s["max_flight_s"]) / dt)
-    if s["actuator_sat_s"] < 0:
-        raise ValueError("safety.actuator_sat_s must be >= 0 (0 = off)")
-    p[SP_SAT_TICKS] = round(s["actuator_sat_s"] / dt)
-    p[SP_SAT_MASK] = sat_mask(s["actuator_sat_flags"])
-    bits = int(cfg.get("dac", {}).get("resolution_bits", 16))
-    p[SP_CODE_MAX] = (1 << bits) - 1
-    p[SP_TRACK_ERR] = s["max_tracking_error_m"]
-    p[SP_TRACK_TICKS] = round(s["tracking_error_s"] / dt) if s["tracking_error_s"] > 0 else 0
-    return p
+    return SafetyConfig.from_config(cfg).to_array(dt, max_flight_s)
 
 
 def safety_state() -> np.ndarray:

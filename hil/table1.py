@@ -22,7 +22,6 @@ from typing import Any
 import numpy as np
 
 from hil import lockstep
-from hil.control.cascaded import DEFAULT_GAINS
 from hil.flight import load_flight
 
 PAPER_FLIGHTS: tuple[str, ...] = ("hover", "hover2", "traj_1s", "traj_1_5s", "traj_2s")
@@ -35,9 +34,6 @@ def _cfg_for(cfg: dict, controller: str, seed: int, row: int = 0) -> dict:
     """A copy of ``cfg`` set up for one flight of the table (row ``row`` of the paper)."""
     c = copy.deepcopy(cfg)
     c["controller"]["kind"] = controller
-    if controller == "cascaded" and c["controller"].get("cascaded") is None:
-        # until [controller.cascaded] ships in default.toml; the gains used are reported
-        c["controller"]["cascaded"] = dict(DEFAULT_GAINS)
     c["sim"]["seed"] = 100 * int(row) + int(seed)
     c["sim"]["robot_seed"] = int(seed)
     return c

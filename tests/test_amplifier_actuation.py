@@ -20,6 +20,7 @@ commanded thrust and within 0.5 % of each torque (plus < 1e-9 N m).
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
@@ -30,32 +31,28 @@ from drivers.dac.loopback import LoopbackDac
 from firmware_sim import actuation as X
 from firmware_sim import amplifier as A
 from hil import drive as D
+from hil.config import load_config
 
-CFG = {
-    "sim": {"dt_s": 1e-4, "robot_seed": 0},
-    "robot": {
-        "mass_kg": 80e-6,
-        "gravity_m_s2": 9.81,
-        "thrust_max_m_s2": 15.7,
-        "torque_max_N_m": [1.0e-6, 1.0e-6, 0.3e-6],
-        "unknowns_from": "seed",
-    },
-}
+# the shipped config; this file's drive tests latch at wingbeat boundaries
+CFG = load_config(overrides=['drive.update="wingbeat"'])
 G = 9.81
 DP = D.DriveParams.from_config(CFG)
 N = DP.period_ticks
 COEFFS = (DP.c_T, DP.c_r, DP.c_p, DP.c_y)
+AMP = A.AmplifierParams.from_config(CFG)
+GATE = X.ActuationConfig.from_config(CFG).bias_gate_frac
 LSB = 3.0 / 65535 * 100.0  # volts at the amplifier output
 
 
 def world(bandwidth_hz=3000.0, factors=(1.0, 1.0, 1.0, 1.0), **amp):
-    ap = A.amplifier_params(DP.dt, bandwidth_hz=bandwidth_hz, **amp)
-    xp = X.actuation_params(COEFFS, DP.mass_kg, N, DP.bias_V, factors=factors)
+    ap = dataclasses.replace(AMP, bandwidth_hz=bandwidth_hz, **amp).to_array()
+    xp = X.actuation_params(COEFFS, DP.mass_kg, N, DP.bias_V, factors=factors,
+                            bias_gate_frac=GATE)
     return ap, A.init_amplifier_state(), xp, X.init_actuation_state(xp)
 
 
 def armed_drive(update="wingbeat"):
-    cfg = dict(CFG, drive={"update": update})
+    cfg = dict(CFG, drive={**CFG["drive"], "update": update})
     p = D.DriveParams.from_config(cfg).to_array()
     s = D.init_drive_state()
     s[D.S_BIAS] = s[D.S_V_BIAS] = p[D.P_VB]
@@ -213,7 +210,8 @@ def test_end_to_end_through_the_loopback_driver():
 
 
 def test_amplifier_first_order_response_slew_and_rails():
-    ap = A.amplifier_params(1e-4, bandwidth_hz=3000.0, slew_V_per_s=1e9, rail_V=300.0)
+    ap = dataclasses.replace(AMP, dt=1e-4, bandwidth_hz=3000.0, slew_V_per_s=1e9,
+                             rail_V=300.0).to_array()
     st, out = A.init_amplifier_state(), np.zeros(3)
     code = np.array([21845, 43690, 65535], np.int64)  # 1, 2, 3 V at the DAC
     a = 1 - math.exp(-2 * math.pi * 3000.0 * 1e-4)
@@ -222,7 +220,8 @@ def test_amplifier_first_order_response_slew_and_rails():
         target = code * 3.0 / 65535 * 100
         np.testing.assert_allclose(out, target * (1 - (1 - a) ** k), rtol=1e-12)
     # slew limit: 100 V/ms = 10 V per sample
-    ap = A.amplifier_params(1e-4, bandwidth_hz=math.inf, slew_V_per_s=1e5, rail_V=250.0)
+    ap = dataclasses.replace(AMP, dt=1e-4, bandwidth_hz=math.inf, slew_V_per_s=1e5,
+                             rail_V=250.0).to_array()
     st = A.init_amplifier_state()
     ys = []
     for _ in range(40):
@@ -236,7 +235,8 @@ def test_amplifier_first_order_response_slew_and_rails():
 
 
 def test_watchdog_ramps_outputs_to_zero_after_the_timeout_and_latches():
-    ap = A.amplifier_params(1e-4, watchdog_timeout_s=0.005, watchdog_ramp_V_per_s=5e4)
+    ap = dataclasses.replace(AMP, dt=1e-4, watchdog_timeout_s=0.005,
+                             watchdog_ramp_V_per_s=5e4).to_array()
     st, out = A.init_amplifier_state(), np.zeros(3)
     code = np.array([54613, 40000, 20000], np.int64)
     for _ in range(100):

@@ -13,17 +13,10 @@ from drivers.dac import can_protocol as P
 from drivers.dac import ring
 from firmware_sim.can_board import CanBoard
 from hil import drive as D
+from hil.config import load_config
 
-CFG = {
-    "sim": {"dt_s": 1e-4, "robot_seed": 0},
-    "robot": {
-        "mass_kg": 80e-6,
-        "gravity_m_s2": 9.81,
-        "thrust_max_m_s2": 15.7,
-        "torque_max_N_m": [1.0e-6, 1.0e-6, 0.3e-6],
-        "unknowns_from": "seed",
-    },
-}
+# the shipped config; this file's drive latches at wingbeat boundaries
+CFG = load_config(overrides=['drive.update="wingbeat"'])
 DP = D.DriveParams.from_config(CFG)
 DB = P.load_dbc()
 HOVER_RAW = (3500, -333, 150, 125, 200)  # 70 V, -0.0999, 3 V, 0.05, 250 V

@@ -22,6 +22,7 @@ import itertools
 import math
 
 import numpy as np
+import pytest
 
 from drivers.dac import can_protocol as P
 from drivers.dac import ring
@@ -30,18 +31,9 @@ from firmware_sim import actuation as X
 from firmware_sim import amplifier as A
 from firmware_sim.can_board import CanBoard
 from hil import drive as D
+from hil.config import load_config
 
-CFG = {
-    "sim": {"dt_s": 1e-4, "robot_seed": 0},
-    "robot": {
-        "mass_kg": 80e-6,
-        "gravity_m_s2": 9.81,
-        "thrust_max_m_s2": 15.7,
-        "torque_max_N_m": [1.0e-6, 1.0e-6, 0.3e-6],
-        "unknowns_from": "seed",
-    },
-    "drive": {"update": "smooth"},  # the default config's update rule
-}
+CFG = load_config()  # the shipped config (drive.update = "smooth")
 DP = D.DriveParams.from_config(CFG)
 N = DP.period_ticks
 G = 9.81
@@ -52,8 +44,9 @@ _chan = itertools.count()
 
 
 def world():
-    ap = A.amplifier_params(DP.dt, bandwidth_hz=3000.0)
-    xp = X.actuation_params((DP.c_T, DP.c_r, DP.c_p, DP.c_y), DP.mass_kg, N, DP.bias_V)
+    ap = A.amplifier_params_from_config(CFG)
+    xp = X.actuation_params((DP.c_T, DP.c_r, DP.c_p, DP.c_y), DP.mass_kg, N, DP.bias_V,
+                            bias_gate_frac=CFG["actuation"]["bias_gate_frac"])
     return ap, A.init_amplifier_state(), xp, X.init_actuation_state(xp)
 
 
@@ -63,11 +56,11 @@ def armed_state():
     return s
 
 
-def fly_both(wfun, n_chunks: int, chunk: int = 10):
+def fly_both(wfun, n_chunks: int, chunk: int = 10, **dac_kw):
     """Run the loopback and the CAN chain side by side; recovered wrench per tick, per path."""
     ch = f"chain-{next(_chan)}"
     board = CanBoard(DP, channel=ch)
-    drv = CanDac(channel=ch, threaded=False)
+    drv = CanDac.from_config(CFG, channel=ch, threaded=False, **dac_kw)
     drv.configure().arm()
     board.step(0)
     board.airborne_start()
@@ -156,16 +149,24 @@ def test_hover_wrench_recovered_through_can():
     assert err[0] <= 2e-3 * HOVER[0] and np.all(err[1:] <= 1.5e-9)
 
 
-def test_step_latency():
-    """A thrust step: the CAN path lags the loopback path by transport + ramp, <= 2.5 ms."""
+@pytest.mark.parametrize("source, min_lag_s", [("target", 0.0), ("active", 0.5e-3)])
+def test_step_latency(source, min_lag_s):
+    """A thrust step: the CAN path lags the loopback path by at most 2.5 ms.
+
+    With the shipped smooth update rule the setpoints carry the drive's targets
+    (``setpoint_source = "target"``) and the board's ramp stands in for the drive's
+    smoothing: no lag beyond a tick. Sending the drive's active (already smoothed)
+    parameters instead adds transport + ramp (0.5 .. 2.5 ms).
+    """
     k_step = 4 * N
     lo, hi = np.array([G, 0, 0, 0.0]), np.array([G + 2.0, 0, 0, 0.0])
-    out = fly_both(lambda k: hi if k >= k_step else lo, n_chunks=(k_step + 6 * N) // 10)
+    out = fly_both(lambda k: hi if k >= k_step else lo, n_chunks=(k_step + 6 * N) // 10,
+                   setpoint_source=source)
     half = G + 1.0
 
     def crossing(x):
         return int(np.argmax(x[k_step:, 0] >= half))
 
     lag = (crossing(out[1]) - crossing(out[0])) * DP.dt
-    assert 0.5e-3 <= lag <= 2.5e-3, lag
+    assert min_lag_s <= lag <= 2.5e-3, lag
     np.testing.assert_allclose(out[1, -N:, 0], out[0, -N:, 0], rtol=1e-3)  # both settled

@@ -13,9 +13,10 @@ from numba import njit
 from drivers.dac import can_protocol as P
 from drivers.dac import registry, ring
 from drivers.dac.base import DacCapabilities, LifecycleState
-from drivers.dac.can import CAN_ERR_BUSOFF, CanDac, driver_failed, publish_setpoint
+from drivers.dac.can import CAN_ERR_BUSOFF, CanConfig, CanDac, driver_failed, publish_setpoint
 from firmware_sim.can_board import CanBoard
 from hil import drive as D
+from hil.config import ConfigError, load_config
 from hil.estimator import ES_N, ES_R
 from hil.safety import (
     CAUSE_DRIVER_ERROR,
@@ -28,21 +29,8 @@ from hil.safety import (
 )
 
 S = LifecycleState
-CFG = {
-    "sim": {"dt_s": 1e-4, "robot_seed": 0},
-    "robot": {
-        "mass_kg": 80e-6,
-        "gravity_m_s2": 9.81,
-        "thrust_max_m_s2": 15.7,
-        "torque_max_N_m": [1.0e-6, 1.0e-6, 0.3e-6],
-        "unknowns_from": "seed",
-    },
-    "safety": {
-        "stale_pose_s": 0.05, "volume_min_m": [-0.15, -0.15, -0.02],
-        "volume_max_m": [0.15, 0.15, 0.30], "tilt_max_deg": 60.0, "rate_max_rad_s": 40.0,
-        "max_flight_s": 60.0,
-    },
-}
+# the shipped config; this file's drive latches at wingbeat boundaries (setpoints: active)
+CFG = load_config(overrides=['drive.update="wingbeat"'])
 DP = D.DriveParams.from_config(CFG)
 HOVER = np.array([9.81, -0.2e-6, 0.15e-6, -0.05e-6])
 _chan = itertools.count()
@@ -55,7 +43,7 @@ class Rig:
         self.ch = f"dac-{next(_chan)}"
         self.board = CanBoard(DP, bus=can.Bus(interface="virtual", channel=self.ch,
                                                **(board_bus_kw or {})))
-        self.drv = CanDac(channel=self.ch, threaded=False, **dac_kw)
+        self.drv = CanDac.from_config(CFG, channel=self.ch, threaded=False, **dac_kw)
         self.p = DP.to_array()
         self.s = D.init_drive_state()
         self.s[D.S_BIAS] = DP.bias_V
@@ -116,12 +104,22 @@ def test_registry_line_and_config(monkeypatch):
     caps = DacCapabilities()
     drv = registry.create("can", capabilities=caps, n_slots=64, channel="reg", threaded=False)
     assert isinstance(drv, CanDac) and drv.every_ticks == 10 and drv.rate_hz == 1000.0
-    cfg = {**CFG, "dac": {"range_V": [0.0, 3.0], "resolution_bits": 16, "max_rate_hz": 1e4},
-           "can": {"rate_hz": 2000.0, "channel": "cfg"}}
+    cfg = {**CFG, "can": {**CFG["can"], "rate_hz": 2000.0, "channel": "cfg"}}
     d2 = CanDac.from_config(cfg, threaded=False)
     assert d2.every_ticks == 5 and d2.channel == "cfg"
     with pytest.raises(ValueError, match="udp_multicast"):
         CanDac(interface="udp_multicast")
+    # no silent fallback: a [can] table without a key names it
+    partial = {**CFG, "can": {k: v for k, v in CFG["can"].items() if k != "poll_s"}}
+    with pytest.raises(ConfigError, match=r"'can\.poll_s'.*missing"):
+        CanDac.from_config(partial, threaded=False)
+    with pytest.raises(ConfigError, match=r"'dac\.ring_slots'.*missing"):
+        CanDac.from_config({**CFG, "dac": {k: v for k, v in CFG["dac"].items()
+                                           if k != "ring_slots"}}, threaded=False)
+    # without a config: the shipped values, with the drive's shipped smooth rule
+    shipped = CanConfig.shipped()
+    assert shipped == CanConfig.from_config(load_config())
+    assert shipped.setpoint_source == "target" and CanDac(threaded=False).rate_hz == 1000.0
 
 
 def test_bus_off_error_frame_goes_to_error_and_sets_the_word(rig):
@@ -245,7 +243,8 @@ def test_threaded_drain_against_threaded_board():
     # a shared VM's pauses), which cannot promise the 5 ms board watchdog; the watchdogs
     # have their own deterministic tests (lockstep poll)
     board = CanBoard(DP, channel=ch, watchdog_s=0.2)
-    drv = CanDac(channel=ch, threaded=True, poll_s=2e-4, heartbeat_timeout_s=0.5)
+    drv = CanDac.from_config(CFG, channel=ch, threaded=True, poll_s=2e-4,
+                             heartbeat_timeout_s=0.5)
     p, s = DP.to_array(), D.init_drive_state()
     volts, codes, raw = np.zeros(3), np.zeros(3, np.int64), np.zeros(5, np.int64)
     try:

@@ -14,6 +14,7 @@ test_can_dac.py):
 
 from __future__ import annotations
 
+import dataclasses
 import json
 
 import can
@@ -22,7 +23,7 @@ import pytest
 
 from drivers.dac import can_protocol as P
 from drivers.dac import registry
-from drivers.dac.can import CAN_ERR_ACK, CAN_ERR_BUSOFF, DEFAULTS
+from drivers.dac.can import CAN_ERR_ACK, CAN_ERR_BUSOFF, CanConfig
 from hil import flightlog
 from hil.cli.run import main as run_main
 from hil.cli.sim import main as sim_main
@@ -48,7 +49,9 @@ def test_backend_registered_and_configured():
     assert "can" in registry.available()
     assert registry.driver_class("can").__name__ == "CanDac"
     cfg = load_config()
-    assert set(cfg["can"]) == set(DEFAULTS)  # the shipped [can] section is the driver's
+    # the shipped [can] section is the driver's (plus sim.dt_s and the drive's update rule)
+    assert set(cfg["can"]) == {f.name for f in dataclasses.fields(CanConfig)} - {
+        "dt_s", "setpoint_source"}
     assert cfg["can"]["interface"] == "virtual"
 
 

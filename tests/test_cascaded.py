@@ -17,7 +17,6 @@ import hil.lockstep
 from firmware_sim.plant import unknowns_from_config
 from hil.config import load_config
 from hil.control.cascaded import (
-    DEFAULT_GAINS,
     W_CAS_ZD,
     cascaded_step,
     thrust_direction_setpoint,
@@ -39,12 +38,12 @@ from hil.table1 import kernel_dispatches
 G = 9.81
 
 
+GAINS = load_config()["controller"]["cascaded"]  # the shipped [controller.cascaded]
+
+
 def cascaded_config() -> dict:
-    """Shipped defaults plus the cascaded section (until it lands in default.toml)."""
-    cfg = load_config()
-    if cfg["controller"].get("cascaded") is None:
-        cfg["controller"]["cascaded"] = dict(DEFAULT_GAINS)
-    return cfg
+    """The shipped config (its [controller.cascaded] gains)."""
+    return load_config()
 
 
 def use_dispatching_kernel(monkeypatch: pytest.MonkeyPatch) -> None:
@@ -127,7 +126,7 @@ def test_lateral_error_tilts_toward_set_point(axis: int, offset: float) -> None:
     assert np.sign(z_d[axis]) == np.sign(offset)
     assert abs(z_d[1 - axis]) < 1e-12
     # Kp * 1 cm / g ~ 0.1 rad of asked tilt
-    assert np.isclose(np.arcsin(abs(z_d[axis])), np.arctan(DEFAULT_GAINS["Kp"] * 0.01 / G))
+    assert np.isclose(np.arcsin(abs(z_d[axis])), np.arctan(GAINS["Kp"] * 0.01 / G))
     if axis == 0:
         assert np.sign(out[2]) == np.sign(offset)
     else:
@@ -139,7 +138,7 @@ def test_tilt_setpoint_is_clamped() -> None:
     _, work, _ = _step(pos=(-0.1, -0.05, 0.1))
     z_d = work[W_CAS_ZD:W_CAS_ZD + 3]
     assert np.isclose(np.linalg.norm(z_d), 1.0)
-    assert np.isclose(np.arccos(z_d[2]), DEFAULT_GAINS["tilt_max_rad"])
+    assert np.isclose(np.arccos(z_d[2]), GAINS["tilt_max_rad"])
     assert np.isclose(z_d[0] / z_d[1], 2.0)
     out = np.zeros(3)
     thrust_direction_setpoint(np.array([0.0, 0.0, -3 * G]), G, 0.5, out)  # free fall asked

@@ -10,22 +10,15 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from hil import drive as D
+from hil.config import ConfigError, load_config
 
-CFG = {
-    "sim": {"dt_s": 1e-4},
-    "robot": {
-        "mass_kg": 80e-6,
-        "gravity_m_s2": 9.81,
-        "thrust_max_m_s2": 15.7,
-        "torque_max_N_m": [1.0e-6, 1.0e-6, 0.3e-6],
-    },
-}
+CFG = load_config()
 G = 9.81
 
 
 def make(update: str = "wingbeat", **drive):
     cfg = dict(CFG)
-    cfg["drive"] = {"update": update, **drive}
+    cfg["drive"] = {**CFG["drive"], "update": update, **drive}
     dp = D.DriveParams.from_config(cfg)
     return dp, dp.to_array()
 
@@ -229,9 +222,20 @@ def test_dac_codes_through_the_gain():
 
 def test_config_rejects_a_bias_the_dac_cannot_reach():
     cfg = dict(CFG)
-    cfg["drive"] = {"bias_V": 350.0, "hover_amp_V": 100.0}
+    cfg["drive"] = {**CFG["drive"], "bias_V": 350.0, "hover_amp_V": 100.0}
     with pytest.raises(ValueError, match="bias"):
         D.DriveParams.from_config(cfg)
+
+
+def test_from_config_names_a_missing_key():
+    """No fallback: a config without a key is an error naming it (defaults: the TOML)."""
+    for table, key in (("drive", "update"), ("amplifier", "gain_V_per_V"), ("dac", "range_V")):
+        cfg = dict(CFG)
+        cfg[table] = {k: v for k, v in CFG[table].items() if k != key}
+        with pytest.raises(ConfigError, match=rf"'{table}\.{key}'.*missing"):
+            D.DriveParams.from_config(cfg)
+    with pytest.raises(ConfigError, match=r"'sim\.dt_s'.*missing"):
+        D.DriveParams.from_config({**CFG, "sim": {}})
 
 
 def test_drive_refuses_a_dac_it_was_not_built_for():

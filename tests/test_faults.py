@@ -3,6 +3,7 @@ with the intended counter, and the world-side outputs-safe verification."""
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
@@ -16,35 +17,47 @@ from firmware_sim.plant import PP_J, PP_MASS, PX_N, PX_OMEGA, PX_VEL
 from firmware_sim.rng import new_stream
 from hil import faults as F
 from hil import safety as S
-from hil.config import load_config
+from hil.config import ConfigError, load_config
 from hil.drive import S_BIAS, DriveParams, drive_tick, init_drive_state
 from hil.estimator import ES_N, ES_POS, ES_R
 from hil.rt import overload as OV
 
 CFG = load_config()
 DT = CFG["sim"]["dt_s"]
+FD = F.FaultDefaults.from_config(CFG)  # the shipped [faults] table
 
 
 # ---- parsing -------------------------------------------------------------------------
 def test_parse_every_fault_name_with_defaults():
     specs = [f"{n}@{0.5 + 0.1 * i}" for i, n in enumerate(F.FAULT_NAMES)]
-    s = F.parse_injections(specs, DT)
+    s = F.parse_injections(specs, DT, FD)
     for i, n in enumerate(F.FAULT_NAMES):
         assert s[F.FS_ONSET + F.FAULT_KIND[n]] == round((0.5 + 0.1 * i) / DT)
     assert [n for n, _ in F.injected(s)] == list(F.FAULT_NAMES)
-    assert list(s[F.FS_TELEPORT:F.FS_TELEPORT + 3]) == F.DEFAULTS["teleport_offset_m"]
-    assert s[F.FS_DUR + F.F_STALL] == round(F.DEFAULTS["stall_s"] / DT)
-    assert s[F.FS_FLOOD_RATE] == pytest.approx(F.DEFAULTS["flood_rate_hz"] * DT)
+    faults = CFG["faults"]
+    assert list(s[F.FS_TELEPORT:F.FS_TELEPORT + 3]) == faults["teleport_offset_m"]
+    assert s[F.FS_DUR + F.F_STALL] == round(faults["stall_s"] / DT)
+    assert s[F.FS_FLOOD_RATE] == pytest.approx(faults["flood_rate_hz"] * DT)
     assert s[F.FS_DUR + F.F_FLYAWAY] == -1  # until the end
     assert F.signal_onsets(s) == [(round(1.3 / DT), S.KILL_SIGTERM),
                                   (round(1.4 / DT), S.KILL_SIGINT)]
+
+
+def test_fault_defaults_come_from_the_config_and_name_a_missing_key():
+    assert FD.stall_s == CFG["faults"]["stall_s"] and FD.driver_error_code == 1
+    for key in ("stall_s", "teleport_offset_m"):
+        cfg = {**CFG, "faults": {k: v for k, v in CFG["faults"].items() if k != key}}
+        with pytest.raises(ConfigError, match=rf"'faults\.{key}'.*missing"):
+            F.FaultDefaults.from_config(cfg)
+    with pytest.raises(ConfigError, match=r"'faults'.*missing"):
+        F.FaultDefaults.from_config({k: v for k, v in CFG.items() if k != "faults"})
 
 
 def test_parse_parameters_override():
     s = F.parse_injections([
         "teleport@1:offset=0,0.25,-0.1", "flyaway@2:force=0,-1e-3,0:dur=0.3",
         "tilt@3:torque=0,2e-6,0", "stall@4:ticks=37", "flood@0:rate=1e5:dur=0.01",
-        "malformed@0.2:rate=2500", " Driver-Error@5:code=-7 "], DT)
+        "malformed@0.2:rate=2500", " Driver-Error@5:code=-7 "], DT, FD)
     assert list(s[F.FS_TELEPORT:F.FS_TELEPORT + 3]) == [0.0, 0.25, -0.1]
     assert list(s[F.FS_PUSH:F.FS_PUSH + 3]) == [0.0, -1e-3, 0.0]
     assert s[F.FS_DUR + F.F_FLYAWAY] == 3000
@@ -53,9 +66,10 @@ def test_parse_parameters_override():
     assert s[F.FS_FLOOD_RATE] == pytest.approx(10.0) and s[F.FS_DUR + F.F_FLOOD] == 100
     assert s[F.FS_MALFORMED_RATE] == pytest.approx(0.25)
     assert s[F.FS_DRIVER_CODE] == -7 and s[F.FS_ONSET + F.F_DRIVER_ERROR] == 50000
-    s2 = F.parse_injections(["stall@4:dur=0.002"], DT)
+    s2 = F.parse_injections(["stall@4:dur=0.002"], DT, FD)
     assert s2[F.FS_DUR + F.F_STALL] == 20
-    s3 = F.parse_injections([], DT, {"stall_s": 0.001, "teleport_offset_m": [0, 0, 1]})
+    s3 = F.parse_injections([], DT, dataclasses.replace(FD, stall_s=0.001,
+                                                        teleport_offset_m=(0.0, 0.0, 1.0)))
     assert s3[F.FS_DUR + F.F_STALL] == 10 and s3[F.FS_TELEPORT + 2] == 1.0
     assert F.injected(s3) == []
 
@@ -80,19 +94,19 @@ def test_parse_parameters_override():
 ])
 def test_bad_specs_give_one_line_errors(spec, msg):
     with pytest.raises(F.FaultSpecError) as e:
-        F.parse_injections([spec], DT)
+        F.parse_injections([spec], DT, FD)
     text = str(e.value)
     assert msg in text and "\n" not in text and repr(spec) in text
 
 
 def test_duplicate_fault_rejected():
     with pytest.raises(F.FaultSpecError, match="nan already injected"):
-        F.parse_injections(["nan@1", "nan@2"], DT)
+        F.parse_injections(["nan@1", "nan@2"], DT, FD)
 
 
 # ---- compiled helpers ------------------------------------------------------------------
 def test_fault_active_window():
-    s = F.parse_injections(["flyaway@0.01:dur=0.001", "nan@0.02"], DT)
+    s = F.parse_injections(["flyaway@0.01:dur=0.001", "nan@0.02"], DT, FD)
     assert not F.fault_active(s, F.F_FLYAWAY, 99)
     assert F.fault_active(s, F.F_FLYAWAY, 100) and F.fault_active(s, F.F_FLYAWAY, 109)
     assert not F.fault_active(s, F.F_FLYAWAY, 110)
@@ -101,15 +115,15 @@ def test_fault_active_window():
 
 
 def test_camera_and_runtime_liveness():
-    s = F.parse_injections(["stale-pose@0.01", "sigkill@0.02"], DT)
+    s = F.parse_injections(["stale-pose@0.01", "sigkill@0.02"], DT, FD)
     assert F.camera_running(s, 99) and not F.camera_running(s, 100)
     assert F.runtime_alive(s, 199) and not F.runtime_alive(s, 200)
-    e = F.new_schedule(DT)
+    e = F.new_schedule(DT, FD)
     assert F.camera_running(e, 10**7) and F.runtime_alive(e, 10**7)
 
 
 def test_apply_pose_faults():
-    s = F.parse_injections(["teleport@0.01:offset=0.1,0.2,0.3", "nan@0.02"], DT)
+    s = F.parse_injections(["teleport@0.01:offset=0.1,0.2,0.3", "nan@0.02"], DT, FD)
     pos = np.array([[0.01, 0.02, 0.1]])
     rot = np.eye(3).reshape(1, 3, 3).copy()
     F.apply_pose_faults(s, 99, pos, rot)
@@ -121,7 +135,8 @@ def test_apply_pose_faults():
 
 
 def test_apply_plant_faults_and_disturbance():
-    s = F.parse_injections(["flyaway@0.01:force=1e-3,0,0", "tilt@0.02:torque=0,2e-6,0"], DT)
+    s = F.parse_injections(["flyaway@0.01:force=1e-3,0,0", "tilt@0.02:torque=0,2e-6,0"], DT,
+                           FD)
     f, t = np.ones(3), np.ones(3)
     assert not F.apply_plant_faults(s, 50, f, t) and not f.any() and not t.any()
     assert F.apply_plant_faults(s, 150, f, t)
@@ -138,7 +153,7 @@ def test_apply_plant_faults_and_disturbance():
 
 
 def test_stall_feeds_the_overload_policy():
-    s = F.parse_injections(["stall@0.1"], DT)  # default 150 ticks
+    s = F.parse_injections(["stall@0.1"], DT, FD)  # default 150 ticks
     assert F.stall_at(s, 999) == 0 and F.stall_at(s, 1000) == 150
     period = round(DT * 1e9)
 
@@ -160,7 +175,7 @@ def test_stall_feeds_the_overload_policy():
 
 
 def test_driver_fault_sets_ring_word_and_cuts_off():
-    s = F.parse_injections(["driver-error@0.01:code=5"], DT)
+    s = F.parse_injections(["driver-error@0.01:code=5"], DT, FD)
     ring = R.new_ring(3, 8, [0, 0, 0])
     ss, si = S.safety_state(), S.safety_inputs()
     assert not F.apply_driver_fault(s, 99, ring) and ring[S.H_DRIVER_ERROR] == 0
@@ -172,7 +187,7 @@ def test_driver_fault_sets_ring_word_and_cuts_off():
 
 
 def test_rate_counts_are_exact():
-    s = F.parse_injections(["flood@0.01:rate=23000:dur=0.1", "malformed@0:rate=3333"], DT)
+    s = F.parse_injections(["flood@0.01:rate=23000:dur=0.1", "malformed@0:rate=3333"], DT, FD)
     fl = [F.flood_count(s, k) for k in range(0, 1200)]
     assert sum(fl[:100]) == 0 and sum(fl[1100:]) == 0
     assert sum(fl) == pytest.approx(2.3 * 1000, abs=1) and max(fl) == 3
@@ -210,7 +225,7 @@ def test_each_malformation_class_is_rejected_with_its_counter(cls, seed):
 
 
 def test_malformed_storm_then_good_frame_still_accepted():
-    s = F.parse_injections(["malformed@0"], DT)
+    s = F.parse_injections(["malformed@0"], DT, FD)
     want, st, cnt, out = receiver()
     rng = new_stream(9, 1)
     buf = np.zeros(512, np.uint8)
@@ -227,11 +242,11 @@ def test_malformed_storm_then_good_frame_still_accepted():
                           np.array([[0.01, 0.0, 0.1, 0.0, 0.0, 0.0]]), np.ones(1, np.bool_), 0)
     assert V.parse_datagram(good, n, True, want, st, 10.0, cnt, out) == V.ACCEPTED
     assert out[0] == pytest.approx(0.01)
-    assert F.malformed_datagram(F.new_schedule(DT), 0, rng, 5000, buf) == 0
+    assert F.malformed_datagram(F.new_schedule(DT, FD), 0, rng, 5000, buf) == 0
 
 
 def test_flood_rejected_by_source_and_well_formed_otherwise():
-    s = F.parse_injections(["flood@0"], DT)
+    s = F.parse_injections(["flood@0"], DT, FD)
     want, st, cnt, out = receiver()
     rng = new_stream(3, 2)
     buf = np.zeros(512, np.uint8)
@@ -242,7 +257,7 @@ def test_flood_rejected_by_source_and_well_formed_otherwise():
     assert cnt[V.REJ_SOURCE] == 100 and np.array_equal(st, before)
     # the same bytes from the allowed source would be taken: the source check is what saves us
     assert V.parse_datagram(buf, n, True, want, st, 10.0, cnt, out) == V.ACCEPTED
-    assert F.flood_datagram(F.new_schedule(DT), 0, rng, want, 5000, buf) == 0
+    assert F.flood_datagram(F.new_schedule(DT, FD), 0, rng, want, 5000, buf) == 0
 
 
 def test_nan_pose_through_the_wire_is_rejected():
@@ -322,7 +337,7 @@ def _fly(sched, n, kill_at=-1):
 
 
 def test_kill_outputs_safe_seen_by_the_world_within_ticks():
-    ss, mon, vamp = _fly(F.new_schedule(DT), 600, kill_at=300)
+    ss, mon, vamp = _fly(F.new_schedule(DT, FD), 600, kill_at=300)
     assert ss[S.SS_CAUSE] == S.CAUSE_KILL and ss[S.SS_TICK] == 300
     r = F.outputs_safe(mon, 10, 1.0)
     assert r["outputs_safe"], r
@@ -330,13 +345,13 @@ def test_kill_outputs_safe_seen_by_the_world_within_ticks():
 
 
 def test_driver_error_outputs_safe():
-    ss, mon, _ = _fly(F.parse_injections(["driver-error@0.02"], DT), 600)
+    ss, mon, _ = _fly(F.parse_injections(["driver-error@0.02"], DT, FD), 600)
     assert ss[S.SS_CAUSE] == S.CAUSE_DRIVER_ERROR and ss[S.SS_TICK] == 200
     assert F.outputs_safe(mon, 10, 1.0)["outputs_safe"]
 
 
 def test_sigkill_outputs_safe_via_amplifier_watchdog_only():
-    sched = F.parse_injections(["sigkill@0.02"], DT)
+    sched = F.parse_injections(["sigkill@0.02"], DT, FD)
     ss, mon, vamp = _fly(sched, 1000)
     assert ss[S.SS_CAUSE] == 0  # nobody in the runtime noticed: it is dead
     wd, ramp = round(0.005 / DT), math.ceil(CFG["drive"]["bias_V"] / (5.0e4 * DT))
@@ -360,9 +375,10 @@ def test_expected_ticks_and_attribution():
     lo, hi = F.expected_ticks("stale-pose", CFG)
     assert stale < lo <= hi <= stale + 100
     assert F.expected_ticks("sigterm", CFG) == (0, 1)
-    assert F.expected_ticks("stall", CFG, F.parse_injections(["stall@1:ticks=33"], DT)) == (33, 34)
+    sched = F.parse_injections(["stall@1:ticks=33"], DT, FD)
+    assert F.expected_ticks("stall", CFG, sched) == (33, 34)
     assert F.expected_ticks("flyaway", CFG) is None
-    s = F.parse_injections(["malformed@0.1", "teleport@0.5", "driver-error@2"], DT)
+    s = F.parse_injections(["malformed@0.1", "teleport@0.5", "driver-error@2"], DT, FD)
     a = F.attribute(s, "geofence", 5123)
     assert a["fault"] == "teleport" and a["detect_ticks"] == 123 and a["as_expected"]
     a = F.attribute(s, "rate", 5200)

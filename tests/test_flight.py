@@ -256,7 +256,7 @@ def test_fast_drop_needs_less_than_the_thrust_floor() -> None:
 
 def test_feed_forward_matches_closed_forms() -> None:
     f = load_flight("traj_1s")
-    ff = feed_forward(f, FlightLimits())
+    ff = feed_forward(f, FlightLimits.shipped())
     ref = f.sample(ff.t)
     a = ref[:, 2] + np.array([0, 0, 9.81])
     assert np.allclose(ff.thrust, np.linalg.norm(a, axis=1))
@@ -302,7 +302,19 @@ def test_plot_writes_png(tmp_path: Path) -> None:
         plot_flight(t, pos[:, :2], ref, tmp_path / "bad.png")
 
 
-def test_limits_from_config_optional_sections() -> None:
+def test_limits_from_config_names_a_missing_key() -> None:
+    cfg = load_config()
+    del cfg["limits"]["tilt_max_rad"]
+    with pytest.raises(ConfigError, match=r"'limits\.tilt_max_rad'.*missing"):
+        FlightLimits.from_config(cfg)
+    cfg = load_config()
+    del cfg["safety"]
+    with pytest.raises(ConfigError, match=r"'safety'.*missing"):
+        FlightLimits.from_config(cfg)
+    assert FlightLimits.shipped() == FlightLimits.from_config(load_config())
+
+
+def test_limits_from_config_sections() -> None:
     cfg = load_config()
     cfg["limits"] = {"tilt_max_rad": 0.2, "rate_max_rad_s": 3.0}
     cfg["safety"] = {"volume_min_m": [-0.1, -0.1, 0.0], "volume_max_m": [0.1, 0.1, 0.2]}

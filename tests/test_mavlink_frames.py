@@ -6,6 +6,7 @@ import math
 from pathlib import Path
 
 import numpy as np
+import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
@@ -62,7 +63,10 @@ def test_param_names_fit_mavlink() -> None:
     names = [p.name for p in PARAMS]
     assert len(set(names)) == len(names)
     assert all(len(n) <= 16 and n.isascii() for n in names)
-    assert all(p.lo <= p.default <= p.hi for p in PARAMS)
+    from hil.daemon import params as P
+
+    shipped = P.initial_values(None)  # the table has no values: the shipped config's
+    assert all(p.lo <= shipped[p.name] <= p.hi for p in PARAMS)
 
 
 def test_param_table_matches_config_and_saves_as_overlay(tmp_path: Path) -> None:
@@ -72,12 +76,16 @@ def test_param_table_matches_config_and_saves_as_overlay(tmp_path: Path) -> None
     cfg = load_config()
     vals = P.initial_values(cfg)
     for p in PARAMS:
-        if not p.key.startswith("mavlink."):
-            v = cfg
-            for part in p.key.split("."):
-                v = v[part]
-            assert vals[p.name] == (v[p.index] if p.index is not None else v), p.name
-        assert vals[p.name] == p.default, p.name  # the table's defaults are the shipped ones
+        v = cfg
+        for part in p.key.split("."):
+            v = v[part]
+        assert vals[p.name] == (v[p.index] if p.index is not None else v), p.name
+    assert vals == P.initial_values(None)  # no config: the shipped one
+    from hil.config import ConfigError
+
+    with pytest.raises(ConfigError, match=r"'mavlink\.land_speed_m_s'.*missing"):
+        P.initial_values({**cfg, "mavlink": {k: v for k, v in cfg["mavlink"].items()
+                                             if k != "land_speed_m_s"}})
     vals["SL_LAMBDA1"] = 30.0
     vals["SL_KTAU_Y"] = 5e-8
     path = P.save(tmp_path / "p.toml", vals, cfg)

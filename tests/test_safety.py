@@ -11,7 +11,7 @@ import pytest
 
 from drivers.dac import ring as R
 from hil import safety as S
-from hil.config import load_config
+from hil.config import ConfigError, load_config
 from hil.drive import (
     SAT_BIAS,
     SAT_NONFINITE,
@@ -353,12 +353,17 @@ def test_code_max_from_dac_resolution():
     assert S.check_outputs(SP, ss, 0, 0, np.zeros(3), top) == 0
 
 
-def test_config_without_new_keys_uses_defaults():
-    cfg = {**CFG, "safety": {k: v for k, v in CFG["safety"].items()
-                             if k not in S.DEFAULTS}}
-    sp = S.safety_params(cfg, DT, 10.0)
-    assert sp[S.SP_SAT_TICKS] == 500
-    assert int(sp[S.SP_SAT_MASK]) == S.sat_mask(S.DEFAULT_SAT_FLAGS)
+def test_shipped_saturation_rule_and_a_missing_key_is_named():
+    sp = S.safety_params(CFG, DT, 10.0)
+    assert sp[S.SP_SAT_TICKS] == round(CFG["safety"]["actuator_sat_s"] / DT) == 500
+    assert int(sp[S.SP_SAT_MASK]) == S.sat_mask(CFG["safety"]["actuator_sat_flags"])
+    # no fallback: a [safety] table without a key is an error naming it
+    for key in ("actuator_sat_s", "tracking_error_s", "stale_pose_s"):
+        cfg = {**CFG, "safety": {k: v for k, v in CFG["safety"].items() if k != key}}
+        with pytest.raises(ConfigError, match=rf"'safety\.{key}'.*missing"):
+            S.safety_params(cfg, DT, 10.0)
+    with pytest.raises(ConfigError, match=r"'dac\.resolution_bits'.*missing"):
+        S.SafetyConfig.from_config({**CFG, "dac": {}})
 
 
 def test_signal_handlers_set_the_kill_word():

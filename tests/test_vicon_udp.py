@@ -18,6 +18,7 @@ from drivers.mocap import source as mcs
 from drivers.mocap import vicon_wire as w
 from drivers.mocap.vicon_udp import TS_KERNEL, TS_MONOTONIC, ViconUDPSource
 from hil.cli import vicon as cli
+from hil.config import load_config
 
 
 def encode(frame: int, poses: dict[str, tuple], block: int = 256) -> bytes:
@@ -134,18 +135,20 @@ def test_registry_connects_by_name_and_accepts_new_backends():
     assert src.wait_for_next_frame() and src.rigid_body("cf1").quaternion[0] == 1.0
 
 
-VICON_SECTION = {
+VICON_SECTION = {**load_config()["vicon"], **{
     "bind": "127.0.0.1", "port": 0, "allowlist": "127.0.0.1, 10.0.0.0/8", "object": "bee",
     "pos_bound_m": 5.0, "frame_window": 1000, "rate_hz": 250.0, "block_size": 256,
     "loss": 0.0, "latency_s": 0.0, "jitter_s": 0.0,
-}  # fmt: skip
+}}  # fmt: skip
 
 
 def test_one_config_section_builds_receiver_and_emulator(sender):
     from drivers.mocap.vicon_udp import EMULATOR_KEYS
     from firmware_sim import vicon_emulator as ve
 
-    assert set(ve._CONFIG_KEYS) == EMULATOR_KEYS  # the receiver ignores exactly these
+    # the receiver ignores exactly the emulator's keys: the [vicon] ones, and two options
+    # of make_emulator that the config does not carry
+    assert set(ve._CONFIG_KEYS) | {"reorder_hold_s", "first_frame"} == EMULATOR_KEYS
     st = ve.emulator_from_config(VICON_SECTION, seed=1)
     assert st.params[ve.P_RATE_HZ] == 250.0 and st.ints[ve.I_BLOCK_SIZE] == 256
     with mcs.connect("vicon_udp", VICON_SECTION) as src:

@@ -30,8 +30,10 @@ on its own watchdog within ``watchdog_s``.
 
 from __future__ import annotations
 
+import dataclasses
 import threading
 import time
+from dataclasses import dataclass
 from typing import Any
 
 import can
@@ -41,24 +43,63 @@ from drivers.dac import can_protocol as P
 from drivers.dac import ring
 from drivers.dac.base import DacCapabilities, DacDriver, LifecycleState
 from drivers.dac.can_protocol import driver_failed, new_param_ring, publish_setpoint
+from hil.config import require, section, shipped
 
-__all__ = ["CanDac", "can_kwargs", "driver_failed", "publish_setpoint", "DEFAULTS"]
+__all__ = ["CanConfig", "CanDac", "driver_failed", "publish_setpoint"]
 
-# the [can] config section (also read by firmware_sim.can_board)
-DEFAULTS: dict[str, Any] = {
-    "interface": "virtual",  # python-can interface; "socketcan" on a lab machine
-    "channel": "hil-amp",  # "can0" with socketcan; any name for virtual
-    "bitrate": 1_000_000,
-    "fd": False,
-    "rate_hz": 1000.0,  # SETPOINT frames per second
-    "watchdog_s": 0.005,  # board: no valid setpoint this long => outputs zero, FAULT
-    "heartbeat_s": 0.01,  # board STATUS period
-    "heartbeat_timeout_s": 0.05,  # host: no STATUS this long while armed => driver error
-    "max_seq_gap": 3,  # board: accept a SEQ jump of up to this (frames lost)
-    "tx_error_limit": 3,  # host: consecutive failed sends => driver error
-    "bus_error_limit": 10,  # host: non-fatal error frames since arm => driver error
-    "poll_s": 2e-4,  # drain thread period (real time)
-}
+@dataclass(frozen=True)
+class CanConfig:
+    """The ``[can]`` table (host and board keys; also read by firmware_sim.can_board),
+    with the tick period and the setpoint source the drive's update rule implies."""
+
+    interface: str  # python-can interface; "socketcan" on a lab machine
+    channel: str  # "can0" with socketcan; any name for virtual
+    bitrate: int
+    fd: bool
+    rate_hz: float  # SETPOINT frames per second
+    watchdog_s: float  # board: no valid setpoint this long => outputs zero, FAULT
+    heartbeat_s: float  # board STATUS period
+    heartbeat_timeout_s: float  # host: no STATUS this long while armed => driver error
+    max_seq_gap: int  # board: accept a SEQ jump of up to this (frames lost)
+    tx_error_limit: int  # host: consecutive failed sends => driver error
+    bus_error_limit: int  # host: non-fatal error frames since arm => driver error
+    poll_s: float  # drain thread period (real time)
+    dt_s: float  # sim.dt_s
+    setpoint_source: str  # "target" with drive.update = "smooth", else "active"
+
+    @classmethod
+    def from_config(cls, cfg: dict[str, Any]) -> CanConfig:
+        """From a full loaded config (``[can]``, ``sim.dt_s``, ``drive.update``).
+
+        With the drive's ``smooth`` update rule the setpoints carry the drive's targets
+        and the board's ramp does the smoothing (``can_protocol.publish_setpoint``); with
+        the ``wingbeat`` rule the parameters in effect (they change at wingbeat
+        boundaries). A missing key is a ``ConfigError`` naming it.
+        """
+        c = section(cfg, "can")
+        smooth = require(cfg, "drive.update") == "smooth"
+        return cls(
+            interface=str(c["interface"]),
+            channel=str(c["channel"]),
+            bitrate=int(c["bitrate"]),
+            fd=bool(c["fd"]),
+            rate_hz=float(c["rate_hz"]),
+            watchdog_s=float(c["watchdog_s"]),
+            heartbeat_s=float(c["heartbeat_s"]),
+            heartbeat_timeout_s=float(c["heartbeat_timeout_s"]),
+            max_seq_gap=int(c["max_seq_gap"]),
+            tx_error_limit=int(c["tx_error_limit"]),
+            bus_error_limit=int(c["bus_error_limit"]),
+            poll_s=float(c["poll_s"]),
+            dt_s=float(require(cfg, "sim.dt_s")),
+            setpoint_source="target" if smooth else "active",
+        )
+
+    @classmethod
+    def shipped(cls) -> CanConfig:
+        """The shipped defaults (configs/default.toml), for callers without a config."""
+        return cls.from_config(shipped())
+
 
 # Linux SocketCAN error-frame classes (linux/can/error.h), as python-can reports them
 CAN_ERR_TX_TIMEOUT = 0x001
@@ -66,24 +107,6 @@ CAN_ERR_CRTL = 0x004
 CAN_ERR_ACK = 0x020
 CAN_ERR_BUSOFF = 0x040
 CAN_ERR_CRTL_TX_PASSIVE = 0x20  # data[1] of a CRTL error frame
-
-
-def can_kwargs(cfg: dict[str, Any]) -> dict[str, Any]:
-    """Constructor kwargs of :class:`CanDac` from a full config (``[can]``, ``sim.dt_s``).
-
-    With the drive's ``smooth`` update rule the setpoints carry the drive's targets and
-    the board's ramp does the smoothing (``can_protocol.publish_setpoint``); with the
-    ``wingbeat`` rule the parameters in effect (they change at wingbeat boundaries).
-    """
-    c = dict(DEFAULTS)
-    c.update(cfg.get("can", {}))
-    c["dt_s"] = float(cfg["sim"]["dt_s"])
-    smooth = cfg.get("drive", {}).get("update", "wingbeat") == "smooth"
-    c["setpoint_source"] = "target" if smooth else "active"
-    c.pop("watchdog_s", None)
-    c.pop("heartbeat_s", None)
-    c.pop("max_seq_gap", None)
-    return c
 
 
 class _BusFault(Exception):
@@ -103,22 +126,21 @@ class CanDac(DacDriver):
         self,
         capabilities: DacCapabilities | None = None,
         n_slots: int = 1024,
-        interface: str = DEFAULTS["interface"],
-        channel: str = DEFAULTS["channel"],
-        bitrate: int = DEFAULTS["bitrate"],
-        fd: bool = DEFAULTS["fd"],
-        rate_hz: float = DEFAULTS["rate_hz"],
-        dt_s: float = 1e-4,
-        heartbeat_timeout_s: float = DEFAULTS["heartbeat_timeout_s"],
-        tx_error_limit: int = DEFAULTS["tx_error_limit"],
-        bus_error_limit: int = DEFAULTS["bus_error_limit"],
-        poll_s: float = DEFAULTS["poll_s"],
+        config: CanConfig | None = None,
         threaded: bool = True,
         bus: can.BusABC | None = None,
         trace: bool = False,
-        setpoint_source: str = "active",
-        **_: object,
+        **overrides: Any,
     ) -> None:
+        """``config`` (default: the shipped one, :meth:`CanConfig.shipped`) with
+        ``overrides`` of its fields (``channel=``, ``poll_s=``, ...)."""
+        c = dataclasses.replace(config if config is not None else CanConfig.shipped(),
+                                **overrides)
+        self.config = c
+        interface, channel, bitrate, fd = c.interface, c.channel, c.bitrate, c.fd
+        rate_hz, dt_s, setpoint_source = c.rate_hz, c.dt_s, c.setpoint_source
+        heartbeat_timeout_s, poll_s = c.heartbeat_timeout_s, c.poll_s
+        tx_error_limit, bus_error_limit = c.tx_error_limit, c.bus_error_limit
         if interface == "udp_multicast":
             # it sends to a multicast group on the default interface, not loopback
             raise ValueError("can: interface 'udp_multicast' is not supported; use 'virtual'")
@@ -156,11 +178,11 @@ class CanDac(DacDriver):
     # -- config --------------------------------------------------------------------
     @classmethod
     def from_config(cls, cfg: dict[str, Any], **overrides: Any) -> CanDac:
-        """From a full config: ``[dac]`` capabilities, ``[can]`` bus and rates."""
-        kw = can_kwargs(cfg)
-        kw.update(overrides)
-        caps = DacCapabilities.from_section(cfg["dac"])
-        return cls(caps, n_slots=int(cfg["dac"].get("ring_slots", 1024)), **kw)
+        """From a full config: ``[dac]`` capabilities, ``[can]`` bus and rates; ``overrides``
+        are constructor arguments (``threaded=``) or :class:`CanConfig` fields."""
+        caps = DacCapabilities.from_section(section(cfg, "dac"))
+        return cls(caps, n_slots=int(require(cfg, "dac.ring_slots")),
+                   config=CanConfig.from_config(cfg), **overrides)
 
     def _reset_counters(self) -> None:
         self.sent = 0  # setpoint frames sent

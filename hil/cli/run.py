@@ -216,9 +216,10 @@ def main(argv: list[str] | None = None) -> int:
         check_feasible(flight, FlightLimits.from_config(cfg))
         if args.duration is not None and not args.duration > 0:
             raise ConfigError("--duration", f"must be > 0, got {args.duration}")
-        from hil.faults import parse_injections
+        from hil.faults import FaultDefaults, parse_injections
 
-        parse_injections(args.inject, cfg["sim"]["dt_s"], cfg.get("faults"))  # fail early
+        # fail early
+        parse_injections(args.inject, cfg["sim"]["dt_s"], FaultDefaults.from_config(cfg))
         robot = cfg["robot"]["name"]
         store = None if args.estimates == "none" else Path(
             args.estimates or estimates_store.default_path())

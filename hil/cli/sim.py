@@ -159,9 +159,10 @@ def main(argv: list[str] | None = None) -> int:
             return _table1(cfg, args)
         if args.fault_matrix:
             return _fault_matrix(cfg, args)
-        from hil.faults import parse_injections
+        from hil.faults import FaultDefaults, parse_injections
 
-        parse_injections(args.inject, cfg["sim"]["dt_s"], cfg.get("faults"))  # fail early
+        # fail early
+        parse_injections(args.inject, cfg["sim"]["dt_s"], FaultDefaults.from_config(cfg))
         if cfg["dac"]["backend"] == "can":
             if cfg["sim"]["actuators"] != "volts":
                 raise ConfigError("dac.backend", '"can" drives the voltage path; needs '

@@ -72,12 +72,11 @@ from hil.control.single_loop import (
 )
 from hil.estimator import ES_ACC, ES_OMEGA, ES_POS, ES_R, ES_VEL
 
-# Default gains (the ``[controller.cascaded]`` section). Chosen on the shipped hover and
-# traj_1s/traj_2s with the default 4 ms latency, noise and drag, and kept only if they
-# also fly without drag and at 8 ms latency: Kp, Kd put a critically damped double pole
-# at 10 rad/s; K_att = 15 1/s on the attitude error; K_att = 20 tracked better with drag
-# but lost its damping without it (the drag's rotational damping was holding it up).
-DEFAULT_GAINS: dict[str, float] = {"Kp": 100.0, "Kd": 20.0, "K_att": 15.0, "tilt_max_rad": 0.5}
+# The gains are ``[controller.cascaded]`` in configs/default.toml. Chosen on the shipped
+# hover and traj_1s/traj_2s with the default 4 ms latency, noise and drag, and kept only if
+# they also fly without drag and at 8 ms latency: Kp, Kd put a critically damped double
+# pole at 10 rad/s; K_att = 15 1/s on the attitude error; K_att = 20 tracked better with
+# drag but lost its damping without it (the drag's rotational damping was holding it up).
 
 # Scratch slots. The single-loop lateral slots (W_RR3 .. W_BDOT, 0..14) are free here
 # because only one controller runs per tick; the adaptation slots keep their meaning.

@@ -8,6 +8,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from hil.config import section
+
 # --- parameters (float64[CP_N]) --------------------------------------------------
 CP_G = 0
 CP_GAMMA_LAG = 1
@@ -89,7 +91,7 @@ SAT_TORQUE = 2
 
 def controller_params(cfg: dict, dt: float) -> np.ndarray:
     """Pack ``[robot]``, ``[controller]`` and ``[adaptation]`` for compiled code."""
-    r, c, a = cfg["robot"], cfg["controller"], cfg["adaptation"]
+    r, c, a = section(cfg, "robot"), section(cfg, "controller"), section(cfg, "adaptation")
     s = c["single_loop"]
     p = np.zeros(CP_N)
     p[CP_G] = r["gravity_m_s2"]
@@ -117,12 +119,11 @@ def controller_params(cfg: dict, dt: float) -> np.ndarray:
     p[CP_DT] = dt
     p[CP_USE_SIGMA] = 1.0 if a["use_sigma"] else 0.0
     p[CP_KIND] = KIND_CASCADED if c["kind"] == "cascaded" else KIND_SINGLE_LOOP
-    cas = c.get("cascaded")
-    if cas is not None:
-        p[CP_CAS_KP] = cas["Kp"]
-        p[CP_CAS_KD] = cas["Kd"]
-        p[CP_CAS_KATT] = cas["K_att"]
-        p[CP_CAS_TILT_MAX] = cas["tilt_max_rad"]
+    cas = c["cascaded"]
+    p[CP_CAS_KP] = cas["Kp"]
+    p[CP_CAS_KD] = cas["Kd"]
+    p[CP_CAS_KATT] = cas["K_att"]
+    p[CP_CAS_TILT_MAX] = cas["tilt_max_rad"]
     return p
 
 

@@ -183,7 +183,7 @@ class MavlinkEndpoint:
         self.url = url
         self.sysid, self.compid = int(sysid), int(compid)
         self.limits = limits if limits is not None else (
-            FlightLimits.from_config(dict(cfg)) if cfg is not None else FlightLimits())
+            FlightLimits.from_config(dict(cfg)) if cfg is not None else FlightLimits.shipped())
         self.cfg = cfg
         self.params_file = Path(params_file) if params_file is not None else None
         self.mission_timeout_s = float(mission_timeout_s)
@@ -778,7 +778,7 @@ class MavlinkEndpoint:
 
     def _param_or_default(self, name: str) -> float:
         v = self.vehicle.get_param(name)
-        return float(v) if v is not None else P.BY_NAME[name].default
+        return float(v) if v is not None else self._defaults[name]
 
     def _service_upload(self, now: float) -> None:
         up = self._upload

@@ -40,8 +40,8 @@ LND_SPEED          mavlink.land_speed_m_s                   [0.005, 0.5]        
 
 Cross rules: SL_LAMBDA1·SL_LAMBDA2 > SL_LAMBDA3 (s³ + λ1 s² + λ2 s + λ3 Hurwitz);
 SAF_VMIN_* < SAF_VMAX_* per axis. The ``mavlink.*`` keys are the daemon's own
-(proposed ``[mavlink]`` config section); when the config has no such key the default in
-this table is used.
+``[mavlink]`` section. The table holds no values: they come from the loaded config
+(configs/default.toml and its overlays).
 
 Persistence (MAV_CMD_PREFLIGHT_STORAGE): :func:`save` writes a TOML overlay of the
 dotted keys, which ``hil-run --config FILE`` (any :func:`hil.config.load_config` user
@@ -59,6 +59,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from hil.config import require, shipped
+
 MAX_NAME = 16  # MAVLink param_id is char[16], not necessarily NUL-terminated
 
 
@@ -71,52 +73,51 @@ class ParamSpec:
     index: int | None  # element of a list-valued key, else None
     lo: float
     hi: float
-    default: float  # used when the config has no such key (the daemon's own keys)
     unit: str
     doc: str
 
 
-def _p(name: str, key: str, lo: float, hi: float, default: float, unit: str, doc: str,
+def _p(name: str, key: str, lo: float, hi: float, unit: str, doc: str,
        index: int | None = None) -> ParamSpec:
     assert len(name) <= MAX_NAME, name
-    return ParamSpec(name, key, index, lo, hi, default, unit, doc)
+    return ParamSpec(name, key, index, lo, hi, unit, doc)
 
 
 _SL = "controller.single_loop."
 _CA = "controller.cascaded."
 PARAMS: tuple[ParamSpec, ...] = (
-    _p("SL_ALT_L1", _SL + "Lambda1", 0.1, 1000.0, 30.0, "1/s", "altitude surface s^2+L1 s+L2"),
-    _p("SL_ALT_L2", _SL + "Lambda2", 0.1, 1e5, 100.0, "1/s^2", "altitude surface"),
-    _p("SL_K_GAMMA", _SL + "K_Gamma", 0.1, 1000.0, 40.0, "1/s", "altitude gain"),
-    _p("SL_LAMBDA1", _SL + "lambda1", 0.1, 1000.0, 27.0, "1/s", "lateral s^3+l1 s^2+l2 s+l3"),
-    _p("SL_LAMBDA2", _SL + "lambda2", 0.1, 1e5, 243.0, "1/s^2", "lateral surface"),
-    _p("SL_LAMBDA3", _SL + "lambda3", 0.1, 1e7, 729.0, "1/s^3", "lateral surface"),
-    _p("SL_KTAU_X", _SL + "K_tau", 0.0, 1e-5, 6e-8, "N m s", "torque gain x", 0),
-    _p("SL_KTAU_Y", _SL + "K_tau", 0.0, 1e-5, 6e-8, "N m s", "torque gain y", 1),
-    _p("SL_KTAU_Z", _SL + "K_tau", 0.0, 1e-5, 2e-8, "N m s", "torque gain z", 2),
-    _p("CA_KP", _CA + "Kp", 0.1, 1e4, 100.0, "1/s^2", "cascaded lateral P"),
-    _p("CA_KD", _CA + "Kd", 0.1, 1000.0, 20.0, "1/s", "cascaded lateral D"),
-    _p("CA_K_ATT", _CA + "K_att", 0.1, 1000.0, 15.0, "1/s", "cascaded attitude loop"),
-    _p("CA_TILT_MAX", _CA + "tilt_max_rad", 0.01, 1.2, 0.5, "rad", "cascaded tilt clamp"),
-    _p("SAF_STALE_S", "safety.stale_pose_s", 0.002, 1.0, 0.05, "s", "stale-pose cut-off"),
-    _p("SAF_TILT_DEG", "safety.tilt_max_deg", 1.0, 90.0, 60.0, "deg", "tilt cut-off"),
-    _p("SAF_RATE_MAX", "safety.rate_max_rad_s", 1.0, 200.0, 40.0, "rad/s", "rate cut-off"),
-    _p("SAF_MAX_FLT_S", "safety.max_flight_s", 0.1, 3600.0, 60.0, "s", "flight-time cut-off"),
-    _p("SAF_VMIN_X", "safety.volume_min_m", -5.0, 5.0, -0.15, "m", "geofence min x", 0),
-    _p("SAF_VMIN_Y", "safety.volume_min_m", -5.0, 5.0, -0.15, "m", "geofence min y", 1),
-    _p("SAF_VMIN_Z", "safety.volume_min_m", -5.0, 5.0, -0.02, "m", "geofence min z", 2),
-    _p("SAF_VMAX_X", "safety.volume_max_m", -5.0, 5.0, 0.15, "m", "geofence max x", 0),
-    _p("SAF_VMAX_Y", "safety.volume_max_m", -5.0, 5.0, 0.15, "m", "geofence max y", 1),
-    _p("SAF_VMAX_Z", "safety.volume_max_m", -5.0, 5.0, 0.30, "m", "geofence max z", 2),
-    _p("LIM_TILT_RAD", "limits.tilt_max_rad", 0.01, 1.5, 0.6, "rad", "planning tilt limit"),
-    _p("LIM_RATE_MAX", "limits.rate_max_rad_s", 0.1, 200.0, 20.0, "rad/s", "planning rate"),
-    _p("MIS_SPEED", "mavlink.mission_speed_m_s", 0.01, 2.0, 0.2, "m/s",
+    _p("SL_ALT_L1", _SL + "Lambda1", 0.1, 1000.0, "1/s", "altitude surface s^2+L1 s+L2"),
+    _p("SL_ALT_L2", _SL + "Lambda2", 0.1, 1e5, "1/s^2", "altitude surface"),
+    _p("SL_K_GAMMA", _SL + "K_Gamma", 0.1, 1000.0, "1/s", "altitude gain"),
+    _p("SL_LAMBDA1", _SL + "lambda1", 0.1, 1000.0, "1/s", "lateral s^3+l1 s^2+l2 s+l3"),
+    _p("SL_LAMBDA2", _SL + "lambda2", 0.1, 1e5, "1/s^2", "lateral surface"),
+    _p("SL_LAMBDA3", _SL + "lambda3", 0.1, 1e7, "1/s^3", "lateral surface"),
+    _p("SL_KTAU_X", _SL + "K_tau", 0.0, 1e-5, "N m s", "torque gain x", 0),
+    _p("SL_KTAU_Y", _SL + "K_tau", 0.0, 1e-5, "N m s", "torque gain y", 1),
+    _p("SL_KTAU_Z", _SL + "K_tau", 0.0, 1e-5, "N m s", "torque gain z", 2),
+    _p("CA_KP", _CA + "Kp", 0.1, 1e4, "1/s^2", "cascaded lateral P"),
+    _p("CA_KD", _CA + "Kd", 0.1, 1000.0, "1/s", "cascaded lateral D"),
+    _p("CA_K_ATT", _CA + "K_att", 0.1, 1000.0, "1/s", "cascaded attitude loop"),
+    _p("CA_TILT_MAX", _CA + "tilt_max_rad", 0.01, 1.2, "rad", "cascaded tilt clamp"),
+    _p("SAF_STALE_S", "safety.stale_pose_s", 0.002, 1.0, "s", "stale-pose cut-off"),
+    _p("SAF_TILT_DEG", "safety.tilt_max_deg", 1.0, 90.0, "deg", "tilt cut-off"),
+    _p("SAF_RATE_MAX", "safety.rate_max_rad_s", 1.0, 200.0, "rad/s", "rate cut-off"),
+    _p("SAF_MAX_FLT_S", "safety.max_flight_s", 0.1, 3600.0, "s", "flight-time cut-off"),
+    _p("SAF_VMIN_X", "safety.volume_min_m", -5.0, 5.0, "m", "geofence min x", 0),
+    _p("SAF_VMIN_Y", "safety.volume_min_m", -5.0, 5.0, "m", "geofence min y", 1),
+    _p("SAF_VMIN_Z", "safety.volume_min_m", -5.0, 5.0, "m", "geofence min z", 2),
+    _p("SAF_VMAX_X", "safety.volume_max_m", -5.0, 5.0, "m", "geofence max x", 0),
+    _p("SAF_VMAX_Y", "safety.volume_max_m", -5.0, 5.0, "m", "geofence max y", 1),
+    _p("SAF_VMAX_Z", "safety.volume_max_m", -5.0, 5.0, "m", "geofence max z", 2),
+    _p("LIM_TILT_RAD", "limits.tilt_max_rad", 0.01, 1.5, "rad", "planning tilt limit"),
+    _p("LIM_RATE_MAX", "limits.rate_max_rad_s", 0.1, 200.0, "rad/s", "planning rate"),
+    _p("MIS_SPEED", "mavlink.mission_speed_m_s", 0.01, 2.0, "m/s",
        "mission leg speed (segment time = distance / speed)"),
-    _p("MIS_SEG_MIN_S", "mavlink.mission_segment_min_s", 0.05, 60.0, 0.3, "s",
+    _p("MIS_SEG_MIN_S", "mavlink.mission_segment_min_s", 0.05, 60.0, "s",
        "shortest mission segment"),
-    _p("MIS_HOVER_S", "mavlink.mission_hover_s", 0.0, 60.0, 1.0, "s",
+    _p("MIS_HOVER_S", "mavlink.mission_hover_s", 0.0, 60.0, "s",
        "hover before/after a mission when the waypoint's hold (param1) is 0"),
-    _p("LND_SPEED", "mavlink.land_speed_m_s", 0.005, 0.5, 0.05, "m/s", "descent speed"),
+    _p("LND_SPEED", "mavlink.land_speed_m_s", 0.005, 0.5, "m/s", "descent speed"),
 )
 BY_NAME: dict[str, ParamSpec] = {p.name: p for p in PARAMS}
 INDEX: dict[str, int] = {p.name: i for i, p in enumerate(PARAMS)}
@@ -130,15 +131,15 @@ def _get(cfg: Mapping[str, Any], dotted: str) -> Any:
 
 
 def initial_values(cfg: Mapping[str, Any] | None) -> dict[str, float]:
-    """Parameter values from a loaded config (table defaults for keys it lacks)."""
+    """Parameter values from a full loaded config (None: the shipped configs/default.toml).
+
+    A key the config lacks is a ``ConfigError`` naming it: the table has no defaults.
+    """
+    c = shipped() if cfg is None else cfg
     out: dict[str, float] = {}
     for p in PARAMS:
-        try:
-            v = _get(cfg or {}, p.key)
-            v = v[p.index] if p.index is not None else v
-            out[p.name] = float(v)
-        except (KeyError, IndexError, TypeError):
-            out[p.name] = p.default
+        v = require(c, p.key)
+        out[p.name] = float(v[p.index] if p.index is not None else v)
     return out
 
 

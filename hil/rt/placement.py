@@ -15,6 +15,8 @@ from __future__ import annotations
 import os
 from dataclasses import dataclass
 
+from hil.config import Section
+
 
 @dataclass(frozen=True)
 class Placement:
@@ -36,13 +38,14 @@ def allowed_cpus() -> list[int]:
 def plan(executive: dict, cpus_allowed: list[int] | None = None) -> Placement:
     """The placement for ``[executive]`` on a machine allowing ``cpus_allowed``."""
     allowed = sorted(cpus_allowed if cpus_allowed is not None else allowed_cpus())
-    explicit = [int(c) for c in executive.get("cpus") or []]
+    e = executive if isinstance(executive, Section) else Section(executive, "executive")
+    explicit = [int(c) for c in e["cpus"]]
     if explicit:
         bad = [c for c in explicit if c not in allowed]
         if bad:
             raise ValueError(f"executive.cpus {bad} not among the CPUs allowed here {allowed}")
         rest = [c for c in allowed if c not in explicit]
         return Placement(explicit, rest or None)
-    if executive.get("placement", "auto") == "auto" and len(allowed) >= 2:
+    if e["placement"] == "auto" and len(allowed) >= 2:
         return Placement([allowed[-1]], allowed[:-1])
     return Placement(None, None)
