@@ -38,7 +38,7 @@ from drivers.mocap.vicon_wire import (
     name_bytes,
 )
 from firmware_sim.rng import new_stream, normal, uniform
-from hil.config import Section
+from hil.config import Section, shipped
 
 # ---- parameter indices (EmulatorState.params, float64) ---------------------------------
 P_RATE_HZ = 0
@@ -130,32 +130,49 @@ class EmulatorState(NamedTuple):
 def make_emulator(
     names: Sequence[str],
     *,
-    rate_hz: float = 500.0,
-    block_size: int = 512,
-    pos_noise_m: float = 2.5e-5,
-    pos_bias_m: float = 1.5e-4,
-    rot_noise_rad: float = 1.0e-4,
-    loss: float = 0.0,
-    duplication: float = 0.0,
-    reorder: float = 0.0,
+    rate_hz: float | None = None,
+    block_size: int | None = None,
+    pos_noise_m: float | None = None,
+    pos_bias_m: float | None = None,
+    rot_noise_rad: float | None = None,
+    loss: float | None = None,
+    duplication: float | None = None,
+    reorder: float | None = None,
     reorder_hold_s: float | None = None,
-    occlusion: float = 0.0,
-    occlusion_frames: int = 1,
-    occlusion_repeat: bool = False,
-    latency_s: float = 0.0,
-    jitter_s: float = 0.0,
-    seed: int = 1,
+    occlusion: float | None = None,
+    occlusion_frames: int | None = None,
+    occlusion_repeat: bool | None = None,
+    latency_s: float | None = None,
+    jitter_s: float | None = None,
+    seed: int | None = None,
     first_frame: int = 0,
     t0_s: float = 0.0,
-    n_slots: int = 64,
+    n_slots: int | None = None,
 ) -> EmulatorState:
     """Build an emulator for the named objects; one-line ValueError on a bad setting.
 
-    Defaults follow VICON_UDP.md: 500 Hz, ~0.15 mm static error (``pos_bias_m``, drawn
-    once per object), < 0.025 mm jitter (``pos_noise_m`` std). Rates are probabilities
-    per frame (occlusion: per object, onset of a burst). ``reorder_hold_s`` defaults to
-    1.5 frame periods.
+    A setting left out (None) is the shipped ``[vicon]`` one (configs/default.toml:
+    500 Hz, ~0.15 mm static error ``pos_bias_m`` drawn once per object, < 0.025 mm
+    jitter ``pos_noise_m`` std, 4 ms latency, ...); ``seed`` left out is ``sim.seed``.
+    Rates are probabilities per frame (occlusion: per object, onset of a burst).
+    ``reorder_hold_s`` defaults to 1.5 frame periods.
     """
+    vic = shipped("vicon")
+    rate_hz = vic["rate_hz"] if rate_hz is None else rate_hz
+    block_size = vic["block_size"] if block_size is None else block_size
+    pos_noise_m = vic["pos_noise_m"] if pos_noise_m is None else pos_noise_m
+    pos_bias_m = vic["pos_bias_m"] if pos_bias_m is None else pos_bias_m
+    rot_noise_rad = vic["rot_noise_rad"] if rot_noise_rad is None else rot_noise_rad
+    loss = vic["loss"] if loss is None else loss
+    duplication = vic["duplication"] if duplication is None else duplication
+    reorder = vic["reorder"] if reorder is None else reorder
+    occlusion = vic["occlusion"] if occlusion is None else occlusion
+    occlusion_frames = vic["occlusion_frames"] if occlusion_frames is None else occlusion_frames
+    occlusion_repeat = vic["occlusion_repeat"] if occlusion_repeat is None else occlusion_repeat
+    latency_s = vic["latency_s"] if latency_s is None else latency_s
+    jitter_s = vic["jitter_s"] if jitter_s is None else jitter_s
+    n_slots = vic["n_slots"] if n_slots is None else n_slots
+    seed = shipped("sim.seed") if seed is None else seed
     if not names:
         raise ValueError("at least one object name is required")
     if not 1.0 <= rate_hz <= 10000.0:

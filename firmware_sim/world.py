@@ -266,8 +266,9 @@ def main(argv: list[str] | None = None) -> int:
     dest = sockaddr_in(spec["dest_host"], int(spec["dest_port"]))
     dt = float(cfg["sim"]["dt_s"])
     period = int(round(dt * 1e9))
-    strategy = strategy_code(spec.get("strategy", "hybrid"))
-    margin = int(spec.get("margin_ns", 40_000))
+    # the spawner's hil.rt.preflight.world_pacing entries ([executive])
+    strategy = strategy_code(spec["strategy"])
+    margin = int(spec["margin_ns"])
     mode = MODE_VOLTS
     zero = np.zeros(4)
 
@@ -285,7 +286,7 @@ def main(argv: list[str] | None = None) -> int:
     if cpus:  # off the runtime's CPU (hil.rt.placement); threads made later inherit it
         os.sched_setaffinity(0, [int(c) for c in cpus])
     call(0, 0)  # compile (or load from cache) before saying ready
-    prio = int(spec.get("fifo_priority", 0))
+    prio = int(spec["fifo_priority"])
     # physics must not be starved by the rest of the machine either: its loop thread
     # runs SCHED_FIFO one level below the runtime's (see run() below)
     wc[WC_PID] = os.getpid()

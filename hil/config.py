@@ -81,6 +81,8 @@ _RULES: dict[str, tuple[str, float | tuple[float, float]]] = {
     "executive.overload_window_s": ("range", (0.0, 1000.0)),
     "executive.overload_max_count": ("nonneg", 0.0),
     "executive.preflight_s": ("range", (0.0, 60.0)),
+    "recorder.ring_rows": ("range", (64.0, float(1 << 20))),  # sizes the daemon's log ring
+    "recorder.flush_s": ("range", (1e-3, 1.0)),
     "controller.cascaded.Kp": ("positive", 0.0),
     "controller.cascaded.Kd": ("positive", 0.0),
     "controller.cascaded.K_att": ("positive", 0.0),
@@ -238,6 +240,12 @@ def shipped(dotted: str | None = None) -> Any:
     config, for callers without a config (tools, tests, a constructor argument left out).
     A fresh copy each call."""
     return copy.deepcopy(_shipped() if dotted is None else require(_shipped(), dotted))
+
+
+def shipped_if_none(value: Any, dotted: str) -> Any:
+    """``value``, or the shipped default at ``dotted`` when it is None (a constructor
+    argument left out by a tool or a test)."""
+    return shipped(dotted) if value is None else value
 
 
 def validate(cfg: dict[str, Any]) -> dict[str, Any]:

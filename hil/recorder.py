@@ -43,6 +43,8 @@ from typing import Any
 import numpy as np
 from numba import njit
 
+from hil.config import shipped_if_none
+
 MAGIC = b"\x93NUMPY\x01\x00"
 HEADER_BYTES = 1024  # total header incl. magic; multiple of 64 (numpy's alignment)
 C_HEAD, C_TAIL, C_DROPPED = 0, 1, 2
@@ -102,13 +104,17 @@ class Recorder:
         width: int,
         *,
         dtype: np.dtype | None = None,
-        ring_rows: int = 1 << 16,
-        flush_s: float = 0.1,
-        fsync: bool = False,
+        ring_rows: int | None = None,
+        flush_s: float | None = None,
+        fsync: bool | None = None,
         meta: Mapping[str, Any] | None = None,
         ring: np.ndarray | None = None,
         ctr: np.ndarray | None = None,
     ) -> None:
+        # left out (None): the shipped [recorder] values (configs/default.toml)
+        ring_rows = shipped_if_none(ring_rows, "recorder.ring_rows")
+        flush_s = shipped_if_none(flush_s, "recorder.flush_s")
+        fsync = shipped_if_none(fsync, "recorder.fsync")
         if width < 1:
             raise ValueError("width must be >= 1")
         if dtype is not None and np.dtype(dtype).itemsize != 8 * width:

@@ -9,6 +9,7 @@ import pytest
 
 from drivers.dac import can_protocol as P
 from drivers.dac import ring
+from hil.config import load_config
 
 DB = P.load_dbc()
 SETPOINT = DB.get_message_by_frame_id(P.ID_SETPOINT)
@@ -147,5 +148,6 @@ def test_bandwidth_arithmetic():
     assert (bits_nominal, worst) == (111, 135)
     assert int(1e6 / bits_nominal) == 9009 and int(1e6 / worst) == 7407
     assert 10_000 > 1e6 / worst  # one frame per 10 kHz sample does not fit
-    assert P.bus_load(1000.0) == pytest.approx(0.135)
-    assert P.bus_load(1000.0) + P.bus_load(100.0) < 0.15
+    bitrate = load_config()["can"]["bitrate"]  # the shipped 1 Mbit/s
+    assert P.bus_load(1000.0, bitrate) == pytest.approx(0.135)
+    assert P.bus_load(1000.0, bitrate) + P.bus_load(100.0, bitrate) < 0.15

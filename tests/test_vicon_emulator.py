@@ -88,7 +88,7 @@ def lockstep_through_bytes(st, n_ticks, dt, pos, rot, vis, want, out_log):
 
 def test_lockstep_kernel_path_through_bytes_in_nopython():
     st = ve.make_emulator(["bee"], seed=3, pos_noise_m=0.0, pos_bias_m=0.0, rot_noise_rad=0.0,
-                          loss=0.2)  # fmt: skip
+                          loss=0.2, latency_s=0.0)  # fmt: skip
     pos, rot, vis = static_pose()
     log = np.zeros((600, w.OUT_SIZE))
     k = lockstep_through_bytes(st, 10000, DT, pos, rot, vis, w.name_bytes("bee"), log)
@@ -98,7 +98,7 @@ def test_lockstep_kernel_path_through_bytes_in_nopython():
 
 
 def test_clean_stream_one_datagram_per_frame_in_order_at_the_rate():
-    st = ve.make_emulator(["bee"], seed=2)
+    st = ve.make_emulator(["bee"], seed=2, latency_s=0.0)
     fn, ft, t, _ = run(st, 1.0)
     assert len(fn) == 500
     np.testing.assert_array_equal(fn, np.arange(500))
@@ -151,14 +151,15 @@ def test_latency_is_fixed_plus_bounded_jitter():
 
 
 def test_reordered_datagram_is_overtaken_and_parser_rejects_it():
-    st = ve.make_emulator(["bee"], seed=6, reorder=0.2)
+    st = ve.make_emulator(["bee"], seed=6, reorder=0.2, latency_s=0.0)
     fn, *_ = run(st, 2.0)
     assert sorted(fn.tolist()) == list(range(1000))
     late = np.sum(fn < np.maximum.accumulate(fn))
     held = ve.stats_dict(st)["reordered"]
     assert late == held  # no loss: every held datagram is overtaken by its successor
     assert binomial_ok(held, 1000 - held, 0.2)  # p among those whose predecessor was not held
-    statuses, *_ = _decoded_poses(ve.make_emulator(["bee"], seed=6, reorder=0.2), 2.0)
+    statuses, *_ = _decoded_poses(ve.make_emulator(["bee"], seed=6, reorder=0.2, latency_s=0.0),
+                                  2.0)
     assert np.sum(statuses == -w.REJ_FRAME_ORDER) == held  # same seed, same decisions
 
 
@@ -180,7 +181,7 @@ def _decoded_poses(st, seconds, stale=False):
 
 def test_position_noise_bias_and_orientation_noise():
     st = ve.make_emulator(["bee"], seed=7, pos_noise_m=2e-5, pos_bias_m=1.5e-4,
-                          rot_noise_rad=1e-3)  # fmt: skip
+                          rot_noise_rad=1e-3, latency_s=0.0)  # fmt: skip
     statuses, outs, p_true, R_true = _decoded_poses(st, 4.0)
     assert np.all(statuses == w.ACCEPTED) and len(outs) == 2000
     err = outs[:, 0:3] - p_true
@@ -207,16 +208,17 @@ def test_occlusion_omits_object_or_repeats_last_pose():
 
 
 def test_frame_numbers_wrap_and_parser_follows():
-    st = ve.make_emulator(["bee"], first_frame=2**32 - 3)
+    st = ve.make_emulator(["bee"], first_frame=2**32 - 3, latency_s=0.0)
     fn, *_ = run(st, 0.02)
     np.testing.assert_array_equal(fn, [2**32 - 3, 2**32 - 2, 2**32 - 1, 0, 1, 2, 3, 4, 5, 6])
-    statuses, *_ = _decoded_poses(ve.make_emulator(["bee"], first_frame=2**32 - 50), 0.5)
+    statuses, *_ = _decoded_poses(ve.make_emulator(["bee"], first_frame=2**32 - 50,
+                                                   latency_s=0.0), 0.5)
     assert np.all(statuses == w.ACCEPTED)
 
 
 def test_datagram_layout_is_tracker_format_with_padding():
     st = ve.make_emulator(["bee", "wand"], block_size=256, pos_noise_m=0, pos_bias_m=0,
-                          rot_noise_rad=0)  # fmt: skip
+                          rot_noise_rad=0, latency_s=0.0)  # fmt: skip
     pos, rot, vis = static_pose(2)
     buf = np.zeros(512, np.uint8)
     ve.capture(st, 0.0, pos, rot, vis)

@@ -51,12 +51,15 @@ def free_port() -> int:
 
 
 def test_defaults_are_loopback_port_51001():
-    import inspect
-
-    sig = inspect.signature(ViconUDPSource)
-    assert sig.parameters["bind"].default == "127.0.0.1"
-    assert sig.parameters["port"].default == 51001
-    assert tuple(sig.parameters["allowlist"].default) == ("127.0.0.1",)
+    """Left out, bind/port/allowlist are the shipped [vicon] ones: loopback, 51001."""
+    vicon = load_config()["vicon"]
+    assert (vicon["bind"], vicon["port"], vicon["allowlist"]) == ("127.0.0.1", 51001,
+                                                                   "127.0.0.1")
+    with ViconUDPSource(port=0) as src:  # port 0: the shipped 51001 may be taken here
+        assert src.address[0] == "127.0.0.1"
+        assert "127.0.0.1" in src.allowlist and "10.0.0.1" not in src.allowlist
+        assert src.pos_bound_m == vicon["pos_bound_m"]
+        assert src.state[w.ST_WINDOW] == vicon["frame_window"]
 
 
 def test_receive_frame_with_pose_quaternion_and_kernel_timestamp(receiver, sender):

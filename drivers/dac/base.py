@@ -44,6 +44,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from drivers.dac import ring
+from hil.config import shipped
 
 
 class LifecycleState(enum.Enum):
@@ -62,12 +63,17 @@ class DriverStateError(RuntimeError):
 
 @dataclass(frozen=True)
 class DacCapabilities:
-    """What the board can do; the drive synthesis quantizes to this."""
+    """What the board can do; the drive synthesis quantizes to this.
+
+    Left out, range, resolution and rate are the shipped ``[dac]`` ones
+    (configs/default.toml); a configured rig builds them with :meth:`from_section`.
+    """
 
     channels: int = 3
-    range_v: tuple[float, float] = (0.0, 3.0)
-    resolution_bits: int = 16
-    max_rate_hz: float = 10_000.0
+    range_v: tuple[float, float] = field(
+        default_factory=lambda: tuple(float(v) for v in shipped("dac.range_V")))
+    resolution_bits: int = field(default_factory=lambda: int(shipped("dac.resolution_bits")))
+    max_rate_hz: float = field(default_factory=lambda: float(shipped("dac.max_rate_hz")))
     safe_codes: tuple[int, ...] = field(default=())
 
     def __post_init__(self) -> None:

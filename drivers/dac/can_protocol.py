@@ -283,8 +283,9 @@ def load_dbc():
     return cantools.database.load_file(str(DBC_PATH))
 
 
-def bus_load(rate_hz: float, frame_bits: int = 135, bitrate: float = 1e6) -> float:
-    """Fraction of the bus ``rate_hz`` frames of ``frame_bits`` bits take (worst case 135)."""
+def bus_load(rate_hz: float, bitrate: float, frame_bits: int = 135) -> float:
+    """Fraction of a ``bitrate`` bus ``rate_hz`` frames of ``frame_bits`` bits take (worst
+    case 135)."""
     return rate_hz * frame_bits / bitrate
 
 

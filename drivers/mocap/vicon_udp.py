@@ -28,9 +28,8 @@ from drivers.mocap.source import (
     matrix_to_quaternion,
     register_backend,
 )
+from hil.config import shipped, shipped_if_none
 
-DEFAULT_BIND = "127.0.0.1"
-DEFAULT_ALLOWLIST = ("127.0.0.1",)
 TS_KERNEL = "kernel_realtime"  # SO_TIMESTAMPNS: CLOCK_REALTIME at packet arrival
 TS_MONOTONIC = "monotonic_fallback"  # CLOCK_MONOTONIC read after recv returned
 
@@ -96,17 +95,28 @@ class ViconUDPSource(MotionCaptureSource):
     def __init__(
         self,
         *,
-        bind: str = DEFAULT_BIND,
-        port: int = wire.DEFAULT_PORT,
-        allowlist: Iterable[str] = DEFAULT_ALLOWLIST,
+        bind: str | None = None,
+        port: int | None = None,
+        allowlist: Iterable[str] | None = None,
         objects: Iterable[str] = (),
-        pos_bound_m: float = 10.0,
-        buffer_size: int = 2048,
+        pos_bound_m: float | None = None,
+        buffer_size: int | None = None,
         max_objects: int = 32,
-        kernel_timestamps: bool = True,
-        frame_window: int = wire.DEFAULT_WINDOW,
-        repeat_is_stale: bool = False,
+        kernel_timestamps: bool | None = None,
+        frame_window: int | None = None,
+        repeat_is_stale: bool | None = None,
     ) -> None:
+        """Arguments left out (None) take the shipped ``[vicon]`` values (configs/default.toml:
+        loopback, port 51001, only 127.0.0.1 allowed)."""
+        bind = shipped_if_none(bind, "vicon.bind")
+        port = shipped_if_none(port, "vicon.port")
+        if allowlist is None:
+            allowlist = [e for e in shipped("vicon.allowlist").split(",") if e.strip()]
+        pos_bound_m = shipped_if_none(pos_bound_m, "vicon.pos_bound_m")
+        buffer_size = shipped_if_none(buffer_size, "vicon.buffer_size")
+        kernel_timestamps = shipped_if_none(kernel_timestamps, "vicon.kernel_timestamps")
+        frame_window = shipped_if_none(frame_window, "vicon.frame_window")
+        repeat_is_stale = shipped_if_none(repeat_is_stale, "vicon.repeat_is_stale")
         if not 0 <= int(port) <= 65535:
             raise ValueError(f"port must be in [0, 65535], got {port}")
         if not pos_bound_m > 0:

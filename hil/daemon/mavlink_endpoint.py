@@ -75,6 +75,7 @@ import numpy as np
 from pymavlink import mavutil
 from pymavlink.dialects.v20 import common as mav
 
+from hil.config import shipped_if_none
 from hil.daemon import params as P
 from hil.daemon import signing
 from hil.daemon.missions import MissionError, MissionItem, build_flight, zup_to_ned
@@ -84,7 +85,6 @@ from hil.flight import Flight, FlightLimits
 
 log = logging.getLogger(__name__)
 
-DEFAULT_URL = "udpout:127.0.0.1:14550"
 FORCE_DISARM_MAGIC = 21196
 MAX_MISSION_ITEMS = 256
 STATUSTEXT_LEN = 50
@@ -162,23 +162,31 @@ class MavlinkEndpoint:
     def __init__(
         self,
         vehicle: Vehicle,
-        url: str = DEFAULT_URL,
+        url: str | None = None,
         *,
         limits: FlightLimits | None = None,
         cfg: Mapping[str, Any] | None = None,
-        sysid: int = 1,
-        compid: int = mav.MAV_COMP_ID_AUTOPILOT1,
-        telemetry_hz: float = 20.0,
-        heartbeat_hz: float = 1.0,
+        sysid: int | None = None,
+        compid: int | None = None,
+        telemetry_hz: float | None = None,
+        heartbeat_hz: float | None = None,
         signing_key: bytes | None = None,
         allow_unsigned: Sequence[int] = tuple(signing.DEFAULT_ALLOW_UNSIGNED),
         params_file: str | Path | None = None,
-        mission_timeout_s: float = 0.5,
-        mission_retries: int = 5,
+        mission_timeout_s: float | None = None,
+        mission_retries: int | None = None,
         lifecycle: Lifecycle | None = None,
         auto_boot: bool = True,
         poll_s: float = 0.01,
     ) -> None:
+        # left out (None): the shipped [mavlink] values (configs/default.toml)
+        url = shipped_if_none(url, "mavlink.url")
+        sysid = shipped_if_none(sysid, "mavlink.sysid")
+        compid = shipped_if_none(compid, "mavlink.compid")
+        telemetry_hz = shipped_if_none(telemetry_hz, "mavlink.telemetry_hz")
+        heartbeat_hz = shipped_if_none(heartbeat_hz, "mavlink.heartbeat_hz")
+        mission_timeout_s = shipped_if_none(mission_timeout_s, "mavlink.mission_timeout_s")
+        mission_retries = shipped_if_none(mission_retries, "mavlink.mission_retries")
         self.vehicle = vehicle
         self.url = url
         self.sysid, self.compid = int(sysid), int(compid)

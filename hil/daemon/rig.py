@@ -168,7 +168,7 @@ class RigVehicle:
         self.pend_knots = np.zeros_like(self.knots)
         self.pend_cp = r["cp"].copy()
         self.pend_sp = r["sp"].copy()
-        self.rec_ring = np.zeros((1 << 16, flightlog.LOG_N))
+        self.rec_ring = np.zeros((int(cfg["recorder"]["ring_rows"]), flightlog.LOG_N))
         self.rec_ctr = np.zeros(3, np.int64)
         self.h_wake = histogram.hist_new()
         self.h_tet = histogram.hist_new()
@@ -292,8 +292,10 @@ class RigVehicle:
     def _open_recorder(self, name: str) -> None:
         self._close_recorder()
         self.log_dir.mkdir(parents=True, exist_ok=True)
+        rec = self.cfg["recorder"]
         self._rec = Recorder(flight_log_path(self.log_dir, name), flightlog.LOG_N,
                              dtype=flightlog.LOG_DTYPE, ring=self.rec_ring, ctr=self.rec_ctr,
+                             flush_s=float(rec["flush_s"]), fsync=bool(rec["fsync"]),
                              meta={"flight": name, "robot": self.cfg["robot"]["name"]})
 
     def _close_recorder(self) -> None:
