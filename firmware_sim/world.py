@@ -251,9 +251,9 @@ def main(argv: list[str] | None = None) -> int:
 
     sched = np.asarray(spec.get("sched") or [], np.float64)
     if sched.shape != (FS_N,):
-        from hil.faults import new_schedule
+        from hil.faults import FaultDefaults, new_schedule
 
-        sched = new_schedule(float(cfg["sim"]["dt_s"]), cfg.get("faults"))
+        sched = new_schedule(float(cfg["sim"]["dt_s"]), FaultDefaults.from_config(cfg))
     flood_sock = None
     fd_flood = np.array([-1], np.int64)
     if sched[FS_ONSET + F_FLOOD] >= 0:
@@ -267,8 +267,9 @@ def main(argv: list[str] | None = None) -> int:
     dest = sockaddr_in(spec["dest_host"], int(spec["dest_port"]))
     dt = float(cfg["sim"]["dt_s"])
     period = int(round(dt * 1e9))
-    strategy = strategy_code(spec.get("strategy", "hybrid"))
-    margin = int(spec.get("margin_ns", 40_000))
+    # the spawner's hil.rt.preflight.world_pacing entries ([executive])
+    strategy = strategy_code(spec["strategy"])
+    margin = int(spec["margin_ns"])
     mode = MODE_VOLTS
     zero = np.zeros(4)
 
@@ -286,7 +287,7 @@ def main(argv: list[str] | None = None) -> int:
     if cpus:  # off the runtime's CPU (hil.rt.placement); threads made later inherit it
         os.sched_setaffinity(0, [int(c) for c in cpus])
     call(0, 0)  # compile (or load from cache) before saying ready
-    prio = int(spec.get("fifo_priority", 0))
+    prio = int(spec["fifo_priority"])
     # physics must not be starved by the rest of the machine either: its loop thread
     # runs SCHED_FIFO one level below the runtime's (see run() below)
     wc[WC_PID] = os.getpid()

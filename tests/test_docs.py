@@ -37,9 +37,7 @@ EXTERNAL = ("CONTROLLER.md", "DRIVE_SIGNALS.md", "VICON_UDP.md", "LATENCY.md",
 # Pages linked before they are written, each with the change that writes it. A link to
 # one of them is excused only while the file is missing, and test_pending_pages_exist
 # reports it (xfail) until then; delete the entry once the page is in.
-PENDING = {
-    "docs/configuration.md": "written with the single source of defaults (issue 13, item 4)",
-}
+PENDING: dict[str, str] = {}
 
 
 def _text(page: Path) -> str:
@@ -78,10 +76,10 @@ def test_relative_links_resolve(page):
     assert not bad, f"{_rel(page)}: links that do not resolve in the repository: {bad}"
 
 
-@pytest.mark.parametrize("name", sorted(PENDING))
-def test_pending_pages_exist(name):
-    if not (ROOT / name).exists():
-        pytest.xfail(f"{name} is linked but not written yet: {PENDING[name]}")
+def test_pending_pages_exist():
+    missing = {name: why for name, why in PENDING.items() if not (ROOT / name).exists()}
+    if missing:
+        pytest.xfail(f"linked but not written yet: {missing}")
 
 
 @pytest.mark.parametrize("page", PAGES, ids=_rel)
