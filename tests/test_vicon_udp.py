@@ -18,6 +18,7 @@ from drivers.mocap import source as mcs
 from drivers.mocap import vicon_wire as w
 from drivers.mocap.vicon_udp import TS_KERNEL, TS_MONOTONIC, ViconUDPSource
 from hil.cli import vicon as cli
+from hil.config import load_config
 
 
 def encode(frame: int, poses: dict[str, tuple], block: int = 256) -> bytes:
@@ -50,12 +51,15 @@ def free_port() -> int:
 
 
 def test_defaults_are_loopback_port_51001():
-    import inspect
-
-    sig = inspect.signature(ViconUDPSource)
-    assert sig.parameters["bind"].default == "127.0.0.1"
-    assert sig.parameters["port"].default == 51001
-    assert tuple(sig.parameters["allowlist"].default) == ("127.0.0.1",)
+    """Left out, bind/port/allowlist are the shipped [vicon] ones: loopback, 51001."""
+    vicon = load_config()["vicon"]
+    assert (vicon["bind"], vicon["port"], vicon["allowlist"]) == ("127.0.0.1", 51001,
+                                                                   "127.0.0.1")
+    with ViconUDPSource(port=0) as src:  # port 0: the shipped 51001 may be taken here
+        assert src.address[0] == "127.0.0.1"
+        assert "127.0.0.1" in src.allowlist and "10.0.0.1" not in src.allowlist
+        assert src.pos_bound_m == vicon["pos_bound_m"]
+        assert src.state[w.ST_WINDOW] == vicon["frame_window"]
 
 
 def test_receive_frame_with_pose_quaternion_and_kernel_timestamp(receiver, sender):
@@ -134,18 +138,20 @@ def test_registry_connects_by_name_and_accepts_new_backends():
     assert src.wait_for_next_frame() and src.rigid_body("cf1").quaternion[0] == 1.0
 
 
-VICON_SECTION = {
+VICON_SECTION = {**load_config()["vicon"], **{
     "bind": "127.0.0.1", "port": 0, "allowlist": "127.0.0.1, 10.0.0.0/8", "object": "bee",
     "pos_bound_m": 5.0, "frame_window": 1000, "rate_hz": 250.0, "block_size": 256,
     "loss": 0.0, "latency_s": 0.0, "jitter_s": 0.0,
-}  # fmt: skip
+}}  # fmt: skip
 
 
 def test_one_config_section_builds_receiver_and_emulator(sender):
     from drivers.mocap.vicon_udp import EMULATOR_KEYS
     from firmware_sim import vicon_emulator as ve
 
-    assert set(ve._CONFIG_KEYS) == EMULATOR_KEYS  # the receiver ignores exactly these
+    # the receiver ignores exactly the emulator's keys: the [vicon] ones, and two options
+    # of make_emulator that the config does not carry
+    assert set(ve._CONFIG_KEYS) | {"reorder_hold_s", "first_frame"} == EMULATOR_KEYS
     st = ve.emulator_from_config(VICON_SECTION, seed=1)
     assert st.params[ve.P_RATE_HZ] == 250.0 and st.ints[ve.I_BLOCK_SIZE] == 256
     with mcs.connect("vicon_udp", VICON_SECTION) as src:

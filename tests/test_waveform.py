@@ -12,13 +12,11 @@ from drivers.dac import ring
 from drivers.dac import waveform as WF
 from firmware_sim import can_board as cb
 from hil import drive as D
+from hil.config import load_config
 
 ROOT = Path(__file__).resolve().parents[1]
-CFG = {
-    "sim": {"dt_s": 1e-4},
-    "robot": {"mass_kg": 80e-6, "gravity_m_s2": 9.81, "thrust_max_m_s2": 15.7,
-              "torque_max_N_m": [1.0e-6, 1.0e-6, 0.3e-6]},
-}
+# the shipped config, latching at wingbeat boundaries (the test holds the parameters)
+CFG = load_config(overrides=['drive.update="wingbeat"'])
 DP = D.DriveParams.from_config(CFG)
 
 

@@ -65,7 +65,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--inject", action="append", default=[], metavar="FAULT@T_S",
                    help="inject a fault at T_S seconds (repeatable): stale-pose, flood, "
                    "malformed, teleport, nan, flyaway, tilt, stall, sigterm, sigint, sigkill, "
-                   "driver-error; parameters as FAULT@T:key=value (see README)")
+                   "driver-error; parameters as FAULT@T:key=value (see docs/safety.md)")
     p.add_argument("--fault-matrix", action="store_true",
                    help="inject every fault class in turn into a hover and print the fault "
                    "matrix (detection condition, ticks to cut-off, outcome); --json writes it")
@@ -159,9 +159,10 @@ def main(argv: list[str] | None = None) -> int:
             return _table1(cfg, args)
         if args.fault_matrix:
             return _fault_matrix(cfg, args)
-        from hil.faults import parse_injections
+        from hil.faults import FaultDefaults, parse_injections
 
-        parse_injections(args.inject, cfg["sim"]["dt_s"], cfg.get("faults"))  # fail early
+        # fail early
+        parse_injections(args.inject, cfg["sim"]["dt_s"], FaultDefaults.from_config(cfg))
         dac_registry.driver_class(cfg["dac"]["backend"]).check_config(cfg)
         flight = load_flight(args.flight)
         check_feasible(flight, FlightLimits.from_config(cfg))
