@@ -32,7 +32,7 @@ KNOWN: dict[tuple[str, str], str] = {
     ("drivers/mocap/vicon_wire.py", "repeat_is_stale"):
         "new_state: a wire-format primitive, option off unless asked; the runtime and "
         "ViconUDPSource pass [vicon]'s",
-    ("drivers/dac/can_protocol.py", "n_slots"): "a setpoint ring's size, not [vicon] n_slots",
+    ("drivers/dac/waveform.py", "n_slots"): "a parameter ring's size, not [vicon] n_slots",
     ("drivers/dac/null.py", "n_slots"): "a DAC ring's size, not [vicon] n_slots",
     ("firmware_sim/vicon_emulator.py", "bind"):
         "RealTimeSender: the sender's source address, not the receiver's [vicon] bind",

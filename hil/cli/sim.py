@@ -114,7 +114,7 @@ def format_summary(s: dict) -> str:
     lines.append("             tau_o " + " ".join(
         f"{a * 1e6:+.3f} ({b * 1e6:+.3f})"
         for a, b in zip(e["torque_offset_N_m"], t["torque_offset_N_m"], strict=True)) + " uN m")
-    link = s.get(s.get("dac", ""))  # a backend's driver-board link counters, if any
+    link = s.get(s["dac"])  # the backend's driver-board link counters, if it has a board
     if link:
         line = dac_registry.driver_class(s["dac"]).describe(link)
         if line:
