@@ -18,11 +18,11 @@ import sys
 import threading
 import time
 
-from hil.config import load_config
+from hil.core import histogram
+from hil.core.config import load_config
+from hil.core.overload import overload_summary
 from hil.daemon.mavlink_endpoint import MavlinkEndpoint, open_link
 from hil.daemon.rig import RigVehicle
-from hil.rt import histogram
-from hil.rt.overload import overload_summary
 
 
 def _reset(rig: RigVehicle) -> tuple[dict, int]:

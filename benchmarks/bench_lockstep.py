@@ -19,9 +19,9 @@ import time
 _PROBE = """
 import time, json
 t0 = time.perf_counter()
-from hil.config import load_config
-from hil.flight import load_flight
-from hil.lockstep import warm_up
+from hil.core.config import load_config
+from hil.runtime.flight import load_flight
+from hil.rig.lockstep import warm_up
 cfg = load_config(); f = load_flight("hover")
 import_s = time.perf_counter() - t0
 jit = warm_up(cfg, f)
@@ -47,9 +47,9 @@ def main(argv: list[str] | None = None) -> int:
     with tempfile.TemporaryDirectory() as cold_dir:
         cold = _warmup_in_fresh_process(cold_dir)  # empty cache: full compile
         warm = _warmup_in_fresh_process(cold_dir)  # same cache, now populated
-    from hil.config import load_config
-    from hil.flight import load_flight
-    from hil.lockstep import fly
+    from hil.core.config import load_config
+    from hil.rig.lockstep import fly
+    from hil.runtime.flight import load_flight
 
     cfg = load_config()
     hover = load_flight("hover")

@@ -3,7 +3,7 @@ each strategy (spin, hybrid, sleep) with and without SCHED_FIFO, next to cyclict
 measured in the same run at the same interval.
 
 A thin command-line wrapper: the measurement (and its method, in the docstring) lives
-in ``hil.rt.pacing_bench`` so the installed ``hil-bench`` can use it too.
+in ``hil.core.pacing_bench`` so the installed ``hil-bench`` can use it too.
 
 Run: ``python benchmarks/bench_pacing.py [--quick] [--json PATH]``. Every FIFO run is
 bounded (a few seconds at most), so a spinning FIFO thread never outlives it.
@@ -16,7 +16,7 @@ import json
 import sys
 from pathlib import Path
 
-from hil.rt.pacing_bench import (  # noqa: F401 - re-exported for existing callers
+from hil.core.pacing_bench import (  # noqa: F401 - re-exported for existing callers
     FIFO_PRIORITY,
     PERIOD_NS,
     SPIN_FIFO_MIN_S,

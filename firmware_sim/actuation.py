@@ -28,7 +28,7 @@ from typing import Any
 import numpy as np
 from numba import njit
 
-from firmware_sim import rng
+from hil.core import rng
 
 AC_N = 0  # samples per wingbeat
 AC_C_T = 1  # true coefficients
@@ -98,7 +98,7 @@ def actuation_params(
 
 def actuation_params_from_config(cfg: dict[str, Any], seed: int | None = None) -> np.ndarray:
     """From a full config: nominal map of ``DriveParams``, factors per ``robot.unknowns_from``."""
-    from hil.drive import DriveParams
+    from hil.runtime.drive import DriveParams
 
     d = DriveParams.from_config(cfg)
     a = dict(DEFAULTS)

@@ -11,7 +11,7 @@ What the firmware does (protocol in ``configs/amp_board.dbc`` / ``drivers.dac.ca
   replay and is rejected;
 * RANGE: ``V_amp <= amp_max``, ``|u_roll|``, ``|u_pitch|``, ``|u_yaw|`` within the
   drive's clamps and ``bias <= V_b``, compared in the raw domain (see ``quantize``);
-* synthesises the waveform of DRIVE_SIGNALS.md with exactly ``hil.drive.drive_tick``'s
+* synthesises the waveform of DRIVE_SIGNALS.md with exactly ``hil.runtime.drive.drive_tick``'s
   maths (phase ``2 pi (k mod N)/N`` from its own sample counter, scaled by bias/V_b,
   per-sample slew limit, rails [0, bias], DAC codes through the amplifier gain); each
   new setpoint is reached linearly over ``interp_ticks`` samples (one setpoint period),
@@ -48,9 +48,9 @@ from numba import njit
 from drivers.dac import can_protocol as P
 from drivers.dac import ring
 from drivers.dac.loopback import LoopbackEndpoint
-from hil.drive import DriveParams
-from hil.rt.clock import monotonic_ns
-from hil.rt.pacing import wait_until
+from hil.core.clock import monotonic_ns
+from hil.core.pacing import wait_until
+from hil.runtime.drive import DriveParams
 
 # ---- board parameters (float64) -------------------------------------------------------
 BP_NPER = 0
@@ -132,7 +132,7 @@ def board_synth(bp: np.ndarray, bs: np.ndarray, n: int, out: np.ndarray,
         else:
             b = bt
         bs[B_BIAS] = b
-        # the waveform of hil.drive.drive_tick, same expression order (bit-identical)
+        # the waveform of hil.runtime.drive.drive_tick, same expression order (bit-identical)
         i = k % nper
         phi = 2.0 * math.pi * i / nper
         s1 = math.sin(phi)
@@ -587,12 +587,12 @@ class CanBoard:
         hands each valid setpoint to the compiled loop through a seqlocked mailbox; it
         also sends the heartbeats and reports watchdog trips. ``fifo_priority`` > 0
         runs the compiled thread at SCHED_FIFO; ``cpus`` pins both threads (off the
-        runtime's CPU, hil.rt.placement).
+        runtime's CPU, hil.rig.placement).
         """
         if self._thread is not None:
             return
-        from hil.rt.pacing import strategy_code
-        from hil.rt.sched import RealtimeSetup
+        from hil.core.pacing import strategy_code
+        from hil.core.sched import RealtimeSetup
 
         self.warm()  # compiled before the clock starts (cheap when cached)
         self._stop.clear()

@@ -25,8 +25,8 @@ from dataclasses import dataclass
 import numpy as np
 from numba import njit
 
-from firmware_sim.rng import new_stream, uniform
-from hil.rotation import orthonormal_frame
+from hil.core.rng import new_stream, uniform
+from hil.core.rotation import orthonormal_frame
 
 # --- state layout ---------------------------------------------------------------
 PX_POS = 0
@@ -54,7 +54,7 @@ PP_FLAP_TORQUE = 17
 PP_GROUND = 18
 PP_N = 19
 
-# Stream ids of firmware_sim.rng used by the world.
+# Stream ids of hil.core.rng used by the world.
 STREAM_UNKNOWNS = 1
 
 

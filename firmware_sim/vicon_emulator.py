@@ -37,7 +37,7 @@ from drivers.mocap.vicon_wire import (
     matrix_to_euler_xyz,
     name_bytes,
 )
-from firmware_sim.rng import new_stream, normal, uniform
+from hil.core.rng import new_stream, normal, uniform
 
 # ---- parameter indices (EmulatorState.params, float64) ---------------------------------
 P_RATE_HZ = 0

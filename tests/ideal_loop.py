@@ -21,9 +21,9 @@ from firmware_sim.plant import (
     PX_VEL,
     plant_deriv,
 )
-from hil.config import load_config
-from hil.control.layout import CD_N, W_N, controller_params
-from hil.estimator import ES_ACC, ES_N, ES_OMEGA, ES_OMEGA_DOT, ES_POS, ES_R, ES_VEL
+from hil.core.config import load_config
+from hil.runtime.control.layout import CD_N, W_N, controller_params
+from hil.runtime.estimator import ES_ACC, ES_N, ES_OMEGA, ES_OMEGA_DOT, ES_POS, ES_R, ES_VEL
 
 DT = 1e-4
 

@@ -20,8 +20,8 @@ from typing import Any
 
 import pytest
 
-from hil.config import load_config
-from hil.rt.preflight import PreflightRefused
+from hil.core.config import load_config
+from hil.rig.preflight import PreflightRefused
 
 FIFO = 50 if os.geteuid() == 0 else 0
 RT_SETTINGS = [f"executive.fifo_priority={FIFO}", "executive.mlockall=false", "vicon.port=0"]
@@ -97,7 +97,7 @@ def skip_if_the_machine_stalled(summary: dict[str, Any], cfg: dict | None = None
 def fly_or_skip(*args, **kwargs):
     """``fly_realtime`` that skips, with the check's measured reason, when this machine
     cannot hold the period at all (the pre-flight check refused to arm)."""
-    from hil.realtime import fly_realtime
+    from hil.rig.realtime import fly_realtime
 
     try:
         return fly_realtime(*args, **kwargs)

@@ -29,7 +29,7 @@ from drivers.dac.base import DacCapabilities
 from drivers.dac.loopback import LoopbackDac
 from firmware_sim import actuation as X
 from firmware_sim import amplifier as A
-from hil import drive as D
+from hil.runtime import drive as D
 
 CFG = {
     "sim": {"dt_s": 1e-4, "robot_seed": 0},

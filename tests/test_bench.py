@@ -14,9 +14,9 @@ from typing import Any
 import numpy as np
 import pytest
 
-from hil import bench
 from hil.cli import bench as cli
-from hil.rt.pacing_bench import run_pacing_bench
+from hil.core.pacing_bench import run_pacing_bench
+from hil.tools import bench
 
 N_TICKS = 1000  # past the first adapting tick (0.2 s) and the first pow()/x*x ulp (~445)
 
@@ -52,7 +52,7 @@ def test_reference_computes_the_same_outputs(kernel_runs: dict[str, Any]) -> Non
 def test_recorded_inputs_reproduce_the_lockstep_flight(kernel_runs: dict[str, Any]) -> None:
     """Replaying the recorded poses through kernel_loop gives the lockstep flight's rows
     (all but the true-state columns, which the runtime does not know)."""
-    from hil import flightlog
+    from hil.runtime import flightlog
 
     rows, ls = kernel_runs["compiled"]["rows"], kernel_runs["inputs"]["lockstep_rows"]
     w = slice(flightlog.L_WRENCH, flightlog.L_WRENCH + 4)
@@ -95,7 +95,7 @@ def test_pacing_harness_produces_sane_numbers() -> None:
 
 def test_pacing_harness_with_fifo_and_cyclictest() -> None:
     """FIFO (applied or refused, never fatal) and cyclictest beside it, both bounded."""
-    from hil.rt.cyclictest import find_cyclictest
+    from hil.core.cyclictest import find_cyclictest
 
     res = run_pacing_bench(True, seconds=0.03, strategies=("sleep",), fifo_modes=(True,),
                            install_cyclictest=False)
@@ -111,7 +111,7 @@ def test_pacing_harness_with_fifo_and_cyclictest() -> None:
 @pytest.fixture
 def tiny_parts(monkeypatch: pytest.MonkeyPatch) -> None:
     """Every part of run_all, real but tiny (a closed-loop stand-in: it flies 2 s)."""
-    from hil import realtime
+    from hil.rig import realtime
 
     k, p, ls, rt = bench.bench_kernel, bench.bench_pacing, bench.bench_lockstep_rtf, \
         bench.bench_realtime
@@ -160,8 +160,8 @@ def test_json_has_the_documented_keys(tiny_parts: None, tmp_path: Path,
 
 
 def test_missing_closed_loop_is_null_with_a_reason(monkeypatch: pytest.MonkeyPatch) -> None:
-    """Without hil.realtime.measure_closed_loop the key is null and says why."""
-    from hil import realtime
+    """Without hil.rig.realtime.measure_closed_loop the key is null and says why."""
+    from hil.rig import realtime
 
     monkeypatch.delattr(realtime, "measure_closed_loop", raising=False)
     res = bench.bench_closed_loop(True)

@@ -12,7 +12,7 @@ import pytest
 from drivers.dac import can_protocol as P
 from drivers.dac import ring
 from firmware_sim.can_board import CanBoard
-from hil import drive as D
+from hil.runtime import drive as D
 
 CFG = {
     "sim": {"dt_s": 1e-4, "robot_seed": 0},

@@ -29,7 +29,7 @@ from drivers.dac.can import CanDac, publish_setpoint
 from firmware_sim import actuation as X
 from firmware_sim import amplifier as A
 from firmware_sim.can_board import CanBoard
-from hil import drive as D
+from hil.runtime import drive as D
 
 CFG = {
     "sim": {"dt_s": 1e-4, "robot_seed": 0},

@@ -15,9 +15,9 @@ from drivers.dac import registry, ring
 from drivers.dac.base import DacCapabilities, LifecycleState
 from drivers.dac.can import CAN_ERR_BUSOFF, CanDac, driver_failed, publish_setpoint
 from firmware_sim.can_board import CanBoard
-from hil import drive as D
-from hil.estimator import ES_N, ES_R
-from hil.safety import (
+from hil.runtime import drive as D
+from hil.runtime.estimator import ES_N, ES_R
+from hil.runtime.safety import (
     CAUSE_DRIVER_ERROR,
     CAUSE_NAMES,
     SS_LAST_POSE_TICK,

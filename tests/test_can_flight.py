@@ -23,12 +23,12 @@ import pytest
 from drivers.dac import can_protocol as P
 from drivers.dac import registry
 from drivers.dac.can import CAN_ERR_ACK, CAN_ERR_BUSOFF, DEFAULTS
-from hil import flightlog
 from hil.cli.run import main as run_main
 from hil.cli.sim import main as sim_main
-from hil.config import load_config
-from hil.flight import load_flight
-from hil.lockstep import fly
+from hil.core.config import load_config
+from hil.rig.lockstep import fly
+from hil.runtime import flightlog
+from hil.runtime.flight import load_flight
 from tests.rt_support import (
     assert_outputs_safe,
     cli_sets,

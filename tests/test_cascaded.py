@@ -4,7 +4,7 @@ The sign tests call ``cascaded_step`` directly on hand-built estimates. The
 closed-loop tests fly the real lockstep kernel when it dispatches on
 ``cp[CP_KIND]`` (the integrator's change). Transitional: on the older kernel
 (mocap-sampler world, no dispatch) ``use_dispatching_kernel`` patches
-``hil.lockstep.run_lockstep`` with the test-local copy below, that kernel plus
+``hil.rig.lockstep.run_lockstep`` with the test-local copy below, that kernel plus
 exactly the dispatch; delete the copy once the dispatching kernel is committed.
 """
 
@@ -13,16 +13,16 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-import hil.lockstep
+import hil.rig.lockstep
 from firmware_sim.plant import unknowns_from_config
-from hil.config import load_config
-from hil.control.cascaded import (
+from hil.core.config import load_config
+from hil.runtime.control.cascaded import (
     DEFAULT_GAINS,
     W_CAS_ZD,
     cascaded_step,
     thrust_direction_setpoint,
 )
-from hil.control.layout import (
+from hil.runtime.control.layout import (
     CD_ADAPTING,
     CD_GAMMA,
     CD_N,
@@ -31,10 +31,10 @@ from hil.control.layout import (
     controller_params,
     controller_state,
 )
-from hil.control.single_loop import single_loop_step
-from hil.estimator import ES_N, ES_OMEGA, ES_POS, ES_R
-from hil.flight import load_flight
-from hil.table1 import kernel_dispatches
+from hil.runtime.control.single_loop import single_loop_step
+from hil.runtime.estimator import ES_N, ES_OMEGA, ES_POS, ES_R
+from hil.runtime.flight import load_flight
+from hil.tools.table1 import kernel_dispatches
 
 G = 9.81
 
@@ -189,7 +189,7 @@ def test_closed_loop_hover_is_stable_and_tight(dispatching: None) -> None:
     cfg = cascaded_config()
     cfg["controller"]["kind"] = "cascaded"
     cfg["sim"]["seed"] = cfg["sim"]["robot_seed"] = 1
-    res = hil.lockstep.fly(cfg, load_flight("hover"))
+    res = hil.rig.lockstep.fly(cfg, load_flight("hover"))
     s = res.summary
     assert s["controller"] == "cascaded"
     assert s["cutoff"] is None
@@ -203,7 +203,7 @@ def test_closed_loop_hover_is_stable_and_tight(dispatching: None) -> None:
         assert abs(got - true) < 0.2 * abs(true) + 2e-8
     # the same robot flown by the single loop: a different flight, the same offsets learned
     cfg["controller"]["kind"] = "single_loop"
-    ref = hil.lockstep.fly(cfg, load_flight("hover")).summary
+    ref = hil.rig.lockstep.fly(cfg, load_flight("hover")).summary
     assert ref["digest"] != s["digest"]
     sl = ref["estimates"]
     assert abs(est["thrust_offset_m_s2"] - sl["thrust_offset_m_s2"]) < 0.05

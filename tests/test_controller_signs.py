@@ -16,8 +16,8 @@ import numpy as np
 import pytest
 
 from firmware_sim.plant import PX_GAMMA, PX_N, PX_OMEGA, PX_R, plant_step
-from hil.control.adaptation import predictor_update
-from hil.control.layout import (
+from hil.runtime.control.adaptation import predictor_update
+from hil.runtime.control.layout import (
     CP_GAMMA_LAG,
     CP_J,
     CP_K_GAMMA,
@@ -35,7 +35,7 @@ from hil.control.layout import (
     W_N,
     controller_state,
 )
-from hil.control.single_loop import (
+from hil.runtime.control.single_loop import (
     altitude_mu,
     altitude_regressor,
     altitude_surface,
@@ -46,8 +46,8 @@ from hil.control.single_loop import (
     single_loop_step,
     thrust_projection,
 )
-from hil.estimator import ES_ACC, ES_OMEGA, ES_R
-from hil.trajectory import eval_reference
+from hil.runtime.estimator import ES_ACC, ES_OMEGA, ES_R
+from hil.runtime.trajectory import eval_reference
 from tests.ideal_loop import (
     DT,
     ideal_config,
@@ -234,8 +234,8 @@ def test_lyapunov_detects_wrong_sign():
 
 def test_predictor_error_is_w_times_parameter_error():
     """eps = W a~ (eq. 23) on the ideal plant at hover, so (W^T W)^-1 W^T eps recovers a~."""
-    from hil.control.adaptation import composite_term
-    from hil.control.layout import W_EPS, W_PRED, W_WMAT
+    from hil.runtime.control.adaptation import composite_term
+    from hil.runtime.control.layout import W_EPS, W_PRED, W_WMAT
 
     cfg = ideal_config(enabled=True)
     cp, work, u, diag = work_arrays(cfg)
@@ -268,9 +268,9 @@ def test_estimates_converge_to_truth(robot_seed):
     Ideal actuators, so "truth" is exactly the plant's unknowns; through the voltage
     path the estimates also absorb the robot's actuator-map error (that is their job).
     """
-    from hil.config import load_config
-    from hil.flight import load_flight
-    from hil.lockstep import fly
+    from hil.core.config import load_config
+    from hil.rig.lockstep import fly
+    from hil.runtime.flight import load_flight
 
     cfg = load_config(overrides=[f"sim.robot_seed={robot_seed}", f"sim.seed={robot_seed + 7}",
                                  'sim.actuators="wrench"'])

@@ -21,12 +21,12 @@ import numpy as np
 import pytest
 from pymavlink.dialects.v20 import common as mav
 
-from hil import recorder
+from hil.core import recorder
 from hil.daemon.mavlink_endpoint import MavlinkEndpoint
 from hil.daemon.rig import RigVehicle
 from hil.daemon.state import State
-from hil.rt.preflight import PreflightRefused
-from hil.safety import CAUSE_NAMES
+from hil.rig.preflight import PreflightRefused
+from hil.runtime.safety import CAUSE_NAMES
 from tests.rt_support import (
     cli_sets,
     rt_config,

@@ -13,7 +13,7 @@ from pymavlink.dialects.v20 import common as mav
 from hil.daemon import params as P
 from hil.daemon.state import ACTIVE_STATES, Lifecycle, State, mavlink_mode
 from hil.daemon.vehicle import SimulatedVehicle, Vehicle
-from hil.safety import CAUSE_NAMES
+from hil.runtime.safety import CAUSE_NAMES
 
 
 class FakeVehicle:

@@ -9,7 +9,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from hil import drive as D
+from hil.runtime import drive as D
 
 CFG = {
     "sim": {"dt_s": 1e-4},

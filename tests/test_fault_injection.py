@@ -12,12 +12,12 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from hil import flightlog
 from hil.cli.sim import main as sim_main
-from hil.config import load_config
-from hil.flight import load_flight
-from hil.lockstep import fly
-from hil.safety import CAUSE_NAMES
+from hil.core.config import load_config
+from hil.rig.lockstep import fly
+from hil.runtime import flightlog
+from hil.runtime.flight import load_flight
+from hil.runtime.safety import CAUSE_NAMES
 
 ONSET = 1.0
 DT = 1e-4

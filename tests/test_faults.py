@@ -11,15 +11,15 @@ import pytest
 from drivers.dac import ring as R
 from drivers.dac.base import DacCapabilities
 from drivers.mocap import vicon_wire as V
+from firmware_sim import faults as F
 from firmware_sim.amplifier import amp_step, amplifier_params_from_config, init_amplifier_state
 from firmware_sim.plant import PP_J, PP_MASS, PX_N, PX_OMEGA, PX_VEL
-from firmware_sim.rng import new_stream
-from hil import faults as F
-from hil import safety as S
-from hil.config import load_config
-from hil.drive import S_BIAS, DriveParams, drive_tick, init_drive_state
-from hil.estimator import ES_N, ES_POS, ES_R
-from hil.rt import overload as OV
+from hil.core import overload as OV
+from hil.core.config import load_config
+from hil.core.rng import new_stream
+from hil.runtime import safety as S
+from hil.runtime.drive import S_BIAS, DriveParams, drive_tick, init_drive_state
+from hil.runtime.estimator import ES_N, ES_POS, ES_R
 
 CFG = load_config()
 DT = CFG["sim"]["dt_s"]

@@ -9,8 +9,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from hil.config import ConfigError, load_config
-from hil.flight import (
+from hil.core.config import ConfigError, load_config
+from hil.runtime.flight import (
     Flight,
     FlightLimits,
     InfeasibleFlight,
@@ -289,7 +289,7 @@ def test_limits_from_config() -> None:
 
 @pytest.mark.skipif(importlib.util.find_spec("matplotlib") is None, reason="plot extra missing")
 def test_plot_writes_png(tmp_path: Path) -> None:
-    from hil.plot import plot_flight
+    from hil.tools.plot import plot_flight
 
     f = load_flight("traj_1_5s")
     t = np.linspace(0.0, f.duration_s, 900)

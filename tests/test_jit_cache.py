@@ -7,7 +7,7 @@ import subprocess
 import sys
 from pathlib import Path
 
-from hil.jit_cache import PACKAGES, _prune, source_digest
+from hil.core.jit_cache import PACKAGES, _prune, source_digest
 
 
 def _tree(root: Path) -> None:

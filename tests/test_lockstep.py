@@ -9,11 +9,11 @@ import sys
 import numpy as np
 import pytest
 
-from hil import flightlog
 from hil.cli.sim import main as sim_main
-from hil.config import ConfigError, load_config
-from hil.flight import load_flight
-from hil.lockstep import fly
+from hil.core.config import ConfigError, load_config
+from hil.rig.lockstep import fly
+from hil.runtime import flightlog
+from hil.runtime.flight import load_flight
 
 PAPER_HOVER_1 = (0.72, 0.70, 0.15)
 
@@ -119,10 +119,10 @@ def test_a_duration_longer_than_the_flight_holds_the_last_waypoint():
     """--duration past the flight file's end: the reference holds the last waypoint, the
     max-flight-time limit follows the duration asked for, and the RMS window says it
     was stretched over the hold."""
-    from hil.assembly import flight_time_limit_s
-    from hil.config import load_config
-    from hil.flight import load_flight
-    from hil.lockstep import fly
+    from hil.core.config import load_config
+    from hil.rig.assembly import flight_time_limit_s
+    from hil.rig.lockstep import fly
+    from hil.runtime.flight import load_flight
 
     cfg = load_config()
     flight = load_flight("hover")

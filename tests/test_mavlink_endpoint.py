@@ -24,7 +24,7 @@ from hil.daemon.mavlink_endpoint import MavlinkEndpoint, open_link
 from hil.daemon.missions import INT_SCALE
 from hil.daemon.state import State
 from hil.daemon.vehicle import SimulatedVehicle
-from hil.safety import CAUSE_KILL
+from hil.runtime.safety import CAUSE_KILL
 
 WAIT = 4.0
 

@@ -66,7 +66,7 @@ def test_param_names_fit_mavlink() -> None:
 
 
 def test_param_table_matches_config_and_saves_as_overlay(tmp_path: Path) -> None:
-    from hil.config import load_config
+    from hil.core.config import load_config
     from hil.daemon import params as P
 
     cfg = load_config()

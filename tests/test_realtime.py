@@ -17,10 +17,10 @@ import time
 import numpy as np
 import pytest
 
-from hil.flight import load_flight
-from hil.lockstep import fly
-from hil.realtime import save_recording
-from hil.replay import load_recording, replay
+from hil.rig.lockstep import fly
+from hil.rig.realtime import save_recording
+from hil.rig.replay import load_recording, replay
+from hil.runtime.flight import load_flight
 from tests.rt_support import (
     assert_outputs_safe,
     cli_sets,
@@ -63,7 +63,7 @@ def test_realtime_shuts_down_cleanly(rt_flight):
     _, _, res, _ = rt_flight
     assert res.summary["outputs_safe"] is True
     assert res.summary["world_died"] is None
-    out = subprocess.run(["pgrep", "-f", "firmware_sim.world"], capture_output=True, text=True)
+    out = subprocess.run(["pgrep", "-f", "hil.rig.world"], capture_output=True, text=True)
     mine = [p for p in out.stdout.split() if int(p) != os.getpid()]
     assert mine == [], f"orphan world processes: {mine}"
 
@@ -95,7 +95,7 @@ def test_sigterm_mid_flight_exits_zero_with_outputs_safe(tmp_path):
     deadline = time.monotonic() + 120
     # wait until the flight is under way (the world has started), then SIGTERM
     while time.monotonic() < deadline and proc.poll() is None:
-        out = subprocess.run(["pgrep", "-f", "firmware_sim.world"], capture_output=True,
+        out = subprocess.run(["pgrep", "-f", "hil.rig.world"], capture_output=True,
                              text=True)
         if out.stdout.strip():
             break

@@ -15,8 +15,8 @@ from pathlib import Path
 
 import pytest
 
-from hil.config import load_config
-from hil.flight import load_flight
+from hil.core.config import load_config
+from hil.runtime.flight import load_flight
 from tests.rt_support import (
     assert_outputs_safe,
     cli_sets,
@@ -98,7 +98,7 @@ def test_sigkill_leaves_the_world_to_zero_the_outputs(tmp_path: Path):
     assert wd_ticks <= w["safe_after_ticks"] <= 3 * wd_ticks
     deadline = time.monotonic() + 20  # the world exits on its own after its grace period
     while time.monotonic() < deadline:
-        left = subprocess.run(["pgrep", "-f", "firmware_sim.world"], capture_output=True,
+        left = subprocess.run(["pgrep", "-f", "hil.rig.world"], capture_output=True,
                               text=True).stdout.split()
         if not left:
             break

@@ -14,16 +14,16 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from hil import recorder
 from hil.cli import log as hil_log
-from hil.flightlog import L_CUTOFF, L_T, LOG_DTYPE, LOG_N
+from hil.core import recorder
+from hil.runtime.flightlog import L_CUTOFF, L_T, LOG_DTYPE, LOG_N
 
 REPO = Path(__file__).resolve().parents[1]
 
 WRITER = r"""
 import sys, time
 import numpy as np
-from hil.recorder import Recorder
+from hil.core.recorder import Recorder
 r = Recorder(sys.argv[1], width=4, flush_s=0.05, meta={"flight": "crash"})
 i = 0
 t_end = time.monotonic() + 20.0       # bounded even if nobody kills us

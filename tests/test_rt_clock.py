@@ -6,8 +6,8 @@ import time
 
 from numba import njit
 
-from hil.rt.clock import monotonic_ns, sleep_until_ns
-from hil.rt.pacing import HYBRID, SLEEP, SPIN, wait_until
+from hil.core.clock import monotonic_ns, sleep_until_ns
+from hil.core.pacing import HYBRID, SLEEP, SPIN, wait_until
 
 
 def test_monotonic_is_the_same_clock_as_python() -> None:

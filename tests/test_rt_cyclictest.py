@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from hil.rt.cyclictest import histogram_percentiles, parse_histogram
+from hil.core.cyclictest import histogram_percentiles, parse_histogram
 
 SAMPLE = """# /dev/cpu_dma_latency set to 0us
 # Histogram

@@ -10,7 +10,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from numba import njit
 
-from hil.rt import histogram as H
+from hil.core import histogram as H
 
 
 def _filled(values: np.ndarray) -> np.ndarray:

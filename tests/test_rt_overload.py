@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from hil.rt import overload as O
+from hil.core import overload as O
 
 P = 100_000  # 10 kHz period, ns
 
@@ -231,7 +231,7 @@ def test_overrun_fraction_counts_missed_deadlines_per_scheduled_tick() -> None:
 
 
 def test_defaults_from_the_shipped_config() -> None:
-    from hil.config import load_config
+    from hil.core.config import load_config
 
     cfg = load_config()
     s = O.overload_from_config(cfg)

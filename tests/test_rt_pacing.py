@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import pytest
 
-from hil.rt.pacing import (
+from hil.core.pacing import (
     HYBRID,
     SLEEP,
     SPIN,

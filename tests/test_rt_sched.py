@@ -6,7 +6,7 @@ import gc
 import os
 from pathlib import Path
 
-from hil.rt.sched import RealtimeSetup, read_rt_throttling, throttle_warning
+from hil.core.sched import RealtimeSetup, read_rt_throttling, throttle_warning
 
 
 def test_affinity_to_a_nonexistent_cpu_is_reported_not_raised() -> None:
@@ -111,7 +111,7 @@ def test_warning_in_apply_report_when_spin_and_fifo(tmp_path: Path) -> None:
 
 
 def test_timer_slack_applies_and_restores() -> None:
-    from hil.rt.sched import get_timer_slack_ns
+    from hil.core.sched import get_timer_slack_ns
 
     before = get_timer_slack_ns()
     with RealtimeSetup(timer_slack_ns=1) as rep:

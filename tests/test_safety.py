@@ -10,18 +10,11 @@ import numpy as np
 import pytest
 
 from drivers.dac import ring as R
-from hil import safety as S
-from hil.config import load_config
-from hil.drive import (
-    SAT_BIAS,
-    SAT_NONFINITE,
-    SAT_RAIL,
-    SAT_SLEW,
-    SAT_THRUST_LO,
-    SAT_U_ROLL,
-)
-from hil.estimator import ES_N, ES_OMEGA, ES_POS, ES_R
-from hil.rt import overload as OV
+from hil.core import overload as OV
+from hil.core.config import load_config
+from hil.runtime import safety as S
+from hil.runtime.drive import SAT_BIAS, SAT_NONFINITE, SAT_RAIL, SAT_SLEW, SAT_THRUST_LO, SAT_U_ROLL
+from hil.runtime.estimator import ES_N, ES_OMEGA, ES_POS, ES_R
 
 DT = 1e-4
 CFG = load_config()

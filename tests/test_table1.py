@@ -9,7 +9,7 @@ import json
 
 import pytest
 
-from hil.table1 import AXES, CONTROLLERS, PAPER_FLIGHTS, aggregate, format_table, run_table1
+from hil.tools.table1 import AXES, CONTROLLERS, PAPER_FLIGHTS, aggregate, format_table, run_table1
 from tests.test_cascaded import cascaded_config, use_dispatching_kernel
 
 

@@ -9,8 +9,8 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from hil.min_snap import plan_min_snap, plan_rest_to_rest, poly_derivative, snap_cost
-from hil.trajectory import (
+from hil.runtime.min_snap import plan_min_snap, plan_rest_to_rest, poly_derivative, snap_cost
+from hil.runtime.trajectory import (
     constant_reference,
     eval_reference,
     eval_reference_many,

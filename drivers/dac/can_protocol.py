@@ -295,8 +295,8 @@ def bus_load(rate_hz: float, frame_bits: int = 135, bitrate: float = 1e6) -> flo
 H_ERROR = 9  # driver error word: 0 healthy, else ERR_* bits (the tick cuts off on != 0)
 H_PUB_EVERY = 10  # setpoint ring: publish every this many ticks (0: never, other backends)
 H_PUB_SRC = 11  # setpoint ring: drive-state word of V_amp (then u_roll, u_pitch, u_yaw) to send
-PUB_ACTIVE = 0  # hil.drive S_VAMP..S_UY: the waveform parameters in effect this tick
-PUB_TARGET = 4  # hil.drive S_TGT_VAMP..S_TGT_UY: the latest command, before the drive's smoothing
+PUB_ACTIVE = 0  # hil.runtime.drive S_VAMP..S_UY: the waveform parameters in effect this tick
+PUB_TARGET = 4  # hil.runtime.drive S_TGT_VAMP..S_TGT_UY: the latest command, before smoothing
 
 ERR_BUS_OFF = 1 << 0  # controller reported bus-off
 ERR_TX = 1 << 1  # transmit failed (buffer full / no buffer space) tx_error_limit times

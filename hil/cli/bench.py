@@ -2,7 +2,7 @@
 
 Why a tool of its own: users compare our loop with their xPC rig, so the numbers have
 to come from one command, side by side in one run on their machine, with the method
-written down (README, "Benchmarks"). The measurements live in ``hil.bench``; this
+written down (README, "Benchmarks"). The measurements live in ``hil.tools.bench``; this
 module sequences them, prints the table and writes the JSON. Progress goes to stderr,
 the table to stdout.
 """
@@ -16,7 +16,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-from hil.rt.pacing_bench import format_table as pacing_table
+from hil.core.pacing_bench import format_table as pacing_table
 
 PARTS = ("kernel", "lockstep", "pacing", "preflight", "realtime", "closed_loop")
 
@@ -58,7 +58,7 @@ def _pcts(d: dict[str, Any] | None) -> str:
 
 
 def format_report(res: dict[str, Any]) -> str:
-    """The human-readable table of one ``hil.bench.run_all`` result."""
+    """The human-readable table of one ``hil.tools.bench.run_all`` result."""
     m = res["machine"]
     lines = [
         f"hil-bench{' --quick' if res.get('quick') else ''}: {m['cpu_model']}, {m['cores']} "
@@ -145,7 +145,7 @@ def format_report(res: dict[str, Any]) -> str:
 def main(argv: list[str] | None = None) -> int:
     """Run every part, print the table, write the JSON; 0 on success."""
     args = build_parser().parse_args(argv)
-    from hil.bench import run_all
+    from hil.tools.bench import run_all
 
     t0 = time.perf_counter()
 

@@ -1,4 +1,4 @@
-"""``hil-log``: inspect and export flight-recorder logs (:mod:`hil.recorder`).
+"""``hil-log``: inspect and export flight-recorder logs (:mod:`hil.core.recorder`).
 
 ``hil-log info LOG`` prints rows, fields, time span, whether the writer closed it
 cleanly (or was killed and the log ends at its last flush) and any cut-off recorded.
@@ -17,7 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
-from hil import recorder
+from hil.core import recorder
 
 PROG = "hil-log"
 
@@ -64,7 +64,7 @@ def _info(path: Path) -> int:
     if arr.dtype.names and "cutoff" in arr.dtype.names and len(arr):
         cut = np.flatnonzero(arr["cutoff"] != 0)
         if len(cut):
-            from hil.safety import CAUSE_NAMES
+            from hil.runtime.safety import CAUSE_NAMES
 
             i = int(cut[0])
             code = int(arr["cutoff"][i])

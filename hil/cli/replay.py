@@ -16,7 +16,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("log", help="recording written by hil-run --log")
     p.add_argument("--json", action="store_true", help="print the report as JSON")
     args = p.parse_args(argv)
-    from hil.replay import RecordingError, load_recording, replay
+    from hil.rig.replay import RecordingError, load_recording, replay
 
     try:
         data = load_recording(args.log)

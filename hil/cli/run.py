@@ -8,8 +8,8 @@ import sys
 from pathlib import Path
 
 from drivers.dac.registry import available as dac_backends
-from hil import estimates_store
-from hil.config import ConfigError, load_config
+from hil.core.config import ConfigError, load_config
+from hil.tools import estimates_store
 
 EPILOG = """\
 examples:
@@ -122,7 +122,7 @@ def overload_line(ov: dict | None) -> str:
 
 def check_only(cfg: dict, args: argparse.Namespace) -> int:
     """hil-run --check: the pre-flight check alone."""
-    from hil.rt.preflight import check_machine
+    from hil.rig.preflight import check_machine
 
     say = (lambda m: None) if args.quiet else (lambda m: print(m, file=sys.stderr, flush=True))
     dur = float(cfg["executive"]["preflight_s"]) or 1.0
@@ -151,7 +151,7 @@ def daemon(cfg: dict, args: argparse.Namespace) -> int:
     from hil.daemon.mavlink_endpoint import MavlinkEndpoint
     from hil.daemon.rig import RigError, RigVehicle
     from hil.daemon.signing import load_key
-    from hil.rt.preflight import PreflightRefused
+    from hil.rig.preflight import PreflightRefused
 
     m = cfg["mavlink"]
     key = load_key(args.mavlink_key or m["signing_key"]) if (
@@ -204,7 +204,7 @@ def daemon(cfg: dict, args: argparse.Namespace) -> int:
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
-        from hil.flight import FlightLimits, check_feasible, load_flight
+        from hil.runtime.flight import FlightLimits, check_feasible, load_flight
 
         cfg = load_config(args.config, args.set + (
             [f'dac.backend="{args.dac}"'] if args.dac else []))
@@ -216,7 +216,7 @@ def main(argv: list[str] | None = None) -> int:
         check_feasible(flight, FlightLimits.from_config(cfg))
         if args.duration is not None and not args.duration > 0:
             raise ConfigError("--duration", f"must be > 0, got {args.duration}")
-        from hil.faults import parse_injections
+        from firmware_sim.faults import parse_injections
 
         parse_injections(args.inject, cfg["sim"]["dt_s"], cfg.get("faults"))  # fail early
         robot = cfg["robot"]["name"]
@@ -227,8 +227,8 @@ def main(argv: list[str] | None = None) -> int:
         print(f"hil-run: error: {exc}", file=sys.stderr)
         return 2
 
-    from hil.realtime import RealtimeError, fly_realtime, save_recording
-    from hil.rt.preflight import PreflightRefused
+    from hil.rig.preflight import PreflightRefused
+    from hil.rig.realtime import RealtimeError, fly_realtime, save_recording
 
     say = (lambda m: None) if args.quiet else (lambda m: print(m, file=sys.stderr, flush=True))
     try:

@@ -8,8 +8,9 @@ import sys
 from pathlib import Path
 
 from drivers.dac.registry import available as dac_backends
-from hil import estimates_store, flightlog
-from hil.config import ConfigError, load_config
+from hil.core.config import ConfigError, load_config
+from hil.runtime import flightlog
+from hil.tools import estimates_store
 
 EPILOG = """\
 examples:
@@ -125,7 +126,7 @@ def format_summary(s: dict) -> str:
 
 
 def _fault_matrix(cfg: dict, args: argparse.Namespace) -> int:
-    from hil.fault_matrix import format_matrix, run_fault_matrix
+    from hil.tools.fault_matrix import format_matrix, run_fault_matrix
 
     res = run_fault_matrix(cfg, progress=lambda m: print(m, file=sys.stderr, flush=True))
     if args.json:
@@ -136,7 +137,7 @@ def _fault_matrix(cfg: dict, args: argparse.Namespace) -> int:
 
 
 def _table1(cfg: dict, args: argparse.Namespace) -> int:
-    from hil.table1 import format_table, run_table1
+    from hil.tools.table1 import format_table, run_table1
 
     if args.seeds < 1:
         print("hil-sim: error: --seeds must be >= 1", file=sys.stderr)
@@ -152,14 +153,14 @@ def _table1(cfg: dict, args: argparse.Namespace) -> int:
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
-        from hil.flight import FlightLimits, check_feasible, load_flight
+        from hil.runtime.flight import FlightLimits, check_feasible, load_flight
 
         cfg = load_config(args.config, _overrides(args))
         if args.table1:
             return _table1(cfg, args)
         if args.fault_matrix:
             return _fault_matrix(cfg, args)
-        from hil.faults import parse_injections
+        from firmware_sim.faults import parse_injections
 
         parse_injections(args.inject, cfg["sim"]["dt_s"], cfg.get("faults"))  # fail early
         if cfg["dac"]["backend"] == "can":
@@ -181,7 +182,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"hil-sim: error: {exc}", file=sys.stderr)
         return 2
 
-    from hil.lockstep import fly
+    from hil.rig.lockstep import fly
 
     result = fly(cfg, flight, initial, args.duration, injections=args.inject)
     s = result.summary
@@ -189,7 +190,7 @@ def main(argv: list[str] | None = None) -> int:
         flightlog.save(args.log, result.rows)
         s["log"] = str(args.log)
     if args.plot:
-        from hil.plot import PlotUnavailable, plot_flight
+        from hil.tools.plot import PlotUnavailable, plot_flight
 
         rec = flightlog.as_records(result.rows)
         try:

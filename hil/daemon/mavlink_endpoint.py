@@ -80,7 +80,7 @@ from hil.daemon import signing
 from hil.daemon.missions import MissionError, MissionItem, build_flight, zup_to_ned
 from hil.daemon.state import Lifecycle, State
 from hil.daemon.vehicle import Vehicle
-from hil.flight import Flight, FlightLimits
+from hil.runtime.flight import Flight, FlightLimits
 
 log = logging.getLogger(__name__)
 

@@ -1,9 +1,10 @@
-"""Mission items (MAVLink mission protocol) → a planned minimum-snap :class:`~hil.flight.Flight`.
+"""Mission items (MAVLink mission protocol) → a planned minimum-snap
+:class:`~hil.runtime.flight.Flight`.
 
 Why waypoints and not a trajectory upload: every ground station can draw and upload a
 waypoint list; the daemon then plans the same minimum-snap reference a flight file
-gives (:func:`hil.flight.flight_from_dict`) and runs the same feasibility check
-(:func:`hil.flight.check_feasible`), so what flies from a ground station is held to the
+gives (:func:`hil.runtime.flight.flight_from_dict`) and runs the same feasibility check
+(:func:`hil.runtime.flight.check_feasible`), so what flies from a ground station is held to the
 same limits as what flies from ``configs/flights``.
 
 Accepted items
@@ -30,8 +31,14 @@ from dataclasses import dataclass
 
 from pymavlink.dialects.v20 import common as mav
 
-from hil.config import ConfigError
-from hil.flight import Flight, FlightLimits, InfeasibleFlight, check_feasible, flight_from_dict
+from hil.core.config import ConfigError
+from hil.runtime.flight import (
+    Flight,
+    FlightLimits,
+    InfeasibleFlight,
+    check_feasible,
+    flight_from_dict,
+)
 
 INT_SCALE = 1e4  # MISSION_ITEM_INT local x, y: metres * 1e4
 

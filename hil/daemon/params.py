@@ -44,7 +44,7 @@ SAF_VMIN_* < SAF_VMAX_* per axis. The ``mavlink.*`` keys are the daemon's own
 this table is used.
 
 Persistence (MAV_CMD_PREFLIGHT_STORAGE): :func:`save` writes a TOML overlay of the
-dotted keys, which ``hil-run --config FILE`` (any :func:`hil.config.load_config` user
+dotted keys, which ``hil-run --config FILE`` (any :func:`hil.core.config.load_config` user
 file) loads back; :func:`load_file` reads it into parameter values.
 """
 

@@ -1,6 +1,6 @@
 """The real :class:`~hil.daemon.vehicle.Vehicle`: the 10 kHz daemon loop and its world.
 
-``RigVehicle`` runs ``hil.rt.daemon_loop.daemon_loop`` on its own thread for the
+``RigVehicle`` runs ``hil.rig.daemon_loop.daemon_loop`` on its own thread for the
 daemon's whole life and, with ``world="loopback"``, the simulated world as its own
 process (the robot sitting on the pad, on the ground). Commands from the MAVLink side
 become requests the loop serves at its next tick boundary:
@@ -18,7 +18,7 @@ become requests the loop serves at its next tick boundary:
   copies at one tick boundary.
 
 Every flight (takeoff to touchdown, or to a cut-off) is recorded by a crash-safe
-``hil.recorder.Recorder`` fed from the loop's ring.
+``hil.core.recorder.Recorder`` fed from the loop's ring.
 """
 
 from __future__ import annotations
@@ -43,15 +43,14 @@ import numpy as np
 from drivers.dac import registry as dac_registry
 from drivers.dac.base import DacCapabilities, LifecycleState
 from firmware_sim.plant import unknowns_from_config
-from firmware_sim.world import SEND_TAB, TR_N, WC_MAX_LATE, WC_N, WC_READY, WC_STOP, WC_T0
-from hil import flightlog
-from hil.assembly import build_runtime
-from hil.control.layout import controller_params
+from hil.core import histogram
+from hil.core.net import allowlist_array, udp_socket
+from hil.core.overload import overload_from_config
+from hil.core.pacing import SLEEP
+from hil.core.recorder import Recorder, flight_log_path
 from hil.daemon import params as P
-from hil.flight import Flight, flight_from_dict
-from hil.recorder import Recorder, flight_log_path
-from hil.rt import histogram
-from hil.rt.daemon_loop import (
+from hil.rig.assembly import build_runtime
+from hil.rig.daemon_loop import (
     D_ACKS,
     D_MODE,
     D_N,
@@ -77,12 +76,13 @@ from hil.rt.daemon_loop import (
     daemon_loop,
     read_snapshot,
 )
-from hil.rt.net import allowlist_array, udp_socket
-from hil.rt.overload import overload_from_config
-from hil.rt.pacing import SLEEP
-from hil.rt.placement import plan as placement_plan
-from hil.rt.preflight import plan_pacing, rt_setup, world_pacing
-from hil.safety import CAUSE_NAMES, KILL_OPERATOR, SI_KILL, safety_inputs, safety_params
+from hil.rig.placement import plan as placement_plan
+from hil.rig.preflight import plan_pacing, rt_setup, world_pacing
+from hil.rig.world import SEND_TAB, TR_N, WC_MAX_LATE, WC_N, WC_READY, WC_STOP, WC_T0
+from hil.runtime import flightlog
+from hil.runtime.control.layout import controller_params
+from hil.runtime.flight import Flight, flight_from_dict
+from hil.runtime.safety import CAUSE_NAMES, KILL_OPERATOR, SI_KILL, safety_inputs, safety_params
 
 MAX_SEG = 16
 SNAP_EVERY = 500  # 20 Hz telemetry
@@ -220,7 +220,7 @@ class RigVehicle:
         fd, self._spec_file = tempfile.mkstemp(prefix="hil-world-", suffix=".json")
         with os.fdopen(fd, "w") as fh:
             json.dump(spec, fh)
-        self._proc = subprocess.Popen([sys.executable, "-m", "firmware_sim.world",
+        self._proc = subprocess.Popen([sys.executable, "-m", "hil.rig.world",
                                        self._spec_file])
         deadline = time.monotonic() + 180
         while self.wc[WC_READY] == 0:
@@ -470,7 +470,7 @@ class RigVehicle:
 
     # ------------------------------------------------------------------ shutdown
     def stats(self) -> dict[str, Any]:
-        from hil.rt.overload import overload_summary
+        from hil.core.overload import overload_summary
 
         world_late = (int(self.wc[WC_MAX_LATE]) / 1e6) if self.wc is not None else None
         return {"wake_us": histogram.summary(self.h_wake),

@@ -33,7 +33,7 @@ from pymavlink.dialects.v20 import common as mav
 
 if TYPE_CHECKING:
     from hil.daemon.vehicle import Vehicle
-    from hil.flight import Flight
+    from hil.runtime.flight import Flight
 
 
 class State(IntEnum):
@@ -74,7 +74,7 @@ def mavlink_mode(state: State, cause_code: int = 0) -> tuple[int, int, int]:
     """``(base_mode, custom_mode, system_status)`` for a HEARTBEAT in ``state``.
 
     ``custom_mode`` = state value | (cut-off cause code << 8), the cause code being the
-    index into :data:`hil.safety.CAUSE_NAMES` (0 outside CUTOFF), so a ground station
+    index into :data:`hil.runtime.safety.CAUSE_NAMES` (0 outside CUTOFF), so a ground station
     can show why the rig is cut off without parsing STATUSTEXT.
     """
     status, flags = _MAV_STATE[state]
@@ -228,7 +228,7 @@ class Lifecycle:
 
 
 def _cause_code(name: str) -> int:
-    from hil.safety import CAUSE_NAMES
+    from hil.runtime.safety import CAUSE_NAMES
 
     try:
         return CAUSE_NAMES.index(name)

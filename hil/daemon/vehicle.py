@@ -42,7 +42,7 @@ from typing import Any, Protocol, runtime_checkable
 import numpy as np
 
 from hil.daemon import params as P
-from hil.flight import Flight
+from hil.runtime.flight import Flight
 
 
 @runtime_checkable
@@ -87,7 +87,7 @@ class Vehicle(Protocol):
         ...
 
     def cutoff(self) -> tuple[str, float] | None:
-        """The latched cut-off (cause name from hil.safety.CAUSE_NAMES, time) or None."""
+        """The latched cut-off (cause name from hil.runtime.safety.CAUSE_NAMES, time) or None."""
         ...
 
     def reset_cutoff(self) -> tuple[bool, str]:

@@ -1,0 +1,129 @@
+"""Every array of one flight, built once from config + flight + initial estimates.
+
+Split the way the rig is split: ``build_runtime`` is what the target computer holds
+(parser state, estimator, controller, safety, drive synthesis), ``build_world`` what
+physics holds (plant, Vicon emulator, amplifier, the robot's actuators). Lockstep
+builds both in one process; real time builds them in two; replay rebuilds the
+runtime alone and must reach the same state bit for bit, so all of it lives here.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from drivers.dac import ring as dac_ring
+from drivers.dac.can_protocol import N_RAW, new_param_ring
+from drivers.mocap import vicon_wire
+from firmware_sim.actuation import actuation_params_from_config, init_actuation_state
+from firmware_sim.amplifier import amplifier_params_from_config, init_amplifier_state
+from firmware_sim.plant import PX_N, RobotUnknowns, plant_init, plant_params
+from firmware_sim.vicon_emulator import emulator_from_config
+from hil.rig.lockstep_loop import (
+    MODE_VOLTS,
+    MODE_WRENCH,
+    POSE_N,
+    RT_FRAME,
+    RT_N,
+    runtime_preroll,
+    world_preroll,
+)
+from hil.runtime.control.layout import CD_N, CS_LAST_TC, W_N, controller_params, controller_state
+from hil.runtime.drive import S_BIAS, DriveParams, init_drive_state
+from hil.runtime.estimator import ES_N, estimator_params, estimator_reset, estimator_state
+from hil.runtime.flight import Flight
+from hil.runtime.safety import safety_params, safety_state
+
+PREROLL_WINGBEATS = 4
+
+
+def actuator_mode(cfg: dict) -> int:
+    return MODE_VOLTS if cfg["sim"]["actuators"] == "volts" else MODE_WRENCH
+
+
+def _hover_wrench(cfg: dict, estimates: dict | None) -> np.ndarray:
+    t_o = estimates["thrust_offset_m_s2"] if estimates else 0.0
+    return np.array([cfg["robot"]["gravity_m_s2"] + t_o, 0.0, 0.0, 0.0])
+
+
+def flight_time_limit_s(flight: Flight, duration_s: float | None = None) -> float:
+    """The max-flight-time cut-off of one flight: one second past what was asked for
+    (the flight file's length, or a longer ``--duration`` that holds the last waypoint);
+    never beyond ``safety.max_flight_s`` (applied in ``safety_params``)."""
+    asked = flight.duration_s if duration_s is None else max(flight.duration_s, duration_s)
+    return float(asked) + 1.0
+
+
+def build_runtime(cfg: dict, flight: Flight, estimates: dict | None, ring: np.ndarray,
+                  pring: np.ndarray | None = None, duration_s: float | None = None) -> dict:
+    """The target side at t = 0: airborne at the first waypoint, level, trimmed to hover.
+
+    ``ring`` is the DAC driver's output ring the tick writes; ``pring`` its setpoint ring
+    if it has one (the ``can`` backend's ``param_buf``), else a ring that never publishes.
+    """
+    dt = cfg["sim"]["dt_s"]
+    vic = cfg["vicon"]
+    start = np.asarray(flight.start, dtype=np.float64)
+    pose = np.zeros(POSE_N)
+    pose[0:3] = start
+    pose[3:12] = np.eye(3).ravel()
+    fs = estimator_state()
+    estimator_reset(fs, pose[0:3], pose[3:12])
+    cs = controller_state(estimates)
+    hover = _hover_wrench(cfg, estimates)
+    ground = cfg["sim"]["start"] == "ground"
+    cs[CS_LAST_TC] = 0.0 if ground else hover[0]  # airborne: trimmed to hover
+    rt = np.zeros(RT_N, np.int64)
+    rt[RT_FRAME] = -1
+    drive = DriveParams.from_config(cfg)
+    r = dict(
+        dt=dt, mode=actuator_mode(cfg), drive=drive,
+        dgram=np.zeros(max(2048, int(vic["block_size"])), np.uint8),
+        want=vicon_wire.name_bytes(vic["object"]),
+        vstate=vicon_wire.new_state(int(vic["frame_window"]), bool(vic["repeat_is_stale"])),
+        pos_bound=float(vic["pos_bound_m"]), vcount=vicon_wire.new_counters(), pose=pose,
+        rt=rt, fp=estimator_params(cfg, dt), fs=fs, est=np.zeros(ES_N),
+        coef=np.ascontiguousarray(flight.coef), knots=np.ascontiguousarray(flight.knots),
+        ref=np.zeros((5, 3)), cp=controller_params(cfg, dt), cs=cs, cwork=np.zeros(W_N),
+        wrench=np.zeros(4), diag=np.zeros(CD_N),
+        sp=safety_params(cfg, dt, flight_time_limit_s(flight, duration_s)), ss=safety_state(),
+        k_start=0,
+        dp=drive.to_array(), dstate=init_drive_state(), volts=np.zeros(3),
+        codes=np.zeros(3, np.int64), ring=ring,
+        pring=new_param_ring(0) if pring is None else pring, praw=np.zeros(N_RAW, np.int64),
+    )
+    if r["mode"] == MODE_VOLTS and not ground:
+        # simulation-only airborne start: bias already up, the waveform flapping at hover
+        r["dstate"][S_BIAS] = drive.bias_V
+        runtime_preroll(PREROLL_WINGBEATS * drive.period_ticks, r["dp"], r["dstate"], hover,
+                        r["volts"], r["codes"])
+    return r
+
+
+def build_world(cfg: dict, flight: Flight, unknowns: RobotUnknowns, estimates: dict | None,
+                world_ring: np.ndarray) -> dict:
+    """The physics side at t = 0: the robot hovering at the first waypoint.
+
+    ``world_ring`` is the ring the world reads the DAC codes from.
+    """
+    g = cfg["robot"]["gravity_m_s2"]
+    start = np.asarray(flight.start, dtype=np.float64)
+    ground = cfg["sim"]["start"] == "ground"
+    w = dict(
+        pp=plant_params(cfg, unknowns), px=plant_init(start, 0.0 if ground else g),
+        pwork=np.zeros((5, PX_N)),
+        u=np.zeros(4), emu=emulator_from_config(cfg["vicon"], int(cfg["sim"]["seed"])),
+        epos=np.zeros((1, 3)), erot=np.zeros((1, 3, 3)), evis=np.ones(1, np.bool_),
+        wclock=np.zeros(2), world_ring=world_ring, cursor=dac_ring.new_cursor(),
+        got=np.zeros(3, np.int64), got2=np.zeros(3, np.int64), ap=amplifier_params_from_config(cfg),
+        ast=init_amplifier_state(3), vamp=np.zeros(3), actp=actuation_params_from_config(cfg),
+        rec=np.zeros(5),
+    )
+    w["acts"] = init_actuation_state(w["actp"])
+    if actuator_mode(cfg) == MODE_VOLTS and not ground:
+        drive = DriveParams.from_config(cfg)
+        dstate = init_drive_state()
+        dstate[S_BIAS] = drive.bias_V
+        world_preroll(PREROLL_WINGBEATS * drive.period_ticks, drive.to_array(), dstate,
+                      _hover_wrench(cfg, estimates), np.zeros(3), np.zeros(3, np.int64),
+                      w["ap"], w["ast"], w["vamp"], w["actp"], w["acts"], w["rec"], w["u"])
+    return w

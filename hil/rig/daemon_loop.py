@@ -1,0 +1,273 @@
+"""The daemon's 10 kHz loop: runs until stopped, takes commands at tick boundaries.
+
+One compiled ``nogil`` call for the daemon's whole life, so the loop never pauses for
+Python. The host side (MAVLink endpoint, lifecycle) talks to it only through small
+preallocated arrays:
+
+- ``dctl`` int64 words: stop, mode (idle / fly), request flags the loop acknowledges
+  at the next tick boundary (swap in a new reference, swap in new parameters, re-arm),
+  and the loop's progress;
+- pending reference (coefficients, knots, segment count) and pending parameter arrays
+  the host fills *before* raising the request flag;
+- ``snap``: a telemetry snapshot published every ``snap_every`` ticks under a seqlock
+  (odd while writing), so a reader never sees a torn state and the loop never waits;
+- the recorder's ring (``hil.core.recorder.ring_push``): one log row per flying tick.
+
+Idle mode keeps everything alive but the controller: datagrams are received and
+parsed, the estimator runs, and the drive is fed its safe (ramping-down) output every
+tick so the amplifier's watchdog stays fed. Fly mode runs the full ``runtime_tick``.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numba import njit
+
+from drivers.dac.ring import dac_write
+from hil.core.clock import monotonic_ns
+from hil.core.histogram import hist_record
+from hil.core.net import recv_nowait, source_allowed
+from hil.core.overload import (
+    CUTOFF,
+    OV_ADVANCE,
+    OV_CAUSE,
+    OV_OVERRUNS,
+    overload_rearm,
+    overload_update,
+)
+from hil.core.pacing import tick_start_ns, wait_until
+from hil.core.recorder import ring_push
+from hil.core.unmanaged import unmanaged
+from hil.rig.lockstep_loop import ingest_datagram, runtime_tick
+from hil.runtime.drive import drive_tick
+from hil.runtime.estimator import ES_OMEGA, ES_POS, ES_R, ES_VEL, estimator_update
+from hil.runtime.safety import (
+    SI_KILL,
+    SS_CAUSE,
+    SS_LAST_POSE_TICK,
+    SS_SAT_RUN,
+    SS_TICK,
+    SS_TRACK_RUN,
+    check_conditions,
+    latch_overload,
+)
+
+# dctl words
+D_STOP = 0
+D_MODE = 1  # MODE_IDLE | MODE_FLY (host writes)
+D_REQ_REF = 2  # host: 1 = copy the pending reference at the next tick
+D_REQ_PARAMS = 3  # host: 1 = copy the pending cp/sp arrays at the next tick
+D_REQ_REARM = 4  # host: 1 = try to clear the latched cut-off at the next tick
+D_REARM_RESULT = 5  # loop: 1 re-armed, -1 refused (cause still true)
+D_ACKS = 6  # loop: requests served so far
+D_K = 7  # loop: current tick
+D_TICKS = 8  # loop: ticks executed
+D_NSEG = 9  # active reference segments
+D_PEND_NSEG = 10  # pending reference segments (host)
+D_K_START = 11  # tick the active flight started (max-flight-time, reference time 0)
+D_RX = 12
+D_RX_DENIED = 13
+D_N = 16
+
+MODE_IDLE = 0
+MODE_FLY = 1
+
+# telemetry snapshot (float64)
+SN_SEQ = 0  # seqlock: odd while being written
+SN_K = 1
+SN_POS = 2  # 3 estimated position
+SN_VEL = 5  # 3
+SN_R = 8  # 9
+SN_OMEGA = 17  # 3
+SN_REF = 20  # 3
+SN_CAUSE = 23
+SN_CUT_TICK = 24
+SN_LAST_POSE = 25
+SN_MODE = 26
+SN_TET_NS = 27
+SN_OVERRUNS = 28
+SN_WRENCH = 29  # 4
+SN_N = 40
+
+
+@njit(cache=True, nogil=True)
+def _publish(snap: np.ndarray, k: int, est: np.ndarray, ref: np.ndarray, ss: np.ndarray,
+             mode: int, tet: int, ov_overruns: int, wrench: np.ndarray) -> None:
+    snap[SN_SEQ] += 1.0  # odd: writing
+    snap[SN_K] = k
+    for i in range(3):
+        snap[SN_POS + i] = est[ES_POS + i]
+        snap[SN_VEL + i] = est[ES_VEL + i]
+        snap[SN_OMEGA + i] = est[ES_OMEGA + i]
+        snap[SN_REF + i] = ref[0, i]
+    for i in range(9):
+        snap[SN_R + i] = est[ES_R + i]
+    for i in range(4):
+        snap[SN_WRENCH + i] = wrench[i]
+    snap[SN_CAUSE] = ss[SS_CAUSE]
+    snap[SN_CUT_TICK] = ss[SS_TICK]
+    snap[SN_LAST_POSE] = ss[SS_LAST_POSE_TICK]
+    snap[SN_MODE] = mode
+    snap[SN_TET_NS] = tet
+    snap[SN_OVERRUNS] = ov_overruns
+    snap[SN_SEQ] += 1.0  # even: consistent
+
+
+@njit(cache=True, nogil=True)
+def daemon_loop(period_ns: int, t0_ns: int, strategy: int, margin_ns: int, dt: float,
+                fd: int, rxbuf: np.ndarray, addr: np.ndarray, addrlen: np.ndarray,
+                allow: np.ndarray, dctl: np.ndarray, snap: np.ndarray, snap_every: int,
+                want: np.ndarray, vstate: np.ndarray, pos_bound: float, vcount: np.ndarray,
+                pose: np.ndarray, rt: np.ndarray, fp: np.ndarray, fs: np.ndarray,
+                est: np.ndarray, coef: np.ndarray, knots: np.ndarray, pend_coef: np.ndarray,
+                pend_knots: np.ndarray, ref: np.ndarray, cp: np.ndarray, pend_cp: np.ndarray,
+                cs: np.ndarray, cwork: np.ndarray, wrench: np.ndarray, diag: np.ndarray,
+                sp: np.ndarray, pend_sp: np.ndarray, ss: np.ndarray, si: np.ndarray,
+                mode_act: int, dp: np.ndarray, dstate: np.ndarray, volts: np.ndarray,
+                codes: np.ndarray, ring: np.ndarray, px_none: np.ndarray, row: np.ndarray,
+                rec_ring: np.ndarray, rec_ctr: np.ndarray, zero_wrench: np.ndarray,
+                h_wake: np.ndarray, h_tet: np.ndarray, ov: np.ndarray) -> int:
+    """Run until ``dctl[D_STOP]``; returns ticks executed."""
+    # caller-owned arrays, alive for the whole call: no refcount traffic downstream
+    rxbuf = unmanaged(rxbuf)
+    addr = unmanaged(addr)
+    addrlen = unmanaged(addrlen)
+    allow = unmanaged(allow)
+    dctl = unmanaged(dctl)
+    snap = unmanaged(snap)
+    want = unmanaged(want)
+    vstate = unmanaged(vstate)
+    vcount = unmanaged(vcount)
+    pose = unmanaged(pose)
+    rt = unmanaged(rt)
+    fp = unmanaged(fp)
+    fs = unmanaged(fs)
+    est = unmanaged(est)
+    coef = unmanaged(coef)
+    knots = unmanaged(knots)
+    pend_coef = unmanaged(pend_coef)
+    pend_knots = unmanaged(pend_knots)
+    ref = unmanaged(ref)
+    cp = unmanaged(cp)
+    pend_cp = unmanaged(pend_cp)
+    cs = unmanaged(cs)
+    cwork = unmanaged(cwork)
+    wrench = unmanaged(wrench)
+    diag = unmanaged(diag)
+    sp = unmanaged(sp)
+    pend_sp = unmanaged(pend_sp)
+    ss = unmanaged(ss)
+    si = unmanaged(si)
+    dp = unmanaged(dp)
+    dstate = unmanaged(dstate)
+    volts = unmanaged(volts)
+    codes = unmanaged(codes)
+    ring = unmanaged(ring)
+    px_none = unmanaged(px_none)
+    row = unmanaged(row)
+    rec_ring = unmanaged(rec_ring)
+    rec_ctr = unmanaged(rec_ctr)
+    zero_wrench = unmanaged(zero_wrench)
+    h_wake = unmanaged(h_wake)
+    h_tet = unmanaged(h_tet)
+    ov = unmanaged(ov)
+    k = 0
+    n = 0
+    tet = 0
+    while dctl[D_STOP] == 0:
+        sched = tick_start_ns(t0_ns, k, period_ns)
+        start = wait_until(sched, strategy, margin_ns)
+        # requests, at the tick boundary
+        if dctl[D_REQ_REF] == 1:
+            nseg = dctl[D_PEND_NSEG]
+            t_now = k * dt
+            for s in range(nseg):
+                for a in range(3):
+                    for c in range(coef.shape[2]):
+                        coef[s, a, c] = pend_coef[s, a, c]
+            for s in range(nseg + 1):
+                knots[s] = pend_knots[s] + t_now  # the new flight's t = 0 is now
+            dctl[D_NSEG] = nseg
+            dctl[D_K_START] = k
+            overload_rearm(ov)  # a new flight is judged on its own ticks
+            dctl[D_REQ_REF] = 0
+            dctl[D_ACKS] += 1
+        if dctl[D_REQ_PARAMS] == 1:
+            for i in range(cp.shape[0]):
+                cp[i] = pend_cp[i]
+            for i in range(sp.shape[0]):
+                sp[i] = pend_sp[i]
+            dctl[D_REQ_PARAMS] = 0
+            dctl[D_ACKS] += 1
+        if dctl[D_REQ_REARM] == 1:
+            if ss[SS_CAUSE] != 0 and (si[SI_KILL] != 0 or check_conditions(
+                    sp, ss, k, dctl[D_K_START], est, wrench) != 0):
+                dctl[D_REARM_RESULT] = -1
+            else:
+                ss[SS_CAUSE] = 0
+                ss[SS_TICK] = -1
+                ss[SS_TRACK_RUN] = 0  # runs counted while latched start afresh
+                ss[SS_SAT_RUN] = 0
+                overload_rearm(ov)
+                dctl[D_REARM_RESULT] = 1
+            dctl[D_REQ_REARM] = 0
+            dctl[D_ACKS] += 1
+        # the network
+        pose_new = False
+        while True:
+            nb = recv_nowait(fd, rxbuf, addr, addrlen)
+            if nb < 0:
+                break
+            dctl[D_RX] += 1
+            ok = source_allowed(addr, allow)
+            if not ok:
+                dctl[D_RX_DENIED] += 1
+            if ingest_datagram(rxbuf, nb, ok, want, vstate, pos_bound, vcount, pose, rt):
+                pose_new = True
+        nseg = dctl[D_NSEG]
+        if dctl[D_MODE] == MODE_FLY and nseg > 0:
+            runtime_tick(k, dt, pose_new, pose, rt, fp, fs, est, coef[:nseg],
+                         knots[:nseg + 1], ref, cp, cs, cwork, wrench, diag, sp, ss, si,
+                         dctl[D_K_START], mode_act, dp, dstate, volts, codes, ring, px_none,
+                         row)
+            ring_push(rec_ring, rec_ctr, row)
+        else:
+            # idle: keep the estimate current and the amplifier fed with the safe drive
+            if pose_new:
+                ss[SS_LAST_POSE_TICK] = k
+            estimator_update(fp, fs, pose[0:3], pose[3:12], est)
+            for i in range(4):
+                wrench[i] = 0.0
+            drive_tick(dp, dstate, zero_wrench, k, 0, volts, codes)
+            dac_write(ring, codes, k)
+        end = monotonic_ns()
+        tet = end - start
+        hist_record(h_wake, start - sched)
+        hist_record(h_tet, tet)
+        n += 1
+        dctl[D_TICKS] = n
+        dctl[D_K] = k
+        act = overload_update(ov, sched, start, end, period_ns)
+        if act == CUTOFF and ss[SS_CAUSE] == 0 and dctl[D_MODE] == MODE_FLY:
+            latch_overload(ss, ov, k)
+        elif ov[OV_CAUSE] != 0 and dctl[D_MODE] != MODE_FLY:
+            # idle: nothing is driven, so a late tick harms nothing; keep judging afresh
+            # (late ticks stay counted) instead of latching a cut-off for the next flight
+            overload_rearm(ov)
+        if k % snap_every == 0:
+            _publish(snap, k, est, ref, ss, dctl[D_MODE], tet, ov[OV_OVERRUNS], wrench)
+        adv = ov[OV_ADVANCE]
+        k += adv if adv > 0 else 1
+    return n
+
+
+def read_snapshot(snap: np.ndarray, tries: int = 50) -> np.ndarray | None:
+    """A consistent copy of the snapshot (seqlock), or None if it kept changing."""
+    for _ in range(tries):
+        s1 = snap[SN_SEQ]
+        if int(s1) % 2 == 1:
+            continue
+        out = snap.copy()
+        if snap[SN_SEQ] == s1 and out[SN_SEQ] == s1:
+            return out
+    return None

@@ -1,0 +1,317 @@
+"""Lockstep flights: build every array from config + flight, warm the JIT, run, summarise.
+
+Lockstep is deterministic and faster than real time: one process, the plant
+advanced by dt each tick, the Vicon emulator on its own seeded schedule, the same
+compiled runtime tick as the real-time rig. Same config + seed + initial estimates
+give a bit-identical log (compare ``digest``).
+
+With ``dac.backend = "can"`` the DAC codes reach the world through the CAN amplifier
+board's simulation (``firmware_sim.can_board``) on a python-can ``virtual`` bus of its
+own: the kernel publishes the waveform parameters into the driver's setpoint ring, the
+driver's drain (``CanDac.poll``) sends the newest one every 1 ms, the board validates
+it, synthesises the 10 kHz waveform and writes its own ring, which the world reads.
+That stays deterministic: no threads; per tick the board synthesises the sample of
+that tick and then the kernel runs it (the world samples the newest DAC sample each
+tick, so the board must not run ahead of it), and the drain runs between 1 ms chunks.
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from drivers.dac import registry as dac_registry
+from drivers.dac import ring as dac_ring
+from drivers.dac.base import DacCapabilities
+from drivers.mocap import vicon_wire
+from firmware_sim.faults import (
+    attribute,
+    injected,
+    outputs_safe,
+    parse_injections,
+    safe_monitor_new,
+    signal_onsets,
+)
+from firmware_sim.plant import RobotUnknowns, unknowns_from_config
+from firmware_sim.vicon_emulator import stats_dict
+from hil.core.overload import overload_from_config
+from hil.core.rng import new_stream
+from hil.rig.assembly import build_runtime, build_world
+from hil.rig.can_rig import board_airborne, open_can
+from hil.rig.lockstep_loop import MODE_VOLTS, RT_DAC_REFUSED, run_lockstep
+from hil.runtime import flightlog
+from hil.runtime.control.layout import estimates_dict
+from hil.runtime.drive import DriveParams
+from hil.runtime.flight import Flight
+from hil.runtime.safety import KILL_SIGINT, cutoff_dict, install_kill_signals, safety_inputs
+
+_warm = {"done": False, "seconds": 0.0}
+
+# the order of run_lockstep's array arguments after (k0, n, dt, mode)
+_ARGS = (
+    "pp", "px", "pwork", "u", "emu", "epos", "erot", "evis", "wclock", "dgram", "want",
+    "vstate", "pos_bound", "vcount", "pose", "rt", "fp", "fs", "est", "coef", "knots", "ref",
+    "cp", "cs", "cwork", "wrench", "diag", "sp", "ss", "si", "k_start", "dp", "dstate",
+    "volts", "codes", "ring", "world_ring", "cursor", "got", "got2", "ap", "ast", "vamp", "actp",
+    "acts", "rec", "sched", "frng", "fbuf", "fforce", "ftorque", "mon", "ov", "period_ns",
+    "safe_v", "post_ticks", "lstate",
+)
+STREAM_FAULTS = 40  # hil.core.rng stream of the injected bad datagrams
+
+
+@dataclass
+class FlightResult:
+    """Everything a flight produced: the log rows and the summary figures."""
+
+    rows: np.ndarray
+    summary: dict[str, Any]
+
+
+def open_dac(cfg: dict):
+    """The configured DAC driver (configured, armed) and the ring the world reads.
+
+    For ``can`` the world reads the simulated board's ring; the board is
+    ``driver.sim_board`` (lockstep: no threads, see ``run_can``).
+    """
+    caps = DacCapabilities.from_section(cfg["dac"])
+    if cfg["dac"]["backend"] == "can":
+        if cfg["sim"]["actuators"] != "volts":
+            raise ValueError('dac.backend "can" drives the voltage path: needs '
+                             'sim.actuators = "volts"')
+        drv, board = open_can(cfg, threaded=False)
+        drv.configure()
+        DriveParams.from_config(cfg).check_dac(drv.capabilities)
+        drv.arm()
+        drv.sim_board = board
+        return drv, board.out_buf
+    drv = dac_registry.create(cfg["dac"]["backend"], capabilities=caps,
+                              n_slots=int(cfg["dac"]["ring_slots"]))
+    drv.configure()
+    DriveParams.from_config(cfg).check_dac(drv.capabilities)
+    drv.arm()
+    endpoint = getattr(drv, "endpoint", None)
+    world_ring = endpoint.buf if endpoint is not None else dac_ring.new_ring(
+        caps.channels, 4, caps.safe_codes)  # a dry-run backend: nothing reaches the world
+    return drv, world_ring
+
+
+def build(cfg: dict, flight: Flight, unknowns: RobotUnknowns, estimates: dict | None,
+          injections: list[str] | tuple[str, ...] = (), duration_s: float | None = None) -> dict:
+    """Every array of one lockstep flight, at t = 0 (airborne at the first waypoint).
+
+    ``injections`` are ``--inject FAULT@T_S`` specs (firmware_sim.faults).
+    """
+    drv, world_ring = open_dac(cfg)
+    board = getattr(drv, "sim_board", None)
+    try:
+        a = build_runtime(cfg, flight, estimates, drv.out_buf, getattr(drv, "param_buf", None),
+                          duration_s=duration_s)
+        a.update(build_world(cfg, flight, unknowns, estimates, world_ring))
+        if board is not None:
+            board_airborne(board, a["dstate"], drv.param_buf)
+    except BaseException:
+        close_dac(drv)
+        raise
+    dt = cfg["sim"]["dt_s"]
+    sf = cfg["safety"]
+    a.update(
+        driver=drv, board=board, si=safety_inputs(),
+        sched=parse_injections(list(injections), dt, cfg.get("faults")),
+        frng=new_stream(int(cfg["sim"]["seed"]), STREAM_FAULTS),
+        fbuf=np.zeros(512, np.uint8), fforce=np.zeros(3), ftorque=np.zeros(3),
+        mon=safe_monitor_new(),
+        ov=overload_from_config(cfg),
+        period_ns=int(round(dt * 1e9)), safe_v=float(sf["outputs_safe_V"]),
+        post_ticks=int(round(sf["post_cutoff_s"] / dt)),
+        lstate=np.array([0, 0, -1, -1], np.int64),
+    )
+    return a
+
+
+def close_dac(drv) -> None:
+    """Outputs safe, the driver closed, then its simulated board (if any)."""
+    drv.safe()
+    drv.close()
+    board = getattr(drv, "sim_board", None)
+    if board is not None:
+        board.close()
+
+
+def _step(a: dict, k0: int, n: int, log: np.ndarray) -> int:
+    args = [a[name] for name in _ARGS]
+    return run_lockstep(k0, n, a["dt"], a["mode"], *args, log, a["pring"], a["praw"])
+
+
+def run(a: dict, k0: int, n: int, log: np.ndarray) -> int:
+    """Run ``n`` lockstep ticks of the arrays ``a`` from tick ``k0`` into ``log``.
+
+    Split at every injected SIGINT/SIGTERM onset: the real signal is sent to this
+    process with the kill-word handler installed, as an operator's Ctrl-C would be.
+    Returns the log rows written. (The ``can`` backend's flights go through
+    ``run_can``, which calls this one tick at a time.)
+    """
+    onsets = [(t, c) for t, c in signal_onsets(a["sched"]) if k0 <= t < k0 + n]
+    if not onsets:
+        return _step(a, k0, n, log)
+    restore = install_kill_signals(a["si"])
+    try:
+        k = k0
+        for onset, code in onsets:
+            _step(a, k, onset - k, log)
+            os.kill(os.getpid(), signal.SIGINT if code == KILL_SIGINT else signal.SIGTERM)
+            k = onset
+        return _step(a, k, k0 + n - k, log)
+    finally:
+        restore()
+
+
+def run_can(a: dict, k0: int, n: int, log: np.ndarray,
+            chunk_hook: Callable[[dict, int], None] | None = None) -> int:
+    """Lockstep through the CAN board: ``n`` ticks from ``k0``.
+
+    Per tick: the board takes what is on the bus and synthesises that tick's sample,
+    then the kernel runs the tick (the world reads the board's ring); after every
+    setpoint period (``can.rate_hz``: 10 ticks = 1 ms by default) the driver's drain
+    polls (board frames in, the newest setpoint out).
+    So a setpoint the tick publishes at the end of a chunk reaches the board at the
+    start of the next one. ``chunk_hook(a, k)`` runs before each chunk (tests use it to
+    put error frames on the bus). Stops early when the kernel is done (log full, or
+    the post-cut-off ticks run). Returns rows written.
+    """
+    drv, board, lstate = a["driver"], a["board"], a["lstate"]
+    chunk = drv.every_ticks
+    k, end = k0, k0 + n
+    while k < end:
+        if chunk_hook is not None:
+            chunk_hook(a, k)
+        for _ in range(min(chunk, end - k)):
+            board.step(1)
+            run(a, k, 1, log)
+            k += 1
+            if lstate[3] == 0 or lstate[0] >= log.shape[0]:
+                return int(lstate[0])
+        drv.poll()
+    return int(lstate[0])
+
+
+def warm_up(cfg: dict, flight: Flight) -> float:
+    """Compile (or load from cache) the kernel once per process; returns seconds spent."""
+    if not _warm["done"]:
+        t0 = time.perf_counter()
+        for actuators in ("wrench", "volts"):
+            # the kernel's types do not depend on the backend: compile on loopback
+            c = {**cfg, "sim": {**cfg["sim"], "actuators": actuators},
+                 "dac": {**cfg["dac"], "backend": "loopback"}}
+            a = build(c, flight, unknowns_from_config(c), None)
+            run(a, 0, 2, np.zeros((2, flightlog.LOG_N)))
+            a["driver"].close()
+        _warm["seconds"] = time.perf_counter() - t0
+        _warm["done"] = True
+    return _warm["seconds"]
+
+
+def eval_window(flight: Flight, sim_s: float) -> tuple[float, float]:
+    """The RMS window: the flight's (its manoeuvre +- 0.5 s), cut at a shorter
+    ``--duration``, or stretched over the held last waypoint of a longer one."""
+    w0, w1 = flight.eval_window_s
+    if sim_s > flight.duration_s:
+        return (w0, sim_s)
+    return (w0, min(w1, sim_s))
+
+
+def rms_in_window(rows: np.ndarray, window: tuple[float, float]) -> tuple[np.ndarray, float]:
+    """RMS (per axis) and max of the true position error inside the evaluation window."""
+    rec = flightlog.as_records(rows)
+    sel = (rec["t"] >= window[0]) & (rec["t"] <= window[1])
+    if not np.any(sel):
+        return np.full(3, np.nan), float("nan")
+    err = rec["pos"][sel] - rec["ref"][sel]
+    return np.sqrt(np.mean(err**2, axis=0)), float(np.max(np.linalg.norm(err, axis=1)))
+
+
+def fly(cfg: dict, flight: Flight, estimates: dict | None = None,
+        duration_s: float | None = None, injections: list[str] | tuple[str, ...] = (),
+        chunk_hook: Callable[[dict, int], None] | None = None) -> FlightResult:
+    """Fly one lockstep flight; ``estimates`` are the initial adaptive estimates (or None).
+
+    ``chunk_hook``: with the ``can`` backend, called before every 1 ms chunk (``run_can``).
+    """
+    jit_s = warm_up(cfg, flight)
+    unknowns = unknowns_from_config(cfg)
+    a = build(cfg, flight, unknowns, estimates, injections, duration_s)
+    dt = a["dt"]
+    sim_s = flight.duration_s if duration_s is None else float(duration_s)
+    n = int(round(sim_s / dt))
+    log = np.zeros((n, flightlog.LOG_N))
+    t0 = time.perf_counter()
+    try:
+        if a["board"] is not None:
+            done = run_can(a, 0, n, log, chunk_hook)
+        else:
+            done = run(a, 0, n, log)
+    finally:
+        can_counters = None
+        if a["board"] is not None:
+            a["driver"].poll()  # the board's last frames (a fault it reported)
+            can_counters = {"driver": a["driver"].counters(), "board": a["board"].counters()}
+        close_dac(a["driver"])
+    wall = time.perf_counter() - t0
+    rows = log[:done]
+    window = eval_window(flight, sim_s)
+    rms, max_err = rms_in_window(rows, window)
+    cutoff = cutoff_dict(a["ss"], dt)
+    sf = cfg["safety"]
+    within = int(round(sf["outputs_safe_s"] / dt))
+    safe_v = sf["outputs_safe_V"] if a["mode"] == MODE_VOLTS else 0.0
+    world_safe = None
+    if a["mon"][0] >= 0:  # a cut-off happened, or the runtime died (sigkill)
+        if cutoff is None:  # the runtime died: only the amplifier's watchdog can act
+            amp = cfg["amplifier"]
+            within = int(round((amp["watchdog_timeout_s"] + cfg["drive"]["bias_V"]
+                                / amp["watchdog_ramp_V_per_s"]) / dt)) + 2
+        world_safe = outputs_safe(a["mon"], within, safe_v)
+        world_safe["within_ticks"] = within
+    if cutoff is not None:
+        cutoff.update(attribute(a["sched"], cutoff["cause"], cutoff["tick"]) or {})
+        cutoff.update(world_safe or {"outputs_safe": None})
+    summary = {
+        "flight": flight.name,
+        "controller": cfg["controller"]["kind"],
+        "actuators": cfg["sim"]["actuators"],
+        "seed": int(cfg["sim"]["seed"]),
+        "robot_seed": int(cfg["sim"]["robot_seed"]),
+        "robot": cfg["robot"]["name"],
+        "start": ("airborne at the first waypoint (simulation only)"
+                  if cfg["sim"]["start"] == "airborne" else "on the ground"),
+        "rms_cm": {ax: float(v * 100.0) for ax, v in zip("xyz", rms, strict=True)},
+        "max_err_cm": max_err * 100.0,
+        "eval_window_s": list(window),
+        "paper_rms_cm": (dict(zip("xyz", flight.paper_rms_cm, strict=True))
+                         if flight.paper_rms_cm else None),
+        "cutoff": cutoff,
+        "ticks": int(done),
+        "sim_s": done * dt,
+        "wall_s": wall,
+        "rtf": (done * dt) / wall if wall > 0 else float("inf"),
+        "jit_s": jit_s,
+        "digest": flightlog.digest(rows),
+        "estimates": estimates_dict(a["cs"]),
+        "initial_estimates": estimates,
+        "truth": unknowns.as_dict(),
+        "vicon": {"receiver": vicon_wire.counter_summary(a["vcount"]),
+                  "emulator": stats_dict(a["emu"])},
+        "dac_refused": int(a["rt"][RT_DAC_REFUSED]),
+        "faults": [{"fault": f, "onset_tick": k, "t_s": k * dt}
+                   for f, k in injected(a["sched"])],
+        "world_outputs_safe": world_safe,
+        "dac": cfg["dac"]["backend"],
+    }
+    if can_counters is not None:
+        summary["can"] = can_counters
+    return FlightResult(rows=rows, summary=summary)

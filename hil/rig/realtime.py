@@ -1,0 +1,545 @@
+"""Real-time HIL flights: the runtime paced at 10 kHz against the loopback world process.
+
+``fly_realtime`` does what the rig does:
+
+1. builds the runtime (same ``hil.rig.assembly`` as lockstep), a shared-memory loopback
+   DAC ring, and a UDP socket on loopback for the Vicon stream;
+2. starts ``python -m hil.rig.world`` (plant + amplifier + Vicon emulator) and
+   waits until it has compiled and is ready;
+3. picks t0 on CLOCK_MONOTONIC, arms, runs the compiled loop ``hil.rig.rt_loop.rt_loop`` on
+   its own thread under the pacing settings (affinity, SCHED_FIFO, mlockall, GC
+   frozen when configured), while the main thread handles SIGINT/SIGTERM;
+4. on every exit path (end of flight, cut-off, signal, exception) makes the outputs
+   safe, lets the world confirm it, stops the world process and waits for it;
+5. scores the flight from the world's truth and reports the timing histograms.
+
+Every accepted datagram is recorded with its tick, so ``hil-replay`` can re-run the
+flight offline and reproduce the outputs bit for bit.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import os
+import signal
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from dataclasses import dataclass
+from multiprocessing import shared_memory
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from drivers.dac import registry as dac_registry
+from drivers.dac.base import DacCapabilities
+from firmware_sim.faults import (
+    FAULT_KIND,
+    FS_ONSET,
+    attribute,
+    injected,
+    new_schedule,
+    parse_injections,
+)
+from firmware_sim.plant import unknowns_from_config
+from hil.core import histogram
+from hil.core.net import allowlist_array, udp_socket
+from hil.core.overload import overload_from_config, overload_new, overload_summary
+from hil.core.sched import read_rt_throttling, throttle_warning
+from hil.rig.assembly import build_runtime
+from hil.rig.placement import plan as placement_plan
+from hil.rig.preflight import PacingPlan, plan_pacing, rt_setup, world_pacing
+from hil.rig.rt_loop import (
+    CTL_CUT_K,
+    CTL_CUT_NS,
+    CTL_K,
+    CTL_N,
+    CTL_N_EV,
+    CTL_N_REC,
+    CTL_REC_FULL,
+    CTL_RX,
+    CTL_RX_DENIED,
+    CTL_STOP,
+    CTL_TICKS,
+    EV_N,
+    rt_loop,
+)
+from hil.rig.world import (
+    SEND_TAB,
+    TR_N,
+    TR_POS,
+    TR_U,
+    TR_VAMP,
+    WC_EMPTY,
+    WC_MAX_LATE,
+    WC_N,
+    WC_READY,
+    WC_SENT,
+    WC_STOP,
+    WC_T0,
+    WC_TICKS,
+)
+from hil.runtime import flightlog
+from hil.runtime.control.layout import estimates_dict
+from hil.runtime.flight import Flight
+from hil.runtime.safety import KILL_SIGINT, KILL_SIGTERM, SI_KILL, cutoff_dict, safety_inputs
+
+START_DELAY_NS = 20_000_000  # t0 this far after the loop thread is ready
+AFTER_CUT_S = 0.06  # keep ticking after a cut-off while the bias ramps down (50 ms)
+
+
+class RealtimeError(RuntimeError):
+    """The rig could not be brought up (world did not start, port busy, ...)."""
+
+
+@dataclass
+class RealtimeResult:
+    rows: np.ndarray
+    summary: dict[str, Any]
+    recording: dict[str, np.ndarray]
+    truth: np.ndarray  # the world's record per tick (hil.rig.world TR_* columns)
+
+
+def _shm(n_bytes: int) -> shared_memory.SharedMemory:
+    return shared_memory.SharedMemory(create=True, size=max(8, n_bytes))
+
+
+def _loop_args(r: dict, sock, allow, ctl, log, rec, h, ov, n_ticks, period, t0, strategy,
+               margin, after_cut, sched):
+    return (n_ticks, period, t0, strategy, margin, after_cut, sock.fileno(), r["dgram"],
+            np.zeros(16, np.uint8), np.zeros(1, np.uint32), allow, ctl, r["want"],
+            r["vstate"], r["pos_bound"], r["vcount"], r["pose"], r["rt"], r["fp"], r["fs"],
+            r["est"], r["coef"], r["knots"], r["ref"], r["cp"], r["cs"], r["cwork"],
+            r["wrench"], r["diag"], r["sp"], r["ss"], r["si"], r["mode"], r["dp"], r["dstate"],
+            r["volts"], r["codes"], r["ring"], np.zeros(32), log, rec["tick"], rec["len"],
+            rec["bytes"], rec["frame"], rec["dac_ns"], rec["events"], h["wake"], h["tet"],
+            h["age"], ov, sched, r["dt"], r["pring"], r["praw"])
+
+
+def warm_up(cfg: dict, flight: Flight) -> float:
+    """Compile (or load from the cache) the real-time loop; seconds spent."""
+    t0 = time.perf_counter()
+    drv = dac_registry.create("null", capabilities=DacCapabilities.from_section(cfg["dac"]))
+    drv.configure()
+    r = build_runtime(cfg, flight, None, drv.out_buf)
+    r["si"] = safety_inputs()
+    with contextlib.closing(udp_socket("127.0.0.1", 0)) as sock:
+        rec = _recording(1, 8)
+        h = {k: histogram.hist_new() for k in ("wake", "tet", "age")}
+        rt_loop(*_loop_args(r, sock, allowlist_array("127.0.0.1"), np.zeros(CTL_N, np.int64),
+                            np.zeros((1, flightlog.LOG_N)), rec, h, overload_new("count"), 0,
+                            100_000, 0, 2, 0, 0, new_schedule(cfg["sim"]["dt_s"])))
+    drv.close()
+    return time.perf_counter() - t0
+
+
+def _signal_faults(sched: np.ndarray) -> list[tuple[int, int]]:
+    """(onset tick, signal number) of the injected sigterm/sigint/sigkill."""
+    out = []
+    for name, sig in (("sigterm", signal.SIGTERM), ("sigint", signal.SIGINT),
+                      ("sigkill", signal.SIGKILL)):
+        on = sched[FS_ONSET + FAULT_KIND[name]]
+        if on >= 0:
+            out.append((int(on), sig))
+    return out
+
+
+def pose_to_drive(frames: np.ndarray, dac_ns: np.ndarray, sendtab: np.ndarray) -> dict:
+    """Emulator sendto -> the DAC write that used the pose, in us (both CLOCK_MONOTONIC)."""
+    sent = sendtab[frames % SEND_TAB]
+    ok = (dac_ns > 0) & (sent > 0) & (dac_ns >= sent)
+    lat = (dac_ns[ok] - sent[ok]) / 1e3
+    if len(lat) == 0:
+        return {"p50": None, "p99": None, "p999": None, "max": None, "count": 0}
+    p = np.percentile(lat, [50, 99, 99.9])
+    return {"p50": float(p[0]), "p99": float(p[1]), "p999": float(p[2]),
+            "max": float(lat.max()), "count": int(len(lat))}
+
+
+def _safe_after_cut(cfg: dict, truth: np.ndarray, cut_tick: int) -> dict:
+    """From the world's record: did every amplifier output go below the threshold within
+    ``outputs_safe_s`` of the cut-off and stay there?"""
+    dt = cfg["sim"]["dt_s"]
+    thr = float(cfg["safety"]["outputs_safe_V"])
+    within = int(round(cfg["safety"]["outputs_safe_s"] / dt))
+    v = np.abs(truth[cut_tick:, TR_VAMP:TR_VAMP + 3]) if cut_tick < len(truth) else None
+    if v is None or len(v) == 0 or np.isnan(v).all():
+        return {"outputs_safe": None, "safe_after_ticks": None}
+    high = np.nonzero(np.any(~(v < thr), axis=1))[0]
+    after = int(high[-1]) + 1 if len(high) else 0
+    return {"outputs_safe": bool(after < len(v) and after <= within),
+            "safe_after_ticks": after if after < len(v) else None}
+
+
+def measure_closed_loop(cfg: dict, flight_name: str = "hover", step_m: float = 0.005,
+                        onset_s: float = 1.5, progress=None) -> dict:
+    """Closed-loop latency of the rig: a step in what the cameras see -> the actuators.
+
+    The world shifts the measured x position by ``step_m`` at ``onset_s`` (a marker
+    jump: ``teleport`` with a small offset); the pitch torque the robot's actuators
+    produce (recovered from the amplifier volts, as the robot feels it) responds after
+    camera latency, UDP, estimator, controller, drive synthesis, the DAC ring, the
+    amplifier and the per-wingbeat recovery. Reported: the time from the step to the
+    first tick where that torque leaves its pre-step band (mean +- 8 sigma over 0.5 s).
+    """
+    from hil.runtime.flight import load_flight
+
+    flight = load_flight(flight_name)
+    res = fly_realtime(cfg, flight, None, duration_s=onset_s + 0.5, progress=progress,
+                       injections=[f"teleport@{onset_s}:offset={step_m},0,0"])
+    truth = res.truth
+    dt = cfg["sim"]["dt_s"]
+    k0 = int(round(onset_s / dt))
+    tau = truth[:, TR_U + 2]
+    pre = tau[k0 - int(0.5 / dt):k0]
+    mu, sd = float(np.mean(pre)), float(np.std(pre))
+    band = 8.0 * sd + 1e-12
+    post = np.nonzero(np.abs(tau[k0:] - mu) > band)[0]
+    lat = float(post[0] * dt * 1e3) if len(post) else None
+    return {"closed_loop_ms": lat, "step_m": step_m, "band_N_m": band,
+            "pre_sigma_N_m": sd, "flight": flight_name, "cutoff": res.summary["cutoff"]}
+
+
+def _recording(n_ticks: int, rate_per_tick: float, max_len: int = 2048) -> dict:
+    n = int(n_ticks * rate_per_tick) + 64
+    return {"tick": np.zeros(n, np.int64), "len": np.zeros(n, np.int64),
+            "frame": np.zeros(n, np.int64), "dac_ns": np.zeros(n, np.int64),
+            "bytes": np.zeros((n, max_len), np.uint8), "events": np.zeros((64, EV_N), np.int64)}
+
+
+def fly_realtime(cfg: dict, flight: Flight, estimates: dict | None = None,
+                 duration_s: float | None = None, world: str = "loopback",
+                 progress=None, stop_event: threading.Event | None = None,
+                 injections: list[str] | tuple[str, ...] = (),
+                 world_report_path: str | Path | None = None) -> RealtimeResult:
+    """Fly ``flight`` in real time; see the module docstring for the sequence.
+
+    ``injections`` are ``--inject FAULT@T_S`` specs: the world applies the pose, plant
+    and network faults, the runtime loop the stall and the driver error, and a timer
+    sends this process the real SIGTERM/SIGINT/SIGKILL at its onset.
+    """
+    if world not in ("loopback", "none"):
+        raise RealtimeError(f"unknown world {world!r}; use loopback or none")
+    if cfg["sim"]["actuators"] != "volts":
+        raise RealtimeError("real time runs the voltage path (sim.actuators = \"volts\")")
+    say = progress or (lambda m: None)
+    dt = cfg["sim"]["dt_s"]
+    period = int(round(dt * 1e9))
+    sim_s = flight.duration_s if duration_s is None else float(duration_s)
+    n_ticks = int(round(sim_s / dt))
+    after_cut = int(round(AFTER_CUT_S / dt))
+    e = cfg["executive"]
+    where = placement_plan(e)
+    plan: PacingPlan | None = None
+    sched = parse_injections(list(injections), dt, cfg.get("faults"))
+    jit_s = warm_up(cfg, flight)
+
+    caps = DacCapabilities.from_section(cfg["dac"])
+    board = None  # the simulated CAN amplifier board (dac.backend "can", loopback world)
+    if cfg["dac"]["backend"] == "can":
+        # threaded drain; with the loopback world the board runs in this process on its
+        # own thread and its outputs go to the world process through a loopback endpoint
+        from drivers.dac.can import CanDac
+        from drivers.dac.loopback import LoopbackEndpoint
+        from hil.rig.can_rig import board_airborne, open_can
+
+        if world == "loopback":
+            world_ep = LoopbackEndpoint.create(n_channels=caps.channels,
+                                               n_slots=int(cfg["dac"]["ring_slots"]),
+                                               safe_codes=list(caps.safe_codes))
+            drv, board = open_can(cfg, threaded=True, out=world_ep)
+        else:
+            world_ep = None
+            drv = CanDac.from_config(cfg, threaded=True)
+    else:
+        backend = cfg["dac"]["backend"] if world == "none" else "loopback"
+        kwargs = {"shared": True} if backend == "loopback" else {}
+        drv = dac_registry.create(backend, capabilities=caps,
+                                  n_slots=int(cfg["dac"]["ring_slots"]), **kwargs)
+        world_ep = getattr(drv, "endpoint", None)
+    drv.configure()
+    r = build_runtime(cfg, flight, estimates, drv.out_buf, getattr(drv, "param_buf", None),
+                      duration_s=sim_s)
+    r["si"] = safety_inputs()
+    r["drive"].check_dac(drv.capabilities)
+    vic = cfg["vicon"]
+    sock = udp_socket(vic["bind"], int(vic["port"]))
+    port = sock.getsockname()[1]
+    allow = allowlist_array(vic["allowlist"])
+    ctl = np.zeros(CTL_N, np.int64)
+    ctl[CTL_CUT_K] = -1
+    log = np.zeros((n_ticks + after_cut + 8, flightlog.LOG_N))
+    rec = _recording(n_ticks + after_cut, 2.0 * vic["rate_hz"] * dt)
+    hists = {k: histogram.hist_new() for k in ("wake", "tet", "age")}
+    ov = overload_from_config(cfg)
+    wc_shm = _shm(WC_N * 8)
+    wc = np.ndarray((WC_N,), np.int64, wc_shm.buf)
+    wc[:] = 0
+    tr_shm = _shm((n_ticks + after_cut + 600) * TR_N * 8)
+    truth = np.ndarray((n_ticks + after_cut + 600, TR_N), np.float64, tr_shm.buf)
+    truth[:] = np.nan
+    st_shm = _shm(SEND_TAB * 8)
+    sendtab = np.ndarray((SEND_TAB,), np.int64, st_shm.buf)
+    sendtab[:] = 0
+    if world_report_path:
+        report_path = str(world_report_path)
+    else:
+        report_fd, report_path = tempfile.mkstemp(prefix="hil-world-report-", suffix=".json")
+        os.close(report_fd)
+    timers: list[threading.Timer] = []
+    t0_used = [0]
+    proc = None
+    spec_file = None
+    loop_result: dict[str, Any] = {}
+    old_handlers = {}
+    setup_report: dict[str, Any] = {}
+
+    def on_signal(signum, frame):  # main thread: a kill the next tick latches (and logs)
+        if r["si"][SI_KILL] == 0:
+            r["si"][SI_KILL] = KILL_SIGINT if signum == signal.SIGINT else KILL_SIGTERM
+        loop_result.setdefault("signal", signal.Signals(signum).name)
+
+    try:
+        if world == "loopback":
+            spec = {"config": cfg, "flight": str(flight.source), "estimates": estimates,
+                    "unknowns": unknowns_from_config(cfg).as_dict(), "ring": world_ep.name,
+                    "wc": wc_shm.name, "truth": tr_shm.name, "n_ticks": truth.shape[0],
+                    "dest_host": "127.0.0.1", "dest_port": port, **world_pacing(cfg, where),
+                    "sched": sched.tolist(), "sendtab": st_shm.name,
+                    "world_report": report_path}
+            fd, spec_file = tempfile.mkstemp(prefix="hil-world-", suffix=".json")
+            with os.fdopen(fd, "w") as fh:
+                json.dump(spec, fh)
+            say("starting the loopback world process ...")
+            proc = subprocess.Popen([sys.executable, "-m", "hil.rig.world", spec_file])
+            deadline = time.monotonic() + 180.0
+            while wc[WC_READY] == 0:
+                if proc.poll() is not None:
+                    raise RealtimeError(
+                        f"the world process exited early (code {proc.returncode})")
+                if time.monotonic() > deadline:
+                    raise RealtimeError("the world process did not become ready in 180 s")
+                time.sleep(0.005)
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            with contextlib.suppress(ValueError):  # not the main thread: caller handles it
+                old_handlers[sig] = signal.signal(sig, on_signal)
+        plan = plan_pacing(cfg, where, progress=say)  # may refuse: the finally cleans up
+        if plan.check is not None:
+            say(plan.check.verdict)
+        strategy, margin = plan.strategy_code, plan.margin_ns
+        setup = rt_setup(cfg, plan)
+        drv.arm()
+        if board is not None:  # takes the ARM; the prerolled hover setpoint already reached
+            board_airborne(board, r["dstate"], drv.param_buf)
+        say(f"flying {flight.name} for {sim_s:.1f} s in real time ...")
+
+        def run() -> None:
+            nonlocal setup_report
+            setup_report = setup.apply()  # affinity, FIFO, mlockall: may take 100 ms
+            # t0 after the set-up, with time for the world (polling every 1 ms) to see it
+            t0 = time.monotonic_ns() + START_DELAY_NS
+            t0_used[0] = t0
+            wc[WC_T0] = t0
+            try:
+                loop_result["rows"] = rt_loop(*_loop_args(
+                    r, sock, allow, ctl, log, rec, hists, ov, n_ticks, period, t0, strategy,
+                    margin, after_cut, sched))
+            except BaseException as exc:  # pragma: no cover - reported below
+                loop_result["error"] = exc
+            finally:
+                setup.restore()
+
+        th = threading.Thread(target=run, name="hil-rt-loop", daemon=True)
+        wall0 = time.perf_counter()
+        th.start()
+        while wc[WC_T0] == 0 and th.is_alive():
+            time.sleep(0.0005)
+        if board is not None and wc[WC_T0] != 0:  # the board's sample clock starts at t0
+            # the bus side polls every 0.5 ms; the synthesis has its own paced thread
+            board.start(period_s=5e-4, t0_ns=int(wc[WC_T0]),
+                        fifo_priority=max(0, int(e["fifo_priority"]) - 2),
+                        cpus=plan.placement.world)
+        for onset, signum in _signal_faults(sched):
+            delay = (int(wc[WC_T0]) + onset * period - time.monotonic_ns()) / 1e9
+            tm = threading.Timer(max(0.0, delay), os.kill, (os.getpid(), signum))
+            tm.daemon = True
+            tm.start()
+            timers.append(tm)
+        while th.is_alive():
+            th.join(0.05)
+            if stop_event is not None and stop_event.is_set():
+                ctl[CTL_STOP] = 1
+            if proc is not None and proc.poll() is not None and "world_died" not in loop_result:
+                loop_result["world_died"] = proc.returncode
+        wall = time.perf_counter() - wall0
+    finally:
+        # every exit path: outputs safe first, then prove it from the world's side
+        drv.safe()
+        for tm in timers:
+            tm.cancel()
+        ctl[CTL_STOP] = 1
+        for sig, h in old_handlers.items():
+            signal.signal(sig, h)
+        safe_check = None
+        if proc is not None and proc.poll() is None:
+            k_safe = int(wc[WC_TICKS])
+            time.sleep(0.03)  # let the world see the disarmed ring for a few hundred ticks
+            k_end = int(wc[WC_TICKS])
+            wc[WC_STOP] = 1
+            try:
+                proc.wait(timeout=10)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                proc.wait(timeout=10)
+            if k_end > k_safe:
+                last = truth[max(k_safe, k_end - 50):k_end]
+                thr = float(cfg["safety"]["outputs_safe_V"])
+                safe_check = bool(np.all(np.abs(last[:, TR_VAMP:TR_VAMP + 3]) < thr)
+                                  and np.all(np.abs(last[:, TR_U]) < 1e-9))
+        sock.close()
+        if spec_file:
+            with contextlib.suppress(OSError):
+                os.unlink(spec_file)
+        can_counters = None
+        if board is not None:
+            can_counters = {"driver": drv.counters(), "board": board.counters()}
+        drv.close()
+        if board is not None:  # after the driver: its DISARM reached the board first
+            board.close()
+            world_ep.close()  # owner: unlinks the segment (the world process has exited)
+
+    if "error" in loop_result:
+        raise loop_result["error"]
+    n_rows = int(loop_result.get("rows", ctl[CTL_TICKS]))
+    rows = log[:n_rows]
+    truth_np = np.array(truth[: max(int(wc[WC_TICKS]), 0)])
+    world_counts = {"ticks": int(wc[WC_TICKS]), "empty_reads": int(wc[WC_EMPTY]),
+                    "sent": int(wc[WC_SENT]), "max_late_ms": int(wc[WC_MAX_LATE]) / 1e6}
+    send_np = np.array(sendtab)
+    truth = wc = sendtab = None  # drop the views into the segments before closing them
+    try:
+        world_report = json.loads(Path(report_path).read_text() or "null")
+    except (OSError, json.JSONDecodeError):
+        world_report = None
+    if not world_report_path:
+        with contextlib.suppress(OSError):
+            os.unlink(report_path)
+    for seg in (tr_shm, wc_shm, st_shm):
+        seg.close()
+        with contextlib.suppress(FileNotFoundError):
+            seg.unlink()
+    summary = _summary(cfg, flight, r, rows, truth_np, ctl, hists, ov, setup_report, jit_s,
+                       wall, sim_s, safe_check, world_counts, loop_result, estimates, plan)
+    summary["dac"] = cfg["dac"]["backend"]
+    if can_counters is not None:
+        summary["can"] = can_counters
+    n_rec, n_ev = int(ctl[CTL_N_REC]), int(ctl[CTL_N_EV])
+    summary["pose_to_drive_us"] = pose_to_drive(rec["frame"][:n_rec], rec["dac_ns"][:n_rec],
+                                                send_np)
+    summary["faults"] = [{"fault": f, "onset_tick": k, "t_s": k * dt}
+                         for f, k in injected(sched)]
+    summary["world_report"] = world_report
+    if summary["cutoff"] is not None:
+        summary["cutoff"].update(attribute(sched, summary["cutoff"]["cause"],
+                                           summary["cutoff"]["tick"]) or {})
+        # the world's tick at the latch's wall-clock time (a stalled tick k ends late)
+        cut_world = int((ctl[CTL_CUT_NS] - t0_used[0]) // period) if ctl[CTL_CUT_NS] else \
+            summary["cutoff"]["tick"]
+        summary["cutoff"]["world_tick"] = cut_world
+        summary["cutoff"].update(_safe_after_cut(cfg, truth_np, max(0, cut_world)))
+    recording = {"tick": rec["tick"][:n_rec].copy(), "len": rec["len"][:n_rec].copy(),
+                 "bytes": rec["bytes"][:n_rec, : int(rec["len"][:n_rec].max(initial=0))].copy(),
+                 "events": rec["events"][:n_ev].copy()}
+    return RealtimeResult(rows=rows, summary=summary, recording=recording, truth=truth_np)
+
+
+def _summary(cfg, flight, r, rows, truth, ctl, hists, ov, setup_report, jit_s, wall, sim_s,
+             safe_check, world_counts, loop_result, estimates, plan) -> dict[str, Any]:
+    from hil.rig.lockstep import eval_window, rms_in_window
+
+    dt = cfg["sim"]["dt_s"]
+    rec = flightlog.as_records(rows) if len(rows) else None
+    scored = rows.copy()
+    if rec is not None and len(truth):
+        # the runtime does not know the truth: score it with the world's record
+        ticks = np.rint(rec["t"] / dt).astype(np.int64)
+        ok = ticks < len(truth)
+        pos = np.full((len(rows), 3), np.nan)
+        pos[ok] = truth[ticks[ok], TR_POS:TR_POS + 3]
+        srec = flightlog.as_records(scored)
+        srec["pos"][:] = pos
+    window = eval_window(flight, sim_s)
+    rms, max_err = rms_in_window(scored, window) if len(rows) else (np.full(3, np.nan), np.nan)
+    cutoff = cutoff_dict(r["ss"], dt)
+    if cutoff is not None:
+        cutoff["outputs_safe"] = safe_check
+    dt_ns = int(round(dt * 1e9))
+    ovs = overload_summary(ov, dt_ns)
+    e = cfg["executive"]
+    pacing = plan.pacing if plan is not None else None
+    return {
+        "flight": flight.name, "controller": cfg["controller"]["kind"], "mode": "realtime",
+        "actuators": "volts", "world": "loopback" if len(truth) else "none",
+        "seed": int(cfg["sim"]["seed"]), "robot_seed": int(cfg["sim"]["robot_seed"]),
+        "robot": cfg["robot"]["name"],
+        "rms_cm": {ax: float(v * 100.0) for ax, v in zip("xyz", rms, strict=True)},
+        "max_err_cm": float(max_err * 100.0),
+        "eval_window_s": list(window),
+        "paper_rms_cm": (dict(zip("xyz", flight.paper_rms_cm, strict=True))
+                         if flight.paper_rms_cm else None),
+        "cutoff": cutoff, "outputs_safe": safe_check,
+        "ticks": int(len(rows)), "last_tick": int(ctl[CTL_K]),
+        "overruns": int(ovs.get("overruns", 0)), "skipped": int(ovs.get("skipped", 0)),
+        "overrun_fraction": float(ovs.get("overrun_fraction", 0.0)),
+        "wake_us": histogram.summary(hists["wake"]), "tet_us": histogram.summary(hists["tet"]),
+        "pose_age_us": histogram.summary(hists["age"]),
+        "overload": ovs,
+        "pacing": {"strategy": pacing.strategy if pacing else None,
+                   "margin_us": pacing.margin_us if pacing else None,
+                   "fifo_priority": pacing.fifo_priority if pacing else None,
+                   "configured": {"strategy": e["strategy"], "margin_us": e["margin_us"],
+                                  "fifo_priority": e["fifo_priority"]},
+                   "placement": plan.placement.as_dict() if plan else None,
+                   "mlockall": e["mlockall"], "gc_freeze": e["gc_freeze"],
+                   "overload_policy": e["overload_policy"], "applied": setup_report,
+                   "throttle_warning": throttle_warning(
+                       read_rt_throttling(), bool(pacing and pacing.fifo_priority > 0),
+                       pacing.strategy if pacing else "hybrid",
+                       int((pacing.margin_us if pacing else 0) * 1000), dt_ns)},
+        "preflight": plan.check.as_dict() if plan and plan.check else None,
+        "datagrams": {"received": int(ctl[CTL_RX]), "denied_source": int(ctl[CTL_RX_DENIED]),
+                      "recorded": int(ctl[CTL_N_REC]), "recorder_full": int(ctl[CTL_REC_FULL])},
+        "world_process": world_counts,
+        "signal": loop_result.get("signal"), "world_died": loop_result.get("world_died"),
+        "sim_s": float(len(rows) * dt), "duration_s": float(sim_s), "wall_s": wall,
+        "jit_s": jit_s,
+        "digest": flightlog.digest(rows),
+        "estimates": estimates_dict(r["cs"]), "initial_estimates": estimates,
+        "truth": unknowns_from_config(cfg).as_dict(),
+    }
+
+
+def save_recording(path: str | Path, cfg: dict, flight: Flight, estimates: dict | None,
+                   result: RealtimeResult) -> Path:
+    """One file with everything replay needs: config, flight, rows, datagrams, events."""
+    p = Path(path)
+    p.parent.mkdir(parents=True, exist_ok=True)
+    from hil.rig.replay import content_digest
+
+    meta = {"config": cfg, "flight": str(flight.source), "estimates": estimates,
+            "summary": result.summary, "format": "robobee-hil realtime recording v1",
+            "sha256": content_digest(result.rows, result.recording["tick"],
+                                     result.recording["len"], result.recording["bytes"],
+                                     result.recording["events"])}
+    tmp = p.with_name(p.name + ".part")
+    with tmp.open("wb") as fh:
+        np.savez(fh, rows=result.rows, rec_tick=result.recording["tick"],
+                 rec_len=result.recording["len"], rec_bytes=result.recording["bytes"],
+                 events=result.recording["events"], meta=np.frombuffer(
+                     json.dumps(meta).encode(), np.uint8))
+    tmp.replace(p)
+    return p

@@ -1,0 +1,123 @@
+"""Replay a real-time flight offline through the kernel and compare bit for bit.
+
+The recording holds everything that made the live run what it was: the config,
+the flight, the initial estimates, every accepted Vicon datagram with the tick it
+arrived in, the external cut-offs (operator kill, timing overload) with their
+ticks, and the per-tick log rows. Replaying rebuilds the runtime from the same
+``hil.rig.assembly`` code, feeds the same bytes at the same ticks, and must produce the
+same rows to the last bit; the first row that differs is reported.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from drivers.dac import ring as dac_ring
+from hil.rig.assembly import build_runtime
+from hil.rig.rt_loop import replay_ticks
+from hil.runtime import flightlog
+from hil.runtime.flight import load_flight
+from hil.runtime.safety import safety_inputs
+
+
+class RecordingError(ValueError):
+    """The file is not a readable recording."""
+
+
+@dataclass
+class ReplayReport:
+    identical: bool
+    rows: int
+    first_diff_row: int | None
+    first_diff_t_s: float | None
+    fields: list[str]
+    message: str
+
+
+def content_digest(*arrays: np.ndarray) -> str:
+    """sha256 over the recording's arrays (shape, dtype and bytes of each)."""
+    h = hashlib.sha256()
+    for a in arrays:
+        a = np.ascontiguousarray(a)
+        h.update(f"{a.dtype.str}{a.shape}".encode())
+        h.update(a.tobytes())
+    return h.hexdigest()
+
+
+def load_recording(path: str | Path) -> dict:
+    """Read a ``hil-run --log`` recording (npz) into plain arrays and its metadata."""
+    p = Path(path)
+    if not p.is_file():
+        raise RecordingError(f"{p}: no such file")
+    try:
+        with np.load(p, allow_pickle=False) as z:
+            data = {k: z[k] for k in z.files}
+        meta = json.loads(bytes(data.pop("meta")).decode())
+    except (OSError, ValueError, KeyError, json.JSONDecodeError) as exc:
+        raise RecordingError(f"{p}: not a robobee-hil recording ({exc})") from None
+    for key in ("rows", "rec_tick", "rec_len", "rec_bytes", "events"):
+        if key not in data:
+            raise RecordingError(f"{p}: missing '{key}'")
+    if data["rows"].ndim != 2 or data["rows"].shape[1] != flightlog.LOG_N:
+        raise RecordingError(f"{p}: rows have the wrong shape {data['rows'].shape}")
+    data["meta"] = meta
+    return data
+
+
+def replay(data: dict) -> tuple[np.ndarray, ReplayReport]:
+    """Re-run the recording; returns the replayed rows and the comparison."""
+    meta = data["meta"]
+    cfg = meta["config"]
+    flight = load_flight(meta["flight"])
+    dt = cfg["sim"]["dt_s"]
+    out_ring = dac_ring.new_ring(3, 64, [0, 0, 0])
+    out_ring[dac_ring.H_ARMED] = 1
+    asked = (meta.get("summary") or {}).get("duration_s")  # the max-flight-time it flew with
+    r = build_runtime(cfg, flight, meta.get("estimates"), out_ring, duration_s=asked)
+    si = safety_inputs()  # all clear: what the live run got from outside is in the events
+    rows = data["rows"]
+    ticks = np.rint(flightlog.as_records(rows)["t"] / dt).astype(np.int64)
+    out = np.zeros_like(rows)
+    rxbuf = np.zeros(max(2048, data["rec_bytes"].shape[1] if data["rec_bytes"].ndim == 2 else 0),
+                     np.uint8)
+    rec_bytes = data["rec_bytes"]
+    if rec_bytes.ndim != 2 or rec_bytes.shape[0] == 0:
+        rec_bytes = np.zeros((max(1, len(data["rec_tick"])), 1), np.uint8)
+    replay_ticks(ticks, data["rec_tick"].astype(np.int64), data["rec_len"].astype(np.int64),
+                 np.ascontiguousarray(rec_bytes), data["events"].astype(np.int64),
+                 len(data["events"]), r["want"], r["vstate"], r["pos_bound"], r["vcount"],
+                 r["pose"], r["rt"], r["fp"], r["fs"], r["est"], r["coef"], r["knots"], r["ref"],
+                 r["cp"], r["cs"], r["cwork"], r["wrench"], r["diag"], r["sp"], r["ss"], si,
+                 r["mode"], r["dp"], r["dstate"], r["volts"], r["codes"], r["ring"],
+                 np.zeros(32), rxbuf, out, dt)
+    rep = compare(rows, out, dt)
+    want = meta.get("sha256")
+    got = content_digest(rows, data["rec_tick"], data["rec_len"], data["rec_bytes"],
+                         data["events"])
+    if want != got:
+        rep.identical = False
+        rep.message = ("TAMPERED: the recording's content does not match its sha256; "
+                       + rep.message)
+    return out, rep
+
+
+def compare(recorded: np.ndarray, replayed: np.ndarray, dt: float) -> ReplayReport:
+    """Bitwise comparison row by row (NaN equal to NaN only if the bits are equal)."""
+    a = np.ascontiguousarray(recorded).view(np.uint64)
+    b = np.ascontiguousarray(replayed).view(np.uint64)
+    diff = np.any(a != b, axis=1)
+    if not diff.any():
+        return ReplayReport(True, len(recorded), None, None, [],
+                            f"identical: all {len(recorded)} rows reproduced bit for bit")
+    i = int(np.argmax(diff))
+    cols = np.nonzero(a[i] != b[i])[0]
+    names = [flightlog.column_name(int(c)) for c in cols]
+    t = float(recorded[i, flightlog.L_T])
+    return ReplayReport(False, len(recorded), i, t, sorted(set(names)),
+                        f"DIFFERS at row {i} (t = {t:.4f} s, tick {round(t / dt)}) in "
+                        f"{', '.join(sorted(set(names)))}")

@@ -1,0 +1,340 @@
+"""The loopback world as its own process: physics paced on the wall clock, as physics is.
+
+``python -m hil.rig.world SPEC.json`` is started by ``hil-run``. It attaches the
+DAC driver's shared-memory ring, and every 100 us (half a tick after the runtime's
+deadline, so the runtime's sample for that tick is normally there):
+
+    DAC codes -> amplifier (gain, bandwidth, slew, rails, watchdog) -> the robot's
+    actuators (per-wingbeat recovery, true map) -> plant (RK4) -> Vicon emulator
+    (noise, latency, ...) -> Tracker datagrams sent over UDP to the runtime
+
+It records the truth (position, amplifier volts, delivered wrench) per tick into a
+shared array so the runtime can score the flight and verify ``outputs_safe`` from
+the world's side. If the runtime process disappears (even SIGKILL), the world keeps
+running briefly: its amplifier watchdog must zero the outputs on its own.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import sys
+import threading
+import time
+from multiprocessing import shared_memory
+
+import numpy as np
+from numba import njit
+
+from drivers.dac.loopback import LoopbackEndpoint, _attach_untracked
+from drivers.dac.ring import READ_EMPTY
+from firmware_sim.amplifier import AS_TRIPPED
+from firmware_sim.faults import (
+    apply_disturbance,
+    apply_plant_faults,
+    flood_count,
+    flood_datagram,
+    malformed_count,
+    malformed_datagram,
+)
+from firmware_sim.plant import PX_POS, plant_step
+from firmware_sim.vicon_emulator import (
+    _EPS_T,
+    F_LAST_FRAME_NUMBER,
+    I_FIRST_FRAME,
+    I_NEXT_K,
+    next_release_time,
+    release,
+)
+from hil.core.clock import monotonic_ns
+from hil.core.net import send_to, sockaddr_in, udp_socket
+from hil.core.pacing import tick_start_ns, wait_until
+from hil.core.unmanaged import unmanaged
+from hil.rig.lockstep_loop import MODE_VOLTS, camera_frame, world_actuators
+
+# world control words (int64, shared memory)
+WC_STOP = 0
+WC_READY = 1
+WC_T0 = 2  # runtime's t0_ns; world tick k runs at t0 + k*period + period/2
+WC_TICKS = 3  # world ticks executed
+WC_EMPTY = 4  # ticks where no fresh DAC sample had arrived
+WC_SENT = 5  # datagrams sent
+WC_SEND_FAIL = 6
+WC_TRIPPED = 7  # amplifier watchdog trips seen
+WC_PID = 8
+WC_LAST_FRESH = 9  # last world tick that read a fresh DAC sample
+WC_MAX_LATE = 10  # the world's own worst wake lateness, ns (a starved world stalls physics)
+WC_N = 12
+
+# truth columns (float64, shared memory)
+TR_POS = 0  # 3
+TR_VAMP = 3  # 3 amplifier output volts (bias, left, right)
+TR_U = 6  # 4 the wrench the actuators produced
+TR_TRIPPED = 10
+TR_N = 11
+
+
+
+SEND_TAB = 8192  # send times by frame number modulo this (pose-to-drive latency)
+
+
+@njit(cache=True, nogil=True)
+def world_loop(n_ticks: int, period_ns: int, t0_ns: int, strategy: int, margin_ns: int,
+               dt: float, mode: int, fd: int, dest: np.ndarray, wc: np.ndarray,
+               truth: np.ndarray, pp: np.ndarray, px: np.ndarray, pwork: np.ndarray,
+               u: np.ndarray, emu, epos: np.ndarray, erot: np.ndarray, evis: np.ndarray,
+               wclock: np.ndarray, dgram: np.ndarray, wring: np.ndarray, cursor: np.ndarray,
+               got: np.ndarray, got2: np.ndarray, ap: np.ndarray, ast: np.ndarray,
+               vamp: np.ndarray, actp: np.ndarray, acts: np.ndarray, rec: np.ndarray,
+               zero_wrench: np.ndarray, sched: np.ndarray, frng: np.ndarray,
+               fbuf: np.ndarray, fd_flood: np.ndarray, fforce: np.ndarray,
+               ftorque: np.ndarray, want: np.ndarray, sendtab: np.ndarray) -> int:
+    """Run the world's paced ticks until ``n_ticks`` or a stop request; returns ticks run.
+
+    Faults scheduled in ``sched`` (firmware_sim.faults) act here as they would in the lab: on
+    what the cameras see (teleport, NaN, the emulator stopping), on the robot (push,
+    torque), and on the network (a storm of malformed datagrams from the emulator's own
+    socket; a flood from another source address, ``fd_flood[0]``).
+    """
+    # caller-owned arrays, alive for the whole call: no refcount traffic downstream
+    dest = unmanaged(dest)
+    wc = unmanaged(wc)
+    truth = unmanaged(truth)
+    pp = unmanaged(pp)
+    px = unmanaged(px)
+    pwork = unmanaged(pwork)
+    u = unmanaged(u)
+    epos = unmanaged(epos)
+    erot = unmanaged(erot)
+    evis = unmanaged(evis)
+    wclock = unmanaged(wclock)
+    dgram = unmanaged(dgram)
+    wring = unmanaged(wring)
+    cursor = unmanaged(cursor)
+    got = unmanaged(got)
+    got2 = unmanaged(got2)
+    ap = unmanaged(ap)
+    ast = unmanaged(ast)
+    vamp = unmanaged(vamp)
+    actp = unmanaged(actp)
+    acts = unmanaged(acts)
+    rec = unmanaged(rec)
+    zero_wrench = unmanaged(zero_wrench)
+    sched = unmanaged(sched)
+    frng = unmanaged(frng)
+    fbuf = unmanaged(fbuf)
+    fd_flood = unmanaged(fd_flood)
+    fforce = unmanaged(fforce)
+    ftorque = unmanaged(ftorque)
+    want = unmanaged(want)
+    sendtab = unmanaged(sendtab)
+    half = period_ns // 2
+    k = 0
+    while k < n_ticks:
+        if wc[WC_STOP] != 0:
+            break
+        due = tick_start_ns(t0_ns, k, period_ns) + half
+        late = wait_until(due, strategy, margin_ns) - due
+        if late > wc[WC_MAX_LATE]:
+            wc[WC_MAX_LATE] = late
+        t = k * dt
+        r = world_actuators(k, mode, zero_wrench, wring, cursor, got, got2, ap, ast, vamp,
+                            actp, acts, rec, u, k)
+        if r == READ_EMPTY:
+            wc[WC_EMPTY] += 1
+        else:
+            wc[WC_LAST_FRESH] = k
+        plant_step(pp, px, u, t, dt, pwork)
+        if apply_plant_faults(sched, k, fforce, ftorque):
+            apply_disturbance(pp, px, fforce, ftorque, dt)
+        if t + _EPS_T >= wclock[0]:
+            camera_frame(t, k, emu, px, epos, erot, evis, sched, True, wclock)
+        if t + _EPS_T >= wclock[1]:
+            while True:
+                nb = release(emu, t, dgram)
+                if nb <= 0:
+                    break
+                if send_to(fd, dgram, nb, dest) == nb:
+                    wc[WC_SENT] += 1
+                    frame = np.int64(emu.info[F_LAST_FRAME_NUMBER])
+                    sendtab[frame % SEND_TAB] = monotonic_ns()
+                else:
+                    wc[WC_SEND_FAIL] += 1
+            wclock[1] = next_release_time(emu)
+        frame_now = (emu.ints[I_FIRST_FRAME] + emu.ints[I_NEXT_K] - 1) & 0xFFFFFFFF
+        for _ in range(malformed_count(sched, k)):
+            nb = malformed_datagram(sched, k, frng, frame_now, fbuf)
+            send_to(fd, fbuf, nb, dest)
+        if fd_flood[0] >= 0:
+            for _ in range(flood_count(sched, k)):
+                nb = flood_datagram(sched, k, frng, want, frame_now + 1, fbuf)
+                send_to(fd_flood[0], fbuf, nb, dest)
+        row = truth[k % truth.shape[0]]  # a ring: the daemon's world runs for hours
+        for i in range(3):
+            row[TR_POS + i] = px[PX_POS + i]
+            row[TR_VAMP + i] = vamp[i]
+        for i in range(4):
+            row[TR_U + i] = u[i]
+        row[TR_TRIPPED] = ast[AS_TRIPPED]
+        k += 1
+        wc[WC_TICKS] = k
+    return k
+
+
+def _shm_array(name: str, shape: tuple[int, ...], dtype) -> tuple[shared_memory.SharedMemory,
+                                                                  np.ndarray]:
+    shm = _attach_untracked(name)  # the creator (hil-run) owns and unlinks it
+    return shm, np.ndarray(shape, dtype, shm.buf)
+
+
+def _write_report(spec: dict, cfg: dict, wc: np.ndarray, truth: np.ndarray) -> None:
+    """The world's own verdict, for when nobody is left to ask it (the runtime was killed).
+
+    Outputs are safe when, from some tick after the last fresh DAC update on, every
+    amplifier output stays below the threshold; ``safe_after_ticks`` counts from that
+    last update (what the amplifier's watchdog has to cover on its own).
+    """
+    path = spec.get("world_report")
+    if not path:
+        return
+    n = int(wc[WC_TICKS])
+    last_fresh = int(wc[WC_LAST_FRESH])
+    thr = float(cfg["safety"]["outputs_safe_V"])
+    # truth is a ring (the daemon's world outlives it): tick t is row t % rows, and only
+    # the newest ``rows`` ticks are still there
+    first = max(0, n - truth.shape[0])
+    rows = np.arange(first, n) % truth.shape[0]
+    v = np.abs(truth[rows, TR_VAMP:TR_VAMP + 3])
+    high = np.nonzero(np.any(v >= thr, axis=1))[0]
+    safe_from = first + int(high[-1]) + 1 if len(high) else first
+    rep = {"ticks": n, "last_fresh_tick": last_fresh, "safe_from_tick": safe_from,
+           "safe_after_ticks": safe_from - last_fresh if safe_from < n else None,
+           "final_volts": [float(x) for x in (v[-1] if n else [])],
+           "outputs_safe": bool(n and safe_from < n),
+           "watchdog_tripped": bool(n and truth[rows[-1], TR_TRIPPED] > 0)}
+    with open(path, "w") as fh:
+        json.dump(rep, fh)
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Run the world described by a JSON spec written by ``hil.rig.realtime``."""
+    from firmware_sim.plant import RobotUnknowns
+    from hil.core.pacing import strategy_code
+    from hil.rig.assembly import build_world
+    from hil.runtime.flight import load_flight
+
+    argv = sys.argv[1:] if argv is None else argv
+    if len(argv) != 1:
+        print("usage: python -m hil.rig.world SPEC.json", file=sys.stderr)
+        return 2
+    spec = json.loads(open(argv[0]).read())
+    cfg = spec["config"]
+    if spec.get("flight_dict"):
+        from hil.runtime.flight import flight_from_dict
+
+        flight = flight_from_dict(spec["flight_dict"], spec.get("flight_name", "daemon"))
+    else:
+        flight = load_flight(spec["flight"])
+    unknowns = RobotUnknowns(**{**spec["unknowns"],
+                                "torque_offset_N_m": tuple(spec["unknowns"]["torque_offset_N_m"])})
+    ep = LoopbackEndpoint.attach(spec["ring"])
+    wc_shm, wc_view = _shm_array(spec["wc"], (WC_N,), np.int64)
+    tr_shm, truth_view = _shm_array(spec["truth"], (spec["n_ticks"], TR_N), np.float64)
+    views = {"wc": wc_view, "truth": truth_view}  # released before the segments close
+    wc = views["wc"]
+    w = build_world(cfg, flight, unknowns, spec.get("estimates"), ep.buf)
+    sock = udp_socket("127.0.0.1", 0)
+    from drivers.mocap import vicon_wire
+    from firmware_sim.faults import F_FLOOD, FS_N, FS_ONSET
+    from hil.core.rng import new_stream
+
+    sched = np.asarray(spec.get("sched") or [], np.float64)
+    if sched.shape != (FS_N,):
+        from firmware_sim.faults import new_schedule
+
+        sched = new_schedule(float(cfg["sim"]["dt_s"]), cfg.get("faults"))
+    flood_sock = None
+    fd_flood = np.array([-1], np.int64)
+    if sched[FS_ONSET + F_FLOOD] >= 0:
+        # "another socket": a second source address on loopback, not on the allowlist
+        flood_sock = udp_socket("127.0.0.2", 0)
+        fd_flood[0] = flood_sock.fileno()
+    st_shm, send_view = _shm_array(spec["sendtab"], (SEND_TAB,), np.int64)
+    views_extra = {"sendtab": send_view}
+    frng = new_stream(int(cfg["sim"]["seed"]), 41)
+    want = vicon_wire.name_bytes(cfg["vicon"]["object"])
+    dest = sockaddr_in(spec["dest_host"], int(spec["dest_port"]))
+    dt = float(cfg["sim"]["dt_s"])
+    period = int(round(dt * 1e9))
+    strategy = strategy_code(spec.get("strategy", "hybrid"))
+    margin = int(spec.get("margin_ns", 40_000))
+    mode = MODE_VOLTS
+    zero = np.zeros(4)
+
+    def call(n: int, t0: int) -> int:
+        return world_loop(n, period, t0, strategy, margin, dt, mode, sock.fileno(), dest,
+                          views["wc"], views["truth"], w["pp"], w["px"], w["pwork"], w["u"],
+                          w["emu"], w["epos"], w["erot"], w["evis"], w["wclock"],
+                          np.zeros(2048, np.uint8),
+                          w["world_ring"], w["cursor"], w["got"], w["got2"], w["ap"],
+                          w["ast"], w["vamp"], w["actp"], w["acts"], w["rec"], zero, sched,
+                          frng, np.zeros(512, np.uint8), fd_flood, np.zeros(3), np.zeros(3),
+                          want, views_extra["sendtab"])
+
+    cpus = spec.get("cpus")
+    if cpus:  # off the runtime's CPU (hil.rig.placement); threads made later inherit it
+        os.sched_setaffinity(0, [int(c) for c in cpus])
+    call(0, 0)  # compile (or load from cache) before saying ready
+    prio = int(spec.get("fifo_priority", 0))
+    # physics must not be starved by the rest of the machine either: its loop thread
+    # runs SCHED_FIFO one level below the runtime's (see run() below)
+    wc[WC_PID] = os.getpid()
+    wc[WC_READY] = 1
+    parent = os.getppid()
+    deadline = time.monotonic() + float(spec.get("start_timeout_s", 60.0))
+    while wc[WC_T0] == 0 and wc[WC_STOP] == 0:
+        if time.monotonic() > deadline or os.getppid() != parent:
+            return 1
+        time.sleep(0.001)
+    result: list[int] = []
+    t0 = int(wc[WC_T0])
+    def run() -> None:
+        if prio > 0:  # SCHED_FIFO applies per thread: the loop thread needs it
+            from hil.core.sched import RealtimeSetup
+
+            RealtimeSetup(fifo_priority=prio, timer_slack_ns=1).apply()
+        result.append(call(int(spec.get("world_ticks") or spec["n_ticks"]), t0))
+
+    th = threading.Thread(target=run, daemon=True)
+    th.start()
+    orphaned_at = None
+    while th.is_alive():
+        th.join(0.01)
+        if os.getppid() != parent and orphaned_at is None:
+            orphaned_at = time.monotonic()  # the runtime died: keep physics running briefly
+        if orphaned_at is not None and time.monotonic() - orphaned_at > spec.get(
+                "orphan_grace_s", 0.3):
+            wc[WC_STOP] = 1
+    sock.close()
+    if flood_sock is not None:
+        flood_sock.close()
+    _write_report(spec, cfg, views["wc"], views["truth"])
+    views.clear()
+    views_extra.clear()
+    del wc
+    segments = [st_shm, tr_shm, wc_shm]
+    for seg in segments:
+        seg.close()
+    ep.close()
+    if orphaned_at is not None:
+        # the runtime died without cleaning up: its shared memory would leak otherwise
+        import contextlib
+
+        for name in (spec["sendtab"], spec["truth"], spec["wc"], spec["ring"]):
+            with contextlib.suppress(FileNotFoundError):
+                shared_memory.SharedMemory(name=name).unlink()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

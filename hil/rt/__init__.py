@@ -1,1 +1,0 @@
-"""Real-time executive: clocks, pacing, scheduling, timing statistics."""

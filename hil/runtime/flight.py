@@ -1,0 +1,431 @@
+"""Flight files (``configs/flights/*.toml``): waypoints and times -> a planned reference.
+
+A flight is hover at the first waypoint, a minimum-snap manoeuvre through the
+waypoints (segment times given), then hover at the last one. Loading plans the
+trajectory once (numpy); the kernel evaluates ``coef``/``knots`` per tick with
+:func:`hil.runtime.trajectory.eval_reference`. Flight files are validated strictly so a typo
+fails with one line naming the key, rather than flying a different trajectory.
+
+:func:`check_feasible` refuses a flight whose feed-forward thrust, tilt, angular
+rate or torque exceeds the robot's limits, saying which limit and when.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+import configs
+from hil.core.config import ConfigError, load_toml
+from hil.runtime.min_snap import plan_min_snap
+from hil.runtime.trajectory import constant_reference, sample_reference
+
+FLIGHT_DIR = configs.path("flights")
+
+# The rig's 0.3 x 0.3 x 0.3 m tracking volume, centred laterally, floor at z = 0.
+TRACKING_VOLUME_M: tuple[tuple[float, float], ...] = ((-0.15, 0.15), (-0.15, 0.15), (0.0, 0.30))
+
+# Window margin around the manoeuvre for the RMS errors (paper, Table I).
+EVAL_MARGIN_S = 0.5
+
+_TOP_KEYS = {
+    "description",
+    "waypoints_m",
+    "segment_times_s",
+    "hover_before_s",
+    "hover_after_s",
+    "eval_window_s",
+    "paper",
+}
+_REQUIRED = ("waypoints_m", "segment_times_s", "hover_before_s", "hover_after_s")
+_PAPER_KEYS = {"row", "rms_cm"}
+
+
+@dataclass(frozen=True, eq=False)
+class Flight:
+    """A loaded, planned flight. Times are seconds from the flight's start (t = 0).
+
+    ``coef``/``knots`` are the reference in the :mod:`hil.runtime.trajectory` layout, knots
+    offset by ``hover_before_s``; outside them the reference holds the end waypoints.
+    Treat the arrays as read-only.
+    """
+
+    name: str
+    source: Path
+    description: str
+    waypoints: np.ndarray  # (n, 3) m
+    segment_times_s: np.ndarray  # (n - 1,) s
+    hover_before_s: float
+    hover_after_s: float
+    duration_s: float
+    eval_window_s: tuple[float, float]
+    coef: np.ndarray  # (nseg, 3, 10)
+    knots: np.ndarray  # (nseg + 1,)
+    paper_rms_cm: tuple[float, float, float] | None = None
+    paper_row: str | None = None
+
+    @property
+    def start(self) -> np.ndarray:
+        """First waypoint: where the robot hovers before the manoeuvre (airborne start)."""
+        return self.waypoints[0]
+
+    @property
+    def maneuver_s(self) -> tuple[float, float]:
+        """(start, end) of the manoeuvre; equal for a pure hover."""
+        t0 = self.hover_before_s
+        return t0, t0 + float(np.sum(self.segment_times_s))
+
+    def sample(self, t: np.ndarray) -> np.ndarray:
+        """r_d .. r_d^(4) at times ``t``, shape (N, 5, 3) (for logs and plots)."""
+        return sample_reference(self.coef, self.knots, t)
+
+
+def shipped_flights() -> list[str]:
+    """Names of the flights in ``configs/flights/``."""
+    return sorted(p.stem for p in FLIGHT_DIR.glob("*.toml"))
+
+
+def resolve_flight(name_or_path: str) -> Path:
+    """A bare name -> the shipped file; anything path-like (``/`` or ``.toml``) -> that path."""
+    s = str(name_or_path)
+    looks_like_path = s.endswith(".toml") or "/" in s or "\\" in s
+    if looks_like_path:
+        p = Path(s)
+        if not p.is_file():
+            raise ConfigError("flight", f"file not found: {s}")
+        return p
+    p = configs.path("flights", s + ".toml")
+    if not p.is_file():
+        names = ", ".join(shipped_flights()) or "(none)"
+        raise ConfigError("flight", f"unknown flight '{s}'; shipped flights: {names}")
+    return p
+
+
+def _number(key: str, v: Any) -> float:
+    if isinstance(v, bool) or not isinstance(v, (int, float)):
+        raise ConfigError(key, f"expected a number, got {v!r}")
+    if not math.isfinite(v):
+        raise ConfigError(key, f"must be finite, got {v}")
+    return float(v)
+
+
+def _vector(key: str, v: Any, n: int) -> list[float]:
+    if not isinstance(v, list) or len(v) != n:
+        raise ConfigError(key, f"expected a list of {n} numbers, got {v!r}")
+    return [_number(f"{key}[{i}]", x) for i, x in enumerate(v)]
+
+
+def _parse(raw: dict[str, Any], where: str) -> dict[str, Any]:
+    """Strict schema check of a flight table; returns plain floats/arrays."""
+    for k in raw:
+        if k not in _TOP_KEYS:
+            raise ConfigError(k, f"unknown key in flight file {where}")
+    for k in _REQUIRED:
+        if k not in raw:
+            raise ConfigError(k, f"missing in flight file {where}")
+
+    wps = raw["waypoints_m"]
+    if not isinstance(wps, list) or len(wps) < 1:
+        raise ConfigError("waypoints_m", f"expected a list of [x, y, z] points, got {wps!r}")
+    waypoints = np.array([_vector(f"waypoints_m[{i}]", w, 3) for i, w in enumerate(wps)])
+    for i, w in enumerate(waypoints):
+        for a, (lo, hi) in enumerate(TRACKING_VOLUME_M):
+            if not lo <= w[a] <= hi:
+                raise ConfigError(
+                    f"waypoints_m[{i}]",
+                    f"{'xyz'[a]} = {w[a]} m is outside the 0.3 m tracking volume [{lo}, {hi}] m",
+                )
+
+    seg = raw["segment_times_s"]
+    n_seg = len(waypoints) - 1
+    if not isinstance(seg, list) or len(seg) != n_seg:
+        raise ConfigError(
+            "segment_times_s",
+            f"expected {n_seg} segment time(s) for {len(waypoints)} waypoint(s), got {seg!r}",
+        )
+    times = np.array([_number(f"segment_times_s[{i}]", x) for i, x in enumerate(seg)])
+    for i, x in enumerate(times):
+        if not x > 0:
+            raise ConfigError(f"segment_times_s[{i}]", f"must be > 0, got {x}")
+
+    out: dict[str, Any] = {"waypoints": waypoints, "segment_times_s": times}
+    for k in ("hover_before_s", "hover_after_s"):
+        v = _number(k, raw[k])
+        if v < 0:
+            raise ConfigError(k, f"must be >= 0, got {v}")
+        out[k] = v
+    duration = out["hover_before_s"] + float(times.sum()) + out["hover_after_s"]
+    if not duration > 0:
+        raise ConfigError("hover_after_s", "flight has zero duration")
+    out["duration_s"] = duration
+
+    desc = raw.get("description", "")
+    if not isinstance(desc, str):
+        raise ConfigError("description", f"expected a string, got {desc!r}")
+    out["description"] = desc
+
+    t_man0 = out["hover_before_s"]
+    t_man1 = t_man0 + float(times.sum())
+    if "eval_window_s" in raw:
+        w0, w1 = _vector("eval_window_s", raw["eval_window_s"], 2)
+        if not 0.0 <= w0 < w1 <= duration + 1e-9:
+            raise ConfigError(
+                "eval_window_s", f"must satisfy 0 <= t0 < t1 <= {duration:g} s, got {[w0, w1]}"
+            )
+        out["eval_window_s"] = (w0, w1)
+    elif n_seg == 0:
+        out["eval_window_s"] = (0.0, duration)
+    else:
+        out["eval_window_s"] = (
+            max(0.0, t_man0 - EVAL_MARGIN_S),
+            min(duration, t_man1 + EVAL_MARGIN_S),
+        )
+
+    out["paper_rms_cm"] = None
+    out["paper_row"] = None
+    if "paper" in raw:
+        paper = raw["paper"]
+        if not isinstance(paper, dict):
+            raise ConfigError("paper", "expected a table")
+        for k in paper:
+            if k not in _PAPER_KEYS:
+                raise ConfigError(f"paper.{k}", f"unknown key in flight file {where}")
+        if "rms_cm" in paper:
+            rms = _vector("paper.rms_cm", paper["rms_cm"], 3)
+            for i, x in enumerate(rms):
+                if x < 0:
+                    raise ConfigError(f"paper.rms_cm[{i}]", f"must be >= 0, got {x}")
+            out["paper_rms_cm"] = (rms[0], rms[1], rms[2])
+        if "row" in paper:
+            if not isinstance(paper["row"], str):
+                raise ConfigError("paper.row", f"expected a string, got {paper['row']!r}")
+            out["paper_row"] = paper["row"]
+    return out
+
+
+def flight_from_dict(raw: dict[str, Any], name: str, source: Path | None = None) -> Flight:
+    """Validate a flight table (as read from TOML) and plan its trajectory."""
+    where = str(source) if source is not None else name
+    f = _parse(raw, where)
+    if len(f["segment_times_s"]) == 0:
+        coef, knots = constant_reference(f["waypoints"][0], 0.0, f["duration_s"])
+    else:
+        coef, knots = plan_min_snap(f["waypoints"], f["segment_times_s"], t0=f["hover_before_s"])
+    return Flight(
+        name=name,
+        source=source if source is not None else Path(name),
+        description=f["description"],
+        waypoints=f["waypoints"],
+        segment_times_s=f["segment_times_s"],
+        hover_before_s=f["hover_before_s"],
+        hover_after_s=f["hover_after_s"],
+        duration_s=f["duration_s"],
+        eval_window_s=f["eval_window_s"],
+        coef=coef,
+        knots=knots,
+        paper_rms_cm=f["paper_rms_cm"],
+        paper_row=f["paper_row"],
+    )
+
+
+def load_flight(name_or_path: str) -> Flight:
+    """Load a shipped flight by name (``traj_1s``) or a flight file by path."""
+    p = resolve_flight(name_or_path)
+    return flight_from_dict(load_toml(p), name=p.stem, source=p)
+
+
+# --------------------------------------------------------------------------- feasibility
+
+# Planning limits, well inside the safety trips ([safety] tilt 60 deg, 40 rad/s): the
+# feed-forward must leave room for feedback. The shipped flights peak at 0.31 rad, 2.6 rad/s.
+DEFAULT_TILT_MAX_RAD = 0.6  # ~34 deg
+DEFAULT_RATE_MAX_RAD_S = 20.0
+
+
+class InfeasibleFlight(ConfigError):
+    """The planned reference asks for more than the robot can give (``key`` = the limit)."""
+
+    def __init__(
+        self,
+        flight: str,
+        limit: str,
+        quantity: str,
+        value: float,
+        bound: float,
+        unit: str,
+        t_peak: float,
+        t_first: float,
+        below: bool = False,
+    ) -> None:
+        side = "below" if below else "above"
+        ValueError.__init__(
+            self,
+            f"flight '{flight}' is infeasible: {quantity} reaches {value:.4g} {unit} at "
+            f"t = {t_peak:.3f} s, {side} the limit {limit} = {bound:.4g} {unit} "
+            f"(first at t = {t_first:.3f} s)",
+        )
+        self.key = limit
+        self.limit = limit
+        self.quantity = quantity
+        self.value = value
+        self.bound = bound
+        self.t_peak = t_peak
+        self.t_first = t_first
+
+
+@dataclass(frozen=True)
+class FlightLimits:
+    """What the robot can do; the caller builds this from the rig config."""
+
+    thrust_max_m_s2: float = 15.7
+    tilt_max_rad: float = DEFAULT_TILT_MAX_RAD
+    rate_max_rad_s: float = DEFAULT_RATE_MAX_RAD_S
+    torque_max_N_m: tuple[float, float, float] = (1.0e-6, 1.0e-6, 0.3e-6)
+    inertia_kg_m2: tuple[float, float, float] = (1.42e-9, 1.34e-9, 0.45e-9)
+    thrust_min_m_s2: float = 0.0
+    gravity_m_s2: float = 9.81
+    volume_m: tuple[tuple[float, float], ...] = field(default=TRACKING_VOLUME_M)
+
+    @classmethod
+    def from_config(cls, cfg: dict[str, Any]) -> FlightLimits:
+        """From a loaded rig config; ``[limits]`` (tilt_max_rad, rate_max_rad_s) optional.
+
+        The thrust floor is the controller's Γ floor: below it the lateral law saturates.
+        The volume is the safety geofence when the config has one. The default tilt and
+        rate are about half the safety cut-offs, so a planned flight leaves margin for
+        feedback before the trip.
+        """
+        robot = cfg["robot"]
+        lim = cfg.get("limits", {})
+        safety = cfg.get("safety", {})
+        volume = TRACKING_VOLUME_M
+        if "volume_min_m" in safety and "volume_max_m" in safety:
+            volume = tuple(
+                (float(lo), float(hi))
+                for lo, hi in zip(safety["volume_min_m"], safety["volume_max_m"], strict=True)
+            )
+        return cls(
+            thrust_max_m_s2=float(robot["thrust_max_m_s2"]),
+            tilt_max_rad=float(lim.get("tilt_max_rad", DEFAULT_TILT_MAX_RAD)),
+            rate_max_rad_s=float(lim.get("rate_max_rad_s", DEFAULT_RATE_MAX_RAD_S)),
+            torque_max_N_m=tuple(float(x) for x in robot["torque_max_N_m"]),  # type: ignore[arg-type]
+            inertia_kg_m2=tuple(float(x) for x in robot["inertia_kg_m2"]),  # type: ignore[arg-type]
+            thrust_min_m_s2=float(cfg.get("controller", {}).get("gamma_floor_m_s2", 0.0)),
+            gravity_m_s2=float(robot.get("gravity_m_s2", 9.81)),
+            volume_m=volume,
+        )
+
+
+@dataclass(frozen=True)
+class FeedForward:
+    """Feed-forward demands of a reference on a time grid (zero yaw assumed)."""
+
+    t: np.ndarray  # (N,)
+    pos: np.ndarray  # (N, 3)
+    speed: np.ndarray  # (N,) m/s
+    accel: np.ndarray  # (N,) |r_d''| m/s^2
+    thrust: np.ndarray  # (N,) |r_d'' - g| m/s^2
+    tilt: np.ndarray  # (N,) rad
+    rate: np.ndarray  # (N,) |omega_xy| rad/s
+    torque_xy: np.ndarray  # (N,) N m, max(Jx, Jy) |d omega/dt|
+    torque_z: np.ndarray  # (N,) N m, gyroscopic |Jy - Jx| |omega|^2 / 2
+
+
+def feed_forward(flight: Flight, limits: FlightLimits, dt: float = 1e-3) -> FeedForward:
+    """Differential flatness of the reference: thrust, tilt, body rate and torque over time.
+
+    With a = r̈_d - g = Γ ẑ: ż = (r⁽³⁾ - (ẑ·r⁽³⁾) ẑ)/Γ, Ω = ẑ × ż, and
+    Ω̇ = ẑ × (r⁽⁴⁾ - 2 (ẑ·r⁽³⁾) ż)/Γ. The body-x/y split of Ω̇ depends on yaw, so the
+    larger of Jx, Jy is used (conservative).
+    """
+    t0, t1 = float(flight.knots[0]), float(flight.knots[-1])
+    n = max(2, int(math.ceil((t1 - t0) / dt)) + 1)
+    t = np.union1d(np.linspace(t0, t1, n), flight.knots)
+    ref = flight.sample(t)
+    g = np.array([0.0, 0.0, -limits.gravity_m_s2])
+    acc = ref[:, 2]
+    a = acc - g
+    gam = np.linalg.norm(a, axis=1)
+    gsafe = np.maximum(gam, 1e-12)
+    z = a / gsafe[:, None]
+    jerk = ref[:, 3]
+    snap = ref[:, 4]
+    jpar = np.sum(z * jerk, axis=1)
+    zdot = (jerk - jpar[:, None] * z) / gsafe[:, None]
+    rate = np.linalg.norm(zdot, axis=1)
+    omega_dot = np.cross(z, snap - 2.0 * jpar[:, None] * zdot) / gsafe[:, None]
+    jx, jy, _ = limits.inertia_kg_m2
+    return FeedForward(
+        t=t,
+        pos=ref[:, 0],
+        speed=np.linalg.norm(ref[:, 1], axis=1),
+        accel=np.linalg.norm(acc, axis=1),
+        thrust=gam,
+        tilt=np.arccos(np.clip(z[:, 2], -1.0, 1.0)),
+        rate=rate,
+        torque_xy=max(jx, jy) * np.linalg.norm(omega_dot, axis=1),
+        torque_z=0.5 * abs(jy - jx) * rate**2,
+    )
+
+
+def _refuse(
+    flight: Flight,
+    t: np.ndarray,
+    value: np.ndarray,
+    bound: float,
+    limit: str,
+    quantity: str,
+    unit: str,
+    below: bool = False,
+) -> None:
+    bad = value < bound if below else value > bound
+    if np.any(bad):
+        k = int(np.argmin(value)) if below else int(np.argmax(value))
+        first = int(np.argmax(bad))
+        raise InfeasibleFlight(
+            flight.name, limit, quantity, float(value[k]), bound, unit, float(t[k]),
+            float(t[first]), below,
+        )  # fmt: skip
+
+
+def check_feasible(flight: Flight, limits: FlightLimits) -> None:
+    """Raise :class:`InfeasibleFlight` naming the first limit (in the order below) exceeded.
+
+    Order: tracking volume, thrust max, thrust min, tilt, angular rate, torque. Sampled
+    every millisecond over the manoeuvre and at every knot.
+    """
+    ff = feed_forward(flight, limits)
+    t = ff.t
+    for a, (lo, hi) in enumerate(limits.volume_m):
+        name = f"tracking volume ({'xyz'[a]})"
+        _refuse(flight, t, ff.pos[:, a], hi, name, f"{'xyz'[a]} position", "m")
+        _refuse(flight, t, ff.pos[:, a], lo, name, f"{'xyz'[a]} position", "m", below=True)
+    _refuse(flight, t, ff.thrust, limits.thrust_max_m_s2, "thrust_max_m_s2", "thrust", "m/s^2")
+    _refuse(
+        flight, t, ff.thrust, limits.thrust_min_m_s2, "thrust_min_m_s2", "thrust", "m/s^2",
+        below=True,
+    )  # fmt: skip
+    _refuse(flight, t, ff.tilt, limits.tilt_max_rad, "tilt_max_rad", "tilt", "rad")
+    _refuse(flight, t, ff.rate, limits.rate_max_rad_s, "rate_max_rad_s", "angular rate", "rad/s")
+    tx, ty, tz = limits.torque_max_N_m
+    _refuse(flight, t, ff.torque_xy, min(tx, ty), "torque_max_N_m (x/y)", "roll/pitch torque",
+            "N m")  # fmt: skip
+    _refuse(flight, t, ff.torque_z, tz, "torque_max_N_m (z)", "yaw torque", "N m")
+
+
+def peaks(flight: Flight, limits: FlightLimits | None = None) -> dict[str, float]:
+    """Peak feed-forward demands of a flight (for reports and the README)."""
+    ff = feed_forward(flight, limits or FlightLimits())
+    return {
+        "speed_m_s": float(ff.speed.max()),
+        "accel_m_s2": float(ff.accel.max()),
+        "thrust_max_m_s2": float(ff.thrust.max()),
+        "thrust_min_m_s2": float(ff.thrust.min()),
+        "tilt_rad": float(ff.tilt.max()),
+        "rate_rad_s": float(ff.rate.max()),
+        "torque_xy_N_m": float(ff.torque_xy.max()),
+    }

@@ -1,0 +1,103 @@
+"""The per-tick flight log: one row per executed tick, readable with one numpy call.
+
+The kernel writes a float64[n, LOG_N] buffer; on disk it is a structured
+``.npy`` (``np.load(path)`` gives named fields, e.g. ``log["pos"][:, 0]``).
+The ``digest`` is the sha256 of the rows' bytes, so two runs with the same
+inputs can be compared without diffing files.
+
+Fields (SI units, world frame z up, body rates in the body frame):
+  t              s, tick time k*dt
+  pos            true position (plant), m
+  pos_est        estimated position, m
+  ref            reference position r_d, m
+  vel_est        estimated velocity, m/s
+  omega_est      estimated body rates, rad/s
+  zaxis          true body z-axis (thrust direction) in the world frame
+  wrench         commanded (T_c m/s^2, tau_x, tau_y, tau_z N m) as sent to the actuators
+  a_hat          estimates (T_o m/s^2, eps_x rad, eps_y rad)
+  tau_hat        torque-offset estimates, N m
+  s_gamma        altitude sliding variable
+  s_tau          lateral sliding variable (3)
+  gamma          measured normalized thrust, m/s^2
+  sat            saturation flags (1 thrust, 2 torque)
+  adapting       1 when the estimates were updated this tick
+  pose_new       1 when a new mocap frame reached the estimator this tick
+  frame          mocap frame number of the latest accepted pose (-1 before the first)
+  cutoff         safety cut-off cause code (0 none; see hil.runtime.safety.CAUSE_NAMES)
+"""
+
+from __future__ import annotations
+
+import hashlib
+from pathlib import Path
+
+import numpy as np
+
+_FIELDS: list[tuple[str, int]] = [
+    ("t", 1), ("pos", 3), ("pos_est", 3), ("ref", 3), ("vel_est", 3), ("omega_est", 3),
+    ("zaxis", 3), ("wrench", 4), ("a_hat", 3), ("tau_hat", 3), ("s_gamma", 1), ("s_tau", 3),
+    ("gamma", 1), ("sat", 1), ("adapting", 1), ("pose_new", 1), ("frame", 1), ("cutoff", 1),
+]
+
+_offsets: dict[str, int] = {}
+_o = 0
+for _name, _width in _FIELDS:
+    _offsets[_name] = _o
+    _o += _width
+LOG_N = _o
+
+L_T = _offsets["t"]
+L_POS = _offsets["pos"]
+L_POS_EST = _offsets["pos_est"]
+L_REF = _offsets["ref"]
+L_VEL_EST = _offsets["vel_est"]
+L_OMEGA_EST = _offsets["omega_est"]
+L_ZAXIS = _offsets["zaxis"]
+L_WRENCH = _offsets["wrench"]
+L_A_HAT = _offsets["a_hat"]
+L_TAU_HAT = _offsets["tau_hat"]
+L_S_GAMMA = _offsets["s_gamma"]
+L_S_TAU = _offsets["s_tau"]
+L_GAMMA = _offsets["gamma"]
+L_SAT = _offsets["sat"]
+L_ADAPTING = _offsets["adapting"]
+L_POSE_NEW = _offsets["pose_new"]
+L_FRAME = _offsets["frame"]
+L_CUTOFF = _offsets["cutoff"]
+
+LOG_DTYPE = np.dtype([(n, np.float64) if w == 1 else (n, np.float64, (w,)) for n, w in _FIELDS])
+assert LOG_DTYPE.itemsize == 8 * LOG_N
+
+
+def column_name(col: int) -> str:
+    """The field a flat log column belongs to (e.g. 7 -> 'pos_est')."""
+    for name, width in _FIELDS:
+        if _offsets[name] <= col < _offsets[name] + width:
+            return name
+    raise IndexError(col)
+
+
+def as_records(rows: np.ndarray) -> np.ndarray:
+    """View a float64[n, LOG_N] buffer as the structured log (no copy)."""
+    return np.ascontiguousarray(rows).view(LOG_DTYPE).reshape(rows.shape[0])
+
+
+def digest(rows: np.ndarray) -> str:
+    """sha256 of the log rows' bytes."""
+    return hashlib.sha256(np.ascontiguousarray(rows).tobytes()).hexdigest()
+
+
+def save(path: str | Path, rows: np.ndarray) -> Path:
+    """Write the structured log atomically (temp file + rename: never a half file)."""
+    p = Path(path)
+    p.parent.mkdir(parents=True, exist_ok=True)
+    tmp = p.with_name(p.name + ".part")
+    with tmp.open("wb") as fh:
+        np.save(fh, as_records(rows))
+    tmp.replace(p)
+    return p
+
+
+def load(path: str | Path) -> np.ndarray:
+    """Read a saved log (structured array)."""
+    return np.load(path)

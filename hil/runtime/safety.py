@@ -1,0 +1,474 @@
+"""Safety supervisor: latched cut-offs checked every tick before the actuator write.
+
+A cut-off drives the outputs safe in the same tick, latches its cause, tick and a
+cause-specific detail word, and stays latched until an explicit re-arm (``rearm``),
+which is refused while any cut-off condition still holds. No stream of good inputs
+clears a latch: only ``rearm`` writes ``SS_CAUSE`` back to zero.
+
+Three compiled entry points per tick, so every stage of the chain is checked before
+its output can reach the DAC:
+
+1. ``supervise_inputs`` (start of the tick): operator kill word and the DAC backend's
+   driver-error word (``ring[H_DRIVER_ERROR]``) - conditions that do not depend on
+   the estimate, checked first so a kill wins over everything else;
+2. ``supervise`` (after the controller, before drive synthesis): non-finite estimate
+   or wrench, stale pose, geofence, tilt, angular rate, maximum flight time; zeroes
+   the wrench once latched;
+3. ``check_outputs`` (after drive synthesis, before ``dac_write``): non-finite volts,
+   codes outside the DAC range, the drive's own non-finite flag, and persistent
+   actuator saturation (rail / slew / ratio clamps for ``SP_SAT_TICKS`` consecutive
+   ticks). A cut-off latched here means this tick's codes must not be written.
+
+Causes detected outside the tick (the executive's overload CUTOFF) latch through
+``latch_external`` / ``latch_overload``.
+"""
+
+from __future__ import annotations
+
+import signal
+from collections.abc import Callable, Iterable
+from typing import Any
+
+import numpy as np
+from numba import njit
+
+from drivers.dac.can_protocol import H_ERROR as CAN_H_ERROR
+from hil.core.overload import OV_CAUSE
+from hil.runtime.drive import (
+    SAT_DAC,
+    SAT_GAMMA_FLOOR,
+    SAT_NONFINITE,
+    SAT_RAIL,
+    SAT_SLEW,
+    SAT_TAU_X,
+    SAT_TAU_Y,
+    SAT_TAU_Z,
+    SAT_THRUST_HI,
+    SAT_THRUST_LO,
+    SAT_U_PITCH,
+    SAT_U_ROLL,
+    SAT_U_YAW,
+)
+from hil.runtime.estimator import ES_N, ES_OMEGA, ES_POS, ES_R
+
+CAUSE_NONE = 0
+CAUSE_STALE_POSE = 1
+CAUSE_GEOFENCE = 2
+CAUSE_TILT = 3
+CAUSE_RATE = 4
+CAUSE_NONFINITE = 5
+CAUSE_ACTUATOR = 6
+CAUSE_OVERLOAD = 7
+CAUSE_MAX_TIME = 8
+CAUSE_KILL = 9
+CAUSE_DRIVER_ERROR = 10
+CAUSE_TRACKING = 11  # the robot cannot hold its reference (lost lift, starved loop, ...)
+
+CAUSE_NAMES = ("none", "stale-pose", "geofence", "tilt", "rate", "non-finite",
+               "actuator-limit", "overload", "max-flight-time", "kill", "driver-error",
+               "tracking-error")
+
+# The DAC ring's driver-error header word (word 9; ring.py uses 0..8, HDR = 16): a backend
+# that fails a write sets non-zero error bits there and clears them only once it has
+# recovered; the tick latches CAUSE_DRIVER_ERROR while it is non-zero. The CAN backend
+# defines it (can_protocol.H_ERROR); backends that never fail leave it 0. Should move to
+# drivers/dac/ring.py as a backend-agnostic header word (same value).
+H_DRIVER_ERROR = CAN_H_ERROR
+
+# Kill word values (``si[SI_KILL]``): who asked. Any non-zero value cuts off; the value
+# is kept as the cut-off's detail so the report says which exit path fired.
+KILL_NONE = 0
+KILL_OPERATOR = 1
+KILL_SIGINT = 2
+KILL_SIGTERM = 3
+KILL_EXCEPTION = 4
+KILL_NAMES = ("none", "operator", "sigint", "sigterm", "exception")
+
+# Non-finite detail: which stage of the chain carried the bad value.
+NF_ESTIMATE = 1
+NF_WRENCH = 2
+NF_VOLTS = 3
+NF_CODES = 4  # a DAC code outside [0, code_max] (cannot come from a healthy drive)
+NF_DRIVE = 5  # the drive replaced a non-finite command (SAT_NONFINITE)
+NF_NAMES = ("none", "estimate", "wrench", "volts", "codes", "drive")
+
+# Drive SAT flags that may count as actuator saturation (config names -> bits). Not
+# offered: "bias" (the normal ramp on arm/disarm) and "nonfinite" (always a cut-off).
+SAT_FLAG_BITS: dict[str, int] = {
+    "rail": SAT_RAIL,
+    "slew": SAT_SLEW,
+    "u_roll": SAT_U_ROLL,
+    "u_pitch": SAT_U_PITCH,
+    "u_yaw": SAT_U_YAW,
+    "thrust_hi": SAT_THRUST_HI,
+    "thrust_lo": SAT_THRUST_LO,
+    "gamma_floor": SAT_GAMMA_FLOOR,
+    "tau_x": SAT_TAU_X,
+    "tau_y": SAT_TAU_Y,
+    "tau_z": SAT_TAU_Z,
+    "dac": SAT_DAC,
+}
+DEFAULT_SAT_FLAGS = ("rail", "slew", "u_roll", "u_pitch", "u_yaw")
+
+# Defaults for the keys this module adds to [safety] (used when the config lacks them).
+DEFAULTS: dict[str, Any] = {
+    "actuator_sat_s": 0.05,
+    "actuator_sat_flags": list(DEFAULT_SAT_FLAGS),
+    "max_tracking_error_m": 0.08,
+    "tracking_error_s": 0.2,
+}
+
+# parameters (float64[SP_N])
+SP_STALE_TICKS = 0
+SP_BOX_LO = 1  # 3
+SP_BOX_HI = 4  # 3
+SP_TILT_COS = 7  # cos(max tilt)
+SP_RATE_MAX = 8
+SP_MAX_TICKS = 9
+SP_SAT_TICKS = 10  # consecutive saturated ticks that cut off (0 = check off)
+SP_SAT_MASK = 11  # SAT_* bits that count as saturation (integer valued)
+SP_CODE_MAX = 12  # highest valid DAC code
+SP_TRACK_ERR = 13  # |r_est - r_d| beyond this (m) ...
+SP_TRACK_TICKS = 14  # ... for this many consecutive ticks cuts off (0 = check off)
+SP_N = 16
+
+# state (int64[SS_N])
+SS_CAUSE = 0
+SS_TICK = 1
+SS_LAST_POSE_TICK = 2
+SS_DETAIL = 3  # cause-specific: NF_*, KILL_*, overload cause, driver error, SAT bits
+SS_SAT_RUN = 4  # current run of consecutive saturated ticks (kept counting when latched)
+SS_OUT_BAD = 5  # NF_* of the latest check_outputs (0 = last outputs were finite/in range)
+SS_SAT_FLAGS = 6  # masked SAT bits of the latest check_outputs
+SS_REARMS = 7  # successful re-arms (diagnostics)
+SS_TRACK_RUN = 8  # current run of ticks with the tracking error beyond the limit
+SS_N = 10
+
+# external inputs (int64[SI_N]), each word with one writer outside the tick
+SI_KILL = 0  # command side / signal handler: KILL_* (non-zero = kill)
+SI_N = 4
+
+
+def sat_mask(names: Iterable[str]) -> int:
+    """SAT bit mask for the config's ``actuator_sat_flags`` names (unknown name: error)."""
+    mask = 0
+    for n in names:
+        if n not in SAT_FLAG_BITS:
+            raise ValueError(f"safety.actuator_sat_flags: unknown flag {n!r}; "
+                             f"one of {sorted(SAT_FLAG_BITS)}")
+        mask |= SAT_FLAG_BITS[n]
+    return mask
+
+
+def safety_params(cfg: dict, dt: float, max_flight_s: float) -> np.ndarray:
+    """Pack ``[safety]`` (plus the flight's own maximum time) for compiled code."""
+    s = {**DEFAULTS, **cfg["safety"]}
+    p = np.zeros(SP_N)
+    p[SP_STALE_TICKS] = round(s["stale_pose_s"] / dt)
+    p[SP_BOX_LO:SP_BOX_LO + 3] = s["volume_min_m"]
+    p[SP_BOX_HI:SP_BOX_HI + 3] = s["volume_max_m"]
+    p[SP_TILT_COS] = np.cos(np.radians(s["tilt_max_deg"]))
+    p[SP_RATE_MAX] = s["rate_max_rad_s"]
+    p[SP_MAX_TICKS] = round(min(max_flight_s, s["max_flight_s"]) / dt)
+    if s["actuator_sat_s"] < 0:
+        raise ValueError("safety.actuator_sat_s must be >= 0 (0 = off)")
+    p[SP_SAT_TICKS] = round(s["actuator_sat_s"] / dt)
+    p[SP_SAT_MASK] = sat_mask(s["actuator_sat_flags"])
+    bits = int(cfg.get("dac", {}).get("resolution_bits", 16))
+    p[SP_CODE_MAX] = (1 << bits) - 1
+    p[SP_TRACK_ERR] = s["max_tracking_error_m"]
+    p[SP_TRACK_TICKS] = round(s["tracking_error_s"] / dt) if s["tracking_error_s"] > 0 else 0
+    return p
+
+
+def safety_state() -> np.ndarray:
+    """Fresh supervisor state: nothing latched, last pose at tick 0."""
+    s = np.zeros(SS_N, np.int64)
+    s[SS_TICK] = -1
+    return s
+
+
+def safety_inputs() -> np.ndarray:
+    """The external input words (kill); shared with the command side / signal handler."""
+    return np.zeros(SI_N, np.int64)
+
+
+@njit(cache=True)
+def _latch(ss: np.ndarray, cause: int, detail: int, k: int) -> bool:
+    """Latch ``cause`` at tick ``k`` unless a cause is already latched (first one wins)."""
+    if ss[SS_CAUSE] != CAUSE_NONE:
+        return False
+    ss[SS_CAUSE] = cause
+    ss[SS_TICK] = k
+    ss[SS_DETAIL] = detail
+    return True
+
+
+@njit(cache=True)
+def nonfinite_stage(est: np.ndarray, wrench: np.ndarray) -> int:
+    """NF_ESTIMATE / NF_WRENCH for the first non-finite value, 0 if all finite."""
+    for i in range(ES_N):
+        if not np.isfinite(est[i]):
+            return NF_ESTIMATE
+    for i in range(4):
+        if not np.isfinite(wrench[i]):
+            return NF_WRENCH
+    return 0
+
+
+@njit(cache=True)
+def check_conditions(sp: np.ndarray, ss: np.ndarray, k: int, k_start: int, est: np.ndarray,
+                     wrench: np.ndarray) -> int:
+    """The first estimate/wrench cut-off condition true at tick ``k`` (CAUSE_NONE if clear)."""
+    if nonfinite_stage(est, wrench) != 0:
+        return CAUSE_NONFINITE
+    if k - ss[SS_LAST_POSE_TICK] > sp[SP_STALE_TICKS]:
+        return CAUSE_STALE_POSE
+    for i in range(3):
+        v = est[ES_POS + i]
+        if v < sp[SP_BOX_LO + i] or v > sp[SP_BOX_HI + i]:
+            return CAUSE_GEOFENCE
+    if est[ES_R + 8] < sp[SP_TILT_COS]:
+        return CAUSE_TILT
+    for i in range(3):
+        if abs(est[ES_OMEGA + i]) > sp[SP_RATE_MAX]:
+            return CAUSE_RATE
+    if k - k_start >= sp[SP_MAX_TICKS]:
+        return CAUSE_MAX_TIME
+    return CAUSE_NONE
+
+
+@njit(cache=True)
+def supervise(sp: np.ndarray, ss: np.ndarray, k: int, k_start: int, est: np.ndarray,
+              wrench: np.ndarray) -> int:
+    """Latch the first cause; once latched (by any entry point) the wrench is zeroed."""
+    if ss[SS_CAUSE] == CAUSE_NONE:
+        cause = check_conditions(sp, ss, k, k_start, est, wrench)
+        if cause != CAUSE_NONE:
+            detail = nonfinite_stage(est, wrench) if cause == CAUSE_NONFINITE else 0
+            _latch(ss, cause, detail, k)
+    if ss[SS_CAUSE] != CAUSE_NONE:
+        for i in range(4):
+            wrench[i] = 0.0
+    return ss[SS_CAUSE]
+
+
+@njit(cache=True)
+def supervise_inputs(ss: np.ndarray, k: int, si: np.ndarray, ring: np.ndarray) -> int:
+    """Kill word and driver-error word, at the start of the tick; returns the latched cause.
+
+    Checked before anything else runs so a kill or a failed backend cuts off in the tick
+    it is first seen, even if the estimate or the controller would fail later in it.
+    """
+    if ss[SS_CAUSE] == CAUSE_NONE:
+        kill = si[SI_KILL]
+        if kill != KILL_NONE:
+            _latch(ss, CAUSE_KILL, kill, k)
+        else:
+            err = ring[H_DRIVER_ERROR]
+            if err != 0:
+                _latch(ss, CAUSE_DRIVER_ERROR, err, k)
+    return ss[SS_CAUSE]
+
+
+@njit(cache=True)
+def output_fault(sp: np.ndarray, flags: int, volts: np.ndarray, codes: np.ndarray) -> int:
+    """NF_* for the drive's outputs (0 when every volt is finite and every code in range)."""
+    for i in range(volts.shape[0]):
+        if not np.isfinite(volts[i]):
+            return NF_VOLTS
+    cmax = np.int64(sp[SP_CODE_MAX])
+    for i in range(codes.shape[0]):
+        if codes[i] < 0 or codes[i] > cmax:
+            return NF_CODES
+    if flags & SAT_NONFINITE:
+        return NF_DRIVE
+    return 0
+
+
+@njit(cache=True)
+def check_outputs(sp: np.ndarray, ss: np.ndarray, k: int, flags: int, volts: np.ndarray,
+                  codes: np.ndarray) -> int:
+    """Check drive synthesis' outputs before they are written; returns the latched cause.
+
+    Tracks the run of consecutive ticks whose ``flags`` hit ``SP_SAT_MASK`` (also while
+    latched, so ``rearm`` can tell whether the saturation persists) and latches
+    CAUSE_ACTUATOR when the run reaches ``SP_SAT_TICKS``. If this call returns non-zero
+    the kernel must write the safe codes instead of ``codes``.
+    """
+    bad = output_fault(sp, flags, volts, codes)
+    ss[SS_OUT_BAD] = bad
+    hit = flags & np.int64(sp[SP_SAT_MASK])
+    ss[SS_SAT_FLAGS] = hit
+    if hit != 0:
+        ss[SS_SAT_RUN] += 1
+    else:
+        ss[SS_SAT_RUN] = 0
+    if ss[SS_CAUSE] == CAUSE_NONE:
+        if bad != 0:
+            _latch(ss, CAUSE_NONFINITE, bad, k)
+        elif sp[SP_SAT_TICKS] > 0 and ss[SS_SAT_RUN] >= sp[SP_SAT_TICKS]:
+            _latch(ss, CAUSE_ACTUATOR, hit, k)
+    return ss[SS_CAUSE]
+
+
+@njit(cache=True)
+def check_tracking(sp: np.ndarray, ss: np.ndarray, k: int, est: np.ndarray,
+                   ref: np.ndarray) -> int:
+    """Latch CAUSE_TRACKING when the estimate stays too far from the reference.
+
+    The geofence cannot see a robot that sinks onto the floor inside the volume (lost
+    lift, a starved loop): what it can see is that the robot no longer follows its
+    reference. The error must persist ``SP_TRACK_TICKS`` so a single bad estimate or a
+    fast manoeuvre's lag does not trip it. Returns the latched cause.
+    """
+    if sp[SP_TRACK_TICKS] <= 0:
+        return ss[SS_CAUSE]
+    d2 = 0.0
+    for i in range(3):
+        e = est[ES_POS + i] - ref[0, i]
+        d2 += e * e
+    if d2 > sp[SP_TRACK_ERR] * sp[SP_TRACK_ERR]:
+        ss[SS_TRACK_RUN] += 1
+    else:
+        ss[SS_TRACK_RUN] = 0
+    if ss[SS_CAUSE] == CAUSE_NONE and ss[SS_TRACK_RUN] >= sp[SP_TRACK_TICKS]:
+        _latch(ss, CAUSE_TRACKING, 0, k)
+    return ss[SS_CAUSE]
+
+
+@njit(cache=True)
+def latch_external(ss: np.ndarray, cause: int, k: int, detail: int = 0) -> None:
+    """Latch a cause detected outside the checks (operator kill, overload, driver error)."""
+    _latch(ss, cause, detail, k)
+
+
+@njit(cache=True)
+def latch_overload(ss: np.ndarray, ov: np.ndarray, k: int) -> int:
+    """After ``overload_update`` returned CUTOFF for tick ``k``: latch CAUSE_OVERLOAD.
+
+    The detail is the executive's own cause (consecutive overruns or overrun rate).
+    Returns the latched cause (which may be an earlier one: first cause wins).
+    """
+    _latch(ss, CAUSE_OVERLOAD, ov[OV_CAUSE], k)
+    return ss[SS_CAUSE]
+
+
+def persisting(sp: np.ndarray, ss: np.ndarray, k: int, k_start: int, est: np.ndarray,
+               wrench: np.ndarray, si: np.ndarray | None = None,
+               ring: np.ndarray | None = None, ov: np.ndarray | None = None) -> list[str]:
+    """Every cut-off reason that holds now (empty list = re-arm allowed).
+
+    "Persists" for the latched-only causes:
+    - kill: the kill word is still non-zero (the operator must clear it first);
+    - driver-error: ``ring[H_DRIVER_ERROR]`` is still non-zero (the backend clears it
+      once it has recovered);
+    - overload: the executive's overload state still holds its CUTOFF (``OV_CAUSE``;
+      cleared only by ``overload_reset``, i.e. a deliberate executive re-arm);
+    - actuator-limit: the last ``check_outputs`` still saw a masked SAT bit;
+    - non-finite: the estimate/wrench now, or the last drive outputs, are non-finite.
+    A word needed to judge the latched cause but not passed (None) counts as persisting:
+    re-arm never guesses.
+    """
+    why: list[str] = []
+    c = check_conditions(sp, ss, k, k_start, est, wrench)
+    if c != CAUSE_NONE:
+        why.append(CAUSE_NAMES[c])
+    latched = int(ss[SS_CAUSE])
+    if si is not None:
+        if si[SI_KILL] != KILL_NONE:
+            why.append("kill")
+    elif latched == CAUSE_KILL:
+        why.append("kill (kill word not given)")
+    if ring is not None:
+        if ring[H_DRIVER_ERROR] != 0:
+            why.append("driver-error")
+    elif latched == CAUSE_DRIVER_ERROR:
+        why.append("driver-error (ring not given)")
+    if ov is not None:
+        if ov[OV_CAUSE] != 0:
+            why.append("overload")
+    elif latched == CAUSE_OVERLOAD:
+        why.append("overload (overload state not given)")
+    if ss[SS_OUT_BAD] != 0:
+        why.append(f"non-finite {NF_NAMES[int(ss[SS_OUT_BAD])]}")
+    if ss[SS_SAT_RUN] > 0:
+        why.append("actuator-limit")
+    if latched == CAUSE_TRACKING and ss[SS_TRACK_RUN] > 0:
+        why.append("tracking-error")
+    return why
+
+
+def rearm(sp: np.ndarray, ss: np.ndarray, k: int, k_start: int, est: np.ndarray,
+          wrench: np.ndarray, si: np.ndarray | None = None, ring: np.ndarray | None = None,
+          ov: np.ndarray | None = None) -> tuple[bool, str]:
+    """Clear the latch if no cut-off condition holds now; else refuse with the reasons.
+
+    Not compiled: re-arm is an operator command, never taken inside the tick. Call it
+    between ticks (the tick is the only other writer of ``ss``). After a successful
+    re-arm the DAC driver must be armed again (``write_safe`` disarmed the ring).
+    """
+    why = persisting(sp, ss, k, k_start, est, wrench, si, ring, ov)
+    if why:
+        return False, "refused: " + ", ".join(why) + " still true"
+    ss[SS_CAUSE] = CAUSE_NONE
+    ss[SS_TICK] = -1
+    ss[SS_DETAIL] = 0
+    ss[SS_SAT_RUN] = 0
+    ss[SS_REARMS] += 1
+    return True, "re-armed"
+
+
+def detail_name(cause: int, detail: int) -> str | None:
+    """Human-readable detail of a latched cause for the JSON ``cutoff`` object."""
+    if cause == CAUSE_KILL:
+        return KILL_NAMES[detail] if 0 <= detail < len(KILL_NAMES) else f"kill-{detail}"
+    if cause == CAUSE_NONFINITE:
+        return NF_NAMES[detail] if 0 <= detail < len(NF_NAMES) else None
+    if cause == CAUSE_ACTUATOR:
+        return ",".join(n for n, b in SAT_FLAG_BITS.items() if detail & b) or None
+    if cause == CAUSE_OVERLOAD:
+        from hil.core.overload import CAUSE_NAMES as OV_NAMES
+
+        return OV_NAMES.get(detail)
+    if cause == CAUSE_DRIVER_ERROR:
+        return f"code {detail}"
+    return None
+
+
+def cutoff_dict(ss: np.ndarray, dt: float) -> dict[str, Any] | None:
+    """The JSON ``cutoff`` object's runtime half (cause, tick, t_s, detail), or None."""
+    cause = int(ss[SS_CAUSE])
+    if cause == CAUSE_NONE:
+        return None
+    tick = int(ss[SS_TICK])
+    return {"cause": CAUSE_NAMES[cause], "tick": tick, "t_s": tick * dt,
+            "detail": detail_name(cause, int(ss[SS_DETAIL]))}
+
+
+def install_kill_signals(si: np.ndarray, signals: Iterable[int] = (signal.SIGINT,
+                                                                    signal.SIGTERM)
+                         ) -> Callable[[], None]:
+    """Make SIGINT/SIGTERM set the kill word (main thread only); returns a restorer.
+
+    The handler only stores one int64: it runs between bytecodes of the main thread, so
+    the compiled tick (in a nogil thread, or the next lockstep chunk) sees the word at
+    its next ``supervise_inputs`` and cuts off with the signal's KILL_* as detail. The
+    handler does not raise, so the loop keeps running the latched (safe) ticks and the
+    caller ends the flight and writes the log normally.
+    """
+    codes = {signal.SIGINT: KILL_SIGINT, signal.SIGTERM: KILL_SIGTERM}
+    old: dict[int, Any] = {}
+
+    def handler(signum: int, _frame: object) -> None:
+        if si[SI_KILL] == KILL_NONE:
+            si[SI_KILL] = codes.get(signum, KILL_OPERATOR)
+
+    for s in signals:
+        old[s] = signal.signal(s, handler)
+
+    def restore() -> None:
+        for s, h in old.items():
+            signal.signal(s, h)
+
+    return restore
