@@ -26,6 +26,7 @@ import time
 import numpy as np
 
 from drivers.dac import can_protocol as P
+from drivers.dac import drive_signal as DS
 from drivers.dac import ring
 from drivers.dac.can import CanDac, publish_setpoint
 from firmware_sim import actuation as X
@@ -43,7 +44,7 @@ CFG = {
     },
     "drive": {"update": "smooth"},
 }
-DP = D.DriveParams.from_config(CFG)
+DP = DS.DriveParams.from_config(CFG)
 N = DP.period_ticks
 G = 9.81
 _chan = itertools.count()

@@ -20,6 +20,7 @@ import time
 import numpy as np
 from numba import njit
 
+from drivers.dac import drive_signal as DS
 from drivers.dac.base import DacCapabilities
 from drivers.dac.loopback import LoopbackDac
 from drivers.dac.ring import dac_write
@@ -58,7 +59,7 @@ def _world_loop(ap, ast, xp, xs, codes, vo, wr, rec, n):
 
 def _setup(update="wingbeat"):
     cfg = dict(CFG, drive={"update": update})
-    dp = D.DriveParams.from_config(cfg)
+    dp = DS.DriveParams.from_config(cfg)
     p, s = dp.to_array(), D.init_drive_state()
     drv = LoopbackDac(DacCapabilities(channels=3)).configure().arm()
     return dp, p, s, drv
@@ -99,7 +100,7 @@ def bench_runtime(n: int, repeats: int = 5) -> dict[str, float]:
 
 
 def bench_world(n: int) -> float:
-    dp = D.DriveParams.from_config(CFG)
+    dp = DS.DriveParams.from_config(CFG)
     ap = A.amplifier_params(dp.dt)
     xp = X.actuation_params((dp.c_T, dp.c_r, dp.c_p, dp.c_y), dp.mass_kg, dp.period_ticks, 250.0)
     ast, xs = A.init_amplifier_state(), X.init_actuation_state(xp)

@@ -98,7 +98,7 @@ def actuation_params(
 
 def actuation_params_from_config(cfg: dict[str, Any], seed: int | None = None) -> np.ndarray:
     """From a full config: nominal map of ``DriveParams``, factors per ``robot.unknowns_from``."""
-    from hil.runtime.drive import DriveParams
+    from drivers.dac.drive_signal import DriveParams
 
     d = DriveParams.from_config(cfg)
     a = dict(DEFAULTS)

@@ -63,7 +63,7 @@ def amplifier_params(
 
 def amplifier_params_from_config(cfg: dict[str, Any]) -> np.ndarray:
     """From a full config dict (``sim.dt_s``, ``[amplifier]``, ``[dac]``)."""
-    from hil.runtime.drive import section
+    from drivers.dac.drive_signal import section
 
     a, q = section(cfg, "amplifier"), section(cfg, "dac")
     return amplifier_params(

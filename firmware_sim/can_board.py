@@ -47,10 +47,10 @@ from numba import njit
 
 from drivers.dac import can_protocol as P
 from drivers.dac import ring
+from drivers.dac.drive_signal import DriveParams
 from drivers.dac.loopback import LoopbackEndpoint
 from hil.core.clock import monotonic_ns
 from hil.core.pacing import wait_until
-from hil.runtime.drive import DriveParams
 
 # ---- board parameters (float64) -------------------------------------------------------
 BP_NPER = 0

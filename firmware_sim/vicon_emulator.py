@@ -93,7 +93,7 @@ N_INFO = 4
 # ---- random streams ---------------------------------------------------------------------
 R_NOISE, R_LOSS, R_DUP, R_REORDER, R_JITTER, R_OCCL, R_BIAS = range(7)
 N_STREAMS = 7
-_EPS_T = 1e-9  # a tick at exactly t_k counts as reaching it despite rounding
+EPS_T = 1e-9  # a tick at exactly t_k counts as reaching it despite rounding
 
 MOTION_HOVER = 0
 MOTION_CIRCLE = 1
@@ -373,7 +373,7 @@ def capture(
     """
     k = st.ints[I_NEXT_K]
     t_k = frame_time(st, k)
-    if now_s + _EPS_T < t_k:
+    if now_s + EPS_T < t_k:
         return 0
     k_due = np.int64(np.floor((now_s - st.params[P_T0_S]) * st.params[P_RATE_HZ] + 1e-6))
     if k_due > k:
@@ -436,7 +436,7 @@ def release(st: EmulatorState, now_s: float, out_buf: np.ndarray) -> int:
     """
     best = -1
     for i in range(st.slot_len.shape[0]):
-        if st.slot_len[i] > 0 and st.slot_release[i] <= now_s + _EPS_T:
+        if st.slot_len[i] > 0 and st.slot_release[i] <= now_s + EPS_T:
             if best < 0 or st.slot_release[i] < st.slot_release[best] or (
                 st.slot_release[i] == st.slot_release[best]
                 and st.slot_seq[i] < st.slot_seq[best]

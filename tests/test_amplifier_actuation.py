@@ -25,6 +25,7 @@ import math
 import numpy as np
 import pytest
 
+from drivers.dac import drive_signal as DS
 from drivers.dac.base import DacCapabilities
 from drivers.dac.loopback import LoopbackDac
 from firmware_sim import actuation as X
@@ -42,7 +43,7 @@ CFG = {
     },
 }
 G = 9.81
-DP = D.DriveParams.from_config(CFG)
+DP = DS.DriveParams.from_config(CFG)
 N = DP.period_ticks
 COEFFS = (DP.c_T, DP.c_r, DP.c_p, DP.c_y)
 LSB = 3.0 / 65535 * 100.0  # volts at the amplifier output
@@ -56,10 +57,10 @@ def world(bandwidth_hz=3000.0, factors=(1.0, 1.0, 1.0, 1.0), **amp):
 
 def armed_drive(update="wingbeat"):
     cfg = dict(CFG, drive={"update": update})
-    p = D.DriveParams.from_config(cfg).to_array()
+    p = DS.DriveParams.from_config(cfg).to_array()
     s = D.init_drive_state()
-    s[D.S_BIAS] = s[D.S_V_BIAS] = p[D.P_VB]
-    s[D.S_V_LEFT] = s[D.S_V_RIGHT] = 0.5 * p[D.P_VB]
+    s[D.S_BIAS] = s[D.S_V_BIAS] = p[DS.P_VB]
+    s[D.S_V_LEFT] = s[D.S_V_RIGHT] = 0.5 * p[DS.P_VB]
     return p, s
 
 
@@ -166,7 +167,7 @@ def test_per_robot_factors_are_seeded_and_a_few_percent():
 
 def test_bias_off_means_no_wrench():
     w = np.array([G, 0.5e-6, 0.5e-6, 0.1e-6])
-    p, s = D.DriveParams.from_config(CFG).to_array(), D.init_drive_state()
+    p, s = DS.DriveParams.from_config(CFG).to_array(), D.init_drive_state()
     out, recs, _ = chain(p, s, lambda j: w, 5 * N, world(), armed=0)  # never armed
     assert np.all(out == 0.0)
     # armed, then disarmed: zero once the bias has ramped down and the window has passed

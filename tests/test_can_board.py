@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 
 from drivers.dac import can_protocol as P
+from drivers.dac import drive_signal as DS
 from drivers.dac import ring
 from firmware_sim.can_board import CanBoard
 from hil.runtime import drive as D
@@ -24,7 +25,7 @@ CFG = {
         "unknowns_from": "seed",
     },
 }
-DP = D.DriveParams.from_config(CFG)
+DP = DS.DriveParams.from_config(CFG)
 DB = P.load_dbc()
 HOVER_RAW = (3500, -333, 150, 125, 200)  # 70 V, -0.0999, 3 V, 0.05, 250 V
 _chan = itertools.count()
@@ -219,7 +220,7 @@ def test_waveform_bit_identical_to_drive_synthesis(rig):
     board.step(10)  # interpolation done (one setpoint period)
     vals = P.setpoint_values(HOVER_RAW)
     p = DP.to_array()
-    p[D.P_SMOOTH] = 1e-300  # freeze the drive's active parameters at vals
+    p[DS.P_SMOOTH] = 1e-300  # freeze the drive's active parameters at vals
     s = D.init_drive_state()
     s[[D.S_VAMP, D.S_UR, D.S_UP, D.S_UY]] = vals[:4]
     s[D.S_BIAS] = DP.bias_V

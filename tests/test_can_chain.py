@@ -24,6 +24,7 @@ import math
 import numpy as np
 
 from drivers.dac import can_protocol as P
+from drivers.dac import drive_signal as DS
 from drivers.dac import ring
 from drivers.dac.can import CanDac, publish_setpoint
 from firmware_sim import actuation as X
@@ -42,7 +43,7 @@ CFG = {
     },
     "drive": {"update": "smooth"},  # the default config's update rule
 }
-DP = D.DriveParams.from_config(CFG)
+DP = DS.DriveParams.from_config(CFG)
 N = DP.period_ticks
 G = 9.81
 HOVER = np.array([G + 0.34, -0.26e-6, 0.15e-6, 0.08e-6])  # trims against the robot's offsets

@@ -11,6 +11,7 @@ import pytest
 from numba import njit
 
 from drivers.dac import can_protocol as P
+from drivers.dac import drive_signal as DS
 from drivers.dac import registry, ring
 from drivers.dac.base import DacCapabilities, LifecycleState
 from drivers.dac.can import CAN_ERR_BUSOFF, CanDac, driver_failed, publish_setpoint
@@ -43,7 +44,7 @@ CFG = {
         "max_flight_s": 60.0,
     },
 }
-DP = D.DriveParams.from_config(CFG)
+DP = DS.DriveParams.from_config(CFG)
 HOVER = np.array([9.81, -0.2e-6, 0.15e-6, -0.05e-6])
 _chan = itertools.count()
 

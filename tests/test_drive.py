@@ -9,6 +9,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from drivers.dac import drive_signal as DS
 from hil.runtime import drive as D
 
 CFG = {
@@ -26,15 +27,15 @@ G = 9.81
 def make(update: str = "wingbeat", **drive):
     cfg = dict(CFG)
     cfg["drive"] = {"update": update, **drive}
-    dp = D.DriveParams.from_config(cfg)
+    dp = DS.DriveParams.from_config(cfg)
     return dp, dp.to_array()
 
 
 def armed_state(p: np.ndarray) -> np.ndarray:
     s = D.init_drive_state()
-    s[D.S_BIAS] = p[D.P_VB]  # already at full bias, flapping at zero amplitude
-    s[D.S_V_BIAS] = p[D.P_VB]
-    s[D.S_V_LEFT] = s[D.S_V_RIGHT] = 0.5 * p[D.P_VB]
+    s[D.S_BIAS] = p[DS.P_VB]  # already at full bias, flapping at zero amplitude
+    s[D.S_V_BIAS] = p[DS.P_VB]
+    s[D.S_V_LEFT] = s[D.S_V_RIGHT] = 0.5 * p[DS.P_VB]
     return s
 
 
@@ -78,9 +79,9 @@ def test_waveform_matches_the_formula_at_hover():
     va, ur, up, uy = s[D.S_VAMP], s[D.S_UR], s[D.S_UP], s[D.S_UY]
     vl = 125 + up + va * (1 + ur) * (np.sin(phi) + uy * np.sin(2 * phi))
     vr = 125 + up + va * (1 - ur) * (np.sin(phi) - uy * np.sin(2 * phi))
-    np.testing.assert_allclose(out[:, D.CH_LEFT], vl, atol=1e-9)
-    np.testing.assert_allclose(out[:, D.CH_RIGHT], vr, atol=1e-9)
-    np.testing.assert_allclose(out[:, D.CH_BIAS], 250.0)
+    np.testing.assert_allclose(out[:, DS.CH_LEFT], vl, atol=1e-9)
+    np.testing.assert_allclose(out[:, DS.CH_RIGHT], vr, atol=1e-9)
+    np.testing.assert_allclose(out[:, DS.CH_BIAS], 250.0)
 
 
 def test_phase_comes_from_the_integer_tick_count():
@@ -98,7 +99,7 @@ def test_input_clamps_and_flags():
     v, c = np.zeros(3), np.zeros(3, np.int64)
     s = armed_state(p)
     f = D.drive_tick(p, s, np.array([100.0, 0, 0, 0]), 0, 1, v, c)
-    assert f & D.SAT_THRUST_HI and s[D.S_VAMP] == pytest.approx(p[D.P_VAMP_MAX])
+    assert f & D.SAT_THRUST_HI and s[D.S_VAMP] == pytest.approx(p[DS.P_VAMP_MAX])
     f = D.drive_tick(p, s, np.array([-3.0, 0, 0, 0]), 83, 1, v, c)
     assert f & D.SAT_THRUST_LO and s[D.S_VAMP] == 0.0
     f = D.drive_tick(p, s, np.array([G, 5e-6, -5e-6, 1e-6]), 166, 1, v, c)
@@ -131,12 +132,12 @@ def test_rails_slew_and_dac_range_hold_for_any_command_sequence(cmds, k0):
     s = armed_state(p)
     seq = [np.array(c) for c in cmds]
     out, cod, flags = run(p, s, lambda j: seq[(j // 40) % 4], k0, 400)
-    vb = p[D.P_VB]
+    vb = p[DS.P_VB]
     assert np.all(out >= 0.0) and np.all(out[:, 1:] <= vb + 1e-12)
     d = np.abs(np.diff(out[:, 1:], axis=0))
-    assert d.max() <= p[D.P_SLEW_TICK] + 1e-9
-    lsb = (p[D.P_DAC_HI] - p[D.P_DAC_LO]) / p[D.P_CODE_MAX] * p[D.P_GAIN]
-    assert np.all(cod >= 0) and np.all(cod <= p[D.P_CODE_MAX])
+    assert d.max() <= p[DS.P_SLEW_TICK] + 1e-9
+    lsb = (p[DS.P_DAC_HI] - p[DS.P_DAC_LO]) / p[DS.P_CODE_MAX] * p[DS.P_GAIN]
+    assert np.all(cod >= 0) and np.all(cod <= p[DS.P_CODE_MAX])
     np.testing.assert_allclose(cod * lsb, out, atol=0.5 * lsb + 1e-9)
 
 
@@ -169,7 +170,7 @@ def test_no_parameter_change_inside_a_wingbeat(k_step):
     assert np.abs(stp[83:] - ref[83:]).max() > 1.0  # the new command did arrive
     # at the boundary the sinusoids are zero: the amplitude change makes no step; the
     # only jump there is the pitch offset change, bounded by the slew limit
-    assert abs(stp[83, 1] - stp[82, 1]) <= p[D.P_SLEW_TICK] + 1e-9
+    assert abs(stp[83, 1] - stp[82, 1]) <= p[DS.P_SLEW_TICK] + 1e-9
 
 
 def test_smooth_mode_changes_parameters_continuously():
@@ -180,7 +181,7 @@ def test_smooth_mode_changes_parameters_continuously():
     w1 = np.array([14.0, 0, 0, 0])
     for k in range(200):
         D.drive_tick(p, s, w0, k, 1, volts, codes)
-    a = p[D.P_SMOOTH]
+    a = p[DS.P_SMOOTH]
     v_prev = v_start = s[D.S_VAMP]
     target = math.sqrt(14.0 / dp.c_T)
     steps = []
@@ -199,7 +200,7 @@ def test_bias_ramps_up_on_arm_and_down_on_disarm():
     w = np.array([G, 0.4e-6, 0.4e-6, 0.1e-6])
     n_up = round(dp.bias_ramp_up_s / dp.dt)
     out, cod, flags = run(p, s, w, 0, n_up + 100)
-    bias = out[:, D.CH_BIAS]
+    bias = out[:, DS.CH_BIAS]
     np.testing.assert_allclose(bias[:n_up], 250.0 * np.arange(1, n_up + 1) / n_up, atol=1e-6)
     assert np.all(bias[n_up:] == 250.0)
     assert np.all(flags[: n_up - 1] & D.SAT_BIAS) and not np.any(flags[n_up:] & D.SAT_BIAS)
@@ -207,7 +208,7 @@ def test_bias_ramps_up_on_arm_and_down_on_disarm():
     # disarm (or cut-off): down at the configured rate, then everything at 0 V, code 0
     n_dn = round(dp.bias_ramp_down_s / dp.dt)
     out, cod, flags = run(p, s, w, n_up + 100, n_dn + 50, armed=0)
-    bias = out[:, D.CH_BIAS]
+    bias = out[:, DS.CH_BIAS]
     np.testing.assert_allclose(bias[:n_dn], 250.0 * (1 - np.arange(1, n_dn + 1) / n_dn), atol=1e-6)
     assert np.all(out[:, 1:] <= bias[:, None] + 1e-9)
     assert np.all(out[n_dn:] == 0.0) and np.all(cod[n_dn:] == 0)
@@ -219,19 +220,19 @@ def test_dac_codes_through_the_gain():
     s = armed_state(p)
     volts, codes = np.zeros(3), np.zeros(3, np.int64)
     D.drive_tick(p, s, np.array([0.0, 0, 0, 0]), 0, 1, volts, codes)
-    assert codes[D.CH_BIAS] == math.floor(2.5 / 3.0 * 65535 + 0.5)  # 250 V -> 2.5 V
-    assert codes[D.CH_LEFT] == codes[D.CH_RIGHT] == math.floor(1.25 / 3.0 * 65535 + 0.5)
+    assert codes[DS.CH_BIAS] == math.floor(2.5 / 3.0 * 65535 + 0.5)  # 250 V -> 2.5 V
+    assert codes[DS.CH_LEFT] == codes[DS.CH_RIGHT] == math.floor(1.25 / 3.0 * 65535 + 0.5)
     _, p12 = make()
-    p12[D.P_CODE_MAX] = 4095.0  # a 12-bit board
+    p12[DS.P_CODE_MAX] = 4095.0  # a 12-bit board
     D.drive_tick(p12, armed_state(p12), np.zeros(4), 0, 1, volts, codes)
-    assert codes[D.CH_BIAS] == math.floor(2.5 / 3.0 * 4095 + 0.5)
+    assert codes[DS.CH_BIAS] == math.floor(2.5 / 3.0 * 4095 + 0.5)
 
 
 def test_config_rejects_a_bias_the_dac_cannot_reach():
     cfg = dict(CFG)
     cfg["drive"] = {"bias_V": 350.0, "hover_amp_V": 100.0}
     with pytest.raises(ValueError, match="bias"):
-        D.DriveParams.from_config(cfg)
+        DS.DriveParams.from_config(cfg)
 
 
 def test_drive_refuses_a_dac_it_was_not_built_for():

@@ -10,15 +10,20 @@ import pytest
 
 from drivers.dac import ring as R
 from drivers.dac.base import DacCapabilities
+from drivers.dac.drive_signal import DriveParams
 from drivers.mocap import vicon_wire as V
 from firmware_sim import faults as F
+from firmware_sim import safe_monitor as MON
 from firmware_sim.amplifier import amp_step, amplifier_params_from_config, init_amplifier_state
 from firmware_sim.plant import PP_J, PP_MASS, PX_N, PX_OMEGA, PX_VEL
+from hil.core import faultspec as FS
 from hil.core import overload as OV
 from hil.core.config import load_config
 from hil.core.rng import new_stream
+from hil.rig import fault_expectations as FX
+from hil.runtime import fault_hooks as FH
 from hil.runtime import safety as S
-from hil.runtime.drive import S_BIAS, DriveParams, drive_tick, init_drive_state
+from hil.runtime.drive import S_BIAS, drive_tick, init_drive_state
 from hil.runtime.estimator import ES_N, ES_POS, ES_R
 
 CFG = load_config()
@@ -27,37 +32,37 @@ DT = CFG["sim"]["dt_s"]
 
 # ---- parsing -------------------------------------------------------------------------
 def test_parse_every_fault_name_with_defaults():
-    specs = [f"{n}@{0.5 + 0.1 * i}" for i, n in enumerate(F.FAULT_NAMES)]
-    s = F.parse_injections(specs, DT)
-    for i, n in enumerate(F.FAULT_NAMES):
-        assert s[F.FS_ONSET + F.FAULT_KIND[n]] == round((0.5 + 0.1 * i) / DT)
-    assert [n for n, _ in F.injected(s)] == list(F.FAULT_NAMES)
-    assert list(s[F.FS_TELEPORT:F.FS_TELEPORT + 3]) == F.DEFAULTS["teleport_offset_m"]
-    assert s[F.FS_DUR + F.F_STALL] == round(F.DEFAULTS["stall_s"] / DT)
-    assert s[F.FS_FLOOD_RATE] == pytest.approx(F.DEFAULTS["flood_rate_hz"] * DT)
-    assert s[F.FS_DUR + F.F_FLYAWAY] == -1  # until the end
-    assert F.signal_onsets(s) == [(round(1.3 / DT), S.KILL_SIGTERM),
+    specs = [f"{n}@{0.5 + 0.1 * i}" for i, n in enumerate(FS.FAULT_NAMES)]
+    s = FS.parse_injections(specs, DT)
+    for i, n in enumerate(FS.FAULT_NAMES):
+        assert s[FS.FS_ONSET + FS.FAULT_KIND[n]] == round((0.5 + 0.1 * i) / DT)
+    assert [n for n, _ in FS.injected(s)] == list(FS.FAULT_NAMES)
+    assert list(s[FS.FS_TELEPORT:FS.FS_TELEPORT + 3]) == FS.DEFAULTS["teleport_offset_m"]
+    assert s[FS.FS_DUR + FS.F_STALL] == round(FS.DEFAULTS["stall_s"] / DT)
+    assert s[FS.FS_FLOOD_RATE] == pytest.approx(FS.DEFAULTS["flood_rate_hz"] * DT)
+    assert s[FS.FS_DUR + FS.F_FLYAWAY] == -1  # until the end
+    assert FH.signal_onsets(s) == [(round(1.3 / DT), S.KILL_SIGTERM),
                                   (round(1.4 / DT), S.KILL_SIGINT)]
 
 
 def test_parse_parameters_override():
-    s = F.parse_injections([
+    s = FS.parse_injections([
         "teleport@1:offset=0,0.25,-0.1", "flyaway@2:force=0,-1e-3,0:dur=0.3",
         "tilt@3:torque=0,2e-6,0", "stall@4:ticks=37", "flood@0:rate=1e5:dur=0.01",
         "malformed@0.2:rate=2500", " Driver-Error@5:code=-7 "], DT)
-    assert list(s[F.FS_TELEPORT:F.FS_TELEPORT + 3]) == [0.0, 0.25, -0.1]
-    assert list(s[F.FS_PUSH:F.FS_PUSH + 3]) == [0.0, -1e-3, 0.0]
-    assert s[F.FS_DUR + F.F_FLYAWAY] == 3000
-    assert s[F.FS_TORQUE + 1] == 2e-6
-    assert s[F.FS_DUR + F.F_STALL] == 37
-    assert s[F.FS_FLOOD_RATE] == pytest.approx(10.0) and s[F.FS_DUR + F.F_FLOOD] == 100
-    assert s[F.FS_MALFORMED_RATE] == pytest.approx(0.25)
-    assert s[F.FS_DRIVER_CODE] == -7 and s[F.FS_ONSET + F.F_DRIVER_ERROR] == 50000
-    s2 = F.parse_injections(["stall@4:dur=0.002"], DT)
-    assert s2[F.FS_DUR + F.F_STALL] == 20
-    s3 = F.parse_injections([], DT, {"stall_s": 0.001, "teleport_offset_m": [0, 0, 1]})
-    assert s3[F.FS_DUR + F.F_STALL] == 10 and s3[F.FS_TELEPORT + 2] == 1.0
-    assert F.injected(s3) == []
+    assert list(s[FS.FS_TELEPORT:FS.FS_TELEPORT + 3]) == [0.0, 0.25, -0.1]
+    assert list(s[FS.FS_PUSH:FS.FS_PUSH + 3]) == [0.0, -1e-3, 0.0]
+    assert s[FS.FS_DUR + FS.F_FLYAWAY] == 3000
+    assert s[FS.FS_TORQUE + 1] == 2e-6
+    assert s[FS.FS_DUR + FS.F_STALL] == 37
+    assert s[FS.FS_FLOOD_RATE] == pytest.approx(10.0) and s[FS.FS_DUR + FS.F_FLOOD] == 100
+    assert s[FS.FS_MALFORMED_RATE] == pytest.approx(0.25)
+    assert s[FS.FS_DRIVER_CODE] == -7 and s[FS.FS_ONSET + FS.F_DRIVER_ERROR] == 50000
+    s2 = FS.parse_injections(["stall@4:dur=0.002"], DT)
+    assert s2[FS.FS_DUR + FS.F_STALL] == 20
+    s3 = FS.parse_injections([], DT, {"stall_s": 0.001, "teleport_offset_m": [0, 0, 1]})
+    assert s3[FS.FS_DUR + FS.F_STALL] == 10 and s3[FS.FS_TELEPORT + 2] == 1.0
+    assert FS.injected(s3) == []
 
 
 @pytest.mark.parametrize("spec,msg", [
@@ -79,37 +84,37 @@ def test_parse_parameters_override():
     ("driver-error@1:code=0", "code must be a non-zero integer"),
 ])
 def test_bad_specs_give_one_line_errors(spec, msg):
-    with pytest.raises(F.FaultSpecError) as e:
-        F.parse_injections([spec], DT)
+    with pytest.raises(FS.FaultSpecError) as e:
+        FS.parse_injections([spec], DT)
     text = str(e.value)
     assert msg in text and "\n" not in text and repr(spec) in text
 
 
 def test_duplicate_fault_rejected():
-    with pytest.raises(F.FaultSpecError, match="nan already injected"):
-        F.parse_injections(["nan@1", "nan@2"], DT)
+    with pytest.raises(FS.FaultSpecError, match="nan already injected"):
+        FS.parse_injections(["nan@1", "nan@2"], DT)
 
 
 # ---- compiled helpers ------------------------------------------------------------------
 def test_fault_active_window():
-    s = F.parse_injections(["flyaway@0.01:dur=0.001", "nan@0.02"], DT)
-    assert not F.fault_active(s, F.F_FLYAWAY, 99)
-    assert F.fault_active(s, F.F_FLYAWAY, 100) and F.fault_active(s, F.F_FLYAWAY, 109)
-    assert not F.fault_active(s, F.F_FLYAWAY, 110)
-    assert F.fault_active(s, F.F_NAN, 10**9) and not F.fault_active(s, F.F_NAN, 199)
-    assert not F.fault_active(s, F.F_TILT, 10**6)
+    s = FS.parse_injections(["flyaway@0.01:dur=0.001", "nan@0.02"], DT)
+    assert not FS.fault_active(s, FS.F_FLYAWAY, 99)
+    assert FS.fault_active(s, FS.F_FLYAWAY, 100) and FS.fault_active(s, FS.F_FLYAWAY, 109)
+    assert not FS.fault_active(s, FS.F_FLYAWAY, 110)
+    assert FS.fault_active(s, FS.F_NAN, 10**9) and not FS.fault_active(s, FS.F_NAN, 199)
+    assert not FS.fault_active(s, FS.F_TILT, 10**6)
 
 
 def test_camera_and_runtime_liveness():
-    s = F.parse_injections(["stale-pose@0.01", "sigkill@0.02"], DT)
+    s = FS.parse_injections(["stale-pose@0.01", "sigkill@0.02"], DT)
     assert F.camera_running(s, 99) and not F.camera_running(s, 100)
-    assert F.runtime_alive(s, 199) and not F.runtime_alive(s, 200)
-    e = F.new_schedule(DT)
-    assert F.camera_running(e, 10**7) and F.runtime_alive(e, 10**7)
+    assert FH.runtime_alive(s, 199) and not FH.runtime_alive(s, 200)
+    e = FS.new_schedule(DT)
+    assert F.camera_running(e, 10**7) and FH.runtime_alive(e, 10**7)
 
 
 def test_apply_pose_faults():
-    s = F.parse_injections(["teleport@0.01:offset=0.1,0.2,0.3", "nan@0.02"], DT)
+    s = FS.parse_injections(["teleport@0.01:offset=0.1,0.2,0.3", "nan@0.02"], DT)
     pos = np.array([[0.01, 0.02, 0.1]])
     rot = np.eye(3).reshape(1, 3, 3).copy()
     F.apply_pose_faults(s, 99, pos, rot)
@@ -121,7 +126,7 @@ def test_apply_pose_faults():
 
 
 def test_apply_plant_faults_and_disturbance():
-    s = F.parse_injections(["flyaway@0.01:force=1e-3,0,0", "tilt@0.02:torque=0,2e-6,0"], DT)
+    s = FS.parse_injections(["flyaway@0.01:force=1e-3,0,0", "tilt@0.02:torque=0,2e-6,0"], DT)
     f, t = np.ones(3), np.ones(3)
     assert not F.apply_plant_faults(s, 50, f, t) and not f.any() and not t.any()
     assert F.apply_plant_faults(s, 150, f, t)
@@ -138,8 +143,8 @@ def test_apply_plant_faults_and_disturbance():
 
 
 def test_stall_feeds_the_overload_policy():
-    s = F.parse_injections(["stall@0.1"], DT)  # default 150 ticks
-    assert F.stall_at(s, 999) == 0 and F.stall_at(s, 1000) == 150
+    s = FS.parse_injections(["stall@0.1"], DT)  # default 150 ticks
+    assert FH.stall_at(s, 999) == 0 and FH.stall_at(s, 1000) == 150
     period = round(DT * 1e9)
 
     def ov_new():
@@ -147,20 +152,20 @@ def test_stall_feeds_the_overload_policy():
 
     ov = ov_new()
     for k in range(1000):
-        assert F.overload_on_time(ov, k, period) == OV.CONTINUE
-    assert F.stall_overload(ov, 1000, 150, period) == OV.CUTOFF
+        assert FH.overload_on_time(ov, k, period) == OV.CONTINUE
+    assert FH.stall_overload(ov, 1000, 150, period) == OV.CUTOFF
     ss = S.safety_state()
     assert S.latch_overload(ss, ov, 1000 + 150) == S.CAUSE_OVERLOAD
     assert ss[S.SS_DETAIL] == OV.CAUSE_HOLD  # 15 ms > the 4 ms hold limit
     # a stall the rule tolerates (2 ms: a short hold, a small waveform error) is counted
     ov = ov_new()
-    F.overload_on_time(ov, 0, period)
-    assert F.stall_overload(ov, 1, 20, period) == OV.SKIP
+    FH.overload_on_time(ov, 0, period)
+    assert FH.stall_overload(ov, 1, 20, period) == OV.SKIP
     assert ov[OV.OV_ADVANCE] == 21 and ov[OV.OV_SKIPPED] == 20
 
 
 def test_driver_fault_sets_ring_word_and_cuts_off():
-    s = F.parse_injections(["driver-error@0.01:code=5"], DT)
+    s = FS.parse_injections(["driver-error@0.01:code=5"], DT)
     ring = R.new_ring(3, 8, [0, 0, 0])
     ss, si = S.safety_state(), S.safety_inputs()
     assert not F.apply_driver_fault(s, 99, ring) and ring[S.H_DRIVER_ERROR] == 0
@@ -168,11 +173,11 @@ def test_driver_fault_sets_ring_word_and_cuts_off():
     assert F.apply_driver_fault(s, 100, ring) and ring[S.H_DRIVER_ERROR] == 5
     assert S.supervise_inputs(ss, 100, si, ring) == S.CAUSE_DRIVER_ERROR
     assert ss[S.SS_TICK] == 100
-    assert F.detect_ticks(100, int(ss[S.SS_TICK])) == 0
+    assert FX.detect_ticks(100, int(ss[S.SS_TICK])) == 0
 
 
 def test_rate_counts_are_exact():
-    s = F.parse_injections(["flood@0.01:rate=23000:dur=0.1", "malformed@0:rate=3333"], DT)
+    s = FS.parse_injections(["flood@0.01:rate=23000:dur=0.1", "malformed@0:rate=3333"], DT)
     fl = [F.flood_count(s, k) for k in range(0, 1200)]
     assert sum(fl[:100]) == 0 and sum(fl[1100:]) == 0
     assert sum(fl) == pytest.approx(2.3 * 1000, abs=1) and max(fl) == 3
@@ -210,7 +215,7 @@ def test_each_malformation_class_is_rejected_with_its_counter(cls, seed):
 
 
 def test_malformed_storm_then_good_frame_still_accepted():
-    s = F.parse_injections(["malformed@0"], DT)
+    s = FS.parse_injections(["malformed@0"], DT)
     want, st, cnt, out = receiver()
     rng = new_stream(9, 1)
     buf = np.zeros(512, np.uint8)
@@ -227,11 +232,11 @@ def test_malformed_storm_then_good_frame_still_accepted():
                           np.array([[0.01, 0.0, 0.1, 0.0, 0.0, 0.0]]), np.ones(1, np.bool_), 0)
     assert V.parse_datagram(good, n, True, want, st, 10.0, cnt, out) == V.ACCEPTED
     assert out[0] == pytest.approx(0.01)
-    assert F.malformed_datagram(F.new_schedule(DT), 0, rng, 5000, buf) == 0
+    assert F.malformed_datagram(FS.new_schedule(DT), 0, rng, 5000, buf) == 0
 
 
 def test_flood_rejected_by_source_and_well_formed_otherwise():
-    s = F.parse_injections(["flood@0"], DT)
+    s = FS.parse_injections(["flood@0"], DT)
     want, st, cnt, out = receiver()
     rng = new_stream(3, 2)
     buf = np.zeros(512, np.uint8)
@@ -242,7 +247,7 @@ def test_flood_rejected_by_source_and_well_formed_otherwise():
     assert cnt[V.REJ_SOURCE] == 100 and np.array_equal(st, before)
     # the same bytes from the allowed source would be taken: the source check is what saves us
     assert V.parse_datagram(buf, n, True, want, st, 10.0, cnt, out) == V.ACCEPTED
-    assert F.flood_datagram(F.new_schedule(DT), 0, rng, want, 5000, buf) == 0
+    assert F.flood_datagram(FS.new_schedule(DT), 0, rng, want, 5000, buf) == 0
 
 
 def test_nan_pose_through_the_wire_is_rejected():
@@ -256,20 +261,20 @@ def test_nan_pose_through_the_wire_is_rejected():
 
 # ---- world-side outputs-safe verification ----------------------------------------------
 def test_safe_monitor():
-    m = F.safe_monitor_new()
+    m = MON.safe_monitor_new()
     for k, v in enumerate([5.0, 5.0, 3.0, 0.5, 0.0, 0.0]):
-        F.safe_monitor_update(m, k, 1, np.array([v, 0.0, -v]), 1.0)
-    r = F.outputs_safe(m, 3, 1.0)
+        MON.safe_monitor_update(m, k, 1, np.array([v, 0.0, -v]), 1.0)
+    r = MON.outputs_safe(m, 3, 1.0)
     assert r == {"outputs_safe": True, "safe_after_ticks": 2, "max_after_safe": 0.0,
                  "observed_ticks": 5}
-    assert not F.outputs_safe(m, 1, 1.0)["outputs_safe"]  # too slow for a 1-tick budget
-    F.safe_monitor_update(m, 6, 1, np.array([0.0, 2.0, 0.0]), 1.0)  # re-driven
-    assert not F.outputs_safe(m, 3, 1.0)["outputs_safe"]
-    m = F.safe_monitor_new()
-    F.safe_monitor_update(m, 0, -1, np.array([9.0]), 1.0)  # no reference yet: ignored
-    F.safe_monitor_update(m, 1, 1, np.array([np.nan]), 1.0)
-    assert m[F.MON_MAX_AFTER_REF] == np.inf and m[F.MON_SAFE_TICK] == -1
-    assert not F.outputs_safe(m, 10, 1.0)["outputs_safe"]
+    assert not MON.outputs_safe(m, 1, 1.0)["outputs_safe"]  # too slow for a 1-tick budget
+    MON.safe_monitor_update(m, 6, 1, np.array([0.0, 2.0, 0.0]), 1.0)  # re-driven
+    assert not MON.outputs_safe(m, 3, 1.0)["outputs_safe"]
+    m = MON.safe_monitor_new()
+    MON.safe_monitor_update(m, 0, -1, np.array([9.0]), 1.0)  # no reference yet: ignored
+    MON.safe_monitor_update(m, 1, 1, np.array([np.nan]), 1.0)
+    assert m[MON.MON_MAX_AFTER_REF] == np.inf and m[MON.MON_SAFE_TICK] == -1
+    assert not MON.outputs_safe(m, 10, 1.0)["outputs_safe"]
 
 
 def _rig():
@@ -296,10 +301,10 @@ def _fly(sched, n, kill_at=-1):
     est[ES_R] = est[ES_R + 4] = est[ES_R + 8] = 1.0
     volts, codes = np.zeros(3), np.zeros(3, np.int64)
     cursor, got, vamp = R.new_cursor(), np.zeros(3, np.int64), np.zeros(3)
-    mon = F.safe_monitor_new()
+    mon = MON.safe_monitor_new()
     for k in range(n):
         F.apply_driver_fault(sched, k, ring)  # world: backend faults first
-        if F.runtime_alive(sched, k):
+        if FH.runtime_alive(sched, k):
             if k == kill_at:
                 si[S.SI_KILL] = S.KILL_OPERATOR
             ss[S.SS_LAST_POSE_TICK] = k
@@ -315,59 +320,60 @@ def _fly(sched, n, kill_at=-1):
         r = R.ring_read(ring, cursor, got)
         amp_step(ap, ast, got, 0 if r == R.READ_EMPTY else 1, vamp)
         ref = int(ss[S.SS_TICK]) if ss[S.SS_CAUSE] else -1
-        if not F.runtime_alive(sched, k):
-            ref = int(sched[F.FS_ONSET + F.F_SIGKILL])
-        F.safe_monitor_update(mon, k, ref, vamp, 1.0)
+        if not FH.runtime_alive(sched, k):
+            ref = int(sched[FS.FS_ONSET + FS.F_SIGKILL])
+        MON.safe_monitor_update(mon, k, ref, vamp, 1.0)
     return ss, mon, vamp
 
 
 def test_kill_outputs_safe_seen_by_the_world_within_ticks():
-    ss, mon, vamp = _fly(F.new_schedule(DT), 600, kill_at=300)
+    ss, mon, vamp = _fly(FS.new_schedule(DT), 600, kill_at=300)
     assert ss[S.SS_CAUSE] == S.CAUSE_KILL and ss[S.SS_TICK] == 300
-    r = F.outputs_safe(mon, 10, 1.0)
+    r = MON.outputs_safe(mon, 10, 1.0)
     assert r["outputs_safe"], r
     assert np.all(vamp <= 1.0)
 
 
 def test_driver_error_outputs_safe():
-    ss, mon, _ = _fly(F.parse_injections(["driver-error@0.02"], DT), 600)
+    ss, mon, _ = _fly(FS.parse_injections(["driver-error@0.02"], DT), 600)
     assert ss[S.SS_CAUSE] == S.CAUSE_DRIVER_ERROR and ss[S.SS_TICK] == 200
-    assert F.outputs_safe(mon, 10, 1.0)["outputs_safe"]
+    assert MON.outputs_safe(mon, 10, 1.0)["outputs_safe"]
 
 
 def test_sigkill_outputs_safe_via_amplifier_watchdog_only():
-    sched = F.parse_injections(["sigkill@0.02"], DT)
+    sched = FS.parse_injections(["sigkill@0.02"], DT)
     ss, mon, vamp = _fly(sched, 1000)
     assert ss[S.SS_CAUSE] == 0  # nobody in the runtime noticed: it is dead
     wd, ramp = round(0.005 / DT), math.ceil(CFG["drive"]["bias_V"] / (5.0e4 * DT))
-    r = F.outputs_safe(mon, wd + ramp + 2, 1.0)
+    r = MON.outputs_safe(mon, wd + ramp + 2, 1.0)
     assert r["outputs_safe"], r
     assert r["safe_after_ticks"] >= wd  # nothing happened before the watchdog fired
-    lo, hi = F.expected_ticks("sigkill", CFG)
+    lo, hi = FX.expected_ticks("sigkill", CFG)
     assert lo == wd
 
 
 # ---- detection table --------------------------------------------------------------------
 def test_detection_table_covers_every_fault():
-    assert tuple(d.fault for d in F.DETECTION) == F.FAULT_NAMES
-    for d in F.DETECTION:
+    assert tuple(d.fault for d in FX.DETECTION) == FS.FAULT_NAMES
+    for d in FX.DETECTION:
         assert d.cause is None or d.cause in S.CAUSE_NAMES
         assert all(c in S.CAUSE_NAMES for c in d.alt_causes)
 
 
 def test_expected_ticks_and_attribution():
     stale = round(CFG["safety"]["stale_pose_s"] / DT)
-    lo, hi = F.expected_ticks("stale-pose", CFG)
+    lo, hi = FX.expected_ticks("stale-pose", CFG)
     assert stale < lo <= hi <= stale + 100
-    assert F.expected_ticks("sigterm", CFG) == (0, 1)
-    assert F.expected_ticks("stall", CFG, F.parse_injections(["stall@1:ticks=33"], DT)) == (33, 34)
-    assert F.expected_ticks("flyaway", CFG) is None
-    s = F.parse_injections(["malformed@0.1", "teleport@0.5", "driver-error@2"], DT)
-    a = F.attribute(s, "geofence", 5123)
+    assert FX.expected_ticks("sigterm", CFG) == (0, 1)
+    stall = FS.parse_injections(["stall@1:ticks=33"], DT)
+    assert FX.expected_ticks("stall", CFG, stall) == (33, 34)
+    assert FX.expected_ticks("flyaway", CFG) is None
+    s = FS.parse_injections(["malformed@0.1", "teleport@0.5", "driver-error@2"], DT)
+    a = FX.attribute(s, "geofence", 5123)
     assert a["fault"] == "teleport" and a["detect_ticks"] == 123 and a["as_expected"]
-    a = F.attribute(s, "rate", 5200)
+    a = FX.attribute(s, "rate", 5200)
     assert a["fault"] == "teleport" and a["as_expected"]  # an alternative cause
-    a = F.attribute(s, "tilt", 1100)
+    a = FX.attribute(s, "tilt", 1100)
     assert a["fault"] == "malformed" and not a["as_expected"]
-    assert F.attribute(s, "geofence", 10) is None and F.attribute(s, None, None) is None
-    assert F.detect_ticks(100, 99) is None and F.detect_ticks(None, 5) is None
+    assert FX.attribute(s, "geofence", 10) is None and FX.attribute(s, None, None) is None
+    assert FX.detect_ticks(100, 99) is None and FX.detect_ticks(None, 5) is None

@@ -19,7 +19,7 @@ from drivers.dac import ring
 from drivers.dac.base import DacCapabilities, DacDriver
 
 
-def _attach_untracked(name: str) -> shared_memory.SharedMemory:
+def attach_untracked(name: str) -> shared_memory.SharedMemory:
     # Python < 3.13 registers attached segments with the resource tracker, which then
     # unlinks them when the attaching process exits; only the creator should unlink.
     orig = resource_tracker.register
@@ -70,7 +70,7 @@ class LoopbackEndpoint:
     @classmethod
     def attach(cls, name: str) -> LoopbackEndpoint:
         """Open an endpoint another process created."""
-        shm = _attach_untracked(name)
+        shm = attach_untracked(name)
         head = np.ndarray((ring.HDR,), np.int64, shm.buf)
         if head[ring.H_MAGIC] != ring.MAGIC or head[ring.H_VERSION] != ring.VERSION:
             del head

@@ -181,7 +181,7 @@ else:  # pragma: no cover - portable byte assembly for big-endian hosts
 
 
 @njit(cache=True, inline="always")
-def _wr_f64(buf, off, x):
+def wr_f64(buf, off, x):
     v = _f64_as_u64(x)
     for i in range(8):
         buf[off + i] = np.uint8((v >> np.uint64(8 * i)) & np.uint64(0xFF))
@@ -304,9 +304,9 @@ def encode_datagram(
         for j in range(NAME_SIZE):
             buf[off + 3 + j] = names[i, j]
         for j in range(3):
-            _wr_f64(buf, off + 27 + 8 * j, poses[i, j] * 1000.0)
+            wr_f64(buf, off + 27 + 8 * j, poses[i, j] * 1000.0)
         for j in range(3):
-            _wr_f64(buf, off + 51 + 8 * j, poses[i, 3 + j])
+            wr_f64(buf, off + 51 + 8 * j, poses[i, 3 + j])
         off += OBJECT_ITEM_SIZE
     for j in range(off, total):
         buf[j] = np.uint8(0)

@@ -216,7 +216,7 @@ def main(argv: list[str] | None = None) -> int:
         check_feasible(flight, FlightLimits.from_config(cfg))
         if args.duration is not None and not args.duration > 0:
             raise ConfigError("--duration", f"must be > 0, got {args.duration}")
-        from firmware_sim.faults import parse_injections
+        from hil.core.faultspec import parse_injections
 
         parse_injections(args.inject, cfg["sim"]["dt_s"], cfg.get("faults"))  # fail early
         robot = cfg["robot"]["name"]

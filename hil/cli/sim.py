@@ -160,7 +160,7 @@ def main(argv: list[str] | None = None) -> int:
             return _table1(cfg, args)
         if args.fault_matrix:
             return _fault_matrix(cfg, args)
-        from firmware_sim.faults import parse_injections
+        from hil.core.faultspec import parse_injections
 
         parse_injections(args.inject, cfg["sim"]["dt_s"], cfg.get("faults"))  # fail early
         if cfg["dac"]["backend"] == "can":

@@ -10,28 +10,33 @@ runtime alone and must reach the same state bit for bit, so all of it lives here
 from __future__ import annotations
 
 import numpy as np
+from numba import njit
 
 from drivers.dac import ring as dac_ring
 from drivers.dac.can_protocol import N_RAW, new_param_ring
+from drivers.dac.drive_signal import MODE_VOLTS, MODE_WRENCH, DriveParams
 from drivers.mocap import vicon_wire
-from firmware_sim.actuation import actuation_params_from_config, init_actuation_state
-from firmware_sim.amplifier import amplifier_params_from_config, init_amplifier_state
-from firmware_sim.plant import PX_N, RobotUnknowns, plant_init, plant_params
-from firmware_sim.vicon_emulator import emulator_from_config
-from hil.rig.lockstep_loop import (
-    MODE_VOLTS,
-    MODE_WRENCH,
-    POSE_N,
-    RT_FRAME,
-    RT_N,
-    runtime_preroll,
-    world_preroll,
+from firmware_sim.actuation import (
+    actuation_params_from_config,
+    actuation_step,
+    init_actuation_state,
 )
+from firmware_sim.amplifier import amp_step, amplifier_params_from_config, init_amplifier_state
+from firmware_sim.plant import PX_N, PX_POS, PX_R, RobotUnknowns, plant_init, plant_params
+from firmware_sim.vicon_emulator import emulator_from_config
 from hil.runtime.control.layout import CD_N, CS_LAST_TC, W_N, controller_params, controller_state
-from hil.runtime.drive import S_BIAS, DriveParams, init_drive_state
+from hil.runtime.drive import S_BIAS, drive_tick, init_drive_state
 from hil.runtime.estimator import ES_N, estimator_params, estimator_reset, estimator_state
 from hil.runtime.flight import Flight
 from hil.runtime.safety import safety_params, safety_state
+from hil.runtime.tick import POSE_N, RT_FRAME, RT_N, TRUTH_POS, TRUTH_R, runtime_preroll
+
+# The runtime logs the true position and z-axis from the state vector it is handed
+# (``runtime_tick``'s ``px_log``); lockstep hands it the plant's. The two layouts are
+# declared on their own sides of the layer line and must agree here, where they meet.
+if (PX_POS, PX_R) != (TRUTH_POS, TRUTH_R):
+    raise ImportError(f"plant state layout (PX_POS={PX_POS}, PX_R={PX_R}) differs from the "
+                      f"runtime log's (TRUTH_POS={TRUTH_POS}, TRUTH_R={TRUTH_R})")
 
 PREROLL_WINGBEATS = 4
 
@@ -97,6 +102,23 @@ def build_runtime(cfg: dict, flight: Flight, estimates: dict | None, ring: np.nd
         runtime_preroll(PREROLL_WINGBEATS * drive.period_ticks, r["dp"], r["dstate"], hover,
                         r["volts"], r["codes"])
     return r
+
+
+@njit(cache=True)
+def world_preroll(n: int, dp: np.ndarray, dstate: np.ndarray, wrench: np.ndarray,
+                  volts: np.ndarray, codes: np.ndarray, ap: np.ndarray, ast: np.ndarray,
+                  vamp: np.ndarray, actp: np.ndarray, acts: np.ndarray, rec: np.ndarray,
+                  u: np.ndarray) -> None:
+    """Fill the amplifier's and the actuators' per-wingbeat windows with hover flapping.
+
+    The world does this with its own copy of the drive, so a simulated flight that
+    starts in the air does not first drop for a wingbeat, in lockstep or in its own
+    process alike.
+    """
+    for k in range(n):
+        drive_tick(dp, dstate, wrench, k, 1, volts, codes)
+        amp_step(ap, ast, codes, 1, vamp)
+        actuation_step(actp, acts, vamp, k, u, rec)
 
 
 def build_world(cfg: dict, flight: Flight, unknowns: RobotUnknowns, estimates: dict | None,

@@ -38,7 +38,6 @@ from hil.core.overload import (
 from hil.core.pacing import tick_start_ns, wait_until
 from hil.core.recorder import ring_push
 from hil.core.unmanaged import unmanaged
-from hil.rig.lockstep_loop import ingest_datagram, runtime_tick
 from hil.runtime.drive import drive_tick
 from hil.runtime.estimator import ES_OMEGA, ES_POS, ES_R, ES_VEL, estimator_update
 from hil.runtime.safety import (
@@ -51,6 +50,7 @@ from hil.runtime.safety import (
     check_conditions,
     latch_overload,
 )
+from hil.runtime.tick import ingest_datagram, runtime_tick
 
 # dctl words
 D_STOP = 0

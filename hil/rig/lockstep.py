@@ -29,27 +29,24 @@ import numpy as np
 from drivers.dac import registry as dac_registry
 from drivers.dac import ring as dac_ring
 from drivers.dac.base import DacCapabilities
+from drivers.dac.drive_signal import MODE_VOLTS, DriveParams
 from drivers.mocap import vicon_wire
-from firmware_sim.faults import (
-    attribute,
-    injected,
-    outputs_safe,
-    parse_injections,
-    safe_monitor_new,
-    signal_onsets,
-)
 from firmware_sim.plant import RobotUnknowns, unknowns_from_config
+from firmware_sim.safe_monitor import outputs_safe, safe_monitor_new
 from firmware_sim.vicon_emulator import stats_dict
+from hil.core.faultspec import injected, parse_injections
 from hil.core.overload import overload_from_config
 from hil.core.rng import new_stream
 from hil.rig.assembly import build_runtime, build_world
 from hil.rig.can_rig import board_airborne, open_can
-from hil.rig.lockstep_loop import MODE_VOLTS, RT_DAC_REFUSED, run_lockstep
+from hil.rig.fault_expectations import attribute
+from hil.rig.lockstep_loop import run_lockstep
 from hil.runtime import flightlog
 from hil.runtime.control.layout import estimates_dict
-from hil.runtime.drive import DriveParams
+from hil.runtime.fault_hooks import signal_onsets
 from hil.runtime.flight import Flight
 from hil.runtime.safety import KILL_SIGINT, cutoff_dict, install_kill_signals, safety_inputs
+from hil.runtime.tick import RT_DAC_REFUSED
 
 _warm = {"done": False, "seconds": 0.0}
 
@@ -105,7 +102,7 @@ def build(cfg: dict, flight: Flight, unknowns: RobotUnknowns, estimates: dict | 
           injections: list[str] | tuple[str, ...] = (), duration_s: float | None = None) -> dict:
     """Every array of one lockstep flight, at t = 0 (airborne at the first waypoint).
 
-    ``injections`` are ``--inject FAULT@T_S`` specs (firmware_sim.faults).
+    ``injections`` are ``--inject FAULT@T_S`` specs (hil.core.faultspec).
     """
     drv, world_ring = open_dac(cfg)
     board = getattr(drv, "sim_board", None)

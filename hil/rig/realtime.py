@@ -37,20 +37,14 @@ import numpy as np
 
 from drivers.dac import registry as dac_registry
 from drivers.dac.base import DacCapabilities
-from firmware_sim.faults import (
-    FAULT_KIND,
-    FS_ONSET,
-    attribute,
-    injected,
-    new_schedule,
-    parse_injections,
-)
 from firmware_sim.plant import unknowns_from_config
 from hil.core import histogram
+from hil.core.faultspec import FAULT_KIND, FS_ONSET, injected, new_schedule, parse_injections
 from hil.core.net import allowlist_array, udp_socket
 from hil.core.overload import overload_from_config, overload_new, overload_summary
 from hil.core.sched import read_rt_throttling, throttle_warning
 from hil.rig.assembly import build_runtime
+from hil.rig.fault_expectations import attribute
 from hil.rig.placement import plan as placement_plan
 from hil.rig.preflight import PacingPlan, plan_pacing, rt_setup, world_pacing
 from hil.rig.rt_loop import (

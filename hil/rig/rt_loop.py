@@ -20,14 +20,14 @@ import numpy as np
 from numba import njit
 
 from drivers.mocap.vicon_wire import ST_LAST_FRAME
-from firmware_sim.faults import apply_driver_fault, stall_at
+from firmware_sim.faults import apply_driver_fault
 from hil.core.clock import monotonic_ns
 from hil.core.histogram import hist_record
 from hil.core.net import recv_nowait, source_allowed
 from hil.core.overload import CUTOFF, OV_ADVANCE, overload_update
 from hil.core.pacing import spin_until, tick_start_ns, wait_until
 from hil.core.unmanaged import unmanaged
-from hil.rig.lockstep_loop import ingest_datagram, runtime_tick
+from hil.runtime.fault_hooks import stall_at
 from hil.runtime.safety import (
     CAUSE_DRIVER_ERROR,
     CAUSE_KILL,
@@ -37,6 +37,7 @@ from hil.runtime.safety import (
     latch_external,
     latch_overload,
 )
+from hil.runtime.tick import ingest_datagram, runtime_tick
 
 # ctl words (int64)
 CTL_STOP = 0  # set by Python: leave the loop at the next tick
@@ -88,7 +89,7 @@ def rt_loop(n_ticks: int, period_ns: int, t0_ns: int, strategy: int, margin_ns: 
     ``pring``/``praw``: the DAC backend's setpoint ring and scratch (see runtime_tick).
 
     Leaves ``after_cut_ticks`` ticks after a cut-off (outputs safe, the bias ramping
-    down), then returns. ``sched`` is the fault schedule (firmware_sim.faults): the runtime's own
+    down), then returns. ``sched`` is the fault schedule (hil.core.faultspec): the runtime's own
     faults act here (a stall holds the loop; a driver error sets the ring's error word).
     For each accepted datagram the frame number and the time of the DAC write that
     used it are recorded (pose-to-drive latency against the sender's clock).

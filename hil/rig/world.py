@@ -26,7 +26,8 @@ from multiprocessing import shared_memory
 import numpy as np
 from numba import njit
 
-from drivers.dac.loopback import LoopbackEndpoint, _attach_untracked
+from drivers.dac.drive_signal import MODE_VOLTS
+from drivers.dac.loopback import LoopbackEndpoint, attach_untracked
 from drivers.dac.ring import READ_EMPTY
 from firmware_sim.amplifier import AS_TRIPPED
 from firmware_sim.faults import (
@@ -38,8 +39,9 @@ from firmware_sim.faults import (
     malformed_datagram,
 )
 from firmware_sim.plant import PX_POS, plant_step
+from firmware_sim.stages import camera_frame, world_actuators
 from firmware_sim.vicon_emulator import (
-    _EPS_T,
+    EPS_T,
     F_LAST_FRAME_NUMBER,
     I_FIRST_FRAME,
     I_NEXT_K,
@@ -50,7 +52,6 @@ from hil.core.clock import monotonic_ns
 from hil.core.net import send_to, sockaddr_in, udp_socket
 from hil.core.pacing import tick_start_ns, wait_until
 from hil.core.unmanaged import unmanaged
-from hil.rig.lockstep_loop import MODE_VOLTS, camera_frame, world_actuators
 
 # world control words (int64, shared memory)
 WC_STOP = 0
@@ -91,7 +92,7 @@ def world_loop(n_ticks: int, period_ns: int, t0_ns: int, strategy: int, margin_n
                ftorque: np.ndarray, want: np.ndarray, sendtab: np.ndarray) -> int:
     """Run the world's paced ticks until ``n_ticks`` or a stop request; returns ticks run.
 
-    Faults scheduled in ``sched`` (firmware_sim.faults) act here as they would in the lab: on
+    Faults scheduled in ``sched`` (hil.core.faultspec) act here as they would in the lab: on
     what the cameras see (teleport, NaN, the emulator stopping), on the robot (push,
     torque), and on the network (a storm of malformed datagrams from the emulator's own
     socket; a flood from another source address, ``fd_flood[0]``).
@@ -147,9 +148,9 @@ def world_loop(n_ticks: int, period_ns: int, t0_ns: int, strategy: int, margin_n
         plant_step(pp, px, u, t, dt, pwork)
         if apply_plant_faults(sched, k, fforce, ftorque):
             apply_disturbance(pp, px, fforce, ftorque, dt)
-        if t + _EPS_T >= wclock[0]:
+        if t + EPS_T >= wclock[0]:
             camera_frame(t, k, emu, px, epos, erot, evis, sched, True, wclock)
-        if t + _EPS_T >= wclock[1]:
+        if t + EPS_T >= wclock[1]:
             while True:
                 nb = release(emu, t, dgram)
                 if nb <= 0:
@@ -183,7 +184,7 @@ def world_loop(n_ticks: int, period_ns: int, t0_ns: int, strategy: int, margin_n
 
 def _shm_array(name: str, shape: tuple[int, ...], dtype) -> tuple[shared_memory.SharedMemory,
                                                                   np.ndarray]:
-    shm = _attach_untracked(name)  # the creator (hil-run) owns and unlinks it
+    shm = attach_untracked(name)  # the creator (hil-run) owns and unlinks it
     return shm, np.ndarray(shape, dtype, shm.buf)
 
 
@@ -245,12 +246,12 @@ def main(argv: list[str] | None = None) -> int:
     w = build_world(cfg, flight, unknowns, spec.get("estimates"), ep.buf)
     sock = udp_socket("127.0.0.1", 0)
     from drivers.mocap import vicon_wire
-    from firmware_sim.faults import F_FLOOD, FS_N, FS_ONSET
+    from hil.core.faultspec import F_FLOOD, FS_N, FS_ONSET
     from hil.core.rng import new_stream
 
     sched = np.asarray(spec.get("sched") or [], np.float64)
     if sched.shape != (FS_N,):
-        from firmware_sim.faults import new_schedule
+        from hil.core.faultspec import new_schedule
 
         sched = new_schedule(float(cfg["sim"]["dt_s"]), cfg.get("faults"))
     flood_sock = None

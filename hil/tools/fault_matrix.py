@@ -14,7 +14,7 @@ import copy
 from collections.abc import Callable
 from typing import Any
 
-from firmware_sim.faults import DETECTION, expected_ticks
+from hil.rig.fault_expectations import DETECTION, expected_ticks
 from hil.rig.lockstep import fly
 from hil.runtime.flight import load_flight
 

@@ -1,0 +1,209 @@
+"""Fault-injection specs: ``--inject FAULT@T_S`` -> the schedule both sides read.
+
+The schedule is one float64 array (``FS_N``): the onset tick and duration of each fault
+kind, then the fault parameters. It is parsed here, below everything that reads it:
+the world's injectors (``firmware_sim.faults``: cameras, network, plant, the DAC
+backend), the runtime's hooks (``hil.runtime.fault_hooks``: a stall, a signal, the
+process dying) and the fault matrix's expectations (``hil.rig.fault_expectations``).
+``fault_active`` is the one compiled reader they all share.
+
+Spec syntax (repeatable, one onset per kind)::
+
+    FAULT@T_S[:key=value[:key=value ...]]     e.g.  teleport@1.5:offset=0,0.3,0
+                                                     stall@2:ticks=200  flood@1:rate=2e4
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+from numba import njit
+
+# ---- fault kinds (index into the schedule's onset/duration blocks) -------------------
+F_STALE_POSE = 0  # the emulator stops producing frames
+F_FLOOD = 1  # datagram flood from a foreign source
+F_MALFORMED = 2  # storm of bad datagrams from the allowed source
+F_TELEPORT = 3  # the measured pose jumps by an offset (and stays jumped)
+F_NAN = 4  # the measured pose becomes non-finite
+F_FLYAWAY = 5  # an external force pushes the robot out of the volume
+F_TILT = 6  # an external torque tips the robot
+F_STALL = 7  # the runtime loop is held for several periods
+F_SIGTERM = 8
+F_SIGINT = 9
+F_SIGKILL = 10  # the runtime process dies: only the amplifier watchdog acts
+F_DRIVER_ERROR = 11  # the DAC backend fails a write (sets ring[H_DRIVER_ERROR])
+N_FAULTS = 12
+
+FAULT_NAMES = ("stale-pose", "flood", "malformed", "teleport", "nan", "flyaway", "tilt",
+               "stall", "sigterm", "sigint", "sigkill", "driver-error")
+FAULT_KIND = {n: i for i, n in enumerate(FAULT_NAMES)}
+
+# ---- schedule layout (float64[FS_N]) -------------------------------------------------
+FS_ONSET = 0  # N_FAULTS onset ticks (-1 = not injected)
+FS_DUR = N_FAULTS  # N_FAULTS durations in ticks (-1 = until the end of the flight)
+FS_TELEPORT = 2 * N_FAULTS  # 3: position offset, m
+FS_PUSH = FS_TELEPORT + 3  # 3: world-frame force, N
+FS_TORQUE = FS_PUSH + 3  # 3: body torque, N m
+FS_FLOOD_RATE = FS_TORQUE + 3  # datagrams per tick
+FS_MALFORMED_RATE = FS_FLOOD_RATE + 1  # datagrams per tick
+FS_DRIVER_CODE = FS_MALFORMED_RATE + 1  # error code the backend stores
+FS_N = 40
+
+
+# Defaults of the proposed [faults] config table (parameters a spec may override).
+DEFAULTS: dict[str, Any] = {
+    "teleport_offset_m": [0.3, 0.0, 0.0],  # leaves the 0.3 m volume from anywhere inside
+    "flyaway_force_N": [2.0e-3, 0.0, 0.0],  # ~2.5 g on 80 mg: beyond the lateral authority
+    "flyaway_s": 0.0,  # 0 = until the end
+    "tilt_torque_N_m": [3.0e-6, 0.0, 0.0],  # 3x the roll authority (1e-6 N m)
+    "tilt_s": 0.0,
+    "stall_s": 0.015,  # 150 ticks: past the default overload rate limit (100 in 1 s)
+    "flood_rate_hz": 2.0e4,  # 2 foreign datagrams per tick
+    "flood_s": 0.0,
+    "malformed_rate_hz": 5.0e3,  # one bad datagram every other tick
+    "malformed_s": 0.0,
+    "driver_error_code": 1,
+}
+
+
+class FaultSpecError(ValueError):
+    """A bad ``--inject`` spec; the message is one line naming the spec."""
+
+
+@dataclass(frozen=True)
+class _Param:
+    key: str
+    slot: int
+    n: int
+    scale: str  # "": as is; "tick": seconds -> ticks of duration; "rate": Hz -> per tick
+
+
+# spec keys per fault (dur: duration in seconds; ticks: duration in ticks)
+_PARAMS: dict[int, tuple[_Param, ...]] = {
+    F_TELEPORT: (_Param("offset", FS_TELEPORT, 3, ""),),
+    F_FLYAWAY: (_Param("force", FS_PUSH, 3, ""), _Param("dur", FS_DUR + F_FLYAWAY, 1, "tick")),
+    F_TILT: (_Param("torque", FS_TORQUE, 3, ""), _Param("dur", FS_DUR + F_TILT, 1, "tick")),
+    F_STALL: (_Param("dur", FS_DUR + F_STALL, 1, "tick"),
+              _Param("ticks", FS_DUR + F_STALL, 1, "")),
+    F_FLOOD: (_Param("rate", FS_FLOOD_RATE, 1, "rate"),
+              _Param("dur", FS_DUR + F_FLOOD, 1, "tick")),
+    F_MALFORMED: (_Param("rate", FS_MALFORMED_RATE, 1, "rate"),
+                  _Param("dur", FS_DUR + F_MALFORMED, 1, "tick")),
+    F_DRIVER_ERROR: (_Param("code", FS_DRIVER_CODE, 1, ""),),
+}
+
+
+def _dur_ticks(s: float, dt: float) -> int:
+    """Seconds -> duration ticks; 0 (or less) means until the end (-1)."""
+    return -1 if s <= 0 else max(1, round(s / dt))
+
+
+def new_schedule(dt: float, defaults: dict[str, Any] | None = None) -> np.ndarray:
+    """An empty schedule (nothing injected) carrying the ``[faults]`` default parameters."""
+    d = {**DEFAULTS, **(defaults or {})}
+    s = np.zeros(FS_N)
+    s[FS_ONSET:FS_ONSET + N_FAULTS] = -1.0
+    s[FS_DUR:FS_DUR + N_FAULTS] = -1.0
+    s[FS_TELEPORT:FS_TELEPORT + 3] = d["teleport_offset_m"]
+    s[FS_PUSH:FS_PUSH + 3] = d["flyaway_force_N"]
+    s[FS_TORQUE:FS_TORQUE + 3] = d["tilt_torque_N_m"]
+    s[FS_DUR + F_FLYAWAY] = _dur_ticks(d["flyaway_s"], dt)
+    s[FS_DUR + F_TILT] = _dur_ticks(d["tilt_s"], dt)
+    s[FS_DUR + F_STALL] = max(1, round(d["stall_s"] / dt))
+    s[FS_FLOOD_RATE] = d["flood_rate_hz"] * dt
+    s[FS_DUR + F_FLOOD] = _dur_ticks(d["flood_s"], dt)
+    s[FS_MALFORMED_RATE] = d["malformed_rate_hz"] * dt
+    s[FS_DUR + F_MALFORMED] = _dur_ticks(d["malformed_s"], dt)
+    s[FS_DRIVER_CODE] = int(d["driver_error_code"])
+    return s
+
+
+def _number(spec: str, what: str, text: str) -> float:
+    try:
+        v = float(text)
+    except ValueError:
+        raise FaultSpecError(f"--inject {spec!r}: {what} must be a number, got {text!r}") from None
+    if not math.isfinite(v):
+        raise FaultSpecError(f"--inject {spec!r}: {what} must be finite, got {text!r}")
+    return v
+
+
+def add_fault(sched: np.ndarray, spec: str, dt: float) -> int:
+    """Parse one ``FAULT@T_S[:key=value...]`` into ``sched``; returns the fault kind."""
+    text = spec.strip()
+    head, _, rest = text.partition(":")
+    name, at, t_text = head.partition("@")
+    name = name.strip().lower()
+    if not at or not name or not t_text.strip():
+        raise FaultSpecError(f"--inject {spec!r}: expected FAULT@T_S (e.g. teleport@1.5)")
+    if name not in FAULT_KIND:
+        raise FaultSpecError(f"--inject {spec!r}: unknown fault {name!r}; "
+                             f"one of {', '.join(FAULT_NAMES)}")
+    kind = FAULT_KIND[name]
+    t = _number(spec, "T_S", t_text.strip())
+    if t < 0:
+        raise FaultSpecError(f"--inject {spec!r}: T_S must be >= 0 s, got {t:g}")
+    if sched[FS_ONSET + kind] >= 0:
+        raise FaultSpecError(f"--inject {spec!r}: {name} already injected (one onset per fault)")
+    params = {p.key: p for p in _PARAMS.get(kind, ())}
+    for item in (rest.split(":") if rest else []):
+        key, eq, val = item.partition("=")
+        key = key.strip()
+        if not eq or not key:
+            raise FaultSpecError(f"--inject {spec!r}: parameter {item!r} is not key=value")
+        if key not in params:
+            allowed = ", ".join(params) or "none"
+            raise FaultSpecError(f"--inject {spec!r}: {name} has no parameter {key!r} "
+                                 f"(allowed: {allowed})")
+        p = params[key]
+        parts = val.split(",")
+        if len(parts) != p.n:
+            raise FaultSpecError(f"--inject {spec!r}: {key} needs {p.n} value(s), "
+                                 f"got {len(parts)}")
+        vals = [_number(spec, key, x.strip()) for x in parts]
+        if p.scale == "tick":
+            sched[p.slot] = _dur_ticks(vals[0], dt)
+        elif p.scale == "rate":
+            if vals[0] < 0:
+                raise FaultSpecError(f"--inject {spec!r}: rate must be >= 0 Hz")
+            sched[p.slot] = vals[0] * dt
+        elif p.n == 1:
+            if key == "ticks" and (vals[0] < 1 or vals[0] != int(vals[0])):
+                raise FaultSpecError(f"--inject {spec!r}: ticks must be a whole number >= 1")
+            if key == "code" and (vals[0] == 0 or vals[0] != int(vals[0])):
+                raise FaultSpecError(f"--inject {spec!r}: code must be a non-zero integer")
+            sched[p.slot] = vals[0]
+        else:
+            sched[p.slot:p.slot + p.n] = vals
+    sched[FS_ONSET + kind] = round(t / dt)
+    return kind
+
+
+def parse_injections(specs: list[str] | tuple[str, ...], dt: float,
+                     defaults: dict[str, Any] | None = None) -> np.ndarray:
+    """The schedule for a list of ``--inject`` specs (empty list: nothing injected)."""
+    sched = new_schedule(dt, defaults)
+    for spec in specs:
+        add_fault(sched, spec, dt)
+    return sched
+
+
+def injected(sched: np.ndarray) -> list[tuple[str, int]]:
+    """(fault name, onset tick) of every injected fault, by onset."""
+    out = [(FAULT_NAMES[i], int(sched[FS_ONSET + i])) for i in range(N_FAULTS)
+           if sched[FS_ONSET + i] >= 0]
+    return sorted(out, key=lambda x: x[1])
+
+
+# ---- compiled per-tick helpers ---------------------------------------------------------
+@njit(cache=True)
+def fault_active(sched: np.ndarray, kind: int, k: int) -> bool:
+    """True while fault ``kind`` is in effect at tick ``k`` (onset <= k < onset + dur)."""
+    on = sched[FS_ONSET + kind]
+    if on < 0 or k < on:
+        return False
+    d = sched[FS_DUR + kind]
+    return d < 0 or k < on + d

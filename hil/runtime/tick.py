@@ -1,0 +1,183 @@
+"""The runtime's tick: what the rig runs every 100 us, in lockstep and in real time alike.
+
+    accepted pose (parsed Vicon datagram) -> estimator -> reference r_d..r_d^(4)
+    -> controller (T_c, tau_c) -> safety supervisor -> actuators -> log row
+
+The actuators are either the ideal wrench stage (``MODE_WRENCH``) or drive synthesis
+to DAC codes written into the driver's ring (``MODE_VOLTS``). Nothing here knows the
+world: the loops that run the tick (``hil.rig``) hand in the parsed pose and, to log
+it, the true state when there is one.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numba import njit
+
+from drivers.dac.can_protocol import publish_setpoint
+from drivers.dac.drive_signal import MODE_VOLTS
+from drivers.dac.ring import dac_write, write_safe
+from drivers.mocap.vicon_wire import ACCEPTED, ST_LAST_FRAME, parse_datagram
+from hil.runtime.control.cascaded import cascaded_step
+from hil.runtime.control.layout import (
+    CD_ADAPTING,
+    CD_GAMMA,
+    CD_S_GAMMA,
+    CD_S_TAU,
+    CP_KIND,
+    CS_A_HAT,
+    CS_TAU_HAT,
+    KIND_CASCADED,
+)
+from hil.runtime.control.single_loop import single_loop_step
+from hil.runtime.drive import SAT_ANY, drive_tick
+from hil.runtime.estimator import ES_OMEGA, ES_POS, ES_VEL, estimator_update
+from hil.runtime.flightlog import (
+    L_A_HAT,
+    L_ADAPTING,
+    L_CUTOFF,
+    L_FRAME,
+    L_GAMMA,
+    L_OMEGA_EST,
+    L_POS,
+    L_POS_EST,
+    L_POSE_NEW,
+    L_REF,
+    L_S_GAMMA,
+    L_S_TAU,
+    L_SAT,
+    L_T,
+    L_TAU_HAT,
+    L_VEL_EST,
+    L_WRENCH,
+    L_ZAXIS,
+)
+from hil.runtime.safety import (
+    SS_CAUSE,
+    SS_LAST_POSE_TICK,
+    check_outputs,
+    check_tracking,
+    supervise,
+    supervise_inputs,
+)
+from hil.runtime.trajectory import eval_reference
+
+# runtime scratch/state (int64[RT_N])
+RT_DRIVE_SAT = 0  # drive saturation flags of the previous tick (no adaptation while set)
+RT_FRAME = 1  # frame number of the latest accepted pose (-1 before the first)
+RT_DAC_REFUSED = 2  # compiled DAC writes refused (driver not armed)
+RT_N = 4
+
+POSE_N = 12  # parsed pose: position (m), R row-major
+
+# the true state ``px_log`` as the log reads it: position (3), then R row-major (9). The
+# rig hands in the plant's own state vector, whose layout starts the same way
+# (hil.rig.assembly checks it where the two meet); the real-time rig hands in zeros.
+TRUTH_POS = 0
+TRUTH_R = 6
+
+
+@njit(cache=True)
+def ingest_datagram(buf: np.ndarray, nbytes: int, source_ok: bool, want: np.ndarray,
+                    vstate: np.ndarray, pos_bound: float, vcount: np.ndarray,
+                    pose: np.ndarray, rt: np.ndarray) -> bool:
+    """Parse one datagram; True when it carried a fresh, valid pose of our object."""
+    status = parse_datagram(buf, nbytes, source_ok, want, vstate, pos_bound, vcount, pose)
+    if status == ACCEPTED:
+        rt[RT_FRAME] = vstate[ST_LAST_FRAME]
+        return True
+    return False
+
+
+@njit(cache=True)
+def log_row(row: np.ndarray, t: float, px: np.ndarray, est: np.ndarray, ref: np.ndarray,
+            wrench: np.ndarray, cs: np.ndarray, diag: np.ndarray, sat: int, pose_new: bool,
+            frame: float, cause: int) -> None:
+    """Fill one flight-log row (layout in hil.runtime.flightlog); ``px``: true state if known."""
+    row[L_T] = t
+    for i in range(3):
+        row[L_POS + i] = px[TRUTH_POS + i]
+        row[L_POS_EST + i] = est[ES_POS + i]
+        row[L_REF + i] = ref[0, i]
+        row[L_VEL_EST + i] = est[ES_VEL + i]
+        row[L_OMEGA_EST + i] = est[ES_OMEGA + i]
+        row[L_ZAXIS + i] = px[TRUTH_R + 3 * i + 2]
+        row[L_A_HAT + i] = cs[CS_A_HAT + i]
+        row[L_TAU_HAT + i] = cs[CS_TAU_HAT + i]
+        row[L_S_TAU + i] = diag[CD_S_TAU + i]
+    for i in range(4):
+        row[L_WRENCH + i] = wrench[i]
+    row[L_S_GAMMA] = diag[CD_S_GAMMA]
+    row[L_GAMMA] = diag[CD_GAMMA]
+    row[L_SAT] = sat
+    row[L_ADAPTING] = diag[CD_ADAPTING]
+    row[L_POSE_NEW] = 1.0 if pose_new else 0.0
+    row[L_FRAME] = frame
+    row[L_CUTOFF] = cause
+
+
+@njit(cache=True)
+def runtime_tick(k: int, dt: float, pose_new: bool, pose: np.ndarray, rt: np.ndarray,
+                 fp: np.ndarray, fs: np.ndarray, est: np.ndarray,
+                 coef: np.ndarray, knots: np.ndarray, ref: np.ndarray,
+                 cp: np.ndarray, cs: np.ndarray, cwork: np.ndarray, wrench: np.ndarray,
+                 diag: np.ndarray, sp: np.ndarray, ss: np.ndarray, si: np.ndarray,
+                 k_start: int, mode: int, dp: np.ndarray, dstate: np.ndarray,
+                 volts: np.ndarray, codes: np.ndarray, ring: np.ndarray, px_log: np.ndarray,
+                 row: np.ndarray, pring=None, praw=None) -> int:
+    """One tick of the rig from an (optionally) fresh pose to the actuators; returns the cause.
+
+    Safety order: the kill and driver-error words first (a kill cuts off in the tick it
+    is seen), the state checks after the controller, the drive's own outputs last; a
+    cut-off in any of them makes this very tick write the safe codes.
+
+    ``pring``/``praw``: the backend's setpoint ring and an int64[5] scratch
+    (``drivers.dac.can_protocol``): while not cut off, the drive's waveform parameters
+    are published into it every ``pring[H_PUB_EVERY]`` ticks (the ``can`` backend's
+    drain sends them). Other backends hand in ``new_param_ring(0)``, which publishes
+    nothing; omitted (None), the call is compiled out.
+    """
+    if pose_new:
+        ss[SS_LAST_POSE_TICK] = k
+    supervise_inputs(ss, k, si, ring)
+    t = k * dt
+    estimator_update(fp, fs, pose[0:3], pose[3:12], est)
+    eval_reference(coef, knots, t, ref)
+    allow_adapt = ss[SS_CAUSE] == 0
+    drive_sat = int(rt[RT_DRIVE_SAT])
+    if cp[CP_KIND] == KIND_CASCADED:
+        sat = cascaded_step(cp, cs, est, ref, allow_adapt, drive_sat, cwork, wrench, diag)
+    else:
+        sat = single_loop_step(cp, cs, est, ref, allow_adapt, drive_sat, cwork, wrench, diag)
+    supervise(sp, ss, k, k_start, est, wrench)
+    cause = check_tracking(sp, ss, k, est, ref)
+    if cause != 0:
+        for i in range(4):
+            wrench[i] = 0.0
+    if mode == MODE_VOLTS:
+        flags = drive_tick(dp, dstate, wrench, k, 1 if cause == 0 else 0, volts, codes)
+        rt[RT_DRIVE_SAT] = flags & SAT_ANY
+        cause = check_outputs(sp, ss, k, flags, volts, codes)
+        if cause == 0:
+            if dac_write(ring, codes, k) < 0:
+                rt[RT_DAC_REFUSED] += 1
+            if pring is not None:
+                publish_setpoint(pring, dstate, k, praw)
+        else:
+            write_safe(ring, k)
+    log_row(row, t, px_log, est, ref, wrench, cs, diag, sat | int(rt[RT_DRIVE_SAT]) << 2,
+            pose_new, rt[RT_FRAME], cause)
+    return cause
+
+
+@njit(cache=True)
+def runtime_preroll(n: int, dp: np.ndarray, dstate: np.ndarray, wrench: np.ndarray,
+                    volts: np.ndarray, codes: np.ndarray) -> None:
+    """Run drive synthesis at the hover command for ``n`` ticks before t = 0.
+
+    Airborne start only (simulation): the drive's waveform state is already flapping
+    at hover when the flight starts. ``n`` is a whole number of wingbeats, so the
+    phase at t = 0 continues seamlessly.
+    """
+    for k in range(n):
+        drive_tick(dp, dstate, wrench, k, 1, volts, codes)
