@@ -3,6 +3,7 @@ with the intended counter, and the world-side outputs-safe verification."""
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
@@ -18,7 +19,7 @@ from firmware_sim.amplifier import amp_step, amplifier_params_from_config, init_
 from firmware_sim.plant import PP_J, PP_MASS, PX_N, PX_OMEGA, PX_VEL
 from hil.core import faultspec as FS
 from hil.core import overload as OV
-from hil.core.config import load_config
+from hil.core.config import ConfigError, load_config
 from hil.core.rng import new_stream
 from hil.rig import fault_expectations as FX
 from hil.runtime import fault_hooks as FH
@@ -28,28 +29,40 @@ from hil.runtime.estimator import ES_N, ES_POS, ES_R
 
 CFG = load_config()
 DT = CFG["sim"]["dt_s"]
+FD = FS.FaultDefaults.from_config(CFG)  # the shipped [faults] table
 
 
 # ---- parsing -------------------------------------------------------------------------
 def test_parse_every_fault_name_with_defaults():
     specs = [f"{n}@{0.5 + 0.1 * i}" for i, n in enumerate(FS.FAULT_NAMES)]
-    s = FS.parse_injections(specs, DT)
+    s = FS.parse_injections(specs, DT, FD)
     for i, n in enumerate(FS.FAULT_NAMES):
         assert s[FS.FS_ONSET + FS.FAULT_KIND[n]] == round((0.5 + 0.1 * i) / DT)
     assert [n for n, _ in FS.injected(s)] == list(FS.FAULT_NAMES)
-    assert list(s[FS.FS_TELEPORT:FS.FS_TELEPORT + 3]) == FS.DEFAULTS["teleport_offset_m"]
-    assert s[FS.FS_DUR + FS.F_STALL] == round(FS.DEFAULTS["stall_s"] / DT)
-    assert s[FS.FS_FLOOD_RATE] == pytest.approx(FS.DEFAULTS["flood_rate_hz"] * DT)
+    faults = CFG["faults"]
+    assert list(s[FS.FS_TELEPORT:FS.FS_TELEPORT + 3]) == faults["teleport_offset_m"]
+    assert s[FS.FS_DUR + FS.F_STALL] == round(faults["stall_s"] / DT)
+    assert s[FS.FS_FLOOD_RATE] == pytest.approx(faults["flood_rate_hz"] * DT)
     assert s[FS.FS_DUR + FS.F_FLYAWAY] == -1  # until the end
     assert FH.signal_onsets(s) == [(round(1.3 / DT), S.KILL_SIGTERM),
                                   (round(1.4 / DT), S.KILL_SIGINT)]
+
+
+def test_fault_defaults_come_from_the_config_and_name_a_missing_key():
+    assert FD.stall_s == CFG["faults"]["stall_s"] and FD.driver_error_code == 1
+    for key in ("stall_s", "teleport_offset_m"):
+        cfg = {**CFG, "faults": {k: v for k, v in CFG["faults"].items() if k != key}}
+        with pytest.raises(ConfigError, match=rf"'faults\.{key}'.*missing"):
+            FS.FaultDefaults.from_config(cfg)
+    with pytest.raises(ConfigError, match=r"'faults'.*missing"):
+        FS.FaultDefaults.from_config({k: v for k, v in CFG.items() if k != "faults"})
 
 
 def test_parse_parameters_override():
     s = FS.parse_injections([
         "teleport@1:offset=0,0.25,-0.1", "flyaway@2:force=0,-1e-3,0:dur=0.3",
         "tilt@3:torque=0,2e-6,0", "stall@4:ticks=37", "flood@0:rate=1e5:dur=0.01",
-        "malformed@0.2:rate=2500", " Driver-Error@5:code=-7 "], DT)
+        "malformed@0.2:rate=2500", " Driver-Error@5:code=-7 "], DT, FD)
     assert list(s[FS.FS_TELEPORT:FS.FS_TELEPORT + 3]) == [0.0, 0.25, -0.1]
     assert list(s[FS.FS_PUSH:FS.FS_PUSH + 3]) == [0.0, -1e-3, 0.0]
     assert s[FS.FS_DUR + FS.F_FLYAWAY] == 3000
@@ -58,9 +71,10 @@ def test_parse_parameters_override():
     assert s[FS.FS_FLOOD_RATE] == pytest.approx(10.0) and s[FS.FS_DUR + FS.F_FLOOD] == 100
     assert s[FS.FS_MALFORMED_RATE] == pytest.approx(0.25)
     assert s[FS.FS_DRIVER_CODE] == -7 and s[FS.FS_ONSET + FS.F_DRIVER_ERROR] == 50000
-    s2 = FS.parse_injections(["stall@4:dur=0.002"], DT)
+    s2 = FS.parse_injections(["stall@4:dur=0.002"], DT, FD)
     assert s2[FS.FS_DUR + FS.F_STALL] == 20
-    s3 = FS.parse_injections([], DT, {"stall_s": 0.001, "teleport_offset_m": [0, 0, 1]})
+    s3 = FS.parse_injections([], DT, dataclasses.replace(FD, stall_s=0.001,
+                                                        teleport_offset_m=(0.0, 0.0, 1.0)))
     assert s3[FS.FS_DUR + FS.F_STALL] == 10 and s3[FS.FS_TELEPORT + 2] == 1.0
     assert FS.injected(s3) == []
 
@@ -85,19 +99,19 @@ def test_parse_parameters_override():
 ])
 def test_bad_specs_give_one_line_errors(spec, msg):
     with pytest.raises(FS.FaultSpecError) as e:
-        FS.parse_injections([spec], DT)
+        FS.parse_injections([spec], DT, FD)
     text = str(e.value)
     assert msg in text and "\n" not in text and repr(spec) in text
 
 
 def test_duplicate_fault_rejected():
     with pytest.raises(FS.FaultSpecError, match="nan already injected"):
-        FS.parse_injections(["nan@1", "nan@2"], DT)
+        FS.parse_injections(["nan@1", "nan@2"], DT, FD)
 
 
 # ---- compiled helpers ------------------------------------------------------------------
 def test_fault_active_window():
-    s = FS.parse_injections(["flyaway@0.01:dur=0.001", "nan@0.02"], DT)
+    s = FS.parse_injections(["flyaway@0.01:dur=0.001", "nan@0.02"], DT, FD)
     assert not FS.fault_active(s, FS.F_FLYAWAY, 99)
     assert FS.fault_active(s, FS.F_FLYAWAY, 100) and FS.fault_active(s, FS.F_FLYAWAY, 109)
     assert not FS.fault_active(s, FS.F_FLYAWAY, 110)
@@ -106,15 +120,15 @@ def test_fault_active_window():
 
 
 def test_camera_and_runtime_liveness():
-    s = FS.parse_injections(["stale-pose@0.01", "sigkill@0.02"], DT)
+    s = FS.parse_injections(["stale-pose@0.01", "sigkill@0.02"], DT, FD)
     assert F.camera_running(s, 99) and not F.camera_running(s, 100)
     assert FH.runtime_alive(s, 199) and not FH.runtime_alive(s, 200)
-    e = FS.new_schedule(DT)
+    e = FS.new_schedule(DT, FD)
     assert F.camera_running(e, 10**7) and FH.runtime_alive(e, 10**7)
 
 
 def test_apply_pose_faults():
-    s = FS.parse_injections(["teleport@0.01:offset=0.1,0.2,0.3", "nan@0.02"], DT)
+    s = FS.parse_injections(["teleport@0.01:offset=0.1,0.2,0.3", "nan@0.02"], DT, FD)
     pos = np.array([[0.01, 0.02, 0.1]])
     rot = np.eye(3).reshape(1, 3, 3).copy()
     F.apply_pose_faults(s, 99, pos, rot)
@@ -126,7 +140,8 @@ def test_apply_pose_faults():
 
 
 def test_apply_plant_faults_and_disturbance():
-    s = FS.parse_injections(["flyaway@0.01:force=1e-3,0,0", "tilt@0.02:torque=0,2e-6,0"], DT)
+    s = FS.parse_injections(["flyaway@0.01:force=1e-3,0,0", "tilt@0.02:torque=0,2e-6,0"], DT,
+                           FD)
     f, t = np.ones(3), np.ones(3)
     assert not F.apply_plant_faults(s, 50, f, t) and not f.any() and not t.any()
     assert F.apply_plant_faults(s, 150, f, t)
@@ -143,7 +158,7 @@ def test_apply_plant_faults_and_disturbance():
 
 
 def test_stall_feeds_the_overload_policy():
-    s = FS.parse_injections(["stall@0.1"], DT)  # default 150 ticks
+    s = FS.parse_injections(["stall@0.1"], DT, FD)  # default 150 ticks
     assert FH.stall_at(s, 999) == 0 and FH.stall_at(s, 1000) == 150
     period = round(DT * 1e9)
 
@@ -165,7 +180,7 @@ def test_stall_feeds_the_overload_policy():
 
 
 def test_driver_fault_sets_ring_word_and_cuts_off():
-    s = FS.parse_injections(["driver-error@0.01:code=5"], DT)
+    s = FS.parse_injections(["driver-error@0.01:code=5"], DT, FD)
     ring = R.new_ring(3, 8, [0, 0, 0])
     ss, si = S.safety_state(), S.safety_inputs()
     assert not F.apply_driver_fault(s, 99, ring) and ring[S.H_DRIVER_ERROR] == 0
@@ -177,7 +192,7 @@ def test_driver_fault_sets_ring_word_and_cuts_off():
 
 
 def test_rate_counts_are_exact():
-    s = FS.parse_injections(["flood@0.01:rate=23000:dur=0.1", "malformed@0:rate=3333"], DT)
+    s = FS.parse_injections(["flood@0.01:rate=23000:dur=0.1", "malformed@0:rate=3333"], DT, FD)
     fl = [F.flood_count(s, k) for k in range(0, 1200)]
     assert sum(fl[:100]) == 0 and sum(fl[1100:]) == 0
     assert sum(fl) == pytest.approx(2.3 * 1000, abs=1) and max(fl) == 3
@@ -215,7 +230,7 @@ def test_each_malformation_class_is_rejected_with_its_counter(cls, seed):
 
 
 def test_malformed_storm_then_good_frame_still_accepted():
-    s = FS.parse_injections(["malformed@0"], DT)
+    s = FS.parse_injections(["malformed@0"], DT, FD)
     want, st, cnt, out = receiver()
     rng = new_stream(9, 1)
     buf = np.zeros(512, np.uint8)
@@ -232,11 +247,11 @@ def test_malformed_storm_then_good_frame_still_accepted():
                           np.array([[0.01, 0.0, 0.1, 0.0, 0.0, 0.0]]), np.ones(1, np.bool_), 0)
     assert V.parse_datagram(good, n, True, want, st, 10.0, cnt, out) == V.ACCEPTED
     assert out[0] == pytest.approx(0.01)
-    assert F.malformed_datagram(FS.new_schedule(DT), 0, rng, 5000, buf) == 0
+    assert F.malformed_datagram(FS.new_schedule(DT, FD), 0, rng, 5000, buf) == 0
 
 
 def test_flood_rejected_by_source_and_well_formed_otherwise():
-    s = FS.parse_injections(["flood@0"], DT)
+    s = FS.parse_injections(["flood@0"], DT, FD)
     want, st, cnt, out = receiver()
     rng = new_stream(3, 2)
     buf = np.zeros(512, np.uint8)
@@ -247,7 +262,7 @@ def test_flood_rejected_by_source_and_well_formed_otherwise():
     assert cnt[V.REJ_SOURCE] == 100 and np.array_equal(st, before)
     # the same bytes from the allowed source would be taken: the source check is what saves us
     assert V.parse_datagram(buf, n, True, want, st, 10.0, cnt, out) == V.ACCEPTED
-    assert F.flood_datagram(FS.new_schedule(DT), 0, rng, want, 5000, buf) == 0
+    assert F.flood_datagram(FS.new_schedule(DT, FD), 0, rng, want, 5000, buf) == 0
 
 
 def test_nan_pose_through_the_wire_is_rejected():
@@ -327,7 +342,7 @@ def _fly(sched, n, kill_at=-1):
 
 
 def test_kill_outputs_safe_seen_by_the_world_within_ticks():
-    ss, mon, vamp = _fly(FS.new_schedule(DT), 600, kill_at=300)
+    ss, mon, vamp = _fly(FS.new_schedule(DT, FD), 600, kill_at=300)
     assert ss[S.SS_CAUSE] == S.CAUSE_KILL and ss[S.SS_TICK] == 300
     r = MON.outputs_safe(mon, 10, 1.0)
     assert r["outputs_safe"], r
@@ -335,13 +350,13 @@ def test_kill_outputs_safe_seen_by_the_world_within_ticks():
 
 
 def test_driver_error_outputs_safe():
-    ss, mon, _ = _fly(FS.parse_injections(["driver-error@0.02"], DT), 600)
+    ss, mon, _ = _fly(FS.parse_injections(["driver-error@0.02"], DT, FD), 600)
     assert ss[S.SS_CAUSE] == S.CAUSE_DRIVER_ERROR and ss[S.SS_TICK] == 200
     assert MON.outputs_safe(mon, 10, 1.0)["outputs_safe"]
 
 
 def test_sigkill_outputs_safe_via_amplifier_watchdog_only():
-    sched = FS.parse_injections(["sigkill@0.02"], DT)
+    sched = FS.parse_injections(["sigkill@0.02"], DT, FD)
     ss, mon, vamp = _fly(sched, 1000)
     assert ss[S.SS_CAUSE] == 0  # nobody in the runtime noticed: it is dead
     wd, ramp = round(0.005 / DT), math.ceil(CFG["drive"]["bias_V"] / (5.0e4 * DT))
@@ -365,10 +380,10 @@ def test_expected_ticks_and_attribution():
     lo, hi = FX.expected_ticks("stale-pose", CFG)
     assert stale < lo <= hi <= stale + 100
     assert FX.expected_ticks("sigterm", CFG) == (0, 1)
-    stall = FS.parse_injections(["stall@1:ticks=33"], DT)
-    assert FX.expected_ticks("stall", CFG, stall) == (33, 34)
+    sched = FS.parse_injections(["stall@1:ticks=33"], DT, FD)
+    assert FX.expected_ticks("stall", CFG, sched) == (33, 34)
     assert FX.expected_ticks("flyaway", CFG) is None
-    s = FS.parse_injections(["malformed@0.1", "teleport@0.5", "driver-error@2"], DT)
+    s = FS.parse_injections(["malformed@0.1", "teleport@0.5", "driver-error@2"], DT, FD)
     a = FX.attribute(s, "geofence", 5123)
     assert a["fault"] == "teleport" and a["detect_ticks"] == 123 and a["as_expected"]
     a = FX.attribute(s, "rate", 5200)

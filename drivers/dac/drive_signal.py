@@ -2,7 +2,7 @@
 actuators, and the CAN amplifier board all agree on.
 
 The drive synthesis (``hil.runtime.drive``) turns the controller's wrench into the bias
-and the two signal voltages of DRIVE_SIGNALS.md, quantized to DAC codes through the
+and the two signal voltages of docs/drive_signals.md, quantized to DAC codes through the
 amplifier gain; the world (``firmware_sim.amplifier``, ``firmware_sim.actuation``) and
 the CAN board's firmware (``firmware_sim.can_board``) take the same signals back. What
 they share lives here, below both: the channel order, the waveform's constants
@@ -17,6 +17,8 @@ from dataclasses import asdict, dataclass
 from typing import Any
 
 import numpy as np
+
+from hil.core.config import require, section
 
 # ---- actuator mode: DAC codes through the amplifier, or the ideal wrench --------------
 MODE_WRENCH = 0
@@ -56,47 +58,6 @@ P_DAC_HI = 23
 P_CODE_MAX = 24
 P_LEN = 25
 
-DEFAULTS: dict[str, dict[str, Any]] = {
-    "drive": {
-        "flap_freq_hz": 120.0,
-        "bias_V": 250.0,
-        "hover_amp_V": 70.0,
-        "roll_ratio_at_max": 0.2,
-        "pitch_offset_at_max_V": 10.0,
-        "yaw_ratio_at_max": 0.08,
-        "u_roll_max": 0.3,
-        "u_pitch_max_V": 20.0,
-        "u_yaw_max": 0.1,
-        "gamma_floor_m_s2": 4.9,
-        "slew_V_per_s": 1.5e5,
-        "bias_ramp_up_s": 0.5,
-        "bias_ramp_down_s": 0.05,
-        "update": "wingbeat",
-        "smooth_tau_s": 1e-3,
-    },
-    "amplifier": {
-        "gain_V_per_V": 100.0,
-        "bandwidth_hz": 3000.0,
-        "slew_V_per_s": 5.0e5,
-        "rail_V": 300.0,
-        "watchdog_timeout_s": 0.005,
-        "watchdog_ramp_V_per_s": 5.0e4,
-    },
-    "dac": {
-        "backend": "loopback",
-        "range_V": [0.0, 3.0],
-        "resolution_bits": 16,
-        "max_rate_hz": 10000.0,
-        "ring_slots": 1024,
-    },
-}
-
-
-def section(cfg: dict[str, Any], name: str) -> dict[str, Any]:
-    """``cfg[name]`` over this module's defaults (so a config without it still works)."""
-    out = dict(DEFAULTS[name])
-    out.update(cfg.get(name, {}))
-    return out
 
 
 def period_ticks(flap_freq_hz: float, dt: float) -> int:
@@ -146,10 +107,13 @@ class DriveParams:
 
     @classmethod
     def from_config(cls, cfg: dict[str, Any]) -> DriveParams:
-        """From a full config dict (``sim``, ``robot``, and ``drive``/``amplifier``/``dac``)."""
+        """From a full loaded config (``sim``, ``robot``, ``drive``, ``amplifier``, ``dac``).
+
+        A missing key is a ``ConfigError`` naming it (defaults: configs/default.toml).
+        """
         d, a, q = section(cfg, "drive"), section(cfg, "amplifier"), section(cfg, "dac")
-        robot = cfg["robot"]
-        dt = float(cfg["sim"]["dt_s"])
+        robot = section(cfg, "robot")
+        dt = float(require(cfg, "sim.dt_s"))
         g, m = float(robot["gravity_m_s2"]), float(robot["mass_kg"])
         tmax = [float(x) for x in robot["torque_max_N_m"]]
         v_h = float(d["hover_amp_V"])

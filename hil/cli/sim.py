@@ -65,7 +65,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--inject", action="append", default=[], metavar="FAULT@T_S",
                    help="inject a fault at T_S seconds (repeatable): stale-pose, flood, "
                    "malformed, teleport, nan, flyaway, tilt, stall, sigterm, sigint, sigkill, "
-                   "driver-error; parameters as FAULT@T:key=value (see README)")
+                   "driver-error; parameters as FAULT@T:key=value (see docs/safety.md)")
     p.add_argument("--fault-matrix", action="store_true",
                    help="inject every fault class in turn into a hover and print the fault "
                    "matrix (detection condition, ticks to cut-off, outcome); --json writes it")
@@ -160,9 +160,10 @@ def main(argv: list[str] | None = None) -> int:
             return _table1(cfg, args)
         if args.fault_matrix:
             return _fault_matrix(cfg, args)
-        from hil.core.faultspec import parse_injections
+        from hil.core.faultspec import FaultDefaults, parse_injections
 
-        parse_injections(args.inject, cfg["sim"]["dt_s"], cfg.get("faults"))  # fail early
+        # fail early
+        parse_injections(args.inject, cfg["sim"]["dt_s"], FaultDefaults.from_config(cfg))
         if cfg["dac"]["backend"] == "can":
             if cfg["sim"]["actuators"] != "volts":
                 raise ConfigError("dac.backend", '"can" drives the voltage path; needs '

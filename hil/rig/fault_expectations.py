@@ -15,7 +15,7 @@ from typing import Any
 
 import numpy as np
 
-from hil.core.faultspec import DEFAULTS, F_STALL, FS_DUR, injected
+from hil.core.faultspec import F_STALL, FS_DUR, injected
 
 
 @dataclass(frozen=True)
@@ -68,7 +68,7 @@ def expected_ticks(fault: str, cfg: dict, sched: np.ndarray | None = None
     stale = round(cfg["safety"]["stale_pose_s"] / dt)
     v = cfg["vicon"]
     lat = math.ceil(v["latency_s"] / dt - 1e-9)
-    jit = math.ceil(v.get("jitter_s", 0.0) / dt - 1e-9)
+    jit = math.ceil(v["jitter_s"] / dt - 1e-9)
     per = math.ceil(1.0 / (v["rate_hz"] * dt) - 1e-9)
     if fault in ("stale-pose", "nan"):
         # last good frame captured in (onset - per, onset - 1], accepted lat (+jitter) later
@@ -77,7 +77,7 @@ def expected_ticks(fault: str, cfg: dict, sched: np.ndarray | None = None
         return (0, 1)
     if fault == "stall":
         s = int(sched[FS_DUR + F_STALL]) if sched is not None else max(
-            1, round(DEFAULTS["stall_s"] / dt))
+            1, round(cfg["faults"]["stall_s"] / dt))
         return (s, s + 1)
     if fault == "sigkill":
         wd = math.ceil(cfg["amplifier"]["watchdog_timeout_s"] / dt - 1e-9)

@@ -34,7 +34,7 @@ from drivers.mocap import vicon_wire
 from firmware_sim.plant import RobotUnknowns, unknowns_from_config
 from firmware_sim.safe_monitor import outputs_safe, safe_monitor_new
 from firmware_sim.vicon_emulator import stats_dict
-from hil.core.faultspec import injected, parse_injections
+from hil.core.faultspec import FaultDefaults, injected, parse_injections
 from hil.core.overload import overload_from_config
 from hil.core.rng import new_stream
 from hil.rig.assembly import build_runtime, build_world
@@ -119,7 +119,7 @@ def build(cfg: dict, flight: Flight, unknowns: RobotUnknowns, estimates: dict | 
     sf = cfg["safety"]
     a.update(
         driver=drv, board=board, si=safety_inputs(),
-        sched=parse_injections(list(injections), dt, cfg.get("faults")),
+        sched=parse_injections(list(injections), dt, FaultDefaults.from_config(cfg)),
         frng=new_stream(int(cfg["sim"]["seed"]), STREAM_FAULTS),
         fbuf=np.zeros(512, np.uint8), fforce=np.zeros(3), ftorque=np.zeros(3),
         mon=safe_monitor_new(),

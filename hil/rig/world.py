@@ -212,7 +212,8 @@ def _write_report(spec: dict, cfg: dict, wc: np.ndarray, truth: np.ndarray) -> N
            "safe_after_ticks": safe_from - last_fresh if safe_from < n else None,
            "final_volts": [float(x) for x in (v[-1] if n else [])],
            "outputs_safe": bool(n and safe_from < n),
-           "watchdog_tripped": bool(n and truth[rows[-1], TR_TRIPPED] > 0)}
+           "watchdog_tripped": bool(n and truth[rows[-1], TR_TRIPPED] > 0),
+           "pid": os.getpid()}  # so a test can tell this world from another run's
     with open(path, "w") as fh:
         json.dump(rep, fh)
 
@@ -251,9 +252,9 @@ def main(argv: list[str] | None = None) -> int:
 
     sched = np.asarray(spec.get("sched") or [], np.float64)
     if sched.shape != (FS_N,):
-        from hil.core.faultspec import new_schedule
+        from hil.core.faultspec import FaultDefaults, new_schedule
 
-        sched = new_schedule(float(cfg["sim"]["dt_s"]), cfg.get("faults"))
+        sched = new_schedule(float(cfg["sim"]["dt_s"]), FaultDefaults.from_config(cfg))
     flood_sock = None
     fd_flood = np.array([-1], np.int64)
     if sched[FS_ONSET + F_FLOOD] >= 0:
@@ -267,8 +268,9 @@ def main(argv: list[str] | None = None) -> int:
     dest = sockaddr_in(spec["dest_host"], int(spec["dest_port"]))
     dt = float(cfg["sim"]["dt_s"])
     period = int(round(dt * 1e9))
-    strategy = strategy_code(spec.get("strategy", "hybrid"))
-    margin = int(spec.get("margin_ns", 40_000))
+    # the spawner's hil.rig.preflight.world_pacing entries ([executive])
+    strategy = strategy_code(spec["strategy"])
+    margin = int(spec["margin_ns"])
     mode = MODE_VOLTS
     zero = np.zeros(4)
 
@@ -286,7 +288,7 @@ def main(argv: list[str] | None = None) -> int:
     if cpus:  # off the runtime's CPU (hil.rig.placement); threads made later inherit it
         os.sched_setaffinity(0, [int(c) for c in cpus])
     call(0, 0)  # compile (or load from cache) before saying ready
-    prio = int(spec.get("fifo_priority", 0))
+    prio = int(spec["fifo_priority"])
     # physics must not be starved by the rest of the machine either: its loop thread
     # runs SCHED_FIFO one level below the runtime's (see run() below)
     wc[WC_PID] = os.getpid()
