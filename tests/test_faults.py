@@ -45,7 +45,7 @@ def test_parse_every_fault_name_with_defaults():
     assert s[FS.FS_FLOOD_RATE] == pytest.approx(faults["flood_rate_hz"] * DT)
     assert s[FS.FS_DUR + FS.F_FLYAWAY] == -1  # until the end
     assert FH.signal_onsets(s) == [(round(1.3 / DT), S.KILL_SIGTERM),
-                                  (round(1.4 / DT), S.KILL_SIGINT)]
+                                   (round(1.4 / DT), S.KILL_SIGINT)]
 
 
 def test_fault_defaults_come_from_the_config_and_name_a_missing_key():
@@ -74,7 +74,7 @@ def test_parse_parameters_override():
     s2 = FS.parse_injections(["stall@4:dur=0.002"], DT, FD)
     assert s2[FS.FS_DUR + FS.F_STALL] == 20
     s3 = FS.parse_injections([], DT, dataclasses.replace(FD, stall_s=0.001,
-                                                        teleport_offset_m=(0.0, 0.0, 1.0)))
+                                                         teleport_offset_m=(0.0, 0.0, 1.0)))
     assert s3[FS.FS_DUR + FS.F_STALL] == 10 and s3[FS.FS_TELEPORT + 2] == 1.0
     assert FS.injected(s3) == []
 
@@ -141,7 +141,7 @@ def test_apply_pose_faults():
 
 def test_apply_plant_faults_and_disturbance():
     s = FS.parse_injections(["flyaway@0.01:force=1e-3,0,0", "tilt@0.02:torque=0,2e-6,0"], DT,
-                           FD)
+                            FD)
     f, t = np.ones(3), np.ones(3)
     assert not F.apply_plant_faults(s, 50, f, t) and not f.any() and not t.any()
     assert F.apply_plant_faults(s, 150, f, t)
