@@ -389,6 +389,44 @@ def test_unsupported_and_retransmitted_commands(
     assert c.command(mav.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, -1) == mav.MAV_RESULT_DENIED
 
 
+def test_nan_means_unused_and_hostile_parameters_are_refused_with_an_ack(
+        rig: Callable[..., tuple[MavlinkEndpoint, Client]]) -> None:
+    """MAVSDK fills unused COMMAND_LONG parameters with NaN: they are "unused", and a
+    value no command can take (NaN where required, inf, out of range, fractional) is
+    refused with a STATUSTEXT; every command gets its ACK and the handler never fails."""
+    nan, inf = math.nan, math.inf
+    ep, c = rig()
+    arm = mav.MAV_CMD_COMPONENT_ARM_DISARM
+    assert c.command(arm, 1, nan, nan, nan, nan, nan, nan) == mav.MAV_RESULT_ACCEPTED
+    assert c.command(arm, 0, nan, nan, nan, nan, nan, nan) == mav.MAV_RESULT_ACCEPTED
+    assert c.command(arm, 1, nan, nan, nan, nan, nan, nan) == mav.MAV_RESULT_ACCEPTED
+    assert c.command(arm, 0, 21196, nan, nan, nan, nan, nan) == mav.MAV_RESULT_ACCEPTED  # kill
+    assert c.wait("STATUSTEXT", lambda m: "CUT-OFF: kill" in _text(m))
+    # MAVSDK's reset of the latch: disarm with NaN padding
+    assert c.command(arm, 0, nan, nan, nan, nan, nan, nan) == mav.MAV_RESULT_ACCEPTED
+    assert _state(c.heartbeat(lambda m: _state(m) == State.STANDBY)) == State.STANDBY
+    refused = [
+        (arm, (nan,), "param1 is required"),
+        (arm, (0.5,), "whole number"),
+        (arm, (2,), "must be in [0, 1]"),
+        (arm, (0, inf), "must be in"),
+        (mav.MAV_CMD_NAV_TAKEOFF, (0, 0, 0, 0, 0, 0, nan), "param7 is required"),
+        (mav.MAV_CMD_NAV_TAKEOFF, (0, 0, 0, 0, 0, 0, inf), "must be in"),
+        (mav.MAV_CMD_DO_FLIGHTTERMINATION, (nan,), "param1 is required"),
+        (mav.MAV_CMD_PREFLIGHT_STORAGE, (7,), "must be in [0, 2]"),
+        (mav.MAV_CMD_SET_MESSAGE_INTERVAL, (1e30, 1e6), "must be in"),
+        (mav.MAV_CMD_SET_MESSAGE_INTERVAL, (mav.MAVLINK_MSG_ID_ATTITUDE, nan), "required"),
+        (mav.MAV_CMD_REQUEST_MESSAGE, (-3,), "must be in"),
+        (mav.MAV_CMD_REQUEST_MESSAGE, (inf,), "must be in"),
+    ]
+    for cmd, params, why in refused:
+        c.clear()
+        assert c.command(cmd, *params) == mav.MAV_RESULT_DENIED, (cmd, params)
+        assert why in c.text("param"), (cmd, params)
+    assert ep.stats().get("internal_errors", 0) == 0
+    assert _state(c.heartbeat()) == State.STANDBY  # nothing above changed the state
+
+
 def test_signing_refuses_unsigned_accepts_signed(
         rig: Callable[..., tuple[MavlinkEndpoint, Client]], tmp_path: Path) -> None:
     keyfile = tmp_path / "mavlink.key"

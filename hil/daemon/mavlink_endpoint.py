@@ -151,6 +151,32 @@ class _Upload:
     retries_left: int = 0
 
 
+class BadParam(ValueError):
+    """A COMMAND_LONG/COMMAND_INT parameter the command cannot take (refused: DENIED)."""
+
+
+def param(p: tuple[float, ...], n: int, what: str, *, default: float | None = None,
+          integer: bool = False, lo: float = -math.inf, hi: float = math.inf) -> Any:
+    """Parameter ``n`` (1-based, as the MAVLink spec numbers them), validated.
+
+    NaN means "unused" (MAVSDK fills unused parameters with NaN): ``default`` then, or
+    refused if the command needs the value. Infinite, out of [lo, hi], or fractional
+    where an integer is meant: refused with a reason the operator sees.
+    """
+    v = float(p[n - 1])
+    if math.isnan(v):
+        if default is None:
+            raise BadParam(f"{what}: param{n} is required, got NaN (unused)")
+        return default
+    if not math.isfinite(v) or not lo <= v <= hi:
+        raise BadParam(f"{what}: param{n} must be in [{lo:g}, {hi:g}], got {v:g}")
+    if integer:
+        if v != round(v):
+            raise BadParam(f"{what}: param{n} must be a whole number, got {v:g}")
+        return int(v)
+    return v
+
+
 class MavlinkEndpoint:
     """The daemon's MAVLink 2 endpoint; see the module docstring for the protocol.
 
@@ -562,14 +588,22 @@ class MavlinkEndpoint:
 
     def _command(self, command: int, p: tuple[float, ...], src: tuple[int, int],
                  confirmation: int) -> None:
-        key = (command, p, src)
+        # NaN never equals itself: key it by name so a retransmission is still recognised
+        key = (command, tuple("nan" if math.isnan(x) else x for x in p), src)
         now = time.monotonic()
         if (confirmation > 0 and self._last_cmd is not None and self._last_cmd[0] == key
                 and now - self._last_cmd[1] < 2.0):
             # a retransmission of a command we already executed: repeat its ACK only
             self._ack(command, self._last_cmd[2], src)
             return
-        result, text = self._execute(command, p)
+        try:
+            result, text = self._execute(command, p)
+        except BadParam as exc:  # a parameter the command cannot take: refused, with why
+            result, text = mav.MAV_RESULT_DENIED, str(exc)
+        except Exception as exc:  # never leave a command unanswered
+            log.exception("command %d failed", command)
+            self._count("internal_errors")
+            result, text = mav.MAV_RESULT_FAILED, f"command {command} failed: {exc}"
         self._last_cmd = (key, now, result, text)
         self._ack(command, result, src)
         if text is not None:
@@ -587,22 +621,21 @@ class MavlinkEndpoint:
             return (ACC if r[0] else refused), r[1]
 
         if command == mav.MAV_CMD_COMPONENT_ARM_DISARM:
-            if p[0] == 1.0:
+            arm = param(p, 1, "arm/disarm", integer=True, lo=0, hi=1)
+            if arm == 1:
                 return res(lc.arm())
-            if p[0] == 0.0:
-                if int(round(p[1])) == FORCE_DISARM_MAGIC:
-                    return res(lc.kill())
-                if lc.state == State.CUTOFF:
-                    return res(lc.reset(), TMP)
-                return res(lc.disarm())
-            return DEN, f"arm/disarm: param1 must be 0 or 1, got {p[0]:g}"
+            if param(p, 2, "arm/disarm (force)", default=0, integer=True) == FORCE_DISARM_MAGIC:
+                return res(lc.kill())
+            if lc.state == State.CUTOFF:
+                return res(lc.reset(), TMP)
+            return res(lc.disarm())
         if command == mav.MAV_CMD_DO_FLIGHTTERMINATION:
-            if p[0] > 0.5:
+            if param(p, 1, "flight termination", lo=0, hi=1) > 0.5:
                 return res(lc.kill())
             return DEN, "flight termination: param1 must be 1"
         if command == mav.MAV_CMD_NAV_TAKEOFF:
-            alt = p[6]
-            if not (math.isfinite(alt) and alt > 0):
+            alt = param(p, 7, "takeoff (altitude, m)")
+            if not alt > 0:
                 return DEN, f"takeoff: param7 (altitude, m) must be > 0, got {alt:g}"
             return res(lc.takeoff(float(alt)))
         if command == mav.MAV_CMD_NAV_LAND:
@@ -614,9 +647,11 @@ class MavlinkEndpoint:
                 return DEN, "mission start refused: no mission uploaded"
             return res(lc.start_flight(self.mission))
         if command == mav.MAV_CMD_PREFLIGHT_STORAGE:
-            return self._storage(int(round(p[0])))
+            return self._storage(param(p, 1, "storage", integer=True, lo=0, hi=2))
         if command == mav.MAV_CMD_SET_MESSAGE_INTERVAL:
-            msgid, us = int(p[0]), p[1]
+            msgid = param(p, 1, "message interval (message id)", integer=True, lo=0,
+                          hi=0xFFFFFF)
+            us = param(p, 2, "message interval (us)", lo=-1)
             if msgid not in self._intervals:
                 return DEN, f"message {msgid} not streamed"
             if us == 0:
@@ -630,7 +665,8 @@ class MavlinkEndpoint:
             self._next_send[msgid] = 0.0
             return ACC, None
         if command == mav.MAV_CMD_REQUEST_MESSAGE:
-            msgid = int(p[0])
+            msgid = param(p, 1, "request message (message id)", integer=True, lo=0,
+                          hi=0xFFFFFF)
             if msgid not in _TELEMETRY_MSGS:
                 return mav.MAV_RESULT_UNSUPPORTED, None
             self._send_message(msgid, None)
