@@ -20,13 +20,14 @@ import time
 import numpy as np
 from numba import njit
 
+from drivers.dac import drive_signal as DS
 from drivers.dac.base import DacCapabilities
 from drivers.dac.loopback import LoopbackDac
 from drivers.dac.ring import dac_write
 from firmware_sim import actuation as X
 from firmware_sim import amplifier as A
-from hil import drive as D
-from hil.config import load_config
+from hil.core.config import load_config
+from hil.runtime import drive as D
 
 # the shipped config; this benchmark's drive latches at wingbeat boundaries unless asked
 CFG = load_config(overrides=['drive.update="wingbeat"'])
@@ -53,7 +54,7 @@ def _world_loop(ap, ast, xp, xs, codes, vo, wr, rec, n):
 
 def _setup(update="wingbeat"):
     cfg = dict(CFG, drive={**CFG["drive"], "update": update})
-    dp = D.DriveParams.from_config(cfg)
+    dp = DS.DriveParams.from_config(cfg)
     p, s = dp.to_array(), D.init_drive_state()
     drv = LoopbackDac(DacCapabilities(channels=3)).configure().arm()
     return dp, p, s, drv
@@ -94,7 +95,7 @@ def bench_runtime(n: int, repeats: int = 5) -> dict[str, float]:
 
 
 def bench_world(n: int) -> float:
-    dp = D.DriveParams.from_config(CFG)
+    dp = DS.DriveParams.from_config(CFG)
     ap = A.amplifier_params_from_config(CFG)
     xp = X.actuation_params((dp.c_T, dp.c_r, dp.c_p, dp.c_y), dp.mass_kg, dp.period_ticks, 250.0,
                             bias_gate_frac=GATE)

@@ -29,8 +29,8 @@ from typing import Any
 import numpy as np
 from numba import njit
 
-from firmware_sim import rng
-from hil.config import require, section
+from hil.core import rng
+from hil.core.config import require, section
 
 AC_N = 0  # samples per wingbeat
 AC_C_T = 1  # true coefficients
@@ -124,7 +124,7 @@ class ActuationConfig:
 
 def actuation_params_from_config(cfg: dict[str, Any], seed: int | None = None) -> np.ndarray:
     """From a full config: nominal map of ``DriveParams``, factors per ``robot.unknowns_from``."""
-    from hil.drive import DriveParams
+    from drivers.dac.drive_signal import DriveParams
 
     d = DriveParams.from_config(cfg)
     a = ActuationConfig.from_config(cfg)

@@ -17,7 +17,7 @@ from typing import Any
 import numpy as np
 from numba import njit
 
-from hil.config import require, section
+from hil.core.config import require, section
 
 A_DT = 0
 A_GAIN = 1

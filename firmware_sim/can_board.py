@@ -13,7 +13,7 @@ What the firmware does (protocol in ``configs/amp_board.dbc`` / ``drivers.dac.ca
   drive's clamps and ``bias <= V_b``, compared in the raw domain (see ``quantize``);
 * synthesises the waveform (docs/drive_signals.md) with the one waveform function
   there is, ``drivers.dac.waveform.synth_sample``, which the runtime's
-  ``hil.drive.drive_tick`` calls too (phase ``2 pi (k mod N)/N`` from its own sample
+  ``hil.runtime.drive.drive_tick`` calls too (phase ``2 pi (k mod N)/N`` from its own sample
   counter, scaled by bias/V_b, per-sample slew limit, rails [0, bias], DAC codes
   through the amplifier gain); each new setpoint is reached linearly over
   ``interp_ticks`` samples (one setpoint period), so amplitude and offset never step
@@ -51,11 +51,11 @@ from drivers.dac import can_protocol as P
 from drivers.dac import ring
 from drivers.dac import waveform as WF
 from drivers.dac.can import CanConfig
+from drivers.dac.drive_signal import DriveParams
 from drivers.dac.loopback import LoopbackEndpoint
 from drivers.dac.waveform import synth_sample
-from hil.drive import DriveParams
-from hil.rt.clock import monotonic_ns
-from hil.rt.pacing import wait_until
+from hil.core.clock import monotonic_ns
+from hil.core.pacing import wait_until
 
 # ---- board parameters (float64): the waveform's block (drivers.dac.waveform) first ----
 BP_BIAS_SLEW_TICK = WF.WF_LEN
@@ -544,12 +544,12 @@ class CanBoard:
         hands each valid setpoint to the compiled loop through a seqlocked mailbox; it
         also sends the heartbeats and reports watchdog trips. ``fifo_priority`` > 0
         runs the compiled thread at SCHED_FIFO; ``cpus`` pins both threads (off the
-        runtime's CPU, hil.rt.placement).
+        runtime's CPU, hil.rig.placement).
         """
         if self._thread is not None:
             return
-        from hil.rt.pacing import strategy_code
-        from hil.rt.sched import RealtimeSetup
+        from hil.core.pacing import strategy_code
+        from hil.core.sched import RealtimeSetup
 
         self.warm()  # compiled before the clock starts (cheap when cached)
         self._stop.clear()

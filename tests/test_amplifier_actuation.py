@@ -26,17 +26,18 @@ import math
 import numpy as np
 import pytest
 
+from drivers.dac import drive_signal as DS
 from drivers.dac.base import DacCapabilities
 from drivers.dac.loopback import LoopbackDac
 from firmware_sim import actuation as X
 from firmware_sim import amplifier as A
-from hil import drive as D
-from hil.config import load_config
+from hil.core.config import load_config
+from hil.runtime import drive as D
 
 # the shipped config; this file's drive tests latch at wingbeat boundaries
 CFG = load_config(overrides=['drive.update="wingbeat"'])
 G = 9.81
-DP = D.DriveParams.from_config(CFG)
+DP = DS.DriveParams.from_config(CFG)
 N = DP.period_ticks
 COEFFS = (DP.c_T, DP.c_r, DP.c_p, DP.c_y)
 AMP = A.AmplifierParams.from_config(CFG)
@@ -53,10 +54,10 @@ def world(bandwidth_hz=3000.0, factors=(1.0, 1.0, 1.0, 1.0), **amp):
 
 def armed_drive(update="wingbeat"):
     cfg = dict(CFG, drive={**CFG["drive"], "update": update})
-    p = D.DriveParams.from_config(cfg).to_array()
+    p = DS.DriveParams.from_config(cfg).to_array()
     s = D.init_drive_state()
-    s[D.S_BIAS] = s[D.S_V_BIAS] = p[D.P_VB]
-    s[D.S_V_LEFT] = s[D.S_V_RIGHT] = 0.5 * p[D.P_VB]
+    s[D.S_BIAS] = s[D.S_V_BIAS] = p[DS.P_VB]
+    s[D.S_V_LEFT] = s[D.S_V_RIGHT] = 0.5 * p[DS.P_VB]
     return p, s
 
 
@@ -163,7 +164,7 @@ def test_per_robot_factors_are_seeded_and_a_few_percent():
 
 def test_bias_off_means_no_wrench():
     w = np.array([G, 0.5e-6, 0.5e-6, 0.1e-6])
-    p, s = D.DriveParams.from_config(CFG).to_array(), D.init_drive_state()
+    p, s = DS.DriveParams.from_config(CFG).to_array(), D.init_drive_state()
     out, recs, _ = chain(p, s, lambda j: w, 5 * N, world(), armed=0)  # never armed
     assert np.all(out == 0.0)
     # armed, then disarmed: zero once the bias has ramped down and the window has passed

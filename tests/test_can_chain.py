@@ -25,17 +25,18 @@ import numpy as np
 import pytest
 
 from drivers.dac import can_protocol as P
+from drivers.dac import drive_signal as DS
 from drivers.dac import ring
 from drivers.dac.can import CanDac
 from drivers.dac.waveform import publish_params
 from firmware_sim import actuation as X
 from firmware_sim import amplifier as A
 from firmware_sim.can_board import CanBoard
-from hil import drive as D
-from hil.config import load_config
+from hil.core.config import load_config
+from hil.runtime import drive as D
 
 CFG = load_config()  # the shipped config (drive.update = "smooth")
-DP = D.DriveParams.from_config(CFG)
+DP = DS.DriveParams.from_config(CFG)
 N = DP.period_ticks
 G = 9.81
 HOVER = np.array([G + 0.34, -0.26e-6, 0.15e-6, 0.08e-6])  # trims against the robot's offsets

@@ -11,16 +11,17 @@ import pytest
 from numba import njit
 
 from drivers.dac import can_protocol as P
+from drivers.dac import drive_signal as DS
 from drivers.dac import registry, ring
 from drivers.dac.base import DacCapabilities, LifecycleState
 from drivers.dac.can import CAN_ERR_BUSOFF, CanConfig, CanDac
 from drivers.dac.ring import driver_failed
 from drivers.dac.waveform import publish_params
 from firmware_sim.can_board import CanBoard
-from hil import drive as D
-from hil.config import ConfigError, load_config
-from hil.estimator import ES_N, ES_R
-from hil.safety import (
+from hil.core.config import ConfigError, load_config
+from hil.runtime import drive as D
+from hil.runtime.estimator import ES_N, ES_R
+from hil.runtime.safety import (
     CAUSE_DRIVER_ERROR,
     CAUSE_NAMES,
     SS_LAST_POSE_TICK,
@@ -33,7 +34,7 @@ from hil.safety import (
 S = LifecycleState
 # the shipped config; this file's drive latches at wingbeat boundaries (setpoints: active)
 CFG = load_config(overrides=['drive.update="wingbeat"'])
-DP = D.DriveParams.from_config(CFG)
+DP = DS.DriveParams.from_config(CFG)
 HOVER = np.array([9.81, -0.2e-6, 0.15e-6, -0.05e-6])
 _chan = itertools.count()
 

@@ -9,7 +9,7 @@ import pytest
 
 from drivers.dac import can_protocol as P
 from drivers.dac import ring
-from hil.config import load_config
+from hil.core.config import load_config
 
 DB = P.load_dbc()
 SETPOINT = DB.get_message_by_frame_id(P.ID_SETPOINT)

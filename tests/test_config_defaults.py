@@ -19,7 +19,7 @@ from typing import Any
 
 import pytest
 
-from hil import config as C
+from hil.core import config as C
 
 ROOT = Path(__file__).resolve().parents[1]
 PACKAGES = ("hil", "drivers", "firmware_sim")
@@ -36,7 +36,7 @@ KNOWN: dict[tuple[str, str], str] = {
     ("drivers/dac/null.py", "n_slots"): "a DAC ring's size, not [vicon] n_slots",
     ("firmware_sim/vicon_emulator.py", "bind"):
         "RealTimeSender: the sender's source address, not the receiver's [vicon] bind",
-    ("hil/rt/pacing_bench.py", "margin_us"):
+    ("hil/core/pacing_bench.py", "margin_us"):
         "the pacing benchmark's fixed method (hil-bench reports it), not [executive]",
 }
 
@@ -159,7 +159,7 @@ def test_no_module_duplicates_a_shipped_default() -> None:
                 continue
             found.append(f"{rel}:{line}: {name}: {what}")
     assert not found, ("defaults live in configs/default.toml only (read them with "
-                       "hil.config.section/require, or hil.config.shipped without a "
+                       "hil.core.config.section/require, or hil.core.config.shipped without a "
                        "config):\n" + "\n".join(found))
     assert used == set(KNOWN), f"stale KNOWN entries: {sorted(set(KNOWN) - used)}"
 
@@ -189,12 +189,12 @@ def f(dt, poll_s=2e-4, *, ring_rows=1 << 16):
 def _constructors() -> list[tuple[str, Callable[[dict], Any], str, set[str]]]:
     """(label, constructor, table, keys of that table it must read)."""
     from drivers.dac.can import CanConfig
+    from drivers.dac.drive_signal import DriveParams
     from firmware_sim.actuation import ActuationConfig
     from firmware_sim.amplifier import AmplifierParams
-    from hil.drive import DriveParams
-    from hil.faults import FaultDefaults
-    from hil.flight import FlightLimits
-    from hil.safety import SafetyConfig
+    from hil.core.faultspec import FaultDefaults
+    from hil.runtime.flight import FlightLimits
+    from hil.runtime.safety import SafetyConfig
 
     every = lambda table: set(SHIPPED[table])  # noqa: E731
     return [

@@ -10,7 +10,7 @@ import pytest
 
 from drivers.dac import registry
 from drivers.dac.base import BackendConfigError, DacDriver
-from hil.config import load_config
+from hil.core.config import load_config
 
 ROOT = Path(__file__).resolve().parents[1]
 SOURCES = ("hil", "drivers", "firmware_sim", "benchmarks")

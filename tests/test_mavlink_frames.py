@@ -70,7 +70,7 @@ def test_param_names_fit_mavlink() -> None:
 
 
 def test_param_table_matches_config_and_saves_as_overlay(tmp_path: Path) -> None:
-    from hil.config import load_config
+    from hil.core.config import load_config
     from hil.daemon import params as P
 
     cfg = load_config()
@@ -81,7 +81,7 @@ def test_param_table_matches_config_and_saves_as_overlay(tmp_path: Path) -> None
             v = v[part]
         assert vals[p.name] == (v[p.index] if p.index is not None else v), p.name
     assert vals == P.initial_values(None)  # no config: the shipped one
-    from hil.config import ConfigError
+    from hil.core.config import ConfigError
 
     with pytest.raises(ConfigError, match=r"'mavlink\.land_speed_m_s'.*missing"):
         P.initial_values({**cfg, "mavlink": {k: v for k, v in cfg["mavlink"].items()

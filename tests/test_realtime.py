@@ -17,10 +17,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from hil.flight import load_flight
-from hil.lockstep import fly
-from hil.realtime import save_recording
-from hil.replay import load_recording, replay
+from hil.rig.lockstep import fly
+from hil.rig.realtime import save_recording
+from hil.rig.replay import load_recording, replay
+from hil.runtime.flight import load_flight
 from tests.rt_support import (
     assert_outputs_safe,
     cli_sets,
@@ -99,7 +99,7 @@ def test_sigterm_exits_zero_with_outputs_safe(tmp_path, after_world_s):
     deadline = time.monotonic() + 120
     # wait until the flight is under way (the world has started), then SIGTERM
     while time.monotonic() < deadline and proc.poll() is None:
-        out = subprocess.run(["pgrep", "-P", str(proc.pid), "-f", "firmware_sim.world"],
+        out = subprocess.run(["pgrep", "-P", str(proc.pid), "-f", "hil.rig.world"],
                              capture_output=True, text=True)  # our own world only
         if out.stdout.strip():
             break
@@ -128,9 +128,9 @@ def test_sigterm_exits_zero_with_outputs_safe(tmp_path, after_world_s):
 def test_a_refused_arm_leaves_no_shared_memory_behind(monkeypatch):
     """The pre-flight refusal is an exception path: every segment this flight made is
     unlinked (an over-tight hold limit, under one period, makes every machine refuse)."""
-    import hil.realtime as realtime
-    from hil.flight import load_flight
-    from hil.rt.preflight import PreflightRefused
+    import hil.rig.realtime as realtime
+    from hil.rig.preflight import PreflightRefused
+    from hil.runtime.flight import load_flight
 
     made: list[str] = []
     real = realtime._shm

@@ -15,8 +15,8 @@ from pathlib import Path
 
 import pytest
 
-from hil.config import load_config
-from hil.flight import load_flight
+from hil.core.config import load_config
+from hil.runtime.flight import load_flight
 from tests.rt_support import (
     assert_outputs_safe,
     cli_sets,

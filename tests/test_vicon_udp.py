@@ -18,7 +18,7 @@ from drivers.mocap import source as mcs
 from drivers.mocap import vicon_wire as w
 from drivers.mocap.vicon_udp import TS_KERNEL, TS_MONOTONIC, ViconUDPSource
 from hil.cli import vicon as cli
-from hil.config import load_config
+from hil.core.config import load_config
 
 
 def encode(frame: int, poses: dict[str, tuple], block: int = 256) -> bytes:

@@ -8,16 +8,17 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from drivers.dac import drive_signal as DS
 from drivers.dac import ring
 from drivers.dac import waveform as WF
 from firmware_sim import can_board as cb
-from hil import drive as D
-from hil.config import load_config
+from hil.core.config import load_config
+from hil.runtime import drive as D
 
 ROOT = Path(__file__).resolve().parents[1]
 # the shipped config, latching at wingbeat boundaries (the test holds the parameters)
 CFG = load_config(overrides=['drive.update="wingbeat"'])
-DP = D.DriveParams.from_config(CFG)
+DP = DS.DriveParams.from_config(CFG)
 
 
 def _tree(rel: str) -> ast.Module:
@@ -37,7 +38,7 @@ def _calls(node: ast.AST) -> set[str]:
     return out
 
 
-@pytest.mark.parametrize(("rel", "fn"), [("hil/drive.py", "drive_tick"),
+@pytest.mark.parametrize(("rel", "fn"), [("hil/runtime/drive.py", "drive_tick"),
                                          ("firmware_sim/can_board.py", "board_synth")])
 def test_drive_and_board_call_the_one_waveform(rel, fn):
     tree = _tree(rel)
@@ -59,7 +60,7 @@ def test_waveform_module_imports_nothing_above_the_driver_layer():
 def _drive_sample(p, k, vals, b, prev):
     """One drive_tick with its active parameters and bias fixed (no latch, no ramp)."""
     p = p.copy()
-    p[D.P_BIAS_UP_TICK] = 0.0  # the bias stays where it is (armed, b <= V_b)
+    p[DS.P_BIAS_UP_TICK] = 0.0  # the bias stays where it is (armed, b <= V_b)
     s = D.init_drive_state()
     s[[D.S_VAMP, D.S_UR, D.S_UP, D.S_UY]] = vals
     s[D.S_BIAS] = b
@@ -118,7 +119,7 @@ def test_drive_and_board_samples_are_bit_identical(variant):
 def test_synth_sample_flags_are_the_drive_sat_bits():
     assert (D.SAT_RAIL, D.SAT_SLEW, D.SAT_DAC) == (WF.WF_RAIL, WF.WF_SLEW, WF.WF_DAC)
     assert (D.S_VAMP, D.S_TGT_VAMP, D.S_BIAS) == (WF.WS_ACTIVE, WF.WS_TARGET, WF.WS_BIAS)
-    assert D.P_NPER == WF.WF_NPER and D.P_CODE_MAX == WF.WF_CODE_MAX
+    assert DS.P_NPER == WF.WF_NPER and DS.P_CODE_MAX == WF.WF_CODE_MAX
 
 
 def test_publish_params_publishes_the_exact_parameters():

@@ -49,7 +49,7 @@ What a backend declares, so that nothing outside the registry branches on its na
   lockstep does) sends them on. The ring's driver-health word
   (``drivers.dac.ring.H_DRIVER_ERROR``) is how any backend tells the tick it failed;
 - ``sim_board``: ``"module:Class"`` of the simulated board that stands in for the
-  backend's hardware in simulation (resolved by the rig, ``hil.can_rig``, never
+  backend's hardware in simulation (resolved by the rig, ``hil.rig.can_rig``, never
   imported by the driver layer), with :meth:`sim_link` the constructor arguments that
   connect driver and board (for ``can``: one python-can channel per flight); None
   when the world reads ``out_buf`` itself, or nothing;
@@ -65,7 +65,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from drivers.dac import ring
-from hil.config import shipped
+from hil.core.config import shipped
 
 
 class LifecycleState(enum.Enum):
@@ -86,7 +86,7 @@ class BackendConfigError(ValueError):
     """A configuration the backend cannot run, with the dotted key it concerns."""
 
     def __init__(self, key: str, message: str) -> None:
-        super().__init__(f"config key '{key}': {message}")  # as hil.config.ConfigError
+        super().__init__(f"config key '{key}': {message}")  # as hil.core.config.ConfigError
         self.key = key
 
 

@@ -47,7 +47,7 @@ from drivers.dac import can_protocol as P
 from drivers.dac import ring
 from drivers.dac.base import BackendConfigError, DacCapabilities, DacDriver, LifecycleState
 from drivers.dac.waveform import PUB_ACTIVE, PUB_TARGET, new_param_ring, param_values
-from hil.config import require, section, shipped
+from hil.core.config import require, section, shipped
 
 __all__ = ["CanConfig", "CanDac"]
 

@@ -1,7 +1,7 @@
 """The drive waveform: the contract between the runtime and the DAC/amplifier hardware.
 
 One compiled function, :func:`synth_sample`, makes every drive sample there is. The
-runtime's drive synthesis (``hil.drive.drive_tick``: one sample per tick from the
+runtime's drive synthesis (``hil.runtime.drive.drive_tick``: one sample per tick from the
 controller's command) calls it, and so does a board that synthesises the waveform
 itself from parameters sent to it (``firmware_sim.can_board``: the ``can`` backend's
 amplifier board, from SETPOINT frames). So the waveform exists once, and the board's
@@ -147,7 +147,7 @@ def synth_sample(wp: np.ndarray, i: int, b: float, vamp: float, ur: float, up: f
 # The five values, in this order: V_amp, u_roll, u_pitch, u_yaw, bias.
 N_PARAMS = 5
 
-# The first words of a waveform state array (hil.drive's S_* layout starts with them).
+# The first words of a waveform state array (hil.runtime.drive's S_* layout starts so).
 WS_ACTIVE = 0  # 4: V_amp, u_roll, u_pitch, u_yaw in effect this tick
 WS_TARGET = 4  # 4: the latest command, before the drive's smoothing
 WS_BIAS = 8  # the bias level, volts

@@ -28,7 +28,7 @@ from drivers.mocap.source import (
     matrix_to_quaternion,
     register_backend,
 )
-from hil.config import shipped, shipped_if_none
+from hil.core.config import shipped, shipped_if_none
 
 TS_KERNEL = "kernel_realtime"  # SO_TIMESTAMPNS: CLOCK_REALTIME at packet arrival
 TS_MONOTONIC = "monotonic_fallback"  # CLOCK_MONOTONIC read after recv returned

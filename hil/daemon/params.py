@@ -44,7 +44,7 @@ SAF_VMIN_* < SAF_VMAX_* per axis. The ``mavlink.*`` keys are the daemon's own
 (configs/default.toml and its overlays).
 
 Persistence (MAV_CMD_PREFLIGHT_STORAGE): :func:`save` writes a TOML overlay of the
-dotted keys, which ``hil-run --config FILE`` (any :func:`hil.config.load_config` user
+dotted keys, which ``hil-run --config FILE`` (any :func:`hil.core.config.load_config` user
 file) loads back; :func:`load_file` reads it into parameter values.
 """
 
@@ -59,7 +59,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from hil.config import require, shipped
+from hil.core.config import require, shipped
 
 MAX_NAME = 16  # MAVLink param_id is char[16], not necessarily NUL-terminated
 

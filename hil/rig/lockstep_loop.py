@@ -1,0 +1,206 @@
+"""Lockstep: the runtime's tick and the world's stages interleaved in one compiled call.
+
+``run_lockstep`` runs, per tick, the world's cameras and network (``firmware_sim.stages``,
+the fault injectors of ``firmware_sim.faults``), the runtime's tick
+(``hil.runtime.tick``), then the world's actuators and physics: every pose the runtime
+sees has been encoded to datagram bytes by the emulator and parsed back by the
+receiver's parser, so each simulated flight exercises the wire format. t = k*dt from an
+integer tick count; nothing here reads the wall clock, creates a Python object or
+allocates.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numba import njit
+
+from drivers.dac.drive_signal import MODE_VOLTS
+from drivers.mocap.vicon_wire import ST_LAST_FRAME
+from firmware_sim.faults import (
+    apply_disturbance,
+    apply_driver_fault,
+    apply_plant_faults,
+    flood_count,
+    flood_datagram,
+    malformed_count,
+    malformed_datagram,
+)
+from firmware_sim.plant import plant_step
+from firmware_sim.safe_monitor import safe_monitor_update
+from firmware_sim.stages import camera_frame, world_actuators
+from firmware_sim.vicon_emulator import EPS_T, next_release_time, release
+from hil.core.faultspec import F_SIGKILL, FS_ONSET, N_FAULTS
+from hil.core.overload import CUTOFF as OV_CUTOFF
+from hil.core.unmanaged import unmanaged
+from hil.runtime.fault_hooks import overload_on_time, runtime_alive, stall_at, stall_overload
+from hil.runtime.safety import SS_CAUSE, SS_TICK, latch_overload
+from hil.runtime.tick import ingest_datagram, runtime_tick
+
+
+@njit(cache=True)
+def run_lockstep(k0: int, n_ticks: int, dt: float, mode: int,
+                 pp: np.ndarray, px: np.ndarray, pwork: np.ndarray, u: np.ndarray,
+                 emu, epos: np.ndarray, erot: np.ndarray, evis: np.ndarray,
+                 wclock: np.ndarray, dgram: np.ndarray, want: np.ndarray, vstate: np.ndarray,
+                 pos_bound: float, vcount: np.ndarray, pose: np.ndarray, rt: np.ndarray,
+                 fp: np.ndarray, fs: np.ndarray, est: np.ndarray,
+                 coef: np.ndarray, knots: np.ndarray, ref: np.ndarray,
+                 cp: np.ndarray, cs: np.ndarray, cwork: np.ndarray, wrench: np.ndarray,
+                 diag: np.ndarray, sp: np.ndarray, ss: np.ndarray, si: np.ndarray,
+                 k_start: int, dp: np.ndarray, dstate: np.ndarray, volts: np.ndarray,
+                 codes: np.ndarray, ring: np.ndarray, wring: np.ndarray, cursor: np.ndarray,
+                 got: np.ndarray, got2: np.ndarray, ap: np.ndarray, ast: np.ndarray,
+                 vamp: np.ndarray, actp: np.ndarray, acts: np.ndarray, rec: np.ndarray,
+                 sched: np.ndarray, frng: np.ndarray, fbuf: np.ndarray, fforce: np.ndarray,
+                 ftorque: np.ndarray, mon: np.ndarray, ov: np.ndarray, period_ns: int,
+                 safe_v: float, post_ticks: int, lstate: np.ndarray, log: np.ndarray,
+                 pring=None, praw=None) -> int:
+    """Run ``n_ticks`` ticks from ``k0``; returns log rows written.
+
+    ``ring`` is the DAC driver's output ring the runtime writes; ``wring`` the one the
+    world reads (the same array for the loopback backend, a silent one for ``null``).
+    ``wclock`` caches (next camera frame time, next datagram release time) so the
+    emulator is only entered when it has something to do. ``sched`` is the fault
+    schedule (hil.core.faultspec); ``mon`` watches, from the world's side, that the outputs go
+    and stay safe after a cut-off (or a runtime death). After a cut-off the world
+    keeps running ``post_ticks`` ticks, the runtime latched, so the check can see it.
+    ``lstate`` (int64[4]) carries [rows written, stall ticks left, stall onset, post
+    ticks left] across chunked calls. ``pring``/``praw`` go to ``runtime_tick``.
+    """
+    # the caller owns every array for the whole call: drop the refcount traffic
+    # (hil/core/unmanaged.py; halves what every compiled call costs)
+    pp = unmanaged(pp)
+    px = unmanaged(px)
+    pwork = unmanaged(pwork)
+    u = unmanaged(u)
+    epos = unmanaged(epos)
+    erot = unmanaged(erot)
+    evis = unmanaged(evis)
+    wclock = unmanaged(wclock)
+    dgram = unmanaged(dgram)
+    want = unmanaged(want)
+    vstate = unmanaged(vstate)
+    vcount = unmanaged(vcount)
+    pose = unmanaged(pose)
+    rt = unmanaged(rt)
+    fp = unmanaged(fp)
+    fs = unmanaged(fs)
+    est = unmanaged(est)
+    coef = unmanaged(coef)
+    knots = unmanaged(knots)
+    ref = unmanaged(ref)
+    cp = unmanaged(cp)
+    cs = unmanaged(cs)
+    cwork = unmanaged(cwork)
+    wrench = unmanaged(wrench)
+    diag = unmanaged(diag)
+    sp = unmanaged(sp)
+    ss = unmanaged(ss)
+    si = unmanaged(si)
+    dp = unmanaged(dp)
+    dstate = unmanaged(dstate)
+    volts = unmanaged(volts)
+    codes = unmanaged(codes)
+    ring = unmanaged(ring)
+    wring = unmanaged(wring)
+    cursor = unmanaged(cursor)
+    got = unmanaged(got)
+    got2 = unmanaged(got2)
+    ap = unmanaged(ap)
+    ast = unmanaged(ast)
+    vamp = unmanaged(vamp)
+    actp = unmanaged(actp)
+    acts = unmanaged(acts)
+    rec = unmanaged(rec)
+    sched = unmanaged(sched)
+    frng = unmanaged(frng)
+    fbuf = unmanaged(fbuf)
+    fforce = unmanaged(fforce)
+    ftorque = unmanaged(ftorque)
+    mon = unmanaged(mon)
+    ov = unmanaged(ov)
+    lstate = unmanaged(lstate)
+    log = unmanaged(log)
+    j = lstate[0]
+    faulty = False  # nothing injected: the fault hooks are skipped (they cost ~20 % RTF)
+    for i in range(N_FAULTS):
+        if sched[FS_ONSET + i] >= 0:
+            faulty = True
+    for jj in range(n_ticks):
+        k = k0 + jj
+        t = k * dt
+        if j >= log.shape[0] or lstate[3] == 0:
+            break
+        if faulty:
+            apply_driver_fault(sched, k, ring)
+        # world: cameras (through the pose faults), the network, the runtime
+        if t + EPS_T >= wclock[0]:
+            camera_frame(t, k, emu, px, epos, erot, evis, sched, faulty, wclock)
+        alive = True
+        if faulty:
+            s_new = stall_at(sched, k)
+            if s_new > 0:
+                lstate[1] = s_new
+                lstate[2] = k
+            alive = runtime_alive(sched, k) and lstate[1] == 0
+        pose_new = False
+        if alive and faulty:
+            frame_now = vstate[ST_LAST_FRAME]
+            for _ in range(malformed_count(sched, k)):
+                nb = malformed_datagram(sched, k, frng, frame_now, fbuf)
+                ingest_datagram(fbuf, nb, True, want, vstate, pos_bound, vcount, pose, rt)
+            for _ in range(flood_count(sched, k)):
+                nb = flood_datagram(sched, k, frng, want, frame_now + 1, fbuf)
+                ingest_datagram(fbuf, nb, False, want, vstate, pos_bound, vcount, pose, rt)
+        if t + EPS_T >= wclock[1]:
+            while True:
+                nb = release(emu, t, dgram)
+                if nb <= 0:
+                    break
+                if alive and ingest_datagram(dgram, nb, True, want, vstate, pos_bound, vcount,
+                                             pose, rt):
+                    pose_new = True
+            wclock[1] = next_release_time(emu)
+        if alive:
+            if not faulty:
+                if overload_on_time(ov, k, period_ns) == OV_CUTOFF:
+                    latch_overload(ss, ov, k)
+            elif lstate[2] >= 0 and lstate[1] == 0 and lstate[2] < k:
+                # the first tick after a stall: the executive sees how late it is
+                if stall_overload(ov, lstate[2], k - lstate[2], period_ns) == OV_CUTOFF:
+                    latch_overload(ss, ov, k)
+                lstate[2] = -1
+            else:
+                if overload_on_time(ov, k, period_ns) == OV_CUTOFF:
+                    latch_overload(ss, ov, k)
+            cause = runtime_tick(k, dt, pose_new, pose, rt, fp, fs, est, coef, knots, ref, cp,
+                                 cs, cwork, wrench, diag, sp, ss, si, k_start, mode, dp,
+                                 dstate, volts, codes, ring, px, log[j], pring, praw)
+            j += 1
+        else:
+            cause = ss[SS_CAUSE]
+            if lstate[1] > 0:
+                lstate[1] -= 1
+        # world: actuators and physics, disturbances on top
+        world_actuators(k, mode, wrench, wring, cursor, got, got2, ap, ast, vamp, actp, acts,
+                        rec, u)
+        plant_step(pp, px, u, t, dt, pwork)
+        if faulty and apply_plant_faults(sched, k, fforce, ftorque):
+            apply_disturbance(pp, px, fforce, ftorque, dt)
+        # the world's view of the outputs after a cut-off (or the runtime's death)
+        ref_tick = -1
+        if ss[SS_CAUSE] != 0:
+            ref_tick = ss[SS_TICK]
+        elif faulty and not runtime_alive(sched, k):
+            ref_tick = sched[FS_ONSET + F_SIGKILL]
+        if ref_tick >= 0:
+            if mode == MODE_VOLTS:
+                safe_monitor_update(mon, k, ref_tick, vamp, safe_v)
+            else:
+                safe_monitor_update(mon, k, ref_tick, u, 0.0)
+        if cause != 0 and lstate[3] < 0:
+            lstate[3] = post_ticks
+        elif lstate[3] > 0:
+            lstate[3] -= 1
+    lstate[0] = j
+    return j
