@@ -22,7 +22,7 @@ from firmware_sim.plant import (
     plant_deriv,
 )
 from hil.core.config import load_config
-from hil.runtime.control.layout import CD_N, W_N, controller_params
+from hil.runtime.control.layout import CD_N, CW_N, controller_params
 from hil.runtime.estimator import ES_ACC, ES_N, ES_OMEGA, ES_OMEGA_DOT, ES_POS, ES_R, ES_VEL
 
 DT = 1e-4
@@ -78,7 +78,7 @@ def random_state(rng: np.random.Generator, gamma: float, tilt: float = 0.15) -> 
 
 
 def work_arrays(cfg: dict):
-    return controller_params(cfg, DT), np.zeros(W_N), np.zeros(4), np.zeros(CD_N)
+    return controller_params(cfg, DT), np.zeros(CW_N), np.zeros(4), np.zeros(CD_N)
 
 
 __all__ = ["DT", "PP_T_O", "PP_TAU_O", "ideal_config", "ideal_plant_params", "true_estimate",

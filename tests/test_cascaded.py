@@ -16,13 +16,13 @@ import pytest
 import hil.rig.lockstep
 from firmware_sim.plant import unknowns_from_config
 from hil.core.config import load_config
-from hil.runtime.control.cascaded import W_CAS_ZD, cascaded_step, thrust_direction_setpoint
+from hil.runtime.control.cascaded import CW_CAS_ZD, cascaded_step, thrust_direction_setpoint
 from hil.runtime.control.layout import (
     CD_ADAPTING,
     CD_GAMMA,
     CD_N,
     CD_SAT,
-    W_N,
+    CW_N,
     controller_params,
     controller_state,
 )
@@ -83,7 +83,7 @@ def _step(pos=(0.0, 0.0, 0.1), rot=None, omega=(0.0, 0.0, 0.0), hovering=True,
     est[ES_OMEGA:ES_OMEGA + 3] = omega
     ref = np.zeros((5, 3))
     ref[0] = ref_pos
-    work = np.zeros(W_N)
+    work = np.zeros(CW_N)
     out = np.zeros(4)
     diag = np.zeros(CD_N)
     sat = cascaded_step(cp, cs, est, ref, True, 0, work, out, diag)
@@ -118,7 +118,7 @@ def test_lateral_error_tilts_toward_set_point(axis: int, offset: float) -> None:
     pos = [0.0, 0.0, 0.1]
     pos[axis] = -offset  # the set point lies at +offset along ``axis``
     out, work, _ = _step(pos=tuple(pos))
-    z_d = work[W_CAS_ZD:W_CAS_ZD + 3]
+    z_d = work[CW_CAS_ZD:CW_CAS_ZD + 3]
     assert np.sign(z_d[axis]) == np.sign(offset)
     assert abs(z_d[1 - axis]) < 1e-12
     # Kp * 1 cm / g ~ 0.1 rad of asked tilt
@@ -132,7 +132,7 @@ def test_lateral_error_tilts_toward_set_point(axis: int, offset: float) -> None:
 def test_tilt_setpoint_is_clamped() -> None:
     """A 10 cm error asks for more than tilt_max; z_d stops exactly at tilt_max, same heading."""
     _, work, _ = _step(pos=(-0.1, -0.05, 0.1))
-    z_d = work[W_CAS_ZD:W_CAS_ZD + 3]
+    z_d = work[CW_CAS_ZD:CW_CAS_ZD + 3]
     assert np.isclose(np.linalg.norm(z_d), 1.0)
     assert np.isclose(np.arccos(z_d[2]), GAINS["tilt_max_rad"])
     assert np.isclose(z_d[0] / z_d[1], 2.0)
@@ -144,7 +144,7 @@ def test_tilt_setpoint_is_clamped() -> None:
 def test_below_gamma_floor_holds_level() -> None:
     """On the ground (Gamma = 0) a lateral error is ignored; only a tilt is corrected."""
     out, work, diag = _step(pos=(-0.05, 0.0, 0.0), hovering=False)
-    assert np.allclose(work[W_CAS_ZD:W_CAS_ZD + 3], (0.0, 0.0, 1.0))
+    assert np.allclose(work[CW_CAS_ZD:CW_CAS_ZD + 3], (0.0, 0.0, 1.0))
     assert np.allclose(out[1:], 0.0)
     assert diag[CD_GAMMA] == 0.0 and diag[CD_ADAPTING] == 0.0
     out, _, _ = _step(pos=(-0.05, 0.0, 0.0), hovering=False, rot=_rot_y(0.1))
@@ -167,7 +167,7 @@ def test_thrust_matches_single_loop_altitude_law() -> None:
     for step in (cascaded_step, single_loop_step):
         cs = controller_state()
         out = np.zeros(4)
-        step(cp, cs, est, ref, False, 0, np.zeros(W_N), out, np.zeros(CD_N))
+        step(cp, cs, est, ref, False, 0, np.zeros(CW_N), out, np.zeros(CD_N))
         outs.append(out[0])
     assert outs[0] == outs[1]
 

@@ -32,7 +32,7 @@ from hil.runtime.control.layout import (
     CS_A_HAT,
     CS_LAST_TC,
     CS_TAU_HAT,
-    W_N,
+    CW_N,
     controller_state,
 )
 from hil.runtime.control.single_loop import (
@@ -84,7 +84,7 @@ def _surfaces(cp, pp, x, u, t, coef, knots, ex, ey):
 
 def _control(cp, cs, pp, x, t, coef, knots):
     """Controller output at state x; omega' inside the estimate made consistent with it."""
-    work, u, diag = np.zeros(W_N), np.zeros(4), np.zeros(5 + 5)
+    work, u, diag = np.zeros(CW_N), np.zeros(4), np.zeros(5 + 5)
     u_prev = np.array([x[PX_GAMMA], 0.0, 0.0, 0.0])
     for _ in range(4):  # omega_z' depends on the torque we are computing: fixed point
         est = true_estimate(pp, x, u_prev, t)
@@ -235,7 +235,7 @@ def test_lyapunov_detects_wrong_sign():
 def test_predictor_error_is_w_times_parameter_error():
     """eps = W a~ (eq. 23) on the ideal plant at hover, so (W^T W)^-1 W^T eps recovers a~."""
     from hil.runtime.control.adaptation import composite_term
-    from hil.runtime.control.layout import W_EPS, W_PRED, W_WMAT
+    from hil.runtime.control.layout import CW_EPS, CW_PRED, CW_WMAT
 
     cfg = ideal_config(enabled=True)
     cp, work, u, diag = work_arrays(cfg)
@@ -254,11 +254,11 @@ def test_predictor_error_is_w_times_parameter_error():
         est = true_estimate(pp, x, u_hold, k * DT)
         predictor_update(cp, cs, est, G + t_o, work)
         plant_step(pp, x, u_hold, k * DT, DT, pwork)
-    ok = composite_term(work[W_WMAT:W_WMAT + 9], work[W_EPS:W_EPS + 3], 1e-9,
-                        work[W_PRED:W_PRED + 3])
+    ok = composite_term(work[CW_WMAT:CW_WMAT + 9], work[CW_EPS:CW_EPS + 3], 1e-9,
+                        work[CW_PRED:CW_PRED + 3])
     assert ok
     # at level hover only the T_o column is excited: that component is exact
-    assert work[W_PRED] == pytest.approx(a_hat[0] - t_o, rel=1e-3)
+    assert work[CW_PRED] == pytest.approx(a_hat[0] - t_o, rel=1e-3)
 
 
 @pytest.mark.parametrize("robot_seed", [0, 1, 2])

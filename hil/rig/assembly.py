@@ -24,7 +24,7 @@ from firmware_sim.actuation import (
 from firmware_sim.amplifier import amp_step, amplifier_params_from_config, init_amplifier_state
 from firmware_sim.plant import PX_N, PX_POS, PX_R, RobotUnknowns, plant_init, plant_params
 from firmware_sim.vicon_emulator import emulator_from_config
-from hil.runtime.control.layout import CD_N, CS_LAST_TC, W_N, controller_params, controller_state
+from hil.runtime.control.layout import CD_N, CS_LAST_TC, CW_N, controller_params, controller_state
 from hil.runtime.drive import S_BIAS, drive_tick, init_drive_state
 from hil.runtime.estimator import ES_N, estimator_params, estimator_reset, estimator_state
 from hil.runtime.flight import Flight
@@ -88,7 +88,7 @@ def build_runtime(cfg: dict, flight: Flight, estimates: dict | None, ring: np.nd
         pos_bound=float(vic["pos_bound_m"]), vcount=vicon_wire.new_counters(), pose=pose,
         rt=rt, fp=estimator_params(cfg, dt), fs=fs, est=np.zeros(ES_N),
         coef=np.ascontiguousarray(flight.coef), knots=np.ascontiguousarray(flight.knots),
-        ref=np.zeros((5, 3)), cp=controller_params(cfg, dt), cs=cs, cwork=np.zeros(W_N),
+        ref=np.zeros((5, 3)), cp=controller_params(cfg, dt), cs=cs, cwork=np.zeros(CW_N),
         wrench=np.zeros(4), diag=np.zeros(CD_N),
         sp=safety_params(cfg, dt, flight_time_limit_s(flight, duration_s)), ss=safety_state(),
         k_start=0,

@@ -48,13 +48,13 @@ from hil.runtime.control.layout import (
     CS_Q_Z,
     CS_TAU_HAT,
     CS_TF,
-    W_ADOT,
-    W_EPS,
-    W_PRED,
-    W_TDOT,
-    W_WMAT,
-    W_YG,
-    W_YT,
+    CW_ADOT,
+    CW_EPS,
+    CW_PRED,
+    CW_TDOT,
+    CW_WMAT,
+    CW_YG,
+    CW_YT,
 )
 from hil.runtime.estimator import ES_ACC, ES_POS, ES_R, ES_VEL
 
@@ -98,8 +98,8 @@ def predictor_update(cp: np.ndarray, cs: np.ndarray, est: np.ndarray, t_c_prev: 
     cs[CS_PRED_READY] += 1.0
     tf = cs[CS_TF] + alpha * (t_c_prev - cs[CS_TF])
     cs[CS_TF] = tf
-    wm = work[W_WMAT:W_WMAT + 9]
-    eps = work[W_EPS:W_EPS + 3]
+    wm = work[CW_WMAT:CW_WMAT + 9]
+    eps = work[CW_EPS:CW_EPS + 3]
     a_hat = cs[CS_A_HAT:CS_A_HAT + 3]
     for i in range(3):
         f2_r = _lowpass2(cs, CS_Q_R, i, est[ES_POS + i], alpha)
@@ -156,18 +156,18 @@ def composite_term(wm: np.ndarray, eps: np.ndarray, min_det: float, out: np.ndar
 def adapt_rates(cp: np.ndarray, cs: np.ndarray, s_gamma: float, s_tau: np.ndarray,
                 rot: np.ndarray, work: np.ndarray) -> None:
     """[26] a_hat' and tau_o_hat' from the regressors and the predictor (into ``work``)."""
-    yg = work[W_YG:W_YG + 3]
-    yt = work[W_YT:W_YT + 9]
-    pred = work[W_PRED:W_PRED + 3]
+    yg = work[CW_YG:CW_YG + 3]
+    yt = work[CW_YT:CW_YT + 9]
+    pred = work[CW_PRED:CW_PRED + 3]
     settled = cs[CS_PRED_READY] * cp[CP_DT] * cp[CP_GAMMA_LAG] >= PREDICTOR_SETTLE
     if settled:
-        composite_term(work[W_WMAT:W_WMAT + 9], work[W_EPS:W_EPS + 3], cp[CP_WTW_MIN_DET], pred)
+        composite_term(work[CW_WMAT:CW_WMAT + 9], work[CW_EPS:CW_EPS + 3], cp[CP_WTW_MIN_DET], pred)
     else:
         pred[0] = 0.0
         pred[1] = 0.0
         pred[2] = 0.0
-    a_dot = work[W_ADOT:W_ADOT + 3]
-    t_dot = work[W_TDOT:W_TDOT + 3]
+    a_dot = work[CW_ADOT:CW_ADOT + 3]
+    t_dot = work[CW_TDOT:CW_TDOT + 3]
     sig01 = 0.0
     sig02 = 0.0
     if cp[CP_USE_SIGMA] > 0.0:

@@ -35,6 +35,7 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
+from hil.core.fields import Layout
 from hil.runtime.control.adaptation import adapt_rates, integrate_estimates, predictor_update
 from hil.runtime.control.layout import (
     CD_ADAPTING,
@@ -58,11 +59,11 @@ from hil.runtime.control.layout import (
     CS_AIRBORNE_TICKS,
     CS_LAST_TC,
     CS_TAU_HAT,
-    SAT_TORQUE,
-    W_ADOT,
-    W_TDOT,
-    W_YG,
-    W_YT,
+    CSAT_TORQUE,
+    CW_ADOT,
+    CW_TDOT,
+    CW_YG,
+    CW_YT,
 )
 from hil.runtime.control.single_loop import (
     altitude_regressor,
@@ -78,11 +79,17 @@ from hil.runtime.estimator import ES_ACC, ES_OMEGA, ES_POS, ES_R, ES_VEL
 # pole at 10 rad/s; K_att = 15 1/s on the attitude error; K_att = 20 tracked better with
 # drag but lost its damping without it (the drag's rotational damping was holding it up).
 
-# Scratch slots. The single-loop lateral slots (W_RR3 .. W_BDOT, 0..14) are free here
+# Scratch slots. The single-loop lateral slots (CW_RR3 .. CW_BDOT, below CW_YG) are free here
 # because only one controller runs per tick; the adaptation slots keep their meaning.
-W_CAS_ACC_D = 0  # 3: desired acceleration a_d (world)
-W_CAS_ZD = 3  # 3: desired thrust direction z_d (world, unit)
-W_CAS_ERR = 6  # 3: attitude error e (body)
+CASCADED_WORK = Layout("CW_CAS_", (
+    ("acc_d", 3, "desired acceleration a_d (world)"),
+    ("zd", 3, "desired thrust direction z_d (world, unit)"),
+    ("err", 3, "attitude error e (body)"),
+))
+CW_CAS_ACC_D = CASCADED_WORK.ACC_D
+CW_CAS_ZD = CASCADED_WORK.ZD
+CW_CAS_ERR = CASCADED_WORK.ERR
+assert CASCADED_WORK.size <= CW_YG, "the cascaded slots must stay inside the lateral ones"
 
 
 @njit(cache=True)
@@ -183,9 +190,9 @@ def cascaded_step(cp: np.ndarray, cs: np.ndarray, est: np.ndarray, ref: np.ndarr
     predictor_update(cp, cs, est, cs[CS_LAST_TC], work)
 
     # lateral -> attitude setpoint (level below the Gamma floor)
-    acc_d = work[W_CAS_ACC_D:W_CAS_ACC_D + 3]
-    z_d = work[W_CAS_ZD:W_CAS_ZD + 3]
-    err = work[W_CAS_ERR:W_CAS_ERR + 3]
+    acc_d = work[CW_CAS_ACC_D:CW_CAS_ACC_D + 3]
+    z_d = work[CW_CAS_ZD:CW_CAS_ZD + 3]
+    err = work[CW_CAS_ERR:CW_CAS_ERR + 3]
     if airborne:
         desired_acceleration(est, ref, cp[CP_CAS_KP], cp[CP_CAS_KD], acc_d)
         thrust_direction_setpoint(acc_d, g, cp[CP_CAS_TILT_MAX], z_d)
@@ -203,7 +210,7 @@ def cascaded_step(cp: np.ndarray, cs: np.ndarray, est: np.ndarray, ref: np.ndarr
         tmax = cp[CP_TORQUE_MAX + i]
         v = clamp(tau[i], -tmax, tmax)
         if v != tau[i]:
-            sat |= SAT_TORQUE
+            sat |= CSAT_TORQUE
         tau[i] = v
     out[0] = t_c
 
@@ -216,15 +223,15 @@ def cascaded_step(cp: np.ndarray, cs: np.ndarray, est: np.ndarray, ref: np.ndarr
                 and sat == 0 and cs[CS_AIRBORNE_TICKS] >= cp[CP_MIN_AIRBORNE_TICKS])
     if adapting:
         altitude_regressor(rot, w, gam, c_hat, mu, cp[CP_K_GAMMA], s_gamma, gamma_lag,
-                           work[W_YG:W_YG + 3])
+                           work[CW_YG:CW_YG + 3])
         for i in range(9):
-            work[W_YT + i] = 0.0
+            work[CW_YT + i] = 0.0
         adapt_rates(cp, cs, s_gamma, s_att, rot, work)
-        integrate_estimates(cp, cs, work[W_ADOT:W_ADOT + 3], work[W_TDOT:W_TDOT + 3])
+        integrate_estimates(cp, cs, work[CW_ADOT:CW_ADOT + 3], work[CW_TDOT:CW_TDOT + 3])
     else:
         for i in range(3):
-            work[W_ADOT + i] = 0.0
-            work[W_TDOT + i] = 0.0
+            work[CW_ADOT + i] = 0.0
+            work[CW_TDOT + i] = 0.0
     cs[CS_LAST_TC] = t_c
 
     diag[CD_S_GAMMA] = s_gamma

@@ -9,84 +9,151 @@ from __future__ import annotations
 import numpy as np
 
 from hil.core.config import section
+from hil.core.fields import Layout
 
 # --- parameters (float64[CP_N]) --------------------------------------------------
-CP_G = 0
-CP_GAMMA_LAG = 1
-CP_J = 2  # 3
-CP_LAMBDA1 = 5  # altitude
-CP_LAMBDA2 = 6
-CP_K_GAMMA = 7
-CP_L1 = 8  # lateral
-CP_L2 = 9
-CP_L3 = 10
-CP_K_TAU = 11  # 3
-CP_GAMMA_FLOOR = 14
-CP_THRUST_MAX = 15
-CP_TORQUE_MAX = 16  # 3
-CP_UPSILON = 19  # 3
-CP_PSI = 22  # 3
-CP_DELTA = 25  # 3
-CP_ADAPT_ON = 28
-CP_WTW_MIN_DET = 29
-CP_MIN_AIRBORNE_TICKS = 30
-CP_BOUND_T_O = 31
-CP_BOUND_EPS = 32
-CP_BOUND_TAU = 33  # 3
-CP_DT = 36
-CP_USE_SIGMA = 37
-CP_KIND = 38  # 0 single loop, 1 cascaded
-# cascaded baseline gains (see hil/runtime/control/cascaded.py)
-CP_CAS_KP = 39
-CP_CAS_KD = 40
-CP_CAS_KATT = 41
-CP_CAS_TILT_MAX = 42
-CP_N = 43
+CONTROLLER_PARAMS = Layout("CP_", (
+    ("g", 1, "gravity, m/s^2"),
+    ("gamma_lag", 1),
+    ("j", 3, "inertia diagonal, kg m^2"),
+    ("lambda1", 1, "altitude"),
+    ("lambda2", 1),
+    ("k_gamma", 1),
+    ("l1", 1, "lateral"),
+    ("l2", 1),
+    ("l3", 1),
+    ("k_tau", 3),
+    ("gamma_floor", 1),
+    ("thrust_max", 1),
+    ("torque_max", 3),
+    ("upsilon", 3),
+    ("psi", 3),
+    ("delta", 3),
+    ("adapt_on", 1),
+    ("wtw_min_det", 1),
+    ("min_airborne_ticks", 1),
+    ("bound_t_o", 1),
+    ("bound_eps", 1),
+    ("bound_tau", 3),
+    ("dt", 1),
+    ("use_sigma", 1),
+    ("kind", 1, "0 single loop, 1 cascaded"),
+    # cascaded baseline gains (see hil/runtime/control/cascaded.py)
+    ("cas_kp", 1),
+    ("cas_kd", 1),
+    ("cas_katt", 1),
+    ("cas_tilt_max", 1),
+))
+CP_G = CONTROLLER_PARAMS.G
+CP_GAMMA_LAG = CONTROLLER_PARAMS.GAMMA_LAG
+CP_J = CONTROLLER_PARAMS.J
+CP_LAMBDA1 = CONTROLLER_PARAMS.LAMBDA1
+CP_LAMBDA2 = CONTROLLER_PARAMS.LAMBDA2
+CP_K_GAMMA = CONTROLLER_PARAMS.K_GAMMA
+CP_L1 = CONTROLLER_PARAMS.L1
+CP_L2 = CONTROLLER_PARAMS.L2
+CP_L3 = CONTROLLER_PARAMS.L3
+CP_K_TAU = CONTROLLER_PARAMS.K_TAU
+CP_GAMMA_FLOOR = CONTROLLER_PARAMS.GAMMA_FLOOR
+CP_THRUST_MAX = CONTROLLER_PARAMS.THRUST_MAX
+CP_TORQUE_MAX = CONTROLLER_PARAMS.TORQUE_MAX
+CP_UPSILON = CONTROLLER_PARAMS.UPSILON
+CP_PSI = CONTROLLER_PARAMS.PSI
+CP_DELTA = CONTROLLER_PARAMS.DELTA
+CP_ADAPT_ON = CONTROLLER_PARAMS.ADAPT_ON
+CP_WTW_MIN_DET = CONTROLLER_PARAMS.WTW_MIN_DET
+CP_MIN_AIRBORNE_TICKS = CONTROLLER_PARAMS.MIN_AIRBORNE_TICKS
+CP_BOUND_T_O = CONTROLLER_PARAMS.BOUND_T_O
+CP_BOUND_EPS = CONTROLLER_PARAMS.BOUND_EPS
+CP_BOUND_TAU = CONTROLLER_PARAMS.BOUND_TAU
+CP_DT = CONTROLLER_PARAMS.DT
+CP_USE_SIGMA = CONTROLLER_PARAMS.USE_SIGMA
+CP_KIND = CONTROLLER_PARAMS.KIND
+CP_CAS_KP = CONTROLLER_PARAMS.CAS_KP
+CP_CAS_KD = CONTROLLER_PARAMS.CAS_KD
+CP_CAS_KATT = CONTROLLER_PARAMS.CAS_KATT
+CP_CAS_TILT_MAX = CONTROLLER_PARAMS.CAS_TILT_MAX
+CP_N = CONTROLLER_PARAMS.size
 
 KIND_SINGLE_LOOP = 0
 KIND_CASCADED = 1
 
 # --- state (float64[CS_N]) -------------------------------------------------------
-CS_A_HAT = 0  # 3: (T_o, eps_x, eps_y)
-CS_TAU_HAT = 3  # 3
-CS_TF = 6  # f_gamma(T_c)
-CS_Q_R = 7  # 2 x 3: f(r), f(f(r))
-CS_Q_Z = 13  # 2 x 3: f(z), f^2(z)
-CS_Q_X = 19  # 2 x 3: f(Tf x), f^2(Tf x)
-CS_Q_Y = 25  # 2 x 3: f(Tf y), f^2(Tf y)
-CS_Q_TZ = 31  # 2 x 3: f(Tf z), f^2(Tf z)
-CS_AIRBORNE_TICKS = 37
-CS_LAST_TC = 38
-CS_PRED_READY = 39
-CS_N = 40
+CONTROLLER_STATE = Layout("CS_", (
+    ("a_hat", 3, "(T_o, eps_x, eps_y)"),
+    ("tau_hat", 3),
+    ("tf", 1, "f_gamma(T_c)"),
+    ("q_r", 6, "2 x 3: f(r), f(f(r))"),
+    ("q_z", 6, "2 x 3: f(z), f^2(z)"),
+    ("q_x", 6, "2 x 3: f(Tf x), f^2(Tf x)"),
+    ("q_y", 6, "2 x 3: f(Tf y), f^2(Tf y)"),
+    ("q_tz", 6, "2 x 3: f(Tf z), f^2(Tf z)"),
+    ("airborne_ticks", 1),
+    ("last_tc", 1),
+    ("pred_ready", 1),
+))
+CS_A_HAT = CONTROLLER_STATE.A_HAT
+CS_TAU_HAT = CONTROLLER_STATE.TAU_HAT
+CS_TF = CONTROLLER_STATE.TF
+CS_Q_R = CONTROLLER_STATE.Q_R
+CS_Q_Z = CONTROLLER_STATE.Q_Z
+CS_Q_X = CONTROLLER_STATE.Q_X
+CS_Q_Y = CONTROLLER_STATE.Q_Y
+CS_Q_TZ = CONTROLLER_STATE.Q_TZ
+CS_AIRBORNE_TICKS = CONTROLLER_STATE.AIRBORNE_TICKS
+CS_LAST_TC = CONTROLLER_STATE.LAST_TC
+CS_PRED_READY = CONTROLLER_STATE.PRED_READY
+CS_N = CONTROLLER_STATE.size
 
 # --- per-tick diagnostics (float64[CD_N]) ------------------------------------------
-CD_S_GAMMA = 0
-CD_S_TAU = 1  # 3
-CD_GAMMA = 4
-CD_PRED_ERR = 5  # 3
-CD_ADAPTING = 8
-CD_SAT = 9
-CD_N = 10
+CONTROLLER_DIAG = Layout("CD_", (
+    ("s_gamma", 1),
+    ("s_tau", 3),
+    ("gamma", 1),
+    ("pred_err", 3),
+    ("adapting", 1),
+    ("sat", 1),
+))
+CD_S_GAMMA = CONTROLLER_DIAG.S_GAMMA
+CD_S_TAU = CONTROLLER_DIAG.S_TAU
+CD_GAMMA = CONTROLLER_DIAG.GAMMA
+CD_PRED_ERR = CONTROLLER_DIAG.PRED_ERR
+CD_ADAPTING = CONTROLLER_DIAG.ADAPTING
+CD_SAT = CONTROLLER_DIAG.SAT
+CD_N = CONTROLLER_DIAG.size
 
-# scratch layout (float64[W_N]) so the tick never allocates
-W_RR3 = 0  # r_r^(3)
-W_R3HAT = 3  # r_hat^(3)
-W_DRR3 = 6  # d/dt r_r^(3) (estimated)
-W_B = 9  # b of S_tau = omega + b
-W_BDOT = 12
-W_YG = 15  # altitude regressor, 3
-W_YT = 18  # lateral regressor, 3 x 3 row-major
-W_ADOT = 27  # 3
-W_TDOT = 30  # 3
-W_PRED = 33  # (W^T W)^-1 W^T eps, 3
-W_WMAT = 36  # 9
-W_EPS = 45  # 3
-W_N = 48
+# scratch layout (float64[CW_N]) so the tick never allocates
+CONTROLLER_WORK = Layout("CW_", (
+    ("rr3", 3, "r_r^(3)"),
+    ("r3hat", 3, "r_hat^(3)"),
+    ("drr3", 3, "d/dt r_r^(3) (estimated)"),
+    ("b", 3, "b of S_tau = omega + b"),
+    ("bdot", 3),
+    ("yg", 3, "altitude regressor"),
+    ("yt", 9, "lateral regressor, 3 x 3 row-major"),
+    ("adot", 3),
+    ("tdot", 3),
+    ("pred", 3, "(W^T W)^-1 W^T eps"),
+    ("wmat", 9),
+    ("eps", 3),
+))
+CW_RR3 = CONTROLLER_WORK.RR3
+CW_R3HAT = CONTROLLER_WORK.R3HAT
+CW_DRR3 = CONTROLLER_WORK.DRR3
+CW_B = CONTROLLER_WORK.B
+CW_BDOT = CONTROLLER_WORK.BDOT
+CW_YG = CONTROLLER_WORK.YG
+CW_YT = CONTROLLER_WORK.YT
+CW_ADOT = CONTROLLER_WORK.ADOT
+CW_TDOT = CONTROLLER_WORK.TDOT
+CW_PRED = CONTROLLER_WORK.PRED
+CW_WMAT = CONTROLLER_WORK.WMAT
+CW_EPS = CONTROLLER_WORK.EPS
+CW_N = CONTROLLER_WORK.size
 
 # saturation flag bits (returned by the controller step)
-SAT_THRUST = 1
-SAT_TORQUE = 2
+CSAT_THRUST = 1
+CSAT_TORQUE = 2
 
 
 def controller_params(cfg: dict, dt: float) -> np.ndarray:

@@ -46,17 +46,17 @@ from hil.runtime.control.layout import (
     CS_AIRBORNE_TICKS,
     CS_LAST_TC,
     CS_TAU_HAT,
-    SAT_THRUST,
-    SAT_TORQUE,
-    W_ADOT,
-    W_B,
-    W_BDOT,
-    W_DRR3,
-    W_R3HAT,
-    W_RR3,
-    W_TDOT,
-    W_YG,
-    W_YT,
+    CSAT_THRUST,
+    CSAT_TORQUE,
+    CW_ADOT,
+    CW_B,
+    CW_BDOT,
+    CW_DRR3,
+    CW_R3HAT,
+    CW_RR3,
+    CW_TDOT,
+    CW_YG,
+    CW_YT,
 )
 from hil.runtime.estimator import ES_ACC, ES_OMEGA, ES_OMEGA_DOT, ES_POS, ES_R, ES_VEL
 
@@ -263,7 +263,7 @@ def altitude_step(cp: np.ndarray, est: np.ndarray, ref: np.ndarray, rot: np.ndar
     c_hat = thrust_projection(rot, ex, ey)
     t_raw = altitude_law(t_o_hat, gam, c_hat, mu, s_gamma, cp[CP_K_GAMMA], cp[CP_GAMMA_LAG])
     t_c = clamp(t_raw, 0.0, cp[CP_THRUST_MAX])
-    return t_c, (SAT_THRUST if t_c != t_raw else 0), s_gamma, mu, c_hat
+    return t_c, (CSAT_THRUST if t_c != t_raw else 0), s_gamma, mu, c_hat
 
 
 @njit(cache=True)
@@ -297,11 +297,11 @@ def single_loop_step(cp: np.ndarray, cs: np.ndarray, est: np.ndarray, ref: np.nd
     predictor_update(cp, cs, est, cs[CS_LAST_TC], work)
 
     # lateral [8], [16], [18], [17]
-    rr3 = work[W_RR3:W_RR3 + 3]
-    r3hat = work[W_R3HAT:W_R3HAT + 3]
-    drr3 = work[W_DRR3:W_DRR3 + 3]
-    b = work[W_B:W_B + 3]
-    bdot = work[W_BDOT:W_BDOT + 3]
+    rr3 = work[CW_RR3:CW_RR3 + 3]
+    r3hat = work[CW_R3HAT:CW_R3HAT + 3]
+    drr3 = work[CW_DRR3:CW_DRR3 + 3]
+    b = work[CW_B:CW_B + 3]
+    bdot = work[CW_BDOT:CW_BDOT + 3]
     s_tau = diag[CD_S_TAU:CD_S_TAU + 3]
     lateral_reference(est, ref, cp[CP_L1], cp[CP_L2], cp[CP_L3], rr3)
     jerk_estimate(rot, w, gam, ex, ey, r3hat)
@@ -315,13 +315,13 @@ def single_loop_step(cp: np.ndarray, cs: np.ndarray, est: np.ndarray, ref: np.nd
         cs[CS_AIRBORNE_TICKS] = 0.0
     adapting = (cp[CP_ADAPT_ON] > 0.0 and allow_adapt and airborne and drive_sat == 0
                 and sat == 0 and cs[CS_AIRBORNE_TICKS] >= cp[CP_MIN_AIRBORNE_TICKS])
-    a_dot = work[W_ADOT:W_ADOT + 3]
-    t_dot = work[W_TDOT:W_TDOT + 3]
+    a_dot = work[CW_ADOT:CW_ADOT + 3]
+    t_dot = work[CW_TDOT:CW_TDOT + 3]
     if adapting:
         altitude_regressor(rot, w, gam, c_hat, mu, cp[CP_K_GAMMA], s_gamma, gamma_lag,
-                           work[W_YG:W_YG + 3])
+                           work[CW_YG:CW_YG + 3])
         lateral_regressor(jv, rot, w, rr3, gam_l, cp[CP_L1], gamma_lag,
-                          work[W_YT:W_YT + 9])
+                          work[CW_YT:CW_YT + 9])
         adapt_rates(cp, cs, s_gamma, s_tau, rot, work)
     else:
         for i in range(3):
@@ -341,7 +341,7 @@ def single_loop_step(cp: np.ndarray, cs: np.ndarray, est: np.ndarray, ref: np.nd
         tmax = cp[CP_TORQUE_MAX + i]
         v = clamp(tau[i], -tmax, tmax)
         if v != tau[i]:
-            sat |= SAT_TORQUE
+            sat |= CSAT_TORQUE
         tau[i] = v
     out[0] = t_c
 
