@@ -71,10 +71,10 @@ def test_percentiles_match_numpy_within_bucket_resolution(seed: int) -> None:
         got = H.hist_percentile(h, q)
         w = H.bucket_width_ns(H.bucket_index(int(ref)))
         assert abs(got - ref) <= w / 2 + 1e-9, (q, got, ref, w)
-    assert h[H.H_COUNT] == x.size
-    assert h[H.H_SUM] == x.sum()
-    assert h[H.H_MIN] == x.min()
-    assert h[H.H_MAX] == x.max()
+    assert h[H.HG_COUNT] == x.size
+    assert h[H.HG_SUM] == x.sum()
+    assert h[H.HG_MIN] == x.min()
+    assert h[H.HG_MAX] == x.max()
     assert H.hist_percentile(h, 0.0) == x.min()
     assert H.hist_percentile(h, 1.0) == x.max()
 
@@ -90,10 +90,10 @@ def test_negative_and_overflow_are_counted_and_clamped() -> None:
     h = H.hist_new()
     H.hist_record(h, -5)
     H.hist_record(h, H.MAX_TRACKABLE_NS + 10**12)
-    assert h[H.H_NEGATIVE] == 1
-    assert h[H.H_OVERFLOW] == 1
-    assert h[H.H_MIN] == 0
-    assert h[H.H_MAX] == H.MAX_TRACKABLE_NS + 10**12
+    assert h[H.HG_NEGATIVE] == 1
+    assert h[H.HG_OVERFLOW] == 1
+    assert h[H.HG_MIN] == 0
+    assert h[H.HG_MAX] == H.MAX_TRACKABLE_NS + 10**12
     assert h[H.HEADER + 0] == 1 and h[H.HEADER + H.N_BUCKETS - 1] == 1
 
 
@@ -104,7 +104,7 @@ def test_summary_in_us_and_merge_and_reset() -> None:
     assert s["p50"] == s["p99"] == s["p999"] == s["max"] == 10.0
     b = _filled(np.full(1000, 20_000))
     H.hist_merge(a, b)
-    assert a[H.H_COUNT] == 2000 and a[H.H_MAX] == 20_000 and a[H.H_MIN] == 10_000
+    assert a[H.HG_COUNT] == 2000 and a[H.HG_MAX] == 20_000 and a[H.HG_MIN] == 10_000
     assert H.summary(a)["p99"] == 20.0
     H.hist_reset(a)
     assert H.summary(a)["count"] == 0
@@ -132,4 +132,4 @@ def test_readable_from_another_thread_while_recording() -> None:
             assert s["p50"] <= s["p99"] <= s["p999"] <= s["max"] + 1e-9
     t.join()
     assert counts == sorted(counts)
-    assert H.summary(h)["count"] == n == h[H.H_COUNT]
+    assert H.summary(h)["count"] == n == h[H.HG_COUNT]

@@ -23,6 +23,7 @@ import numpy as np
 from numba import njit
 
 from hil.core.config import section
+from hil.core.fields import Layout
 
 # ---- fault kinds (index into the schedule's onset/duration blocks) -------------------
 F_STALE_POSE = 0  # the emulator stops producing frames
@@ -44,15 +45,25 @@ FAULT_NAMES = ("stale-pose", "flood", "malformed", "teleport", "nan", "flyaway",
 FAULT_KIND = {n: i for i, n in enumerate(FAULT_NAMES)}
 
 # ---- schedule layout (float64[FS_N]) -------------------------------------------------
-FS_ONSET = 0  # N_FAULTS onset ticks (-1 = not injected)
-FS_DUR = N_FAULTS  # N_FAULTS durations in ticks (-1 = until the end of the flight)
-FS_TELEPORT = 2 * N_FAULTS  # 3: position offset, m
-FS_PUSH = FS_TELEPORT + 3  # 3: world-frame force, N
-FS_TORQUE = FS_PUSH + 3  # 3: body torque, N m
-FS_FLOOD_RATE = FS_TORQUE + 3  # datagrams per tick
-FS_MALFORMED_RATE = FS_FLOOD_RATE + 1  # datagrams per tick
-FS_DRIVER_CODE = FS_MALFORMED_RATE + 1  # error code the backend stores
-FS_N = 40
+SCHEDULE = Layout("FS_", (
+    ("onset", N_FAULTS, "onset tick per fault kind (-1 = not injected)"),
+    ("dur", N_FAULTS, "duration in ticks per fault kind (-1 = until the end of the flight)"),
+    ("teleport", 3, "position offset, m"),
+    ("push", 3, "world-frame force, N"),
+    ("torque", 3, "body torque, N m"),
+    ("flood_rate", 1, "datagrams per tick"),
+    ("malformed_rate", 1, "datagrams per tick"),
+    ("driver_code", 1, "error code the backend stores"),
+), size=40)
+FS_ONSET = SCHEDULE.ONSET
+FS_DUR = SCHEDULE.DUR
+FS_TELEPORT = SCHEDULE.TELEPORT
+FS_PUSH = SCHEDULE.PUSH
+FS_TORQUE = SCHEDULE.TORQUE
+FS_FLOOD_RATE = SCHEDULE.FLOOD_RATE
+FS_MALFORMED_RATE = SCHEDULE.MALFORMED_RATE
+FS_DRIVER_CODE = SCHEDULE.DRIVER_CODE
+FS_N = SCHEDULE.size
 
 
 @dataclass(frozen=True)

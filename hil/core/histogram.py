@@ -10,16 +10,16 @@ Buckets (HdrHistogram-style, values in integer ns):
   buckets, so a bucket is at most 1/128 (0.8 %) of its value wide: 0.25 µs wide at
   40 µs, 1 µs at 100-200 µs, 0.5 ms at 100 ms;
 - values up to ``MAX_TRACKABLE_NS`` (2**36 ns ~ 68 s); larger values go to the last
-  bucket and are counted in ``H_OVERFLOW`` (``H_MAX`` stays exact).
-Negative values are recorded as 0 and counted in ``H_NEGATIVE``.
+  bucket and are counted in ``HG_OVERFLOW`` (``HG_MAX`` stays exact).
+Negative values are recorded as 0 and counted in ``HG_NEGATIVE``.
 
-Array layout ``h[HEADER + N_BUCKETS]`` (int64): ``h[H_COUNT]``, ``h[H_SUM]`` (ns),
-``h[H_MIN]``, ``h[H_MAX]``, ``h[H_OVERFLOW]``, ``h[H_NEGATIVE]``, then the bucket
+Array layout ``h[HEADER + N_BUCKETS]`` (int64): ``h[HG_COUNT]``, ``h[HG_SUM]`` (ns),
+``h[HG_MIN]``, ``h[HG_MAX]``, ``h[HG_OVERFLOW]``, ``h[HG_NEGATIVE]``, then the bucket
 counts from ``h[HEADER]``.
 
 Reading while the loop runs: take ``h.copy()`` and compute from the copy. The
 writer updates a bucket and the header words separately, so a copy may be one
-sample inconsistent; percentiles use the bucket total (not ``H_COUNT``) so they
+sample inconsistent; percentiles use the bucket total (not ``HG_COUNT``) so they
 are always self-consistent.
 """
 
@@ -28,13 +28,23 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-H_COUNT = 0
-H_SUM = 1
-H_MIN = 2
-H_MAX = 3
-H_OVERFLOW = 4
-H_NEGATIVE = 5
-HEADER = 8
+from hil.core.fields import Layout
+
+HISTOGRAM_HEADER = Layout("HG_", (
+    ("count", 1),
+    ("sum", 1),
+    ("min", 1),
+    ("max", 1),
+    ("overflow", 1),
+    ("negative", 1),
+), size=8)
+HG_COUNT = HISTOGRAM_HEADER.COUNT
+HG_SUM = HISTOGRAM_HEADER.SUM
+HG_MIN = HISTOGRAM_HEADER.MIN
+HG_MAX = HISTOGRAM_HEADER.MAX
+HG_OVERFLOW = HISTOGRAM_HEADER.OVERFLOW
+HG_NEGATIVE = HISTOGRAM_HEADER.NEGATIVE
+HEADER = HISTOGRAM_HEADER.size
 
 LINEAR_BITS = 8  # exact region [0, 256)
 LINEAR = 1 << LINEAR_BITS
@@ -49,7 +59,7 @@ _EMPTY_MIN = np.iinfo(np.int64).max
 def hist_new() -> np.ndarray:
     """A new, empty histogram array (allocate before the loop starts)."""
     h = np.zeros(SIZE, dtype=np.int64)
-    h[H_MIN] = _EMPTY_MIN
+    h[HG_MIN] = _EMPTY_MIN
     return h
 
 
@@ -57,7 +67,7 @@ def hist_new() -> np.ndarray:
 def hist_reset(h: np.ndarray) -> None:
     """Empty ``h`` in place."""
     h[:] = 0
-    h[H_MIN] = _EMPTY_MIN
+    h[HG_MIN] = _EMPTY_MIN
 
 
 @njit(cache=True, nogil=True)
@@ -119,17 +129,17 @@ def hist_record(h: np.ndarray, value_ns: int) -> None:
     """Add one sample (ns). Constant time, no allocation."""
     v = value_ns
     if v < 0:
-        h[H_NEGATIVE] += 1
+        h[HG_NEGATIVE] += 1
         v = 0
     if v > MAX_TRACKABLE_NS:
-        h[H_OVERFLOW] += 1
+        h[HG_OVERFLOW] += 1
     h[HEADER + bucket_index(v)] += 1
-    h[H_SUM] += v
-    if v < h[H_MIN]:
-        h[H_MIN] = v
-    if v > h[H_MAX]:
-        h[H_MAX] = v
-    h[H_COUNT] += 1
+    h[HG_SUM] += v
+    if v < h[HG_MIN]:
+        h[HG_MIN] = v
+    if v > h[HG_MAX]:
+        h[HG_MAX] = v
+    h[HG_COUNT] += 1
 
 
 @njit(cache=True, nogil=True)
@@ -146,9 +156,9 @@ def hist_percentile(h: np.ndarray, q: float) -> float:
     if total == 0:
         return np.nan
     if q <= 0.0:
-        return float(h[H_MIN])
+        return float(h[HG_MIN])
     if q >= 1.0:
-        return float(h[H_MAX])
+        return float(h[HG_MAX])
     rank = int(np.ceil(q * total))
     if rank < 1:
         rank = 1
@@ -158,14 +168,14 @@ def hist_percentile(h: np.ndarray, q: float) -> float:
         if acc >= rank:
             w = bucket_width_ns(b)
             mid = bucket_lower_ns(b) + (w - 1) / 2.0
-            lo = float(h[H_MIN])
-            hi = float(h[H_MAX])
+            lo = float(h[HG_MIN])
+            hi = float(h[HG_MAX])
             if mid < lo:
                 mid = lo
             if mid > hi:
                 mid = hi
             return mid
-    return float(h[H_MAX])
+    return float(h[HG_MAX])
 
 
 @njit(cache=True, nogil=True)
@@ -173,14 +183,14 @@ def hist_merge(dst: np.ndarray, src: np.ndarray) -> None:
     """Add the samples of ``src`` into ``dst`` (e.g. per-run into a total)."""
     for i in range(HEADER, dst.shape[0]):
         dst[i] += src[i]
-    dst[H_COUNT] += src[H_COUNT]
-    dst[H_SUM] += src[H_SUM]
-    dst[H_OVERFLOW] += src[H_OVERFLOW]
-    dst[H_NEGATIVE] += src[H_NEGATIVE]
-    if src[H_MIN] < dst[H_MIN]:
-        dst[H_MIN] = src[H_MIN]
-    if src[H_MAX] > dst[H_MAX]:
-        dst[H_MAX] = src[H_MAX]
+    dst[HG_COUNT] += src[HG_COUNT]
+    dst[HG_SUM] += src[HG_SUM]
+    dst[HG_OVERFLOW] += src[HG_OVERFLOW]
+    dst[HG_NEGATIVE] += src[HG_NEGATIVE]
+    if src[HG_MIN] < dst[HG_MIN]:
+        dst[HG_MIN] = src[HG_MIN]
+    if src[HG_MAX] > dst[HG_MAX]:
+        dst[HG_MAX] = src[HG_MAX]
 
 
 def summary(h: np.ndarray) -> dict[str, float | int | None]:
@@ -201,8 +211,8 @@ def summary(h: np.ndarray) -> dict[str, float | int | None]:
         "p50": us(hist_percentile(s, 0.5)),
         "p99": us(hist_percentile(s, 0.99)),
         "p999": us(hist_percentile(s, 0.999)),
-        "max": us(s[H_MAX]),
-        "min": us(s[H_MIN]),
-        "mean": us(s[H_SUM] / max(int(s[H_COUNT]), 1)),
+        "max": us(s[HG_MAX]),
+        "min": us(s[HG_MIN]),
+        "mean": us(s[HG_SUM] / max(int(s[HG_COUNT]), 1)),
         "count": n,
     }

@@ -40,6 +40,8 @@ import math
 import numpy as np
 from numba import njit
 
+from hil.core.fields import Layout
+
 # Action codes returned by ``overload_update``.
 CONTINUE = 0  # on time (or overran under policy "count"): run tick k + 1
 SKIP = 1  # overran under policy "skip": run tick k + state[OV_ADVANCE]
@@ -59,38 +61,70 @@ CAUSE_NAMES: dict[int, str] = {0: "none", 1: "max_hold", 2: "waveform_error",
                                3: "overrun_count"}
 
 # Parameters.
-OV_POLICY = 0
-OV_MAX_HOLD = 1  # ns: cut off when the DAC held one sample longer (0 = off)
-OV_WINDOW = 2  # periods in the waveform-error window (0 = off)
-OV_SUM_MAX = 3  # cut off when the window's lag sum is larger
-OV_MAX_COUNT = 4  # cut off after this many overruns since armed (0 = off)
-OV_PHASE_NRAD = 5  # w*dt in nano-radians (reporting the error in fractions)
-# Counters (since the state was made).
-OV_TICKS = 6  # ticks executed (calls to overload_update)
-OV_OVERRUNS = 7  # executed ticks that ended after their deadline
-OV_SKIPPED = 8  # ticks never executed because of skip
-OV_CONSEC = 9  # current run of consecutive overrunning executed ticks
-OV_MAX_CONSEC_SEEN = 10
-OV_ADVANCE = 11  # ticks to advance k by after the last update (1 unless skipping)
-OV_LAG = 12  # the DAC's lag (periods) at the last accounted period
-OV_MAX_LAG_SEEN = 13
-OV_WIN_SUM = 14  # lag sum currently in the window
-OV_MAX_WIN_SUM_SEEN = 15
-OV_WIN_POS = 16  # next ring slot to overwrite
-OV_WIN_FILL = 17  # slots filled so far (<= window)
-OV_ARMED_OVERRUNS = 18  # overruns since the rule was (re-)armed
-OV_CAUSE = 19
-OV_CUTOFF_TICK = 20  # OV_TICKS value when the cut-off latched (-1 = none)
-OV_LAST_LATE_NS = 21  # end - deadline of the last tick (negative = slack)
-OV_MAX_LATE_NS = 22  # worst end - deadline seen
-OV_MAX_TET_NS = 23  # worst end - start seen
-OV_REARMS = 24  # times the rule was re-armed (a new flight, idle, re-arm)
-OV_PREV_END = 25  # end of the previous executed tick (its DAC write), 0 = none yet
-OV_HOLD_NS = 26  # the last gap between two DAC writes
-OV_MAX_HOLD_SEEN = 27
-OV_LAST_PERIOD = 28  # absolute index of the last executed tick's period
-OV_NEXT_PERIOD = 29  # first absolute period whose lag is not yet in the window
-OV_HEADER = 32
+OVERLOAD_WORDS = Layout("OV_", (
+    ("policy", 1),
+    ("max_hold", 1, "ns: cut off when the DAC held one sample longer (0 = off)"),
+    ("window", 1, "periods in the waveform-error window (0 = off)"),
+    ("sum_max", 1, "cut off when the window's lag sum is larger"),
+    ("max_count", 1, "cut off after this many overruns since armed (0 = off)"),
+    ("phase_nrad", 1, "w*dt in nano-radians (reporting the error in fractions)"),
+    # Counters (since the state was made).
+    ("ticks", 1, "ticks executed (calls to overload_update)"),
+    ("overruns", 1, "executed ticks that ended after their deadline"),
+    ("skipped", 1, "ticks never executed because of skip"),
+    ("consec", 1, "current run of consecutive overrunning executed ticks"),
+    ("max_consec_seen", 1),
+    ("advance", 1, "ticks to advance k by after the last update (1 unless skipping)"),
+    ("lag", 1, "the DAC's lag (periods) at the last accounted period"),
+    ("max_lag_seen", 1),
+    ("win_sum", 1, "lag sum currently in the window"),
+    ("max_win_sum_seen", 1),
+    ("win_pos", 1, "next ring slot to overwrite"),
+    ("win_fill", 1, "slots filled so far (<= window)"),
+    ("armed_overruns", 1, "overruns since the rule was (re-)armed"),
+    ("cause", 1),
+    ("cutoff_tick", 1, "OV_TICKS value when the cut-off latched (-1 = none)"),
+    ("last_late_ns", 1, "end - deadline of the last tick (negative = slack)"),
+    ("max_late_ns", 1, "worst end - deadline seen"),
+    ("max_tet_ns", 1, "worst end - start seen"),
+    ("rearms", 1, "times the rule was re-armed (a new flight, idle, re-arm)"),
+    ("prev_end", 1, "end of the previous executed tick (its DAC write), 0 = none yet"),
+    ("hold_ns", 1, "the last gap between two DAC writes"),
+    ("max_hold_seen", 1),
+    ("last_period", 1, "absolute index of the last executed tick's period"),
+    ("next_period", 1, "first absolute period whose lag is not yet in the window"),
+), size=32)
+OV_POLICY = OVERLOAD_WORDS.POLICY
+OV_MAX_HOLD = OVERLOAD_WORDS.MAX_HOLD
+OV_WINDOW = OVERLOAD_WORDS.WINDOW
+OV_SUM_MAX = OVERLOAD_WORDS.SUM_MAX
+OV_MAX_COUNT = OVERLOAD_WORDS.MAX_COUNT
+OV_PHASE_NRAD = OVERLOAD_WORDS.PHASE_NRAD
+OV_TICKS = OVERLOAD_WORDS.TICKS
+OV_OVERRUNS = OVERLOAD_WORDS.OVERRUNS
+OV_SKIPPED = OVERLOAD_WORDS.SKIPPED
+OV_CONSEC = OVERLOAD_WORDS.CONSEC
+OV_MAX_CONSEC_SEEN = OVERLOAD_WORDS.MAX_CONSEC_SEEN
+OV_ADVANCE = OVERLOAD_WORDS.ADVANCE
+OV_LAG = OVERLOAD_WORDS.LAG
+OV_MAX_LAG_SEEN = OVERLOAD_WORDS.MAX_LAG_SEEN
+OV_WIN_SUM = OVERLOAD_WORDS.WIN_SUM
+OV_MAX_WIN_SUM_SEEN = OVERLOAD_WORDS.MAX_WIN_SUM_SEEN
+OV_WIN_POS = OVERLOAD_WORDS.WIN_POS
+OV_WIN_FILL = OVERLOAD_WORDS.WIN_FILL
+OV_ARMED_OVERRUNS = OVERLOAD_WORDS.ARMED_OVERRUNS
+OV_CAUSE = OVERLOAD_WORDS.CAUSE
+OV_CUTOFF_TICK = OVERLOAD_WORDS.CUTOFF_TICK
+OV_LAST_LATE_NS = OVERLOAD_WORDS.LAST_LATE_NS
+OV_MAX_LATE_NS = OVERLOAD_WORDS.MAX_LATE_NS
+OV_MAX_TET_NS = OVERLOAD_WORDS.MAX_TET_NS
+OV_REARMS = OVERLOAD_WORDS.REARMS
+OV_PREV_END = OVERLOAD_WORDS.PREV_END
+OV_HOLD_NS = OVERLOAD_WORDS.HOLD_NS
+OV_MAX_HOLD_SEEN = OVERLOAD_WORDS.MAX_HOLD_SEEN
+OV_LAST_PERIOD = OVERLOAD_WORDS.LAST_PERIOD
+OV_NEXT_PERIOD = OVERLOAD_WORDS.NEXT_PERIOD
+OV_HEADER = OVERLOAD_WORDS.size
 
 MAX_WINDOW = 10_000_000  # ticks (1000 s at 10 kHz): the ring is sized from it
 

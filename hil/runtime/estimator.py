@@ -20,15 +20,24 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
+from hil.core.fields import Layout
 from hil.core.rotation import orthonormal_frame
 
-ES_POS = 0
-ES_VEL = 3
-ES_ACC = 6
-ES_R = 9
-ES_OMEGA = 18
-ES_OMEGA_DOT = 21
-ES_N = 24
+ESTIMATOR_STATE = Layout("ES_", (
+    ("pos", 3),
+    ("vel", 3),
+    ("acc", 3),
+    ("r", 9),
+    ("omega", 3),
+    ("omega_dot", 3),
+))
+ES_POS = ESTIMATOR_STATE.POS
+ES_VEL = ESTIMATOR_STATE.VEL
+ES_ACC = ESTIMATOR_STATE.ACC
+ES_R = ESTIMATOR_STATE.R
+ES_OMEGA = ESTIMATOR_STATE.OMEGA
+ES_OMEGA_DOT = ESTIMATOR_STATE.OMEGA_DOT
+ES_N = ESTIMATOR_STATE.size
 
 N_CH = 12  # 3 position + 9 rotation channels
 

@@ -33,48 +33,41 @@ from pathlib import Path
 
 import numpy as np
 
-_FIELDS: list[tuple[str, int]] = [
+from hil.core.fields import Layout
+
+LOG = Layout("L_", (
     ("t", 1), ("pos", 3), ("pos_est", 3), ("ref", 3), ("vel_est", 3), ("omega_est", 3),
     ("zaxis", 3), ("wrench", 4), ("a_hat", 3), ("tau_hat", 3), ("s_gamma", 1), ("s_tau", 3),
     ("gamma", 1), ("sat", 1), ("adapting", 1), ("pose_new", 1), ("frame", 1), ("cutoff", 1),
-]
+))
+LOG_N = LOG.size
 
-_offsets: dict[str, int] = {}
-_o = 0
-for _name, _width in _FIELDS:
-    _offsets[_name] = _o
-    _o += _width
-LOG_N = _o
+L_T = LOG.T
+L_POS = LOG.POS
+L_POS_EST = LOG.POS_EST
+L_REF = LOG.REF
+L_VEL_EST = LOG.VEL_EST
+L_OMEGA_EST = LOG.OMEGA_EST
+L_ZAXIS = LOG.ZAXIS
+L_WRENCH = LOG.WRENCH
+L_A_HAT = LOG.A_HAT
+L_TAU_HAT = LOG.TAU_HAT
+L_S_GAMMA = LOG.S_GAMMA
+L_S_TAU = LOG.S_TAU
+L_GAMMA = LOG.GAMMA
+L_SAT = LOG.SAT
+L_ADAPTING = LOG.ADAPTING
+L_POSE_NEW = LOG.POSE_NEW
+L_FRAME = LOG.FRAME
+L_CUTOFF = LOG.CUTOFF
 
-L_T = _offsets["t"]
-L_POS = _offsets["pos"]
-L_POS_EST = _offsets["pos_est"]
-L_REF = _offsets["ref"]
-L_VEL_EST = _offsets["vel_est"]
-L_OMEGA_EST = _offsets["omega_est"]
-L_ZAXIS = _offsets["zaxis"]
-L_WRENCH = _offsets["wrench"]
-L_A_HAT = _offsets["a_hat"]
-L_TAU_HAT = _offsets["tau_hat"]
-L_S_GAMMA = _offsets["s_gamma"]
-L_S_TAU = _offsets["s_tau"]
-L_GAMMA = _offsets["gamma"]
-L_SAT = _offsets["sat"]
-L_ADAPTING = _offsets["adapting"]
-L_POSE_NEW = _offsets["pose_new"]
-L_FRAME = _offsets["frame"]
-L_CUTOFF = _offsets["cutoff"]
-
-LOG_DTYPE = np.dtype([(n, np.float64) if w == 1 else (n, np.float64, (w,)) for n, w in _FIELDS])
+LOG_DTYPE = LOG.dtype(np.float64)
 assert LOG_DTYPE.itemsize == 8 * LOG_N
 
 
 def column_name(col: int) -> str:
     """The field a flat log column belongs to (e.g. 7 -> 'pos_est')."""
-    for name, width in _FIELDS:
-        if _offsets[name] <= col < _offsets[name] + width:
-            return name
-    raise IndexError(col)
+    return LOG.column_name(col)
 
 
 def as_records(rows: np.ndarray) -> np.ndarray:
