@@ -31,27 +31,47 @@ from numba import njit
 
 from hil.core import rng
 from hil.core.config import require, section
+from hil.core.fields import Layout
 
-AC_N = 0  # samples per wingbeat
-AC_C_T = 1  # true coefficients
-AC_C_R = 2
-AC_C_P = 3
-AC_C_Y = 4
-AC_MASS = 5
-AC_BIAS_GATE = 6  # volts
-AC_LEN = 7  # then the basis table: cos(phi_i), sin(phi_i), cos(2 phi_i), sin(2 phi_i)
+ACTUATOR_PARAMS = Layout("AC_", (
+    ("n", 1, "samples per wingbeat"),
+    ("c_t", 1, "true coefficients"),
+    ("c_r", 1),
+    ("c_p", 1),
+    ("c_y", 1),
+    ("mass", 1),
+    ("bias_gate", 1, "volts"),
+))
+AC_N = ACTUATOR_PARAMS.N
+AC_C_T = ACTUATOR_PARAMS.C_T
+AC_C_R = ACTUATOR_PARAMS.C_R
+AC_C_P = ACTUATOR_PARAMS.C_P
+AC_C_Y = ACTUATOR_PARAMS.C_Y
+AC_MASS = ACTUATOR_PARAMS.MASS
+AC_BIAS_GATE = ACTUATOR_PARAMS.BIAS_GATE
+AC_LEN = ACTUATOR_PARAMS.size
 
 # state: running sums, then the window of the last N samples per channel
-AX_SUM = 0  # 11 sums: bias DC; left DC, C1, S1, C2, S2; right DC, C1, S1, C2, S2
-AX_WIN = 11  # 3 * N samples (bias, left, right)
+ACTUATOR_STATE = Layout("AX_", (
+    ("sum", 11, "sums: bias DC; left DC, C1, S1, C2, S2; right DC, C1, S1, C2, S2"),
+))
+AX_SUM = ACTUATOR_STATE.SUM
+AX_WIN = ACTUATOR_STATE.size  # then the window: 3 * N samples (bias, left, right)
 
 # recovered waveform parameters (the ``rec`` output)
-R_VAMP = 0
-R_U_ROLL = 1
-R_U_PITCH = 2
-R_U_YAW = 3
-R_BIAS = 4
-R_LEN = 5
+RAW_COMMAND = Layout("R_", (
+    ("vamp", 1),
+    ("u_roll", 1),
+    ("u_pitch", 1),
+    ("u_yaw", 1),
+    ("bias", 1),
+))
+R_VAMP = RAW_COMMAND.VAMP
+R_U_ROLL = RAW_COMMAND.U_ROLL
+R_U_PITCH = RAW_COMMAND.U_PITCH
+R_U_YAW = RAW_COMMAND.U_YAW
+R_BIAS = RAW_COMMAND.BIAS
+R_LEN = RAW_COMMAND.size
 
 ACTUATOR_STREAM = 7  # rng stream of the per-robot actuator-map factors
 

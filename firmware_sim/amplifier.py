@@ -18,23 +18,41 @@ import numpy as np
 from numba import njit
 
 from hil.core.config import require, section
+from hil.core.fields import Layout
 
-A_DT = 0
-A_GAIN = 1
-A_DAC_LO = 2
-A_DAC_HI = 3
-A_CODE_MAX = 4
-A_ALPHA = 5  # first-order coefficient per sample
-A_SLEW_STEP = 6  # volts per sample
-A_RAIL = 7
-A_WD_TICKS = 8  # samples without a fresh update before the trip
-A_WD_STEP = 9  # volts per sample while tripped
-A_NCH = 10
-A_LEN = 11
+AMPLIFIER_PARAMS = Layout("A_", (
+    ("dt", 1),
+    ("gain", 1),
+    ("dac_lo", 1),
+    ("dac_hi", 1),
+    ("code_max", 1),
+    ("alpha", 1, "first-order coefficient per sample"),
+    ("slew_step", 1, "volts per sample"),
+    ("rail", 1),
+    ("wd_ticks", 1, "samples without a fresh update before the trip"),
+    ("wd_step", 1, "volts per sample while tripped"),
+    ("nch", 1),
+))
+A_DT = AMPLIFIER_PARAMS.DT
+A_GAIN = AMPLIFIER_PARAMS.GAIN
+A_DAC_LO = AMPLIFIER_PARAMS.DAC_LO
+A_DAC_HI = AMPLIFIER_PARAMS.DAC_HI
+A_CODE_MAX = AMPLIFIER_PARAMS.CODE_MAX
+A_ALPHA = AMPLIFIER_PARAMS.ALPHA
+A_SLEW_STEP = AMPLIFIER_PARAMS.SLEW_STEP
+A_RAIL = AMPLIFIER_PARAMS.RAIL
+A_WD_TICKS = AMPLIFIER_PARAMS.WD_TICKS
+A_WD_STEP = AMPLIFIER_PARAMS.WD_STEP
+A_NCH = AMPLIFIER_PARAMS.NCH
+A_LEN = AMPLIFIER_PARAMS.size
 
-AS_SINCE = 0  # samples since the last fresh update
-AS_TRIPPED = 1  # 1 once the watchdog fired (latched)
-AS_Y = 2  # then n_ch output volts, then n_ch held input volts
+AMPLIFIER_STATE = Layout("AS_", (
+    ("since", 1, "samples since the last fresh update"),
+    ("tripped", 1, "1 once the watchdog fired (latched)"),
+))
+AS_SINCE = AMPLIFIER_STATE.SINCE
+AS_TRIPPED = AMPLIFIER_STATE.TRIPPED
+AS_Y = AMPLIFIER_STATE.size  # then n_ch output volts, then n_ch held input volts
 
 
 def amplifier_params(

@@ -25,34 +25,59 @@ from dataclasses import dataclass
 import numpy as np
 from numba import njit
 
+from hil.core.fields import Layout
 from hil.core.rng import new_stream, uniform
 from hil.core.rotation import orthonormal_frame
 
 # --- state layout ---------------------------------------------------------------
-PX_POS = 0
-PX_VEL = 3
-PX_R = 6
-PX_OMEGA = 15
-PX_GAMMA = 18
-PX_N = 19
+PLANT_STATE = Layout("PX_", (
+    ("pos", 3),
+    ("vel", 3),
+    ("r", 9),
+    ("omega", 3),
+    ("gamma", 1),
+))
+PX_POS = PLANT_STATE.POS
+PX_VEL = PLANT_STATE.VEL
+PX_R = PLANT_STATE.R
+PX_OMEGA = PLANT_STATE.OMEGA
+PX_GAMMA = PLANT_STATE.GAMMA
+PX_N = PLANT_STATE.size
 
 # --- parameter layout -----------------------------------------------------------
-PP_MASS = 0
-PP_J = 1  # 3
-PP_G = 4
-PP_GAMMA_LAG = 5
-PP_EPS_X = 6
-PP_EPS_Y = 7
-PP_TAU_O = 8  # 3
-PP_T_O = 11
-PP_DRAG = 12
-PP_DRAG_ARM = 13
-PP_FLAP_ON = 14
-PP_FLAP_FREQ = 15
-PP_FLAP_THRUST = 16
-PP_FLAP_TORQUE = 17
-PP_GROUND = 18
-PP_N = 19
+PLANT_PARAMS = Layout("PP_", (
+    ("mass", 1),
+    ("j", 3),
+    ("g", 1),
+    ("gamma_lag", 1),
+    ("eps_x", 1),
+    ("eps_y", 1),
+    ("tau_o", 3),
+    ("t_o", 1),
+    ("drag", 1),
+    ("drag_arm", 1),
+    ("flap_on", 1),
+    ("flap_freq", 1),
+    ("flap_thrust", 1),
+    ("flap_torque", 1),
+    ("ground", 1),
+))
+PP_MASS = PLANT_PARAMS.MASS
+PP_J = PLANT_PARAMS.J
+PP_G = PLANT_PARAMS.G
+PP_GAMMA_LAG = PLANT_PARAMS.GAMMA_LAG
+PP_EPS_X = PLANT_PARAMS.EPS_X
+PP_EPS_Y = PLANT_PARAMS.EPS_Y
+PP_TAU_O = PLANT_PARAMS.TAU_O
+PP_T_O = PLANT_PARAMS.T_O
+PP_DRAG = PLANT_PARAMS.DRAG
+PP_DRAG_ARM = PLANT_PARAMS.DRAG_ARM
+PP_FLAP_ON = PLANT_PARAMS.FLAP_ON
+PP_FLAP_FREQ = PLANT_PARAMS.FLAP_FREQ
+PP_FLAP_THRUST = PLANT_PARAMS.FLAP_THRUST
+PP_FLAP_TORQUE = PLANT_PARAMS.FLAP_TORQUE
+PP_GROUND = PLANT_PARAMS.GROUND
+PP_N = PLANT_PARAMS.size
 
 # Stream ids of hil.core.rng used by the world.
 STREAM_UNKNOWNS = 1

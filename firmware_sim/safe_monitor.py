@@ -9,12 +9,21 @@ from typing import Any
 import numpy as np
 from numba import njit
 
-MON_REF = 0  # reference tick (cut-off tick, or sigkill onset); -1 = none yet
-MON_SAFE_TICK = 1  # first tick >= ref with every output below threshold (-1 = never)
-MON_MAX_AFTER_SAFE = 2  # largest |output| seen after MON_SAFE_TICK (re-drive detector)
-MON_MAX_AFTER_REF = 3  # largest |output| seen from ref on
-MON_TICKS = 4  # ticks observed from ref on
-MON_N = 8
+from hil.core.fields import Layout
+
+SAFE_MONITOR = Layout("MON_", (
+    ("ref", 1, "reference tick (cut-off tick, or sigkill onset); -1 = none yet"),
+    ("safe_tick", 1, "first tick >= ref with every output below threshold (-1 = never)"),
+    ("max_after_safe", 1, "largest |output| seen after MON_SAFE_TICK (re-drive detector)"),
+    ("max_after_ref", 1, "largest |output| seen from ref on"),
+    ("ticks", 1, "ticks observed from ref on"),
+), size=8)
+MON_REF = SAFE_MONITOR.REF
+MON_SAFE_TICK = SAFE_MONITOR.SAFE_TICK
+MON_MAX_AFTER_SAFE = SAFE_MONITOR.MAX_AFTER_SAFE
+MON_MAX_AFTER_REF = SAFE_MONITOR.MAX_AFTER_REF
+MON_TICKS = SAFE_MONITOR.TICKS
+MON_N = SAFE_MONITOR.size
 
 
 def safe_monitor_new() -> np.ndarray:

@@ -38,61 +38,90 @@ from drivers.mocap.vicon_wire import (
     name_bytes,
 )
 from hil.core.config import Section, shipped
+from hil.core.fields import Layout
 from hil.core.rng import new_stream, normal, uniform
 
 # ---- parameter indices (EmulatorState.params, float64) ---------------------------------
-P_RATE_HZ = 0
-P_POS_NOISE_M = 1
-P_ROT_NOISE_RAD = 2
-P_LOSS = 3
-P_DUP = 4
-P_REORDER = 5
-P_REORDER_HOLD_S = 6
-P_OCCLUSION = 7
-P_LATENCY_S = 8
-P_JITTER_S = 9
-P_T0_S = 10
-N_PARAMS = 12
+EMULATOR_PARAMS = Layout("EP_", (
+    ("rate_hz", 1),
+    ("pos_noise_m", 1),
+    ("rot_noise_rad", 1),
+    ("loss", 1),
+    ("dup", 1),
+    ("reorder", 1),
+    ("reorder_hold_s", 1),
+    ("occlusion", 1),
+    ("latency_s", 1),
+    ("jitter_s", 1),
+    ("t0_s", 1),
+), size=12)
+EP_RATE_HZ = EMULATOR_PARAMS.RATE_HZ
+EP_POS_NOISE_M = EMULATOR_PARAMS.POS_NOISE_M
+EP_ROT_NOISE_RAD = EMULATOR_PARAMS.ROT_NOISE_RAD
+EP_LOSS = EMULATOR_PARAMS.LOSS
+EP_DUP = EMULATOR_PARAMS.DUP
+EP_REORDER = EMULATOR_PARAMS.REORDER
+EP_REORDER_HOLD_S = EMULATOR_PARAMS.REORDER_HOLD_S
+EP_OCCLUSION = EMULATOR_PARAMS.OCCLUSION
+EP_LATENCY_S = EMULATOR_PARAMS.LATENCY_S
+EP_JITTER_S = EMULATOR_PARAMS.JITTER_S
+EP_T0_S = EMULATOR_PARAMS.T0_S
+N_PARAMS = EMULATOR_PARAMS.size
 # ---- integer state (EmulatorState.ints) -------------------------------------------------
-I_NEXT_K = 0  # index of the next camera frame
-I_FIRST_FRAME = 1  # FrameNumber of camera frame 0 (wraps mod 2**32 on the wire)
-I_BLOCK_SIZE = 2
-I_SEQ = 3  # queue insertion counter (tie-break: equal release times go out in order)
-I_OCCL_FRAMES = 4  # occlusion burst length in frames
-I_OCCL_REPEAT = 5  # 1: an occluded object is repeated with its last pose, 0: omitted
-I_PREV_HELD = 6  # 1 if the last queued datagram was held back (its successor is not)
-N_INTS = 8
+EMULATOR_INTS = Layout("EI_", (
+    ("next_k", 1, "index of the next camera frame"),
+    ("first_frame", 1, "FrameNumber of camera frame 0 (wraps mod 2**32 on the wire)"),
+    ("block_size", 1),
+    ("seq", 1, "queue insertion counter (tie-break: equal release times go out in order)"),
+    ("occl_frames", 1, "occlusion burst length in frames"),
+    ("occl_repeat", 1, "1: an occluded object is repeated with its last pose, 0: omitted"),
+    ("prev_held", 1, "1 if the last queued datagram was held back (its successor is not)"),
+), size=8)
+EI_NEXT_K = EMULATOR_INTS.NEXT_K
+EI_FIRST_FRAME = EMULATOR_INTS.FIRST_FRAME
+EI_BLOCK_SIZE = EMULATOR_INTS.BLOCK_SIZE
+EI_SEQ = EMULATOR_INTS.SEQ
+EI_OCCL_FRAMES = EMULATOR_INTS.OCCL_FRAMES
+EI_OCCL_REPEAT = EMULATOR_INTS.OCCL_REPEAT
+EI_PREV_HELD = EMULATOR_INTS.PREV_HELD
+N_INTS = EMULATOR_INTS.size
 # ---- statistics (EmulatorState.stats, int64) --------------------------------------------
-S_FRAMES = 0  # camera frames produced
-S_LOST = 1  # datagrams dropped by the loss model
-S_DUPLICATED = 2  # extra copies queued
-S_REORDERED = 3  # datagrams held back so that the next one overtakes them
-S_OCCLUDED = 4  # object-frames occluded
-S_QUEUED = 5  # datagrams put in the ring (originals + duplicates)
-S_RELEASED = 6  # datagrams handed out by release()
-S_RING_FULL = 7  # datagrams dropped because the ring had no free slot
-S_SKIPPED = 8  # camera frames skipped because capture() was called late
-S_ENCODE_FAIL = 9  # frames that did not fit the block size (configuration error)
-N_STATS = 10
-STAT_NAMES = (
-    "frames",
-    "lost",
-    "duplicated",
-    "reordered",
-    "occluded",
-    "queued",
-    "released",
-    "ring_full",
-    "skipped",
-    "encode_fail",
-)
+EMULATOR_STATS = Layout("EC_", (
+    ("frames", 1, "camera frames produced"),
+    ("lost", 1, "datagrams dropped by the loss model"),
+    ("duplicated", 1, "extra copies queued"),
+    ("reordered", 1, "datagrams held back so that the next one overtakes them"),
+    ("occluded", 1, "object-frames occluded"),
+    ("queued", 1, "datagrams put in the ring (originals + duplicates)"),
+    ("released", 1, "datagrams handed out by release()"),
+    ("ring_full", 1, "datagrams dropped because the ring had no free slot"),
+    ("skipped", 1, "camera frames skipped because capture() was called late"),
+    ("encode_fail", 1, "frames that did not fit the block size (configuration error)"),
+))
+EC_FRAMES = EMULATOR_STATS.FRAMES
+EC_LOST = EMULATOR_STATS.LOST
+EC_DUPLICATED = EMULATOR_STATS.DUPLICATED
+EC_REORDERED = EMULATOR_STATS.REORDERED
+EC_OCCLUDED = EMULATOR_STATS.OCCLUDED
+EC_QUEUED = EMULATOR_STATS.QUEUED
+EC_RELEASED = EMULATOR_STATS.RELEASED
+EC_RING_FULL = EMULATOR_STATS.RING_FULL
+EC_SKIPPED = EMULATOR_STATS.SKIPPED
+EC_ENCODE_FAIL = EMULATOR_STATS.ENCODE_FAIL
+N_STATS = EMULATOR_STATS.size
+STAT_NAMES = EMULATOR_STATS.names()
 # ---- info of the last released datagram (EmulatorState.info, float64) ------------------
-F_LAST_RELEASE_S = 0  # its scheduled release time
-F_LAST_FRAME_S = 1  # its camera-frame time (so latency = release - frame)
-F_LAST_FRAME_NUMBER = 2
-N_INFO = 4
+EMULATOR_INFO = Layout("EF_", (
+    ("last_release_s", 1, "its scheduled release time"),
+    ("last_frame_s", 1, "its camera-frame time (so latency = release - frame)"),
+    ("last_frame_number", 1),
+), size=4)
+EF_LAST_RELEASE_S = EMULATOR_INFO.LAST_RELEASE_S
+EF_LAST_FRAME_S = EMULATOR_INFO.LAST_FRAME_S
+EF_LAST_FRAME_NUMBER = EMULATOR_INFO.LAST_FRAME_NUMBER
+N_INFO = EMULATOR_INFO.size
 # ---- random streams ---------------------------------------------------------------------
-R_NOISE, R_LOSS, R_DUP, R_REORDER, R_JITTER, R_OCCL, R_BIAS = range(7)
+RNG_NOISE, RNG_LOSS, RNG_DUP, RNG_REORDER, RNG_JITTER, RNG_OCCL, RNG_BIAS = range(7)
 N_STREAMS = 7
 EPS_T = 1e-9  # a tick at exactly t_k counts as reaching it despite rounding
 
@@ -208,27 +237,27 @@ def make_emulator(
         )
     hold = 1.5 / rate_hz if reorder_hold_s is None else float(reorder_hold_s)
     params = np.zeros(N_PARAMS)
-    params[P_RATE_HZ] = rate_hz
-    params[P_POS_NOISE_M] = pos_noise_m
-    params[P_ROT_NOISE_RAD] = rot_noise_rad
-    params[P_LOSS] = loss
-    params[P_DUP] = duplication
-    params[P_REORDER] = reorder
-    params[P_REORDER_HOLD_S] = hold
-    params[P_OCCLUSION] = occlusion
-    params[P_LATENCY_S] = latency_s
-    params[P_JITTER_S] = jitter_s
-    params[P_T0_S] = t0_s
+    params[EP_RATE_HZ] = rate_hz
+    params[EP_POS_NOISE_M] = pos_noise_m
+    params[EP_ROT_NOISE_RAD] = rot_noise_rad
+    params[EP_LOSS] = loss
+    params[EP_DUP] = duplication
+    params[EP_REORDER] = reorder
+    params[EP_REORDER_HOLD_S] = hold
+    params[EP_OCCLUSION] = occlusion
+    params[EP_LATENCY_S] = latency_s
+    params[EP_JITTER_S] = jitter_s
+    params[EP_T0_S] = t0_s
     ints = np.zeros(N_INTS, dtype=np.int64)
-    ints[I_FIRST_FRAME] = int(first_frame) & 0xFFFFFFFF
-    ints[I_BLOCK_SIZE] = block_size
-    ints[I_OCCL_FRAMES] = occlusion_frames
-    ints[I_OCCL_REPEAT] = 1 if occlusion_repeat else 0
+    ints[EI_FIRST_FRAME] = int(first_frame) & 0xFFFFFFFF
+    ints[EI_BLOCK_SIZE] = block_size
+    ints[EI_OCCL_FRAMES] = occlusion_frames
+    ints[EI_OCCL_REPEAT] = 1 if occlusion_repeat else 0
     rng = np.stack([new_stream(seed, 0x71C0 + i) for i in range(N_STREAMS)])
     bias = np.zeros((n_obj, 3))
     for i in range(n_obj):  # setup-time draws, from their own stream
         for j in range(3):
-            bias[i, j] = pos_bias_m * _normal_py(rng[R_BIAS])
+            bias[i, j] = pos_bias_m * _normal_py(rng[RNG_BIAS])
     slot_bytes = max(block_size, needed)
     return EmulatorState(
         params=params,
@@ -290,13 +319,13 @@ def stats_dict(st: EmulatorState) -> dict[str, int]:
 @njit(cache=True)
 def frame_time(st: EmulatorState, k: int) -> float:
     """Time of camera frame ``k`` (computed, not accumulated, so ticks line up exactly)."""
-    return st.params[P_T0_S] + k / st.params[P_RATE_HZ]
+    return st.params[EP_T0_S] + k / st.params[EP_RATE_HZ]
 
 
 @njit(cache=True)
 def next_frame_time(st: EmulatorState) -> float:
     """Time of the next camera frame ``capture`` will produce."""
-    return frame_time(st, st.ints[I_NEXT_K])
+    return frame_time(st, st.ints[EI_NEXT_K])
 
 
 @njit(cache=True)
@@ -320,9 +349,9 @@ def _free_slot(st):
 @njit(cache=True)
 def _noisy_poses(st, pos, rot):
     """Fill ``st.poses`` (wire poses) from the true poses plus bias and noise."""
-    sig_p = st.params[P_POS_NOISE_M]
-    sig_r = st.params[P_ROT_NOISE_RAD]
-    noise = st.rng[R_NOISE]
+    sig_p = st.params[EP_POS_NOISE_M]
+    sig_r = st.params[EP_ROT_NOISE_RAD]
+    noise = st.rng[RNG_NOISE]
     Rn = st.rtmp[0]
     Rm = st.rtmp[1]
     for i in range(st.poses.shape[0]):
@@ -346,17 +375,17 @@ def _noisy_poses(st, pos, rot):
 @njit(cache=True)
 def _occlude(st, visible):
     """Decide per object: present (fresh), repeated (last pose) or omitted."""
-    p = st.params[P_OCCLUSION]
-    occl = st.rng[R_OCCL]
-    repeat = st.ints[I_OCCL_REPEAT] != 0
+    p = st.params[EP_OCCLUSION]
+    occl = st.rng[RNG_OCCL]
+    repeat = st.ints[EI_OCCL_REPEAT] != 0
     for i in range(st.poses.shape[0]):
         u = uniform(occl)  # drawn every frame so the stream stays aligned
         if st.occl_left[i] == 0 and u < p:
-            st.occl_left[i] = st.ints[I_OCCL_FRAMES]
+            st.occl_left[i] = st.ints[EI_OCCL_FRAMES]
         hidden = st.occl_left[i] > 0 or not visible[i]
         if st.occl_left[i] > 0:
             st.occl_left[i] -= 1
-            st.stats[S_OCCLUDED] += 1
+            st.stats[EC_OCCLUDED] += 1
         if hidden:
             if repeat and st.have_last[i]:
                 for j in range(6):
@@ -376,9 +405,9 @@ def _queue(st, slot, t_frame, frame_no, release_t):
     st.slot_release[slot] = release_t
     st.slot_frame_t[slot] = t_frame
     st.slot_frame_no[slot] = frame_no
-    st.slot_seq[slot] = st.ints[I_SEQ]
-    st.ints[I_SEQ] += 1
-    st.stats[S_QUEUED] += 1
+    st.slot_seq[slot] = st.ints[EI_SEQ]
+    st.ints[EI_SEQ] += 1
+    st.stats[EC_QUEUED] += 1
 
 
 @njit(cache=True)
@@ -392,59 +421,59 @@ def capture(
     the sender wakes (real time); a late call skips the frames it missed, as cameras
     would not wait. Returns 0 when no frame is due yet.
     """
-    k = st.ints[I_NEXT_K]
+    k = st.ints[EI_NEXT_K]
     t_k = frame_time(st, k)
     if now_s + EPS_T < t_k:
         return 0
-    k_due = np.int64(np.floor((now_s - st.params[P_T0_S]) * st.params[P_RATE_HZ] + 1e-6))
+    k_due = np.int64(np.floor((now_s - st.params[EP_T0_S]) * st.params[EP_RATE_HZ] + 1e-6))
     if k_due > k:
-        st.stats[S_SKIPPED] += k_due - k
+        st.stats[EC_SKIPPED] += k_due - k
         k = k_due
         t_k = frame_time(st, k)
-    st.ints[I_NEXT_K] = k + 1
-    st.stats[S_FRAMES] += 1
-    frame_no = (st.ints[I_FIRST_FRAME] + k) & 0xFFFFFFFF
+    st.ints[EI_NEXT_K] = k + 1
+    st.stats[EC_FRAMES] += 1
+    frame_no = (st.ints[EI_FIRST_FRAME] + k) & 0xFFFFFFFF
     _noisy_poses(st, pos, rot)
     _occlude(st, visible)
     # Network decisions: one draw per stream per frame, whatever the outcome.
-    u_loss = uniform(st.rng[R_LOSS])
-    u_dup = uniform(st.rng[R_DUP])
-    u_reo = uniform(st.rng[R_REORDER])
-    j1 = uniform(st.rng[R_JITTER])
-    j2 = uniform(st.rng[R_JITTER])
-    if u_loss < st.params[P_LOSS]:
-        st.stats[S_LOST] += 1
+    u_loss = uniform(st.rng[RNG_LOSS])
+    u_dup = uniform(st.rng[RNG_DUP])
+    u_reo = uniform(st.rng[RNG_REORDER])
+    j1 = uniform(st.rng[RNG_JITTER])
+    j2 = uniform(st.rng[RNG_JITTER])
+    if u_loss < st.params[EP_LOSS]:
+        st.stats[EC_LOST] += 1
         return 1
     slot = _free_slot(st)
     if slot < 0:
-        st.stats[S_RING_FULL] += 1
+        st.stats[EC_RING_FULL] += 1
         return 1
     n = encode_datagram(
-        st.slot_buf[slot], frame_no, st.names, st.poses, st.present, st.ints[I_BLOCK_SIZE]
+        st.slot_buf[slot], frame_no, st.names, st.poses, st.present, st.ints[EI_BLOCK_SIZE]
     )
     if n < 0:
-        st.stats[S_ENCODE_FAIL] += 1
+        st.stats[EC_ENCODE_FAIL] += 1
         return 1
     st.slot_len[slot] = n
-    rel = t_k + st.params[P_LATENCY_S] + st.params[P_JITTER_S] * j1
-    held = st.ints[I_PREV_HELD] == 0 and u_reo < st.params[P_REORDER]
-    st.ints[I_PREV_HELD] = 1 if held else 0
+    rel = t_k + st.params[EP_LATENCY_S] + st.params[EP_JITTER_S] * j1
+    held = st.ints[EI_PREV_HELD] == 0 and u_reo < st.params[EP_REORDER]
+    st.ints[EI_PREV_HELD] = 1 if held else 0
     if held:
-        rel += st.params[P_REORDER_HOLD_S]
-        st.stats[S_REORDERED] += 1
+        rel += st.params[EP_REORDER_HOLD_S]
+        st.stats[EC_REORDERED] += 1
     _queue(st, slot, t_k, frame_no, rel)
-    if u_dup < st.params[P_DUP]:
+    if u_dup < st.params[EP_DUP]:
         s2 = _free_slot(st)
         if s2 < 0:
-            st.stats[S_RING_FULL] += 1
+            st.stats[EC_RING_FULL] += 1
             return 1
         for b in range(n):
             st.slot_buf[s2, b] = st.slot_buf[slot, b]
         st.slot_len[s2] = n
         # Right after the original, within the jitter band (seq breaks an exact tie).
-        rel2 = rel + st.params[P_JITTER_S] * (1.0 - j1) * j2
+        rel2 = rel + st.params[EP_JITTER_S] * (1.0 - j1) * j2
         _queue(st, s2, t_k, frame_no, rel2)
-        st.stats[S_DUPLICATED] += 1
+        st.stats[EC_DUPLICATED] += 1
     return 1
 
 
@@ -467,14 +496,14 @@ def release(st: EmulatorState, now_s: float, out_buf: np.ndarray) -> int:
         return 0
     n = st.slot_len[best]
     st.slot_len[best] = 0
-    st.info[F_LAST_RELEASE_S] = st.slot_release[best]
-    st.info[F_LAST_FRAME_S] = st.slot_frame_t[best]
-    st.info[F_LAST_FRAME_NUMBER] = st.slot_frame_no[best]
+    st.info[EF_LAST_RELEASE_S] = st.slot_release[best]
+    st.info[EF_LAST_FRAME_S] = st.slot_frame_t[best]
+    st.info[EF_LAST_FRAME_NUMBER] = st.slot_frame_no[best]
     if n > out_buf.shape[0]:
         return -1
     for b in range(n):
         out_buf[b] = st.slot_buf[best, b]
-    st.stats[S_RELEASED] += 1
+    st.stats[EC_RELEASED] += 1
     return n
 
 
@@ -579,7 +608,7 @@ class RealTimeSender:
     def _warm_up(self) -> None:
         """Load/compile the core on a scratch copy so the first real frame is on time."""
         scratch = EmulatorState(*(a.copy() for a in self.st))
-        t = float(scratch.params[P_T0_S])
+        t = float(scratch.params[EP_T0_S])
         self.pose_fn(t, self._pos, self._rot, self._vis)
         capture(scratch, t, self._pos, self._rot, self._vis)
         release(scratch, np.inf, self._buf)
@@ -589,8 +618,8 @@ class RealTimeSender:
     def run(self, duration_s: float, stop: Callable[[], bool] | None = None) -> int:
         """Stream for ``duration_s`` seconds (then flush what is due); return datagrams sent."""
         st = self.st
-        t_start = time.monotonic() - st.params[P_T0_S]
-        end = st.params[P_T0_S] + duration_s
+        t_start = time.monotonic() - st.params[EP_T0_S]
+        end = st.params[EP_T0_S] + duration_s
         while True:
             now = time.monotonic() - t_start
             if now < end:

@@ -28,8 +28,8 @@ def run_lockstep(st, n_ticks, dt, pos, rot, vis, rec_fn, rec_ft, rec_t, rec_hash
             if n <= 0:
                 break
             if k < rec_fn.shape[0]:
-                rec_fn[k] = np.int64(st.info[ve.F_LAST_FRAME_NUMBER])
-                rec_ft[k] = st.info[ve.F_LAST_FRAME_S]
+                rec_fn[k] = np.int64(st.info[ve.EF_LAST_FRAME_NUMBER])
+                rec_ft[k] = st.info[ve.EF_LAST_FRAME_S]
                 rec_t[k] = t
                 h = np.uint64(1469598103934665603)
                 for b in range(n):
@@ -50,7 +50,7 @@ def static_pose(n_obj=1):
 def run(st, seconds, n_obj=1, dt=DT):
     pos, rot, vis = static_pose(n_obj)
     n_ticks = int(round(seconds / dt))
-    cap = int(seconds * st.params[ve.P_RATE_HZ] * 3) + 16
+    cap = int(seconds * st.params[ve.EP_RATE_HZ] * 3) + 16
     fn, ft, t = np.zeros(cap, np.int64), np.zeros(cap), np.zeros(cap)
     hashes = np.zeros(cap, np.uint64)
     buf = np.zeros(2048, np.uint8)
@@ -69,7 +69,7 @@ def lockstep_through_bytes(st, n_ticks, dt, pos, rot, vis, want, out_log):
     """Emulator -> bytes -> parser inside one nopython loop, as the hil-sim kernel does."""
     buf = np.zeros(2048, np.uint8)
     state = np.zeros(w.N_STATE, np.int64)
-    state[w.ST_WINDOW] = w.DEFAULT_WINDOW
+    state[w.VS_WINDOW] = w.DEFAULT_WINDOW
     counters = np.zeros(w.N_COUNTERS, np.int64)
     out = np.zeros(w.OUT_SIZE)
     k = 0

@@ -41,38 +41,58 @@ from firmware_sim.faults import (
 from firmware_sim.plant import PX_POS, plant_step
 from firmware_sim.stages import camera_frame, world_actuators
 from firmware_sim.vicon_emulator import (
+    EF_LAST_FRAME_NUMBER,
+    EI_FIRST_FRAME,
+    EI_NEXT_K,
     EPS_T,
-    F_LAST_FRAME_NUMBER,
-    I_FIRST_FRAME,
-    I_NEXT_K,
     next_release_time,
     release,
 )
 from hil.core.clock import monotonic_ns
+from hil.core.fields import Layout
 from hil.core.net import send_to, sockaddr_in, udp_socket
 from hil.core.pacing import tick_start_ns, wait_until
 from hil.core.unmanaged import unmanaged
 
 # world control words (int64, shared memory)
-WC_STOP = 0
-WC_READY = 1
-WC_T0 = 2  # runtime's t0_ns; world tick k runs at t0 + k*period + period/2
-WC_TICKS = 3  # world ticks executed
-WC_EMPTY = 4  # ticks where no fresh DAC sample had arrived
-WC_SENT = 5  # datagrams sent
-WC_SEND_FAIL = 6
-WC_TRIPPED = 7  # amplifier watchdog trips seen
-WC_PID = 8
-WC_LAST_FRESH = 9  # last world tick that read a fresh DAC sample
-WC_MAX_LATE = 10  # the world's own worst wake lateness, ns (a starved world stalls physics)
-WC_N = 12
+WORLD_CONTROL = Layout("WC_", (
+    ("stop", 1),
+    ("ready", 1),
+    ("t0", 1, "runtime's t0_ns; world tick k runs at t0 + k*period + period/2"),
+    ("ticks", 1, "world ticks executed"),
+    ("empty", 1, "ticks where no fresh DAC sample had arrived"),
+    ("sent", 1, "datagrams sent"),
+    ("send_fail", 1),
+    ("tripped", 1, "amplifier watchdog trips seen"),
+    ("pid", 1),
+    ("last_fresh", 1, "last world tick that read a fresh DAC sample"),
+    ("max_late", 1, "the world's own worst wake lateness, ns (a starved world stalls physics)"),
+), size=12)
+WC_STOP = WORLD_CONTROL.STOP
+WC_READY = WORLD_CONTROL.READY
+WC_T0 = WORLD_CONTROL.T0
+WC_TICKS = WORLD_CONTROL.TICKS
+WC_EMPTY = WORLD_CONTROL.EMPTY
+WC_SENT = WORLD_CONTROL.SENT
+WC_SEND_FAIL = WORLD_CONTROL.SEND_FAIL
+WC_TRIPPED = WORLD_CONTROL.TRIPPED
+WC_PID = WORLD_CONTROL.PID
+WC_LAST_FRESH = WORLD_CONTROL.LAST_FRESH
+WC_MAX_LATE = WORLD_CONTROL.MAX_LATE
+WC_N = WORLD_CONTROL.size
 
 # truth columns (float64, shared memory)
-TR_POS = 0  # 3
-TR_VAMP = 3  # 3 amplifier output volts (bias, left, right)
-TR_U = 6  # 4 the wrench the actuators produced
-TR_TRIPPED = 10
-TR_N = 11
+WORLD_TRUTH = Layout("TR_", (
+    ("pos", 3),
+    ("vamp", 3, "amplifier output volts (bias, left, right)"),
+    ("u", 4, "the wrench the actuators produced"),
+    ("tripped", 1),
+))
+TR_POS = WORLD_TRUTH.POS
+TR_VAMP = WORLD_TRUTH.VAMP
+TR_U = WORLD_TRUTH.U
+TR_TRIPPED = WORLD_TRUTH.TRIPPED
+TR_N = WORLD_TRUTH.size
 
 
 
@@ -157,12 +177,12 @@ def world_loop(n_ticks: int, period_ns: int, t0_ns: int, strategy: int, margin_n
                     break
                 if send_to(fd, dgram, nb, dest) == nb:
                     wc[WC_SENT] += 1
-                    frame = np.int64(emu.info[F_LAST_FRAME_NUMBER])
+                    frame = np.int64(emu.info[EF_LAST_FRAME_NUMBER])
                     sendtab[frame % SEND_TAB] = monotonic_ns()
                 else:
                     wc[WC_SEND_FAIL] += 1
             wclock[1] = next_release_time(emu)
-        frame_now = (emu.ints[I_FIRST_FRAME] + emu.ints[I_NEXT_K] - 1) & 0xFFFFFFFF
+        frame_now = (emu.ints[EI_FIRST_FRAME] + emu.ints[EI_NEXT_K] - 1) & 0xFFFFFFFF
         for _ in range(malformed_count(sched, k)):
             nb = malformed_datagram(sched, k, frng, frame_now, fbuf)
             send_to(fd, fbuf, nb, dest)
