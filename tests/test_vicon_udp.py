@@ -59,7 +59,7 @@ def test_defaults_are_loopback_port_51001():
         assert src.address[0] == "127.0.0.1"
         assert "127.0.0.1" in src.allowlist and "10.0.0.1" not in src.allowlist
         assert src.pos_bound_m == vicon["pos_bound_m"]
-        assert src.state[w.ST_WINDOW] == vicon["frame_window"]
+        assert src.state[w.VS_WINDOW] == vicon["frame_window"]
 
 
 def test_receive_frame_with_pose_quaternion_and_kernel_timestamp(receiver, sender):
@@ -153,10 +153,10 @@ def test_one_config_section_builds_receiver_and_emulator(sender):
     # of make_emulator that the config does not carry
     assert set(ve._CONFIG_KEYS) | {"reorder_hold_s", "first_frame"} == EMULATOR_KEYS
     st = ve.emulator_from_config(VICON_SECTION, seed=1)
-    assert st.params[ve.P_RATE_HZ] == 250.0 and st.ints[ve.I_BLOCK_SIZE] == 256
+    assert st.params[ve.EP_RATE_HZ] == 250.0 and st.ints[ve.EI_BLOCK_SIZE] == 256
     with mcs.connect("vicon_udp", VICON_SECTION) as src:
         assert "10.9.8.7" in src.allowlist and "11.0.0.1" not in src.allowlist
-        assert src.state[w.ST_WINDOW] == 1000 and src.pos_bound_m == 5.0
+        assert src.state[w.VS_WINDOW] == 1000 and src.pos_bound_m == 5.0
         pos, rot, vis = np.zeros((1, 3)), np.eye(3)[None], np.ones(1, dtype=np.bool_)
         buf = np.zeros(512, dtype=np.uint8)
         ve.capture(st, 0.0, pos, rot, vis)

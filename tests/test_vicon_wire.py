@@ -69,7 +69,7 @@ def test_hand_built_datagram_parses_mm_to_m_and_euler_xyz_intrinsic():
     assert p(data) == w.ACCEPTED
     np.testing.assert_allclose(p.out[0:3], [0.1235, -0.25, 1.00025], rtol=0, atol=1e-15)
     np.testing.assert_allclose(p.out[3:12].reshape(3, 3), rot_ref(*rot), atol=1e-15)
-    assert p.state[w.ST_LAST_FRAME] == 42
+    assert p.state[w.VS_LAST_FRAME] == 42
     assert p.counters[w.CNT_ACCEPTED] == 1
 
 
@@ -136,7 +136,7 @@ def test_repeated_pose_reported_stale_only_when_asked():
     stale = Parser(stale=True)
     assert stale(datagram(1, [item])) == w.ACCEPTED
     assert stale(datagram(2, [item])) == w.POSE_REPEATED
-    assert stale.state[w.ST_LAST_FRAME] == 2 and stale.counters[w.CNT_REPEATED] == 1
+    assert stale.state[w.VS_LAST_FRAME] == 2 and stale.counters[w.CNT_REPEATED] == 1
     moved = obj_item(b"bee", (1.0, 2.0, 3.0), (0.1, 0.2, 0.30001))
     assert stale(datagram(3, [moved])) == w.ACCEPTED
 
@@ -305,7 +305,7 @@ def test_reset_state_accepts_a_restarted_tracker():
     assert p(datagram(0, [GOOD])) == -w.REJ_FRAME_ORDER
     w.reset_state(p.state)
     assert p(datagram(0, [GOOD])) == w.ACCEPTED
-    assert p.state[w.ST_WINDOW] == w.DEFAULT_WINDOW
+    assert p.state[w.VS_WINDOW] == w.DEFAULT_WINDOW
 
 
 # ---- property: never crashes, never accepts a malformed datagram --------------------------------

@@ -232,7 +232,7 @@ class ViconUDPSource(MotionCaptureSource):
             R = pose[3:12].reshape(3, 3)
             bodies[name] = RigidBody(name, pose[0:3], R, matrix_to_quaternion(R), stale)
         self._bodies = bodies
-        self._frame = int(self.state[wire.ST_LAST_FRAME])
+        self._frame = int(self.state[wire.VS_LAST_FRAME])
 
     # ---- MotionCaptureSource --------------------------------------------------------------
     def wait_for_next_frame(self, timeout: float | None = None) -> bool:

@@ -18,7 +18,7 @@ of *all* objects are checked, not just the selected one: a datagram carrying gar
 not trusted.
 
 FrameNumber advance (uint32 serial arithmetic): with ``d = (new - last) mod 2**32`` a
-frame is accepted iff ``1 <= d <= window`` (``state[ST_WINDOW]``, default ``2**31 - 1``,
+frame is accepted iff ``1 <= d <= window`` (``state[VS_WINDOW]``, default ``2**31 - 1``,
 i.e. "newer" is the forward half of the circle, RFC 1982 style). ``d = 0`` is a
 duplicate; ``d > window`` is a reordered or replayed older frame. The first valid frame
 after ``new_state``/``reset_state`` is always accepted. A Tracker restart (frame numbers
@@ -34,24 +34,41 @@ from numba import njit, types
 from numba.core import cgutils
 from numba.extending import intrinsic
 
+from hil.core.fields import Layout
+
 # ---- statuses returned by parse_* (negative = rejected; the value is -REJ_*) ----------
 ACCEPTED = 1  # valid frame, object found, ``out`` written
 OBJECT_ABSENT = 0  # valid frame without the object (occluded): frame number advances
 POSE_REPEATED = 2  # valid frame whose pose is bit-identical to the last (opt-in, see FLAG_)
 
 # ---- counter indices (``counters`` is int64[N_COUNTERS]) -------------------------------
-CNT_ACCEPTED = 0  # frames accepted with the object present
-REJ_SOURCE = 1  # source address not in the allowlist
-REJ_SHORT = 2  # shorter than the 5-byte header
-REJ_ITEMS_OVERRUN = 3  # ItemsInBlock promises more item headers than the datagram holds
-REJ_ITEM_SIZE = 4  # ItemDataSize runs past the end (or an object body < 72 bytes)
-REJ_NON_FINITE = 5  # NaN/inf in an object's position or rotation
-REJ_OUT_OF_BOUND = 6  # |position| beyond pos_bound_m (absurd value)
-REJ_FRAME_ORDER = 7  # FrameNumber not advancing: duplicate, reordered, replayed
-CNT_ABSENT = 8  # valid frames without the selected object
-CNT_REPEATED = 9  # valid frames with a repeated (stale) pose, FLAG_REPEAT_IS_STALE only
-CNT_UNKNOWN_ITEMS = 10  # items of unknown type skipped by ItemDataSize (not a reject)
-N_COUNTERS = 11
+# A reject's counter index is its code (REJ_* are both), so the table starts with the
+# accepted count at 0 and the seven reject codes at 1..7.
+COUNTERS = Layout("", (
+    ("cnt_accepted", 1, "frames accepted with the object present"),
+    ("rej_source", 1, "source address not in the allowlist"),
+    ("rej_short", 1, "shorter than the 5-byte header"),
+    ("rej_items_overrun", 1, "ItemsInBlock promises more item headers than the datagram holds"),
+    ("rej_item_size", 1, "ItemDataSize runs past the end (or an object body < 72 bytes)"),
+    ("rej_non_finite", 1, "NaN/inf in an object's position or rotation"),
+    ("rej_out_of_bound", 1, "|position| beyond pos_bound_m (absurd value)"),
+    ("rej_frame_order", 1, "FrameNumber not advancing: duplicate, reordered, replayed"),
+    ("cnt_absent", 1, "valid frames without the selected object"),
+    ("cnt_repeated", 1, "valid frames with a repeated (stale) pose, FLAG_REPEAT_IS_STALE only"),
+    ("cnt_unknown_items", 1, "items of unknown type skipped by ItemDataSize (not a reject)"),
+))
+CNT_ACCEPTED = COUNTERS.CNT_ACCEPTED
+REJ_SOURCE = COUNTERS.REJ_SOURCE
+REJ_SHORT = COUNTERS.REJ_SHORT
+REJ_ITEMS_OVERRUN = COUNTERS.REJ_ITEMS_OVERRUN
+REJ_ITEM_SIZE = COUNTERS.REJ_ITEM_SIZE
+REJ_NON_FINITE = COUNTERS.REJ_NON_FINITE
+REJ_OUT_OF_BOUND = COUNTERS.REJ_OUT_OF_BOUND
+REJ_FRAME_ORDER = COUNTERS.REJ_FRAME_ORDER
+CNT_ABSENT = COUNTERS.CNT_ABSENT
+CNT_REPEATED = COUNTERS.CNT_REPEATED
+CNT_UNKNOWN_ITEMS = COUNTERS.CNT_UNKNOWN_ITEMS
+N_COUNTERS = COUNTERS.size
 
 REJECT_CODES = (
     REJ_SOURCE,
@@ -74,13 +91,21 @@ REJECT_NAMES = (
 )
 
 # ---- parser state (``state`` is int64[N_STATE]) ---------------------------------------
-ST_HAVE_LAST = 0  # 1 once a frame has been accepted
-ST_LAST_FRAME = 1  # last accepted FrameNumber (0 .. 2**32-1)
-ST_WINDOW = 2  # forward window for FrameNumber advance
-ST_FLAGS = 3  # option bits, see FLAG_*
-ST_HAVE_POSE = 4  # 1 once ``out`` holds a pose written by the parser
-ST_LAST_ITEMS = 5  # ItemsInBlock of the last accepted frame (diagnostics)
-N_STATE = 8
+PARSER_STATE = Layout("VS_", (
+    ("have_last", 1, "1 once a frame has been accepted"),
+    ("last_frame", 1, "last accepted FrameNumber (0 .. 2**32-1)"),
+    ("window", 1, "forward window for FrameNumber advance"),
+    ("flags", 1, "option bits, see FLAG_*"),
+    ("have_pose", 1, "1 once ``out`` holds a pose written by the parser"),
+    ("last_items", 1, "ItemsInBlock of the last accepted frame (diagnostics)"),
+), size=8)
+VS_HAVE_LAST = PARSER_STATE.HAVE_LAST
+VS_LAST_FRAME = PARSER_STATE.LAST_FRAME
+VS_WINDOW = PARSER_STATE.WINDOW
+VS_FLAGS = PARSER_STATE.FLAGS
+VS_HAVE_POSE = PARSER_STATE.HAVE_POSE
+VS_LAST_ITEMS = PARSER_STATE.LAST_ITEMS
+N_STATE = PARSER_STATE.size
 FLAG_REPEAT_IS_STALE = 1  # report a bit-identical repeated pose as POSE_REPEATED
 DEFAULT_WINDOW = 2**31 - 1
 
@@ -358,9 +383,9 @@ def _validate(buf, nbytes, source_ok, state, pos_bound_m, counters):
                     counters[REJ_OUT_OF_BOUND] += 1
                     return -REJ_OUT_OF_BOUND, frame, n_items
         off = body + size
-    if state[ST_HAVE_LAST] != 0:
-        d = (frame - state[ST_LAST_FRAME]) % _U32
-        if d == 0 or d > state[ST_WINDOW]:
+    if state[VS_HAVE_LAST] != 0:
+        d = (frame - state[VS_LAST_FRAME]) % _U32
+        if d == 0 or d > state[VS_WINDOW]:
             counters[REJ_FRAME_ORDER] += 1
             return -REJ_FRAME_ORDER, frame, n_items
     return np.int64(1), frame, n_items
@@ -379,9 +404,9 @@ def _name_matches(buf, name_off, want):
 
 @njit(cache=True)
 def _advance(state, frame, n_items):
-    state[ST_HAVE_LAST] = 1
-    state[ST_LAST_FRAME] = frame
-    state[ST_LAST_ITEMS] = n_items
+    state[VS_HAVE_LAST] = 1
+    state[VS_LAST_FRAME] = frame
+    state[VS_LAST_ITEMS] = n_items
 
 
 # ---- parse ------------------------------------------------------------------------------
@@ -424,7 +449,7 @@ def parse_datagram(
         counters[CNT_ABSENT] += 1
         return OBJECT_ABSENT
     p = _decode_pose(buf, found)
-    if (state[ST_FLAGS] & FLAG_REPEAT_IS_STALE) != 0 and state[ST_HAVE_POSE] != 0:
+    if (state[VS_FLAGS] & FLAG_REPEAT_IS_STALE) != 0 and state[VS_HAVE_POSE] != 0:
         same = True
         for i in range(OUT_SIZE):
             if p[i] != out[i]:
@@ -434,7 +459,7 @@ def parse_datagram(
             return POSE_REPEATED
     for i in range(OUT_SIZE):
         out[i] = p[i]
-    state[ST_HAVE_POSE] = 1
+    state[VS_HAVE_POSE] = 1
     counters[CNT_ACCEPTED] += 1
     return ACCEPTED
 
@@ -505,16 +530,16 @@ def new_state(window: int = DEFAULT_WINDOW, repeat_is_stale: bool = False) -> np
     if not 1 <= window <= _U32 - 1:
         raise ValueError(f"frame window must be in [1, 2**32-1], got {window}")
     state = np.zeros(N_STATE, dtype=np.int64)
-    state[ST_WINDOW] = window
-    state[ST_FLAGS] = FLAG_REPEAT_IS_STALE if repeat_is_stale else 0
+    state[VS_WINDOW] = window
+    state[VS_FLAGS] = FLAG_REPEAT_IS_STALE if repeat_is_stale else 0
     return state
 
 
 def reset_state(state: np.ndarray) -> None:
     """Forget the last frame number (e.g. after a Tracker restart); keep the options."""
-    state[ST_HAVE_LAST] = 0
-    state[ST_LAST_FRAME] = 0
-    state[ST_HAVE_POSE] = 0
+    state[VS_HAVE_LAST] = 0
+    state[VS_LAST_FRAME] = 0
+    state[VS_HAVE_POSE] = 0
 
 
 def new_counters() -> np.ndarray:

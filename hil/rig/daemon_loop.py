@@ -25,6 +25,7 @@ from numba import njit
 
 from drivers.dac.ring import dac_write
 from hil.core.clock import monotonic_ns
+from hil.core.fields import Layout
 from hil.core.histogram import hist_record
 from hil.core.net import recv_nowait, source_allowed
 from hil.core.overload import (
@@ -53,41 +54,73 @@ from hil.runtime.safety import (
 from hil.runtime.tick import ingest_datagram, runtime_tick
 
 # dctl words
-D_STOP = 0
-D_MODE = 1  # MODE_IDLE | MODE_FLY (host writes)
-D_REQ_REF = 2  # host: 1 = copy the pending reference at the next tick
-D_REQ_PARAMS = 3  # host: 1 = copy the pending cp/sp arrays at the next tick
-D_REQ_REARM = 4  # host: 1 = try to clear the latched cut-off at the next tick
-D_REARM_RESULT = 5  # loop: 1 re-armed, -1 refused (cause still true)
-D_ACKS = 6  # loop: requests served so far
-D_K = 7  # loop: current tick
-D_TICKS = 8  # loop: ticks executed
-D_NSEG = 9  # active reference segments
-D_PEND_NSEG = 10  # pending reference segments (host)
-D_K_START = 11  # tick the active flight started (max-flight-time, reference time 0)
-D_RX = 12
-D_RX_DENIED = 13
-D_N = 16
+DAEMON_CONTROL = Layout("D_", (
+    ("stop", 1),
+    ("mode", 1, "MODE_IDLE | MODE_FLY (host writes)"),
+    ("req_ref", 1, "host: 1 = copy the pending reference at the next tick"),
+    ("req_params", 1, "host: 1 = copy the pending cp/sp arrays at the next tick"),
+    ("req_rearm", 1, "host: 1 = try to clear the latched cut-off at the next tick"),
+    ("rearm_result", 1, "loop: 1 re-armed, -1 refused (cause still true)"),
+    ("acks", 1, "loop: requests served so far"),
+    ("k", 1, "loop: current tick"),
+    ("ticks", 1, "loop: ticks executed"),
+    ("nseg", 1, "active reference segments"),
+    ("pend_nseg", 1, "pending reference segments (host)"),
+    ("k_start", 1, "tick the active flight started (max-flight-time, reference time 0)"),
+    ("rx", 1),
+    ("rx_denied", 1),
+), size=16)
+D_STOP = DAEMON_CONTROL.STOP
+D_MODE = DAEMON_CONTROL.MODE
+D_REQ_REF = DAEMON_CONTROL.REQ_REF
+D_REQ_PARAMS = DAEMON_CONTROL.REQ_PARAMS
+D_REQ_REARM = DAEMON_CONTROL.REQ_REARM
+D_REARM_RESULT = DAEMON_CONTROL.REARM_RESULT
+D_ACKS = DAEMON_CONTROL.ACKS
+D_K = DAEMON_CONTROL.K
+D_TICKS = DAEMON_CONTROL.TICKS
+D_NSEG = DAEMON_CONTROL.NSEG
+D_PEND_NSEG = DAEMON_CONTROL.PEND_NSEG
+D_K_START = DAEMON_CONTROL.K_START
+D_RX = DAEMON_CONTROL.RX
+D_RX_DENIED = DAEMON_CONTROL.RX_DENIED
+D_N = DAEMON_CONTROL.size
 
 MODE_IDLE = 0
 MODE_FLY = 1
 
 # telemetry snapshot (float64)
-SN_SEQ = 0  # seqlock: odd while being written
-SN_K = 1
-SN_POS = 2  # 3 estimated position
-SN_VEL = 5  # 3
-SN_R = 8  # 9
-SN_OMEGA = 17  # 3
-SN_REF = 20  # 3
-SN_CAUSE = 23
-SN_CUT_TICK = 24
-SN_LAST_POSE = 25
-SN_MODE = 26
-SN_TET_NS = 27
-SN_OVERRUNS = 28
-SN_WRENCH = 29  # 4
-SN_N = 40
+SNAPSHOT = Layout("SN_", (
+    ("seq", 1, "seqlock: odd while being written"),
+    ("k", 1),
+    ("pos", 3, "estimated position"),
+    ("vel", 3),
+    ("r", 9),
+    ("omega", 3),
+    ("ref", 3),
+    ("cause", 1),
+    ("cut_tick", 1),
+    ("last_pose", 1),
+    ("mode", 1),
+    ("tet_ns", 1),
+    ("overruns", 1),
+    ("wrench", 4),
+), size=40)
+SN_SEQ = SNAPSHOT.SEQ
+SN_K = SNAPSHOT.K
+SN_POS = SNAPSHOT.POS
+SN_VEL = SNAPSHOT.VEL
+SN_R = SNAPSHOT.R
+SN_OMEGA = SNAPSHOT.OMEGA
+SN_REF = SNAPSHOT.REF
+SN_CAUSE = SNAPSHOT.CAUSE
+SN_CUT_TICK = SNAPSHOT.CUT_TICK
+SN_LAST_POSE = SNAPSHOT.LAST_POSE
+SN_MODE = SNAPSHOT.MODE
+SN_TET_NS = SNAPSHOT.TET_NS
+SN_OVERRUNS = SNAPSHOT.OVERRUNS
+SN_WRENCH = SNAPSHOT.WRENCH
+SN_N = SNAPSHOT.size
 
 
 @njit(cache=True, nogil=True)
@@ -175,8 +208,8 @@ def daemon_loop(period_ns: int, t0_ns: int, strategy: int, margin_ns: int, dt: f
     n = 0
     tet = 0
     while dctl[D_STOP] == 0:
-        sched = tick_start_ns(t0_ns, k, period_ns)
-        start = wait_until(sched, strategy, margin_ns)
+        due_ns = tick_start_ns(t0_ns, k, period_ns)
+        start = wait_until(due_ns, strategy, margin_ns)
         # requests, at the tick boundary
         if dctl[D_REQ_REF] == 1:
             nseg = dctl[D_PEND_NSEG]
@@ -242,12 +275,12 @@ def daemon_loop(period_ns: int, t0_ns: int, strategy: int, margin_ns: int, dt: f
             dac_write(ring, codes, k)
         end = monotonic_ns()
         tet = end - start
-        hist_record(h_wake, start - sched)
+        hist_record(h_wake, start - due_ns)
         hist_record(h_tet, tet)
         n += 1
         dctl[D_TICKS] = n
         dctl[D_K] = k
-        act = overload_update(ov, sched, start, end, period_ns)
+        act = overload_update(ov, due_ns, start, end, period_ns)
         if act == CUTOFF and ss[SS_CAUSE] == 0 and dctl[D_MODE] == MODE_FLY:
             latch_overload(ss, ov, k)
         elif ov[OV_CAUSE] != 0 and dctl[D_MODE] != MODE_FLY:

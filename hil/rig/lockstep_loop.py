@@ -15,7 +15,7 @@ import numpy as np
 from numba import njit
 
 from drivers.dac.drive_signal import MODE_VOLTS
-from drivers.mocap.vicon_wire import ST_LAST_FRAME
+from drivers.mocap.vicon_wire import VS_LAST_FRAME
 from firmware_sim.faults import (
     apply_disturbance,
     apply_driver_fault,
@@ -145,7 +145,7 @@ def run_lockstep(k0: int, n_ticks: int, dt: float, mode: int,
             alive = runtime_alive(sched, k) and lstate[1] == 0
         pose_new = False
         if alive and faulty:
-            frame_now = vstate[ST_LAST_FRAME]
+            frame_now = vstate[VS_LAST_FRAME]
             for _ in range(malformed_count(sched, k)):
                 nb = malformed_datagram(sched, k, frng, frame_now, fbuf)
                 ingest_datagram(fbuf, nb, True, want, vstate, pos_bound, vcount, pose, rt)

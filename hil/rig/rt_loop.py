@@ -19,9 +19,10 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-from drivers.mocap.vicon_wire import ST_LAST_FRAME
+from drivers.mocap.vicon_wire import VS_LAST_FRAME
 from firmware_sim.faults import apply_driver_fault
 from hil.core.clock import monotonic_ns
+from hil.core.fields import Layout
 from hil.core.histogram import hist_record
 from hil.core.net import recv_nowait, source_allowed
 from hil.core.overload import CUTOFF, OV_ADVANCE, overload_update
@@ -40,18 +41,31 @@ from hil.runtime.safety import (
 from hil.runtime.tick import ingest_datagram, runtime_tick
 
 # ctl words (int64)
-CTL_STOP = 0  # set by Python: leave the loop at the next tick
-CTL_RESERVED = 1  # unused (was the kill request; kills go through the safety inputs)
-CTL_TICKS = 2  # ticks executed so far
-CTL_K = 3  # index of the last executed tick
-CTL_RX = 4  # datagrams received (any source, any content)
-CTL_RX_DENIED = 5  # datagrams from a source not on the allowlist
-CTL_REC_FULL = 6  # accepted datagrams not recorded (recorder full)
-CTL_CUT_K = 7  # tick of the cut-off, -1 none
-CTL_N_REC = 8  # accepted datagrams recorded
-CTL_N_EV = 9  # events recorded
-CTL_CUT_NS = 10  # CLOCK_MONOTONIC when the cut-off latched (maps it onto the world's ticks)
-CTL_N = 12
+LOOP_CONTROL = Layout("CTL_", (
+    ("stop", 1, "set by Python: leave the loop at the next tick"),
+    ("reserved", 1, "unused (was the kill request; kills go through the safety inputs)"),
+    ("ticks", 1, "ticks executed so far"),
+    ("k", 1, "index of the last executed tick"),
+    ("rx", 1, "datagrams received (any source, any content)"),
+    ("rx_denied", 1, "datagrams from a source not on the allowlist"),
+    ("rec_full", 1, "accepted datagrams not recorded (recorder full)"),
+    ("cut_k", 1, "tick of the cut-off, -1 none"),
+    ("n_rec", 1, "accepted datagrams recorded"),
+    ("n_ev", 1, "events recorded"),
+    ("cut_ns", 1, "CLOCK_MONOTONIC when the cut-off latched (maps it onto the world's ticks)"),
+), size=12)
+CTL_STOP = LOOP_CONTROL.STOP
+CTL_RESERVED = LOOP_CONTROL.RESERVED
+CTL_TICKS = LOOP_CONTROL.TICKS
+CTL_K = LOOP_CONTROL.K
+CTL_RX = LOOP_CONTROL.RX
+CTL_RX_DENIED = LOOP_CONTROL.RX_DENIED
+CTL_REC_FULL = LOOP_CONTROL.REC_FULL
+CTL_CUT_K = LOOP_CONTROL.CUT_K
+CTL_N_REC = LOOP_CONTROL.N_REC
+CTL_N_EV = LOOP_CONTROL.N_EV
+CTL_CUT_NS = LOOP_CONTROL.CUT_NS
+CTL_N = LOOP_CONTROL.size
 
 # event records (int64[n, 4]: tick, kind, cause, detail) replay needs besides the datagrams
 EV_CUT_BEFORE_TICK = 1  # latched at the start of the tick (kill word, driver error word)
@@ -149,8 +163,8 @@ def rt_loop(n_ticks: int, period_ns: int, t0_ns: int, strategy: int, margin_ns: 
     while k < n_ticks and j < log.shape[0]:
         if ctl[CTL_STOP] != 0:
             break
-        sched_ns = tick_start_ns(t0_ns, k, period_ns)
-        start = wait_until(sched_ns, strategy, margin_ns)
+        due_ns = tick_start_ns(t0_ns, k, period_ns)
+        start = wait_until(due_ns, strategy, margin_ns)
         hold = stall_at(sched, k)
         if hold > 0:  # injected stall: the loop is held, as a preempted one would be
             spin_until(start + hold * period_ns)
@@ -175,7 +189,7 @@ def rt_loop(n_ticks: int, period_ns: int, t0_ns: int, strategy: int, margin_ns: 
                     rec_len[n_rec] = m
                     for b in range(m):
                         rec_bytes[n_rec, b] = rxbuf[b]
-                    rec_frame[n_rec] = vstate[ST_LAST_FRAME]
+                    rec_frame[n_rec] = vstate[VS_LAST_FRAME]
                     n_rec += 1
                 else:
                     ctl[CTL_REC_FULL] += 1
@@ -194,11 +208,11 @@ def rt_loop(n_ticks: int, period_ns: int, t0_ns: int, strategy: int, margin_ns: 
                 rec_dac_ns[i] = t_dac
         j += 1
         end = monotonic_ns()
-        hist_record(h_wake, start - sched_ns)
+        hist_record(h_wake, start - due_ns)
         hist_record(h_tet, end - start)
         ctl[CTL_TICKS] = j
         ctl[CTL_K] = k
-        act = overload_update(ov, sched_ns, start, end, period_ns)
+        act = overload_update(ov, due_ns, start, end, period_ns)
         if act == CUTOFF and ss[SS_CAUSE] == 0:
             latch_overload(ss, ov, k)
             n_ev = _event(events, n_ev, k, EV_CUT_AFTER_TICK, CAUSE_OVERLOAD, ss[SS_DETAIL])

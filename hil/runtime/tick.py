@@ -17,7 +17,8 @@ from numba import njit
 from drivers.dac.can_protocol import publish_setpoint
 from drivers.dac.drive_signal import MODE_VOLTS
 from drivers.dac.ring import dac_write, write_safe
-from drivers.mocap.vicon_wire import ACCEPTED, ST_LAST_FRAME, parse_datagram
+from drivers.mocap.vicon_wire import ACCEPTED, VS_LAST_FRAME, parse_datagram
+from hil.core.fields import Layout
 from hil.runtime.control.cascaded import cascaded_step
 from hil.runtime.control.layout import (
     CD_ADAPTING,
@@ -63,18 +64,26 @@ from hil.runtime.safety import (
 from hil.runtime.trajectory import eval_reference
 
 # runtime scratch/state (int64[RT_N])
-RT_DRIVE_SAT = 0  # drive saturation flags of the previous tick (no adaptation while set)
-RT_FRAME = 1  # frame number of the latest accepted pose (-1 before the first)
-RT_DAC_REFUSED = 2  # compiled DAC writes refused (driver not armed)
-RT_N = 4
+RUNTIME_WORDS = Layout("RT_", (
+    ("drive_sat", 1, "drive saturation flags of the previous tick (no adaptation while set)"),
+    ("frame", 1, "frame number of the latest accepted pose (-1 before the first)"),
+    ("dac_refused", 1, "compiled DAC writes refused (driver not armed)"),
+), size=4)
+RT_DRIVE_SAT = RUNTIME_WORDS.DRIVE_SAT
+RT_FRAME = RUNTIME_WORDS.FRAME
+RT_DAC_REFUSED = RUNTIME_WORDS.DAC_REFUSED
+RT_N = RUNTIME_WORDS.size
 
-POSE_N = 12  # parsed pose: position (m), R row-major
+POSE = Layout("POSE_", (("pos", 3, "parsed position, m"), ("r", 9, "rotation, row-major")))
+POSE_N = POSE.size
 
-# the true state ``px_log`` as the log reads it: position (3), then R row-major (9). The
+# the true state ``px_log`` as the log reads it: position, then (past 3 words it skips)
+# R row-major. The
 # rig hands in the plant's own state vector, whose layout starts the same way
 # (hil.rig.assembly checks it where the two meet); the real-time rig hands in zeros.
-TRUTH_POS = 0
-TRUTH_R = 6
+TRUTH = Layout("TRUTH_", (("pos", 3), ("_vel", 3, "not read here"), ("r", 9, "row-major")))
+TRUTH_POS = TRUTH.POS
+TRUTH_R = TRUTH.R
 
 
 @njit(cache=True)
@@ -84,7 +93,7 @@ def ingest_datagram(buf: np.ndarray, nbytes: int, source_ok: bool, want: np.ndar
     """Parse one datagram; True when it carried a fresh, valid pose of our object."""
     status = parse_datagram(buf, nbytes, source_ok, want, vstate, pos_bound, vcount, pose)
     if status == ACCEPTED:
-        rt[RT_FRAME] = vstate[ST_LAST_FRAME]
+        rt[RT_FRAME] = vstate[VS_LAST_FRAME]
         return True
     return False
 
