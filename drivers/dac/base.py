@@ -259,7 +259,7 @@ class DacDriver:
         n_ch = self.capabilities.channels
         n = int(buf[ring.H_WSEQ]) - 1
         base = ring.HDR + n_ch + (n % int(buf[ring.H_NSLOTS])) * ring.slot_words(n_ch)
-        out[:] = buf[base + ring.S_CODES : base + ring.S_CODES + n_ch]
+        out[:] = buf[base + ring.SL_CODES : base + ring.SL_CODES + n_ch]
         return out
 
     @property

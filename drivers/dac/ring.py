@@ -32,23 +32,40 @@ import numpy as np
 from numba import njit, types
 from numba.extending import intrinsic, overload
 
+from hil.core.fields import Layout
+
 MAGIC = 0x48494C444143  # "HILDAC"
 VERSION = 1
 
-H_MAGIC = 0
-H_VERSION = 1
-H_NSLOTS = 2
-H_NCH = 3
-H_WSEQ = 4  # samples published so far (also the null backend's write count)
-H_LAST_TICK = 5  # tick stamp of the newest published sample
-H_ARMED = 6  # 1 while the driver is ACTIVE; consumers output safe codes when 0
-H_REFUSED = 7  # compiled writes refused because the ring was not armed
-H_SAFE_COUNT = 8  # how many times safe() ran (diagnostics)
-HDR = 16  # header words (room to grow)
+RING_HEADER = Layout("H_", (
+    ("magic", 1),
+    ("version", 1),
+    ("nslots", 1),
+    ("nch", 1),
+    ("wseq", 1, "samples published so far (also the null backend's write count)"),
+    ("last_tick", 1, "tick stamp of the newest published sample"),
+    ("armed", 1, "1 while the driver is ACTIVE; consumers output safe codes when 0"),
+    ("refused", 1, "compiled writes refused because the ring was not armed"),
+    ("safe_count", 1, "how many times safe() ran (diagnostics)"),
+), size=16)  # room to grow (drivers/dac/can_protocol.py uses words 9..11)
+H_MAGIC = RING_HEADER.MAGIC
+H_VERSION = RING_HEADER.VERSION
+H_NSLOTS = RING_HEADER.NSLOTS
+H_NCH = RING_HEADER.NCH
+H_WSEQ = RING_HEADER.WSEQ
+H_LAST_TICK = RING_HEADER.LAST_TICK
+H_ARMED = RING_HEADER.ARMED
+H_REFUSED = RING_HEADER.REFUSED
+H_SAFE_COUNT = RING_HEADER.SAFE_COUNT
+HDR = RING_HEADER.size
 
-S_SEQ = 0
-S_TICK = 1
-S_CODES = 2
+SLOT = Layout("SL_", (
+    ("seq", 1, "seqlock: odd while the writer fills the slot"),
+    ("tick", 1, "tick stamp of the sample"),
+))
+SL_SEQ = SLOT.SEQ
+SL_TICK = SLOT.TICK
+SL_CODES = SLOT.size  # then n_ch codes
 
 # ring_read return values (>= 0 is the tick stamp of the sample read)
 READ_EMPTY = -1
@@ -57,7 +74,7 @@ READ_DISARMED = -2
 
 def slot_words(n_channels: int) -> int:
     """Words per slot for ``n_channels`` channels."""
-    return S_CODES + n_channels
+    return SL_CODES + n_channels
 
 
 def ring_words(n_channels: int, n_slots: int) -> int:
@@ -151,14 +168,14 @@ def dac_write(buf: np.ndarray, codes: np.ndarray, tick: int) -> int:
         return -1
     n_ch = buf[H_NCH]
     n = buf[H_WSEQ]
-    base = HDR + n_ch + (n % buf[H_NSLOTS]) * (S_CODES + n_ch)
-    buf[base + S_SEQ] = 2 * n + 1
+    base = HDR + n_ch + (n % buf[H_NSLOTS]) * (SL_CODES + n_ch)
+    buf[base + SL_SEQ] = 2 * n + 1
     release_fence()
-    buf[base + S_TICK] = tick
+    buf[base + SL_TICK] = tick
     for i in range(n_ch):
-        buf[base + S_CODES + i] = codes[i]
+        buf[base + SL_CODES + i] = codes[i]
     release_fence()
-    buf[base + S_SEQ] = 2 * n + 2
+    buf[base + SL_SEQ] = 2 * n + 2
     buf[H_LAST_TICK] = tick
     release_fence()
     buf[H_WSEQ] = n + 1
@@ -172,14 +189,14 @@ def write_safe(buf: np.ndarray, tick: int) -> None:
     release_fence()
     n_ch = buf[H_NCH]
     n = buf[H_WSEQ]
-    base = HDR + n_ch + (n % buf[H_NSLOTS]) * (S_CODES + n_ch)
-    buf[base + S_SEQ] = 2 * n + 1
+    base = HDR + n_ch + (n % buf[H_NSLOTS]) * (SL_CODES + n_ch)
+    buf[base + SL_SEQ] = 2 * n + 1
     release_fence()
-    buf[base + S_TICK] = tick
+    buf[base + SL_TICK] = tick
     for i in range(n_ch):
-        buf[base + S_CODES + i] = buf[HDR + i]
+        buf[base + SL_CODES + i] = buf[HDR + i]
     release_fence()
-    buf[base + S_SEQ] = 2 * n + 2
+    buf[base + SL_SEQ] = 2 * n + 2
     buf[H_LAST_TICK] = tick
     buf[H_SAFE_COUNT] += 1
     release_fence()
@@ -199,14 +216,14 @@ def ring_peek_tick(buf: np.ndarray, cursor: np.ndarray) -> int:
         return READ_DISARMED
     n_ch = buf[H_NCH]
     n = cursor[0]
-    base = HDR + n_ch + (n % buf[H_NSLOTS]) * (S_CODES + n_ch)
-    s1 = buf[base + S_SEQ]
+    base = HDR + n_ch + (n % buf[H_NSLOTS]) * (SL_CODES + n_ch)
+    s1 = buf[base + SL_SEQ]
     acquire_fence()
     if s1 != 2 * n + 2:
         return READ_EMPTY if s1 < 2 * n + 2 else 0
-    tick = buf[base + S_TICK]
+    tick = buf[base + SL_TICK]
     acquire_fence()
-    if buf[base + S_SEQ] != s1:
+    if buf[base + SL_SEQ] != s1:
         return READ_EMPTY
     return tick
 
@@ -229,11 +246,11 @@ def ring_read(buf: np.ndarray, cursor: np.ndarray, out: np.ndarray) -> int:
             cursor[0] = w
         return READ_DISARMED
     n_slots = buf[H_NSLOTS]
-    sw = S_CODES + n_ch
+    sw = SL_CODES + n_ch
     for _attempt in range(4):
         n = cursor[0]
         base = HDR + n_ch + (n % n_slots) * sw
-        s1 = buf[base + S_SEQ]
+        s1 = buf[base + SL_SEQ]
         acquire_fence()
         if s1 < 2 * n + 2:
             return READ_EMPTY  # not written yet, or being written
@@ -246,11 +263,11 @@ def ring_read(buf: np.ndarray, cursor: np.ndarray, out: np.ndarray) -> int:
             cursor[1] += oldest - n
             cursor[0] = oldest
             continue
-        tick = buf[base + S_TICK]
+        tick = buf[base + SL_TICK]
         for i in range(n_ch):
-            out[i] = buf[base + S_CODES + i]
+            out[i] = buf[base + SL_CODES + i]
         acquire_fence()
-        if buf[base + S_SEQ] == s1:
+        if buf[base + SL_SEQ] == s1:
             cursor[0] = n + 1
             return tick
     return READ_EMPTY
