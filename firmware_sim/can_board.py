@@ -52,34 +52,60 @@ from drivers.dac.can import CanConfig
 from drivers.dac.drive_signal import DriveParams
 from drivers.dac.loopback import LoopbackEndpoint
 from hil.core.clock import monotonic_ns
+from hil.core.fields import Layout
 from hil.core.pacing import wait_until
 
 # ---- board parameters (float64) -------------------------------------------------------
-BP_NPER = 0
-BP_VB = 1
-BP_SLEW_TICK = 2
-BP_BIAS_SLEW_TICK = 3
-BP_GAIN = 4
-BP_DAC_LO = 5
-BP_DAC_HI = 6
-BP_CODE_MAX = 7
-BP_WD_TICKS = 8
-BP_INTERP = 9
-BP_LEN = 10
+BOARD_PARAMS = Layout("BP_", (
+    ("nper", 1),
+    ("vb", 1),
+    ("slew_tick", 1),
+    ("bias_slew_tick", 1),
+    ("gain", 1),
+    ("dac_lo", 1),
+    ("dac_hi", 1),
+    ("code_max", 1),
+    ("wd_ticks", 1),
+    ("interp", 1),
+))
+BP_NPER = BOARD_PARAMS.NPER
+BP_VB = BOARD_PARAMS.VB
+BP_SLEW_TICK = BOARD_PARAMS.SLEW_TICK
+BP_BIAS_SLEW_TICK = BOARD_PARAMS.BIAS_SLEW_TICK
+BP_GAIN = BOARD_PARAMS.GAIN
+BP_DAC_LO = BOARD_PARAMS.DAC_LO
+BP_DAC_HI = BOARD_PARAMS.DAC_HI
+BP_CODE_MAX = BOARD_PARAMS.CODE_MAX
+BP_WD_TICKS = BOARD_PARAMS.WD_TICKS
+BP_INTERP = BOARD_PARAMS.INTERP
+BP_LEN = BOARD_PARAMS.size
 
 # ---- board state (float64) ------------------------------------------------------------
-B_K = 0  # samples synthesised so far (the board's clock)
-B_ARMED = 1
-B_SINCE = 2  # samples since the last valid setpoint
-B_TRIPPED = 3  # watchdog tripped (latched until CLEAR_FAULT)
-B_CUR = 4  # 5: V_amp, u_roll, u_pitch, u_yaw, bias (interpolated setpoint)
-B_TGT = 9  # 5: the latest valid setpoint
-B_STEP = 14  # 5: per-sample interpolation step
-B_REMAIN = 19  # interpolation samples left
-B_VL = 20  # last left / right signal volts (slew limit)
-B_VR = 21
-B_BIAS = 22  # bias volts actually output (slew-limited toward B_CUR + 4)
-B_LEN = 23
+BOARD_STATE = Layout("B_", (
+    ("k", 1, "samples synthesised so far (the board's clock)"),
+    ("armed", 1),
+    ("since", 1, "samples since the last valid setpoint"),
+    ("tripped", 1, "watchdog tripped (latched until CLEAR_FAULT)"),
+    ("cur", 5, "V_amp, u_roll, u_pitch, u_yaw, bias (interpolated setpoint)"),
+    ("tgt", 5, "the latest valid setpoint"),
+    ("step", 5, "per-sample interpolation step"),
+    ("remain", 1, "interpolation samples left"),
+    ("vl", 1, "last left / right signal volts (slew limit)"),
+    ("vr", 1),
+    ("bias", 1, "bias volts actually output (slew-limited toward B_CUR + 4)"),
+))
+B_K = BOARD_STATE.K
+B_ARMED = BOARD_STATE.ARMED
+B_SINCE = BOARD_STATE.SINCE
+B_TRIPPED = BOARD_STATE.TRIPPED
+B_CUR = BOARD_STATE.CUR
+B_TGT = BOARD_STATE.TGT
+B_STEP = BOARD_STATE.STEP
+B_REMAIN = BOARD_STATE.REMAIN
+B_VL = BOARD_STATE.VL
+B_VR = BOARD_STATE.VR
+B_BIAS = BOARD_STATE.BIAS
+B_LEN = BOARD_STATE.size
 
 
 @njit(cache=True)
@@ -182,14 +208,23 @@ def board_synth(bp: np.ndarray, bs: np.ndarray, n: int, out: np.ndarray,
 
 
 # ---- real-time mailbox (float64): Python (bus side) -> the compiled paced loop ---------
-MB_SEQ = 0  # seqlock: odd while the bus side writes the setpoint
-MB_VALUES = 1  # 5: the latest valid setpoint
-MB_CMD = 6  # command word: 1 arm, 2 disarm (the loop performs it and clears it)
-MB_STOP = 7
-MB_TRIPS = 8  # loop: watchdog trips seen
-MB_K = 9  # loop: samples synthesised
-MB_SKIPPED = 10  # loop: samples a late wake skipped
-MB_N = 12
+MAILBOX = Layout("MB_", (
+    ("seq", 1, "seqlock: odd while the bus side writes the setpoint"),
+    ("values", 5, "the latest valid setpoint"),
+    ("cmd", 1, "command word: 1 arm, 2 disarm (the loop performs it and clears it)"),
+    ("stop", 1),
+    ("trips", 1, "loop: watchdog trips seen"),
+    ("k", 1, "loop: samples synthesised"),
+    ("skipped", 1, "loop: samples a late wake skipped"),
+), size=12)
+MB_SEQ = MAILBOX.SEQ
+MB_VALUES = MAILBOX.VALUES
+MB_CMD = MAILBOX.CMD
+MB_STOP = MAILBOX.STOP
+MB_TRIPS = MAILBOX.TRIPS
+MB_K = MAILBOX.K
+MB_SKIPPED = MAILBOX.SKIPPED
+MB_N = MAILBOX.size
 CMD_NONE, CMD_ARM_RT, CMD_DISARM_RT = 0, 1, 2
 
 

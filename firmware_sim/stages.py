@@ -12,7 +12,7 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-from drivers.dac.drive_signal import MODE_VOLTS
+from drivers.dac.drive_signal import ACT_VOLTS
 from drivers.dac.ring import READ_DISARMED, READ_EMPTY, ring_peek_tick, ring_read
 from firmware_sim.actuation import actuation_step
 from firmware_sim.amplifier import amp_step
@@ -47,7 +47,7 @@ def world_actuators(k: int, mode: int, wrench: np.ndarray, ring: np.ndarray,
     READ_EMPTY or READ_DISARMED), 0 in wrench mode. An empty read is not a fresh
     update: the amplifier holds, and its watchdog counts towards zeroing the outputs.
     """
-    if mode == MODE_VOLTS:
+    if mode == ACT_VOLTS:
         r = ring_read(ring, cursor, got) if _due(ring, cursor, stamp_max) else READ_EMPTY
         while r >= 0 and _due(ring, cursor, stamp_max):
             nxt = ring_read(ring, cursor, got2)

@@ -59,6 +59,7 @@ from numba import njit
 
 from drivers.dac import ring
 from drivers.dac.ring import H_ARMED, dac_write
+from hil.core.fields import Layout
 
 DBC_PATH = Path(__file__).resolve().parents[2] / "configs" / "amp_board.dbc"
 
@@ -93,12 +94,19 @@ FAULT_NAMES = {F_WATCHDOG: "watchdog", F_CHECKSUM: "checksum", F_SEQUENCE: "sequ
                F_RANGE: "range", F_LENGTH: "length", F_COMMAND: "command"}
 
 # SETPOINT field scales and widths (raw = round(value / scale)); index order = RAW_*
-RAW_VAMP = 0
-RAW_UR = 1
-RAW_UP = 2
-RAW_UY = 3
-RAW_BIAS = 4
-N_RAW = 5
+SETPOINT_FIELDS = Layout("RAW_", (
+    ("vamp", 1),
+    ("ur", 1),
+    ("up", 1),
+    ("uy", 1),
+    ("bias", 1),
+))
+RAW_VAMP = SETPOINT_FIELDS.VAMP
+RAW_UR = SETPOINT_FIELDS.UR
+RAW_UP = SETPOINT_FIELDS.UP
+RAW_UY = SETPOINT_FIELDS.UY
+RAW_BIAS = SETPOINT_FIELDS.BIAS
+N_RAW = SETPOINT_FIELDS.size
 SP_SCALE = (0.02, 0.0003, 0.02, 0.0004, 1.25)
 SP_BITS = (13, 11, 11, 9, 8)
 SP_SIGNED = (False, True, True, True, False)

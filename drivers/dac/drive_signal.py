@@ -19,44 +19,73 @@ from typing import Any
 import numpy as np
 
 from hil.core.config import require, section
+from hil.core.fields import Layout
 
 # ---- actuator mode: DAC codes through the amplifier, or the ideal wrench --------------
-MODE_WRENCH = 0
-MODE_VOLTS = 1
+ACT_WRENCH = 0
+ACT_VOLTS = 1
 
 # ---- channels (DAC order) --------------------------------------------------------
-CH_BIAS = 0
-CH_LEFT = 1
-CH_RIGHT = 2
-N_CH = 3
+CHANNELS = Layout("CH_", (("bias", 1), ("left", 1), ("right", 1)))
+CH_BIAS = CHANNELS.BIAS
+CH_LEFT = CHANNELS.LEFT
+CH_RIGHT = CHANNELS.RIGHT
+N_CH = CHANNELS.size
 
 # ---- parameter array ---------------------------------------------------------------------
-P_DT = 0
-P_NPER = 1  # ticks per wingbeat (integer valued)
-P_VB = 2  # full bias voltage
-P_C_T = 3
-P_C_R = 4
-P_C_P = 5
-P_C_Y = 6
-P_MASS = 7
-P_T_MAX = 8
-P_TAU_MAX_X = 9
-P_TAU_MAX_Y = 10
-P_TAU_MAX_Z = 11
-P_GAMMA_FLOOR = 12
-P_UR_MAX = 13
-P_UP_MAX = 14  # volts
-P_UY_MAX = 15
-P_VAMP_MAX = 16
-P_SLEW_TICK = 17  # volts per tick
-P_BIAS_UP_TICK = 18  # volts per tick
-P_BIAS_DOWN_TICK = 19
-P_SMOOTH = 20  # 0: latch at wingbeat boundaries; else first-order coefficient per tick
-P_GAIN = 21  # amplifier V/V
-P_DAC_LO = 22
-P_DAC_HI = 23
-P_CODE_MAX = 24
-P_LEN = 25
+DRIVE_PARAMS = Layout("P_", (
+    ("dt", 1),
+    ("nper", 1, "ticks per wingbeat (integer valued)"),
+    ("vb", 1, "full bias voltage"),
+    ("c_t", 1),
+    ("c_r", 1),
+    ("c_p", 1),
+    ("c_y", 1),
+    ("mass", 1),
+    ("t_max", 1),
+    ("tau_max_x", 1),
+    ("tau_max_y", 1),
+    ("tau_max_z", 1),
+    ("gamma_floor", 1),
+    ("ur_max", 1),
+    ("up_max", 1, "volts"),
+    ("uy_max", 1),
+    ("vamp_max", 1),
+    ("slew_tick", 1, "volts per tick"),
+    ("bias_up_tick", 1, "volts per tick"),
+    ("bias_down_tick", 1),
+    ("smooth", 1, "0: latch at wingbeat boundaries; else first-order coefficient per tick"),
+    ("gain", 1, "amplifier V/V"),
+    ("dac_lo", 1),
+    ("dac_hi", 1),
+    ("code_max", 1),
+))
+P_DT = DRIVE_PARAMS.DT
+P_NPER = DRIVE_PARAMS.NPER
+P_VB = DRIVE_PARAMS.VB
+P_C_T = DRIVE_PARAMS.C_T
+P_C_R = DRIVE_PARAMS.C_R
+P_C_P = DRIVE_PARAMS.C_P
+P_C_Y = DRIVE_PARAMS.C_Y
+P_MASS = DRIVE_PARAMS.MASS
+P_T_MAX = DRIVE_PARAMS.T_MAX
+P_TAU_MAX_X = DRIVE_PARAMS.TAU_MAX_X
+P_TAU_MAX_Y = DRIVE_PARAMS.TAU_MAX_Y
+P_TAU_MAX_Z = DRIVE_PARAMS.TAU_MAX_Z
+P_GAMMA_FLOOR = DRIVE_PARAMS.GAMMA_FLOOR
+P_UR_MAX = DRIVE_PARAMS.UR_MAX
+P_UP_MAX = DRIVE_PARAMS.UP_MAX
+P_UY_MAX = DRIVE_PARAMS.UY_MAX
+P_VAMP_MAX = DRIVE_PARAMS.VAMP_MAX
+P_SLEW_TICK = DRIVE_PARAMS.SLEW_TICK
+P_BIAS_UP_TICK = DRIVE_PARAMS.BIAS_UP_TICK
+P_BIAS_DOWN_TICK = DRIVE_PARAMS.BIAS_DOWN_TICK
+P_SMOOTH = DRIVE_PARAMS.SMOOTH
+P_GAIN = DRIVE_PARAMS.GAIN
+P_DAC_LO = DRIVE_PARAMS.DAC_LO
+P_DAC_HI = DRIVE_PARAMS.DAC_HI
+P_CODE_MAX = DRIVE_PARAMS.CODE_MAX
+P_LEN = DRIVE_PARAMS.size
 
 
 

@@ -14,7 +14,7 @@ from numba import njit
 
 from drivers.dac import ring as dac_ring
 from drivers.dac.can_protocol import N_RAW, new_param_ring
-from drivers.dac.drive_signal import MODE_VOLTS, MODE_WRENCH, DriveParams
+from drivers.dac.drive_signal import ACT_VOLTS, ACT_WRENCH, DriveParams
 from drivers.mocap import vicon_wire
 from firmware_sim.actuation import (
     actuation_params_from_config,
@@ -42,7 +42,7 @@ PREROLL_WINGBEATS = 4
 
 
 def actuator_mode(cfg: dict) -> int:
-    return MODE_VOLTS if cfg["sim"]["actuators"] == "volts" else MODE_WRENCH
+    return ACT_VOLTS if cfg["sim"]["actuators"] == "volts" else ACT_WRENCH
 
 
 def _hover_wrench(cfg: dict, estimates: dict | None) -> np.ndarray:
@@ -96,7 +96,7 @@ def build_runtime(cfg: dict, flight: Flight, estimates: dict | None, ring: np.nd
         codes=np.zeros(3, np.int64), ring=ring,
         pring=new_param_ring(0) if pring is None else pring, praw=np.zeros(N_RAW, np.int64),
     )
-    if r["mode"] == MODE_VOLTS and not ground:
+    if r["mode"] == ACT_VOLTS and not ground:
         # simulation-only airborne start: bias already up, the waveform flapping at hover
         r["dstate"][S_BIAS] = drive.bias_V
         runtime_preroll(PREROLL_WINGBEATS * drive.period_ticks, r["dp"], r["dstate"], hover,
@@ -141,7 +141,7 @@ def build_world(cfg: dict, flight: Flight, unknowns: RobotUnknowns, estimates: d
         rec=np.zeros(5),
     )
     w["acts"] = init_actuation_state(w["actp"])
-    if actuator_mode(cfg) == MODE_VOLTS and not ground:
+    if actuator_mode(cfg) == ACT_VOLTS and not ground:
         drive = DriveParams.from_config(cfg)
         dstate = init_drive_state()
         dstate[S_BIAS] = drive.bias_V

@@ -29,7 +29,7 @@ import numpy as np
 from drivers.dac import registry as dac_registry
 from drivers.dac import ring as dac_ring
 from drivers.dac.base import DacCapabilities
-from drivers.dac.drive_signal import MODE_VOLTS, DriveParams
+from drivers.dac.drive_signal import ACT_VOLTS, DriveParams
 from drivers.mocap import vicon_wire
 from firmware_sim.plant import RobotUnknowns, unknowns_from_config
 from firmware_sim.safe_monitor import outputs_safe, safe_monitor_new
@@ -265,7 +265,7 @@ def fly(cfg: dict, flight: Flight, estimates: dict | None = None,
     cutoff = cutoff_dict(a["ss"], dt)
     sf = cfg["safety"]
     within = int(round(sf["outputs_safe_s"] / dt))
-    safe_v = sf["outputs_safe_V"] if a["mode"] == MODE_VOLTS else 0.0
+    safe_v = sf["outputs_safe_V"] if a["mode"] == ACT_VOLTS else 0.0
     world_safe = None
     if a["mon"][0] >= 0:  # a cut-off happened, or the runtime died (sigkill)
         if cutoff is None:  # the runtime died: only the amplifier's watchdog can act

@@ -14,7 +14,7 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-from drivers.dac.drive_signal import MODE_VOLTS
+from drivers.dac.drive_signal import ACT_VOLTS
 from drivers.mocap.vicon_wire import VS_LAST_FRAME
 from firmware_sim.faults import (
     apply_disturbance,
@@ -194,7 +194,7 @@ def run_lockstep(k0: int, n_ticks: int, dt: float, mode: int,
         elif faulty and not runtime_alive(sched, k):
             ref_tick = sched[FS_ONSET + F_SIGKILL]
         if ref_tick >= 0:
-            if mode == MODE_VOLTS:
+            if mode == ACT_VOLTS:
                 safe_monitor_update(mon, k, ref_tick, vamp, safe_v)
             else:
                 safe_monitor_update(mon, k, ref_tick, u, 0.0)

@@ -26,7 +26,7 @@ from multiprocessing import shared_memory
 import numpy as np
 from numba import njit
 
-from drivers.dac.drive_signal import MODE_VOLTS
+from drivers.dac.drive_signal import ACT_VOLTS
 from drivers.dac.loopback import LoopbackEndpoint, attach_untracked
 from drivers.dac.ring import READ_EMPTY
 from firmware_sim.amplifier import AS_TRIPPED
@@ -291,7 +291,7 @@ def main(argv: list[str] | None = None) -> int:
     # the spawner's hil.rig.preflight.world_pacing entries ([executive])
     strategy = strategy_code(spec["strategy"])
     margin = int(spec["margin_ns"])
-    mode = MODE_VOLTS
+    mode = ACT_VOLTS
     zero = np.zeros(4)
 
     def call(n: int, t0: int) -> int:

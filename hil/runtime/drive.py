@@ -61,12 +61,19 @@ from drivers.dac.drive_signal import (
     P_VAMP_MAX,
     P_VB,
 )
+from hil.core.fields import Layout
 
 # ---- wrench / waveform parameter indices -------------------------------------------
-W_T = 0
-W_TX = 1
-W_TY = 2
-W_TZ = 3
+WRENCH = Layout("W_", (
+    ("t", 1, "collective thrust T_c"),
+    ("tx", 1, "torque about body x"),
+    ("ty", 1, "torque about body y"),
+    ("tz", 1, "torque about body z"),
+))
+W_T = WRENCH.T
+W_TX = WRENCH.TX
+W_TY = WRENCH.TY
+W_TZ = WRENCH.TZ
 
 # ---- saturation flags ------------------------------------------------------------------
 SAT_THRUST_HI = 1 << 0  # T_c above T_max
@@ -86,19 +93,33 @@ SAT_DAC = 1 << 13  # a code clipped to the DAC range
 SAT_ANY = (1 << 14) - 1  # any of them: the controller must not adapt this tick
 
 # ---- state array ----------------------------------------------------------------------------
-S_VAMP = 0  # active waveform parameters
-S_UR = 1
-S_UP = 2
-S_UY = 3
-S_TGT_VAMP = 4  # targets from the latest command
-S_TGT_UR = 5
-S_TGT_UP = 6
-S_TGT_UY = 7
-S_BIAS = 8  # bias level, volts
-S_V_BIAS = 9  # last output volts per channel (amplifier output)
-S_V_LEFT = 10
-S_V_RIGHT = 11
-S_LEN = 12
+DRIVE_STATE = Layout("S_", (
+    ("vamp", 1, "active waveform parameters"),
+    ("ur", 1),
+    ("up", 1),
+    ("uy", 1),
+    ("tgt_vamp", 1, "targets from the latest command"),
+    ("tgt_ur", 1),
+    ("tgt_up", 1),
+    ("tgt_uy", 1),
+    ("bias", 1, "bias level, volts"),
+    ("v_bias", 1, "last output volts per channel (amplifier output)"),
+    ("v_left", 1),
+    ("v_right", 1),
+))
+S_VAMP = DRIVE_STATE.VAMP
+S_UR = DRIVE_STATE.UR
+S_UP = DRIVE_STATE.UP
+S_UY = DRIVE_STATE.UY
+S_TGT_VAMP = DRIVE_STATE.TGT_VAMP
+S_TGT_UR = DRIVE_STATE.TGT_UR
+S_TGT_UP = DRIVE_STATE.TGT_UP
+S_TGT_UY = DRIVE_STATE.TGT_UY
+S_BIAS = DRIVE_STATE.BIAS
+S_V_BIAS = DRIVE_STATE.V_BIAS
+S_V_LEFT = DRIVE_STATE.V_LEFT
+S_V_RIGHT = DRIVE_STATE.V_RIGHT
+S_LEN = DRIVE_STATE.size
 
 def init_drive_state() -> np.ndarray:
     """Drive state at power-up: bias off, all outputs 0 V, no flapping."""

@@ -35,6 +35,7 @@ from numba import njit
 
 from drivers.dac.can_protocol import H_ERROR as CAN_H_ERROR
 from hil.core.config import require, section
+from hil.core.fields import Layout
 from hil.core.overload import OV_CAUSE
 from hil.runtime.drive import (
     SAT_DAC,
@@ -111,34 +112,61 @@ SAT_FLAG_BITS: dict[str, int] = {
     "dac": SAT_DAC,
 }
 # parameters (float64[SP_N])
-SP_STALE_TICKS = 0
-SP_BOX_LO = 1  # 3
-SP_BOX_HI = 4  # 3
-SP_TILT_COS = 7  # cos(max tilt)
-SP_RATE_MAX = 8
-SP_MAX_TICKS = 9
-SP_SAT_TICKS = 10  # consecutive saturated ticks that cut off (0 = check off)
-SP_SAT_MASK = 11  # SAT_* bits that count as saturation (integer valued)
-SP_CODE_MAX = 12  # highest valid DAC code
-SP_TRACK_ERR = 13  # |r_est - r_d| beyond this (m) ...
-SP_TRACK_TICKS = 14  # ... for this many consecutive ticks cuts off (0 = check off)
-SP_N = 16
+SAFETY_PARAMS = Layout("SP_", (
+    ("stale_ticks", 1),
+    ("box_lo", 3),
+    ("box_hi", 3),
+    ("tilt_cos", 1, "cos(max tilt)"),
+    ("rate_max", 1),
+    ("max_ticks", 1),
+    ("sat_ticks", 1, "consecutive saturated ticks that cut off (0 = check off)"),
+    ("sat_mask", 1, "SAT_* bits that count as saturation (integer valued)"),
+    ("code_max", 1, "highest valid DAC code"),
+    ("track_err", 1, "|r_est - r_d| beyond this (m) ..."),
+    ("track_ticks", 1, "... for this many consecutive ticks cuts off (0 = check off)"),
+), size=16)
+SP_STALE_TICKS = SAFETY_PARAMS.STALE_TICKS
+SP_BOX_LO = SAFETY_PARAMS.BOX_LO
+SP_BOX_HI = SAFETY_PARAMS.BOX_HI
+SP_TILT_COS = SAFETY_PARAMS.TILT_COS
+SP_RATE_MAX = SAFETY_PARAMS.RATE_MAX
+SP_MAX_TICKS = SAFETY_PARAMS.MAX_TICKS
+SP_SAT_TICKS = SAFETY_PARAMS.SAT_TICKS
+SP_SAT_MASK = SAFETY_PARAMS.SAT_MASK
+SP_CODE_MAX = SAFETY_PARAMS.CODE_MAX
+SP_TRACK_ERR = SAFETY_PARAMS.TRACK_ERR
+SP_TRACK_TICKS = SAFETY_PARAMS.TRACK_TICKS
+SP_N = SAFETY_PARAMS.size
 
 # state (int64[SS_N])
-SS_CAUSE = 0
-SS_TICK = 1
-SS_LAST_POSE_TICK = 2
-SS_DETAIL = 3  # cause-specific: NF_*, KILL_*, overload cause, driver error, SAT bits
-SS_SAT_RUN = 4  # current run of consecutive saturated ticks (kept counting when latched)
-SS_OUT_BAD = 5  # NF_* of the latest check_outputs (0 = last outputs were finite/in range)
-SS_SAT_FLAGS = 6  # masked SAT bits of the latest check_outputs
-SS_REARMS = 7  # successful re-arms (diagnostics)
-SS_TRACK_RUN = 8  # current run of ticks with the tracking error beyond the limit
-SS_N = 10
+SAFETY_STATE = Layout("SS_", (
+    ("cause", 1),
+    ("tick", 1),
+    ("last_pose_tick", 1),
+    ("detail", 1, "cause-specific: NF_*, KILL_*, overload cause, driver error, SAT bits"),
+    ("sat_run", 1, "current run of consecutive saturated ticks (kept counting when latched)"),
+    ("out_bad", 1, "NF_* of the latest check_outputs (0 = last outputs were finite/in range)"),
+    ("sat_flags", 1, "masked SAT bits of the latest check_outputs"),
+    ("rearms", 1, "successful re-arms (diagnostics)"),
+    ("track_run", 1, "current run of ticks with the tracking error beyond the limit"),
+), size=10)
+SS_CAUSE = SAFETY_STATE.CAUSE
+SS_TICK = SAFETY_STATE.TICK
+SS_LAST_POSE_TICK = SAFETY_STATE.LAST_POSE_TICK
+SS_DETAIL = SAFETY_STATE.DETAIL
+SS_SAT_RUN = SAFETY_STATE.SAT_RUN
+SS_OUT_BAD = SAFETY_STATE.OUT_BAD
+SS_SAT_FLAGS = SAFETY_STATE.SAT_FLAGS
+SS_REARMS = SAFETY_STATE.REARMS
+SS_TRACK_RUN = SAFETY_STATE.TRACK_RUN
+SS_N = SAFETY_STATE.size
 
 # external inputs (int64[SI_N]), each word with one writer outside the tick
-SI_KILL = 0  # command side / signal handler: KILL_* (non-zero = kill)
-SI_N = 4
+SAFETY_INPUTS = Layout("SI_", (
+    ("kill", 1, "command side / signal handler: KILL_* (non-zero = kill)"),
+), size=4)
+SI_KILL = SAFETY_INPUTS.KILL
+SI_N = SAFETY_INPUTS.size
 
 
 def sat_mask(names: Iterable[str]) -> int:

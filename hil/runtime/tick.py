@@ -3,8 +3,8 @@
     accepted pose (parsed Vicon datagram) -> estimator -> reference r_d..r_d^(4)
     -> controller (T_c, tau_c) -> safety supervisor -> actuators -> log row
 
-The actuators are either the ideal wrench stage (``MODE_WRENCH``) or drive synthesis
-to DAC codes written into the driver's ring (``MODE_VOLTS``). Nothing here knows the
+The actuators are either the ideal wrench stage (``ACT_WRENCH``) or drive synthesis
+to DAC codes written into the driver's ring (``ACT_VOLTS``). Nothing here knows the
 world: the loops that run the tick (``hil.rig``) hand in the parsed pose and, to log
 it, the true state when there is one.
 """
@@ -15,7 +15,7 @@ import numpy as np
 from numba import njit
 
 from drivers.dac.can_protocol import publish_setpoint
-from drivers.dac.drive_signal import MODE_VOLTS
+from drivers.dac.drive_signal import ACT_VOLTS
 from drivers.dac.ring import dac_write, write_safe
 from drivers.mocap.vicon_wire import ACCEPTED, VS_LAST_FRAME, parse_datagram
 from hil.core.fields import Layout
@@ -75,6 +75,8 @@ RT_DAC_REFUSED = RUNTIME_WORDS.DAC_REFUSED
 RT_N = RUNTIME_WORDS.size
 
 POSE = Layout("POSE_", (("pos", 3, "parsed position, m"), ("r", 9, "rotation, row-major")))
+POSE_POS = POSE.POS
+POSE_R = POSE.R
 POSE_N = POSE.size
 
 # the true state ``px_log`` as the log reads it: position, then (past 3 words it skips)
@@ -163,7 +165,7 @@ def runtime_tick(k: int, dt: float, pose_new: bool, pose: np.ndarray, rt: np.nda
     if cause != 0:
         for i in range(4):
             wrench[i] = 0.0
-    if mode == MODE_VOLTS:
+    if mode == ACT_VOLTS:
         flags = drive_tick(dp, dstate, wrench, k, 1 if cause == 0 else 0, volts, codes)
         rt[RT_DRIVE_SAT] = flags & SAT_ANY
         cause = check_outputs(sp, ss, k, flags, volts, codes)

@@ -33,7 +33,7 @@ from typing import Any
 
 import numpy as np
 
-from drivers.dac.drive_signal import MODE_VOLTS
+from drivers.dac.drive_signal import ACT_VOLTS
 from hil.rig.bench_loop import kernel_loop
 from hil.runtime.tick import RT_FRAME
 
@@ -124,7 +124,7 @@ def run_kernel(cfg: dict, flight_name: str, inputs: dict[str, np.ndarray],
 
     n = inputs["poses"].shape[0] if n_ticks is None else n_ticks
     r, drv = _fresh_runtime(cfg, flight_name)
-    if r["mode"] != MODE_VOLTS:
+    if r["mode"] != ACT_VOLTS:
         raise ValueError("the kernel benchmark runs the voltage path")
     rows = np.zeros((n, flightlog.LOG_N))
     codes_out = np.zeros((n, r["codes"].shape[0]), np.int64)
