@@ -507,3 +507,18 @@ def test_garbage_is_ignored_and_counted(
     assert st.get("internal_errors", 0) == 0
     c.heartbeat()  # link still up
     assert c.command(mav.MAV_CMD_COMPONENT_ARM_DISARM, 1) == mav.MAV_RESULT_ACCEPTED
+
+
+def test_udpout_to_a_loopback_station_listens_on_loopback_only() -> None:
+    """The daemon's default link (udpout to 127.0.0.1) must not take packets from other
+    interfaces: its socket is bound to 127.0.0.1, not 0.0.0.0."""
+    conn = open_link("udpout:127.0.0.1:14550", 1, 1)
+    try:
+        assert conn.port.getsockname()[0] == "127.0.0.1"
+    finally:
+        conn.close()
+    conn = open_link("udpout:localhost:14550", 1, 1)
+    try:
+        assert conn.port.getsockname()[0] == "127.0.0.1"
+    finally:
+        conn.close()

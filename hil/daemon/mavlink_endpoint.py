@@ -60,9 +60,11 @@ datagram cannot swallow the next good one.
 from __future__ import annotations
 
 import collections
+import ipaddress
 import logging
 import math
 import select
+import socket
 import threading
 import time
 from collections.abc import Callable, Mapping, Sequence
@@ -128,11 +130,30 @@ def open_link(url: str, sysid: int, compid: int) -> Any:
     ``conn.mav`` pins v2 (signing needs it) without touching global state.
     """
     conn = mavutil.mavlink_connection(url, source_system=sysid, source_component=compid)
+    _bind_udpout_to_loopback(url, conn)
     conn.mav = mav.MAVLink(conn, srcSystem=sysid, srcComponent=compid, use_native=False)
     conn.mav.robust_parsing = True
     conn.WIRE_PROTOCOL_VERSION = "2.0"
     conn.first_byte = False  # no auto-switch of protocol on the first byte
     return conn
+
+
+def _bind_udpout_to_loopback(url: str, conn: Any) -> None:
+    """A ``udpout:`` to a loopback ground station answers from 127.0.0.1 only.
+
+    Left alone, the socket binds to 0.0.0.0 at its first send and takes commands from
+    every interface; a station on another host is an explicit address and keeps the
+    default route.
+    """
+    if not url.startswith("udpout:"):
+        return
+    host = url[len("udpout:"):].rsplit(":", 1)[0]
+    try:
+        loopback = ipaddress.ip_address(socket.gethostbyname(host)).is_loopback
+    except (OSError, ValueError):
+        return
+    if loopback:
+        conn.port.bind(("127.0.0.1", 0))
 
 
 def _to_bytes(text: str) -> bytes:
