@@ -427,6 +427,23 @@ def test_nan_means_unused_and_hostile_parameters_are_refused_with_an_ack(
     assert _state(c.heartbeat()) == State.STANDBY  # nothing above changed the state
 
 
+def test_heartbeat_follows_a_state_change_at_once(
+        rig: Callable[..., tuple[MavlinkEndpoint, Client]]) -> None:
+    """The armed flag reaches the ground station with the change, not up to 1 s later."""
+    ep, c = rig()
+    c.clear()
+    c.heartbeat()  # a fresh one: the next periodic one is ~1 s away
+    t0 = time.monotonic()
+    assert c.command(mav.MAV_CMD_COMPONENT_ARM_DISARM, 1) == mav.MAV_RESULT_ACCEPTED
+    hb = c.heartbeat(lambda m: _state(m) == State.ARMED)
+    assert hb.base_mode & mav.MAV_MODE_FLAG_SAFETY_ARMED
+    assert time.monotonic() - t0 < 0.5  # generous: the 1 Hz one would take ~1 s
+    assert c.command(mav.MAV_CMD_COMPONENT_ARM_DISARM, 0) == mav.MAV_RESULT_ACCEPTED
+    t1 = time.monotonic()
+    c.heartbeat(lambda m: _state(m) == State.STANDBY)
+    assert time.monotonic() - t1 < 0.5
+
+
 def test_signing_refuses_unsigned_accepts_signed(
         rig: Callable[..., tuple[MavlinkEndpoint, Client]], tmp_path: Path) -> None:
     keyfile = tmp_path / "mavlink.key"

@@ -13,7 +13,8 @@ connection string works (``udpin:0.0.0.0:14550``, ``tcpin:...``, a serial device
 parser is always MAVLink 2 (common dialect), whatever the process environment says.
 
 What it sends
-  HEARTBEAT 1 Hz   type MAV_TYPE_FLAPPING_WING, autopilot MAV_AUTOPILOT_GENERIC,
+  HEARTBEAT 1 Hz   and at once on every state change; type MAV_TYPE_FLAPPING_WING,
+                   autopilot MAV_AUTOPILOT_GENERIC,
                    base_mode / custom_mode / system_status from :mod:`hil.daemon.state`
                    (custom_mode = state | cut-off cause << 8)
   SYS_STATUS 1 Hz  load = loop TET/period; errors_comm = garbage + refused packets
@@ -271,6 +272,7 @@ class MavlinkEndpoint:
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self._t_start = time.monotonic()
+        self._hb_sent: tuple[int, int, int] | None = None  # what the last HEARTBEAT said
         self._state_snapshot = self.lifecycle.state
         self.conn = open_link(url, self.sysid, self.compid)
         self._datagram = isinstance(self.conn, mavutil.mavudp)
@@ -351,6 +353,7 @@ class MavlinkEndpoint:
                 if now >= next_poll:
                     next_poll = now + self.poll_s
                     self._poll_lifecycle()
+                self._heartbeat_on_change(now)
                 self._periodic(now)
                 self._service_upload(now)
                 self._drain_params()
@@ -513,10 +516,22 @@ class MavlinkEndpoint:
                 tm = self.vehicle.telemetry()
             self._send_message(msgid, tm)
 
+    def _heartbeat_on_change(self, now: float) -> None:
+        """A HEARTBEAT at once when the state (armed flag, mode, cut-off cause) changes,
+        so a ground station never shows "armed" up to a period late; the 1 Hz phase
+        restarts from it."""
+        hb = mav.MAVLINK_MSG_ID_HEARTBEAT
+        interval = self._intervals.get(hb, 0.0)
+        if interval <= 0 or self._hb_sent is None or self.lifecycle.mavlink() == self._hb_sent:
+            return
+        self._send_message(hb, None)
+        self._next_send[hb] = now + interval
+
     def _send_message(self, msgid: int, tm: Mapping[str, Any] | None) -> None:
         c = self.conn.mav
         if msgid == mav.MAVLINK_MSG_ID_HEARTBEAT:
             base, custom, status = self.lifecycle.mavlink()
+            self._hb_sent = (base, custom, status)
             self._send(c.heartbeat_send, mav.MAV_TYPE_FLAPPING_WING, mav.MAV_AUTOPILOT_GENERIC,
                        base, custom, status, 3)
             return
