@@ -23,9 +23,10 @@ coupling the rule forbids (there are none today; pass the object, or name a prot
 in the lower layer). Relative imports are resolved against the importing module.
 
 Also checked: no module is left without a layer (a new top-level ``hil/foo.py`` must
-be placed in the table below first), and no private name (``_x``) is imported from
-another group: what crosses a layer boundary is public (e.g. the Vicon emulator's
-``EPS_T``).
+be placed in the table first: ``LAYERS`` in tests/support/layers.py, which
+tests/test_test_layout.py also holds the test tree to), and no private name (``_x``)
+is imported from another group: what crosses a layer boundary is public (e.g. the
+Vicon emulator's ``EPS_T``).
 """
 
 from __future__ import annotations
@@ -35,38 +36,9 @@ from pathlib import Path
 
 import pytest
 
+from tests.support.layers import LAYERS, PACKAGES, layer_of, ours
+
 ROOT = Path(__file__).resolve().parents[1]
-PACKAGES = ("hil", "drivers", "firmware_sim")
-
-# (module prefix, layer, group); the longest matching prefix wins. "hil" matches the
-# package's own __init__ only, so a module directly in hil/ is unassigned (and fails).
-LAYERS: tuple[tuple[str, int, str], ...] = (
-    ("hil", 0, "core"),
-    ("hil.core", 0, "core"),
-    ("drivers", 1, "drivers"),
-    ("hil.runtime", 2, "runtime"),
-    ("firmware_sim", 2, "world"),
-    ("hil.rig", 3, "rig"),
-    ("hil.daemon", 4, "daemon"),
-    ("hil.tools", 4, "tools"),
-    ("hil.cli", 5, "cli"),
-)
-EXACT = {"hil"}  # prefixes that name one module, not a package's subtree
-
-
-def layer_of(module: str) -> tuple[int, str] | None:
-    """(layer, group) of a module of ours, None if the table does not place it."""
-    best: tuple[str, int, str] | None = None
-    for prefix, layer, group in LAYERS:
-        hit = module == prefix or (prefix not in EXACT and module.startswith(prefix + "."))
-        if hit and (best is None or len(prefix) > len(best[0])):
-            best = (prefix, layer, group)
-    return None if best is None else (best[1], best[2])
-
-
-def ours(module: str) -> bool:
-    return module.split(".")[0] in PACKAGES
-
 
 def module_name(path: Path, root: Path = ROOT) -> str:
     parts = list(path.relative_to(root).with_suffix("").parts)
@@ -121,7 +93,8 @@ def violations(modules: dict[str, tuple[str, bool]]) -> list[str]:
         src, is_pkg = modules[mod]
         here = layer_of(mod)
         if here is None:
-            bad.append(f"{mod}: not assigned a layer (add it to LAYERS in tests/test_layers.py)")
+            bad.append(f"{mod}: not assigned a layer "
+                       "(add it to LAYERS in tests/support/layers.py)")
             continue
         for line, target, names in imports(mod, src, is_pkg, known):
             if not ours(target):
@@ -218,7 +191,8 @@ def test_checker_reports_the_offence(importer, source, expect):
 
 def test_checker_reports_an_unassigned_module():
     bad = violations(_synthetic({"hil.kernel": "import numpy\n"}))
-    assert bad == ["hil.kernel: not assigned a layer (add it to LAYERS in tests/test_layers.py)"]
+    assert bad == ["hil.kernel: not assigned a layer "
+                   "(add it to LAYERS in tests/support/layers.py)"]
 
 
 def test_checker_lists_every_offending_import():

@@ -314,6 +314,7 @@ def _echo_child(name_in: str, name_out: str, n_expect_last: int) -> None:
     os._exit(0 if torn == 0 else 3)
 
 
+@pytest.mark.rt
 def test_shared_memory_endpoint_round_trips_between_processes():
     total = 200_000
     with LoopbackEndpoint.create(n_slots=1024) as a, LoopbackEndpoint.create(n_slots=4096) as b:

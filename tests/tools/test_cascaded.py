@@ -1,11 +1,8 @@
 """The cascaded baseline: signs of the attitude and lateral laws, and closed-loop hover.
 
 The sign tests call ``cascaded_step`` directly on hand-built estimates. The
-closed-loop tests fly the real lockstep kernel when it dispatches on
-``cp[CP_KIND]`` (the integrator's change). Transitional: on the older kernel
-(mocap-sampler world, no dispatch) ``use_dispatching_kernel`` patches
-``hil.rig.lockstep.run_lockstep`` with the test-local copy below, that kernel plus
-exactly the dispatch; delete the copy once the dispatching kernel is committed.
+closed-loop test flies the real lockstep kernel, which dispatches on ``cp[CP_KIND]``
+(the ``dispatching`` fixture of tests/tools/conftest.py checks that it does).
 """
 
 from __future__ import annotations
@@ -29,27 +26,12 @@ from hil.runtime.control.layout import (
 from hil.runtime.control.single_loop import single_loop_step
 from hil.runtime.estimator import ES_N, ES_OMEGA, ES_POS, ES_R
 from hil.runtime.flight import load_flight
-from hil.tools.table1 import kernel_dispatches
+from tests.support.configs import cascaded_config
 
 G = 9.81
 
 
 GAINS = load_config()["controller"]["cascaded"]  # the shipped [controller.cascaded]
-
-
-def cascaded_config() -> dict:
-    """The shipped config (its [controller.cascaded] gains)."""
-    return load_config()
-
-
-def use_dispatching_kernel(monkeypatch: pytest.MonkeyPatch) -> None:
-    """The kernel must honour ``controller.kind`` (it dispatches in runtime_tick)."""
-    assert kernel_dispatches(cascaded_config())
-
-
-@pytest.fixture
-def dispatching(monkeypatch: pytest.MonkeyPatch) -> None:
-    use_dispatching_kernel(monkeypatch)
 
 
 # --- open-loop signs --------------------------------------------------------------------

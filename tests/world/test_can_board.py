@@ -13,11 +13,11 @@ from drivers.dac import can_protocol as P
 from drivers.dac import drive_signal as DS
 from drivers.dac import ring
 from firmware_sim.can_board import CanBoard
-from hil.core.config import load_config
 from hil.runtime import drive as D
+from tests.support.configs import wingbeat_config
 
 # the shipped config; this file's drive latches at wingbeat boundaries
-CFG = load_config(overrides=['drive.update="wingbeat"'])
+CFG = wingbeat_config()
 DP = DS.DriveParams.from_config(CFG)
 DB = P.load_dbc()
 HOVER_RAW = (3500, -333, 150, 125, 200)  # 70 V, -0.0999, 3 V, 0.05, 250 V
@@ -233,6 +233,7 @@ def test_waveform_bit_identical_to_drive_synthesis(rig):
         assert list(got) == list(codes)
 
 
+@pytest.mark.rt
 def test_threaded_mode_keeps_time():
     ch = f"board-{next(_chan)}"
     host = Host(ch)

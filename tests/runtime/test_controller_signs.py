@@ -48,7 +48,8 @@ from hil.runtime.control.single_loop import (
 )
 from hil.runtime.estimator import ES_ACC, ES_OMEGA, ES_R
 from hil.runtime.trajectory import eval_reference
-from tests.ideal_loop import (
+from tests.support.configs import seeded_config
+from tests.support.ideal_loop import (
     DT,
     ideal_config,
     ideal_plant_params,
@@ -268,12 +269,10 @@ def test_estimates_converge_to_truth(robot_seed):
     Ideal actuators, so "truth" is exactly the plant's unknowns; through the voltage
     path the estimates also absorb the robot's actuator-map error (that is their job).
     """
-    from hil.core.config import load_config
     from hil.rig.lockstep import fly
     from hil.runtime.flight import load_flight
 
-    cfg = load_config(overrides=[f"sim.robot_seed={robot_seed}", f"sim.seed={robot_seed + 7}",
-                                 'sim.actuators="wrench"'])
+    cfg = seeded_config(robot_seed + 7, robot_seed, 'sim.actuators="wrench"')
     res = fly(cfg, load_flight("hover"), None, duration_s=6.0).summary
     assert res["cutoff"] is None
     e, t = res["estimates"], res["truth"]

@@ -10,18 +10,13 @@ import json
 import pytest
 
 from hil.tools.table1 import AXES, CONTROLLERS, PAPER_FLIGHTS, aggregate, format_table, run_table1
-from tests.test_cascaded import cascaded_config, use_dispatching_kernel
+from tests.support.configs import cascaded_config
 
 
 @pytest.fixture(scope="module")
-def table() -> tuple[dict, list[str]]:
-    mp = pytest.MonkeyPatch()
-    use_dispatching_kernel(mp)
+def table(dispatching: None) -> tuple[dict, list[str]]:
     msgs: list[str] = []
-    try:
-        result = run_table1(cascaded_config(), seeds=1, progress=msgs.append)
-    finally:
-        mp.undo()
+    result = run_table1(cascaded_config(), seeds=1, progress=msgs.append)
     return result, msgs
 
 

@@ -31,11 +31,11 @@ from drivers.dac.base import DacCapabilities
 from drivers.dac.loopback import LoopbackDac
 from firmware_sim import actuation as X
 from firmware_sim import amplifier as A
-from hil.core.config import load_config
 from hil.runtime import drive as D
+from tests.support.configs import wingbeat_config
 
 # the shipped config; this file's drive tests latch at wingbeat boundaries
-CFG = load_config(overrides=['drive.update="wingbeat"'])
+CFG = wingbeat_config()
 G = 9.81
 DP = DS.DriveParams.from_config(CFG)
 N = DP.period_ticks

@@ -1,8 +1,7 @@
-"""Flight recorder: always np.load-readable, survives SIGKILL up to its last flush; hil-log."""
+"""Flight recorder: always np.load-readable, survives SIGKILL up to its last flush."""
 
 from __future__ import annotations
 
-import json
 import os
 import select
 import signal
@@ -14,11 +13,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from hil.cli import log as hil_log
 from hil.core import recorder
 from hil.runtime.flightlog import L_CUTOFF, L_T, LOG_DTYPE, LOG_N
-
-REPO = Path(__file__).resolve().parents[1]
+from tests.support import REPO
 
 WRITER = r"""
 import sys, time
@@ -40,6 +37,7 @@ while time.monotonic() < t_end:
 """
 
 
+@pytest.mark.rt
 def test_sigkill_leaves_a_loadable_log(tmp_path: Path) -> None:
     path = tmp_path / "crash.npy"
     env = dict(os.environ, PYTHONPATH=str(REPO))
@@ -67,6 +65,8 @@ def test_sigkill_leaves_a_loadable_log(tmp_path: Path) -> None:
     np.testing.assert_array_equal(full[:, 0], np.arange(len(full), dtype=float))
     side = recorder.read_sidecar(path)
     assert side is not None and side["closed"] is False and side["meta"]["flight"] == "crash"
+    from hil.cli import log as hil_log  # the CLI reads it too (its own tests: tests/cli)
+
     assert hil_log.main(["info", str(path)]) == 0
 
 
@@ -124,36 +124,3 @@ def test_load_recovers_rows_after_last_header(tmp_path: Path) -> None:
     assert len(np.load(path)) == 5
     full = recorder.load(path)
     np.testing.assert_array_equal(full, np.arange(12.0).reshape(6, 2))
-
-
-def test_hil_log_export_csv_and_h5(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
-    path = tmp_path / "f.npy"
-    rows = np.random.default_rng(0).normal(size=(50, LOG_N))
-    rows[:, L_CUTOFF] = 0
-    rows[30:, L_CUTOFF] = 2
-    with recorder.Recorder(path, LOG_N, dtype=LOG_DTYPE, meta={"flight": "f"}) as rec:
-        rec.append_many(rows)
-    assert hil_log.main(["info", str(path)]) == 0
-    out = capsys.readouterr().out
-    assert "rows      50" in out and "closed cleanly" in out and "geofence" in out
-    assert hil_log.main(["export", str(path), "--to", "csv"]) == 0
-    csv = path.with_suffix(".csv")
-    header = csv.read_text().splitlines()[0].split(",")
-    assert header[:4] == ["t", "pos_x", "pos_y", "pos_z"] and len(header) == LOG_N
-    back = np.loadtxt(csv, delimiter=",", skiprows=1)
-    np.testing.assert_array_equal(back, rows)  # %.17g round-trips float64
-    code = hil_log.main(["export", str(path), "--to", "h5", "--out", str(tmp_path / "x.h5")])
-    try:
-        import h5py
-    except ImportError:
-        assert code == 2 and "pip install h5py" in capsys.readouterr().err
-        return
-    assert code == 0
-    with h5py.File(tmp_path / "x.h5") as f:
-        np.testing.assert_array_equal(f["pos"][:], np.load(path)["pos"])
-        assert json.loads(f.attrs["meta"])["flight"] == "f"
-
-
-def test_hil_log_missing_file(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
-    assert hil_log.main(["info", str(tmp_path / "nope.npy")]) == 2
-    assert "nope.npy" in capsys.readouterr().err

@@ -21,7 +21,7 @@ from hil.rig.lockstep import fly
 from hil.rig.realtime import save_recording
 from hil.rig.replay import load_recording, replay
 from hil.runtime.flight import load_flight
-from tests.rt_support import (
+from tests.support.realtime import (
     assert_outputs_safe,
     cli_sets,
     fly_or_skip,

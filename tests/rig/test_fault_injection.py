@@ -4,7 +4,7 @@ For every class: the cut-off cause; the cut-off in the same tick its detection
 condition first holds (read back from the log); the outputs safe as seen by the
 world (amplifier volts, not the runtime's belief); the log complete (one row per
 executed tick) and readable with one numpy call. Storms of bad datagrams must not
-cut off a healthy flight.
+cut off a healthy flight. Through hil-sim (--inject, its log): tests/cli/test_sim.py.
 """
 
 from __future__ import annotations
@@ -12,7 +12,6 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from hil.cli.sim import main as sim_main
 from hil.core.config import load_config
 from hil.rig.lockstep import fly
 from hil.runtime import flightlog
@@ -136,23 +135,6 @@ def test_storms_are_counted_and_do_not_cut_off_a_healthy_flight(spec, reasons):
     assert rej == reasons
     for ax, bound in zip("xyz", (0.72, 0.70, 0.15), strict=True):
         assert s["rms_cm"][ax] <= bound
-
-
-def test_log_of_a_cut_off_flight_is_readable_with_one_numpy_call(tmp_path):
-    out = tmp_path / "cut.npy"
-    rc = sim_main(["--duration", "1.5", "--estimates", "none", "--inject", "sigterm@1.0",
-                   "--log", str(out), "--quiet"])
-    assert rc == 1  # ended in a cut-off
-    log = np.load(out)
-    assert log["cutoff"][-1] == CAUSE_NAMES.index("kill")
-
-
-@pytest.mark.parametrize("spec", ["warp@1.0", "stall", "stall@x", "teleport@1:offset=1,2",
-                                  "tilt@-1"])
-def test_bad_inject_specs_fail_with_one_line(spec, capsys):
-    assert sim_main(["--inject", spec, "--estimates", "none"]) == 2
-    err = capsys.readouterr().err.strip()
-    assert len(err.splitlines()) == 1 and "inject" in err
 
 
 def test_a_robot_sinking_onto_the_floor_is_cut_off_for_tracking_error():

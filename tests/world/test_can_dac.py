@@ -28,10 +28,11 @@ from hil.runtime.safety import (
     safety_state,
     supervise,
 )
+from tests.support.configs import wingbeat_config
 
 S = LifecycleState
 # the shipped config; this file's drive latches at wingbeat boundaries (setpoints: active)
-CFG = load_config(overrides=['drive.update="wingbeat"'])
+CFG = wingbeat_config()
 DP = DS.DriveParams.from_config(CFG)
 HOVER = np.array([9.81, -0.2e-6, 0.15e-6, -0.05e-6])
 _chan = itertools.count()
@@ -238,6 +239,7 @@ def test_bus_error_during_flight_cuts_off_with_driver_error(rig):
     assert set(causes[11:]) == {CAUSE_DRIVER_ERROR} and CAUSE_NAMES[causes[-1]] == "driver-error"
 
 
+@pytest.mark.rt
 def test_threaded_drain_against_threaded_board():
     ch = f"dac-{next(_chan)}"
     # about the two threads passing frames: the stand-in tick below is Python (GIL, and

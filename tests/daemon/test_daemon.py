@@ -27,13 +27,13 @@ from hil.daemon.rig import RigVehicle
 from hil.daemon.state import State
 from hil.rig.preflight import PreflightRefused
 from hil.runtime.safety import CAUSE_NAMES
-from tests.rt_support import (
+from tests.support.mavlink import MISSION, Client, state_of, upload_mission
+from tests.support.realtime import (
     cli_sets,
     rt_config,
     skip_if_the_daemon_json_stalled,
     skip_if_the_daemon_stalled,
 )
-from tests.test_mavlink_endpoint import MISSION, Client, _state, _upload
 
 pytestmark = pytest.mark.rt
 
@@ -71,7 +71,7 @@ def _until(cond, timeout: float, step: float = 0.05) -> bool:
 def test_heartbeat_and_standby(daemon):
     rig, _, c, _ = daemon
     hb = c.heartbeat()
-    assert hb.type == mav.MAV_TYPE_FLAPPING_WING and _state(hb) == State.STANDBY
+    assert hb.type == mav.MAV_TYPE_FLAPPING_WING and state_of(hb) == State.STANDBY
     assert rig.pose_fresh()  # the world's Vicon stream reaches the loop
 
 
@@ -97,7 +97,7 @@ def test_mission_flight_tracks_the_reference_and_lands(daemon):
     took_off = _until(lambda: abs(rig.telemetry()["pos"][2] - 0.10) < 0.003, 6.0)
     skip_if_the_daemon_stalled(rig)
     assert took_off
-    assert _upload(c, MISSION).type == mav.MAV_MISSION_ACCEPTED
+    assert upload_mission(c, MISSION).type == mav.MAV_MISSION_ACCEPTED
     assert c.command(mav.MAV_CMD_MISSION_START) == mav.MAV_RESULT_ACCEPTED
     err = []
     t0 = time.monotonic()
@@ -116,7 +116,7 @@ def test_mission_flight_tracks_the_reference_and_lands(daemon):
     assert landed
     t = rig.telemetry()
     assert t["pos"][2] < 0.005 and not t["armed"]
-    hb = c.heartbeat(lambda m: _state(m) == State.STANDBY)
+    hb = c.heartbeat(lambda m: state_of(m) == State.STANDBY)
     assert not hb.base_mode & mav.MAV_MODE_FLAG_SAFETY_ARMED
     log = recorder.load(rig.last_log)  # one crash-safe file per flight
     assert len(log) > 50_000 and log["pos_est"][-1][2] < 0.005
@@ -139,7 +139,7 @@ def test_kill_mid_flight_cuts_off_with_statustext_and_reset_needs_a_clear_cause(
     c.text("kill")
     assert _until(lambda: rig.cutoff() is not None, 1.0)
     assert rig.cutoff()[0] == "kill"
-    hb = c.heartbeat(lambda m: _state(m) == State.CUTOFF)
+    hb = c.heartbeat(lambda m: state_of(m) == State.CUTOFF)
     assert hb.system_status == mav.MAV_STATE_EMERGENCY
     assert _until(lambda: rig.telemetry()["pos"][2] < 0.005, 3.0)  # fell to the floor
     log = recorder.load(rig.last_log)

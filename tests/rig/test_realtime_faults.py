@@ -17,7 +17,7 @@ import pytest
 
 from hil.core.config import load_config
 from hil.runtime.flight import load_flight
-from tests.rt_support import (
+from tests.support.realtime import (
     assert_outputs_safe,
     cli_sets,
     fly_or_skip,

@@ -7,6 +7,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+
 from hil.core.jit_cache import PACKAGES, _prune, source_digest
 
 
@@ -33,6 +35,7 @@ def test_prune_keeps_the_newest(tmp_path):
     assert sorted(p.name for p in tmp_path.iterdir()) == ["v2", "v3", "v4"]
 
 
+@pytest.mark.rt
 def test_user_setting_wins(tmp_path):
     env = {**os.environ, "NUMBA_CACHE_DIR": str(tmp_path / "mine")}
     out = subprocess.run([sys.executable, "-c", "import hil, os; print(os.environ["

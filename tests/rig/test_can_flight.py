@@ -1,21 +1,20 @@
 """Flights through the CAN backend: the simulated amplifier board in the loop.
 
 Issue 9's acceptance, product level (frame codec against cantools, rejected/counted
-frames and the board watchdog are in tests/test_can_protocol.py, test_can_board.py and
-test_can_dac.py):
+frames and the board watchdog are in tests/drivers/test_can_protocol.py,
+tests/world/test_can_board.py and tests/world/test_can_dac.py; ``hil-sim --dac can``
+is deterministic and a real-time ``hil-run --flight hover --dac can`` flies: in
+tests/cli/test_sim.py and tests/cli/test_run.py):
 
-* ``hil-sim --dac can`` is deterministic (same seed, same digest);
 * a bus error / bus-off on the virtual bus mid-flight cuts off with ``driver-error``,
   the board's outputs reach zero as the world sees them, and the log is complete;
 * hover through CAN meets the Table I targets and stays within 20 % of the loopback
-  path (lockstep, the five Table I seeds, mean RMS per axis), and one real-time
-  ``hil-run --flight hover --dac can`` of a few seconds does too.
+  path (lockstep, the five Table I seeds, mean RMS per axis).
 """
 
 from __future__ import annotations
 
 import dataclasses
-import json
 
 import can
 import numpy as np
@@ -24,21 +23,11 @@ import pytest
 from drivers.dac import can_protocol as P
 from drivers.dac import registry
 from drivers.dac.can import CAN_ERR_ACK, CAN_ERR_BUSOFF, CanConfig
-from hil.cli.run import main as run_main
-from hil.cli.sim import main as sim_main
 from hil.core.config import load_config
 from hil.rig.lockstep import fly
 from hil.runtime import flightlog
 from hil.runtime.flight import load_flight
-from tests.rt_support import (
-    assert_outputs_safe,
-    cli_sets,
-    refused_in_json,
-    rt_config,
-    skip_if_the_machine_stalled,
-)
-
-SEEDS = [(1, 0), (2, 1), (3, 2), (4, 5), (5, 9)]  # tests/test_lockstep.py's Table I row 1
+from tests.support.configs import TABLE1_ROW1_SEEDS, seeded_config
 
 
 def can_cfg(*extra: str) -> dict:
@@ -53,26 +42,6 @@ def test_backend_registered_and_configured():
     assert set(cfg["can"]) == {f.name for f in dataclasses.fields(CanConfig)} - {
         "dt_s", "setpoint_source"}
     assert cfg["can"]["interface"] == "virtual"
-
-
-def test_sim_cli_through_can_is_deterministic(tmp_path):
-    digests = []
-    for i in range(2):
-        js = tmp_path / f"s{i}.json"
-        rc = sim_main(["--flight", "hover", "--dac", "can", "--duration", "0.5", "--seed", "1",
-                       "--estimates", "none", "--json", str(js), "--quiet"])
-        assert rc == 0
-        s = json.loads(js.read_text())
-        assert s["dac"] == "can" and s["cutoff"] is None
-        d, b = s["can"]["driver"], s["can"]["board"]
-        assert d["error"] == [] and d["sent"] == 500  # one SETPOINT per ms
-        assert b["rx_ok"] >= 499 and sum(b["rejects"].values()) == 0
-        assert b["watchdog_trips"] == 0 and b["state"] == "armed"
-        digests.append(s["digest"])
-    assert digests[0] == digests[1]
-    lb = fly(load_config(overrides=["sim.seed=1"]), load_flight("hover"), None,
-             duration_s=0.5).summary
-    assert lb["digest"] != digests[0]  # the board's waveform is not the loopback one
 
 
 @pytest.mark.parametrize("err_class,names", [(CAN_ERR_BUSOFF, ["bus-off"]),
@@ -135,10 +104,9 @@ def test_board_watchdog_fault_mid_flight_is_a_driver_error():
 def test_hover_through_can_within_20_percent_of_loopback():
     flight = load_flight("hover")
     rms = {"loopback": [], "can": []}
-    for seed, robot_seed in SEEDS:
+    for seed, robot_seed in TABLE1_ROW1_SEEDS:
         for backend in rms:
-            cfg = load_config(overrides=[f"sim.seed={seed}", f"sim.robot_seed={robot_seed}",
-                                         f'dac.backend="{backend}"'])
+            cfg = seeded_config(seed, robot_seed, f'dac.backend="{backend}"')
             s = fly(cfg, flight, None).summary
             assert s["cutoff"] is None, (backend, seed, s["cutoff"])
             for ax, bound in zip("xyz", flight.paper_rms_cm, strict=True):
@@ -150,47 +118,3 @@ def test_hover_through_can_within_20_percent_of_loopback():
             rms[backend].append([s["rms_cm"][ax] for ax in "xyz"])
     lb, cn = np.mean(rms["loopback"], axis=0), np.mean(rms["can"], axis=0)
     assert np.all(cn <= 1.2 * lb), (cn, lb, rms)
-
-
-@pytest.fixture(scope="module")
-def rt_can(tmp_path_factory):
-    """One real-time ``hil-run --flight hover --dac can`` of 4 s, at the real-time tests'
-    settings (SCHED_FIFO where permitted). The board's 10 kHz synthesis runs on its own
-    compiled paced thread; only the bus side (frames, heartbeats) is Python."""
-    js = tmp_path_factory.mktemp("rtcan") / "rt.json"
-    args = ["--flight", "hover", "--dac", "can", "--duration", "4", "--estimates", "none",
-            "--json", str(js), "--quiet", *cli_sets()]
-    rc = run_main(args)
-    if rc == 2 and (why := refused_in_json(js)):
-        pytest.skip(f"pre-flight check refused on this machine: {why}")
-    return rc, json.loads(js.read_text())
-
-
-@pytest.mark.rt
-def test_realtime_hover_through_can(rt_can):
-    rc, s = rt_can
-    assert s["dac"] == "can"
-    assert_outputs_safe(s)
-    # outputs zero either way: DISARMED by the exit path, or FAULT by its own watchdog
-    assert s["can"]["board"]["state"] in ("disarmed", "fault")
-    skip_if_the_machine_stalled(s)
-    assert rc == 0 and s["cutoff"] is None, s["cutoff"]
-    d, b = s["can"]["driver"], s["can"]["board"]
-    assert d["error"] == [], d
-    assert d["sent"] > 0.9 * 4 * 1000 and b["rx_ok"] > 0.9 * 4 * 1000
-    assert sum(b["rejects"].values()) == 0 and b["watchdog_trips"] == 0
-    assert b["state"] == "disarmed"  # the exit path's DISARM reached the board
-    flight = load_flight("hover")
-    for ax in "xyz":
-        assert s["rms_cm"][ax] <= flight.paper_rms_cm["xyz".index(ax)], s["rms_cm"]
-
-
-@pytest.mark.rt
-def test_realtime_hover_through_can_within_20_percent_of_loopback(rt_can):
-    _, s = rt_can
-    skip_if_the_machine_stalled(s)
-    lock = fly(rt_config(), load_flight("hover"), None, duration_s=4.0).summary
-    for ax in "xyz":
-        # as tests/test_realtime.py: within 20 % of the lockstep loopback flight, plus
-        # 0.01 cm (the mocap's static bias floor)
-        assert s["rms_cm"][ax] <= 1.2 * lock["rms_cm"][ax] + 0.01, (ax, s["rms_cm"], lock)

@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import math
 import os
-import socket
 import time
 from collections.abc import Callable, Iterator
 from pathlib import Path
@@ -21,77 +20,10 @@ from pymavlink.dialects.v20 import common as mav
 from hil.daemon import params as P
 from hil.daemon import signing
 from hil.daemon.mavlink_endpoint import MavlinkEndpoint, open_link
-from hil.daemon.missions import INT_SCALE
 from hil.daemon.state import State
 from hil.daemon.vehicle import SimulatedVehicle
 from hil.runtime.safety import CAUSE_KILL
-
-WAIT = 4.0
-
-
-class Client:
-    """A pymavlink ground station that keeps everything it received, for ordered waits."""
-
-    def __init__(self, key: bytes | None = None) -> None:
-        self.conn = open_link("udpin:127.0.0.1:0", 255, mav.MAV_COMP_ID_MISSIONPLANNER)
-        self.port = self.conn.port.getsockname()[1]
-        # a test may not read for seconds while telemetry streams in: a full receive
-        # buffer drops what arrives next (the very ACK a command waits for)
-        self.conn.port.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4 << 20)
-        if key is not None:
-            self.conn.setup_signing(key, sign_outgoing=True, link_id=7)
-        self.inbox: list[Any] = []
-
-    @property
-    def mav(self) -> Any:
-        return self.conn.mav
-
-    def pump(self, timeout: float = 0.05) -> None:
-        m = self.conn.recv_match(blocking=True, timeout=timeout)
-        while m is not None:
-            if m.get_type() != "BAD_DATA":
-                self.inbox.append(m)
-            m = self.conn.recv_match(blocking=False)
-
-    def wait(self, kind: str, cond: Callable[[Any], bool] = lambda m: True,
-             timeout: float = WAIT) -> Any:
-        deadline = time.monotonic() + timeout
-        seen: Any = None
-        while True:
-            for i, m in enumerate(self.inbox):
-                if m.get_type() == kind:
-                    seen = m
-                    if cond(m):
-                        del self.inbox[: i + 1]
-                        return m
-            if time.monotonic() > deadline:
-                raise AssertionError(f"no {kind} matching within {timeout} s"
-                                     f" (last {kind} seen: {seen})")
-            self.pump()
-
-    def clear(self) -> None:
-        self.pump(0.0)
-        self.inbox.clear()
-
-    def command(self, cmd: int, *p: float, confirmation: int = 0) -> int:
-        args = list(p) + [0.0] * (7 - len(p))
-        self.pump(0.0)  # empty the socket first so the answer has room
-        self.mav.command_long_send(1, 1, cmd, confirmation, *args)
-        return self.wait("COMMAND_ACK", lambda m: m.command == cmd).result
-
-    def text(self, contains: str, timeout: float = WAIT) -> str:
-        return self.wait("STATUSTEXT", lambda m: contains in _text(m), timeout).text
-
-    def heartbeat(self, cond: Callable[[Any], bool] = lambda m: True) -> Any:
-        return self.wait("HEARTBEAT", cond)
-
-    def close(self) -> None:
-        self.conn.close()
-
-
-def _text(m: Any) -> str:
-    t = m.text
-    return t.decode("ascii", "replace") if isinstance(t, bytes) else str(t)
+from tests.support.mavlink import MISSION, WAIT, Client, state_of, text_of, upload_mission
 
 
 @pytest.fixture
@@ -116,9 +48,6 @@ def rig(tmp_path: Path) -> Iterator[Callable[..., tuple[MavlinkEndpoint, Client]
         client.close()
 
 
-def _state(m: Any) -> State:
-    return State(m.custom_mode & 0xFF)
-
 
 def test_heartbeat_type_and_state(rig: Callable[..., tuple[MavlinkEndpoint, Client]]) -> None:
     ep, c = rig()
@@ -126,7 +55,7 @@ def test_heartbeat_type_and_state(rig: Callable[..., tuple[MavlinkEndpoint, Clie
     assert hb.type == mav.MAV_TYPE_FLAPPING_WING
     assert hb.autopilot == mav.MAV_AUTOPILOT_GENERIC
     assert hb.system_status == mav.MAV_STATE_STANDBY
-    assert _state(hb) == State.STANDBY
+    assert state_of(hb) == State.STANDBY
     assert not hb.base_mode & mav.MAV_MODE_FLAG_SAFETY_ARMED
     assert hb.get_srcSystem() == 1 and hb.get_srcComponent() == mav.MAV_COMP_ID_AUTOPILOT1
     assert hb._msgbuf[0] == mav.PROTOCOL_MARKER_V2  # MAVLink 2 on the wire
@@ -145,12 +74,12 @@ def test_arm_refused_when_pose_stale(rig: Callable[..., tuple[MavlinkEndpoint, C
     ep, c = rig(vehicle=v)
     assert c.command(mav.MAV_CMD_COMPONENT_ARM_DISARM, 1) == mav.MAV_RESULT_DENIED
     assert "pose stale" in c.text("arm refused")
-    assert _state(c.heartbeat()) == State.STANDBY
+    assert state_of(c.heartbeat()) == State.STANDBY
     ss = c.wait("SYS_STATUS")
     assert not ss.onboard_control_sensors_health & mav.MAV_SYS_STATUS_SENSOR_VISION_POSITION
     v.set_pose_fresh(True)
     assert c.command(mav.MAV_CMD_COMPONENT_ARM_DISARM, 1) == mav.MAV_RESULT_ACCEPTED
-    assert c.heartbeat(lambda m: _state(m) == State.ARMED).base_mode & (
+    assert c.heartbeat(lambda m: state_of(m) == State.ARMED).base_mode & (
         mav.MAV_MODE_FLAG_SAFETY_ARMED)
 
 
@@ -172,46 +101,12 @@ def test_telemetry_frames_are_ned(rig: Callable[..., tuple[MavlinkEndpoint, Clie
     assert tgt.z == pytest.approx(-0.2, abs=1e-6) and tgt.coordinate_frame == 1
 
 
-def _upload(c: Client, items: list[tuple[float, float, float, float]],
-            frame: int = mav.MAV_FRAME_LOCAL_NED, skip_first: int = 0) -> Any:
-    """Upload (x, y, z, hold) NED waypoints the way a ground station does; the MISSION_ACK.
-
-    ``skip_first`` requests go unanswered to exercise the daemon's retries.
-    """
-    c.clear()
-    c.mav.mission_count_send(1, 1, len(items), mav.MAV_MISSION_TYPE_MISSION)
-    deadline = time.monotonic() + 2 * WAIT
-    skipped = 0
-    while time.monotonic() < deadline:
-        c.pump()
-        for i, m in enumerate(c.inbox):
-            if m.get_type() == "MISSION_ACK":
-                del c.inbox[: i + 1]
-                return m
-            if m.get_type() == "MISSION_REQUEST_INT":
-                del c.inbox[: i + 1]
-                if skipped < skip_first:
-                    skipped += 1
-                    break
-                x, y, z, hold = items[m.seq]
-                c.mav.mission_item_int_send(
-                    1, 1, m.seq, frame, mav.MAV_CMD_NAV_WAYPOINT, int(m.seq == 0), 1,
-                    hold, 0, 0, 0, round(x * INT_SCALE), round(y * INT_SCALE), z,
-                    mav.MAV_MISSION_TYPE_MISSION)
-                break
-    raise AssertionError("no MISSION_ACK")
-
-
-# traj_1s's waypoints in NED (x = N, y = -E, z = -D), short hovers
-MISSION = [(0.0, 0.0, -0.10, 0.3), (0.06, -0.08, -0.12, 0.0), (0.12, 0.0, -0.10, 0.3)]
-
-
 def test_mission_upload_fly_track_land(rig: Callable[..., tuple[MavlinkEndpoint, Client]]
                                        ) -> None:
     v = SimulatedVehicle(tick_s=0.001)
     assert v.set_param("LND_SPEED", 0.25)[0]
     ep, c = rig(vehicle=v)
-    ack = _upload(c, MISSION)
+    ack = upload_mission(c, MISSION)
     assert ack.type == mav.MAV_MISSION_ACCEPTED
     assert ep.mission is not None and len(ep.mission.waypoints) == 3
     assert ep.mission.waypoints[1] == pytest.approx([0.06, 0.08, 0.12])  # our frame, z up
@@ -229,7 +124,7 @@ def test_mission_upload_fly_track_land(rig: Callable[..., tuple[MavlinkEndpoint,
     c.wait("LOCAL_POSITION_NED", lambda m: abs(m.z + 0.10) < 1e-3)
     c.clear()
     assert c.command(mav.MAV_CMD_MISSION_START) == mav.MAV_RESULT_ACCEPTED
-    assert _state(c.heartbeat()) == State.FLYING
+    assert state_of(c.heartbeat()) == State.FLYING
     # telemetry tracks the reference over the whole flight
     pos: dict[int, tuple[float, float, float]] = {}
     ref: dict[int, tuple[float, float, float]] = {}
@@ -251,7 +146,7 @@ def test_mission_upload_fly_track_land(rig: Callable[..., tuple[MavlinkEndpoint,
     # E = -8 cm at the middle waypoint; 20 Hz telemetry samples a passing peak coarsely
     assert min(ref[k][1] for k in both) == pytest.approx(-0.08, abs=1.5e-2)
     assert c.command(mav.MAV_CMD_NAV_LAND) == mav.MAV_RESULT_ACCEPTED
-    hb = c.heartbeat(lambda m: _state(m) == State.STANDBY)
+    hb = c.heartbeat(lambda m: state_of(m) == State.STANDBY)
     assert not hb.base_mode & mav.MAV_MODE_FLAG_SAFETY_ARMED
     assert c.wait("LOCAL_POSITION_NED").z == pytest.approx(0.0, abs=1e-4)
 
@@ -259,16 +154,16 @@ def test_mission_upload_fly_track_land(rig: Callable[..., tuple[MavlinkEndpoint,
 def test_mission_refusals(rig: Callable[..., tuple[MavlinkEndpoint, Client]]) -> None:
     ep, c = rig()
     outside = [(0.0, 0.0, -0.10, 0.0), (0.25, 0.0, -0.10, 0.0)]
-    ack = _upload(c, outside)
+    ack = upload_mission(c, outside)
     assert ack.type == mav.MAV_MISSION_INVALID
     assert "tracking volume" in _chunked_text(c, "mission refused")
     assert ep.mission is None
-    ack = _upload(c, MISSION, frame=mav.MAV_FRAME_LOCAL_ENU)
+    ack = upload_mission(c, MISSION, frame=mav.MAV_FRAME_LOCAL_ENU)
     assert ack.type == mav.MAV_MISSION_UNSUPPORTED_FRAME
     # too fast: 12 cm in 0.05 s asks for far more than the robot has
     assert ep.vehicle.set_param("MIS_SPEED", 2.0)[0]
     assert ep.vehicle.set_param("MIS_SEG_MIN_S", 0.05)[0]
-    ack = _upload(c, MISSION)
+    ack = upload_mission(c, MISSION)
     assert ack.type == mav.MAV_MISSION_INVALID
     text = _chunked_text(c, "mission refused")
     assert "infeasible" in text and "limit" in text
@@ -277,8 +172,8 @@ def test_mission_refusals(rig: Callable[..., tuple[MavlinkEndpoint, Client]]) ->
 
 def _chunked_text(c: Client, starts: str) -> str:
     """Reassemble a chunked STATUSTEXT (MAVLink 2 id/chunk_seq) that begins with ``starts``."""
-    first = c.wait("STATUSTEXT", lambda m: _text(m).startswith(starts))
-    parts = [_text(first)]
+    first = c.wait("STATUSTEXT", lambda m: text_of(m).startswith(starts))
+    parts = [text_of(first)]
     if first.id == 0:
         return parts[0]
     seq = 1
@@ -287,7 +182,7 @@ def _chunked_text(c: Client, starts: str) -> str:
             m = c.wait("STATUSTEXT", lambda m, s=seq: m.id == first.id and m.chunk_seq == s, 1.0)
         except AssertionError:
             break
-        parts.append(_text(m))
+        parts.append(text_of(m))
         seq += 1
     return "".join(parts)
 
@@ -295,7 +190,7 @@ def _chunked_text(c: Client, starts: str) -> str:
 def test_mission_request_retries_and_timeout(
         rig: Callable[..., tuple[MavlinkEndpoint, Client]]) -> None:
     ep, c = rig(mission_timeout_s=0.1, mission_retries=3)
-    ack = _upload(c, MISSION, skip_first=2)  # two requests lost: the daemon asks again
+    ack = upload_mission(c, MISSION, skip_first=2)  # two requests lost: the daemon asks again
     assert ack.type == mav.MAV_MISSION_ACCEPTED
     assert ep.stats()["mission_retries"] >= 2
     c.clear()
@@ -351,17 +246,17 @@ def test_kill_cutoff_statustext_and_reset(
     assert c.command(mav.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, 0.1) == mav.MAV_RESULT_ACCEPTED
     assert c.command(mav.MAV_CMD_COMPONENT_ARM_DISARM, 0) == mav.MAV_RESULT_DENIED  # airborne
     assert c.command(mav.MAV_CMD_COMPONENT_ARM_DISARM, 0, 21196) == mav.MAV_RESULT_ACCEPTED
-    st = c.wait("STATUSTEXT", lambda m: "CUT-OFF: kill" in _text(m))
+    st = c.wait("STATUSTEXT", lambda m: "CUT-OFF: kill" in text_of(m))
     assert st.severity == mav.MAV_SEVERITY_CRITICAL
     hb = c.heartbeat()
-    assert hb.system_status == mav.MAV_STATE_EMERGENCY and _state(hb) == State.CUTOFF
+    assert hb.system_status == mav.MAV_STATE_EMERGENCY and state_of(hb) == State.CUTOFF
     assert hb.custom_mode >> 8 == CAUSE_KILL
     assert not hb.base_mode & mav.MAV_MODE_FLAG_SAFETY_ARMED
     assert ep.vehicle.cutoff()[0] == "kill"
     assert c.command(mav.MAV_CMD_COMPONENT_ARM_DISARM, 1) == mav.MAV_RESULT_DENIED
     assert "reset first" in c.text("arm refused")
     assert c.command(mav.MAV_CMD_COMPONENT_ARM_DISARM, 0) == mav.MAV_RESULT_ACCEPTED  # reset
-    assert _state(c.heartbeat()) == State.STANDBY
+    assert state_of(c.heartbeat()) == State.STANDBY
 
 
 def test_reset_refused_while_cause_persists(
@@ -401,10 +296,10 @@ def test_nan_means_unused_and_hostile_parameters_are_refused_with_an_ack(
     assert c.command(arm, 0, nan, nan, nan, nan, nan, nan) == mav.MAV_RESULT_ACCEPTED
     assert c.command(arm, 1, nan, nan, nan, nan, nan, nan) == mav.MAV_RESULT_ACCEPTED
     assert c.command(arm, 0, 21196, nan, nan, nan, nan, nan) == mav.MAV_RESULT_ACCEPTED  # kill
-    assert c.wait("STATUSTEXT", lambda m: "CUT-OFF: kill" in _text(m))
+    assert c.wait("STATUSTEXT", lambda m: "CUT-OFF: kill" in text_of(m))
     # MAVSDK's reset of the latch: disarm with NaN padding
     assert c.command(arm, 0, nan, nan, nan, nan, nan, nan) == mav.MAV_RESULT_ACCEPTED
-    assert _state(c.heartbeat(lambda m: _state(m) == State.STANDBY)) == State.STANDBY
+    assert state_of(c.heartbeat(lambda m: state_of(m) == State.STANDBY)) == State.STANDBY
     refused = [
         (arm, (nan,), "param1 is required"),
         (arm, (0.5,), "whole number"),
@@ -424,7 +319,7 @@ def test_nan_means_unused_and_hostile_parameters_are_refused_with_an_ack(
         assert c.command(cmd, *params) == mav.MAV_RESULT_DENIED, (cmd, params)
         assert why in c.text("param"), (cmd, params)
     assert ep.stats().get("internal_errors", 0) == 0
-    assert _state(c.heartbeat()) == State.STANDBY  # nothing above changed the state
+    assert state_of(c.heartbeat()) == State.STANDBY  # nothing above changed the state
 
 
 def test_heartbeat_follows_a_state_change_at_once(
@@ -435,12 +330,12 @@ def test_heartbeat_follows_a_state_change_at_once(
     c.heartbeat()  # a fresh one: the next periodic one is ~1 s away
     t0 = time.monotonic()
     assert c.command(mav.MAV_CMD_COMPONENT_ARM_DISARM, 1) == mav.MAV_RESULT_ACCEPTED
-    hb = c.heartbeat(lambda m: _state(m) == State.ARMED)
+    hb = c.heartbeat(lambda m: state_of(m) == State.ARMED)
     assert hb.base_mode & mav.MAV_MODE_FLAG_SAFETY_ARMED
     assert time.monotonic() - t0 < 0.5  # generous: the 1 Hz one would take ~1 s
     assert c.command(mav.MAV_CMD_COMPONENT_ARM_DISARM, 0) == mav.MAV_RESULT_ACCEPTED
     t1 = time.monotonic()
-    c.heartbeat(lambda m: _state(m) == State.STANDBY)
+    c.heartbeat(lambda m: state_of(m) == State.STANDBY)
     assert time.monotonic() - t1 < 0.5
 
 
@@ -458,20 +353,20 @@ def test_signing_refuses_unsigned_accepts_signed(
     c.conn.port.sendto(plain.command_long_encode(*arm).pack(plain), addr)
     assert c.wait("COMMAND_ACK").result == mav.MAV_RESULT_DENIED
     assert "unsigned command 400 refused" in c.text("signing required")
-    assert _state(c.heartbeat()) == State.STANDBY
+    assert state_of(c.heartbeat()) == State.STANDBY
     # a peer with the wrong key
     wrong = mav.MAVLink(None, srcSystem=253, srcComponent=190)
     signing.enable(wrong, os.urandom(32), link_id=3)
     c.conn.port.sendto(wrong.command_long_encode(*arm).pack(wrong), addr)
     assert c.wait("COMMAND_ACK").result == mav.MAV_RESULT_DENIED
-    assert _state(c.heartbeat()) == State.STANDBY
+    assert state_of(c.heartbeat()) == State.STANDBY
     st = ep.stats()
     assert st["signing_refused_unsigned"] == 1
     assert st["signing_refused_bad_signature"] == 1
     assert st["signing_refused_commands"] == 2
     # the key holder is obeyed
     assert c.command(mav.MAV_CMD_COMPONENT_ARM_DISARM, 1) == mav.MAV_RESULT_ACCEPTED
-    assert _state(c.heartbeat(lambda m: _state(m) == State.ARMED)) == State.ARMED
+    assert state_of(c.heartbeat(lambda m: state_of(m) == State.ARMED)) == State.ARMED
     hb = c.heartbeat()
     assert hb._signed  # what the daemon sends is signed
 

@@ -1,0 +1,63 @@
+"""hil-run --flight: a real-time hover through the CAN backend (the board's 10 kHz
+synthesis on its own paced thread), against its lockstep twin."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from hil.cli.run import main as run_main
+from hil.rig.lockstep import fly
+from hil.runtime.flight import load_flight
+from tests.support.realtime import (
+    assert_outputs_safe,
+    cli_sets,
+    refused_in_json,
+    rt_config,
+    skip_if_the_machine_stalled,
+)
+
+
+@pytest.fixture(scope="module")
+def rt_can(tmp_path_factory):
+    """One real-time ``hil-run --flight hover --dac can`` of 4 s, at the real-time tests'
+    settings (SCHED_FIFO where permitted). The board's 10 kHz synthesis runs on its own
+    compiled paced thread; only the bus side (frames, heartbeats) is Python."""
+    js = tmp_path_factory.mktemp("rtcan") / "rt.json"
+    args = ["--flight", "hover", "--dac", "can", "--duration", "4", "--estimates", "none",
+            "--json", str(js), "--quiet", *cli_sets()]
+    rc = run_main(args)
+    if rc == 2 and (why := refused_in_json(js)):
+        pytest.skip(f"pre-flight check refused on this machine: {why}")
+    return rc, json.loads(js.read_text())
+
+
+@pytest.mark.rt
+def test_realtime_hover_through_can(rt_can):
+    rc, s = rt_can
+    assert s["dac"] == "can"
+    assert_outputs_safe(s)
+    # outputs zero either way: DISARMED by the exit path, or FAULT by its own watchdog
+    assert s["can"]["board"]["state"] in ("disarmed", "fault")
+    skip_if_the_machine_stalled(s)
+    assert rc == 0 and s["cutoff"] is None, s["cutoff"]
+    d, b = s["can"]["driver"], s["can"]["board"]
+    assert d["error"] == [], d
+    assert d["sent"] > 0.9 * 4 * 1000 and b["rx_ok"] > 0.9 * 4 * 1000
+    assert sum(b["rejects"].values()) == 0 and b["watchdog_trips"] == 0
+    assert b["state"] == "disarmed"  # the exit path's DISARM reached the board
+    flight = load_flight("hover")
+    for ax in "xyz":
+        assert s["rms_cm"][ax] <= flight.paper_rms_cm["xyz".index(ax)], s["rms_cm"]
+
+
+@pytest.mark.rt
+def test_realtime_hover_through_can_within_20_percent_of_loopback(rt_can):
+    _, s = rt_can
+    skip_if_the_machine_stalled(s)
+    lock = fly(rt_config(), load_flight("hover"), None, duration_s=4.0).summary
+    for ax in "xyz":
+        # as tests/test_realtime.py: within 20 % of the lockstep loopback flight, plus
+        # 0.01 cm (the mocap's static bias floor)
+        assert s["rms_cm"][ax] <= 1.2 * lock["rms_cm"][ax] + 0.01, (ax, s["rms_cm"], lock)

@@ -1,0 +1,34 @@
+"""The configurations several test modules use, each defined once.
+
+All are the shipped ``configs/default.toml`` (through ``hil.core.config.load_config``)
+plus a few ``key=value`` overrides; each call returns a fresh dict, so a test may edit
+its copy.
+"""
+
+from __future__ import annotations
+
+from hil.core.config import load_config
+
+# (sim.seed, sim.robot_seed) of the five cold-start hovers of Table I, row 1
+TABLE1_ROW1_SEEDS = [(1, 0), (2, 1), (3, 2), (4, 5), (5, 9)]
+
+WINGBEAT = 'drive.update="wingbeat"'
+
+
+def seeded_config(seed: int, robot_seed: int | None = None, *extra: str) -> dict:
+    """The shipped config with ``sim.seed`` (the noise) and, when given,
+    ``sim.robot_seed`` (the robot's unknowns), then ``extra`` overrides."""
+    robot = [] if robot_seed is None else [f"sim.robot_seed={robot_seed}"]
+    return load_config(overrides=[f"sim.seed={seed}", *robot, *extra])
+
+
+def wingbeat_config(*extra: str) -> dict:
+    """The shipped config with the drive latching its commands at wingbeat boundaries
+    (``drive.update = "wingbeat"``; the shipped value is ``"smooth"``): the drive,
+    amplifier and CAN board tests that count whole wingbeat periods."""
+    return load_config(overrides=[WINGBEAT, *extra])
+
+
+def cascaded_config() -> dict:
+    """The shipped config, its [controller.cascaded] gains (the Table I baseline)."""
+    return load_config()
