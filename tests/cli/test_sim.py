@@ -12,14 +12,14 @@ import numpy as np
 import pytest
 
 from hil.cli.sim import main as sim_main
-from hil.core.config import load_config
 from hil.rig.lockstep import fly
 from hil.runtime import flightlog
 from hil.runtime.flight import load_flight
 from hil.runtime.safety import CAUSE_NAMES
+from tests.support.configs import seeded_config
 
 
-# ---- lockstep flights (from tests/rig/test_lockstep.py) -------------------------------
+# ---- the log, the summary, estimates, bad input ------------------------------------
 def test_log_is_one_numpy_call_and_complete(tmp_path):
     out = tmp_path / "f.npy"
     js = tmp_path / "f.json"
@@ -77,7 +77,7 @@ def test_cli_entry_point_help():
     assert out.returncode == 0 and "--estimates" in out.stdout and "--flight" in out.stdout
 
 
-# ---- fault injection (from tests/rig/test_fault_injection.py) -------------------------
+# ---- --inject (the fault classes themselves: tests/rig/test_fault_injection.py) ----
 def test_log_of_a_cut_off_flight_is_readable_with_one_numpy_call(tmp_path):
     out = tmp_path / "cut.npy"
     rc = sim_main(["--duration", "1.5", "--estimates", "none", "--inject", "sigterm@1.0",
@@ -95,7 +95,7 @@ def test_bad_inject_specs_fail_with_one_line(spec, capsys):
     assert len(err.splitlines()) == 1 and "inject" in err
 
 
-# ---- the CAN backend (from tests/rig/test_can_flight.py) ------------------------------
+# ---- --dac can (flights through the board: tests/rig/test_can_flight.py) ----------
 def test_sim_cli_through_can_is_deterministic(tmp_path):
     digests = []
     for i in range(2):
@@ -111,6 +111,6 @@ def test_sim_cli_through_can_is_deterministic(tmp_path):
         assert b["watchdog_trips"] == 0 and b["state"] == "armed"
         digests.append(s["digest"])
     assert digests[0] == digests[1]
-    lb = fly(load_config(overrides=["sim.seed=1"]), load_flight("hover"), None,
+    lb = fly(seeded_config(1), load_flight("hover"), None,
              duration_s=0.5).summary
     assert lb["digest"] != digests[0]  # the board's waveform is not the loopback one
