@@ -233,9 +233,22 @@ def orthonormalize(x: np.ndarray) -> None:
 @njit(cache=True)
 def plant_step(p: np.ndarray, x: np.ndarray, u: np.ndarray, t: float, dt: float,
                work: np.ndarray) -> None:
-    """Advance the plant by ``dt`` with RK4 (``work`` is float64[5, PX_N] scratch)."""
+    """Advance the plant by ``dt`` with RK4 (``work`` is float64[5, PX_N] scratch).
+
+    On the pad (ground contact on, z <= 0 at the start of the step) the ground holds the
+    body: a step that ends still in contact keeps the attitude and the x/y position it
+    began with. Zeroing the velocities alone is not enough: inside the step the torque
+    and force offsets still turn and slide the body by a*dt^2/2, which accumulates
+    (~0.5 deg/s of roll and yaw on a robot left idle).
+    """
     k1, k2, k3, k4, xt = work[0], work[1], work[2], work[3], work[4]
     n = x.shape[0]
+    # what the ground holds, restored below if the step starts and ends in contact
+    on_pad = p[PP_GROUND] > 0.0 and x[PX_POS + 2] <= 0.0
+    r0, r1, r2 = x[PX_R], x[PX_R + 1], x[PX_R + 2]
+    r3, r4, r5 = x[PX_R + 3], x[PX_R + 4], x[PX_R + 5]
+    r6, r7, r8 = x[PX_R + 6], x[PX_R + 7], x[PX_R + 8]
+    px0, py0 = x[PX_POS], x[PX_POS + 1]
     plant_deriv(p, x, u, t, k1)
     for i in range(n):
         xt[i] = x[i] + 0.5 * dt * k1[i]
@@ -255,3 +268,9 @@ def plant_step(p: np.ndarray, x: np.ndarray, u: np.ndarray, t: float, dt: float,
         for i in range(3):
             x[PX_VEL + i] = 0.0
             x[PX_OMEGA + i] = 0.0
+        if on_pad:
+            x[PX_R], x[PX_R + 1], x[PX_R + 2] = r0, r1, r2
+            x[PX_R + 3], x[PX_R + 4], x[PX_R + 5] = r3, r4, r5
+            x[PX_R + 6], x[PX_R + 7], x[PX_R + 8] = r6, r7, r8
+            x[PX_POS], x[PX_POS + 1] = px0, py0
+
