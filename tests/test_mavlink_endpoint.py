@@ -444,6 +444,27 @@ def test_heartbeat_follows_a_state_change_at_once(
     assert time.monotonic() - t1 < 0.5
 
 
+def test_mavftp_is_refused_at_once_with_a_nak(
+        rig: Callable[..., tuple[MavlinkEndpoint, Client]]) -> None:
+    """MAVProxy asks for the parameters by MAVFTP first: a NAK (UnknownCommand) for the
+    same sequence lets it fall back at once; a runt payload is ignored, not fatal."""
+    ep, c = rig()
+    req = bytearray(251)
+    req[0:2] = (41).to_bytes(2, "little")  # seq
+    req[3] = 4  # OpenFileRO
+    req[4] = len(b"@PARAM/param.pck")
+    req[12:12 + req[4]] = b"@PARAM/param.pck"
+    c.clear()
+    c.mav.file_transfer_protocol_send(0, 1, 1, list(req))
+    m = c.wait("FILE_TRANSFER_PROTOCOL", timeout=1.0)
+    pay = bytes(m.payload)
+    assert int.from_bytes(pay[0:2], "little") == 42  # answers this request
+    assert pay[3] == 129 and pay[5] == 4 and pay[4] == 1 and pay[12] == 7  # NAK, UnknownCommand
+    c.mav.file_transfer_protocol_send(0, 1, 1, [0] * 251)  # a zero payload: still a NAK
+    c.wait("FILE_TRANSFER_PROTOCOL", timeout=1.0)
+    assert ep.stats()["ftp_refused"] == 2 and ep.stats().get("internal_errors", 0) == 0
+
+
 def test_signing_refuses_unsigned_accepts_signed(
         rig: Callable[..., tuple[MavlinkEndpoint, Client]], tmp_path: Path) -> None:
     keyfile = tmp_path / "mavlink.key"

@@ -173,6 +173,12 @@ class _Upload:
     retries_left: int = 0
 
 
+# MAVFTP (FILE_TRANSFER_PROTOCOL payload): a 12-byte header, then data
+FTP_HEADER = 12
+FTP_OP_NAK = 129
+FTP_ERR_UNKNOWN_COMMAND = 7
+
+
 class BadParam(ValueError):
     """A COMMAND_LONG/COMMAND_INT parameter the command cannot take (refused: DENIED)."""
 
@@ -912,6 +918,27 @@ class MavlinkEndpoint:
         self.mission, self.mission_items = None, []
         self._mission_ack(src, mav.MAV_MISSION_ACCEPTED, getattr(m, "mission_type", 0))
 
+    def _on_file_transfer(self, m: Any, src: tuple[int, int]) -> None:
+        """MAVFTP is not served: NAK every request at once (UnknownCommand), so a ground
+        station that tries it first (MAVProxy fetches parameters by FTP) falls back to
+        the parameter protocol instead of waiting out its retries (12-13 s)."""
+        if m.target_system not in (0, self.sysid) or m.target_component not in (
+                0, self.compid):
+            return
+        req = bytes(m.payload)
+        if len(req) < FTP_HEADER:
+            return  # too short to be a request: nothing to answer
+        seq = int.from_bytes(req[0:2], "little")
+        nak = bytearray(251)
+        nak[0:2] = ((seq + 1) & 0xFFFF).to_bytes(2, "little")
+        nak[2] = req[2]  # session
+        nak[3] = FTP_OP_NAK
+        nak[4] = 1  # size: one error byte
+        nak[5] = req[3]  # the request's opcode
+        nak[FTP_HEADER] = FTP_ERR_UNKNOWN_COMMAND
+        self._count("ftp_refused")
+        self._send(self.conn.mav.file_transfer_protocol_send, 0, src[0], src[1], list(nak))
+
     _HANDLERS: dict[str, Callable[[MavlinkEndpoint, Any, tuple[int, int]], None]] = {
         "COMMAND_LONG": _on_command_long,
         "COMMAND_INT": _on_command_int,
@@ -925,6 +952,7 @@ class MavlinkEndpoint:
         "MISSION_REQUEST_INT": _on_mission_request_int,
         "MISSION_REQUEST": _on_mission_request,
         "MISSION_CLEAR_ALL": _on_mission_clear_all,
+        "FILE_TRANSFER_PROTOCOL": _on_file_transfer,
     }
 
 
