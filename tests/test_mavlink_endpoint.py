@@ -465,6 +465,16 @@ def test_mavftp_is_refused_at_once_with_a_nak(
     assert ep.stats()["ftp_refused"] == 2 and ep.stats().get("internal_errors", 0) == 0
 
 
+def test_mavproxy_land_do_land_start_lands(
+        rig: Callable[..., tuple[MavlinkEndpoint, Client]]) -> None:
+    ep, c = rig()
+    assert c.command(mav.MAV_CMD_DO_LAND_START) == mav.MAV_RESULT_DENIED  # not flying
+    assert c.command(mav.MAV_CMD_COMPONENT_ARM_DISARM, 1) == mav.MAV_RESULT_ACCEPTED
+    assert c.command(mav.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, 0.1) == mav.MAV_RESULT_ACCEPTED
+    assert c.command(mav.MAV_CMD_DO_LAND_START) == mav.MAV_RESULT_ACCEPTED
+    assert _state(c.heartbeat(lambda m: _state(m) == State.LANDING)) == State.LANDING
+
+
 def test_signing_refuses_unsigned_accepts_signed(
         rig: Callable[..., tuple[MavlinkEndpoint, Client]], tmp_path: Path) -> None:
     keyfile = tmp_path / "mavlink.key"

@@ -33,7 +33,7 @@ Commands (COMMAND_LONG, also COMMAND_INT), each answered with COMMAND_ACK
                                 explicit reset of the latch (TEMPORARILY_REJECTED while
                                 the cause persists); param2=21196 (force) = kill
   MAV_CMD_NAV_TAKEOFF           param7 = altitude above the floor, m
-  MAV_CMD_NAV_LAND
+  MAV_CMD_NAV_LAND, MAV_CMD_DO_LAND_START (what MAVProxy's ``land`` sends)
   MAV_CMD_MISSION_START         fly the uploaded mission
   MAV_CMD_DO_FLIGHTTERMINATION  param1 > 0.5 = kill
   MAV_CMD_PREFLIGHT_STORAGE     param1: 0 read params file, 1 write it, 2 reset defaults
@@ -680,7 +680,8 @@ class MavlinkEndpoint:
             if not alt > 0:
                 return DEN, f"takeoff: param7 (altitude, m) must be > 0, got {alt:g}"
             return res(lc.takeoff(float(alt)))
-        if command == mav.MAV_CMD_NAV_LAND:
+        if command in (mav.MAV_CMD_NAV_LAND, mav.MAV_CMD_DO_LAND_START):
+            # DO_LAND_START is what MAVProxy's `land` sends (ArduPilot: "start landing")
             return res(lc.land())
         if command == mav.MAV_CMD_MISSION_START:
             if self._upload is not None:
