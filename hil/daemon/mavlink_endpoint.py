@@ -33,7 +33,7 @@ Commands (COMMAND_LONG, also COMMAND_INT), each answered with COMMAND_ACK
                                 explicit reset of the latch (TEMPORARILY_REJECTED while
                                 the cause persists); param2=21196 (force) = kill
   MAV_CMD_NAV_TAKEOFF           param7 = altitude above the floor, m
-  MAV_CMD_NAV_LAND
+  MAV_CMD_NAV_LAND, MAV_CMD_DO_LAND_START (what MAVProxy's ``land`` sends)
   MAV_CMD_MISSION_START         fly the uploaded mission
   MAV_CMD_DO_FLIGHTTERMINATION  param1 > 0.5 = kill
   MAV_CMD_PREFLIGHT_STORAGE     param1: 0 read params file, 1 write it, 2 reset defaults
@@ -171,6 +171,12 @@ class _Upload:
     items: list[MissionItem] = field(default_factory=list)
     deadline: float = 0.0
     retries_left: int = 0
+
+
+# MAVFTP (FILE_TRANSFER_PROTOCOL payload): a 12-byte header, then data
+FTP_HEADER = 12
+FTP_OP_NAK = 129
+FTP_ERR_UNKNOWN_COMMAND = 7
 
 
 class BadParam(ValueError):
@@ -674,7 +680,8 @@ class MavlinkEndpoint:
             if not alt > 0:
                 return DEN, f"takeoff: param7 (altitude, m) must be > 0, got {alt:g}"
             return res(lc.takeoff(float(alt)))
-        if command == mav.MAV_CMD_NAV_LAND:
+        if command in (mav.MAV_CMD_NAV_LAND, mav.MAV_CMD_DO_LAND_START):
+            # DO_LAND_START is what MAVProxy's `land` sends (ArduPilot: "start landing")
             return res(lc.land())
         if command == mav.MAV_CMD_MISSION_START:
             if self._upload is not None:
@@ -912,6 +919,27 @@ class MavlinkEndpoint:
         self.mission, self.mission_items = None, []
         self._mission_ack(src, mav.MAV_MISSION_ACCEPTED, getattr(m, "mission_type", 0))
 
+    def _on_file_transfer(self, m: Any, src: tuple[int, int]) -> None:
+        """MAVFTP is not served: NAK every request at once (UnknownCommand), so a ground
+        station that tries it first (MAVProxy fetches parameters by FTP) falls back to
+        the parameter protocol instead of waiting out its retries (12-13 s)."""
+        if m.target_system not in (0, self.sysid) or m.target_component not in (
+                0, self.compid):
+            return
+        req = bytes(m.payload)
+        if len(req) < FTP_HEADER:
+            return  # too short to be a request: nothing to answer
+        seq = int.from_bytes(req[0:2], "little")
+        nak = bytearray(251)
+        nak[0:2] = ((seq + 1) & 0xFFFF).to_bytes(2, "little")
+        nak[2] = req[2]  # session
+        nak[3] = FTP_OP_NAK
+        nak[4] = 1  # size: one error byte
+        nak[5] = req[3]  # the request's opcode
+        nak[FTP_HEADER] = FTP_ERR_UNKNOWN_COMMAND
+        self._count("ftp_refused")
+        self._send(self.conn.mav.file_transfer_protocol_send, 0, src[0], src[1], list(nak))
+
     _HANDLERS: dict[str, Callable[[MavlinkEndpoint, Any, tuple[int, int]], None]] = {
         "COMMAND_LONG": _on_command_long,
         "COMMAND_INT": _on_command_int,
@@ -925,6 +953,7 @@ class MavlinkEndpoint:
         "MISSION_REQUEST_INT": _on_mission_request_int,
         "MISSION_REQUEST": _on_mission_request,
         "MISSION_CLEAR_ALL": _on_mission_clear_all,
+        "FILE_TRANSFER_PROTOCOL": _on_file_transfer,
     }
 
 
