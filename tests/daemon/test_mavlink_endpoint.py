@@ -367,7 +367,7 @@ def test_mavproxy_land_do_land_start_lands(
     assert c.command(mav.MAV_CMD_COMPONENT_ARM_DISARM, 1) == mav.MAV_RESULT_ACCEPTED
     assert c.command(mav.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, 0.1) == mav.MAV_RESULT_ACCEPTED
     assert c.command(mav.MAV_CMD_DO_LAND_START) == mav.MAV_RESULT_ACCEPTED
-    assert _state(c.heartbeat(lambda m: _state(m) == State.LANDING)) == State.LANDING
+    assert state_of(c.heartbeat(lambda m: state_of(m) == State.LANDING)) == State.LANDING
 
 
 def test_signing_refuses_unsigned_accepts_signed(
