@@ -13,7 +13,8 @@ connection string works (``udpin:0.0.0.0:14550``, ``tcpin:...``, a serial device
 parser is always MAVLink 2 (common dialect), whatever the process environment says.
 
 What it sends
-  HEARTBEAT 1 Hz   type MAV_TYPE_FLAPPING_WING, autopilot MAV_AUTOPILOT_GENERIC,
+  HEARTBEAT 1 Hz   and at once on every state change; type MAV_TYPE_FLAPPING_WING,
+                   autopilot MAV_AUTOPILOT_GENERIC,
                    base_mode / custom_mode / system_status from :mod:`hil.daemon.state`
                    (custom_mode = state | cut-off cause << 8)
   SYS_STATUS 1 Hz  load = loop TET/period; errors_comm = garbage + refused packets
@@ -32,7 +33,7 @@ Commands (COMMAND_LONG, also COMMAND_INT), each answered with COMMAND_ACK
                                 explicit reset of the latch (TEMPORARILY_REJECTED while
                                 the cause persists); param2=21196 (force) = kill
   MAV_CMD_NAV_TAKEOFF           param7 = altitude above the floor, m
-  MAV_CMD_NAV_LAND
+  MAV_CMD_NAV_LAND, MAV_CMD_DO_LAND_START (what MAVProxy's ``land`` sends)
   MAV_CMD_MISSION_START         fly the uploaded mission
   MAV_CMD_DO_FLIGHTTERMINATION  param1 > 0.5 = kill
   MAV_CMD_PREFLIGHT_STORAGE     param1: 0 read params file, 1 write it, 2 reset defaults
@@ -60,9 +61,11 @@ datagram cannot swallow the next good one.
 from __future__ import annotations
 
 import collections
+import ipaddress
 import logging
 import math
 import select
+import socket
 import threading
 import time
 from collections.abc import Callable, Mapping, Sequence
@@ -128,11 +131,30 @@ def open_link(url: str, sysid: int, compid: int) -> Any:
     ``conn.mav`` pins v2 (signing needs it) without touching global state.
     """
     conn = mavutil.mavlink_connection(url, source_system=sysid, source_component=compid)
+    _bind_udpout_to_loopback(url, conn)
     conn.mav = mav.MAVLink(conn, srcSystem=sysid, srcComponent=compid, use_native=False)
     conn.mav.robust_parsing = True
     conn.WIRE_PROTOCOL_VERSION = "2.0"
     conn.first_byte = False  # no auto-switch of protocol on the first byte
     return conn
+
+
+def _bind_udpout_to_loopback(url: str, conn: Any) -> None:
+    """A ``udpout:`` to a loopback ground station answers from 127.0.0.1 only.
+
+    Left alone, the socket binds to 0.0.0.0 at its first send and takes commands from
+    every interface; a station on another host is an explicit address and keeps the
+    default route.
+    """
+    if not url.startswith("udpout:"):
+        return
+    host = url[len("udpout:"):].rsplit(":", 1)[0]
+    try:
+        loopback = ipaddress.ip_address(socket.gethostbyname(host)).is_loopback
+    except (OSError, ValueError):
+        return
+    if loopback:
+        conn.port.bind(("127.0.0.1", 0))
 
 
 def _to_bytes(text: str) -> bytes:
@@ -149,6 +171,38 @@ class _Upload:
     items: list[MissionItem] = field(default_factory=list)
     deadline: float = 0.0
     retries_left: int = 0
+
+
+# MAVFTP (FILE_TRANSFER_PROTOCOL payload): a 12-byte header, then data
+FTP_HEADER = 12
+FTP_OP_NAK = 129
+FTP_ERR_UNKNOWN_COMMAND = 7
+
+
+class BadParam(ValueError):
+    """A COMMAND_LONG/COMMAND_INT parameter the command cannot take (refused: DENIED)."""
+
+
+def param(p: tuple[float, ...], n: int, what: str, *, default: float | None = None,
+          integer: bool = False, lo: float = -math.inf, hi: float = math.inf) -> Any:
+    """Parameter ``n`` (1-based, as the MAVLink spec numbers them), validated.
+
+    NaN means "unused" (MAVSDK fills unused parameters with NaN): ``default`` then, or
+    refused if the command needs the value. Infinite, out of [lo, hi], or fractional
+    where an integer is meant: refused with a reason the operator sees.
+    """
+    v = float(p[n - 1])
+    if math.isnan(v):
+        if default is None:
+            raise BadParam(f"{what}: param{n} is required, got NaN (unused)")
+        return default
+    if not math.isfinite(v) or not lo <= v <= hi:
+        raise BadParam(f"{what}: param{n} must be in [{lo:g}, {hi:g}], got {v:g}")
+    if integer:
+        if v != round(v):
+            raise BadParam(f"{what}: param{n} must be a whole number, got {v:g}")
+        return int(v)
+    return v
 
 
 class MavlinkEndpoint:
@@ -224,6 +278,7 @@ class MavlinkEndpoint:
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self._t_start = time.monotonic()
+        self._hb_sent: tuple[int, int, int] | None = None  # what the last HEARTBEAT said
         self._state_snapshot = self.lifecycle.state
         self.conn = open_link(url, self.sysid, self.compid)
         self._datagram = isinstance(self.conn, mavutil.mavudp)
@@ -304,6 +359,7 @@ class MavlinkEndpoint:
                 if now >= next_poll:
                     next_poll = now + self.poll_s
                     self._poll_lifecycle()
+                self._heartbeat_on_change(now)
                 self._periodic(now)
                 self._service_upload(now)
                 self._drain_params()
@@ -466,10 +522,22 @@ class MavlinkEndpoint:
                 tm = self.vehicle.telemetry()
             self._send_message(msgid, tm)
 
+    def _heartbeat_on_change(self, now: float) -> None:
+        """A HEARTBEAT at once when the state (armed flag, mode, cut-off cause) changes,
+        so a ground station never shows "armed" up to a period late; the 1 Hz phase
+        restarts from it."""
+        hb = mav.MAVLINK_MSG_ID_HEARTBEAT
+        interval = self._intervals.get(hb, 0.0)
+        if interval <= 0 or self._hb_sent is None or self.lifecycle.mavlink() == self._hb_sent:
+            return
+        self._send_message(hb, None)
+        self._next_send[hb] = now + interval
+
     def _send_message(self, msgid: int, tm: Mapping[str, Any] | None) -> None:
         c = self.conn.mav
         if msgid == mav.MAVLINK_MSG_ID_HEARTBEAT:
             base, custom, status = self.lifecycle.mavlink()
+            self._hb_sent = (base, custom, status)
             self._send(c.heartbeat_send, mav.MAV_TYPE_FLAPPING_WING, mav.MAV_AUTOPILOT_GENERIC,
                        base, custom, status, 3)
             return
@@ -562,14 +630,22 @@ class MavlinkEndpoint:
 
     def _command(self, command: int, p: tuple[float, ...], src: tuple[int, int],
                  confirmation: int) -> None:
-        key = (command, p, src)
+        # NaN never equals itself: key it by name so a retransmission is still recognised
+        key = (command, tuple("nan" if math.isnan(x) else x for x in p), src)
         now = time.monotonic()
         if (confirmation > 0 and self._last_cmd is not None and self._last_cmd[0] == key
                 and now - self._last_cmd[1] < 2.0):
             # a retransmission of a command we already executed: repeat its ACK only
             self._ack(command, self._last_cmd[2], src)
             return
-        result, text = self._execute(command, p)
+        try:
+            result, text = self._execute(command, p)
+        except BadParam as exc:  # a parameter the command cannot take: refused, with why
+            result, text = mav.MAV_RESULT_DENIED, str(exc)
+        except Exception as exc:  # never leave a command unanswered
+            log.exception("command %d failed", command)
+            self._count("internal_errors")
+            result, text = mav.MAV_RESULT_FAILED, f"command {command} failed: {exc}"
         self._last_cmd = (key, now, result, text)
         self._ack(command, result, src)
         if text is not None:
@@ -587,25 +663,25 @@ class MavlinkEndpoint:
             return (ACC if r[0] else refused), r[1]
 
         if command == mav.MAV_CMD_COMPONENT_ARM_DISARM:
-            if p[0] == 1.0:
+            arm = param(p, 1, "arm/disarm", integer=True, lo=0, hi=1)
+            if arm == 1:
                 return res(lc.arm())
-            if p[0] == 0.0:
-                if int(round(p[1])) == FORCE_DISARM_MAGIC:
-                    return res(lc.kill())
-                if lc.state == State.CUTOFF:
-                    return res(lc.reset(), TMP)
-                return res(lc.disarm())
-            return DEN, f"arm/disarm: param1 must be 0 or 1, got {p[0]:g}"
+            if param(p, 2, "arm/disarm (force)", default=0, integer=True) == FORCE_DISARM_MAGIC:
+                return res(lc.kill())
+            if lc.state == State.CUTOFF:
+                return res(lc.reset(), TMP)
+            return res(lc.disarm())
         if command == mav.MAV_CMD_DO_FLIGHTTERMINATION:
-            if p[0] > 0.5:
+            if param(p, 1, "flight termination", lo=0, hi=1) > 0.5:
                 return res(lc.kill())
             return DEN, "flight termination: param1 must be 1"
         if command == mav.MAV_CMD_NAV_TAKEOFF:
-            alt = p[6]
-            if not (math.isfinite(alt) and alt > 0):
+            alt = param(p, 7, "takeoff (altitude, m)")
+            if not alt > 0:
                 return DEN, f"takeoff: param7 (altitude, m) must be > 0, got {alt:g}"
             return res(lc.takeoff(float(alt)))
-        if command == mav.MAV_CMD_NAV_LAND:
+        if command in (mav.MAV_CMD_NAV_LAND, mav.MAV_CMD_DO_LAND_START):
+            # DO_LAND_START is what MAVProxy's `land` sends (ArduPilot: "start landing")
             return res(lc.land())
         if command == mav.MAV_CMD_MISSION_START:
             if self._upload is not None:
@@ -614,9 +690,11 @@ class MavlinkEndpoint:
                 return DEN, "mission start refused: no mission uploaded"
             return res(lc.start_flight(self.mission))
         if command == mav.MAV_CMD_PREFLIGHT_STORAGE:
-            return self._storage(int(round(p[0])))
+            return self._storage(param(p, 1, "storage", integer=True, lo=0, hi=2))
         if command == mav.MAV_CMD_SET_MESSAGE_INTERVAL:
-            msgid, us = int(p[0]), p[1]
+            msgid = param(p, 1, "message interval (message id)", integer=True, lo=0,
+                          hi=0xFFFFFF)
+            us = param(p, 2, "message interval (us)", lo=-1)
             if msgid not in self._intervals:
                 return DEN, f"message {msgid} not streamed"
             if us == 0:
@@ -630,7 +708,8 @@ class MavlinkEndpoint:
             self._next_send[msgid] = 0.0
             return ACC, None
         if command == mav.MAV_CMD_REQUEST_MESSAGE:
-            msgid = int(p[0])
+            msgid = param(p, 1, "request message (message id)", integer=True, lo=0,
+                          hi=0xFFFFFF)
             if msgid not in _TELEMETRY_MSGS:
                 return mav.MAV_RESULT_UNSUPPORTED, None
             self._send_message(msgid, None)
@@ -840,6 +919,27 @@ class MavlinkEndpoint:
         self.mission, self.mission_items = None, []
         self._mission_ack(src, mav.MAV_MISSION_ACCEPTED, getattr(m, "mission_type", 0))
 
+    def _on_file_transfer(self, m: Any, src: tuple[int, int]) -> None:
+        """MAVFTP is not served: NAK every request at once (UnknownCommand), so a ground
+        station that tries it first (MAVProxy fetches parameters by FTP) falls back to
+        the parameter protocol instead of waiting out its retries (12-13 s)."""
+        if m.target_system not in (0, self.sysid) or m.target_component not in (
+                0, self.compid):
+            return
+        req = bytes(m.payload)
+        if len(req) < FTP_HEADER:
+            return  # too short to be a request: nothing to answer
+        seq = int.from_bytes(req[0:2], "little")
+        nak = bytearray(251)
+        nak[0:2] = ((seq + 1) & 0xFFFF).to_bytes(2, "little")
+        nak[2] = req[2]  # session
+        nak[3] = FTP_OP_NAK
+        nak[4] = 1  # size: one error byte
+        nak[5] = req[3]  # the request's opcode
+        nak[FTP_HEADER] = FTP_ERR_UNKNOWN_COMMAND
+        self._count("ftp_refused")
+        self._send(self.conn.mav.file_transfer_protocol_send, 0, src[0], src[1], list(nak))
+
     _HANDLERS: dict[str, Callable[[MavlinkEndpoint, Any, tuple[int, int]], None]] = {
         "COMMAND_LONG": _on_command_long,
         "COMMAND_INT": _on_command_int,
@@ -853,6 +953,7 @@ class MavlinkEndpoint:
         "MISSION_REQUEST_INT": _on_mission_request_int,
         "MISSION_REQUEST": _on_mission_request,
         "MISSION_CLEAR_ALL": _on_mission_clear_all,
+        "FILE_TRANSFER_PROTOCOL": _on_file_transfer,
     }
 
 
