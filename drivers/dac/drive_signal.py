@@ -7,7 +7,9 @@ amplifier gain; the world (``firmware_sim.amplifier``, ``firmware_sim.actuation`
 the CAN board's firmware (``firmware_sim.can_board``) take the same signals back. What
 they share lives here, below both: the channel order, the waveform's constants
 (:class:`DriveParams`, from the ``[drive]``, ``[amplifier]``, ``[dac]`` and ``[robot]``
-config sections), its packed parameter array (``P_*``) and the actuator mode.
+config sections), its packed parameter array (``P_*``, which starts with the waveform's
+``WF_*`` block: ``drivers.dac.waveform``, where the one waveform function lives) and the
+actuator mode.
 """
 
 from __future__ import annotations
@@ -20,44 +22,68 @@ import numpy as np
 
 from drivers.dac import waveform as WF
 from hil.core.config import require, section
+from hil.core.fields import Layout
 
 # ---- actuator mode: DAC codes through the amplifier, or the ideal wrench --------------
-MODE_WRENCH = 0
-MODE_VOLTS = 1
+ACT_WRENCH = 0
+ACT_VOLTS = 1
 
 # ---- channels (DAC order): the waveform's (drivers.dac.waveform) ----------------------
-CH_BIAS = WF.CH_BIAS
-CH_LEFT = WF.CH_LEFT
-CH_RIGHT = WF.CH_RIGHT
-N_CH = WF.N_CH
+CHANNELS = WF.CHANNELS
+CH_BIAS = CHANNELS.BIAS
+CH_LEFT = CHANNELS.LEFT
+CH_RIGHT = CHANNELS.RIGHT
+N_CH = CHANNELS.size
 
 # ---- parameter array: the waveform's block (drivers.dac.waveform, WF_*) first ---------
-P_NPER = WF.WF_NPER  # ticks per wingbeat (integer valued)
-P_VB = WF.WF_VB  # full bias voltage
-P_SLEW_TICK = WF.WF_SLEW_TICK  # volts per tick
-P_GAIN = WF.WF_GAIN  # amplifier V/V
-P_DAC_LO = WF.WF_DAC_LO
-P_DAC_HI = WF.WF_DAC_HI
-P_CODE_MAX = WF.WF_CODE_MAX
-P_DT = WF.WF_LEN
-P_C_T = WF.WF_LEN + 1
-P_C_R = WF.WF_LEN + 2
-P_C_P = WF.WF_LEN + 3
-P_C_Y = WF.WF_LEN + 4
-P_MASS = WF.WF_LEN + 5
-P_T_MAX = WF.WF_LEN + 6
-P_TAU_MAX_X = WF.WF_LEN + 7
-P_TAU_MAX_Y = WF.WF_LEN + 8
-P_TAU_MAX_Z = WF.WF_LEN + 9
-P_GAMMA_FLOOR = WF.WF_LEN + 10
-P_UR_MAX = WF.WF_LEN + 11
-P_UP_MAX = WF.WF_LEN + 12  # volts
-P_UY_MAX = WF.WF_LEN + 13
-P_VAMP_MAX = WF.WF_LEN + 14
-P_BIAS_UP_TICK = WF.WF_LEN + 15  # volts per tick
-P_BIAS_DOWN_TICK = WF.WF_LEN + 16
-P_SMOOTH = WF.WF_LEN + 17  # 0: latch at wingbeat boundaries; else first-order coefficient
-P_LEN = WF.WF_LEN + 18
+DRIVE_PARAMS = Layout("P_", (
+    *WF.WAVEFORM_TABLE,  # nper, vb, slew_tick, gain, dac_lo, dac_hi, code_max
+    ("dt", 1),
+    ("c_t", 1),
+    ("c_r", 1),
+    ("c_p", 1),
+    ("c_y", 1),
+    ("mass", 1),
+    ("t_max", 1),
+    ("tau_max_x", 1),
+    ("tau_max_y", 1),
+    ("tau_max_z", 1),
+    ("gamma_floor", 1),
+    ("ur_max", 1),
+    ("up_max", 1, "volts"),
+    ("uy_max", 1),
+    ("vamp_max", 1),
+    ("bias_up_tick", 1, "volts per tick"),
+    ("bias_down_tick", 1),
+    ("smooth", 1, "0: latch at wingbeat boundaries; else first-order coefficient per tick"),
+))
+P_DT = DRIVE_PARAMS.DT
+P_NPER = DRIVE_PARAMS.NPER
+P_VB = DRIVE_PARAMS.VB
+P_C_T = DRIVE_PARAMS.C_T
+P_C_R = DRIVE_PARAMS.C_R
+P_C_P = DRIVE_PARAMS.C_P
+P_C_Y = DRIVE_PARAMS.C_Y
+P_MASS = DRIVE_PARAMS.MASS
+P_T_MAX = DRIVE_PARAMS.T_MAX
+P_TAU_MAX_X = DRIVE_PARAMS.TAU_MAX_X
+P_TAU_MAX_Y = DRIVE_PARAMS.TAU_MAX_Y
+P_TAU_MAX_Z = DRIVE_PARAMS.TAU_MAX_Z
+P_GAMMA_FLOOR = DRIVE_PARAMS.GAMMA_FLOOR
+P_UR_MAX = DRIVE_PARAMS.UR_MAX
+P_UP_MAX = DRIVE_PARAMS.UP_MAX
+P_UY_MAX = DRIVE_PARAMS.UY_MAX
+P_VAMP_MAX = DRIVE_PARAMS.VAMP_MAX
+P_SLEW_TICK = DRIVE_PARAMS.SLEW_TICK
+P_BIAS_UP_TICK = DRIVE_PARAMS.BIAS_UP_TICK
+P_BIAS_DOWN_TICK = DRIVE_PARAMS.BIAS_DOWN_TICK
+P_SMOOTH = DRIVE_PARAMS.SMOOTH
+P_GAIN = DRIVE_PARAMS.GAIN
+P_DAC_LO = DRIVE_PARAMS.DAC_LO
+P_DAC_HI = DRIVE_PARAMS.DAC_HI
+P_CODE_MAX = DRIVE_PARAMS.CODE_MAX
+P_LEN = DRIVE_PARAMS.size
+
 
 
 def period_ticks(flap_freq_hz: float, dt: float) -> int:

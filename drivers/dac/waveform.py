@@ -40,24 +40,36 @@ from numba import njit, types
 from numba.extending import intrinsic
 
 from drivers.dac import ring
-from drivers.dac.ring import H_ARMED, H_DRIVER_ERROR, HDR, dac_write
+from drivers.dac.ring import H_ARMED, H_PUB_EVERY, H_PUB_SRC, dac_write
+from hil.core.fields import Layout
 
-# ---- channels (DAC order) ----------------------------------------------------------
-CH_BIAS = 0
-CH_LEFT = 1
-CH_RIGHT = 2
-N_CH = 3
+# ---- channels (DAC order) -----------------------------------------------------------
+CHANNELS = Layout("CH_", (("bias", 1), ("left", 1), ("right", 1)))
+CH_BIAS = CHANNELS.BIAS
+CH_LEFT = CHANNELS.LEFT
+CH_RIGHT = CHANNELS.RIGHT
+N_CH = CHANNELS.size
 
-# ---- the waveform's parameter block (the first words of the drive's and the board's
-# parameter arrays) -----------------------------------------------------------------
-WF_NPER = 0  # ticks per wingbeat (integer valued)
-WF_VB = 1  # full bias voltage
-WF_SLEW_TICK = 2  # signal slew limit, volts per sample
-WF_GAIN = 3  # amplifier V/V
-WF_DAC_LO = 4  # DAC range, volts
-WF_DAC_HI = 5
-WF_CODE_MAX = 6  # highest DAC code
-WF_LEN = 7
+# ---- the waveform's parameter block: the first words of the drive's (P_*) and the
+# board's (BP_*) parameter arrays, whose tables start with this one ---------------------
+WAVEFORM_TABLE = (
+    ("nper", 1, "ticks per wingbeat (integer valued)"),
+    ("vb", 1, "full bias voltage"),
+    ("slew_tick", 1, "signal slew limit, volts per sample"),
+    ("gain", 1, "amplifier V/V"),
+    ("dac_lo", 1, "DAC range, volts"),
+    ("dac_hi", 1),
+    ("code_max", 1, "highest DAC code"),
+)
+WAVEFORM_PARAMS = Layout("WF_", WAVEFORM_TABLE)
+WF_NPER = WAVEFORM_PARAMS.NPER
+WF_VB = WAVEFORM_PARAMS.VB
+WF_SLEW_TICK = WAVEFORM_PARAMS.SLEW_TICK
+WF_GAIN = WAVEFORM_PARAMS.GAIN
+WF_DAC_LO = WAVEFORM_PARAMS.DAC_LO
+WF_DAC_HI = WAVEFORM_PARAMS.DAC_HI
+WF_CODE_MAX = WAVEFORM_PARAMS.CODE_MAX
+WF_LEN = WAVEFORM_PARAMS.size
 
 # ---- what a sample's clamps did (bits of the drive's SAT_* flag word) -----------------
 WF_RAIL = 1 << 9  # a signal clipped to [0, bias]
@@ -148,17 +160,19 @@ def synth_sample(wp: np.ndarray, i: int, b: float, vamp: float, ur: float, up: f
 N_PARAMS = 5
 
 # The first words of a waveform state array (hil.runtime.drive's S_* layout starts so).
-WS_ACTIVE = 0  # 4: V_amp, u_roll, u_pitch, u_yaw in effect this tick
-WS_TARGET = 4  # 4: the latest command, before the drive's smoothing
-WS_BIAS = 8  # the bias level, volts
+WAVEFORM_STATE = Layout("WS_", (
+    ("active", 4, "V_amp, u_roll, u_pitch, u_yaw in effect this tick"),
+    ("target", 4, "the latest command, before the drive's smoothing"),
+    ("bias", 1, "the bias level, volts"),
+))
+WS_ACTIVE = WAVEFORM_STATE.ACTIVE
+WS_TARGET = WAVEFORM_STATE.TARGET
+WS_BIAS = WAVEFORM_STATE.BIAS
 
-# Header words of a parameter ring, after the ring's own (drivers.dac.ring: 0..8 and
-# the driver-health word 9).
-H_PUB_EVERY = 10  # publish every this many ticks (0: never -- backends that take samples)
-H_PUB_SRC = 11  # which state words are published: PUB_ACTIVE or PUB_TARGET
+# A parameter ring's header words (drivers.dac.ring: H_PUB_EVERY, H_PUB_SRC) say how
+# often it publishes (0: never -- backends that take samples) and which state words.
 PUB_ACTIVE = WS_ACTIVE  # the parameters in effect
 PUB_TARGET = WS_TARGET  # the command they are smoothed towards
-assert H_DRIVER_ERROR < H_PUB_EVERY < H_PUB_SRC < HDR
 
 
 @intrinsic

@@ -13,7 +13,8 @@ connection string works (``udpin:0.0.0.0:14550``, ``tcpin:...``, a serial device
 parser is always MAVLink 2 (common dialect), whatever the process environment says.
 
 What it sends
-  HEARTBEAT 1 Hz   type MAV_TYPE_FLAPPING_WING, autopilot MAV_AUTOPILOT_GENERIC,
+  HEARTBEAT 1 Hz   and at once on every state change; type MAV_TYPE_FLAPPING_WING,
+                   autopilot MAV_AUTOPILOT_GENERIC,
                    base_mode / custom_mode / system_status from :mod:`hil.daemon.state`
                    (custom_mode = state | cut-off cause << 8)
   SYS_STATUS 1 Hz  load = loop TET/period; errors_comm = garbage + refused packets
@@ -32,7 +33,7 @@ Commands (COMMAND_LONG, also COMMAND_INT), each answered with COMMAND_ACK
                                 explicit reset of the latch (TEMPORARILY_REJECTED while
                                 the cause persists); param2=21196 (force) = kill
   MAV_CMD_NAV_TAKEOFF           param7 = altitude above the floor, m
-  MAV_CMD_NAV_LAND
+  MAV_CMD_NAV_LAND, MAV_CMD_DO_LAND_START (what MAVProxy's ``land`` sends)
   MAV_CMD_MISSION_START         fly the uploaded mission
   MAV_CMD_DO_FLIGHTTERMINATION  param1 > 0.5 = kill
   MAV_CMD_PREFLIGHT_STORAGE     param1: 0 read params file, 1 write it, 2 reset defaults
@@ -60,9 +61,11 @@ datagram cannot swallow the next good one.
 from __future__ import annotations
 
 import collections
+import ipaddress
 import logging
 import math
 import select
+import socket
 import threading
 import time
 from collections.abc import Callable, Mapping, Sequence
@@ -128,11 +131,30 @@ def open_link(url: str, sysid: int, compid: int) -> Any:
     ``conn.mav`` pins v2 (signing needs it) without touching global state.
     """
     conn = mavutil.mavlink_connection(url, source_system=sysid, source_component=compid)
+    _bind_udpout_to_loopback(url, conn)
     conn.mav = mav.MAVLink(conn, srcSystem=sysid, srcComponent=compid, use_native=False)
     conn.mav.robust_parsing = True
     conn.WIRE_PROTOCOL_VERSION = "2.0"
     conn.first_byte = False  # no auto-switch of protocol on the first byte
     return conn
+
+
+def _bind_udpout_to_loopback(url: str, conn: Any) -> None:
+    """A ``udpout:`` to a loopback ground station answers from 127.0.0.1 only.
+
+    Left alone, the socket binds to 0.0.0.0 at its first send and takes commands from
+    every interface; a station on another host is an explicit address and keeps the
+    default route.
+    """
+    if not url.startswith("udpout:"):
+        return
+    host = url[len("udpout:"):].rsplit(":", 1)[0]
+    try:
+        loopback = ipaddress.ip_address(socket.gethostbyname(host)).is_loopback
+    except (OSError, ValueError):
+        return
+    if loopback:
+        conn.port.bind(("127.0.0.1", 0))
 
 
 def _to_bytes(text: str) -> bytes:
@@ -149,6 +171,12 @@ class _Upload:
     items: list[MissionItem] = field(default_factory=list)
     deadline: float = 0.0
     retries_left: int = 0
+
+
+# MAVFTP (FILE_TRANSFER_PROTOCOL payload): a 12-byte header, then data
+FTP_HEADER = 12
+FTP_OP_NAK = 129
+FTP_ERR_UNKNOWN_COMMAND = 7
 
 
 class BadParam(ValueError):
@@ -250,6 +278,7 @@ class MavlinkEndpoint:
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self._t_start = time.monotonic()
+        self._hb_sent: tuple[int, int, int] | None = None  # what the last HEARTBEAT said
         self._state_snapshot = self.lifecycle.state
         self.conn = open_link(url, self.sysid, self.compid)
         self._datagram = isinstance(self.conn, mavutil.mavudp)
@@ -330,6 +359,7 @@ class MavlinkEndpoint:
                 if now >= next_poll:
                     next_poll = now + self.poll_s
                     self._poll_lifecycle()
+                self._heartbeat_on_change(now)
                 self._periodic(now)
                 self._service_upload(now)
                 self._drain_params()
@@ -492,10 +522,22 @@ class MavlinkEndpoint:
                 tm = self.vehicle.telemetry()
             self._send_message(msgid, tm)
 
+    def _heartbeat_on_change(self, now: float) -> None:
+        """A HEARTBEAT at once when the state (armed flag, mode, cut-off cause) changes,
+        so a ground station never shows "armed" up to a period late; the 1 Hz phase
+        restarts from it."""
+        hb = mav.MAVLINK_MSG_ID_HEARTBEAT
+        interval = self._intervals.get(hb, 0.0)
+        if interval <= 0 or self._hb_sent is None or self.lifecycle.mavlink() == self._hb_sent:
+            return
+        self._send_message(hb, None)
+        self._next_send[hb] = now + interval
+
     def _send_message(self, msgid: int, tm: Mapping[str, Any] | None) -> None:
         c = self.conn.mav
         if msgid == mav.MAVLINK_MSG_ID_HEARTBEAT:
             base, custom, status = self.lifecycle.mavlink()
+            self._hb_sent = (base, custom, status)
             self._send(c.heartbeat_send, mav.MAV_TYPE_FLAPPING_WING, mav.MAV_AUTOPILOT_GENERIC,
                        base, custom, status, 3)
             return
@@ -638,7 +680,8 @@ class MavlinkEndpoint:
             if not alt > 0:
                 return DEN, f"takeoff: param7 (altitude, m) must be > 0, got {alt:g}"
             return res(lc.takeoff(float(alt)))
-        if command == mav.MAV_CMD_NAV_LAND:
+        if command in (mav.MAV_CMD_NAV_LAND, mav.MAV_CMD_DO_LAND_START):
+            # DO_LAND_START is what MAVProxy's `land` sends (ArduPilot: "start landing")
             return res(lc.land())
         if command == mav.MAV_CMD_MISSION_START:
             if self._upload is not None:
@@ -876,6 +919,27 @@ class MavlinkEndpoint:
         self.mission, self.mission_items = None, []
         self._mission_ack(src, mav.MAV_MISSION_ACCEPTED, getattr(m, "mission_type", 0))
 
+    def _on_file_transfer(self, m: Any, src: tuple[int, int]) -> None:
+        """MAVFTP is not served: NAK every request at once (UnknownCommand), so a ground
+        station that tries it first (MAVProxy fetches parameters by FTP) falls back to
+        the parameter protocol instead of waiting out its retries (12-13 s)."""
+        if m.target_system not in (0, self.sysid) or m.target_component not in (
+                0, self.compid):
+            return
+        req = bytes(m.payload)
+        if len(req) < FTP_HEADER:
+            return  # too short to be a request: nothing to answer
+        seq = int.from_bytes(req[0:2], "little")
+        nak = bytearray(251)
+        nak[0:2] = ((seq + 1) & 0xFFFF).to_bytes(2, "little")
+        nak[2] = req[2]  # session
+        nak[3] = FTP_OP_NAK
+        nak[4] = 1  # size: one error byte
+        nak[5] = req[3]  # the request's opcode
+        nak[FTP_HEADER] = FTP_ERR_UNKNOWN_COMMAND
+        self._count("ftp_refused")
+        self._send(self.conn.mav.file_transfer_protocol_send, 0, src[0], src[1], list(nak))
+
     _HANDLERS: dict[str, Callable[[MavlinkEndpoint, Any, tuple[int, int]], None]] = {
         "COMMAND_LONG": _on_command_long,
         "COMMAND_INT": _on_command_int,
@@ -889,6 +953,7 @@ class MavlinkEndpoint:
         "MISSION_REQUEST_INT": _on_mission_request_int,
         "MISSION_REQUEST": _on_mission_request,
         "MISSION_CLEAR_ALL": _on_mission_clear_all,
+        "FILE_TRANSFER_PROTOCOL": _on_file_transfer,
     }
 
 

@@ -13,7 +13,7 @@ import numpy as np
 from numba import njit
 
 from drivers.dac import ring as dac_ring
-from drivers.dac.drive_signal import MODE_VOLTS, MODE_WRENCH, DriveParams
+from drivers.dac.drive_signal import ACT_VOLTS, ACT_WRENCH, DriveParams
 from drivers.dac.waveform import N_PARAMS, new_param_ring
 from drivers.mocap import vicon_wire
 from firmware_sim.actuation import (
@@ -24,7 +24,7 @@ from firmware_sim.actuation import (
 from firmware_sim.amplifier import amp_step, amplifier_params_from_config, init_amplifier_state
 from firmware_sim.plant import PX_N, PX_POS, PX_R, RobotUnknowns, plant_init, plant_params
 from firmware_sim.vicon_emulator import emulator_from_config
-from hil.runtime.control.layout import CD_N, CS_LAST_TC, W_N, controller_params, controller_state
+from hil.runtime.control.layout import CD_N, CS_LAST_TC, CW_N, controller_params, controller_state
 from hil.runtime.drive import S_BIAS, drive_tick, init_drive_state
 from hil.runtime.estimator import ES_N, estimator_params, estimator_reset, estimator_state
 from hil.runtime.flight import Flight
@@ -42,7 +42,7 @@ PREROLL_WINGBEATS = 4
 
 
 def actuator_mode(cfg: dict) -> int:
-    return MODE_VOLTS if cfg["sim"]["actuators"] == "volts" else MODE_WRENCH
+    return ACT_VOLTS if cfg["sim"]["actuators"] == "volts" else ACT_WRENCH
 
 
 def _hover_wrench(cfg: dict, estimates: dict | None) -> np.ndarray:
@@ -89,7 +89,7 @@ def build_runtime(cfg: dict, flight: Flight, estimates: dict | None, ring: np.nd
         pos_bound=float(vic["pos_bound_m"]), vcount=vicon_wire.new_counters(), pose=pose,
         rt=rt, fp=estimator_params(cfg, dt), fs=fs, est=np.zeros(ES_N),
         coef=np.ascontiguousarray(flight.coef), knots=np.ascontiguousarray(flight.knots),
-        ref=np.zeros((5, 3)), cp=controller_params(cfg, dt), cs=cs, cwork=np.zeros(W_N),
+        ref=np.zeros((5, 3)), cp=controller_params(cfg, dt), cs=cs, cwork=np.zeros(CW_N),
         wrench=np.zeros(4), diag=np.zeros(CD_N),
         sp=safety_params(cfg, dt, flight_time_limit_s(flight, duration_s)), ss=safety_state(),
         k_start=0,
@@ -97,7 +97,7 @@ def build_runtime(cfg: dict, flight: Flight, estimates: dict | None, ring: np.nd
         codes=np.zeros(3, np.int64), ring=ring,
         pring=new_param_ring(0) if pring is None else pring, praw=np.zeros(N_PARAMS, np.int64),
     )
-    if r["mode"] == MODE_VOLTS and not ground:
+    if r["mode"] == ACT_VOLTS and not ground:
         # simulation-only airborne start: bias already up, the waveform flapping at hover
         r["dstate"][S_BIAS] = drive.bias_V
         runtime_preroll(PREROLL_WINGBEATS * drive.period_ticks, r["dp"], r["dstate"], hover,
@@ -142,7 +142,7 @@ def build_world(cfg: dict, flight: Flight, unknowns: RobotUnknowns, estimates: d
         rec=np.zeros(5),
     )
     w["acts"] = init_actuation_state(w["actp"])
-    if actuator_mode(cfg) == MODE_VOLTS and not ground:
+    if actuator_mode(cfg) == ACT_VOLTS and not ground:
         drive = DriveParams.from_config(cfg)
         dstate = init_drive_state()
         dstate[S_BIAS] = drive.bias_V

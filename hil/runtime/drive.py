@@ -64,12 +64,19 @@ from drivers.dac.drive_signal import (
     P_VB,
 )
 from drivers.dac.waveform import synth_sample
+from hil.core.fields import Layout
 
 # ---- wrench / waveform parameter indices -------------------------------------------
-W_T = 0
-W_TX = 1
-W_TY = 2
-W_TZ = 3
+WRENCH = Layout("W_", (
+    ("t", 1, "collective thrust T_c"),
+    ("tx", 1, "torque about body x"),
+    ("ty", 1, "torque about body y"),
+    ("tz", 1, "torque about body z"),
+))
+W_T = WRENCH.T
+W_TX = WRENCH.TX
+W_TY = WRENCH.TY
+W_TZ = WRENCH.TZ
 
 # ---- saturation flags ------------------------------------------------------------------
 SAT_THRUST_HI = 1 << 0  # T_c above T_max
@@ -88,20 +95,37 @@ SAT_NONFINITE = 1 << 12  # non-finite command replaced by zero
 SAT_DAC = WF.WF_DAC  # (1 << 13) a code clipped to the DAC range
 SAT_ANY = (1 << 14) - 1  # any of them: the controller must not adapt this tick
 
-# ---- state array: the waveform state's words (drivers.dac.waveform) first -------------
-S_VAMP = WF.WS_ACTIVE  # active waveform parameters
-S_UR = WF.WS_ACTIVE + 1
-S_UP = WF.WS_ACTIVE + 2
-S_UY = WF.WS_ACTIVE + 3
-S_TGT_VAMP = WF.WS_TARGET  # targets from the latest command
-S_TGT_UR = WF.WS_TARGET + 1
-S_TGT_UP = WF.WS_TARGET + 2
-S_TGT_UY = WF.WS_TARGET + 3
-S_BIAS = WF.WS_BIAS  # bias level, volts
-S_V_BIAS = 9  # last output volts per channel (amplifier output)
-S_V_LEFT = 10
-S_V_RIGHT = 11
-S_LEN = 12
+# ---- state array ----------------------------------------------------------------------------
+DRIVE_STATE = Layout("S_", (
+    ("vamp", 1, "active waveform parameters"),
+    ("ur", 1),
+    ("up", 1),
+    ("uy", 1),
+    ("tgt_vamp", 1, "targets from the latest command"),
+    ("tgt_ur", 1),
+    ("tgt_up", 1),
+    ("tgt_uy", 1),
+    ("bias", 1, "bias level, volts"),
+    ("v_bias", 1, "last output volts per channel (amplifier output)"),
+    ("v_left", 1),
+    ("v_right", 1),
+))
+S_VAMP = DRIVE_STATE.VAMP
+S_UR = DRIVE_STATE.UR
+S_UP = DRIVE_STATE.UP
+S_UY = DRIVE_STATE.UY
+S_TGT_VAMP = DRIVE_STATE.TGT_VAMP
+S_TGT_UR = DRIVE_STATE.TGT_UR
+S_TGT_UP = DRIVE_STATE.TGT_UP
+S_TGT_UY = DRIVE_STATE.TGT_UY
+S_BIAS = DRIVE_STATE.BIAS
+S_V_BIAS = DRIVE_STATE.V_BIAS
+S_V_LEFT = DRIVE_STATE.V_LEFT
+S_V_RIGHT = DRIVE_STATE.V_RIGHT
+S_LEN = DRIVE_STATE.size
+assert (S_VAMP, S_TGT_VAMP, S_BIAS) == (WF.WS_ACTIVE, WF.WS_TARGET, WF.WS_BIAS), \
+    "the drive state starts with the waveform state's words (drivers.dac.waveform)"
+
 
 def init_drive_state() -> np.ndarray:
     """Drive state at power-up: bias off, all outputs 0 V, no flapping."""

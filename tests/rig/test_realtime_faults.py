@@ -1,0 +1,103 @@
+"""Faults injected into real-time flights: the world, not the runtime, judges the outputs.
+
+Each flight is short (2-3 s) on the real loop and world process. SIGKILL is sent to a
+hil-run subprocess: nothing of ours runs after it, so the verdict comes from the world
+process's own report (its amplifier watchdog must zero the outputs).
+"""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from hil.core.config import load_config
+from hil.runtime.flight import load_flight
+from tests.support.realtime import (
+    assert_outputs_safe,
+    cli_sets,
+    fly_or_skip,
+    process_alive,
+    refused_in_json,
+    rt_config,
+    skip_if_the_machine_stalled,
+)
+
+pytestmark = pytest.mark.rt
+
+
+def _rt(spec: str, duration: float = 2.0):
+    return fly_or_skip(rt_config(), load_flight("hover"), None, duration_s=duration,
+                       injections=[spec]).summary
+
+
+@pytest.mark.parametrize("spec,cause", [("driver-error@1.0", "driver-error"),
+                                        ("teleport@1.0", "geofence"),
+                                        ("stale-pose@1.0", "stale-pose"),
+                                        ("stall@1.0", "overload")])
+def test_realtime_fault_cuts_off_with_outputs_safe_as_the_world_saw(spec, cause):
+    # the shipped overload rule judges the stall (15 ms > the 4 ms hold limit)
+    s = _rt(spec)
+    c = s["cutoff"]
+    assert c is not None, "the injected fault did not cut off"
+    # never unsafe; "not verifiable" (None) only where a stalled world never ran that tick
+    assert_outputs_safe(s)
+    assert c["outputs_safe"] is not False or "fault" not in c, c
+    if "fault" not in c:  # the right cause, but not the injected fault's: a stall before it
+        skip_if_the_machine_stalled(s)
+    skip_if_the_machine_stalled(s, expected_cause=cause)  # cut off by a stall before it
+    assert c["cause"] == cause and c["outputs_safe"] is True, c
+    assert c["outputs_safe"] is True, c
+    assert c["fault"] == spec.split("@")[0] and c["detect_ticks"] is not None
+    assert s["outputs_safe"] is True  # and still safe when the flight ended
+
+
+@pytest.mark.parametrize("spec,counter", [("flood@0.5", "denied_source"),
+                                          ("malformed@0.5", None)])
+def test_realtime_storms_do_not_cut_off_a_healthy_flight(spec, counter):
+    s = _rt(spec)
+    assert_outputs_safe(s)
+    skip_if_the_machine_stalled(s)
+    assert s["cutoff"] is None
+    for ax, bound in zip("xyz", (0.72, 0.70, 0.15), strict=True):
+        assert s["rms_cm"][ax] <= bound
+    d = s["datagrams"]
+    assert d["received"] > 3 * d["recorded"]  # the storm arrived ...
+    if counter:
+        assert d[counter] > 0  # ... and was refused by source before any parsing
+
+
+def test_sigkill_leaves_the_world_to_zero_the_outputs(tmp_path: Path):
+    report = tmp_path / "world.json"
+    js = tmp_path / "refused.json"
+    cmd = [sys.executable, "-m", "hil.cli.run", "--flight", "hover", "--duration", "3",
+           "--estimates", "none", "--inject", "sigkill@1.0", "--world-report", str(report),
+           "--json", str(js), "--quiet", *cli_sets()]
+    rc = subprocess.run(cmd, timeout=180).returncode
+    if rc == 2 and (why := refused_in_json(js)):
+        pytest.skip(f"pre-flight check refused on this machine: {why}")
+    if rc == 1:  # the flight ended, cut off, before the kill came: only a stall may do that
+        skip_if_the_machine_stalled(json.loads(js.read_text()))
+    assert rc == -9
+    deadline = time.monotonic() + 20
+    while time.monotonic() < deadline and not (report.exists() and report.stat().st_size):
+        time.sleep(0.1)
+    w = json.loads(report.read_text())
+    cfg = load_config()
+    wd_ticks = round(cfg["amplifier"]["watchdog_timeout_s"] / cfg["sim"]["dt_s"])
+    assert w["outputs_safe"] is True and w["watchdog_tripped"] is True
+    assert w["final_volts"] == [0.0, 0.0, 0.0]
+    if w["safe_after_ticks"] is not None and w["safe_after_ticks"] < 0:
+        # the outputs were already safe before the kill: the runtime had cut off (a
+        # stall on this machine; the other real-time tests report its cause)
+        pytest.skip(f"the flight was cut off before the kill ({-w['safe_after_ticks']} ticks "
+                    "before the last DAC update the outputs were already safe)")
+    assert wd_ticks <= w["safe_after_ticks"] <= 3 * wd_ticks
+    deadline = time.monotonic() + 20  # the world exits on its own after its grace period
+    while time.monotonic() < deadline and process_alive(w["pid"]):  # this run's world, no other
+        time.sleep(0.1)
+    assert not process_alive(w["pid"]), f"world process {w['pid']} outlived its grace period"
