@@ -129,18 +129,19 @@ def test_a_refused_arm_leaves_no_shared_memory_behind(monkeypatch):
     """The pre-flight refusal is an exception path: every segment this flight made is
     unlinked (an over-tight hold limit, under one period, makes every machine refuse)."""
     import hil.rig.realtime as realtime
+    import hil.rig.rig as rig
     from hil.rig.preflight import PreflightRefused
     from hil.runtime.flight import load_flight
 
     made: list[str] = []
-    real = realtime._shm
+    real = rig._shm
 
     def recording(n_bytes: int):
         seg = real(n_bytes)
         made.append(seg.name)
         return seg
 
-    monkeypatch.setattr(realtime, "_shm", recording)
+    monkeypatch.setattr(rig, "_shm", recording)  # where the Rig makes the world's segments
     cfg = rt_config("executive.overload_max_hold_s=0.00005")
     with pytest.raises(PreflightRefused):
         realtime.fly_realtime(cfg, load_flight("hover"), None, 1.0)

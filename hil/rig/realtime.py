@@ -1,16 +1,19 @@
 """Real-time HIL flights: the runtime paced at 10 kHz against the loopback world process.
 
-``fly_realtime`` does what the rig does:
+``fly_realtime`` flies one flight on a ``hil.rig.rig.Rig``:
 
-1. builds the runtime (same ``hil.rig.assembly`` as lockstep), a shared-memory loopback
-   DAC ring, and a UDP socket on loopback for the Vicon stream;
-2. starts ``python -m hil.rig.world`` (plant + amplifier + Vicon emulator) and
-   waits until it has compiled and is ready;
-3. picks t0 on CLOCK_MONOTONIC, arms, runs the compiled loop ``hil.rig.rt_loop.rt_loop`` on
-   its own thread under the pacing settings (affinity, SCHED_FIFO, mlockall, GC
+1. configure: the runtime (same ``hil.rig.assembly`` as lockstep), a shared-memory
+   loopback DAC ring, a UDP socket on loopback for the Vicon stream, the world's
+   shared memory;
+2. SIGINT/SIGTERM handlers installed, then activate: ``python -m hil.rig.world``
+   (plant + amplifier + Vicon emulator) started and waited for until it has compiled
+   and is ready, the pre-flight check run (a signal meanwhile: ``FlightStopped``);
+3. arms, picks t0 on CLOCK_MONOTONIC, runs the compiled loop ``hil.rig.rt_loop.rt_loop``
+   on its own thread under the pacing settings (affinity, SCHED_FIFO, mlockall, GC
    frozen when configured), while the main thread handles SIGINT/SIGTERM;
-4. on every exit path (end of flight, cut-off, signal, exception) makes the outputs
-   safe, lets the world confirm it, stops the world process and waits for it;
+4. on every exit path (end of flight, cut-off, signal, exception) deactivates: the
+   outputs safe, the world's confirmation, the world process stopped and waited for;
+   the rig's cleanup then frees every segment;
 5. scores the flight from the world's truth and reports the timing histograms.
 
 Every accepted datagram is recorded with its tick, so ``hil-replay`` can re-run the
@@ -23,14 +26,10 @@ import contextlib
 import json
 import os
 import signal
-import subprocess
-import sys
-import tempfile
 import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
-from multiprocessing import shared_memory
 from pathlib import Path
 from typing import Any
 
@@ -49,12 +48,12 @@ from hil.core.faultspec import (
     parse_injections,
 )
 from hil.core.net import allowlist_array, udp_socket
-from hil.core.overload import overload_from_config, overload_new, overload_summary
+from hil.core.overload import overload_new, overload_summary
 from hil.core.sched import read_rt_throttling, throttle_warning
 from hil.rig.assembly import build_runtime
 from hil.rig.fault_expectations import attribute
 from hil.rig.placement import plan as placement_plan
-from hil.rig.preflight import PacingPlan, plan_pacing, rt_setup, world_pacing
+from hil.rig.rig import WORLDS, Rig, RigError, RigState
 from hil.rig.rt_loop import (
     CTL_CUT_K,
     CTL_CUT_NS,
@@ -72,17 +71,12 @@ from hil.rig.rt_loop import (
 )
 from hil.rig.world import (
     SEND_TAB,
-    TR_N,
     TR_POS,
     TR_U,
     TR_VAMP,
     WC_EMPTY,
     WC_MAX_LATE,
-    WC_N,
-    WC_READY,
     WC_SENT,
-    WC_STOP,
-    WC_T0,
     WC_TICKS,
 )
 from hil.runtime import flightlog
@@ -90,12 +84,10 @@ from hil.runtime.control.layout import estimates_dict
 from hil.runtime.flight import Flight
 from hil.runtime.safety import KILL_SIGINT, KILL_SIGTERM, SI_KILL, cutoff_dict, safety_inputs
 
-START_DELAY_NS = 20_000_000  # t0 this far after the loop thread is ready
 AFTER_CUT_S = 0.06  # keep ticking after a cut-off while the bias ramps down (50 ms)
 
 
-class RealtimeError(RuntimeError):
-    """The rig could not be brought up (world did not start, port busy, ...)."""
+RealtimeError = RigError  # the rig could not be brought up (world did not start, ...)
 
 
 class FlightStopped(RuntimeError):
@@ -114,10 +106,6 @@ class RealtimeResult:
     summary: dict[str, Any]
     recording: dict[str, np.ndarray]
     truth: np.ndarray  # the world's record per tick (hil.rig.world TR_* columns)
-
-
-def _shm(n_bytes: int) -> shared_memory.SharedMemory:
-    return shared_memory.SharedMemory(create=True, size=max(8, n_bytes))
 
 
 def _loop_args(r: dict, sock, allow, ctl, log, rec, h, ov, n_ticks, period, t0, strategy,
@@ -224,13 +212,6 @@ def _recording(n_ticks: int, rate_per_tick: float, max_len: int = 2048) -> dict:
             "bytes": np.zeros((n, max_len), np.uint8), "events": np.zeros((64, EV_N), np.int64)}
 
 
-def _release(*segments: shared_memory.SharedMemory) -> None:
-    for seg in segments:
-        seg.close()
-        with contextlib.suppress(FileNotFoundError):
-            seg.unlink()
-
-
 def fly_realtime(cfg: dict, flight: Flight, estimates: dict | None = None,
                  duration_s: float | None = None, world: str = "loopback",
                  progress=None, stop_event: threading.Event | None = None,
@@ -247,7 +228,7 @@ def fly_realtime(cfg: dict, flight: Flight, estimates: dict | None = None,
     and network faults, the runtime loop the stall and the driver error, and a timer
     sends this process the real SIGTERM/SIGINT/SIGKILL at its onset.
     """
-    if world not in ("loopback", "none"):
+    if world not in WORLDS:
         raise RealtimeError(f"unknown world {world!r}; use loopback or none")
     if cfg["sim"]["actuators"] != "volts":
         raise RealtimeError("real time runs the voltage path (sim.actuators = \"volts\")")
@@ -257,237 +238,113 @@ def fly_realtime(cfg: dict, flight: Flight, estimates: dict | None = None,
     sim_s = flight.duration_s if duration_s is None else float(duration_s)
     n_ticks = int(round(sim_s / dt))
     after_cut = int(round(AFTER_CUT_S / dt))
-    e = cfg["executive"]
-    where = placement_plan(e)
-    plan: PacingPlan | None = None
+    placement_plan(cfg["executive"])  # a bad executive.cpus fails before the warm-up
     sched = parse_injections(list(injections), dt, FaultDefaults.from_config(cfg))
     jit_s = warm_up(cfg, flight)
 
-    caps = DacCapabilities.from_section(cfg["dac"])
-    board = None  # the simulated CAN amplifier board (dac.backend "can", loopback world)
-    if cfg["dac"]["backend"] == "can":
-        # threaded drain; with the loopback world the board runs in this process on its
-        # own thread and its outputs go to the world process through a loopback endpoint
-        from drivers.dac.can import CanDac
-        from drivers.dac.loopback import LoopbackEndpoint
-        from hil.rig.can_rig import board_airborne, open_can
+    with Rig(cfg, world, progress=say, world_report=world_report_path) as rig:
+        # the truth record's size is checked there, before anything of this size exists
+        rig.configure(flight, estimates, duration_s=sim_s, sched=sched,
+                      truth_rows=n_ticks + after_cut + 600)
+        r, ov = rig.r, rig.ov
+        vic = cfg["vicon"]
+        ctl = np.zeros(CTL_N, np.int64)
+        ctl[CTL_CUT_K] = -1
+        log = np.zeros((n_ticks + after_cut + 8, flightlog.LOG_N))
+        rec = _recording(n_ticks + after_cut, 2.0 * vic["rate_hz"] * dt)
+        hists = {k: histogram.hist_new() for k in ("wake", "tet", "age")}
+        timers: list[threading.Timer] = []
+        loop_result: dict[str, Any] = {}
+        old_handlers = {}
 
-        if world == "loopback":
-            world_ep = LoopbackEndpoint.create(n_channels=caps.channels,
-                                               n_slots=int(cfg["dac"]["ring_slots"]),
-                                               safe_codes=list(caps.safe_codes))
-            drv, board = open_can(cfg, threaded=True, out=world_ep)
-        else:
-            world_ep = None
-            drv = CanDac.from_config(cfg, threaded=True)
-    else:
-        backend = cfg["dac"]["backend"] if world == "none" else "loopback"
-        kwargs = {"shared": True} if backend == "loopback" else {}
-        drv = dac_registry.create(backend, capabilities=caps,
-                                  n_slots=int(cfg["dac"]["ring_slots"]), **kwargs)
-        world_ep = getattr(drv, "endpoint", None)
-    drv.configure()
-    r = build_runtime(cfg, flight, estimates, drv.out_buf, getattr(drv, "param_buf", None),
-                      duration_s=sim_s)
-    r["si"] = safety_inputs()
-    r["drive"].check_dac(drv.capabilities)
-    vic = cfg["vicon"]
-    sock = udp_socket(vic["bind"], int(vic["port"]))
-    port = sock.getsockname()[1]
-    allow = allowlist_array(vic["allowlist"])
-    ctl = np.zeros(CTL_N, np.int64)
-    ctl[CTL_CUT_K] = -1
-    log = np.zeros((n_ticks + after_cut + 8, flightlog.LOG_N))
-    rec = _recording(n_ticks + after_cut, 2.0 * vic["rate_hz"] * dt)
-    hists = {k: histogram.hist_new() for k in ("wake", "tet", "age")}
-    ov = overload_from_config(cfg)
-    wc_shm = _shm(WC_N * 8)
-    wc = np.ndarray((WC_N,), np.int64, wc_shm.buf)
-    wc[:] = 0
-    tr_shm = _shm((n_ticks + after_cut + 600) * TR_N * 8)
-    truth = np.ndarray((n_ticks + after_cut + 600, TR_N), np.float64, tr_shm.buf)
-    truth[:] = np.nan
-    st_shm = _shm(SEND_TAB * 8)
-    sendtab = np.ndarray((SEND_TAB,), np.int64, st_shm.buf)
-    sendtab[:] = 0
-    if world_report_path:
-        report_path = str(world_report_path)
-    else:
-        report_fd, report_path = tempfile.mkstemp(prefix="hil-world-report-", suffix=".json")
-        os.close(report_fd)
-    completed = False  # False in the finally: an exception is leaving, free the segments
-    timers: list[threading.Timer] = []
-    t0_used = [0]
-    proc = None
-    spec_file = None
-    loop_result: dict[str, Any] = {}
-    old_handlers = {}
-    setup_report: dict[str, Any] = {}
+        def on_signal(signum, frame):  # main thread: a kill the next tick latches (and logs)
+            if r["si"][SI_KILL] == 0:
+                r["si"][SI_KILL] = KILL_SIGINT if signum == signal.SIGINT else KILL_SIGTERM
+            loop_result.setdefault("signal", signal.Signals(signum).name)
 
-    def on_signal(signum, frame):  # main thread: a kill the next tick latches (and logs)
-        if r["si"][SI_KILL] == 0:
-            r["si"][SI_KILL] = KILL_SIGINT if signum == signal.SIGINT else KILL_SIGTERM
-        loop_result.setdefault("signal", signal.Signals(signum).name)
+        def stopped_before_arming() -> None:
+            if "signal" in loop_result:
+                raise FlightStopped(loop_result["signal"], rig.world_pid)
 
-    try:
-        # before the world starts: a signal while it starts or while the pre-flight check
-        # runs is a kill the first tick latches (outputs never driven, summary and log
-        # written), not the default action that would skip every clean-up below
-        for sig in (signal.SIGINT, signal.SIGTERM):
-            with contextlib.suppress(ValueError):  # not the main thread: caller handles it
-                old_handlers[sig] = signal.signal(sig, on_signal)
-        if pending_signal is not None and (early := pending_signal()):
-            on_signal(signal.Signals[early], None)
-        if world == "loopback":
-            spec = {"config": cfg, "flight": str(flight.source), "estimates": estimates,
-                    "unknowns": unknowns_from_config(cfg).as_dict(), "ring": world_ep.name,
-                    "wc": wc_shm.name, "truth": tr_shm.name, "n_ticks": truth.shape[0],
-                    "dest_host": "127.0.0.1", "dest_port": port, **world_pacing(cfg, where),
-                    "sched": sched.tolist(), "sendtab": st_shm.name,
-                    "world_report": report_path}
-            fd, spec_file = tempfile.mkstemp(prefix="hil-world-", suffix=".json")
-            with os.fdopen(fd, "w") as fh:
-                json.dump(spec, fh)
-            say("starting the loopback world process ...")
-            proc = subprocess.Popen([sys.executable, "-m", "hil.rig.world", spec_file])
-            deadline = time.monotonic() + 180.0
-            while wc[WC_READY] == 0:
-                if "signal" in loop_result:
-                    raise FlightStopped(loop_result["signal"], proc.pid)
-                if proc.poll() is not None:
-                    raise RealtimeError(
-                        f"the world process exited early (code {proc.returncode})")
-                if time.monotonic() > deadline:
-                    raise RealtimeError("the world process did not become ready in 180 s")
-                time.sleep(0.005)
-        plan = plan_pacing(cfg, where, progress=say)  # may refuse: the finally cleans up
-        if "signal" in loop_result:
-            raise FlightStopped(loop_result["signal"], proc.pid if proc else None)
-        if plan.check is not None:
-            say(plan.check.verdict)
-        strategy, margin = plan.strategy_code, plan.margin_ns
-        setup = rt_setup(cfg, plan)
-        drv.arm()
-        if board is not None:  # takes the ARM; the prerolled hover setpoint already reached
-            board_airborne(board, r["dstate"], drv.param_buf)
-        say(f"flying {flight.name} for {sim_s:.1f} s in real time ...")
+        def stop_loop() -> None:  # after the outputs are safe (Rig.deactivate)
+            for tm in timers:
+                tm.cancel()
+            ctl[CTL_STOP] = 1
+            for sig, h in old_handlers.items():
+                signal.signal(sig, h)
 
-        def run() -> None:
-            nonlocal setup_report
-            setup_report = setup.apply()  # affinity, FIFO, mlockall: may take 100 ms
-            # t0 after the set-up, with time for the world (polling every 1 ms) to see it
-            t0 = time.monotonic_ns() + START_DELAY_NS
-            t0_used[0] = t0
-            wc[WC_T0] = t0
-            try:
+        try:
+            # before the world starts: a signal while it starts or while the pre-flight
+            # check runs is a kill the first tick latches (outputs never driven), not the
+            # default action that would skip every clean-up
+            for sig in (signal.SIGINT, signal.SIGTERM):
+                with contextlib.suppress(ValueError):  # not the main thread: caller handles it
+                    old_handlers[sig] = signal.signal(sig, on_signal)
+            if pending_signal is not None and (early := pending_signal()):
+                on_signal(signal.Signals[early], None)
+            rig.activate(interrupt=stopped_before_arming)  # PreflightRefused: the rig cleans up
+            plan = rig.plan
+            strategy, margin = plan.strategy_code, plan.margin_ns
+            sock, allow = rig.sock, rig.allow
+            rig.arm()
+            say(f"flying {flight.name} for {sim_s:.1f} s in real time ...")
+
+            def body(t0: int) -> None:
                 loop_result["rows"] = rt_loop(*_loop_args(
                     r, sock, allow, ctl, log, rec, hists, ov, n_ticks, period, t0, strategy,
                     margin, after_cut, sched))
-            except BaseException as exc:  # pragma: no cover - reported below
-                loop_result["error"] = exc
-            finally:
-                setup.restore()
 
-        th = threading.Thread(target=run, name="hil-rt-loop", daemon=True)
-        wall0 = time.perf_counter()
-        th.start()
-        while wc[WC_T0] == 0 and th.is_alive():
-            time.sleep(0.0005)
-        if board is not None and wc[WC_T0] != 0:  # the board's sample clock starts at t0
-            # the bus side polls every 0.5 ms; the synthesis has its own paced thread
-            board.start(period_s=5e-4, t0_ns=int(wc[WC_T0]),
-                        fifo_priority=max(0, int(e["fifo_priority"]) - 2),
-                        cpus=plan.placement.world)
-        for onset, signum in _signal_faults(sched):
-            delay = (int(wc[WC_T0]) + onset * period - time.monotonic_ns()) / 1e9
-            tm = threading.Timer(max(0.0, delay), os.kill, (os.getpid(), signum))
-            tm.daemon = True
-            tm.start()
-            timers.append(tm)
-        while th.is_alive():
-            th.join(0.05)
-            if stop_event is not None and stop_event.is_set():
-                ctl[CTL_STOP] = 1
-            if proc is not None and proc.poll() is not None and "world_died" not in loop_result:
-                loop_result["world_died"] = proc.returncode
-        wall = time.perf_counter() - wall0
-        completed = True
-    finally:
-        # every exit path: outputs safe first, then prove it from the world's side
-        drv.safe()
-        for tm in timers:
-            tm.cancel()
-        ctl[CTL_STOP] = 1
-        for sig, h in old_handlers.items():
-            signal.signal(sig, h)
-        safe_check = None
-        if proc is not None and proc.poll() is None:
-            k_safe = int(wc[WC_TICKS])
-            time.sleep(0.03)  # let the world see the disarmed ring for a few hundred ticks
-            k_end = int(wc[WC_TICKS])
-            wc[WC_STOP] = 1
-            try:
-                proc.wait(timeout=10)
-            except subprocess.TimeoutExpired:
-                proc.kill()
-                proc.wait(timeout=10)
-            if k_end > k_safe:
-                last = truth[max(k_safe, k_end - 50):k_end]
-                thr = float(cfg["safety"]["outputs_safe_V"])
-                safe_check = bool(np.all(np.abs(last[:, TR_VAMP:TR_VAMP + 3]) < thr)
-                                  and np.all(np.abs(last[:, TR_U]) < 1e-9))
-        sock.close()
-        if spec_file:
-            with contextlib.suppress(OSError):
-                os.unlink(spec_file)
-        can_counters = None
-        if board is not None:
-            can_counters = {"driver": drv.counters(), "board": board.counters()}
-        drv.close()
-        if board is not None:  # after the driver: its DISARM reached the board first
-            board.close()
-            world_ep.close()  # owner: unlinks the segment (the world process has exited)
-        if not completed:  # nothing reads them now: no /dev/shm left behind by a refusal
-            truth = wc = sendtab = None
-            _release(tr_shm, wc_shm, st_shm)
-            if not world_report_path:
-                with contextlib.suppress(OSError):
-                    os.unlink(report_path)
+            wall0 = time.perf_counter()
+            th = rig.start_loop(body, "hil-rt-loop")
+            t0 = rig.wait_started()
+            for onset, signum in _signal_faults(sched):
+                delay = (t0 + onset * period - time.monotonic_ns()) / 1e9
+                tm = threading.Timer(max(0.0, delay), os.kill, (os.getpid(), signum))
+                tm.daemon = True
+                tm.start()
+                timers.append(tm)
+            while th.is_alive():
+                th.join(0.05)
+                if stop_event is not None and stop_event.is_set():
+                    ctl[CTL_STOP] = 1
+                if (code := rig.world_exited()) is not None and "world_died" not in loop_result:
+                    loop_result["world_died"] = code
+            wall = time.perf_counter() - wall0
+        finally:
+            # every exit path: outputs safe first, then prove it from the world's side
+            if rig.state is RigState.ACTIVE:
+                rig.deactivate(stop_loop)
+            else:
+                stop_loop()
 
-    if "error" in loop_result:
-        raise loop_result["error"]
-    n_rows = int(loop_result.get("rows", ctl[CTL_TICKS]))
-    rows = log[:n_rows]
-    truth_np = np.array(truth[: max(int(wc[WC_TICKS]), 0)])
-    world_counts = {"ticks": int(wc[WC_TICKS]), "empty_reads": int(wc[WC_EMPTY]),
-                    "sent": int(wc[WC_SENT]), "max_late_ms": int(wc[WC_MAX_LATE]) / 1e6,
-                    "pid": proc.pid if proc is not None else None}
-    send_np = np.array(sendtab)
-    truth = wc = sendtab = None  # drop the views into the segments before closing them
-    try:
-        world_report = json.loads(Path(report_path).read_text() or "null")
-    except (OSError, json.JSONDecodeError):
-        world_report = None
-    if not world_report_path:
-        with contextlib.suppress(OSError):
-            os.unlink(report_path)
-    _release(tr_shm, wc_shm, st_shm)
-    summary = _summary(cfg, flight, r, rows, truth_np, ctl, hists, ov, setup_report, jit_s,
-                       wall, sim_s, safe_check, world_counts, loop_result, estimates, plan)
+        if rig.loop_error is not None:
+            raise rig.loop_error
+        n_rows = int(loop_result.get("rows", ctl[CTL_TICKS]))
+        rows = log[:n_rows]
+        wc = rig.wc
+        truth_np = np.array(rig.truth[: max(int(wc[WC_TICKS]), 0)])
+        world_counts = {"ticks": int(wc[WC_TICKS]), "empty_reads": int(wc[WC_EMPTY]),
+                        "sent": int(wc[WC_SENT]), "max_late_ms": int(wc[WC_MAX_LATE]) / 1e6,
+                        "pid": rig.world_pid}
+        send_np = np.array(rig.sendtab)
+        wc = None  # no view into a segment outlives the rig's cleanup
+    summary = _summary(cfg, flight, r, rows, truth_np, ctl, hists, ov, rig.setup_report,
+                       jit_s, wall, sim_s, rig.outputs_safe, world_counts, loop_result,
+                       estimates, plan)
     summary["dac"] = cfg["dac"]["backend"]
-    if can_counters is not None:
-        summary["can"] = can_counters
+    if rig.can_counters is not None:
+        summary["can"] = rig.can_counters
     n_rec, n_ev = int(ctl[CTL_N_REC]), int(ctl[CTL_N_EV])
     summary["pose_to_drive_us"] = pose_to_drive(rec["frame"][:n_rec], rec["dac_ns"][:n_rec],
                                                 send_np)
     summary["faults"] = [{"fault": f, "onset_tick": k, "t_s": k * dt}
                          for f, k in injected(sched)]
-    summary["world_report"] = world_report
+    summary["world_report"] = rig.world_report
     if summary["cutoff"] is not None:
         summary["cutoff"].update(attribute(sched, summary["cutoff"]["cause"],
                                            summary["cutoff"]["tick"]) or {})
         # the world's tick at the latch's wall-clock time (a stalled tick k ends late)
-        cut_world = int((ctl[CTL_CUT_NS] - t0_used[0]) // period) if ctl[CTL_CUT_NS] else \
+        cut_world = int((ctl[CTL_CUT_NS] - rig.t0_ns) // period) if ctl[CTL_CUT_NS] else \
             summary["cutoff"]["tick"]
         summary["cutoff"]["world_tick"] = cut_world
         summary["cutoff"].update(_safe_after_cut(cfg, truth_np, max(0, cut_world)))
