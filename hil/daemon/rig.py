@@ -25,31 +25,20 @@ from __future__ import annotations
 
 import contextlib
 import copy
-import json
 import math
-import os
-import subprocess
-import sys
-import tempfile
 import threading
 import time
 from collections.abc import Sequence
-from multiprocessing import shared_memory
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from drivers.dac import registry as dac_registry
-from drivers.dac.base import DacCapabilities, LifecycleState
-from firmware_sim.plant import unknowns_from_config
+from drivers.dac.base import LifecycleState
 from hil.core import histogram
-from hil.core.net import allowlist_array, udp_socket
-from hil.core.overload import overload_from_config
 from hil.core.pacing import SLEEP
 from hil.core.recorder import Recorder, flight_log_path
 from hil.daemon import params as P
-from hil.rig.assembly import build_runtime
 from hil.rig.daemon_loop import (
     D_ACKS,
     D_MODE,
@@ -76,18 +65,18 @@ from hil.rig.daemon_loop import (
     daemon_loop,
     read_snapshot,
 )
-from hil.rig.placement import plan as placement_plan
-from hil.rig.preflight import plan_pacing, rt_setup, world_pacing
-from hil.rig.world import SEND_TAB, TR_N, WC_MAX_LATE, WC_N, WC_READY, WC_STOP, WC_T0
+from hil.rig.rig import START_DELAY_NS, WORLDS, Rig, RigError
+from hil.rig.world import WC_MAX_LATE
 from hil.runtime import flightlog
 from hil.runtime.control.layout import controller_params
 from hil.runtime.flight import Flight, flight_from_dict
-from hil.runtime.safety import CAUSE_NAMES, KILL_OPERATOR, SI_KILL, safety_inputs, safety_params
+from hil.runtime.safety import CAUSE_NAMES, KILL_OPERATOR, SI_KILL, safety_params
 
 MAX_SEG = 16
 SNAP_EVERY = 500  # 20 Hz telemetry
 TOUCHDOWN_Z = 0.004
 TAKEOFF_MIN_S = 1.0
+TRUTH_ROWS = 100_000  # the world's truth record: a ring of the newest 10 s
 BIAS_SETTLE_S = 0.6  # hover on the pad while the bias ramps up before climbing
 
 
@@ -103,17 +92,13 @@ def _quat_euler(rot: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return q, np.array([roll, pitch, yaw])
 
 
-class RigError(RuntimeError):
-    """The rig could not start."""
-
-
 class RigVehicle:
     """The executive as a Vehicle; ``start()`` it, ``close()`` it (every exit path)."""
 
     def __init__(self, cfg: dict, world: str = "loopback", log_dir: str | Path = "flights",
                  pad: Sequence[float] = (0.0, 0.0, 0.0), max_hours: float = 4.0,
                  world_report: str | Path | None = None, progress=None) -> None:
-        if world not in ("loopback", "none"):
+        if world not in WORLDS:
             raise RigError(f"unknown world {world!r}")
         self.progress = progress or (lambda m: None)
         self.cfg = copy.deepcopy(cfg)
@@ -132,34 +117,35 @@ class RigVehicle:
         self._flight_name: str | None = None
         self._flight_k0 = 0
         self._rec: Recorder | None = None
-        self._proc: subprocess.Popen | None = None
         self._thread: threading.Thread | None = None
         self._watch: threading.Thread | None = None
         self._closed = False
-        self._setup = None
         self.errors: list[str] = []
         self.world_report = str(world_report) if world_report else None
 
     # ------------------------------------------------------------------ bring-up
     def _pad_flight(self) -> Flight:
-        return flight_from_dict({"waypoints_m": [self.pad.tolist()], "segment_times_s": [],
-                                 "hover_before_s": 0.0, "hover_after_s": 1.0}, "pad")
+        return flight_from_dict(self._pad_dict(), "pad")
 
     def start(self, ready_timeout_s: float = 180.0) -> RigVehicle:
-        """Warm up, start the world and the loop; returns when the loop is running."""
+        """Warm up, start the world and the loop; returns when the loop is running.
+
+        The rig's lifecycle (``hil.rig.rig.Rig``): configure (driver, arrays, socket,
+        the world's shared memory), this loop compiled, activate (the world started
+        and ready, the pre-flight check), the loop thread started.
+        """
         cfg = self.cfg
-        caps = DacCapabilities.from_section(cfg["dac"])
-        backend = "loopback" if self.world == "loopback" else cfg["dac"]["backend"]
-        kw = {"shared": True} if backend == "loopback" else {}
-        self.drv = dac_registry.create(backend, capabilities=caps,
-                                       n_slots=int(cfg["dac"]["ring_slots"]), **kw)
-        self.drv.configure()
-        pad = self._pad_flight()
-        r = build_runtime(cfg, pad, None, self.drv.out_buf)
+        # the daemon's loop has no setpoint ring: loopback DAC even under dac.backend "can"
+        self.rig = Rig(cfg, self.world, progress=self.progress, can_board=False,
+                       world_report=self.world_report)
+        self.rig.configure(self._pad_flight(), None, truth_rows=TRUTH_ROWS,
+                           world_ticks=self.max_ticks, world_flight={
+                               "flight_dict": self._pad_dict(), "flight_name": "pad"})
+        self.drv = self.rig.driver
+        r = self.r = self.rig.r
         # each flight may last safety.max_flight_s from its own start (D_K_START)
         r["sp"][:] = safety_params(cfg, self.dt, float(cfg["safety"]["max_flight_s"]))
-        self.r = r
-        self.si = safety_inputs()
+        self.si = r["si"]
         self.dctl = np.zeros(D_N, np.int64)
         self.snap = np.zeros(SN_N)
         self.coef = np.zeros((MAX_SEG, 3, 10))
@@ -172,93 +158,48 @@ class RigVehicle:
         self.rec_ctr = np.zeros(3, np.int64)
         self.h_wake = histogram.hist_new()
         self.h_tet = histogram.hist_new()
-        self.ov = overload_from_config(cfg)
-        vic = cfg["vicon"]
-        self.sock = udp_socket(vic["bind"], int(vic["port"]))
-        self.allow = allowlist_array(vic["allowlist"])
+        self.ov = self.rig.ov
+        self.sock, self.allow = self.rig.sock, self.rig.allow
         self.period = int(round(self.dt * 1e9))
-        self._shm: list[shared_memory.SharedMemory] = []
-        self.wc = None
-        self.where = placement_plan(cfg["executive"])
-        if self.world == "loopback":
-            self._start_world(pad)
-        self._run_loop(compile_only=True)
+        self.wc = self.rig.wc if self.world == "loopback" else None
+        stop = np.zeros(D_N, np.int64)
+        stop[D_STOP] = 1
+        self._loop(stop, time.monotonic_ns() + START_DELAY_NS)  # compile (or load the cache)
         # measured with the world up and idle; refusing raises PreflightRefused (exit 2)
-        self.plan = plan_pacing(cfg, self.where, progress=self.progress)
-        if self.plan.check is not None:
-            self.progress(self.plan.check.verdict)
-        self._setup = rt_setup(cfg, self.plan)
-        self._thread = threading.Thread(target=self._run_loop, name="hil-daemon-loop",
-                                        daemon=True)
-        self._thread.start()
+        self.rig.activate()
+        self.plan = self.rig.plan
+        self.rig.start_loop(lambda t0: self._loop(self.dctl, t0), "hil-daemon-loop",
+                            on_error=lambda exc: self.errors.append(
+                                f"loop: {type(exc).__name__}: {exc}"))
+        self._thread = self.rig.thread
         deadline = time.monotonic() + ready_timeout_s
         while self.snap[SN_K] < 1 and time.monotonic() < deadline:
-            if self._proc is not None and self._proc.poll() is not None:
-                raise RigError(f"the world process exited (code {self._proc.returncode})")
+            if (code := self.rig.world_exited()) is not None:
+                raise RigError(f"the world process exited (code {code})")
             time.sleep(0.01)
         self._watch = threading.Thread(target=self._watchdog, name="hil-daemon-watch",
                                        daemon=True)
         self._watch.start()
         return self
 
-    def _start_world(self, pad: Flight) -> None:
-        wc_shm = shared_memory.SharedMemory(create=True, size=WC_N * 8)
-        tr_shm = shared_memory.SharedMemory(create=True, size=100_000 * TR_N * 8)
-        st_shm = shared_memory.SharedMemory(create=True, size=SEND_TAB * 8)
-        self._shm = [wc_shm, tr_shm, st_shm]
-        self.wc = np.ndarray((WC_N,), np.int64, wc_shm.buf)
-        self.wc[:] = 0
-        spec = {"config": self.cfg, "flight_dict": {
-                    "waypoints_m": [self.pad.tolist()], "segment_times_s": [],
-                    "hover_before_s": 0.0, "hover_after_s": 1.0}, "flight_name": "pad",
-                "estimates": None, "unknowns": unknowns_from_config(self.cfg).as_dict(),
-                "ring": self.drv.endpoint.name, "wc": wc_shm.name, "truth": tr_shm.name,
-                "n_ticks": 100_000, "world_ticks": self.max_ticks,
-                "dest_host": "127.0.0.1", "dest_port": self.sock.getsockname()[1],
-                **world_pacing(self.cfg, self.where), "sched": None,
-                "sendtab": st_shm.name, "world_report": self.world_report}
-        fd, self._spec_file = tempfile.mkstemp(prefix="hil-world-", suffix=".json")
-        with os.fdopen(fd, "w") as fh:
-            json.dump(spec, fh)
-        self._proc = subprocess.Popen([sys.executable, "-m", "hil.rig.world",
-                                       self._spec_file])
-        deadline = time.monotonic() + 180
-        while self.wc[WC_READY] == 0:
-            if self._proc.poll() is not None:
-                raise RigError(f"the world process exited early ({self._proc.returncode})")
-            if time.monotonic() > deadline:
-                raise RigError("the world process did not become ready")
-            time.sleep(0.005)
+    def _pad_dict(self) -> dict[str, Any]:
+        return {"waypoints_m": [self.pad.tolist()], "segment_times_s": [],
+                "hover_before_s": 0.0, "hover_after_s": 1.0}
 
-    def _run_loop(self, compile_only: bool = False) -> None:
+    def _loop(self, dctl: np.ndarray, t0: int) -> None:
         r = self.r
-        if compile_only:
-            dctl = np.zeros(D_N, np.int64)
-            dctl[D_STOP] = 1
-        else:
-            dctl = self.dctl
-            self._setup.apply()
-        t0 = time.monotonic_ns() + 20_000_000
-        if not compile_only and self.wc is not None:
-            self.wc[WC_T0] = t0
-        try:
-            plan = getattr(self, "plan", None)
-            daemon_loop(self.period, t0, plan.strategy_code if plan else SLEEP,
-                        plan.margin_ns if plan else 0, self.dt, self.sock.fileno(), r["dgram"],
-                        np.zeros(16, np.uint8), np.zeros(1, np.uint32), self.allow, dctl,
-                        self.snap, SNAP_EVERY, r["want"], r["vstate"], r["pos_bound"],
-                        r["vcount"], r["pose"], r["rt"], r["fp"], r["fs"], r["est"], self.coef,
-                        self.knots, self.pend_coef, self.pend_knots, r["ref"], r["cp"],
-                        self.pend_cp, r["cs"], r["cwork"], r["wrench"], r["diag"], r["sp"],
-                        self.pend_sp, r["ss"], self.si, r["mode"], r["dp"], r["dstate"],
-                        r["volts"], r["codes"], r["ring"], np.zeros(32),
-                        np.zeros(flightlog.LOG_N), self.rec_ring, self.rec_ctr, np.zeros(4),
-                        self.h_wake, self.h_tet, self.ov)
-        except BaseException as exc:  # pragma: no cover - reported through errors
-            self.errors.append(f"loop: {type(exc).__name__}: {exc}")
-        finally:
-            if not compile_only:
-                self._setup.restore()
+        plan = getattr(self, "plan", None)
+        daemon_loop(self.period, t0, plan.strategy_code if plan else SLEEP,
+                    plan.margin_ns if plan else 0, self.dt, self.sock.fileno(), r["dgram"],
+                    np.zeros(16, np.uint8), np.zeros(1, np.uint32), self.allow, dctl,
+                    self.snap, SNAP_EVERY, r["want"], r["vstate"], r["pos_bound"],
+                    r["vcount"], r["pose"], r["rt"], r["fp"], r["fs"], r["est"], self.coef,
+                    self.knots, self.pend_coef, self.pend_knots, r["ref"], r["cp"],
+                    self.pend_cp, r["cs"], r["cwork"], r["wrench"], r["diag"], r["sp"],
+                    self.pend_sp, r["ss"], self.si, r["mode"], r["dp"], r["dstate"],
+                    r["volts"], r["codes"], r["ring"], np.zeros(32),
+                    np.zeros(flightlog.LOG_N), self.rec_ring, self.rec_ctr, np.zeros(4),
+                    self.h_wake, self.h_tet, self.ov)
 
     # ------------------------------------------------------------------ internals
     def _snap(self) -> np.ndarray:
@@ -485,32 +426,24 @@ class RigVehicle:
         if self._closed:
             return
         self._closed = True
-        if self.dctl[D_MODE] == MODE_FLY and self.cutoff() is None:
-            self.si[SI_KILL] = KILL_OPERATOR  # a shutdown mid-flight is a kill
-            time.sleep(0.06)  # the latched ticks ramp the bias down and get logged
-        self._go_idle()
-        with contextlib.suppress(Exception):
-            self.drv.safe()
-        time.sleep(0.03)
-        self.dctl[D_STOP] = 1
-        if self._thread is not None:
-            self._thread.join(timeout=5)
-        self._close_recorder()
-        if self.wc is not None:
-            self.wc[WC_STOP] = 1
-        if self._proc is not None:
-            try:
-                self._proc.wait(timeout=10)
-            except subprocess.TimeoutExpired:
-                self._proc.kill()
-                self._proc.wait(timeout=10)
-        self.sock.close()
-        self.wc = None
-        for seg in self._shm:
-            seg.close()
-            with contextlib.suppress(FileNotFoundError):
-                seg.unlink()
-        with contextlib.suppress(Exception):
-            self.drv.close()
-        with contextlib.suppress(OSError, AttributeError):
-            os.unlink(self._spec_file)
+        rig = getattr(self, "rig", None)
+        if rig is None:
+            return
+        dctl = getattr(self, "dctl", None)
+        if dctl is not None:
+            if dctl[D_MODE] == MODE_FLY and self.cutoff() is None:
+                self.si[SI_KILL] = KILL_OPERATOR  # a shutdown mid-flight is a kill
+                time.sleep(0.06)  # the latched ticks ramp the bias down and get logged
+            self._go_idle()
+
+        def stop_loop() -> None:
+            if dctl is not None:
+                dctl[D_STOP] = 1
+
+        try:
+            # outputs safe, the loop stopped and joined, the world's confirmation, the
+            # world stopped; then the driver closed and every segment unlinked
+            rig.shutdown(stop_loop)
+        finally:
+            self.wc = None
+            self._close_recorder()

@@ -26,9 +26,7 @@ from typing import Any
 
 import numpy as np
 
-from drivers.dac import registry as dac_registry
 from drivers.dac import ring as dac_ring
-from drivers.dac.base import DacCapabilities
 from drivers.dac.drive_signal import MODE_VOLTS, DriveParams
 from drivers.mocap import vicon_wire
 from firmware_sim.plant import RobotUnknowns, unknowns_from_config
@@ -38,9 +36,10 @@ from hil.core.faultspec import FaultDefaults, injected, parse_injections
 from hil.core.overload import overload_from_config
 from hil.core.rng import new_stream
 from hil.rig.assembly import build_runtime, build_world
-from hil.rig.can_rig import board_airborne, open_can
+from hil.rig.can_rig import board_airborne
 from hil.rig.fault_expectations import attribute
 from hil.rig.lockstep_loop import run_lockstep
+from hil.rig.rig import open_driver
 from hil.runtime import flightlog
 from hil.runtime.control.layout import estimates_dict
 from hil.runtime.fault_hooks import signal_onsets
@@ -73,26 +72,27 @@ class FlightResult:
 def open_dac(cfg: dict):
     """The configured DAC driver (configured, armed) and the ring the world reads.
 
-    For ``can`` the world reads the simulated board's ring; the board is
-    ``driver.sim_board`` (lockstep: no threads, see ``run_can``).
+    Created where every rig creates it (``hil.rig.rig.open_driver``). For ``can`` the
+    world reads the simulated board's ring; the board is ``driver.sim_board``
+    (lockstep: no threads, see ``run_can``).
     """
-    caps = DacCapabilities.from_section(cfg["dac"])
-    if cfg["dac"]["backend"] == "can":
-        if cfg["sim"]["actuators"] != "volts":
-            raise ValueError('dac.backend "can" drives the voltage path: needs '
-                             'sim.actuators = "volts"')
-        drv, board = open_can(cfg, threaded=False)
+    if cfg["dac"]["backend"] == "can" and cfg["sim"]["actuators"] != "volts":
+        raise ValueError('dac.backend "can" drives the voltage path: needs '
+                         'sim.actuators = "volts"')
+    drv, board, endpoint = open_driver(cfg, "lockstep")
+    try:
         drv.configure()
         DriveParams.from_config(cfg).check_dac(drv.capabilities)
         drv.arm()
+    except BaseException:
+        drv.close()
+        if board is not None:
+            board.close()
+        raise
+    if board is not None:
         drv.sim_board = board
         return drv, board.out_buf
-    drv = dac_registry.create(cfg["dac"]["backend"], capabilities=caps,
-                              n_slots=int(cfg["dac"]["ring_slots"]))
-    drv.configure()
-    DriveParams.from_config(cfg).check_dac(drv.capabilities)
-    drv.arm()
-    endpoint = getattr(drv, "endpoint", None)
+    caps = drv.capabilities
     world_ring = endpoint.buf if endpoint is not None else dac_ring.new_ring(
         caps.channels, 4, caps.safe_codes)  # a dry-run backend: nothing reaches the world
     return drv, world_ring
