@@ -389,6 +389,92 @@ def test_unsupported_and_retransmitted_commands(
     assert c.command(mav.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, -1) == mav.MAV_RESULT_DENIED
 
 
+def test_nan_means_unused_and_hostile_parameters_are_refused_with_an_ack(
+        rig: Callable[..., tuple[MavlinkEndpoint, Client]]) -> None:
+    """MAVSDK fills unused COMMAND_LONG parameters with NaN: they are "unused", and a
+    value no command can take (NaN where required, inf, out of range, fractional) is
+    refused with a STATUSTEXT; every command gets its ACK and the handler never fails."""
+    nan, inf = math.nan, math.inf
+    ep, c = rig()
+    arm = mav.MAV_CMD_COMPONENT_ARM_DISARM
+    assert c.command(arm, 1, nan, nan, nan, nan, nan, nan) == mav.MAV_RESULT_ACCEPTED
+    assert c.command(arm, 0, nan, nan, nan, nan, nan, nan) == mav.MAV_RESULT_ACCEPTED
+    assert c.command(arm, 1, nan, nan, nan, nan, nan, nan) == mav.MAV_RESULT_ACCEPTED
+    assert c.command(arm, 0, 21196, nan, nan, nan, nan, nan) == mav.MAV_RESULT_ACCEPTED  # kill
+    assert c.wait("STATUSTEXT", lambda m: "CUT-OFF: kill" in _text(m))
+    # MAVSDK's reset of the latch: disarm with NaN padding
+    assert c.command(arm, 0, nan, nan, nan, nan, nan, nan) == mav.MAV_RESULT_ACCEPTED
+    assert _state(c.heartbeat(lambda m: _state(m) == State.STANDBY)) == State.STANDBY
+    refused = [
+        (arm, (nan,), "param1 is required"),
+        (arm, (0.5,), "whole number"),
+        (arm, (2,), "must be in [0, 1]"),
+        (arm, (0, inf), "must be in"),
+        (mav.MAV_CMD_NAV_TAKEOFF, (0, 0, 0, 0, 0, 0, nan), "param7 is required"),
+        (mav.MAV_CMD_NAV_TAKEOFF, (0, 0, 0, 0, 0, 0, inf), "must be in"),
+        (mav.MAV_CMD_DO_FLIGHTTERMINATION, (nan,), "param1 is required"),
+        (mav.MAV_CMD_PREFLIGHT_STORAGE, (7,), "must be in [0, 2]"),
+        (mav.MAV_CMD_SET_MESSAGE_INTERVAL, (1e30, 1e6), "must be in"),
+        (mav.MAV_CMD_SET_MESSAGE_INTERVAL, (mav.MAVLINK_MSG_ID_ATTITUDE, nan), "required"),
+        (mav.MAV_CMD_REQUEST_MESSAGE, (-3,), "must be in"),
+        (mav.MAV_CMD_REQUEST_MESSAGE, (inf,), "must be in"),
+    ]
+    for cmd, params, why in refused:
+        c.clear()
+        assert c.command(cmd, *params) == mav.MAV_RESULT_DENIED, (cmd, params)
+        assert why in c.text("param"), (cmd, params)
+    assert ep.stats().get("internal_errors", 0) == 0
+    assert _state(c.heartbeat()) == State.STANDBY  # nothing above changed the state
+
+
+def test_heartbeat_follows_a_state_change_at_once(
+        rig: Callable[..., tuple[MavlinkEndpoint, Client]]) -> None:
+    """The armed flag reaches the ground station with the change, not up to 1 s later."""
+    ep, c = rig()
+    c.clear()
+    c.heartbeat()  # a fresh one: the next periodic one is ~1 s away
+    t0 = time.monotonic()
+    assert c.command(mav.MAV_CMD_COMPONENT_ARM_DISARM, 1) == mav.MAV_RESULT_ACCEPTED
+    hb = c.heartbeat(lambda m: _state(m) == State.ARMED)
+    assert hb.base_mode & mav.MAV_MODE_FLAG_SAFETY_ARMED
+    assert time.monotonic() - t0 < 0.5  # generous: the 1 Hz one would take ~1 s
+    assert c.command(mav.MAV_CMD_COMPONENT_ARM_DISARM, 0) == mav.MAV_RESULT_ACCEPTED
+    t1 = time.monotonic()
+    c.heartbeat(lambda m: _state(m) == State.STANDBY)
+    assert time.monotonic() - t1 < 0.5
+
+
+def test_mavftp_is_refused_at_once_with_a_nak(
+        rig: Callable[..., tuple[MavlinkEndpoint, Client]]) -> None:
+    """MAVProxy asks for the parameters by MAVFTP first: a NAK (UnknownCommand) for the
+    same sequence lets it fall back at once; a runt payload is ignored, not fatal."""
+    ep, c = rig()
+    req = bytearray(251)
+    req[0:2] = (41).to_bytes(2, "little")  # seq
+    req[3] = 4  # OpenFileRO
+    req[4] = len(b"@PARAM/param.pck")
+    req[12:12 + req[4]] = b"@PARAM/param.pck"
+    c.clear()
+    c.mav.file_transfer_protocol_send(0, 1, 1, list(req))
+    m = c.wait("FILE_TRANSFER_PROTOCOL", timeout=1.0)
+    pay = bytes(m.payload)
+    assert int.from_bytes(pay[0:2], "little") == 42  # answers this request
+    assert pay[3] == 129 and pay[5] == 4 and pay[4] == 1 and pay[12] == 7  # NAK, UnknownCommand
+    c.mav.file_transfer_protocol_send(0, 1, 1, [0] * 251)  # a zero payload: still a NAK
+    c.wait("FILE_TRANSFER_PROTOCOL", timeout=1.0)
+    assert ep.stats()["ftp_refused"] == 2 and ep.stats().get("internal_errors", 0) == 0
+
+
+def test_mavproxy_land_do_land_start_lands(
+        rig: Callable[..., tuple[MavlinkEndpoint, Client]]) -> None:
+    ep, c = rig()
+    assert c.command(mav.MAV_CMD_DO_LAND_START) == mav.MAV_RESULT_DENIED  # not flying
+    assert c.command(mav.MAV_CMD_COMPONENT_ARM_DISARM, 1) == mav.MAV_RESULT_ACCEPTED
+    assert c.command(mav.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, 0.1) == mav.MAV_RESULT_ACCEPTED
+    assert c.command(mav.MAV_CMD_DO_LAND_START) == mav.MAV_RESULT_ACCEPTED
+    assert _state(c.heartbeat(lambda m: _state(m) == State.LANDING)) == State.LANDING
+
+
 def test_signing_refuses_unsigned_accepts_signed(
         rig: Callable[..., tuple[MavlinkEndpoint, Client]], tmp_path: Path) -> None:
     keyfile = tmp_path / "mavlink.key"
@@ -469,3 +555,18 @@ def test_garbage_is_ignored_and_counted(
     assert st.get("internal_errors", 0) == 0
     c.heartbeat()  # link still up
     assert c.command(mav.MAV_CMD_COMPONENT_ARM_DISARM, 1) == mav.MAV_RESULT_ACCEPTED
+
+
+def test_udpout_to_a_loopback_station_listens_on_loopback_only() -> None:
+    """The daemon's default link (udpout to 127.0.0.1) must not take packets from other
+    interfaces: its socket is bound to 127.0.0.1, not 0.0.0.0."""
+    conn = open_link("udpout:127.0.0.1:14550", 1, 1)
+    try:
+        assert conn.port.getsockname()[0] == "127.0.0.1"
+    finally:
+        conn.close()
+    conn = open_link("udpout:localhost:14550", 1, 1)
+    try:
+        assert conn.port.getsockname()[0] == "127.0.0.1"
+    finally:
+        conn.close()
