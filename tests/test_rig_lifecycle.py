@@ -77,8 +77,11 @@ def test_every_legal_transition_without_a_world(hover):
     assert rig.cleanup() is rig and rig.state is U
     assert drv.state is LifecycleState.FINALIZED and rig.driver is None
     assert _shm_gone(ep.name if ep is not None else None)
-    # UNCONFIGURED again: the same rig can be configured for the next flight
-    rig.configure(hover, truth_rows=1000).activate().deactivate().cleanup()
+    assert rig.plan is not None  # the outcome stays readable after cleanup
+    # UNCONFIGURED again: the same rig can be configured for the next flight, afresh
+    rig.configure(hover, truth_rows=1000)
+    assert rig.plan is None and rig.driver is not drv
+    rig.activate().deactivate().cleanup()
     assert rig.state is U
 
 

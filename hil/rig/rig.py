@@ -247,6 +247,7 @@ class Rig:
         ring when ``world_ticks`` runs longer); ``world_flight`` the spec's flight
         entries (default the flight file's path); ``sched`` the injected faults."""
         self._require("configure", RigState.UNCONFIGURED)
+        self._reset()  # nothing is held here; forget the previous flight's outcome
         cfg = self.cfg
         try:
             dt = float(cfg["sim"]["dt_s"])
