@@ -107,7 +107,9 @@ def test_sigterm_exits_zero_with_outputs_safe(tmp_path, after_world_s):
     time.sleep(after_world_s)  # 3 s: the pre-flight check (1 s) and the arm have followed
     proc.send_signal(signal.SIGTERM)
     rc = proc.wait(timeout=180)  # a loaded machine starts the world slowly
-    if rc == 2 and (why := refused_in_json(js)):
+    # a refusal within the 3 s: exit 2, or the SIGTERM's default action if it came after
+    # hil-run had written the refusal and handed the handlers back on its way out
+    if rc in (2, -signal.SIGTERM) and (why := refused_in_json(js)):
         pytest.skip(f"pre-flight check refused on this machine: {why}")
     s = json.loads(js.read_text())
     if s.get("stopped_before_arming"):  # it came before the arm: nothing to fly or log
