@@ -107,7 +107,9 @@ def test_sigterm_exits_zero_with_outputs_safe(tmp_path, after_world_s):
     time.sleep(after_world_s)  # 3 s: the pre-flight check (1 s) and the arm have followed
     proc.send_signal(signal.SIGTERM)
     rc = proc.wait(timeout=180)  # a loaded machine starts the world slowly
-    if rc == 2 and (why := refused_in_json(js)):
+    # a refusal within the 3 s: exit 2, or the SIGTERM's default action if it came after
+    # hil-run had written the refusal and handed the handlers back on its way out
+    if rc in (2, -signal.SIGTERM) and (why := refused_in_json(js)):
         pytest.skip(f"pre-flight check refused on this machine: {why}")
     s = json.loads(js.read_text())
     if s.get("stopped_before_arming"):  # it came before the arm: nothing to fly or log
@@ -129,18 +131,19 @@ def test_a_refused_arm_leaves_no_shared_memory_behind(monkeypatch):
     """The pre-flight refusal is an exception path: every segment this flight made is
     unlinked (an over-tight hold limit, under one period, makes every machine refuse)."""
     import hil.rig.realtime as realtime
+    import hil.rig.rig as rig
     from hil.rig.preflight import PreflightRefused
     from hil.runtime.flight import load_flight
 
     made: list[str] = []
-    real = realtime._shm
+    real = rig._shm
 
     def recording(n_bytes: int):
         seg = real(n_bytes)
         made.append(seg.name)
         return seg
 
-    monkeypatch.setattr(realtime, "_shm", recording)
+    monkeypatch.setattr(rig, "_shm", recording)  # where the Rig makes the world's segments
     cfg = rt_config("executive.overload_max_hold_s=0.00005")
     with pytest.raises(PreflightRefused):
         realtime.fly_realtime(cfg, load_flight("hover"), None, 1.0)
