@@ -28,7 +28,6 @@ from typing import Any
 
 import numpy as np
 
-from drivers.dac import registry as dac_registry
 from drivers.dac import ring as dac_ring
 from drivers.dac.drive_signal import ACT_VOLTS, DriveParams
 from drivers.dac.loopback import LoopbackDac
@@ -40,9 +39,10 @@ from hil.core.faultspec import FaultDefaults, injected, parse_injections
 from hil.core.overload import overload_from_config
 from hil.core.rng import new_stream
 from hil.rig.assembly import build_runtime, build_world
-from hil.rig.can_rig import board_airborne, open_with_board
+from hil.rig.can_rig import board_airborne
 from hil.rig.fault_expectations import attribute
 from hil.rig.lockstep_loop import run_lockstep
+from hil.rig.rig import open_driver
 from hil.runtime import flightlog
 from hil.runtime.control.layout import estimates_dict
 from hil.runtime.fault_hooks import signal_onsets
@@ -78,23 +78,25 @@ def open_dac(cfg: dict):
     A backend with a simulated board (``DacDriver.sim_board``): the world reads the
     board's ring (lockstep: no threads, see ``run_with_board``); else the driver's own
     endpoint, or a silent ring for a dry-run backend. The board is None without one.
+    Created where every rig creates it (``hil.rig.rig.open_driver``, which also refuses
+    a configuration the backend cannot run).
     """
-    cls = dac_registry.driver_class(cfg["dac"]["backend"])
-    cls.check_config(cfg)
-    board = None
-    if cls.sim_board is not None:
-        drv, board = open_with_board(cfg, threaded=False)
-        world_ring = board.out_buf
-    else:
-        drv = cls.from_config(cfg)
-        caps = drv.capabilities
-        endpoint = getattr(drv, "endpoint", None)
-        world_ring = endpoint.buf if endpoint is not None else dac_ring.new_ring(
-            caps.channels, 4, caps.safe_codes)  # a dry-run backend: nothing reaches the world
-    drv.configure()
-    DriveParams.from_config(cfg).check_dac(drv.capabilities)
-    drv.arm()
-    return drv, world_ring, board
+    drv, board, endpoint = open_driver(cfg, "lockstep")
+    try:
+        drv.configure()
+        DriveParams.from_config(cfg).check_dac(drv.capabilities)
+        drv.arm()
+    except BaseException:
+        drv.close()
+        if board is not None:
+            board.close()
+        raise
+    if board is not None:
+        return drv, board.out_buf, board
+    caps = drv.capabilities
+    world_ring = endpoint.buf if endpoint is not None else dac_ring.new_ring(
+        caps.channels, 4, caps.safe_codes)  # a dry-run backend: nothing reaches the world
+    return drv, world_ring, None
 
 
 def build(cfg: dict, flight: Flight, unknowns: RobotUnknowns, estimates: dict | None,
