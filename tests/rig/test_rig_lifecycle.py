@@ -11,7 +11,6 @@ real ``hil.rig.world`` (but never fly a real-time loop) and are marked ``rt``.
 
 from __future__ import annotations
 
-import os
 import time
 from pathlib import Path
 
@@ -25,6 +24,7 @@ from hil.core.config import load_config
 from hil.rig.rig import MAX_TRUTH_ROWS, Rig, RigError, RigState, RigStateError
 from hil.rig.world import WC_STOP, WC_TICKS
 from hil.runtime.flight import load_flight
+from tests.support.realtime import process_alive
 
 MECHANICS = ["executive.preflight_s=0.0", "executive.fifo_priority=0",
              "executive.mlockall=false", "executive.gc_freeze=false", "vicon.port=0"]
@@ -38,14 +38,6 @@ def _cfg(*extra: str) -> dict:
 
 def _shm_gone(name: str | None) -> bool:
     return name is None or not Path(f"/dev/shm/{name.lstrip('/')}").exists()
-
-
-def _alive(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    return True
 
 
 @pytest.fixture
@@ -239,7 +231,7 @@ def test_world_process_lifecycle_and_its_confirmation(hover, monkeypatch):
         assert rig.outputs_safe is True
         assert rig.world_report is not None and rig.world_report["pid"] == pid
         assert not np.isnan(rig.truth[: int(rig.wc[WC_TICKS])]).all()
-    assert rig.state is U and rig.world_pid == pid and not _alive(pid)
+    assert rig.state is U and rig.world_pid == pid and not process_alive(pid)
     assert all(_shm_gone(n) for n in [*made, ring_name])
 
 
