@@ -176,6 +176,7 @@ MAILBOX = Layout("MB_", (
     ("trips", 1, "loop: watchdog trips seen"),
     ("k", 1, "loop: samples synthesised"),
     ("skipped", 1, "loop: samples a late wake skipped"),
+    ("max_skip", 1, "loop: the most samples one late wake skipped (the thread's stall)"),
 ), size=12)
 MB_SEQ = MAILBOX.SEQ
 MB_VALUES = MAILBOX.VALUES
@@ -184,6 +185,7 @@ MB_STOP = MAILBOX.STOP
 MB_TRIPS = MAILBOX.TRIPS
 MB_K = MAILBOX.K
 MB_SKIPPED = MAILBOX.SKIPPED
+MB_MAX_SKIP = MAILBOX.MAX_SKIP
 MB_N = MAILBOX.size
 CMD_NONE, CMD_ARM_RT, CMD_DISARM_RT = 0, 1, 2
 
@@ -226,6 +228,8 @@ def board_rt_loop(bp: np.ndarray, bs: np.ndarray, out: np.ndarray, codes: np.nda
         if late > 1:
             bs[B_K] += late
             mb[MB_SKIPPED] += late
+            if bs[B_ARMED] != 0.0:  # a stall the watchdog could see
+                mb[MB_MAX_SKIP] = max(mb[MB_MAX_SKIP], late)
             k += late
         wait_until(t0_ns + k * period_ns + offset_ns, strategy, margin_ns)
         cmd = np.int64(mb[MB_CMD])
@@ -324,6 +328,7 @@ class CanBoard:
         self.lost = 0  # setpoints skipped (sequence gaps accepted)
         self.tx_failed = 0
         self.skipped = 0  # real time: samples a late thread did not synthesise (start())
+        self.max_bus_gap_ns = 0  # real time: longest gap between bus-side steps while armed
         self._sp_last: int | None = None
         self._sp_cand: int | None = None
         self._cmd_last: int | None = None
@@ -579,8 +584,8 @@ class CanBoard:
         the bus every ``period_s`` (validation, sequence, range: as in lockstep) and
         hands each valid setpoint to the compiled loop through a seqlocked mailbox; it
         also sends the heartbeats and reports watchdog trips. ``fifo_priority`` > 0
-        runs the compiled thread at SCHED_FIFO; ``cpus`` pins both threads (off the
-        runtime's CPU, hil.rig.placement).
+        runs the compiled thread at SCHED_FIFO and the bus side one below it; ``cpus``
+        pins both threads (off the runtime's CPU, hil.rig.placement).
         """
         if self._thread is not None:
             return
@@ -605,11 +610,19 @@ class CanBoard:
                           period_ns, code, 20_000, period_ns // 4)
 
         def run_bus() -> None:
-            if cpus:
-                RealtimeSetup(cpus=cpus).apply()
+            # below the synthesis, above ordinary threads: frames must reach the
+            # mailbox within the watchdog time on a busy machine
+            if cpus or fifo_priority > 1:
+                RealtimeSetup(cpus=cpus, fifo_priority=fifo_priority - 1 if fifo_priority > 1
+                              else None).apply()
             next_hb = time.monotonic()
             hb_s = self.hb_ticks * self.dt
+            last = time.monotonic_ns()
             while not self._stop.is_set():
+                t = time.monotonic_ns()
+                if self.state == P.ST_ARMED:
+                    self.max_bus_gap_ns = max(self.max_bus_gap_ns, t - last)
+                last = t
                 with self._lock:
                     self.receive()
                     now = time.monotonic()
@@ -661,11 +674,15 @@ class CanBoard:
             self.bus.shutdown()
 
     def counters(self) -> dict[str, Any]:
-        """Frame accounting (for tests and the flight summary)."""
+        """Frame accounting (for tests and the flight summary); ``stall_ms``: the
+        longest time either thread was not run while armed."""
+        synth_ms = float(self.mb[MB_MAX_SKIP]) * self.dt * 1e3
         return {"state": P.STATE_NAMES[self.state], "rx_ok": self.rx_ok,
                 "rejects": dict(self.rejects), "ignored": self.ignored, "lost": self.lost,
                 "watchdog_trips": self.trips, "tx_failed": self.tx_failed, "k": self.k,
-                "skipped": self.skipped + int(self.mb[MB_SKIPPED])}
+                "skipped": self.skipped + int(self.mb[MB_SKIPPED]),
+                "max_bus_gap_ms": self.max_bus_gap_ns / 1e6, "max_synth_stall_ms": synth_ms,
+                "stall_ms": max(self.max_bus_gap_ns / 1e6, synth_ms)}
 
     def __enter__(self) -> CanBoard:
         return self

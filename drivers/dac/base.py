@@ -159,6 +159,8 @@ class DacDriver:
     def __init__(self, capabilities: DacCapabilities | None = None, n_slots: int = 1024) -> None:
         self.capabilities = capabilities or DacCapabilities()
         self.state = LifecycleState.UNCONFIGURED
+        self.thread_cpus: list[int] | None = None  # place_threads()
+        self.thread_fifo_priority = 0
         self.last_error: str | None = None
         self._tick = 0
         self._write_codes = np.zeros(self.capabilities.channels, np.int64)
@@ -183,6 +185,13 @@ class DacDriver:
     def sim_link(cls, cfg: dict) -> dict:
         """Constructor kwargs shared by this driver and its simulated board (``sim_board``)."""
         return {}
+
+    def place_threads(self, cpus: list[int] | None, fifo_priority: int = 0) -> None:
+        """Where a backend's own threads (a drain) run, set before ``configure``: off the
+        runtime loop's CPU, and at SCHED_FIFO ``fifo_priority`` (> 0) so a busy machine's
+        ordinary threads cannot starve the link past the board's watchdog."""
+        self.thread_cpus = list(cpus) if cpus else None
+        self.thread_fifo_priority = max(0, int(fifo_priority))
 
     # -- buffer --------------------------------------------------------------------
     def _allocate_ring(self, n_slots: int) -> np.ndarray:
@@ -323,7 +332,9 @@ class DacDriver:
         return 0
 
     def counters(self) -> dict:
-        """The backend's link counters for the flight summary (none here)."""
+        """The backend's link counters for the flight summary (none here). A backend
+        with threads of its own reports ``stall_ms``: the longest time, while armed,
+        the machine did not run them (what a board's watchdog sees as silence)."""
         return {}
 
     @classmethod

@@ -48,6 +48,7 @@ from drivers.dac import ring
 from drivers.dac.base import BackendConfigError, DacCapabilities, DacDriver, LifecycleState
 from drivers.dac.waveform import PUB_ACTIVE, PUB_TARGET, new_param_ring, param_values
 from hil.core.config import require, section, shipped
+from hil.core.sched import RealtimeSetup
 
 __all__ = ["CanConfig", "CanDac"]
 
@@ -238,6 +239,7 @@ class CanDac(DacDriver):
         self._status_tick = -(1 << 62)
         self._arm_tick = 0
         self._confirmed = False
+        self.max_poll_gap_ns = 0  # real time: longest gap between drain steps while armed
 
     # -- observation ---------------------------------------------------------------
     @property
@@ -434,7 +436,17 @@ class CanDac(DacDriver):
         return 0
 
     def _run(self) -> None:
+        if self.thread_cpus or self.thread_fifo_priority:
+            RealtimeSetup(cpus=self.thread_cpus,
+                          fifo_priority=self.thread_fifo_priority or None).apply()
+        # the longest time between two drain steps while armed: a host that does not
+        # run this thread for the board's watchdog time trips it (a stall, measured)
+        last = time.monotonic_ns()
         while not self._stop.is_set():
+            now = time.monotonic_ns()
+            if self.state is LifecycleState.ACTIVE:
+                self.max_poll_gap_ns = max(self.max_poll_gap_ns, now - last)
+            last = now
             self.poll()
             if self.state in (LifecycleState.ERROR, LifecycleState.FINALIZED):
                 return
@@ -450,4 +462,6 @@ class CanDac(DacDriver):
             "board_rx_reject": self.status.rx_reject if self.status else None,
             "board_faults": dict(self.board_faults),
             "setpoints_refused": int(self.param_buf[ring.H_REFUSED]),
+            "max_poll_gap_ms": self.max_poll_gap_ns / 1e6,
+            "stall_ms": self.max_poll_gap_ns / 1e6,
         }

@@ -334,6 +334,9 @@ def fly_realtime(cfg: dict, flight: Flight, estimates: dict | None = None,
     summary["dac"] = cfg["dac"]["backend"]
     if rig.link_counters is not None:  # the driver-board link, under the backend's name
         summary[cfg["dac"]["backend"]] = rig.link_counters
+        # how long the link's own threads went unrun: a stall the board's watchdog sees
+        summary["link_stall_ms"] = max(float(c.get("stall_ms") or 0.0)
+                                       for c in rig.link_counters.values())
     n_rec, n_ev = int(ctl[CTL_N_REC]), int(ctl[CTL_N_EV])
     summary["pose_to_drive_us"] = pose_to_drive(rec["frame"][:n_rec], rec["dac_ns"][:n_rec],
                                                 send_np)

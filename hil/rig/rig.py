@@ -135,6 +135,12 @@ def _check_shm_room(n_bytes: int) -> None:
                        f"{free / 1e6:.0f} MB free (shorten the flight)")
 
 
+def _below(cfg: dict, n: int) -> int:
+    """A SCHED_FIFO priority ``n`` under the loop's (0: none, as the loop's)."""
+    prio = int(cfg["executive"]["fifo_priority"])
+    return max(0, prio - n) if prio > 0 else 0
+
+
 def open_driver(cfg: dict, world: str, sim_board: bool = True):
     """The configured DAC backend, UNCONFIGURED: ``(driver, board, endpoint)``.
 
@@ -257,6 +263,8 @@ class Rig:
             self.where = placement_plan(cfg["executive"])
             self.driver, self.board, self.endpoint = open_driver(cfg, self.world,
                                                                  self.sim_board)
+            # a backend's own threads (the CAN drain) beside the world, below its priority
+            self.driver.place_threads(self.where.world, _below(cfg, 3))
             self.driver.configure()
             r = build_runtime(cfg, flight, estimates, self.driver.out_buf,
                               self.driver.param_buf, duration_s=duration_s)
@@ -396,8 +404,7 @@ class Rig:
         if self.board is not None and self.t0_ns != 0:
             # the bus side polls every 0.5 ms; the synthesis has its own paced thread
             self.board.start(period_s=5e-4, t0_ns=int(self.t0_ns),
-                             fifo_priority=max(0, int(self.cfg["executive"]["fifo_priority"])
-                                               - 2), cpus=self.plan.placement.world)
+                             fifo_priority=_below(self.cfg, 2), cpus=self.plan.placement.world)
         return self.t0_ns
 
     # ------------------------------------------------------------------ deactivate

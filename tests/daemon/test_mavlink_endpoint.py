@@ -14,6 +14,7 @@ from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import pytest
 from pymavlink.dialects.v20 import common as mav
 
@@ -143,8 +144,15 @@ def test_mission_upload_fly_track_land(rig: Callable[..., tuple[MavlinkEndpoint,
     err = max(math.dist(pos[k], ref[k]) for k in both)
     assert err < 5e-3
     assert max(ref[k][0] for k in both) == pytest.approx(0.12, abs=1e-3)  # reached N = 12 cm
-    # E = -8 cm at the middle waypoint; 20 Hz telemetry samples a passing peak coarsely
-    assert min(ref[k][1] for k in both) == pytest.approx(-0.08, abs=1.5e-2)
+    # the streamed reference is the planned path (sampled at 20 Hz, so checked point by
+    # point against the plan, not by whether a sample caught the passing waypoint)
+    plan = ep.mission.sample(np.arange(0.0, ep.mission.duration_s, 1e-3))[:, 0, :]
+    ned = np.column_stack([plan[:, 0], -plan[:, 1], -plan[:, 2]])
+    off = max(float(np.min(np.linalg.norm(ned - np.array(ref[k]), axis=1))) for k in both)
+    assert off < 1e-3
+    # and the plan passes through the middle waypoint (E = -8 cm) at its knot
+    mid = ep.mission.sample(np.array([ep.mission.knots[1]]))[0, 0]
+    assert mid == pytest.approx([0.06, 0.08, 0.12], abs=1e-6)
     assert c.command(mav.MAV_CMD_NAV_LAND) == mav.MAV_RESULT_ACCEPTED
     hb = c.heartbeat(lambda m: state_of(m) == State.STANDBY)
     assert not hb.base_mode & mav.MAV_MODE_FLAG_SAFETY_ARMED

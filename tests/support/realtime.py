@@ -40,12 +40,13 @@ def cli_sets(*extra: str) -> list[str]:
 
 
 def stall_ms(summary: dict[str, Any]) -> tuple[float, float]:
-    """(the runtime's longest DAC hold, the world's worst wake lateness), ms."""
+    """(the runtime's longest DAC hold, the worst lateness of the world or of a DAC
+    link's own threads, e.g. the CAN drain and the board's), ms."""
     ov = summary.get("overload") or summary.get("stats") or {}
     world = summary.get("world_process") or {}
     hold = float(ov.get("max_hold_ms") or 0.0)
     late = float(world.get("max_late_ms") or summary.get("world_max_late_ms") or 0.0)
-    return hold, late
+    return hold, max(late, float(summary.get("link_stall_ms") or 0.0))
 
 
 def _stall_figures(summary: dict[str, Any], cfg: dict) -> tuple[float, float, float]:
@@ -82,7 +83,7 @@ def machine_stall_reason(summary: dict[str, Any], cfg: dict | None = None,
                 f"{late:.1f} ms late): the overload rule cut off at t={c.get('t_s')}")
     if max(hold, late) >= watchdog_ms:
         return (f"this machine stalled for {max(hold, late):.1f} ms (runtime hold "
-                f"{hold:.1f} ms, world {late:.1f} ms late; the amplifier watchdog is "
+                f"{hold:.1f} ms, world or link {late:.1f} ms late; the watchdog is "
                 f"{watchdog_ms:.0f} ms): cut off for {c.get('cause')} at t={c.get('t_s')}")
     return None
 

@@ -272,3 +272,35 @@ def test_threaded_drain_against_threaded_board():
         drv.close()
         board.close()
     assert drv.state is S.FINALIZED
+
+
+@pytest.mark.rt
+def test_link_threads_report_how_long_they_went_unrun(monkeypatch):
+    """A drain step held up 30 ms shows as the driver's ``stall_ms`` (what the board's
+    watchdog would see as silence); the tests excuse a watchdog cut-off only on it."""
+    ch = f"dac-{next(_chan)}"
+    board = CanBoard(DP, channel=ch, watchdog_s=0.5)
+    drv = CanDac.from_config(CFG, channel=ch, threaded=True, poll_s=2e-4,
+                             heartbeat_timeout_s=1.0)
+    real_poll, held = CanDac.poll, []
+
+    def slow_poll(self):
+        if self.state is S.ACTIVE and not held:
+            held.append(1)
+            time.sleep(0.03)
+        return real_poll(self)
+
+    monkeypatch.setattr(CanDac, "poll", slow_poll)
+    try:
+        board.start(period_s=5e-4)
+        drv.configure().arm()
+        deadline = time.monotonic() + 5.0
+        while not (held and drv.counters()["stall_ms"] >= 30.0) and time.monotonic() < deadline:
+            time.sleep(0.01)
+        c, b = drv.counters(), board.counters()
+        assert 30.0 <= c["stall_ms"] == c["max_poll_gap_ms"] < 5000.0
+        assert b["stall_ms"] == max(b["max_bus_gap_ms"], b["max_synth_stall_ms"]) >= 0.0
+    finally:
+        drv.close()
+        board.close()
+    assert drv.counters()["stall_ms"] >= 30.0  # kept for the summary after close
