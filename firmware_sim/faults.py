@@ -11,6 +11,8 @@ signal, its death) is ``hil.runtime.fault_hooks``.
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import numpy as np
 from numba import njit
 
@@ -67,6 +69,16 @@ MAL_REJECT = (REJ_SHORT, REJ_ITEMS_OVERRUN, REJ_ITEM_SIZE, REJ_NON_FINITE, REJ_O
 FLOOD_REJECT = REJ_SOURCE
 MAL_DATAGRAM_BYTES = HEADER_SIZE + OBJECT_ITEM_SIZE  # every generator fits in 80 bytes
 OUT_OF_BOUND_MM = 1.0e9  # 1000 km: beyond any pos_bound_m
+
+class WorldFaults(NamedTuple):
+    """The fault schedule and the injectors' scratch, in one argument."""
+
+    sched: np.ndarray  # hil.core.faultspec schedule
+    frng: np.ndarray  # the injected datagrams' random stream (hil.core.rng)
+    fbuf: np.ndarray  # uint8: an injected datagram
+    fforce: np.ndarray  # this tick's disturbance force, N
+    ftorque: np.ndarray  # and torque, N m
+
 
 @njit(cache=True)
 def camera_running(sched: np.ndarray, k: int) -> bool:

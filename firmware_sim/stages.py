@@ -9,6 +9,8 @@ clock, creates a Python object or allocates.
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import numpy as np
 from numba import njit
 
@@ -18,7 +20,45 @@ from firmware_sim.actuation import actuation_step
 from firmware_sim.amplifier import amp_step
 from firmware_sim.faults import apply_pose_faults, camera_running
 from firmware_sim.plant import PX_POS, PX_R
-from firmware_sim.vicon_emulator import capture, next_frame_time, next_release_time
+from firmware_sim.vicon_emulator import (
+    EmulatorState,
+    capture,
+    next_frame_time,
+    next_release_time,
+)
+
+
+class World(NamedTuple):
+    """Every array of the simulated world but the emulator's, in one argument
+    (``hil.rig.assembly`` builds them); lockstep and the world process run the same
+    stages on it. The emulator (an ``EmulatorState``, costly to pass into a call) is
+    its own argument, handed only to the stages that use it."""
+
+    pp: np.ndarray  # plant parameters
+    px: np.ndarray  # plant state (PX_*)
+    pwork: np.ndarray  # integrator scratch
+    u: np.ndarray  # the wrench reaching the plant
+    epos: np.ndarray  # (1, 3) what the cameras see
+    erot: np.ndarray  # (1, 3, 3)
+    evis: np.ndarray  # (1,) visible
+    wclock: np.ndarray  # (next camera frame, next datagram release), s
+    dgram: np.ndarray  # uint8: the emulator's outgoing datagram
+    ring: np.ndarray  # the DAC ring the world reads
+    cursor: np.ndarray  # its read cursor
+    got: np.ndarray  # the codes read
+    got2: np.ndarray  # draining scratch
+    ap: np.ndarray  # amplifier parameters
+    ast: np.ndarray  # amplifier state
+    vamp: np.ndarray  # amplifier output voltages
+    actp: np.ndarray  # actuation parameters
+    acts: np.ndarray  # actuation state
+    rec: np.ndarray  # actuation record (per-wingbeat means)
+
+
+def world_bundle(w: dict, dgram: np.ndarray) -> World:
+    """The :class:`World` of ``build_world``'s dict, with the emulator's ``dgram``."""
+    return World(**{name: w["world_ring" if name == "ring" else name]
+                    for name in World._fields if name != "dgram"}, dgram=dgram)
 
 
 @njit(cache=True)
@@ -31,10 +71,8 @@ def _due(ring: np.ndarray, cursor: np.ndarray, stamp_max: int) -> bool:
 
 
 @njit(cache=True)
-def world_actuators(k: int, mode: int, wrench: np.ndarray, ring: np.ndarray,
-                    cursor: np.ndarray, got: np.ndarray, got2: np.ndarray, ap: np.ndarray,
-                    ast: np.ndarray, vamp: np.ndarray, actp: np.ndarray, acts: np.ndarray,
-                    rec: np.ndarray, u: np.ndarray, stamp_max: int = -1) -> int:
+def world_actuators(W: World, k: int, mode: int, wrench: np.ndarray,
+                    stamp_max: int = -1) -> int:
     """What reaches the plant: the wrench itself, or what the DAC codes physically produce.
 
     The DAC is sampled as a real one is: the newest sample published by now counts,
@@ -47,6 +85,7 @@ def world_actuators(k: int, mode: int, wrench: np.ndarray, ring: np.ndarray,
     READ_EMPTY or READ_DISARMED), 0 in wrench mode. An empty read is not a fresh
     update: the amplifier holds, and its watchdog counts towards zeroing the outputs.
     """
+    ring, cursor, got, got2, u = W.ring, W.cursor, W.got, W.got2, W.u
     if mode == ACT_VOLTS:
         r = ring_read(ring, cursor, got) if _due(ring, cursor, stamp_max) else READ_EMPTY
         while r >= 0 and _due(ring, cursor, stamp_max):
@@ -58,8 +97,8 @@ def world_actuators(k: int, mode: int, wrench: np.ndarray, ring: np.ndarray,
                 got[i] = got2[i]
             if nxt < 0:
                 break
-        amp_step(ap, ast, got, 0 if r == READ_EMPTY else 1, vamp)
-        actuation_step(actp, acts, vamp, k, u, rec)
+        amp_step(W.ap, W.ast, got, 0 if r == READ_EMPTY else 1, W.vamp)
+        actuation_step(W.actp, W.acts, W.vamp, k, u, W.rec)
         return r
     for i in range(4):
         u[i] = wrench[i]
@@ -92,9 +131,8 @@ def world_camera_faulted(t: float, k: int, emu, px: np.ndarray, epos: np.ndarray
 
 
 @njit(cache=True)
-def camera_frame(t: float, k: int, emu, px: np.ndarray, epos: np.ndarray, erot: np.ndarray,
-                 evis: np.ndarray, sched: np.ndarray, faulty: bool,
-                 wclock: np.ndarray) -> None:
+def camera_frame(W: World, emu: EmulatorState, t: float, k: int, sched: np.ndarray,
+                 faulty: bool) -> None:
     """Capture the due Tracker frame and refresh the cached emulator clocks.
 
     Call only when ``t + EPS_T >= wclock[0]``: ``wclock`` holds (next camera frame
@@ -103,8 +141,8 @@ def camera_frame(t: float, k: int, emu, px: np.ndarray, epos: np.ndarray, erot: 
     do. With ``faulty`` the pose faults of ``sched`` apply.
     """
     if faulty:
-        world_camera_faulted(t, k, emu, px, epos, erot, evis, sched)
+        world_camera_faulted(t, k, emu, W.px, W.epos, W.erot, W.evis, sched)
     else:
-        world_camera(t, emu, px, epos, erot, evis)
-    wclock[0] = next_frame_time(emu)
-    wclock[1] = next_release_time(emu)
+        world_camera(t, emu, W.px, W.epos, W.erot, W.evis)
+    W.wclock[0] = next_frame_time(emu)
+    W.wclock[1] = next_release_time(emu)

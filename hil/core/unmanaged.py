@@ -35,3 +35,39 @@ def unmanaged(typingctx, arr):
         return dst._getvalue()
 
     return sig, codegen
+
+
+def _unmanaged_value(context, builder, ty, v):
+    """``v`` of type ``ty`` with every array in it (nested bundles too) unmanaged."""
+    if isinstance(ty, types.Array):
+        a = context.make_array(ty)(context, builder, v)
+        dst = context.make_array(ty)(context, builder)
+        dst.meminfo = cgutils.get_null_value(dst.meminfo.type)
+        dst.parent = cgutils.get_null_value(dst.parent.type)
+        dst.nitems = a.nitems
+        dst.itemsize = a.itemsize
+        dst.data = a.data
+        dst.shape = a.shape
+        dst.strides = a.strides
+        return dst._getvalue()
+    if isinstance(ty, types.BaseTuple):
+        out = [_unmanaged_value(context, builder, t, builder.extract_value(v, i))
+               for i, t in enumerate(ty.types)]
+        return context.make_tuple(builder, ty, out)
+    context.nrt.incref(builder, ty, v)  # the returned bundle owns it too
+    return v
+
+
+@intrinsic
+def unmanaged_all(typingctx, tup):
+    """A bundle (tuple or NamedTuple) with every array member, nested bundles included,
+    re-wrapped as by :func:`unmanaged`; other members (scalars, None) are passed as they
+    are. One call per bundle at the top of a loop instead of one line per array."""
+    if not isinstance(tup, types.BaseTuple):
+        return None
+    sig = tup(tup)
+
+    def codegen(context, builder, signature, args):
+        return _unmanaged_value(context, builder, tup, args[0])
+
+    return sig, codegen

@@ -62,15 +62,18 @@ from hil.rig.daemon_loop import (
     SN_REF,
     SN_TET_NS,
     SN_VEL,
+    Pending,
     daemon_loop,
     read_snapshot,
 )
+from hil.rig.loop_stages import Net, Pacing, Timing
 from hil.rig.rig import START_DELAY_NS, WORLDS, Rig, RigError
 from hil.rig.world import WC_MAX_LATE
 from hil.runtime import flightlog
 from hil.runtime.control.layout import controller_params
 from hil.runtime.flight import Flight, flight_from_dict
 from hil.runtime.safety import CAUSE_NAMES, KILL_OPERATOR, SI_KILL, safety_params
+from hil.runtime.tick import runtime_bundle
 
 MAX_SEG = 16
 SNAP_EVERY = 500  # 20 Hz telemetry
@@ -190,17 +193,16 @@ class RigVehicle:
     def _loop(self, dctl: np.ndarray, t0: int) -> None:
         r = self.r
         plan = getattr(self, "plan", None)
-        daemon_loop(self.period, t0, plan.strategy_code if plan else SLEEP,
-                    plan.margin_ns if plan else 0, self.dt, self.sock.fileno(), r["dgram"],
-                    np.zeros(16, np.uint8), np.zeros(1, np.uint32), self.allow, dctl,
-                    self.snap, SNAP_EVERY, r["want"], r["vstate"], r["pos_bound"],
-                    r["vcount"], r["pose"], r["rt"], r["fp"], r["fs"], r["est"], self.coef,
-                    self.knots, self.pend_coef, self.pend_knots, r["ref"], r["cp"],
-                    self.pend_cp, r["cs"], r["cwork"], r["wrench"], r["diag"], r["sp"],
-                    self.pend_sp, r["ss"], self.si, r["mode"], r["dp"], r["dstate"],
-                    r["volts"], r["codes"], r["ring"], np.zeros(32),
-                    np.zeros(flightlog.LOG_N), self.rec_ring, self.rec_ctr, np.zeros(4),
-                    self.h_wake, self.h_tet, self.ov)
+        r["si"] = self.si
+        pace = Pacing(self.period, t0, plan.strategy_code if plan else SLEEP,
+                      plan.margin_ns if plan else 0)
+        net = Net(self.sock.fileno(), r["dgram"], np.zeros(16, np.uint8),
+                  np.zeros(1, np.uint32), self.allow)
+        pend = Pending(self.coef, self.knots, self.pend_coef, self.pend_knots, self.pend_cp,
+                       self.pend_sp)
+        daemon_loop(pace, net, dctl, self.snap, SNAP_EVERY, runtime_bundle(r), pend,
+                    np.zeros(32), np.zeros(flightlog.LOG_N), (self.rec_ring, self.rec_ctr),
+                    np.zeros(4), Timing(self.h_wake, self.h_tet, histogram.hist_new(), self.ov))
 
     # ------------------------------------------------------------------ internals
     def _snap(self) -> np.ndarray:

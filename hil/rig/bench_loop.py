@@ -9,18 +9,13 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-from hil.runtime.tick import RT_FRAME, runtime_tick
+from hil.runtime.tick import RT_FRAME, Runtime, runtime_tick
 
 
 @njit(cache=False)
-def kernel_loop(poses: np.ndarray, pose_new: np.ndarray, frames: np.ndarray, dt: float,
-                rt: np.ndarray, fp: np.ndarray, fs: np.ndarray, est: np.ndarray,
-                coef: np.ndarray, knots: np.ndarray, ref: np.ndarray, cp: np.ndarray,
-                cs: np.ndarray, cwork: np.ndarray, wrench: np.ndarray, diag: np.ndarray,
-                sp: np.ndarray, ss: np.ndarray, si: np.ndarray, mode: int, dp: np.ndarray,
-                dstate: np.ndarray, volts: np.ndarray, codes: np.ndarray, ring: np.ndarray,
-                px_log: np.ndarray, rows: np.ndarray, codes_out: np.ndarray,
-                causes: np.ndarray) -> int:
+def kernel_loop(poses: np.ndarray, pose_new: np.ndarray, frames: np.ndarray, R: Runtime,
+                coef: np.ndarray, knots: np.ndarray, px_log: np.ndarray, rows: np.ndarray,
+                codes_out: np.ndarray, causes: np.ndarray) -> int:
     """Run ``runtime_tick`` over recorded inputs; one row, code triple and cause per tick.
 
     Why a loop of its own: it is exactly the work the real-time loop does between the
@@ -36,10 +31,9 @@ def kernel_loop(poses: np.ndarray, pose_new: np.ndarray, frames: np.ndarray, dt:
     for k in range(n):
         new = pose_new[k]
         if new:
-            rt[RT_FRAME] = frames[k]
-        causes[k] = runtime_tick(k, dt, new, poses[k], rt, fp, fs, est, coef, knots, ref, cp,
-                                 cs, cwork, wrench, diag, sp, ss, si, 0, mode, dp, dstate,
-                                 volts, codes, ring, px_log, rows[k])
-        for i in range(codes.shape[0]):
-            codes_out[k, i] = codes[i]
+            R.rt[RT_FRAME] = frames[k]
+        R.pose[:] = poses[k]
+        causes[k] = runtime_tick(R, k, new, coef, knots, 0, px_log, rows[k])
+        for i in range(R.codes.shape[0]):
+            codes_out[k, i] = R.codes[i]
     return n

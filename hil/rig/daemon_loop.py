@@ -20,25 +20,26 @@ tick so the amplifier's watchdog stays fed. Fly mode runs the full ``runtime_tic
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import numpy as np
 from numba import njit
 
 from drivers.dac.ring import dac_write
 from hil.core.clock import monotonic_ns
 from hil.core.fields import Layout
-from hil.core.histogram import hist_record
-from hil.core.net import recv_nowait, source_allowed
-from hil.core.overload import (
-    CUTOFF,
-    OV_ADVANCE,
-    OV_CAUSE,
-    OV_OVERRUNS,
-    overload_rearm,
-    overload_update,
-)
-from hil.core.pacing import tick_start_ns, wait_until
+from hil.core.overload import CUTOFF, OV_CAUSE, OV_OVERRUNS, overload_rearm
 from hil.core.recorder import ring_push
-from hil.core.unmanaged import unmanaged
+from hil.core.unmanaged import unmanaged, unmanaged_all
+from hil.rig.loop_stages import (
+    Net,
+    Pacing,
+    Timing,
+    account_tick,
+    drain_socket,
+    next_tick,
+    wait_for_tick,
+)
 from hil.runtime.drive import drive_tick
 from hil.runtime.estimator import ES_OMEGA, ES_POS, ES_R, ES_VEL, estimator_update
 from hil.runtime.safety import (
@@ -51,7 +52,7 @@ from hil.runtime.safety import (
     check_conditions,
     latch_overload,
 )
-from hil.runtime.tick import ingest_datagram, runtime_tick
+from hil.runtime.tick import Runtime, runtime_tick
 
 # dctl words
 DAEMON_CONTROL = Layout("D_", (
@@ -146,141 +147,108 @@ def _publish(snap: np.ndarray, k: int, est: np.ndarray, ref: np.ndarray, ss: np.
     snap[SN_SEQ] += 1.0  # even: consistent
 
 
+class Pending(NamedTuple):
+    """The active reference and what the host stages for the next tick boundary."""
+
+    coef: np.ndarray  # active reference coefficients (room for the longest mission)
+    knots: np.ndarray
+    pend_coef: np.ndarray  # staged by the host before it raises D_REQ_REF
+    pend_knots: np.ndarray
+    pend_cp: np.ndarray  # staged controller parameters (D_REQ_PARAMS)
+    pend_sp: np.ndarray  # staged safety parameters (D_REQ_PARAMS)
+
+
 @njit(cache=True, nogil=True)
-def daemon_loop(period_ns: int, t0_ns: int, strategy: int, margin_ns: int, dt: float,
-                fd: int, rxbuf: np.ndarray, addr: np.ndarray, addrlen: np.ndarray,
-                allow: np.ndarray, dctl: np.ndarray, snap: np.ndarray, snap_every: int,
-                want: np.ndarray, vstate: np.ndarray, pos_bound: float, vcount: np.ndarray,
-                pose: np.ndarray, rt: np.ndarray, fp: np.ndarray, fs: np.ndarray,
-                est: np.ndarray, coef: np.ndarray, knots: np.ndarray, pend_coef: np.ndarray,
-                pend_knots: np.ndarray, ref: np.ndarray, cp: np.ndarray, pend_cp: np.ndarray,
-                cs: np.ndarray, cwork: np.ndarray, wrench: np.ndarray, diag: np.ndarray,
-                sp: np.ndarray, pend_sp: np.ndarray, ss: np.ndarray, si: np.ndarray,
-                mode_act: int, dp: np.ndarray, dstate: np.ndarray, volts: np.ndarray,
-                codes: np.ndarray, ring: np.ndarray, px_none: np.ndarray, row: np.ndarray,
-                rec_ring: np.ndarray, rec_ctr: np.ndarray, zero_wrench: np.ndarray,
-                h_wake: np.ndarray, h_tet: np.ndarray, ov: np.ndarray) -> int:
-    """Run until ``dctl[D_STOP]``; returns ticks executed."""
+def _serve_requests(dctl: np.ndarray, k: int, R: Runtime, pend: Pending, ov: np.ndarray) -> None:
+    """The host's requests, at the tick boundary: a new reference, new parameters, a
+    re-arm (refused while the cut-off's cause still holds)."""
+    ss = R.ss
+    if dctl[D_REQ_REF] == 1:
+        nseg = dctl[D_PEND_NSEG]
+        t_now = k * R.dt
+        for s in range(nseg):
+            for a in range(3):
+                for c in range(pend.coef.shape[2]):
+                    pend.coef[s, a, c] = pend.pend_coef[s, a, c]
+        for s in range(nseg + 1):
+            pend.knots[s] = pend.pend_knots[s] + t_now  # the new flight's t = 0 is now
+        dctl[D_NSEG] = nseg
+        dctl[D_K_START] = k
+        overload_rearm(ov)  # a new flight is judged on its own ticks
+        dctl[D_REQ_REF] = 0
+        dctl[D_ACKS] += 1
+    if dctl[D_REQ_PARAMS] == 1:
+        for i in range(R.cp.shape[0]):
+            R.cp[i] = pend.pend_cp[i]
+        for i in range(R.sp.shape[0]):
+            R.sp[i] = pend.pend_sp[i]
+        dctl[D_REQ_PARAMS] = 0
+        dctl[D_ACKS] += 1
+    if dctl[D_REQ_REARM] == 1:
+        if ss[SS_CAUSE] != 0 and (R.si[SI_KILL] != 0 or check_conditions(
+                R.sp, ss, k, dctl[D_K_START], R.est, R.wrench) != 0):
+            dctl[D_REARM_RESULT] = -1
+        else:
+            ss[SS_CAUSE] = 0
+            ss[SS_TICK] = -1
+            ss[SS_TRACK_RUN] = 0  # runs counted while latched start afresh
+            ss[SS_SAT_RUN] = 0
+            overload_rearm(ov)
+            dctl[D_REARM_RESULT] = 1
+        dctl[D_REQ_REARM] = 0
+        dctl[D_ACKS] += 1
+
+
+@njit(cache=True, nogil=True)
+def _idle_tick(R: Runtime, k: int, pose_new: bool, zero_wrench: np.ndarray) -> None:
+    """Idle: keep the estimate current and the amplifier fed with the safe drive."""
+    if pose_new:
+        R.ss[SS_LAST_POSE_TICK] = k
+    estimator_update(R.fp, R.fs, R.pose[0:3], R.pose[3:12], R.est)
+    for i in range(4):
+        R.wrench[i] = 0.0
+    drive_tick(R.dp, R.dstate, zero_wrench, k, 0, R.volts, R.codes)
+    dac_write(R.ring, R.codes, k)
+
+
+@njit(cache=True, nogil=True)
+def daemon_loop(pace: Pacing, net: Net, dctl: np.ndarray, snap: np.ndarray, snap_every: int,
+                R: Runtime, pend: Pending, px_none: np.ndarray, row: np.ndarray,
+                log_ring: tuple, zero_wrench: np.ndarray, tm: Timing) -> int:
+    """Run until ``dctl[D_STOP]``; returns ticks executed. ``log_ring`` is the
+    recorder's (ring, counters) (``hil.core.recorder``)."""
     # caller-owned arrays, alive for the whole call: no refcount traffic downstream
-    rxbuf = unmanaged(rxbuf)
-    addr = unmanaged(addr)
-    addrlen = unmanaged(addrlen)
-    allow = unmanaged(allow)
+    net = unmanaged_all(net)
+    R = unmanaged_all(R)
+    pend = unmanaged_all(pend)
+    tm = unmanaged_all(tm)
+    log_ring = unmanaged_all(log_ring)
     dctl = unmanaged(dctl)
     snap = unmanaged(snap)
-    want = unmanaged(want)
-    vstate = unmanaged(vstate)
-    vcount = unmanaged(vcount)
-    pose = unmanaged(pose)
-    rt = unmanaged(rt)
-    fp = unmanaged(fp)
-    fs = unmanaged(fs)
-    est = unmanaged(est)
-    coef = unmanaged(coef)
-    knots = unmanaged(knots)
-    pend_coef = unmanaged(pend_coef)
-    pend_knots = unmanaged(pend_knots)
-    ref = unmanaged(ref)
-    cp = unmanaged(cp)
-    pend_cp = unmanaged(pend_cp)
-    cs = unmanaged(cs)
-    cwork = unmanaged(cwork)
-    wrench = unmanaged(wrench)
-    diag = unmanaged(diag)
-    sp = unmanaged(sp)
-    pend_sp = unmanaged(pend_sp)
-    ss = unmanaged(ss)
-    si = unmanaged(si)
-    dp = unmanaged(dp)
-    dstate = unmanaged(dstate)
-    volts = unmanaged(volts)
-    codes = unmanaged(codes)
-    ring = unmanaged(ring)
     px_none = unmanaged(px_none)
     row = unmanaged(row)
-    rec_ring = unmanaged(rec_ring)
-    rec_ctr = unmanaged(rec_ctr)
     zero_wrench = unmanaged(zero_wrench)
-    h_wake = unmanaged(h_wake)
-    h_tet = unmanaged(h_tet)
-    ov = unmanaged(ov)
+    ss, ov = R.ss, tm.ov
     k = 0
     n = 0
     tet = 0
     while dctl[D_STOP] == 0:
-        due_ns = tick_start_ns(t0_ns, k, period_ns)
-        start = wait_until(due_ns, strategy, margin_ns)
-        # requests, at the tick boundary
-        if dctl[D_REQ_REF] == 1:
-            nseg = dctl[D_PEND_NSEG]
-            t_now = k * dt
-            for s in range(nseg):
-                for a in range(3):
-                    for c in range(coef.shape[2]):
-                        coef[s, a, c] = pend_coef[s, a, c]
-            for s in range(nseg + 1):
-                knots[s] = pend_knots[s] + t_now  # the new flight's t = 0 is now
-            dctl[D_NSEG] = nseg
-            dctl[D_K_START] = k
-            overload_rearm(ov)  # a new flight is judged on its own ticks
-            dctl[D_REQ_REF] = 0
-            dctl[D_ACKS] += 1
-        if dctl[D_REQ_PARAMS] == 1:
-            for i in range(cp.shape[0]):
-                cp[i] = pend_cp[i]
-            for i in range(sp.shape[0]):
-                sp[i] = pend_sp[i]
-            dctl[D_REQ_PARAMS] = 0
-            dctl[D_ACKS] += 1
-        if dctl[D_REQ_REARM] == 1:
-            if ss[SS_CAUSE] != 0 and (si[SI_KILL] != 0 or check_conditions(
-                    sp, ss, k, dctl[D_K_START], est, wrench) != 0):
-                dctl[D_REARM_RESULT] = -1
-            else:
-                ss[SS_CAUSE] = 0
-                ss[SS_TICK] = -1
-                ss[SS_TRACK_RUN] = 0  # runs counted while latched start afresh
-                ss[SS_SAT_RUN] = 0
-                overload_rearm(ov)
-                dctl[D_REARM_RESULT] = 1
-            dctl[D_REQ_REARM] = 0
-            dctl[D_ACKS] += 1
-        # the network
-        pose_new = False
-        while True:
-            nb = recv_nowait(fd, rxbuf, addr, addrlen)
-            if nb < 0:
-                break
-            dctl[D_RX] += 1
-            ok = source_allowed(addr, allow)
-            if not ok:
-                dctl[D_RX_DENIED] += 1
-            if ingest_datagram(rxbuf, nb, ok, want, vstate, pos_bound, vcount, pose, rt):
-                pose_new = True
+        due_ns, start = wait_for_tick(pace, k)
+        _serve_requests(dctl, k, R, pend, ov)
+        pose_new = drain_socket(net, R, k, dctl, D_RX, D_RX_DENIED, None) >= 0
         nseg = dctl[D_NSEG]
         if dctl[D_MODE] == MODE_FLY and nseg > 0:
-            runtime_tick(k, dt, pose_new, pose, rt, fp, fs, est, coef[:nseg],
-                         knots[:nseg + 1], ref, cp, cs, cwork, wrench, diag, sp, ss, si,
-                         dctl[D_K_START], mode_act, dp, dstate, volts, codes, ring, px_none,
-                         row)
-            ring_push(rec_ring, rec_ctr, row)
+            runtime_tick(R, k, pose_new, pend.coef[:nseg], pend.knots[:nseg + 1],
+                         dctl[D_K_START], px_none, row)
+            ring_push(log_ring[0], log_ring[1], row)
         else:
-            # idle: keep the estimate current and the amplifier fed with the safe drive
-            if pose_new:
-                ss[SS_LAST_POSE_TICK] = k
-            estimator_update(fp, fs, pose[0:3], pose[3:12], est)
-            for i in range(4):
-                wrench[i] = 0.0
-            drive_tick(dp, dstate, zero_wrench, k, 0, volts, codes)
-            dac_write(ring, codes, k)
+            _idle_tick(R, k, pose_new, zero_wrench)
         end = monotonic_ns()
         tet = end - start
-        hist_record(h_wake, start - due_ns)
-        hist_record(h_tet, tet)
         n += 1
         dctl[D_TICKS] = n
         dctl[D_K] = k
-        act = overload_update(ov, due_ns, start, end, period_ns)
+        act = account_tick(tm, due_ns, start, end, pace.period_ns)
         if act == CUTOFF and ss[SS_CAUSE] == 0 and dctl[D_MODE] == MODE_FLY:
             latch_overload(ss, ov, k)
         elif ov[OV_CAUSE] != 0 and dctl[D_MODE] != MODE_FLY:
@@ -288,9 +256,8 @@ def daemon_loop(period_ns: int, t0_ns: int, strategy: int, margin_ns: int, dt: f
             # (late ticks stay counted) instead of latching a cut-off for the next flight
             overload_rearm(ov)
         if k % snap_every == 0:
-            _publish(snap, k, est, ref, ss, dctl[D_MODE], tet, ov[OV_OVERRUNS], wrench)
-        adv = ov[OV_ADVANCE]
-        k += adv if adv > 0 else 1
+            _publish(snap, k, R.est, R.ref, ss, dctl[D_MODE], tet, ov[OV_OVERRUNS], R.wrench)
+        k = next_tick(tm, k)
     return n
 
 

@@ -32,8 +32,10 @@ from drivers.dac import ring as dac_ring
 from drivers.dac.drive_signal import ACT_VOLTS, DriveParams
 from drivers.dac.loopback import LoopbackDac
 from drivers.mocap import vicon_wire
+from firmware_sim.faults import WorldFaults
 from firmware_sim.plant import RobotUnknowns, unknowns_from_config
 from firmware_sim.safe_monitor import outputs_safe, safe_monitor_new
+from firmware_sim.stages import world_bundle
 from firmware_sim.vicon_emulator import stats_dict
 from hil.core.faultspec import FaultDefaults, injected, parse_injections
 from hil.core.overload import overload_from_config
@@ -48,19 +50,10 @@ from hil.runtime.control.layout import estimates_dict
 from hil.runtime.fault_hooks import signal_onsets
 from hil.runtime.flight import Flight
 from hil.runtime.safety import KILL_SIGINT, cutoff_dict, install_kill_signals, safety_inputs
-from hil.runtime.tick import RT_DAC_REFUSED
+from hil.runtime.tick import RT_DAC_REFUSED, runtime_bundle
 
 _warm = {"done": False, "seconds": 0.0}
 
-# the order of run_lockstep's array arguments after (k0, n, dt, mode)
-_ARGS = (
-    "pp", "px", "pwork", "u", "emu", "epos", "erot", "evis", "wclock", "dgram", "want",
-    "vstate", "pos_bound", "vcount", "pose", "rt", "fp", "fs", "est", "coef", "knots", "ref",
-    "cp", "cs", "cwork", "wrench", "diag", "sp", "ss", "si", "k_start", "dp", "dstate",
-    "volts", "codes", "ring", "world_ring", "cursor", "got", "got2", "ap", "ast", "vamp", "actp",
-    "acts", "rec", "sched", "frng", "fbuf", "fforce", "ftorque", "mon", "ov", "period_ns",
-    "safe_v", "post_ticks", "lstate",
-)
 STREAM_FAULTS = 40  # hil.core.rng stream of the injected bad datagrams
 
 
@@ -140,8 +133,17 @@ def close_dac(drv, board=None) -> None:
 
 
 def _step(a: dict, k0: int, n: int, log: np.ndarray) -> int:
-    args = [a[name] for name in _ARGS]
-    return run_lockstep(k0, n, a["dt"], a["mode"], *args, log, a["pring"], a["praw"])
+    bundles = a.get("_bundles")
+    if bundles is None:
+        # built once per flight (chunks can be 1 ms of flight apart): the bundles hold
+        # the dict's own arrays, which no one replaces during a flight
+        bundles = a["_bundles"] = (
+            runtime_bundle(a), world_bundle(a, a["dgram"]), a["emu"],
+            WorldFaults(a["sched"], a["frng"], a["fbuf"], a["fforce"], a["ftorque"]),
+            (a["coef"], a["knots"], a["k_start"]))
+    R, W, emu, F, ref = bundles
+    return run_lockstep(k0, n, R, W, emu, F, ref, a["mon"], a["ov"], a["lstate"], log,
+                        (a["period_ns"], a["safe_v"], a["post_ticks"]))
 
 
 def run(a: dict, k0: int, n: int, log: np.ndarray) -> int:

@@ -17,6 +17,7 @@ from numba import njit
 from drivers.dac.drive_signal import ACT_VOLTS
 from drivers.mocap.vicon_wire import VS_LAST_FRAME
 from firmware_sim.faults import (
+    WorldFaults,
     apply_disturbance,
     apply_driver_fault,
     apply_plant_faults,
@@ -27,100 +28,47 @@ from firmware_sim.faults import (
 )
 from firmware_sim.plant import plant_step
 from firmware_sim.safe_monitor import safe_monitor_update
-from firmware_sim.stages import camera_frame, world_actuators
-from firmware_sim.vicon_emulator import EPS_T, next_release_time, release
+from firmware_sim.stages import World, camera_frame, world_actuators
+from firmware_sim.vicon_emulator import EPS_T, EmulatorState, next_release_time, release
 from hil.core.faultspec import F_SIGKILL, FS_ONSET, N_FAULTS
 from hil.core.overload import CUTOFF as OV_CUTOFF
-from hil.core.unmanaged import unmanaged
+from hil.core.unmanaged import unmanaged, unmanaged_all
 from hil.runtime.fault_hooks import overload_on_time, runtime_alive, stall_at, stall_overload
 from hil.runtime.safety import SS_CAUSE, SS_TICK, latch_overload
-from hil.runtime.tick import ingest_datagram, runtime_tick
+from hil.runtime.tick import Runtime, ingest_datagram, runtime_tick
 
 
 @njit(cache=True)
-def run_lockstep(k0: int, n_ticks: int, dt: float, mode: int,
-                 pp: np.ndarray, px: np.ndarray, pwork: np.ndarray, u: np.ndarray,
-                 emu, epos: np.ndarray, erot: np.ndarray, evis: np.ndarray,
-                 wclock: np.ndarray, dgram: np.ndarray, want: np.ndarray, vstate: np.ndarray,
-                 pos_bound: float, vcount: np.ndarray, pose: np.ndarray, rt: np.ndarray,
-                 fp: np.ndarray, fs: np.ndarray, est: np.ndarray,
-                 coef: np.ndarray, knots: np.ndarray, ref: np.ndarray,
-                 cp: np.ndarray, cs: np.ndarray, cwork: np.ndarray, wrench: np.ndarray,
-                 diag: np.ndarray, sp: np.ndarray, ss: np.ndarray, si: np.ndarray,
-                 k_start: int, dp: np.ndarray, dstate: np.ndarray, volts: np.ndarray,
-                 codes: np.ndarray, ring: np.ndarray, wring: np.ndarray, cursor: np.ndarray,
-                 got: np.ndarray, got2: np.ndarray, ap: np.ndarray, ast: np.ndarray,
-                 vamp: np.ndarray, actp: np.ndarray, acts: np.ndarray, rec: np.ndarray,
-                 sched: np.ndarray, frng: np.ndarray, fbuf: np.ndarray, fforce: np.ndarray,
-                 ftorque: np.ndarray, mon: np.ndarray, ov: np.ndarray, period_ns: int,
-                 safe_v: float, post_ticks: int, lstate: np.ndarray, log: np.ndarray,
-                 pring=None, praw=None) -> int:
+def run_lockstep(k0: int, n_ticks: int, R: Runtime, W: World, emu: EmulatorState,
+                 F: WorldFaults, ref: tuple, mon: np.ndarray, ov: np.ndarray,
+                 lstate: np.ndarray, log: np.ndarray, limits: tuple) -> int:
     """Run ``n_ticks`` ticks from ``k0``; returns log rows written.
 
-    ``ring`` is the DAC driver's output ring the runtime writes; ``wring`` the one the
+    ``R.ring`` is the DAC driver's output ring the runtime writes; ``W.ring`` the one the
     world reads (the same array for the loopback backend, a silent one for ``null``).
-    ``wclock`` caches (next camera frame time, next datagram release time) so the
-    emulator is only entered when it has something to do. ``sched`` is the fault
-    schedule (hil.core.faultspec); ``mon`` watches, from the world's side, that the outputs go
-    and stay safe after a cut-off (or a runtime death). After a cut-off the world
-    keeps running ``post_ticks`` ticks, the runtime latched, so the check can see it.
-    ``lstate`` (int64[4]) carries [rows written, stall ticks left, stall onset, post
-    ticks left] across chunked calls. ``pring``/``praw`` go to ``runtime_tick``.
+    ``W.wclock`` caches (next camera frame time, next datagram release time) so the
+    emulator is only entered when it has something to do. ``ref`` is the reference
+    (coef, knots, k_start). ``F.sched`` is the fault schedule (hil.core.faultspec);
+    ``mon`` watches, from the world's side, that the outputs go and stay safe after a
+    cut-off (or a runtime death). After a cut-off the world keeps running
+    ``post_ticks`` ticks, the runtime latched, so the check can see it. ``lstate``
+    (int64[4]) carries [rows written, stall ticks left, stall onset, post ticks left]
+    across chunked calls. ``limits`` is (period_ns, outputs-safe volts, post_ticks).
     """
     # the caller owns every array for the whole call: drop the refcount traffic
     # (hil/core/unmanaged.py; halves what every compiled call costs)
-    pp = unmanaged(pp)
-    px = unmanaged(px)
-    pwork = unmanaged(pwork)
-    u = unmanaged(u)
-    epos = unmanaged(epos)
-    erot = unmanaged(erot)
-    evis = unmanaged(evis)
-    wclock = unmanaged(wclock)
-    dgram = unmanaged(dgram)
-    want = unmanaged(want)
-    vstate = unmanaged(vstate)
-    vcount = unmanaged(vcount)
-    pose = unmanaged(pose)
-    rt = unmanaged(rt)
-    fp = unmanaged(fp)
-    fs = unmanaged(fs)
-    est = unmanaged(est)
-    coef = unmanaged(coef)
-    knots = unmanaged(knots)
-    ref = unmanaged(ref)
-    cp = unmanaged(cp)
-    cs = unmanaged(cs)
-    cwork = unmanaged(cwork)
-    wrench = unmanaged(wrench)
-    diag = unmanaged(diag)
-    sp = unmanaged(sp)
-    ss = unmanaged(ss)
-    si = unmanaged(si)
-    dp = unmanaged(dp)
-    dstate = unmanaged(dstate)
-    volts = unmanaged(volts)
-    codes = unmanaged(codes)
-    ring = unmanaged(ring)
-    wring = unmanaged(wring)
-    cursor = unmanaged(cursor)
-    got = unmanaged(got)
-    got2 = unmanaged(got2)
-    ap = unmanaged(ap)
-    ast = unmanaged(ast)
-    vamp = unmanaged(vamp)
-    actp = unmanaged(actp)
-    acts = unmanaged(acts)
-    rec = unmanaged(rec)
-    sched = unmanaged(sched)
-    frng = unmanaged(frng)
-    fbuf = unmanaged(fbuf)
-    fforce = unmanaged(fforce)
-    ftorque = unmanaged(ftorque)
+    R = unmanaged_all(R)
+    W = unmanaged_all(W)
+    F = unmanaged_all(F)
+    ref = unmanaged_all(ref)
     mon = unmanaged(mon)
     ov = unmanaged(ov)
     lstate = unmanaged(lstate)
     log = unmanaged(log)
+    coef, knots, k_start = ref
+    period_ns, safe_v, post_ticks = limits
+    sched, ss, mode, dt = F.sched, R.ss, R.mode, R.dt
+    wclock, dgram = W.wclock, W.dgram
     j = lstate[0]
     faulty = False  # nothing injected: the fault hooks are skipped (they cost ~20 % RTF)
     for i in range(N_FAULTS):
@@ -132,10 +80,10 @@ def run_lockstep(k0: int, n_ticks: int, dt: float, mode: int,
         if j >= log.shape[0] or lstate[3] == 0:
             break
         if faulty:
-            apply_driver_fault(sched, k, ring)
+            apply_driver_fault(sched, k, R.ring)
         # world: cameras (through the pose faults), the network, the runtime
         if t + EPS_T >= wclock[0]:
-            camera_frame(t, k, emu, px, epos, erot, evis, sched, faulty, wclock)
+            camera_frame(W, emu, t, k, sched, faulty)
         alive = True
         if faulty:
             s_new = stall_at(sched, k)
@@ -145,20 +93,19 @@ def run_lockstep(k0: int, n_ticks: int, dt: float, mode: int,
             alive = runtime_alive(sched, k) and lstate[1] == 0
         pose_new = False
         if alive and faulty:
-            frame_now = vstate[VS_LAST_FRAME]
+            frame_now = R.vstate[VS_LAST_FRAME]
             for _ in range(malformed_count(sched, k)):
-                nb = malformed_datagram(sched, k, frng, frame_now, fbuf)
-                ingest_datagram(fbuf, nb, True, want, vstate, pos_bound, vcount, pose, rt)
+                nb = malformed_datagram(sched, k, F.frng, frame_now, F.fbuf)
+                ingest_datagram(R, F.fbuf, nb, True)
             for _ in range(flood_count(sched, k)):
-                nb = flood_datagram(sched, k, frng, want, frame_now + 1, fbuf)
-                ingest_datagram(fbuf, nb, False, want, vstate, pos_bound, vcount, pose, rt)
+                nb = flood_datagram(sched, k, F.frng, R.want, frame_now + 1, F.fbuf)
+                ingest_datagram(R, F.fbuf, nb, False)
         if t + EPS_T >= wclock[1]:
             while True:
                 nb = release(emu, t, dgram)
                 if nb <= 0:
                     break
-                if alive and ingest_datagram(dgram, nb, True, want, vstate, pos_bound, vcount,
-                                             pose, rt):
+                if alive and ingest_datagram(R, dgram, nb, True):
                     pose_new = True
             wclock[1] = next_release_time(emu)
         if alive:
@@ -173,20 +120,17 @@ def run_lockstep(k0: int, n_ticks: int, dt: float, mode: int,
             else:
                 if overload_on_time(ov, k, period_ns) == OV_CUTOFF:
                     latch_overload(ss, ov, k)
-            cause = runtime_tick(k, dt, pose_new, pose, rt, fp, fs, est, coef, knots, ref, cp,
-                                 cs, cwork, wrench, diag, sp, ss, si, k_start, mode, dp,
-                                 dstate, volts, codes, ring, px, log[j], pring, praw)
+            cause = runtime_tick(R, k, pose_new, coef, knots, k_start, W.px, log[j])
             j += 1
         else:
             cause = ss[SS_CAUSE]
             if lstate[1] > 0:
                 lstate[1] -= 1
         # world: actuators and physics, disturbances on top
-        world_actuators(k, mode, wrench, wring, cursor, got, got2, ap, ast, vamp, actp, acts,
-                        rec, u)
-        plant_step(pp, px, u, t, dt, pwork)
-        if faulty and apply_plant_faults(sched, k, fforce, ftorque):
-            apply_disturbance(pp, px, fforce, ftorque, dt)
+        world_actuators(W, k, mode, R.wrench)
+        plant_step(W.pp, W.px, W.u, t, dt, W.pwork)
+        if faulty and apply_plant_faults(sched, k, F.fforce, F.ftorque):
+            apply_disturbance(W.pp, W.px, F.fforce, F.ftorque, dt)
         # the world's view of the outputs after a cut-off (or the runtime's death)
         ref_tick = -1
         if ss[SS_CAUSE] != 0:
@@ -195,9 +139,9 @@ def run_lockstep(k0: int, n_ticks: int, dt: float, mode: int,
             ref_tick = sched[FS_ONSET + F_SIGKILL]
         if ref_tick >= 0:
             if mode == ACT_VOLTS:
-                safe_monitor_update(mon, k, ref_tick, vamp, safe_v)
+                safe_monitor_update(mon, k, ref_tick, W.vamp, safe_v)
             else:
-                safe_monitor_update(mon, k, ref_tick, u, 0.0)
+                safe_monitor_update(mon, k, ref_tick, W.u, 0.0)
         if cause != 0 and lstate[3] < 0:
             lstate[3] = post_ticks
         elif lstate[3] > 0:

@@ -52,6 +52,7 @@ from hil.core.overload import overload_new, overload_summary
 from hil.core.sched import read_rt_throttling, throttle_warning
 from hil.rig.assembly import build_runtime
 from hil.rig.fault_expectations import attribute
+from hil.rig.loop_stages import Net, Pacing, ReplayRecord, Timing, new_replay_record
 from hil.rig.placement import plan as placement_plan
 from hil.rig.rig import WORLDS, Rig, RigError, RigState
 from hil.rig.rt_loop import (
@@ -66,7 +67,6 @@ from hil.rig.rt_loop import (
     CTL_RX_DENIED,
     CTL_STOP,
     CTL_TICKS,
-    EV_N,
     rt_loop,
 )
 from hil.rig.world import (
@@ -83,6 +83,7 @@ from hil.runtime import flightlog
 from hil.runtime.control.layout import estimates_dict
 from hil.runtime.flight import Flight
 from hil.runtime.safety import KILL_SIGINT, KILL_SIGTERM, SI_KILL, cutoff_dict, safety_inputs
+from hil.runtime.tick import runtime_bundle
 
 AFTER_CUT_S = 0.06  # keep ticking after a cut-off while the bias ramps down (50 ms)
 
@@ -108,16 +109,13 @@ class RealtimeResult:
     truth: np.ndarray  # the world's record per tick (hil.rig.world TR_* columns)
 
 
-def _loop_args(r: dict, sock, allow, ctl, log, rec, h, ov, n_ticks, period, t0, strategy,
-               margin, after_cut, sched):
-    return (n_ticks, period, t0, strategy, margin, after_cut, sock.fileno(), r["dgram"],
-            np.zeros(16, np.uint8), np.zeros(1, np.uint32), allow, ctl, r["want"],
-            r["vstate"], r["pos_bound"], r["vcount"], r["pose"], r["rt"], r["fp"], r["fs"],
-            r["est"], r["coef"], r["knots"], r["ref"], r["cp"], r["cs"], r["cwork"],
-            r["wrench"], r["diag"], r["sp"], r["ss"], r["si"], r["mode"], r["dp"], r["dstate"],
-            r["volts"], r["codes"], r["ring"], np.zeros(32), log, rec["tick"], rec["len"],
-            rec["bytes"], rec["frame"], rec["dac_ns"], rec["events"], h["wake"], h["tet"],
-            h["age"], ov, sched, r["dt"], r["pring"], r["praw"])
+def _loop_args(r: dict, sock, allow, ctl, log, rec: ReplayRecord, h, ov, n_ticks, period, t0,
+               strategy, margin, after_cut, sched):
+    """``rt_loop``'s arguments: the runtime's arrays and the loop's bundles."""
+    net = Net(sock.fileno(), r["dgram"], np.zeros(16, np.uint8), np.zeros(1, np.uint32), allow)
+    return (n_ticks, after_cut, Pacing(period, t0, strategy, margin), net, ctl,
+            runtime_bundle(r), r["coef"], r["knots"], np.zeros(32), log, rec,
+            Timing(h["wake"], h["tet"], h["age"], ov), sched)
 
 
 def warm_up(cfg: dict, flight: Flight) -> float:
@@ -205,11 +203,8 @@ def measure_closed_loop(cfg: dict, flight_name: str = "hover", step_m: float = 0
             "pre_sigma_N_m": sd, "flight": flight_name, "cutoff": res.summary["cutoff"]}
 
 
-def _recording(n_ticks: int, rate_per_tick: float, max_len: int = 2048) -> dict:
-    n = int(n_ticks * rate_per_tick) + 64
-    return {"tick": np.zeros(n, np.int64), "len": np.zeros(n, np.int64),
-            "frame": np.zeros(n, np.int64), "dac_ns": np.zeros(n, np.int64),
-            "bytes": np.zeros((n, max_len), np.uint8), "events": np.zeros((64, EV_N), np.int64)}
+def _recording(n_ticks: int, rate_per_tick: float, max_len: int = 2048) -> ReplayRecord:
+    return new_replay_record(int(n_ticks * rate_per_tick) + 64, max_len)
 
 
 def fly_realtime(cfg: dict, flight: Flight, estimates: dict | None = None,
@@ -338,7 +333,7 @@ def fly_realtime(cfg: dict, flight: Flight, estimates: dict | None = None,
         summary["link_stall_ms"] = max(float(c.get("stall_ms") or 0.0)
                                        for c in rig.link_counters.values())
     n_rec, n_ev = int(ctl[CTL_N_REC]), int(ctl[CTL_N_EV])
-    summary["pose_to_drive_us"] = pose_to_drive(rec["frame"][:n_rec], rec["dac_ns"][:n_rec],
+    summary["pose_to_drive_us"] = pose_to_drive(rec.frame[:n_rec], rec.dac_ns[:n_rec],
                                                 send_np)
     summary["faults"] = [{"fault": f, "onset_tick": k, "t_s": k * dt}
                          for f, k in injected(sched)]
@@ -351,9 +346,9 @@ def fly_realtime(cfg: dict, flight: Flight, estimates: dict | None = None,
             summary["cutoff"]["tick"]
         summary["cutoff"]["world_tick"] = cut_world
         summary["cutoff"].update(_safe_after_cut(cfg, truth_np, max(0, cut_world)))
-    recording = {"tick": rec["tick"][:n_rec].copy(), "len": rec["len"][:n_rec].copy(),
-                 "bytes": rec["bytes"][:n_rec, : int(rec["len"][:n_rec].max(initial=0))].copy(),
-                 "events": rec["events"][:n_ev].copy()}
+    recording = {"tick": rec.tick[:n_rec].copy(), "len": rec.len[:n_rec].copy(),
+                 "bytes": rec.bytes[:n_rec, : int(rec.len[:n_rec].max(initial=0))].copy(),
+                 "events": rec.events[:n_ev].copy()}
     return RealtimeResult(rows=rows, summary=summary, recording=recording, truth=truth_np)
 
 

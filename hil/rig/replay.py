@@ -19,10 +19,12 @@ import numpy as np
 
 from drivers.dac import ring as dac_ring
 from hil.rig.assembly import build_runtime
+from hil.rig.loop_stages import RC_N, ReplayRecord
 from hil.rig.rt_loop import replay_ticks
 from hil.runtime import flightlog
 from hil.runtime.flight import load_flight
 from hil.runtime.safety import safety_inputs
+from hil.runtime.tick import runtime_bundle
 
 
 class RecordingError(ValueError):
@@ -88,13 +90,14 @@ def replay(data: dict) -> tuple[np.ndarray, ReplayReport]:
     rec_bytes = data["rec_bytes"]
     if rec_bytes.ndim != 2 or rec_bytes.shape[0] == 0:
         rec_bytes = np.zeros((max(1, len(data["rec_tick"])), 1), np.uint8)
-    replay_ticks(ticks, data["rec_tick"].astype(np.int64), data["rec_len"].astype(np.int64),
-                 np.ascontiguousarray(rec_bytes), data["events"].astype(np.int64),
-                 len(data["events"]), r["want"], r["vstate"], r["pos_bound"], r["vcount"],
-                 r["pose"], r["rt"], r["fp"], r["fs"], r["est"], r["coef"], r["knots"], r["ref"],
-                 r["cp"], r["cs"], r["cwork"], r["wrench"], r["diag"], r["sp"], r["ss"], si,
-                 r["mode"], r["dp"], r["dstate"], r["volts"], r["codes"], r["ring"],
-                 np.zeros(32), rxbuf, out, dt)
+    n_rec = len(data["rec_tick"])
+    rec = ReplayRecord(tick=data["rec_tick"].astype(np.int64), len=data["rec_len"].astype(np.int64),
+                   bytes=np.ascontiguousarray(rec_bytes), frame=np.zeros(n_rec, np.int64),
+                   dac_ns=np.zeros(n_rec, np.int64), events=data["events"].astype(np.int64),
+                   counts=np.zeros(RC_N, np.int64))
+    r["si"] = si
+    replay_ticks(ticks, rec, len(data["events"]), runtime_bundle(r), r["coef"], r["knots"],
+                 np.zeros(32), rxbuf, out)
     rep = compare(rows, out, dt)
     want = meta.get("sha256")
     got = content_digest(rows, data["rec_tick"], data["rec_len"], data["rec_bytes"],

@@ -22,6 +22,7 @@ import sys
 import threading
 import time
 from multiprocessing import shared_memory
+from typing import NamedTuple
 
 import numpy as np
 from numba import njit
@@ -31,6 +32,7 @@ from drivers.dac.loopback import LoopbackEndpoint, attach_untracked
 from drivers.dac.ring import READ_EMPTY
 from firmware_sim.amplifier import AS_TRIPPED
 from firmware_sim.faults import (
+    WorldFaults,
     apply_disturbance,
     apply_plant_faults,
     flood_count,
@@ -39,12 +41,13 @@ from firmware_sim.faults import (
     malformed_datagram,
 )
 from firmware_sim.plant import PX_POS, plant_step
-from firmware_sim.stages import camera_frame, world_actuators
+from firmware_sim.stages import World, camera_frame, world_actuators, world_bundle
 from firmware_sim.vicon_emulator import (
     EF_LAST_FRAME_NUMBER,
     EI_FIRST_FRAME,
     EI_NEXT_K,
     EPS_T,
+    EmulatorState,
     next_release_time,
     release,
 )
@@ -52,7 +55,8 @@ from hil.core.clock import monotonic_ns
 from hil.core.fields import Layout
 from hil.core.net import send_to, sockaddr_in, udp_socket
 from hil.core.pacing import tick_start_ns, wait_until
-from hil.core.unmanaged import unmanaged
+from hil.core.unmanaged import unmanaged, unmanaged_all
+from hil.rig.loop_stages import Pacing
 
 # world control words (int64, shared memory)
 WORLD_CONTROL = Layout("WC_", (
@@ -99,56 +103,38 @@ TR_N = WORLD_TRUTH.size
 SEND_TAB = 8192  # send times by frame number modulo this (pose-to-drive latency)
 
 
+class WorldNet(NamedTuple):
+    """The world's network side: its socket, where the poses go, the flood socket."""
+
+    fd: int
+    dest: np.ndarray  # sockaddr_in of the runtime's socket
+    fd_flood: np.ndarray  # int64[1]: a second source's socket, -1 none
+    want: np.ndarray  # the object's name (for flood datagrams)
+    sendtab: np.ndarray  # send time by frame number mod SEND_TAB (pose-to-drive latency)
+
+
 @njit(cache=True, nogil=True)
-def world_loop(n_ticks: int, period_ns: int, t0_ns: int, strategy: int, margin_ns: int,
-               dt: float, mode: int, fd: int, dest: np.ndarray, wc: np.ndarray,
-               truth: np.ndarray, pp: np.ndarray, px: np.ndarray, pwork: np.ndarray,
-               u: np.ndarray, emu, epos: np.ndarray, erot: np.ndarray, evis: np.ndarray,
-               wclock: np.ndarray, dgram: np.ndarray, wring: np.ndarray, cursor: np.ndarray,
-               got: np.ndarray, got2: np.ndarray, ap: np.ndarray, ast: np.ndarray,
-               vamp: np.ndarray, actp: np.ndarray, acts: np.ndarray, rec: np.ndarray,
-               zero_wrench: np.ndarray, sched: np.ndarray, frng: np.ndarray,
-               fbuf: np.ndarray, fd_flood: np.ndarray, fforce: np.ndarray,
-               ftorque: np.ndarray, want: np.ndarray, sendtab: np.ndarray) -> int:
+def world_loop(n_ticks: int, pace: Pacing, dt: float, mode: int, out: WorldNet,
+               wc: np.ndarray, truth: np.ndarray, W: World, emu: EmulatorState,
+               F: WorldFaults, zero_wrench: np.ndarray) -> int:
     """Run the world's paced ticks until ``n_ticks`` or a stop request; returns ticks run.
 
-    Faults scheduled in ``sched`` (hil.core.faultspec) act here as they would in the lab: on
-    what the cameras see (teleport, NaN, the emulator stopping), on the robot (push,
-    torque), and on the network (a storm of malformed datagrams from the emulator's own
-    socket; a flood from another source address, ``fd_flood[0]``).
+    Faults scheduled in ``F.sched`` (hil.core.faultspec) act here as they would in the
+    lab: on what the cameras see (teleport, NaN, the emulator stopping), on the robot
+    (push, torque), and on the network (a storm of malformed datagrams from the
+    emulator's own socket; a flood from another source address, ``out.fd_flood[0]``).
     """
     # caller-owned arrays, alive for the whole call: no refcount traffic downstream
-    dest = unmanaged(dest)
+    out = unmanaged_all(out)
+    W = unmanaged_all(W)
+    F = unmanaged_all(F)
     wc = unmanaged(wc)
     truth = unmanaged(truth)
-    pp = unmanaged(pp)
-    px = unmanaged(px)
-    pwork = unmanaged(pwork)
-    u = unmanaged(u)
-    epos = unmanaged(epos)
-    erot = unmanaged(erot)
-    evis = unmanaged(evis)
-    wclock = unmanaged(wclock)
-    dgram = unmanaged(dgram)
-    wring = unmanaged(wring)
-    cursor = unmanaged(cursor)
-    got = unmanaged(got)
-    got2 = unmanaged(got2)
-    ap = unmanaged(ap)
-    ast = unmanaged(ast)
-    vamp = unmanaged(vamp)
-    actp = unmanaged(actp)
-    acts = unmanaged(acts)
-    rec = unmanaged(rec)
     zero_wrench = unmanaged(zero_wrench)
-    sched = unmanaged(sched)
-    frng = unmanaged(frng)
-    fbuf = unmanaged(fbuf)
-    fd_flood = unmanaged(fd_flood)
-    fforce = unmanaged(fforce)
-    ftorque = unmanaged(ftorque)
-    want = unmanaged(want)
-    sendtab = unmanaged(sendtab)
+    period_ns, t0_ns, strategy, margin_ns = pace
+    fd, dest, fd_flood, want, sendtab = out
+    sched, frng, fbuf, fforce, ftorque = F
+    pp, px, pwork, u, wclock, dgram = W.pp, W.px, W.pwork, W.u, W.wclock, W.dgram
     half = period_ns // 2
     k = 0
     while k < n_ticks:
@@ -159,8 +145,7 @@ def world_loop(n_ticks: int, period_ns: int, t0_ns: int, strategy: int, margin_n
         if late > wc[WC_MAX_LATE]:
             wc[WC_MAX_LATE] = late
         t = k * dt
-        r = world_actuators(k, mode, zero_wrench, wring, cursor, got, got2, ap, ast, vamp,
-                            actp, acts, rec, u, k)
+        r = world_actuators(W, k, mode, zero_wrench, k)
         if r == READ_EMPTY:
             wc[WC_EMPTY] += 1
         else:
@@ -169,7 +154,7 @@ def world_loop(n_ticks: int, period_ns: int, t0_ns: int, strategy: int, margin_n
         if apply_plant_faults(sched, k, fforce, ftorque):
             apply_disturbance(pp, px, fforce, ftorque, dt)
         if t + EPS_T >= wclock[0]:
-            camera_frame(t, k, emu, px, epos, erot, evis, sched, True, wclock)
+            camera_frame(W, emu, t, k, sched, True)
         if t + EPS_T >= wclock[1]:
             while True:
                 nb = release(emu, t, dgram)
@@ -193,10 +178,10 @@ def world_loop(n_ticks: int, period_ns: int, t0_ns: int, strategy: int, margin_n
         row = truth[k % truth.shape[0]]  # a ring: the daemon's world runs for hours
         for i in range(3):
             row[TR_POS + i] = px[PX_POS + i]
-            row[TR_VAMP + i] = vamp[i]
+            row[TR_VAMP + i] = W.vamp[i]
         for i in range(4):
             row[TR_U + i] = u[i]
-        row[TR_TRIPPED] = ast[AS_TRIPPED]
+        row[TR_TRIPPED] = W.ast[AS_TRIPPED]
         k += 1
         wc[WC_TICKS] = k
     return k
@@ -294,15 +279,13 @@ def main(argv: list[str] | None = None) -> int:
     mode = ACT_VOLTS
     zero = np.zeros(4)
 
+    out = WorldNet(sock.fileno(), dest, fd_flood, want, views_extra["sendtab"])
+    world = world_bundle(w, np.zeros(2048, np.uint8))
+    faults = WorldFaults(sched, frng, np.zeros(512, np.uint8), np.zeros(3), np.zeros(3))
+
     def call(n: int, t0: int) -> int:
-        return world_loop(n, period, t0, strategy, margin, dt, mode, sock.fileno(), dest,
-                          views["wc"], views["truth"], w["pp"], w["px"], w["pwork"], w["u"],
-                          w["emu"], w["epos"], w["erot"], w["evis"], w["wclock"],
-                          np.zeros(2048, np.uint8),
-                          w["world_ring"], w["cursor"], w["got"], w["got2"], w["ap"],
-                          w["ast"], w["vamp"], w["actp"], w["acts"], w["rec"], zero, sched,
-                          frng, np.zeros(512, np.uint8), fd_flood, np.zeros(3), np.zeros(3),
-                          want, views_extra["sendtab"])
+        return world_loop(n, Pacing(period, t0, strategy, margin), dt, mode, out,
+                          views["wc"], views["truth"], world, w["emu"], faults, zero)
 
     cpus = spec.get("cpus")
     if cpus:  # off the runtime's CPU (hil.rig.placement); threads made later inherit it

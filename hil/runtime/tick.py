@@ -11,6 +11,8 @@ it, the true state when there is one.
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import numpy as np
 from numba import njit
 
@@ -19,6 +21,7 @@ from drivers.dac.ring import dac_write, write_safe
 from drivers.dac.waveform import publish_params
 from drivers.mocap.vicon_wire import ACCEPTED, VS_LAST_FRAME, parse_datagram
 from hil.core.fields import Layout
+from hil.core.unmanaged import unmanaged_all
 from hil.runtime.control.cascaded import cascaded_step
 from hil.runtime.control.layout import (
     CD_ADAPTING,
@@ -88,14 +91,55 @@ TRUTH_POS = TRUTH.POS
 TRUTH_R = TRUTH.R
 
 
+class Runtime(NamedTuple):
+    """Every array of the runtime's tick in one argument (built by ``hil.rig.assembly``).
+
+    Why a bundle: each compiled loop hands the tick the same ~25 arrays; named once
+    here, a loop takes one argument and cannot pass them in the wrong order. The loops
+    re-wrap it once with ``hil.core.unmanaged.unmanaged_all``.
+    """
+
+    dt: float  # tick period, s
+    mode: int  # ACT_VOLTS (drive synthesis to DAC codes) | ACT_WRENCH (ideal actuators)
+    pos_bound: float  # the parser's position bound, m
+    want: np.ndarray  # the parser: our object's name
+    vstate: np.ndarray  # the parser's state (drivers.mocap.vicon_wire)
+    vcount: np.ndarray  # the parser's counters
+    pose: np.ndarray  # the latest accepted pose (POSE_*)
+    rt: np.ndarray  # RUNTIME_WORDS
+    fp: np.ndarray  # estimator parameters
+    fs: np.ndarray  # estimator state
+    est: np.ndarray  # the estimate (ES_*)
+    ref: np.ndarray  # r_d .. r_d^(4), (5, 3)
+    cp: np.ndarray  # controller parameters
+    cs: np.ndarray  # controller state
+    cwork: np.ndarray  # controller scratch
+    wrench: np.ndarray  # (T/m, tau) commanded
+    diag: np.ndarray  # controller diagnostics
+    sp: np.ndarray  # safety parameters
+    ss: np.ndarray  # safety state
+    si: np.ndarray  # safety inputs (kill word), written from outside
+    dp: np.ndarray  # drive parameters
+    dstate: np.ndarray  # drive state
+    volts: np.ndarray  # the drive's voltages
+    codes: np.ndarray  # the drive's DAC codes
+    ring: np.ndarray  # the DAC driver's output ring
+    pring: np.ndarray  # the driver's parameter ring (new_param_ring(0): publishes nothing)
+    praw: np.ndarray  # int64[5] scratch for publishing
+
+
+def runtime_bundle(r: dict) -> Runtime:
+    """The :class:`Runtime` of ``hil.rig.assembly.build_runtime``'s dict (plus ``si``)."""
+    return Runtime(**{name: r[name] for name in Runtime._fields})
+
+
 @njit(cache=True)
-def ingest_datagram(buf: np.ndarray, nbytes: int, source_ok: bool, want: np.ndarray,
-                    vstate: np.ndarray, pos_bound: float, vcount: np.ndarray,
-                    pose: np.ndarray, rt: np.ndarray) -> bool:
+def ingest_datagram(R: Runtime, buf: np.ndarray, nbytes: int, source_ok: bool) -> bool:
     """Parse one datagram; True when it carried a fresh, valid pose of our object."""
-    status = parse_datagram(buf, nbytes, source_ok, want, vstate, pos_bound, vcount, pose)
+    status = parse_datagram(buf, nbytes, source_ok, R.want, R.vstate, R.pos_bound, R.vcount,
+                            R.pose)
     if status == ACCEPTED:
-        rt[RT_FRAME] = vstate[VS_LAST_FRAME]
+        R.rt[RT_FRAME] = R.vstate[VS_LAST_FRAME]
         return True
     return False
 
@@ -128,57 +172,57 @@ def log_row(row: np.ndarray, t: float, px: np.ndarray, est: np.ndarray, ref: np.
 
 
 @njit(cache=True)
-def runtime_tick(k: int, dt: float, pose_new: bool, pose: np.ndarray, rt: np.ndarray,
-                 fp: np.ndarray, fs: np.ndarray, est: np.ndarray,
-                 coef: np.ndarray, knots: np.ndarray, ref: np.ndarray,
-                 cp: np.ndarray, cs: np.ndarray, cwork: np.ndarray, wrench: np.ndarray,
-                 diag: np.ndarray, sp: np.ndarray, ss: np.ndarray, si: np.ndarray,
-                 k_start: int, mode: int, dp: np.ndarray, dstate: np.ndarray,
-                 volts: np.ndarray, codes: np.ndarray, ring: np.ndarray, px_log: np.ndarray,
-                 row: np.ndarray, pring=None, praw=None) -> int:
+def runtime_tick(R: Runtime, k: int, pose_new: bool, coef: np.ndarray, knots: np.ndarray,
+                 k_start: int, px_log: np.ndarray, row: np.ndarray) -> int:
     """One tick of the rig from an (optionally) fresh pose to the actuators; returns the cause.
+
+    ``coef``/``knots``: the reference (the daemon swaps flights); ``k_start`` the tick
+    the flight started; ``px_log`` the true state to log (zeros when unknown); ``row``
+    this tick's log row.
 
     Safety order: the kill and driver-error words first (a kill cuts off in the tick it
     is seen), the state checks after the controller, the drive's own outputs last; a
     cut-off in any of them makes this very tick write the safe codes.
 
-    ``pring``/``praw``: the backend's parameter ring (``DacDriver.param_buf``) and an
-    int64[5] scratch (``drivers.dac.waveform``): while not cut off, the drive's waveform
-    parameters are published into it every ``pring[H_PUB_EVERY]`` ticks, for a backend
-    whose board synthesises the waveform itself (its drain sends them). Backends that
-    take samples hand in ``new_param_ring(0)``, which publishes nothing; omitted
-    (None), the call is compiled out.
+    While not cut off, the drive's waveform parameters are published into the
+    parameter ring ``R.pring`` every ``pring[H_PUB_EVERY]`` ticks, for a backend whose
+    board synthesises the waveform itself (its drain sends them); backends that take
+    samples hold ``new_param_ring(0)``, which publishes nothing.
     """
+    R = unmanaged_all(R)  # the caller holds the arrays: no refcount traffic per member use
+    ss, est, wrench = R.ss, R.est, R.wrench
     if pose_new:
         ss[SS_LAST_POSE_TICK] = k
-    supervise_inputs(ss, k, si, ring)
-    t = k * dt
-    estimator_update(fp, fs, pose[0:3], pose[3:12], est)
-    eval_reference(coef, knots, t, ref)
+    supervise_inputs(ss, k, R.si, R.ring)
+    t = k * R.dt
+    estimator_update(R.fp, R.fs, R.pose[0:3], R.pose[3:12], est)
+    eval_reference(coef, knots, t, R.ref)
     allow_adapt = ss[SS_CAUSE] == 0
-    drive_sat = int(rt[RT_DRIVE_SAT])
-    if cp[CP_KIND] == KIND_CASCADED:
-        sat = cascaded_step(cp, cs, est, ref, allow_adapt, drive_sat, cwork, wrench, diag)
+    drive_sat = int(R.rt[RT_DRIVE_SAT])
+    if R.cp[CP_KIND] == KIND_CASCADED:
+        sat = cascaded_step(R.cp, R.cs, est, R.ref, allow_adapt, drive_sat, R.cwork, wrench,
+                            R.diag)
     else:
-        sat = single_loop_step(cp, cs, est, ref, allow_adapt, drive_sat, cwork, wrench, diag)
-    supervise(sp, ss, k, k_start, est, wrench)
-    cause = check_tracking(sp, ss, k, est, ref)
+        sat = single_loop_step(R.cp, R.cs, est, R.ref, allow_adapt, drive_sat, R.cwork,
+                               wrench, R.diag)
+    supervise(R.sp, ss, k, k_start, est, wrench)
+    cause = check_tracking(R.sp, ss, k, est, R.ref)
     if cause != 0:
         for i in range(4):
             wrench[i] = 0.0
-    if mode == ACT_VOLTS:
-        flags = drive_tick(dp, dstate, wrench, k, 1 if cause == 0 else 0, volts, codes)
-        rt[RT_DRIVE_SAT] = flags & SAT_ANY
-        cause = check_outputs(sp, ss, k, flags, volts, codes)
+    if R.mode == ACT_VOLTS:
+        flags = drive_tick(R.dp, R.dstate, wrench, k, 1 if cause == 0 else 0, R.volts,
+                           R.codes)
+        R.rt[RT_DRIVE_SAT] = flags & SAT_ANY
+        cause = check_outputs(R.sp, ss, k, flags, R.volts, R.codes)
         if cause == 0:
-            if dac_write(ring, codes, k) < 0:
-                rt[RT_DAC_REFUSED] += 1
-            if pring is not None:
-                publish_params(pring, dstate, k, praw)
+            if dac_write(R.ring, R.codes, k) < 0:
+                R.rt[RT_DAC_REFUSED] += 1
+            publish_params(R.pring, R.dstate, k, R.praw)
         else:
-            write_safe(ring, k)
-    log_row(row, t, px_log, est, ref, wrench, cs, diag, sat | int(rt[RT_DRIVE_SAT]) << 2,
-            pose_new, rt[RT_FRAME], cause)
+            write_safe(R.ring, k)
+    log_row(row, t, px_log, est, R.ref, wrench, R.cs, R.diag,
+            sat | int(R.rt[RT_DRIVE_SAT]) << 2, pose_new, R.rt[RT_FRAME], cause)
     return cause
 
 

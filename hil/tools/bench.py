@@ -35,7 +35,7 @@ import numpy as np
 
 from drivers.dac.drive_signal import ACT_VOLTS
 from hil.rig.bench_loop import kernel_loop
-from hil.runtime.tick import RT_FRAME
+from hil.runtime.tick import RT_FRAME, runtime_bundle
 
 KERNEL_FLIGHT = "hover"
 _REF_ENV = "NUMBA_DISABLE_JIT"
@@ -134,10 +134,8 @@ def run_kernel(cfg: dict, flight_name: str, inputs: dict[str, np.ndarray],
     frames = np.ascontiguousarray(inputs["frames"][:n])
     try:
         t0 = time.perf_counter_ns()
-        kernel_loop(poses, pose_new, frames, r["dt"], r["rt"], r["fp"], r["fs"], r["est"],
-                    r["coef"], r["knots"], r["ref"], r["cp"], r["cs"], r["cwork"], r["wrench"],
-                    r["diag"], r["sp"], r["ss"], r["si"], r["mode"], r["dp"], r["dstate"],
-                    r["volts"], r["codes"], r["ring"], np.zeros(PX_N), rows, codes_out, causes)
+        kernel_loop(poses, pose_new, frames, runtime_bundle(r), r["coef"], r["knots"],
+                    np.zeros(PX_N), rows, codes_out, causes)
         wall = time.perf_counter_ns() - t0
     finally:
         drv.close()

@@ -1,0 +1,174 @@
+"""The stages every paced loop of the rig shares, and the bundles they take.
+
+The real-time flight loop (``hil.rig.rt_loop``) and the daemon's loop
+(``hil.rig.daemon_loop``) both wait for a deadline, drain the Vicon socket into the
+runtime's parser, run the tick and account for its timing; lockstep
+(``hil.rig.lockstep_loop``), replay and the bench run the same tick with their own
+sources of time and datagrams. What they share is written once here, so a change to
+how a datagram is taken or a late tick is judged reaches every loop.
+
+Bundles (NamedTuples numba passes as one argument): :class:`Pacing` (when ticks are
+due), :class:`Net` (the socket and its source allowlist), :class:`ReplayRecord` (the
+accepted datagrams and the cut-off events replay needs), :class:`Timing` (histograms
+and the overload rule's state).
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import numpy as np
+from numba import njit
+
+from drivers.mocap.vicon_wire import VS_LAST_FRAME
+from hil.core.clock import monotonic_ns
+from hil.core.fields import Layout
+from hil.core.histogram import hist_record
+from hil.core.net import recv_nowait, source_allowed
+from hil.core.overload import OV_ADVANCE, overload_update
+from hil.core.pacing import tick_start_ns, wait_until
+from hil.runtime.tick import Runtime, ingest_datagram
+
+
+class Pacing(NamedTuple):
+    """Tick k is due at ``t0_ns + k * period_ns`` on CLOCK_MONOTONIC."""
+
+    period_ns: int
+    t0_ns: int
+    strategy: int  # hil.core.pacing strategy code (spin | hybrid | sleep)
+    margin_ns: int  # hybrid: spin this long before the deadline
+
+
+class Net(NamedTuple):
+    """The runtime's UDP socket: a non-blocking fd, its receive scratch, the allowlist."""
+
+    fd: int
+    rxbuf: np.ndarray  # uint8, one datagram
+    addr: np.ndarray  # uint8[16], the sender's sockaddr
+    addrlen: np.ndarray  # uint32[1]
+    allow: np.ndarray  # hil.core.net.allowlist_array
+
+
+# event records (int64[n, EV_N]: tick, kind, cause, detail) replay needs besides the
+# datagrams
+EV_CUT_BEFORE_TICK = 1  # latched at the start of the tick (kill word, driver error word)
+EV_CUT_AFTER_TICK = 2  # latched after the tick ran (timing overload)
+EV_N = 4
+
+# ReplayRecord counters (int64)
+RECORDER_COUNTS = Layout("RC_", (
+    ("n_rec", 1, "accepted datagrams recorded"),
+    ("full", 1, "accepted datagrams not recorded (recorder full)"),
+    ("n_ev", 1, "events recorded"),
+))
+RC_N_REC = RECORDER_COUNTS.N_REC
+RC_FULL = RECORDER_COUNTS.FULL
+RC_N_EV = RECORDER_COUNTS.N_EV
+RC_N = RECORDER_COUNTS.size
+
+
+class ReplayRecord(NamedTuple):
+    """What makes a real-time run replayable: each accepted datagram with its tick,
+    and the cut-offs latched from outside the runtime's data (int64[n, 4] events)."""
+
+    tick: np.ndarray
+    len: np.ndarray
+    bytes: np.ndarray  # uint8[n, max_len]
+    frame: np.ndarray  # the parser's frame number of each
+    dac_ns: np.ndarray  # when the DAC write that used it happened
+    events: np.ndarray  # (tick, kind, cause, detail): EV_*
+    counts: np.ndarray  # RC_*
+
+
+def new_replay_record(n: int, max_len: int = 2048, n_events: int = 64) -> ReplayRecord:
+    """Room for ``n`` datagrams of up to ``max_len`` bytes (the caller bounds both) and
+    ``n_events`` events."""
+    return ReplayRecord(tick=np.zeros(n, np.int64), len=np.zeros(n, np.int64),
+                    bytes=np.zeros((n, max_len), np.uint8), frame=np.zeros(n, np.int64),
+                    dac_ns=np.zeros(n, np.int64), events=np.zeros((n_events, EV_N), np.int64),
+                    counts=np.zeros(RC_N, np.int64))
+
+
+class Timing(NamedTuple):
+    """Wake latency, TET and pose-age histograms (hil.core.histogram), and the overload
+    rule's state (hil.core.overload)."""
+
+    wake: np.ndarray
+    tet: np.ndarray
+    age: np.ndarray
+    ov: np.ndarray
+
+
+@njit(cache=True, nogil=True)
+def wait_for_tick(pace: Pacing, k: int) -> tuple[int, int]:
+    """Wait until tick ``k`` is due; (due, wake) in ns."""
+    due = tick_start_ns(pace.t0_ns, k, pace.period_ns)
+    return due, wait_until(due, pace.strategy, pace.margin_ns)
+
+
+@njit(cache=True, nogil=True)
+def _record_datagram(rec: ReplayRecord, k: int, buf: np.ndarray, nb: int, frame: int) -> None:
+    n = rec.counts[RC_N_REC]
+    if n >= rec.tick.shape[0]:
+        rec.counts[RC_FULL] += 1
+        return
+    rec.tick[n] = k
+    m = min(nb, buf.shape[0], rec.bytes.shape[1])
+    rec.len[n] = m
+    for b in range(m):
+        rec.bytes[n, b] = buf[b]
+    rec.frame[n] = frame
+    rec.counts[RC_N_REC] = n + 1
+
+
+@njit(cache=True, nogil=True)
+def drain_socket(net: Net, R: Runtime, k: int, counts: np.ndarray, rx_i: int, denied_i: int,
+                 rec: ReplayRecord | None) -> int:
+    """Take every waiting datagram into the parser (non-blocking; the allowlist decides
+    whether a sender may be believed). Counts each in ``counts[rx_i]`` and each denied
+    one in ``counts[denied_i]``; records each accepted one in ``rec`` (room permitting;
+    None records nothing).
+    Returns the receive time of the newest accepted pose, ns, or -1 when none came."""
+    t_new = -1
+    while True:
+        nb = recv_nowait(net.fd, net.rxbuf, net.addr, net.addrlen)
+        if nb < 0:
+            break
+        counts[rx_i] += 1
+        t_rx = monotonic_ns()
+        ok = source_allowed(net.addr, net.allow)
+        if not ok:
+            counts[denied_i] += 1
+        if ingest_datagram(R, net.rxbuf, nb, ok):
+            t_new = t_rx
+            if rec is not None:  # compiled out for a loop that records nothing
+                _record_datagram(rec, k, net.rxbuf, nb, R.vstate[VS_LAST_FRAME])
+    return t_new
+
+
+@njit(cache=True, nogil=True)
+def record_event(rec: ReplayRecord, k: int, kind: int, cause: int, detail: int) -> None:
+    """One cut-off event for replay (dropped when the table is full)."""
+    n = rec.counts[RC_N_EV]
+    if n < rec.events.shape[0]:
+        rec.events[n, 0] = k
+        rec.events[n, 1] = kind
+        rec.events[n, 2] = cause
+        rec.events[n, 3] = detail
+        rec.counts[RC_N_EV] = n + 1
+
+
+@njit(cache=True, nogil=True)
+def account_tick(tm: Timing, due: int, start: int, end: int, period_ns: int) -> int:
+    """Wake latency and TET into the histograms, then the overload rule's verdict on
+    this tick (``hil.core.overload``: OK, or CUTOFF)."""
+    hist_record(tm.wake, start - due)
+    hist_record(tm.tet, end - start)
+    return overload_update(tm.ov, due, start, end, period_ns)
+
+
+@njit(cache=True, nogil=True)
+def next_tick(tm: Timing, k: int) -> int:
+    """The next tick to run: the overload rule may skip ticks a stall already passed."""
+    adv = tm.ov[OV_ADVANCE]
+    return k + (adv if adv > 0 else 1)
