@@ -1,7 +1,8 @@
 """The world's stages: what physics does each tick, shared by lockstep and the world process.
 
 ``world_actuators``: the amplifier and the robot's actuators turn the DAC codes into a
-wrench (or take the wrench directly). ``camera_frame``: the Vicon emulator captures the
+wrench (or take the wrench directly); ``world_physics`` adds the plant's step and the
+scheduled disturbances. ``camera_frame``: the Vicon emulator captures the
 plant's pose through the scheduled pose faults and refreshes its cached clocks. The
 plant's own step is ``firmware_sim.plant.plant_step``. Nothing here reads the wall
 clock, creates a Python object or allocates.
@@ -18,8 +19,14 @@ from drivers.dac.drive_signal import ACT_VOLTS
 from drivers.dac.ring import READ_DISARMED, READ_EMPTY, ring_peek_tick, ring_read
 from firmware_sim.actuation import actuation_step
 from firmware_sim.amplifier import amp_step
-from firmware_sim.faults import apply_pose_faults, camera_running
-from firmware_sim.plant import PX_POS, PX_R
+from firmware_sim.faults import (
+    WorldFaults,
+    apply_disturbance,
+    apply_plant_faults,
+    apply_pose_faults,
+    camera_running,
+)
+from firmware_sim.plant import PX_POS, PX_R, plant_step
 from firmware_sim.vicon_emulator import (
     EmulatorState,
     capture,
@@ -103,6 +110,18 @@ def world_actuators(W: World, k: int, mode: int, wrench: np.ndarray,
     for i in range(4):
         u[i] = wrench[i]
     return 0
+
+
+@njit(cache=True, inline="always")  # one call per lockstep tick: no call overhead
+def world_physics(W: World, F: WorldFaults, k: int, dt: float, mode: int, wrench: np.ndarray,
+                  stamp_max: int, faulty: bool) -> int:
+    """One tick of physics: the actuators (``world_actuators``), the plant's step, and
+    with ``faulty`` the scheduled push/torque on top. Returns the DAC read's result."""
+    r = world_actuators(W, k, mode, wrench, stamp_max)
+    plant_step(W.pp, W.px, W.u, k * dt, dt, W.pwork)
+    if faulty and apply_plant_faults(F.sched, k, F.fforce, F.ftorque):
+        apply_disturbance(W.pp, W.px, F.fforce, F.ftorque, dt)
+    return r
 
 
 @njit(cache=True)

@@ -47,6 +47,8 @@ TOP = {  # repository-wide checks, not one layer's
     "test_dac_backend_names.py": "no branch on a DAC backend's name outside the registry, "
                                  "over hil/, drivers/, firmware_sim/, benchmarks/",
     "test_test_layout.py": "this file: the test tree's own rules",
+    "test_compiled_signatures.py": "bundles, not argument lists, and one paced loop, over "
+                                   "hil/, drivers/, firmware_sim/",
 }
 
 # what makes a test real-time or process-spawning: imported modules (any use) ...

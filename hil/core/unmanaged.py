@@ -10,6 +10,7 @@ null pointer and return at once. Only for arrays that outlive the compiled call.
 
 from __future__ import annotations
 
+from numba import config as numba_config
 from numba import types
 from numba.core import cgutils
 from numba.extending import intrinsic
@@ -71,3 +72,11 @@ def unmanaged_all(typingctx, tup):
         return _unmanaged_value(context, builder, tup, args[0])
 
     return sig, codegen
+
+
+if numba_config.DISABLE_JIT:  # interpreted (NUMBA_DISABLE_JIT=1, hil-bench's reference)
+    def unmanaged(arr):  # noqa: F811 - plain Python has no refcount traffic to drop
+        return arr
+
+    def unmanaged_all(tup):  # noqa: F811
+        return tup

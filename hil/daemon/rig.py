@@ -39,7 +39,7 @@ from hil.core import histogram
 from hil.core.pacing import SLEEP
 from hil.core.recorder import Recorder, flight_log_path
 from hil.daemon import params as P
-from hil.rig.daemon_loop import (
+from hil.rig.daemon_host import (
     D_ACKS,
     D_MODE,
     D_N,
@@ -48,7 +48,6 @@ from hil.rig.daemon_loop import (
     D_REQ_PARAMS,
     D_REQ_REARM,
     D_REQ_REF,
-    D_STOP,
     MODE_FLY,
     MODE_IDLE,
     SN_CAUSE,
@@ -62,11 +61,12 @@ from hil.rig.daemon_loop import (
     SN_REF,
     SN_TET_NS,
     SN_VEL,
+    DaemonHost,
     Pending,
-    daemon_loop,
     read_snapshot,
 )
 from hil.rig.loop_stages import Net, Pacing, Timing
+from hil.rig.paced_loop import CTL_N, CTL_STOP, paced_loop
 from hil.rig.rig import START_DELAY_NS, WORLDS, Rig, RigError
 from hil.rig.world import WC_MAX_LATE
 from hil.runtime import flightlog
@@ -151,6 +151,7 @@ class RigVehicle:
         r["sp"][:] = safety_params(cfg, self.dt, float(cfg["safety"]["max_flight_s"]))
         self.si = r["si"]
         self.dctl = np.zeros(D_N, np.int64)
+        self.ctl = np.zeros(CTL_N, np.int64)  # the paced loop's own words (stop, progress)
         self.snap = np.zeros(SN_N)
         self.coef = np.zeros((MAX_SEG, 3, 10))
         self.knots = np.zeros(MAX_SEG + 1)
@@ -166,13 +167,13 @@ class RigVehicle:
         self.sock, self.allow = self.rig.sock, self.rig.allow
         self.period = int(round(self.dt * 1e9))
         self.wc = self.rig.wc if self.world == "loopback" else None
-        stop = np.zeros(D_N, np.int64)
-        stop[D_STOP] = 1
+        stop = np.zeros(CTL_N, np.int64)
+        stop[CTL_STOP] = 1
         self._loop(stop, time.monotonic_ns() + START_DELAY_NS)  # compile (or load the cache)
         # measured with the world up and idle; refusing raises PreflightRefused (exit 2)
         self.rig.activate()
         self.plan = self.rig.plan
-        self.rig.start_loop(lambda t0: self._loop(self.dctl, t0), "hil-daemon-loop",
+        self.rig.start_loop(lambda t0: self._loop(self.ctl, t0), "hil-daemon-loop",
                             on_error=lambda exc: self.errors.append(
                                 f"loop: {type(exc).__name__}: {exc}"))
         self._thread = self.rig.thread
@@ -190,7 +191,8 @@ class RigVehicle:
         return {"waypoints_m": [self.pad.tolist()], "segment_times_s": [],
                 "hover_before_s": 0.0, "hover_after_s": 1.0}
 
-    def _loop(self, dctl: np.ndarray, t0: int) -> None:
+    def _loop(self, ctl: np.ndarray, t0: int) -> None:
+        """The paced loop with the daemon's host stage, until ``ctl[CTL_STOP]``."""
         r = self.r
         plan = getattr(self, "plan", None)
         r["si"] = self.si
@@ -198,11 +200,14 @@ class RigVehicle:
                       plan.margin_ns if plan else 0)
         net = Net(self.sock.fileno(), r["dgram"], np.zeros(16, np.uint8),
                   np.zeros(1, np.uint32), self.allow)
-        pend = Pending(self.coef, self.knots, self.pend_coef, self.pend_knots, self.pend_cp,
-                       self.pend_sp)
-        daemon_loop(pace, net, dctl, self.snap, SNAP_EVERY, runtime_bundle(r), pend,
-                    np.zeros(32), np.zeros(flightlog.LOG_N), (self.rec_ring, self.rec_ctr),
-                    np.zeros(4), Timing(self.h_wake, self.h_tet, histogram.hist_new(), self.ov))
+        host = DaemonHost(self.dctl, self.snap, SNAP_EVERY,
+                          Pending(self.coef, self.knots, self.pend_coef, self.pend_knots,
+                                  self.pend_cp, self.pend_sp),
+                          self.rec_ring, self.rec_ctr, np.zeros(4))
+        paced_loop((0, -1), pace, net, ctl, runtime_bundle(r), (self.coef, self.knots),
+                   np.zeros(32), np.zeros((1, flightlog.LOG_N)), None,
+                   Timing(self.h_wake, self.h_tet, histogram.hist_new(), self.ov), None,
+                   host)
 
     # ------------------------------------------------------------------ internals
     def _snap(self) -> np.ndarray:
@@ -440,8 +445,9 @@ class RigVehicle:
             self._go_idle()
 
         def stop_loop() -> None:
-            if dctl is not None:
-                dctl[D_STOP] = 1
+            ctl = getattr(self, "ctl", None)
+            if ctl is not None:
+                ctl[CTL_STOP] = 1
 
         try:
             # outputs safe, the loop stopped and joined, the world's confirmation, the

@@ -23,6 +23,7 @@ from firmware_sim.actuation import (
 )
 from firmware_sim.amplifier import amp_step, amplifier_params_from_config, init_amplifier_state
 from firmware_sim.plant import PX_N, PX_POS, PX_R, RobotUnknowns, plant_init, plant_params
+from firmware_sim.stages import World, world_bundle
 from firmware_sim.vicon_emulator import emulator_from_config
 from hil.runtime.control.layout import CD_N, CS_LAST_TC, CW_N, controller_params, controller_state
 from hil.runtime.drive import S_BIAS, drive_tick, init_drive_state
@@ -107,9 +108,7 @@ def build_runtime(cfg: dict, flight: Flight, estimates: dict | None, ring: np.nd
 
 @njit(cache=True)
 def world_preroll(n: int, dp: np.ndarray, dstate: np.ndarray, wrench: np.ndarray,
-                  volts: np.ndarray, codes: np.ndarray, ap: np.ndarray, ast: np.ndarray,
-                  vamp: np.ndarray, actp: np.ndarray, acts: np.ndarray, rec: np.ndarray,
-                  u: np.ndarray) -> None:
+                  volts: np.ndarray, codes: np.ndarray, W: World) -> None:
     """Fill the amplifier's and the actuators' per-wingbeat windows with hover flapping.
 
     The world does this with its own copy of the drive, so a simulated flight that
@@ -118,8 +117,8 @@ def world_preroll(n: int, dp: np.ndarray, dstate: np.ndarray, wrench: np.ndarray
     """
     for k in range(n):
         drive_tick(dp, dstate, wrench, k, 1, volts, codes)
-        amp_step(ap, ast, codes, 1, vamp)
-        actuation_step(actp, acts, vamp, k, u, rec)
+        amp_step(W.ap, W.ast, codes, 1, W.vamp)
+        actuation_step(W.actp, W.acts, W.vamp, k, W.u, W.rec)
 
 
 def build_world(cfg: dict, flight: Flight, unknowns: RobotUnknowns, estimates: dict | None,
@@ -148,5 +147,5 @@ def build_world(cfg: dict, flight: Flight, unknowns: RobotUnknowns, estimates: d
         dstate[S_BIAS] = drive.bias_V
         world_preroll(PREROLL_WINGBEATS * drive.period_ticks, drive.to_array(), dstate,
                       _hover_wrench(cfg, estimates), np.zeros(3), np.zeros(3, np.int64),
-                      w["ap"], w["ast"], w["vamp"], w["actp"], w["acts"], w["rec"], w["u"])
+                      world_bundle(w, np.zeros(1, np.uint8)))
     return w

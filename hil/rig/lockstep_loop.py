@@ -18,17 +18,14 @@ from drivers.dac.drive_signal import ACT_VOLTS
 from drivers.mocap.vicon_wire import VS_LAST_FRAME
 from firmware_sim.faults import (
     WorldFaults,
-    apply_disturbance,
     apply_driver_fault,
-    apply_plant_faults,
     flood_count,
     flood_datagram,
     malformed_count,
     malformed_datagram,
 )
-from firmware_sim.plant import plant_step
 from firmware_sim.safe_monitor import safe_monitor_update
-from firmware_sim.stages import World, camera_frame, world_actuators
+from firmware_sim.stages import World, camera_frame, world_physics
 from firmware_sim.vicon_emulator import EPS_T, EmulatorState, next_release_time, release
 from hil.core.faultspec import F_SIGKILL, FS_ONSET, N_FAULTS
 from hil.core.overload import CUTOFF as OV_CUTOFF
@@ -127,10 +124,7 @@ def run_lockstep(k0: int, n_ticks: int, R: Runtime, W: World, emu: EmulatorState
             if lstate[1] > 0:
                 lstate[1] -= 1
         # world: actuators and physics, disturbances on top
-        world_actuators(W, k, mode, R.wrench)
-        plant_step(W.pp, W.px, W.u, t, dt, W.pwork)
-        if faulty and apply_plant_faults(sched, k, F.fforce, F.ftorque):
-            apply_disturbance(W.pp, W.px, F.fforce, F.ftorque, dt)
+        world_physics(W, F, k, dt, mode, R.wrench, -1, faulty)
         # the world's view of the outputs after a cut-off (or the runtime's death)
         ref_tick = -1
         if ss[SS_CAUSE] != 0:

@@ -1,11 +1,11 @@
 """The stages every paced loop of the rig shares, and the bundles they take.
 
-The real-time flight loop (``hil.rig.rt_loop``) and the daemon's loop
-(``hil.rig.daemon_loop``) both wait for a deadline, drain the Vicon socket into the
-runtime's parser, run the tick and account for its timing; lockstep
-(``hil.rig.lockstep_loop``), replay and the bench run the same tick with their own
-sources of time and datagrams. What they share is written once here, so a change to
-how a datagram is taken or a late tick is judged reaches every loop.
+The paced loop (``hil.rig.paced_loop``: a real-time flight and the daemon) waits for a
+deadline, drains the Vicon socket into the runtime's parser, runs the tick and
+accounts for its timing; lockstep (``hil.rig.lockstep_loop``), replay and the bench
+run the same tick with their own sources of time and datagrams. What they share is
+written once here, so a change to how a datagram is taken or a late tick is judged
+reaches every loop.
 
 Bundles (NamedTuples numba passes as one argument): :class:`Pacing` (when ticks are
 due), :class:`Net` (the socket and its source allowlist), :class:`ReplayRecord` (the

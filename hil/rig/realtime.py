@@ -8,7 +8,7 @@
 2. SIGINT/SIGTERM handlers installed, then activate: ``python -m hil.rig.world``
    (plant + amplifier + Vicon emulator) started and waited for until it has compiled
    and is ready, the pre-flight check run (a signal meanwhile: ``FlightStopped``);
-3. arms, picks t0 on CLOCK_MONOTONIC, runs the compiled loop ``hil.rig.rt_loop.rt_loop``
+3. arms, picks t0 on CLOCK_MONOTONIC, runs the compiled loop ``hil.rig.paced_loop.paced_loop``
    on its own thread under the pacing settings (affinity, SCHED_FIFO, mlockall, GC
    frozen when configured), while the main thread handles SIGINT/SIGTERM;
 4. on every exit path (end of flight, cut-off, signal, exception) deactivates: the
@@ -53,9 +53,7 @@ from hil.core.sched import read_rt_throttling, throttle_warning
 from hil.rig.assembly import build_runtime
 from hil.rig.fault_expectations import attribute
 from hil.rig.loop_stages import Net, Pacing, ReplayRecord, Timing, new_replay_record
-from hil.rig.placement import plan as placement_plan
-from hil.rig.rig import WORLDS, Rig, RigError, RigState
-from hil.rig.rt_loop import (
+from hil.rig.paced_loop import (
     CTL_CUT_K,
     CTL_CUT_NS,
     CTL_K,
@@ -67,8 +65,10 @@ from hil.rig.rt_loop import (
     CTL_RX_DENIED,
     CTL_STOP,
     CTL_TICKS,
-    rt_loop,
+    paced_loop,
 )
+from hil.rig.placement import plan as placement_plan
+from hil.rig.rig import WORLDS, Rig, RigError, RigState
 from hil.rig.world import (
     SEND_TAB,
     TR_POS,
@@ -111,11 +111,12 @@ class RealtimeResult:
 
 def _loop_args(r: dict, sock, allow, ctl, log, rec: ReplayRecord, h, ov, n_ticks, period, t0,
                strategy, margin, after_cut, sched):
-    """``rt_loop``'s arguments: the runtime's arrays and the loop's bundles."""
+    """``paced_loop``'s arguments for a flight: the runtime's bundle, the loop's, and
+    no host stage."""
     net = Net(sock.fileno(), r["dgram"], np.zeros(16, np.uint8), np.zeros(1, np.uint32), allow)
-    return (n_ticks, after_cut, Pacing(period, t0, strategy, margin), net, ctl,
-            runtime_bundle(r), r["coef"], r["knots"], np.zeros(32), log, rec,
-            Timing(h["wake"], h["tet"], h["age"], ov), sched)
+    return ((n_ticks, after_cut), Pacing(period, t0, strategy, margin), net, ctl,
+            runtime_bundle(r), (r["coef"], r["knots"]), np.zeros(32), log, rec,
+            Timing(h["wake"], h["tet"], h["age"], ov), sched, None)
 
 
 def warm_up(cfg: dict, flight: Flight) -> float:
@@ -128,7 +129,7 @@ def warm_up(cfg: dict, flight: Flight) -> float:
     with contextlib.closing(udp_socket("127.0.0.1", 0)) as sock:
         rec = _recording(1, 8)
         h = {k: histogram.hist_new() for k in ("wake", "tet", "age")}
-        rt_loop(*_loop_args(r, sock, allowlist_array("127.0.0.1"), np.zeros(CTL_N, np.int64),
+        paced_loop(*_loop_args(r, sock, allowlist_array("127.0.0.1"), np.zeros(CTL_N, np.int64),
                             np.zeros((1, flightlog.LOG_N)), rec, h, overload_new("count"), 0,
                             100_000, 0, 2, 0, 0, new_schedule(cfg["sim"]["dt_s"],
                                                                 FaultDefaults.from_config(cfg))))
@@ -285,7 +286,7 @@ def fly_realtime(cfg: dict, flight: Flight, estimates: dict | None = None,
             say(f"flying {flight.name} for {sim_s:.1f} s in real time ...")
 
             def body(t0: int) -> None:
-                loop_result["rows"] = rt_loop(*_loop_args(
+                loop_result["rows"] = paced_loop(*_loop_args(
                     r, sock, allow, ctl, log, rec, hists, ov, n_ticks, period, t0, strategy,
                     margin, after_cut, sched))
 

@@ -16,15 +16,15 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+from numba import njit
 
 from drivers.dac import ring as dac_ring
 from hil.rig.assembly import build_runtime
-from hil.rig.loop_stages import RC_N, ReplayRecord
-from hil.rig.rt_loop import replay_ticks
+from hil.rig.loop_stages import EV_CUT_AFTER_TICK, EV_CUT_BEFORE_TICK, RC_N, ReplayRecord
 from hil.runtime import flightlog
 from hil.runtime.flight import load_flight
-from hil.runtime.safety import safety_inputs
-from hil.runtime.tick import runtime_bundle
+from hil.runtime.safety import latch_external, safety_inputs
+from hil.runtime.tick import Runtime, ingest_datagram, runtime_bundle, runtime_tick
 
 
 class RecordingError(ValueError):
@@ -39,6 +39,42 @@ class ReplayReport:
     first_diff_t_s: float | None
     fields: list[str]
     message: str
+
+
+@njit(cache=True)
+def replay_ticks(ticks: np.ndarray, rec: ReplayRecord, n_events: int, R: Runtime,
+                 coef: np.ndarray, knots: np.ndarray, px_none: np.ndarray,
+                 rxbuf: np.ndarray, log: np.ndarray) -> int:
+    """Re-run the recorded ticks offline: the same datagrams at the same ticks.
+
+    No clock, no socket: what made the real-time run non-deterministic (arrival times,
+    overruns, operator commands) is in the recording, so the kernel's outputs must
+    come out bit for bit identical. Returns rows written.
+    """
+    ss = R.ss
+    r = 0
+    e = 0
+    events = rec.events
+    for j in range(ticks.shape[0]):
+        k = ticks[j]
+        pose_new = False
+        while r < rec.tick.shape[0] and rec.tick[r] == k:
+            m = rec.len[r]
+            for b in range(m):
+                rxbuf[b] = rec.bytes[r, b]
+            if ingest_datagram(R, rxbuf, m, True):
+                pose_new = True
+            r += 1
+        e0 = e
+        while e < n_events and events[e, 0] == k:
+            if events[e, 1] == EV_CUT_BEFORE_TICK:
+                latch_external(ss, events[e, 2], k, events[e, 3])
+            e += 1
+        runtime_tick(R, k, pose_new, coef, knots, 0, px_none, log[j])
+        for i in range(e0, e):
+            if events[i, 1] == EV_CUT_AFTER_TICK:
+                latch_external(ss, events[i, 2], k, events[i, 3])
+    return ticks.shape[0]
 
 
 def content_digest(*arrays: np.ndarray) -> str:

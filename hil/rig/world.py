@@ -33,15 +33,13 @@ from drivers.dac.ring import READ_EMPTY
 from firmware_sim.amplifier import AS_TRIPPED
 from firmware_sim.faults import (
     WorldFaults,
-    apply_disturbance,
-    apply_plant_faults,
     flood_count,
     flood_datagram,
     malformed_count,
     malformed_datagram,
 )
-from firmware_sim.plant import PX_POS, plant_step
-from firmware_sim.stages import World, camera_frame, world_actuators, world_bundle
+from firmware_sim.plant import PX_POS
+from firmware_sim.stages import World, camera_frame, world_bundle, world_physics
 from firmware_sim.vicon_emulator import (
     EF_LAST_FRAME_NUMBER,
     EI_FIRST_FRAME,
@@ -133,8 +131,8 @@ def world_loop(n_ticks: int, pace: Pacing, dt: float, mode: int, out: WorldNet,
     zero_wrench = unmanaged(zero_wrench)
     period_ns, t0_ns, strategy, margin_ns = pace
     fd, dest, fd_flood, want, sendtab = out
-    sched, frng, fbuf, fforce, ftorque = F
-    pp, px, pwork, u, wclock, dgram = W.pp, W.px, W.pwork, W.u, W.wclock, W.dgram
+    sched, frng, fbuf = F.sched, F.frng, F.fbuf
+    px, u, wclock, dgram = W.px, W.u, W.wclock, W.dgram
     half = period_ns // 2
     k = 0
     while k < n_ticks:
@@ -145,14 +143,11 @@ def world_loop(n_ticks: int, pace: Pacing, dt: float, mode: int, out: WorldNet,
         if late > wc[WC_MAX_LATE]:
             wc[WC_MAX_LATE] = late
         t = k * dt
-        r = world_actuators(W, k, mode, zero_wrench, k)
+        r = world_physics(W, F, k, dt, mode, zero_wrench, k, True)
         if r == READ_EMPTY:
             wc[WC_EMPTY] += 1
         else:
             wc[WC_LAST_FRESH] = k
-        plant_step(pp, px, u, t, dt, pwork)
-        if apply_plant_faults(sched, k, fforce, ftorque):
-            apply_disturbance(pp, px, fforce, ftorque, dt)
         if t + EPS_T >= wclock[0]:
             camera_frame(W, emu, t, k, sched, True)
         if t + EPS_T >= wclock[1]:

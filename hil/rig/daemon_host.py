@@ -1,12 +1,13 @@
-"""The daemon's 10 kHz loop: runs until stopped, takes commands at tick boundaries.
+"""The daemon's stage of the paced loop: commands at tick boundaries, idle or flying.
 
-One compiled ``nogil`` call for the daemon's whole life, so the loop never pauses for
+The daemon runs ``hil.rig.paced_loop.paced_loop`` with a :class:`DaemonHost`: one
+compiled ``nogil`` call for the daemon's whole life, so the loop never pauses for
 Python. The host side (MAVLink endpoint, lifecycle) talks to it only through small
 preallocated arrays:
 
-- ``dctl`` int64 words: stop, mode (idle / fly), request flags the loop acknowledges
-  at the next tick boundary (swap in a new reference, swap in new parameters, re-arm),
-  and the loop's progress;
+- ``dctl`` int64 words: mode (idle / fly), request flags the loop acknowledges at the
+  next tick boundary (swap in a new reference, swap in new parameters, re-arm);
+  stopping and the loop's progress are the paced loop's own ``ctl`` words;
 - pending reference (coefficients, knots, segment count) and pending parameter arrays
   the host fills *before* raising the request flag;
 - ``snap``: a telemetry snapshot published every ``snap_every`` ticks under a seqlock
@@ -26,20 +27,8 @@ import numpy as np
 from numba import njit
 
 from drivers.dac.ring import dac_write
-from hil.core.clock import monotonic_ns
 from hil.core.fields import Layout
-from hil.core.overload import CUTOFF, OV_CAUSE, OV_OVERRUNS, overload_rearm
-from hil.core.recorder import ring_push
-from hil.core.unmanaged import unmanaged, unmanaged_all
-from hil.rig.loop_stages import (
-    Net,
-    Pacing,
-    Timing,
-    account_tick,
-    drain_socket,
-    next_tick,
-    wait_for_tick,
-)
+from hil.core.overload import overload_rearm
 from hil.runtime.drive import drive_tick
 from hil.runtime.estimator import ES_OMEGA, ES_POS, ES_R, ES_VEL, estimator_update
 from hil.runtime.safety import (
@@ -50,41 +39,31 @@ from hil.runtime.safety import (
     SS_TICK,
     SS_TRACK_RUN,
     check_conditions,
-    latch_overload,
 )
-from hil.runtime.tick import Runtime, runtime_tick
+from hil.runtime.tick import Runtime
 
-# dctl words
+# dctl words: the host's requests and the flight's mode (the loop's own words, stop,
+# progress and datagram counts, are hil.rig.paced_loop's LOOP_CONTROL)
 DAEMON_CONTROL = Layout("D_", (
-    ("stop", 1),
     ("mode", 1, "MODE_IDLE | MODE_FLY (host writes)"),
     ("req_ref", 1, "host: 1 = copy the pending reference at the next tick"),
     ("req_params", 1, "host: 1 = copy the pending cp/sp arrays at the next tick"),
     ("req_rearm", 1, "host: 1 = try to clear the latched cut-off at the next tick"),
     ("rearm_result", 1, "loop: 1 re-armed, -1 refused (cause still true)"),
     ("acks", 1, "loop: requests served so far"),
-    ("k", 1, "loop: current tick"),
-    ("ticks", 1, "loop: ticks executed"),
     ("nseg", 1, "active reference segments"),
     ("pend_nseg", 1, "pending reference segments (host)"),
     ("k_start", 1, "tick the active flight started (max-flight-time, reference time 0)"),
-    ("rx", 1),
-    ("rx_denied", 1),
 ), size=16)
-D_STOP = DAEMON_CONTROL.STOP
 D_MODE = DAEMON_CONTROL.MODE
 D_REQ_REF = DAEMON_CONTROL.REQ_REF
 D_REQ_PARAMS = DAEMON_CONTROL.REQ_PARAMS
 D_REQ_REARM = DAEMON_CONTROL.REQ_REARM
 D_REARM_RESULT = DAEMON_CONTROL.REARM_RESULT
 D_ACKS = DAEMON_CONTROL.ACKS
-D_K = DAEMON_CONTROL.K
-D_TICKS = DAEMON_CONTROL.TICKS
 D_NSEG = DAEMON_CONTROL.NSEG
 D_PEND_NSEG = DAEMON_CONTROL.PEND_NSEG
 D_K_START = DAEMON_CONTROL.K_START
-D_RX = DAEMON_CONTROL.RX
-D_RX_DENIED = DAEMON_CONTROL.RX_DENIED
 D_N = DAEMON_CONTROL.size
 
 MODE_IDLE = 0
@@ -125,7 +104,7 @@ SN_N = SNAPSHOT.size
 
 
 @njit(cache=True, nogil=True)
-def _publish(snap: np.ndarray, k: int, est: np.ndarray, ref: np.ndarray, ss: np.ndarray,
+def publish_snapshot(snap: np.ndarray, k: int, est: np.ndarray, ref: np.ndarray, ss: np.ndarray,
              mode: int, tet: int, ov_overruns: int, wrench: np.ndarray) -> None:
     snap[SN_SEQ] += 1.0  # odd: writing
     snap[SN_K] = k
@@ -159,7 +138,7 @@ class Pending(NamedTuple):
 
 
 @njit(cache=True, nogil=True)
-def _serve_requests(dctl: np.ndarray, k: int, R: Runtime, pend: Pending, ov: np.ndarray) -> None:
+def serve_requests(dctl: np.ndarray, k: int, R: Runtime, pend: Pending, ov: np.ndarray) -> None:
     """The host's requests, at the tick boundary: a new reference, new parameters, a
     re-arm (refused while the cut-off's cause still holds)."""
     ss = R.ss
@@ -200,7 +179,7 @@ def _serve_requests(dctl: np.ndarray, k: int, R: Runtime, pend: Pending, ov: np.
 
 
 @njit(cache=True, nogil=True)
-def _idle_tick(R: Runtime, k: int, pose_new: bool, zero_wrench: np.ndarray) -> None:
+def idle_tick(R: Runtime, k: int, pose_new: bool, zero_wrench: np.ndarray) -> None:
     """Idle: keep the estimate current and the amplifier fed with the safe drive."""
     if pose_new:
         R.ss[SS_LAST_POSE_TICK] = k
@@ -211,54 +190,18 @@ def _idle_tick(R: Runtime, k: int, pose_new: bool, zero_wrench: np.ndarray) -> N
     dac_write(R.ring, R.codes, k)
 
 
-@njit(cache=True, nogil=True)
-def daemon_loop(pace: Pacing, net: Net, dctl: np.ndarray, snap: np.ndarray, snap_every: int,
-                R: Runtime, pend: Pending, px_none: np.ndarray, row: np.ndarray,
-                log_ring: tuple, zero_wrench: np.ndarray, tm: Timing) -> int:
-    """Run until ``dctl[D_STOP]``; returns ticks executed. ``log_ring`` is the
-    recorder's (ring, counters) (``hil.core.recorder``)."""
-    # caller-owned arrays, alive for the whole call: no refcount traffic downstream
-    net = unmanaged_all(net)
-    R = unmanaged_all(R)
-    pend = unmanaged_all(pend)
-    tm = unmanaged_all(tm)
-    log_ring = unmanaged_all(log_ring)
-    dctl = unmanaged(dctl)
-    snap = unmanaged(snap)
-    px_none = unmanaged(px_none)
-    row = unmanaged(row)
-    zero_wrench = unmanaged(zero_wrench)
-    ss, ov = R.ss, tm.ov
-    k = 0
-    n = 0
-    tet = 0
-    while dctl[D_STOP] == 0:
-        due_ns, start = wait_for_tick(pace, k)
-        _serve_requests(dctl, k, R, pend, ov)
-        pose_new = drain_socket(net, R, k, dctl, D_RX, D_RX_DENIED, None) >= 0
-        nseg = dctl[D_NSEG]
-        if dctl[D_MODE] == MODE_FLY and nseg > 0:
-            runtime_tick(R, k, pose_new, pend.coef[:nseg], pend.knots[:nseg + 1],
-                         dctl[D_K_START], px_none, row)
-            ring_push(log_ring[0], log_ring[1], row)
-        else:
-            _idle_tick(R, k, pose_new, zero_wrench)
-        end = monotonic_ns()
-        tet = end - start
-        n += 1
-        dctl[D_TICKS] = n
-        dctl[D_K] = k
-        act = account_tick(tm, due_ns, start, end, pace.period_ns)
-        if act == CUTOFF and ss[SS_CAUSE] == 0 and dctl[D_MODE] == MODE_FLY:
-            latch_overload(ss, ov, k)
-        elif ov[OV_CAUSE] != 0 and dctl[D_MODE] != MODE_FLY:
-            # idle: nothing is driven, so a late tick harms nothing; keep judging afresh
-            # (late ticks stay counted) instead of latching a cut-off for the next flight
-            overload_rearm(ov)
-        if k % snap_every == 0:
-            _publish(snap, k, R.est, R.ref, ss, dctl[D_MODE], tet, ov[OV_OVERRUNS], R.wrench)
-        k = next_tick(tm, k)
-    return n
+class DaemonHost(NamedTuple):
+    """The daemon's stage of the paced loop (``hil.rig.paced_loop``): its control
+    words, the telemetry snapshot, the staged reference and parameters, the flight
+    recorder's ring, and the safe drive's zero wrench for idle ticks."""
+
+    dctl: np.ndarray  # D_* words
+    snap: np.ndarray  # SN_* telemetry, seqlocked
+    snap_every: int  # publish the snapshot every this many ticks
+    pend: Pending
+    log_ring: np.ndarray  # hil.core.recorder ring: one log row per flying tick
+    log_ctr: np.ndarray  # its counters
+    zero_wrench: np.ndarray
 
 
 def read_snapshot(snap: np.ndarray, tries: int = 50) -> np.ndarray | None:
