@@ -381,14 +381,14 @@ class CanBoard:
 
     def _status(self) -> None:
         self._seq = (self._seq + 1) & 0xF
-        bias_raw = min(255, int(math.floor(self.bs[B_BIAS] / P.SP_SCALE[P.RAW_BIAS] + 0.5)))
+        bias_raw = min(255, int(math.floor(self.bs[B_BIAS] / P.SETPOINT_SCALE[P.RAW_BIAS] + 0.5)))
         self._send(P.ID_STATUS, P.pack_status(self._seq, self.state, bias_raw, self.faults,
                                               self.rx_ok, self.rx_reject))
 
     def _fault(self, code: int, detail: int, count: int) -> None:
         self.faults |= 1 << (code - 1)
         last = self._last_fault_k.get(code)
-        if last is not None and self.k - last < self.hb_ticks and code != P.F_WATCHDOG:
+        if last is not None and self.k - last < self.hb_ticks and code != P.BF_WATCHDOG:
             return  # rate limit: one FAULT frame per reason per heartbeat period
         self._last_fault_k[code] = self.k
         self._fault_seq = (self._fault_seq + 1) & 0xF
@@ -457,19 +457,19 @@ class CanBoard:
     # -- bus in ----------------------------------------------------------------------
     def _on_command(self, data: bytes | bytearray) -> None:
         if len(data) != P.DLC[P.ID_COMMAND]:
-            self._reject(P.F_LENGTH)
+            self._reject(P.BF_LENGTH)
             return
         if not P.check_frame(P.ID_COMMAND, data):
-            self._reject(P.F_CHECKSUM)
+            self._reject(P.BF_CHECKSUM)
             return
         _, seq, cmd = P.unpack_command(data)
         if self._cmd_last is not None and seq == self._cmd_last:
-            self._reject(P.F_SEQUENCE, seq)
+            self._reject(P.BF_SEQUENCE, seq)
             return
         self._cmd_last = seq
         if cmd == P.CMD_ARM:
             if self.state == P.ST_FAULT:
-                self._reject(P.F_COMMAND, cmd)  # arm refused while a fault is latched
+                self._reject(P.BF_COMMAND, cmd)  # arm refused while a fault is latched
             elif self.state != P.ST_ARMED:
                 self._arm()
         elif cmd == P.CMD_DISARM:
@@ -483,14 +483,14 @@ class CanBoard:
             else:
                 self.faults = 0
         elif cmd != P.CMD_NOP:
-            self._reject(P.F_COMMAND, cmd)
+            self._reject(P.BF_COMMAND, cmd)
 
     def _on_setpoint(self, data: bytes | bytearray) -> None:
         if len(data) != P.DLC[P.ID_SETPOINT]:
-            self._reject(P.F_LENGTH)
+            self._reject(P.BF_LENGTH)
             return
         if not P.check_frame(P.ID_SETPOINT, data):
-            self._reject(P.F_CHECKSUM)
+            self._reject(P.BF_CHECKSUM)
             return
         if self.state != P.ST_ARMED:
             self.ignored += 1
@@ -505,18 +505,18 @@ class CanBoard:
                 pass  # two consecutive in-order frames: resynchronise
             else:
                 self._sp_cand = seq
-                self._reject(P.F_SEQUENCE, seq)
+                self._reject(P.BF_SEQUENCE, seq)
                 return
         self._sp_last = seq
         self._sp_cand = None
         mx = self.raw_max
         if (raw[P.RAW_VAMP] > mx[0] or abs(raw[P.RAW_UR]) > mx[1] or abs(raw[P.RAW_UP]) > mx[2]
                 or abs(raw[P.RAW_UY]) > mx[3] or raw[P.RAW_BIAS] > mx[4]):
-            self._reject(P.F_RANGE, seq)
+            self._reject(P.BF_RANGE, seq)
             return
         v = self._vals
         for i in range(P.N_RAW):
-            v[i] = raw[i] * P.SP_SCALE[i]
+            v[i] = raw[i] * P.SETPOINT_SCALE[i]
         if self._rt:  # hand it to the compiled loop (seqlock: odd while writing)
             mb = self.mb
             mb[MB_SEQ] += 1.0
@@ -565,7 +565,7 @@ class CanBoard:
                 m = min(m, to_hb)
                 if board_synth(self.bp, self.bs, m, self.out_buf, self._codes):
                     self.trips += 1
-                    self._fault(P.F_WATCHDOG, 0, self.trips)
+                    self._fault(P.BF_WATCHDOG, 0, self.trips)
                     self._set_state(P.ST_FAULT)
                 done += m
 
@@ -633,7 +633,7 @@ class CanBoard:
                     if trips > self._trips_seen:
                         self._trips_seen = trips
                         self.trips += 1
-                        self._fault(P.F_WATCHDOG, 0, self.trips)
+                        self._fault(P.BF_WATCHDOG, 0, self.trips)
                         self._set_state(P.ST_FAULT)
                 self._stop.wait(period_s)
 

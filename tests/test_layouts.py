@@ -33,11 +33,11 @@ VALUES: dict[tuple[str, str], str] = {
     ("drivers.dac.can_protocol", "ID_"): "CAN arbitration ids on the wire",
     ("drivers.dac.can_protocol", "CMD_"): "COMMAND frame opcodes",
     ("drivers.dac.can_protocol", "ST_"): "board states reported in STATUS frames",
-    ("drivers.dac.can_protocol", "F_"): "board fault codes reported in STATUS frames",
+    ("drivers.dac.can_protocol", "BF_"): "board fault codes reported in STATUS frames",
     ("firmware_sim.faults", "MAL_"): "malformed-datagram kinds (which corruption to build)",
     ("hil.core.faultspec", "F_"): "fault kinds; a kind selects its word inside the FS_ONSET "
                                   "and FS_DUR blocks, whose widths are N_FAULTS",
-    ("hil.core.overload", "CAUSE_"): "overload cut-off causes stored in OV_CAUSE",
+    ("hil.core.overload", "LIMIT_"): "which overload limit cut off, stored in OV_CAUSE",
     ("hil.runtime.safety", "CAUSE_"): "cut-off cause codes stored in SS_CAUSE (CAUSE_NAMES)",
     ("hil.runtime.safety", "KILL_"): "who asked for a kill, stored in SI_KILL (KILL_NAMES)",
     ("hil.runtime.safety", "NF_"): "non-finite detail codes stored in SS_DETAIL (NF_NAMES)",
@@ -148,6 +148,26 @@ def test_one_layout_per_prefix():
                 bad.append(f"{lay.prefix}: {seen[lay.prefix]} and {where}")
         seen.setdefault(lay.prefix, where)
     assert not bad, "two layouts share a prefix:\n  " + "\n  ".join(bad)
+
+
+def test_one_meaning_per_prefix():
+    """A prefix names one thing: one module's values, or one layout's offsets. The
+    same prefix for the safety's cut-off causes and the overload rule's limits (or
+    the fault kinds and the CAN board's fault codes) read alike and mean different
+    words."""
+    owners: dict[str, set[str]] = {}
+    for mod, prefix in VALUES:
+        owners.setdefault(prefix, set()).add(mod)
+    for mod, _attr, lay in layouts():
+        owners.setdefault(lay.prefix, set()).add(mod)
+    shared = {p: sorted(m) for p, m in owners.items() if len(m) > 1}
+    # a layout re-exported by an importer is the same table, not a second meaning
+    for prefix, mods in list(shared.items()):
+        tables = {id(v) for mod in mods for v in vars(importlib.import_module(mod)).values()
+                  if isinstance(v, Layout) and v.prefix == prefix}
+        if len(tables) == 1 and not any((mod, prefix) in VALUES for mod in mods):
+            del shared[prefix]
+    assert not shared, f"prefixes with two meanings: {shared}"
 
 
 # ---- the scan itself ----------------------------------------------------------------

@@ -376,7 +376,7 @@ class CanDac(DacDriver):
                 return
             f = P.unpack_fault(data)
             self.board_faults[f.name] = f.count
-            if f.code == P.F_WATCHDOG and self.state is LifecycleState.ACTIVE:
+            if f.code == P.BF_WATCHDOG and self.state is LifecycleState.ACTIVE:
                 raise _BusFault(P.ERR_BOARD_FAULT, "board watchdog tripped")
 
     # -- the drain -------------------------------------------------------------------

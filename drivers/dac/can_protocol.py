@@ -83,14 +83,14 @@ ST_FAULT = 3
 STATE_NAMES = ("init", "disarmed", "armed", "fault")
 
 # FAULT.CODE (STATUS.FAULTS bit = code - 1)
-F_WATCHDOG = 1
-F_CHECKSUM = 2
-F_SEQUENCE = 3
-F_RANGE = 4
-F_LENGTH = 5
-F_COMMAND = 6
-FAULT_NAMES = {F_WATCHDOG: "watchdog", F_CHECKSUM: "checksum", F_SEQUENCE: "sequence",
-               F_RANGE: "range", F_LENGTH: "length", F_COMMAND: "command"}
+BF_WATCHDOG = 1
+BF_CHECKSUM = 2
+BF_SEQUENCE = 3
+BF_RANGE = 4
+BF_LENGTH = 5
+BF_COMMAND = 6
+FAULT_NAMES = {BF_WATCHDOG: "watchdog", BF_CHECKSUM: "checksum", BF_SEQUENCE: "sequence",
+               BF_RANGE: "range", BF_LENGTH: "length", BF_COMMAND: "command"}
 
 # SETPOINT field scales and widths (raw = round(value / scale)); index order = RAW_*
 SETPOINT_FIELDS = Layout("RAW_", (
@@ -106,16 +106,16 @@ RAW_UP = SETPOINT_FIELDS.UP
 RAW_UY = SETPOINT_FIELDS.UY
 RAW_BIAS = SETPOINT_FIELDS.BIAS
 N_RAW = SETPOINT_FIELDS.size
-SP_SCALE = (0.02, 0.0003, 0.02, 0.0004, 1.25)
-SP_BITS = (13, 11, 11, 9, 8)
-SP_SIGNED = (False, True, True, True, False)
-SP_START = (12, 25, 36, 47, 56)
+SETPOINT_SCALE = (0.02, 0.0003, 0.02, 0.0004, 1.25)
+SETPOINT_BITS = (13, 11, 11, 9, 8)
+SETPOINT_SIGNED = (False, True, True, True, False)
+SETPOINT_START = (12, 25, 36, 47, 56)
 
 
 def raw_limits(i: int) -> tuple[int, int]:
     """Encodable raw range of SETPOINT field ``i``."""
-    b = SP_BITS[i]
-    if SP_SIGNED[i]:
+    b = SETPOINT_BITS[i]
+    if SETPOINT_SIGNED[i]:
         return -(1 << (b - 1)), (1 << (b - 1)) - 1
     return 0, (1 << b) - 1
 
@@ -127,7 +127,7 @@ def quantize(i: int, value: float) -> int:
     ``quantize(limit)``; the board checks ranges against exactly that raw limit.
     """
     lo, hi = raw_limits(i)
-    r = math.floor(value / SP_SCALE[i] + 0.5)
+    r = math.floor(value / SETPOINT_SCALE[i] + 0.5)
     return min(max(r, lo), hi)
 
 
@@ -188,20 +188,21 @@ def pack_setpoint(seq: int, raw) -> bytes:
     """SETPOINT payload from the 4-bit ``seq`` and the five raw field codes (RAW_* order)."""
     w = (seq & 0xF) << 8
     for i in range(N_RAW):
-        w |= (int(raw[i]) & ((1 << SP_BITS[i]) - 1)) << SP_START[i]
+        w |= (int(raw[i]) & ((1 << SETPOINT_BITS[i]) - 1)) << SETPOINT_START[i]
     return _seal(ID_SETPOINT, w, 8)
 
 
 def unpack_setpoint(data: bytes | bytearray) -> tuple[int, int, tuple[int, ...]]:
     """(crc, seq, raw codes) of a SETPOINT payload (no validation)."""
     w = int.from_bytes(data, "little")
-    raw = tuple(_field(w, SP_START[i], SP_BITS[i], SP_SIGNED[i]) for i in range(N_RAW))
+    raw = tuple(_field(w, SETPOINT_START[i], SETPOINT_BITS[i], SETPOINT_SIGNED[i])
+                for i in range(N_RAW))
     return w & 0xFF, (w >> 8) & 0xF, raw
 
 
 def setpoint_values(raw) -> tuple[float, ...]:
     """Physical (V_amp, u_roll, u_pitch, u_yaw, bias) of raw codes."""
-    return tuple(raw[i] * SP_SCALE[i] for i in range(N_RAW))
+    return tuple(raw[i] * SETPOINT_SCALE[i] for i in range(N_RAW))
 
 
 # ---- COMMAND -------------------------------------------------------------------------
@@ -229,7 +230,7 @@ class Status:
 
     @property
     def bias_V(self) -> float:
-        return self.bias_raw * SP_SCALE[RAW_BIAS]
+        return self.bias_raw * SETPOINT_SCALE[RAW_BIAS]
 
 
 def pack_status(seq: int, state: int, bias_raw: int, faults: int, rx_ok: int,
@@ -315,7 +316,7 @@ def error_names(word: int) -> list[str]:
     return [n for b, n in ERR_NAMES.items() if word & b]
 
 
-_SC0, _SC1, _SC2, _SC3, _SC4 = SP_SCALE
+_SC0, _SC1, _SC2, _SC3, _SC4 = SETPOINT_SCALE
 _LO0, _LO1, _LO2, _LO3, _LO4 = (raw_limits(i)[0] for i in range(N_RAW))
 _HI0, _HI1, _HI2, _HI3, _HI4 = (raw_limits(i)[1] for i in range(N_RAW))
 

@@ -53,11 +53,11 @@ POLICY_SKIP = 1
 POLICIES: dict[str, int] = {"count": POLICY_COUNT, "skip": POLICY_SKIP}
 
 # Cut-off causes (state[OV_CAUSE]).
-CAUSE_NONE = 0
-CAUSE_HOLD = 1
-CAUSE_WAVEFORM = 2
-CAUSE_COUNT = 3
-CAUSE_NAMES: dict[int, str] = {0: "none", 1: "max_hold", 2: "waveform_error",
+LIMIT_NONE = 0
+LIMIT_HOLD = 1
+LIMIT_WAVEFORM = 2
+LIMIT_COUNT = 3
+LIMIT_NAMES: dict[int, str] = {0: "none", 1: "max_hold", 2: "waveform_error",
                                3: "overrun_count"}
 
 # Parameters.
@@ -212,7 +212,7 @@ def overload_rearm(s: np.ndarray) -> None:
     s[OV_MAX_WIN_SUM_SEEN] = 0
     s[OV_CONSEC] = 0
     s[OV_ARMED_OVERRUNS] = 0
-    s[OV_CAUSE] = CAUSE_NONE
+    s[OV_CAUSE] = LIMIT_NONE
     s[OV_CUTOFF_TICK] = -1
     s[OV_ADVANCE] = 1
     s[OV_REARMS] += 1
@@ -293,7 +293,7 @@ def overload_update(
     After the call, the loop's next tick index is ``k + s[OV_ADVANCE]``. Once a
     cut-off has latched every later call returns CUTOFF (``overload_rearm`` re-arms).
     """
-    if s[OV_CAUSE] != CAUSE_NONE:
+    if s[OV_CAUSE] != LIMIT_NONE:
         s[OV_ADVANCE] = 1
         return CUTOFF
     s[OV_TICKS] += 1
@@ -333,12 +333,12 @@ def overload_update(
         s[OV_CONSEC] = 0
 
     if s[OV_MAX_HOLD] > 0 and s[OV_HOLD_NS] > s[OV_MAX_HOLD]:
-        s[OV_CAUSE] = CAUSE_HOLD
+        s[OV_CAUSE] = LIMIT_HOLD
     elif s[OV_WINDOW] > 0 and s[OV_WIN_SUM] > s[OV_SUM_MAX]:
-        s[OV_CAUSE] = CAUSE_WAVEFORM
+        s[OV_CAUSE] = LIMIT_WAVEFORM
     elif s[OV_MAX_COUNT] > 0 and s[OV_ARMED_OVERRUNS] >= s[OV_MAX_COUNT]:
-        s[OV_CAUSE] = CAUSE_COUNT
-    if s[OV_CAUSE] != CAUSE_NONE:
+        s[OV_CAUSE] = LIMIT_COUNT
+    if s[OV_CAUSE] != LIMIT_NONE:
         s[OV_CUTOFF_TICK] = s[OV_TICKS]
         s[OV_ADVANCE] = 1
         return CUTOFF
@@ -375,7 +375,7 @@ def overload_summary(s: np.ndarray, period_ns: int = 100_000) -> dict[str, int |
         "max_waveform_error": waveform_error(c, int(c[OV_MAX_WIN_SUM_SEEN])),
         "max_late_us": float(c[OV_MAX_LATE_NS]) / 1e3 if ticks else 0.0,
         "max_tet_us": float(c[OV_MAX_TET_NS]) / 1e3,
-        "cutoff": CAUSE_NAMES[int(c[OV_CAUSE])],
+        "cutoff": LIMIT_NAMES[int(c[OV_CAUSE])],
         "cutoff_tick": int(c[OV_CUTOFF_TICK]),
         "rearms": int(c[OV_REARMS]),
         "limits": {

@@ -39,7 +39,7 @@ ES_OMEGA = ESTIMATOR_STATE.OMEGA
 ES_OMEGA_DOT = ESTIMATOR_STATE.OMEGA_DOT
 ES_N = ESTIMATOR_STATE.size
 
-N_CH = 12  # 3 position + 9 rotation channels
+N_FILTER_CH = 12  # 3 position + 9 rotation channels
 
 
 def _expm(a: np.ndarray) -> np.ndarray:
@@ -81,14 +81,14 @@ def estimator_params(cfg: dict, dt: float) -> np.ndarray:
 
 
 def estimator_state() -> np.ndarray:
-    """Filter states float64[N_CH, 3] (value, first, second derivative)."""
-    return np.zeros((N_CH, 3))
+    """Filter states float64[N_FILTER_CH, 3] (value, first, second derivative)."""
+    return np.zeros((N_FILTER_CH, 3))
 
 
 @njit(cache=True)
 def estimator_reset(fs: np.ndarray, pos: np.ndarray, rot: np.ndarray) -> None:
     """Start the filters at rest on a pose (no start-up transient)."""
-    for c in range(N_CH):
+    for c in range(N_FILTER_CH):
         v = pos[c] if c < 3 else rot[c - 3]
         fs[c, 0] = v
         fs[c, 1] = 0.0
@@ -109,7 +109,7 @@ def _filter_step(fp: np.ndarray, row: int, s: np.ndarray, u: float) -> None:
 def estimator_update(fp: np.ndarray, fs: np.ndarray, pos: np.ndarray, rot: np.ndarray,
                      est: np.ndarray) -> None:
     """One tick: filter the held pose and derive the estimate (writes ``est``)."""
-    for c in range(N_CH):
+    for c in range(N_FILTER_CH):
         u = pos[c] if c < 3 else rot[c - 3]
         _filter_step(fp, 0 if c < 3 else 1, fs[c], u)
     for i in range(3):

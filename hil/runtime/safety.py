@@ -491,7 +491,7 @@ def detail_name(cause: int, detail: int) -> str | None:
     if cause == CAUSE_ACTUATOR:
         return ",".join(n for n, b in SAT_FLAG_BITS.items() if detail & b) or None
     if cause == CAUSE_OVERLOAD:
-        from hil.core.overload import CAUSE_NAMES as OV_NAMES
+        from hil.core.overload import LIMIT_NAMES as OV_NAMES
 
         return OV_NAMES.get(detail)
     if cause == CAUSE_DRIVER_ERROR:

@@ -47,11 +47,11 @@ def test_dbc_matches_codec_layout():
     for i, name in enumerate(FIELDS):
         s = SETPOINT.get_signal_by_name(name)
         assert (s.start, s.length, s.is_signed, s.byte_order) == (
-            P.SP_START[i], P.SP_BITS[i], P.SP_SIGNED[i], "little_endian")
-        assert s.scale == pytest.approx(P.SP_SCALE[i], rel=1e-12)
+            P.SETPOINT_START[i], P.SETPOINT_BITS[i], P.SETPOINT_SIGNED[i], "little_endian")
+        assert s.scale == pytest.approx(P.SETPOINT_SCALE[i], rel=1e-12)
         lo, hi = P.raw_limits(i)
-        assert s.minimum == pytest.approx(lo * P.SP_SCALE[i])
-        assert s.maximum == pytest.approx(hi * P.SP_SCALE[i])
+        assert s.minimum == pytest.approx(lo * P.SETPOINT_SCALE[i])
+        assert s.maximum == pytest.approx(hi * P.SETPOINT_SCALE[i])
 
 
 def test_setpoint_byte_identical_to_cantools():
@@ -121,7 +121,7 @@ def test_quantize_is_monotone_at_the_limits():
     # a value inside the drive's clamp never encodes beyond the board's raw limit
     for i, lim in enumerate((88.6, 0.3, 20.0, 0.1, 250.0)):
         top = P.quantize(i, lim)
-        for x in np.linspace(-lim if P.SP_SIGNED[i] else 0.0, lim, 2001):
+        for x in np.linspace(-lim if P.SETPOINT_SIGNED[i] else 0.0, lim, 2001):
             assert abs(P.quantize(i, float(x))) <= top
 
 

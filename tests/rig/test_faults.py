@@ -171,7 +171,7 @@ def test_stall_feeds_the_overload_policy():
     assert FH.stall_overload(ov, 1000, 150, period) == OV.CUTOFF
     ss = S.safety_state()
     assert S.latch_overload(ss, ov, 1000 + 150) == S.CAUSE_OVERLOAD
-    assert ss[S.SS_DETAIL] == OV.CAUSE_HOLD  # 15 ms > the 4 ms hold limit
+    assert ss[S.SS_DETAIL] == OV.LIMIT_HOLD  # 15 ms > the 4 ms hold limit
     # a stall the rule tolerates (2 ms: a short hold, a small waveform error) is counted
     ov = ov_new()
     FH.overload_on_time(ov, 0, period)

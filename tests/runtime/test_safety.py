@@ -251,7 +251,7 @@ def test_overload_cutoff_latches_via_latch_overload_and_persists_until_reset():
         action = OV.overload_update(ov, t, t, t + period + 10, period)
     assert action == OV.CUTOFF
     assert S.latch_overload(ss, ov, k) == S.CAUSE_OVERLOAD
-    assert ss[S.SS_TICK] == k and ss[S.SS_DETAIL] == OV.CAUSE_COUNT
+    assert ss[S.SS_TICK] == k and ss[S.SS_DETAIL] == OV.LIMIT_COUNT
     assert S.detail_name(S.CAUSE_OVERLOAD, int(ss[S.SS_DETAIL])) == "overrun_count"
     ss[S.SS_LAST_POSE_TICK] = k + 1
     args = (SP, ss, k + 1, 0, good_est(), good_wrench(), S.safety_inputs(),

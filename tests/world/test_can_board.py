@@ -102,7 +102,7 @@ def test_bad_checksum_rejected_and_counted(rig):
     assert board.setpoint()[0] == pytest.approx(70.0)  # still the last valid one
     faults = [P.unpack_fault(m.data) for m in host.frames() if m.arbitration_id == P.ID_FAULT]
     assert [f.name for f in faults] == ["checksum"]  # rate-limited: one per heartbeat period
-    assert DB.decode_message(P.ID_FAULT, P.pack_fault(1, 2, P.F_CHECKSUM, 0, 2, 7))["CODE"] \
+    assert DB.decode_message(P.ID_FAULT, P.pack_fault(1, 2, P.BF_CHECKSUM, 0, 2, 7))["CODE"] \
         == "CHECKSUM"
     host.setpoint()  # the sequence goes on after corrupted frames
     board.step(10)

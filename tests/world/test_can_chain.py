@@ -111,10 +111,10 @@ def setpoint_bound(w: np.ndarray) -> np.ndarray:
     v2 = w[0] / DP.c_T
     v = math.sqrt(v2)
     return np.array([
-        2 * DP.c_T * v * 0.5 * P.SP_SCALE[P.RAW_VAMP] + DP.c_T * 0.01**2,
-        DP.c_r * v2 * 0.5 * P.SP_SCALE[P.RAW_UR] * 1.01,
-        DP.c_p * DP.mass_kg * w[0] * 0.5 * P.SP_SCALE[P.RAW_UP] * 1.01,
-        DP.c_y * v2 * 0.5 * P.SP_SCALE[P.RAW_UY] * 1.01,
+        2 * DP.c_T * v * 0.5 * P.SETPOINT_SCALE[P.RAW_VAMP] + DP.c_T * 0.01**2,
+        DP.c_r * v2 * 0.5 * P.SETPOINT_SCALE[P.RAW_UR] * 1.01,
+        DP.c_p * DP.mass_kg * w[0] * 0.5 * P.SETPOINT_SCALE[P.RAW_UP] * 1.01,
+        DP.c_y * v2 * 0.5 * P.SETPOINT_SCALE[P.RAW_UY] * 1.01,
     ])
 
 

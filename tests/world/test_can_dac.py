@@ -93,7 +93,7 @@ def test_lifecycle_and_setpoints_reach_the_board(rig):
     rig.board.step(0)  # the board takes the last frame at its next step
     assert rig.drv.sent == 50 and rig.board.rx_ok == 50 and rig.board.rx_reject == 0
     assert rig.drv.status.state == P.ST_ARMED and rig.drv.error == 0
-    want = [P.quantize(i, rig.s[j]) * P.SP_SCALE[i] for i, j in enumerate((0, 1, 2, 3, 8))]
+    want = [P.quantize(i, rig.s[j]) * P.SETPOINT_SCALE[i] for i, j in enumerate((0, 1, 2, 3, 8))]
     assert rig.board.setpoint() == pytest.approx(want, abs=1e-12)
     rig.drv.safe()  # disarm frame + zero setpoint
     rig.board.step(10)
