@@ -63,6 +63,8 @@ SPAWNING_NAMES = {
     "hil.tools.bench.bench_realtime",
     "hil.tools.bench.run_reference",
     "tests.support.realtime.fly_or_skip",
+    "hil.tools.sweep.engines.run_local",
+    "hil.tools.sweep.engines.run_dask",
 }
 
 

@@ -24,16 +24,7 @@ def unmanaged(typingctx, arr):
     sig = arr(arr)
 
     def codegen(context, builder, signature, args):
-        src = context.make_array(arr)(context, builder, args[0])
-        dst = context.make_array(arr)(context, builder)
-        dst.meminfo = cgutils.get_null_value(dst.meminfo.type)
-        dst.parent = cgutils.get_null_value(dst.parent.type)
-        dst.nitems = src.nitems
-        dst.itemsize = src.itemsize
-        dst.data = src.data
-        dst.shape = src.shape
-        dst.strides = src.strides
-        return dst._getvalue()
+        return _unmanaged_value(context, builder, arr, args[0])
 
     return sig, codegen
 
