@@ -27,6 +27,7 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
+from numba import njit
 
 from drivers.dac import ring as dac_ring
 from drivers.dac.drive_signal import ACT_VOLTS, DriveParams
@@ -49,6 +50,7 @@ from hil.runtime import flightlog
 from hil.runtime.control.layout import estimates_dict
 from hil.runtime.fault_hooks import signal_onsets
 from hil.runtime.flight import Flight
+from hil.runtime.flightlog import L_POS, L_REF
 from hil.runtime.safety import KILL_SIGINT, cutoff_dict, install_kill_signals, safety_inputs
 from hil.runtime.tick import RT_DAC_REFUSED, runtime_bundle
 
@@ -223,20 +225,53 @@ def eval_window(flight: Flight, sim_s: float) -> tuple[float, float]:
     return (w0, min(w1, sim_s))
 
 
+@njit(cache=True)
+def _window_errors(rows: np.ndarray, a: int, b: int, out: np.ndarray) -> None:
+    """Sum of squared error per axis into out[0:3], max error norm into out[3], over
+    rows a..b; one pass, in the order numpy's mean(axis=0) and norm(axis=1) take them,
+    so the figures are bit for bit what they were."""
+    s0 = 0.0
+    s1 = 0.0
+    s2 = 0.0
+    mx = -1.0
+    for i in range(a, b):
+        e0 = rows[i, L_POS] - rows[i, L_REF]
+        e1 = rows[i, L_POS + 1] - rows[i, L_REF + 1]
+        e2 = rows[i, L_POS + 2] - rows[i, L_REF + 2]
+        s0 += e0 * e0
+        s1 += e1 * e1
+        s2 += e2 * e2
+        nrm = np.sqrt(e0 * e0 + e1 * e1 + e2 * e2)
+        if nrm > mx or np.isnan(nrm):
+            mx = nrm
+    out[0] = s0
+    out[1] = s1
+    out[2] = s2
+    out[3] = mx
+
+
 def rms_in_window(rows: np.ndarray, window: tuple[float, float]) -> tuple[np.ndarray, float]:
     """RMS (per axis) and max of the true position error inside the evaluation window."""
-    rec = flightlog.as_records(rows)
-    sel = (rec["t"] >= window[0]) & (rec["t"] <= window[1])
-    if not np.any(sel):
+    # the log's t rises tick by tick, so the window is one block of rows, found by
+    # bisection (a 5 s log is 20 MB: a pass over it costs milliseconds)
+    t = rows[:, flightlog.L_T]
+    a = int(np.searchsorted(t, window[0], side="left"))
+    b = int(np.searchsorted(t, window[1], side="right"))
+    if b <= a:
         return np.full(3, np.nan), float("nan")
-    err = rec["pos"][sel] - rec["ref"][sel]
-    return np.sqrt(np.mean(err**2, axis=0)), float(np.max(np.linalg.norm(err, axis=1)))
+    out = np.zeros(4)
+    _window_errors(np.ascontiguousarray(rows), a, b, out)
+    return np.sqrt(out[:3] / (b - a)), float(out[3])
 
 
 def fly(cfg: dict, flight: Flight, estimates: dict | None = None,
         duration_s: float | None = None, injections: list[str] | tuple[str, ...] = (),
-        chunk_hook: Callable[[dict, int], None] | None = None) -> FlightResult:
+        chunk_hook: Callable[[dict, int], None] | None = None,
+        sha256: bool = True) -> FlightResult:
     """Fly one lockstep flight; ``estimates`` are the initial adaptive estimates (or None).
+
+    ``sha256`` False leaves the summary's ``digest`` None (a sweep identifies its runs'
+    outputs by ``log_hash64``, a seventh of the cost).
 
     ``chunk_hook``: through a simulated board (the ``can`` backend), called before every
     drain period's chunk (``run_with_board``).
@@ -299,7 +334,8 @@ def fly(cfg: dict, flight: Flight, estimates: dict | None = None,
         "wall_s": wall,
         "rtf": (done * dt) / wall if wall > 0 else float("inf"),
         "jit_s": jit_s,
-        "digest": flightlog.digest(rows),
+        "digest": flightlog.digest(rows) if sha256 else None,
+        "log_hash64": flightlog.log_hash64(rows),
         "estimates": estimates_dict(a["cs"]),
         "initial_estimates": estimates,
         "truth": unknowns.as_dict(),

@@ -414,6 +414,7 @@ def _summary(cfg, flight, r, rows, truth, ctl, hists, ov, setup_report, jit_s, w
         "sim_s": float(len(rows) * dt), "duration_s": float(sim_s), "wall_s": wall,
         "jit_s": jit_s,
         "digest": flightlog.digest(rows),
+        "log_hash64": flightlog.log_hash64(rows),
         "estimates": estimates_dict(r["cs"]), "initial_estimates": estimates,
         "truth": unknowns_from_config(cfg).as_dict(),
     }

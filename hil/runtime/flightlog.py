@@ -32,6 +32,7 @@ import hashlib
 from pathlib import Path
 
 import numpy as np
+from numba import njit
 
 from hil.core.fields import Layout
 
@@ -76,8 +77,47 @@ def as_records(rows: np.ndarray) -> np.ndarray:
 
 
 def digest(rows: np.ndarray) -> str:
-    """sha256 of the log rows' bytes."""
-    return hashlib.sha256(np.ascontiguousarray(rows).tobytes()).hexdigest()
+    """sha256 of the log rows' bytes (hashed in place: a 5 s log is 20 MB)."""
+    return hashlib.sha256(memoryview(np.ascontiguousarray(rows)).cast("B")).hexdigest()
+
+
+_FNV_OFFSET = np.uint64(0xCBF29CE484222325)
+_FNV_PRIME = np.uint64(0x100000001B3)
+
+
+@njit(cache=True)
+def _fnv1a64(words: np.ndarray) -> np.uint64:
+    """Four interleaved FNV-1a lanes (word i feeds lane i % 4), folded at the end:
+    the lanes' multiplies overlap, so it runs at ~0.4 ns per word instead of ~1.6."""
+    h0 = _FNV_OFFSET
+    h1 = _FNV_OFFSET ^ np.uint64(1)
+    h2 = _FNV_OFFSET ^ np.uint64(2)
+    h3 = _FNV_OFFSET ^ np.uint64(3)
+    n = words.shape[0]
+    m = n - n % 4
+    for i in range(0, m, 4):
+        h0 = (h0 ^ words[i]) * _FNV_PRIME
+        h1 = (h1 ^ words[i + 1]) * _FNV_PRIME
+        h2 = (h2 ^ words[i + 2]) * _FNV_PRIME
+        h3 = (h3 ^ words[i + 3]) * _FNV_PRIME
+    for i in range(m, n):
+        h0 = (h0 ^ words[i]) * _FNV_PRIME
+    h = _FNV_OFFSET
+    for lane in (h0, h1, h2, h3, np.uint64(n)):
+        h = (h ^ lane) * _FNV_PRIME
+    return h
+
+
+def log_hash64(rows: np.ndarray) -> str:
+    """FNV-1a over the log's 64-bit words: 16 hex digits, ~20x cheaper than ``digest``.
+
+    Why a second digest: a sweep flies thousands of flights, and hashing each 5 s log
+    (20 MB) with sha256 costs a quarter of the flight. This is an identity for
+    reproducibility (same outputs, same hash), not a defence against tampering; every
+    summary carries both, so a sweep's row can be checked against ``hil-sim --json``.
+    """
+    words = np.ascontiguousarray(rows).reshape(-1).view(np.uint64)
+    return f"{int(_fnv1a64(words)):016x}"
 
 
 def save(path: str | Path, rows: np.ndarray) -> Path:

@@ -1,20 +1,23 @@
 """The sweep's results on disk: one JSON line per run, appended as each run ends.
 
-Why JSON lines (not Parquet): a line is written and fsync'd the moment its run
-ends, so a sweep killed at any instant keeps every finished run and at worst leaves
-one torn last line, which :func:`open_store` cuts off; it needs no dependency beyond
-the standard library, and ``pandas.read_json(path, lines=True)`` or pyarrow read it
-directly for analysis. ``--resume`` skips every run id already on file.
+Why JSON lines (not Parquet): a line is written and flushed the moment its run ends
+(and fsync'd within a second), so a sweep killed at any instant keeps every finished
+run and at worst leaves one torn last line, which :func:`open_store` cuts off; it
+needs no dependency beyond the standard library, and ``pandas.read_json(path,
+lines=True)`` or pyarrow read it directly for analysis. ``--resume`` skips every
+run id already on file.
 """
 
 from __future__ import annotations
 
 import json
 import os
+import time
 from pathlib import Path
 from typing import Any
 
 RESULTS = "runs.jsonl"
+FSYNC_S = 1.0
 
 
 class ResultStore:
@@ -25,16 +28,25 @@ class ResultStore:
         self.path = directory / RESULTS
         self.rows = rows
         self._fh = open(self.path, "a", encoding="utf-8")  # noqa: SIM115 - closed in close()
+        self._synced = time.monotonic()
 
     def append(self, row: dict[str, Any]) -> None:
-        """Write one row and make it durable before the next run is reported done."""
+        """Write one row. Flushed at once, so a killed sweep keeps it (the kernel holds
+        it); fsync'd at most every FSYNC_S, so a machine crash loses at most that much
+        (an fsync per run costs ~12 ms here, a fifth of a 5 s flight)."""
         self._fh.write(json.dumps(row, sort_keys=True, default=str) + "\n")
         self._fh.flush()
-        os.fsync(self._fh.fileno())
+        now = time.monotonic()
+        if now - self._synced >= FSYNC_S:
+            os.fsync(self._fh.fileno())
+            self._synced = now
         self.rows[row["run_id"]] = row
 
     def close(self) -> None:
-        self._fh.close()
+        if not self._fh.closed:
+            self._fh.flush()
+            os.fsync(self._fh.fileno())
+            self._fh.close()
 
     def __enter__(self) -> ResultStore:
         return self

@@ -25,9 +25,15 @@ def _flight(name: str):
 
 def warm(cfg: dict, flight: str) -> float:
     """Compile (or load from the cache) the lockstep loop in this process; seconds."""
-    from hil.rig.lockstep import warm_up
+    import numpy as np
 
-    return float(warm_up(cfg, _flight(flight)))
+    from hil.rig.lockstep import warm_up
+    from hil.runtime.flightlog import LOG_N, log_hash64
+
+    t0 = time.perf_counter()
+    warm_up(cfg, _flight(flight))
+    log_hash64(np.zeros((1, LOG_N)))  # the row's digest, compiled before the first run
+    return time.perf_counter() - t0
 
 
 def _num(v: Any) -> float | None:
@@ -42,7 +48,8 @@ def run_one(run: Run) -> dict[str, Any]:
                            "params": run.params, "pid": os.getpid()}
     t0 = time.perf_counter()
     try:
-        s = fly(run.config, _flight(run.flight), None, duration_s=run.duration_s).summary
+        s = fly(run.config, _flight(run.flight), None, duration_s=run.duration_s,
+                sha256=False).summary
     except Exception as exc:  # recorded, and the sweep goes on
         row.update(error=f"{type(exc).__name__}: {exc}",
                    traceback=traceback.format_exc(limit=4), wall_s=time.perf_counter() - t0)
@@ -54,7 +61,9 @@ def run_one(run: Run) -> dict[str, Any]:
         max_err_cm=_num(s.get("max_err_cm")),
         cutoff=None if cut is None else {"cause": cut.get("cause"), "t_s": cut.get("t_s")},
         estimates=s.get("estimates"), truth=s.get("truth"),
-        sim_s=s.get("sim_s"), rtf=_num(s.get("rtf")), digest=s.get("digest"),
+        # the log's FNV-1a hash (hil.runtime.flightlog.log_hash64): hil-sim --json
+        # reports the same flight's as log_hash64
+        sim_s=s.get("sim_s"), rtf=_num(s.get("rtf")), digest=s.get("log_hash64"),
         wall_s=time.perf_counter() - t0,
     )
     return row
