@@ -175,11 +175,11 @@ def test_a_run_that_raises_is_recorded_and_the_sweep_goes_on(tmp_path, monkeypat
 
     orig = lockstep.fly
 
-    def fly(cfg, flight, est, duration_s=None):
+    def fly(cfg, flight, est, **kw):
         if cfg["sim"]["robot_seed"] == sw.runs[1].params["sim.robot_seed"] and \
                 cfg["controller"]["kind"] == sw.runs[1].params["controller.kind"]:
             raise FloatingPointError("boom")
-        return orig(cfg, flight, est, duration_s=duration_s)
+        return orig(cfg, flight, est, **kw)
 
     monkeypatch.setattr(lockstep, "fly", fly)  # run_one imports it at call time
     rows = {r.run_id: run_one(r) for r in sw.runs}
