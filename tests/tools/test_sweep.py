@@ -72,6 +72,16 @@ seed = 7
     assert all(0.002 <= v <= 0.006 for v in lat) and len(set(lat)) == 6
 
 
+def test_seed_per_flight_gives_each_flight_fresh_noise_on_the_same_robot(tmp_path):
+    text = ('[sweep]\nflights = ["hover", "hover2"]\nseed_per_flight = 100\n'
+            '[zip]\n"sim.seed" = [1, 2]\n"sim.robot_seed" = [1, 2]\n')
+    sw = load_spec(_spec(tmp_path, text))
+    got = sorted((r.flight, r.config["sim"]["seed"], r.config["sim"]["robot_seed"])
+                 for r in sw.runs)
+    # as hil-sim --table1: row i of the paper flies noise seed 100 i + k on robot k
+    assert got == [("hover", 1, 1), ("hover", 2, 2), ("hover2", 101, 1), ("hover2", 102, 2)]
+
+
 @pytest.mark.parametrize("text, names", [
     ('[sweep]\nflights = ["hover"]\n[grid]\n"vicon.no_such_key" = [1]\n', "vicon.no_such_key"),
     ('[sweep]\nflights = ["hover"]\n[grid]\n"vicon.latency_s" = [-0.004]\n', "vicon.latency_s"),
@@ -89,6 +99,7 @@ seed = 7
     ('[sweep]\nflights = ["hover"]\n[random]\n"sim.seed" = { gauss = [1, 2] }\n',
      "random.sim.seed"),
     ('[sweep\n', "not TOML"),
+    ('[sweep]\nflights = ["hover"]\nseed_per_flight = -1\n', "sweep.seed_per_flight"),
 ])
 def test_a_bad_spec_fails_before_any_run_naming_the_key(tmp_path, text, names):
     with pytest.raises(SpecError) as e:

@@ -57,6 +57,7 @@ def run_one(run: Run) -> dict[str, Any]:
     cut = s.get("cutoff")
     row.update(
         error=None,
+        seed=s.get("seed"), robot_seed=s.get("robot_seed"),  # as flown (seed_per_flight)
         rms_cm={ax: _num(s["rms_cm"].get(ax)) for ax in "xyz"},
         max_err_cm=_num(s.get("max_err_cm")),
         cutoff=None if cut is None else {"cause": cut.get("cause"), "t_s": cut.get("t_s")},

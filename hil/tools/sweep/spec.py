@@ -10,6 +10,8 @@ A spec is a TOML file::
     set = ["vicon.rate_hz=200.0"]          # fixed overrides, --set syntax
     over = ["sim.robot_seed", "sim.seed"]  # keys aggregated over (the rest make cells)
     metrics = ["rms_cm.x", "rms_cm.y", "rms_cm.z", "max_err_cm"]
+    seed_per_flight = 100                  # flight i flies sim.seed + 100 i (Table I's
+                                           # rows: the same robot, fresh noise; 0 = off)
 
     [grid]                                 # the cartesian product of these
     "controller.kind" = ["single_loop", "cascaded"]
@@ -51,7 +53,7 @@ MAX_RUNS = 200_000  # a spec that expands past this is a mistake, not a study
 DEFAULT_METRICS = ("rms_cm.x", "rms_cm.y", "rms_cm.z", "max_err_cm")
 METRICS = ("rms_cm.x", "rms_cm.y", "rms_cm.z", "max_err_cm", "wall_s", "rtf")
 SPEC_KEYS = {"name", "description", "flights", "estimates", "duration_s", "set", "over",
-             "metrics"}
+             "metrics", "seed_per_flight"}
 
 
 class SpecError(ValueError):
@@ -176,6 +178,10 @@ def load_spec(path: str | Path, extra_sets: list[str] | None = None) -> Sweep:
     if not (math.isfinite(dur) and 0.0 <= dur <= 600.0):
         raise SpecError("sweep.duration_s: 0 (the flight's length) to 600 s")
     metrics = list(s.get("metrics", DEFAULT_METRICS))
+    per_flight = s.get("seed_per_flight", 0)
+    if not isinstance(per_flight, int) or isinstance(per_flight, bool) or not \
+            0 <= per_flight <= 1_000_000:
+        raise SpecError("sweep.seed_per_flight: an integer offset, 0 (off) to 1000000")
     for m in metrics:
         if m not in METRICS:
             raise SpecError(f"sweep.metrics: {m!r} is not one of {', '.join(METRICS)}")
@@ -221,8 +227,12 @@ def load_spec(path: str | Path, extra_sets: list[str] | None = None) -> Sweep:
             for _ in range(max(draws, 1)):
                 dp = {k: _draw(k, d, rng) for k, d in rnd.items()}
                 params = {**point, **zp, **dp}
-                cfg = _resolve(base, params)
-                for f in flights:
+                cfg0 = _resolve(base, params)
+                for i, f in enumerate(flights):
+                    cfg = cfg0
+                    if per_flight and i:
+                        cfg = copy.deepcopy(cfg0)
+                        cfg["sim"]["seed"] = int(cfg0["sim"]["seed"]) + per_flight * i
                     rid = run_id(str(f), dur or None, estimates, cfg)
                     if rid in seen:
                         continue
