@@ -52,7 +52,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                    help="override one config key for every run (after the spec's set)")
     p.add_argument("--plot", action="store_true",
-                   help="also write error-vs-parameter figures (pip install '.[plot]')")
+                   help="also write error-vs-parameter and per-cell distribution figures "
+                   "(pip install '.[plot]')")
     p.add_argument("--dry-run", action="store_true", help="expand the spec and stop")
     p.add_argument("--quiet", action="store_true", help="no progress line")
     return p
@@ -176,7 +177,7 @@ def main(argv: list[str] | None = None) -> int:
     print(summary.table(sweep, cells))
     if args.plot:
         try:
-            for path in summary.plot(sweep, cells, out):
+            for path in summary.plot(sweep, cells, out, rows):
                 print(f"hil-sweep: wrote {path}", file=sys.stderr)
         except RuntimeError as exc:
             print(f"hil-sweep: error: {exc}", file=sys.stderr)

@@ -240,3 +240,16 @@ def test_killed_halfway_resume_finishes_it_and_the_table_is_the_same(tmp_path, s
     assert len(ids) == len(set(ids)) == 60  # nothing recorded was flown again
     got = json.loads((out / "summary.json").read_text())
     assert got["complete"] and got["cells"] == want
+
+
+def test_plot_writes_the_error_curves_and_the_distributions(tmp_path):
+    pytest.importorskip("matplotlib")
+    text = ('[sweep]\nflights = ["hover"]\n[grid]\n"vicon.latency_s" = [0.002, 0.004]\n'
+            '[zip]\n"sim.seed" = [1, 2, 3]\n"sim.robot_seed" = [1, 2, 3]\n')
+    sw = load_spec(_spec(tmp_path, text))
+    rows = {r.run_id: {"run_id": r.run_id, "error": None, "cutoff": None,
+                       "rms_cm": {"x": 0.01 * i, "y": 0.02, "z": 0.03}, "max_err_cm": 0.1}
+            for i, r in enumerate(sw.runs)}
+    paths = summary.plot(sw, summary.summarize(sw, rows), tmp_path, rows)
+    assert sorted(Path(p).name for p in paths) == ["distributions.png", "vicon_latency_s.png"]
+    assert all(Path(p).stat().st_size > 1000 for p in paths)

@@ -87,9 +87,11 @@ def table(sweep: Sweep, cells: list[dict[str, Any]]) -> str:
     return "\n".join([fmt.format(*head), *(fmt.format(*r) for r in lines)])
 
 
-def plot(sweep: Sweep, cells: list[dict[str, Any]], directory) -> list[str]:
+def plot(sweep: Sweep, cells: list[dict[str, Any]], directory,
+         rows: dict[str, dict[str, Any]] | None = None) -> list[str]:
     """Each metric's cell mean against each numeric swept key, one line per flight and
-    controller; one PNG per key, their paths returned."""
+    controller (one PNG per key), and with ``rows`` each metric's distribution per
+    cell (``distributions.png``, box plots over the runs not cut off); paths returned."""
     try:
         import matplotlib
 
@@ -125,6 +127,28 @@ def plot(sweep: Sweep, cells: list[dict[str, Any]], directory) -> list[str]:
         axes[0][0].legend(fontsize=7)
         fig.tight_layout()
         out = d / f"{key.replace('.', '_')}.png"
+        fig.savefig(out, dpi=110)
+        plt.close(fig)
+        written.append(str(out))
+    if rows:
+        per_cell: dict[tuple, list[dict[str, Any]]] = {}
+        for run in sorted(sweep.runs, key=lambda r: r.run_id):
+            row = rows.get(run.run_id)
+            if row is not None and row.get("error") is None and row.get("cutoff") is None:
+                per_cell.setdefault(_cell_key(sweep, run.flight, run.params), []).append(row)
+        labels = [" ".join([k[0], *(str(v) for _, v in k[1:])]) for k in per_cell]
+        fig, axes = plt.subplots(len(sweep.metrics), 1, squeeze=False,
+                                 figsize=(max(6.0, 0.45 * len(labels) + 2), 2.6 * len(
+                                     sweep.metrics)))
+        for ax, m in zip(axes[:, 0], sweep.metrics, strict=True):
+            data = [[x for r in rs if (x := metric(r, m)) is not None]
+                    for rs in per_cell.values()]
+            ax.boxplot([d or [float("nan")] for d in data])
+            ax.set_ylabel(m)
+            ax.set_xticks(range(1, len(labels) + 1), labels, rotation=70, fontsize=6)
+            ax.grid(alpha=0.3)
+        fig.tight_layout()
+        out = d / "distributions.png"
         fig.savefig(out, dpi=110)
         plt.close(fig)
         written.append(str(out))
