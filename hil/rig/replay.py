@@ -20,7 +20,7 @@ from numba import njit
 
 from drivers.dac import ring as dac_ring
 from hil.rig.assembly import build_runtime
-from hil.rig.loop_stages import EV_CUT_AFTER_TICK, EV_CUT_BEFORE_TICK, RC_N, ReplayRecord
+from hil.rig.loop_stages import EV_CUT_AFTER_TICK, EV_CUT_BEFORE_TICK, EV_N, RC_N, ReplayRecord
 from hil.runtime import flightlog
 from hil.runtime.flight import load_flight
 from hil.runtime.safety import latch_external, safety_inputs
@@ -59,7 +59,8 @@ def replay_ticks(ticks: np.ndarray, rec: ReplayRecord, n_events: int, R: Runtime
         k = ticks[j]
         pose_new = False
         while r < rec.tick.shape[0] and rec.tick[r] == k:
-            m = rec.len[r]
+            # bounded here too (``check_bounds`` refused a bad file before this runs)
+            m = min(max(rec.len[r], 0), rec.bytes.shape[1], rxbuf.shape[0])
             for b in range(m):
                 rxbuf[b] = rec.bytes[r, b]
             if ingest_datagram(R, rxbuf, m, True):
@@ -107,6 +108,25 @@ def load_recording(path: str | Path) -> dict:
     return data
 
 
+def check_bounds(data: dict, rec_bytes: np.ndarray, rxbuf_len: int) -> None:
+    """Every length and index the compiled replay will use, checked first: a file is
+    hostile until proven otherwise (RecordingError, one line)."""
+    tick, length = np.asarray(data["rec_tick"]), np.asarray(data["rec_len"])
+    ev = np.asarray(data["events"])
+    if tick.ndim != 1 or length.shape != tick.shape:
+        raise RecordingError(f"rec_tick {tick.shape} and rec_len {length.shape} disagree")
+    if len(tick) and rec_bytes.shape[0] < len(tick):
+        raise RecordingError(f"rec_bytes has {rec_bytes.shape[0]} rows for {len(tick)} "
+                             f"datagrams")
+    if len(length) and not (0 <= int(length.min()) and int(length.max()) <= min(
+            rec_bytes.shape[1], rxbuf_len)):
+        raise RecordingError(f"a datagram length is outside 0..{rec_bytes.shape[1]}")
+    if ev.size and (ev.ndim != 2 or ev.shape[1] != EV_N):
+        raise RecordingError(f"events have the shape {ev.shape}, not (n, {EV_N})")
+    if not np.all(np.isfinite(np.asarray(data["rows"]))[:, 0]):
+        raise RecordingError("a row's time is not finite")
+
+
 def replay(data: dict) -> tuple[np.ndarray, ReplayReport]:
     """Re-run the recording; returns the replayed rows and the comparison."""
     meta = data["meta"]
@@ -119,18 +139,21 @@ def replay(data: dict) -> tuple[np.ndarray, ReplayReport]:
     r = build_runtime(cfg, flight, meta.get("estimates"), out_ring, duration_s=asked)
     si = safety_inputs()  # all clear: what the live run got from outside is in the events
     rows = data["rows"]
-    ticks = np.rint(flightlog.as_records(rows)["t"] / dt).astype(np.int64)
     out = np.zeros_like(rows)
     rxbuf = np.zeros(max(2048, data["rec_bytes"].shape[1] if data["rec_bytes"].ndim == 2 else 0),
                      np.uint8)
     rec_bytes = data["rec_bytes"]
     if rec_bytes.ndim != 2 or rec_bytes.shape[0] == 0:
         rec_bytes = np.zeros((max(1, len(data["rec_tick"])), 1), np.uint8)
+    check_bounds(data, rec_bytes, rxbuf.shape[0])
+    ticks = np.rint(flightlog.as_records(rows)["t"] / dt).astype(np.int64)
     n_rec = len(data["rec_tick"])
-    rec = ReplayRecord(tick=data["rec_tick"].astype(np.int64), len=data["rec_len"].astype(np.int64),
-                   bytes=np.ascontiguousarray(rec_bytes), frame=np.zeros(n_rec, np.int64),
-                   dac_ns=np.zeros(n_rec, np.int64), events=data["events"].astype(np.int64),
-                   counts=np.zeros(RC_N, np.int64))
+    rec = ReplayRecord(tick=data["rec_tick"].astype(np.int64),
+                       len=data["rec_len"].astype(np.int64),
+                       bytes=np.ascontiguousarray(rec_bytes, dtype=np.uint8),
+                       frame=np.zeros(n_rec, np.int64), dac_ns=np.zeros(n_rec, np.int64),
+                       events=data["events"].astype(np.int64).reshape(-1, EV_N),
+                       counts=np.zeros(RC_N, np.int64))
     r["si"] = si
     replay_ticks(ticks, rec, len(data["events"]), runtime_bundle(r), r["coef"], r["knots"],
                  np.zeros(32), rxbuf, out)
