@@ -17,6 +17,7 @@ from typing import Any
 import numpy as np
 from numba import njit
 
+from drivers.dac.ring import ERR_AMP_TRIPPED, H_DRIVER_ERROR
 from hil.core.config import require, section
 from hil.core.fields import Layout
 
@@ -49,9 +50,11 @@ A_LEN = AMPLIFIER_PARAMS.size
 AMPLIFIER_STATE = Layout("AS_", (
     ("since", 1, "samples since the last fresh update"),
     ("tripped", 1, "1 once the watchdog fired (latched)"),
+    ("reported", 1, "1 while the trip is raised on the DAC ring's fault word"),
 ))
 AS_SINCE = AMPLIFIER_STATE.SINCE
 AS_TRIPPED = AMPLIFIER_STATE.TRIPPED
+AS_REPORTED = AMPLIFIER_STATE.REPORTED
 AS_Y = AMPLIFIER_STATE.size  # then n_ch output volts, then n_ch held input volts
 
 
@@ -139,6 +142,22 @@ def amp_reset(s: np.ndarray) -> None:
     """Clear a latched watchdog trip (an operator action on the real board)."""
     s[AS_TRIPPED] = 0.0
     s[AS_SINCE] = 0.0
+    s[AS_REPORTED] = 0.0
+
+
+@njit(cache=True)
+def amp_fault_line(s: np.ndarray, ring: np.ndarray) -> None:
+    """The board's fault line on the DAC ring: a trip raises ``ERR_AMP_TRIPPED`` in the
+    ring's driver-health word once (the runtime cuts off in the tick it sees it); when
+    the driver clears the bit (``DacDriver.clear_fault``, an operator's reset) the board
+    clears its latch, as a real board's CLEAR_FAULT input does."""
+    if s[AS_TRIPPED] != 0.0 and s[AS_REPORTED] == 0.0:
+        ring[H_DRIVER_ERROR] |= ERR_AMP_TRIPPED
+        s[AS_REPORTED] = 1.0
+    elif s[AS_REPORTED] != 0.0 and (ring[H_DRIVER_ERROR] & ERR_AMP_TRIPPED) == 0:
+        s[AS_TRIPPED] = 0.0
+        s[AS_SINCE] = 0.0
+        s[AS_REPORTED] = 0.0
 
 
 @njit(cache=True)

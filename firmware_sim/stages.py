@@ -18,7 +18,7 @@ from numba import njit
 from drivers.dac.drive_signal import ACT_VOLTS
 from drivers.dac.ring import READ_DISARMED, READ_EMPTY, ring_peek_tick, ring_read
 from firmware_sim.actuation import actuation_step
-from firmware_sim.amplifier import amp_step
+from firmware_sim.amplifier import amp_fault_line, amp_step
 from firmware_sim.faults import (
     WorldFaults,
     apply_disturbance,
@@ -105,6 +105,7 @@ def world_actuators(W: World, k: int, mode: int, wrench: np.ndarray,
             if nxt < 0:
                 break
         amp_step(W.ap, W.ast, got, 0 if r == READ_EMPTY else 1, W.vamp)
+        amp_fault_line(W.ast, ring)
         actuation_step(W.actp, W.acts, W.vamp, k, u, W.rec)
         return r
     for i in range(4):

@@ -38,6 +38,8 @@ KNOWN: dict[tuple[str, str], str] = {
         "RealTimeSender: the sender's source address, not the receiver's [vicon] bind",
     ("hil/core/pacing_bench.py", "margin_us"):
         "the pacing benchmark's fixed method (hil-bench reports it), not [executive]",
+    ("hil/tools/sweep/spec.py", "SWEEP_DEFAULTS"):
+        "a sweep spec's [sweep] table (name, flights, metrics, ...), not config keys",
 }
 
 

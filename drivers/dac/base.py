@@ -310,6 +310,13 @@ class DacDriver:
         self.state = LifecycleState.UNCONFIGURED
         return self
 
+    def clear_fault(self) -> bool:
+        """An operator's reset of a latched hardware fault: clear the ring's health word
+        (the amplifier clears its latch when it sees that). True if a fault was set."""
+        was = int(self.out_buf[ring.H_DRIVER_ERROR]) != 0
+        self.out_buf[ring.H_DRIVER_ERROR] = 0
+        return was
+
     # -- observation -----------------------------------------------------------------
     def output_codes(self) -> np.ndarray:
         """Codes the channels hold now (safe codes when not armed)."""

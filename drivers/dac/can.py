@@ -379,6 +379,12 @@ class CanDac(DacDriver):
             if f.code == P.BF_WATCHDOG and self.state is LifecycleState.ACTIVE:
                 raise _BusFault(P.ERR_BOARD_FAULT, "board watchdog tripped")
 
+    def clear_fault(self) -> bool:
+        """Nothing to clear by hand: this backend clears its own ERR_* bits once the
+        link has recovered (``reset``), and the board's fault is cleared by the
+        CLEAR_FAULT it sends at every arm."""
+        return False
+
     # -- the drain -------------------------------------------------------------------
     def poll(self) -> int:
         """One drain step: board frames in, the newest setpoint out. Returns frames sent.

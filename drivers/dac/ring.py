@@ -66,6 +66,11 @@ H_ARMED = RING_HEADER.ARMED
 H_REFUSED = RING_HEADER.REFUSED
 H_SAFE_COUNT = RING_HEADER.SAFE_COUNT
 H_DRIVER_ERROR = RING_HEADER.DRIVER_ERROR
+# the amplifier's fault line on a sampled backend (loopback: the world's amplifier
+# model, a real board's FAULT pin): its watchdog tripped and latched. Set by whoever
+# watches the amplifier, cleared by the driver's clear_fault(); the amplifier resets its
+# latch when it sees the bit cleared. (The CAN backend's own bits are in can_protocol.)
+ERR_AMP_TRIPPED = 1 << 8
 H_PUB_EVERY = RING_HEADER.PUB_EVERY
 H_PUB_SRC = RING_HEADER.PUB_SRC
 HDR = RING_HEADER.size

@@ -145,10 +145,13 @@ def main(argv: list[str] | None = None) -> int:
         store.append(row)
         progress.update(row)
 
-    def on_term(signum, frame):  # SIGTERM stops a sweep as Ctrl-C does
+    def on_term(signum, frame):  # SIGINT/SIGTERM: stop, keep what is on file
         raise KeyboardInterrupt
 
+    # both explicitly: a sweep started from a script's background job inherits SIGINT
+    # ignored, and Ctrl-C must still stop it
     old_term = signal.signal(signal.SIGTERM, on_term)
+    old_int = signal.signal(signal.SIGINT, on_term)
     t0 = time.monotonic()
     interrupted = False
     try:
@@ -164,6 +167,7 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     finally:
         signal.signal(signal.SIGTERM, old_term)
+        signal.signal(signal.SIGINT, old_int)
         progress.finish()
     wall = time.monotonic() - t0
     rows = store.rows

@@ -35,6 +35,7 @@ from typing import Any
 import numpy as np
 
 from drivers.dac.base import LifecycleState
+from drivers.dac.ring import ERR_AMP_TRIPPED, H_DRIVER_ERROR
 from hil.core import histogram
 from hil.core.pacing import SLEEP
 from hil.core.recorder import Recorder, flight_log_path
@@ -296,10 +297,26 @@ class RigVehicle:
                 "flight_t": (k - self._flight_k0) * self.dt if self._flight_name else 0.0,
                 "load": float(s[SN_TET_NS]) / self.period}
 
+    def _driver_fault(self) -> str | None:
+        """What the DAC driver's health word says, or None when it is clear."""
+        err = int(self.drv.out_buf[H_DRIVER_ERROR])
+        if err == 0:
+            return None
+        if err & ERR_AMP_TRIPPED:
+            return ("the amplifier's watchdog tripped again at once (no DAC update for "
+                    f"{self.cfg['amplifier']['watchdog_timeout_s'] * 1e3:.0f} ms): is the "
+                    "loop starved?")
+        return f"the DAC driver reports a fault (error word 0x{err:x})"
+
     def arm(self) -> tuple[bool, str]:
         with self._lock:
             if self.cutoff() is not None:
                 return False, f"cut off ({self.cutoff()[0]})"
+            # a trip while idle (nothing driven; a stall of the loop starved the board)
+            # is reset by the arm, and the arm says so
+            amp = self._clear_amp_fault()
+            if (fault := self._driver_fault()) is not None:
+                return False, fault
             if not self.pose_fresh():
                 return False, "pose stale"
             if self._armed:
@@ -308,7 +325,8 @@ class RigVehicle:
                 self.drv.safe()
             self.drv.arm()
             self._armed = True
-            return True, "armed"
+            return True, ("armed; the amplifier's watchdog trip (latched while idle) was reset"
+                          if amp else "armed")
 
     def disarm(self) -> tuple[bool, str]:
         with self._lock:
@@ -319,7 +337,18 @@ class RigVehicle:
             self.drv.safe()
             self._armed = False
             self._close_recorder()
+            if self._clear_amp_fault():
+                return True, "disarmed; the amplifier's latched fault was reset"
             return True, "disarmed"
+
+    def _clear_amp_fault(self) -> bool:
+        """The operator's reset of a latched amplifier trip, through the driver (never
+        silently: the caller says so). Waits for the board to clear its latch."""
+        if not int(self.drv.out_buf[H_DRIVER_ERROR]) & ERR_AMP_TRIPPED:
+            return False
+        self.drv.clear_fault()
+        time.sleep(max(0.002, 4 * self.dt))  # the board sees it within a few ticks
+        return True
 
     def kill(self) -> tuple[bool, str]:
         self.si[SI_KILL] = KILL_OPERATOR
@@ -391,12 +420,14 @@ class RigVehicle:
                 return True, "no cut-off latched"
             self._go_idle()  # no controller runs against a stale reference while we re-arm
             self.si[SI_KILL] = 0  # the operator's reset is what clears a kill
+            amp = self._clear_amp_fault()
             self._request(D_REQ_REARM)
             if self.dctl[D_REARM_RESULT] != 1:
                 return False, f"refused: {self.cutoff()[0]} still true"
             self.drv.safe()
             self._armed = False
-            return True, "cut-off cleared"
+            return True, ("cut-off cleared; the amplifier's latched fault was reset" if amp
+                          else "cut-off cleared")
 
     def param_table(self) -> Sequence[P.ParamSpec]:
         return P.PARAMS

@@ -122,7 +122,8 @@ class Lifecycle:
         ok, why = self.vehicle.arm()
         if not ok:
             return False, f"arm refused: {why}"
-        return self._go(State.ARMED, "armed")
+        # the vehicle's word, when it has more to say (a fault it reset on the way)
+        return self._go(State.ARMED, why if why.startswith("armed") else "armed")
 
     def disarm(self) -> tuple[bool, str]:
         """ARMED → STANDBY (on the ground only: airborne states must land or kill)."""
@@ -133,7 +134,7 @@ class Lifecycle:
         ok, why = self.vehicle.disarm()
         if not ok:
             return False, f"disarm refused: {why}"
-        return self._go(State.STANDBY, "disarmed")
+        return self._go(State.STANDBY, why if why.startswith("disarmed") else "disarmed")
 
     def takeoff(self, altitude_m: float) -> tuple[bool, str]:
         """ARMED → FLYING, hovering ``altitude_m`` above the floor (z up)."""
@@ -198,7 +199,8 @@ class Lifecycle:
         if not ok:
             return False, f"reset refused: {why}"
         self.cause = self.cause_t = None
-        return self._go(State.STANDBY, "cut-off reset")
+        amp = "amplifier" in why  # a latched amplifier fault was reset with it: say so
+        return self._go(State.STANDBY, f"cut-off reset ({why})" if amp else "cut-off reset")
 
     def poll(self) -> list[tuple[bool, str]]:
         """Fold in what the vehicle did on its own; returns the transitions made.

@@ -52,8 +52,19 @@ from hil.runtime.flight import resolve_flight
 MAX_RUNS = 200_000  # a spec that expands past this is a mistake, not a study
 DEFAULT_METRICS = ("rms_cm.x", "rms_cm.y", "rms_cm.z", "max_err_cm")
 METRICS = ("rms_cm.x", "rms_cm.y", "rms_cm.z", "max_err_cm", "wall_s", "rtf")
-SPEC_KEYS = {"name", "description", "flights", "estimates", "duration_s", "set", "over",
-             "metrics", "seed_per_flight"}
+# [sweep]'s keys and what an absent one means (the spec's own defaults: not config keys)
+SWEEP_DEFAULTS: dict[str, Any] = {
+    "name": None,  # the spec file's stem
+    "description": "",
+    "flights": None,  # required
+    "estimates": "none",
+    "duration_s": 0.0,
+    "set": [],
+    "over": None,  # the swept seeds
+    "metrics": list(DEFAULT_METRICS),
+    "seed_per_flight": 0,
+}
+SPEC_KEYS = set(SWEEP_DEFAULTS)
 
 
 class SpecError(ValueError):
@@ -159,11 +170,12 @@ def load_spec(path: str | Path, extra_sets: list[str] | None = None) -> Sweep:
     unknown = set(raw) - {"sweep", "grid", "zip", "random"}
     if unknown:
         raise SpecError(f"{sorted(unknown)[0]}: unknown section (sweep, grid, zip, random)")
-    s = raw.get("sweep", {})
-    bad = set(s) - SPEC_KEYS
+    given = raw.get("sweep", {})
+    bad = set(given) - SPEC_KEYS
     if bad:
         raise SpecError(f"sweep.{sorted(bad)[0]}: unknown key")
-    flights = s.get("flights")
+    s = {**SWEEP_DEFAULTS, **given}
+    flights = s["flights"]
     if not isinstance(flights, list) or not flights:
         raise SpecError("sweep.flights: name at least one flight")
     for f in flights:
@@ -171,14 +183,14 @@ def load_spec(path: str | Path, extra_sets: list[str] | None = None) -> Sweep:
             resolve_flight(str(f))
         except (ConfigError, FileNotFoundError, ValueError) as exc:
             raise SpecError(f"sweep.flights: {exc}") from None
-    estimates = s.get("estimates", "none")
+    estimates = s["estimates"]
     if estimates != "none":
         raise SpecError('sweep.estimates: only "none" (a cold start) is supported')
-    dur = float(s.get("duration_s", 0.0))
+    dur = float(s["duration_s"])
     if not (math.isfinite(dur) and 0.0 <= dur <= 600.0):
         raise SpecError("sweep.duration_s: 0 (the flight's length) to 600 s")
-    metrics = list(s.get("metrics", DEFAULT_METRICS))
-    per_flight = s.get("seed_per_flight", 0)
+    metrics = list(s["metrics"])
+    per_flight = s["seed_per_flight"]
     if not isinstance(per_flight, int) or isinstance(per_flight, bool) or not \
             0 <= per_flight <= 1_000_000:
         raise SpecError("sweep.seed_per_flight: an integer offset, 0 (off) to 1000000")
@@ -186,7 +198,7 @@ def load_spec(path: str | Path, extra_sets: list[str] | None = None) -> Sweep:
         if m not in METRICS:
             raise SpecError(f"sweep.metrics: {m!r} is not one of {', '.join(METRICS)}")
     try:
-        base = load_config(overrides=[*(s.get("set") or []), *(extra_sets or [])])
+        base = load_config(overrides=[*(s["set"] or []), *(extra_sets or [])])
     except ConfigError as exc:
         raise SpecError(f"sweep.set: {exc}") from None
 
@@ -207,7 +219,8 @@ def load_spec(path: str | Path, extra_sets: list[str] | None = None) -> Sweep:
             raise SpecError(f"{key}: unknown config key") from None
     if len(set(swept)) != len(swept):
         raise SpecError("a key is swept twice (grid, zip and random must not overlap)")
-    over = list(s.get("over", [k for k in ("sim.robot_seed", "sim.seed") if k in swept]))
+    over = list(s["over"] if s["over"] is not None
+                else [k for k in ("sim.robot_seed", "sim.seed") if k in swept])
     for k in over:
         if k not in swept:
             raise SpecError(f"sweep.over: {k} is not swept")
@@ -239,6 +252,6 @@ def load_spec(path: str | Path, extra_sets: list[str] | None = None) -> Sweep:
                     seen.add(rid)
                     runs.append(Run(rid, str(f), dur or None, dict(params),
                                     copy.deepcopy(cfg)))
-    return Sweep(name=str(s.get("name", p.stem)), description=str(s.get("description", "")),
+    return Sweep(name=str(s["name"] or p.stem), description=str(s["description"]),
                  flights=[str(f) for f in flights], duration_s=dur or None, over=over,
                  metrics=metrics, swept=swept, runs=runs)
