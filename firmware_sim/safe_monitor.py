@@ -71,3 +71,22 @@ def outputs_safe(mon: np.ndarray, within_ticks: int, threshold: float) -> dict[s
             "safe_after_ticks": safe_t - ref if ref >= 0 and safe_t >= 0 else None,
             "max_after_safe": float(mon[MON_MAX_AFTER_SAFE]),
             "observed_ticks": int(mon[MON_TICKS])}
+
+
+def safe_within_ticks(cfg: dict, amp_tripped: bool = False, runtime_dead: bool = False) -> int:
+    """How many ticks the outputs may take to go safe after the reference tick.
+
+    A cut-off: the drive ramps them down within ``safety.outputs_safe_s``. If the
+    amplifier had tripped (its fault line raised the cut-off) its own watchdog ramp does
+    it instead; if the runtime died, the watchdog must first notice (its timeout) and
+    then ramp."""
+    dt = float(cfg["sim"]["dt_s"])
+    amp = cfg["amplifier"]
+    ramp = cfg["drive"]["bias_V"] / amp["watchdog_ramp_V_per_s"]
+    within = int(round(cfg["safety"]["outputs_safe_s"] / dt))
+    if runtime_dead:
+        return int(round((amp["watchdog_timeout_s"] + ramp) / dt)) + 2
+    if amp_tripped:
+        return max(within, int(round(ramp / dt)) + 2)
+    return within
+

@@ -36,7 +36,7 @@ from drivers.mocap import vicon_wire
 from firmware_sim.amplifier import AS_TRIPPED
 from firmware_sim.faults import WorldFaults
 from firmware_sim.plant import RobotUnknowns, unknowns_from_config
-from firmware_sim.safe_monitor import outputs_safe, safe_monitor_new
+from firmware_sim.safe_monitor import outputs_safe, safe_monitor_new, safe_within_ticks
 from firmware_sim.stages import world_bundle
 from firmware_sim.vicon_emulator import stats_dict
 from hil.core.faultspec import FaultDefaults, injected, parse_injections
@@ -302,19 +302,12 @@ def fly(cfg: dict, flight: Flight, estimates: dict | None = None,
     rms, max_err = rms_in_window(rows, window)
     cutoff = cutoff_dict(a["ss"], dt)
     sf = cfg["safety"]
-    within = int(round(sf["outputs_safe_s"] / dt))
     safe_v = sf["outputs_safe_V"] if a["mode"] == ACT_VOLTS else 0.0
     world_safe = None
     if a["mon"][0] >= 0:  # a cut-off happened, or the runtime died (sigkill)
-        amp = cfg["amplifier"]
-        if cutoff is None:  # the runtime died: only the amplifier's watchdog can act
-            within = int(round((amp["watchdog_timeout_s"] + cfg["drive"]["bias_V"]
-                                / amp["watchdog_ramp_V_per_s"]) / dt)) + 2
-        elif a["ast"][AS_TRIPPED] != 0:
-            # the amplifier had tripped (the cut-off is what its fault line raised): its
-            # own watchdog ramp takes the outputs down, the drive's ramp no longer can
-            within = max(within, int(round(cfg["drive"]["bias_V"]
-                                           / amp["watchdog_ramp_V_per_s"] / dt)) + 2)
+        # died: only the amplifier's watchdog can act; tripped: its ramp does
+        within = safe_within_ticks(cfg, amp_tripped=a["ast"][AS_TRIPPED] != 0,
+                                   runtime_dead=cutoff is None)
         world_safe = outputs_safe(a["mon"], within, safe_v)
         world_safe["within_ticks"] = within
     if cutoff is not None:

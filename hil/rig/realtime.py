@@ -38,6 +38,7 @@ import numpy as np
 from drivers.dac import registry as dac_registry
 from drivers.dac.base import DacCapabilities
 from firmware_sim.plant import unknowns_from_config
+from firmware_sim.safe_monitor import safe_within_ticks
 from hil.core import histogram
 from hil.core.faultspec import (
     FAULT_KIND,
@@ -72,6 +73,7 @@ from hil.rig.rig import WORLDS, Rig, RigError, RigState
 from hil.rig.world import (
     SEND_TAB,
     TR_POS,
+    TR_TRIPPED,
     TR_U,
     TR_VAMP,
     WC_EMPTY,
@@ -162,10 +164,12 @@ def pose_to_drive(frames: np.ndarray, dac_ns: np.ndarray, sendtab: np.ndarray) -
 
 def _safe_after_cut(cfg: dict, truth: np.ndarray, cut_tick: int) -> dict:
     """From the world's record: did every amplifier output go below the threshold within
-    ``outputs_safe_s`` of the cut-off and stay there?"""
-    dt = cfg["sim"]["dt_s"]
+    ``outputs_safe_s`` of the cut-off (the amplifier's own ramp, if it had tripped) and
+    stay there?"""
     thr = float(cfg["safety"]["outputs_safe_V"])
-    within = int(round(cfg["safety"]["outputs_safe_s"] / dt))
+    # tripped by the cut-off's tick or while the drive was still ramping down
+    near = truth[cut_tick:cut_tick + safe_within_ticks(cfg), TR_TRIPPED]
+    within = safe_within_ticks(cfg, amp_tripped=bool(np.any(near > 0)))
     v = np.abs(truth[cut_tick:, TR_VAMP:TR_VAMP + 3]) if cut_tick < len(truth) else None
     if v is None or len(v) == 0 or np.isnan(v).all():
         return {"outputs_safe": None, "safe_after_ticks": None}
