@@ -209,6 +209,26 @@ def _cli(spec: Path, out: Path, *extra: str) -> subprocess.Popen:
                             env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
 
 
+def _children(pid: int) -> list[int]:
+    out = []
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            fields = stat.read_text().rsplit(")", 1)[1].split()
+        except OSError:
+            continue
+        if int(fields[1]) == pid:
+            out.append(int(stat.parent.name))
+    return out
+
+
+def _alive(pid: int) -> bool:
+    try:
+        state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
+    except OSError:
+        return False
+    return state != "Z"
+
+
 def _lines(path: Path) -> int:
     return path.read_bytes().count(b"\n") if path.exists() else 0
 
@@ -228,8 +248,14 @@ def test_killed_halfway_resume_finishes_it_and_the_table_is_the_same(tmp_path, s
         time.sleep(0.01)
     if p.poll() is not None:
         pytest.skip("the sweep finished before it could be interrupted")
+    workers = _children(p.pid)
+    assert workers, "the local engine's workers are not running"
     p.send_signal(sig)
     rc = p.wait(timeout=60)
+    deadline = time.monotonic() + 10
+    while (alive := [w for w in workers if _alive(w)]) and time.monotonic() < deadline:
+        time.sleep(0.05)
+    assert not alive, f"worker processes {alive} outlived the sweep"
     assert rc == (130 if sig == signal.SIGINT else -signal.SIGKILL), p.stderr.read()
     first, _ = read_rows(out / "runs.jsonl")
     assert 10 <= len(first) < 60

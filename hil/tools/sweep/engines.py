@@ -13,7 +13,10 @@ on its config), so the same spec gives the same rows either way.
 
 from __future__ import annotations
 
+import contextlib
+import ctypes
 import multiprocessing as mp
+import os
 import signal
 from collections.abc import Callable, Sequence
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
@@ -26,8 +29,18 @@ OnRow = Callable[[dict[str, Any]], None]
 MAX_WORKERS = 64
 
 
+PR_SET_PDEATHSIG = 1  # linux/prctl.h
+
+
 def _worker_init() -> None:
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # the parent stops the sweep
+    # a SIGKILLed parent cannot stop its pool: the kernel does (else the workers would
+    # wait on the dead parent's queue forever)
+    with contextlib.suppress(OSError, AttributeError):
+        libc = ctypes.CDLL(None, use_errno=True)
+        libc.prctl(PR_SET_PDEATHSIG, signal.SIGKILL, 0, 0, 0)
+        if os.getppid() == 1:  # the parent died before the prctl took
+            os._exit(1)
 
 
 def run_local(runs: Sequence[Run], workers: int, on_row: OnRow) -> None:
