@@ -215,8 +215,10 @@ def main(argv: list[str] | None = None) -> int:
             return daemon(cfg, args)
         flight = load_flight(args.flight)
         check_feasible(flight, FlightLimits.from_config(cfg))
-        if args.duration is not None and not args.duration > 0:
-            raise ConfigError("--duration", f"must be > 0, got {args.duration}")
+        from hil.rig.assembly import flight_ticks
+
+        flight_ticks(cfg, flight.duration_s if args.duration is None else args.duration,
+                     "--duration" if args.duration is not None else "flight duration")
         from hil.core.faultspec import FaultDefaults, parse_injections
 
         # fail early

@@ -167,8 +167,10 @@ def main(argv: list[str] | None = None) -> int:
         dac_registry.driver_class(cfg["dac"]["backend"]).check_config(cfg)
         flight = load_flight(args.flight)
         check_feasible(flight, FlightLimits.from_config(cfg))
-        if args.duration is not None and not args.duration > 0:
-            raise ConfigError("--duration", f"must be > 0, got {args.duration}")
+        from hil.rig.assembly import flight_ticks
+
+        flight_ticks(cfg, flight.duration_s if args.duration is None else args.duration,
+                     "--duration" if args.duration is not None else "flight duration")
         robot = cfg["robot"]["name"]
         store = None if args.estimates == "none" else Path(
             args.estimates or estimates_store.default_path())

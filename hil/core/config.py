@@ -38,7 +38,9 @@ class ConfigError(ValueError):
 # Physical sanity rules: dotted key -> (kind, bound). Lists are checked element-wise.
 _RULES: dict[str, tuple[str, float | tuple[float, float]]] = {
     "sim.dt_s": ("range", (1e-6, 1e-2)),
-    "robot.mass_kg": ("positive", 0.0),
+    "sim.seed": ("range", (0.0, float(2**63 - 1))),
+    "sim.robot_seed": ("range", (0.0, float(2**63 - 1))),
+    "robot.mass_kg": ("range", (1e-7, 1.0)),  # a robot, not a planet (1e308 divided by zero)
     "robot.inertia_kg_m2": ("positive", 0.0),
     "robot.gravity_m_s2": ("positive", 0.0),
     "robot.thrust_lag_per_s": ("positive", 0.0),
@@ -50,6 +52,9 @@ _RULES: dict[str, tuple[str, float | tuple[float, float]]] = {
     "vicon.port": ("range", (0.0, 65535.0)),
     "vicon.pos_bound_m": ("positive", 0.0),
     "vicon.rate_hz": ("range", (1.0, 2000.0)),
+    "vicon.frame_window": ("range", (1.0, float(2**31 - 1))),
+    "vicon.occlusion_frames": ("range", (1.0, 10000.0)),
+    "vicon.block_size": ("range", (0.0, 65507.0)),  # a UDP payload
     "vicon.latency_s": ("range", (0.0, 0.1)),
     "vicon.jitter_s": ("range", (0.0, 0.1)),
     "vicon.pos_noise_m": ("nonneg", 0.0),
@@ -73,6 +78,8 @@ _RULES: dict[str, tuple[str, float | tuple[float, float]]] = {
     "amplifier.watchdog_timeout_s": ("positive", 0.0),
     "dac.resolution_bits": ("range", (1.0, 32.0)),
     "dac.max_rate_hz": ("positive", 0.0),
+    # sizes are bounded by what a machine holds: the ring lives in shared memory
+    "dac.ring_slots": ("range", (4.0, float(1 << 20))),
     "actuation.spread_frac": ("range", (0.0, 0.5)),
     "executive.margin_us": ("nonneg", 0.0),
     "executive.fifo_priority": ("range", (0.0, 99.0)),
@@ -83,6 +90,10 @@ _RULES: dict[str, tuple[str, float | tuple[float, float]]] = {
     "executive.preflight_s": ("range", (0.0, 60.0)),
     "recorder.ring_rows": ("range", (64.0, float(1 << 20))),  # sizes the daemon's log ring
     "recorder.flush_s": ("range", (1e-3, 1.0)),
+    "safety.stale_pose_s": ("range", (1e-3, 10.0)),
+    "safety.max_flight_s": ("range", (0.1, 86400.0)),
+    "mavlink.telemetry_hz": ("range", (0.1, 1000.0)),
+    "mavlink.heartbeat_hz": ("range", (0.1, 100.0)),
     "controller.cascaded.Kp": ("positive", 0.0),
     "controller.cascaded.Kd": ("positive", 0.0),
     "controller.cascaded.K_att": ("positive", 0.0),
@@ -124,10 +135,14 @@ def _same_type(key: str, default: Any, value: Any) -> Any:
         if not isinstance(value, bool):
             raise ConfigError(key, f"expected true/false, got {value!r}")
         return value
-    if isinstance(default, (int, float)):
+    if isinstance(default, int):  # a count, a seed, a size: a whole number, never truncated
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise ConfigError(key, f"expected a whole number, got {value!r}")
+        return value
+    if isinstance(default, float):
         if isinstance(value, bool) or not isinstance(value, (int, float)):
             raise ConfigError(key, f"expected a number, got {value!r}")
-        return type(default)(value) if isinstance(default, float) else value
+        return float(value)
     if isinstance(default, str):
         if not isinstance(value, str):
             raise ConfigError(key, f"expected a string, got {value!r}")

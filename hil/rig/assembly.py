@@ -9,6 +9,8 @@ runtime alone and must reach the same state bit for bit, so all of it lives here
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 from numba import njit
 
@@ -25,6 +27,7 @@ from firmware_sim.amplifier import amp_step, amplifier_params_from_config, init_
 from firmware_sim.plant import PX_N, PX_POS, PX_R, RobotUnknowns, plant_init, plant_params
 from firmware_sim.stages import World, world_bundle
 from firmware_sim.vicon_emulator import emulator_from_config
+from hil.core.config import ConfigError
 from hil.runtime.control.layout import CD_N, CS_LAST_TC, CW_N, controller_params, controller_state
 from hil.runtime.drive import S_BIAS, drive_tick, init_drive_state
 from hil.runtime.estimator import ES_N, estimator_params, estimator_reset, estimator_state
@@ -49,6 +52,28 @@ def actuator_mode(cfg: dict) -> int:
 def _hover_wrench(cfg: dict, estimates: dict | None) -> np.ndarray:
     t_o = estimates["thrust_offset_m_s2"] if estimates else 0.0
     return np.array([cfg["robot"]["gravity_m_s2"] + t_o, 0.0, 0.0, 0.0])
+
+
+MAX_LOG_BYTES = 4 << 30  # the per-tick log of one flight (a 60 s flight's is 190 MB)
+
+
+def flight_ticks(cfg: dict, sim_s: float, what: str = "--duration") -> int:
+    """The ticks of a flight of ``sim_s`` seconds, refused (ConfigError, one line) when
+    it is not a finite positive time, outlasts the supervisor's safety.max_flight_s, or
+    would need a per-tick log larger than this machine should hold."""
+    from hil.runtime.flightlog import LOG_N
+
+    limit = float(cfg["safety"]["max_flight_s"])
+    if not (math.isfinite(sim_s) and sim_s > 0):
+        raise ConfigError(what, f"must be a finite time > 0 s, got {sim_s}")
+    if sim_s > limit + 1.0:
+        raise ConfigError(what, f"{sim_s:g} s outlasts safety.max_flight_s = {limit:g} s "
+                          f"(the supervisor would cut it off; raise that key to fly longer)")
+    n = int(round(sim_s / float(cfg["sim"]["dt_s"])))
+    if n * LOG_N * 8 > MAX_LOG_BYTES:
+        raise ConfigError(what, f"{sim_s:g} s needs a {n * LOG_N * 8 / 2**30:.1f} GiB "
+                          f"per-tick log (at most {MAX_LOG_BYTES / 2**30:.0f} GiB)")
+    return max(n, 1)
 
 
 def flight_time_limit_s(flight: Flight, duration_s: float | None = None) -> float:

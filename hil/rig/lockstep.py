@@ -42,7 +42,7 @@ from firmware_sim.vicon_emulator import stats_dict
 from hil.core.faultspec import FaultDefaults, injected, parse_injections
 from hil.core.overload import overload_from_config
 from hil.core.rng import new_stream
-from hil.rig.assembly import build_runtime, build_world
+from hil.rig.assembly import build_runtime, build_world, flight_ticks
 from hil.rig.can_rig import board_airborne
 from hil.rig.fault_expectations import attribute
 from hil.rig.lockstep_loop import run_lockstep
@@ -277,12 +277,12 @@ def fly(cfg: dict, flight: Flight, estimates: dict | None = None,
     ``chunk_hook``: through a simulated board (the ``can`` backend), called before every
     drain period's chunk (``run_with_board``).
     """
+    sim_s = flight.duration_s if duration_s is None else float(duration_s)
+    n = flight_ticks(cfg, sim_s, "--duration" if duration_s is not None else "flight duration")
     jit_s = warm_up(cfg, flight)
     unknowns = unknowns_from_config(cfg)
     a = build(cfg, flight, unknowns, estimates, injections, duration_s)
     dt = a["dt"]
-    sim_s = flight.duration_s if duration_s is None else float(duration_s)
-    n = int(round(sim_s / dt))
     log = np.zeros((n, flightlog.LOG_N))
     t0 = time.perf_counter()
     try:

@@ -51,7 +51,7 @@ from hil.core.faultspec import (
 from hil.core.net import allowlist_array, udp_socket
 from hil.core.overload import overload_new, overload_summary
 from hil.core.sched import read_rt_throttling, throttle_warning
-from hil.rig.assembly import build_runtime
+from hil.rig.assembly import build_runtime, flight_ticks
 from hil.rig.fault_expectations import attribute
 from hil.rig.loop_stages import Net, Pacing, ReplayRecord, Timing, new_replay_record
 from hil.rig.paced_loop import (
@@ -236,7 +236,8 @@ def fly_realtime(cfg: dict, flight: Flight, estimates: dict | None = None,
     dt = cfg["sim"]["dt_s"]
     period = int(round(dt * 1e9))
     sim_s = flight.duration_s if duration_s is None else float(duration_s)
-    n_ticks = int(round(sim_s / dt))
+    n_ticks = flight_ticks(cfg, sim_s, "--duration" if duration_s is not None
+                           else "flight duration")
     after_cut = int(round(AFTER_CUT_S / dt))
     placement_plan(cfg["executive"])  # a bad executive.cpus fails before the warm-up
     sched = parse_injections(list(injections), dt, FaultDefaults.from_config(cfg))
