@@ -26,6 +26,18 @@ Estimates persist per robot between flights (default store: %s); use
 """
 
 
+def _writable(path: str | None, flag: str) -> None:
+    """Refuse, before the flight, an output path that cannot be written (a directory,
+    a missing parent): the flight would run and then fail to save."""
+    if path is None:
+        return
+    p = Path(path)
+    if p.is_dir():
+        raise ConfigError(flag, f"{p} is a directory; give a file name")
+    if not p.parent.is_dir():
+        raise ConfigError(flag, f"{p.parent} does not exist")
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="hil-sim",
@@ -160,7 +172,7 @@ def main(argv: list[str] | None = None) -> int:
             return _table1(cfg, args)
         if args.fault_matrix:
             return _fault_matrix(cfg, args)
-        from hil.core.faultspec import FaultDefaults, parse_injections
+        from hil.core.faultspec import FaultDefaults, check_within, parse_injections
 
         # fail early
         parse_injections(args.inject, cfg["sim"]["dt_s"], FaultDefaults.from_config(cfg))
@@ -169,8 +181,12 @@ def main(argv: list[str] | None = None) -> int:
         check_feasible(flight, FlightLimits.from_config(cfg))
         from hil.rig.assembly import flight_ticks
 
-        flight_ticks(cfg, flight.duration_s if args.duration is None else args.duration,
-                     "--duration" if args.duration is not None else "flight duration")
+        n = flight_ticks(cfg, flight.duration_s if args.duration is None else args.duration,
+                         "--duration" if args.duration is not None else "flight duration")
+        check_within(parse_injections(args.inject, cfg["sim"]["dt_s"],
+                                      FaultDefaults.from_config(cfg)), n, cfg["sim"]["dt_s"])
+        _writable(args.json, "--json")
+        _writable(args.log, "--log")
         robot = cfg["robot"]["name"]
         store = None if args.estimates == "none" else Path(
             args.estimates or estimates_store.default_path())

@@ -228,6 +228,25 @@ def parse_injections(specs: list[str] | tuple[str, ...], dt: float,
     return sched
 
 
+def check_within(sched: np.ndarray, n_ticks: int, dt: float) -> None:
+    """Refuse (FaultSpecError) a fault whose onset, or a stall's end, lies past the last of
+    ``n_ticks``: it would never fire, or the flight would end inside the stall with
+    nothing judged (the executive sees a stall at the first tick after it)."""
+    end = n_ticks * dt
+    for i in range(N_FAULTS):
+        on = sched[FS_ONSET + i]
+        if on < 0:
+            continue
+        name = FAULT_NAMES[i]
+        if on >= n_ticks:
+            raise FaultSpecError(f"--inject {name}: onset {on * dt:g} s is at or after the "
+                                 f"flight's end ({end:g} s): it would never fire")
+        if i == F_STALL and on + sched[FS_DUR + i] >= n_ticks:
+            raise FaultSpecError(f"--inject {name}: the stall ends at "
+                                 f"{(on + sched[FS_DUR + i]) * dt:g} s, after the flight's "
+                                 f"end ({end:g} s): nothing would see it")
+
+
 def injected(sched: np.ndarray) -> list[tuple[str, int]]:
     """(fault name, onset tick) of every injected fault, by onset."""
     out = [(FAULT_NAMES[i], int(sched[FS_ONSET + i])) for i in range(N_FAULTS)

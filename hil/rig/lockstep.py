@@ -39,7 +39,7 @@ from firmware_sim.plant import RobotUnknowns, unknowns_from_config
 from firmware_sim.safe_monitor import outputs_safe, safe_monitor_new, safe_within_ticks
 from firmware_sim.stages import world_bundle
 from firmware_sim.vicon_emulator import stats_dict
-from hil.core.faultspec import FaultDefaults, injected, parse_injections
+from hil.core.faultspec import FaultDefaults, check_within, injected, parse_injections
 from hil.core.overload import overload_from_config
 from hil.core.rng import new_stream
 from hil.rig.assembly import build_runtime, build_world, flight_ticks
@@ -279,6 +279,8 @@ def fly(cfg: dict, flight: Flight, estimates: dict | None = None,
     """
     sim_s = flight.duration_s if duration_s is None else float(duration_s)
     n = flight_ticks(cfg, sim_s, "--duration" if duration_s is not None else "flight duration")
+    check_within(parse_injections(list(injections), cfg["sim"]["dt_s"],
+                                  FaultDefaults.from_config(cfg)), n, cfg["sim"]["dt_s"])
     jit_s = warm_up(cfg, flight)
     unknowns = unknowns_from_config(cfg)
     a = build(cfg, flight, unknowns, estimates, injections, duration_s)

@@ -44,6 +44,7 @@ from hil.core.faultspec import (
     FAULT_KIND,
     FS_ONSET,
     FaultDefaults,
+    check_within,
     injected,
     new_schedule,
     parse_injections,
@@ -241,6 +242,7 @@ def fly_realtime(cfg: dict, flight: Flight, estimates: dict | None = None,
     after_cut = int(round(AFTER_CUT_S / dt))
     placement_plan(cfg["executive"])  # a bad executive.cpus fails before the warm-up
     sched = parse_injections(list(injections), dt, FaultDefaults.from_config(cfg))
+    check_within(sched, n_ticks, dt)
     jit_s = warm_up(cfg, flight)
 
     with Rig(cfg, world, progress=say, world_report=world_report_path) as rig:

@@ -35,3 +35,15 @@ def test_bad_input_is_one_line_and_exit_2(args, names, capsys):
     err = capsys.readouterr().err.strip()
     assert rc == 2, err
     assert names in err and err.count("\n") == 0 and "Traceback" not in err, err
+
+
+@pytest.mark.parametrize("args, says", [
+    (["--inject", "stall@0.2:ticks=9000"], "after the flight's end"),  # used to exit 0 at 0.2 s
+    (["--inject", "teleport@5"], "never fire"),
+    (["--json", "/"], "is a directory"),  # used to fly, then raise IsADirectoryError
+    (["--log", "/no/such/dir/x.npy"], "does not exist"),
+])
+def test_what_cannot_work_is_refused_before_the_flight(args, says, capsys):
+    rc = main(["--flight", "hover", "--estimates", "none", "--quiet", "--duration", "1", *args])
+    err = capsys.readouterr().err.strip()
+    assert rc == 2 and says in err and err.count("\n") == 0, err
