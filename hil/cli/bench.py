@@ -16,6 +16,7 @@ import time
 from pathlib import Path
 from typing import Any
 
+from hil.cli.errors import guarded
 from hil.core.pacing_bench import format_table as pacing_table
 
 PARTS = ("kernel", "lockstep", "pacing", "preflight", "realtime", "closed_loop")
@@ -142,6 +143,7 @@ def format_report(res: dict[str, Any]) -> str:
     return "\n".join(lines)
 
 
+@guarded("hil-bench")
 def main(argv: list[str] | None = None) -> int:
     """Run every part, print the table, write the JSON; 0 on success."""
     args = build_parser().parse_args(argv)

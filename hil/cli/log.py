@@ -17,6 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
+from hil.cli.errors import guarded
 from hil.core import recorder
 
 PROG = "hil-log"
@@ -105,6 +106,7 @@ def _export(path: Path, to: str, out: Path | None) -> int:
     return 0
 
 
+@guarded("hil-log")
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of ``hil-log``; returns the exit code (2 on usage/file errors)."""
     ap = argparse.ArgumentParser(prog=PROG, description=__doc__.splitlines()[0])
@@ -120,8 +122,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         if args.cmd == "info":
             return _info(args.log)
         return _export(args.log, args.to, args.out)
-    except (OSError, ValueError) as e:
-        print(f"{PROG}: {args.log}: {e}", file=sys.stderr)
+    except (OSError, ValueError, EOFError) as e:  # EOFError: an empty or cut-short file
+        print(f"{PROG}: {args.log}: {e or 'empty or truncated'}", file=sys.stderr)
         return 2
 
 

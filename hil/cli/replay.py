@@ -6,7 +6,10 @@ import argparse
 import json
 import sys
 
+from hil.cli.errors import guarded
 
+
+@guarded("hil-replay")
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(
         prog="hil-replay",

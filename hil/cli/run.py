@@ -9,6 +9,7 @@ import sys
 from pathlib import Path
 
 from drivers.dac.registry import available as dac_backends
+from hil.cli.errors import guarded
 from hil.core.config import ConfigError, load_config
 from hil.tools import estimates_store
 
@@ -202,6 +203,7 @@ def daemon(cfg: dict, args: argparse.Namespace) -> int:
     return 0
 
 
+@guarded("hil-run")
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:

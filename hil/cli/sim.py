@@ -9,6 +9,7 @@ from pathlib import Path
 
 from drivers.dac import registry as dac_registry
 from drivers.dac.registry import available as dac_backends
+from hil.cli.errors import guarded
 from hil.core.config import ConfigError, load_config
 from hil.runtime import flightlog
 from hil.tools import estimates_store
@@ -162,6 +163,7 @@ def _table1(cfg: dict, args: argparse.Namespace) -> int:
     return 0
 
 
+@guarded("hil-sim")
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:

@@ -11,6 +11,7 @@ import time
 from pathlib import Path
 from typing import Any
 
+from hil.cli.errors import guarded
 from hil.tools.sweep import engines, summary
 from hil.tools.sweep.results import open_store
 from hil.tools.sweep.spec import SpecError, Sweep, load_spec
@@ -108,6 +109,7 @@ def _write_summary(sweep: Sweep, out: Path, rows: dict, workers: int, engine: st
     return cells
 
 
+@guarded("hil-sweep")
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:

@@ -17,6 +17,7 @@ import time
 from collections.abc import Sequence
 
 from drivers.mocap import vicon_wire as wire
+from hil.cli.errors import guarded
 
 PROG = "hil-vicon"
 MAX_UDP_PAYLOAD = 65507
@@ -257,6 +258,7 @@ def _listen(args: argparse.Namespace) -> int:
     return rc
 
 
+@guarded("hil-vicon")
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of ``hil-vicon``; returns the exit status (2 for bad arguments)."""
     parser = build_parser()

@@ -282,6 +282,15 @@ def validate(cfg: dict[str, Any]) -> dict[str, Any]:
                 lo, hi = bound  # type: ignore[misc]
                 if not lo <= v <= hi:
                     raise ConfigError(name, f"must be in [{lo}, {hi}], got {v}")
+    vic = cfg["vicon"] if isinstance(cfg, dict) and "vicon" in cfg else None
+    if isinstance(vic, dict) and "allowlist" in vic:  # parsed now, not at the first datagram
+        allow = vic["allowlist"]
+        from hil.core.net import allowlist_array
+
+        try:
+            allowlist_array(allow)
+        except ValueError as exc:
+            raise ConfigError("vicon.allowlist", str(exc)) from None
     for key, choices in _CHOICES.items():
         try:
             value = get(cfg, key)

@@ -47,3 +47,40 @@ def test_what_cannot_work_is_refused_before_the_flight(args, says, capsys):
     rc = main(["--flight", "hover", "--estimates", "none", "--quiet", "--duration", "1", *args])
     err = capsys.readouterr().err.strip()
     assert rc == 2 and says in err and err.count("\n") == 0, err
+
+
+def test_an_unexpected_error_is_one_line_and_exit_3(monkeypatch, capsys):
+    """The guard every hil-* command wears: an internal error is exit 3 and one line
+    pointing at HIL_DEBUG, never a traceback; with HIL_DEBUG=1 the exception surfaces."""
+    import hil.cli.sim as sim
+
+    def boom(*a, **k):
+        raise ZeroDivisionError("float division by zero\nsecond line")
+
+    monkeypatch.setattr(sim, "load_config", boom)
+    monkeypatch.delenv("HIL_DEBUG", raising=False)
+    assert sim.main(["--flight", "hover"]) == 3
+    err = capsys.readouterr().err.strip()
+    assert err.count("\n") == 0 and "ZeroDivisionError" in err and "HIL_DEBUG=1" in err
+    monkeypatch.setenv("HIL_DEBUG", "1")
+    with pytest.raises(ZeroDivisionError):
+        sim.main(["--flight", "hover"])
+
+
+def test_every_command_wears_the_guard():
+    import importlib
+
+    for mod in ("bench", "log", "replay", "run", "sim", "sweep", "vicon"):
+        main_fn = importlib.import_module(f"hil.cli.{mod}").main
+        assert hasattr(main_fn, "__wrapped__"), f"hil.cli.{mod}.main is not guarded"
+
+
+def test_an_empty_log_file_and_a_bad_allowlist_are_bad_input(tmp_path, capsys):
+    from hil.cli.log import main as log_main
+
+    empty = tmp_path / "empty.npy"
+    empty.write_bytes(b"")
+    assert log_main(["info", str(empty)]) == 2  # was an EOFError traceback
+    assert capsys.readouterr().err.count("\n") == 1
+    assert main(["--flight", "hover", "--set", 'vicon.allowlist="not-an-ip"']) == 2
+    assert "vicon.allowlist" in capsys.readouterr().err
