@@ -432,13 +432,17 @@ def save_recording(path: str | Path, cfg: dict, flight: Flight, estimates: dict 
     """One file with everything replay needs: config, flight, rows, datagrams, events."""
     p = Path(path)
     p.parent.mkdir(parents=True, exist_ok=True)
-    from hil.rig.replay import content_digest
+    from hil.rig.replay import FORMAT_V2, recording_digest
 
-    meta = {"config": cfg, "flight": str(flight.source), "estimates": estimates,
-            "summary": result.summary, "format": "robobee-hil realtime recording v1",
-            "sha256": content_digest(result.rows, result.recording["tick"],
-                                     result.recording["len"], result.recording["bytes"],
-                                     result.recording["events"])}
+    meta = {"config": cfg, "flight": str(flight.source), "flight_name": flight.name,
+            "flight_toml": Path(flight.source).read_text(), "estimates": estimates,
+            "summary": result.summary, "format": FORMAT_V2}
+    arrays = {"rows": result.rows, "rec_tick": result.recording["tick"],
+              "rec_len": result.recording["len"], "rec_bytes": result.recording["bytes"],
+              "events": result.recording["events"]}
+    # what is hashed is what is stored: the summary as JSON will read it back
+    meta = json.loads(json.dumps(meta, default=str))
+    meta["sha256"] = recording_digest(arrays, meta)
     tmp = p.with_name(p.name + ".part")
     with tmp.open("wb") as fh:
         np.savez(fh, rows=result.rows, rec_tick=result.recording["tick"],

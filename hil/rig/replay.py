@@ -88,6 +88,42 @@ def content_digest(*arrays: np.ndarray) -> str:
     return h.hexdigest()
 
 
+FORMAT_V2 = "robobee-hil realtime recording v2"
+
+
+def recording_digest(data: dict, meta: dict) -> str:
+    """sha256 over everything replay uses: the arrays and the metadata (config, the
+    flight's own text, estimates, summary), so no edit anywhere goes unnoticed (v1
+    covered the arrays only)."""
+    h = hashlib.sha256(content_digest(data["rows"], data["rec_tick"], data["rec_len"],
+                                      data["rec_bytes"], data["events"]).encode())
+    body = {k: v for k, v in meta.items() if k != "sha256"}
+    h.update(json.dumps(body, sort_keys=True, default=str).encode())
+    return h.hexdigest()
+
+
+def _digest_ok(data: dict, meta: dict) -> bool:
+    if meta.get("format") == FORMAT_V2:
+        return meta.get("sha256") == recording_digest(data, meta)
+    return meta.get("sha256") == content_digest(  # v1: the arrays only
+        data["rows"], data["rec_tick"], data["rec_len"], data["rec_bytes"], data["events"])
+
+
+def _flight_of(meta: dict):
+    """The flight the recording flew: its embedded text (v2), else the path (v1)."""
+    text = meta.get("flight_toml")
+    if text is None:
+        return load_flight(meta["flight"])
+    import tomllib
+
+    from hil.runtime.flight import flight_from_dict
+
+    try:
+        return flight_from_dict(tomllib.loads(text), meta.get("flight_name", "recorded"))
+    except (tomllib.TOMLDecodeError, ValueError) as exc:
+        raise RecordingError(f"the embedded flight does not load: {exc}") from None
+
+
 def load_recording(path: str | Path) -> dict:
     """Read a ``hil-run --log`` recording (npz) into plain arrays and its metadata."""
     p = Path(path)
@@ -130,8 +166,14 @@ def check_bounds(data: dict, rec_bytes: np.ndarray, rxbuf_len: int) -> None:
 def replay(data: dict) -> tuple[np.ndarray, ReplayReport]:
     """Re-run the recording; returns the replayed rows and the comparison."""
     meta = data["meta"]
+    if not _digest_ok(data, meta):
+        # checked before a byte reaches compiled code: nothing of it is replayed
+        rows = data["rows"]
+        return np.zeros_like(rows), ReplayReport(
+            False, len(rows), None, None, [], "TAMPERED: the recording's content does not "
+            "match its sha256 (nothing replayed)")
     cfg = meta["config"]
-    flight = load_flight(meta["flight"])
+    flight = _flight_of(meta)
     dt = cfg["sim"]["dt_s"]
     out_ring = dac_ring.new_ring(3, 64, [0, 0, 0])
     out_ring[dac_ring.H_ARMED] = 1
@@ -157,15 +199,7 @@ def replay(data: dict) -> tuple[np.ndarray, ReplayReport]:
     r["si"] = si
     replay_ticks(ticks, rec, len(data["events"]), runtime_bundle(r), r["coef"], r["knots"],
                  np.zeros(32), rxbuf, out)
-    rep = compare(rows, out, dt)
-    want = meta.get("sha256")
-    got = content_digest(rows, data["rec_tick"], data["rec_len"], data["rec_bytes"],
-                         data["events"])
-    if want != got:
-        rep.identical = False
-        rep.message = ("TAMPERED: the recording's content does not match its sha256; "
-                       + rep.message)
-    return out, rep
+    return out, compare(rows, out, dt)
 
 
 def compare(recorded: np.ndarray, replayed: np.ndarray, dt: float) -> ReplayReport:
