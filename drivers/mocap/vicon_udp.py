@@ -136,6 +136,11 @@ class ViconUDPSource(MotionCaptureSource):
         self._view = memoryview(self.buf)
         self._names = np.zeros((max_objects, wire.NAME_SIZE), dtype=np.uint8)
         self._poses = np.zeros((max_objects, wire.OUT_SIZE))
+        # the parser compiled (or loaded) before the socket exists: compiling on the
+        # first datagram lost the first 60-110 of a 500 Hz stream
+        wire.parse_datagram_all(np.zeros(wire.HEADER_SIZE, np.uint8), 0, False,
+                                wire.new_state(frame_window), self.pos_bound_m,
+                                wire.new_counters(), self._names.copy(), self._poses.copy())
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         try:
             self.sock.bind((bind, int(port)))

@@ -66,10 +66,16 @@ def _number(kind: type, lo: float, hi: float, what: str):
 
 
 def _object_name(text: str) -> str:
+    """1..23 bytes: Tracker's ItemName is 24 bytes NUL-padded, and C clients expect the
+    NUL (a 24-byte name would leave none)."""
     try:
         wire.name_bytes(text)
     except ValueError as exc:
         raise argparse.ArgumentTypeError(str(exc)) from None
+    if len(text.encode("utf-8")) > wire.NAME_SIZE - 1:
+        raise argparse.ArgumentTypeError(
+            f"object name must be at most {wire.NAME_SIZE - 1} bytes (a NUL must end it), "
+            f"got {len(text.encode('utf-8'))}")
     return text
 
 

@@ -124,3 +124,10 @@ def test_help_exits_0():
     with contextlib.redirect_stdout(io.StringIO()) as out:
         assert cli.main(["stream", "--help"]) == 0
     assert "--dest HOST:PORT" in out.getvalue() and "--block-size" in out.getvalue()
+
+
+def test_stream_refuses_a_name_that_leaves_no_nul(capsys):
+    with pytest.raises(SystemExit) as e:
+        cli.main(["stream", "--object", "x" * 24, "--duration", "0.01"])
+    assert e.value.code == 2
+    assert "at most 23 bytes" in capsys.readouterr().err
