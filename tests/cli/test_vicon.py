@@ -127,7 +127,9 @@ def test_help_exits_0():
 
 
 def test_stream_refuses_a_name_that_leaves_no_nul(capsys):
-    with pytest.raises(SystemExit) as e:
-        cli.main(["stream", "--object", "x" * 24, "--duration", "0.01"])
-    assert e.value.code == 2
+    try:
+        rc = cli.main(["stream", "--object", "x" * 24, "--duration", "0.01"])
+    except SystemExit as e:  # argparse's own exit
+        rc = e.code
+    assert rc == 2
     assert "at most 23 bytes" in capsys.readouterr().err
