@@ -10,13 +10,13 @@ the table to stdout.
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 import time
 from pathlib import Path
 from typing import Any
 
 from hil.cli.errors import guarded
+from hil.core import jsonsafe
 from hil.core.pacing_bench import format_table as pacing_table
 
 PARTS = ("kernel", "lockstep", "pacing", "preflight", "realtime", "closed_loop")
@@ -161,7 +161,7 @@ def main(argv: list[str] | None = None) -> int:
             print(f"warning [{r['strategy']}, fifo={r['fifo']}]: {w}", file=sys.stderr)
     if args.json:
         args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps(res, indent=2) + "\n")
+        args.json.write_text(jsonsafe.dumps(res, indent=2) + "\n")
         progress(f"wrote {args.json}")
     return 0
 

@@ -3,13 +3,13 @@
 from __future__ import annotations
 
 import argparse
-import json
 import signal
 import sys
 from pathlib import Path
 
 from drivers.dac.registry import available as dac_backends
 from hil.cli.errors import guarded
+from hil.core import jsonsafe
 from hil.core.config import ConfigError, load_config
 from hil.tools import estimates_store
 
@@ -139,7 +139,7 @@ def check_only(cfg: dict, args: argparse.Namespace) -> int:
     if res.refusal:
         print(res.refusal, file=sys.stderr)
     if args.json:
-        Path(args.json).write_text(json.dumps({"preflight": res.as_dict(),
+        Path(args.json).write_text(jsonsafe.dumps({"preflight": res.as_dict(),
                                                "placement": where.as_dict()},
                                               indent=2, default=str) + "\n")
     return 0 if res.ok else 2
@@ -197,7 +197,7 @@ def daemon(cfg: dict, args: argparse.Namespace) -> int:
         for s, h in old.items():
             signal.signal(s, h)
     if args.json:
-        Path(args.json).write_text(json.dumps(
+        Path(args.json).write_text(jsonsafe.dumps(
             {"stats": rig.stats(), "last_log": str(getattr(rig, "last_log", "")),
              "cutoff": rig.cutoff()}, indent=2, default=str) + "\n")
     return 0
@@ -258,14 +258,14 @@ def _fly_and_save(args, cfg: dict, flight, initial, store, robot: str, say,
     except FlightStopped as exc:
         print(f"hil-run: {exc}", file=sys.stderr)
         if args.json:
-            Path(args.json).write_text(json.dumps(
+            Path(args.json).write_text(jsonsafe.dumps(
                 {"signal": exc.signal, "stopped_before_arming": True,
                  "world_process": {"pid": exc.world_pid}}, indent=2) + "\n")
         return 0
     except (RealtimeError, PreflightRefused) as exc:
         print(f"hil-run: error: {exc}", file=sys.stderr)
         if args.json and isinstance(exc, PreflightRefused):
-            Path(args.json).write_text(json.dumps({"preflight": exc.result.as_dict()},
+            Path(args.json).write_text(jsonsafe.dumps({"preflight": exc.result.as_dict()},
                                                   indent=2, default=str) + "\n")
         return 2
     s = res.summary
@@ -278,7 +278,7 @@ def _fly_and_save(args, cfg: dict, flight, initial, store, robot: str, say,
         estimates_store.save(store, robot, s["estimates"])
     if args.json:
         Path(args.json).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.json).write_text(json.dumps(s, indent=2, default=str) + "\n")
+        Path(args.json).write_text(jsonsafe.dumps(s, indent=2, default=str) + "\n")
     if not args.quiet:
         print(format_summary(s))
     if s["signal"] is not None or (caught and s["cutoff"] is None):

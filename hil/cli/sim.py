@@ -3,13 +3,13 @@
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 from pathlib import Path
 
 from drivers.dac import registry as dac_registry
 from drivers.dac.registry import available as dac_backends
 from hil.cli.errors import guarded
+from hil.core import jsonsafe
 from hil.core.config import ConfigError, load_config
 from hil.runtime import flightlog
 from hil.tools import estimates_store
@@ -144,7 +144,7 @@ def _fault_matrix(cfg: dict, args: argparse.Namespace) -> int:
     res = run_fault_matrix(cfg, progress=lambda m: print(m, file=sys.stderr, flush=True))
     if args.json:
         Path(args.json).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.json).write_text(json.dumps(res, indent=2) + "\n")
+        Path(args.json).write_text(jsonsafe.dumps(res, indent=2) + "\n")
     print(format_matrix(res))
     return 0 if all(r["passed"] for r in res["rows"]) else 1
 
@@ -158,7 +158,7 @@ def _table1(cfg: dict, args: argparse.Namespace) -> int:
     res = run_table1(cfg, args.seeds, progress=lambda m: print(m, file=sys.stderr, flush=True))
     if args.json:
         Path(args.json).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.json).write_text(json.dumps(res, indent=2, allow_nan=False) + "\n")
+        Path(args.json).write_text(jsonsafe.dumps(res, indent=2) + "\n")
     print(format_table(res))
     return 0
 
@@ -219,7 +219,7 @@ def main(argv: list[str] | None = None) -> int:
         s["estimates_file"] = str(store)
     if args.json:
         Path(args.json).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.json).write_text(json.dumps(s, indent=2) + "\n")
+        Path(args.json).write_text(jsonsafe.dumps(s, indent=2) + "\n")
     if not args.quiet:
         print(format_summary(s))
     return 0 if s["cutoff"] is None else 1

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import signal
 import sys
@@ -12,6 +11,7 @@ from pathlib import Path
 from typing import Any
 
 from hil.cli.errors import guarded
+from hil.core import jsonsafe
 from hil.tools.sweep import engines, summary
 from hil.tools.sweep.results import open_store
 from hil.tools.sweep.spec import SpecError, Sweep, load_spec
@@ -104,7 +104,7 @@ def _write_summary(sweep: Sweep, out: Path, rows: dict, workers: int, engine: st
            "engine": engine, "workers": workers, "wall_s": wall_s, "swept": sweep.swept,
            "over": sweep.over, "metrics": sweep.metrics, "cells": cells}
     tmp = out / "summary.json.tmp"
-    tmp.write_text(json.dumps(doc, indent=1, default=str))
+    tmp.write_text(jsonsafe.dumps(doc, indent=1, default=str))
     os.replace(tmp, out / "summary.json")
     return cells
 

@@ -114,3 +114,21 @@ def test_sim_cli_through_can_is_deterministic(tmp_path):
     lb = fly(seeded_config(1), load_flight("hover"), None,
              duration_s=0.5).summary
     assert lb["digest"] != digests[0]  # the board's waveform is not the loopback one
+
+
+def test_json_is_strict_json_with_null_for_what_has_no_value(tmp_path):
+    """A flight too short for its evaluation window has no RMS: null, not bare NaN
+    (which jq, browsers and strict parsers refuse)."""
+    import json as _json
+
+    from hil.cli.sim import main as sim_main
+
+    out = tmp_path / "s.json"
+    assert sim_main(["--flight", "hover", "--duration", "0.3", "--estimates", "none",
+                     "--quiet", "--json", str(out)]) == 0
+
+    def refuse(name):
+        raise AssertionError(f"non-JSON constant {name} in the output")
+
+    s = _json.loads(out.read_text(), parse_constant=refuse)
+    assert s["rms_cm"] == {"x": None, "y": None, "z": None}

@@ -16,6 +16,8 @@ import time
 from pathlib import Path
 from typing import Any
 
+from hil.core import jsonsafe
+
 RESULTS = "runs.jsonl"
 FSYNC_S = 1.0
 
@@ -34,7 +36,7 @@ class ResultStore:
         """Write one row. Flushed at once, so a killed sweep keeps it (the kernel holds
         it); fsync'd at most every FSYNC_S, so a machine crash loses at most that much
         (an fsync per run costs ~12 ms here, a fifth of a 5 s flight)."""
-        self._fh.write(json.dumps(row, sort_keys=True, default=str) + "\n")
+        self._fh.write(jsonsafe.dumps(row, sort_keys=True, default=str) + "\n")
         self._fh.flush()
         now = time.monotonic()
         if now - self._synced >= FSYNC_S:
