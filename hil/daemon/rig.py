@@ -124,6 +124,7 @@ class RigVehicle:
         self._thread: threading.Thread | None = None
         self._watch: threading.Thread | None = None
         self._closed = False
+        self._world_late_at_close: float | None = None
         self.errors: list[str] = []
         self.world_report = str(world_report) if world_report else None
 
@@ -454,7 +455,10 @@ class RigVehicle:
     def stats(self) -> dict[str, Any]:
         from hil.core.overload import overload_summary
 
-        world_late = (int(self.wc[WC_MAX_LATE]) / 1e6) if self.wc is not None else None
+        # after close the segment is gone: the figure it last held (the exit JSON needs it
+        # to tell a machine's stall from a fault of ours)
+        world_late = (int(self.wc[WC_MAX_LATE]) / 1e6) if self.wc is not None else \
+            self._world_late_at_close
         return {"wake_us": histogram.summary(self.h_wake),
                 "tet_us": histogram.summary(self.h_tet), **overload_summary(self.ov),
                 "world_max_late_ms": world_late,
@@ -480,6 +484,8 @@ class RigVehicle:
             if ctl is not None:
                 ctl[CTL_STOP] = 1
 
+        if self.wc is not None:  # read while the segment is still mapped
+            self._world_late_at_close = int(self.wc[WC_MAX_LATE]) / 1e6
         try:
             # outputs safe, the loop stopped and joined, the world's confirmation, the
             # world stopped; then the driver closed and every segment unlinked
