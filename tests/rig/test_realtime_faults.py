@@ -25,6 +25,7 @@ from tests.support.realtime import (
     refused_in_json,
     rt_config,
     skip_if_the_machine_stalled,
+    skip_if_the_tracking_was_disturbed,
 )
 
 pytestmark = pytest.mark.rt
@@ -63,10 +64,11 @@ def test_realtime_storms_do_not_cut_off_a_healthy_flight(spec, counter):
     assert_outputs_safe(s)
     skip_if_the_machine_stalled(s)
     assert s["cutoff"] is None
+    d = s["datagrams"]
+    assert d["received"] > 3 * d["recorded"]  # the storm arrived (on any machine) ...
+    skip_if_the_tracking_was_disturbed(s)
     for ax, bound in zip("xyz", (0.72, 0.70, 0.15), strict=True):
         assert s["rms_cm"][ax] <= bound
-    d = s["datagrams"]
-    assert d["received"] > 3 * d["recorded"]  # the storm arrived ...
     if counter:
         assert d[counter] > 0  # ... and was refused by source before any parsing
 

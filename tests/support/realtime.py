@@ -88,6 +88,18 @@ def machine_stall_reason(summary: dict[str, Any], cfg: dict | None = None,
     return None
 
 
+def skip_if_the_tracking_was_disturbed(summary: dict[str, Any], cfg: dict | None = None) -> None:
+    """Before judging a real-time flight's accuracy against the paper: skip, with the
+    figures, when the loop or the world measurably stalled for half the amplifier's
+    watchdog or more (the world's physics, or the drive, stood still for tens of
+    ticks: an error that is the machine's, not the controller's). Lockstep judges
+    the accuracy deterministically on every machine."""
+    hold, late, watchdog_ms = _stall_figures(summary, cfg or load_config())
+    if max(hold, late) >= 0.5 * watchdog_ms:
+        pytest.skip(f"accuracy not judged: this machine stalled the flight (runtime hold "
+                    f"{hold:.1f} ms, world or link {late:.1f} ms late)")
+
+
 def skip_if_the_machine_stalled(summary: dict[str, Any], cfg: dict | None = None,
                                 expected_cause: str | None = None) -> None:
     reason = machine_stall_reason(summary, cfg, expected_cause)
