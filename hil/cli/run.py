@@ -219,8 +219,7 @@ def main(argv: list[str] | None = None) -> int:
         check_feasible(flight, FlightLimits.from_config(cfg))
         from hil.rig.assembly import flight_ticks
 
-        flight_ticks(cfg, flight.duration_s if args.duration is None else args.duration,
-                     "--duration" if args.duration is not None else "flight duration")
+        flight_ticks(cfg, flight, args.duration)
         from hil.core.faultspec import FaultDefaults, parse_injections
 
         # fail early

@@ -177,16 +177,14 @@ def main(argv: list[str] | None = None) -> int:
         from hil.core.faultspec import FaultDefaults, check_within, parse_injections
 
         # fail early
-        parse_injections(args.inject, cfg["sim"]["dt_s"], FaultDefaults.from_config(cfg))
+        sched = parse_injections(args.inject, cfg["sim"]["dt_s"], FaultDefaults.from_config(cfg))
         dac_registry.driver_class(cfg["dac"]["backend"]).check_config(cfg)
         flight = load_flight(args.flight)
         check_feasible(flight, FlightLimits.from_config(cfg))
         from hil.rig.assembly import flight_ticks
 
-        n = flight_ticks(cfg, flight.duration_s if args.duration is None else args.duration,
-                         "--duration" if args.duration is not None else "flight duration")
-        check_within(parse_injections(args.inject, cfg["sim"]["dt_s"],
-                                      FaultDefaults.from_config(cfg)), n, cfg["sim"]["dt_s"])
+        n = flight_ticks(cfg, flight, args.duration)
+        check_within(sched, n, cfg["sim"]["dt_s"])
         _writable(args.json, "--json")
         _writable(args.log, "--log")
         robot = cfg["robot"]["name"]

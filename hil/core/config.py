@@ -187,13 +187,19 @@ def parse_override(text: str) -> dict[str, Any]:
         value = tomllib.loads(f"v = {raw.strip()}")["v"]
     except tomllib.TOMLDecodeError:
         value = raw.strip()
-    nested: dict[str, Any] = {}
-    cur = nested
-    parts = key.split(".")
-    for part in parts[:-1]:
-        cur = cur.setdefault(part, {})
-    cur[parts[-1]] = value
-    return nested
+    return nested({key: value})
+
+
+def nested(values: Mapping[str, Any]) -> dict[str, Any]:
+    """``{"a.b.c": v, ...}`` as the nested dict ``overlay`` takes."""
+    out: dict[str, Any] = {}
+    for dotted, value in values.items():
+        cur = out
+        parts = dotted.split(".")
+        for part in parts[:-1]:
+            cur = cur.setdefault(part, {})
+        cur[parts[-1]] = value
+    return out
 
 
 def get(cfg: dict[str, Any], dotted: str) -> Any:

@@ -57,12 +57,15 @@ def _hover_wrench(cfg: dict, estimates: dict | None) -> np.ndarray:
 MAX_LOG_BYTES = 4 << 30  # the per-tick log of one flight (a 60 s flight's is 190 MB)
 
 
-def flight_ticks(cfg: dict, sim_s: float, what: str = "--duration") -> int:
-    """The ticks of a flight of ``sim_s`` seconds, refused (ConfigError, one line) when
-    it is not a finite positive time, outlasts the supervisor's safety.max_flight_s, or
-    would need a per-tick log larger than this machine should hold."""
+def flight_ticks(cfg: dict, flight: Flight, duration_s: float | None = None) -> int:
+    """The ticks of ``flight`` (for ``duration_s``, else its own length), refused
+    (ConfigError, one line) when that is not a finite positive time, outlasts the
+    supervisor's safety.max_flight_s, or would need a per-tick log larger than this
+    machine should hold."""
     from hil.runtime.flightlog import LOG_N
 
+    sim_s = flight.duration_s if duration_s is None else float(duration_s)
+    what = "--duration" if duration_s is not None else "flight duration"
     limit = float(cfg["safety"]["max_flight_s"])
     if not (math.isfinite(sim_s) and sim_s > 0):
         raise ConfigError(what, f"must be a finite time > 0 s, got {sim_s}")

@@ -124,6 +124,11 @@ def build(cfg: dict, flight: Flight, unknowns: RobotUnknowns, estimates: dict | 
         post_ticks=int(round(sf["post_cutoff_s"] / dt)),
         lstate=np.array([0, 0, -1, -1], np.int64),
     )
+    # the compiled loop's bundles, built once: they hold the dict's own arrays, which
+    # no one replaces during a flight (chunks can be 1 ms of flight apart)
+    a["bundles"] = (runtime_bundle(a), world_bundle(a, a["dgram"]), a["emu"],
+                    WorldFaults(a["sched"], a["frng"], a["fbuf"], a["fforce"], a["ftorque"]),
+                    (a["coef"], a["knots"], a["k_start"]))
     return a
 
 
@@ -136,15 +141,7 @@ def close_dac(drv, board=None) -> None:
 
 
 def _step(a: dict, k0: int, n: int, log: np.ndarray) -> int:
-    bundles = a.get("_bundles")
-    if bundles is None:
-        # built once per flight (chunks can be 1 ms of flight apart): the bundles hold
-        # the dict's own arrays, which no one replaces during a flight
-        bundles = a["_bundles"] = (
-            runtime_bundle(a), world_bundle(a, a["dgram"]), a["emu"],
-            WorldFaults(a["sched"], a["frng"], a["fbuf"], a["fforce"], a["ftorque"]),
-            (a["coef"], a["knots"], a["k_start"]))
-    R, W, emu, F, ref = bundles
+    R, W, emu, F, ref = a["bundles"]
     return run_lockstep(k0, n, R, W, emu, F, ref, a["mon"], a["ov"], a["lstate"], log,
                         (a["period_ns"], a["safe_v"], a["post_ticks"]))
 
@@ -278,7 +275,7 @@ def fly(cfg: dict, flight: Flight, estimates: dict | None = None,
     drain period's chunk (``run_with_board``).
     """
     sim_s = flight.duration_s if duration_s is None else float(duration_s)
-    n = flight_ticks(cfg, sim_s, "--duration" if duration_s is not None else "flight duration")
+    n = flight_ticks(cfg, flight, duration_s)
     check_within(parse_injections(list(injections), cfg["sim"]["dt_s"],
                                   FaultDefaults.from_config(cfg)), n, cfg["sim"]["dt_s"])
     jit_s = warm_up(cfg, flight)

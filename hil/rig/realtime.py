@@ -237,8 +237,7 @@ def fly_realtime(cfg: dict, flight: Flight, estimates: dict | None = None,
     dt = cfg["sim"]["dt_s"]
     period = int(round(dt * 1e9))
     sim_s = flight.duration_s if duration_s is None else float(duration_s)
-    n_ticks = flight_ticks(cfg, sim_s, "--duration" if duration_s is not None
-                           else "flight duration")
+    n_ticks = flight_ticks(cfg, flight, duration_s)
     after_cut = int(round(AFTER_CUT_S / dt))
     placement_plan(cfg["executive"])  # a bad executive.cpus fails before the warm-up
     sched = parse_injections(list(injections), dt, FaultDefaults.from_config(cfg))

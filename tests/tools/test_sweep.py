@@ -15,6 +15,7 @@ import pytest
 from hil.tools.sweep import engines, summary
 from hil.tools.sweep.results import open_store, read_rows
 from hil.tools.sweep.spec import SpecError, load_spec
+from tests.support.realtime import process_alive
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -221,14 +222,6 @@ def _children(pid: int) -> list[int]:
     return out
 
 
-def _alive(pid: int) -> bool:
-    try:
-        state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
-    except OSError:
-        return False
-    return state != "Z"
-
-
 def _lines(path: Path) -> int:
     return path.read_bytes().count(b"\n") if path.exists() else 0
 
@@ -253,7 +246,7 @@ def test_killed_halfway_resume_finishes_it_and_the_table_is_the_same(tmp_path, s
     p.send_signal(sig)
     rc = p.wait(timeout=60)
     deadline = time.monotonic() + 10
-    while (alive := [w for w in workers if _alive(w)]) and time.monotonic() < deadline:
+    while (alive := [w for w in workers if process_alive(w)]) and time.monotonic() < deadline:
         time.sleep(0.05)
     assert not alive, f"worker processes {alive} outlived the sweep"
     assert rc == (130 if sig == signal.SIGINT else -signal.SIGKILL), p.stderr.read()

@@ -46,7 +46,7 @@ from typing import Any
 
 import numpy as np
 
-from hil.core.config import ConfigError, get, load_config, overlay, validate
+from hil.core.config import ConfigError, get, load_config, nested, overlay, validate
 from hil.runtime.flight import resolve_flight
 
 MAX_RUNS = 200_000  # a spec that expands past this is a mistake, not a study
@@ -133,17 +133,6 @@ def _draw(key: str, dist: Any, rng: np.random.Generator) -> float | Any:
     raise SpecError(f"random.{key}: bad {kind!r} ({arg!r})")
 
 
-def _nested(params: dict[str, Any]) -> dict[str, Any]:
-    out: dict[str, Any] = {}
-    for dotted, v in params.items():
-        cur = out
-        parts = dotted.split(".")
-        for p in parts[:-1]:
-            cur = cur.setdefault(p, {})
-        cur[parts[-1]] = v
-    return out
-
-
 def run_id(flight: str, duration_s: float | None, estimates: str, cfg: dict) -> str:
     """sha256 of everything a run depends on (hex, 16 digits)."""
     blob = json.dumps({"flight": flight, "duration_s": duration_s, "estimates": estimates,
@@ -153,7 +142,7 @@ def run_id(flight: str, duration_s: float | None, estimates: str, cfg: dict) -> 
 
 def _resolve(base: dict, params: dict[str, Any]) -> dict:
     try:
-        return validate(overlay(base, _nested(params)))
+        return validate(overlay(base, nested(params)))
     except ConfigError as exc:
         raise SpecError(str(exc)) from None
 
