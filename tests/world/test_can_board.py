@@ -248,10 +248,12 @@ def test_threaded_mode_keeps_time():
         while time.monotonic() - t0 < 0.2:
             host.setpoint()
             time.sleep(1e-3)
+        # the board's clock and the wall clock read together, before stop() (whose join
+        # a loaded host can delay by tens of ms while the clock no longer runs)
+        k, el = board.k, time.monotonic() - t0
         board.stop()
-        el = time.monotonic() - t0
         assert board.state == P.ST_ARMED and board.rx_ok > 50
-        assert abs(board.k * DP.dt - el) < 0.05
+        assert abs(k * DP.dt - el) < 0.05
     finally:
         board.close()
         host.bus.shutdown()
