@@ -44,9 +44,10 @@ DETECTION: tuple[Detection, ...] = (
               ("tilt", "rate", "tracking-error")),
     Detection("tilt", "any body rate > rate_max_rad_s, or z-axis tilt > tilt_max_deg", "rate",
               ("tilt", "tracking-error")),
-    Detection("stall", "executive overload policy CUTOFF when the loop resumes "
-              "(world: amplifier watchdog trips if the stall >= watchdog_timeout_s)",
-              "overload"),
+    Detection("stall", "executive overload policy CUTOFF when the loop resumes; a stall "
+              ">= the amplifier's watchdog_timeout_s trips the amplifier first, whose "
+              "fault line the resumed tick reads as driver-error (amp-tripped)",
+              "overload", ("driver-error",)),
     Detection("sigterm", "handler sets the kill word; next tick's supervise_inputs", "kill"),
     Detection("sigint", "handler sets the kill word; next tick's supervise_inputs", "kill"),
     Detection("sigkill", "no runtime: the amplifier watchdog (no DAC update for "

@@ -49,6 +49,13 @@ class Net(NamedTuple):
     allow: np.ndarray  # hil.core.net.allowlist_array
 
 
+# The most datagrams one tick takes from the socket (about 1 us each): a flood, or the
+# backlog a stalled loop finds (a full receive buffer holds ~1600), cannot stretch a
+# tick toward the overload rule's 4 ms hold limit; the rest wait for the next ticks,
+# in order. Tracker sends at most one pose per tick, so a flood of up to 63 datagrams
+# per tick is refused without building a backlog.
+MAX_DATAGRAMS_PER_TICK = 64
+
 # event records (int64[n, EV_N]: tick, kind, cause, detail) replay needs besides the
 # datagrams
 EV_CUT_BEFORE_TICK = 1  # latched at the start of the tick (kill word, driver error word)
@@ -124,13 +131,13 @@ def _record_datagram(rec: ReplayRecord, k: int, buf: np.ndarray, nb: int, frame:
 @njit(cache=True, nogil=True)
 def drain_socket(net: Net, R: Runtime, k: int, counts: np.ndarray, rx_i: int, denied_i: int,
                  rec: ReplayRecord | None) -> int:
-    """Take every waiting datagram into the parser (non-blocking; the allowlist decides
-    whether a sender may be believed). Counts each in ``counts[rx_i]`` and each denied
-    one in ``counts[denied_i]``; records each accepted one in ``rec`` (room permitting;
-    None records nothing).
+    """Take the waiting datagrams into the parser, at most ``MAX_DATAGRAMS_PER_TICK``
+    (non-blocking; the allowlist decides whether a sender may be believed). Counts each
+    in ``counts[rx_i]`` and each denied one in ``counts[denied_i]``; records each
+    accepted one in ``rec`` (room permitting; None records nothing).
     Returns the receive time of the newest accepted pose, ns, or -1 when none came."""
     t_new = -1
-    while True:
+    for _ in range(MAX_DATAGRAMS_PER_TICK):
         nb = recv_nowait(net.fd, net.rxbuf, net.addr, net.addrlen)
         if nb < 0:
             break

@@ -495,6 +495,11 @@ def detail_name(cause: int, detail: int) -> str | None:
 
         return OV_NAMES.get(detail)
     if cause == CAUSE_DRIVER_ERROR:
+        from drivers.dac.ring import ERR_AMP_TRIPPED
+
+        if detail & ERR_AMP_TRIPPED:  # the amplifier's fault line: its watchdog tripped
+            rest = detail & ~ERR_AMP_TRIPPED
+            return "amp-tripped" + (f", code {rest}" if rest else "")
         return f"code {detail}"
     return None
 

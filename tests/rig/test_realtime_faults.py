@@ -36,25 +36,59 @@ def _rt(spec: str, duration: float = 2.0):
                        injections=[spec]).summary
 
 
-@pytest.mark.parametrize("spec,cause", [("driver-error@1.0", "driver-error"),
-                                        ("teleport@1.0", "geofence"),
-                                        ("stale-pose@1.0", "stale-pose"),
-                                        ("stall@1.0", "overload")])
-def test_realtime_fault_cuts_off_with_outputs_safe_as_the_world_saw(spec, cause):
-    # the shipped overload rule judges the stall (15 ms > the 4 ms hold limit)
+@pytest.mark.parametrize("spec,cause,detail", [
+    ("driver-error@1.0", "driver-error", "code 1"),
+    ("teleport@1.0", "geofence", None),
+    ("stale-pose@1.0", "stale-pose", None),
+    # the shipped stall (15 ms) outlasts the amplifier's 5 ms watchdog: the amplifier
+    # trips, and the resumed tick reads its fault line before the overload rule's turn
+    ("stall@1.0", "driver-error", "amp-tripped"),
+    # one shorter than the watchdog but over the 4 ms hold limit: the overload rule
+    ("stall@1.0:ticks=42", "overload", "max_hold"),
+])
+def test_realtime_fault_cuts_off_with_outputs_safe_as_the_world_saw(spec, cause, detail):
     s = _rt(spec)
     c = s["cutoff"]
     assert c is not None, "the injected fault did not cut off"
     # never unsafe; "not verifiable" (None) only where a stalled world never ran that tick
     assert_outputs_safe(s)
     assert c["outputs_safe"] is not False or "fault" not in c, c
-    if "fault" not in c:  # the right cause, but not the injected fault's: a stall before it
-        skip_if_the_machine_stalled(s)
-    skip_if_the_machine_stalled(s, expected_cause=cause)  # cut off by a stall before it
+    if _cut_when_the_injected_stall_ended(spec, c):
+        # the hold is the injection's, not the machine's: no stall excuse, except that a
+        # world late by the watchdog's margin over a short stall saw the amplifier trip
+        _skip_if_the_world_closed_the_margin(s, spec)
+    else:
+        if "fault" not in c:  # the right cause, not the injected fault's: a stall before it
+            skip_if_the_machine_stalled(s)
+        skip_if_the_machine_stalled(s, expected_cause=cause)  # cut off by a stall before it
     assert c["cause"] == cause and c["outputs_safe"] is True, c
     assert c["outputs_safe"] is True, c
     assert c["fault"] == spec.split("@")[0] and c["detect_ticks"] is not None
+    assert detail is None or c["detail"] == detail, c
     assert s["outputs_safe"] is True  # and still safe when the flight ended
+
+
+def _stall_ticks(spec: str) -> int:
+    cfg = load_config()
+    if ":ticks=" in spec:
+        return int(spec.split(":ticks=")[1])
+    return round(cfg["faults"]["stall_s"] / cfg["sim"]["dt_s"])
+
+
+def _cut_when_the_injected_stall_ended(spec: str, c: dict) -> bool:
+    return (spec.startswith("stall") and c.get("fault") == "stall"
+            and c.get("detect_ticks") is not None
+            and c["detect_ticks"] <= _stall_ticks(spec) + 1)
+
+
+def _skip_if_the_world_closed_the_margin(s: dict, spec: str) -> None:
+    cfg = load_config()
+    margin_ms = 1e3 * (cfg["amplifier"]["watchdog_timeout_s"]
+                       - _stall_ticks(spec) * cfg["sim"]["dt_s"])
+    late = float((s.get("world_process") or {}).get("max_late_ms") or 0.0)
+    if 0 < margin_ms <= late and s["cutoff"]["cause"] == "driver-error":
+        pytest.skip(f"the world was {late:.1f} ms late, over the {margin_ms:.1f} ms by which "
+                    "the stall fell short of the amplifier's watchdog: it tripped")
 
 
 @pytest.mark.parametrize("spec,counter", [("flood@0.5", "denied_source"),

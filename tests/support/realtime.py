@@ -56,7 +56,12 @@ def _stall_figures(summary: dict[str, Any], cfg: dict) -> tuple[float, float, fl
 
 
 def _uninjected_overload(cutoff: dict[str, Any]) -> bool:
-    return cutoff.get("cause") == "overload" and not cutoff.get("fault")
+    """An overload cut-off no injected fault accounts for: none was injected, or the one
+    before it does not expect that cause (a flood or malformed storm is refused within
+    a bounded drain per tick, tests/rig/test_drain_cost.py, so its tick cannot hold the
+    DAC for the 4 ms the rule allows: the machine did)."""
+    return cutoff.get("cause") == "overload" and (
+        not cutoff.get("fault") or cutoff.get("as_expected") is False)
 
 
 def machine_stall_reason(summary: dict[str, Any], cfg: dict | None = None,
