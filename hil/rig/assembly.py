@@ -32,6 +32,12 @@ from hil.runtime.control.layout import CD_N, CS_LAST_TC, CW_N, controller_params
 from hil.runtime.drive import S_BIAS, drive_tick, init_drive_state
 from hil.runtime.estimator import ES_N, estimator_params, estimator_reset, estimator_state
 from hil.runtime.flight import Flight
+from hil.runtime.predictor import (
+    predictor_history,
+    predictor_params,
+    predictor_seed,
+    predictor_state,
+)
 from hil.runtime.safety import safety_params, safety_state
 from hil.runtime.tick import POSE_N, RT_FRAME, RT_N, TRUTH_POS, TRUTH_R, runtime_preroll
 
@@ -125,7 +131,10 @@ def build_runtime(cfg: dict, flight: Flight, estimates: dict | None, ring: np.nd
         dp=drive.to_array(), dstate=init_drive_state(), volts=np.zeros(3),
         codes=np.zeros(3, np.int64), ring=ring,
         pring=new_param_ring(0) if pring is None else pring, praw=np.zeros(N_PARAMS, np.int64),
+        lp=predictor_params(cfg, dt), lps=predictor_state(), lhist=predictor_history(),
+        est_p=np.zeros(ES_N), ref_p=np.zeros((5, 3)),
     )
+    predictor_seed(r["lp"], r["lps"], r["lhist"], cs[CS_LAST_TC])
     if r["mode"] == ACT_VOLTS and not ground:
         # simulation-only airborne start: bias already up, the waveform flapping at hover
         r["dstate"][S_BIAS] = drive.bias_V

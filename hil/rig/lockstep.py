@@ -105,7 +105,10 @@ def build(cfg: dict, flight: Flight, unknowns: RobotUnknowns, estimates: dict | 
     try:
         a = build_runtime(cfg, flight, estimates, drv.out_buf, drv.param_buf,
                           duration_s=duration_s)
-        a.update(build_world(cfg, flight, unknowns, estimates, world_ring))
+        world = build_world(cfg, flight, unknowns, estimates, world_ring)
+        if clash := sorted(a.keys() & world.keys()):  # one dict: a shared name is a lost array
+            raise RuntimeError(f"the runtime and the world both name {clash}")
+        a.update(world)
         if board is not None:
             board_airborne(board, a["dstate"], drv.param_buf)
     except BaseException:

@@ -56,6 +56,7 @@ from hil.runtime.flightlog import (
     L_WRENCH,
     L_ZAXIS,
 )
+from hil.runtime.predictor import LP_N_OUT, LP_ON, predict_state, predictor_push
 from hil.runtime.safety import (
     SS_CAUSE,
     SS_LAST_POSE_TICK,
@@ -126,6 +127,11 @@ class Runtime(NamedTuple):
     ring: np.ndarray  # the DAC driver's output ring
     pring: np.ndarray  # the driver's parameter ring (new_param_ring(0): publishes nothing)
     praw: np.ndarray  # int64[5] scratch for publishing
+    lp: np.ndarray  # latency predictor parameters (hil.runtime.predictor)
+    lps: np.ndarray  # its running sums
+    lhist: np.ndarray  # its command ring
+    est_p: np.ndarray  # the predicted estimate the laws act on (when on)
+    ref_p: np.ndarray  # the reference d_out ahead, for the predicted estimate
 
 
 def runtime_bundle(r: dict) -> Runtime:
@@ -199,17 +205,28 @@ def runtime_tick(R: Runtime, k: int, pose_new: bool, coef: np.ndarray, knots: np
     eval_reference(coef, knots, t, R.ref)
     allow_adapt = ss[SS_CAUSE] == 0
     drive_sat = int(R.rt[RT_DRIVE_SAT])
+    # the laws act on the estimate, or on its prediction over the loop's delay; the
+    # safety checks below always judge the estimate itself
+    law_est, law_ref = est, R.ref
+    predicting = R.lp[LP_ON] > 0.0
+    if predicting:
+        predict_state(R.lp, R.lps, R.lhist, est, R.cs[CS_A_HAT], R.cs[CS_A_HAT + 1],
+                      R.cs[CS_A_HAT + 2], R.cs[CS_TAU_HAT:CS_TAU_HAT + 3], R.est_p)
+        eval_reference(coef, knots, t + R.lp[LP_N_OUT] * R.dt, R.ref_p)
+        law_est, law_ref = R.est_p, R.ref_p
     if R.cp[CP_KIND] == KIND_CASCADED:
-        sat = cascaded_step(R.cp, R.cs, est, R.ref, allow_adapt, drive_sat, R.cwork, wrench,
-                            R.diag)
+        sat = cascaded_step(R.cp, R.cs, law_est, law_ref, allow_adapt, drive_sat, R.cwork,
+                            wrench, R.diag)
     else:
-        sat = single_loop_step(R.cp, R.cs, est, R.ref, allow_adapt, drive_sat, R.cwork,
+        sat = single_loop_step(R.cp, R.cs, law_est, law_ref, allow_adapt, drive_sat, R.cwork,
                                wrench, R.diag)
     supervise(R.sp, ss, k, k_start, est, wrench)
     cause = check_tracking(R.sp, ss, k, est, R.ref)
     if cause != 0:
         for i in range(4):
             wrench[i] = 0.0
+    if predicting:
+        predictor_push(R.lp, R.lps, R.lhist, wrench)
     if R.mode == ACT_VOLTS:
         flags = drive_tick(R.dp, R.dstate, wrench, k, 1 if cause == 0 else 0, R.volts,
                            R.codes)

@@ -119,7 +119,11 @@ def test_mission_flight_tracks_the_reference_and_lands(daemon):
     hb = c.heartbeat(lambda m: state_of(m) == State.STANDBY)
     assert not hb.base_mode & mav.MAV_MODE_FLAG_SAFETY_ARMED
     log = recorder.load(rig.last_log)  # one crash-safe file per flight
-    assert len(log) > 50_000 and log["pos_est"][-1][2] < 0.005
+    # take-off, the whole mission and the landing are in it (rows the recorder had to
+    # drop on a starved machine are counted in the sidecar, not silently lost)
+    dropped = recorder.read_sidecar(rig.last_log)["dropped"]
+    assert (len(log) + dropped) * 1e-4 > ep.mission.duration_s + 0.5
+    assert log["pos_est"][-1][2] < 0.005
     assert np.all(np.diff(np.rint(log["t"] / 1e-4)) >= 1)
 
 

@@ -1,0 +1,62 @@
+"""Latency compensation in flight: lockstep flights (deterministic on every machine)
+at the latencies the predictor exists for.
+
+Bounds come from the paper's Table I (hover 0.72 / 0.70 / 0.15 cm) and from the
+delayed ideal loop that motivates the predictor: past its delay margin the
+uncompensated loop is cut off.
+"""
+
+from __future__ import annotations
+
+import pytest
+
+from hil.core.config import load_config
+from hil.rig.lockstep import fly
+from hil.runtime.flight import load_flight
+
+PAPER_HOVER_CM = {"x": 0.72, "y": 0.70, "z": 0.15}
+
+
+def test_zero_delay_flies_bit_identically_to_no_predictor():
+    base = ["sim.actuators=wrench", "predictor.attitude_delay_scale=0",
+            "predictor.position_delay_scale=0"]
+    on = fly(load_config(overrides=base), load_flight("hover"), None, duration_s=1.0)
+    off = fly(load_config(overrides=[*base, "predictor.enabled=false"]), load_flight("hover"),
+              None, duration_s=1.0)
+    assert on.summary["digest"] == off.summary["digest"]
+
+
+def _hover(*sets: str) -> dict:
+    cfg = load_config(overrides=["vicon.pos_noise_m=0", "vicon.rot_noise_rad=0", *sets])
+    return fly(cfg, load_flight("hover"), None, sha256=False).summary
+
+
+def test_a_delayed_ideal_loop_unstable_without_it_flies_with_it():
+    late = ["sim.actuators=wrench", "vicon.latency_s=0.016"]
+    off = _hover(*late, "predictor.enabled=false")
+    assert off["cutoff"] is not None, "the uncompensated loop should not survive 16 ms"
+    on = _hover(*late)
+    assert on["cutoff"] is None
+    for ax, bound in PAPER_HOVER_CM.items():
+        assert on["rms_cm"][ax] <= bound
+
+
+@pytest.mark.parametrize("latency", [0.008, 0.010])
+def test_the_voltage_path_flies_the_paper_rig_latencies(latency):
+    # cut off (tilt) without compensation from 7.25 ms of transport
+    s = _hover(f"vicon.latency_s={latency}")
+    assert s["cutoff"] is None
+    for ax, bound in PAPER_HOVER_CM.items():
+        assert s["rms_cm"][ax] <= bound
+    assert _hover(f"vicon.latency_s={latency}", "predictor.enabled=false")["cutoff"] is not None
+
+
+@pytest.mark.parametrize("scale", [0.7, 1.3])
+def test_a_delay_30_percent_off_degrades_gracefully(scale):
+    # at the default rig's latency; nearer the margin (8-12 ms of transport) the window
+    # must be right to about +10 % (docs/controller.md shows the curve)
+    s = _hover(f"predictor.attitude_delay_scale={1.2 * scale}",
+               f"predictor.position_delay_scale={0.8 * scale}")
+    assert s["cutoff"] is None
+    for ax, bound in PAPER_HOVER_CM.items():
+        assert s["rms_cm"][ax] <= bound
