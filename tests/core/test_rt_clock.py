@@ -54,5 +54,6 @@ def test_wait_until_wakes_at_or_after_deadline_for_every_strategy() -> None:
             wake = wait_until(deadline, strategy, 100_000)
             assert wake >= deadline
             assert monotonic_ns() >= wake
-            # bounded: well under a second even on a loaded machine
-            assert wake - deadline < 500_000_000
+            # bounded, not timed: a shared VM under four loads was seen 0.8 s late, so
+            # this only catches a wait that never ends (timing is for benchmarks/)
+            assert wake - deadline < 5_000_000_000
