@@ -5,6 +5,11 @@ cleanly (or was killed and the log ends at its last flush) and any cut-off recor
 ``hil-log export LOG --to csv|h5 [--out PATH]`` writes a file MATLAB or pandas reads:
 CSV with one column per scalar (``pos_x``, ``wrench_0``...), or HDF5 (needs h5py) with
 one dataset per field and the sidecar metadata as attributes.
+
+Every log is checked before a row is printed or exported (:func:`hil.core.recorder.read`):
+a file that is not a log or fails its checksum is one line and exit 2; a torn log (its
+writer killed mid-flush, or a copy cut short) gives every complete row, with one warning
+line on stderr per thing the checksum does not cover.
 """
 
 from __future__ import annotations
@@ -42,35 +47,53 @@ def _columns(arr: np.ndarray) -> tuple[list[str], np.ndarray]:
     return names, np.hstack(cols) if cols else np.zeros((len(arr), 0))
 
 
+def _read(path: Path) -> recorder.LogFile:
+    """The checked log; each note (rows the checksum does not cover) is a warning line."""
+    rec = recorder.read(path)
+    for note in rec.notes:
+        print(f"{PROG}: warning: {path}: {note}", file=sys.stderr)
+    return rec
+
+
+def _cutoff_code(value: float) -> int | None:
+    """A logged cause code as an int, or None when the cell holds no code at all."""
+    return int(value) if np.isfinite(value) and float(value).is_integer() else None
+
+
 def _info(path: Path) -> int:
-    counted = np.load(path, mmap_mode="r")
-    arr = recorder.load(path)
+    rec = _read(path)
+    arr = rec.rows
     side = recorder.read_sidecar(path) or {}
     print(f"{path}")
-    print(f"  rows      {len(arr)}" + (f" ({len(arr) - len(counted)} recovered after the last "
-                                         "header update)" if len(arr) > len(counted) else ""))
+    extra = (f" ({rec.recovered} recovered after the last header update)" if rec.recovered
+             else f" ({rec.missing} of the counted rows missing)" if rec.missing else "")
+    print(f"  rows      {len(arr)}{extra}")
+    print(f"  checksum  {rec.checksum}")
     if arr.dtype.names:
         print(f"  fields    {', '.join(arr.dtype.names)}")
     else:
-        print(f"  width     {arr.shape[1] if arr.ndim > 1 else 1} float64")
-    if arr.dtype.names and "t" in arr.dtype.names and len(arr):
-        t = arr["t"]
-        print(f"  time      {t[0]:.4f} .. {t[-1]:.4f} s ({t[-1] - t[0]:.4f} s)")
+        print(f"  width     {arr.shape[1] if arr.ndim > 1 else 1} {arr.dtype}")
+    names = arr.dtype.names or ()
+    scalar = {n for n in names if arr[n].ndim == 1}  # a field of one value per row
+    if "t" in scalar and len(arr):
+        t0, t1 = float(arr["t"][0]), float(arr["t"][-1])
+        print(f"  time      {t0:.4f} .. {t1:.4f} s ({t1 - t0:.4f} s)")
     if side:
         state = "closed cleanly" if side.get("closed") else "NOT closed (writer killed or running)"
         print(f"  status    {state}; dropped rows {side.get('dropped', 0)}")
-        meta = side.get("meta") or {}
-        for k, v in meta.items():
+        meta = side.get("meta")
+        for k, v in (meta.items() if isinstance(meta, dict) else ()):
             print(f"  {k:<9} {v}")
-    if arr.dtype.names and "cutoff" in arr.dtype.names and len(arr):
+    if "cutoff" in scalar and len(arr):
         cut = np.flatnonzero(arr["cutoff"] != 0)
         if len(cut):
             from hil.runtime.safety import CAUSE_NAMES
 
             i = int(cut[0])
-            code = int(arr["cutoff"][i])
-            name = CAUSE_NAMES[code] if 0 <= code < len(CAUSE_NAMES) else f"code {code}"
-            when = f" at t = {arr['t'][i]:.4f} s" if "t" in arr.dtype.names else ""
+            code = _cutoff_code(arr["cutoff"][i])
+            name = (CAUSE_NAMES[code] if code is not None and 0 <= code < len(CAUSE_NAMES)
+                    else f"code {arr['cutoff'][i]!r}")
+            when = f" at t = {float(arr['t'][i]):.4f} s" if "t" in scalar else ""
             print(f"  cut-off   {name}{when} (row {i})")
         else:
             print("  cut-off   none")
@@ -78,7 +101,7 @@ def _info(path: Path) -> int:
 
 
 def _export(path: Path, to: str, out: Path | None) -> int:
-    arr = recorder.load(path)
+    arr = _read(path).rows
     side = recorder.read_sidecar(path) or {}
     if to == "csv":
         out = out or path.with_suffix(".csv")
@@ -122,8 +145,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         if args.cmd == "info":
             return _info(args.log)
         return _export(args.log, args.to, args.out)
-    except (OSError, ValueError, EOFError) as e:  # EOFError: an empty or cut-short file
-        print(f"{PROG}: {args.log}: {e or 'empty or truncated'}", file=sys.stderr)
+    except (OSError, ValueError) as e:  # recorder.CorruptLog is a ValueError
+        text = str(e).splitlines()[0] if str(e) else type(e).__name__
+        print(f"{PROG}: {args.log}: {text}", file=sys.stderr)
         return 2
 
 

@@ -18,6 +18,18 @@ data write and the header rewrite leaves complete extra rows after the counted o
 :func:`load` (``recover=True``) returns those too. (Against power loss, set
 ``fsync=True``: data is then synced before the header that counts it.)
 
+Checksum (format ``hil-recorder/2``): the header ends with a Python comment
+``# hil-recorder/2 rows=N crc32=XXXXXXXX``, the CRC-32 of the dtype and the N counted
+rows, written in the same ``pwrite`` that publishes N (numpy evaluates the header as a
+Python literal, so the comment is invisible to ``np.load``). It is a running CRC the
+writer thread extends per flushed block, never the producer: the 10 kHz tick only
+copies into the ring. Per block, not at close, because a file whose writer was killed
+never reaches its close and must still verify; CRC-32 (zlib, GB/s) rather than sha256
+because this guards against corruption (a flipped bit, a torn copy), not tampering, and
+the writer shares two cores with the loop. :func:`read` checks it before returning a
+row, and says which rows it could not vouch for (a torn tail, a file cut short, a log
+written before checksums).
+
 Rows are ``width`` float64 (e.g. :data:`hil.runtime.flightlog.LOG_N`); with ``dtype`` (a
 structured dtype of the same itemsize, e.g. :data:`hil.runtime.flightlog.LOG_DTYPE`) the header
 describes named fields, so ``np.load(path)["pos"]`` works. A sidecar ``PATH.json``
@@ -32,11 +44,16 @@ the row and counts it — the producer never waits. :func:`ring_push` is the com
 
 from __future__ import annotations
 
+import ast
 import json
 import os
+import re
 import threading
 import time
+import warnings
+import zlib
 from collections.abc import Mapping
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -51,15 +68,65 @@ C_HEAD, C_TAIL, C_DROPPED = 0, 1, 2
 SIDECAR_SUFFIX = ".json"
 
 
-def _header(dtype: np.dtype, width: int, count: int, structured: bool) -> bytes:
+FORMAT = "hil-recorder/2"
+_SUM = re.compile(r"#\s*hil-recorder/(\d+)\s+rows=(\d+)\s+crc32=([0-9a-f]{8})\s*$")
+MAX_HEADER_BYTES = 10_000  # numpy's own limit for a header it parses safely
+MAX_ROW_BYTES = 1 << 20  # a recorder row is a few hundred bytes; a bigger one is a lie
+
+
+class RecorderWarning(UserWarning):
+    """A log loaded with rows the checksum does not cover (torn tail, cut short, no sum)."""
+
+
+class CorruptLog(ValueError):
+    """A file that is not a flight-recorder log, or whose checksum does not match."""
+
+
+def crc_seed(dtype: np.dtype, row_shape: tuple[int, ...]) -> int:
+    """The CRC-32 the data's running sum starts from: it covers the dtype and the row
+    shape, so a header edited to reinterpret the bytes fails the check too."""
+    descr = np.lib.format.dtype_to_descr(np.dtype(dtype))
+    return zlib.crc32(f"{FORMAT} {descr!r} {tuple(row_shape)!r}".encode("latin-1"))
+
+
+def _header(dtype: np.dtype, width: int, count: int, structured: bool,
+            crc: int | None = None) -> bytes:
     shape = f"({count},)" if structured else f"({count}, {width})"
     descr = np.lib.format.dtype_to_descr(dtype)
     d = f"{{'descr': {descr!r}, 'fortran_order': False, 'shape': {shape}, }}"
+    if crc is not None:
+        d += f" # {FORMAT} rows={count} crc32={crc:08x}"
     body_len = HEADER_BYTES - len(MAGIC) - 2
     if len(d) + 1 > body_len:
         raise ValueError(f"dtype description too long for a {HEADER_BYTES}-byte header")
     body = d.ljust(body_len - 1) + "\n"
     return MAGIC + body_len.to_bytes(2, "little") + body.encode("latin-1")
+
+
+def write_array(path: str | Path, arr: np.ndarray) -> Path:
+    """Write a whole log at once in the recorder's checksummed format, atomically (temp
+    file + rename: never a half file). ``arr`` is float64[n, width] or a structured array
+    of float64 fields; ``np.load`` reads the result like any ``.npy``."""
+    a = np.ascontiguousarray(arr)
+    structured = a.dtype.names is not None
+    if structured:
+        if a.ndim != 1:
+            raise ValueError("a structured log is one-dimensional")
+        width, dtype = a.dtype.itemsize // 8, a.dtype
+    else:
+        if a.ndim != 2:
+            raise ValueError("a plain log is float64[n, width]")
+        a = a.astype("<f8", copy=False)
+        width, dtype = a.shape[1], a.dtype
+    data = memoryview(a).cast("B")
+    crc = zlib.crc32(data, crc_seed(dtype, () if structured else (width,)))
+    p = Path(path)
+    tmp = p.with_name(p.name + ".part")
+    with tmp.open("wb") as fh:
+        fh.write(_header(dtype, width, len(a), structured, crc))
+        fh.write(data)
+    tmp.replace(p)
+    return p
 
 
 @njit(cache=True, nogil=True)
@@ -133,6 +200,7 @@ class Recorder:
         self.ring = ring if ring is not None else np.zeros((int(ring_rows), self.width))
         self.ctr = ctr if ctr is not None else np.zeros(3, np.int64)
         self.rows_written = 0
+        self._crc = crc_seed(self.dtype, () if self.structured else (self.width,))
         self._closed = False
         self._lock = threading.Lock()  # serialises drains (writer thread vs close)
         self._fd = os.open(self.path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o644)
@@ -173,7 +241,7 @@ class Recorder:
 
     # ------------------------------------------------------------------ writer
     def _header(self, count: int) -> bytes:
-        return _header(self.dtype, self.width, count, self.structured)
+        return _header(self.dtype, self.width, count, self.structured, self._crc)
 
     def _run(self) -> None:
         while not self._stop.wait(self.flush_s):
@@ -196,6 +264,7 @@ class Recorder:
                 chunks.append(self.ring[: n - first])
             for c in chunks:
                 buf = memoryview(np.ascontiguousarray(c, "<f8")).cast("B")
+                self._crc = zlib.crc32(buf, self._crc)  # the writer thread's, once a block
                 while len(buf):
                     k = os.write(self._fd, buf)
                     buf = buf[k:]
@@ -232,7 +301,7 @@ class Recorder:
 
     def _write_sidecar(self, closed: bool) -> None:
         info = {
-            "format": "hil-recorder/1",
+            "format": FORMAT,
             "width": self.width,
             "fields": list(self.dtype.names or []),
             "created": self.meta.get("created", time.strftime("%Y-%m-%dT%H:%M:%S%z")),
@@ -255,30 +324,148 @@ def sidecar_path(path: str | Path) -> Path:
 
 
 def read_sidecar(path: str | Path) -> dict[str, Any] | None:
-    """The sidecar metadata, or None when there is none (or it is unreadable)."""
+    """The sidecar metadata, or None when there is none (or it is unreadable, or not a
+    JSON object: it is a hint beside the log, never trusted to have a shape)."""
     try:
-        return json.loads(sidecar_path(path).read_text())
-    except (OSError, ValueError):
+        side = json.loads(sidecar_path(path).read_text())
+    except (OSError, ValueError, RecursionError):
         return None
+    return side if isinstance(side, dict) else None
+
+
+@dataclass
+class LogFile:
+    """What :func:`read` found: the rows, and how far the checksum vouches for them."""
+
+    rows: np.ndarray
+    counted: int  # rows the header counts
+    recovered: int = 0  # complete rows after the counted ones (writer killed mid-flush)
+    missing: int = 0  # counted rows the file no longer holds (cut short)
+    torn_bytes: int = 0  # a partial last row, dropped
+    checksum: str = "verified"  # "verified" | "absent" (older file) | "unverifiable"
+    notes: list[str] = field(default_factory=list)
+
+
+def _parse_header(head: bytes, size: int) -> tuple[dict[str, Any], int, str]:
+    """(header dict, data offset, header text) of a ``.npy``; CorruptLog on anything off."""
+    if size == 0:
+        raise CorruptLog("empty file")
+    if head[:6] != MAGIC[:6]:
+        short = len(head) < 6 and MAGIC.startswith(head)
+        raise CorruptLog("truncated header" if short else "not a .npy file (bad magic)")
+    if size < 10:
+        raise CorruptLog("truncated header")
+    major, minor = head[6], head[7]
+    if (major, minor) not in ((1, 0), (2, 0), (3, 0)):
+        raise CorruptLog(f"unsupported .npy version {major}.{minor}")
+    n_len = 2 if major == 1 else 4
+    if size < 8 + n_len:
+        raise CorruptLog("truncated header")
+    hlen = int.from_bytes(head[8:8 + n_len], "little")
+    offset = 8 + n_len + hlen
+    if hlen > MAX_HEADER_BYTES:
+        raise CorruptLog(f"header length {hlen} bytes is over {MAX_HEADER_BYTES}")
+    if offset > size:
+        raise CorruptLog(f"truncated header: its length field says {hlen} bytes, the file "
+                         f"holds {size - 8 - n_len}")
+    try:
+        text = head[8 + n_len:offset].decode("utf-8" if major == 3 else "latin-1")
+        d = ast.literal_eval(text)
+    except (UnicodeDecodeError, SyntaxError, ValueError, TypeError, MemoryError,
+            RecursionError) as e:
+        raise CorruptLog(f"unreadable header ({type(e).__name__})") from None
+    if not isinstance(d, dict) or set(d) != {"descr", "fortran_order", "shape"}:
+        raise CorruptLog("header is not a .npy header dictionary")
+    return d, offset, text
+
+
+def _check_layout(d: dict[str, Any]) -> tuple[np.dtype, tuple[int, ...], int]:
+    """(dtype, shape, bytes per row) of a log header; CorruptLog unless it is a log's."""
+    shape = d["shape"]
+    if (not isinstance(shape, tuple) or not 1 <= len(shape) <= 2
+            or not all(type(x) is int and x >= 0 for x in shape)):
+        raise CorruptLog(f"shape {shape!r} is not a log's (rows,) or (rows, width)")
+    try:
+        dtype = np.lib.format.descr_to_dtype(d["descr"])
+    except Exception as e:  # numpy's parser of an untrusted descr raises any of a dozen
+        raise CorruptLog(f"unreadable dtype ({type(e).__name__})") from None
+    if dtype.hasobject:
+        raise CorruptLog("dtype holds Python objects: not a flight log")
+    leaves = [dtype] if dtype.names is None else [dtype.fields[n][0] for n in dtype.names]
+    if any(leaf.base.kind not in "biuf" for leaf in leaves):
+        raise CorruptLog(f"dtype {dtype} is not numeric: not a flight log")
+    if d["fortran_order"] not in (False, True) or (d["fortran_order"] and len(shape) > 1):
+        raise CorruptLog("Fortran-ordered array: not a flight log")
+    row_bytes = dtype.itemsize * (shape[1] if len(shape) == 2 else 1)
+    if not 0 < row_bytes <= MAX_ROW_BYTES:
+        raise CorruptLog(f"a row of {row_bytes} bytes is not a log's (1..{MAX_ROW_BYTES})")
+    return dtype, shape, row_bytes
+
+
+def read(path: str | Path, recover: bool = True) -> LogFile:
+    """A recorder log, checked: header, layout and CRC before a row is returned.
+
+    Raises :class:`CorruptLog` (a ``ValueError``, one line) for a file that is not a log
+    or whose checksum fails, ``OSError`` for one that cannot be read. With ``recover``,
+    complete rows after the counted ones (a writer killed between its data write and its
+    header rewrite) and the complete rows of a file cut short are returned too, and
+    :attr:`LogFile.notes` says how many and that the checksum does not cover them.
+    """
+    path = Path(path)
+    with open(path, "rb") as f:
+        size = os.fstat(f.fileno()).st_size
+        head = f.read(min(size, 12 + MAX_HEADER_BYTES))
+        d, offset, text = _parse_header(head, size)
+        dtype, shape, row_bytes = _check_layout(d)
+        counted = shape[0]
+        n_file, torn = divmod(size - offset, row_bytes)
+        m = _SUM.search(text)
+        if m is not None:
+            if int(m.group(1)) != 2:
+                raise CorruptLog(f"checksum format hil-recorder/{m.group(1)} is unknown")
+            if int(m.group(2)) != counted:
+                raise CorruptLog(f"the header counts {counted} rows, its checksum line "
+                                 f"{m.group(2)}: the header was edited")
+        rec = LogFile(rows=np.zeros(0), counted=counted, torn_bytes=int(torn))
+        if m is None:
+            rec.checksum = "absent"
+            rec.notes.append("no checksum (a log written before checksums, or by np.save): "
+                             "its rows are not verified")
+        if n_file < counted:
+            if not recover:
+                raise CorruptLog(f"cut short: the header counts {counted} rows, the file "
+                                 f"holds {n_file}")
+            rec.missing = counted - n_file
+            if m is not None:
+                rec.checksum = "unverifiable"
+            rec.notes.append(f"cut short: recovered {n_file} of the {counted} rows its "
+                             "header counts, not verified (the checksum covers all of them)")
+        n_keep = min(counted, n_file)
+        n_tail = n_file - counted if recover and n_file > counted else 0
+        buf = np.empty((n_keep + n_tail) * row_bytes, np.uint8)  # bounded by the file's size
+        f.seek(offset)
+        got = f.readinto(memoryview(buf))
+        if got != len(buf):
+            raise CorruptLog("the file changed while it was read")
+        if m is not None and n_file >= counted:
+            kept = memoryview(buf)[:n_keep * row_bytes]
+            if zlib.crc32(kept, crc_seed(dtype, tuple(shape[1:]))) != int(m.group(3), 16):
+                raise CorruptLog(f"checksum mismatch over its {counted} rows: the data was "
+                                 "corrupted or edited")
+        if n_tail:
+            rec.recovered = n_tail
+            rec.notes.append(f"{n_tail} complete rows after the last checksummed flush "
+                             "(the writer was killed mid-flush) recovered, not verified")
+        if recover and torn:
+            rec.notes.append(f"a torn last row ({torn} of {row_bytes} bytes) dropped")
+    rec.rows = buf.view(dtype).reshape((n_keep + n_tail, *shape[1:]))
+    return rec
 
 
 def load(path: str | Path, recover: bool = True) -> np.ndarray:
-    """The rows of a recorder file (same as ``np.load``), plus, with ``recover``, complete
-    rows a killed writer appended after its last header rewrite."""
-    path = Path(path)
-    if not recover:
-        return np.load(path)
-    with open(path, "rb") as f:
-        version = np.lib.format.read_magic(f)
-        read = (np.lib.format.read_array_header_1_0 if version == (1, 0)
-                else np.lib.format.read_array_header_2_0)
-        shape, fortran, dtype = read(f)
-        offset = f.tell()
-    if fortran:
-        return np.load(path)
-    row_items = int(np.prod(shape[1:])) if len(shape) > 1 else 1
-    row_bytes = dtype.itemsize * row_items
-    n_file = (path.stat().st_size - offset) // row_bytes
-    n = max(int(shape[0]), int(n_file))
-    arr = np.fromfile(path, dtype=dtype, count=n * row_items, offset=offset)
-    return arr.reshape((n, *shape[1:]))
+    """The rows of a recorder file (what ``np.load`` gives), checked by :func:`read`;
+    each note (rows the checksum does not cover) is a :class:`RecorderWarning`."""
+    rec = read(path, recover=recover)
+    for note in rec.notes:
+        warnings.warn(f"{Path(path).name}: {note}", RecorderWarning, stacklevel=2)
+    return rec.rows

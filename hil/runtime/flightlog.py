@@ -34,6 +34,7 @@ from pathlib import Path
 import numpy as np
 from numba import njit
 
+from hil.core import recorder
 from hil.core.fields import Layout
 
 LOG = Layout("L_", (
@@ -121,16 +122,13 @@ def log_hash64(rows: np.ndarray) -> str:
 
 
 def save(path: str | Path, rows: np.ndarray) -> Path:
-    """Write the structured log atomically (temp file + rename: never a half file)."""
+    """Write the structured log atomically, in the flight recorder's checksummed format
+    (:func:`hil.core.recorder.write_array`), so ``hil-log`` verifies it like a daemon's."""
     p = Path(path)
     p.parent.mkdir(parents=True, exist_ok=True)
-    tmp = p.with_name(p.name + ".part")
-    with tmp.open("wb") as fh:
-        np.save(fh, as_records(rows))
-    tmp.replace(p)
-    return p
+    return recorder.write_array(p, as_records(rows))
 
 
 def load(path: str | Path) -> np.ndarray:
-    """Read a saved log (structured array)."""
-    return np.load(path)
+    """Read a saved log (structured array), its checksum checked first."""
+    return recorder.load(path)

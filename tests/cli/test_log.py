@@ -11,6 +11,7 @@ import pytest
 from hil.cli import log as hil_log
 from hil.core import recorder
 from hil.runtime.flightlog import L_CUTOFF, LOG_DTYPE, LOG_N
+from tests.support import corrupt_logs
 
 
 def test_hil_log_export_csv_and_h5(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
@@ -44,3 +45,41 @@ def test_hil_log_export_csv_and_h5(tmp_path: Path, capsys: pytest.CaptureFixture
 def test_hil_log_missing_file(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     assert hil_log.main(["info", str(tmp_path / "nope.npy")]) == 2
     assert "nope.npy" in capsys.readouterr().err
+
+
+def test_hil_log_refuses_every_corrupt_kind_in_one_line(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """Issue #16: hil-log printed tracebacks on 8 of 29 bad files and loaded flipped bits
+    silently. Each corrupt kind is now one line naming the file, exit 2, for both
+    commands."""
+    good = corrupt_logs.write_good(tmp_path / "good.npy").read_bytes()
+    for name, p in corrupt_logs.build(tmp_path, corrupt_logs.CORRUPT, good).items():
+        for argv in (["info", str(p)], ["export", str(p), "--to", "csv"]):
+            assert hil_log.main(argv) == 2, name
+            err = capsys.readouterr().err
+            assert err.count("\n") == 1 and err.startswith(f"hil-log: {p}: "), (name, err)
+            assert "Traceback" not in err
+        assert not p.with_suffix(".csv").exists(), name  # nothing exported from it
+
+
+def test_hil_log_recovers_a_torn_log_with_a_warning(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    good = corrupt_logs.write_good(tmp_path / "good.npy").read_bytes()
+    assert hil_log.main(["info", str(tmp_path / "good.npy")]) == 0
+    out, err = capsys.readouterr()
+    assert "checksum  verified" in out and err == ""
+    torn = corrupt_logs.build(tmp_path, corrupt_logs.TORN, good)
+    p = torn["cut mid-row"]
+    assert hil_log.main(["info", str(p)]) == 0
+    out, err = capsys.readouterr()
+    assert "rows      123 (77 of the counted rows missing)" in out
+    assert "checksum  unverifiable" in out
+    lines = err.splitlines()
+    assert lines[0] == (f"hil-log: warning: {p}: cut short: recovered 123 of the 200 rows its "
+                        "header counts, not verified (the checksum covers all of them)")
+    assert any("torn last row (17 of" in ln for ln in lines)
+    p = torn["killed mid-flush, 2 rows and a torn one"]
+    assert hil_log.main(["export", str(p), "--to", "csv"]) == 0
+    assert "2 complete rows after the last checksummed flush" in capsys.readouterr().err
+    back = np.loadtxt(p.with_suffix(".csv"), delimiter=",", skiprows=1)
+    np.testing.assert_array_equal(back, corrupt_logs.expected_rows(200, 2))

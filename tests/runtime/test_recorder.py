@@ -8,6 +8,8 @@ import signal
 import subprocess
 import sys
 import time
+import warnings
+from contextlib import nullcontext
 from pathlib import Path
 
 import numpy as np
@@ -15,7 +17,7 @@ import pytest
 
 from hil.core import recorder
 from hil.runtime.flightlog import L_CUTOFF, L_T, LOG_DTYPE, LOG_N
-from tests.support import REPO
+from tests.support import REPO, corrupt_logs
 
 WRITER = r"""
 import sys, time
@@ -122,5 +124,136 @@ def test_load_recovers_rows_after_last_header(tmp_path: Path) -> None:
     with open(path, "ab") as f:  # as if killed between the data write and the header
         f.write(np.array([[10.0, 11.0]]).tobytes() + b"\x00\x01")  # + a torn row
     assert len(np.load(path)) == 5
-    full = recorder.load(path)
+    with pytest.warns(recorder.RecorderWarning) as got:
+        full = recorder.load(path)
     np.testing.assert_array_equal(full, np.arange(12.0).reshape(6, 2))
+    said = " | ".join(str(w.message) for w in got)
+    assert "1 complete rows after the last checksummed flush" in said and "torn" in said
+
+
+def test_every_flush_publishes_a_checksum_np_load_ignores(tmp_path: Path) -> None:
+    """The running CRC is in the header from the first flush on (a killed writer's file
+    verifies), np.load reads the file as before, and a clean file loads without a note."""
+    path = tmp_path / "sum.npy"
+    rec = recorder.Recorder(path, 3, flush_s=1.0)
+    try:
+        rec.append_many(np.arange(12.0).reshape(4, 3))
+        rec.flush()
+        mid = recorder.read(path)  # the writer is still open: as after a SIGKILL
+        assert (mid.checksum, mid.counted, mid.notes) == ("verified", 4, [])
+        assert b"# hil-recorder/2 rows=4 crc32=" in path.read_bytes()[:recorder.HEADER_BYTES]
+        rec.append_many(np.arange(6.0).reshape(2, 3))
+    finally:
+        rec.close()
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # no RecorderWarning for a clean file
+        full = recorder.load(path)
+    np.testing.assert_array_equal(full, np.load(path))
+    assert len(full) == 6 and recorder.read(path).checksum == "verified"
+
+
+def test_corrupt_files_are_refused_in_one_line(tmp_path: Path) -> None:
+    """Each of the broken kinds (tests/support/corrupt_logs.py) raises CorruptLog, one
+    line, before a row is returned: nothing else, nothing loaded silently."""
+    good = corrupt_logs.write_good(tmp_path / "good.npy").read_bytes()
+    assert recorder.read(tmp_path / "good.npy").checksum == "verified"
+    cases = corrupt_logs.build(tmp_path, corrupt_logs.CORRUPT, good)
+    for name, p in cases.items():
+        with pytest.raises(recorder.CorruptLog) as e:
+            recorder.read(p)
+        assert str(e.value) and "\n" not in str(e.value), name
+    assert len(cases) >= 30
+
+
+def test_torn_files_recover_every_complete_row_and_say_so(tmp_path: Path) -> None:
+    good = corrupt_logs.write_good(tmp_path / "good.npy").read_bytes()
+    for name, p in corrupt_logs.build(tmp_path, corrupt_logs.TORN, good).items():
+        _, n, k = corrupt_logs.TORN[name]
+        got = recorder.read(p)
+        want = corrupt_logs.expected_rows(n, k)
+        np.testing.assert_array_equal(got.rows.view(np.float64).reshape(-1, LOG_N), want,
+                                      err_msg=name)
+        assert got.notes, name  # never silent about what the checksum does not cover
+        if n < corrupt_logs.ROWS:
+            assert got.missing == corrupt_logs.ROWS - n and got.checksum == "unverifiable"
+            assert f"recovered {n} of the {corrupt_logs.ROWS} rows" in got.notes[0]
+        else:
+            assert got.checksum == "verified" and got.recovered == k
+        with pytest.raises(recorder.CorruptLog) if n < corrupt_logs.ROWS else nullcontext():
+            recorder.read(p, recover=False)  # cut short cannot be read as counted
+
+
+def test_a_log_without_a_checksum_loads_with_a_note(tmp_path: Path) -> None:
+    """Logs written before checksums (and plain np.save files) still load, with a note."""
+    path = tmp_path / "old.npy"
+    rows = corrupt_logs.good_rows()
+    np.save(path, rows.view(LOG_DTYPE).reshape(-1))
+    got = recorder.read(path)
+    assert got.checksum == "absent" and "no checksum" in got.notes[0]
+    np.testing.assert_array_equal(got.rows, np.load(path))
+
+
+
+FUZZ_CASES = 2000  # seeded; ~1.5 s here, and bounded by FUZZ_SECONDS on a slow machine
+FUZZ_SECONDS = 20.0
+
+
+def _mutate(rng: np.random.Generator, good: bytes) -> bytes:
+    """One random damage: bit flips, an overwritten run, a cut, an insertion, a header
+    byte, or random bytes, anywhere (the header is a tenth of the file, so half the
+    mutations aim at it)."""
+    b = bytearray(good)
+    kind = int(rng.integers(6))
+    at_header = rng.random() < 0.5
+    pos = int(rng.integers(recorder.HEADER_BYTES if at_header else len(b)))
+    if kind == 0:
+        for _ in range(int(rng.integers(1, 4))):
+            b[int(rng.integers(len(b)))] ^= 1 << int(rng.integers(8))
+    elif kind == 1:
+        n = int(rng.integers(1, 64))
+        b[pos:pos + n] = rng.bytes(n)[:len(b) - pos]
+    elif kind == 2:
+        del b[pos:]
+    elif kind == 3:
+        b[pos:pos] = rng.bytes(int(rng.integers(1, 40)))
+    elif kind == 4:
+        b[pos] = int(rng.choice(list(b"0123456789(),'[]: #\n")))
+    else:
+        b = bytearray(rng.bytes(int(rng.integers(0, 3000))))
+    return bytes(b)
+
+
+def test_fuzzed_logs_are_refused_cleanly_or_loaded_valid(tmp_path: Path) -> None:
+    """Seeded damage to a good log: read() either raises CorruptLog (or OSError) or
+    returns rows it can vouch for. A load with no note must be the good log bit for bit
+    (the CRC let nothing through); one with notes must name what is unverified. Never
+    any other exception, never more memory than the file."""
+    good_path = corrupt_logs.write_good(tmp_path / "good.npy")
+    good = good_path.read_bytes()
+    want = recorder.read(good_path).rows
+    rng = np.random.default_rng(1616)
+    p = tmp_path / "fuzz.npy"
+    refused = clean = noted = 0
+    t_end = time.monotonic() + FUZZ_SECONDS
+    for i in range(FUZZ_CASES):
+        if time.monotonic() > t_end:
+            break
+        data = _mutate(rng, good)
+        p.write_bytes(data)
+        try:
+            got = recorder.read(p)
+        except recorder.CorruptLog as e:
+            assert str(e) and "\n" not in str(e), i
+            refused += 1
+            continue
+        assert got.rows.nbytes <= len(data), i
+        if got.notes:
+            noted += 1
+            assert got.checksum in ("unverifiable", "absent") or got.recovered or got.torn_bytes
+        else:
+            clean += 1
+            assert got.checksum == "verified"
+            assert got.rows.tobytes() == want.tobytes(), i  # nothing altered got through
+    print(f"fuzz: {refused} refused, {clean} clean, {noted} with notes")
+    assert refused + clean + noted >= min(FUZZ_CASES, 100)
+    assert refused > 0 and noted > 0  # both sides of the property were exercised
