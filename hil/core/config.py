@@ -16,11 +16,12 @@ from __future__ import annotations
 
 import copy
 import functools
+import ipaddress
 import math
 import tomllib
-from collections.abc import Iterator, Mapping
+from collections.abc import Callable, Iterator, Mapping
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 import configs
 
@@ -33,101 +34,340 @@ class ConfigError(ValueError):
     def __init__(self, key: str, message: str) -> None:
         super().__init__(f"config key '{key}': {message}")
         self.key = key
+        self.detail = message
 
 
-# Physical sanity rules: dotted key -> (kind, bound). Lists are checked element-wise.
-_RULES: dict[str, tuple[str, float | tuple[float, float]]] = {
-    "sim.dt_s": ("range", (1e-6, 1e-2)),
-    "sim.seed": ("range", (0.0, float(2**63 - 1))),
-    "sim.robot_seed": ("range", (0.0, float(2**63 - 1))),
-    "robot.mass_kg": ("range", (1e-7, 1.0)),  # a robot, not a planet (1e308 divided by zero)
-    "robot.inertia_kg_m2": ("positive", 0.0),
-    "robot.gravity_m_s2": ("positive", 0.0),
-    "robot.thrust_lag_per_s": ("positive", 0.0),
-    "robot.thrust_max_m_s2": ("positive", 0.0),
-    "robot.torque_max_N_m": ("positive", 0.0),
-    "plant.drag_N_s_m": ("nonneg", 0.0),
-    "plant.drag_arm_m": ("nonneg", 0.0),
-    "plant.flap_freq_hz": ("positive", 0.0),
-    "vicon.port": ("range", (0.0, 65535.0)),
-    "vicon.pos_bound_m": ("positive", 0.0),
-    "vicon.rate_hz": ("range", (1.0, 2000.0)),
-    "vicon.frame_window": ("range", (1.0, float(2**31 - 1))),
-    "vicon.occlusion_frames": ("range", (1.0, 10000.0)),
-    "vicon.block_size": ("range", (0.0, 65507.0)),  # a UDP payload
-    "vicon.latency_s": ("range", (0.0, 0.1)),
-    "vicon.jitter_s": ("range", (0.0, 0.1)),
-    "vicon.pos_noise_m": ("nonneg", 0.0),
-    "vicon.pos_bias_m": ("nonneg", 0.0),
-    "vicon.rot_noise_rad": ("nonneg", 0.0),
-    "vicon.loss": ("range", (0.0, 1.0)),
-    "vicon.duplication": ("range", (0.0, 1.0)),
-    "vicon.reorder": ("range", (0.0, 1.0)),
-    "vicon.occlusion": ("range", (0.0, 1.0)),
-    "drive.flap_freq_hz": ("range", (10.0, 1000.0)),
-    "drive.bias_V": ("positive", 0.0),
-    "drive.hover_amp_V": ("positive", 0.0),
-    "drive.slew_V_per_s": ("positive", 0.0),
-    "drive.bias_ramp_up_s": ("positive", 0.0),
-    "drive.bias_ramp_down_s": ("positive", 0.0),
-    "drive.smooth_tau_s": ("positive", 0.0),
-    "amplifier.gain_V_per_V": ("positive", 0.0),
-    "amplifier.bandwidth_hz": ("positive", 0.0),
-    "amplifier.slew_V_per_s": ("positive", 0.0),
-    "amplifier.rail_V": ("positive", 0.0),
-    "amplifier.watchdog_timeout_s": ("positive", 0.0),
-    "dac.resolution_bits": ("range", (1.0, 32.0)),
-    "dac.max_rate_hz": ("positive", 0.0),
+class FileKeyError(ConfigError):
+    """A bad key in a file other than a config (a flight, an estimates or a params file):
+    one line naming the file and the key."""
+
+    def __init__(self, kind: str, path: str | Path, key: str, message: str) -> None:
+        where = f"key '{key}': " if key else ""  # no key: the file as a whole
+        ValueError.__init__(self, f"{kind} {path}: {where}{message}")
+        self.key = key
+        self.detail = message
+        self.path = str(path)
+
+
+class Rule(NamedTuple):
+    """One key's rule: ``kind`` and ``bound``, and what the key is (with its unit), which
+    the error message quotes so a refused value explains itself."""
+
+    kind: str
+    bound: Any
+    what: str
+
+
+BIG = float(2**63 - 1)
+PATH_MAX = 4096  # Linux's; a longer path cannot be opened anyway
+
+
+def _r(lo: float, hi: float, what: str) -> Rule:
+    """``lo <= v <= hi`` (a list: every element)."""
+    return Rule("range", (float(lo), float(hi)), what)
+
+
+def _gt(lo: float, hi: float, what: str) -> Rule:
+    """``lo < v <= hi``: a gain, a rate, a period that must not be zero."""
+    return Rule("above", (float(lo), float(hi)), what)
+
+
+def _text(lo: int, hi: int, what: str) -> Rule:
+    """A string of ``lo..hi`` characters without control characters."""
+    return Rule("text", (lo, hi), what)
+
+
+def _choice(*options: str, what: str = "") -> Rule:
+    return Rule("choice", options, what)
+
+
+def _bool(what: str) -> Rule:
+    return Rule("bool", None, what)
+
+
+# The schema: every key of configs/default.toml has a rule here (tests/core/test_config_
+# schema.py holds the two to each other). The type is the shipped value's (an int key
+# takes whole numbers only, a float key any finite number, a list its length), the rule
+# its range, choice or format. Sizes are bounded by what a machine can hold.
+_RULES: dict[str, Rule] = {
+    "sim.dt_s": _r(1e-6, 1e-2, "tick period, s"),
+    "sim.seed": _r(0, BIG, "noise seed"),
+    "sim.robot_seed": _r(0, BIG, "seed of the per-robot unknowns"),
+    "sim.actuators": _choice("wrench", "volts"),
+    "sim.start": _choice("airborne", "ground"),
+    "robot.name": _text(1, 64, "the robot's name, keys the estimates store"),
+    "robot.mass_kg": _r(1e-7, 1.0, "kg; a robot, not a planet (1e308 divided by zero)"),
+    "robot.inertia_kg_m2": _gt(0, 1.0, "principal inertias, kg m^2"),
+    "robot.gravity_m_s2": _gt(0, 100.0, "m/s^2"),
+    "robot.thrust_lag_per_s": _gt(0, 1e6, "first-order thrust lag, 1/s"),
+    "robot.thrust_max_m_s2": _gt(0, 1000.0, "m/s^2"),
+    "robot.torque_max_N_m": _gt(0, 1.0, "N m per axis"),
+    "robot.unknowns_from": _choice("seed", "config"),
+    "robot.unknowns.eps_x_rad": _r(-0.5, 0.5, "thrust-vector misalignment, rad"),
+    "robot.unknowns.eps_y_rad": _r(-0.5, 0.5, "thrust-vector misalignment, rad"),
+    "robot.unknowns.torque_offset_N_m": _r(-1.0, 1.0, "N m per axis"),
+    "robot.unknowns.thrust_offset_m_s2": _r(-50.0, 50.0, "m/s^2"),
+    "robot.unknowns_draw.eps_max_rad": _r(0, 0.5, "rad, drawn uniform +-"),
+    "robot.unknowns_draw.torque_offset_frac": _r(0, 1.0, "[lo, hi] fraction of torque_max"),
+    "robot.unknowns_draw.thrust_offset_max_m_s2": _r(0, 50.0, "m/s^2, drawn uniform +-"),
+    "plant.drag_N_s_m": _r(0, 1.0, "wing drag, N s/m"),
+    "plant.drag_arm_m": _r(0, 1.0, "m above the centre of mass"),
+    "plant.flap_oscillation": _bool("add the flapping oscillation of thrust and torque"),
+    "plant.flap_freq_hz": _gt(0, 5000.0, "Hz"),
+    "plant.flap_thrust_ripple": _r(0, 1.0, "peak ripple, a fraction of the mean thrust"),
+    "plant.flap_torque_ripple_N_m": _r(0, 1.0, "N m"),
+    "plant.ground": _bool("ground contact at z = 0"),
+    "vicon.bind": Rule("ipv4", None, "receiver bind address"),
+    "vicon.port": _r(0, 65535, "UDP port"),
+    "vicon.allowlist": Rule("allowlist", None, "source IPs / CIDR networks, comma-separated"),
+    "vicon.object": Rule("object", None, "Tracker object name, 1..24 bytes UTF-8, no NUL"),
+    "vicon.pos_bound_m": _gt(0, 1e4, "|x|, |y|, |z| beyond this are rejected, m"),
+    "vicon.frame_window": _r(1, 2**31 - 1, "FrameNumber forward window, frames"),
+    "vicon.repeat_is_stale": _bool("a bit-identical repeated pose is not fresh"),
+    "vicon.kernel_timestamps": _bool("SO_TIMESTAMPNS where available"),
+    "vicon.buffer_size": _r(80, 65535, "receive buffer, bytes (header + one object .. a UDP "
+                                       "datagram)"),
+    "vicon.rate_hz": _r(1, 2000, "camera frame rate, Hz"),
+    "vicon.block_size": _r(0, 65507, "Tracker Data Block Size, bytes (a UDP payload)"),
+    "vicon.pos_noise_m": _r(0, 1.0, "white position noise std, m"),
+    "vicon.pos_bias_m": _r(0, 1.0, "std of the per-object offset, m"),
+    "vicon.rot_noise_rad": _r(0, 1.0, "orientation noise std, rad"),
+    "vicon.loss": _r(0, 1, "probability"),
+    "vicon.duplication": _r(0, 1, "probability"),
+    "vicon.reorder": _r(0, 1, "probability"),
+    "vicon.occlusion": _r(0, 1, "probability per object per frame"),
+    "vicon.occlusion_frames": _r(1, 10000, "burst length, frames"),
+    "vicon.occlusion_repeat": _bool("occluded: repeat the last pose"),
+    "vicon.latency_s": _r(0, 0.1, "transport latency, s"),
+    "vicon.jitter_s": _r(0, 0.1, "extra latency, uniform 0..jitter_s, s"),
+    "vicon.n_slots": _r(2, 4096, "emulator release-queue slots"),
+    "estimator.pos_cutoff_hz": _gt(0, 5000.0, "Hz"),
+    "estimator.rot_cutoff_hz": _gt(0, 5000.0, "Hz"),
+    "controller.kind": _choice("single_loop", "cascaded"),
+    "controller.gamma_floor_m_s2": _gt(0, 100.0, "m/s^2"),
+    # the MAVLink-tunable gains: hil.daemon.params' ranges lie within these (tested)
+    "controller.cascaded.Kp": _r(0.1, 1e4, "1/s^2"),
+    "controller.cascaded.Kd": _r(0.1, 1000, "1/s"),
+    "controller.cascaded.K_att": _r(0.1, 1000, "1/s"),
+    "controller.cascaded.tilt_max_rad": _r(0.01, 1.5, "rad"),
+    "controller.single_loop.Lambda1": _r(0.1, 1000, "1/s"),
+    "controller.single_loop.Lambda2": _r(0.1, 1e5, "1/s^2"),
+    "controller.single_loop.K_Gamma": _r(0.1, 1000, "1/s"),
+    "controller.single_loop.lambda1": _r(0.1, 1000, "1/s"),
+    "controller.single_loop.lambda2": _r(0.1, 1e5, "1/s^2"),
+    "controller.single_loop.lambda3": _r(0.1, 1e7, "1/s^3"),
+    "controller.single_loop.K_tau": _r(0, 1e-5, "N m s"),
+    "adaptation.enabled": _bool("adapt the estimates in flight"),
+    "adaptation.Upsilon": _r(0, 1e6, "gains for (T_o, eps_x, eps_y)"),
+    "adaptation.Psi": _r(0, 1.0, "gains for tau_o"),
+    "adaptation.Delta": _r(0, 1e6, "predictor weights"),
+    "adaptation.use_sigma": _bool("the paper's Sigma cross term"),
+    "adaptation.wtw_min_det": _r(0, 1e6, "det(W^T W) below which the composite term is "
+                                         "skipped"),
+    "adaptation.min_airborne_s": _r(0, 60, "s"),
+    "adaptation.thrust_offset_bound_m_s2": _gt(0, 50.0, "projection bound, m/s^2"),
+    "adaptation.eps_bound_rad": _gt(0, 0.5, "projection bound, rad"),
+    "adaptation.torque_offset_bound_N_m": _gt(0, 1.0, "projection bound, N m"),
+    "safety.stale_pose_s": _r(1e-3, 10.0, "s without an accepted frame"),
+    "safety.volume_min_m": _r(-5, 5, "geofence minimum, m"),
+    "safety.volume_max_m": _r(-5, 5, "geofence maximum, m"),
+    "safety.tilt_max_deg": _r(1, 180, "tilt cut-off, deg"),
+    "safety.rate_max_rad_s": _r(1, 1000, "body-rate cut-off, rad/s"),
+    "safety.max_flight_s": _r(0.1, 86400.0, "s"),
+    "safety.actuator_sat_s": _r(0, 60, "s saturated before a cut-off (0 = off)"),
+    "safety.actuator_sat_flags": _choice(
+        "rail", "slew", "u_roll", "u_pitch", "u_yaw", "thrust_hi", "thrust_lo", "tau_x",
+        "tau_y", "tau_z", "gamma_floor", "dac", what="drive saturation flags"),
+    "safety.outputs_safe_V": _gt(0, 1000.0, "V"),
+    "safety.outputs_safe_s": _gt(0, 1.0, "s"),
+    "safety.post_cutoff_s": _r(0, 1.0, "s"),
+    "safety.max_tracking_error_m": _gt(0, 10.0, "m"),
+    "safety.tracking_error_s": _r(0, 60, "s (0 = off)"),
+    "faults.teleport_offset_m": _r(-10, 10, "m"),
+    "faults.flyaway_force_N": _r(-1, 1, "N"),
+    "faults.flyaway_s": _r(0, 86400, "s (0 = until the end)"),
+    "faults.tilt_torque_N_m": _r(-1, 1, "N m"),
+    "faults.tilt_s": _r(0, 86400, "s (0 = until the end)"),
+    "faults.stall_s": _gt(0, 60, "s"),
+    "faults.flood_rate_hz": _gt(0, 1e6, "datagrams/s"),
+    "faults.flood_s": _r(0, 86400, "s (0 = until the end)"),
+    "faults.malformed_rate_hz": _gt(0, 1e6, "datagrams/s"),
+    "faults.malformed_s": _r(0, 86400, "s (0 = until the end)"),
+    "faults.driver_error_code": _r(1, 2**31 - 1, "the error bits a driver-error fault raises"),
+    "limits.tilt_max_rad": _r(0.01, 1.5, "planning limit, rad"),
+    "limits.rate_max_rad_s": _r(0.1, 200, "planning limit, rad/s"),
+    "drive.flap_freq_hz": _r(10.0, 1000.0, "Hz"),
+    "drive.bias_V": _gt(0, 1000.0, "V"),
+    "drive.hover_amp_V": _gt(0, 1000.0, "V"),
+    "drive.roll_ratio_at_max": _gt(0, 1.0, "u_roll for full roll torque"),
+    "drive.pitch_offset_at_max_V": _gt(0, 1000.0, "V"),
+    "drive.yaw_ratio_at_max": _gt(0, 1.0, "u_yaw for full yaw torque"),
+    "drive.u_roll_max": _gt(0, 1.0, "ratio"),
+    "drive.u_pitch_max_V": _gt(0, 1000.0, "V"),
+    "drive.u_yaw_max": _gt(0, 1.0, "ratio"),
+    "drive.gamma_floor_m_s2": _gt(0, 100.0, "m/s^2"),
+    "drive.slew_V_per_s": _gt(0, 1e9, "V/s"),
+    "drive.bias_ramp_up_s": _gt(0, 60, "s"),
+    "drive.bias_ramp_down_s": _gt(0, 60, "s"),
+    "drive.update": _choice("wingbeat", "smooth"),
+    "drive.smooth_tau_s": _gt(0, 1.0, "s"),
+    "amplifier.gain_V_per_V": _gt(0, 1e4, "V/V"),
+    "amplifier.bandwidth_hz": _gt(0, 1e6, "Hz"),
+    "amplifier.slew_V_per_s": _gt(0, 1e9, "V/s"),
+    "amplifier.rail_V": _gt(0, 1e4, "V"),
+    "amplifier.watchdog_timeout_s": _gt(0, 10, "s without a fresh DAC update"),
+    "amplifier.watchdog_ramp_V_per_s": _gt(0, 1e9, "V/s"),
+    "dac.backend": _text(1, 64, "a DAC backend's name (the registry checks it)"),
+    "dac.range_V": _r(-1000, 1000, "[lo, hi] output range, V"),
+    "dac.resolution_bits": _r(1, 32, "bits"),
+    "dac.max_rate_hz": _gt(0, 1e9, "Hz"),
     # sizes are bounded by what a machine holds: the ring lives in shared memory
-    "dac.ring_slots": ("range", (4.0, float(1 << 20))),
-    "actuation.spread_frac": ("range", (0.0, 0.5)),
-    "executive.margin_us": ("nonneg", 0.0),
-    "executive.fifo_priority": ("range", (0.0, 99.0)),
-    "executive.overload_waveform_error": ("range", (0.0, 1.0)),
-    "executive.overload_max_hold_s": ("range", (0.0, 1.0)),
-    "executive.overload_window_s": ("range", (0.0, 1000.0)),
-    "executive.overload_max_count": ("nonneg", 0.0),
-    "executive.preflight_s": ("range", (0.0, 60.0)),
-    "recorder.ring_rows": ("range", (64.0, float(1 << 20))),  # sizes the daemon's log ring
-    "recorder.flush_s": ("range", (1e-3, 1.0)),
-    "safety.stale_pose_s": ("range", (1e-3, 10.0)),
-    "safety.max_flight_s": ("range", (0.1, 86400.0)),
-    "mavlink.telemetry_hz": ("range", (0.1, 1000.0)),
-    "mavlink.heartbeat_hz": ("range", (0.1, 100.0)),
-    "controller.cascaded.Kp": ("positive", 0.0),
-    "controller.cascaded.Kd": ("positive", 0.0),
-    "controller.cascaded.K_att": ("positive", 0.0),
-    "estimator.pos_cutoff_hz": ("positive", 0.0),
-    "estimator.rot_cutoff_hz": ("positive", 0.0),
-    "controller.gamma_floor_m_s2": ("positive", 0.0),
-    "adaptation.Upsilon": ("nonneg", 0.0),
-    "adaptation.Psi": ("nonneg", 0.0),
-    "adaptation.Delta": ("nonneg", 0.0),
+    "dac.ring_slots": _r(4, 1 << 20, "samples"),
+    "actuation.spread_frac": _r(0, 0.5, "per-robot factors 1 +- spread"),
+    "actuation.factors": _gt(0, 10.0, "actuator-map factors"),
+    "actuation.bias_gate_frac": _r(0, 1.0, "fraction of the bias"),
+    "executive.strategy": _choice("auto", "spin", "hybrid", "sleep"),
+    "executive.margin_us": _r(0, 1e6, "us"),
+    "executive.placement": _choice("auto", "none"),
+    "executive.cpus": _r(0, 1023, "CPU numbers (CPU_SETSIZE)"),
+    "executive.fifo_priority": _r(0, 99, "SCHED_FIFO priority, 0 = SCHED_OTHER"),
+    "executive.mlockall": _bool("lock the process's memory"),
+    "executive.gc_freeze": _bool("freeze the garbage collector in flight"),
+    "executive.timer_slack_ns": _r(0, 1e9, "ns (0 = the default)"),
+    "executive.world_strategy": _choice("spin", "hybrid", "sleep"),
+    "executive.preflight_s": _r(0, 60, "s (0 = skip)"),
+    "executive.overload_policy": _choice("skip", "count"),
+    "executive.overload_max_hold_s": _r(0, 1.0, "s"),
+    "executive.overload_window_s": _r(0, 1000, "s"),
+    "executive.overload_waveform_error": _r(0, 1, "fraction"),
+    "executive.overload_max_count": _r(0, BIG, "overruns (0 = unlimited)"),
+    "can.interface": _text(1, 32, "python-can interface"),
+    "can.channel": _text(1, 64, "bus channel"),
+    "can.bitrate": _r(10_000, 1_000_000, "bit/s (classic CAN)"),
+    "can.fd": _bool("CAN FD"),
+    "can.rate_hz": _r(1, 10_000, "SETPOINT frames/s"),
+    "can.watchdog_s": _gt(0, 10, "s"),
+    "can.heartbeat_s": _gt(0, 10, "s"),
+    "can.heartbeat_timeout_s": _gt(0, 10, "s"),
+    "can.max_seq_gap": _r(1, 15, "frames (SEQ is 4 bits)"),
+    "can.tx_error_limit": _r(1, 10_000, "consecutive failed sends"),
+    "can.bus_error_limit": _r(1, 1_000_000, "error frames"),
+    "can.poll_s": _gt(0, 1.0, "s"),
+    "mavlink.url": _text(1, 256, "pymavlink connection string"),
+    "mavlink.sysid": _r(1, 255, "MAVLink system id"),
+    "mavlink.compid": _r(1, 255, "MAVLink component id"),
+    "mavlink.telemetry_hz": _r(0.1, 1000.0, "Hz"),
+    "mavlink.heartbeat_hz": _r(0.1, 100.0, "Hz"),
+    "mavlink.signing_key": _text(0, PATH_MAX, "key file path, \"\" = signing off"),
+    "mavlink.params_file": _text(0, PATH_MAX, "MAV_CMD_PREFLIGHT_STORAGE file path"),
+    "mavlink.mission_timeout_s": _gt(0, 60, "s per MISSION_REQUEST_INT"),
+    "mavlink.mission_retries": _r(0, 100, "retries"),
+    "mavlink.mission_speed_m_s": _r(0.01, 2.0, "m/s"),
+    "mavlink.mission_segment_min_s": _r(0.05, 60, "s"),
+    "mavlink.mission_hover_s": _r(0, 60, "s"),
+    "mavlink.land_speed_m_s": _r(0.005, 0.5, "m/s"),
+    "recorder.directory": _text(1, PATH_MAX, "log directory"),
+    "recorder.flush_s": _r(1e-3, 1.0, "s"),
+    "recorder.fsync": _bool("fsync each flush"),
+    "recorder.ring_rows": _r(64, 1 << 20, "rows; sizes the daemon's log ring"),
 }
 
-_CHOICES: dict[str, tuple[str, ...]] = {
-    "sim.actuators": ("wrench", "volts"),
-    "sim.start": ("airborne", "ground"),
-    "robot.unknowns_from": ("seed", "config"),
-    "controller.kind": ("single_loop", "cascaded"),
-    "drive.update": ("wingbeat", "smooth"),
-    "executive.strategy": ("auto", "spin", "hybrid", "sleep"),
-    "executive.world_strategy": ("spin", "hybrid", "sleep"),
-    "executive.placement": ("auto", "none"),
-    "executive.overload_policy": ("skip", "count"),
-}
+
+def _check_rule(name: str, rule: Rule, v: Any) -> None:
+    """One value (or list element) against its rule; ConfigError naming it."""
+    kind, bound, what = rule
+    about = f" ({what})" if what else ""
+    if kind in ("range", "above"):
+        if isinstance(v, bool) or not isinstance(v, (int, float)):
+            raise ConfigError(name, f"expected a number{about}, got {v!r}")
+        if not math.isfinite(v):
+            raise ConfigError(name, f"must be finite{about}, got {v}")
+        lo, hi = bound
+        if kind == "range" and not lo <= v <= hi:
+            raise ConfigError(name, f"must be in [{lo:g}, {hi:g}]{about}, got {v}")
+        if kind == "above" and not lo < v <= hi:
+            raise ConfigError(name, f"must be in ({lo:g}, {hi:g}]{about}, got {v}")
+    elif kind == "choice":
+        if v not in bound:
+            raise ConfigError(name, f"must be one of {', '.join(bound)}; got {v!r}")
+    elif kind == "text":
+        lo, hi = bound
+        if not isinstance(v, str) or not lo <= len(v) <= hi:
+            raise ConfigError(name, f"must be a string of {lo}..{hi} characters{about}, "
+                              f"got {v!r:.80}")
+        if any(ord(ch) < 32 or ord(ch) == 127 for ch in v):
+            raise ConfigError(name, f"must not hold control characters{about}, got {v!r:.80}")
+    elif kind == "ipv4":
+        try:
+            ipaddress.IPv4Address(v)
+        except (ValueError, TypeError):
+            raise ConfigError(name, f"must be an IPv4 address{about}, got {v!r:.80}") from None
+    elif kind == "allowlist":  # parsed now, not at the first datagram
+        from hil.core.net import allowlist_array
+
+        if not isinstance(v, str) or len(v) > PATH_MAX:
+            raise ConfigError(name, f"must be a string of at most {PATH_MAX} characters")
+        try:
+            allowlist_array(v)
+        except ValueError as exc:
+            raise ConfigError(name, str(exc)) from None
+    elif kind == "object":
+        raw = v.encode("utf-8") if isinstance(v, str) else b""
+        if not 1 <= len(raw) <= 24 or b"\x00" in raw:
+            raise ConfigError(name, f"must be 1..24 bytes of UTF-8 without NUL (Tracker's "
+                              f"ItemName), got {v!r:.80}")
+    elif kind != "bool":
+        raise AssertionError(f"rule kind {kind!r} of {name}")
+
+
+MAX_TOML_BYTES = 4 << 20  # a config or flight file is a few KiB; never read a disk image
+
+
+def rule(dotted: str) -> Rule:
+    """The schema's rule of a config key (KeyError for a key the schema lacks)."""
+    return _RULES[dotted]
+
+
+def rules() -> dict[str, Rule]:
+    """The whole schema, dotted key -> rule (a copy)."""
+    return dict(_RULES)
+
+
+def check_key(dotted: str, value: Any, name: str | None = None) -> None:
+    """``value`` against ``dotted``'s rule, element-wise for a list; a ConfigError naming
+    ``name`` (default: the key) when it fails. For files that hold config quantities
+    outside a config (estimates, MAVLink parameters)."""
+    r = _RULES[dotted]
+    label = name or dotted
+    if isinstance(value, list):
+        for i, v in enumerate(value):
+            _check_rule(f"{label}[{i}]", r, v)
+    else:
+        _check_rule(label, r, value)
 
 
 def load_toml(path: str | Path) -> dict[str, Any]:
-    """Read one TOML file, turning parse errors into one-line ConfigErrors."""
+    """Read one TOML file, turning every way it can be unreadable into a one-line
+    ConfigError naming the file (not found, too big, not UTF-8, not TOML, nested past
+    the parser's depth)."""
     p = Path(path)
     if not p.is_file():
         raise ConfigError(str(p), "file not found")
     try:
+        size = p.stat().st_size
+        if size > MAX_TOML_BYTES:
+            raise ConfigError(str(p), f"{size} bytes is not a config file (at most "
+                              f"{MAX_TOML_BYTES})")
         with p.open("rb") as fh:
             return tomllib.load(fh)
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(str(p), f"not valid TOML ({exc})") from None
+    except UnicodeDecodeError:
+        raise ConfigError(str(p), "not valid TOML (not UTF-8 text)") from None
+    except RecursionError:
+        raise ConfigError(str(p), "not valid TOML (nested too deeply)") from None
+    except OSError as exc:
+        raise ConfigError(str(p), f"cannot be read ({exc.strerror or exc})") from None
 
 
 def _same_type(key: str, default: Any, value: Any) -> Any:
@@ -146,6 +386,11 @@ def _same_type(key: str, default: Any, value: Any) -> Any:
     if isinstance(default, str):
         if not isinstance(value, str):
             raise ConfigError(key, f"expected a string, got {value!r}")
+        return value
+    if isinstance(default, list) and default and all(isinstance(d, str) for d in default):
+        # a list of names (e.g. safety.actuator_sat_flags) takes any number of them
+        if not isinstance(value, list) or not all(isinstance(v, str) for v in value):
+            raise ConfigError(key, f"expected a list of strings, got {value!r}")
         return value
     if isinstance(default, list) and not default:
         # an empty default (e.g. executive.cpus) takes a list of whole numbers of any length
@@ -269,41 +514,165 @@ def shipped_if_none(value: Any, dotted: str) -> Any:
     return shipped(dotted) if value is None else value
 
 
-def validate(cfg: dict[str, Any]) -> dict[str, Any]:
-    """Check physical sanity and choices; return ``cfg`` unchanged when it passes."""
-    for key, (kind, bound) in _RULES.items():
-        try:
-            value = get(cfg, key)
-        except KeyError:
-            continue
-        for i, v in enumerate(value if isinstance(value, list) else [value]):
-            name = f"{key}[{i}]" if isinstance(value, list) else key
-            if not math.isfinite(v):
-                raise ConfigError(name, f"must be finite, got {v}")
-            if kind == "positive" and not v > 0:
-                raise ConfigError(name, f"must be > 0, got {v}")
-            if kind == "nonneg" and v < 0:
-                raise ConfigError(name, f"must be >= 0, got {v}")
-            if kind == "range":
-                lo, hi = bound  # type: ignore[misc]
-                if not lo <= v <= hi:
-                    raise ConfigError(name, f"must be in [{lo}, {hi}], got {v}")
-    vic = cfg["vicon"] if isinstance(cfg, dict) and "vicon" in cfg else None
-    if isinstance(vic, dict) and "allowlist" in vic:  # parsed now, not at the first datagram
-        allow = vic["allowlist"]
-        from hil.core.net import allowlist_array
+_CROSS: list[Callable[[Mapping[str, Any]], None]] = []
 
-        try:
-            allowlist_array(allow)
-        except ValueError as exc:
-            raise ConfigError("vicon.allowlist", str(exc)) from None
-    for key, choices in _CHOICES.items():
+
+def _cross(fn: Callable[[Mapping[str, Any]], None]) -> Callable[[Mapping[str, Any]], None]:
+    """Register a rule between keys (each refuses with one line naming the key to change)."""
+    _CROSS.append(fn)
+    return fn
+
+
+def _ordered(cfg: Mapping[str, Any], key: str, strict: bool, what: str) -> None:
+    lo, hi = get(cfg, key)
+    if not (lo < hi if strict else lo <= hi):
+        raise ConfigError(key, f"{what}: needs [lo, hi] with lo {'<' if strict else '<='} hi, "
+                          f"got {[lo, hi]}")
+
+
+@_cross
+def _draw_range(cfg: Mapping[str, Any]) -> None:
+    _ordered(cfg, "robot.unknowns_draw.torque_offset_frac", False, "a draw range")
+
+
+@_cross
+def _dac_range(cfg: Mapping[str, Any]) -> None:
+    _ordered(cfg, "dac.range_V", True, "the DAC's output range")
+
+
+@_cross
+def _geofence(cfg: Mapping[str, Any]) -> None:
+    vmin, vmax = get(cfg, "safety.volume_min_m"), get(cfg, "safety.volume_max_m")
+    for i, (lo, hi) in enumerate(zip(vmin, vmax, strict=True)):
+        if not lo < hi:
+            raise ConfigError(f"safety.volume_min_m[{i}]", f"must be below safety.volume_max_m"
+                              f"[{i}] (an empty geofence), got {lo} >= {hi}")
+
+
+@_cross
+def _hurwitz(cfg: Mapping[str, Any]) -> None:
+    sl = get(cfg, "controller.single_loop")
+    if not sl["lambda1"] * sl["lambda2"] > sl["lambda3"]:
+        raise ConfigError("controller.single_loop.lambda3", "needs lambda1 * lambda2 > lambda3 "
+                          "(s^3 + l1 s^2 + l2 s + l3 Hurwitz), got "
+                          f"{sl['lambda1']} * {sl['lambda2']} <= {sl['lambda3']}")
+
+
+@_cross
+def _planning_below_cutoffs(cfg: Mapping[str, Any]) -> None:
+    if not get(cfg, "limits.tilt_max_rad") < math.radians(get(cfg, "safety.tilt_max_deg")):
+        raise ConfigError("limits.tilt_max_rad", "the planning limit must be below the tilt "
+                          "cut-off safety.tilt_max_deg (a planned flight would trip it)")
+    if not get(cfg, "limits.rate_max_rad_s") < get(cfg, "safety.rate_max_rad_s"):
+        raise ConfigError("limits.rate_max_rad_s", "the planning limit must be below the "
+                          "rate cut-off safety.rate_max_rad_s (a planned flight would trip it)")
+
+
+@_cross
+def _below_nyquist(cfg: Mapping[str, Any]) -> None:
+    nyquist = 0.5 / get(cfg, "sim.dt_s")
+    for key in ("plant.flap_freq_hz", "estimator.pos_cutoff_hz", "estimator.rot_cutoff_hz"):
+        if not get(cfg, key) < nyquist:
+            raise ConfigError(key, f"must be below the tick's Nyquist rate 0.5 / sim.dt_s = "
+                              f"{nyquist:g} Hz, got {get(cfg, key)}")
+
+
+@_cross
+def _ticks_per_wingbeat(cfg: Mapping[str, Any]) -> None:
+    dt = get(cfg, "sim.dt_s")
+    beat = round(1.0 / (get(cfg, "drive.flap_freq_hz") * dt))
+    if beat < 8:
+        raise ConfigError("drive.flap_freq_hz", f"leaves {beat} ticks per wingbeat at "
+                          f"sim.dt_s = {dt:g} s (needs >= 8)")
+
+
+@_cross
+def _vicon_rates(cfg: Mapping[str, Any]) -> None:
+    dt = get(cfg, "sim.dt_s")
+    if not get(cfg, "vicon.rate_hz") <= 1.0 / dt:
+        raise ConfigError("vicon.rate_hz", f"more frames than ticks (1 / sim.dt_s = "
+                          f"{1.0 / dt:g} Hz)")
+    if get(cfg, "vicon.block_size") > get(cfg, "vicon.buffer_size"):
+        raise ConfigError("vicon.buffer_size", f"is smaller than vicon.block_size = "
+                          f"{get(cfg, 'vicon.block_size')}: every datagram would be cut short")
+    in_flight = (get(cfg, "vicon.latency_s") + get(cfg, "vicon.jitter_s")) * get(
+        cfg, "vicon.rate_hz")
+    need = 2 * math.ceil(in_flight + 2)  # with duplicates and a held (reordered) one
+    if get(cfg, "vicon.n_slots") < need:
+        raise ConfigError("vicon.n_slots", f"the emulator's queue must hold the datagrams in "
+                          f"flight ((latency_s + jitter_s) * rate_hz = {in_flight:.3g}): needs "
+                          f">= {need}, got {get(cfg, 'vicon.n_slots')}")
+
+
+@_cross
+def _dac_vs_ticks(cfg: Mapping[str, Any]) -> None:
+    dt = get(cfg, "sim.dt_s")
+    wd_ticks = get(cfg, "amplifier.watchdog_timeout_s") / dt
+    if not wd_ticks >= 2:
+        raise ConfigError("amplifier.watchdog_timeout_s", f"is under two ticks (sim.dt_s = "
+                          f"{dt:g} s): the amplifier would trip between updates")
+    if get(cfg, "dac.ring_slots") < wd_ticks:
+        raise ConfigError("dac.ring_slots", f"holds {get(cfg, 'dac.ring_slots')} ticks, fewer "
+                          f"than the amplifier's watchdog ({math.ceil(wd_ticks)} ticks of "
+                          "sim.dt_s): a reader late by less than the watchdog would lose samples")
+    if not get(cfg, "dac.max_rate_hz") >= 1.0 / dt - 1e-6:
+        raise ConfigError("dac.max_rate_hz", f"is below the tick rate 1 / sim.dt_s = "
+                          f"{1.0 / dt:g} Hz: the DAC cannot take one sample per tick")
+
+
+@_cross
+def _recorder_ring(cfg: Mapping[str, Any]) -> None:
+    need = math.ceil(2 * get(cfg, "recorder.flush_s") / get(cfg, "sim.dt_s"))
+    if get(cfg, "recorder.ring_rows") < need:
+        raise ConfigError("recorder.ring_rows", f"must hold two flush periods of ticks (2 * "
+                          f"recorder.flush_s / sim.dt_s = {need}), got "
+                          f"{get(cfg, 'recorder.ring_rows')}: rows would be dropped every flush")
+
+
+@_cross
+def _pacing_margin(cfg: Mapping[str, Any]) -> None:
+    period_us = get(cfg, "sim.dt_s") * 1e6
+    if not get(cfg, "executive.margin_us") < period_us:
+        raise ConfigError("executive.margin_us", f"must be under the tick period "
+                          f"({period_us:g} us), got {get(cfg, 'executive.margin_us')}")
+
+
+@_cross
+def _can_periods(cfg: Mapping[str, Any]) -> None:
+    if not get(cfg, "can.heartbeat_timeout_s") > get(cfg, "can.heartbeat_s"):
+        raise ConfigError("can.heartbeat_timeout_s", "must be longer than can.heartbeat_s (the "
+                          "host would time out between two STATUS frames)")
+    if not get(cfg, "can.watchdog_s") > 1.0 / get(cfg, "can.rate_hz"):
+        raise ConfigError("can.watchdog_s", "must be longer than one SETPOINT period "
+                          "(1 / can.rate_hz): the board would trip between frames")
+
+
+@_cross
+def _post_cutoff(cfg: Mapping[str, Any]) -> None:
+    if not get(cfg, "safety.post_cutoff_s") >= get(cfg, "safety.outputs_safe_s"):
+        raise ConfigError("safety.post_cutoff_s", "must be >= safety.outputs_safe_s: lockstep "
+                          "would stop the world before the outputs-safe check is due")
+
+
+def validate(cfg: dict[str, Any]) -> dict[str, Any]:
+    """Check every key against its rule (range, choice, format), then the rules between
+    keys; return ``cfg`` unchanged when it passes. A key the config lacks is skipped
+    here (``require`` names it where it is read)."""
+    for key, rule in _RULES.items():
         try:
             value = get(cfg, key)
-        except KeyError:
+        except (KeyError, TypeError):
             continue
-        if value not in choices:
-            raise ConfigError(key, f"must be one of {', '.join(choices)}; got {value!r}")
+        if isinstance(value, list):
+            for i, v in enumerate(value):
+                _check_rule(f"{key}[{i}]", rule, v)
+        else:
+            _check_rule(key, rule, value)
+    for rule in _CROSS:
+        try:
+            rule(cfg)
+        except (KeyError, TypeError):  # a partial config: its consumers name what is missing
+            continue
     return cfg
 
 

@@ -729,7 +729,12 @@ class MavlinkEndpoint:
             if action == 0:
                 if self.params_file is None or not self.params_file.is_file():
                     return DEN, "params: no saved params file"
-                values = P.load_file(self.params_file)
+                try:
+                    values = P.load_file(self.params_file)
+                except P.ParamsFileError as exc:  # refused whole: nothing applied
+                    log.warning("%s", exc)  # the whole line, path included
+                    # STATUSTEXT holds 50 characters: the key first, the path in the log
+                    return DEN, f"params file: {exc.key or 'file'}: {exc.detail}"
             else:
                 values = dict(self._defaults)
             bad = []

@@ -45,7 +45,8 @@ SAF_VMIN_* < SAF_VMAX_* per axis. The ``mavlink.*`` keys are the daemon's own
 
 Persistence (MAV_CMD_PREFLIGHT_STORAGE): :func:`save` writes a TOML overlay of the
 dotted keys, which ``hil-run --config FILE`` (any :func:`hil.core.config.load_config` user
-file) loads back; :func:`load_file` reads it into parameter values.
+file) loads back; :func:`load_file` reads it into parameter values, checking each
+(:class:`ParamsFileError`, one line naming the file and the key, for anything else).
 """
 
 from __future__ import annotations
@@ -53,13 +54,12 @@ from __future__ import annotations
 import math
 import os
 import tempfile
-import tomllib
 from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from hil.core.config import require, shipped
+from hil.core.config import ConfigError, FileKeyError, load_toml, require, shipped
 
 MAX_NAME = 16  # MAVLink param_id is char[16], not necessarily NUL-terminated
 
@@ -168,6 +168,12 @@ def check_value(name: str, value: float, current: Mapping[str, float]) -> tuple[
         lo, hi = new[f"SAF_VMIN_{ax}"], new[f"SAF_VMAX_{ax}"]
         if name in (f"SAF_VMIN_{ax}", f"SAF_VMAX_{ax}") and not lo < hi:
             return False, f"{name}: needs SAF_VMIN_{ax} < SAF_VMAX_{ax}"
+    # the config schema's rules too (hil.core.config): a planned flight must not trip
+    if name in ("LIM_TILT_RAD", "SAF_TILT_DEG") and not (
+            new["LIM_TILT_RAD"] < math.radians(new["SAF_TILT_DEG"])):
+        return False, f"{name}: needs LIM_TILT_RAD below SAF_TILT_DEG (in rad)"
+    if name in ("LIM_RATE_MAX", "SAF_RATE_MAX") and not new["LIM_RATE_MAX"] < new["SAF_RATE_MAX"]:
+        return False, f"{name}: needs LIM_RATE_MAX < SAF_RATE_MAX"
     return True, "ok"
 
 
@@ -257,15 +263,68 @@ def save(path: str | Path, values: Mapping[str, float],
     return path
 
 
+# one name per cross rule of check_value, the one hil.core.config's schema names too
+CROSS_BLAME = ("SL_LAMBDA3", "SAF_VMIN_X", "SAF_VMIN_Y", "SAF_VMIN_Z", "LIM_TILT_RAD",
+               "LIM_RATE_MAX")
+
+
+class ParamsFileError(FileKeyError):
+    """A bad saved parameter file: one line naming the file and the key."""
+
+    def __init__(self, path: str | Path, key: str, message: str) -> None:
+        super().__init__("params file", path, key, message)
+
+
+def _leaves(d: Mapping[str, Any], prefix: str = "") -> list[tuple[str, Any]]:
+    out: list[tuple[str, Any]] = []
+    for k, v in d.items():
+        if isinstance(v, dict):
+            out.extend(_leaves(v, f"{prefix}{k}."))
+        else:
+            out.append((f"{prefix}{k}", v))
+    return out
+
+
 def load_file(path: str | Path) -> dict[str, float]:
-    """Parameter values found in a saved overlay (keys it lacks are simply absent)."""
-    with open(path, "rb") as f:
-        data = tomllib.load(f)
+    """Parameter values of a saved overlay, every one checked before any is used: a key
+    that is no parameter's, a value of the wrong type or length, out of its range or
+    breaking a cross rule is a :class:`ParamsFileError` naming the file and the key.
+    Parameters the file lacks are simply absent."""
+    try:
+        data = load_toml(path)
+    except ConfigError as exc:
+        raise ParamsFileError(path, "", exc.detail) from None
+    keys = {p.key: [q for q in PARAMS if q.key == p.key] for p in PARAMS}
     out: dict[str, float] = {}
-    for p in PARAMS:
-        try:
-            v = _get(data, p.key)
-            out[p.name] = float(v[p.index] if p.index is not None else v)
-        except (KeyError, IndexError, TypeError, ValueError):
-            continue
+    for dotted, v in _leaves(data):
+        specs = keys.get(dotted)
+        if specs is None:
+            raise ParamsFileError(path, dotted, "not a MAVLink parameter's key")
+        listed = specs[0].index is not None
+        n = 1 + max(q.index or 0 for q in specs)
+        if listed and not (isinstance(v, list) and len(v) == n):
+            raise ParamsFileError(path, dotted, f"expected a list of {n} numbers, got {v!r:.80}")
+        for spec in specs:
+            x = v[spec.index] if listed else v
+            label = f"{dotted}[{spec.index}]" if listed else dotted
+            if isinstance(x, bool) or not isinstance(x, (int, float)):
+                raise ParamsFileError(path, label, f"expected a number, got {x!r:.80}")
+            out[spec.name] = float(x)
+    def label(name: str) -> str:
+        spec = BY_NAME[name]
+        return f"{spec.key}[{spec.index}]" if spec.index is not None else spec.key
+
+    for name, x in out.items():  # each value's own range first, then the rules between
+        spec = BY_NAME[name]
+        if not math.isfinite(x):
+            raise ParamsFileError(path, label(name), f"{name}: value must be finite")
+        if not spec.lo <= x <= spec.hi:
+            raise ParamsFileError(path, label(name), f"{name}={x:.6g} outside "
+                                  f"[{spec.lo:g}, {spec.hi:g}] {spec.unit}")
+    current = initial_values(None)
+    current.update(out)
+    for name in CROSS_BLAME:  # the name the config schema blames for the same rule
+        ok, why = check_value(name, current[name], current)
+        if not ok:
+            raise ParamsFileError(path, label(name), why)
     return out

@@ -20,7 +20,7 @@ from typing import Any
 import numpy as np
 
 import configs
-from hil.core.config import ConfigError, load_toml, require, section, shipped
+from hil.core.config import ConfigError, FileKeyError, load_toml, require, section, shipped
 from hil.runtime.min_snap import plan_min_snap
 from hil.runtime.trajectory import constant_reference, sample_reference
 
@@ -31,6 +31,13 @@ TRACKING_VOLUME_M: tuple[tuple[float, float], ...] = ((-0.15, 0.15), (-0.15, 0.1
 
 # Window margin around the manoeuvre for the RMS errors (paper, Table I).
 EVAL_MARGIN_S = 0.5
+
+# What a flight file may ask for. Waypoints: planning solves a dense KKT system of
+# ~20 rows per segment (256 waypoints: ~200 MB, 2 s), the mission protocol's own cap.
+MAX_WAYPOINTS = 256
+SEGMENT_S = (1e-3, 3600.0)  # a segment shorter than 10 ticks is not a manoeuvre
+HOVER_MAX_S = 86400.0  # safety.max_flight_s's own bound; flight_ticks holds the rig's
+MAX_TEXT = 1000
 
 _TOP_KEYS = {
     "description",
@@ -119,18 +126,19 @@ def _vector(key: str, v: Any, n: int) -> list[float]:
     return [_number(f"{key}[{i}]", x) for i, x in enumerate(v)]
 
 
-def _parse(raw: dict[str, Any], where: str) -> dict[str, Any]:
+def _parse(raw: dict[str, Any]) -> dict[str, Any]:
     """Strict schema check of a flight table; returns plain floats/arrays."""
     for k in raw:
         if k not in _TOP_KEYS:
-            raise ConfigError(k, f"unknown key in flight file {where}")
+            raise ConfigError(k, f"unknown key (known: {', '.join(sorted(_TOP_KEYS))})")
     for k in _REQUIRED:
         if k not in raw:
-            raise ConfigError(k, f"missing in flight file {where}")
+            raise ConfigError(k, "missing")
 
     wps = raw["waypoints_m"]
-    if not isinstance(wps, list) or len(wps) < 1:
-        raise ConfigError("waypoints_m", f"expected a list of [x, y, z] points, got {wps!r}")
+    if not isinstance(wps, list) or not 1 <= len(wps) <= MAX_WAYPOINTS:
+        raise ConfigError("waypoints_m", f"expected a list of 1..{MAX_WAYPOINTS} [x, y, z] "
+                          f"points, got {wps!r:.80}")
     waypoints = np.array([_vector(f"waypoints_m[{i}]", w, 3) for i, w in enumerate(wps)])
     for i, w in enumerate(waypoints):
         for a, (lo, hi) in enumerate(TRACKING_VOLUME_M):
@@ -149,14 +157,15 @@ def _parse(raw: dict[str, Any], where: str) -> dict[str, Any]:
         )
     times = np.array([_number(f"segment_times_s[{i}]", x) for i, x in enumerate(seg)])
     for i, x in enumerate(times):
-        if not x > 0:
-            raise ConfigError(f"segment_times_s[{i}]", f"must be > 0, got {x}")
+        if not SEGMENT_S[0] <= x <= SEGMENT_S[1]:
+            raise ConfigError(f"segment_times_s[{i}]", f"must be in [{SEGMENT_S[0]:g}, "
+                              f"{SEGMENT_S[1]:g}] s, got {x}")
 
     out: dict[str, Any] = {"waypoints": waypoints, "segment_times_s": times}
     for k in ("hover_before_s", "hover_after_s"):
         v = _number(k, raw[k])
-        if v < 0:
-            raise ConfigError(k, f"must be >= 0, got {v}")
+        if not 0 <= v <= HOVER_MAX_S:
+            raise ConfigError(k, f"must be in [0, {HOVER_MAX_S:g}] s, got {v}")
         out[k] = v
     duration = out["hover_before_s"] + float(times.sum()) + out["hover_after_s"]
     if not duration > 0:
@@ -164,8 +173,9 @@ def _parse(raw: dict[str, Any], where: str) -> dict[str, Any]:
     out["duration_s"] = duration
 
     desc = raw.get("description", "")
-    if not isinstance(desc, str):
-        raise ConfigError("description", f"expected a string, got {desc!r}")
+    if not isinstance(desc, str) or len(desc) > MAX_TEXT:
+        raise ConfigError("description", f"expected a string of at most {MAX_TEXT} "
+                          f"characters, got {desc!r:.80}")
     out["description"] = desc
 
     t_man0 = out["hover_before_s"]
@@ -193,16 +203,17 @@ def _parse(raw: dict[str, Any], where: str) -> dict[str, Any]:
             raise ConfigError("paper", "expected a table")
         for k in paper:
             if k not in _PAPER_KEYS:
-                raise ConfigError(f"paper.{k}", f"unknown key in flight file {where}")
+                raise ConfigError(f"paper.{k}", "unknown key (known: row, rms_cm)")
         if "rms_cm" in paper:
             rms = _vector("paper.rms_cm", paper["rms_cm"], 3)
             for i, x in enumerate(rms):
-                if x < 0:
-                    raise ConfigError(f"paper.rms_cm[{i}]", f"must be >= 0, got {x}")
+                if not 0 <= x <= 1000:
+                    raise ConfigError(f"paper.rms_cm[{i}]", f"must be in [0, 1000] cm, got {x}")
             out["paper_rms_cm"] = (rms[0], rms[1], rms[2])
         if "row" in paper:
-            if not isinstance(paper["row"], str):
-                raise ConfigError("paper.row", f"expected a string, got {paper['row']!r}")
+            if not isinstance(paper["row"], str) or len(paper["row"]) > MAX_TEXT:
+                raise ConfigError("paper.row", f"expected a string of at most {MAX_TEXT} "
+                                  f"characters, got {paper['row']!r:.80}")
             out["paper_row"] = paper["row"]
     return out
 
@@ -210,7 +221,10 @@ def _parse(raw: dict[str, Any], where: str) -> dict[str, Any]:
 def flight_from_dict(raw: dict[str, Any], name: str, source: Path | None = None) -> Flight:
     """Validate a flight table (as read from TOML) and plan its trajectory."""
     where = str(source) if source is not None else name
-    f = _parse(raw, where)
+    try:
+        f = _parse(raw)
+    except ConfigError as exc:  # one line naming the file and the key
+        raise FileKeyError("flight file", where, exc.key, exc.detail) from None
     if len(f["segment_times_s"]) == 0:
         coef, knots = constant_reference(f["waypoints"][0], 0.0, f["duration_s"])
     else:
@@ -330,6 +344,9 @@ class FeedForward:
     torque_z: np.ndarray  # (N,) N m, gyroscopic |Jy - Jx| |omega|^2 / 2
 
 
+SAMPLES_PER_SEGMENT = 65
+
+
 def feed_forward(flight: Flight, limits: FlightLimits, dt: float = 1e-3) -> FeedForward:
     """Differential flatness of the reference: thrust, tilt, body rate and torque over time.
 
@@ -339,7 +356,12 @@ def feed_forward(flight: Flight, limits: FlightLimits, dt: float = 1e-3) -> Feed
     """
     t0, t1 = float(flight.knots[0]), float(flight.knots[-1])
     n = max(2, int(math.ceil((t1 - t0) / dt)) + 1)
-    t = np.union1d(np.linspace(t0, t1, n), flight.knots)
+    # a segment the grid samples fewer than SAMPLES_PER_SEGMENT times gets that many of
+    # its own (a 5 cm move in a 1 ns segment fell between the millisecond samples)
+    per_seg = [np.linspace(a, b, SAMPLES_PER_SEGMENT)
+               for a, b in zip(flight.knots[:-1], flight.knots[1:], strict=True)
+               if (b - a) / dt < SAMPLES_PER_SEGMENT - 1]
+    t = np.union1d(np.linspace(t0, t1, n), np.concatenate([flight.knots, *per_seg]))
     ref = flight.sample(t)
     g = np.array([0.0, 0.0, -limits.gravity_m_s2])
     acc = ref[:, 2]
@@ -391,7 +413,8 @@ def check_feasible(flight: Flight, limits: FlightLimits) -> None:
     """Raise :class:`InfeasibleFlight` naming the first limit (in the order below) exceeded.
 
     Order: tracking volume, thrust max, thrust min, tilt, angular rate, torque. Sampled
-    every millisecond over the manoeuvre and at every knot.
+    every millisecond over the manoeuvre and at every knot, and at least
+    :data:`SAMPLES_PER_SEGMENT` times in each segment, however short.
     """
     ff = feed_forward(flight, limits)
     t = ff.t

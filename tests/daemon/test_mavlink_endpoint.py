@@ -245,6 +245,12 @@ def test_param_round_trip_range_and_persist(
     assert _param(c, "SL_LAMBDA1").param_value == pytest.approx(27.0)
     assert c.command(mav.MAV_CMD_PREFLIGHT_STORAGE, 0) == mav.MAV_RESULT_ACCEPTED  # read back
     assert _param(c, "SL_LAMBDA1").param_value == pytest.approx(30.0)
+    # a saved file edited out of range is refused whole, with its name and key said
+    f = tmp_path / "params.toml"
+    f.write_text(f.read_text().replace("lambda1 = 30.0", "lambda1 = 1e9"))
+    assert c.command(mav.MAV_CMD_PREFLIGHT_STORAGE, 0) == mav.MAV_RESULT_DENIED
+    assert "controller.single_loop.lambda1" in c.text("params file:")
+    assert _param(c, "SL_LAMBDA1").param_value == pytest.approx(30.0)  # nothing applied
 
 
 def test_kill_cutoff_statustext_and_reset(

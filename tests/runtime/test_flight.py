@@ -181,7 +181,46 @@ def test_bad_flight_file_names_the_key(tmp_path: Path, i: int) -> None:
         load_flight(str(p))
     assert exc.value.key == key
     assert f"'{key}'" in str(exc.value)
+    assert str(exc.value).startswith(f"flight file {p}: key '{key}': ")  # names the file
     assert "\n" not in str(exc.value)
+
+
+BOUNDS = [  # what a flight file may ask for is bounded before anything is planned
+    ("segment_times_s = [0.5, 0.5]", "segment_times_s = [0.5, 1e-9]", "segment_times_s[1]"),
+    ("segment_times_s = [0.5, 0.5]", "segment_times_s = [0.5, 1e9]", "segment_times_s[1]"),
+    ("hover_before_s = 2.0", "hover_before_s = 1e9", "hover_before_s"),
+    ("hover_after_s = 1.0", "hover_after_s = inf", "hover_after_s"),
+    ("hover_after_s = 1.0", "hover_after_s = nan", "hover_after_s"),
+    ("segment_times_s = [0.5, 0.5]", "segment_times_s = [0.5, true]", "segment_times_s[1]"),
+    ("waypoints_m = [[0.0, 0.0, 0.10], [0.06, 0.08, 0.12], [0.12, 0.0, 0.10]]",
+     "waypoints_m = [" + ", ".join(["[0.0, 0.0, 0.1]"] * 300) + "]", "waypoints_m"),
+    ("waypoints_m = [[0.0, 0.0, 0.10], [0.06, 0.08, 0.12], [0.12, 0.0, 0.10]]",
+     "waypoints_m = []", "waypoints_m"),
+    ("waypoints_m = [[0.0, 0.0, 0.10], [0.06, 0.08, 0.12], [0.12, 0.0, 0.10]]",
+     'waypoints_m = "up"', "waypoints_m"),
+    ("hover_after_s = 1.0", 'hover_after_s = 1.0\ndescription = "' + "d" * 1001 + '"',
+     "description"),
+    ("hover_after_s = 1.0", "hover_after_s = 1.0\ndescription = 3", "description"),
+]
+
+
+@pytest.mark.parametrize("old, new, key", BOUNDS, ids=[k for *_, k in BOUNDS])
+def test_flight_file_bounds(tmp_path: Path, old: str, new: str, key: str) -> None:
+    assert old in GOOD
+    p = _write(tmp_path, GOOD.replace(old, new))
+    with pytest.raises(ConfigError) as exc:
+        load_flight(str(p))
+    assert exc.value.key == key and str(p) in str(exc.value), str(exc.value)
+    assert "\n" not in str(exc.value)
+
+
+def test_a_short_segment_is_sampled_by_the_feasibility_check() -> None:
+    """Issue #16: a 5 cm move in a 1 ns segment passed (the millisecond grid stepped over
+    it). Segments are now >= 1 ms by the file's rule, and each is sampled 65 times."""
+    f = _flight([[0.0, 0.0, 0.10], [0.05, 0.0, 0.10]], [1e-3])
+    with pytest.raises(InfeasibleFlight) as exc:
+        check_feasible(f, _rig_limits())
+    assert exc.value.limit == "thrust_max_m_s2" and exc.value.value > 1e4
 
 
 def test_missing_required_key(tmp_path: Path) -> None:
