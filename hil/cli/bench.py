@@ -15,7 +15,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-from hil.cli.errors import guarded
+from hil.cli.errors import ArgumentParser, guarded
 from hil.core import jsonsafe
 from hil.core.pacing_bench import format_table as pacing_table
 
@@ -34,7 +34,7 @@ and reported as unavailable otherwise. SCHED_FIFO runs are bounded (<= 5 s each)
 
 def build_parser() -> argparse.ArgumentParser:
     """The command line (separate so the docs and tests can render it)."""
-    p = argparse.ArgumentParser(
+    p = ArgumentParser(
         prog="hil-bench",
         description="Latency benchmarks of the HIL runtime, side by side in one run.",
         epilog=EPILOG, formatter_class=argparse.RawDescriptionHelpFormatter)

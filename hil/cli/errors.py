@@ -14,11 +14,15 @@ turns anything else into exit 3 instead of a stack trace.
 
 from __future__ import annotations
 
+import argparse
 import functools
 import os
 import sys
 from collections.abc import Callable
-from typing import Any
+from pathlib import Path
+from typing import Any, NoReturn
+
+from hil.core.config import ConfigError
 
 EXIT_OK, EXIT_CUTOFF, EXIT_BAD_INPUT, EXIT_INTERNAL = 0, 1, 2, 3
 DEBUG_ENV = "HIL_DEBUG"
@@ -50,3 +54,26 @@ def guarded(prog: str) -> Callable[[Callable[..., int]], Callable[..., int]]:
         return run
 
     return wrap
+
+
+class ArgumentParser(argparse.ArgumentParser):
+    """argparse with a bad argument as one line and exit 2, like every other bad input
+    (argparse's own prints the usage block first); ``--help`` is unchanged. Subcommand
+    parsers made with ``add_subparsers`` are of this class too."""
+
+    def error(self, message: str) -> NoReturn:
+        root = self.prog.split()[0]
+        print(f"{self.prog}: error: {message} (see {root} --help)", file=sys.stderr)
+        sys.exit(EXIT_BAD_INPUT)
+
+
+def writable(path: str | None, flag: str) -> None:
+    """Refuse, before the flight, an output path that cannot be written (a directory,
+    a missing parent): the flight would run and then fail to save."""
+    if path is None:
+        return
+    p = Path(path)
+    if p.is_dir():
+        raise ConfigError(flag, f"{p} is a directory; give a file name")
+    if not p.parent.is_dir():
+        raise ConfigError(flag, f"{p.parent} does not exist")

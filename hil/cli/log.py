@@ -14,7 +14,6 @@ line on stderr per thing the checksum does not cover.
 
 from __future__ import annotations
 
-import argparse
 import json
 import sys
 from collections.abc import Sequence
@@ -22,7 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
-from hil.cli.errors import guarded
+from hil.cli.errors import ArgumentParser, guarded
 from hil.core import recorder
 
 PROG = "hil-log"
@@ -132,7 +131,7 @@ def _export(path: Path, to: str, out: Path | None) -> int:
 @guarded("hil-log")
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of ``hil-log``; returns the exit code (2 on usage/file errors)."""
-    ap = argparse.ArgumentParser(prog=PROG, description=__doc__.splitlines()[0])
+    ap = ArgumentParser(prog=PROG, description=__doc__.splitlines()[0])
     sub = ap.add_subparsers(dest="cmd", required=True)
     p_info = sub.add_parser("info", help="summary of a log")
     p_info.add_argument("log", type=Path)

@@ -2,16 +2,15 @@
 
 from __future__ import annotations
 
-import argparse
 import json
 import sys
 
-from hil.cli.errors import guarded
+from hil.cli.errors import ArgumentParser, guarded
 
 
 @guarded("hil-replay")
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(
+    p = ArgumentParser(
         prog="hil-replay",
         description="Replay a hil-run recording through the kernel offline. Exit 0 if every "
         "recorded output row is reproduced bit for bit, 1 if not (the first difference is "

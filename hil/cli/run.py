@@ -7,8 +7,9 @@ import signal
 import sys
 from pathlib import Path
 
+from drivers.dac import registry as dac_registry
 from drivers.dac.registry import available as dac_backends
-from hil.cli.errors import guarded
+from hil.cli.errors import ArgumentParser, guarded, writable
 from hil.core import jsonsafe
 from hil.core.config import ConfigError, load_config
 from hil.tools import estimates_store
@@ -30,7 +31,7 @@ the config and the flight, so hil-replay can reproduce the outputs exactly.
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(
+    p = ArgumentParser(
         prog="hil-run",
         description="Run the 10 kHz HIL loop in real time: Vicon UDP in, DAC codes out. "
         "With --world loopback (default) the simulated world runs as its own process.",
@@ -145,19 +146,16 @@ def check_only(cfg: dict, args: argparse.Namespace) -> int:
     return 0 if res.ok else 2
 
 
-def daemon(cfg: dict, args: argparse.Namespace) -> int:
+def daemon(cfg: dict, args: argparse.Namespace, key: bytes | None = None) -> int:
     """Serve MAVLink until SIGTERM/SIGINT; every exit leaves the outputs safe."""
     import signal
     import threading
 
     from hil.daemon.mavlink_endpoint import MavlinkEndpoint
     from hil.daemon.rig import RigError, RigVehicle
-    from hil.daemon.signing import load_key
     from hil.rig.preflight import PreflightRefused
 
     m = cfg["mavlink"]
-    key = load_key(args.mavlink_key or m["signing_key"]) if (
-        args.mavlink_key or m["signing_key"]) else None
     stop = threading.Event()
 
     def on_signal(signum, frame):
@@ -211,24 +209,43 @@ def main(argv: list[str] | None = None) -> int:
 
         cfg = load_config(args.config, args.set + (
             [f'dac.backend="{args.dac}"'] if args.dac else []))
+        dac_registry.driver_class(cfg["dac"]["backend"]).check_config(cfg)
+        for path, flag in ((args.json, "--json"), (args.log, "--log"),
+                           (args.world_report, "--world-report")):
+            writable(path, flag)  # before anything is built: the flight would not save
         if args.check:
             return check_only(cfg, args)
         if args.flight is None:
-            return daemon(cfg, args)
+            from hil.daemon.mavlink_endpoint import BadUrl, check_url
+            from hil.daemon.signing import KeyFileError, load_key
+
+            url_flag = "--mavlink" if args.mavlink else "mavlink.url"
+            try:  # refused before the world, the loop or a socket exists
+                check_url(args.mavlink or cfg["mavlink"]["url"])
+            except BadUrl as exc:
+                raise ConfigError(url_flag, str(exc)) from None
+            key_file = args.mavlink_key or cfg["mavlink"]["signing_key"]
+            try:
+                key = load_key(key_file) if key_file else None
+            except KeyFileError as exc:
+                raise ConfigError("--mavlink-key" if args.mavlink_key else
+                                  "mavlink.signing_key", str(exc)) from None
+            return daemon(cfg, args, key)
         flight = load_flight(args.flight)
         check_feasible(flight, FlightLimits.from_config(cfg))
         from hil.rig.assembly import flight_ticks
 
-        flight_ticks(cfg, flight, args.duration)
-        from hil.core.faultspec import FaultDefaults, parse_injections
+        n = flight_ticks(cfg, flight, args.duration)
+        from hil.core.faultspec import FaultDefaults, check_within, parse_injections
 
-        # fail early
-        parse_injections(args.inject, cfg["sim"]["dt_s"], FaultDefaults.from_config(cfg))
+        # fail early: a fault that would never fire, or a stall past the end, too
+        sched = parse_injections(args.inject, cfg["sim"]["dt_s"], FaultDefaults.from_config(cfg))
+        check_within(sched, n, cfg["sim"]["dt_s"])
         robot = cfg["robot"]["name"]
         store = None if args.estimates == "none" else Path(
             args.estimates or estimates_store.default_path())
         initial = estimates_store.load(store, robot) if store else None
-    except (ConfigError, ValueError) as exc:
+    except (ConfigError, ValueError, dac_registry.UnknownDriverError) as exc:
         print(f"hil-run: error: {exc}", file=sys.stderr)
         return 2
 

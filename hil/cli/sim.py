@@ -8,7 +8,7 @@ from pathlib import Path
 
 from drivers.dac import registry as dac_registry
 from drivers.dac.registry import available as dac_backends
-from hil.cli.errors import guarded
+from hil.cli.errors import ArgumentParser, guarded, writable
 from hil.core import jsonsafe
 from hil.core.config import ConfigError, load_config
 from hil.runtime import flightlog
@@ -27,20 +27,8 @@ Estimates persist per robot between flights (default store: %s); use
 """
 
 
-def _writable(path: str | None, flag: str) -> None:
-    """Refuse, before the flight, an output path that cannot be written (a directory,
-    a missing parent): the flight would run and then fail to save."""
-    if path is None:
-        return
-    p = Path(path)
-    if p.is_dir():
-        raise ConfigError(flag, f"{p} is a directory; give a file name")
-    if not p.parent.is_dir():
-        raise ConfigError(flag, f"{p.parent} does not exist")
-
-
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(
+    p = ArgumentParser(
         prog="hil-sim",
         description="Fly one lockstep simulated HIL flight (plant + mocap + compiled kernel) "
         "and report RMS tracking error against the paper's Table I.",
@@ -185,8 +173,9 @@ def main(argv: list[str] | None = None) -> int:
 
         n = flight_ticks(cfg, flight, args.duration)
         check_within(sched, n, cfg["sim"]["dt_s"])
-        _writable(args.json, "--json")
-        _writable(args.log, "--log")
+        writable(args.json, "--json")
+        writable(args.log, "--log")
+        writable(args.plot, "--plot")
         robot = cfg["robot"]["name"]
         store = None if args.estimates == "none" else Path(
             args.estimates or estimates_store.default_path())

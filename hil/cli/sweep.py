@@ -10,7 +10,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-from hil.cli.errors import guarded
+from hil.cli.errors import ArgumentParser, guarded
 from hil.core import jsonsafe
 from hil.tools.sweep import engines, summary
 from hil.tools.sweep.results import open_store
@@ -34,7 +34,7 @@ OUT/summary.json. The spec format is in docs/sweeps.md.
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(
+    p = ArgumentParser(
         prog="hil-sweep", description="Fly a sweep of lockstep flights (robots, seeds, "
         "config grids and random draws) on this machine's cores or a Dask cluster, and "
         "aggregate the errors per cell.", epilog=EPILOG,

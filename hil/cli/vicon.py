@@ -17,19 +17,10 @@ import time
 from collections.abc import Sequence
 
 from drivers.mocap import vicon_wire as wire
-from hil.cli.errors import guarded
+from hil.cli.errors import ArgumentParser, guarded
 
 PROG = "hil-vicon"
 MAX_UDP_PAYLOAD = 65507
-
-
-class _UsageError(Exception):
-    pass
-
-
-class _Parser(argparse.ArgumentParser):
-    def error(self, message: str) -> None:  # one line, not usage + message
-        raise _UsageError(message)
 
 
 def _endpoint(text: str) -> tuple[str, int]:
@@ -85,7 +76,7 @@ def _port(text: str) -> int:
 
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser (exposed for docs and tests)."""
-    p = _Parser(
+    p = ArgumentParser(
         prog=PROG,
         description="Vicon Tracker UDP object stream tools (emulator sender, validating listener).",
     )
@@ -270,10 +261,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
     try:
         args = parser.parse_args(argv)
-    except _UsageError as exc:
-        print(f"{PROG}: error: {exc}", file=sys.stderr)
-        return 2
-    except SystemExit as exc:  # --help
+    except SystemExit as exc:  # --help (0), or a bad argument, said in one line (2)
         return int(exc.code or 0)
     return _stream(args) if args.cmd == "stream" else _listen(args)
 

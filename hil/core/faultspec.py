@@ -22,7 +22,7 @@ from typing import Any
 import numpy as np
 from numba import njit
 
-from hil.core.config import section
+from hil.core.config import rule, section
 from hil.core.fields import Layout
 
 # ---- fault kinds (index into the schedule's onset/duration blocks) -------------------
@@ -116,21 +116,42 @@ class _Param:
     slot: int
     n: int
     scale: str  # "": as is; "tick": seconds -> ticks of duration; "rate": Hz -> per tick
+    bound_by: str = ""  # the [faults] key whose schema range bounds it (hil.core.config)
 
 
 # spec keys per fault (dur: duration in seconds; ticks: duration in ticks)
 _PARAMS: dict[int, tuple[_Param, ...]] = {
-    F_TELEPORT: (_Param("offset", FS_TELEPORT, 3, ""),),
-    F_FLYAWAY: (_Param("force", FS_PUSH, 3, ""), _Param("dur", FS_DUR + F_FLYAWAY, 1, "tick")),
-    F_TILT: (_Param("torque", FS_TORQUE, 3, ""), _Param("dur", FS_DUR + F_TILT, 1, "tick")),
-    F_STALL: (_Param("dur", FS_DUR + F_STALL, 1, "tick"),
-              _Param("ticks", FS_DUR + F_STALL, 1, "")),
-    F_FLOOD: (_Param("rate", FS_FLOOD_RATE, 1, "rate"),
-              _Param("dur", FS_DUR + F_FLOOD, 1, "tick")),
-    F_MALFORMED: (_Param("rate", FS_MALFORMED_RATE, 1, "rate"),
-                  _Param("dur", FS_DUR + F_MALFORMED, 1, "tick")),
+    F_TELEPORT: (_Param("offset", FS_TELEPORT, 3, "", "faults.teleport_offset_m"),),
+    F_FLYAWAY: (_Param("force", FS_PUSH, 3, "", "faults.flyaway_force_N"),
+                _Param("dur", FS_DUR + F_FLYAWAY, 1, "tick", "faults.flyaway_s")),
+    F_TILT: (_Param("torque", FS_TORQUE, 3, "", "faults.tilt_torque_N_m"),
+             _Param("dur", FS_DUR + F_TILT, 1, "tick", "faults.tilt_s")),
+    F_STALL: (_Param("dur", FS_DUR + F_STALL, 1, "tick", "faults.stall_s"),
+              _Param("ticks", FS_DUR + F_STALL, 1, "", "faults.stall_s")),
+    F_FLOOD: (_Param("rate", FS_FLOOD_RATE, 1, "rate", "faults.flood_rate_hz"),
+              _Param("dur", FS_DUR + F_FLOOD, 1, "tick", "faults.flood_s")),
+    F_MALFORMED: (_Param("rate", FS_MALFORMED_RATE, 1, "rate", "faults.malformed_rate_hz"),
+                  _Param("dur", FS_DUR + F_MALFORMED, 1, "tick", "faults.malformed_s")),
     F_DRIVER_ERROR: (_Param("code", FS_DRIVER_CODE, 1, ""),),
 }
+CODE_MAX = 2**31 - 1  # the driver-health word's error bits (any sign)
+
+
+def _upper(spec: str, p: _Param, vals: list[float], dt: float) -> None:
+    """A parameter's magnitude within its [faults] key's schema range (``flood@0.2:rate=
+    1e300`` used to be accepted and never fire); below-range values keep their own rules
+    (a duration <= 0 means "until the end")."""
+    if not p.bound_by:
+        return
+    r = rule(p.bound_by)
+    hi, unit = r.bound[1], r.what.split(" (")[0]
+    for v in vals:
+        if p.key == "ticks" and v * dt > hi:
+            raise FaultSpecError(f"--inject {spec!r}: ticks must be at most {hi / dt:g} "
+                                 f"({hi:g} s, {p.bound_by}'s range), got {v:g}")
+        if p.key != "ticks" and abs(v) > hi:
+            raise FaultSpecError(f"--inject {spec!r}: {p.key} must be at most {hi:g} {unit} "
+                                 f"in magnitude ({p.bound_by}'s range), got {v:g}")
 
 
 def _dur_ticks(s: float, dt: float) -> int:
@@ -201,6 +222,7 @@ def add_fault(sched: np.ndarray, spec: str, dt: float) -> int:
             raise FaultSpecError(f"--inject {spec!r}: {key} needs {p.n} value(s), "
                                  f"got {len(parts)}")
         vals = [_number(spec, key, x.strip()) for x in parts]
+        _upper(spec, p, vals, dt)
         if p.scale == "tick":
             sched[p.slot] = _dur_ticks(vals[0], dt)
         elif p.scale == "rate":
@@ -210,8 +232,10 @@ def add_fault(sched: np.ndarray, spec: str, dt: float) -> int:
         elif p.n == 1:
             if key == "ticks" and (vals[0] < 1 or vals[0] != int(vals[0])):
                 raise FaultSpecError(f"--inject {spec!r}: ticks must be a whole number >= 1")
-            if key == "code" and (vals[0] == 0 or vals[0] != int(vals[0])):
-                raise FaultSpecError(f"--inject {spec!r}: code must be a non-zero integer")
+            if key == "code" and (vals[0] == 0 or vals[0] != int(vals[0])
+                                  or abs(vals[0]) > CODE_MAX):
+                raise FaultSpecError(f"--inject {spec!r}: code must be a non-zero integer "
+                                     f"of at most {CODE_MAX} in magnitude")
             sched[p.slot] = vals[0]
         else:
             sched[p.slot:p.slot + p.n] = vals

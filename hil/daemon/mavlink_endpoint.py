@@ -124,12 +124,56 @@ def rates_to_frd(rates: Sequence[float]) -> tuple[float, float, float]:
     return float(rates[0]), -float(rates[1]), -float(rates[2])
 
 
+class BadUrl(ValueError):
+    """A MAVLink connection string refused before anything is opened (one line)."""
+
+
+NETWORK_KINDS = ("udpout", "udpin", "udp", "tcp", "tcpin")
+URL_FORMS = "udpout:HOST:PORT, udpin:HOST:PORT, tcp:HOST:PORT, tcpin:HOST:PORT or a serial device"
+
+
+def check_url(url: str) -> str:
+    """Refuse, before the daemon builds anything, a connection string pymavlink would
+    take and then fail on: an unknown form, a port outside 1..65535 (``udpout:
+    127.0.0.1:99999`` logged a traceback 65 times a second), a host that does not
+    resolve, a serial device that is absent or without pyserial. Returns ``url``."""
+    if not isinstance(url, str) or not 1 <= len(url) <= 256 or any(
+            ord(ch) < 33 for ch in url):
+        raise BadUrl(f"{url!r:.80} is not a connection string ({URL_FORMS})")
+    kind, sep, rest = url.partition(":")
+    if sep and kind in NETWORK_KINDS:
+        host, sep2, port_s = rest.rpartition(":")
+        if not sep2 or not host or not port_s:
+            raise BadUrl(f"{url!r}: expected {kind}:HOST:PORT")
+        if not port_s.isdigit() or not 1 <= int(port_s) <= 65535:
+            raise BadUrl(f"{url!r}: port must be 1..65535, got {port_s!r:.20}")
+        try:
+            socket.getaddrinfo(host, int(port_s), socket.AF_INET, socket.SOCK_DGRAM)
+        except (OSError, UnicodeError):
+            raise BadUrl(f"{url!r}: cannot resolve host {host!r:.80}") from None
+        return url
+    if sep and kind.isalpha() and not kind.startswith("COM"):
+        raise BadUrl(f"{url!r:.80}: unknown link kind {kind!r:.20} ({URL_FORMS})")
+    device = url.split(",", 1)[0]  # a serial device, maybe DEVICE,BAUD
+    if not device.startswith("/") and not device.upper().startswith("COM"):
+        raise BadUrl(f"{url!r:.80} is not a connection string ({URL_FORMS})")
+    import importlib.util
+
+    if importlib.util.find_spec("serial") is None:
+        raise BadUrl(f"{url!r:.80}: a serial link needs pyserial (pip install pyserial)")
+    if not Path(device).exists():
+        raise BadUrl(f"{url!r:.80}: no such serial device")
+    return url
+
+
 def open_link(url: str, sysid: int, compid: int) -> Any:
     """A pymavlink connection for ``url`` whose parser/encoder is MAVLink 2, common dialect.
 
     mavutil picks v1 or v2 from the MAVLINK20 environment variable at import; replacing
-    ``conn.mav`` pins v2 (signing needs it) without touching global state.
+    ``conn.mav`` pins v2 (signing needs it) without touching global state. The string
+    is checked first (:func:`check_url`, :class:`BadUrl`).
     """
+    check_url(url)
     conn = mavutil.mavlink_connection(url, source_system=sysid, source_component=compid)
     _bind_udpout_to_loopback(url, conn)
     conn.mav = mav.MAVLink(conn, srcSystem=sysid, srcComponent=compid, use_native=False)
@@ -155,6 +199,27 @@ def _bind_udpout_to_loopback(url: str, conn: Any) -> None:
         return
     if loopback:
         conn.port.bind(("127.0.0.1", 0))
+
+
+class Throttle:
+    """At most one log line per ``period_s`` for one kind of failure, saying how many it
+    held back: a link that fails on every send must not write 65 tracebacks a second."""
+
+    def __init__(self, period_s: float = 10.0) -> None:
+        self.period_s = period_s
+        self._next = -math.inf
+        self.held = 0
+        self.seen = 0
+
+    def due(self, now: float) -> int | None:
+        """None while quiet; else how many were held back since the last line."""
+        self.seen += 1
+        if now < self._next:
+            self.held += 1
+            return None
+        self._next = now + self.period_s
+        held, self.held = self.held, 0
+        return held
 
 
 def _to_bytes(text: str) -> bytes:
@@ -274,6 +339,8 @@ class MavlinkEndpoint:
         self._last_unsigned_text = -1e9
         self._stats: dict[str, int] = collections.defaultdict(int)
         self._stats_lock = threading.Lock()
+        self._tx_throttle = Throttle()
+        self._loop_throttle = Throttle()
         self.signing_stats = signing.SigningStats()
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
@@ -366,9 +433,14 @@ class MavlinkEndpoint:
                 self._drain_texts()
                 self._state_snapshot = self.lifecycle.state
                 self._receive(self._wait_s(now, next_poll))
-            except Exception:  # never let one bad packet or handler kill the link
-                log.exception("mavlink endpoint iteration failed")
+            except Exception as exc:  # never let one bad packet or handler kill the link
                 self._count("internal_errors")
+                held = self._loop_throttle.due(time.monotonic())
+                if held == 0 and self._loop_throttle.seen == 1:
+                    log.exception("mavlink endpoint iteration failed")  # the first: in full
+                elif held is not None:
+                    log.error("mavlink endpoint iteration failed: %s: %s (%d more since the "
+                              "last report)", type(exc).__name__, exc, held)
                 self._stop.wait(0.01)
 
     def _wait_s(self, now: float, next_poll: float) -> float:
@@ -480,8 +552,13 @@ class MavlinkEndpoint:
         try:
             fn(*args, **kw)
             self._count("tx_packets")
-        except OSError:
+        except (OSError, ValueError, OverflowError) as exc:  # a link that cannot send
             self._count("tx_errors")
+            held = self._tx_throttle.due(time.monotonic())
+            if held is not None:
+                more = f" ({held} more since the last report)" if held else ""
+                log.warning("MAVLink send to %s failed: %s: %s%s", self.url,
+                            type(exc).__name__, exc, more)
 
     def _send_text(self, severity: int, text: str) -> None:
         log.info("STATUSTEXT %d %s", severity, text)

@@ -65,14 +65,22 @@ def _decode(data: bytes, where: str) -> bytes:
         f"{where}: expected 32 raw bytes or 64 hex digits, got {len(data)} bytes")
 
 
+MAX_KEY_FILE = 1024  # 32 bytes raw or 64 hex digits and a newline; room for whitespace
+
+
 def load_key(path: str | Path, check_mode: bool = True) -> bytes:
     """The 32-byte key in ``path`` (raw or hex); refused if group/other can read it."""
     p = Path(path)
     try:
         st = p.stat()
-        data = p.read_bytes()
+        if not p.is_file():
+            raise KeyFileError(f"{p}: not a regular file")
+        with p.open("rb") as f:
+            data = f.read(MAX_KEY_FILE + 1)  # bounded: never read /dev/zero to the end
     except OSError as e:
         raise KeyFileError(f"{p}: {e.strerror or e}") from e
+    if len(data) > MAX_KEY_FILE:
+        raise KeyFileError(f"{p}: more than {MAX_KEY_FILE} bytes is not a key file")
     if check_mode and st.st_mode & (stat.S_IRWXG | stat.S_IRWXO):
         raise KeyFileError(f"{p}: mode {stat.S_IMODE(st.st_mode):04o} lets others read the "
                            f"key; chmod 600 {p}")

@@ -12,16 +12,24 @@ from __future__ import annotations
 
 import hashlib
 import json
+import math
+import os
+import struct
+import zipfile
+import zlib
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 from numba import njit
 
 from drivers.dac import ring as dac_ring
+from hil.core.config import DEFAULT_CONFIG, ConfigError, load_toml, overlay, validate
 from hil.rig.assembly import build_runtime
 from hil.rig.loop_stages import EV_CUT_AFTER_TICK, EV_CUT_BEFORE_TICK, EV_N, RC_N, ReplayRecord
 from hil.runtime import flightlog
+from hil.runtime.control.layout import check_estimates
 from hil.runtime.flight import load_flight
 from hil.runtime.safety import latch_external, safety_inputs
 from hil.runtime.tick import Runtime, ingest_datagram, runtime_bundle, runtime_tick
@@ -113,35 +121,150 @@ def _flight_of(meta: dict):
     """The flight the recording flew: its embedded text (v2), else the path (v1)."""
     text = meta.get("flight_toml")
     if text is None:
-        return load_flight(meta["flight"])
+        try:
+            return load_flight(str(meta.get("flight")))
+        except ConfigError as exc:
+            raise RecordingError(f"the recorded flight does not load: {exc}") from None
     import tomllib
 
     from hil.runtime.flight import flight_from_dict
 
     try:
         return flight_from_dict(tomllib.loads(text), meta.get("flight_name", "recorded"))
-    except (tomllib.TOMLDecodeError, ValueError) as exc:
+    except (tomllib.TOMLDecodeError, ValueError, RecursionError) as exc:
         raise RecordingError(f"the embedded flight does not load: {exc}") from None
 
 
+MEMBERS = ("meta", "rows", "rec_tick", "rec_len", "rec_bytes", "events")
+_ZIP_ERRORS = (zipfile.BadZipFile, zlib.error, EOFError, OSError, ValueError, struct.error,
+               NotImplementedError, RuntimeError, KeyError, OverflowError)
+
+
+def memory_bytes() -> int:
+    """Physical memory of this machine (what bounds a recording this process will read)."""
+    try:
+        return os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
+    except (ValueError, OSError, AttributeError):  # pragma: no cover - not Linux
+        return 1 << 34
+
+
+def _read_member(zf: zipfile.ZipFile, info: zipfile.ZipInfo) -> np.ndarray:
+    """One ``.npy`` member, its header checked against the bytes the member really holds
+    before anything is allocated (a header may claim 10^12 rows in 64 bytes)."""
+    with zf.open(info) as f:
+        version = np.lib.format.read_magic(f)
+        if version == (1, 0):
+            shape, fortran, dtype = np.lib.format.read_array_header_1_0(f)
+        elif version == (2, 0):
+            shape, fortran, dtype = np.lib.format.read_array_header_2_0(f)
+        else:
+            raise ValueError(f"member {info.filename}: .npy version {version} unsupported")
+        if dtype.hasobject or dtype.itemsize == 0:
+            raise ValueError(f"member {info.filename}: dtype {dtype} is not plain data")
+        n_bytes = math.prod(shape) * dtype.itemsize
+        if n_bytes != info.file_size - f.tell():
+            raise ValueError(f"member {info.filename}: its header claims {n_bytes} bytes, "
+                             f"it holds {info.file_size - f.tell()}")
+        buf = np.empty(n_bytes, np.uint8)  # == the member's size, checked above
+        if f.readinto(memoryview(buf)) != n_bytes:  # reading to its end checks its CRC-32
+            raise EOFError(f"member {info.filename} ends early")
+        arr = buf.view(dtype)
+        return arr.reshape(shape[::-1]).T if fortran else arr.reshape(shape)
+
+
+def _read_npz(p: Path) -> dict[str, np.ndarray]:
+    """The arrays of an ``.npz``, read as a hostile file: only the members a recording
+    has, each no bigger than it says, all together within this machine's memory."""
+    with zipfile.ZipFile(p) as zf:
+        infos = zf.infolist()
+        names = [i.filename for i in infos]
+        if len(infos) > len(MEMBERS) or len(set(names)) != len(names):
+            raise ValueError(f"{len(infos)} members, not the recording's {len(MEMBERS)}")
+        total = 0
+        for info in infos:
+            if info.filename[:-4] not in MEMBERS or not info.filename.endswith(".npy"):
+                raise ValueError(f"unexpected member {info.filename!r:.60}")
+            if info.compress_type == zipfile.ZIP_STORED and info.file_size != info.compress_size:
+                raise ValueError(f"member {info.filename}: stored sizes disagree")
+            if info.compress_type != zipfile.ZIP_STORED and (
+                    info.file_size > 1100 * info.compress_size + 4096):  # deflate's ratio
+                raise ValueError(f"member {info.filename}: {info.file_size} bytes from "
+                                 f"{info.compress_size} compressed is no recording")
+            total += info.file_size
+        limit = memory_bytes() // 2
+        if total > limit:
+            raise ValueError(f"its arrays take {total / 2**30:.1f} GiB, more than half this "
+                             f"machine's memory ({limit / 2**30:.1f} GiB)")
+        return {i.filename[:-4]: _read_member(zf, i) for i in infos}
+
+
 def load_recording(path: str | Path) -> dict:
-    """Read a ``hil-run --log`` recording (npz) into plain arrays and its metadata."""
+    """Read a ``hil-run --log`` recording (npz) into plain arrays and its metadata; a file
+    that is not one (truncated, bit-flipped, a header that lies, pickled objects, a
+    metadata that is not a JSON object) is a :class:`RecordingError`, one line."""
     p = Path(path)
     if not p.is_file():
         raise RecordingError(f"{p}: no such file")
     try:
-        with np.load(p, allow_pickle=False) as z:
-            data = {k: z[k] for k in z.files}
-        meta = json.loads(bytes(data.pop("meta")).decode())
-    except (OSError, ValueError, KeyError, json.JSONDecodeError) as exc:
-        raise RecordingError(f"{p}: not a robobee-hil recording ({exc})") from None
-    for key in ("rows", "rec_tick", "rec_len", "rec_bytes", "events"):
+        data = _read_npz(p)
+    except _ZIP_ERRORS as exc:
+        text = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+        raise RecordingError(f"{p}: not a robobee-hil recording ({text:.160})") from None
+    for key in MEMBERS:
         if key not in data:
             raise RecordingError(f"{p}: missing '{key}'")
+    try:
+        meta = json.loads(bytes(data.pop("meta")).decode())
+    except (ValueError, RecursionError) as exc:  # UnicodeDecodeError, JSONDecodeError
+        raise RecordingError(f"{p}: its meta is not JSON ({type(exc).__name__})") from None
+    if not isinstance(meta, dict):
+        raise RecordingError(f"{p}: its meta is not a JSON object")
     if data["rows"].ndim != 2 or data["rows"].shape[1] != flightlog.LOG_N:
         raise RecordingError(f"{p}: rows have the wrong shape {data['rows'].shape}")
+    if data["rows"].dtype != np.float64:
+        raise RecordingError(f"{p}: rows are {data['rows'].dtype}, not float64")
+    for key in ("rec_tick", "rec_len", "events"):
+        if data[key].dtype.kind not in "iu":
+            raise RecordingError(f"{p}: {key} is {data[key].dtype}, not integers")
+    if data["rec_bytes"].dtype != np.uint8:
+        raise RecordingError(f"{p}: rec_bytes is {data['rec_bytes'].dtype}, not bytes")
     data["meta"] = meta
     return data
+
+
+def _leaves(d: dict[str, Any], prefix: str = "") -> set[str]:
+    out: set[str] = set()
+    for k, v in d.items():
+        out |= _leaves(v, f"{prefix}{k}.") if isinstance(v, dict) else {f"{prefix}{k}"}
+    return out
+
+
+def check_meta(meta: dict[str, Any]) -> None:
+    """What replay builds from the metadata, checked as any input is (the sha256 is no
+    signature: a re-hashed edit gets this far): the config complete and within the
+    schema, the estimates well formed, the asked duration a number."""
+    cfg = meta.get("config")
+    if not isinstance(cfg, dict):
+        raise RecordingError("the recorded config is not a table")
+    try:
+        shipped = load_toml(DEFAULT_CONFIG)
+        overlay(shipped, cfg)  # unknown keys, wrong types
+        missing = sorted(_leaves(shipped) - _leaves(cfg))
+        if missing:
+            raise ConfigError(missing[0], "missing from the recorded config")
+        validate(cfg)
+        if meta.get("estimates") is not None:
+            check_estimates(meta["estimates"])
+    except ConfigError as exc:
+        raise RecordingError(f"the recorded config or estimates: {exc}") from None
+    asked = (meta.get("summary") or {}).get("duration_s") if isinstance(
+        meta.get("summary") or {}, dict) else "?"
+    if asked is not None and (isinstance(asked, bool) or not isinstance(asked, (int, float))
+                              or not math.isfinite(asked) or asked <= 0):
+        raise RecordingError(f"the recorded duration {asked!r:.40} is not a length")
+    for key in ("flight_toml", "flight_name", "flight"):
+        if key in meta and not isinstance(meta[key], str):
+            raise RecordingError(f"the recorded {key} is not text")
 
 
 def check_bounds(data: dict, rec_bytes: np.ndarray, rxbuf_len: int) -> None:
@@ -172,13 +295,17 @@ def replay(data: dict) -> tuple[np.ndarray, ReplayReport]:
         return np.zeros_like(rows), ReplayReport(
             False, len(rows), None, None, [], "TAMPERED: the recording's content does not "
             "match its sha256 (nothing replayed)")
+    check_meta(meta)
     cfg = meta["config"]
     flight = _flight_of(meta)
     dt = cfg["sim"]["dt_s"]
     out_ring = dac_ring.new_ring(3, 64, [0, 0, 0])
     out_ring[dac_ring.H_ARMED] = 1
     asked = (meta.get("summary") or {}).get("duration_s")  # the max-flight-time it flew with
-    r = build_runtime(cfg, flight, meta.get("estimates"), out_ring, duration_s=asked)
+    try:
+        r = build_runtime(cfg, flight, meta.get("estimates"), out_ring, duration_s=asked)
+    except ValueError as exc:  # ConfigError too: a length the rig refuses
+        raise RecordingError(f"the recording does not build: {exc}") from None
     si = safety_inputs()  # all clear: what the live run got from outside is in the events
     rows = data["rows"]
     out = np.zeros_like(rows)

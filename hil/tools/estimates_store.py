@@ -12,13 +12,9 @@ import os
 from pathlib import Path
 from typing import Any
 
-from hil.core.config import ConfigError, FileKeyError, check_key
+from hil.core.config import ConfigError, FileKeyError
+from hil.runtime.control.layout import check_estimates
 
-# estimate -> (values, the config key whose rule bounds it: the same physical quantity)
-_KEYS = {"thrust_offset_m_s2": (1, "robot.unknowns.thrust_offset_m_s2"),
-         "eps_x_rad": (1, "robot.unknowns.eps_x_rad"),
-         "eps_y_rad": (1, "robot.unknowns.eps_y_rad"),
-         "torque_offset_N_m": (3, "robot.unknowns.torque_offset_N_m")}
 MAX_BYTES = 1 << 20  # a few hundred bytes per robot
 MAX_NAME = 64  # robot.name's own bound
 
@@ -38,28 +34,13 @@ def default_path() -> Path:
 
 
 def _check(robot: str, est: Any, path: str | Path = "(unsaved)") -> dict:
-    """One robot's entry: a table of the four estimates, each of its length and within
-    the range of the config key that holds the same quantity."""
-    if not isinstance(est, dict):
-        raise EstimatesFileError(path, robot, f"expected a table of estimates, got {est!r:.80}")
-    for key in est:
-        if key not in _KEYS:
-            raise EstimatesFileError(path, f"{robot}.{key}", "unknown key (known: "
-                                     f"{', '.join(_KEYS)})")
-    out = {}
-    for key, (n, rule_key) in _KEYS.items():
-        if key not in est:
-            raise EstimatesFileError(path, f"{robot}.{key}", "missing")
-        v = est[key]
-        if n > 1 and not (isinstance(v, list) and len(v) == n):
-            raise EstimatesFileError(path, f"{robot}.{key}", f"expected a list of {n} numbers, "
-                                     f"got {v!r:.80}")
-        try:
-            check_key(rule_key, v, name=f"{robot}.{key}")
-        except ConfigError as exc:
-            raise EstimatesFileError(path, exc.key, exc.detail) from None
-        out[key] = [float(x) for x in v] if n > 1 else float(v)
-    return out
+    """One robot's entry (:func:`hil.runtime.control.layout.check_estimates`), its
+    error naming the file and ``robot.key``."""
+    try:
+        return check_estimates(est)
+    except ConfigError as exc:
+        key = robot if exc.key == "estimates" else f"{robot}.{exc.key}"
+        raise EstimatesFileError(path, key, exc.detail) from None
 
 
 def _read(p: Path) -> dict[str, Any]:

@@ -99,7 +99,7 @@ def test_seed_per_flight_gives_each_flight_fresh_noise_on_the_same_robot(tmp_pat
      '"sim.robot_seed" = { from = 1, to = 1000 }\n', "runs"),
     ('[sweep]\nflights = ["hover"]\n[random]\n"sim.seed" = { gauss = [1, 2] }\n',
      "random.sim.seed"),
-    ('[sweep\n', "not TOML"),
+    ('[sweep\n', "not valid TOML"),
     ('[sweep]\nflights = ["hover"]\nseed_per_flight = -1\n', "sweep.seed_per_flight"),
 ])
 def test_a_bad_spec_fails_before_any_run_naming_the_key(tmp_path, text, names):

@@ -6,9 +6,11 @@ indices keep that readable. ``controller_params`` packs a config into them.
 
 from __future__ import annotations
 
+from typing import Any
+
 import numpy as np
 
-from hil.core.config import section
+from hil.core.config import ConfigError, check_key, section
 from hil.core.fields import Layout
 
 # --- parameters (float64[CP_N]) --------------------------------------------------
@@ -192,6 +194,36 @@ def controller_params(cfg: dict, dt: float) -> np.ndarray:
     p[CP_CAS_KATT] = cas["K_att"]
     p[CP_CAS_TILT_MAX] = cas["tilt_max_rad"]
     return p
+
+
+# estimate -> (values, the config key whose schema range bounds the same quantity)
+ESTIMATE_KEYS: dict[str, tuple[int, str]] = {
+    "thrust_offset_m_s2": (1, "robot.unknowns.thrust_offset_m_s2"),
+    "eps_x_rad": (1, "robot.unknowns.eps_x_rad"),
+    "eps_y_rad": (1, "robot.unknowns.eps_y_rad"),
+    "torque_offset_N_m": (3, "robot.unknowns.torque_offset_N_m"),
+}
+
+
+def check_estimates(est: Any) -> dict[str, Any]:
+    """Initial estimates from outside (a store, a recording), checked: a table of the
+    four, each of its length and within the schema range of the ``robot.unknowns`` key
+    holding the same quantity. A ConfigError names the estimate; returns plain floats."""
+    if not isinstance(est, dict):
+        raise ConfigError("estimates", f"expected a table of estimates, got {est!r:.80}")
+    for key in est:
+        if key not in ESTIMATE_KEYS:
+            raise ConfigError(str(key), f"unknown key (known: {', '.join(ESTIMATE_KEYS)})")
+    out: dict[str, Any] = {}
+    for key, (n, rule_key) in ESTIMATE_KEYS.items():
+        if key not in est:
+            raise ConfigError(key, "missing")
+        v = est[key]
+        if n > 1 and not (isinstance(v, list) and len(v) == n):
+            raise ConfigError(key, f"expected a list of {n} numbers, got {v!r:.80}")
+        check_key(rule_key, v, name=key)
+        out[key] = [float(x) for x in v] if n > 1 else float(v)
+    return out
 
 
 def controller_state(estimates: dict | None = None) -> np.ndarray:

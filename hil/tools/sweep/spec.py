@@ -39,14 +39,21 @@ import hashlib
 import itertools
 import json
 import math
-import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from hil.core.config import ConfigError, get, load_config, nested, overlay, validate
+from hil.core.config import (
+    ConfigError,
+    get,
+    load_config,
+    load_toml,
+    nested,
+    overlay,
+    validate,
+)
 from hil.runtime.flight import resolve_flight
 
 MAX_RUNS = 200_000  # a spec that expands past this is a mistake, not a study
@@ -148,14 +155,28 @@ def _resolve(base: dict, params: dict[str, Any]) -> dict:
 
 
 def load_spec(path: str | Path, extra_sets: list[str] | None = None) -> Sweep:
-    """Read and expand ``path``; every run's config resolved and validated here."""
+    """Read and expand ``path``; every run's config resolved and validated here. Anything
+    malformed is a :class:`SpecError`, one line (a value of the wrong type included)."""
     p = Path(path)
+    if not p.exists():
+        raise SpecError(f"{p}: no such spec file")
     try:
-        raw = tomllib.loads(p.read_text())
-    except FileNotFoundError:
-        raise SpecError(f"{p}: no such spec file") from None
-    except tomllib.TOMLDecodeError as exc:
-        raise SpecError(f"{p}: not TOML: {exc}") from None
+        raw = load_toml(p)
+    except ConfigError as exc:
+        raise SpecError(f"spec {p}: {exc.detail}") from None
+    try:
+        return _expand(p, raw, extra_sets)
+    except SpecError:
+        raise
+    except (TypeError, ValueError, AttributeError, KeyError) as exc:  # a wrong-typed value
+        raise SpecError(f"spec {p}: malformed ({type(exc).__name__}: {exc})") from None
+
+
+def _expand(p: Path, raw: dict[str, Any], extra_sets: list[str] | None) -> Sweep:
+    """The spec's runs, every config resolved and validated."""
+    for table in ("sweep", "grid", "zip", "random"):
+        if table in raw and not isinstance(raw[table], dict):
+            raise SpecError(f"{table}: expected a table")
     unknown = set(raw) - {"sweep", "grid", "zip", "random"}
     if unknown:
         raise SpecError(f"{sorted(unknown)[0]}: unknown section (sweep, grid, zip, random)")
@@ -175,9 +196,13 @@ def load_spec(path: str | Path, extra_sets: list[str] | None = None) -> Sweep:
     estimates = s["estimates"]
     if estimates != "none":
         raise SpecError('sweep.estimates: only "none" (a cold start) is supported')
-    dur = float(s["duration_s"])
-    if not (math.isfinite(dur) and 0.0 <= dur <= 600.0):
+    dur = s["duration_s"]
+    if isinstance(dur, bool) or not isinstance(dur, (int, float)) or not (
+            math.isfinite(dur) and 0.0 <= dur <= 600.0):
         raise SpecError("sweep.duration_s: 0 (the flight's length) to 600 s")
+    dur = float(dur)  # as before: the run ids of an existing sweep stay the same
+    if not isinstance(s["metrics"], list):
+        raise SpecError("sweep.metrics: expected a list of metric names")
     metrics = list(s["metrics"])
     per_flight = s["seed_per_flight"]
     if not isinstance(per_flight, int) or isinstance(per_flight, bool) or not \
