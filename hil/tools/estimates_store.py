@@ -8,11 +8,22 @@ crash never leaves a half-written file.
 from __future__ import annotations
 
 import json
-import math
 import os
 from pathlib import Path
+from typing import Any
 
-_KEYS = {"thrust_offset_m_s2": 1, "eps_x_rad": 1, "eps_y_rad": 1, "torque_offset_N_m": 3}
+from hil.core.config import ConfigError, FileKeyError
+from hil.runtime.control.layout import check_estimates
+
+MAX_BYTES = 1 << 20  # a few hundred bytes per robot
+MAX_NAME = 64  # robot.name's own bound
+
+
+class EstimatesFileError(FileKeyError):
+    """A bad estimates file: one line naming the file and the key."""
+
+    def __init__(self, path: str | Path, key: str, message: str) -> None:
+        super().__init__("estimates file", path, key, message)
 
 
 def default_path() -> Path:
@@ -22,28 +33,53 @@ def default_path() -> Path:
     return root / "estimates.json"
 
 
-def _check(robot: str, est: dict) -> dict:
-    for key, n in _KEYS.items():
-        v = est.get(key)
-        vals = v if isinstance(v, list) else [v]
-        if len(vals) != n or not all(isinstance(x, (int, float)) and math.isfinite(x)
-                                     for x in vals):
-            raise ValueError(f"estimates for robot '{robot}': bad or missing '{key}'")
-    return {k: est[k] for k in _KEYS}
+def _check(robot: str, est: Any, path: str | Path = "(unsaved)") -> dict:
+    """One robot's entry (:func:`hil.runtime.control.layout.check_estimates`), its
+    error naming the file and ``robot.key``."""
+    try:
+        return check_estimates(est)
+    except ConfigError as exc:
+        key = robot if exc.key == "estimates" else f"{robot}.{exc.key}"
+        raise EstimatesFileError(path, key, exc.detail) from None
+
+
+def _read(p: Path) -> dict[str, Any]:
+    """The whole store, every entry checked: a bad file is refused whole, before a flight."""
+    try:
+        size = p.stat().st_size
+        if size > MAX_BYTES:
+            raise EstimatesFileError(p, "", f"{size} bytes is not an estimates file "
+                                     f"(at most {MAX_BYTES})")
+        data = json.loads(p.read_bytes())  # NaN/Infinity parse, then fail the range check
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise EstimatesFileError(p, "", f"not valid JSON ({exc})") from None
+    except RecursionError:
+        raise EstimatesFileError(p, "", "not valid JSON (nested too deeply)") from None
+    except OSError as exc:
+        raise EstimatesFileError(p, "", f"cannot be read ({exc.strerror or exc})"
+                                 ) from None
+    if not isinstance(data, dict):
+        raise EstimatesFileError(p, "", "expected a JSON object of robot names")
+    for robot, est in data.items():
+        if not 1 <= len(robot) <= MAX_NAME:
+            raise EstimatesFileError(p, robot[:MAX_NAME], f"a robot name is 1..{MAX_NAME} "
+                                     "characters")
+        _check(robot, est, p)
+    return data
 
 
 def load(path: str | Path, robot: str) -> dict | None:
-    """The stored estimates of ``robot``, or None if the file or the robot is absent."""
+    """The stored estimates of ``robot``, or None if the file or the robot is absent.
+    Every entry of the file is checked (:class:`EstimatesFileError`, one line)."""
     p = Path(path)
+    if p.exists() and not p.is_file():
+        raise EstimatesFileError(p, "", "is not a regular file")
     if not p.is_file():
         return None
-    try:
-        data = json.loads(p.read_text())
-    except json.JSONDecodeError as exc:
-        raise ValueError(f"estimates file {p}: not valid JSON ({exc})") from None
+    data = _read(p)
     if robot not in data:
         return None
-    return _check(robot, data[robot])
+    return _check(robot, data[robot], p)
 
 
 def save(path: str | Path, robot: str, estimates: dict) -> Path:
@@ -53,9 +89,9 @@ def save(path: str | Path, robot: str, estimates: dict) -> Path:
     data = {}
     if p.is_file():
         try:
-            data = json.loads(p.read_text())
-        except json.JSONDecodeError:
-            data = {}
+            data = _read(p)
+        except EstimatesFileError:
+            data = {}  # unreadable: load() refused it before the flight; start it afresh
     data[robot] = _check(robot, estimates)
     tmp = p.with_name(p.name + ".part")
     tmp.write_text(json.dumps(data, indent=2, sort_keys=True) + "\n")
