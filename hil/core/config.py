@@ -93,6 +93,7 @@ _RULES: dict[str, tuple[str, float | tuple[float, float]]] = {
     "safety.stale_pose_s": ("range", (1e-3, 10.0)),
     "safety.max_flight_s": ("range", (0.1, 86400.0)),
     "mavlink.telemetry_hz": ("range", (0.1, 1000.0)),
+    "mavlink.prearm_tilt_deg": ("range", (0.5, 90.0)),
     "mavlink.heartbeat_hz": ("range", (0.1, 100.0)),
     "controller.cascaded.Kp": ("positive", 0.0),
     "controller.cascaded.Kd": ("positive", 0.0),

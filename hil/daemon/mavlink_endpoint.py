@@ -13,15 +13,25 @@ connection string works (``udpin:0.0.0.0:14550``, ``tcpin:...``, a serial device
 parser is always MAVLink 2 (common dialect), whatever the process environment says.
 
 What it sends
-  HEARTBEAT 1 Hz   and at once on every state change; type MAV_TYPE_FLAPPING_WING,
-                   autopilot MAV_AUTOPILOT_GENERIC,
-                   base_mode / custom_mode / system_status from :mod:`hil.daemon.state`
-                   (custom_mode = state | cut-off cause << 8)
-  SYS_STATUS 1 Hz  load = loop TET/period; errors_comm = garbage + refused packets
+  HEARTBEAT 1 Hz   and at once on every state or mode change; type
+                   MAV_TYPE_FLAPPING_WING, autopilot MAV_AUTOPILOT_GENERIC, base_mode /
+                   custom_mode / system_status from :mod:`hil.daemon.state`: custom_mode
+                   = PX4 main mode << 16 | sub mode << 24 (AUTO.READY, TAKEOFF, LOITER,
+                   MISSION, LAND), the low 16 bits state | cut-off cause << 8
+  SYS_STATUS 1 Hz  sensors present / enabled / healthy that tell the truth (SENSORS:
+                   mocap, attitude estimate, drive, geofence, pre-arm check); load =
+                   loop TET/period; errors_comm = garbage + refused packets
+  EXTENDED_SYS_STATE 1 Hz and at once on change: landed_state ON_GROUND, TAKEOFF,
+                   IN_AIR, LANDING
+  MISSION_CURRENT 1 Hz and at once on change (seq, total, mission_state); and
+  MISSION_ITEM_REACHED once per waypoint as the flight passes it
+  HOME_POSITION    when it changes (at arm) and on request
+  AUTOPILOT_VERSION on request (CAPABILITIES: what the endpoint does)
   ATTITUDE, LOCAL_POSITION_NED, POSITION_TARGET_LOCAL_NED (the reference) at
                    ``telemetry_hz`` (default 20; SET_MESSAGE_INTERVAL changes it)
-  STATUSTEXT       cut-offs (CRITICAL), refusals (WARNING), transitions (INFO); texts
-                   longer than 50 chars are chunked with id/chunk_seq (MAVLink 2)
+  STATUSTEXT       cut-offs (CRITICAL), refusals (WARNING, ahead of their COMMAND_ACK,
+                   every time), transitions (INFO); texts longer than 50 chars are
+                   chunked with id/chunk_seq (MAVLink 2)
 
 Frames. Our world is z up (x forward, y left); MAVLink local is NED:
 N = x, E = −y, D = −z (velocities alike). Attitude: body (x fwd, y left, z up) →
@@ -29,17 +39,22 @@ FRD, so roll_NED = roll, pitch_NED = −pitch, yaw_NED = −yaw (ZYX Euler); bod
 p, −q, −r.
 
 Commands (COMMAND_LONG, also COMMAND_INT), each answered with COMMAND_ACK
-  MAV_CMD_COMPONENT_ARM_DISARM  param1=1 arm; param1=0 disarm — or, in CUTOFF, the
-                                explicit reset of the latch (TEMPORARILY_REJECTED while
-                                the cause persists); param2=21196 (force) = kill
+  MAV_CMD_COMPONENT_ARM_DISARM  param1=1 arm (refused unless the pre-arm checks pass);
+                                param1=0 disarm — or, in CUTOFF, the explicit reset
+                                of the latch (TEMPORARILY_REJECTED while the cause
+                                persists); param2=21196 (force) = kill
   MAV_CMD_NAV_TAKEOFF           param7 = altitude above the floor, m
   MAV_CMD_NAV_LAND, MAV_CMD_DO_LAND_START (what MAVProxy's ``land`` sends)
   MAV_CMD_MISSION_START         fly the uploaded mission
+  MAV_CMD_DO_SET_MODE           PX4's: param1 with CUSTOM_MODE_ENABLED, param2 main
+                                mode AUTO (4), param3 sub mode LOITER (3) = hold,
+                                MISSION (4, or 0) = fly the mission, LAND (6)
   MAV_CMD_DO_FLIGHTTERMINATION  param1 > 0.5 = kill
   MAV_CMD_PREFLIGHT_STORAGE     param1: 0 read params file, 1 write it, 2 reset defaults
-  MAV_CMD_SET_MESSAGE_INTERVAL / MAV_CMD_REQUEST_MESSAGE for the telemetry messages
+  MAV_CMD_SET_MESSAGE_INTERVAL / MAV_CMD_REQUEST_MESSAGE for the messages above;
+  MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES, MAV_CMD_GET_HOME_POSITION (legacy requests)
   anything else                 UNSUPPORTED
-Result codes: ACCEPTED; DENIED (refused: illegal in this state, stale pose, bad
+Result codes: ACCEPTED; DENIED (refused: illegal in this state, a pre-arm check, bad
 parameter, unsigned); TEMPORARILY_REJECTED (busy with a mission transfer, or a reset
 while the cause persists); UNSUPPORTED.
 
@@ -61,6 +76,8 @@ datagram cannot swallow the next good one.
 from __future__ import annotations
 
 import collections
+import hashlib
+import importlib.metadata
 import ipaddress
 import logging
 import math
@@ -78,11 +95,19 @@ import numpy as np
 from pymavlink import mavutil
 from pymavlink.dialects.v20 import common as mav
 
-from hil.core.config import shipped_if_none
+from hil.core.config import require, shipped, shipped_if_none
 from hil.daemon import params as P
 from hil.daemon import signing
 from hil.daemon.missions import MissionError, MissionItem, build_flight, zup_to_ned
-from hil.daemon.state import Lifecycle, State
+from hil.daemon.state import (
+    PX4_MAIN_AUTO,
+    PX4_MAIN_NAMES,
+    Lifecycle,
+    Mode,
+    State,
+    inside_fence,
+    prearm_failures,
+)
 from hil.daemon.vehicle import Vehicle
 from hil.runtime.flight import Flight, FlightLimits
 
@@ -92,13 +117,33 @@ FORCE_DISARM_MAGIC = 21196
 MAX_MISSION_ITEMS = 256
 STATUSTEXT_LEN = 50
 
+# what MAV_CMD_REQUEST_MESSAGE answers (and SET_MESSAGE_INTERVAL streams, but
+# AUTOPILOT_VERSION: a one-off)
 _TELEMETRY_MSGS = (
     mav.MAVLINK_MSG_ID_ATTITUDE,
     mav.MAVLINK_MSG_ID_LOCAL_POSITION_NED,
     mav.MAVLINK_MSG_ID_POSITION_TARGET_LOCAL_NED,
     mav.MAVLINK_MSG_ID_SYS_STATUS,
     mav.MAVLINK_MSG_ID_HEARTBEAT,
+    mav.MAVLINK_MSG_ID_EXTENDED_SYS_STATE,
+    mav.MAVLINK_MSG_ID_HOME_POSITION,
+    mav.MAVLINK_MSG_ID_MISSION_CURRENT,
+    mav.MAVLINK_MSG_ID_AUTOPILOT_VERSION,
 )
+# AUTOPILOT_VERSION capabilities: only what the endpoint does (no FTP, no offboard
+# setpoints, no fence or rally missions, no terrain)
+CAPABILITIES = (mav.MAV_PROTOCOL_CAPABILITY_MISSION_FLOAT | mav.MAV_PROTOCOL_CAPABILITY_PARAM_FLOAT
+                | mav.MAV_PROTOCOL_CAPABILITY_MISSION_INT | mav.MAV_PROTOCOL_CAPABILITY_COMMAND_INT
+                | mav.MAV_PROTOCOL_CAPABILITY_FLIGHT_TERMINATION
+                | mav.MAV_PROTOCOL_CAPABILITY_MAVLINK2)
+# SYS_STATUS: the rig's one sensor is the mocap (position and attitude: VISION_POSITION,
+# the attitude estimate from it: AHRS), the drive (MOTOR_OUTPUTS), the geofence the
+# cut-off enforces, and the pre-arm checks. No IMU, magnetometer, GPS or RC: not claimed.
+SENSORS = (mav.MAV_SYS_STATUS_SENSOR_VISION_POSITION | mav.MAV_SYS_STATUS_AHRS
+           | mav.MAV_SYS_STATUS_SENSOR_MOTOR_OUTPUTS | mav.MAV_SYS_STATUS_GEOFENCE
+           | mav.MAV_SYS_STATUS_PREARM_CHECK)
+# a signing refusal's STATUSTEXT is sent with every refused command; this caps a flood
+UNSIGNED_TEXTS_PER_S = 20
 # Commands a peer without a valid signature may not send while signing is on; any
 # packet is refused, but these get a COMMAND_ACK DENIED so the operator sees why.
 _COMMAND_MSGS = {mav.MAVLINK_MSG_ID_COMMAND_LONG, mav.MAVLINK_MSG_ID_COMMAND_INT}
@@ -157,8 +202,39 @@ def _bind_udpout_to_loopback(url: str, conn: Any) -> None:
         conn.port.bind(("127.0.0.1", 0))
 
 
+def _sw_version() -> int:
+    """This package's version as AUTOPILOT_VERSION's flight_sw_version (major, minor,
+    patch, FIRMWARE_VERSION_TYPE_DEV)."""
+    try:
+        parts = importlib.metadata.version("robobee-hil").split(".")
+        nums = [int("".join(ch for ch in x if ch.isdigit()) or 0) for x in parts[:3]]
+    except importlib.metadata.PackageNotFoundError:
+        nums = [0, 0, 0]
+    nums += [0] * (3 - len(nums))
+    return ((nums[0] & 0xFF) << 24) | ((nums[1] & 0xFF) << 16) | ((nums[2] & 0xFF) << 8) | (
+        mav.FIRMWARE_VERSION_TYPE_DEV)
+
+
 def _to_bytes(text: str) -> bytes:
     return text.encode("ascii", "replace")
+
+
+@dataclass
+class _Progress:
+    """A mission in flight: the waypoints' item numbers and when the flight passes them."""
+
+    flight_name: str
+    seqs: list[int]  # mission item seq of each waypoint, in order
+    times: list[float]  # flight time at which each waypoint is reached, s
+    reached: int = 0  # waypoints reported reached (MISSION_ITEM_REACHED sent)
+
+    @classmethod
+    def of(cls, flight: Flight, items: Sequence[MissionItem]) -> _Progress:
+        """The first waypoint is where the flight starts (reached at t = 0), waypoint i at
+        its knot (the minimum-snap plan passes through it then)."""
+        seqs = [it.seq for it in items if it.command == mav.MAV_CMD_NAV_WAYPOINT]
+        times = [0.0] + [float(k) for k in flight.knots[1:len(seqs)]]
+        return cls(flight.name, seqs, times)
 
 
 @dataclass
@@ -251,7 +327,8 @@ class MavlinkEndpoint:
         self.mission_timeout_s = float(mission_timeout_s)
         self.mission_retries = int(mission_retries)
         self.poll_s = float(poll_s)
-        self.lifecycle = lifecycle if lifecycle is not None else Lifecycle(vehicle)
+        self.lifecycle = lifecycle if lifecycle is not None else Lifecycle(
+            vehicle, None if cfg is None else cfg["mavlink"]["prearm_tilt_deg"])
         self._auto_boot = auto_boot
         self.mission: Flight | None = None
         self.mission_items: list[MissionItem] = []
@@ -262,8 +339,20 @@ class MavlinkEndpoint:
             mav.MAVLINK_MSG_ID_ATTITUDE: 1.0 / telemetry_hz,
             mav.MAVLINK_MSG_ID_LOCAL_POSITION_NED: 1.0 / telemetry_hz,
             mav.MAVLINK_MSG_ID_POSITION_TARGET_LOCAL_NED: 1.0 / telemetry_hz,
+            # as PX4 streams them; each is also sent at once when it changes
+            mav.MAVLINK_MSG_ID_EXTENDED_SYS_STATE: 1.0,
+            mav.MAVLINK_MSG_ID_MISSION_CURRENT: 1.0,
+            mav.MAVLINK_MSG_ID_HOME_POSITION: 0.0,  # on change and on request
         }
         self._default_intervals = dict(self._intervals)
+        self._progress: _Progress | None = None  # the mission being flown
+        self._mission_done = False  # the uploaded mission was flown to its end
+        self._paused_seq: int | None = None  # left before its end, at this waypoint
+        self._landed_sent: int | None = None  # EXTENDED_SYS_STATE last sent
+        self._current_sent: tuple[int, int, int] | None = None  # MISSION_CURRENT last sent
+        self._home_ned: tuple[float, float, float] | None = None
+        self._unsigned_texts: collections.deque[float] = collections.deque()
+        self._after_ack: list[int] = []  # messages a request asked for, sent after its ACK
         self._next_send: dict[int, float] = {}
         self._param_queue: collections.deque[int] = collections.deque()
         self._text_queue: collections.deque[tuple[int, str]] = collections.deque(maxlen=64)
@@ -271,7 +360,6 @@ class MavlinkEndpoint:
             collections.deque())
         self._last_cmd: tuple[tuple[Any, ...], float, int, str | None] | None = None
         self._text_id = 0
-        self._last_unsigned_text = -1e9
         self._stats: dict[str, int] = collections.defaultdict(int)
         self._stats_lock = threading.Lock()
         self.signing_stats = signing.SigningStats()
@@ -462,13 +550,20 @@ class MavlinkEndpoint:
         except Exception:
             return
         what = "badly signed" if was_signed else "unsigned"
-        self._ack(cmd.command, mav.MAV_RESULT_DENIED,
-                  (cmd.get_srcSystem(), cmd.get_srcComponent()))
+        # the reason with every refusal (a client's periodic unsigned polls must not take
+        # the operator's): only a flood beyond UNSIGNED_TEXTS_PER_S goes without it
         now = time.monotonic()
-        if now - self._last_unsigned_text > 1.0:  # rate-limit: an attacker may flood
-            self._last_unsigned_text = now
+        sent = self._unsigned_texts
+        while sent and now - sent[0] > 1.0:
+            sent.popleft()
+        if len(sent) < UNSIGNED_TEXTS_PER_S:
+            sent.append(now)
             self._send_text(mav.MAV_SEVERITY_WARNING,
                             f"{what} command {cmd.command} refused: signing required")
+        else:
+            self._count("unsigned_texts_dropped")
+        self._ack(cmd.command, mav.MAV_RESULT_DENIED,
+                  (cmd.get_srcSystem(), cmd.get_srcComponent()))
 
     def _for_us(self, m: Any) -> bool:
         ts = getattr(m, "target_system", 0)
@@ -564,20 +659,54 @@ class MavlinkEndpoint:
             self._send(c.position_target_local_ned_send, ms, mav.MAV_FRAME_LOCAL_NED, mask,
                        x, y, z, 0, 0, 0, 0, 0, 0, 0, 0)
         elif msgid == mav.MAVLINK_MSG_ID_SYS_STATUS:
-            sensors = (mav.MAV_SYS_STATUS_SENSOR_VISION_POSITION
-                       | mav.MAV_SYS_STATUS_SENSOR_MOTOR_OUTPUTS)
-            enabled = mav.MAV_SYS_STATUS_SENSOR_VISION_POSITION | (
-                mav.MAV_SYS_STATUS_SENSOR_MOTOR_OUTPUTS if tm.get("armed") else 0)
-            health = (mav.MAV_SYS_STATUS_SENSOR_VISION_POSITION if tm.get("pose_fresh") else 0)
-            if self.lifecycle.state != State.CUTOFF:
-                health |= mav.MAV_SYS_STATUS_SENSOR_MOTOR_OUTPUTS
+            enabled, health = self._sensor_bits(tm)
             st = self.stats()
             garbage = st.get("rx_garbage_packets", 0)
             refused = self.signing_stats.refused
             load = int(max(0.0, min(1.0, float(tm.get("load", 0.0)))) * 1000)
-            self._send(c.sys_status_send, sensors, enabled, health, load, 65535, -1, -1, 0,
+            self._send(c.sys_status_send, SENSORS, enabled, health, load, 65535, -1, -1, 0,
                        min(65535, garbage + refused), min(65535, garbage), min(65535, refused),
                        0, 0)
+        elif msgid == mav.MAVLINK_MSG_ID_EXTENDED_SYS_STATE:
+            self._landed_sent = self.lifecycle.landed_state(tm)
+            self._send(c.extended_sys_state_send, mav.MAV_VTOL_STATE_UNDEFINED, self._landed_sent)
+        elif msgid == mav.MAVLINK_MSG_ID_MISSION_CURRENT:
+            self._current_sent = self._mission_current()
+            self._send(c.mission_current_send, *self._current_sent)
+        elif msgid == mav.MAVLINK_MSG_ID_HOME_POSITION:
+            if self._home_ned is None:
+                self._home_ned = position_to_ned(tm["pos"])
+            x, y, z = self._home_ned
+            # the rig's local frame has no geographic origin: latitude, longitude and
+            # altitude are 0; x, y, z are where the robot was armed (NED, m)
+            self._send(c.home_position_send, 0, 0, 0, x, y, z, [1.0, 0.0, 0.0, 0.0], 0, 0, 0,
+                       int(float(tm["t"]) * 1e6))
+        elif msgid == mav.MAVLINK_MSG_ID_AUTOPILOT_VERSION:
+            self._send(c.autopilot_version_send, CAPABILITIES, _sw_version(), 0, 0, 0,
+                       [0] * 8, [0] * 8, [0] * 8, 0, 0, self._uid())
+
+    def _sensor_bits(self, tm: Mapping[str, Any]) -> tuple[int, int]:
+        """SYS_STATUS (enabled, health): each bit the truth of one check, as of ``tm``."""
+        lc = self.lifecycle
+        enabled = SENSORS if tm.get("armed") else SENSORS & ~mav.MAV_SYS_STATUS_SENSOR_MOTOR_OUTPUTS
+        failures = prearm_failures(self.vehicle, tm, lc.prearm_tilt_deg)
+        health = 0
+        if tm.get("pose_fresh"):
+            health |= mav.MAV_SYS_STATUS_SENSOR_VISION_POSITION
+        if tm.get("pose_fresh") and not any(f.startswith("estimator") for f in failures):
+            health |= mav.MAV_SYS_STATUS_AHRS
+        if lc.state != State.CUTOFF and self.vehicle.cutoff() is None:
+            health |= mav.MAV_SYS_STATUS_SENSOR_MOTOR_OUTPUTS
+        if "pos" not in tm or inside_fence(self.vehicle, tm["pos"]):
+            health |= mav.MAV_SYS_STATUS_GEOFENCE
+        if not failures and lc.state != State.CUTOFF:
+            health |= mav.MAV_SYS_STATUS_PREARM_CHECK
+        return enabled, health
+
+    def _uid(self) -> int:
+        """AUTOPILOT_VERSION uid: stable per robot (a hash of its name), never 0."""
+        name = str(require(self.cfg if self.cfg is not None else shipped(), "robot.name"))
+        return int.from_bytes(hashlib.sha256(name.encode()).digest()[:8], "little") | 1
 
     # ------------------------------------------------------------------ lifecycle
     def _run_calls(self) -> None:
@@ -595,14 +724,122 @@ class MavlinkEndpoint:
                     self._report(res, mav.MAV_SEVERITY_INFO)
 
     def _poll_lifecycle(self) -> None:
-        for ok, why in self.lifecycle.poll():
-            if ok and self.lifecycle.state == State.CUTOFF:
+        lc = self.lifecycle
+        tm = self.vehicle.telemetry()
+        if self._home_ned is None and lc.state != State.INIT:
+            self._set_home(tm)
+        self._track_mission(tm)  # before poll(): a completed mission reports every item
+        for ok, why in lc.poll():
+            if ok and lc.state == State.CUTOFF:
                 self._report_cutoff()
             elif ok:
+                if why.startswith("mission complete"):
+                    self._track_mission(self.vehicle.telemetry(), finished=True)
                 self._send_text(mav.MAV_SEVERITY_INFO, why)
+        if self._progress is not None and lc.mode != Mode.MISSION:
+            # held, landing or cut off before its end: paused at the waypoint flown to
+            prog, self._progress = self._progress, None
+            self._paused_seq = prog.seqs[min(prog.reached, len(prog.seqs) - 1)]
+        if lc.landed_state(tm) != self._landed_sent:
+            self._send_message(mav.MAVLINK_MSG_ID_EXTENDED_SYS_STATE, tm)
+        if self._mission_current() != self._current_sent:
+            self._send_message(mav.MAVLINK_MSG_ID_MISSION_CURRENT, tm)
+
+    def _set_home(self, tm: Mapping[str, Any]) -> None:
+        """Home is where the robot is armed (as PX4 sets it), at boot until then; a
+        change is sent at once, as PX4 does."""
+        home = position_to_ned(tm["pos"])
+        if home != self._home_ned:
+            self._home_ned = home
+            self._send_message(mav.MAVLINK_MSG_ID_HOME_POSITION, tm)
+
+    # ------------------------------------------------------------------ mission progress
+    def _track_mission(self, tm: Mapping[str, Any], finished: bool = False) -> None:
+        """MISSION_ITEM_REACHED for every waypoint the flight has passed (in order, once
+        each); ``finished``: the vehicle says the flight ended, so all of them."""
+        prog = self._progress
+        if prog is None:
+            return
+        if tm.get("flight") != prog.flight_name and not finished:
+            return
+        t = float(tm.get("flight_t", 0.0))
+        while prog.reached < len(prog.seqs) and (finished or t >= prog.times[prog.reached]):
+            self._send(self.conn.mav.mission_item_reached_send, prog.seqs[prog.reached])
+            prog.reached += 1
+        if prog.reached == len(prog.seqs):
+            self._progress = None
+            self._mission_done = True
+
+    def _mission_current(self) -> tuple[int, int, int, int]:
+        """MISSION_CURRENT (seq, total, mission_state, mission_mode): seq is the waypoint
+        flown to (the last one once all are reached, as PX4 reports it)."""
+        total = len(self.mission_items)
+        mode = 1 if self.lifecycle.mode == Mode.MISSION else 2
+        if self.mission is None:
+            return 0, 0, mav.MISSION_STATE_NO_MISSION, mode
+        seqs = [it.seq for it in self.mission_items if it.command == mav.MAV_CMD_NAV_WAYPOINT]
+        if self._mission_done:
+            return seqs[-1], total, mav.MISSION_STATE_COMPLETE, mode
+        prog = self._progress
+        if prog is None and self._paused_seq is not None:
+            return self._paused_seq, total, mav.MISSION_STATE_PAUSED, mode
+        if prog is None:
+            return seqs[0], total, mav.MISSION_STATE_NOT_STARTED, mode
+        return seqs[min(prog.reached, len(seqs) - 1)], total, mav.MISSION_STATE_ACTIVE, mode
+
+    def _start_mission(self) -> tuple[int, str]:
+        """Fly the uploaded mission (MAV_CMD_MISSION_START, DO_SET_MODE AUTO.MISSION)."""
+        lc = self.lifecycle
+        if self._upload is not None:
+            return mav.MAV_RESULT_TEMPORARILY_REJECTED, "mission start refused: upload in progress"
+        if self.mission is None:
+            return mav.MAV_RESULT_DENIED, "mission start refused: no mission uploaded"
+        if lc.state == State.FLYING and lc.mode == Mode.MISSION and self._progress is not None:
+            return mav.MAV_RESULT_ACCEPTED, "flying the mission"
+        ok, why = lc.start_flight(self.mission)
+        if not ok:
+            return mav.MAV_RESULT_DENIED, why
+        self._progress = _Progress.of(self.mission, self.mission_items)
+        self._mission_done = False
+        self._paused_seq = None
+        return mav.MAV_RESULT_ACCEPTED, why
+
+    def _set_mode(self, p: tuple[float, ...]) -> tuple[int, str | None]:
+        """MAV_CMD_DO_SET_MODE in PX4's convention: param1 base mode with
+        CUSTOM_MODE_ENABLED, param2 main mode, param3 sub mode (what MAVSDK sends for
+        hold() and start_mission(); MAVProxy's ``mode 4`` sends AUTO with sub mode 0,
+        which PX4 takes as MISSION)."""
+        ACC, DEN = mav.MAV_RESULT_ACCEPTED, mav.MAV_RESULT_DENIED
+        base = param(p, 1, "set mode (base mode)", integer=True, lo=0, hi=255)
+        main = param(p, 2, "set mode (main mode)", integer=True, lo=0, hi=255)
+        sub = param(p, 3, "set mode (sub mode)", default=0, integer=True, lo=0, hi=255)
+        if not base & mav.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
+            return DEN, ("set mode: only custom modes (base mode with CUSTOM_MODE_ENABLED, "
+                         "PX4's main/sub modes)")
+        lc = self.lifecycle
+        if main != PX4_MAIN_AUTO:
+            name = PX4_MAIN_NAMES.get(main, str(main))
+            return DEN, f"mode {name} unsupported: AUTO.LOITER, AUTO.MISSION, AUTO.LAND only"
+        if sub in (0, Mode.MISSION):
+            return self._start_mission()
+        if sub == Mode.LOITER:
+            ok, why = lc.hold()
+            return (ACC if ok else DEN), why
+        if sub == Mode.LAND:
+            ok, why = lc.land()
+            return (ACC if ok else DEN), why
+        if sub == Mode.READY and lc.state in (State.STANDBY, State.ARMED):
+            return ACC, None  # where it is already
+        names = {1: "READY", 2: "TAKEOFF", 5: "RTL", 7: "RTGS", 8: "FOLLOW_TARGET",
+                 9: "PRECLAND"}
+        what = names.get(sub, str(sub))
+        hint = " (use MAV_CMD_NAV_TAKEOFF)" if sub == 2 else ""
+        return DEN, f"mode AUTO.{what} unsupported in {lc.state.name}{hint}"
 
     def _report_cutoff(self) -> None:
         lc = self.lifecycle
+        if lc.cutoff_pending:
+            return  # told by poll() with the latched tick's time, once the vehicle has it
         t = f" at t={lc.cause_t:.3f}s" if lc.cause_t is not None else ""
         self._send_text(mav.MAV_SEVERITY_CRITICAL, f"CUT-OFF: {lc.cause}{t}")
 
@@ -635,9 +872,14 @@ class MavlinkEndpoint:
         now = time.monotonic()
         if (confirmation > 0 and self._last_cmd is not None and self._last_cmd[0] == key
                 and now - self._last_cmd[1] < 2.0):
-            # a retransmission of a command we already executed: repeat its ACK only
-            self._ack(command, self._last_cmd[2], src)
+            # a retransmission of a command we already executed: repeat its answer, not
+            # the action (the refusal's reason too: the first may have been lost with it)
+            result, text = self._last_cmd[2], self._last_cmd[3]
+            if text is not None and result != mav.MAV_RESULT_ACCEPTED:
+                self._send_text(mav.MAV_SEVERITY_WARNING, text)
+            self._ack(command, result, src)
             return
+        self._after_ack.clear()
         try:
             result, text = self._execute(command, p)
         except BadParam as exc:  # a parameter the command cannot take: refused, with why
@@ -647,12 +889,18 @@ class MavlinkEndpoint:
             self._count("internal_errors")
             result, text = mav.MAV_RESULT_FAILED, f"command {command} failed: {exc}"
         self._last_cmd = (key, now, result, text)
+        # a refusal's reason goes out before its ACK, so a client that stops listening
+        # at the ACK has it; every time, never rate-limited
+        if text is not None and result != mav.MAV_RESULT_ACCEPTED:
+            self._send_text(mav.MAV_SEVERITY_WARNING, text)
         self._ack(command, result, src)
-        if text is not None:
-            if result == mav.MAV_RESULT_ACCEPTED:
-                self._report((True, text), mav.MAV_SEVERITY_INFO)
-            else:
-                self._send_text(mav.MAV_SEVERITY_WARNING, text)
+        while self._after_ack:
+            self._send_message(self._after_ack.pop(0), None)
+        if text is not None and result == mav.MAV_RESULT_ACCEPTED:
+            self._report((True, text), mav.MAV_SEVERITY_INFO)
+        if command == mav.MAV_CMD_COMPONENT_ARM_DISARM and result == mav.MAV_RESULT_ACCEPTED \
+                and self.lifecycle.state == State.ARMED:
+            self._set_home(self.vehicle.telemetry())
 
     def _execute(self, command: int, p: tuple[float, ...]) -> tuple[int, str | None]:
         lc = self.lifecycle
@@ -684,11 +932,17 @@ class MavlinkEndpoint:
             # DO_LAND_START is what MAVProxy's `land` sends (ArduPilot: "start landing")
             return res(lc.land())
         if command == mav.MAV_CMD_MISSION_START:
-            if self._upload is not None:
-                return TMP, "mission start refused: upload in progress"
-            if self.mission is None:
-                return DEN, "mission start refused: no mission uploaded"
-            return res(lc.start_flight(self.mission))
+            return self._start_mission()
+        if command == mav.MAV_CMD_DO_SET_MODE:
+            return self._set_mode(p)
+        if command == mav.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES:  # legacy request
+            if param(p, 1, "autopilot capabilities", default=1, lo=0, hi=1) < 0.5:
+                return ACC, None
+            self._after_ack.append(mav.MAVLINK_MSG_ID_AUTOPILOT_VERSION)
+            return ACC, None
+        if command == mav.MAV_CMD_GET_HOME_POSITION:  # legacy request
+            self._after_ack.append(mav.MAVLINK_MSG_ID_HOME_POSITION)
+            return ACC, None
         if command == mav.MAV_CMD_PREFLIGHT_STORAGE:
             return self._storage(param(p, 1, "storage", integer=True, lo=0, hi=2))
         if command == mav.MAV_CMD_SET_MESSAGE_INTERVAL:
@@ -712,7 +966,7 @@ class MavlinkEndpoint:
                           hi=0xFFFFFF)
             if msgid not in _TELEMETRY_MSGS:
                 return mav.MAV_RESULT_UNSUPPORTED, None
-            self._send_message(msgid, None)
+            self._after_ack.append(msgid)  # the ACK first, then the message (the spec's order)
             return ACC, None
         return mav.MAV_RESULT_UNSUPPORTED, None
 
@@ -819,7 +1073,7 @@ class MavlinkEndpoint:
             return
         if m.count == 0:
             self._upload = None
-            self.mission, self.mission_items = None, []
+            self._set_mission(None, [])
             self._mission_ack(src, mav.MAV_MISSION_ACCEPTED, mtype)
             return
         if m.count > MAX_MISSION_ITEMS:
@@ -852,10 +1106,16 @@ class MavlinkEndpoint:
             self._mission_ack(src, e.result)
             self._send_text(mav.MAV_SEVERITY_WARNING, f"mission refused: {e}")
             return
-        self.mission, self.mission_items = flight, list(up.items)
+        self._set_mission(flight, list(up.items))
         self._mission_ack(src, mav.MAV_MISSION_ACCEPTED)
         self._send_text(mav.MAV_SEVERITY_INFO,
                         f"mission: {len(flight.waypoints)} waypoints, {flight.duration_s:.2f} s")
+
+    def _set_mission(self, flight: Flight | None, items: list[MissionItem]) -> None:
+        """A new (or no) mission: its progress starts over (a flight of the old one in
+        the air goes on, but is no longer reported as the mission)."""
+        self.mission, self.mission_items = flight, items
+        self._progress, self._mission_done, self._paused_seq = None, False, None
 
     def _on_mission_item_int(self, m: Any, src: tuple[int, int]) -> None:
         self._on_mission_item(m, src, legacy=False)
@@ -916,7 +1176,7 @@ class MavlinkEndpoint:
         if not self._for_us(m):
             return
         self._upload = None
-        self.mission, self.mission_items = None, []
+        self._set_mission(None, [])
         self._mission_ack(src, mav.MAV_MISSION_ACCEPTED, getattr(m, "mission_type", 0))
 
     def _on_file_transfer(self, m: Any, src: tuple[int, int]) -> None:

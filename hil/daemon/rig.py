@@ -10,6 +10,8 @@ become requests the loop serves at its next tick boundary:
 - takeoff, start_flight, land: a minimum-snap reference built here and swapped in
   (the loop shifts it to start at the current tick); after its end the reference
   holds its last point, so the robot hovers until the next command;
+- hold: a constant reference at the point the current one has reached (the speed the
+  reference had is the controller's to absorb: missions fly at centimetres a second);
 - land ends at the floor: at touchdown (estimate within 4 mm of the floor, slow) the
   loop goes idle, the drive ramps down, the driver is made safe;
 - kill: the kill word (cut-off in the next tick); reset: a re-arm request the loop
@@ -120,6 +122,8 @@ class RigVehicle:
         self._landed = True
         self._flight_name: str | None = None
         self._flight_k0 = 0
+        self._flight_s = 0.0  # the current reference's length
+        self._fresh_since_k: int | None = None  # tick the pose became fresh (sampled)
         self._rec: Recorder | None = None
         self._thread: threading.Thread | None = None
         self._watch: threading.Thread | None = None
@@ -233,6 +237,7 @@ class RigVehicle:
         self.pend_knots[:nseg + 1] = flight.knots
         self.dctl[D_PEND_NSEG] = nseg
         self._request(D_REQ_REF)
+        self._flight_s = float(flight.duration_s)
 
     def _flight_from(self, name: str, a: np.ndarray, b: np.ndarray, seg_s: float,
                      before: float = 0.0, after: float = 0.5) -> Flight:
@@ -284,18 +289,31 @@ class RigVehicle:
     def pose_fresh(self) -> bool:
         s = self._snap()
         stale = self.cfg["safety"]["stale_pose_s"] / self.dt
-        return s[SN_K] > 0 and (s[SN_K] - s[SN_LAST_POSE]) <= stale and s[SN_LAST_POSE] > 0
+        fresh = bool(s[SN_K] > 0 and (s[SN_K] - s[SN_LAST_POSE]) <= stale
+                     and s[SN_LAST_POSE] > 0)
+        # sampled at the callers' rate (the endpoint polls at 100 Hz): a gap shorter
+        # than that between two samples is the stale-pose cut-off's to see, not this
+        if not fresh:
+            self._fresh_since_k = None
+        elif self._fresh_since_k is None:
+            self._fresh_since_k = int(s[SN_K])
+        return fresh
 
     def telemetry(self) -> dict[str, Any]:
         s = self._snap()
         q, eul = _quat_euler(s[SN_R:SN_R + 9])
         k = int(s[SN_K])
+        fresh = self.pose_fresh()
+        since = self._fresh_since_k
+        flight_t = (k - self._flight_k0) * self.dt if self._flight_name else 0.0
         return {"t": k * self.dt, "pos": s[SN_POS:SN_POS + 3].copy(),
                 "vel": s[SN_VEL:SN_VEL + 3].copy(), "quat": q, "euler": eul,
                 "rates": s[SN_OMEGA:SN_OMEGA + 3].copy(), "ref": s[SN_REF:SN_REF + 3].copy(),
-                "armed": self._armed, "landed": self._landed, "pose_fresh": self.pose_fresh(),
-                "flight": self._flight_name,
-                "flight_t": (k - self._flight_k0) * self.dt if self._flight_name else 0.0,
+                "armed": self._armed, "landed": self._landed, "pose_fresh": fresh,
+                "pose_fresh_s": (k - since) * self.dt if fresh and since is not None else 0.0,
+                "flight": self._flight_name, "flight_t": flight_t,
+                "flight_done": bool(self._flight_name) and not self._landing
+                and flight_t >= self._flight_s,
                 "load": float(s[SN_TET_NS]) / self.period}
 
     def _driver_fault(self) -> str | None:
@@ -395,6 +413,19 @@ class RigVehicle:
             self._flight_name = "land"
             self._landing = True
             return True, "landing"
+
+    def hold(self) -> tuple[bool, str]:
+        with self._lock:
+            if not self._armed or self.dctl[D_MODE] != MODE_FLY:
+                return False, "not flying"
+            here = self._snap()[SN_REF:SN_REF + 3].copy()
+            fl = flight_from_dict({"waypoints_m": [here.tolist()], "segment_times_s": [],
+                                   "hover_before_s": 0.0, "hover_after_s": 1.0}, "hold")
+            self._swap_reference(fl)
+            self._flight_k0 = int(self._snap()[SN_K])
+            self._flight_name = "hold"
+            self._landing = False
+            return True, "holding"
 
     def start_flight(self, flight: Flight) -> tuple[bool, str]:
         with self._lock:

@@ -26,8 +26,10 @@ Conventions (all SI):
     armed     bool   outputs live
     landed    bool   on the floor with outputs safe after a landing (or never flown)
     pose_fresh bool
+    pose_fresh_s float  how long the pose has been fresh without a break, s (0 when stale)
     flight    str | None  name of the flight being flown
     flight_t  float  time into the flight, s (0 when none)
+    flight_done bool the flight's reference has ended (holding its last point)
     load      float  loop load 0..1 (TET / period), for SYS_STATUS
 """
 
@@ -80,6 +82,10 @@ class Vehicle(Protocol):
 
     def land(self) -> tuple[bool, str]:
         """Descend; on touchdown make the outputs safe and report ``landed``."""
+        ...
+
+    def hold(self) -> tuple[bool, str]:
+        """Stop the flight (or the descent) and hover where the reference is now."""
         ...
 
     def start_flight(self, flight: Flight) -> tuple[bool, str]:
@@ -159,6 +165,9 @@ class SimulatedVehicle:
         self.landed = True
         self.landing = False
         self._pose_ok = True
+        # vehicle time the pose became fresh: tracked since before the start (an ideal
+        # estimator), until a simulated mocap loss
+        self._fresh_since = -math.inf
         self._cut: tuple[str, float] | None = None
         self._flight: Flight | None = None
         self._flight_t0 = 0.0
@@ -237,6 +246,8 @@ class SimulatedVehicle:
         """Simulate mocap loss (False) or recovery (True)."""
         with self._lock:
             self._advance()
+            if fresh and not self._pose_ok:
+                self._fresh_since = self.t
             self._pose_ok = bool(fresh)
 
     def set_attitude(self, roll: float, pitch: float, yaw: float, rates: Sequence[float] = (0, 0, 0)
@@ -270,8 +281,12 @@ class SimulatedVehicle:
                 "armed": self.armed,
                 "landed": self.landed,
                 "pose_fresh": self._pose_ok,
+                "pose_fresh_s": (self.t - self._fresh_since) if self._pose_ok else 0.0,
                 "flight": self._flight.name if self._flight is not None else None,
                 "flight_t": (self.t - self._flight_t0) if self._flight is not None else 0.0,
+                # the reference reached its end (a take-off's target, a flight's last point)
+                "flight_done": (self.armed and not self.landing and self._flight_ref is None
+                                and float(np.linalg.norm(self.ref - self.pos)) < 1e-4),
                 "load": 0.05 if self.armed else 0.01,
             }
 
@@ -326,6 +341,15 @@ class SimulatedVehicle:
             self.ref = self.pos.copy()
             self.landing = True
             return True, "landing"
+
+    def hold(self) -> tuple[bool, str]:
+        with self._lock:
+            self._advance()
+            if not self.armed or self.landed:
+                return False, "not flying"
+            self._flight_ref = None
+            self.landing = False
+            return True, "holding"  # self.ref: where the reference is now
 
     def start_flight(self, flight: Flight) -> tuple[bool, str]:
         with self._lock:

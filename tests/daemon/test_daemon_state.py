@@ -56,6 +56,9 @@ class FakeVehicle:
     def start_flight(self, flight: Any) -> tuple[bool, str]:
         return self._do("start_flight")
 
+    def hold(self) -> tuple[bool, str]:
+        return self._do("hold")
+
     def cutoff(self) -> tuple[str, float] | None:
         return self.cut
 
@@ -84,6 +87,7 @@ EVENTS: dict[str, Any] = {
     "takeoff": lambda lc: lc.takeoff(0.1),
     "start_flight": lambda lc: lc.start_flight(FLIGHT),
     "land": lambda lc: lc.land(),
+    "hold": lambda lc: lc.hold(),
     "landed": lambda lc: lc.landed(),
     "kill": lambda lc: lc.kill(),
     "cutoff": lambda lc: lc.cutoff("geofence", 3.0),
@@ -98,6 +102,9 @@ LEGAL: dict[tuple[State, str], State] = {
     (State.ARMED, "start_flight"): State.FLYING,
     (State.FLYING, "start_flight"): State.FLYING,
     (State.FLYING, "land"): State.LANDING,
+    (State.LANDING, "land"): State.LANDING,  # asked twice: still landing
+    (State.FLYING, "hold"): State.FLYING,
+    (State.LANDING, "hold"): State.FLYING,  # the descent aborted: hovering
     (State.LANDING, "landed"): State.STANDBY,
     (State.STANDBY, "kill"): State.CUTOFF,
     (State.ARMED, "kill"): State.CUTOFF,
@@ -133,7 +140,7 @@ def test_every_transition(state: State, event: str) -> None:
         assert not ok
         assert lc.state == state, "a refused event must not change the state"
         assert "refused" in reason
-        assert not {"arm", "disarm", "takeoff", "land", "start_flight"} & set(v.calls)
+        assert not {"arm", "disarm", "takeoff", "land", "start_flight", "hold"} & set(v.calls)
 
 
 def test_legal_table_covers_a_full_cycle() -> None:
@@ -224,9 +231,57 @@ def test_mavlink_mapping() -> None:
         assert bool(base & armed) == is_armed
         assert base & mav.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
         assert custom & 0xFF == int(s)
-        assert custom >> 8 == (9 if s == State.CUTOFF else 0)
+        assert (custom >> 8) & 0xFF == (9 if s == State.CUTOFF else 0)
     lc, _ = _in_state(State.CUTOFF)
     assert lc.mavlink()[1] == int(State.CUTOFF) | (CAUSE_NAMES.index("tilt") << 8)
+
+
+def _px4(custom: int) -> tuple[int, int]:
+    """PX4's (main, sub) from custom_mode, decoded as MAVSDK and pymavlink do."""
+    return (custom >> 16) & 0xFF, (custom >> 24) & 0xFF
+
+
+def test_flight_modes_follow_the_events_in_px4_convention() -> None:
+    """AUTO.READY on the ground, AUTO.TAKEOFF climbing, AUTO.LOITER once the take-off's
+    reference has ended or on hold, AUTO.MISSION, AUTO.LAND; no mode in CUTOFF."""
+    from pymavlink import mavutil
+
+    lc, v = _in_state(State.INIT)
+    want = [("boot", (4, 1)), ("arm", (4, 1)), ("takeoff", (4, 2))]
+    for ev, mode in want:
+        assert EVENTS[ev](lc)[0]
+        assert _px4(lc.mavlink()[1]) == mode, ev
+    assert lc.poll() == [] and _px4(lc.mavlink()[1]) == (4, 2)  # still climbing
+    v.tm["flight_done"] = True
+    assert lc.poll() == [(True, "take-off complete: holding")]
+    assert _px4(lc.mavlink()[1]) == (4, 3)
+    v.tm["flight_done"] = False
+    assert lc.start_flight(FLIGHT)[0] and _px4(lc.mavlink()[1]) == (4, 4)
+    assert lc.hold() == (True, "holding") and _px4(lc.mavlink()[1]) == (4, 3)
+    assert lc.land()[0] and _px4(lc.mavlink()[1]) == (4, 6)
+    hb = SimpleNamespace(autopilot=mav.MAV_AUTOPILOT_PX4, base_mode=lc.mavlink()[0],
+                         custom_mode=lc.mavlink()[1], get_type=lambda: "HEARTBEAT")
+    assert mavutil.mode_string_v10(hb) == "LAND"  # what MAVProxy would print for PX4
+    assert lc.kill()[0] and _px4(lc.mavlink()[1]) == (0, 0)
+
+
+def test_arm_refused_when_tilted_or_unsettled_with_the_reason() -> None:
+    lc, v = _in_state(State.STANDBY)
+    v.tm.update(euler=[0.3, 0.0, 0.0], pose_fresh_s=5.0)  # 17.2 deg of roll
+    ok, why = lc.arm()
+    assert not ok and "tilted 17.2 deg > 10 deg" in why and "arm" not in v.calls
+    v.tm.update(euler=[0.1, 0.1, 2.0])  # 8.1 deg: inside the limit whatever the yaw
+    v.tm.update(pose_fresh_s=0.1)
+    ok, why = lc.arm()
+    assert not ok and "estimator settling" in why
+    v.tm.update(pose_fresh_s=1.0, rates=[3.0, 0.0, 0.0])
+    ok, why = lc.arm()
+    assert not ok and "not at rest" in why
+    v.tm.update(rates=[0.0, 0.0, 0.0])
+    assert lc.arm() == (True, "armed")
+    lc2 = Lifecycle(v, prearm_tilt_deg=5.0)
+    lc2.state = State.STANDBY
+    assert "tilted 8.1 deg > 5 deg" in lc2.arm()[1]
 
 
 # ---------------------------------------------------------------- SimulatedVehicle

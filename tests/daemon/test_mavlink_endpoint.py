@@ -78,7 +78,12 @@ def test_arm_refused_when_pose_stale(rig: Callable[..., tuple[MavlinkEndpoint, C
     assert state_of(c.heartbeat()) == State.STANDBY
     ss = c.wait("SYS_STATUS")
     assert not ss.onboard_control_sensors_health & mav.MAV_SYS_STATUS_SENSOR_VISION_POSITION
+    assert not ss.onboard_control_sensors_health & mav.MAV_SYS_STATUS_PREARM_CHECK
     v.set_pose_fresh(True)
+    # just back: the estimate has not settled yet (SETTLE_S), then it has
+    assert c.command(mav.MAV_CMD_COMPONENT_ARM_DISARM, 1) == mav.MAV_RESULT_DENIED
+    assert "estimator settling" in c.text("arm refused")
+    time.sleep(0.3)
     assert c.command(mav.MAV_CMD_COMPONENT_ARM_DISARM, 1) == mav.MAV_RESULT_ACCEPTED
     assert c.heartbeat(lambda m: state_of(m) == State.ARMED).base_mode & (
         mav.MAV_MODE_FLAG_SAFETY_ARMED)
@@ -93,7 +98,10 @@ def test_telemetry_frames_are_ned(rig: Callable[..., tuple[MavlinkEndpoint, Clie
     att = c.wait("ATTITUDE")
     assert (att.roll, att.pitch, att.yaw) == pytest.approx((0.1, -0.2, -0.3), abs=1e-5)
     assert (att.rollspeed, att.pitchspeed, att.yawspeed) == pytest.approx((1, -2, -3), abs=1e-5)
-    # climb: z up becomes D negative, and so does the climb rate
+    # climb: z up becomes D negative, and so does the climb rate (level and at rest first:
+    # the pre-arm check refuses a robot tilted 13 deg and turning)
+    assert c.command(mav.MAV_CMD_COMPONENT_ARM_DISARM, 1) == mav.MAV_RESULT_DENIED
+    v.set_attitude(0.0, 0.0, 0.3)
     assert c.command(mav.MAV_CMD_COMPONENT_ARM_DISARM, 1) == mav.MAV_RESULT_ACCEPTED
     assert c.command(mav.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, 0.2) == mav.MAV_RESULT_ACCEPTED
     lp = c.wait("LOCAL_POSITION_NED", lambda m: m.vz < -0.1)
@@ -390,7 +398,7 @@ def test_signing_refuses_unsigned_accepts_signed(
     # a peer without the key
     plain = mav.MAVLink(None, srcSystem=254, srcComponent=190)
     c.conn.port.sendto(plain.command_long_encode(*arm).pack(plain), addr)
-    assert c.wait("COMMAND_ACK").result == mav.MAV_RESULT_DENIED
+    assert c.wait("COMMAND_ACK", keep=("STATUSTEXT",)).result == mav.MAV_RESULT_DENIED
     assert "unsigned command 400 refused" in c.text("signing required")
     assert state_of(c.heartbeat()) == State.STANDBY
     # a peer with the wrong key

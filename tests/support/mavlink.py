@@ -43,7 +43,9 @@ class Client:
             m = self.conn.recv_match(blocking=False)
 
     def wait(self, kind: str, cond: Callable[[Any], bool] = lambda m: True,
-             timeout: float = WAIT) -> Any:
+             timeout: float = WAIT, keep: tuple[str, ...] = ()) -> Any:
+        """The first ``kind`` matching ``cond``; what came before it is dropped, but the
+        ``keep`` kinds (a command keeps the STATUSTEXT sent ahead of its ACK)."""
         deadline = time.monotonic() + timeout
         seen: Any = None
         while True:
@@ -51,7 +53,8 @@ class Client:
                 if m.get_type() == kind:
                     seen = m
                     if cond(m):
-                        del self.inbox[: i + 1]
+                        kept = [x for x in self.inbox[:i] if x.get_type() in keep]
+                        self.inbox[: i + 1] = kept
                         return m
             if time.monotonic() > deadline:
                 raise AssertionError(f"no {kind} matching within {timeout} s"
@@ -62,11 +65,13 @@ class Client:
         self.pump(0.0)
         self.inbox.clear()
 
-    def command(self, cmd: int, *p: float, confirmation: int = 0) -> int:
-        args = list(p) + [0.0] * (7 - len(p))
+    def command(self, cmd: int, *p: float, confirmation: int = 0, pad: float = 0.0) -> int:
+        """Send COMMAND_LONG, the unused params ``pad`` (MAVSDK pads with NaN, MAVProxy
+        with 0); the ACK's result."""
+        args = list(p) + [pad] * (7 - len(p))
         self.pump(0.0)  # empty the socket first so the answer has room
         self.mav.command_long_send(1, 1, cmd, confirmation, *args)
-        return self.wait("COMMAND_ACK", lambda m: m.command == cmd).result
+        return self.wait("COMMAND_ACK", lambda m: m.command == cmd, keep=("STATUSTEXT",)).result
 
     def text(self, contains: str, timeout: float = WAIT) -> str:
         return self.wait("STATUSTEXT", lambda m: contains in text_of(m), timeout).text
@@ -119,3 +124,14 @@ def upload_mission(c: Client, items: list[tuple[float, float, float, float]],
 
 # traj_1s's waypoints in NED (x = N, y = -E, z = -D), short hovers
 MISSION = [(0.0, 0.0, -0.10, 0.3), (0.06, -0.08, -0.12, 0.0), (0.12, 0.0, -0.10, 0.3)]
+
+
+def px4_mode(m: Any) -> tuple[int, int]:
+    """PX4's (main, sub) mode from a HEARTBEAT, decoded as MAVSDK does."""
+    return (m.custom_mode >> 16) & 0xFF, (m.custom_mode >> 24) & 0xFF
+
+
+# PX4 modes as (main, sub) and DO_SET_MODE's base mode as MAVSDK sends it
+AUTO_READY, AUTO_TAKEOFF, AUTO_LOITER = (4, 1), (4, 2), (4, 3)
+AUTO_MISSION, AUTO_LAND = (4, 4), (4, 6)
+CUSTOM = mav.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
