@@ -98,7 +98,14 @@ from pymavlink.dialects.v20 import common as mav
 from hil.core.config import require, shipped, shipped_if_none
 from hil.daemon import params as P
 from hil.daemon import signing
-from hil.daemon.missions import MissionError, MissionItem, build_flight, zup_to_ned
+from hil.daemon.missions import (
+    INT_SCALE,
+    MissionError,
+    MissionItem,
+    build_flight,
+    local_xy_scale,
+    zup_to_ned,
+)
 from hil.daemon.state import (
     PX4_MAIN_AUTO,
     PX4_MAIN_NAMES,
@@ -1100,6 +1107,12 @@ class MavlinkEndpoint:
             self._request_item(up)
             return
         self._upload = None
+        scale = local_xy_scale(up.items, self.limits.volume_m)
+        if scale != INT_SCALE:
+            up.items = [it.rescaled(scale) for it in up.items]
+            self._send_text(mav.MAV_SEVERITY_INFO,
+                            "mission: local x/y read as metres x 1e7 (MAVProxy's wp), "
+                            "not the spec's x 1e4")
         try:
             flight = build_flight(up.items, self._param_or_default, self.limits)
         except MissionError as e:

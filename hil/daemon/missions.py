@@ -15,9 +15,22 @@ Accepted items
   * ``MAV_CMD_DO_CHANGE_SPEED``: param2 = speed, m/s, for the following legs.
 
 Coordinates. MISSION_ITEM_INT carries local x and y as int32 = metres × 1e4 (0.1 mm
-steps; the MAVLink convention for local frames) and z as float metres; legacy
-MISSION_ITEM carries all three as float metres. NED → our z-up frame:
-x = N, y = −E, z = −D (so a waypoint 10 cm above the floor has z field −0.10).
+steps; the MAVLink spec for local frames) and z as float metres; legacy MISSION_ITEM
+carries all three as float metres. NED → our z-up frame: x = N, y = −E, z = −D (so a
+waypoint 10 cm above the floor has z field −0.10).
+
+MAVProxy's ``wp load`` scales every located item's x, y by 1e7 whatever the frame (its
+targets, PX4 and ArduPilot, take missions in global frames only: both answer
+MAV_MISSION_UNSUPPORTED_FRAME to MAV_FRAME_LOCAL_NED, and pass MISSION_ITEM_INT x, y
+through as degrees × 1e7), so a 5 cm waypoint arrives as 500000: 50 m by the spec.
+:func:`local_xy_scale` reads the spec's 1e4 unless a waypoint would then lie more than
+``SPEC_ABSURD_M`` (10 m) from the origin, far outside any tracking volume, while at 1e7
+every waypoint lies inside the volume: then 1e7. A spec mission just outside the volume
+(20 cm) is read by the spec and refused, never shrunk a thousandfold; a MAVProxy
+mission is recognised once a waypoint is 1 cm or more from the origin (smaller ones
+read by the spec land 15 cm to 10 m out and are refused, and all-zero x, y read the
+same either way). A mission read at 1e7 is said so in a STATUSTEXT and downloads at
+1e7 again.
 
 Segment time for each leg = max(MIS_SEG_MIN_S, distance / speed), speed = MIS_SPEED
 unless changed by DO_CHANGE_SPEED.
@@ -27,7 +40,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 from pymavlink.dialects.v20 import common as mav
 
@@ -41,6 +54,8 @@ from hil.runtime.flight import (
 )
 
 INT_SCALE = 1e4  # MISSION_ITEM_INT local x, y: metres * 1e4
+MAVPROXY_INT_SCALE = 1e7  # what MAVProxy's wp sends for them (degrees * 1e7)
+SPEC_ABSURD_M = 10.0  # a spec-read local x, y this far out is no lab's waypoint
 
 
 @dataclass(frozen=True)
@@ -58,14 +73,23 @@ class MissionItem:
     y: float  # E, m
     z: float  # D, m
     autocontinue: int = 1
+    raw_xy: tuple[int, int] | None = None  # x, y as MISSION_ITEM_INT carried them
+    xy_scale: float = INT_SCALE  # ... and the scale they were read with
 
     @classmethod
-    def from_int(cls, m: object) -> MissionItem:
-        """From a MISSION_ITEM_INT message (x, y scaled by 1e4)."""
+    def from_int(cls, m: object, scale: float = INT_SCALE) -> MissionItem:
+        """From a MISSION_ITEM_INT message (x, y scaled by ``scale``, the spec's 1e4)."""
         g = m.__getattribute__
         return cls(g("seq"), g("frame"), g("command"), g("param1"), g("param2"), g("param3"),
-                   g("param4"), g("x") / INT_SCALE, g("y") / INT_SCALE, float(g("z")),
-                   g("autocontinue"))
+                   g("param4"), g("x") / scale, g("y") / scale, float(g("z")),
+                   g("autocontinue"), (int(g("x")), int(g("y"))), scale)
+
+    def rescaled(self, scale: float) -> MissionItem:
+        """The same item with its integer x, y read at ``scale``."""
+        if self.raw_xy is None:
+            return self
+        return replace(self, x=self.raw_xy[0] / scale, y=self.raw_xy[1] / scale,
+                       xy_scale=scale)
 
     @classmethod
     def from_float(cls, m: object) -> MissionItem:
@@ -75,8 +99,28 @@ class MissionItem:
                    g("param4"), float(g("x")), float(g("y")), float(g("z")), g("autocontinue"))
 
     def int_fields(self) -> tuple[int, int, float]:
-        """(x, y, z) as MISSION_ITEM_INT carries them."""
-        return round(self.x * INT_SCALE), round(self.y * INT_SCALE), float(self.z)
+        """(x, y, z) as MISSION_ITEM_INT carries them, at the scale they came with."""
+        return round(self.x * self.xy_scale), round(self.y * self.xy_scale), float(self.z)
+
+
+def local_xy_scale(items: Sequence[MissionItem], volume: Sequence[tuple[float, float]]
+                   ) -> float:
+    """The scale to read the mission's integer local x, y with: the spec's 1e4, or
+    MAVProxy's 1e7 when the spec reading is absurd and 1e7 puts every waypoint in
+    ``volume`` (z up, per axis (lo, hi)); see the module docstring."""
+    located = [it for it in items if it.raw_xy is not None and it.frame == mav.MAV_FRAME_LOCAL_NED
+               and it.command == mav.MAV_CMD_NAV_WAYPOINT]
+
+    def fits(scale: float) -> bool:
+        for it in located:
+            x, y = it.raw_xy[0] / scale, -it.raw_xy[1] / scale  # type: ignore[index]
+            if not (volume[0][0] <= x <= volume[0][1] and volume[1][0] <= y <= volume[1][1]):
+                return False
+        return True
+
+    absurd = any(max(abs(it.raw_xy[0]), abs(it.raw_xy[1])) / INT_SCALE > SPEC_ABSURD_M  # type: ignore[index]
+                 for it in located)
+    return MAVPROXY_INT_SCALE if absurd and fits(MAVPROXY_INT_SCALE) else INT_SCALE
 
 
 class MissionError(ValueError):

@@ -425,3 +425,86 @@ def test_kill_statustext_gives_the_latched_ticks_time(rig: Rig) -> None:
     latched = v.cutoff()
     assert latched is not None and told == pytest.approx(latched[1], abs=5e-4)
     assert sum("CUT-OFF" in text_of(m) for m in c.inbox if m.get_type() == "STATUSTEXT") == 0
+
+
+# ------------------------------------------------------------------ 6. MAVProxy's wp x 1e7
+WPL = """QGC WPL 110
+0\t1\t1\t16\t0.3\t0\t0\t0\t0.0\t0.0\t-0.10\t1
+1\t0\t1\t16\t0\t0\t0\t0\t0.06\t-0.08\t-0.12\t1
+2\t0\t1\t16\t0.3\t0\t0\t0\t0.12\t0.0\t-0.10\t1
+"""
+
+
+def _mavproxy_wp_load(c: Client, path: Path) -> Any:
+    """MAVProxy's ``wp load``: mavwp reads the file as MISSION_ITEMs, and each requested
+    item goes out as MISSION_ITEM_INT with x, y multiplied by 1e7 (whatever the frame);
+    the MISSION_ACK."""
+    from pymavlink import mavwp
+
+    loader = mavwp.MAVWPLoader(target_system=1, target_component=1)
+    loader.load(str(path))
+    c.clear()
+    c.mav.mission_count_send(1, 1, loader.count(), mav.MAV_MISSION_TYPE_MISSION)
+    deadline = time.monotonic() + 8
+    while time.monotonic() < deadline:
+        c.pump()
+        for i, m in enumerate(c.inbox):
+            if m.get_type() == "MISSION_ACK":
+                c.inbox[: i + 1] = [x for x in c.inbox[:i] if x.get_type() == "STATUSTEXT"]
+                return m
+            if m.get_type() in ("MISSION_REQUEST_INT", "MISSION_REQUEST"):
+                del c.inbox[: i + 1]
+                w = loader.wp(m.seq)
+                c.mav.mission_item_int_send(1, 1, w.seq, w.frame, w.command, w.current,
+                                            w.autocontinue, w.param1, w.param2, w.param3,
+                                            w.param4, int(w.x * 1.0e7), int(w.y * 1.0e7), w.z,
+                                            mav.MAV_MISSION_TYPE_MISSION)
+                break
+    raise AssertionError("no MISSION_ACK")
+
+
+def test_mavproxy_wp_load_local_mission_is_read_at_1e7(rig: Rig, tmp_path: Path) -> None:
+    """The same three waypoints as the spec-scaled MISSION: accepted at 1e7 and said so,
+    planned in metres exactly as the spec upload is, downloaded at 1e7 again (MAVProxy's
+    ``wp list`` divides by 1e7)."""
+    ep, c = rig()
+    wpl = tmp_path / "m.txt"
+    wpl.write_text(WPL)
+    ack = _mavproxy_wp_load(c, wpl)
+    assert ack.type == mav.MAV_MISSION_ACCEPTED
+    assert "read as metres x 1e7" in c.text("mission: local")
+    assert ep.mission is not None
+    assert ep.mission.waypoints.ravel().tolist() == pytest.approx(
+        [0.0, 0.0, 0.10, 0.06, 0.08, 0.12, 0.12, 0.0, 0.10], abs=1e-6)
+    c.mav.mission_request_int_send(1, 1, 1, 0)
+    it = c.wait("MISSION_ITEM_INT")
+    assert (it.x, it.y) == (600000, -800000)
+    # the spec's client still gets the spec: the same mission at 1e4, no remark
+    c.clear()
+    assert upload_mission(c, MISSION).type == mav.MAV_MISSION_ACCEPTED
+    assert ep.mission.waypoints[1].tolist() == pytest.approx([0.06, 0.08, 0.12])
+    assert not any("x 1e7" in text_of(m) for m in c.inbox if m.get_type() == "STATUSTEXT")
+    c.mav.mission_request_int_send(1, 1, 1, 0)
+    assert (c.wait("MISSION_ITEM_INT").x, 600) == (600, 600)
+
+
+def test_xy_scale_rule_edges() -> None:
+    """The spec unless its reading is absurd (> 10 m) and 1e7 fits the volume; a spec
+    mission just outside the volume is never shrunk into it."""
+    from hil.daemon.missions import INT_SCALE, MAVPROXY_INT_SCALE, MissionItem, local_xy_scale
+
+    vol = ((-0.15, 0.15), (-0.15, 0.15), (0.0, 0.3))
+
+    def items(*xy: tuple[int, int]) -> list[MissionItem]:
+        return [MissionItem(i, 1, 16, 0, 0, 0, 0, x / INT_SCALE, y / INT_SCALE, -0.1,
+                            raw_xy=(x, y)) for i, (x, y) in enumerate(xy)]
+
+    assert local_xy_scale(items((0, 0), (1200, -800)), vol) == INT_SCALE  # 12 cm, 8 cm
+    assert local_xy_scale(items((0, 0), (1200000, -800000)), vol) == MAVPROXY_INT_SCALE
+    assert local_xy_scale(items((0, 0), (2000, 0)), vol) == INT_SCALE  # 20 cm: refused later
+    assert local_xy_scale(items((0, 0), (90_000, 0)), vol) == INT_SCALE  # 9 m: not absurd
+    assert local_xy_scale(items((0, 0), (100_001, 0)), vol) == MAVPROXY_INT_SCALE  # 1 cm
+    assert local_xy_scale(items((0, 0), (2_000_000, 0)), vol) == INT_SCALE  # 20 cm at 1e7
+    assert local_xy_scale(items((0, 0), (1000, 0)), vol) == INT_SCALE  # ambiguous: the spec
+    legacy = [MissionItem(0, 1, 16, 0, 0, 0, 0, 50.0, 0.0, -0.1)]  # MISSION_ITEM: floats
+    assert local_xy_scale(legacy, vol) == INT_SCALE
