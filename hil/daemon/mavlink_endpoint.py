@@ -383,6 +383,18 @@ class MavlinkEndpoint:
         if signing_key is not None:
             signing.enable(self.conn.mav, signing_key, link_id=0, allow_unsigned=allow_unsigned)
         self._defaults = P.initial_values(cfg)
+        self._last_upload: tuple[tuple[int, int], int, int] | None = None  # peer, count, result
+        self._warm_planner()
+
+    def _warm_planner(self) -> None:
+        """Plan a trivial mission once now: the planner's first call compiles (0.4-1 s),
+        which, in the first upload, outlasted MAVSDK's wait for the MISSION_ACK."""
+        item = MissionItem(0, mav.MAV_FRAME_LOCAL_NED, mav.MAV_CMD_NAV_WAYPOINT, 0, 0, 0, 0,
+                           0.0, 0.0, -0.1)
+        try:
+            build_flight([item], self._param_or_default, self.limits, name="warm-up")
+        except MissionError:
+            pass  # limits that refuse even a hover: the real upload will say why
 
     # ------------------------------------------------------------------ public
     def start(self) -> MavlinkEndpoint:
@@ -1093,6 +1105,11 @@ class MavlinkEndpoint:
 
     def _on_mission_item(self, m: Any, src: tuple[int, int], legacy: bool) -> None:
         up = self._upload
+        if up is None and self._last_upload is not None and self._for_us(m):
+            peer, count, result = self._last_upload
+            if src == peer and m.seq == count - 1:  # our ACK was lost: the client resends
+                self._mission_ack(src, result)
+            return
         if up is None or src != up.peer or not self._for_us(m):
             return
         if getattr(m, "mission_type", 0) != up.mission_type:
@@ -1107,6 +1124,7 @@ class MavlinkEndpoint:
             self._request_item(up)
             return
         self._upload = None
+        self._last_upload = None
         scale = local_xy_scale(up.items, self.limits.volume_m)
         if scale != INT_SCALE:
             up.items = [it.rescaled(scale) for it in up.items]
@@ -1116,10 +1134,12 @@ class MavlinkEndpoint:
         try:
             flight = build_flight(up.items, self._param_or_default, self.limits)
         except MissionError as e:
+            self._last_upload = (src, up.count, e.result)
             self._mission_ack(src, e.result)
             self._send_text(mav.MAV_SEVERITY_WARNING, f"mission refused: {e}")
             return
         self._set_mission(flight, list(up.items))
+        self._last_upload = (src, up.count, mav.MAV_MISSION_ACCEPTED)
         self._mission_ack(src, mav.MAV_MISSION_ACCEPTED)
         self._send_text(mav.MAV_SEVERITY_INFO,
                         f"mission: {len(flight.waypoints)} waypoints, {flight.duration_s:.2f} s")

@@ -245,7 +245,13 @@ class Lifecycle:
         return self._go(State.ARMED, why if why.startswith("armed") else "armed")
 
     def disarm(self) -> tuple[bool, str]:
-        """ARMED → STANDBY (on the ground only: airborne states must land or kill)."""
+        """ARMED → STANDBY (on the ground only: airborne states must land or kill).
+
+        Already disarmed (STANDBY, e.g. after the touchdown disarmed it): accepted, as
+        PX4 does, so a ground station's land-then-disarm succeeds.
+        """
+        if self.state == State.STANDBY:
+            return True, "disarmed"
         if self.state in (State.FLYING, State.LANDING):
             return False, f"disarm refused in {self.state.name}: land first, or kill"
         if self.state != State.ARMED:

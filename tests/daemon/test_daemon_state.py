@@ -98,6 +98,7 @@ LEGAL: dict[tuple[State, str], State] = {
     (State.INIT, "boot"): State.STANDBY,
     (State.STANDBY, "arm"): State.ARMED,
     (State.ARMED, "disarm"): State.STANDBY,
+    (State.STANDBY, "disarm"): State.STANDBY,  # already disarmed: accepted, as PX4
     (State.ARMED, "takeoff"): State.FLYING,
     (State.ARMED, "start_flight"): State.FLYING,
     (State.FLYING, "start_flight"): State.FLYING,
