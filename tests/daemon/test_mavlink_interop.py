@@ -508,3 +508,36 @@ def test_xy_scale_rule_edges() -> None:
     assert local_xy_scale(items((0, 0), (1000, 0)), vol) == INT_SCALE  # ambiguous: the spec
     legacy = [MissionItem(0, 1, 16, 0, 0, 0, 0, 50.0, 0.0, -0.1)]  # MISSION_ITEM: floats
     assert local_xy_scale(legacy, vol) == INT_SCALE
+
+
+# ------------------------------------------------------------------ no input stops it
+def test_fuzzed_commands_all_get_an_ack(rig: Rig) -> None:
+    """400 COMMAND_LONG/COMMAND_INT of the handled commands (and a few others) with
+    random, NaN, infinite and huge params: every one is answered, nothing raises."""
+    import random
+
+    rnd = random.Random(15)
+    cmds = [ARM, SET_MODE, mav.MAV_CMD_NAV_TAKEOFF, mav.MAV_CMD_NAV_LAND,
+            mav.MAV_CMD_DO_LAND_START, mav.MAV_CMD_MISSION_START,
+            mav.MAV_CMD_DO_FLIGHTTERMINATION, mav.MAV_CMD_SET_MESSAGE_INTERVAL,
+            mav.MAV_CMD_REQUEST_MESSAGE, mav.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES,
+            mav.MAV_CMD_GET_HOME_POSITION, mav.MAV_CMD_DO_SET_SERVO, 0, 65535]
+    specials = [NAN, math.inf, -math.inf, 0.0, 1.0, -1.0, 4.0, 21196.0, 3.4e38, -3.4e38]
+
+    def value() -> float:
+        return rnd.choice(specials) if rnd.random() < 0.5 else rnd.uniform(-1e4, 1e4)
+
+    ep, c = rig()
+    assert upload_mission(c, MISSION).type == mav.MAV_MISSION_ACCEPTED
+    for i in range(400):
+        cmd = rnd.choice(cmds)
+        p = [value() for _ in range(7)]
+        c.pump(0.0)
+        if i % 2:
+            c.mav.command_long_send(1, 1, cmd, 0, *p)
+        else:
+            xy = [rnd.randrange(-2**31, 2**31) for _ in range(2)]
+            c.mav.command_int_send(1, 1, 1, cmd, 0, 0, *p[:4], *xy, p[6])
+        c.wait("COMMAND_ACK", lambda m, k=cmd: m.command == k, timeout=2)
+    assert ep.stats().get("internal_errors", 0) == 0
+    c.heartbeat()  # still serving
