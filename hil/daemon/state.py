@@ -87,7 +87,7 @@ PX4_MAIN_NAMES = {1: "MANUAL", 2: "ALTCTL", 3: "POSCTL", 4: "AUTO", 5: "ACRO",
 
 #: How long the pose must have been fresh before the estimate counts as settled (the
 #: position filter's 30 Hz third-order derivative settles within ~50 ms).
-SETTLE_S = 0.25
+SETTLE_S = 0.1
 #: At rest on the pad: an estimate moving faster than this is not settled (or the robot
 #: is being carried); generous against the mocap noise the filters pass.
 REST_SPEED_M_S = 0.05

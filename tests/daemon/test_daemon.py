@@ -68,6 +68,17 @@ def _until(cond, timeout: float, step: float = 0.05) -> bool:
     return False
 
 
+def _arm_when_armable(c: Client) -> int:
+    """Arm as a ground station does: once SYS_STATUS says the pre-arm checks pass (on a
+    loaded machine a late world or loop makes the pose stale for a moment, and the
+    estimate must settle again before arming); the ACK's result."""
+    c.clear()
+    c.wait("SYS_STATUS",
+           lambda m: m.onboard_control_sensors_health & mav.MAV_SYS_STATUS_PREARM_CHECK,
+           timeout=15.0)
+    return c.command(mav.MAV_CMD_COMPONENT_ARM_DISARM, 1)
+
+
 def test_heartbeat_and_standby(daemon):
     rig, _, c, _ = daemon
     hb = c.heartbeat()
@@ -91,7 +102,7 @@ def test_parameter_round_trip_with_range_check(daemon):
 
 def test_mission_flight_tracks_the_reference_and_lands(daemon):
     rig, ep, c, logs = daemon
-    assert c.command(mav.MAV_CMD_COMPONENT_ARM_DISARM, 1) == mav.MAV_RESULT_ACCEPTED
+    assert _arm_when_armable(c) == mav.MAV_RESULT_ACCEPTED
     assert c.command(mav.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, 0.10) == \
         mav.MAV_RESULT_ACCEPTED
     took_off = _until(lambda: abs(rig.telemetry()["pos"][2] - 0.10) < 0.003, 6.0)
@@ -128,7 +139,7 @@ def test_kill_mid_flight_cuts_off_with_statustext_and_reset_needs_a_clear_cause(
     if rig.cutoff() is not None:  # an earlier test's stall: the operator's reset first
         c.command(mav.MAV_CMD_COMPONENT_ARM_DISARM, 0)
         _until(lambda: rig.cutoff() is None, 2.0)
-    assert c.command(mav.MAV_CMD_COMPONENT_ARM_DISARM, 1) == mav.MAV_RESULT_ACCEPTED
+    assert _arm_when_armable(c) == mav.MAV_RESULT_ACCEPTED
     assert c.command(mav.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, 0.08) == \
         mav.MAV_RESULT_ACCEPTED
     took_off = _until(lambda: rig.telemetry()["pos"][2] > 0.05, 6.0)

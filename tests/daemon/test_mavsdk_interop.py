@@ -2,8 +2,9 @@
 endpoint over 127.0.0.1, unmodified: connect, health, arm, take off to 0.10 m,
 mission_raw upload and start, progress, hold, land, landed_state ON_GROUND, disarm.
 
-Against a SimulatedVehicle (the endpoint and the lifecycle are the real ones): every
-call MAVSDK makes must come back Success. MAVSDK's ``health_all_ok`` needs a GPS fix,
+Against a SimulatedVehicle (the endpoint and the lifecycle are the real ones), and
+against the real daemon rig (the 10 kHz loop and the world process, default config;
+``rt``): every call MAVSDK makes must come back Success. MAVSDK's ``health_all_ok`` needs a GPS fix,
 gyro, accelerometer and magnetometer, none of which the robot has, and the daemon does
 not claim them: the test waits for what is true instead (armable, local position, home)
 and asserts ``health_all_ok`` stays False.
@@ -64,18 +65,45 @@ def _waypoint(seq: int, n: float, e: float, d: float, hold: float = 0.0) -> Any:
                        round(n * INT_SCALE), round(e * INT_SCALE), d, 0)
 
 
-def test_mavsdk_flies_take_off_mission_hold_land_disarm(tmp_path: Path) -> None:
+def _fly_against(vehicle: Any, tmp_path: Path, cfg: Any = None) -> MavlinkEndpoint:
     port = _free_udp_port()
-    vehicle = SimulatedVehicle(tick_s=0.001, speed_m_s=0.5)
-    ep = MavlinkEndpoint(vehicle, f"udpout:127.0.0.1:{port}", telemetry_hz=20.0,
+    ep = MavlinkEndpoint(vehicle, f"udpout:127.0.0.1:{port}", cfg=cfg, telemetry_hz=20.0,
                          params_file=tmp_path / "params.toml")
     ep.start()
     try:
-        asyncio.run(asyncio.wait_for(_fly(port, ep), 180))
+        asyncio.run(asyncio.wait_for(_fly(port, ep), 240))
     finally:
         ep.stop()
     assert ep.stats().get("internal_errors", 0) == 0
     assert ep.lifecycle.state == State.STANDBY
+    return ep
+
+
+def test_mavsdk_flies_take_off_mission_hold_land_disarm(tmp_path: Path) -> None:
+    _fly_against(SimulatedVehicle(tick_s=0.001, speed_m_s=0.5), tmp_path)
+
+
+@pytest.mark.rt
+def test_mavsdk_flies_the_real_daemon(tmp_path: Path) -> None:
+    """The acceptance sequence on the daemon's own loop and world, default config."""
+    from hil.daemon.rig import RigVehicle
+    from hil.rig.preflight import PreflightRefused
+    from tests.support.realtime import rt_config, skip_if_the_daemon_stalled
+
+    cfg = rt_config()
+    rig = RigVehicle(cfg, log_dir=tmp_path / "flights")
+    try:
+        try:
+            rig.start()
+        except PreflightRefused as exc:
+            pytest.skip(f"pre-flight check refused on this machine: {exc}")
+        try:
+            _fly_against(rig, tmp_path, cfg)
+        except AssertionError:
+            skip_if_the_daemon_stalled(rig)  # a stalled machine, not the protocol
+            raise
+    finally:
+        rig.close()
 
 
 async def _fly(port: int, ep: MavlinkEndpoint) -> None:
