@@ -272,7 +272,7 @@ def test_arm_refused_when_tilted_or_unsettled_with_the_reason() -> None:
     ok, why = lc.arm()
     assert not ok and "tilted 17.2 deg > 10 deg" in why and "arm" not in v.calls
     v.tm.update(euler=[0.1, 0.1, 2.0])  # 8.1 deg: inside the limit whatever the yaw
-    v.tm.update(pose_fresh_s=0.1)
+    v.tm.update(pose_fresh_s=0.05)
     ok, why = lc.arm()
     assert not ok and "estimator settling" in why
     v.tm.update(pose_fresh_s=1.0, rates=[3.0, 0.0, 0.0])
