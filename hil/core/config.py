@@ -262,6 +262,7 @@ _RULES: dict[str, Rule] = {
     "mavlink.compid": _r(1, 255, "MAVLink component id"),
     "mavlink.telemetry_hz": _r(0.1, 1000.0, "Hz"),
     "mavlink.heartbeat_hz": _r(0.1, 100.0, "Hz"),
+    "mavlink.prearm_tilt_deg": _r(0.5, 90.0, "deg: arming refused beyond this tilt"),
     "mavlink.signing_key": _text(0, PATH_MAX, "key file path, \"\" = signing off"),
     "mavlink.params_file": _text(0, PATH_MAX, "MAV_CMD_PREFLIGHT_STORAGE file path"),
     "mavlink.mission_timeout_s": _gt(0, 60, "s per MISSION_REQUEST_INT"),
