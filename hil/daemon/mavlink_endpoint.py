@@ -197,8 +197,10 @@ def check_url(url: str) -> str:
         host, sep2, port_s = rest.rpartition(":")
         if not sep2 or not host or not port_s:
             raise BadUrl(f"{url!r}: expected {kind}:HOST:PORT")
-        if not port_s.isdigit() or not 1 <= int(port_s) <= 65535:
-            raise BadUrl(f"{url!r}: port must be 1..65535, got {port_s!r:.20}")
+        # a listening form may bind port 0 (the kernel picks one, as the tests do)
+        lowest = 0 if kind in ("udpin", "udp", "tcpin") else 1
+        if not port_s.isdigit() or not lowest <= int(port_s) <= 65535:
+            raise BadUrl(f"{url!r}: port must be {lowest}..65535, got {port_s!r:.20}")
         try:
             socket.getaddrinfo(host, int(port_s), socket.AF_INET, socket.SOCK_DGRAM)
         except (OSError, UnicodeError):

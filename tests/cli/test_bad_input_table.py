@@ -330,6 +330,7 @@ def test_the_table_has_at_least_100_cases() -> None:
     assert len(OFFLINE) + len(RUN) >= 100, len(OFFLINE) + len(RUN)
 
 
+@pytest.mark.rt  # hil-run's main is in the table (refused before it flies, but its main)
 @pytest.mark.parametrize("cmd, argv, says", OFFLINE,
                          ids=[f"{c} {' '.join(a)}"[:90] for c, a, _ in OFFLINE])
 def test_bad_input_is_one_line_and_exit_2(files: Path, capsys: pytest.CaptureFixture[str],
