@@ -147,6 +147,7 @@ _RULES: dict[str, Rule] = {
     "predictor.position_delay_scale": _r(0, 3.0, "x the derived position delay"),
     "estimator.pos_cutoff_hz": _gt(0, 5000.0, "Hz"),
     "estimator.rot_cutoff_hz": _gt(0, 5000.0, "Hz"),
+    "estimator.bridge_gaps": _bool("feed the filters the pose carried on across a gap"),
     "controller.kind": _choice("single_loop", "cascaded"),
     "controller.gamma_floor_m_s2": _gt(0, 100.0, "m/s^2"),
     # the MAVLink-tunable gains: hil.daemon.params' ranges lie within these (tested)

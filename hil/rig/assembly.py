@@ -32,6 +32,7 @@ from hil.runtime.control.layout import CD_N, CS_LAST_TC, CW_N, controller_params
 from hil.runtime.drive import S_BIAS, drive_tick, init_drive_state
 from hil.runtime.estimator import ES_N, estimator_params, estimator_reset, estimator_state
 from hil.runtime.flight import Flight
+from hil.runtime.gap_bridge import gap_params, gap_state
 from hil.runtime.predictor import (
     predictor_history,
     predictor_params,
@@ -133,6 +134,7 @@ def build_runtime(cfg: dict, flight: Flight, estimates: dict | None, ring: np.nd
         pring=new_param_ring(0) if pring is None else pring, praw=np.zeros(N_PARAMS, np.int64),
         lp=predictor_params(cfg, dt), lps=predictor_state(), lhist=predictor_history(),
         est_p=np.zeros(ES_N), ref_p=np.zeros((5, 3)),
+        gp=gap_params(cfg, dt), gs=gap_state(), gpose=np.zeros(POSE_N),
     )
     predictor_seed(r["lp"], r["lps"], r["lhist"], cs[CS_LAST_TC])
     if r["mode"] == ACT_VOLTS and not ground:

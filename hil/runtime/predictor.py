@@ -33,7 +33,7 @@ from numba import njit
 
 from hil.core.config import ConfigError, section
 from hil.core.fields import Layout
-from hil.core.rotation import orthonormal_frame
+from hil.core.rotation import rotate_body
 from hil.runtime.estimator import (
     ES_ACC,
     ES_OMEGA,
@@ -199,32 +199,6 @@ def _resum(pp: np.ndarray, ps: np.ndarray, hist: np.ndarray) -> None:
 
 
 @njit(cache=True)
-def _rotate_body(rot: np.ndarray, th: np.ndarray, out: np.ndarray) -> None:
-    """out = R exp([theta]x), row-major, re-orthonormalised (Rodrigues)."""
-    a = math.sqrt(th[0] ** 2 + th[1] ** 2 + th[2] ** 2)
-    if a < 1e-12:
-        for i in range(9):
-            out[i] = rot[i]
-        return
-    kx, ky, kz = th[0] / a, th[1] / a, th[2] / a
-    s, c = math.sin(a), math.cos(a)
-    v = 1.0 - c
-    e = np.empty(9)
-    e[0], e[1], e[2] = c + kx * kx * v, kx * ky * v - kz * s, kx * kz * v + ky * s
-    e[3], e[4], e[5] = ky * kx * v + kz * s, c + ky * ky * v, ky * kz * v - kx * s
-    e[6], e[7], e[8] = kz * kx * v - ky * s, kz * ky * v + kx * s, c + kz * kz * v
-    m = np.empty(9)
-    for i in range(3):
-        for j in range(3):
-            m[3 * i + j] = (rot[3 * i] * e[j] + rot[3 * i + 1] * e[3 + j]
-                            + rot[3 * i + 2] * e[6 + j])
-    xx, xy, xz, yx, yy, yz, zx, zy, zz = orthonormal_frame(m[2], m[5], m[8], m[0], m[3], m[6])
-    out[0], out[1], out[2] = xx, yx, zx
-    out[3], out[4], out[5] = xy, yy, zy
-    out[6], out[7], out[8] = xz, yz, zz
-
-
-@njit(cache=True)
 def predict_state(pp: np.ndarray, ps: np.ndarray, hist: np.ndarray, est: np.ndarray,
                   t_o_hat: float, ex: float, ey: float, tau_o_hat: np.ndarray,
                   out: np.ndarray) -> None:
@@ -242,7 +216,7 @@ def predict_state(pp: np.ndarray, ps: np.ndarray, hist: np.ndarray, est: np.ndar
         out[ES_OMEGA + c] = w0 + dt / jc * (ps[LS_SUM_TAU + c] + n_rot * tau_o_hat[c])
         wsum = ps[LS_WSUM_TAU + c] + 0.5 * n_rot * (n_rot + 1) * tau_o_hat[c]
         th[c] = n_rot * dt * w0 + dt * dt / jc * wsum
-    _rotate_body(est[ES_R:ES_R + 9], th, out[ES_R:ES_R + 9])
+    rotate_body(est[ES_R:ES_R + 9], th, out[ES_R:ES_R + 9])
     # the robot feels the latest torque at the end of the window (the gyroscopic term
     # is second order): the model's yaw acceleration, not the filter's noisy one
     if n_rot > 0:

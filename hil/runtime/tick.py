@@ -56,6 +56,7 @@ from hil.runtime.flightlog import (
     L_WRENCH,
     L_ZAXIS,
 )
+from hil.runtime.gap_bridge import bridge_pose
 from hil.runtime.predictor import LP_N_OUT, LP_ON, predict_state, predictor_push
 from hil.runtime.safety import (
     SS_CAUSE,
@@ -132,6 +133,9 @@ class Runtime(NamedTuple):
     lhist: np.ndarray  # its command ring
     est_p: np.ndarray  # the predicted estimate the laws act on (when on)
     ref_p: np.ndarray  # the reference d_out ahead, for the predicted estimate
+    gp: np.ndarray  # pose-gap bridge parameters (hil.runtime.gap_bridge)
+    gs: np.ndarray  # its state
+    gpose: np.ndarray  # the bridged pose the estimator takes across a gap
 
 
 def runtime_bundle(r: dict) -> Runtime:
@@ -201,7 +205,11 @@ def runtime_tick(R: Runtime, k: int, pose_new: bool, coef: np.ndarray, knots: np
         ss[SS_LAST_POSE_TICK] = k
     supervise_inputs(ss, k, R.si, R.ring)
     t = k * R.dt
-    estimator_update(R.fp, R.fs, R.pose[0:3], R.pose[3:12], est)
+    if bridge_pose(R.gp, R.gs, k, ss[SS_LAST_POSE_TICK], R.rt[RT_FRAME] >= 0, R.pose, est,
+                   R.gpose):
+        estimator_update(R.fp, R.fs, R.gpose[0:3], R.gpose[3:12], est)  # across a gap
+    else:
+        estimator_update(R.fp, R.fs, R.pose[0:3], R.pose[3:12], est)
     eval_reference(coef, knots, t, R.ref)
     allow_adapt = ss[SS_CAUSE] == 0
     drive_sat = int(R.rt[RT_DRIVE_SAT])

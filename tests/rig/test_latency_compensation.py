@@ -60,3 +60,26 @@ def test_a_delay_30_percent_off_degrades_gracefully(scale):
     assert s["cutoff"] is None
     for ax, bound in PAPER_HOVER_CM.items():
         assert s["rms_cm"][ax] <= bound
+
+
+def _fly(flight: str, *sets: str) -> dict:
+    cfg = load_config(overrides=["sim.seed=2", "sim.robot_seed=2", *sets])
+    return fly(cfg, load_flight(flight), None, sha256=False).summary
+
+
+OCCLUDED = ["vicon.occlusion=0.02", "vicon.occlusion_frames=5"]  # ~10 % of frames, in bursts
+
+
+@pytest.mark.parametrize("flight", ["hover", "traj_1s"])
+def test_occlusion_bursts_fly_within_the_paper(flight):
+    # before the gap bridge: hover cut off (rate, a 54 rad/s yaw-rate spike after a
+    # 22 ms gap), traj_1s 1.09 / 2.34 / 1.29 cm
+    s = _fly(flight, *OCCLUDED)
+    assert s["cutoff"] is None
+    assert all(s["rms_cm"][ax] <= s["paper_rms_cm"][ax] for ax in "xyz"), s["rms_cm"]
+
+
+def test_a_100_hz_camera_hovers():
+    s = _fly("hover", "vicon.rate_hz=100")
+    assert s["cutoff"] is None  # cut off (rate) on 5 of 5 robots uncompensated
+    assert all(s["rms_cm"][ax] <= PAPER_HOVER_CM[ax] for ax in "xyz"), s["rms_cm"]
