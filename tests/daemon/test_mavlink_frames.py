@@ -95,4 +95,4 @@ def test_param_table_matches_config_and_saves_as_overlay(tmp_path: Path) -> None
     (tmp_path / "cfg.toml").write_text(text)
     cfg2 = load_config([tmp_path / "cfg.toml"])
     assert cfg2["controller"]["single_loop"]["lambda1"] == 30.0
-    assert cfg2["controller"]["single_loop"]["K_tau"] == [6e-8, 5e-8, 2e-8]
+    assert cfg2["controller"]["single_loop"]["K_tau"] == [6e-8, 5e-8, 4e-8]

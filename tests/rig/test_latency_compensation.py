@@ -41,9 +41,10 @@ def test_a_delayed_ideal_loop_unstable_without_it_flies_with_it():
         assert on["rms_cm"][ax] <= bound
 
 
-@pytest.mark.parametrize("latency", [0.008, 0.010])
+@pytest.mark.parametrize("latency", [0.008, 0.010, 0.012])
 def test_the_voltage_path_flies_the_paper_rig_latencies(latency):
-    # cut off (tilt) without compensation from 7.25 ms of transport
+    # cut off (tilt) without compensation from 7.25 ms of transport (3 of 5 at 8 ms
+    # with the shipped yaw gain; robot 1 is one of them)
     s = _hover(f"vicon.latency_s={latency}")
     assert s["cutoff"] is None
     for ax, bound in PAPER_HOVER_CM.items():
@@ -83,3 +84,28 @@ def test_a_100_hz_camera_hovers():
     s = _fly("hover", "vicon.rate_hz=100")
     assert s["cutoff"] is None  # cut off (rate) on 5 of 5 robots uncompensated
     assert all(s["rms_cm"][ax] <= PAPER_HOVER_CM[ax] for ax in "xyz"), s["rms_cm"]
+
+
+def _yaw_rate_rms(actuators: str, seed: int) -> float:
+    """RMS of the estimated yaw rate over the settled hover (t > 1 s), rad/s."""
+    from hil.runtime.flightlog import L_OMEGA_EST
+
+    cfg = load_config(overrides=[f"sim.seed={seed}", f"sim.robot_seed={seed}",
+                                 f"sim.actuators={actuators}"])
+    rows = fly(cfg, load_flight("hover"), None, sha256=False).rows
+    wz = rows[10_000:, L_OMEGA_EST + 2]
+    return float((wz**2).mean() ** 0.5)
+
+
+@pytest.mark.parametrize("seed", [1, 2, 3])
+def test_the_yaw_loop_on_the_voltage_path_is_within_3x_of_ideal_actuators(seed):
+    # the wrench stage's figure is the estimate's noise floor (~0.17 rad/s); the
+    # voltage path used to oscillate at ~9 Hz, 1.3-3.5 rad/s (8-21x), uncompensated
+    # with K_tau_z = 2e-8
+    assert _yaw_rate_rms("volts", seed) <= 3.0 * _yaw_rate_rms("wrench", seed)
+
+
+def test_the_1s_trajectory_at_the_paper_rigs_12_ms_is_within_the_paper():
+    s = _fly("traj_1s", "vicon.latency_s=0.012")
+    assert s["cutoff"] is None
+    assert all(s["rms_cm"][ax] <= s["paper_rms_cm"][ax] for ax in "xyz"), s["rms_cm"]

@@ -112,6 +112,6 @@ def test_delays_are_derived_from_the_rig_and_checked():
     assert d["d_in_pos"] == pytest.approx(0.008 + 0.001 + 2 / (2 * math.pi * 30.0))
     assert d["d_out"] == 0.0056
     assert delays_s(load_config(overrides=["sim.actuators=wrench"]))["d_out"] == 0.0
-    with pytest.raises(ConfigError, match="window"):  # 3 x 100 ms: not compensable
-        predictor_params(load_config(overrides=["vicon.latency_s=0.1",
+    with pytest.raises(ConfigError, match="window"):  # 3 x 70 ms: not compensable
+        predictor_params(load_config(overrides=["vicon.latency_s=0.05",
                                                 "predictor.attitude_delay_scale=3"]), 1e-4)
