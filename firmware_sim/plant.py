@@ -21,6 +21,7 @@ delivered by the actuators (ideal wrench stage or the voltage-level world).
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 from numba import njit
@@ -61,8 +62,11 @@ PLANT_PARAMS = Layout("PP_", (
     ("flap_thrust", 1),
     ("flap_torque", 1),
     ("ground", 1),
+    ("thrust_gain", 1, "nominal / true mass: the drive's force makes this much of the "
+     "acceleration the controller meant"),
 ))
 PP_MASS = PLANT_PARAMS.MASS
+PP_THRUST_GAIN = PLANT_PARAMS.THRUST_GAIN
 PP_J = PLANT_PARAMS.J
 PP_G = PLANT_PARAMS.G
 PP_GAMMA_LAG = PLANT_PARAMS.GAMMA_LAG
@@ -81,6 +85,7 @@ PP_N = PLANT_PARAMS.size
 
 # Stream ids of hil.core.rng used by the world.
 STREAM_UNKNOWNS = 1
+STREAM_TRUTH = 2  # the robot's true mass, inertia and thrust lag around the nominal
 
 
 @dataclass(frozen=True)
@@ -130,14 +135,36 @@ def unknowns_from_config(cfg: dict) -> RobotUnknowns:
     return draw_unknowns(cfg, int(cfg["sim"]["robot_seed"]))
 
 
+def true_scales(cfg: dict) -> dict[str, Any]:
+    """The simulated robot's true mass, inertia and thrust lag as multiples of the
+    controller's nominal ``[robot]``: ``[plant.truth]``'s fixed scales times a per-robot
+    draw (uniform within +-``*_draw_frac``, from ``sim.robot_seed``; a 0 fraction draws
+    nothing, so a robot the controller knows exactly stays bit-identical)."""
+    t = cfg["plant"]["truth"]
+    s = new_stream(int(cfg["sim"]["robot_seed"]), STREAM_TRUTH)
+
+    def drawn(frac: float) -> float:
+        u = 2.0 * uniform(s) - 1.0  # always drawn: each key keeps its place in the stream
+        return 1.0 + u * frac if frac > 0.0 else 1.0
+
+    mass = float(t["mass_scale"]) * drawn(float(t["mass_draw_frac"]))
+    inertia = [float(a) * drawn(float(t["inertia_draw_frac"])) for a in t["inertia_scale"]]
+    lag = float(t["thrust_lag_scale"]) * drawn(float(t["thrust_lag_draw_frac"]))
+    return {"mass": mass, "inertia": inertia, "thrust_lag": lag}
+
+
 def plant_params(cfg: dict, unknowns: RobotUnknowns) -> np.ndarray:
-    """Pack the plant's true parameters for compiled code."""
+    """Pack the plant's true parameters for compiled code: the controller's nominal
+    robot times ``true_scales``, the unknowns, the unmodelled terms."""
     r, pl = cfg["robot"], cfg["plant"]
+    sc = true_scales(cfg)
     p = np.zeros(PP_N)
-    p[PP_MASS] = r["mass_kg"]
-    p[PP_J:PP_J + 3] = r["inertia_kg_m2"]
+    p[PP_MASS] = r["mass_kg"] * sc["mass"]
+    # the drive makes the force the nominal robot needs: a heavier one accelerates less
+    p[PP_THRUST_GAIN] = 1.0 / sc["mass"]
+    p[PP_J:PP_J + 3] = [j * f for j, f in zip(r["inertia_kg_m2"], sc["inertia"], strict=True)]
     p[PP_G] = r["gravity_m_s2"]
-    p[PP_GAMMA_LAG] = r["thrust_lag_per_s"]
+    p[PP_GAMMA_LAG] = r["thrust_lag_per_s"] * sc["thrust_lag"]
     p[PP_EPS_X] = unknowns.eps_x_rad
     p[PP_EPS_Y] = unknowns.eps_y_rad
     p[PP_TAU_O:PP_TAU_O + 3] = unknowns.torque_offset_N_m
@@ -176,7 +203,7 @@ def plant_deriv(p: np.ndarray, x: np.ndarray, u: np.ndarray, t: float, dx: np.nd
     wx, wy, wz = x[PX_OMEGA], x[PX_OMEGA + 1], x[PX_OMEGA + 2]
     gam = x[PX_GAMMA]
 
-    thrust = gam
+    thrust = gam * p[PP_THRUST_GAIN]
     tq_rip = 0.0
     if p[PP_FLAP_ON] > 0.0:
         ph = 2.0 * np.pi * p[PP_FLAP_FREQ] * t
