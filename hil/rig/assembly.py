@@ -67,8 +67,8 @@ MAX_LOG_BYTES = 4 << 30  # the per-tick log of one flight (a 60 s flight's is 19
 def flight_ticks(cfg: dict, flight: Flight, duration_s: float | None = None) -> int:
     """The ticks of ``flight`` (for ``duration_s``, else its own length), refused
     (ConfigError, one line) when that is not a finite positive time, outlasts the
-    supervisor's safety.max_flight_s, or would need a per-tick log larger than this
-    machine should hold."""
+    supervisor's safety.max_flight_s, would need a per-tick log larger than this
+    machine should hold, or starts in the air under ``sim.start = "ground"``."""
     from hil.runtime.flightlog import LOG_N
 
     sim_s = flight.duration_s if duration_s is None else float(duration_s)
@@ -79,6 +79,7 @@ def flight_ticks(cfg: dict, flight: Flight, duration_s: float | None = None) -> 
     if sim_s > limit + 1.0:
         raise ConfigError(what, f"{sim_s:g} s outlasts safety.max_flight_s = {limit:g} s "
                           f"(the supervisor would cut it off; raise that key to fly longer)")
+    starts_on_ground(cfg, flight)  # a ground start must be a take-off (refused otherwise)
     n = int(round(sim_s / float(cfg["sim"]["dt_s"])))
     if n * LOG_N * 8 > MAX_LOG_BYTES:
         raise ConfigError(what, f"{sim_s:g} s needs a {n * LOG_N * 8 / 2**30:.1f} GiB "
@@ -92,6 +93,22 @@ def flight_time_limit_s(flight: Flight, duration_s: float | None = None) -> floa
     never beyond ``safety.max_flight_s`` (applied in ``safety_params``)."""
     asked = flight.duration_s if duration_s is None else max(flight.duration_s, duration_s)
     return float(asked) + 1.0
+
+
+def starts_on_ground(cfg: dict, flight: Flight) -> bool:
+    """A take-off flight starts on the floor; so does any flight under ``sim.start =
+    "ground"``, which must then be one (an airborne first waypoint would drop the robot
+    from there: refused with the fix)."""
+    if flight.take_off:
+        return True
+    if cfg["sim"]["start"] == "ground":
+        z = float(flight.start[2])
+        if z > 0.0:
+            raise ConfigError("sim.start", f"flight '{flight.name}' starts in the air "
+                              f"(z = {z:.3f} m) but sim.start = \"ground\": give the flight "
+                              "take_off = true, or fly it with sim.start = \"airborne\"")
+        return True
+    return False
 
 
 def build_runtime(cfg: dict, flight: Flight, estimates: dict | None, ring: np.ndarray,
@@ -112,7 +129,7 @@ def build_runtime(cfg: dict, flight: Flight, estimates: dict | None, ring: np.nd
     estimator_reset(fs, pose[0:3], pose[3:12])
     cs = controller_state(estimates)
     hover = _hover_wrench(cfg, estimates)
-    ground = cfg["sim"]["start"] == "ground"
+    ground = starts_on_ground(cfg, flight)
     cs[CS_LAST_TC] = 0.0 if ground else hover[0]  # airborne: trimmed to hover
     rt = np.zeros(RT_N, np.int64)
     rt[RT_FRAME] = -1
@@ -127,7 +144,8 @@ def build_runtime(cfg: dict, flight: Flight, estimates: dict | None, ring: np.nd
         coef=np.ascontiguousarray(flight.coef), knots=np.ascontiguousarray(flight.knots),
         ref=np.zeros((5, 3)), cp=controller_params(cfg, dt), cs=cs, cwork=np.zeros(CW_N),
         wrench=np.zeros(4), diag=np.zeros(CD_N),
-        sp=safety_params(cfg, dt, flight_time_limit_s(flight, duration_s)), ss=safety_state(),
+        sp=safety_params(cfg, dt, flight_time_limit_s(flight, duration_s), flight.land_from_s),
+        ss=safety_state(),
         k_start=0,
         dp=drive.to_array(), dstate=init_drive_state(), volts=np.zeros(3),
         codes=np.zeros(3, np.int64), ring=ring,
@@ -168,7 +186,7 @@ def build_world(cfg: dict, flight: Flight, unknowns: RobotUnknowns, estimates: d
     """
     g = cfg["robot"]["gravity_m_s2"]
     start = np.asarray(flight.start, dtype=np.float64)
-    ground = cfg["sim"]["start"] == "ground"
+    ground = starts_on_ground(cfg, flight)
     w = dict(
         pp=plant_params(cfg, unknowns), px=plant_init(start, 0.0 if ground else g),
         pwork=np.zeros((5, PX_N)),

@@ -42,7 +42,7 @@ from firmware_sim.vicon_emulator import stats_dict
 from hil.core.faultspec import FaultDefaults, check_within, injected, parse_injections
 from hil.core.overload import overload_from_config
 from hil.core.rng import new_stream
-from hil.rig.assembly import build_runtime, build_world, flight_ticks
+from hil.rig.assembly import build_runtime, build_world, flight_ticks, starts_on_ground
 from hil.rig.can_rig import board_airborne
 from hil.rig.fault_expectations import attribute
 from hil.rig.lockstep_loop import run_lockstep
@@ -52,7 +52,13 @@ from hil.runtime.control.layout import estimates_dict
 from hil.runtime.fault_hooks import signal_onsets
 from hil.runtime.flight import Flight
 from hil.runtime.flightlog import L_POS, L_REF
-from hil.runtime.safety import KILL_SIGINT, cutoff_dict, install_kill_signals, safety_inputs
+from hil.runtime.safety import (
+    KILL_SIGINT,
+    cutoff_dict,
+    install_kill_signals,
+    safety_inputs,
+    split_touchdown,
+)
 from hil.runtime.tick import RT_DAC_REFUSED, runtime_bundle
 
 _warm = {"done": False, "seconds": 0.0}
@@ -302,16 +308,18 @@ def fly(cfg: dict, flight: Flight, estimates: dict | None = None,
     rows = log[:done]
     window = eval_window(flight, sim_s)
     rms, max_err = rms_in_window(rows, window)
-    cutoff = cutoff_dict(a["ss"], dt)
+    cutoff, landed = split_touchdown(cutoff_dict(a["ss"], dt))
     sf = cfg["safety"]
     safe_v = sf["outputs_safe_V"] if a["mode"] == ACT_VOLTS else 0.0
     world_safe = None
     if a["mon"][0] >= 0:  # a cut-off happened, or the runtime died (sigkill)
         # died: only the amplifier's watchdog can act; tripped: its ramp does
         within = safe_within_ticks(cfg, amp_tripped=a["ast"][AS_TRIPPED] != 0,
-                                   runtime_dead=cutoff is None)
+                                   runtime_dead=cutoff is None and landed is None)
         world_safe = outputs_safe(a["mon"], within, safe_v)
         world_safe["within_ticks"] = within
+    if landed is not None:
+        landed.update(world_safe or {"outputs_safe": None})
     if cutoff is not None:
         cutoff.update(attribute(a["sched"], cutoff["cause"], cutoff["tick"]) or {})
         cutoff.update(world_safe or {"outputs_safe": None})
@@ -322,14 +330,15 @@ def fly(cfg: dict, flight: Flight, estimates: dict | None = None,
         "seed": int(cfg["sim"]["seed"]),
         "robot_seed": int(cfg["sim"]["robot_seed"]),
         "robot": cfg["robot"]["name"],
-        "start": ("airborne at the first waypoint (simulation only)"
-                  if cfg["sim"]["start"] == "airborne" else "on the ground"),
+        "start": ("on the ground" if starts_on_ground(cfg, flight)
+                  else "airborne at the first waypoint (simulation only)"),
         "rms_cm": {ax: float(v * 100.0) for ax, v in zip("xyz", rms, strict=True)},
         "max_err_cm": max_err * 100.0,
         "eval_window_s": list(window),
         "paper_rms_cm": (dict(zip("xyz", flight.paper_rms_cm, strict=True))
                          if flight.paper_rms_cm else None),
         "cutoff": cutoff,
+        "landed": landed,
         "ticks": int(done),
         "sim_s": done * dt,
         "wall_s": wall,

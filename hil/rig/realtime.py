@@ -85,7 +85,14 @@ from hil.rig.world import (
 from hil.runtime import flightlog
 from hil.runtime.control.layout import estimates_dict
 from hil.runtime.flight import Flight
-from hil.runtime.safety import KILL_SIGINT, KILL_SIGTERM, SI_KILL, cutoff_dict, safety_inputs
+from hil.runtime.safety import (
+    KILL_SIGINT,
+    KILL_SIGTERM,
+    SI_KILL,
+    cutoff_dict,
+    safety_inputs,
+    split_touchdown,
+)
 from hil.runtime.tick import runtime_bundle
 
 AFTER_CUT_S = 0.06  # keep ticking after a cut-off while the bias ramps down (50 ms)
@@ -376,9 +383,10 @@ def _summary(cfg, flight, r, rows, truth, ctl, hists, ov, setup_report, jit_s, w
         srec["pos"][:] = pos
     window = eval_window(flight, sim_s)
     rms, max_err = rms_in_window(scored, window) if len(rows) else (np.full(3, np.nan), np.nan)
-    cutoff = cutoff_dict(r["ss"], dt)
-    if cutoff is not None:
-        cutoff["outputs_safe"] = safe_check
+    cutoff, landed = split_touchdown(cutoff_dict(r["ss"], dt))
+    for end in (cutoff, landed):
+        if end is not None:
+            end["outputs_safe"] = safe_check
     dt_ns = int(round(dt * 1e9))
     ovs = overload_summary(ov, dt_ns)
     e = cfg["executive"]
@@ -393,7 +401,7 @@ def _summary(cfg, flight, r, rows, truth, ctl, hists, ov, setup_report, jit_s, w
         "eval_window_s": list(window),
         "paper_rms_cm": (dict(zip("xyz", flight.paper_rms_cm, strict=True))
                          if flight.paper_rms_cm else None),
-        "cutoff": cutoff, "outputs_safe": safe_check,
+        "cutoff": cutoff, "landed": landed, "outputs_safe": safe_check,
         "ticks": int(len(rows)), "last_tick": int(ctl[CTL_K]),
         "overruns": int(ovs.get("overruns", 0)), "skipped": int(ovs.get("skipped", 0)),
         "overrun_fraction": float(ovs.get("overrun_fraction", 0.0)),

@@ -39,6 +39,15 @@ SEGMENT_S = (1e-3, 3600.0)  # a segment shorter than 10 ticks is not a manoeuvre
 HOVER_MAX_S = 86400.0  # safety.max_flight_s's own bound; flight_ticks holds the rig's
 MAX_TEXT = 1000
 
+# Take-off and landing, as the daemon flies them (hil.daemon.rig): the robot stands on
+# the floor while the drive's bias ramps up, climbs in 10 s per metre (1 s at least),
+# and lands at LAND_SPEED_M_S, the drive cut at touchdown.
+BIAS_SETTLE_S = 0.6
+CLIMB_S_PER_M = 10.0
+CLIMB_MIN_S = 1.0
+LAND_SPEED_M_S = 0.05
+LANDED_HOLD_S = 2.0  # the reference rests on the floor this long: touchdown comes in it
+
 _TOP_KEYS = {
     "description",
     "waypoints_m",
@@ -46,6 +55,8 @@ _TOP_KEYS = {
     "hover_before_s",
     "hover_after_s",
     "eval_window_s",
+    "take_off",
+    "land",
     "paper",
 }
 _REQUIRED = ("waypoints_m", "segment_times_s", "hover_before_s", "hover_after_s")
@@ -74,11 +85,21 @@ class Flight:
     knots: np.ndarray  # (nseg + 1,)
     paper_rms_cm: tuple[float, float, float] | None = None
     paper_row: str | None = None
+    take_off: bool = False  # starts on the floor (waypoints[0] is the floor point)
+    land: bool = False  # ends with a landing (the last waypoint is on the floor)
 
     @property
     def start(self) -> np.ndarray:
-        """First waypoint: where the robot hovers before the manoeuvre (airborne start)."""
+        """First waypoint: where the robot is at t = 0 (on the floor for a take-off)."""
         return self.waypoints[0]
+
+    @property
+    def land_from_s(self) -> float | None:
+        """When the landing's reference reaches the floor (None: the flight does not
+        land): from then on a touchdown ends the flight."""
+        if not self.land:
+            return None
+        return self.hover_before_s + float(np.sum(self.segment_times_s))
 
     @property
     def maneuver_s(self) -> tuple[float, float]:
@@ -161,12 +182,39 @@ def _parse(raw: dict[str, Any]) -> dict[str, Any]:
             raise ConfigError(f"segment_times_s[{i}]", f"must be in [{SEGMENT_S[0]:g}, "
                               f"{SEGMENT_S[1]:g}] s, got {x}")
 
-    out: dict[str, Any] = {"waypoints": waypoints, "segment_times_s": times}
+    for key in ("take_off", "land"):
+        if not isinstance(raw.get(key, False), bool):
+            raise ConfigError(key, f"expected true or false, got {raw[key]!r:.40}")
+    take_off, land = bool(raw.get("take_off", False)), bool(raw.get("land", False))
+    if take_off:  # from the floor below the first waypoint, after the bias ramp
+        first = waypoints[0]
+        if first[2] <= 0.0:
+            raise ConfigError("take_off", "the first waypoint is on the floor: nothing to climb")
+        waypoints = np.vstack([[first[0], first[1], 0.0], waypoints])
+        times = np.concatenate([[max(CLIMB_MIN_S, CLIMB_S_PER_M * first[2])], times])
+    hover_after = raw.get("hover_after_s")
+    if land:  # after the last waypoint's hover, down to the floor below it
+        last = waypoints[-1]
+        if last[2] <= 0.0:
+            raise ConfigError("land", "the last waypoint is on the floor already")
+        descent = max(CLIMB_MIN_S, last[2] / LAND_SPEED_M_S)
+        hold = _number("hover_after_s", hover_after) if hover_after is not None else 0.0
+        if hold >= SEGMENT_S[0]:  # the hover becomes a segment that stays put
+            waypoints = np.vstack([waypoints, last])
+            times = np.concatenate([times, [min(hold, SEGMENT_S[1])]])
+        waypoints = np.vstack([waypoints, [last[0], last[1], 0.0]])
+        times = np.concatenate([times, [descent]])
+    out: dict[str, Any] = {"waypoints": waypoints, "segment_times_s": times,
+                           "take_off": take_off, "land": land}
     for k in ("hover_before_s", "hover_after_s"):
         v = _number(k, raw[k])
         if not 0 <= v <= HOVER_MAX_S:
             raise ConfigError(k, f"must be in [0, {HOVER_MAX_S:g}] s, got {v}")
         out[k] = v
+    if take_off:  # on the floor while the bias ramps up
+        out["hover_before_s"] = max(out["hover_before_s"], BIAS_SETTLE_S)
+    if land:  # the file's hover was flown before the descent; the floor is held after
+        out["hover_after_s"] = LANDED_HOLD_S
     duration = out["hover_before_s"] + float(times.sum()) + out["hover_after_s"]
     if not duration > 0:
         raise ConfigError("hover_after_s", "flight has zero duration")
@@ -187,7 +235,7 @@ def _parse(raw: dict[str, Any]) -> dict[str, Any]:
                 "eval_window_s", f"must satisfy 0 <= t0 < t1 <= {duration:g} s, got {[w0, w1]}"
             )
         out["eval_window_s"] = (w0, w1)
-    elif n_seg == 0:
+    elif len(times) == 0:
         out["eval_window_s"] = (0.0, duration)
     else:
         out["eval_window_s"] = (
@@ -218,6 +266,34 @@ def _parse(raw: dict[str, Any]) -> dict[str, Any]:
     return out
 
 
+def _plan_in_pieces(f: dict[str, Any]) -> tuple[np.ndarray, np.ndarray]:
+    """A take-off, the file's own path and a landing, each planned from rest to rest
+    (a single minimum-snap plan through them would overshoot the hover point), with the
+    hover before the landing a held segment."""
+    wps, times = f["waypoints"], f["segment_times_s"]
+    # split points: after the climb, and before the hold + descent
+    first = 1 if f["take_off"] else 0
+    last = len(times) - (2 if f["land"] and len(times) - first >= 2
+                         and np.array_equal(wps[-3], wps[-2]) else 1 if f["land"] else 0)
+    pieces = []
+    t = f["hover_before_s"]
+    bounds = ([(0, first)] if first else []) + [(first, last)] + \
+        ([(last, len(times))] if f["land"] else [])
+    for a, b in bounds:
+        if b <= a:
+            continue
+        seg_w, seg_t = wps[a:b + 1], times[a:b]
+        if f["land"] and a == last and b - a == 2:  # hold, then descend
+            pieces.append(constant_reference(seg_w[0], t, t + seg_t[0]))
+            pieces.append(plan_min_snap(seg_w[1:], seg_t[1:], t0=t + seg_t[0]))
+        else:
+            pieces.append(plan_min_snap(seg_w, seg_t, t0=t))
+        t += float(seg_t.sum())
+    coef = np.concatenate([c for c, _ in pieces])
+    knots = np.concatenate([pieces[0][1][:1], *[k[1:] for _, k in pieces]])
+    return np.ascontiguousarray(coef), np.ascontiguousarray(knots)
+
+
 def flight_from_dict(raw: dict[str, Any], name: str, source: Path | None = None) -> Flight:
     """Validate a flight table (as read from TOML) and plan its trajectory."""
     where = str(source) if source is not None else name
@@ -227,6 +303,8 @@ def flight_from_dict(raw: dict[str, Any], name: str, source: Path | None = None)
         raise FileKeyError("flight file", where, exc.key, exc.detail) from None
     if len(f["segment_times_s"]) == 0:
         coef, knots = constant_reference(f["waypoints"][0], 0.0, f["duration_s"])
+    elif f["take_off"] or f["land"]:
+        coef, knots = _plan_in_pieces(f)
     else:
         coef, knots = plan_min_snap(f["waypoints"], f["segment_times_s"], t0=f["hover_before_s"])
     return Flight(
@@ -243,6 +321,8 @@ def flight_from_dict(raw: dict[str, Any], name: str, source: Path | None = None)
         knots=knots,
         paper_rms_cm=f["paper_rms_cm"],
         paper_row=f["paper_row"],
+        take_off=f["take_off"],
+        land=f["land"],
     )
 
 

@@ -52,7 +52,7 @@ from hil.runtime.drive import (
     SAT_U_ROLL,
     SAT_U_YAW,
 )
-from hil.runtime.estimator import ES_N, ES_OMEGA, ES_POS, ES_R
+from hil.runtime.estimator import ES_N, ES_OMEGA, ES_POS, ES_R, ES_VEL
 
 CAUSE_NONE = 0
 CAUSE_STALE_POSE = 1
@@ -66,10 +66,11 @@ CAUSE_MAX_TIME = 8
 CAUSE_KILL = 9
 CAUSE_DRIVER_ERROR = 10
 CAUSE_TRACKING = 11  # the robot cannot hold its reference (lost lift, starved loop, ...)
+CAUSE_TOUCHDOWN = 12  # not a fault: a flight file's landing ended on the floor (drive cut)
 
 CAUSE_NAMES = ("none", "stale-pose", "geofence", "tilt", "rate", "non-finite",
                "actuator-limit", "overload", "max-flight-time", "kill", "driver-error",
-               "tracking-error")
+               "tracking-error", "touchdown")
 
 # ``ring[H_DRIVER_ERROR]`` (drivers.dac.ring) is the DAC ring's driver-health word, any
 # backend's: a backend that fails sets non-zero error bits there (their meaning is the
@@ -122,6 +123,7 @@ SAFETY_PARAMS = Layout("SP_", (
     ("code_max", 1, "highest valid DAC code"),
     ("track_err", 1, "|r_est - r_d| beyond this (m) ..."),
     ("track_ticks", 1, "... for this many consecutive ticks cuts off (0 = check off)"),
+    ("land_tick", 1, "from this tick a touchdown ends the flight (-1: the flight does not land)"),
 ), size=16)
 SP_STALE_TICKS = SAFETY_PARAMS.STALE_TICKS
 SP_BOX_LO = SAFETY_PARAMS.BOX_LO
@@ -133,6 +135,7 @@ SP_SAT_TICKS = SAFETY_PARAMS.SAT_TICKS
 SP_SAT_MASK = SAFETY_PARAMS.SAT_MASK
 SP_CODE_MAX = SAFETY_PARAMS.CODE_MAX
 SP_TRACK_ERR = SAFETY_PARAMS.TRACK_ERR
+SP_LAND_TICK = SAFETY_PARAMS.LAND_TICK
 SP_TRACK_TICKS = SAFETY_PARAMS.TRACK_TICKS
 SP_N = SAFETY_PARAMS.size
 
@@ -221,9 +224,13 @@ class SafetyConfig:
         sat_mask(c.actuator_sat_flags)  # unknown flag names fail here
         return c
 
-    def to_array(self, dt: float, max_flight_s: float) -> np.ndarray:
-        """Packed for compiled code; the flight's own ``max_flight_s`` caps the config's."""
+    def to_array(self, dt: float, max_flight_s: float, land_from_s: float | None = None
+                 ) -> np.ndarray:
+        """Packed for compiled code; the flight's own ``max_flight_s`` caps the config's;
+        ``land_from_s``: when the flight's final descent reaches the floor (None: no
+        landing)."""
         p = np.zeros(SP_N)
+        p[SP_LAND_TICK] = -1 if land_from_s is None else round(land_from_s / dt)
         p[SP_STALE_TICKS] = round(self.stale_pose_s / dt)
         p[SP_BOX_LO:SP_BOX_LO + 3] = self.volume_min_m
         p[SP_BOX_HI:SP_BOX_HI + 3] = self.volume_max_m
@@ -239,9 +246,10 @@ class SafetyConfig:
         return p
 
 
-def safety_params(cfg: dict, dt: float, max_flight_s: float) -> np.ndarray:
-    """Pack ``[safety]`` (plus the flight's own maximum time) for compiled code."""
-    return SafetyConfig.from_config(cfg).to_array(dt, max_flight_s)
+def safety_params(cfg: dict, dt: float, max_flight_s: float,
+                  land_from_s: float | None = None) -> np.ndarray:
+    """Pack ``[safety]`` (plus the flight's own maximum time and landing) for compiled code."""
+    return SafetyConfig.from_config(cfg).to_array(dt, max_flight_s, land_from_s)
 
 
 def safety_state() -> np.ndarray:
@@ -400,6 +408,21 @@ def check_tracking(sp: np.ndarray, ss: np.ndarray, k: int, est: np.ndarray,
     return ss[SS_CAUSE]
 
 
+TOUCHDOWN_Z_M = 0.004  # on the floor: within 4 mm of it ...
+TOUCHDOWN_VZ_M_S = 0.05  # ... and settled (the daemon's touchdown, hil.daemon.rig)
+
+
+@njit(cache=True)
+def check_touchdown(sp: np.ndarray, ss: np.ndarray, k: int, est: np.ndarray) -> int:
+    """Latch CAUSE_TOUCHDOWN once a landing flight's robot is on the floor (from
+    ``SP_LAND_TICK``, when its reference has reached the floor): the drive is cut as
+    at any cut-off, but the flight ended as planned. Returns the latched cause."""
+    if (sp[SP_LAND_TICK] >= 0 and k >= sp[SP_LAND_TICK] and ss[SS_CAUSE] == CAUSE_NONE
+            and est[ES_POS + 2] < TOUCHDOWN_Z_M and abs(est[ES_VEL + 2]) < TOUCHDOWN_VZ_M_S):
+        _latch(ss, CAUSE_TOUCHDOWN, 0, k)
+    return ss[SS_CAUSE]
+
+
 @njit(cache=True)
 def latch_external(ss: np.ndarray, cause: int, k: int, detail: int = 0) -> None:
     """Latch a cause detected outside the checks (operator kill, overload, driver error)."""
@@ -502,6 +525,15 @@ def detail_name(cause: int, detail: int) -> str | None:
             return "amp-tripped" + (f", code {rest}" if rest else "")
         return f"code {detail}"
     return None
+
+
+def split_touchdown(cutoff: dict[str, Any] | None
+                    ) -> tuple[dict[str, Any] | None, dict[str, Any] | None]:
+    """(cut-off, landing) of a flight's latched cause: a touchdown is the flight's
+    planned end, reported as ``landed``, never as a cut-off."""
+    if cutoff is not None and cutoff["cause"] == CAUSE_NAMES[CAUSE_TOUCHDOWN]:
+        return None, cutoff
+    return cutoff, None
 
 
 def cutoff_dict(ss: np.ndarray, dt: float) -> dict[str, Any] | None:

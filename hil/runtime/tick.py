@@ -62,6 +62,7 @@ from hil.runtime.safety import (
     SS_CAUSE,
     SS_LAST_POSE_TICK,
     check_outputs,
+    check_touchdown,
     check_tracking,
     supervise,
     supervise_inputs,
@@ -230,6 +231,8 @@ def runtime_tick(R: Runtime, k: int, pose_new: bool, coef: np.ndarray, knots: np
                                wrench, R.diag)
     supervise(R.sp, ss, k, k_start, est, wrench)
     cause = check_tracking(R.sp, ss, k, est, R.ref)
+    if cause == 0:
+        cause = check_touchdown(R.sp, ss, k, est)  # a landing flight on the floor: cut
     if cause != 0:
         for i in range(4):
             wrench[i] = 0.0
