@@ -337,13 +337,13 @@ def test_bad_input_is_one_line_and_exit_2(files: Path, capsys: pytest.CaptureFix
                                           says: str) -> None:
     import importlib
 
-    main = importlib.import_module(f"hil.cli.{MAINS[cmd]}").main
+    command = importlib.import_module(f"hil.cli.{MAINS[cmd]}").main
     extra = FLY if cmd == "hil-sim" and argv[:1] != ["--flight"] else (
         ["--estimates", "none", "--quiet"] if cmd == "hil-sim" else [])
     if cmd == "hil-sweep":
         extra = ["--out", str(tmp_path / "out"), "--quiet"]
     before = set(os.listdir(tmp_path))
-    rc = _call(main, [*extra, *_argv(argv, files)])  # the case last: it wins
+    rc = _call(command, [*extra, *_argv(argv, files)])  # the case last: it wins
     _check(cmd, rc, capsys.readouterr().err, says)
     assert set(os.listdir(tmp_path)) == before, "a refused command wrote a file"
 
@@ -353,10 +353,10 @@ def test_bad_input_is_one_line_and_exit_2(files: Path, capsys: pytest.CaptureFix
 def test_hil_run_refuses_before_it_flies(files: Path, capsys: pytest.CaptureFixture[str],
                                          tmp_path: Path, cmd: str, argv: list[str],
                                          says: str) -> None:
-    from hil.cli.run import main
+    from hil.cli import run as hil_run
 
     shm, tmp_before = _shm(), set(os.listdir(tmp_path))
-    rc = _call(main, [*_argv(argv, files), "--quiet", "--estimates", "none"]
+    rc = _call(hil_run.main, [*_argv(argv, files), "--quiet", "--estimates", "none"]
                if "--estimates" not in argv else [*_argv(argv, files), "--quiet"])
     _check(cmd, rc, capsys.readouterr().err, says)
     assert _shm() <= shm, "shared memory left behind"

@@ -82,3 +82,146 @@ def test_the_recording_flies_its_own_flight_when_the_file_moved():
     data["meta"]["flight"] = "/no/longer/there.toml"
     _, rep = replay(_sealed(data))
     assert not rep.message.startswith("TAMPERED")  # it ran from the embedded text
+
+
+def _saved(tmp_path, data: dict | None = None):
+    """A recording written by hil-run's own save_recording (not a hand-made npz)."""
+    from types import SimpleNamespace
+
+    from hil.rig.realtime import save_recording
+    from hil.runtime.flight import load_flight
+
+    d = data or _recording()
+    res = SimpleNamespace(rows=d["rows"], summary=d["meta"]["summary"], recording={
+        "tick": d["rec_tick"], "len": d["rec_len"], "bytes": d["rec_bytes"],
+        "events": d["events"]})
+    return d, save_recording(tmp_path / "r.npz", d["meta"]["config"], load_flight("hover"),
+                             None, res)
+
+
+def test_a_saved_recording_loads_back_exactly(tmp_path):
+    from hil.rig.replay import load_recording
+
+    d, p = _saved(tmp_path)
+    back = load_recording(p)
+    for k in ("rows", "rec_tick", "rec_len", "rec_bytes", "events"):
+        assert back[k].dtype == d[k].dtype and back[k].shape == d[k].shape, k
+        assert back[k].tobytes() == d[k].tobytes(), k
+    _, rep = replay(back)
+    assert not rep.message.startswith("TAMPERED"), rep.message
+
+
+@pytest.mark.parametrize("edit, says", [
+    (lambda d: d["meta"].__setitem__("config", [1, 2]), "not a table"),
+    (lambda d: d["meta"]["config"]["dac"].__setitem__("ring_slots", 10**10), "dac.ring_slots"),
+    (lambda d: d["meta"]["config"]["sim"].pop("seed"), "sim.seed"),
+    (lambda d: d["meta"]["config"]["sim"].__setitem__("nope", 1), "nope"),
+    (lambda d: d["meta"].__setitem__("estimates", {"eps_x_rad": 9}), "estimates"),
+    (lambda d: d["meta"].__setitem__("summary", {"duration_s": -1.0}), "not a length"),
+    (lambda d: d["meta"].__setitem__("summary", {"duration_s": "long"}), "duration"),
+    (lambda d: d["meta"].__setitem__("flight_toml", "[" * 5000), "embedded flight"),
+    (lambda d: d["meta"].__setitem__("flight_toml", 7), "flight_toml"),
+])
+def test_a_rehashed_hostile_meta_is_refused_in_one_line(monkeypatch, edit, says):
+    """The sha256 is no signature: an edited meta re-sealed gets past it, and is then held
+    to the same schema as any input (it used to reach build_runtime: KeyError, MemoryError)."""
+    def never(*a, **k):
+        raise AssertionError("the compiled replay ran on an unchecked recording")
+
+    monkeypatch.setattr(replay_mod, "replay_ticks", never)
+    data = _recording()
+    edit(data)
+    with pytest.raises(RecordingError) as e:
+        replay(_sealed(data))
+    assert says in str(e.value) and "\n" not in str(e.value), str(e.value)
+
+
+REC_FUZZ = 300  # seeded; each case that loads is replayed (~10 ms); ~5 s here
+REC_FUZZ_S = 40.0
+
+
+def test_fuzzed_recordings_are_refused_cleanly_or_replay(tmp_path):
+    """Damaged bytes of a saved recording: load_recording refuses them in one line
+    (RecordingError), or what loads replays to a verdict (identical, differs, tampered)
+    or is refused by replay's own checks; never another exception, never a crash."""
+    from hil.rig.replay import load_recording
+    from tests.support import fuzz
+
+    _, good_path = _saved(tmp_path)
+    good = good_path.read_bytes()
+    rng = np.random.default_rng(1616)
+    p = tmp_path / "fuzz.npz"
+    refused = replayed = 0
+    for i in fuzz.cases(REC_FUZZ, REC_FUZZ_S):
+        p.write_bytes(fuzz.mutate_bytes(rng, good))
+        try:
+            data = load_recording(p)
+            _, rep = replay(data)
+        except RecordingError as e:
+            assert str(e) and "\n" not in str(e), (i, str(e))
+            refused += 1
+            continue
+        assert rep.message, i
+        replayed += 1
+    print(f"recording fuzz, bytes: {refused} refused, {replayed} replayed")
+    assert refused > 100, (refused, replayed)
+
+
+def _edit_arrays(rng: np.random.Generator, d: dict) -> None:
+    """One hostile edit of a recording's content (what a re-sealing attacker can do)."""
+    import json
+
+    from tests.support import fuzz
+
+    k = int(rng.integers(6))
+    if k == 0:
+        d["rec_len"][int(rng.integers(len(d["rec_len"])))] = int(rng.choice(
+            [-1, 0, 41, 64, 65, 2048, 10**6, 2**40, -2**62]))
+    elif k == 1:
+        d["rec_tick"][int(rng.integers(len(d["rec_tick"])))] = int(rng.integers(-10**9, 10**9))
+    elif k == 2:
+        d["rows"][int(rng.integers(len(d["rows"]))), int(rng.integers(LOG_N))] = float(
+            rng.choice([np.nan, np.inf, -1e308, 1e9, 0.0]))
+    elif k == 3:
+        d["events"] = rng.integers(-5, 40, size=(int(rng.integers(0, 4)), 4)).astype(np.int64)
+    elif k == 4:
+        d["rec_bytes"] = rng.integers(0, 256, size=d["rec_bytes"].shape, dtype=np.uint8)
+    else:
+        text = fuzz.mutate_text(rng, json.dumps(d["meta"], indent=1))
+        try:
+            d["meta"] = json.loads(text)
+        except ValueError:
+            pass
+
+
+REC_EDITS = 200  # seeded; most replay (~5 ms each)
+
+
+def test_fuzzed_recording_contents_are_refused_cleanly_or_replay():
+    """Edited content, half of it re-sealed (the sha256 is no signature): every case is
+    refused in one line or replays to a verdict, and the compiled replay never reads out
+    of bounds (it would crash the process, not fail an assertion)."""
+    import copy
+
+    from tests.support import fuzz
+
+    base = _recording()
+    rng = np.random.default_rng(16)
+    refused = tampered = replayed = 0
+    for i in fuzz.cases(REC_EDITS, REC_FUZZ_S):
+        d = copy.deepcopy(base)
+        _edit_arrays(rng, d)
+        if i % 2 and isinstance(d["meta"], dict):
+            _sealed(d)
+        if not isinstance(d["meta"], dict):
+            continue
+        try:
+            _, rep = replay(d)
+        except RecordingError as e:
+            assert "\n" not in str(e), str(e)
+            refused += 1
+            continue
+        tampered += rep.message.startswith("TAMPERED")
+        replayed += not rep.message.startswith("TAMPERED")
+    print(f"recording fuzz, content: {refused} refused, {tampered} tampered, {replayed} replayed")
+    assert refused > 3 and tampered > 10 and replayed > 10, (refused, tampered, replayed)

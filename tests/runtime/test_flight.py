@@ -363,3 +363,41 @@ def test_limits_from_config_sections() -> None:
     with pytest.raises(InfeasibleFlight) as exc:  # traj_1s goes 12 cm in x
         check_feasible(load_flight("traj_1s"), lim)
     assert exc.value.limit == "tracking volume (x)"
+
+
+FLIGHT_FUZZ = 400  # seeded; ~4 s here
+FLIGHT_FUZZ_S = 30.0
+
+
+def test_fuzzed_flight_files_are_refused_in_one_line_or_load_valid(tmp_path: Path) -> None:
+    """Issue #16, deliver 5: damaged flight files (the shipped ones and GOOD, with hostile
+    values and garbled lines) are refused with one ConfigError line naming the file, or
+    load as a flight whose every number is finite and within the file's bounds, which
+    the feasibility check then passes or refuses (InfeasibleFlight); nothing else."""
+    from hil.runtime import flight as F
+    from tests.support import fuzz
+
+    texts = [GOOD, *(p.read_text() for p in sorted(F.FLIGHT_DIR.glob("*.toml")))]
+    limits = _rig_limits()
+    rng = np.random.default_rng(1616)
+    p = tmp_path / "fuzz.toml"
+    refused = loaded = 0
+    for i in fuzz.cases(FLIGHT_FUZZ, FLIGHT_FUZZ_S):
+        p.write_text(fuzz.mutate_text(rng, texts[i % len(texts)]))
+        try:
+            f = load_flight(str(p))
+        except ConfigError as e:
+            assert "\n" not in str(e) and str(p) in str(e), (i, str(e))
+            refused += 1
+            continue
+        loaded += 1
+        assert 1 <= len(f.waypoints) <= F.MAX_WAYPOINTS
+        for a in (f.waypoints, f.segment_times_s, f.coef, f.knots):
+            assert np.all(np.isfinite(a)), i
+        assert 0 < f.duration_s <= 2 * F.HOVER_MAX_S + F.SEGMENT_S[1] * F.MAX_WAYPOINTS
+        assert 0 <= f.eval_window_s[0] < f.eval_window_s[1] <= f.duration_s + 1e-9
+        try:
+            check_feasible(f, limits)
+        except InfeasibleFlight as e:
+            assert "\n" not in str(e)
+    assert refused > 50 and loaded > 20, (refused, loaded)

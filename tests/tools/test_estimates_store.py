@@ -7,6 +7,7 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from hil.tools import estimates_store as E
@@ -69,3 +70,43 @@ def test_a_good_store_round_trips_and_an_absent_robot_is_none(tmp_path: Path) ->
     big.write_bytes(b" " * (E.MAX_BYTES + 1))
     with pytest.raises(E.EstimatesFileError, match="is not an estimates file"):
         E.load(big, "robobee-1")
+
+
+EST_FUZZ = 1500  # seeded; ~1 s here
+EST_FUZZ_S = 20.0
+
+
+def test_fuzzed_estimates_files_are_refused_in_one_line_or_load_valid(tmp_path: Path) -> None:
+    """Damaged stores (hostile values and garbled lines in the JSON, and damaged bytes)
+    are refused with one line naming the file, or load as four finite estimates of the
+    right lengths within the schema's ranges; never any other exception."""
+    from hil.core.config import check_key
+    from tests.support import fuzz
+
+    good = json.dumps({"robobee-1": GOOD, "robobee-2": {**GOOD, "eps_x_rad": 0.01}},
+                      indent=1)
+    rng = np.random.default_rng(16)
+    p = tmp_path / "estimates.json"
+    refused = loaded = 0
+    for i in fuzz.cases(EST_FUZZ, EST_FUZZ_S):
+        if i % 3:
+            p.write_text(fuzz.mutate_text(rng, good))
+        else:
+            p.write_bytes(fuzz.mutate_bytes(rng, good.encode()))
+        try:
+            est = E.load(p, "robobee-1")
+        except E.EstimatesFileError as e:
+            assert str(e).startswith(f"estimates file {p}: ") and "\n" not in str(e), str(e)
+            refused += 1
+            continue
+        loaded += 1
+        if est is None:
+            continue
+        assert sorted(est) == sorted(GOOD)
+        for key, rule in (("thrust_offset_m_s2", "robot.unknowns.thrust_offset_m_s2"),
+                          ("eps_x_rad", "robot.unknowns.eps_x_rad"),
+                          ("eps_y_rad", "robot.unknowns.eps_y_rad"),
+                          ("torque_offset_N_m", "robot.unknowns.torque_offset_N_m")):
+            check_key(rule, est[key])  # raises if out of range or not a number
+        assert len(est["torque_offset_N_m"]) == 3
+    assert refused > 100 and loaded > 20, (refused, loaded)
