@@ -129,14 +129,16 @@ class BadUrl(ValueError):
 
 
 NETWORK_KINDS = ("udpout", "udpin", "udp", "tcp", "tcpin")
+LISTEN_KINDS = ("udpin", "udp", "tcpin")
 URL_FORMS = "udpout:HOST:PORT, udpin:HOST:PORT, tcp:HOST:PORT, tcpin:HOST:PORT or a serial device"
 
 
 def check_url(url: str) -> str:
     """Refuse, before the daemon builds anything, a connection string pymavlink would
-    take and then fail on: an unknown form, a port outside 1..65535 (``udpout:
-    127.0.0.1:99999`` logged a traceback 65 times a second), a host that does not
-    resolve, a serial device that is absent or without pyserial. Returns ``url``."""
+    take and then fail on: an unknown form, a port outside 1..65535 (a listener may
+    also take 0, any free port; ``udpout:127.0.0.1:99999`` logged a traceback 65 times
+    a second), a host that does not resolve, a serial device that is absent or without
+    pyserial. Returns ``url``."""
     if not isinstance(url, str) or not 1 <= len(url) <= 256 or any(
             ord(ch) < 33 for ch in url):
         raise BadUrl(f"{url!r:.80} is not a connection string ({URL_FORMS})")
@@ -145,8 +147,9 @@ def check_url(url: str) -> str:
         host, sep2, port_s = rest.rpartition(":")
         if not sep2 or not host or not port_s:
             raise BadUrl(f"{url!r}: expected {kind}:HOST:PORT")
-        if not port_s.isdigit() or not 1 <= int(port_s) <= 65535:
-            raise BadUrl(f"{url!r}: port must be 1..65535, got {port_s!r:.20}")
+        lo = 0 if kind in LISTEN_KINDS else 1  # a listener may take any free port (0)
+        if not port_s.isdigit() or not lo <= int(port_s) <= 65535:
+            raise BadUrl(f"{url!r}: port must be {lo}..65535, got {port_s!r:.20}")
         try:
             socket.getaddrinfo(host, int(port_s), socket.AF_INET, socket.SOCK_DGRAM)
         except (OSError, UnicodeError):

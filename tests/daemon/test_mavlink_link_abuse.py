@@ -20,6 +20,7 @@ BAD = [
     ("udpout:127.0.0.1:99999", "port must be 1..65535"),
     ("udpout:127.0.0.1:0", "port must be 1..65535"),
     ("udpout:127.0.0.1:-1", "port must be 1..65535"),
+    ("udpin:127.0.0.1:65536", "port must be 0..65535"),
     ("udpout:127.0.0.1:http", "port must be 1..65535"),
     ("udpout:127.0.0.1", "expected udpout:HOST:PORT"),
     ("udpout::14550", "expected udpout:HOST:PORT"),
@@ -43,6 +44,7 @@ def test_a_bad_connection_string_is_refused_in_one_line(url: str, says: str) -> 
 
 def test_good_connection_strings_pass() -> None:
     for url in ("udpout:127.0.0.1:14550", "udpin:127.0.0.1:14551", "udp:0.0.0.0:14552",
+                "udpin:127.0.0.1:0",
                 "tcp:localhost:5760", "tcpin:127.0.0.1:5761"):
         assert M.check_url(url) == url
 
