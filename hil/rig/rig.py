@@ -297,7 +297,10 @@ class Rig:
                     "n_ticks": rows, "world_ticks": world_ticks, "dest_host": "127.0.0.1",
                     "dest_port": self.sock.getsockname()[1], **world_pacing(cfg, self.where),
                     "sched": sched.tolist() if sched is not None else None,
-                    "sendtab": st_shm.name, "world_report": self._report}
+                    "sendtab": st_shm.name, "world_report": self._report,
+                    # the world releases these itself if this process dies (SIGKILL)
+                    "world_report_temp": not self.world_report_path,
+                    "parent_pid": os.getpid()}
             else:  # no world: the same words in private memory (t0, zero counts)
                 self.wc = np.zeros(WC_N, np.int64)
                 self.truth = np.zeros((0, TR_N))
@@ -468,6 +471,9 @@ class Rig:
                 self.world_report = json.loads(Path(self._report).read_text() or "null")
             except (OSError, json.JSONDecodeError):
                 self.world_report = None
+            if not self.world_report_path:  # ours, read: gone now, not at cleanup (a
+                with contextlib.suppress(OSError):  # SIGKILL in between would leave it)
+                    os.unlink(self._report)
 
     # ------------------------------------------------------------------ cleanup
     def cleanup(self) -> Rig:

@@ -12,10 +12,20 @@ It records the truth (position, amplifier volts, delivered wrench) per tick into
 shared array so the runtime can score the flight and verify ``outputs_safe`` from
 the world's side. If the runtime process disappears (even SIGKILL), the world keeps
 running briefly: its amplifier watchdog must zero the outputs on its own.
+
+Nothing of a dead parent is left behind: the world deletes its spec file as soon as it
+has read it (nobody reads it again, and a SIGKILLed parent cannot), and a watchdog
+thread compares the parent's pid (``parent_pid`` in the spec) with ``os.getppid()``
+from then on. Orphaned while it starts (importing, compiling: up to a minute), it
+unlinks the parent's shared memory and temporary report and exits at once; orphaned
+while it flies, it keeps the physics running for ``orphan_grace_s`` and then does the
+same. Polling rather than ``PR_SET_PDEATHSIG``: that signal follows the *thread* that
+spawned the world, and the daemon's spawning thread may end while the process lives.
 """
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import sys
@@ -218,18 +228,71 @@ def _write_report(spec: dict, cfg: dict, wc: np.ndarray, truth: np.ndarray) -> N
         json.dump(rep, fh)
 
 
+ORPHAN_POLL_S = 0.02
+
+
+def release_orphaned(spec: dict) -> None:
+    """What a dead parent would have removed: its shared-memory segments (by name: this
+    process may still map them, the names go now) and its temporary report file."""
+    for key in ("sendtab", "truth", "wc", "ring"):
+        name = spec.get(key)
+        if name:
+            with contextlib.suppress(FileNotFoundError, OSError, ValueError):
+                shared_memory.SharedMemory(name=name).unlink()
+    if spec.get("world_report_temp") and spec.get("world_report"):
+        with contextlib.suppress(OSError):
+            os.unlink(spec["world_report"])
+
+
+def orphaned(parent: int) -> bool:
+    """True once the process that started the world is gone (we were re-parented)."""
+    return os.getppid() != parent
+
+
+def watch_parent(spec: dict, parent: int, flying: threading.Event) -> threading.Thread:
+    """Until ``flying`` is set: if the parent dies, release its resources and exit now
+    (the world may be deep in a compile that would otherwise run for a minute)."""
+    def run() -> None:
+        while not flying.is_set():
+            if orphaned(parent):
+                release_orphaned(spec)
+                os._exit(1)
+            time.sleep(ORPHAN_POLL_S)
+
+    th = threading.Thread(target=run, name="hil-world-orphan-watch", daemon=True)
+    th.start()
+    return th
+
+
+def read_spec(path: str) -> dict:
+    """The spec, and the file deleted: read once, and a killed parent cannot remove it."""
+    try:
+        with open(path) as fh:
+            return json.load(fh)
+    finally:
+        with contextlib.suppress(OSError):
+            os.unlink(path)
+
+
 def main(argv: list[str] | None = None) -> int:
-    """Run the world described by a JSON spec written by ``hil.rig.realtime``."""
+    """Run the world described by a JSON spec written by ``hil.rig.rig``."""
+    argv = sys.argv[1:] if argv is None else argv
+    if len(argv) != 1:
+        print("usage: python -m hil.rig.world SPEC.json", file=sys.stderr)
+        return 2
+    spec = read_spec(argv[0])
+    parent = int(spec.get("parent_pid") or os.getppid())
+    flying = threading.Event()
+    watch_parent(spec, parent, flying)
+    return _run(spec, parent, flying)
+
+
+def _run(spec: dict, parent: int, flying: threading.Event) -> int:
     from firmware_sim.plant import RobotUnknowns
     from hil.core.pacing import strategy_code
     from hil.rig.assembly import build_world
     from hil.runtime.flight import load_flight
 
-    argv = sys.argv[1:] if argv is None else argv
-    if len(argv) != 1:
-        print("usage: python -m hil.rig.world SPEC.json", file=sys.stderr)
-        return 2
-    spec = json.loads(open(argv[0]).read())
     cfg = spec["config"]
     if spec.get("flight_dict"):
         from hil.runtime.flight import flight_from_dict
@@ -291,12 +354,12 @@ def main(argv: list[str] | None = None) -> int:
     # runs SCHED_FIFO one level below the runtime's (see run() below)
     wc[WC_PID] = os.getpid()
     wc[WC_READY] = 1
-    parent = os.getppid()
     deadline = time.monotonic() + float(spec.get("start_timeout_s", 60.0))
     while wc[WC_T0] == 0 and wc[WC_STOP] == 0:
-        if time.monotonic() > deadline or os.getppid() != parent:
-            return 1
+        if time.monotonic() > deadline:
+            return 1  # the parent is alive (the watchdog would have seen): it cleans up
         time.sleep(0.001)
+    flying.set()  # from here the loop below handles a dead parent, with its grace period
     result: list[int] = []
     t0 = int(wc[WC_T0])
     def run() -> None:
@@ -311,7 +374,7 @@ def main(argv: list[str] | None = None) -> int:
     orphaned_at = None
     while th.is_alive():
         th.join(0.01)
-        if os.getppid() != parent and orphaned_at is None:
+        if orphaned(parent) and orphaned_at is None:
             orphaned_at = time.monotonic()  # the runtime died: keep physics running briefly
         if orphaned_at is not None and time.monotonic() - orphaned_at > spec.get(
                 "orphan_grace_s", 0.3):
@@ -319,7 +382,8 @@ def main(argv: list[str] | None = None) -> int:
     sock.close()
     if flood_sock is not None:
         flood_sock.close()
-    _write_report(spec, cfg, views["wc"], views["truth"])
+    if orphaned_at is None or not spec.get("world_report_temp"):
+        _write_report(spec, cfg, views["wc"], views["truth"])  # a temp one: nobody reads it
     views.clear()
     views_extra.clear()
     del wc
@@ -328,12 +392,7 @@ def main(argv: list[str] | None = None) -> int:
         seg.close()
     ep.close()
     if orphaned_at is not None:
-        # the runtime died without cleaning up: its shared memory would leak otherwise
-        import contextlib
-
-        for name in (spec["sendtab"], spec["truth"], spec["wc"], spec["ring"]):
-            with contextlib.suppress(FileNotFoundError):
-                shared_memory.SharedMemory(name=name).unlink()
+        release_orphaned(spec)  # the runtime died without cleaning up
     return 0
 
 
