@@ -272,7 +272,11 @@ class Rig:
             r["drive"].check_dac(self.driver.capabilities)
             self.r = r
             vic = cfg["vicon"]
-            self.sock = udp_socket(vic["bind"], int(vic["port"]))
+            try:
+                self.sock = udp_socket(vic["bind"], int(vic["port"]))
+            except OSError as exc:  # a port in use, an address not on this machine
+                raise RigError(f"vicon.bind:vicon.port {vic['bind']}:{vic['port']}: cannot "
+                               f"receive there ({exc.strerror or exc})") from None
             self.allow = allowlist_array(vic["allowlist"])
             self.ov = overload_from_config(cfg)
             if self.world == "loopback":

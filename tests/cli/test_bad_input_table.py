@@ -361,3 +361,23 @@ def test_hil_run_refuses_before_it_flies(files: Path, capsys: pytest.CaptureFixt
     _check(cmd, rc, capsys.readouterr().err, says)
     assert _shm() <= shm, "shared memory left behind"
     assert set(os.listdir(tmp_path)) == tmp_before
+
+
+@pytest.mark.rt
+def test_hil_run_with_the_vicon_port_in_use_is_one_line(capsys: pytest.CaptureFixture[str]
+                                                         ) -> None:
+    """Issue #16: a Vicon port already in use was an OSError traceback (later exit 3),
+    with shared memory leaked; it is bad input, refused before the world starts."""
+    import socket
+
+    from hil.cli import run as hil_run
+
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as held:
+        held.bind(("127.0.0.1", 0))
+        port = held.getsockname()[1]
+        shm = _shm()
+        rc = _call(hil_run.main, ["--flight", "hover", "--estimates", "none", "--quiet",
+                                  "--set", f"vicon.port={port}",
+                                  "--set", "executive.preflight_s=0.0"])
+    _check("hil-run", rc, capsys.readouterr().err, "Address already in use")
+    assert _shm() <= shm, "shared memory left behind"

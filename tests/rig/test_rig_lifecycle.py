@@ -150,7 +150,7 @@ def test_a_failing_configure_frees_what_it_made(hover, monkeypatch):
     monkeypatch.setattr(rig_mod, "open_driver", recording)
     monkeypatch.setattr(rig_mod, "udp_socket", no_socket)
     rig = Rig(_cfg(), world="none")
-    with pytest.raises(OSError, match="port busy"):
+    with pytest.raises(RigError, match="port busy"):  # bad input now, said as such
         rig.configure(hover, truth_rows=1000)
     assert rig.state is U and rig.driver is None
     (drv, _, ep), = made
