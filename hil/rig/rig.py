@@ -272,7 +272,11 @@ class Rig:
             r["drive"].check_dac(self.driver.capabilities)
             self.r = r
             vic = cfg["vicon"]
-            self.sock = udp_socket(vic["bind"], int(vic["port"]))
+            try:
+                self.sock = udp_socket(vic["bind"], int(vic["port"]))
+            except OSError as exc:  # a port in use, an address not on this machine
+                raise RigError(f"vicon.bind:vicon.port {vic['bind']}:{vic['port']}: cannot "
+                               f"receive there ({exc.strerror or exc})") from None
             self.allow = allowlist_array(vic["allowlist"])
             self.ov = overload_from_config(cfg)
             if self.world == "loopback":
@@ -297,7 +301,10 @@ class Rig:
                     "n_ticks": rows, "world_ticks": world_ticks, "dest_host": "127.0.0.1",
                     "dest_port": self.sock.getsockname()[1], **world_pacing(cfg, self.where),
                     "sched": sched.tolist() if sched is not None else None,
-                    "sendtab": st_shm.name, "world_report": self._report}
+                    "sendtab": st_shm.name, "world_report": self._report,
+                    # the world releases these itself if this process dies (SIGKILL)
+                    "world_report_temp": not self.world_report_path,
+                    "parent_pid": os.getpid()}
             else:  # no world: the same words in private memory (t0, zero counts)
                 self.wc = np.zeros(WC_N, np.int64)
                 self.truth = np.zeros((0, TR_N))
@@ -468,6 +475,9 @@ class Rig:
                 self.world_report = json.loads(Path(self._report).read_text() or "null")
             except (OSError, json.JSONDecodeError):
                 self.world_report = None
+            if not self.world_report_path:  # ours, read: gone now, not at cleanup (a
+                with contextlib.suppress(OSError):  # SIGKILL in between would leave it)
+                    os.unlink(self._report)
 
     # ------------------------------------------------------------------ cleanup
     def cleanup(self) -> Rig:

@@ -338,13 +338,13 @@ def test_bad_input_is_one_line_and_exit_2(files: Path, capsys: pytest.CaptureFix
                                           says: str) -> None:
     import importlib
 
-    main = importlib.import_module(f"hil.cli.{MAINS[cmd]}").main
+    command = importlib.import_module(f"hil.cli.{MAINS[cmd]}").main
     extra = FLY if cmd == "hil-sim" and argv[:1] != ["--flight"] else (
         ["--estimates", "none", "--quiet"] if cmd == "hil-sim" else [])
     if cmd == "hil-sweep":
         extra = ["--out", str(tmp_path / "out"), "--quiet"]
     before = set(os.listdir(tmp_path))
-    rc = _call(main, [*extra, *_argv(argv, files)])  # the case last: it wins
+    rc = _call(command, [*extra, *_argv(argv, files)])  # the case last: it wins
     _check(cmd, rc, capsys.readouterr().err, says)
     assert set(os.listdir(tmp_path)) == before, "a refused command wrote a file"
 
@@ -354,11 +354,31 @@ def test_bad_input_is_one_line_and_exit_2(files: Path, capsys: pytest.CaptureFix
 def test_hil_run_refuses_before_it_flies(files: Path, capsys: pytest.CaptureFixture[str],
                                          tmp_path: Path, cmd: str, argv: list[str],
                                          says: str) -> None:
-    from hil.cli.run import main
+    from hil.cli import run as hil_run
 
     shm, tmp_before = _shm(), set(os.listdir(tmp_path))
-    rc = _call(main, [*_argv(argv, files), "--quiet", "--estimates", "none"]
+    rc = _call(hil_run.main, [*_argv(argv, files), "--quiet", "--estimates", "none"]
                if "--estimates" not in argv else [*_argv(argv, files), "--quiet"])
     _check(cmd, rc, capsys.readouterr().err, says)
     assert _shm() <= shm, "shared memory left behind"
     assert set(os.listdir(tmp_path)) == tmp_before
+
+
+@pytest.mark.rt
+def test_hil_run_with_the_vicon_port_in_use_is_one_line(capsys: pytest.CaptureFixture[str]
+                                                         ) -> None:
+    """Issue #16: a Vicon port already in use was an OSError traceback (later exit 3),
+    with shared memory leaked; it is bad input, refused before the world starts."""
+    import socket
+
+    from hil.cli import run as hil_run
+
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as held:
+        held.bind(("127.0.0.1", 0))
+        port = held.getsockname()[1]
+        shm = _shm()
+        rc = _call(hil_run.main, ["--flight", "hover", "--estimates", "none", "--quiet",
+                                  "--set", f"vicon.port={port}",
+                                  "--set", "executive.preflight_s=0.0"])
+    _check("hil-run", rc, capsys.readouterr().err, "Address already in use")
+    assert _shm() <= shm, "shared memory left behind"
