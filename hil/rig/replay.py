@@ -153,12 +153,15 @@ def _read_member(zf: zipfile.ZipFile, info: zipfile.ZipInfo) -> np.ndarray:
     before anything is allocated (a header may claim 10^12 rows in 64 bytes)."""
     with zf.open(info) as f:
         version = np.lib.format.read_magic(f)
-        if version == (1, 0):
-            shape, fortran, dtype = np.lib.format.read_array_header_1_0(f)
-        elif version == (2, 0):
-            shape, fortran, dtype = np.lib.format.read_array_header_2_0(f)
-        else:
+        if version not in ((1, 0), (2, 0)):
             raise ValueError(f"member {info.filename}: .npy version {version} unsupported")
+        try:  # numpy parses the header as a Python literal: a flipped byte is any error
+            read = (np.lib.format.read_array_header_1_0 if version == (1, 0)
+                    else np.lib.format.read_array_header_2_0)
+            shape, fortran, dtype = read(f)
+        except Exception as exc:  # noqa: BLE001 - SyntaxError, TokenError, ValueError, ...
+            raise ValueError(f"member {info.filename}: unreadable .npy header "
+                             f"({type(exc).__name__})") from None
         if dtype.hasobject or dtype.itemsize == 0:
             raise ValueError(f"member {info.filename}: dtype {dtype} is not plain data")
         n_bytes = math.prod(shape) * dtype.itemsize
