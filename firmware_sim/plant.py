@@ -45,6 +45,9 @@ PX_OMEGA = PLANT_STATE.OMEGA
 PX_GAMMA = PLANT_STATE.GAMMA
 PX_N = PLANT_STATE.size
 
+GUST_SINES = 6  # per axis: log-spaced 0.3-8 Hz, amplitudes on a turbulence spectrum
+STREAM_GUSTS = 3  # rng stream (of sim.seed) of the gusts' phases
+
 # --- parameter layout -----------------------------------------------------------
 PLANT_PARAMS = Layout("PP_", (
     ("mass", 1),
@@ -64,9 +67,20 @@ PLANT_PARAMS = Layout("PP_", (
     ("ground", 1),
     ("thrust_gain", 1, "nominal / true mass: the drive's force makes this much of the "
      "acceleration the controller meant"),
+    ("tether_k", 1, "the slack power tether's sideways pull toward its anchor, N/m"),
+    ("tether_weight", 1, "the weight of the tether the robot carries, N"),
+    ("tether_anchor", 3, "where the tether is held, m"),
+    ("tether_arm", 1, "where it attaches: this far above the centre of mass along z-hat, m"),
+    ("gust", 6 * 3 * GUST_SINES, "force (world x, y, z) and torque (body) gusts: "
+     "amplitude, 2 pi f, phase per sine"),
 ))
 PP_MASS = PLANT_PARAMS.MASS
 PP_THRUST_GAIN = PLANT_PARAMS.THRUST_GAIN
+PP_TETHER_K = PLANT_PARAMS.TETHER_K
+PP_TETHER_WEIGHT = PLANT_PARAMS.TETHER_WEIGHT
+PP_TETHER_ANCHOR = PLANT_PARAMS.TETHER_ANCHOR
+PP_TETHER_ARM = PLANT_PARAMS.TETHER_ARM
+PP_GUST = PLANT_PARAMS.GUST
 PP_J = PLANT_PARAMS.J
 PP_G = PLANT_PARAMS.G
 PP_GAMMA_LAG = PLANT_PARAMS.GAMMA_LAG
@@ -176,7 +190,44 @@ def plant_params(cfg: dict, unknowns: RobotUnknowns) -> np.ndarray:
     p[PP_FLAP_THRUST] = pl["flap_thrust_ripple"]
     p[PP_FLAP_TORQUE] = pl["flap_torque_ripple_N_m"]
     p[PP_GROUND] = 1.0 if pl["ground"] else 0.0
+    te = pl["tether"]
+    p[PP_TETHER_K] = te["stiffness_N_m"]
+    p[PP_TETHER_WEIGHT] = te["weight_N"]
+    p[PP_TETHER_ANCHOR:PP_TETHER_ANCHOR + 3] = te["anchor_m"]
+    p[PP_TETHER_ARM] = te["arm_m"]
+    p[PP_GUST:PP_GUST + 6 * 3 * GUST_SINES] = gust_table(cfg)
     return p
+
+
+def gust_table(cfg: dict) -> np.ndarray:
+    """Turbulent air as a sum of sines per axis (stateless, so lockstep and the world
+    process agree bit for bit): ``GUST_SINES`` log-spaced 0.3-8 Hz, amplitudes falling
+    as f^(-5/6) (a Kolmogorov velocity spectrum) scaled to the configured RMS, phases
+    drawn from ``sim.seed``. Rows: force x, y, z (world, N), torque x, y, z (body, N m)."""
+    g = cfg["plant"]["gusts"]
+    f = np.geomspace(0.3, 8.0, GUST_SINES)
+    shape = f ** (-5.0 / 6.0)
+    shape = shape / np.sqrt(0.5 * np.sum(shape**2))  # unit RMS of the sum
+    s = new_stream(int(cfg["sim"]["seed"]), STREAM_GUSTS)
+    out = np.zeros((6, 3, GUST_SINES))
+    for axis in range(6):
+        rms = float(g["force_rms_N"] if axis < 3 else g["torque_rms_N_m"])
+        for i in range(GUST_SINES):
+            out[axis, 0, i] = rms * shape[i]
+            out[axis, 1, i] = 2.0 * np.pi * f[i]
+            out[axis, 2, i] = 2.0 * np.pi * uniform(s)
+    return out.ravel()
+
+
+@njit(cache=True)
+def _gust(p: np.ndarray, axis: int, t: float) -> float:
+    base = PP_GUST + axis * 3 * GUST_SINES
+    v = 0.0
+    for i in range(GUST_SINES):
+        a = p[base + i]
+        if a != 0.0:
+            v += a * np.sin(p[base + GUST_SINES + i] * t + p[base + 2 * GUST_SINES + i])
+    return v
 
 
 def plant_init(position: np.ndarray, gamma: float) -> np.ndarray:
@@ -242,6 +293,34 @@ def plant_deriv(p: np.ndarray, x: np.ndarray, u: np.ndarray, t: float, dx: np.nd
         tax = -rw * dby
         tay = rw * dbx
 
+    # the power tether: pulled toward its anchor, its weight carried, at its attachment
+    # point above the centre of mass (a world force there: rw_t z x F in the body)
+    if p[PP_TETHER_K] > 0.0 or p[PP_TETHER_WEIGHT] > 0.0:
+        rt = p[PP_TETHER_ARM]
+        px_ = x[PX_POS] + rt * r13
+        py_ = x[PX_POS + 1] + rt * r23
+        k = p[PP_TETHER_K]
+        tfx = k * (p[PP_TETHER_ANCHOR] - px_)
+        tfy = k * (p[PP_TETHER_ANCHOR + 1] - py_)
+        tfz = -p[PP_TETHER_WEIGHT]  # slack: it pulls sideways, and hangs
+        fx += tfx / m
+        fy += tfy / m
+        fz += tfz / m
+        bfx = r11 * tfx + r21 * tfy + r31 * tfz  # the force in the body frame
+        bfy = r12 * tfx + r22 * tfy + r32 * tfz
+        tax += -rt * bfy
+        tay += rt * bfx
+    gtx = 0.0
+    gty = 0.0
+    gtz = 0.0
+    if p[PP_GUST] != 0.0 or p[PP_GUST + 3 * 3 * GUST_SINES] != 0.0:
+        fx += _gust(p, 0, t) / m
+        fy += _gust(p, 1, t) / m
+        fz += _gust(p, 2, t) / m
+        gtx = _gust(p, 3, t)
+        gty = _gust(p, 4, t)
+        gtz = _gust(p, 5, t)
+
     dx[PX_POS] = x[PX_VEL]
     dx[PX_POS + 1] = x[PX_VEL + 1]
     dx[PX_POS + 2] = x[PX_VEL + 2]
@@ -250,9 +329,9 @@ def plant_deriv(p: np.ndarray, x: np.ndarray, u: np.ndarray, t: float, dx: np.nd
     dx[PX_VEL + 2] = fz - p[PP_G]
 
     # Euler: J w' = tau - w x J w
-    tx = u[1] + p[PP_TAU_O] + tax + tq_rip
-    ty = u[2] + p[PP_TAU_O + 1] + tay
-    tz = u[3] + p[PP_TAU_O + 2]
+    tx = u[1] + p[PP_TAU_O] + tax + tq_rip + gtx
+    ty = u[2] + p[PP_TAU_O + 1] + tay + gty
+    tz = u[3] + p[PP_TAU_O + 2] + gtz
     dx[PX_OMEGA] = (tx - (wy * jz * wz - wz * jy * wy)) / jx
     dx[PX_OMEGA + 1] = (ty - (wz * jx * wx - wx * jz * wz)) / jy
     dx[PX_OMEGA + 2] = (tz - (wx * jy * wy - wy * jx * wx)) / jz
