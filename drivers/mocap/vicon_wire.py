@@ -36,6 +36,8 @@ from numba.extending import intrinsic
 
 from hil.core.fields import Layout
 
+MAX_EULER_RAD = 2.0 * np.pi  # an angle Tracker could send (its own range is (-pi, pi])
+
 # ---- statuses returned by parse_* (negative = rejected; the value is -REJ_*) ----------
 ACCEPTED = 1  # valid frame, object found, ``out`` written
 OBJECT_ABSENT = 0  # valid frame without the object (occluded): frame number advances
@@ -51,7 +53,7 @@ COUNTERS = Layout("", (
     ("rej_items_overrun", 1, "ItemsInBlock promises more item headers than the datagram holds"),
     ("rej_item_size", 1, "ItemDataSize runs past the end (or an object body < 72 bytes)"),
     ("rej_non_finite", 1, "NaN/inf in an object's position or rotation"),
-    ("rej_out_of_bound", 1, "|position| beyond pos_bound_m (absurd value)"),
+    ("rej_out_of_bound", 1, "|position| beyond pos_bound_m, or an Euler angle beyond 2 pi"),
     ("rej_frame_order", 1, "FrameNumber not advancing: duplicate, reordered, replayed"),
     ("cnt_absent", 1, "valid frames without the selected object"),
     ("cnt_repeated", 1, "valid frames with a repeated (stale) pose, FLAG_REPEAT_IS_STALE only"),
@@ -380,6 +382,10 @@ def _validate(buf, nbytes, source_ok, state, pos_bound_m, counters):
                     return -REJ_NON_FINITE, frame, n_items
             for j in range(3):
                 if abs(_rd_f64(buf, body + NAME_SIZE + 8 * j)) > bound_mm:
+                    counters[REJ_OUT_OF_BOUND] += 1
+                    return -REJ_OUT_OF_BOUND, frame, n_items
+            for j in range(3, 6):  # Tracker's Euler angles lie in (-pi, pi]: 1e308 is junk
+                if abs(_rd_f64(buf, body + NAME_SIZE + 8 * j)) > MAX_EULER_RAD:
                     counters[REJ_OUT_OF_BOUND] += 1
                     return -REJ_OUT_OF_BOUND, frame, n_items
         off = body + size

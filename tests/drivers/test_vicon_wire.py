@@ -230,6 +230,8 @@ REJECT_CASES = {
                             w.REJ_NON_FINITE),
     "out_of_bound": (datagram(6, [obj_item(b"bee", (0, -10000.5, 0))]), True,
                      w.REJ_OUT_OF_BOUND),
+    "euler_angle_1e308": (datagram(6, [obj_item(b"bee", rot=(0, 1e308, 0))]), True,
+                          w.REJ_OUT_OF_BOUND),
     "duplicate_frame": (datagram(5, [GOOD]), True, w.REJ_FRAME_ORDER),
     "older_frame": (datagram(4, [GOOD]), True, w.REJ_FRAME_ORDER),
     "replayed_far_past": (datagram(5 - 2**31 + 2**32, [GOOD]), True, w.REJ_FRAME_ORDER),
@@ -328,6 +330,8 @@ def reference_status(data: bytes, bound_m: float, want: bytes) -> tuple[int, tup
         if not all(math.isfinite(v) for v in rec[1:]):
             return -w.REJ_NON_FINITE, None
         if any(abs(v) > bound_m * 1000.0 for v in rec[1:4]):
+            return -w.REJ_OUT_OF_BOUND, None
+        if any(abs(v) > 2 * math.pi for v in rec[4:7]):
             return -w.REJ_OUT_OF_BOUND, None
     for rec in objs:
         if rec[0].split(b"\0", 1)[0] == want:
