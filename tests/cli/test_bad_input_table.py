@@ -310,11 +310,26 @@ def _call(main: Callable[[list[str]], int], argv: list[str]) -> int:
         return int(exc.code or 0)
 
 
-def _shm() -> set[str]:
-    try:
-        return {n for n in os.listdir("/dev/shm") if n.startswith(("psm_", "hil"))}
-    except OSError:
-        return set()
+@pytest.fixture
+def shm_made(monkeypatch: pytest.MonkeyPatch) -> list[str]:
+    """The shared-memory segments this process creates while the test runs (another run
+    on the machine has its own: a listing of /dev/shm would count them too)."""
+    from multiprocessing import shared_memory
+
+    made: list[str] = []
+    real = shared_memory.SharedMemory.__init__
+
+    def init(self, name=None, create=False, size=0, *args, **kwargs):
+        real(self, name, create, size, *args, **kwargs)
+        if create:
+            made.append(self.name)
+
+    monkeypatch.setattr(shared_memory.SharedMemory, "__init__", init)
+    return made
+
+
+def _left_behind(made: list[str]) -> list[str]:
+    return [n for n in made if os.path.exists(os.path.join("/dev/shm", n.lstrip("/")))]
 
 
 def _check(cmd: str, rc: int, err: str, says: str) -> None:
@@ -353,20 +368,20 @@ def test_bad_input_is_one_line_and_exit_2(files: Path, capsys: pytest.CaptureFix
 @pytest.mark.parametrize("cmd, argv, says", RUN, ids=[" ".join(a)[:90] for _, a, _ in RUN])
 def test_hil_run_refuses_before_it_flies(files: Path, capsys: pytest.CaptureFixture[str],
                                          tmp_path: Path, cmd: str, argv: list[str],
-                                         says: str) -> None:
+                                         says: str, shm_made: list[str]) -> None:
     from hil.cli import run as hil_run
 
-    shm, tmp_before = _shm(), set(os.listdir(tmp_path))
+    tmp_before = set(os.listdir(tmp_path))
     rc = _call(hil_run.main, [*_argv(argv, files), "--quiet", "--estimates", "none"]
                if "--estimates" not in argv else [*_argv(argv, files), "--quiet"])
     _check(cmd, rc, capsys.readouterr().err, says)
-    assert _shm() <= shm, "shared memory left behind"
+    assert not _left_behind(shm_made), "shared memory left behind"
     assert set(os.listdir(tmp_path)) == tmp_before
 
 
 @pytest.mark.rt
-def test_hil_run_with_the_vicon_port_in_use_is_one_line(capsys: pytest.CaptureFixture[str]
-                                                         ) -> None:
+def test_hil_run_with_the_vicon_port_in_use_is_one_line(capsys: pytest.CaptureFixture[str],
+                                                        shm_made: list[str]) -> None:
     """Issue #16: a Vicon port already in use was an OSError traceback (later exit 3),
     with shared memory leaked; it is bad input, refused before the world starts."""
     import socket
@@ -376,9 +391,9 @@ def test_hil_run_with_the_vicon_port_in_use_is_one_line(capsys: pytest.CaptureFi
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as held:
         held.bind(("127.0.0.1", 0))
         port = held.getsockname()[1]
-        shm = _shm()
         rc = _call(hil_run.main, ["--flight", "hover", "--estimates", "none", "--quiet",
                                   "--set", f"vicon.port={port}",
                                   "--set", "executive.preflight_s=0.0"])
     _check("hil-run", rc, capsys.readouterr().err, "Address already in use")
-    assert _shm() <= shm, "shared memory left behind"
+    assert shm_made, "the driver's segment should have been made (and then removed)"
+    assert not _left_behind(shm_made), "shared memory left behind"
