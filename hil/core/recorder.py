@@ -177,6 +177,7 @@ class Recorder:
         meta: Mapping[str, Any] | None = None,
         ring: np.ndarray | None = None,
         ctr: np.ndarray | None = None,
+        start: int | None = None,
     ) -> None:
         # left out (None): the shipped [recorder] values (configs/default.toml)
         ring_rows = shipped_if_none(ring_rows, "recorder.ring_rows")
@@ -196,9 +197,18 @@ class Recorder:
         self.fsync = bool(fsync)
         self.meta = dict(meta or {})
         # a long-lived producer (the daemon's loop) may hand in its own ring; the
-        # recorder then drains from the ring's current tail
+        # recorder then drains from the ring's current tail, or from ``start`` (a ring
+        # index, counted like the head): the rows before it are another flight's, left
+        # in the ring after its recorder closed, and are discarded, not written here
         self.ring = ring if ring is not None else np.zeros((int(ring_rows), self.width))
         self.ctr = ctr if ctr is not None else np.zeros(3, np.int64)
+        if start is not None:
+            if ring is None or ctr is None:
+                raise ValueError("start is a position in a ring handed in (ring, ctr)")
+            head, tail = int(self.ctr[C_HEAD]), int(self.ctr[C_TAIL])
+            # never before what an earlier recorder took, never past what exists
+            self.ctr[C_TAIL] = min(max(int(start), tail), head)
+            self.ctr[C_DROPPED] = 0  # this file's drops only
         self.rows_written = 0
         self._crc = crc_seed(self.dtype, () if self.structured else (self.width,))
         self._closed = False

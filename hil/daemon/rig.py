@@ -40,10 +40,11 @@ from drivers.dac.base import LifecycleState
 from drivers.dac.ring import ERR_AMP_TRIPPED, H_DRIVER_ERROR
 from hil.core import histogram
 from hil.core.pacing import SLEEP
-from hil.core.recorder import Recorder, flight_log_path
+from hil.core.recorder import C_HEAD, Recorder, flight_log_path
 from hil.daemon import params as P
 from hil.rig.daemon_host import (
     D_ACKS,
+    D_LOG_START,
     D_MODE,
     D_N,
     D_PEND_NSEG,
@@ -229,15 +230,16 @@ class RigVehicle:
             time.sleep(0.0002)
         return self.dctl[D_ACKS] != acks
 
-    def _swap_reference(self, flight: Flight) -> None:
+    def _swap_reference(self, flight: Flight) -> bool:
         nseg = flight.coef.shape[0]
         if nseg > MAX_SEG:
             raise ValueError(f"flight has {nseg} segments; at most {MAX_SEG}")
         self.pend_coef[:nseg] = flight.coef
         self.pend_knots[:nseg + 1] = flight.knots
         self.dctl[D_PEND_NSEG] = nseg
-        self._request(D_REQ_REF)
+        served = self._request(D_REQ_REF)
         self._flight_s = float(flight.duration_s)
+        return served
 
     def _flight_from(self, name: str, a: np.ndarray, b: np.ndarray, seg_s: float,
                      before: float = 0.0, after: float = 0.5) -> Flight:
@@ -245,13 +247,17 @@ class RigVehicle:
         return flight_from_dict({"waypoints_m": pts, "segment_times_s": [seg_s],
                                  "hover_before_s": before, "hover_after_s": after}, name)
 
-    def _open_recorder(self, name: str) -> None:
+    def _open_recorder(self, name: str, start: int) -> None:
+        """A new flight file fed from the loop's ring from ring index ``start`` (the
+        loop's ``D_LOG_START`` for the flight's reference): the rows before it (a
+        cut-off's latched ticks after its file closed) belong to no file."""
         self._close_recorder()
         self.log_dir.mkdir(parents=True, exist_ok=True)
         rec = self.cfg["recorder"]
         self._rec = Recorder(flight_log_path(self.log_dir, name), flightlog.LOG_N,
                              dtype=flightlog.LOG_DTYPE, ring=self.rec_ring, ctr=self.rec_ctr,
-                             flush_s=float(rec["flush_s"]), fsync=bool(rec["fsync"]),
+                             start=start, flush_s=float(rec["flush_s"]),
+                             fsync=bool(rec["fsync"]),
                              meta={"flight": name, "robot": self.cfg["robot"]["name"]})
 
     def _close_recorder(self) -> None:
@@ -389,10 +395,15 @@ class RigVehicle:
             seg = max(TAKEOFF_MIN_S, 10.0 * abs(altitude_m - a[2]))
             a[2] = max(a[2], 0.0)
             fl = self._flight_from("takeoff", a, b, seg, before=BIAS_SETTLE_S)
-            self._open_recorder("takeoff")
+            # the previous file is complete before the new reference is taken, and the new
+            # file starts at the ring row the loop marks with it: each file holds exactly
+            # its own flight, whatever the previous one left in the ring
+            self._close_recorder()
             if self.wc is not None:
                 self.wc[WC_MAX_LATE] = 0  # the world's lateness is judged per flight
-            self._swap_reference(fl)
+            served = self._swap_reference(fl)
+            self._open_recorder("takeoff", int(self.dctl[D_LOG_START]) if served
+                                else int(self.rec_ctr[C_HEAD]))
             self._flight_k0 = int(self._snap()[SN_K])
             self._flight_name = "takeoff"
             self.dctl[D_MODE] = MODE_FLY

@@ -29,6 +29,7 @@ from numba import njit
 from drivers.dac.ring import dac_write
 from hil.core.fields import Layout
 from hil.core.overload import overload_rearm
+from hil.core.recorder import C_HEAD
 from hil.runtime.drive import drive_tick
 from hil.runtime.estimator import ES_OMEGA, ES_POS, ES_R, ES_VEL, estimator_update
 from hil.runtime.safety import (
@@ -54,6 +55,8 @@ DAEMON_CONTROL = Layout("D_", (
     ("nseg", 1, "active reference segments"),
     ("pend_nseg", 1, "pending reference segments (host)"),
     ("k_start", 1, "tick the active flight started (max-flight-time, reference time 0)"),
+    ("log_start", 1, "loop: the recorder ring's head when the active reference was taken, "
+                     "i.e. the ring index of that reference's first row"),
 ), size=16)
 D_MODE = DAEMON_CONTROL.MODE
 D_REQ_REF = DAEMON_CONTROL.REQ_REF
@@ -64,6 +67,7 @@ D_ACKS = DAEMON_CONTROL.ACKS
 D_NSEG = DAEMON_CONTROL.NSEG
 D_PEND_NSEG = DAEMON_CONTROL.PEND_NSEG
 D_K_START = DAEMON_CONTROL.K_START
+D_LOG_START = DAEMON_CONTROL.LOG_START
 D_N = DAEMON_CONTROL.size
 
 MODE_IDLE = 0
@@ -138,9 +142,15 @@ class Pending(NamedTuple):
 
 
 @njit(cache=True, nogil=True)
-def serve_requests(dctl: np.ndarray, k: int, R: Runtime, pend: Pending, ov: np.ndarray) -> None:
+def serve_requests(dctl: np.ndarray, k: int, R: Runtime, pend: Pending, ov: np.ndarray,
+                   log_ctr: np.ndarray) -> None:
     """The host's requests, at the tick boundary: a new reference, new parameters, a
-    re-arm (refused while the cut-off's cause still holds)."""
+    re-arm (refused while the cut-off's cause still holds).
+
+    A new reference also says where its rows start in the recorder's ring
+    (``D_LOG_START``, the ring's head now: this tick's row is the first pushed after
+    it), so the host's new flight file starts with that flight's own first row and
+    never with rows of the previous flight left in the ring."""
     ss = R.ss
     if dctl[D_REQ_REF] == 1:
         nseg = dctl[D_PEND_NSEG]
@@ -153,6 +163,7 @@ def serve_requests(dctl: np.ndarray, k: int, R: Runtime, pend: Pending, ov: np.n
             pend.knots[s] = pend.pend_knots[s] + t_now  # the new flight's t = 0 is now
         dctl[D_NSEG] = nseg
         dctl[D_K_START] = k
+        dctl[D_LOG_START] = log_ctr[C_HEAD]
         overload_rearm(ov)  # a new flight is judged on its own ticks
         dctl[D_REQ_REF] = 0
         dctl[D_ACKS] += 1

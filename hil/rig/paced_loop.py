@@ -151,7 +151,7 @@ def paced_loop(span: tuple, pace: Pacing, net: Net, ctl: np.ndarray, R: Runtime,
             apply_driver_fault(sched, k, R.ring)
         fly_mode = True
         if host is not None:
-            serve_requests(host.dctl, k, R, host.pend, ov)
+            serve_requests(host.dctl, k, R, host.pend, ov, host.log_ctr)
             fly_mode = host.dctl[D_MODE] == MODE_FLY
         rec_first = 0
         if rec is not None:

@@ -115,6 +115,41 @@ def test_compiled_ring_push(tmp_path: Path) -> None:
     np.testing.assert_array_equal(np.load(tmp_path / "njit.npy")[:, 0], [0, 1, 2, 3])
 
 
+def test_a_new_flight_in_a_shared_ring_starts_with_its_own_first_row(tmp_path: Path) -> None:
+    """The daemon's ring outlives its flights: after a cut-off the loop goes on pushing
+    the latched ticks after that flight's file closed (until the ring is full, then it
+    drops them). The next flight's recorder, opened at the ring index the loop marked
+    when it took the new reference, holds exactly the new flight's rows, with no drop
+    of the previous flight counted against it."""
+    ring, ctr = np.zeros((8, 2)), np.zeros(3, np.int64)
+    first = recorder.Recorder(tmp_path / "a.npy", 2, ring=ring, ctr=ctr, flush_s=1.0)
+    for i in range(5):
+        assert recorder.ring_push(ring, ctr, np.array([i, 1.0]))
+    first.close()
+    for i in range(5, 20):  # the cut-off's latched ticks: nobody drains them
+        recorder.ring_push(ring, ctr, np.array([i, 1.0]))
+    assert ctr[recorder.C_DROPPED] > 0 and ctr[recorder.C_HEAD] - ctr[recorder.C_TAIL] == 8
+    start = int(ctr[recorder.C_HEAD])  # what the loop marks with the new reference
+    second = recorder.Recorder(tmp_path / "b.npy", 2, ring=ring, ctr=ctr, start=start,
+                               flush_s=1.0)
+    for i in range(100, 110):  # more than the ring held: it is free again from start
+        assert recorder.ring_push(ring, ctr, np.array([i, 2.0]))
+        if i == 105:
+            second.flush()
+    second.close()
+    np.testing.assert_array_equal(np.load(tmp_path / "a.npy")[:, 0], range(5))
+    b = np.load(tmp_path / "b.npy")
+    np.testing.assert_array_equal(b[:, 0], range(100, 110))
+    assert np.all(b[:, 1] == 2.0)
+    assert recorder.read_sidecar(tmp_path / "b.npy")["dropped"] == 0
+    # a start before what an earlier recorder took, or past the head, is clamped
+    third = recorder.Recorder(tmp_path / "c.npy", 2, ring=ring, ctr=ctr, start=0)
+    third.close()
+    assert third.rows_written == 0
+    with pytest.raises(ValueError, match="ring handed in"):
+        recorder.Recorder(tmp_path / "d.npy", 2, start=0)
+
+
 def test_load_recovers_rows_after_last_header(tmp_path: Path) -> None:
     path = tmp_path / "tail.npy"
     rec = recorder.Recorder(path, 2, flush_s=1.0)
