@@ -83,6 +83,16 @@ def _info(path: Path) -> int:
         meta = side.get("meta")
         for k, v in (meta.items() if isinstance(meta, dict) else ()):
             print(f"  {k:<9} {v}")
+    truth = [n for n in ("pos", "zaxis") if n in names]
+    if truth and len(arr):
+        cols = np.concatenate([np.asarray(arr[n], np.float64).reshape(len(arr), -1)
+                               for n in truth], axis=1)
+        if not np.isfinite(cols).any():
+            print(f"  truth     none ({', '.join(truth)} NaN: the runtime logged no true "
+                  "state; no tracking error against the truth)")
+        elif not cols.any():
+            print(f"  truth     none ({', '.join(truth)} all zero: an older log without the "
+                  "true state; no tracking error against the truth)")
     if "cutoff" in scalar and len(arr):
         cut = np.flatnonzero(arr["cutoff"] != 0)
         if len(cut):

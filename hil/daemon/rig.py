@@ -211,8 +211,11 @@ class RigVehicle:
                           Pending(self.coef, self.knots, self.pend_coef, self.pend_knots,
                                   self.pend_cp, self.pend_sp),
                           self.rec_ring, self.rec_ctr, np.zeros(4))
+        # the runtime does not know the true state: the logs' truth columns (pos, zaxis)
+        # are NaN, never zeros that read as data (the world's truth stays the world's)
+        no_truth = np.full(32, np.nan)
         paced_loop((0, -1), pace, net, ctl, runtime_bundle(r), (self.coef, self.knots),
-                   np.zeros(32), np.zeros((1, flightlog.LOG_N)), None,
+                   no_truth, np.zeros((1, flightlog.LOG_N)), None,
                    Timing(self.h_wake, self.h_tet, histogram.hist_new(), self.ov), None,
                    host)
 

@@ -42,6 +42,40 @@ def test_hil_log_export_csv_and_h5(tmp_path: Path, capsys: pytest.CaptureFixture
         assert json.loads(f.attrs["meta"])["flight"] == "f"
 
 
+def test_hil_log_info_says_a_daemon_log_has_no_truth(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """The daemon's logs hold NaN where the true state would be (the runtime does not
+    know it): hil-log says there is none, and exports the NaN as such."""
+    from hil.runtime.flightlog import L_POS, L_ZAXIS
+
+    rows = np.random.default_rng(1).normal(size=(20, LOG_N))
+    rows[:, L_CUTOFF] = 0
+    lab = tmp_path / "lab.npy"
+    with recorder.Recorder(lab, LOG_N, dtype=LOG_DTYPE) as rec:
+        rec.append_many(rows)
+    assert hil_log.main(["info", str(lab)]) == 0
+    assert "truth" not in capsys.readouterr().out  # a log with the truth says nothing
+    rows[:, L_POS:L_POS + 3] = np.nan
+    rows[:, L_ZAXIS:L_ZAXIS + 3] = np.nan
+    path = tmp_path / "daemon.npy"
+    with recorder.Recorder(path, LOG_N, dtype=LOG_DTYPE) as rec:
+        rec.append_many(rows)
+    assert hil_log.main(["info", str(path)]) == 0
+    out = capsys.readouterr().out
+    assert "truth     none (pos, zaxis NaN" in out and "cut-off   none" in out
+    assert hil_log.main(["export", str(path), "--to", "csv"]) == 0
+    back = np.loadtxt(path.with_suffix(".csv"), delimiter=",", skiprows=1)
+    assert np.isnan(back[:, L_POS:L_POS + 3]).all()
+    np.testing.assert_array_equal(back[:, L_POS + 3:L_ZAXIS], rows[:, L_POS + 3:L_ZAXIS])
+    rows[:, L_POS:L_POS + 3] = 0.0  # an older daemon log: zeros
+    rows[:, L_ZAXIS:L_ZAXIS + 3] = 0.0
+    old = tmp_path / "old.npy"
+    with recorder.Recorder(old, LOG_N, dtype=LOG_DTYPE) as rec:
+        rec.append_many(rows)
+    assert hil_log.main(["info", str(old)]) == 0
+    assert "truth     none (pos, zaxis all zero" in capsys.readouterr().out
+
+
 def test_hil_log_missing_file(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     assert hil_log.main(["info", str(tmp_path / "nope.npy")]) == 2
     assert "nope.npy" in capsys.readouterr().err
