@@ -420,6 +420,7 @@ class RigVehicle:
                 return False, "not flying"
             s = self._snap()
             a = s[SN_POS:SN_POS + 3].copy()
+            a[2] = max(a[2], 0.0)  # on the floor the estimate may read a little below it
             speed = float(self.values["LND_SPEED"])
             seg = max(0.5, a[2] / max(speed, 1e-3))
             fl = self._flight_from("land", a, np.array([a[0], a[1], 0.0]), seg, after=2.0)
