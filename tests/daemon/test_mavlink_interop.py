@@ -67,7 +67,10 @@ def rig(tmp_path: Path) -> Iterator[Rig]:
 
 
 def _mode_hb(c: Client, mode: tuple[int, int], timeout: float = 4.0) -> Any:
-    return c.wait("HEARTBEAT", lambda m: px4_mode(m) == mode, timeout, keep=("STATUSTEXT",))
+    """The HEARTBEAT in ``mode``; the texts and the mission progress sent ahead of it
+    are kept (on a loaded machine the first waypoint may be reached before it)."""
+    return c.wait("HEARTBEAT", lambda m: px4_mode(m) == mode, timeout,
+                  keep=("STATUSTEXT", "MISSION_ITEM_REACHED"))
 
 
 def _take_off(c: Client, alt: float = 0.10) -> None:
