@@ -25,27 +25,30 @@ def orthonormal_frame(zx: float, zy: float, zz: float, xx: float, xy: float, xz:
 
 
 @njit(cache=True)
-def rotate_body(rot: np.ndarray, th: np.ndarray, out: np.ndarray) -> None:
+def rotate_body(rot: np.ndarray, tx: float, ty: float, tz: float, out: np.ndarray) -> None:
     """``out`` = R exp([theta]x): R (row-major) turned by the body-frame rotation vector
-    ``theta`` (Rodrigues), re-orthonormalised."""
-    a = math.sqrt(th[0] ** 2 + th[1] ** 2 + th[2] ** 2)
+    ``theta = (tx, ty, tz)`` (Rodrigues), re-orthonormalised. Scalars only: it runs in
+    the tick."""
+    a = math.sqrt(tx ** 2 + ty ** 2 + tz ** 2)
     if a < 1e-12:
         for i in range(9):
             out[i] = rot[i]
         return
-    kx, ky, kz = th[0] / a, th[1] / a, th[2] / a
+    kx, ky, kz = tx / a, ty / a, tz / a
     s, c = math.sin(a), math.cos(a)
     v = 1.0 - c
-    e = np.empty(9)
-    e[0], e[1], e[2] = c + kx * kx * v, kx * ky * v - kz * s, kx * kz * v + ky * s
-    e[3], e[4], e[5] = ky * kx * v + kz * s, c + ky * ky * v, ky * kz * v - kx * s
-    e[6], e[7], e[8] = kz * kx * v - ky * s, kz * ky * v + kx * s, c + kz * kz * v
-    m = np.empty(9)
-    for i in range(3):
-        for j in range(3):
-            m[3 * i + j] = (rot[3 * i] * e[j] + rot[3 * i + 1] * e[3 + j]
-                            + rot[3 * i + 2] * e[6 + j])
-    xx, xy, xz, yx, yy, yz, zx, zy, zz = orthonormal_frame(m[2], m[5], m[8], m[0], m[3], m[6])
+    # columns 0 and 2 of E = exp([theta]x); the second follows (orthonormal_frame)
+    e0, e2 = c + kx * kx * v, kx * kz * v + ky * s
+    e3, e5 = ky * kx * v + kz * s, ky * kz * v - kx * s
+    e6, e8 = kz * kx * v - ky * s, c + kz * kz * v
+    # columns x and z of R E (row i: rot[3i:3i+3] times E's columns 0 and 2)
+    m0 = rot[0] * e0 + rot[1] * e3 + rot[2] * e6
+    m3 = rot[3] * e0 + rot[4] * e3 + rot[5] * e6
+    m6 = rot[6] * e0 + rot[7] * e3 + rot[8] * e6
+    m2 = rot[0] * e2 + rot[1] * e5 + rot[2] * e8
+    m5 = rot[3] * e2 + rot[4] * e5 + rot[5] * e8
+    m8 = rot[6] * e2 + rot[7] * e5 + rot[8] * e8
+    xx, xy, xz, yx, yy, yz, zx, zy, zz = orthonormal_frame(m2, m5, m8, m0, m3, m6)
     out[0], out[1], out[2] = xx, yx, zx
     out[3], out[4], out[5] = xy, yy, zy
     out[6], out[7], out[8] = xz, yz, zz

@@ -75,16 +75,26 @@ from hil.rig.rig import START_DELAY_NS, WORLDS, Rig, RigError
 from hil.rig.world import WC_MAX_LATE
 from hil.runtime import flightlog
 from hil.runtime.control.layout import controller_params
-from hil.runtime.flight import Flight, flight_from_dict
-from hil.runtime.safety import CAUSE_NAMES, KILL_OPERATOR, SI_KILL, safety_params
+from hil.runtime.flight import (
+    BIAS_SETTLE_S,
+    CLIMB_MIN_S,
+    CLIMB_S_PER_M,
+    Flight,
+    flight_from_dict,
+)
+from hil.runtime.safety import (
+    CAUSE_NAMES,
+    KILL_OPERATOR,
+    SI_KILL,
+    TOUCHDOWN_VZ_M_S,
+    TOUCHDOWN_Z_M,
+    safety_params,
+)
 from hil.runtime.tick import runtime_bundle
 
 MAX_SEG = 16
 SNAP_EVERY = 500  # 20 Hz telemetry
-TOUCHDOWN_Z = 0.004
-TAKEOFF_MIN_S = 1.0
 TRUTH_ROWS = 100_000  # the world's truth record: a ring of the newest 10 s
-BIAS_SETTLE_S = 0.6  # hover on the pad while the bias ramps up before climbing
 
 
 def _quat_euler(rot: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -281,7 +291,8 @@ class RigVehicle:
             time.sleep(0.01)
             with self._lock:
                 s = self._snap()
-                if self._landing and s[SN_POS + 2] < TOUCHDOWN_Z and abs(s[SN_VEL + 2]) < 0.05 \
+                if self._landing and s[SN_POS + 2] < TOUCHDOWN_Z_M \
+                        and abs(s[SN_VEL + 2]) < TOUCHDOWN_VZ_M_S \
                         and s[SN_REF + 2] <= 1e-6:
                     self._go_idle()  # the drive ramps down: cut at touchdown
                     time.sleep(0.06)
@@ -395,7 +406,7 @@ class RigVehicle:
             s = self._snap()
             a = s[SN_POS:SN_POS + 3].copy()
             b = np.array([a[0], a[1], altitude_m])
-            seg = max(TAKEOFF_MIN_S, 10.0 * abs(altitude_m - a[2]))
+            seg = max(CLIMB_MIN_S, CLIMB_S_PER_M * abs(altitude_m - a[2]))
             a[2] = max(a[2], 0.0)
             fl = self._flight_from("takeoff", a, b, seg, before=BIAS_SETTLE_S)
             # the previous file is complete before the new reference is taken, and the new

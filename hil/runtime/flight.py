@@ -39,7 +39,7 @@ SEGMENT_S = (1e-3, 3600.0)  # a segment shorter than 10 ticks is not a manoeuvre
 HOVER_MAX_S = 86400.0  # safety.max_flight_s's own bound; flight_ticks holds the rig's
 MAX_TEXT = 1000
 
-# Take-off and landing, as the daemon flies them (hil.daemon.rig): the robot stands on
+# Take-off and landing, flight files' and the daemon's alike (hil.daemon.rig): the robot stands on
 # the floor while the drive's bias ramps up, climbs in 10 s per metre (1 s at least),
 # and lands at LAND_SPEED_M_S, the drive cut at touchdown.
 BIAS_SETTLE_S = 0.6

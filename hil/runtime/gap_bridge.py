@@ -86,9 +86,8 @@ def bridge_pose(gp: np.ndarray, gs: np.ndarray, k: int, last_pose_tick: int,
     # the held pose lags half a frame on average between frames; carried on from there
     # the input steps once by an ordinary frame's motion and then keeps that lag
     tau = (gap - gp[GP_HALF_FRAME_TICKS]) * gp[GP_DT]
-    th = np.empty(3)
     for i in range(3):
         out[i] = pose[i] + gs[GS_VEL + i] * tau + 0.5 * gs[GS_ACC + i] * tau * tau
-        th[i] = gs[GS_OMEGA + i] * tau
-    rotate_body(pose[3:12], th, out[3:12])
+    rotate_body(pose[3:12], gs[GS_OMEGA] * tau, gs[GS_OMEGA + 1] * tau,
+                gs[GS_OMEGA + 2] * tau, out[3:12])
     return True

@@ -199,6 +199,20 @@ def _resum(pp: np.ndarray, ps: np.ndarray, hist: np.ndarray) -> None:
 
 
 @njit(cache=True)
+def _turn(pp: np.ndarray, ps: np.ndarray, est: np.ndarray, tau_o_hat: np.ndarray, c: int,
+          out: np.ndarray) -> float:
+    """Axis ``c`` over the attitude window: writes the predicted rate into ``out``,
+    returns the body-frame rotation angle about that axis."""
+    dt = pp[LP_DT]
+    n_rot = int(pp[LP_N_ROT])
+    jc = pp[LP_J + c]
+    w0 = est[ES_OMEGA + c]
+    out[ES_OMEGA + c] = w0 + dt / jc * (ps[LS_SUM_TAU + c] + n_rot * tau_o_hat[c])
+    wsum = ps[LS_WSUM_TAU + c] + 0.5 * n_rot * (n_rot + 1) * tau_o_hat[c]
+    return n_rot * dt * w0 + dt * dt / jc * wsum
+
+
+@njit(cache=True)
 def predict_state(pp: np.ndarray, ps: np.ndarray, hist: np.ndarray, est: np.ndarray,
                   t_o_hat: float, ex: float, ey: float, tau_o_hat: np.ndarray,
                   out: np.ndarray) -> None:
@@ -209,14 +223,10 @@ def predict_state(pp: np.ndarray, ps: np.ndarray, hist: np.ndarray, est: np.ndar
     for i in range(out.shape[0]):
         out[i] = est[i]
     # attitude
-    th = np.empty(3)
-    for c in range(3):
-        jc = pp[LP_J + c]
-        w0 = est[ES_OMEGA + c]
-        out[ES_OMEGA + c] = w0 + dt / jc * (ps[LS_SUM_TAU + c] + n_rot * tau_o_hat[c])
-        wsum = ps[LS_WSUM_TAU + c] + 0.5 * n_rot * (n_rot + 1) * tau_o_hat[c]
-        th[c] = n_rot * dt * w0 + dt * dt / jc * wsum
-    rotate_body(est[ES_R:ES_R + 9], th, out[ES_R:ES_R + 9])
+    tx = _turn(pp, ps, est, tau_o_hat, 0, out)
+    ty = _turn(pp, ps, est, tau_o_hat, 1, out)
+    tz = _turn(pp, ps, est, tau_o_hat, 2, out)
+    rotate_body(est[ES_R:ES_R + 9], tx, ty, tz, out[ES_R:ES_R + 9])
     # the robot feels the latest torque at the end of the window (the gyroscopic term
     # is second order): the model's yaw acceleration, not the filter's noisy one
     if n_rot > 0:

@@ -55,7 +55,7 @@ def _stall_figures(summary: dict[str, Any], cfg: dict) -> tuple[float, float, fl
     return hold, late, 1e3 * float(cfg["amplifier"]["watchdog_timeout_s"])
 
 
-def _uninjected_overload(cutoff: dict[str, Any]) -> bool:
+def _overload_no_fault_explains(cutoff: dict[str, Any]) -> bool:
     """An overload cut-off no injected fault accounts for: none was injected, or the one
     before it does not expect that cause (a flood or malformed storm is refused within
     a bounded drain per tick, tests/rig/test_drain_cost.py, so its tick cannot hold the
@@ -83,7 +83,7 @@ def machine_stall_reason(summary: dict[str, Any], cfg: dict | None = None,
         # our own typical tick is too slow: a regression, never the machine's fault
         # (the median, since a busy or pausing machine inflates only the tail)
         return None
-    if _uninjected_overload(c):
+    if _overload_no_fault_explains(c):
         return (f"this machine stalled the loop (longest DAC hold {hold:.1f} ms, world "
                 f"{late:.1f} ms late): the overload rule cut off at t={c.get('t_s')}")
     if max(hold, late) >= watchdog_ms:
@@ -178,7 +178,7 @@ def assert_outputs_safe(summary: dict[str, Any], cfg: dict | None = None) -> Non
         return
     hold, late, watchdog_ms = _stall_figures(summary, cfg or load_config())
     c = summary.get("cutoff") or {}
-    if max(hold, late) >= watchdog_ms or _uninjected_overload(c):
+    if max(hold, late) >= watchdog_ms or _overload_no_fault_explains(c):
         pytest.skip(f"the world could not confirm the outputs at exit: this machine stalled "
                     f"(runtime hold {hold:.1f} ms, world {late:.1f} ms late)")
     raise AssertionError(f"outputs not safe at exit, with no stall measured: {c}")
