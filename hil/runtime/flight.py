@@ -193,19 +193,22 @@ def _parse(raw: dict[str, Any]) -> dict[str, Any]:
         waypoints = np.vstack([[first[0], first[1], 0.0], waypoints])
         times = np.concatenate([[max(CLIMB_MIN_S, CLIMB_S_PER_M * first[2])], times])
     hover_after = raw.get("hover_after_s")
+    landing_hold = False
     if land:  # after the last waypoint's hover, down to the floor below it
         last = waypoints[-1]
         if last[2] <= 0.0:
             raise ConfigError("land", "the last waypoint is on the floor already")
         descent = max(CLIMB_MIN_S, last[2] / LAND_SPEED_M_S)
         hold = _number("hover_after_s", hover_after) if hover_after is not None else 0.0
-        if hold >= SEGMENT_S[0]:  # the hover becomes a segment that stays put
+        landing_hold = hold >= SEGMENT_S[0]
+        if landing_hold:  # the hover becomes a segment that stays put
             waypoints = np.vstack([waypoints, last])
             times = np.concatenate([times, [min(hold, SEGMENT_S[1])]])
         waypoints = np.vstack([waypoints, [last[0], last[1], 0.0]])
         times = np.concatenate([times, [descent]])
     out: dict[str, Any] = {"waypoints": waypoints, "segment_times_s": times,
-                           "take_off": take_off, "land": land}
+                           "take_off": take_off, "land": land,
+                           "landing_hold": land and landing_hold}
     for k in ("hover_before_s", "hover_after_s"):
         v = _number(k, raw[k])
         if not 0 <= v <= HOVER_MAX_S:
@@ -267,28 +270,28 @@ def _parse(raw: dict[str, Any]) -> dict[str, Any]:
 
 
 def _plan_in_pieces(f: dict[str, Any]) -> tuple[np.ndarray, np.ndarray]:
-    """A take-off, the file's own path and a landing, each planned from rest to rest
-    (a single minimum-snap plan through them would overshoot the hover point), with the
-    hover before the landing a held segment."""
+    """A take-off, the file's own path and a landing (its hover held, then the descent),
+    each planned from rest to rest: one minimum-snap plan through them would overshoot
+    the hover point."""
     wps, times = f["waypoints"], f["segment_times_s"]
-    # split points: after the climb, and before the hold + descent
-    first = 1 if f["take_off"] else 0
-    last = len(times) - (2 if f["land"] and len(times) - first >= 2
-                         and np.array_equal(wps[-3], wps[-2]) else 1 if f["land"] else 0)
+    first = 1 if f["take_off"] else 0  # the climb's segment
+    last = len(times) - (1 if f["land"] else 0) - (1 if f["landing_hold"] else 0)
     pieces = []
     t = f["hover_before_s"]
-    bounds = ([(0, first)] if first else []) + [(first, last)] + \
-        ([(last, len(times))] if f["land"] else [])
-    for a, b in bounds:
-        if b <= a:
-            continue
-        seg_w, seg_t = wps[a:b + 1], times[a:b]
-        if f["land"] and a == last and b - a == 2:  # hold, then descend
-            pieces.append(constant_reference(seg_w[0], t, t + seg_t[0]))
-            pieces.append(plan_min_snap(seg_w[1:], seg_t[1:], t0=t + seg_t[0]))
-        else:
-            pieces.append(plan_min_snap(seg_w, seg_t, t0=t))
-        t += float(seg_t.sum())
+
+    def rest_to_rest(a: int, b: int) -> None:  # segments a..b-1
+        nonlocal t
+        if b > a:
+            pieces.append(plan_min_snap(wps[a:b + 1], times[a:b], t0=t))
+            t += float(times[a:b].sum())
+
+    rest_to_rest(0, first)
+    rest_to_rest(first, last)
+    if f["landing_hold"]:
+        pieces.append(constant_reference(wps[last], t, t + times[last]))
+        t += float(times[last])
+    if f["land"]:
+        rest_to_rest(len(times) - 1, len(times))
     coef = np.concatenate([c for c, _ in pieces])
     knots = np.concatenate([pieces[0][1][:1], *[k[1:] for _, k in pieces]])
     return np.ascontiguousarray(coef), np.ascontiguousarray(knots)
