@@ -5,7 +5,7 @@ caller pass two of the same shape in the wrong order without any error. The arra
 travel as NamedTuple bundles (``hil.runtime.tick.Runtime``, ``firmware_sim.stages.World``,
 ``hil.rig.loop_stages``); this scan fails on any ``@njit`` function of ours that takes
 more than MAX_PARAMS parameters, so a new one is bundled from the start. It also checks
-that every paced use of the runtime goes through the one skeleton.
+that every mode runs the runtime through the one loop skeleton (hil.rig.rig_loop).
 """
 
 from __future__ import annotations
@@ -44,13 +44,30 @@ def test_no_compiled_function_takes_an_argument_list() -> None:
     assert not wide, f"bundle these (at most {MAX_PARAMS} parameters): {wide}"
 
 
-def test_paced_loops_share_one_skeleton() -> None:
-    """Only hil/rig/paced_loop.py waits for deadlines inside a runtime loop: a second
-    paced loop around runtime_tick would be a copy of it."""
-    pacers = set()
+def _calls(fn: ast.FunctionDef) -> set[str]:
+    return {n.func.id for n in ast.walk(fn)
+            if isinstance(n, ast.Call) and isinstance(n.func, ast.Name)}
+
+
+def test_every_mode_runs_one_loop_skeleton() -> None:
+    """Only hil/rig/rig_loop.py runs the runtime's tick: lockstep, real time, the
+    daemon, replay and the bench are its stages, so a second compiled function that
+    calls runtime_tick (or the daemon's idle tick) would be a copied loop. Nor may any
+    other compiled function wait for deadlines around the runtime."""
+    tick_callers, pacers = set(), set()
     for where, fn in _compiled_functions():
-        names = {n.func.id for n in ast.walk(fn)
-                 if isinstance(n, ast.Call) and isinstance(n.func, ast.Name)}
-        if "runtime_tick" in names and names & {"wait_for_tick", "wait_until"}:
+        names = _calls(fn)
+        if names & {"runtime_tick", "idle_tick"}:
+            tick_callers.add(f"{where}:{fn.name}")
+        if names & {"wait_for_tick", "wait_until"} and "runtime_tick" in names:
             pacers.add(f"{where}:{fn.name}")
-    assert pacers == {"hil/rig/paced_loop.py:paced_loop"}, pacers
+    assert tick_callers == {"hil/rig/rig_loop.py:rig_loop"}, tick_callers
+    assert pacers == {"hil/rig/rig_loop.py:rig_loop"}, pacers
+
+
+def test_the_scan_sees_a_copied_loop(tmp_path) -> None:
+    """The rule above can fail: a compiled function calling runtime_tick is seen."""
+    src = ("from numba import njit\n@njit(cache=True)\n"
+           "def my_loop(R, n):\n    for k in range(n):\n        runtime_tick(R, k)\n")
+    fn = next(n for n in ast.walk(ast.parse(src)) if isinstance(n, ast.FunctionDef))
+    assert any(map(_is_njit, fn.decorator_list)) and "runtime_tick" in _calls(fn)

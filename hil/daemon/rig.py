@@ -69,9 +69,9 @@ from hil.rig.daemon_host import (
     Pending,
     read_snapshot,
 )
-from hil.rig.loop_stages import Net, Pacing, Timing
-from hil.rig.paced_loop import CTL_N, CTL_STOP, paced_loop
+from hil.rig.loop_stages import Clock, Net, Pacing, Timing
 from hil.rig.rig import START_DELAY_NS, WORLDS, Rig, RigError
+from hil.rig.rig_loop import CTL_STOP, UNBOUNDED, new_loop_control, rig_loop
 from hil.rig.world import WC_MAX_LATE
 from hil.runtime import flightlog
 from hil.runtime.control.layout import controller_params
@@ -168,7 +168,7 @@ class RigVehicle:
         r["sp"][:] = safety_params(cfg, self.dt, float(cfg["safety"]["max_flight_s"]))
         self.si = r["si"]
         self.dctl = np.zeros(D_N, np.int64)
-        self.ctl = np.zeros(CTL_N, np.int64)  # the paced loop's own words (stop, progress)
+        self.ctl = new_loop_control()  # the loop's own words (stop, progress)
         self.snap = np.zeros(SN_N)
         self.coef = np.zeros((MAX_SEG, 3, 10))
         self.knots = np.zeros(MAX_SEG + 1)
@@ -184,7 +184,7 @@ class RigVehicle:
         self.sock, self.allow = self.rig.sock, self.rig.allow
         self.period = int(round(self.dt * 1e9))
         self.wc = self.rig.wc if self.world == "loopback" else None
-        stop = np.zeros(CTL_N, np.int64)
+        stop = new_loop_control()
         stop[CTL_STOP] = 1
         self._loop(stop, time.monotonic_ns() + START_DELAY_NS)  # compile (or load the cache)
         # measured with the world up and idle; refusing raises PreflightRefused (exit 2)
@@ -209,7 +209,7 @@ class RigVehicle:
                 "hover_before_s": 0.0, "hover_after_s": 1.0}
 
     def _loop(self, ctl: np.ndarray, t0: int) -> None:
-        """The paced loop with the daemon's host stage, until ``ctl[CTL_STOP]``."""
+        """The rig's loop, paced, with the daemon's host stage, until ``ctl[CTL_STOP]``."""
         r = self.r
         plan = getattr(self, "plan", None)
         r["si"] = self.si
@@ -224,10 +224,10 @@ class RigVehicle:
         # the runtime does not know the true state: the logs' truth columns (pos, zaxis)
         # are NaN, never zeros that read as data (the world's truth stays the world's)
         no_truth = np.full(32, np.nan)
-        paced_loop((0, -1), pace, net, ctl, runtime_bundle(r), (self.coef, self.knots),
-                   no_truth, np.zeros((1, flightlog.LOG_N)), None,
-                   Timing(self.h_wake, self.h_tet, histogram.hist_new(), self.ov), None,
-                   host)
+        clock = Clock(pace, Timing(self.h_wake, self.h_tet, histogram.hist_new(), self.ov))
+        rig_loop((0, UNBOUNDED, 0), ctl, runtime_bundle(r), (self.coef, self.knots, 0),
+                 (np.zeros((1, flightlog.LOG_N)), no_truth), clock, net, None, None, host,
+                 None, None)
 
     # ------------------------------------------------------------------ internals
     def _snap(self) -> np.ndarray:

@@ -1,6 +1,6 @@
-"""The daemon's stage of the paced loop: commands at tick boundaries, idle or flying.
+"""The daemon's stage of the rig's loop: commands at tick boundaries, idle or flying.
 
-The daemon runs ``hil.rig.paced_loop.paced_loop`` with a :class:`DaemonHost`: one
+The daemon runs ``hil.rig.rig_loop.rig_loop``, paced, with a :class:`DaemonHost`: one
 compiled ``nogil`` call for the daemon's whole life, so the loop never pauses for
 Python. The host side (MAVLink endpoint, lifecycle) talks to it only through small
 preallocated arrays:
@@ -44,7 +44,7 @@ from hil.runtime.safety import (
 from hil.runtime.tick import Runtime
 
 # dctl words: the host's requests and the flight's mode (the loop's own words, stop,
-# progress and datagram counts, are hil.rig.paced_loop's LOOP_CONTROL)
+# progress and datagram counts, are hil.rig.rig_loop's LOOP_CONTROL)
 DAEMON_CONTROL = Layout("D_", (
     ("mode", 1, "MODE_IDLE | MODE_FLY (host writes)"),
     ("req_ref", 1, "host: 1 = copy the pending reference at the next tick"),
@@ -202,7 +202,7 @@ def idle_tick(R: Runtime, k: int, pose_new: bool, zero_wrench: np.ndarray) -> No
 
 
 class DaemonHost(NamedTuple):
-    """The daemon's stage of the paced loop (``hil.rig.paced_loop``): its control
+    """The daemon's stage of the rig's loop (``hil.rig.rig_loop``): its control
     words, the telemetry snapshot, the staged reference and parameters, the flight
     recorder's ring, and the safe drive's zero wrench for idle ticks."""
 

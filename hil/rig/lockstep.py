@@ -45,8 +45,9 @@ from hil.core.rng import new_stream
 from hil.rig.assembly import build_runtime, build_world, flight_ticks, starts_on_ground
 from hil.rig.can_rig import board_airborne
 from hil.rig.fault_expectations import attribute
-from hil.rig.lockstep_loop import run_lockstep
+from hil.rig.lockstep_stages import LockstepWorld
 from hil.rig.rig import open_driver
+from hil.rig.rig_loop import CTL_POST_LEFT, CTL_ROWS, new_loop_control, rig_loop
 from hil.runtime import flightlog
 from hil.runtime.control.layout import estimates_dict
 from hil.runtime.fault_hooks import signal_onsets
@@ -131,13 +132,14 @@ def build(cfg: dict, flight: Flight, unknowns: RobotUnknowns, estimates: dict | 
         ov=overload_from_config(cfg),
         period_ns=int(round(dt * 1e9)), safe_v=float(sf["outputs_safe_V"]),
         post_ticks=int(round(sf["post_cutoff_s"] / dt)),
-        lstate=np.array([0, 0, -1, -1], np.int64),
+        loop_ctl=new_loop_control(),
     )
     # the compiled loop's bundles, built once: they hold the dict's own arrays, which
     # no one replaces during a flight (chunks can be 1 ms of flight apart)
-    a["bundles"] = (runtime_bundle(a), world_bundle(a, a["dgram"]), a["emu"],
-                    WorldFaults(a["sched"], a["frng"], a["fbuf"], a["fforce"], a["ftorque"]),
-                    (a["coef"], a["knots"], a["k_start"]))
+    faults = WorldFaults(a["sched"], a["frng"], a["fbuf"], a["fforce"], a["ftorque"])
+    world = LockstepWorld(world_bundle(a, a["dgram"]), a["emu"], faults, a["mon"], a["ov"],
+                          a["period_ns"], a["safe_v"])
+    a["bundles"] = (runtime_bundle(a), world, (a["coef"], a["knots"], a["k_start"]))
     return a
 
 
@@ -150,9 +152,9 @@ def close_dac(drv, board=None) -> None:
 
 
 def _step(a: dict, k0: int, n: int, log: np.ndarray) -> int:
-    R, W, emu, F, ref = a["bundles"]
-    return run_lockstep(k0, n, R, W, emu, F, ref, a["mon"], a["ov"], a["lstate"], log,
-                        (a["period_ns"], a["safe_v"], a["post_ticks"]))
+    R, world, ref = a["bundles"]
+    return rig_loop((k0, n, a["post_ticks"]), a["loop_ctl"], R, ref, (log, a["px"]), None,
+                    None, world, None, None, None, a["sched"])
 
 
 def run(a: dict, k0: int, n: int, log: np.ndarray) -> int:
@@ -191,7 +193,7 @@ def run_with_board(a: dict, k0: int, n: int, log: np.ndarray,
     put error frames on the bus). Stops early when the kernel is done (log full, or
     the post-cut-off ticks run). Returns rows written.
     """
-    drv, board, lstate = a["driver"], a["board"], a["lstate"]
+    drv, board, ctl = a["driver"], a["board"], a["loop_ctl"]
     chunk = drv.every_ticks
     k, end = k0, k0 + n
     while k < end:
@@ -201,10 +203,10 @@ def run_with_board(a: dict, k0: int, n: int, log: np.ndarray,
             board.step(1)
             run(a, k, 1, log)
             k += 1
-            if lstate[3] == 0 or lstate[0] >= log.shape[0]:
-                return int(lstate[0])
+            if ctl[CTL_POST_LEFT] == 0 or ctl[CTL_ROWS] >= log.shape[0]:
+                return int(ctl[CTL_ROWS])
         drv.poll()
-    return int(lstate[0])
+    return int(ctl[CTL_ROWS])
 
 
 def warm_up(cfg: dict, flight: Flight) -> float:

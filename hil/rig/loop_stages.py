@@ -1,16 +1,14 @@
-"""The stages every paced loop of the rig shares, and the bundles they take.
+"""The rig loop's stages for time, the socket and recordings, and the bundles they take.
 
-The paced loop (``hil.rig.paced_loop``: a real-time flight and the daemon) waits for a
-deadline, drains the Vicon socket into the runtime's parser, runs the tick and
-accounts for its timing; lockstep (``hil.rig.lockstep_loop``), replay and the bench
-run the same tick with their own sources of time and datagrams. What they share is
-written once here, so a change to how a datagram is taken or a late tick is judged
-reaches every loop.
-
-Bundles (NamedTuples numba passes as one argument): :class:`Pacing` (when ticks are
-due), :class:`Net` (the socket and its source allowlist), :class:`ReplayRecord` (the
-accepted datagrams and the cut-off events replay needs), :class:`Timing` (histograms
-and the overload rule's state).
+The rig's loop (``hil.rig.rig_loop``) runs every mode; what a mode adds is a bundle
+and its stages. Here: :class:`Pacing` and :class:`Timing` (a paced mode waits for each
+deadline and judges how late it was: :class:`Clock` holds both), :class:`Net` (the
+Vicon socket and its source allowlist, drained into the runtime's parser),
+:class:`ReplayRecord` (what a real-time flight records so that replay can re-run it:
+the accepted datagrams and the cut-off events) and :class:`Playback` (recorded inputs
+played back at their ticks: replay's datagrams and events, or the bench's parsed
+poses). Lockstep's world stages are ``hil.rig.lockstep_stages``; the daemon's,
+``hil.rig.daemon_host``.
 """
 
 from __future__ import annotations
@@ -27,7 +25,8 @@ from hil.core.histogram import hist_record
 from hil.core.net import recv_nowait, source_allowed
 from hil.core.overload import OV_ADVANCE, overload_update
 from hil.core.pacing import tick_start_ns, wait_until
-from hil.runtime.tick import Runtime, ingest_datagram
+from hil.runtime.safety import latch_external
+from hil.runtime.tick import RT_FRAME, Runtime, ingest_datagram
 
 
 class Pacing(NamedTuple):
@@ -104,6 +103,94 @@ class Timing(NamedTuple):
     tet: np.ndarray
     age: np.ndarray
     ov: np.ndarray
+
+
+class Clock(NamedTuple):
+    """A paced mode's time: when ticks are due and how late they ran."""
+
+    pace: Pacing
+    timing: Timing
+
+
+class ParsedPoses(NamedTuple):
+    """Poses as the parser left them, one per tick (the bench's kernel measures the
+    tick alone, so its inputs skip the parser); zero rows for none."""
+
+    pose: np.ndarray  # (n, POSE_N)
+    fresh: np.ndarray  # bool (n,): accepted this tick
+    frame: np.ndarray  # int64 (n,): the accepted pose's frame number
+
+
+class Playback(NamedTuple):
+    """Recorded inputs played back at the ticks they were taken, in place of a socket
+    or a world: ``ticks[j]`` is the tick of row j (a real-time run's skipped ticks stay
+    skipped). Replay plays ``datagrams`` (the accepted datagrams, through the parser,
+    and the cut-off events latched from outside the runtime's data); the bench plays
+    ``parsed`` instead. ``codes`` (rows, channels) receives each tick's DAC codes
+    (zero rows: not kept)."""
+
+    ticks: np.ndarray
+    cursor: np.ndarray  # int64[2]: next datagram, next event
+    datagrams: ReplayRecord  # counts[RC_N_EV] events are played
+    rxbuf: np.ndarray  # uint8: the parser's receive buffer
+    parsed: ParsedPoses
+    codes: np.ndarray
+
+
+def new_playback(ticks: np.ndarray, datagrams: ReplayRecord | None = None,
+                 parsed: ParsedPoses | None = None, n_codes: int = 0,
+                 channels: int = 0) -> Playback:
+    """A :class:`Playback` from ``ticks`` and one kind of recorded input (the other
+    left empty); ``n_codes`` rows of DAC codes kept."""
+    if datagrams is None:
+        datagrams = new_replay_record(0, 1, 0)
+    if parsed is None:
+        parsed = ParsedPoses(np.zeros((0, 12)), np.zeros(0, np.bool_), np.zeros(0, np.int64))
+    return Playback(np.ascontiguousarray(ticks, np.int64), np.zeros(2, np.int64), datagrams,
+                    np.zeros(max(2048, datagrams.bytes.shape[1]), np.uint8), parsed,
+                    np.zeros((n_codes, channels), np.int64))
+
+
+@njit(cache=True, nogil=True, inline="always")
+def play_inputs(pb: Playback, R: Runtime, k: int, j: int) -> bool:
+    """Row ``j`` (tick ``k``)'s recorded inputs into the runtime: the datagrams
+    recorded at ``k`` through the parser, or the parsed pose of row ``j``. True when a
+    fresh pose came."""
+    rec, buf = pb.datagrams, pb.rxbuf
+    pose_new = False
+    r = pb.cursor[0]
+    while r < rec.tick.shape[0] and rec.tick[r] == k:
+        # bounded here too (replay's ``check_bounds`` refused a bad file before this)
+        m = min(max(rec.len[r], 0), rec.bytes.shape[1], buf.shape[0])
+        for b in range(m):
+            buf[b] = rec.bytes[r, b]
+        if ingest_datagram(R, buf, m, True):
+            pose_new = True
+        r += 1
+    pb.cursor[0] = r
+    p = pb.parsed
+    if j < p.pose.shape[0]:
+        pose_new = p.fresh[j]
+        if pose_new:
+            R.rt[RT_FRAME] = p.frame[j]
+        for i in range(R.pose.shape[0]):
+            R.pose[i] = p.pose[j, i]
+    return pose_new
+
+
+@njit(cache=True, nogil=True, inline="always")
+def play_cutoffs(pb: Playback, ss: np.ndarray, k: int, e0: int, kind: int) -> int:
+    """Latch the recorded cut-offs of ``kind`` at tick ``k`` from event ``e0`` on (the
+    kill word and the backend's error word before the tick, the timing overload after
+    it: replay has none of them); returns the event after tick ``k``'s."""
+    events = pb.datagrams.events
+    n_events = min(pb.datagrams.counts[RC_N_EV], events.shape[0])
+    e = e0
+    while e < n_events and events[e, 0] == k:
+        if events[e, 1] == kind:
+            latch_external(ss, events[e, 2], k, events[e, 3])
+        e += 1
+    return e
 
 
 @njit(cache=True, nogil=True)

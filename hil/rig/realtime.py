@@ -8,7 +8,7 @@
 2. SIGINT/SIGTERM handlers installed, then activate: ``python -m hil.rig.world``
    (plant + amplifier + Vicon emulator) started and waited for until it has compiled
    and is ready, the pre-flight check run (a signal meanwhile: ``FlightStopped``);
-3. arms, picks t0 on CLOCK_MONOTONIC, runs the compiled loop ``hil.rig.paced_loop.paced_loop``
+3. arms, picks t0 on CLOCK_MONOTONIC, runs the compiled loop ``hil.rig.rig_loop.rig_loop``
    on its own thread under the pacing settings (affinity, SCHED_FIFO, mlockall, GC
    frozen when configured), while the main thread handles SIGINT/SIGTERM;
 4. on every exit path (end of flight, cut-off, signal, exception) deactivates: the
@@ -54,12 +54,12 @@ from hil.core.overload import overload_new, overload_summary
 from hil.core.sched import read_rt_throttling, throttle_warning
 from hil.rig.assembly import build_runtime, flight_ticks
 from hil.rig.fault_expectations import attribute
-from hil.rig.loop_stages import Net, Pacing, ReplayRecord, Timing, new_replay_record
-from hil.rig.paced_loop import (
-    CTL_CUT_K,
+from hil.rig.loop_stages import Clock, Net, Pacing, ReplayRecord, Timing, new_replay_record
+from hil.rig.placement import plan as placement_plan
+from hil.rig.rig import WORLDS, Rig, RigError, RigState
+from hil.rig.rig_loop import (
     CTL_CUT_NS,
     CTL_K,
-    CTL_N,
     CTL_N_EV,
     CTL_N_REC,
     CTL_REC_FULL,
@@ -67,10 +67,9 @@ from hil.rig.paced_loop import (
     CTL_RX_DENIED,
     CTL_STOP,
     CTL_TICKS,
-    paced_loop,
+    new_loop_control,
+    rig_loop,
 )
-from hil.rig.placement import plan as placement_plan
-from hil.rig.rig import WORLDS, Rig, RigError, RigState
 from hil.rig.world import (
     SEND_TAB,
     TR_POS,
@@ -121,12 +120,13 @@ class RealtimeResult:
 
 def _loop_args(r: dict, sock, allow, ctl, log, rec: ReplayRecord, h, ov, n_ticks, period, t0,
                strategy, margin, after_cut, sched):
-    """``paced_loop``'s arguments for a flight: the runtime's bundle, the loop's, and
-    no host stage."""
+    """``rig_loop``'s arguments for a real-time flight: paced, the socket, recorded for
+    replay, the fault schedule; no world, player or host stage. The runtime does not
+    know the true state: the truth columns log zeros."""
     net = Net(sock.fileno(), r["dgram"], np.zeros(16, np.uint8), np.zeros(1, np.uint32), allow)
-    return ((n_ticks, after_cut), Pacing(period, t0, strategy, margin), net, ctl,
-            runtime_bundle(r), (r["coef"], r["knots"]), np.zeros(32), log, rec,
-            Timing(h["wake"], h["tet"], h["age"], ov), sched, None)
+    clock = Clock(Pacing(period, t0, strategy, margin), Timing(h["wake"], h["tet"], h["age"], ov))
+    return ((0, n_ticks, after_cut), ctl, runtime_bundle(r), (r["coef"], r["knots"], 0),
+            (log, np.zeros(32)), clock, net, None, None, None, rec, sched)
 
 
 def warm_up(cfg: dict, flight: Flight) -> float:
@@ -139,7 +139,7 @@ def warm_up(cfg: dict, flight: Flight) -> float:
     with contextlib.closing(udp_socket("127.0.0.1", 0)) as sock:
         rec = _recording(1, 8)
         h = {k: histogram.hist_new() for k in ("wake", "tet", "age")}
-        paced_loop(*_loop_args(r, sock, allowlist_array("127.0.0.1"), np.zeros(CTL_N, np.int64),
+        rig_loop(*_loop_args(r, sock, allowlist_array("127.0.0.1"), new_loop_control(),
                             np.zeros((1, flightlog.LOG_N)), rec, h, overload_new("count"), 0,
                             100_000, 0, 2, 0, 0, new_schedule(cfg["sim"]["dt_s"],
                                                                 FaultDefaults.from_config(cfg))))
@@ -257,8 +257,7 @@ def fly_realtime(cfg: dict, flight: Flight, estimates: dict | None = None,
                       truth_rows=n_ticks + after_cut + 600)
         r, ov = rig.r, rig.ov
         vic = cfg["vicon"]
-        ctl = np.zeros(CTL_N, np.int64)
-        ctl[CTL_CUT_K] = -1
+        ctl = new_loop_control()
         log = np.zeros((n_ticks + after_cut + 8, flightlog.LOG_N))
         rec = _recording(n_ticks + after_cut, 2.0 * vic["rate_hz"] * dt)
         hists = {k: histogram.hist_new() for k in ("wake", "tet", "age")}
@@ -299,7 +298,7 @@ def fly_realtime(cfg: dict, flight: Flight, estimates: dict | None = None,
             say(f"flying {flight.name} for {sim_s:.1f} s in real time ...")
 
             def body(t0: int) -> None:
-                loop_result["rows"] = paced_loop(*_loop_args(
+                loop_result["rows"] = rig_loop(*_loop_args(
                     r, sock, allow, ctl, log, rec, hists, ov, n_ticks, period, t0, strategy,
                     margin, after_cut, sched))
 

@@ -22,17 +22,17 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from numba import njit
 
 from drivers.dac import ring as dac_ring
 from hil.core.config import DEFAULT_CONFIG, ConfigError, load_toml, overlay, validate
 from hil.rig.assembly import build_runtime
-from hil.rig.loop_stages import EV_CUT_AFTER_TICK, EV_CUT_BEFORE_TICK, EV_N, RC_N, ReplayRecord
+from hil.rig.loop_stages import EV_N, RC_N, RC_N_EV, ReplayRecord, new_playback
+from hil.rig.rig_loop import UNBOUNDED, new_loop_control, rig_loop
 from hil.runtime import flightlog
 from hil.runtime.control.layout import check_estimates
 from hil.runtime.flight import load_flight
-from hil.runtime.safety import latch_external, safety_inputs
-from hil.runtime.tick import Runtime, ingest_datagram, runtime_bundle, runtime_tick
+from hil.runtime.safety import safety_inputs
+from hil.runtime.tick import Runtime, runtime_bundle
 
 
 class RecordingError(ValueError):
@@ -49,41 +49,19 @@ class ReplayReport:
     message: str
 
 
-@njit(cache=True)
-def replay_ticks(ticks: np.ndarray, rec: ReplayRecord, n_events: int, R: Runtime,
-                 coef: np.ndarray, knots: np.ndarray, px_none: np.ndarray,
-                 rxbuf: np.ndarray, log: np.ndarray) -> int:
-    """Re-run the recorded ticks offline: the same datagrams at the same ticks.
+def replay_ticks(ticks: np.ndarray, rec: ReplayRecord, R: Runtime, ref: tuple,
+                 log: np.ndarray) -> int:
+    """Re-run the recorded ticks offline: the same datagrams at the same ticks, through
+    the rig's loop with a :class:`~hil.rig.loop_stages.Playback` as its only source.
 
     No clock, no socket: what made the real-time run non-deterministic (arrival times,
     overruns, operator commands) is in the recording, so the kernel's outputs must
-    come out bit for bit identical. Returns rows written.
+    come out bit for bit identical. ``ref`` is (coef, knots, k_start). Returns rows
+    written.
     """
-    ss = R.ss
-    r = 0
-    e = 0
-    events = rec.events
-    for j in range(ticks.shape[0]):
-        k = ticks[j]
-        pose_new = False
-        while r < rec.tick.shape[0] and rec.tick[r] == k:
-            # bounded here too (``check_bounds`` refused a bad file before this runs)
-            m = min(max(rec.len[r], 0), rec.bytes.shape[1], rxbuf.shape[0])
-            for b in range(m):
-                rxbuf[b] = rec.bytes[r, b]
-            if ingest_datagram(R, rxbuf, m, True):
-                pose_new = True
-            r += 1
-        e0 = e
-        while e < n_events and events[e, 0] == k:
-            if events[e, 1] == EV_CUT_BEFORE_TICK:
-                latch_external(ss, events[e, 2], k, events[e, 3])
-            e += 1
-        runtime_tick(R, k, pose_new, coef, knots, 0, px_none, log[j])
-        for i in range(e0, e):
-            if events[i, 1] == EV_CUT_AFTER_TICK:
-                latch_external(ss, events[i, 2], k, events[i, 3])
-    return ticks.shape[0]
+    player = new_playback(ticks, datagrams=rec)
+    return rig_loop((0, UNBOUNDED, UNBOUNDED), new_loop_control(), R, ref, (log, np.zeros(32)),
+                    None, None, None, player, None, None, None)
 
 
 def content_digest(*arrays: np.ndarray) -> str:
@@ -312,12 +290,10 @@ def replay(data: dict) -> tuple[np.ndarray, ReplayReport]:
     si = safety_inputs()  # all clear: what the live run got from outside is in the events
     rows = data["rows"]
     out = np.zeros_like(rows)
-    rxbuf = np.zeros(max(2048, data["rec_bytes"].shape[1] if data["rec_bytes"].ndim == 2 else 0),
-                     np.uint8)
     rec_bytes = data["rec_bytes"]
     if rec_bytes.ndim != 2 or rec_bytes.shape[0] == 0:
         rec_bytes = np.zeros((max(1, len(data["rec_tick"])), 1), np.uint8)
-    check_bounds(data, rec_bytes, rxbuf.shape[0])
+    check_bounds(data, rec_bytes, max(2048, rec_bytes.shape[1]))  # new_playback's buffer
     ticks = np.rint(flightlog.as_records(rows)["t"] / dt).astype(np.int64)
     n_rec = len(data["rec_tick"])
     rec = ReplayRecord(tick=data["rec_tick"].astype(np.int64),
@@ -326,9 +302,9 @@ def replay(data: dict) -> tuple[np.ndarray, ReplayReport]:
                        frame=np.zeros(n_rec, np.int64), dac_ns=np.zeros(n_rec, np.int64),
                        events=data["events"].astype(np.int64).reshape(-1, EV_N),
                        counts=np.zeros(RC_N, np.int64))
+    rec.counts[RC_N_EV] = len(data["events"])
     r["si"] = si
-    replay_ticks(ticks, rec, len(data["events"]), runtime_bundle(r), r["coef"], r["knots"],
-                 np.zeros(32), rxbuf, out)
+    replay_ticks(ticks, rec, runtime_bundle(r), (r["coef"], r["knots"], 0), out)
     return out, compare(rows, out, dt)
 
 

@@ -1,6 +1,6 @@
 """What an injected fault does to the runtime's own process: a stall holds its loop,
 SIGTERM/SIGINT reach its kill word, SIGKILL ends it (then only the amplifier's
-watchdog acts). The rig applies these (``hil.rig.lockstep_loop``, ``hil.rig.paced_loop``,
+watchdog acts). The rig applies these (``hil.rig.lockstep_stages``, ``hil.rig.rig_loop``,
 ``hil.rig.lockstep``); the schedule is ``hil.core.faultspec``.
 """
 

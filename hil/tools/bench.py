@@ -34,7 +34,8 @@ from typing import Any
 import numpy as np
 
 from drivers.dac.drive_signal import ACT_VOLTS
-from hil.rig.bench_loop import kernel_loop
+from hil.rig.loop_stages import ParsedPoses, new_playback
+from hil.rig.rig_loop import UNBOUNDED, new_loop_control, rig_loop
 from hil.runtime.tick import RT_FRAME, runtime_bundle
 
 KERNEL_FLIGHT = "hover"
@@ -70,7 +71,7 @@ def record_kernel_inputs(cfg: dict, flight_name: str, n_ticks: int) -> dict[str,
 
     Per tick: the parsed pose the runtime held (``pose``, 12 floats), whether it was
     fresh this tick (``pose_new``), its frame number, and the lockstep log row (to
-    check that replaying the inputs through ``kernel_loop`` gives the same outputs).
+    check that playing the inputs back through the rig's loop gives the same outputs).
     Why lockstep: real poses from the closed loop (noise, the controller's own
     corrections, adaptation kicking in after 0.2 s), deterministic for a given seed.
     """
@@ -114,7 +115,8 @@ def _fresh_runtime(cfg: dict, flight_name: str):
 
 def run_kernel(cfg: dict, flight_name: str, inputs: dict[str, np.ndarray],
                n_ticks: int | None = None) -> tuple[dict[str, np.ndarray], int]:
-    """Run ``kernel_loop`` once from a fresh runtime; (outputs, wall ns of the loop call).
+    """Play the inputs through ``rig_loop`` once from a fresh runtime; (outputs, wall ns
+    of the loop call).
 
     Works compiled or, with ``NUMBA_DISABLE_JIT=1`` set before numba is imported,
     interpreted: the caller decides, the code is the same.
@@ -127,18 +129,22 @@ def run_kernel(cfg: dict, flight_name: str, inputs: dict[str, np.ndarray],
     if r["mode"] != ACT_VOLTS:
         raise ValueError("the kernel benchmark runs the voltage path")
     rows = np.zeros((n, flightlog.LOG_N))
-    codes_out = np.zeros((n, r["codes"].shape[0]), np.int64)
-    causes = np.zeros(n, np.int64)
-    poses = np.ascontiguousarray(inputs["poses"][:n])
-    pose_new = np.ascontiguousarray(inputs["pose_new"][:n])
-    frames = np.ascontiguousarray(inputs["frames"][:n])
+    parsed = ParsedPoses(np.ascontiguousarray(inputs["poses"][:n]),
+                         np.ascontiguousarray(inputs["pose_new"][:n]),
+                         np.ascontiguousarray(inputs["frames"][:n], np.int64))
+    player = new_playback(np.arange(n), parsed=parsed, n_codes=n,
+                          channels=r["codes"].shape[0])
+    args = ((0, n, UNBOUNDED), new_loop_control(), runtime_bundle(r),
+            (r["coef"], r["knots"], 0), (rows, np.zeros(PX_N)), None, None, None, player,
+            None, None, None)
     try:
         t0 = time.perf_counter_ns()
-        kernel_loop(poses, pose_new, frames, runtime_bundle(r), r["coef"], r["knots"],
-                    np.zeros(PX_N), rows, codes_out, causes)
+        rig_loop(*args)
         wall = time.perf_counter_ns() - t0
     finally:
         drv.close()
+    causes = rows[:, flightlog.L_CUTOFF].astype(np.int64)  # the tick's cause, as logged
+    codes_out = player.codes
     return {"rows": rows, "codes": codes_out, "causes": causes}, wall
 
 

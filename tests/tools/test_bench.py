@@ -51,7 +51,7 @@ def test_reference_computes_the_same_outputs(kernel_runs: dict[str, Any]) -> Non
 
 @pytest.mark.rt
 def test_recorded_inputs_reproduce_the_lockstep_flight(kernel_runs: dict[str, Any]) -> None:
-    """Replaying the recorded poses through kernel_loop gives the lockstep flight's rows
+    """Replaying the recorded poses through the rig's loop gives the lockstep flight's rows
     (all but the true-state columns, which the runtime does not know)."""
     from hil.runtime import flightlog
 
