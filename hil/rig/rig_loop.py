@@ -174,7 +174,9 @@ def rig_loop(span: tuple, ctl: np.ndarray, R: Runtime, ref: tuple, log: tuple,
     cut-off latches while the loop goes on. With ``clock``, ``log`` rows have
     t = k*dt, so ticks the overload rule skipped show as gaps in t.
     """
-    # caller-owned arrays, alive for the whole call: no refcount traffic downstream
+    # caller-owned arrays, alive for the whole call: no refcount traffic downstream (a
+    # bundle left managed costs an atomic incref/decref per array each time a member is
+    # taken: a Playback left managed cost the bench ~150 ns per tick)
     R = unmanaged_all(R)
     ref = unmanaged_all(ref)
     log = unmanaged_all(log)
@@ -185,22 +187,31 @@ def rig_loop(span: tuple, ctl: np.ndarray, R: Runtime, ref: tuple, log: tuple,
         nu = unmanaged_all(net)
     if world is not None:
         wu = unmanaged_all(world)
+    if player is not None:
+        pu = unmanaged_all(player)
+    if host is not None:
+        hu = unmanaged_all(host)
+    ru = rec  # handed on to drain_socket as it is when None
+    if rec is not None:
+        ru = unmanaged_all(rec)
+    if sched is not None:
+        su = unmanaged(sched)
     ss = R.ss
     coef, knots, k_start = ref
     rows, truth = log
     k0, n_ticks, post_ticks = span
     faulty = False
     if sched is not None:
-        faulty = faults_scheduled(sched)
+        faulty = faults_scheduled(su)
     k = k0
     row = ctl[CTL_ROWS]
     rx_pending_ns = 0
     tet = 0
     while ctl[CTL_STOP] == 0:
         if player is not None:
-            if row >= player.ticks.shape[0]:
+            if row >= pu.ticks.shape[0]:
                 break
-            k = player.ticks[row]
+            k = pu.ticks[row]
         if host is None and (k - k0 >= n_ticks or row >= rows.shape[0]
                              or ctl[CTL_POST_LEFT] == 0):
             break  # a flight ends; the daemon runs until stopped
@@ -212,33 +223,33 @@ def rig_loop(span: tuple, ctl: np.ndarray, R: Runtime, ref: tuple, log: tuple,
         if sched is not None:
             if faulty:
                 if clock is not None:
-                    hold = stall_at(sched, k)
+                    hold = stall_at(su, k)
                     if hold > 0:  # injected stall: held, as a preempted loop would be
                         spin_until(start + hold * clk.pace.period_ns)
                 else:
-                    alive = runtime_held(ctl, CTL_STALL_LEFT, CTL_STALL_ONSET, sched, k)
-                apply_driver_fault(sched, k, R.ring)
+                    alive = runtime_held(ctl, CTL_STALL_LEFT, CTL_STALL_ONSET, su, k)
+                apply_driver_fault(su, k, R.ring)
         fly_mode = True
         if host is not None:
-            serve_requests(host.dctl, k, R, host.pend, clk.timing.ov, host.log_ctr)
-            fly_mode = host.dctl[D_MODE] == MODE_FLY
+            serve_requests(hu.dctl, k, R, hu.pend, clk.timing.ov, hu.log_ctr)
+            fly_mode = hu.dctl[D_MODE] == MODE_FLY
         # inputs: the world's, the socket's or a recording's
         rec_first = 0
         if rec is not None:
-            rec_first = rec.counts[RC_N_REC]
+            rec_first = ru.counts[RC_N_REC]
         pose_new = False
         if world is not None:
             pose_new = world_inputs(wu, R, k, k * R.dt, alive, faulty)
         if net is not None:
-            t_rx = drain_socket(nu, R, k, ctl, CTL_RX, CTL_RX_DENIED, rec)
+            t_rx = drain_socket(nu, R, k, ctl, CTL_RX, CTL_RX_DENIED, ru)
             pose_new = t_rx >= 0
             if pose_new:
                 rx_pending_ns = t_rx
         e0 = 0
         if player is not None:
-            pose_new = play_inputs(player, R, k, row)
-            e0 = player.cursor[1]
-            player.cursor[1] = play_cutoffs(player, ss, k, e0, EV_CUT_BEFORE_TICK)
+            pose_new = play_inputs(pu, R, k, row)
+            e0 = pu.cursor[1]
+            pu.cursor[1] = play_cutoffs(pu, ss, k, e0, EV_CUT_BEFORE_TICK)
         # the tick
         cause = 0
         if alive:
@@ -249,28 +260,28 @@ def rig_loop(span: tuple, ctl: np.ndarray, R: Runtime, ref: tuple, log: tuple,
                 cause = runtime_tick(R, k, pose_new, coef, knots, k_start, truth, rows[row])
                 row += 1
             else:
-                nseg = host.dctl[D_NSEG]
+                nseg = hu.dctl[D_NSEG]
                 if fly_mode and nseg > 0:
-                    cause = runtime_tick(R, k, pose_new, host.pend.coef[:nseg],
-                                         host.pend.knots[:nseg + 1], host.dctl[D_K_START],
+                    cause = runtime_tick(R, k, pose_new, hu.pend.coef[:nseg],
+                                         hu.pend.knots[:nseg + 1], hu.dctl[D_K_START],
                                          truth, rows[0])
-                    ring_push(host.log_ring, host.log_ctr, rows[0])
+                    ring_push(hu.log_ring, hu.log_ctr, rows[0])
                 else:
-                    idle_tick(R, k, pose_new, host.zero_wrench)
+                    idle_tick(R, k, pose_new, hu.zero_wrench)
             if rec is not None and before == 0 and (cause == CAUSE_KILL
                                                     or cause == CAUSE_DRIVER_ERROR):
                 # latched from outside the kernel's data (kill word, backend error
                 # word): replay has neither, so it gets the event
-                record_event(rec, k, EV_CUT_BEFORE_TICK, cause, ss[SS_DETAIL])
+                record_event(ru, k, EV_CUT_BEFORE_TICK, cause, ss[SS_DETAIL])
         else:  # lockstep: the runtime is held by a stall, or gone
             cause = ss[SS_CAUSE]
             if ctl[CTL_STALL_LEFT] > 0:
                 ctl[CTL_STALL_LEFT] -= 1
         if player is not None:
-            play_cutoffs(player, ss, k, e0, EV_CUT_AFTER_TICK)
-            if row - 1 < player.codes.shape[0]:
-                for i in range(player.codes.shape[1]):
-                    player.codes[row - 1, i] = R.codes[i]
+            play_cutoffs(pu, ss, k, e0, EV_CUT_AFTER_TICK)
+            if row - 1 < pu.codes.shape[0]:
+                for i in range(pu.codes.shape[1]):
+                    pu.codes[row - 1, i] = R.codes[i]
         if world is not None:
             world_outputs(wu, R, k, faulty)
         end = 0
@@ -279,15 +290,15 @@ def rig_loop(span: tuple, ctl: np.ndarray, R: Runtime, ref: tuple, log: tuple,
                 t_dac = monotonic_ns()
                 hist_record(clk.timing.age, t_dac - rx_pending_ns)
                 if rec is not None:
-                    for i in range(rec_first, rec.counts[RC_N_REC]):
-                        rec.dac_ns[i] = t_dac
+                    for i in range(rec_first, ru.counts[RC_N_REC]):
+                        ru.dac_ns[i] = t_dac
             end = monotonic_ns()
             tet = end - start
             act = account_tick(clk.timing, due, start, end, clk.pace.period_ns)
             if act == CUTOFF and ss[SS_CAUSE] == 0 and fly_mode:
                 latch_overload(ss, clk.timing.ov, k)
                 if rec is not None:
-                    record_event(rec, k, EV_CUT_AFTER_TICK, CAUSE_OVERLOAD, ss[SS_DETAIL])
+                    record_event(ru, k, EV_CUT_AFTER_TICK, CAUSE_OVERLOAD, ss[SS_DETAIL])
             elif host is not None and clk.timing.ov[OV_CAUSE] != 0 and not fly_mode:
                 # idle: nothing is driven, so a late tick harms nothing; keep judging
                 # afresh (late ticks stay counted) instead of latching a cut-off for
@@ -303,15 +314,15 @@ def rig_loop(span: tuple, ctl: np.ndarray, R: Runtime, ref: tuple, log: tuple,
                 ctl[CTL_CUT_NS] = end
             elif ctl[CTL_POST_LEFT] > 0:
                 ctl[CTL_POST_LEFT] -= 1
-        elif k % host.snap_every == 0:
-            publish_snapshot(host.snap, k, R.est, R.ref, ss, host.dctl[D_MODE], tet,
+        elif k % hu.snap_every == 0:
+            publish_snapshot(hu.snap, k, R.est, R.ref, ss, hu.dctl[D_MODE], tet,
                              clk.timing.ov[OV_OVERRUNS], R.wrench)
         if clock is not None:
             k = next_tick(clk.timing, k)
         else:
             k += 1
     if rec is not None:
-        ctl[CTL_N_REC] = rec.counts[RC_N_REC]
-        ctl[CTL_N_EV] = rec.counts[RC_N_EV]
-        ctl[CTL_REC_FULL] = rec.counts[RC_FULL]
+        ctl[CTL_N_REC] = ru.counts[RC_N_REC]
+        ctl[CTL_N_EV] = ru.counts[RC_N_EV]
+        ctl[CTL_REC_FULL] = ru.counts[RC_FULL]
     return row
