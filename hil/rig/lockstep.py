@@ -46,6 +46,7 @@ from hil.rig.assembly import build_runtime, build_world, flight_ticks, starts_on
 from hil.rig.can_rig import board_airborne
 from hil.rig.fault_expectations import attribute
 from hil.rig.lockstep_stages import LockstepWorld
+from hil.rig.loop_stages import new_replay_record
 from hil.rig.rig import open_driver
 from hil.rig.rig_loop import CTL_POST_LEFT, CTL_ROWS, new_loop_control, rig_loop
 from hil.runtime import flightlog
@@ -103,10 +104,13 @@ def open_dac(cfg: dict):
 
 
 def build(cfg: dict, flight: Flight, unknowns: RobotUnknowns, estimates: dict | None,
-          injections: list[str] | tuple[str, ...] = (), duration_s: float | None = None) -> dict:
+          injections: list[str] | tuple[str, ...] = (), duration_s: float | None = None,
+          record_datagrams: int = 0) -> dict:
     """Every array of one lockstep flight, at t = 0 (airborne at the first waypoint).
 
-    ``injections`` are ``--inject FAULT@T_S`` specs (hil.core.faultspec).
+    ``injections`` are ``--inject FAULT@T_S`` specs (hil.core.faultspec);
+    ``record_datagrams`` (at most 100000) the accepted datagrams to keep in ``a["dgram_rec"]``,
+    as a real-time flight records them for replay.
     """
     drv, world_ring, board = open_dac(cfg)
     try:
@@ -137,8 +141,10 @@ def build(cfg: dict, flight: Flight, unknowns: RobotUnknowns, estimates: dict | 
     # the compiled loop's bundles, built once: they hold the dict's own arrays, which
     # no one replaces during a flight (chunks can be 1 ms of flight apart)
     faults = WorldFaults(a["sched"], a["frng"], a["fbuf"], a["fforce"], a["ftorque"])
+    a["dgram_rec"] = new_replay_record(min(max(0, int(record_datagrams)), 100_000),
+                                       a["dgram"].shape[0], 0)
     world = LockstepWorld(world_bundle(a, a["dgram"]), a["emu"], faults, a["mon"], a["ov"],
-                          a["period_ns"], a["safe_v"])
+                          a["period_ns"], a["safe_v"], a["dgram_rec"])
     a["bundles"] = (runtime_bundle(a), world, (a["coef"], a["knots"], a["k_start"]))
     return a
 

@@ -33,6 +33,7 @@ from firmware_sim.stages import World, camera_frame, world_physics
 from firmware_sim.vicon_emulator import EPS_T, EmulatorState, next_release_time, release
 from hil.core.faultspec import F_SIGKILL, FS_ONSET
 from hil.core.overload import CUTOFF as OV_CUTOFF
+from hil.rig.loop_stages import ReplayRecord, record_datagram
 from hil.runtime.fault_hooks import overload_on_time, runtime_alive, stall_at, stall_overload
 from hil.runtime.safety import SS_CAUSE, SS_TICK, latch_overload
 from hil.runtime.tick import Runtime, ingest_datagram
@@ -49,6 +50,8 @@ class LockstepWorld(NamedTuple):
     ov: np.ndarray  # the executive's overload state (hil.core.overload), virtual time
     period_ns: int
     safe_v: float  # amplifier volts the outputs count as safe below
+    rec: ReplayRecord  # the accepted datagrams, as a real-time flight records them
+    # (room for none by default: a test replays a lockstep flight from them)
 
 
 @njit(cache=True, inline="always")
@@ -92,6 +95,7 @@ def world_inputs(world: LockstepWorld, R: Runtime, k: int, t: float, alive: bool
                 break
             if alive and ingest_datagram(R, dgram, nb, True):
                 pose_new = True
+                record_datagram(world.rec, k, dgram, nb, R.vstate[VS_LAST_FRAME])
         wclock[1] = next_release_time(emu)
     return pose_new
 

@@ -201,7 +201,8 @@ def wait_for_tick(pace: Pacing, k: int) -> tuple[int, int]:
 
 
 @njit(cache=True, nogil=True)
-def _record_datagram(rec: ReplayRecord, k: int, buf: np.ndarray, nb: int, frame: int) -> None:
+def record_datagram(rec: ReplayRecord, k: int, buf: np.ndarray, nb: int, frame: int) -> None:
+    """One accepted datagram with its tick (counted as not recorded when full)."""
     n = rec.counts[RC_N_REC]
     if n >= rec.tick.shape[0]:
         rec.counts[RC_FULL] += 1
@@ -236,7 +237,7 @@ def drain_socket(net: Net, R: Runtime, k: int, counts: np.ndarray, rx_i: int, de
         if ingest_datagram(R, net.rxbuf, nb, ok):
             t_new = t_rx
             if rec is not None:  # compiled out for a loop that records nothing
-                _record_datagram(rec, k, net.rxbuf, nb, R.vstate[VS_LAST_FRAME])
+                record_datagram(rec, k, net.rxbuf, nb, R.vstate[VS_LAST_FRAME])
     return t_new
 
 
