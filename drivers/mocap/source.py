@@ -9,6 +9,7 @@ setup and the real-time executive; the compiled tick reads the backend's arrays.
 
 from __future__ import annotations
 
+import importlib
 from abc import ABC, abstractmethod
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
@@ -122,6 +123,12 @@ def connect(kind: str, config: Mapping[str, Any] | None = None) -> MotionCapture
     return factory(dict(config or {}))
 
 
+# The built-in backends by module, imported (and so registered) on first use, as
+# python-can's interface table and drivers.dac.registry name theirs: this interface
+# module never imports a backend, so a backend may import it without a circle.
+BUILTIN_BACKEND_MODULES = ("drivers.mocap.vicon_udp",)
+
+
 def _load_builtins() -> None:
-    # Imported lazily so that this interface module does not depend on its backends.
-    from drivers.mocap import vicon_udp  # noqa: F401
+    for module in BUILTIN_BACKEND_MODULES:
+        importlib.import_module(module)
