@@ -15,11 +15,19 @@ from firmware_sim.plant import unknowns_from_config
 from hil.core.config import load_config
 from hil.rig import lockstep
 from hil.rig.assembly import build_runtime
-from hil.rig.loop_stages import RC_FULL, RC_N_REC, ReplayRecord, new_replay_record
+from hil.rig.loop_stages import (
+    EV_CUT_AFTER_TICK,
+    EV_CUT_BEFORE_TICK,
+    RC_FULL,
+    RC_N_EV,
+    RC_N_REC,
+    ReplayRecord,
+    new_replay_record,
+)
 from hil.rig.replay import replay_ticks
 from hil.runtime import flightlog
 from hil.runtime.flight import load_flight
-from hil.runtime.safety import safety_inputs
+from hil.runtime.safety import CAUSE_KILL, CAUSE_OVERLOAD, safety_inputs
 from hil.runtime.tick import runtime_bundle
 
 TRUTH_COLUMNS = [*range(flightlog.L_POS, flightlog.L_POS + 3),
@@ -93,3 +101,22 @@ def test_a_lockstep_flight_records_nothing_by_default():
         lockstep.close_dac(a["driver"], a["board"])
     assert a["dgram_rec"].tick.shape[0] == 0 and a["dgram_rec"].counts[RC_FULL] > 0
     assert new_replay_record(0, 1, 0).counts[RC_N_REC] == 0
+
+
+@pytest.mark.parametrize("kind,cause,first_cut_row", [
+    (EV_CUT_BEFORE_TICK, CAUSE_KILL, 2000),  # latched before the tick: that tick is cut
+    (EV_CUT_AFTER_TICK, CAUSE_OVERLOAD, 2001),  # after it: the next tick is
+])
+def test_recorded_cut_offs_latch_where_the_live_run_latched_them(kind, cause, first_cut_row):
+    cfg = load_config()
+    n = 3000
+    flight, _, rec = _lockstep_with_datagrams(cfg, "hover", n)
+    events = np.array([[2000, kind, cause, 0]], np.int64)
+    counts = rec.counts.copy()
+    counts[RC_N_EV] = 1
+    with_event = ReplayRecord(rec.tick, rec.len, rec.bytes, rec.frame, rec.dac_ns, events,
+                              counts)
+    out = _replayed(cfg, flight, with_event, n)
+    cut = out[:, flightlog.L_CUTOFF]
+    assert not cut[:first_cut_row].any()
+    assert np.all(cut[first_cut_row:] == cause)
