@@ -29,7 +29,8 @@ BAD = [
     ("tcp:127.0.0.1", "expected tcp:HOST:PORT"),
     ("mcast:239.0.0.1:14550", "unknown link kind"),
     ("udpbcast:255.255.255.255:14550", "unknown link kind"),
-    ("/dev/ttyNOPE", "pyserial"),
+    # without pyserial it says so; with it (MAVProxy installs it) the device is absent
+    ("/dev/ttyNOPE", "pyserial|no such serial device"),
     ("udpout:127.0.0.1:14550 --x", "not a connection string"),
     ("u" * 300, "not a connection string"),
 ]
@@ -39,7 +40,8 @@ BAD = [
 def test_a_bad_connection_string_is_refused_in_one_line(url: str, says: str) -> None:
     with pytest.raises(M.BadUrl) as e:
         M.check_url(url)
-    assert says in str(e.value) and "\n" not in str(e.value), str(e.value)
+    msg = str(e.value)
+    assert any(s in msg for s in says.split("|")) and "\n" not in msg, msg
 
 
 def test_good_connection_strings_pass() -> None:
