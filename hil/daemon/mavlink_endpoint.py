@@ -48,7 +48,10 @@ Commands (COMMAND_LONG, also COMMAND_INT), each answered with COMMAND_ACK
   MAV_CMD_MISSION_START         fly the uploaded mission
   MAV_CMD_DO_SET_MODE           PX4's: param1 with CUSTOM_MODE_ENABLED, param2 main
                                 mode AUTO (4), param3 sub mode LOITER (3) = hold,
-                                MISSION (4, or 0) = fly the mission, LAND (6)
+                                MISSION (4, or 0) = fly the mission, LAND (6); or
+                                param2 a whole PX4 custom_mode (>= 2^16; MAVProxy's
+                                ``mode auto`` with :mod:`hil.daemon.mode_map`)
+  SET_MODE (message #11)        custom_mode a whole PX4 custom_mode, as DO_SET_MODE
   MAV_CMD_DO_FLIGHTTERMINATION  param1 > 0.5 = kill
   MAV_CMD_PREFLIGHT_STORAGE     param1: 0 read params file, 1 write it, 2 reset defaults
   MAV_CMD_SET_MESSAGE_INTERVAL / MAV_CMD_REQUEST_MESSAGE for the messages above;
@@ -906,12 +909,24 @@ class MavlinkEndpoint:
     def _set_mode(self, p: tuple[float, ...]) -> tuple[int, str | None]:
         """MAV_CMD_DO_SET_MODE in PX4's convention: param1 base mode with
         CUSTOM_MODE_ENABLED, param2 main mode, param3 sub mode (what MAVSDK sends for
-        hold() and start_mission(); MAVProxy's ``mode 4`` sends AUTO with sub mode 0,
-        which PX4 takes as MISSION)."""
+        hold() and start_mission(); AUTO with sub mode 0 PX4 takes as MISSION).
+
+        Or param2 a whole PX4 custom_mode (>= 2^16: main mode in bits 16-23, sub mode in
+        24-31, as the HEARTBEAT carries it; the low 16 bits, the rig's own state, are
+        ignored): what pymavlink sends for a mode name from :mod:`hil.daemon.mode_map`
+        (MAVProxy's ``mode auto``), and what a SET_MODE message carries. A main mode is
+        at most 255, so the two never overlap."""
         ACC, DEN = mav.MAV_RESULT_ACCEPTED, mav.MAV_RESULT_DENIED
         base = param(p, 1, "set mode (base mode)", integer=True, lo=0, hi=255)
-        main = param(p, 2, "set mode (main mode)", integer=True, lo=0, hi=255)
-        sub = param(p, 3, "set mode (sub mode)", default=0, integer=True, lo=0, hi=255)
+        main = param(p, 2, "set mode (main mode, or a whole PX4 custom_mode)", integer=True,
+                     lo=0, hi=0xFFFFFFFF)
+        if main >= 1 << 16:
+            main, sub = (main >> 16) & 0xFF, (main >> 24) & 0xFF
+        elif main > 255:
+            return DEN, (f"set mode: param2 {main} is neither a main mode (0-255) nor a "
+                         "whole PX4 custom_mode (main mode in bits 16-23)")
+        else:
+            sub = param(p, 3, "set mode (sub mode)", default=0, integer=True, lo=0, hi=255)
         if not base & mav.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
             return DEN, ("set mode: only custom modes (base mode with CUSTOM_MODE_ENABLED, "
                          "PX4's main/sub modes)")
@@ -952,6 +967,22 @@ class MavlinkEndpoint:
             self._send_text(mav.MAV_SEVERITY_WARNING, why)
 
     # ------------------------------------------------------------------ commands
+    def _on_set_mode(self, m: Any, src: tuple[int, int]) -> None:
+        """SET_MODE (#11, deprecated by DO_SET_MODE, still sent by older pymavlink
+        scripts): custom_mode is a whole PX4 custom_mode; answered as PX4 does, with the
+        COMMAND_ACK of MAV_CMD_DO_SET_MODE."""
+        if getattr(m, "target_system", 0) not in (0, self.sysid):
+            return
+        custom = int(m.custom_mode)
+        if custom < 1 << 16:  # not PX4's layout (e.g. an ArduPilot mode number): refused
+            self._send_text(mav.MAV_SEVERITY_WARNING, (
+                f"set mode: custom_mode {custom} is not a PX4 custom_mode (main mode in "
+                "bits 16-23)"))
+            self._ack(mav.MAV_CMD_DO_SET_MODE, mav.MAV_RESULT_DENIED, src)
+            return
+        self._command(mav.MAV_CMD_DO_SET_MODE, (float(m.base_mode), float(custom), 0.0, 0.0,
+                                                0.0, 0.0, 0.0), src, 0)
+
     def _on_command_long(self, m: Any, src: tuple[int, int]) -> None:
         if not self._for_us(m):
             return
@@ -1320,6 +1351,7 @@ class MavlinkEndpoint:
 
     _HANDLERS: dict[str, Callable[[MavlinkEndpoint, Any, tuple[int, int]], None]] = {
         "COMMAND_LONG": _on_command_long,
+        "SET_MODE": _on_set_mode,
         "COMMAND_INT": _on_command_int,
         "PARAM_REQUEST_LIST": _on_param_request_list,
         "PARAM_REQUEST_READ": _on_param_request_read,

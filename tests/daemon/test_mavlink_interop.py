@@ -3,9 +3,10 @@
 MAVSDK pads unused COMMAND_LONG params with NaN, changes modes with PX4's
 MAV_CMD_DO_SET_MODE (hold, start_mission), asks for EXTENDED_SYS_STATE, HOME_POSITION
 and AUTOPILOT_VERSION at connect and follows missions by MISSION_CURRENT and
-MISSION_ITEM_REACHED; MAVProxy lands with DO_LAND_START, has no mode table for a
-generic autopilot (``mode 4``) and prints "fence breach" unless SYS_STATUS says the
-geofence is healthy. Against a SimulatedVehicle; every wait bounded.
+MISSION_ITEM_REACHED; MAVProxy lands with DO_LAND_START, changes modes by name only
+with hil.daemon.mode_map's table (DO_SET_MODE with a whole custom_mode) and prints
+"fence breach" unless SYS_STATUS says the geofence is healthy. Against a
+SimulatedVehicle; every wait bounded.
 """
 
 from __future__ import annotations
@@ -133,9 +134,9 @@ def test_mavsdk_mission_by_mode_hold_and_land_by_mode(rig: Rig) -> None:
     assert px4_mode(hb) == AUTO_READY and not hb.base_mode & mav.MAV_MODE_FLAG_SAFETY_ARMED
 
 
-def test_mission_start_command_and_mavproxy_mode_4(rig: Rig) -> None:
-    """MAV_CMD_MISSION_START flies the mission; so does MAVProxy's ``mode 4`` (it has no
-    mode names for a generic autopilot and sends AUTO with sub mode 0, PX4's MISSION)."""
+def test_mission_start_command_and_auto_with_sub_mode_0(rig: Rig) -> None:
+    """MAV_CMD_MISSION_START flies the mission; so does AUTO with sub mode 0 (PX4's
+    MISSION; a pymavlink script's ``set_mode(4)`` sends it: DO_SET_MODE(1, 4, 0))."""
     ep, c = rig(vehicle=SimulatedVehicle(tick_s=0.001, speed_m_s=0.5))
     assert c.command(mav.MAV_CMD_MISSION_START) == mav.MAV_RESULT_DENIED  # none uploaded
     assert "no mission uploaded" in c.text("mission start refused")
@@ -152,8 +153,93 @@ def test_mission_start_command_and_mavproxy_mode_4(rig: Rig) -> None:
     assert c.command(ARM, 1) == mav.MAV_RESULT_ACCEPTED
     assert c.command(mav.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, 0.1) == mav.MAV_RESULT_ACCEPTED
     _mode_hb(c, AUTO_LOITER)
-    assert c.command(SET_MODE, CUSTOM, 4) == mav.MAV_RESULT_ACCEPTED  # MAVProxy: mode 4
+    assert c.command(SET_MODE, CUSTOM, 4) == mav.MAV_RESULT_ACCEPTED  # set_mode(4)
     _mode_hb(c, AUTO_MISSION)
+
+
+def _f32(x: int) -> float:
+    """A COMMAND_LONG param as it travels: float32."""
+    import struct
+
+    return struct.unpack("<f", struct.pack("<f", float(x)))[0]
+
+
+def test_mode_names_for_pymavlink_decode_to_the_modes_they_name() -> None:
+    """hil.daemon.mode_map: every HEARTBEAT custom_mode is named; each name pymavlink
+    sends (its inverse of the table: the last number of a name) is, after the float32 of
+    param2, a whole custom_mode with that name's PX4 main and sub mode."""
+    from pymavlink import mavutil
+
+    from hil.daemon.mode_map import MAV_TYPE, mode_names, pymavlink_json
+    from hil.daemon.state import Mode, mavlink_mode
+
+    names = mode_names()
+    for state in State:
+        for mode in Mode:
+            custom = mavlink_mode(state, 0, mode)[1]
+            if (state in (State.INIT, State.CUTOFF)) == (mode == Mode.NONE):
+                assert custom in names, (state, mode)
+    assert names[mavlink_mode(State.CUTOFF, 9)[1]] == "CUTOFF_KILL"
+    inverse = {name: num for num, name in names.items()}  # mode_mapping_byname's way
+    want = {"AUTO": (4, 4), "MISSION": (4, 4), "LOITER": (4, 3), "HOLD": (4, 3),
+            "LAND": (4, 6), "READY": (4, 1)}
+    for name, (main, sub) in want.items():
+        v = int(_f32(inverse[name]))
+        assert v >= 1 << 16 and ((v >> 16) & 0xFF, (v >> 24) & 0xFF) == (main, sub), name
+    # the JSON is what pymavlink reads: {"<MAV_TYPE>": {"<custom_mode>": "NAME"}}
+    js = pymavlink_json()
+    assert list(js) == [str(MAV_TYPE)] and MAV_TYPE == mavutil.mavlink.MAV_TYPE_FLAPPING_WING
+    assert {int(k): v for k, v in js[str(MAV_TYPE)].items()} == names
+
+
+def test_mode_map_install_merges_into_pymavlinks_file(tmp_path: Path) -> None:
+    import json
+
+    from hil.daemon.mode_map import MAV_TYPE, install, main
+
+    f = tmp_path / ".pymavlink" / "custom_mode_map.json"
+    f.parent.mkdir()
+    f.write_text(json.dumps({"2": {"0": "MINE"}, str(MAV_TYPE): {"1": "OLD"}}))
+    assert install(f) == f
+    data = json.loads(f.read_text())
+    assert data["2"] == {"0": "MINE"}  # another vehicle type's entry is kept
+    assert "OLD" not in data[str(MAV_TYPE)].values() and "AUTO" in data[str(MAV_TYPE)].values()
+    assert main(["--path", str(tmp_path / "new.json")]) == 0
+    assert json.loads((tmp_path / "new.json").read_text())[str(MAV_TYPE)]["0"] == "INIT"
+
+
+def test_whole_custom_mode_in_do_set_mode_and_the_set_mode_message(rig: Rig) -> None:
+    """What MAVProxy's ``mode auto`` / ``mode loiter`` / ``mode land`` send with the mode
+    names (DO_SET_MODE param2 = a whole custom_mode, float32, zero padding), and the
+    SET_MODE message (#11) with a whole custom_mode: the modes they name; the ACK is
+    DO_SET_MODE's. A number that is neither a main mode nor PX4's layout is refused."""
+    from hil.daemon.mode_map import mode_names
+
+    by = {name: num for num, name in mode_names().items()}
+    ep, c = rig(vehicle=SimulatedVehicle(tick_s=0.001, speed_m_s=0.2))
+    assert upload_mission(c, MISSION).type == mav.MAV_MISSION_ACCEPTED
+    _take_off(c)
+    _mode_hb(c, AUTO_LOITER)
+    assert c.command(SET_MODE, CUSTOM, _f32(by["AUTO"])) == mav.MAV_RESULT_ACCEPTED
+    _mode_hb(c, AUTO_MISSION, timeout=0.5)
+    assert c.command(SET_MODE, CUSTOM, _f32(by["LOITER"])) == mav.MAV_RESULT_ACCEPTED
+    _mode_hb(c, AUTO_LOITER, timeout=0.5)
+    for bad, why in [(300, "neither a main mode"), (65535, "neither a main mode")]:
+        assert c.command(SET_MODE, CUSTOM, bad) == mav.MAV_RESULT_DENIED
+        assert why in c.text(why)
+    # SET_MODE (#11): a whole custom_mode, answered as DO_SET_MODE
+    c.clear()
+    c.mav.set_mode_send(1, CUSTOM, by["LAND"])
+    ack = c.wait("COMMAND_ACK", lambda m: m.command == SET_MODE)
+    assert ack.result == mav.MAV_RESULT_ACCEPTED
+    _mode_hb(c, AUTO_LAND, timeout=0.5)
+    c.heartbeat(lambda m: state_of(m) == State.STANDBY)
+    c.clear()
+    c.mav.set_mode_send(1, CUSTOM, 3)  # ArduCopter's AUTO number: not PX4's layout
+    ack = c.wait("COMMAND_ACK", lambda m: m.command == SET_MODE, keep=("STATUSTEXT",))
+    assert ack.result == mav.MAV_RESULT_DENIED
+    assert "not a PX4 custom_mode" in c.text("custom_mode 3")
+    assert ep.stats().get("internal_errors", 0) == 0
 
 
 def test_unsupported_modes_are_refused_with_a_reason(rig: Rig) -> None:
