@@ -91,6 +91,33 @@ def test_heartbeat_and_standby(daemon):
     assert rig.pose_fresh()  # the world's Vicon stream reaches the loop
 
 
+def test_idle_on_the_pad_changes_no_estimate_and_no_attitude(daemon):
+    """Issue #15 items 3 and 5, in the daemon: idling, the loop runs the estimator but
+    no controller, so the adaptive estimates stay exactly as they are, and the robot at
+    rest keeps its attitude (it used to turn ~0.5 deg/s on its pad). 2 s here;
+    benchmarks/bench_daemon_idle.py measures 600 s."""
+    from hil.rig.daemon_host import SN_R
+    from hil.runtime.control.layout import CS_A_HAT, CS_TAU_HAT
+
+    rig, ep, _, _ = daemon
+    assert ep.state in (State.STANDBY, State.CUTOFF)
+
+    def sample() -> tuple[np.ndarray, float]:
+        cs = rig.r["cs"]
+        est = np.concatenate([cs[CS_A_HAT:CS_A_HAT + 3], cs[CS_TAU_HAT:CS_TAU_HAT + 3]])
+        r22 = rig._snap()[SN_R + 8]
+        return est.copy(), float(np.degrees(np.arccos(np.clip(r22, -1.0, 1.0))))
+
+    est0, tilt0 = sample()
+    tilts = []
+    for _ in range(20):
+        time.sleep(0.1)
+        est, tilt = sample()
+        np.testing.assert_array_equal(est, est0)
+        tilts.append(tilt)
+    assert max(abs(t - tilt0) for t in tilts) < 0.2, (tilt0, tilts)  # mocap noise only
+
+
 def test_parameter_round_trip_with_range_check(daemon):
     _, _, c, _ = daemon
     c.clear()
