@@ -151,11 +151,11 @@ def _flight_figures(path: Path | None, hover: tuple[float, float]) -> dict[str, 
 
 
 def _fly(rig: RigVehicle, st: Station, alt: float, hover_s: float, kill: bool,
-         report) -> dict[str, Any]:
+         report, t0: float) -> dict[str, Any]:
     res: dict[str, Any] = {}
     res["arm"] = _arm(st)
     if res["arm"][0] != mav.MAV_RESULT_ACCEPTED:
-        res["pad_after"] = _pad_sample(rig, time.monotonic())
+        res["pad_after"] = _pad_sample(rig, t0)
         report(f"flight: arm refused: {res['arm']}, tilt {res['pad_after']['tilt_deg']:.1f} deg")
         return res
     res["takeoff"] = st.command(mav.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, alt)
@@ -179,7 +179,7 @@ def _fly(rig: RigVehicle, st: Station, alt: float, hover_s: float, kill: bool,
                                             "overruns", "skipped", "ticks")}
     res.update(_flight_figures(getattr(rig, "last_log", None),
                                (climb_end + 0.5, climb_end + hover_s)))
-    res["pad_after"] = _pad_sample(rig, time.monotonic())  # where it came to rest
+    res["pad_after"] = _pad_sample(rig, t0)  # where it came to rest
     report(f"flight: {json.dumps({k: v for k, v in res.items() if k != 'file'})}")
     return res
 
@@ -247,10 +247,10 @@ def main(argv: list[str] | None = None) -> int:
                        f"{p['a_hat'][0]:.4f}, z {p['pos_est_m'][2] * 1e3:.2f} mm")
                 next_report += 60
         out["pad"] = pad
-        flights = [_fly(rig, st, args.alt, args.hover_s, False, report)]
+        flights = [_fly(rig, st, args.alt, args.hover_s, False, report, t0)]
         if not args.no_kill_reset:
-            flights.append(_fly(rig, st, args.kill_alt, args.hover_s, True, report))
-            flights.append(_fly(rig, st, args.alt, args.hover_s, False, report))
+            flights.append(_fly(rig, st, args.kill_alt, args.hover_s, True, report, t0))
+            flights.append(_fly(rig, st, args.alt, args.hover_s, False, report, t0))
         out["flights"] = flights
         out["pad_after"] = _pad_sample(rig, t0)
     finally:
