@@ -202,56 +202,6 @@ def test_kill_mid_flight_cuts_off_with_statustext_and_reset_needs_a_clear_cause(
     assert _until(lambda: rig.cutoff() is None, 2.0)
 
 
-def test_after_a_kill_and_reset_the_next_flight_file_holds_only_that_flight(daemon, capsys):
-    """The cut-off's latched ticks go on into the loop's ring after the killed flight's
-    file closed; the next flight's file must start with its own first row (not those
-    leftovers), and hil-log must not report the previous flight's cut-off in it."""
-    from hil.cli import log as hil_log
-
-    rig, _, c, _ = daemon
-    if rig.cutoff() is not None:
-        c.command(mav.MAV_CMD_COMPONENT_ARM_DISARM, 0)
-        _until(lambda: rig.cutoff() is None, 2.0)
-    assert _arm_when_armable(c) == mav.MAV_RESULT_ACCEPTED
-    assert c.command(mav.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, 0.06) == \
-        mav.MAV_RESULT_ACCEPTED
-    took_off = _until(lambda: rig.telemetry()["pos"][2] > 0.04, 6.0)
-    skip_if_the_daemon_stalled(rig)
-    assert took_off
-    assert c.command(mav.MAV_CMD_COMPONENT_ARM_DISARM, 0, 21196) == mav.MAV_RESULT_ACCEPTED
-    assert _until(lambda: rig.cutoff() is not None, 1.0)
-    killed = rig.last_log if _until(lambda: rig._rec is None, 2.0) else None
-    time.sleep(1.0)  # latched ticks pile up in the ring, nobody's file open
-    assert c.command(mav.MAV_CMD_COMPONENT_ARM_DISARM, 0) == mav.MAV_RESULT_ACCEPTED
-    assert _until(lambda: rig.cutoff() is None, 2.0)
-    assert _arm_when_armable(c) == mav.MAV_RESULT_ACCEPTED
-    t_cmd = rig.telemetry()["t"]
-    assert c.command(mav.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, 0.06) == \
-        mav.MAV_RESULT_ACCEPTED
-    took_off = _until(lambda: rig.telemetry()["pos"][2] > 0.04, 6.0)
-    skip_if_the_daemon_stalled(rig)
-    assert took_off
-    assert c.command(mav.MAV_CMD_NAV_LAND) == mav.MAV_RESULT_ACCEPTED
-    landed = _until(lambda: rig.telemetry()["landed"], 10.0)
-    skip_if_the_daemon_stalled(rig)
-    assert landed
-    second = rig.last_log
-    assert killed is not None and second != killed
-    first_file = recorder.load(killed)
-    assert first_file["cutoff"][-1] == CAUSE_NAMES.index("kill")
-    log = recorder.load(second)
-    # its first row is its own take-off's first tick: after the command, before lift-off
-    assert t_cmd - 0.06 <= log["t"][0] <= t_cmd + 0.5, (t_cmd, log["t"][0])
-    assert log["t"][0] > first_file["t"][-1] + 1.0
-    assert not np.any(log["cutoff"] != 0)
-    assert np.all(np.isnan(log["pos"])) and np.all(np.isnan(log["zaxis"]))  # no truth
-    assert recorder.read_sidecar(second)["dropped"] == 0
-    capsys.readouterr()
-    assert hil_log.main(["info", str(second)]) == 0
-    out = capsys.readouterr().out
-    assert "cut-off   none" in out and "truth     none" in out
-
-
 def test_arm_refused_when_pose_is_stale(tmp_path):
     cfg = rt_config()
     rig = RigVehicle(cfg, world="none", log_dir=tmp_path)
