@@ -119,6 +119,9 @@ class MavProxy:
             time.sleep(0.05)
 
     def close(self) -> None:
+        """End MAVProxy; what it printed while it served is ``session_output``."""
+        with self._lock:
+            self.session_lines = len(self.lines)
         if self.proc.poll() is None:
             try:
                 assert self.proc.stdin is not None
@@ -202,7 +205,10 @@ def _session(ep: MavlinkEndpoint, vehicle: Any, port: int, tmp_path: Path,
     finally:
         mp.close()
     assert time.monotonic() < t_end + 10.0
-    assert "Traceback" not in mp.output(), mp.output()[-3000:]
+    # MAVProxy's own exit may print a traceback of its threads ("Clean shutdown
+    # impossible, forcing an exit"): only what it printed while serving is judged
+    served = mp.lines[:mp.session_lines]
+    assert not any("Traceback" in x for x in served), "\n".join(served[-60:])
     return _tlog(mp.dir / "mav.tlog")
 
 
@@ -270,29 +276,19 @@ def test_mavproxy_flies_arm_takeoff_wp_load_mode_auto_land_disarm(tmp_path: Path
     _check_tlog(msgs)
 
 
-def test_mavproxy_flies_the_real_daemon(tmp_path: Path) -> None:
+def test_mavproxy_flies_the_real_daemon(tmp_path: Path, real_daemon) -> None:
     """The acceptance sequence on the daemon's own loop and world, default config."""
-    from hil.daemon.rig import RigVehicle
-    from hil.rig.preflight import PreflightRefused
-    from tests.support.realtime import rt_config, skip_if_the_daemon_stalled
+    from tests.support.realtime import skip_if_the_daemon_stalled
 
-    cfg = rt_config()
-    rig = RigVehicle(cfg, log_dir=tmp_path / "flights")
+    rig, cfg = real_daemon
+    ep, port = _endpoint(rig, tmp_path, cfg)
     try:
-        try:
-            rig.start()
-        except PreflightRefused as exc:
-            pytest.skip(f"pre-flight check refused on this machine: {exc}")
-        ep, port = _endpoint(rig, tmp_path, cfg)
-        try:
-            msgs = _session(ep, rig, port, tmp_path, climb_s=15.0)
-        except AssertionError:
-            skip_if_the_daemon_stalled(rig)  # a stalled machine, not the protocol
-            raise
-        finally:
-            ep.stop()
-        assert ep.stats().get("internal_errors", 0) == 0
-        _check_tlog(msgs)
-        assert rig.cutoff() is None
+        msgs = _session(ep, rig, port, tmp_path, climb_s=15.0)
+    except AssertionError:
+        skip_if_the_daemon_stalled(rig)  # a stalled machine, not the protocol
+        raise
     finally:
-        rig.close()
+        ep.stop()
+    assert ep.stats().get("internal_errors", 0) == 0
+    _check_tlog(msgs)
+    assert rig.cutoff() is None

@@ -84,26 +84,16 @@ def test_mavsdk_flies_take_off_mission_hold_land_disarm(tmp_path: Path) -> None:
 
 
 @pytest.mark.rt
-def test_mavsdk_flies_the_real_daemon(tmp_path: Path) -> None:
+def test_mavsdk_flies_the_real_daemon(tmp_path: Path, real_daemon) -> None:
     """The acceptance sequence on the daemon's own loop and world, default config."""
-    from hil.daemon.rig import RigVehicle
-    from hil.rig.preflight import PreflightRefused
-    from tests.support.realtime import rt_config, skip_if_the_daemon_stalled
+    from tests.support.realtime import skip_if_the_daemon_stalled
 
-    cfg = rt_config()
-    rig = RigVehicle(cfg, log_dir=tmp_path / "flights")
+    rig, cfg = real_daemon
     try:
-        try:
-            rig.start()
-        except PreflightRefused as exc:
-            pytest.skip(f"pre-flight check refused on this machine: {exc}")
-        try:
-            _fly_against(rig, tmp_path, cfg)
-        except AssertionError:
-            skip_if_the_daemon_stalled(rig)  # a stalled machine, not the protocol
-            raise
-    finally:
-        rig.close()
+        _fly_against(rig, tmp_path, cfg)
+    except AssertionError:
+        skip_if_the_daemon_stalled(rig)  # a stalled machine, not the protocol
+        raise
 
 
 async def _fly(port: int, ep: MavlinkEndpoint) -> None:
