@@ -236,24 +236,38 @@ def test_waveform_bit_identical_to_drive_synthesis(rig):
 
 @pytest.mark.rt
 def test_threaded_mode_keeps_time():
+    """The board's clock follows CLOCK_MONOTONIC: never ahead of it, and, since a late
+    wake skips to the wall clock, behind it only by however long its thread was last
+    held. A shared VM can hold the thread for tens of ms (once 59 ms beside a CPU hog,
+    against a 50 ms bound on one reading), so the test reads on until the thread has
+    just run (2 s at most): a clock that drifted would never be found caught up."""
     ch = f"board-{next(_chan)}"
     host = Host(ch)
     # the host here is a Python loop: a shared VM's pause can outlast the 5 ms watchdog,
     # which is tested deterministically elsewhere; this test is about the clock
     board = CanBoard(DP, channel=ch, watchdog_s=0.2)
     try:
-        board.start(period_s=5e-4)
+        board.warm()  # compiled before its clock starts (start() would do it after t0)
+        t0_ns = time.monotonic_ns()
+        board.start(period_s=5e-4, t0_ns=t0_ns)  # sample k is due at t0 + k dt
         host.command(P.CMD_ARM)
-        t0 = time.monotonic()
-        while time.monotonic() - t0 < 0.2:
+        ahead, behind = -1.0, float("inf")
+        armed_at = time.monotonic()
+        give_up = armed_at + 2.2
+        while True:
             host.setpoint()
             time.sleep(1e-3)
-        # the board's clock and the wall clock read together, before stop() (whose join
-        # a loaded host can delay by tens of ms while the clock no longer runs)
-        k, el = board.k, time.monotonic() - t0
+            k = board.k  # the board's clock first, then the wall's: never in its favour
+            el = (time.monotonic_ns() - t0_ns) / 1e9
+            ahead = max(ahead, k * DP.dt - el)
+            if time.monotonic() - armed_at >= 0.2:
+                behind = min(behind, el - k * DP.dt)
+                if behind < 0.005 or time.monotonic() > give_up:
+                    break
         board.stop()
         assert board.state == P.ST_ARMED and board.rx_ok > 50
-        assert abs(k * DP.dt - el) < 0.05
+        assert ahead <= DP.dt  # sample k is made at t0 + (k + 1/4) dt
+        assert behind < 0.005, f"the board's clock stayed {behind * 1e3:.1f} ms behind"
     finally:
         board.close()
         host.bus.shutdown()
