@@ -20,7 +20,6 @@ from __future__ import annotations
 import os
 import re
 import shutil
-import socket
 import subprocess
 import sys
 import threading
@@ -35,6 +34,7 @@ from hil.daemon import mode_map
 from hil.daemon.mavlink_endpoint import MavlinkEndpoint
 from hil.daemon.state import Mode, State
 from hil.daemon.vehicle import SimulatedVehicle
+from tests.support.mavlink import free_udp_port
 
 pytestmark = pytest.mark.rt  # spawns MAVProxy
 
@@ -54,14 +54,6 @@ WPL = """QGC WPL 110
 2\t0\t1\t16\t0\t0\t0\t0\t0.10\t0.0\t-0.12\t1
 3\t0\t1\t16\t0.3\t0\t0\t0\t0.06\t0.04\t-0.10\t1
 """
-
-
-def _free_udp_port() -> int:
-    s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-    s.bind(("127.0.0.1", 0))
-    port = s.getsockname()[1]
-    s.close()
-    return port
 
 
 class MavProxy:
@@ -242,7 +234,7 @@ def _check_tlog(msgs: list[Any]) -> None:
 
 
 def _endpoint(vehicle: Any, tmp_path: Path, cfg: Any = None) -> tuple[MavlinkEndpoint, int]:
-    port = _free_udp_port()
+    port = free_udp_port()
     ep = MavlinkEndpoint(vehicle, f"udpout:127.0.0.1:{port}", cfg=cfg, telemetry_hz=20.0,
                          params_file=tmp_path / "params.toml")
     ep.start()

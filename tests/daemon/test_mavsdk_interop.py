@@ -13,7 +13,6 @@ and asserts ``health_all_ok`` stays False.
 from __future__ import annotations
 
 import asyncio
-import socket
 import time
 from collections.abc import Awaitable, Callable
 from pathlib import Path
@@ -25,6 +24,7 @@ from hil.daemon.mavlink_endpoint import MavlinkEndpoint
 from hil.daemon.missions import INT_SCALE
 from hil.daemon.state import State
 from hil.daemon.vehicle import SimulatedVehicle
+from tests.support.mavlink import free_udp_port
 
 mavsdk = pytest.importorskip(
     "mavsdk", reason="the mavsdk wheel (pip install mavsdk) is not installed")
@@ -37,14 +37,6 @@ except (ImportError, OSError) as exc:  # a wheel without its native library
     pytest.skip(f"mavsdk's native binding cannot load: {exc}", allow_module_level=True)
 
 WAIT = 15.0  # per step: generous for a loaded machine
-
-
-def _free_udp_port() -> int:
-    s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-    s.bind(("127.0.0.1", 0))
-    port = s.getsockname()[1]
-    s.close()
-    return port
 
 
 async def _until(what: str, get: Callable[[], Awaitable[Any]], ok: Callable[[Any], bool],
@@ -66,7 +58,7 @@ def _waypoint(seq: int, n: float, e: float, d: float, hold: float = 0.0) -> Any:
 
 
 def _fly_against(vehicle: Any, tmp_path: Path, cfg: Any = None) -> MavlinkEndpoint:
-    port = _free_udp_port()
+    port = free_udp_port()
     ep = MavlinkEndpoint(vehicle, f"udpout:127.0.0.1:{port}", cfg=cfg, telemetry_hz=20.0,
                          params_file=tmp_path / "params.toml")
     ep.start()

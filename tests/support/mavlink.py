@@ -135,3 +135,12 @@ def px4_mode(m: Any) -> tuple[int, int]:
 AUTO_READY, AUTO_TAKEOFF, AUTO_LOITER = (4, 1), (4, 2), (4, 3)
 AUTO_MISSION, AUTO_LAND = (4, 4), (4, 6)
 CUSTOM = mav.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
+
+
+def free_udp_port() -> int:
+    """A UDP port on 127.0.0.1 that was free a moment ago (for a client to listen on)."""
+    s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    s.bind(("127.0.0.1", 0))
+    port = s.getsockname()[1]
+    s.close()
+    return port
