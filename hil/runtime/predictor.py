@@ -52,8 +52,6 @@ PREDICTOR_PARAMS = Layout("LP_", (
     ("j", 3, "the controller's inertia, kg m^2"),
     ("gamma", 1, "the controller's thrust lag, 1/s"),
     ("g", 1, "gravity, m/s^2"),
-    ("w", 1, "the lag's decay per tick, exp(-gamma dt) (set by predictor_weights)"),
-    ("w_n", 1, "the same over the translation window, w ** n_tr (predictor_weights)"),
 ))
 LP_ON = PREDICTOR_PARAMS.ON
 LP_N_ROT = PREDICTOR_PARAMS.N_ROT
@@ -63,8 +61,6 @@ LP_DT = PREDICTOR_PARAMS.DT
 LP_J = PREDICTOR_PARAMS.J
 LP_GAMMA = PREDICTOR_PARAMS.GAMMA
 LP_G = PREDICTOR_PARAMS.G
-LP_W = PREDICTOR_PARAMS.W
-LP_W_N = PREDICTOR_PARAMS.W_N
 LP_N = PREDICTOR_PARAMS.size
 
 MAX_WINDOW_TICKS = 1000  # 100 ms at 10 kHz: a delay longer than this is not compensable
@@ -124,19 +120,7 @@ def predictor_params(cfg: dict, dt: float) -> np.ndarray:
     pp[LP_J:LP_J + 3] = r["inertia_kg_m2"]
     pp[LP_GAMMA] = r["thrust_lag_per_s"]
     pp[LP_G] = r["gravity_m_s2"]
-    predictor_weights(pp)
     return pp
-
-
-@njit(cache=True)
-def predictor_weights(pp: np.ndarray) -> None:
-    """The lag's per-tick decay and its power over the translation window, once per
-    flight instead of an exp and a pow in every tick (compiled, so the figures are the
-    very bits the tick computed when it did this itself). Call again after changing
-    ``LP_GAMMA``, ``LP_DT`` or ``LP_N_TR``."""
-    w = math.exp(-pp[LP_GAMMA] * pp[LP_DT])
-    pp[LP_W] = w
-    pp[LP_W_N] = w ** int(pp[LP_N_TR])
 
 
 def predictor_state() -> np.ndarray:
@@ -174,7 +158,7 @@ def predictor_push(pp: np.ndarray, ps: np.ndarray, hist: np.ndarray, wrench: np.
     """Record this tick's command and slide both windows by one (O(1))."""
     n_rot = int(pp[LP_N_ROT])
     n_tr = int(pp[LP_N_TR])
-    w = pp[LP_W]
+    w = math.exp(-pp[LP_GAMMA] * pp[LP_DT])
     old_rot = _slot(ps, n_rot)  # leaves the attitude window
     old_tr = _slot(ps, n_tr)  # leaves the translation window
     if n_rot > 0:  # an empty window (no delay to span) keeps its sums at zero
@@ -185,7 +169,7 @@ def predictor_push(pp: np.ndarray, ps: np.ndarray, hist: np.ndarray, wrench: np.
             ps[LS_WSUM_TAU + c] += s - (n_rot + 1) * leaving + wrench[1 + c]
             ps[LS_SUM_TAU + c] = s - leaving + wrench[1 + c]
     if n_tr > 0:
-        ps[LS_ESUM_T] = w * ps[LS_ESUM_T] + wrench[0] - pp[LP_W_N] * hist[old_tr, 0]
+        ps[LS_ESUM_T] = w * ps[LS_ESUM_T] + wrench[0] - w ** n_tr * hist[old_tr, 0]
     h = int(ps[LS_HEAD])
     hist[h, 0] = wrench[0]
     for c in range(3):
@@ -252,8 +236,8 @@ def predict_state(pp: np.ndarray, ps: np.ndarray, hist: np.ndarray, est: np.ndar
     g = pp[LP_G]
     a0x, a0y, a0z = est[ES_ACC], est[ES_ACC + 1], est[ES_ACC + 2]
     gam0 = math.sqrt(a0x * a0x + a0y * a0y + (a0z + g) ** 2)
-    w = pp[LP_W]
-    wn = pp[LP_W_N]
+    w = math.exp(-pp[LP_GAMMA] * dt)
+    wn = w ** n_tr
     gam = gam0 * wn + (1.0 - w) * ps[LS_ESUM_T] - (1.0 - wn) * t_o_hat
     r = out[ES_R:ES_R + 9]
     r0 = est[ES_R:ES_R + 9]

@@ -27,14 +27,12 @@ from hil.runtime.predictor import (
     predictor_push,
     predictor_seed,
     predictor_state,
-    predictor_weights,
 )
 
 
 def _pp(n_rot: int, n_tr: int) -> np.ndarray:
     pp = predictor_params(load_config(), 1e-4)
     pp[LP_N_ROT], pp[LP_N_TR] = n_rot, n_tr
-    predictor_weights(pp)
     return pp
 
 
