@@ -279,6 +279,16 @@ def injected(sched: np.ndarray) -> list[tuple[str, int]]:
 
 
 # ---- compiled per-tick helpers ---------------------------------------------------------
+@njit(cache=True, nogil=True)
+def any_injected(sched: np.ndarray) -> bool:
+    """Whether anything is injected (the compiled loop skips its fault stages if not:
+    in lockstep they cost ~20 % of the real-time factor)."""
+    for i in range(N_FAULTS):
+        if sched[FS_ONSET + i] >= 0:
+            return True
+    return False
+
+
 @njit(cache=True)
 def fault_active(sched: np.ndarray, kind: int, k: int) -> bool:
     """True while fault ``kind`` is in effect at tick ``k`` (onset <= k < onset + dur)."""

@@ -31,7 +31,7 @@ from pathlib import Path
 
 from pymavlink.dialects.v20 import common as mav
 
-from hil.daemon.state import PX4_MAIN_AUTO, Mode, State, mavlink_mode
+from hil.daemon.state import Mode, State, mavlink_mode, px4_custom_mode
 from hil.runtime.safety import CAUSE_NAMES
 
 MAV_TYPE = mav.MAV_TYPE_FLAPPING_WING
@@ -42,10 +42,6 @@ DISPLAY = {Mode.READY: "READY", Mode.TAKEOFF: "TAKEOFF", Mode.LOITER: "LOITER",
 #: names that only command (PX4's names), at a custom_mode no HEARTBEAT carries (state
 #: bits 0 = INIT, which has no mode): ``mode mission``, ``mode hold``
 ALIASES = {"MISSION": Mode.MISSION, "HOLD": Mode.LOITER}
-
-
-def _px4(mode: Mode) -> int:
-    return (PX4_MAIN_AUTO << 16) | (int(mode) << 24)
 
 
 def mode_names() -> dict[int, str]:
@@ -61,8 +57,8 @@ def mode_names() -> dict[int, str]:
         for mode, name in DISPLAY.items():
             out[mavlink_mode(state, 0, mode)[1]] = name
     for name, mode in ALIASES.items():
-        assert _px4(mode) not in out
-        out[_px4(mode)] = name
+        assert px4_custom_mode(mode) not in out
+        out[px4_custom_mode(mode)] = name
     return out
 
 
@@ -100,7 +96,11 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--path", type=Path, default=None, help="another file to merge into")
     args = ap.parse_args(argv)
     if args.install or args.path:
-        p = install(args.path)
+        try:
+            p = install(args.path)
+        except (OSError, ValueError) as exc:  # an unreadable or corrupt file: one line
+            print(f"mode_map: {exc}", file=sys.stderr)
+            return 2
         print(f"wrote the flapping-wing (MAV_TYPE {MAV_TYPE}) modes into {p}; restart "
               "MAVProxy (pymavlink reads it at start)")
     else:

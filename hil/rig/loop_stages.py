@@ -26,7 +26,7 @@ from hil.core.net import recv_nowait, source_allowed
 from hil.core.overload import OV_ADVANCE, overload_update
 from hil.core.pacing import tick_start_ns, wait_until
 from hil.runtime.safety import latch_external
-from hil.runtime.tick import RT_FRAME, Runtime, ingest_datagram
+from hil.runtime.tick import POSE_N, RT_FRAME, Runtime, ingest_datagram
 
 
 class Pacing(NamedTuple):
@@ -145,7 +145,8 @@ def new_playback(ticks: np.ndarray, datagrams: ReplayRecord | None = None,
     if datagrams is None:
         datagrams = new_replay_record(0, 1, 0)
     if parsed is None:
-        parsed = ParsedPoses(np.zeros((0, 12)), np.zeros(0, np.bool_), np.zeros(0, np.int64))
+        parsed = ParsedPoses(np.zeros((0, POSE_N)), np.zeros(0, np.bool_),
+                             np.zeros(0, np.int64))
     return Playback(np.ascontiguousarray(ticks, np.int64), np.zeros(2, np.int64), datagrams,
                     np.zeros(max(2048, datagrams.bytes.shape[1]), np.uint8), parsed,
                     np.zeros((n_codes, channels), np.int64))

@@ -44,7 +44,7 @@ from numba import njit
 
 from firmware_sim.faults import apply_driver_fault
 from hil.core.clock import monotonic_ns
-from hil.core.faultspec import FS_ONSET, N_FAULTS
+from hil.core.faultspec import any_injected
 from hil.core.fields import Layout
 from hil.core.histogram import hist_record
 from hil.core.overload import CUTOFF, OV_CAUSE, OV_OVERRUNS, overload_rearm
@@ -146,16 +146,6 @@ def new_loop_control() -> np.ndarray:
 
 
 @njit(cache=True, nogil=True)
-def faults_scheduled(sched: np.ndarray) -> bool:
-    """Whether anything is injected (nothing: the fault stages are skipped; in lockstep
-    they cost ~20 % of the real-time factor)."""
-    for i in range(N_FAULTS):
-        if sched[FS_ONSET + i] >= 0:
-            return True
-    return False
-
-
-@njit(cache=True, nogil=True)
 def rig_loop(span: tuple, ctl: np.ndarray, R: Runtime, ref: tuple, log: tuple,
              clock: Clock | None, net: Net | None, world: LockstepWorld | None,
              player: Playback | None, host: DaemonHost | None, rec: ReplayRecord | None,
@@ -202,7 +192,7 @@ def rig_loop(span: tuple, ctl: np.ndarray, R: Runtime, ref: tuple, log: tuple,
     k0, n_ticks, post_ticks = span
     faulty = False
     if sched is not None:
-        faulty = faults_scheduled(su)
+        faulty = any_injected(su)
     k = k0
     row = ctl[CTL_ROWS]
     rx_pending_ns = 0
