@@ -1,8 +1,9 @@
 """The daemon idles, then flies: does it still take off cleanly (issue #15)?
 
 Starts the daemon in this process as ``hil-run`` does (``RigVehicle`` + the MAVLink
-endpoint, the shipped config, ``--world loopback``, the robot on its pad), idles for
-``--idle-s`` (600 s by default) while sampling, once a second, the attitude on the pad
+endpoint, the shipped config, ``--world loopback`` or ``lockstep``, the robot on its
+pad), idles for ``--idle-s`` (600 s by default) while sampling, once a second, the
+attitude on the pad
 (tilt from the estimate's rotation; the mocap measures it), the estimated position,
 the adaptive estimates (T_o_hat, eps, tau_hat) and the world's true height. Then,
 as a ground station over 127.0.0.1 (pymavlink, COMMAND_LONG): arm, take off to
@@ -35,6 +36,7 @@ from typing import Any
 import numpy as np
 from pymavlink.dialects.v20 import common as mav
 
+from firmware_sim.plant import PX_POS
 from hil.core import recorder
 from hil.core.config import load_config
 from hil.daemon.mavlink_endpoint import MavlinkEndpoint, open_link
@@ -52,7 +54,9 @@ def _pad_sample(rig: RigVehicle, t0: float) -> dict[str, Any]:
     r = s[SN_R:SN_R + 9].reshape(3, 3)
     cs = rig.r["cs"]
     truth_z = math.nan
-    if rig.wc is not None and rig.rig.truth is not None and rig.rig.truth.shape[0]:
+    if rig.rig.lockstep_truth is not None:  # lockstep: the plant is in this process
+        truth_z = float(rig.rig.lockstep_truth[PX_POS + 2])
+    elif rig.wc is not None and rig.rig.truth is not None and rig.rig.truth.shape[0]:
         k = int(rig.wc[WC_TICKS]) - 1
         if k >= 0:
             truth_z = float(rig.rig.truth[k % rig.rig.truth.shape[0], TR_POS + 2])
@@ -200,6 +204,9 @@ def main(argv: list[str] | None = None) -> int:
                     help="config override, as hil-run --set")
     ap.add_argument("--start-tries", type=int, default=5,
                     help="start attempts when the pre-flight check refuses (20 s apart)")
+    ap.add_argument("--world", choices=("loopback", "lockstep"), default="loopback",
+                    help="the daemon's world: the world process on the wall clock, or "
+                    "the robot stepped in the loop itself (hil-run --world lockstep)")
     ap.add_argument("--json", default=None, help="write the results here")
     args = ap.parse_args(argv)
 
@@ -210,10 +217,10 @@ def main(argv: list[str] | None = None) -> int:
     log_dir = Path(args.log_dir or tempfile.mkdtemp(prefix="hil-idle-"))
     report = lambda m: print(m, file=sys.stderr, flush=True)  # noqa: E731
     st = Station()
-    out: dict[str, Any] = {"idle_s": args.idle_s, "overrides": sets, "log_dir": str(log_dir),
-                           "preflight_refusals": []}
+    out: dict[str, Any] = {"idle_s": args.idle_s, "world": args.world, "overrides": sets,
+                           "log_dir": str(log_dir), "preflight_refusals": []}
     for _ in range(args.start_tries):  # a shared machine may refuse for a while
-        rig = RigVehicle(cfg, log_dir=log_dir)
+        rig = RigVehicle(cfg, world=args.world, log_dir=log_dir)
         try:
             rig.start()
             break
@@ -295,7 +302,7 @@ def main(argv: list[str] | None = None) -> int:
               f"{rms.get('z', math.nan):>6.3f} {str(cut):<20}")
         if f.get("arm", [0])[0] != 0:
             print(f"         arm refused: {f['arm'][1]}")
-        if f.get("stall"):
+        if f.get("stall") and f["stall"].get("world_max_late_ms") is not None:
             print(f"         stall: runtime hold {f['stall']['max_hold_ms']:.2f} ms, world "
                   f"{f['stall']['world_max_late_ms']:.1f} ms late")
     if args.json:

@@ -19,6 +19,8 @@ examples:
   hil-run --flight hover --duration 5 --json rt.json --log rt.npz
   hil-run --flight traj_1_5s --set executive.strategy="spin" --set executive.fifo_priority=0
   hil-replay rt.npz          # re-run the recorded flight offline, bit for bit
+  hil-run                    # the daemon: serve MAVLink on udpout:127.0.0.1:14550
+  hil-run --world lockstep   # the daemon, its simulated robot stepped in the loop itself
 
 Before arming, a pre-flight check (about 1 s; executive.preflight_s) measures this
 machine's wake latency under the flight's scheduling, picks the pacing (hybrid with a
@@ -48,8 +50,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--log-dir", metavar="DIR",
                    help="daemon: where each flight's crash-safe log goes (default [recorder])")
     p.add_argument("--duration", type=float, help="seconds (default: the flight's)")
-    p.add_argument("--world", choices=("loopback", "none"), default="loopback",
-                   help="loopback: start the simulated world; none: real DAC + real Vicon")
+    p.add_argument("--world", choices=("loopback", "none", "lockstep"), default="loopback",
+                   help="loopback: start the simulated world as its own process, on the "
+                   "wall clock; none: real DAC + real Vicon; lockstep (daemon only): the "
+                   "loop steps the simulated robot itself on virtual time paced to the wall "
+                   "clock, so a ground station flies the full physics on a machine that "
+                   "cannot hold 10 kHz (no timing measured, no overload cut-off)")
     p.add_argument("--dac", choices=dac_backends(), metavar="NAME",
                    help="DAC backend, overrides dac.backend (%(choices)s); 'can' flies "
                    "through the simulated CAN amplifier board ([can] section; with "
@@ -215,6 +221,10 @@ def main(argv: list[str] | None = None) -> int:
             writable(path, flag)  # before anything is built: the flight would not save
         if args.check:
             return check_only(cfg, args)
+        if args.world == "lockstep" and args.flight is not None:
+            raise ConfigError("--world", "lockstep is the daemon's (no --flight); a "
+                              "lockstep flight is hil-sim's: hil-sim --flight "
+                              f"{args.flight}")
         if args.flight is None:
             from hil.daemon.mavlink_endpoint import BadUrl, check_url
             from hil.daemon.signing import KeyFileError, load_key

@@ -1,8 +1,11 @@
 """The real :class:`~hil.daemon.vehicle.Vehicle`: the 10 kHz daemon loop and its world.
 
-``RigVehicle`` runs ``hil.rig.daemon_loop.daemon_loop`` on its own thread for the
-daemon's whole life and, with ``world="loopback"``, the simulated world as its own
-process (the robot sitting on the pad, on the ground). Commands from the MAVLink side
+``RigVehicle`` runs ``hil.rig.rig_loop.rig_loop`` on its own thread for the daemon's
+whole life and, with ``world="loopback"``, the simulated world as its own process (the
+robot sitting on the pad, on the ground). With ``world="lockstep"`` the loop steps the
+simulated robot itself, on its own virtual time paced to the wall clock (PX4 SITL's
+lockstep): the host's stalls delay robot and drive alike, so a ground station flies
+the full physics on a machine that cannot hold 10 kHz. Commands from the MAVLink side
 become requests the loop serves at its next tick boundary:
 
 - arm / disarm: the DAC driver's lifecycle (outputs stay at the safe drive until a
@@ -70,7 +73,7 @@ from hil.rig.daemon_host import (
     read_snapshot,
 )
 from hil.rig.loop_stages import Clock, Net, Pacing, Timing
-from hil.rig.rig import START_DELAY_NS, WORLDS, Rig, RigError
+from hil.rig.rig import LOCKSTEP, START_DELAY_NS, WORLDS, Rig, RigError
 from hil.rig.rig_loop import CTL_STOP, UNBOUNDED, new_loop_control, rig_loop
 from hil.rig.world import WC_MAX_LATE
 from hil.runtime import flightlog
@@ -92,6 +95,7 @@ from hil.runtime.safety import (
 )
 from hil.runtime.tick import runtime_bundle
 
+DAEMON_WORLDS = (*WORLDS, LOCKSTEP)
 MAX_SEG = 16
 SNAP_EVERY = 500  # 20 Hz telemetry
 TRUTH_ROWS = 100_000  # the world's truth record: a ring of the newest 10 s
@@ -115,8 +119,8 @@ class RigVehicle:
     def __init__(self, cfg: dict, world: str = "loopback", log_dir: str | Path = "flights",
                  pad: Sequence[float] = (0.0, 0.0, 0.0), max_hours: float = 4.0,
                  world_report: str | Path | None = None, progress=None) -> None:
-        if world not in WORLDS:
-            raise RigError(f"unknown world {world!r}")
+        if world not in DAEMON_WORLDS:
+            raise RigError(f"unknown world {world!r}; use {', '.join(DAEMON_WORLDS)}")
         self.progress = progress or (lambda m: None)
         self.cfg = copy.deepcopy(cfg)
         self.cfg["sim"]["start"] = "ground"
@@ -140,6 +144,7 @@ class RigVehicle:
         self._watch: threading.Thread | None = None
         self._closed = False
         self._world_late_at_close: float | None = None
+        self.wc: np.ndarray | None = None  # the world process's control words, once up
         self.errors: list[str] = []
         self.world_report = str(world_report) if world_report else None
 
@@ -215,18 +220,23 @@ class RigVehicle:
         r["si"] = self.si
         pace = Pacing(self.period, t0, plan.strategy_code if plan else SLEEP,
                       plan.margin_ns if plan else 0)
-        net = Net(self.sock.fileno(), r["dgram"], np.zeros(16, np.uint8),
-                  np.zeros(1, np.uint32), self.allow)
+        net = world = None
+        if self.sock is not None:  # poses from the socket
+            net = Net(self.sock.fileno(), r["dgram"], np.zeros(16, np.uint8),
+                      np.zeros(1, np.uint32), self.allow)
+        else:  # lockstep: from the simulated robot the loop steps itself
+            world = self.rig.lockstep
         host = DaemonHost(self.dctl, self.snap, SNAP_EVERY,
                           Pending(self.coef, self.knots, self.pend_coef, self.pend_knots,
                                   self.pend_cp, self.pend_sp),
                           self.rec_ring, self.rec_ctr, np.zeros(4))
         # the runtime does not know the true state: the logs' truth columns (pos, zaxis)
-        # are NaN, never zeros that read as data (the world's truth stays the world's)
-        no_truth = np.full(32, np.nan)
+        # are NaN, never zeros that read as data (the world's truth stays the world's);
+        # in lockstep the world is in the loop, and its plant's state is the truth
+        truth = self.rig.lockstep_truth if world is not None else np.full(32, np.nan)
         clock = Clock(pace, Timing(self.h_wake, self.h_tet, histogram.hist_new(), self.ov))
         rig_loop((0, UNBOUNDED, 0), ctl, runtime_bundle(r), (self.coef, self.knots, 0),
-                 (np.zeros((1, flightlog.LOG_N)), no_truth), clock, net, None, None, host,
+                 (np.zeros((1, flightlog.LOG_N)), truth), clock, net, world, None, host,
                  None, None)
 
     # ------------------------------------------------------------------ internals

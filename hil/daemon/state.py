@@ -252,6 +252,11 @@ class Lifecycle:
         """
         if self.state == State.STANDBY:
             return True, "disarmed"
+        if self.state == State.LANDING and self._touched_down():
+            # the touchdown the next poll would fold in: a ground station's disarm sent
+            # the moment it sees the robot down must not race the endpoint's poll
+            self.landed()
+            return True, "landed; disarmed"
         if self.state in (State.FLYING, State.LANDING):
             return False, f"disarm refused in {self.state.name}: land first, or kill"
         if self.state != State.ARMED:
@@ -373,8 +378,7 @@ class Lifecycle:
                 done.append(self.cutoff(co[0], co[1]))
                 return done
         if self.state == State.LANDING:
-            tm = self.vehicle.telemetry()
-            if tm.get("landed") and not tm.get("armed", False):
+            if self._touched_down():
                 done.append(self.landed())
         elif self.state == State.FLYING and self.mode in (Mode.TAKEOFF, Mode.MISSION):
             if self.vehicle.telemetry().get("flight_done"):
@@ -382,6 +386,11 @@ class Lifecycle:
                 self.mode = Mode.LOITER  # the reference holds its last point: a hover
                 done.append((True, f"{what} complete: holding"))
         return done
+
+    def _touched_down(self) -> bool:
+        """The vehicle reports touchdown with its outputs made safe."""
+        tm = self.vehicle.telemetry()
+        return bool(tm.get("landed")) and not tm.get("armed", False)
 
     def mavlink(self, cause_codes: dict[str, int] | None = None) -> tuple[int, int, int]:
         """HEARTBEAT ``(base_mode, custom_mode, system_status)`` for the current state."""

@@ -24,10 +24,16 @@ from firmware_sim.actuation import (
     init_actuation_state,
 )
 from firmware_sim.amplifier import amp_step, amplifier_params_from_config, init_amplifier_state
+from firmware_sim.faults import WorldFaults
 from firmware_sim.plant import PX_N, PX_POS, PX_R, RobotUnknowns, plant_init, plant_params
+from firmware_sim.safe_monitor import safe_monitor_new
 from firmware_sim.stages import World, world_bundle
 from firmware_sim.vicon_emulator import emulator_from_config
 from hil.core.config import ConfigError
+from hil.core.overload import overload_from_config
+from hil.core.rng import new_stream
+from hil.rig.lockstep_stages import LockstepWorld
+from hil.rig.loop_stages import new_replay_record
 from hil.runtime.control.layout import CD_N, CS_LAST_TC, CW_N, controller_params, controller_state
 from hil.runtime.drive import S_BIAS, drive_tick, init_drive_state
 from hil.runtime.estimator import ES_N, estimator_params, estimator_reset, estimator_state
@@ -50,6 +56,8 @@ if (PX_POS, PX_R) != (TRUTH_POS, TRUTH_R):
                       f"runtime log's (TRUTH_POS={TRUTH_POS}, TRUTH_R={TRUTH_R})")
 
 PREROLL_WINGBEATS = 4
+STREAM_FAULTS = 40  # hil.core.rng stream of the injected bad datagrams
+MAX_RECORDED_DATAGRAMS = 100_000
 
 
 def actuator_mode(cfg: dict) -> int:
@@ -206,3 +214,18 @@ def build_world(cfg: dict, flight: Flight, unknowns: RobotUnknowns, estimates: d
                       _hover_wrench(cfg, estimates), np.zeros(3), np.zeros(3, np.int64),
                       world_bundle(w, np.zeros(1, np.uint8)))
     return w
+
+
+def lockstep_world(cfg: dict, w: dict, dgram: np.ndarray, sched: np.ndarray,
+                   record_datagrams: int = 0) -> LockstepWorld:
+    """``build_world``'s arrays ``w`` as the loop's in-process world stage, emitting into
+    the runtime's datagram buffer ``dgram``; ``sched`` the injected faults. Lockstep
+    flights and the lockstep daemon both build it here, so they fly the same world.
+    ``record_datagrams`` (at most 100000) sizes its record of the accepted datagrams."""
+    faults = WorldFaults(sched, new_stream(int(cfg["sim"]["seed"]), STREAM_FAULTS),
+                         np.zeros(512, np.uint8), np.zeros(3), np.zeros(3))
+    n_rec = min(max(0, int(record_datagrams)), MAX_RECORDED_DATAGRAMS)
+    return LockstepWorld(world_bundle(w, dgram), w["emu"], faults, safe_monitor_new(),
+                         overload_from_config(cfg), int(round(cfg["sim"]["dt_s"] * 1e9)),
+                         float(cfg["safety"]["outputs_safe_V"]),
+                         new_replay_record(n_rec, dgram.shape[0], 0))

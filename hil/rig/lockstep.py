@@ -34,19 +34,19 @@ from drivers.dac.drive_signal import ACT_VOLTS, DriveParams
 from drivers.dac.loopback import LoopbackDac
 from drivers.mocap import vicon_wire
 from firmware_sim.amplifier import AS_TRIPPED
-from firmware_sim.faults import WorldFaults
 from firmware_sim.plant import RobotUnknowns, unknowns_from_config
-from firmware_sim.safe_monitor import outputs_safe, safe_monitor_new, safe_within_ticks
-from firmware_sim.stages import world_bundle
+from firmware_sim.safe_monitor import outputs_safe, safe_within_ticks
 from firmware_sim.vicon_emulator import stats_dict
 from hil.core.faultspec import FaultDefaults, check_within, injected, parse_injections
-from hil.core.overload import overload_from_config
-from hil.core.rng import new_stream
-from hil.rig.assembly import build_runtime, build_world, flight_ticks, starts_on_ground
+from hil.rig.assembly import (
+    build_runtime,
+    build_world,
+    flight_ticks,
+    lockstep_world,
+    starts_on_ground,
+)
 from hil.rig.can_rig import board_airborne
 from hil.rig.fault_expectations import attribute
-from hil.rig.lockstep_stages import LockstepWorld
-from hil.rig.loop_stages import new_replay_record
 from hil.rig.rig import open_driver
 from hil.rig.rig_loop import CTL_POST_LEFT, CTL_ROWS, new_loop_control, rig_loop
 from hil.runtime import flightlog
@@ -64,8 +64,6 @@ from hil.runtime.safety import (
 from hil.runtime.tick import RT_DAC_REFUSED, runtime_bundle
 
 _warm = {"done": False, "seconds": 0.0}
-
-STREAM_FAULTS = 40  # hil.core.rng stream of the injected bad datagrams
 
 
 @dataclass
@@ -126,25 +124,15 @@ def build(cfg: dict, flight: Flight, unknowns: RobotUnknowns, estimates: dict | 
         close_dac(drv, board)
         raise
     dt = cfg["sim"]["dt_s"]
-    sf = cfg["safety"]
-    a.update(
-        driver=drv, board=board, si=safety_inputs(),
-        sched=parse_injections(list(injections), dt, FaultDefaults.from_config(cfg)),
-        frng=new_stream(int(cfg["sim"]["seed"]), STREAM_FAULTS),
-        fbuf=np.zeros(512, np.uint8), fforce=np.zeros(3), ftorque=np.zeros(3),
-        mon=safe_monitor_new(),
-        ov=overload_from_config(cfg),
-        period_ns=int(round(dt * 1e9)), safe_v=float(sf["outputs_safe_V"]),
-        post_ticks=int(round(sf["post_cutoff_s"] / dt)),
-        loop_ctl=new_loop_control(),
-    )
+    sched = parse_injections(list(injections), dt, FaultDefaults.from_config(cfg))
     # the compiled loop's bundles, built once: they hold the dict's own arrays, which
     # no one replaces during a flight (chunks can be 1 ms of flight apart)
-    faults = WorldFaults(a["sched"], a["frng"], a["fbuf"], a["fforce"], a["ftorque"])
-    a["dgram_rec"] = new_replay_record(min(max(0, int(record_datagrams)), 100_000),
-                                       a["dgram"].shape[0], 0)
-    world = LockstepWorld(world_bundle(a, a["dgram"]), a["emu"], faults, a["mon"], a["ov"],
-                          a["period_ns"], a["safe_v"], a["dgram_rec"])
+    world = lockstep_world(cfg, a, a["dgram"], sched, record_datagrams)
+    a.update(
+        driver=drv, board=board, si=safety_inputs(), sched=sched, mon=world.mon,
+        ov=world.ov, post_ticks=int(round(cfg["safety"]["post_cutoff_s"] / dt)),
+        loop_ctl=new_loop_control(), dgram_rec=world.rec,
+    )
     a["bundles"] = (runtime_bundle(a), world, (a["coef"], a["knots"], a["k_start"]))
     return a
 

@@ -263,6 +263,15 @@ def plan_pacing(cfg: dict, where: Placement | None = None, progress=None) -> Pac
     return PacingPlan(where, result.pacing, result)
 
 
+def lockstep_pacing(cfg: dict, where: Placement | None = None) -> PacingPlan:
+    """The pacing of a loop that steps its own world (the lockstep daemon): plain sleep
+    to each deadline, no ``SCHED_FIFO`` and no check. Its robot runs on the loop's
+    virtual time, so how late a tick wakes does not matter to the flight; the loop
+    only has to keep up on average (it runs 70 times faster than real time)."""
+    where = where or placement_plan(cfg["executive"])
+    return PacingPlan(where, Pacing("sleep", float(cfg["executive"]["margin_us"]), 0), None)
+
+
 def rt_setup(cfg: dict, plan: PacingPlan) -> RealtimeSetup:
     """The loop thread's OS settings: the plan's CPU, priority and pacing, the config's rest."""
     e = cfg["executive"]

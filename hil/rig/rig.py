@@ -60,12 +60,14 @@ from drivers.dac import registry as dac_registry
 from drivers.dac.base import DacCapabilities
 from drivers.dac.loopback import LoopbackDac, LoopbackEndpoint
 from firmware_sim.plant import unknowns_from_config
+from hil.core.faultspec import FaultDefaults, parse_injections
 from hil.core.net import allowlist_array, udp_socket
 from hil.core.overload import overload_from_config
-from hil.rig.assembly import build_runtime
+from hil.rig.assembly import build_runtime, build_world, lockstep_world
 from hil.rig.can_rig import board_airborne, open_with_board
+from hil.rig.lockstep_stages import LockstepWorld
 from hil.rig.placement import plan as placement_plan
-from hil.rig.preflight import PacingPlan, plan_pacing, rt_setup, world_pacing
+from hil.rig.preflight import PacingPlan, lockstep_pacing, plan_pacing, rt_setup, world_pacing
 from hil.rig.world import (
     SEND_TAB,
     TR_N,
@@ -80,7 +82,8 @@ from hil.rig.world import (
 from hil.runtime.flight import Flight
 from hil.runtime.safety import safety_inputs
 
-WORLDS = ("loopback", "none")
+WORLDS = ("loopback", "none")  # a real-time flight's worlds
+LOCKSTEP = "lockstep"  # the daemon's third: the simulated robot inside the loop itself
 START_DELAY_NS = 20_000_000  # t0 this far after the loop thread is ready
 WORLD_READY_S = 180.0  # the world compiles (or loads its cache) before it says ready
 WORLD_STOP_S = 10.0  # then killed
@@ -174,6 +177,10 @@ def open_driver(cfg: dict, world: str, sim_board: bool = True):
         return cls.from_config(cfg), None, None  # the real board: the backend's own drain
     if world == "loopback":  # the world process reads the ring: in shared memory
         drv = LoopbackDac(caps, n_slots=slots, shared=True)
+    elif world == LOCKSTEP and cls.sim_board is not None:
+        # a simulated board's backend without its board (the daemon publishes no
+        # waveform parameters): the loopback DAC, the world in this process reads it
+        drv = LoopbackDac(caps, n_slots=slots)
     else:
         drv = dac_registry.create(cfg["dac"]["backend"], capabilities=caps, n_slots=slots)
     return drv, None, getattr(drv, "endpoint", None)
@@ -191,8 +198,8 @@ class Rig:
 
     def __init__(self, cfg: dict, world: str = "loopback", *, progress=None,
                  sim_board: bool = True, world_report: str | Path | None = None) -> None:
-        if world not in WORLDS:
-            raise RigError(f"unknown world {world!r}; use loopback or none")
+        if world not in (*WORLDS, LOCKSTEP):
+            raise RigError(f"unknown world {world!r}; use loopback, none or lockstep")
         self.cfg = cfg
         self.world = world
         self.say = progress or (lambda m: None)
@@ -211,6 +218,8 @@ class Rig:
         self.sock = None
         self.allow = None
         self.ov = None
+        self.lockstep: LockstepWorld | None = None  # world "lockstep": the loop's world stage
+        self.lockstep_truth: np.ndarray | None = None  # its plant state (the logs' truth)
         self.segments: list[shared_memory.SharedMemory] = []
         self.wc: np.ndarray | None = None
         self.truth: np.ndarray | None = None
@@ -272,12 +281,13 @@ class Rig:
             r["drive"].check_dac(self.driver.capabilities)
             self.r = r
             vic = cfg["vicon"]
-            try:
-                self.sock = udp_socket(vic["bind"], int(vic["port"]))
-            except OSError as exc:  # a port in use, an address not on this machine
-                raise RigError(f"vicon.bind:vicon.port {vic['bind']}:{vic['port']}: cannot "
-                               f"receive there ({exc.strerror or exc})") from None
-            self.allow = allowlist_array(vic["allowlist"])
+            if self.world != LOCKSTEP:
+                try:
+                    self.sock = udp_socket(vic["bind"], int(vic["port"]))
+                except OSError as exc:  # a port in use, an address not on this machine
+                    raise RigError(f"vicon.bind:vicon.port {vic['bind']}:{vic['port']}: "
+                                   f"cannot receive there ({exc.strerror or exc})") from None
+                self.allow = allowlist_array(vic["allowlist"])
             self.ov = overload_from_config(cfg)
             if self.world == "loopback":
                 _check_shm_room((WC_N + rows * TR_N + SEND_TAB) * 8)
@@ -305,7 +315,9 @@ class Rig:
                     # the world releases these itself if this process dies (SIGKILL)
                     "world_report_temp": not self.world_report_path,
                     "parent_pid": os.getpid()}
-            else:  # no world: the same words in private memory (t0, zero counts)
+            else:  # no world process: the same words in private memory (t0, zero counts)
+                if self.world == LOCKSTEP:
+                    self._build_lockstep(flight, estimates, sched)
                 self.wc = np.zeros(WC_N, np.int64)
                 self.truth = np.zeros((0, TR_N))
                 self.sendtab = np.zeros(SEND_TAB, np.int64)
@@ -317,6 +329,23 @@ class Rig:
             raise
         self.state = RigState.INACTIVE
         return self
+
+    def _build_lockstep(self, flight: Flight, estimates: dict | None,
+                        sched: np.ndarray | None) -> None:
+        """The simulated robot as the loop's own world stage: no process, no socket; its
+        emulator's datagrams go straight into the runtime's parser."""
+        cfg = self.cfg
+        if self.endpoint is not None:
+            ring = self.endpoint.buf
+        else:  # a dry-run backend: nothing it writes reaches the robot
+            raise RigError(f"dac.backend {cfg['dac']['backend']!r} has no output the "
+                           "lockstep world can read; use the loopback backend")
+        w = build_world(cfg, flight, unknowns_from_config(cfg), estimates, ring)
+        if sched is None:
+            sched = parse_injections([], float(cfg["sim"]["dt_s"]),
+                                     FaultDefaults.from_config(cfg))
+        self.lockstep = lockstep_world(cfg, w, self.r["dgram"], sched)
+        self.lockstep_truth = w["px"]
 
     def _segment(self, n_bytes: int) -> shared_memory.SharedMemory:
         seg = _shm(n_bytes)
@@ -337,7 +366,10 @@ class Rig:
         try:
             if self.world == "loopback":
                 self._start_world(poll)
-            self.plan = plan_pacing(self.cfg, self.where, progress=self.say)
+            if self.world == LOCKSTEP:
+                self.plan = lockstep_pacing(self.cfg, self.where)
+            else:
+                self.plan = plan_pacing(self.cfg, self.where, progress=self.say)
             poll()
             if self.plan.check is not None:
                 self.say(self.plan.check.verdict)

@@ -10,6 +10,7 @@ mode               clock  net    world      player    host      rec             
 lockstep           -      -      the world  -         -         -               yes
 real-time flight   yes    yes    -          -         -         for replay      yes
 daemon             yes    yes    -          -         the host  -               -
+daemon, lockstep   yes    -      the world  -         the host  -               -
 replay             -      -      -          datagrams -         -               -
 bench (kernel)     -      -      -          poses     -         -               -
 =================  =====  =====  =========  ========  ========  ==============  =====
@@ -284,16 +285,25 @@ def rig_loop(span: tuple, ctl: np.ndarray, R: Runtime, ref: tuple, log: tuple,
                         ru.dac_ns[i] = t_dac
             end = monotonic_ns()
             tet = end - start
-            act = account_tick(clk.timing, due, start, end, clk.pace.period_ns)
-            if act == CUTOFF and ss[SS_CAUSE] == 0 and fly_mode:
-                latch_overload(ss, clk.timing.ov, k)
-                if rec is not None:
-                    record_event(ru, k, EV_CUT_AFTER_TICK, CAUSE_OVERLOAD, ss[SS_DETAIL])
-            elif host is not None and clk.timing.ov[OV_CAUSE] != 0 and not fly_mode:
-                # idle: nothing is driven, so a late tick harms nothing; keep judging
-                # afresh (late ticks stay counted) instead of latching a cut-off for
-                # the next flight
-                overload_rearm(clk.timing.ov)
+            if world is not None:
+                # lockstep paced to the wall clock: the world runs on the loop's virtual
+                # time, so a late wake delays the simulated robot as much as the drive
+                # and harms nothing (judge_virtual_time is the overload rule's judge);
+                # the wake is how far the loop ran behind the wall clock
+                hist_record(clk.timing.wake, start - due)
+                hist_record(clk.timing.tet, tet)
+            else:
+                act = account_tick(clk.timing, due, start, end, clk.pace.period_ns)
+                if act == CUTOFF and ss[SS_CAUSE] == 0 and fly_mode:
+                    latch_overload(ss, clk.timing.ov, k)
+                    if rec is not None:
+                        record_event(ru, k, EV_CUT_AFTER_TICK, CAUSE_OVERLOAD,
+                                     ss[SS_DETAIL])
+                elif host is not None and clk.timing.ov[OV_CAUSE] != 0 and not fly_mode:
+                    # idle: nothing is driven, so a late tick harms nothing; keep judging
+                    # afresh (late ticks stay counted) instead of latching a cut-off for
+                    # the next flight
+                    overload_rearm(clk.timing.ov)
         ctl[CTL_TICKS] += 1
         ctl[CTL_K] = k
         ctl[CTL_ROWS] = row
@@ -307,8 +317,10 @@ def rig_loop(span: tuple, ctl: np.ndarray, R: Runtime, ref: tuple, log: tuple,
         elif k % hu.snap_every == 0:
             publish_snapshot(hu.snap, k, R.est, R.ref, ss, hu.dctl[D_MODE], tet,
                              clk.timing.ov[OV_OVERRUNS], R.wrench)
-        if clock is not None:
-            k = next_tick(clk.timing, k)
+        if world is not None:
+            k += 1  # virtual time never skips: a late lockstep loop catches up
+        elif clock is not None:
+            k = next_tick(clk.timing, k)  # a real-time loop may skip the ticks a stall passed
         else:
             k += 1
     if rec is not None:

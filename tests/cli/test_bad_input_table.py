@@ -210,6 +210,8 @@ RUN: list[Case] = [
     ("hil-run", ["--config", "{d}/cfg_binary.toml"], "not UTF-8"),
     ("hil-run", ["--dac", "nope"], "--dac"),
     ("hil-run", ["--world", "moon"], "--world"),
+    ("hil-run", ["--flight", "hover", "--world", "lockstep"], "hil-sim --flight hover"),
+    ("hil-run", ["--world", "lockstep", "--dac", "null"], "no output the lockstep world"),
     ("hil-run", ["--mavlink", "garbage"], "--mavlink"),
     ("hil-run", ["--mavlink", "udpout:127.0.0.1:99999"], "port"),
     ("hil-run", ["--mavlink", "udpout:127.0.0.1:0"], "port"),
@@ -396,4 +398,22 @@ def test_hil_run_with_the_vicon_port_in_use_is_one_line(capsys: pytest.CaptureFi
                                   "--set", "executive.preflight_s=0.0"])
     _check("hil-run", rc, capsys.readouterr().err, "Address already in use")
     assert shm_made, "the driver's segment should have been made (and then removed)"
+    assert not _left_behind(shm_made), "shared memory left behind"
+
+
+@pytest.mark.rt
+def test_the_daemon_with_the_vicon_port_in_use_is_one_line(capsys: pytest.CaptureFixture[str],
+                                                          shm_made: list[str]) -> None:
+    """The daemon's version: a rig that failed to configure was closed as if it had
+    come up (an internal error, exit 3, over the one-line refusal)."""
+    import socket
+
+    from hil.cli import run as hil_run
+
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as held:
+        held.bind(("127.0.0.1", 0))
+        port = held.getsockname()[1]
+        rc = _call(hil_run.main, ["--quiet", "--mavlink", "udpout:127.0.0.1:9",
+                                  "--set", f"vicon.port={port}"])
+    _check("hil-run", rc, capsys.readouterr().err, "Address already in use")
     assert not _left_behind(shm_made), "shared memory left behind"

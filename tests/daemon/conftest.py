@@ -24,3 +24,20 @@ def real_daemon(tmp_path):
         yield rig, cfg
     finally:
         rig.close()
+
+
+@pytest.fixture
+def lockstep_daemon(tmp_path):
+    """The daemon on the shipped config with its robot stepped in the loop itself
+    (``--world lockstep``): the full physics on virtual time, so it flies to the end
+    on any machine; closed afterwards whatever the test did; yields (rig, cfg)."""
+    from hil.core.config import load_config
+    from hil.daemon.rig import RigVehicle
+
+    cfg = load_config()
+    rig = RigVehicle(cfg, world="lockstep", log_dir=tmp_path / "flights")
+    try:
+        rig.start()
+        yield rig, cfg
+    finally:
+        rig.close()

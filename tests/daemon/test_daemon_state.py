@@ -192,6 +192,18 @@ def test_reset_refused_while_cause_persists() -> None:
     assert lc.reset()[0] and lc.state == State.STANDBY and lc.cause is None
 
 
+def test_disarm_just_after_touchdown_folds_the_touchdown_in() -> None:
+    """A ground station disarms the moment it sees the robot down, which can be before
+    the endpoint's poll saw the touchdown: still LANDING, the disarm is accepted."""
+    lc, v = _in_state(State.LANDING)
+    v.tm.update(landed=True, armed=True)  # down, but the outputs not yet made safe
+    assert not lc.disarm()[0] and lc.state == State.LANDING
+    v.tm.update(landed=True, armed=False)
+    assert lc.disarm() == (True, "landed; disarmed")
+    assert lc.state == State.STANDBY and "disarm" not in v.calls
+    assert lc.poll() == []  # nothing left for the poll to fold in
+
+
 def test_kill_records_cause_and_keeps_first() -> None:
     lc, v = _in_state(State.FLYING)
     assert lc.kill() == (True, "cut-off: kill")

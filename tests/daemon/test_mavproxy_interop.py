@@ -268,6 +268,19 @@ def test_mavproxy_flies_arm_takeoff_wp_load_mode_auto_land_disarm(tmp_path: Path
     _check_tlog(msgs)
 
 
+def test_mavproxy_flies_the_lockstep_daemon(tmp_path: Path, lockstep_daemon) -> None:
+    """The acceptance sequence on the full physics, default config, on any machine."""
+    rig, cfg = lockstep_daemon
+    ep, port = _endpoint(rig, tmp_path, cfg)
+    try:
+        msgs = _session(ep, rig, port, tmp_path, climb_s=15.0)
+    finally:
+        ep.stop()
+    assert ep.stats().get("internal_errors", 0) == 0
+    _check_tlog(msgs)
+    assert rig.cutoff() is None
+
+
 def test_mavproxy_flies_the_real_daemon(tmp_path: Path, real_daemon) -> None:
     """The acceptance sequence on the daemon's own loop and world, default config."""
     from tests.support.realtime import skip_if_the_daemon_stalled

@@ -2,9 +2,11 @@
 endpoint over 127.0.0.1, unmodified: connect, health, arm, take off to 0.10 m,
 mission_raw upload and start, progress, hold, land, landed_state ON_GROUND, disarm.
 
-Against a SimulatedVehicle (the endpoint and the lifecycle are the real ones), and
-against the real daemon rig (the 10 kHz loop and the world process, default config;
-``rt``): every call MAVSDK makes must come back Success. MAVSDK's ``health_all_ok`` needs a GPS fix,
+Against a SimulatedVehicle (the endpoint and the lifecycle are the real ones), against
+the daemon with its robot stepped in the loop (``--world lockstep``: the full physics,
+default config, on any machine), and against the real-time daemon (the 10 kHz loop and
+the world process; skipped on a machine that stalls): every call MAVSDK makes must come
+back Success. MAVSDK's ``health_all_ok`` needs a GPS fix,
 gyro, accelerometer and magnetometer, none of which the robot has, and the daemon does
 not claim them: the test waits for what is true instead (armable, local position, home)
 and asserts ``health_all_ok`` stays False.
@@ -86,6 +88,15 @@ def test_mavsdk_flies_the_real_daemon(tmp_path: Path, real_daemon) -> None:
     except AssertionError:
         skip_if_the_daemon_stalled(rig)  # a stalled machine, not the protocol
         raise
+
+
+@pytest.mark.rt
+def test_mavsdk_flies_the_lockstep_daemon(tmp_path: Path, lockstep_daemon) -> None:
+    """The acceptance sequence on the full physics, default config, on any machine: the
+    daemon's loop steps the robot itself (``--world lockstep``), so no stall skips it."""
+    rig, cfg = lockstep_daemon
+    _fly_against(rig, tmp_path, cfg)
+    assert rig.cutoff() is None
 
 
 async def _fly(port: int, ep: MavlinkEndpoint) -> None:

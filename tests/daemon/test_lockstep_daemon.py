@@ -1,0 +1,241 @@
+"""The daemon with its robot stepped in the loop itself (``--world lockstep``), on the
+shipped config, driven by a pymavlink ground station the way MAVProxy sends.
+
+Lockstep runs the full physics (plant, amplifier, actuators, the Vicon emulator and
+parser) on the loop's virtual time, paced to the wall clock: a host stall delays the
+robot as much as the drive, so these flights run to their end on any machine and never
+skip. What they settle: a whole mission tracks within the paper's Table I and lands,
+each flight file holds exactly its own flight (its ticks contiguous: lockstep never
+skips one), a kill on the pad and the operator's reset leave it flyable, and after a
+kill in the air the pre-arm check tells the truth about the robot the fall left.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+from pymavlink.dialects.v20 import common as mav
+
+from hil.core import recorder
+from hil.core.config import load_config
+from hil.daemon.mavlink_endpoint import MavlinkEndpoint
+from hil.daemon.rig import RigVehicle
+from hil.daemon.state import State
+from hil.runtime.safety import CAUSE_NAMES
+from tests.support.mavlink import MISSION, Client, state_of, text_of, upload_mission
+
+pytestmark = pytest.mark.rt  # wall-clock paced, and it starts the daemon's loop thread
+
+DT = 1e-4
+# the paper's Table I, 1-s trajectory RMS errors (x, y, z), cm
+TABLE_I_TRAJ_1S_CM = (1.24, 1.01, 0.16)
+
+
+@pytest.fixture(scope="module")
+def daemon(tmp_path_factory):
+    logs = tmp_path_factory.mktemp("flights")
+    cfg = load_config()  # the shipped config, as it is
+    rig = RigVehicle(cfg, world="lockstep", log_dir=logs)
+    client = Client()
+    ep = None
+    try:
+        rig.start()
+        ep = MavlinkEndpoint(rig, f"udpout:127.0.0.1:{client.port}", cfg=cfg,
+                             telemetry_hz=20.0, params_file=logs / "params.toml")
+        ep.start()
+        client.heartbeat()
+        yield rig, ep, client
+    finally:
+        if ep is not None:
+            ep.stop()
+        rig.close()
+        client.close()
+
+
+def _until(cond, timeout: float, step: float = 0.02) -> bool:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if cond():
+            return True
+        time.sleep(step)
+    return False
+
+
+def _arm(c: Client) -> int:
+    """Arm once SYS_STATUS says the pre-arm checks pass; the ACK's result."""
+    c.clear()
+    c.wait("SYS_STATUS", lambda m: m.onboard_control_sensors_health
+           & mav.MAV_SYS_STATUS_PREARM_CHECK, timeout=15.0)
+    return c.command(mav.MAV_CMD_COMPONENT_ARM_DISARM, 1)
+
+
+def _tick_of(rig: RigVehicle) -> int:
+    return int(round(rig.telemetry()["t"] / DT))
+
+
+def _flight_file(path) -> np.ndarray:
+    log = recorder.load(path)
+    assert recorder.read_sidecar(path)["dropped"] == 0
+    ticks = np.rint(log["t"] / DT).astype(np.int64)
+    assert np.all(np.diff(ticks) == 1), "a lockstep flight's rows are one per tick"
+    return log
+
+
+def _land_and_disarm(rig: RigVehicle, c: Client) -> None:
+    assert c.command(mav.MAV_CMD_NAV_LAND) == mav.MAV_RESULT_ACCEPTED
+    assert _until(lambda: rig.telemetry()["landed"], 30.0)
+    c.clear()
+    r = c.command(mav.MAV_CMD_COMPONENT_ARM_DISARM, 0)
+    assert r == mav.MAV_RESULT_ACCEPTED, [text_of(m) for m in c.inbox
+                                          if m.get_type() == "STATUSTEXT"]
+    c.heartbeat(lambda m: state_of(m) == State.STANDBY)
+
+
+def test_a_mission_on_the_full_physics_tracks_within_table_i_and_lands(daemon):
+    rig, ep, c = daemon
+    assert _arm(c) == mav.MAV_RESULT_ACCEPTED
+    k_takeoff = _tick_of(rig)
+    assert c.command(mav.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, 0.10) == \
+        mav.MAV_RESULT_ACCEPTED
+    assert _until(lambda: abs(rig.telemetry()["pos"][2] - 0.10) < 0.002, 10.0)
+    assert upload_mission(c, MISSION).type == mav.MAV_MISSION_ACCEPTED
+    k_mission = _tick_of(rig)
+    assert c.command(mav.MAV_CMD_MISSION_START) == mav.MAV_RESULT_ACCEPTED
+    assert _until(lambda: rig.telemetry()["flight_done"], ep.mission.duration_s + 10.0)
+    k_done = _tick_of(rig)
+    _land_and_disarm(rig, c)
+    assert rig.cutoff() is None
+
+    log = _flight_file(rig.last_log)
+    ticks = np.rint(log["t"] / DT).astype(np.int64)
+    # its own flight: from the take-off command's tick to the touchdown, nothing before
+    assert k_takeoff <= ticks[0] <= k_takeoff + 2000
+    assert log["pos"][-1][2] < 0.005 and log["cutoff"][-1] == 0
+    assert np.all(np.isfinite(log["pos"]))  # the true position: the world is in the loop
+    # the mission, judged on the true position as the paper judged its flights
+    m = (ticks >= k_mission) & (ticks <= k_done)
+    assert m.sum() > ep.mission.duration_s / DT * 0.9
+    rms_cm = 100 * np.sqrt(np.mean((log["pos"][m] - log["ref"][m]) ** 2, axis=0))
+    assert np.all(rms_cm < TABLE_I_TRAJ_1S_CM), rms_cm
+    print(f"mission RMS (true position) cm: {np.round(rms_cm, 3).tolist()}")
+
+
+def test_a_kill_on_the_pad_and_the_reset_leave_it_flyable_each_file_its_own(daemon):
+    rig, _, c = daemon
+    assert _arm(c) == mav.MAV_RESULT_ACCEPTED
+    assert c.command(mav.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, 0.08) == \
+        mav.MAV_RESULT_ACCEPTED
+    time.sleep(0.2)  # the bias ramps up on the pad before the climb (0.6 s)
+    assert rig.telemetry()["pos"][2] < 0.002
+    c.clear()
+    assert c.command(mav.MAV_CMD_COMPONENT_ARM_DISARM, 0, 21196) == mav.MAV_RESULT_ACCEPTED
+    c.text("kill")
+    assert _until(lambda: rig.cutoff() is not None and rig._rec is None, 2.0)
+    killed_file, k_kill = rig.last_log, rig.cutoff()[1] / DT
+    assert c.heartbeat(lambda m: state_of(m) == State.CUTOFF).system_status == \
+        mav.MAV_STATE_EMERGENCY
+    assert c.command(mav.MAV_CMD_COMPONENT_ARM_DISARM, 0) == mav.MAV_RESULT_ACCEPTED  # reset
+    assert _until(lambda: rig.cutoff() is None, 2.0)
+
+    assert _arm(c) == mav.MAV_RESULT_ACCEPTED
+    k_takeoff = _tick_of(rig)
+    assert c.command(mav.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, 0.08) == \
+        mav.MAV_RESULT_ACCEPTED
+    assert _until(lambda: abs(rig.telemetry()["pos"][2] - 0.08) < 0.002, 10.0)
+    _land_and_disarm(rig, c)
+    assert rig.cutoff() is None and rig.last_log != killed_file
+
+    first, second = _flight_file(killed_file), _flight_file(rig.last_log)
+    t1, t2 = (np.rint(f["t"] / DT).astype(np.int64) for f in (first, second))
+    kill = CAUSE_NAMES.index("kill")
+    assert first["cutoff"][-1] == kill and t1[0] <= k_kill <= t1[-1]
+    assert t1[-1] < k_takeoff <= t2[0]  # no row of the killed flight in the next file
+    assert not np.any(second["cutoff"])
+    assert second["pos"][:, 2].max() > 0.075 and second["pos"][-1][2] < 0.005
+
+
+def test_after_a_kill_in_the_air_the_pre_arm_check_tells_the_truth(daemon):
+    """A robot killed in the air drops to the floor and comes to rest as the fall left
+    it (10-30 degrees of tilt in trials here): the reset clears the latch, and arming
+    is refused with the tilt as its reason exactly when the robot lies tilted."""
+    rig, _, c = daemon
+    assert _arm(c) == mav.MAV_RESULT_ACCEPTED
+    assert c.command(mav.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, 0.06) == \
+        mav.MAV_RESULT_ACCEPTED
+    assert _until(lambda: abs(rig.telemetry()["pos"][2] - 0.06) < 0.002, 10.0)
+    assert c.command(mav.MAV_CMD_COMPONENT_ARM_DISARM, 0, 21196) == mav.MAV_RESULT_ACCEPTED
+    assert _until(lambda: rig.cutoff() is not None, 1.0)
+    assert _until(lambda: rig.telemetry()["pos"][2] < 0.002
+                  and np.linalg.norm(rig.telemetry()["rates"]) < 0.5, 5.0)  # at rest
+    assert c.command(mav.MAV_CMD_COMPONENT_ARM_DISARM, 0) == mav.MAV_RESULT_ACCEPTED
+    assert _until(lambda: rig.cutoff() is None, 2.0)
+    time.sleep(0.3)  # the estimator settles (0.1 s of fresh, still poses)
+    roll, pitch, _ = rig.telemetry()["euler"]
+    tilt = math.degrees(math.acos(math.cos(roll) * math.cos(pitch)))
+    c.clear()
+    result = c.command(mav.MAV_CMD_COMPONENT_ARM_DISARM, 1)
+    limit = float(rig.cfg["mavlink"]["prearm_tilt_deg"])
+    if tilt > limit + 0.5:
+        assert result == mav.MAV_RESULT_DENIED
+        assert "tilted" in c.text("tilted")
+    elif tilt < limit - 0.5:
+        assert result == mav.MAV_RESULT_ACCEPTED
+        assert c.command(mav.MAV_CMD_COMPONENT_ARM_DISARM, 0) == mav.MAV_RESULT_ACCEPTED
+
+
+def test_a_host_stall_delays_the_lockstep_daemon_and_cuts_nothing_off(tmp_path: Path):
+    """``hil-run --world lockstep`` stopped whole (SIGSTOP, as a paused VM is) for 0.3 s
+    mid-hover, 75 times the amplifier's watchdog: the robot and the drive were stopped
+    together, so it flies on and lands, and SIGTERM then exits 0."""
+    c = Client()
+    js = tmp_path / "daemon.json"
+    proc = subprocess.Popen([sys.executable, "-m", "hil.cli.run", "--world", "lockstep",
+                             "--mavlink", f"udpout:127.0.0.1:{c.port}", "--log-dir",
+                             str(tmp_path), "--json", str(js), "--quiet"])
+    try:
+        deadline = time.monotonic() + 240  # warm-up (JIT from the cache) before it talks
+        up = False
+        while not up and time.monotonic() < deadline and proc.poll() is None:
+            try:
+                c.heartbeat()
+                up = True
+            except AssertionError:
+                continue
+        assert up, f"the daemon never sent a heartbeat (exit {proc.poll()})"
+        assert _arm(c) == mav.MAV_RESULT_ACCEPTED
+        assert c.command(mav.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, 0.10) == \
+            mav.MAV_RESULT_ACCEPTED
+        c.wait("LOCAL_POSITION_NED", lambda m: m.z < -0.095, timeout=15)
+        for _ in range(3):
+            proc.send_signal(signal.SIGSTOP)
+            time.sleep(0.3)
+            proc.send_signal(signal.SIGCONT)
+            time.sleep(0.5)
+        c.clear()
+        assert state_of(c.heartbeat()) == State.FLYING
+        assert c.command(mav.MAV_CMD_NAV_LAND) == mav.MAV_RESULT_ACCEPTED
+        c.wait("EXTENDED_SYS_STATE",
+               lambda m: m.landed_state == mav.MAV_LANDED_STATE_ON_GROUND, timeout=30)
+        assert c.command(mav.MAV_CMD_COMPONENT_ARM_DISARM, 0) == mav.MAV_RESULT_ACCEPTED
+        proc.send_signal(signal.SIGTERM)
+        assert proc.wait(timeout=60) == 0
+    finally:
+        if proc.poll() is None:
+            proc.send_signal(signal.SIGCONT)
+            proc.kill()
+        c.close()
+    out = json.loads(js.read_text())
+    assert out["cutoff"] is None
+    # the stall is in the loop's own measurement: how far it ran behind the wall clock
+    assert out["stats"]["wake_us"]["max"] > 250_000
+    log = _flight_file(out["last_log"])
+    assert log["pos"][:, 2].max() > 0.095 and log["pos"][-1][2] < 0.005
+    assert not np.any(log["cutoff"])
