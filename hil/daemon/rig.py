@@ -74,7 +74,7 @@ from hil.rig.daemon_host import (
 )
 from hil.rig.loop_stages import Clock, Net, Pacing, Timing
 from hil.rig.rig import LOCKSTEP, START_DELAY_NS, WORLDS, Rig, RigError
-from hil.rig.rig_loop import CTL_STOP, UNBOUNDED, new_loop_control, rig_loop
+from hil.rig.rig_loop import CTL_STOP, UNBOUNDED, Stages, new_loop_control, rig_loop
 from hil.rig.world import WC_MAX_LATE
 from hil.runtime import flightlog
 from hil.runtime.control.layout import controller_params
@@ -236,8 +236,8 @@ class RigVehicle:
         truth = self.rig.lockstep_truth if world is not None else np.full(32, np.nan)
         clock = Clock(pace, Timing(self.h_wake, self.h_tet, histogram.hist_new(), self.ov))
         rig_loop((0, UNBOUNDED, 0), ctl, runtime_bundle(r), (self.coef, self.knots, 0),
-                 (np.zeros((1, flightlog.LOG_N)), truth), clock, net, world, None, host,
-                 None, None)
+                 (np.zeros((1, flightlog.LOG_N)), truth),
+                 *Stages(clock=clock, net=net, world=world, host=host))
 
     # ------------------------------------------------------------------ internals
     def _snap(self) -> np.ndarray:
@@ -410,6 +410,10 @@ class RigVehicle:
         with self._lock:
             if not self._armed:
                 return False, "not armed"
+            if (fault := self._driver_fault()) is not None:
+                # tripped since the arm (a stall starved the board while armed on the pad):
+                # the first flying tick would cut off for it; disarm resets it
+                return False, f"{fault}; disarm to reset it"
             top = float(self.cfg["safety"]["volume_max_m"][2])
             if not 0.0 < altitude_m < top:
                 return False, f"altitude {altitude_m:.3f} m outside (0, {top:g}) m"

@@ -48,7 +48,7 @@ from hil.rig.assembly import (
 from hil.rig.can_rig import board_airborne
 from hil.rig.fault_expectations import attribute
 from hil.rig.rig import open_driver
-from hil.rig.rig_loop import CTL_POST_LEFT, CTL_ROWS, new_loop_control, rig_loop
+from hil.rig.rig_loop import CTL_POST_LEFT, CTL_ROWS, Stages, new_loop_control, rig_loop
 from hil.runtime import flightlog
 from hil.runtime.control.layout import estimates_dict
 from hil.runtime.fault_hooks import signal_onsets
@@ -147,8 +147,8 @@ def close_dac(drv, board=None) -> None:
 
 def _step(a: dict, k0: int, n: int, log: np.ndarray) -> int:
     R, world, ref = a["bundles"]
-    return rig_loop((k0, n, a["post_ticks"]), a["loop_ctl"], R, ref, (log, a["px"]), None,
-                    None, world, None, None, None, a["sched"])
+    return rig_loop((k0, n, a["post_ticks"]), a["loop_ctl"], R, ref, (log, a["px"]),
+                    *Stages(world=world, sched=a["sched"]))
 
 
 def run(a: dict, k0: int, n: int, log: np.ndarray) -> int:

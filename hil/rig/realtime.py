@@ -67,6 +67,7 @@ from hil.rig.rig_loop import (
     CTL_RX_DENIED,
     CTL_STOP,
     CTL_TICKS,
+    Stages,
     new_loop_control,
     rig_loop,
 )
@@ -126,7 +127,7 @@ def _loop_args(r: dict, sock, allow, ctl, log, rec: ReplayRecord, h, ov, n_ticks
     net = Net(sock.fileno(), r["dgram"], np.zeros(16, np.uint8), np.zeros(1, np.uint32), allow)
     clock = Clock(Pacing(period, t0, strategy, margin), Timing(h["wake"], h["tet"], h["age"], ov))
     return ((0, n_ticks, after_cut), ctl, runtime_bundle(r), (r["coef"], r["knots"], 0),
-            (log, np.zeros(32)), clock, net, None, None, None, rec, sched)
+            (log, np.zeros(32)), *Stages(clock=clock, net=net, rec=rec, sched=sched))
 
 
 def warm_up(cfg: dict, flight: Flight) -> float:

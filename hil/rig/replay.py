@@ -27,7 +27,7 @@ from drivers.dac import ring as dac_ring
 from hil.core.config import DEFAULT_CONFIG, ConfigError, load_toml, overlay, validate
 from hil.rig.assembly import build_runtime
 from hil.rig.loop_stages import EV_N, RC_N, RC_N_EV, ReplayRecord, new_playback
-from hil.rig.rig_loop import UNBOUNDED, new_loop_control, rig_loop
+from hil.rig.rig_loop import UNBOUNDED, Stages, new_loop_control, rig_loop
 from hil.runtime import flightlog
 from hil.runtime.control.layout import check_estimates
 from hil.runtime.flight import load_flight
@@ -61,7 +61,7 @@ def replay_ticks(ticks: np.ndarray, rec: ReplayRecord, R: Runtime, ref: tuple,
     """
     player = new_playback(ticks, datagrams=rec)
     return rig_loop((0, UNBOUNDED, UNBOUNDED), new_loop_control(), R, ref, (log, np.zeros(32)),
-                    None, None, None, player, None, None, None)
+                    *Stages(player=player))
 
 
 def content_digest(*arrays: np.ndarray) -> str:

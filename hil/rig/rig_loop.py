@@ -40,6 +40,8 @@ a flight in chunks.
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import numpy as np
 from numba import njit
 
@@ -135,6 +137,20 @@ CTL_N = LOOP_CONTROL.size
 
 # span[1] for a loop that ends with its inputs (replay) or never (the daemon)
 UNBOUNDED = 1 << 62
+
+
+class Stages(NamedTuple):
+    """``rig_loop``'s optional stages by name, in its parameter order: a mode names the
+    ones it hands the loop, ``rig_loop(span, ctl, R, ref, log, *Stages(world=w))``, and
+    the rest stay None (pruned from that specialization)."""
+
+    clock: Clock | None = None
+    net: Net | None = None
+    world: LockstepWorld | None = None
+    player: Playback | None = None
+    host: DaemonHost | None = None
+    rec: ReplayRecord | None = None
+    sched: np.ndarray | None = None
 
 
 def new_loop_control() -> np.ndarray:

@@ -35,7 +35,7 @@ import numpy as np
 
 from drivers.dac.drive_signal import ACT_VOLTS
 from hil.rig.loop_stages import ParsedPoses, new_playback
-from hil.rig.rig_loop import UNBOUNDED, new_loop_control, rig_loop
+from hil.rig.rig_loop import UNBOUNDED, Stages, new_loop_control, rig_loop
 from hil.runtime.tick import RT_FRAME, runtime_bundle
 
 KERNEL_FLIGHT = "hover"
@@ -135,8 +135,7 @@ def run_kernel(cfg: dict, flight_name: str, inputs: dict[str, np.ndarray],
     player = new_playback(np.arange(n), parsed=parsed, n_codes=n,
                           channels=r["codes"].shape[0])
     args = ((0, n, UNBOUNDED), new_loop_control(), runtime_bundle(r),
-            (r["coef"], r["knots"], 0), (rows, np.zeros(PX_N)), None, None, None, player,
-            None, None, None)
+            (r["coef"], r["knots"], 0), (rows, np.zeros(PX_N)), *Stages(player=player))
     try:
         t0 = time.perf_counter_ns()
         rig_loop(*args)

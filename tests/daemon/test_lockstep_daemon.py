@@ -24,6 +24,7 @@ import numpy as np
 import pytest
 from pymavlink.dialects.v20 import common as mav
 
+from drivers.dac.ring import ERR_AMP_TRIPPED, H_DRIVER_ERROR
 from hil.core import recorder
 from hil.core.config import load_config
 from hil.daemon.mavlink_endpoint import MavlinkEndpoint
@@ -189,6 +190,26 @@ def test_after_a_kill_in_the_air_the_pre_arm_check_tells_the_truth(daemon):
     elif tilt < limit - 0.5:
         assert result == mav.MAV_RESULT_ACCEPTED
         assert c.command(mav.MAV_CMD_COMPONENT_ARM_DISARM, 0) == mav.MAV_RESULT_ACCEPTED
+
+
+def test_take_off_is_refused_while_the_amplifier_reports_a_trip(daemon):
+    """A trip after the arm (the board starved while armed on the pad) would cut the
+    first flying tick off: the take-off is refused with the reason, and the disarm
+    resets the board's latch, as the operator would."""
+    rig, _, c = daemon
+    assert _arm(c) == mav.MAV_RESULT_ACCEPTED
+    rig.drv.out_buf[H_DRIVER_ERROR] |= ERR_AMP_TRIPPED  # the board's fault line
+    c.clear()
+    assert c.command(mav.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, 0.08) == \
+        mav.MAV_RESULT_DENIED
+    assert "watchdog tripped" in c.text("watchdog")
+    assert rig.cutoff() is None and rig.telemetry()["pos"][2] < 0.002
+    c.clear()
+    assert c.command(mav.MAV_CMD_COMPONENT_ARM_DISARM, 0) == mav.MAV_RESULT_ACCEPTED
+    assert "fault was reset" in c.text("reset")
+    assert not int(rig.drv.out_buf[H_DRIVER_ERROR]) & ERR_AMP_TRIPPED
+    assert _arm(c) == mav.MAV_RESULT_ACCEPTED
+    assert c.command(mav.MAV_CMD_COMPONENT_ARM_DISARM, 0) == mav.MAV_RESULT_ACCEPTED
 
 
 def test_a_host_stall_delays_the_lockstep_daemon_and_cuts_nothing_off(tmp_path: Path):

@@ -120,3 +120,17 @@ def test_recorded_cut_offs_latch_where_the_live_run_latched_them(kind, cause, fi
     cut = out[:, flightlog.L_CUTOFF]
     assert not cut[:first_cut_row].any()
     assert np.all(cut[first_cut_row:] == cause)
+
+
+def test_the_named_stages_are_rig_loops_own_parameters_in_order():
+    """Every mode hands its stages by name (``*Stages(world=...)``): a parameter added,
+    dropped or reordered in ``rig_loop`` without ``Stages`` would hand a stage to the
+    wrong slot, so the two are held to each other."""
+    import inspect
+
+    from hil.rig.rig_loop import Stages, rig_loop
+
+    params = list(inspect.signature(rig_loop.py_func).parameters)
+    assert params[:5] == ["span", "ctl", "R", "ref", "log"]
+    assert list(Stages._fields) == params[5:]
+    assert all(v is None for v in Stages())
