@@ -27,7 +27,15 @@ from hil.daemon.rig import RigVehicle
 from hil.daemon.state import State
 from hil.rig.preflight import PreflightRefused
 from hil.runtime.safety import CAUSE_NAMES
-from tests.support.mavlink import MISSION, Client, state_of, upload_mission
+from tests.support.mavlink import (
+    MISSION,
+    Client,
+    arm_when_armable,
+    first_heartbeat,
+    state_of,
+    until,
+    upload_mission,
+)
 from tests.support.realtime import (
     cli_sets,
     rt_config,
@@ -57,31 +65,6 @@ def daemon(tmp_path_factory):
     ep.stop()
     rig.close()
     client.close()
-
-
-def _until(cond, timeout: float, step: float = 0.05) -> bool:
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        if cond():
-            return True
-        time.sleep(step)
-    return False
-
-
-def _arm_when_armable(c: Client) -> int:
-    """Arm as a ground station does: once SYS_STATUS says the pre-arm checks pass (on a
-    loaded machine a late world or loop makes the pose stale for a moment, and the
-    estimate must settle again before arming); the ACK's result."""
-    result = mav.MAV_RESULT_DENIED
-    for _ in range(3):  # an operator retries a refusal whose reason has passed
-        c.clear()
-        c.wait("SYS_STATUS",
-               lambda m: m.onboard_control_sensors_health & mav.MAV_SYS_STATUS_PREARM_CHECK,
-               timeout=15.0)
-        result = c.command(mav.MAV_CMD_COMPONENT_ARM_DISARM, 1)
-        if result != mav.MAV_RESULT_DENIED:
-            break
-    return result
 
 
 def test_heartbeat_and_standby(daemon):
@@ -134,10 +117,10 @@ def test_parameter_round_trip_with_range_check(daemon):
 
 def test_mission_flight_tracks_the_reference_and_lands(daemon):
     rig, ep, c, logs = daemon
-    assert _arm_when_armable(c) == mav.MAV_RESULT_ACCEPTED
+    assert arm_when_armable(c) == mav.MAV_RESULT_ACCEPTED
     assert c.command(mav.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, 0.10) == \
         mav.MAV_RESULT_ACCEPTED
-    took_off = _until(lambda: abs(rig.telemetry()["pos"][2] - 0.10) < 0.003, 6.0)
+    took_off = until(lambda: abs(rig.telemetry()["pos"][2] - 0.10) < 0.003, 6.0)
     skip_if_the_daemon_stalled(rig)
     assert took_off
     assert upload_mission(c, MISSION).type == mav.MAV_MISSION_ACCEPTED
@@ -157,7 +140,7 @@ def test_mission_flight_tracks_the_reference_and_lands(daemon):
     # compensated loop overshot it by 6 mm once on a loaded machine)
     assert abs(rig.telemetry()["pos"][0] - 0.12) < 0.0124
     assert c.command(mav.MAV_CMD_NAV_LAND) == mav.MAV_RESULT_ACCEPTED
-    landed = _until(lambda: rig.telemetry()["landed"], 10.0)
+    landed = until(lambda: rig.telemetry()["landed"], 10.0)
     skip_if_the_daemon_stalled(rig)  # a stall while landing cuts off: CUTOFF, not STANDBY
     assert landed
     t = rig.telemetry()
@@ -177,29 +160,29 @@ def test_kill_mid_flight_cuts_off_with_statustext_and_reset_needs_a_clear_cause(
     rig, _, c, _ = daemon
     if rig.telemetry()["armed"] and rig.cutoff() is None:  # an earlier test ended aloft
         c.command(mav.MAV_CMD_NAV_LAND)
-        _until(lambda: not rig.telemetry()["armed"], 15.0)
+        until(lambda: not rig.telemetry()["armed"], 15.0)
     if rig.cutoff() is not None:  # an earlier test's stall: the operator's reset first
         c.command(mav.MAV_CMD_COMPONENT_ARM_DISARM, 0)
-        _until(lambda: rig.cutoff() is None, 2.0)
-    assert _arm_when_armable(c) == mav.MAV_RESULT_ACCEPTED
+        until(lambda: rig.cutoff() is None, 2.0)
+    assert arm_when_armable(c) == mav.MAV_RESULT_ACCEPTED
     assert c.command(mav.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, 0.08) == \
         mav.MAV_RESULT_ACCEPTED
-    took_off = _until(lambda: rig.telemetry()["pos"][2] > 0.05, 6.0)
+    took_off = until(lambda: rig.telemetry()["pos"][2] > 0.05, 6.0)
     skip_if_the_daemon_stalled(rig)
     assert took_off
     c.clear()
     assert c.command(mav.MAV_CMD_COMPONENT_ARM_DISARM, 0, 21196) == mav.MAV_RESULT_ACCEPTED
     c.text("kill")
-    assert _until(lambda: rig.cutoff() is not None, 1.0)
+    assert until(lambda: rig.cutoff() is not None, 1.0)
     assert rig.cutoff()[0] == "kill"
     hb = c.heartbeat(lambda m: state_of(m) == State.CUTOFF)
     assert hb.system_status == mav.MAV_STATE_EMERGENCY
-    assert _until(lambda: rig.telemetry()["pos"][2] < 0.005, 3.0)  # fell to the floor
+    assert until(lambda: rig.telemetry()["pos"][2] < 0.005, 3.0)  # fell to the floor
     log = recorder.load(rig.last_log)
     assert log["cutoff"][-1] == CAUSE_NAMES.index("kill")
     # the operator's reset clears the kill; the robot is on the floor, so it re-arms
     assert c.command(mav.MAV_CMD_COMPONENT_ARM_DISARM, 0) == mav.MAV_RESULT_ACCEPTED
-    assert _until(lambda: rig.cutoff() is None, 2.0)
+    assert until(lambda: rig.cutoff() is None, 2.0)
 
 
 def test_arm_refused_when_pose_is_stale(tmp_path):
@@ -234,20 +217,13 @@ def test_sigterm_mid_flight_leaves_outputs_safe_log_complete_exit_zero(tmp_path:
     proc = subprocess.Popen(cmd)
     climbed = False
     try:
-        deadline = time.monotonic() + 240  # the daemon warms up (JIT, world) before it talks
-        up = False
-        while not up and time.monotonic() < deadline and proc.poll() is None:
-            try:
-                c.heartbeat()
-                up = True
-            except AssertionError:
-                continue
+        up = first_heartbeat(c, proc)
         if not up and proc.poll() == 2:
             pytest.skip("the daemon refused to arm on this machine (pre-flight check)")
         assert up, "the daemon never sent a heartbeat"
         # the first Vicon frames arrive just after the first heartbeat: a ground station
         # retries an arm refused for a stale pose
-        assert _until(lambda: c.command(mav.MAV_CMD_COMPONENT_ARM_DISARM, 1)
+        assert until(lambda: c.command(mav.MAV_CMD_COMPONENT_ARM_DISARM, 1)
                       == mav.MAV_RESULT_ACCEPTED, 10.0, step=0.2)
         assert c.command(mav.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, 0.10) == \
             mav.MAV_RESULT_ACCEPTED

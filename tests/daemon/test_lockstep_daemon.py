@@ -12,6 +12,7 @@ kill in the air the pre-arm check tells the truth about the robot the fall left.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import math
 import signal
@@ -31,7 +32,16 @@ from hil.daemon.mavlink_endpoint import MavlinkEndpoint
 from hil.daemon.rig import RigVehicle
 from hil.daemon.state import State
 from hil.runtime.safety import CAUSE_NAMES
-from tests.support.mavlink import MISSION, Client, state_of, text_of, upload_mission
+from tests.support.mavlink import (
+    MISSION,
+    Client,
+    arm_when_armable,
+    first_heartbeat,
+    state_of,
+    text_of,
+    until,
+    upload_mission,
+)
 
 pytestmark = pytest.mark.rt  # wall-clock paced, and it starts the daemon's loop thread
 
@@ -40,9 +50,9 @@ DT = 1e-4
 TABLE_I_TRAJ_1S_CM = (1.24, 1.01, 0.16)
 
 
-@pytest.fixture(scope="module")
-def daemon(tmp_path_factory):
-    logs = tmp_path_factory.mktemp("flights")
+@contextlib.contextmanager
+def _served(logs: Path):
+    """The lockstep daemon on the shipped config, its endpoint and a ground station."""
     cfg = load_config()  # the shipped config, as it is
     rig = RigVehicle(cfg, world="lockstep", log_dir=logs)
     client = Client()
@@ -61,21 +71,18 @@ def daemon(tmp_path_factory):
         client.close()
 
 
-def _until(cond, timeout: float, step: float = 0.02) -> bool:
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        if cond():
-            return True
-        time.sleep(step)
-    return False
+@pytest.fixture(scope="module")
+def daemon(tmp_path_factory):
+    """One daemon for the flights that leave the robot level on its pad."""
+    with _served(tmp_path_factory.mktemp("flights")) as served:
+        yield served
 
 
-def _arm(c: Client) -> int:
-    """Arm once SYS_STATUS says the pre-arm checks pass; the ACK's result."""
-    c.clear()
-    c.wait("SYS_STATUS", lambda m: m.onboard_control_sensors_health
-           & mav.MAV_SYS_STATUS_PREARM_CHECK, timeout=15.0)
-    return c.command(mav.MAV_CMD_COMPONENT_ARM_DISARM, 1)
+@pytest.fixture
+def own_daemon(tmp_path):
+    """A daemon of its own, for a test that leaves the robot where it fell."""
+    with _served(tmp_path) as served:
+        yield served
 
 
 def _tick_of(rig: RigVehicle) -> int:
@@ -92,7 +99,7 @@ def _flight_file(path) -> np.ndarray:
 
 def _land_and_disarm(rig: RigVehicle, c: Client) -> None:
     assert c.command(mav.MAV_CMD_NAV_LAND) == mav.MAV_RESULT_ACCEPTED
-    assert _until(lambda: rig.telemetry()["landed"], 30.0)
+    assert until(lambda: rig.telemetry()["landed"], 30.0)
     c.clear()
     r = c.command(mav.MAV_CMD_COMPONENT_ARM_DISARM, 0)
     assert r == mav.MAV_RESULT_ACCEPTED, [text_of(m) for m in c.inbox
@@ -102,15 +109,15 @@ def _land_and_disarm(rig: RigVehicle, c: Client) -> None:
 
 def test_a_mission_on_the_full_physics_tracks_within_table_i_and_lands(daemon):
     rig, ep, c = daemon
-    assert _arm(c) == mav.MAV_RESULT_ACCEPTED
+    assert arm_when_armable(c) == mav.MAV_RESULT_ACCEPTED
     k_takeoff = _tick_of(rig)
     assert c.command(mav.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, 0.10) == \
         mav.MAV_RESULT_ACCEPTED
-    assert _until(lambda: abs(rig.telemetry()["pos"][2] - 0.10) < 0.002, 10.0)
+    assert until(lambda: abs(rig.telemetry()["pos"][2] - 0.10) < 0.002, 10.0)
     assert upload_mission(c, MISSION).type == mav.MAV_MISSION_ACCEPTED
     k_mission = _tick_of(rig)
     assert c.command(mav.MAV_CMD_MISSION_START) == mav.MAV_RESULT_ACCEPTED
-    assert _until(lambda: rig.telemetry()["flight_done"], ep.mission.duration_s + 10.0)
+    assert until(lambda: rig.telemetry()["flight_done"], ep.mission.duration_s + 10.0)
     k_done = _tick_of(rig)
     _land_and_disarm(rig, c)
     assert rig.cutoff() is None
@@ -131,7 +138,7 @@ def test_a_mission_on_the_full_physics_tracks_within_table_i_and_lands(daemon):
 
 def test_a_kill_on_the_pad_and_the_reset_leave_it_flyable_each_file_its_own(daemon):
     rig, _, c = daemon
-    assert _arm(c) == mav.MAV_RESULT_ACCEPTED
+    assert arm_when_armable(c) == mav.MAV_RESULT_ACCEPTED
     assert c.command(mav.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, 0.08) == \
         mav.MAV_RESULT_ACCEPTED
     time.sleep(0.2)  # the bias ramps up on the pad before the climb (0.6 s)
@@ -139,18 +146,18 @@ def test_a_kill_on_the_pad_and_the_reset_leave_it_flyable_each_file_its_own(daem
     c.clear()
     assert c.command(mav.MAV_CMD_COMPONENT_ARM_DISARM, 0, 21196) == mav.MAV_RESULT_ACCEPTED
     c.text("kill")
-    assert _until(lambda: rig.cutoff() is not None and rig._rec is None, 2.0)
+    assert until(lambda: rig.cutoff() is not None and rig._rec is None, 2.0)
     killed_file, k_kill = rig.last_log, rig.cutoff()[1] / DT
     assert c.heartbeat(lambda m: state_of(m) == State.CUTOFF).system_status == \
         mav.MAV_STATE_EMERGENCY
     assert c.command(mav.MAV_CMD_COMPONENT_ARM_DISARM, 0) == mav.MAV_RESULT_ACCEPTED  # reset
-    assert _until(lambda: rig.cutoff() is None, 2.0)
+    assert until(lambda: rig.cutoff() is None, 2.0)
 
-    assert _arm(c) == mav.MAV_RESULT_ACCEPTED
+    assert arm_when_armable(c) == mav.MAV_RESULT_ACCEPTED
     k_takeoff = _tick_of(rig)
     assert c.command(mav.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, 0.08) == \
         mav.MAV_RESULT_ACCEPTED
-    assert _until(lambda: abs(rig.telemetry()["pos"][2] - 0.08) < 0.002, 10.0)
+    assert until(lambda: abs(rig.telemetry()["pos"][2] - 0.08) < 0.002, 10.0)
     _land_and_disarm(rig, c)
     assert rig.cutoff() is None and rig.last_log != killed_file
 
@@ -163,21 +170,21 @@ def test_a_kill_on_the_pad_and_the_reset_leave_it_flyable_each_file_its_own(daem
     assert second["pos"][:, 2].max() > 0.075 and second["pos"][-1][2] < 0.005
 
 
-def test_after_a_kill_in_the_air_the_pre_arm_check_tells_the_truth(daemon):
+def test_after_a_kill_in_the_air_the_pre_arm_check_tells_the_truth(own_daemon):
     """A robot killed in the air drops to the floor and comes to rest as the fall left
     it (10-30 degrees of tilt in trials here): the reset clears the latch, and arming
     is refused with the tilt as its reason exactly when the robot lies tilted."""
-    rig, _, c = daemon
-    assert _arm(c) == mav.MAV_RESULT_ACCEPTED
+    rig, _, c = own_daemon
+    assert arm_when_armable(c) == mav.MAV_RESULT_ACCEPTED
     assert c.command(mav.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, 0.06) == \
         mav.MAV_RESULT_ACCEPTED
-    assert _until(lambda: abs(rig.telemetry()["pos"][2] - 0.06) < 0.002, 10.0)
+    assert until(lambda: abs(rig.telemetry()["pos"][2] - 0.06) < 0.002, 10.0)
     assert c.command(mav.MAV_CMD_COMPONENT_ARM_DISARM, 0, 21196) == mav.MAV_RESULT_ACCEPTED
-    assert _until(lambda: rig.cutoff() is not None, 1.0)
-    assert _until(lambda: rig.telemetry()["pos"][2] < 0.002
+    assert until(lambda: rig.cutoff() is not None, 1.0)
+    assert until(lambda: rig.telemetry()["pos"][2] < 0.002
                   and np.linalg.norm(rig.telemetry()["rates"]) < 0.5, 5.0)  # at rest
     assert c.command(mav.MAV_CMD_COMPONENT_ARM_DISARM, 0) == mav.MAV_RESULT_ACCEPTED
-    assert _until(lambda: rig.cutoff() is None, 2.0)
+    assert until(lambda: rig.cutoff() is None, 2.0)
     time.sleep(0.3)  # the estimator settles (0.1 s of fresh, still poses)
     roll, pitch, _ = rig.telemetry()["euler"]
     tilt = math.degrees(math.acos(math.cos(roll) * math.cos(pitch)))
@@ -197,7 +204,7 @@ def test_take_off_is_refused_while_the_amplifier_reports_a_trip(daemon):
     first flying tick off: the take-off is refused with the reason, and the disarm
     resets the board's latch, as the operator would."""
     rig, _, c = daemon
-    assert _arm(c) == mav.MAV_RESULT_ACCEPTED
+    assert arm_when_armable(c) == mav.MAV_RESULT_ACCEPTED
     rig.drv.out_buf[H_DRIVER_ERROR] |= ERR_AMP_TRIPPED  # the board's fault line
     c.clear()
     assert c.command(mav.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, 0.08) == \
@@ -208,7 +215,7 @@ def test_take_off_is_refused_while_the_amplifier_reports_a_trip(daemon):
     assert c.command(mav.MAV_CMD_COMPONENT_ARM_DISARM, 0) == mav.MAV_RESULT_ACCEPTED
     assert "fault was reset" in c.text("reset")
     assert not int(rig.drv.out_buf[H_DRIVER_ERROR]) & ERR_AMP_TRIPPED
-    assert _arm(c) == mav.MAV_RESULT_ACCEPTED
+    assert arm_when_armable(c) == mav.MAV_RESULT_ACCEPTED
     assert c.command(mav.MAV_CMD_COMPONENT_ARM_DISARM, 0) == mav.MAV_RESULT_ACCEPTED
 
 
@@ -222,16 +229,9 @@ def test_a_host_stall_delays_the_lockstep_daemon_and_cuts_nothing_off(tmp_path: 
                              "--mavlink", f"udpout:127.0.0.1:{c.port}", "--log-dir",
                              str(tmp_path), "--json", str(js), "--quiet"])
     try:
-        deadline = time.monotonic() + 240  # warm-up (JIT from the cache) before it talks
-        up = False
-        while not up and time.monotonic() < deadline and proc.poll() is None:
-            try:
-                c.heartbeat()
-                up = True
-            except AssertionError:
-                continue
+        up = first_heartbeat(c, proc)
         assert up, f"the daemon never sent a heartbeat (exit {proc.poll()})"
-        assert _arm(c) == mav.MAV_RESULT_ACCEPTED
+        assert arm_when_armable(c) == mav.MAV_RESULT_ACCEPTED
         assert c.command(mav.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, 0.10) == \
             mav.MAV_RESULT_ACCEPTED
         c.wait("LOCAL_POSITION_NED", lambda m: m.z < -0.095, timeout=15)

@@ -257,27 +257,30 @@ def test_mavproxy_without_the_mode_names_has_no_mode_command(tmp_path: Path) -> 
         ep.stop()
 
 
-def test_mavproxy_flies_arm_takeoff_wp_load_mode_auto_land_disarm(tmp_path: Path) -> None:
-    vehicle = SimulatedVehicle(tick_s=0.001, speed_m_s=0.3)
-    ep, port = _endpoint(vehicle, tmp_path)
+def _fly(vehicle: Any, tmp_path: Path, cfg: Any = None, climb_s: float = 10.0,
+         on_failure: Callable[[], None] = lambda: None) -> None:
+    """MAVProxy's sequence against ``vehicle``; ``on_failure`` runs before a failed
+    step's assertion goes on (a real-time rig skips there on a measured stall)."""
+    ep, port = _endpoint(vehicle, tmp_path, cfg)
     try:
-        msgs = _session(ep, vehicle, port, tmp_path, climb_s=10.0)
+        msgs = _session(ep, vehicle, port, tmp_path, climb_s=climb_s)
+    except AssertionError:
+        on_failure()
+        raise
     finally:
         ep.stop()
     assert ep.stats().get("internal_errors", 0) == 0
     _check_tlog(msgs)
+
+
+def test_mavproxy_flies_arm_takeoff_wp_load_mode_auto_land_disarm(tmp_path: Path) -> None:
+    _fly(SimulatedVehicle(tick_s=0.001, speed_m_s=0.3), tmp_path)
 
 
 def test_mavproxy_flies_the_lockstep_daemon(tmp_path: Path, lockstep_daemon) -> None:
     """The acceptance sequence on the full physics, default config, on any machine."""
     rig, cfg = lockstep_daemon
-    ep, port = _endpoint(rig, tmp_path, cfg)
-    try:
-        msgs = _session(ep, rig, port, tmp_path, climb_s=15.0)
-    finally:
-        ep.stop()
-    assert ep.stats().get("internal_errors", 0) == 0
-    _check_tlog(msgs)
+    _fly(rig, tmp_path, cfg, climb_s=15.0)
     assert rig.cutoff() is None
 
 
@@ -286,14 +289,6 @@ def test_mavproxy_flies_the_real_daemon(tmp_path: Path, real_daemon) -> None:
     from tests.support.realtime import skip_if_the_daemon_stalled
 
     rig, cfg = real_daemon
-    ep, port = _endpoint(rig, tmp_path, cfg)
-    try:
-        msgs = _session(ep, rig, port, tmp_path, climb_s=15.0)
-    except AssertionError:
-        skip_if_the_daemon_stalled(rig)  # a stalled machine, not the protocol
-        raise
-    finally:
-        ep.stop()
-    assert ep.stats().get("internal_errors", 0) == 0
-    _check_tlog(msgs)
+    # a stalled machine, not the protocol, is a skip with its figures
+    _fly(rig, tmp_path, cfg, climb_s=15.0, on_failure=lambda: skip_if_the_daemon_stalled(rig))
     assert rig.cutoff() is None

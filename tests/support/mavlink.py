@@ -83,6 +83,45 @@ class Client:
         self.conn.close()
 
 
+def until(cond: Callable[[], Any], timeout: float, step: float = 0.05) -> bool:
+    """Poll ``cond`` until it holds (True) or ``timeout`` s pass (False)."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if cond():
+            return True
+        time.sleep(step)
+    return False
+
+
+def first_heartbeat(c: Client, proc: Any, timeout: float = 240.0) -> bool:
+    """Wait for a daemon subprocess ``proc`` (a ``Popen``) to talk: it warms up (JIT,
+    world) first. False if it exited or stayed silent for ``timeout`` s."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline and proc.poll() is None:
+        try:
+            c.heartbeat()
+            return True
+        except AssertionError:
+            continue
+    return False
+
+
+def arm_when_armable(c: Client) -> int:
+    """Arm as a ground station does: once SYS_STATUS says the pre-arm checks pass (on a
+    loaded machine a late world or loop makes the pose stale for a moment, and the
+    estimate must settle again before arming); the ACK's result."""
+    result = mav.MAV_RESULT_DENIED
+    for _ in range(3):  # an operator retries a refusal whose reason has passed
+        c.clear()
+        c.wait("SYS_STATUS",
+               lambda m: m.onboard_control_sensors_health & mav.MAV_SYS_STATUS_PREARM_CHECK,
+               timeout=15.0)
+        result = c.command(mav.MAV_CMD_COMPONENT_ARM_DISARM, 1)
+        if result != mav.MAV_RESULT_DENIED:
+            break
+    return result
+
+
 def text_of(m: Any) -> str:
     t = m.text
     return t.decode("ascii", "replace") if isinstance(t, bytes) else str(t)
