@@ -219,6 +219,18 @@ def overload_rearm(s: np.ndarray) -> None:
 
 
 @njit(cache=True, nogil=True)
+def overload_start(s: np.ndarray, t0_ns: int, period_ns: int) -> None:
+    """The DAC's hold is judged from ``t0_ns`` on, the first tick included: the world
+    (and a real amplifier's watchdog) counts from t0 while the DAC holds the sample
+    written before it, so a first tick that ends late held it from t0. The lag
+    accounting starts as it would at the first tick (the period before t0's as the
+    previous sample's), so on-time flights account exactly as before."""
+    s[OV_PREV_END] = t0_ns
+    s[OV_LAST_PERIOD] = t0_ns // period_ns - 1
+    s[OV_NEXT_PERIOD] = t0_ns // period_ns
+
+
+@njit(cache=True, nogil=True)
 def _window_push(s: np.ndarray, weight: int) -> None:
     w = s[OV_WINDOW]
     if w == 0:

@@ -50,7 +50,7 @@ from hil.core.faultspec import (
     parse_injections,
 )
 from hil.core.net import allowlist_array, udp_socket
-from hil.core.overload import overload_new, overload_summary
+from hil.core.overload import overload_new, overload_start, overload_summary
 from hil.core.sched import read_rt_throttling, throttle_warning
 from hil.rig.assembly import build_runtime, flight_ticks
 from hil.rig.fault_expectations import attribute
@@ -299,6 +299,7 @@ def fly_realtime(cfg: dict, flight: Flight, estimates: dict | None = None,
             say(f"flying {flight.name} for {sim_s:.1f} s in real time ...")
 
             def body(t0: int) -> None:
+                overload_start(ov, t0, period)  # a late first tick is a hold from t0
                 loop_result["rows"] = rig_loop(*_loop_args(
                     r, sock, allow, ctl, log, rec, hists, ov, n_ticks, period, t0, strategy,
                     margin, after_cut, sched))

@@ -255,3 +255,36 @@ def test_invalid_parameters_are_rejected() -> None:
         O.overload_new("skip", window=O.MAX_WINDOW + 1)
     with pytest.raises(ValueError):
         O.overload_new("skip", window=10, error_max=0.1, phase_step=0.0)
+
+
+def test_a_late_first_tick_is_a_hold_from_t0() -> None:
+    """Before the first write the DAC holds the sample written before t0, and the world
+    (a real amplifier's watchdog too) counts from t0: a first tick that ends 6 ms after
+    t0 held it 6 ms, and the 4 ms hold rule says so (it used to go unmeasured, so a
+    machine that stalled the loop's start tripped the amplifier with no stall shown)."""
+    t0 = 1_000_000
+    s = O.overload_new("skip", max_hold_ns=40 * P)
+    O.overload_start(s, t0, P)
+    assert tick(s, 0, late_by=6_000_000 - P, t0=t0) == O.CUTOFF
+    summ = O.overload_summary(s)
+    assert summ["cutoff"] == "max_hold" and summ["max_hold_ms"] == pytest.approx(6.0)
+    unstarted = O.overload_new("skip", max_hold_ns=40 * P)
+    assert tick(unstarted, 0, late_by=6_000_000 - P, t0=t0) != O.CUTOFF  # the old blind spot
+
+
+@pytest.mark.parametrize("lates", [[-10_000] * 300, [-10_000, 30_000, 250_000, -5_000] * 60,
+                                   [3 * P] + [-10_000] * 200])
+def test_starting_from_t0_accounts_the_lag_exactly_as_an_unstarted_rule(lates) -> None:
+    """The start changes the hold alone: every lag and window figure matches."""
+    t0 = 7 * P + 1_000_000
+    a = O.overload_new("skip", window=100, error_max=0.5)
+    b = O.overload_new("skip", window=100, error_max=0.5)
+    O.overload_start(b, t0, P)
+    k = 0
+    for late in lates:
+        ra, rb = tick(a, k, late, t0=t0), tick(b, k, late, t0=t0)
+        assert ra == rb
+        k += int(a[O.OV_ADVANCE])
+    same = [i for i in range(a.shape[0]) if i not in (O.OV_MAX_HOLD_SEEN, O.OV_HOLD_NS)]
+    assert np.array_equal(a[same], b[same])
+    assert b[O.OV_MAX_HOLD_SEEN] >= a[O.OV_MAX_HOLD_SEEN]
