@@ -284,12 +284,16 @@ class RigVehicle:
                              meta={"flight": name, "robot": self.cfg["robot"]["name"]})
 
     def _close_recorder(self) -> None:
-        # the watchdog thread and close() may both get here: take the recorder once
-        rec, self._rec = self._rec, None
-        if rec is not None:
-            with contextlib.suppress(Exception):
-                rec.close()
-            self.last_log = rec.path
+        """Close the flight's file; ``_rec`` is None only once it is closed and
+        ``last_log`` names it (the watchdog thread and close() may both get here: the
+        lock makes it once)."""
+        with self._lock:
+            rec = self._rec
+            if rec is not None:
+                with contextlib.suppress(Exception):
+                    rec.close()
+                self.last_log = rec.path
+                self._rec = None
 
     def _go_idle(self) -> None:
         self.dctl[D_MODE] = MODE_IDLE
@@ -309,8 +313,10 @@ class RigVehicle:
                     self.drv.safe()
                     self._armed = False
                     self._landing = False
-                    self._landed = True
                     self._close_recorder()
+                    # landed only with the flight's file complete: a ground station that
+                    # sees ON_GROUND may take the file
+                    self._landed = True
                 elif s[SN_CAUSE] != 0 and self._rec is not None:
                     time.sleep(0.06)
                     self._close_recorder()
