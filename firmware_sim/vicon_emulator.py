@@ -411,6 +411,21 @@ def _queue(st, slot, t_frame, frame_no, release_t):
 
 
 @njit(cache=True)
+def skip_frames_before(st: EmulatorState, t_s: float) -> int:
+    """Count the frames due before ``t_s`` that no capture took as skipped, and return
+    how many: a real-time sender that reaches its end after a late wake stops there,
+    and the frames it slept through were missed as surely as those a late capture
+    skips (so sent + skipped accounts for every frame slot of the run)."""
+    k = st.ints[EI_NEXT_K]
+    k_end = np.int64(np.ceil((t_s - st.params[EP_T0_S]) * st.params[EP_RATE_HZ] - 1e-6))
+    if k_end <= k:
+        return 0
+    st.stats[EC_SKIPPED] += k_end - k
+    st.ints[EI_NEXT_K] = k_end
+    return k_end - k
+
+
+@njit(cache=True)
 def capture(
     st: EmulatorState, now_s: float, pos: np.ndarray, rot: np.ndarray, visible: np.ndarray
 ) -> int:
@@ -620,11 +635,15 @@ class RealTimeSender:
         st = self.st
         t_start = time.monotonic() - st.params[EP_T0_S]
         end = st.params[EP_T0_S] + duration_s
+        ended = False
         while True:
             now = time.monotonic() - t_start
             if now < end:
                 self.pose_fn(now, self._pos, self._rot, self._vis)
                 capture(st, now, self._pos, self._rot, self._vis)
+            elif not ended:
+                ended = True
+                skip_frames_before(st, end)  # slept through to the end: those are missed
             while True:
                 n = release(st, now, self._buf)
                 if n <= 0:

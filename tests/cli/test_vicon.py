@@ -48,9 +48,10 @@ def test_stream_datagrams_decode_with_a_plain_struct_reader(capsys):
                 frames.append(plain_struct_reader(data))
     report = json.loads(capsys.readouterr().err.strip().splitlines()[-1])
     # 0.2 s at 200 Hz: 40 frame slots, each sent or (a loaded machine woke the pacer a
-    # whole frame late) reported skipped; on loopback every sent one arrives
+    # whole frame late, or past the end) reported skipped; on loopback every sent one
+    # arrives
     assert len(frames) == report["sent"] > 0
-    assert 20 <= report["sent"] + report["skipped"] <= 41
+    assert 39 <= report["sent"] + report["skipped"] <= 41
     numbers = [f for f, _ in frames]
     # consecutive frame numbers, except where the emulator reported a frame it skipped
     # (its pacing woke a whole frame late: a shared machine pausing)

@@ -264,3 +264,18 @@ def test_bad_settings_fail_with_one_line():
         with pytest.raises(ValueError) as exc:
             ve.make_emulator(["bee"], **kw)
         assert "\n" not in str(exc.value)
+
+
+def test_a_sender_that_sleeps_past_its_end_reports_the_frames_it_missed():
+    """Every frame slot of a run is captured or counted skipped, also those a late wake
+    carried past the sender's end (nothing captures them any more)."""
+    st = ve.make_emulator(["bee"], seed=2, rate_hz=200.0, latency_s=0.0)
+    pos, rot, vis = np.zeros((1, 3)), np.eye(3)[None].copy(), np.ones(1, np.bool_)
+    assert ve.capture(st, 0.0, pos, rot, vis) == 1  # frame 0
+    assert ve.capture(st, 0.052, pos, rot, vis) == 1  # woke late: frames 1..9 skipped
+    skipped = ve.stats_dict(st)["skipped"]
+    assert skipped == 9
+    assert ve.skip_frames_before(st, 0.2) == 29  # frames 11..39; 40 is at the end itself
+    assert ve.skip_frames_before(st, 0.2) == 0
+    s = ve.stats_dict(st)
+    assert s["frames"] + s["skipped"] == 40
