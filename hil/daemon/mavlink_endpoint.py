@@ -971,7 +971,7 @@ class MavlinkEndpoint:
         """SET_MODE (#11, deprecated by DO_SET_MODE, still sent by older pymavlink
         scripts): custom_mode is a whole PX4 custom_mode; answered as PX4 does, with the
         COMMAND_ACK of MAV_CMD_DO_SET_MODE."""
-        if getattr(m, "target_system", 0) not in (0, self.sysid):
+        if not self._for_us(m):
             return
         custom = int(m.custom_mode)
         if custom < 1 << 16:  # not PX4's layout (e.g. an ArduPilot mode number): refused

@@ -73,7 +73,7 @@ from hil.rig.daemon_host import (
     read_snapshot,
 )
 from hil.rig.loop_stages import Clock, Net, Pacing, Timing
-from hil.rig.rig import LOCKSTEP, START_DELAY_NS, WORLDS, Rig, RigError
+from hil.rig.rig import RIG_WORLDS, START_DELAY_NS, Rig, RigError
 from hil.rig.rig_loop import CTL_STOP, UNBOUNDED, Stages, new_loop_control, rig_loop
 from hil.rig.world import WC_MAX_LATE
 from hil.runtime import flightlog
@@ -95,7 +95,6 @@ from hil.runtime.safety import (
 )
 from hil.runtime.tick import runtime_bundle
 
-DAEMON_WORLDS = (*WORLDS, LOCKSTEP)
 MAX_SEG = 16
 SNAP_EVERY = 500  # 20 Hz telemetry
 TRUTH_ROWS = 100_000  # the world's truth record: a ring of the newest 10 s
@@ -119,8 +118,8 @@ class RigVehicle:
     def __init__(self, cfg: dict, world: str = "loopback", log_dir: str | Path = "flights",
                  pad: Sequence[float] = (0.0, 0.0, 0.0), max_hours: float = 4.0,
                  world_report: str | Path | None = None, progress=None) -> None:
-        if world not in DAEMON_WORLDS:
-            raise RigError(f"unknown world {world!r}; use {', '.join(DAEMON_WORLDS)}")
+        if world not in RIG_WORLDS:
+            raise RigError(f"unknown world {world!r}; use {', '.join(RIG_WORLDS)}")
         self.progress = progress or (lambda m: None)
         self.cfg = copy.deepcopy(cfg)
         self.cfg["sim"]["start"] = "ground"

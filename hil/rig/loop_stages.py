@@ -255,11 +255,17 @@ def record_event(rec: ReplayRecord, k: int, kind: int, cause: int, detail: int) 
 
 
 @njit(cache=True, nogil=True)
+def record_timing(tm: Timing, due: int, start: int, end: int) -> None:
+    """Wake latency and TET into the histograms."""
+    hist_record(tm.wake, start - due)
+    hist_record(tm.tet, end - start)
+
+
+@njit(cache=True, nogil=True)
 def account_tick(tm: Timing, due: int, start: int, end: int, period_ns: int) -> int:
     """Wake latency and TET into the histograms, then the overload rule's verdict on
     this tick (``hil.core.overload``: OK, or CUTOFF)."""
-    hist_record(tm.wake, start - due)
-    hist_record(tm.tet, end - start)
+    record_timing(tm, due, start, end)
     return overload_update(tm.ov, due, start, end, period_ns)
 
 

@@ -60,7 +60,7 @@ from drivers.dac import registry as dac_registry
 from drivers.dac.base import DacCapabilities
 from drivers.dac.loopback import LoopbackDac, LoopbackEndpoint
 from firmware_sim.plant import unknowns_from_config
-from hil.core.faultspec import FaultDefaults, parse_injections
+from hil.core.faultspec import FaultDefaults, new_schedule
 from hil.core.net import allowlist_array, udp_socket
 from hil.core.overload import overload_from_config
 from hil.rig.assembly import build_runtime, build_world, lockstep_world
@@ -84,6 +84,7 @@ from hil.runtime.safety import safety_inputs
 
 WORLDS = ("loopback", "none")  # a real-time flight's worlds
 LOCKSTEP = "lockstep"  # the daemon's third: the simulated robot inside the loop itself
+RIG_WORLDS = (*WORLDS, LOCKSTEP)
 START_DELAY_NS = 20_000_000  # t0 this far after the loop thread is ready
 WORLD_READY_S = 180.0  # the world compiles (or loads its cache) before it says ready
 WORLD_STOP_S = 10.0  # then killed
@@ -198,8 +199,8 @@ class Rig:
 
     def __init__(self, cfg: dict, world: str = "loopback", *, progress=None,
                  sim_board: bool = True, world_report: str | Path | None = None) -> None:
-        if world not in (*WORLDS, LOCKSTEP):
-            raise RigError(f"unknown world {world!r}; use loopback, none or lockstep")
+        if world not in RIG_WORLDS:
+            raise RigError(f"unknown world {world!r}; use {', '.join(RIG_WORLDS)}")
         self.cfg = cfg
         self.world = world
         self.say = progress or (lambda m: None)
@@ -341,9 +342,8 @@ class Rig:
             raise RigError(f"dac.backend {cfg['dac']['backend']!r} has no output the "
                            "lockstep world can read; use the loopback backend")
         w = build_world(cfg, flight, unknowns_from_config(cfg), estimates, ring)
-        if sched is None:
-            sched = parse_injections([], float(cfg["sim"]["dt_s"]),
-                                     FaultDefaults.from_config(cfg))
+        if sched is None:  # nothing injected
+            sched = new_schedule(float(cfg["sim"]["dt_s"]), FaultDefaults.from_config(cfg))
         self.lockstep = lockstep_world(cfg, w, self.r["dgram"], sched)
         self.lockstep_truth = w["px"]
 

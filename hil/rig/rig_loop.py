@@ -87,6 +87,7 @@ from hil.rig.loop_stages import (
     play_cutoffs,
     play_inputs,
     record_event,
+    record_timing,
     wait_for_tick,
 )
 from hil.runtime.fault_hooks import stall_at
@@ -306,8 +307,7 @@ def rig_loop(span: tuple, ctl: np.ndarray, R: Runtime, ref: tuple, log: tuple,
                 # time, so a late wake delays the simulated robot as much as the drive
                 # and harms nothing (judge_virtual_time is the overload rule's judge);
                 # the wake is how far the loop ran behind the wall clock
-                hist_record(clk.timing.wake, start - due)
-                hist_record(clk.timing.tet, tet)
+                record_timing(clk.timing, due, start, end)
             else:
                 act = account_tick(clk.timing, due, start, end, clk.pace.period_ns)
                 if act == CUTOFF and ss[SS_CAUSE] == 0 and fly_mode:
