@@ -108,13 +108,27 @@ def format_summary(s: dict) -> str:
         overload_line(s.get("overload")),
         f"  datagrams  {s['datagrams']['received']} received, "
         f"{s['datagrams']['denied_source']} from denied sources",
+        world_line(s.get("world_process")),
         "  cut-off    none" if s["cutoff"] is None else
-        f"  CUT-OFF    {s['cutoff']['cause']} at t={s['cutoff']['t_s']:.4f} s",
+        f"  CUT-OFF    {s['cutoff']['cause']} at t={s['cutoff']['t_s']:.4f} s"
+        + (f" ({s['cutoff']['detail']})" if s["cutoff"].get("detail") else ""),
         f"  outputs safe at exit (seen by the world): {s['outputs_safe']}",
     ]
     if s["pacing"].get("throttle_warning"):
         lines.append(f"  warning: {s['pacing']['throttle_warning']}")
     return "\n".join(lines)
+
+
+def world_line(world: dict | None) -> str:
+    """How far the simulated world ran behind the wall clock, against the world-late
+    cut-off's bounds (hil.rig.world_watch)."""
+    lag = (world or {}).get("lag")
+    if not lag:
+        return "  world      no simulated world process"
+    lim = lag["limits"]
+    return (f"  world      lag max {lag['max_ms']:.1f} ms, newest 0.1 s {lag['recent_max_ms']:.1f}"
+            f" ms (world-late past {lim['max_lag_ms']:.0f} ms, or "
+            f"{lim['sustained_ms']:.0f} ms for {lim['sustained_for_ms']:.0f} ms)")
 
 
 def overload_line(ov: dict | None) -> str:
@@ -203,7 +217,8 @@ def daemon(cfg: dict, args: argparse.Namespace, key: bytes | None = None) -> int
     if args.json:
         Path(args.json).write_text(jsonsafe.dumps(
             {"stats": rig.stats(), "last_log": str(getattr(rig, "last_log", "")),
-             "cutoff": rig.cutoff()}, indent=2, default=str) + "\n")
+             "cutoff": rig.cutoff(), "takeoff": rig.last_takeoff()}, indent=2,
+            default=str) + "\n")
     return 0
 
 

@@ -146,12 +146,19 @@ CAPABILITIES = (mav.MAV_PROTOCOL_CAPABILITY_MISSION_FLOAT | mav.MAV_PROTOCOL_CAP
                 | mav.MAV_PROTOCOL_CAPABILITY_MISSION_INT | mav.MAV_PROTOCOL_CAPABILITY_COMMAND_INT
                 | mav.MAV_PROTOCOL_CAPABILITY_FLIGHT_TERMINATION
                 | mav.MAV_PROTOCOL_CAPABILITY_MAVLINK2)
+# a vehicle's notices (Vehicle.notices) as STATUSTEXT severities
+NOTICE_SEVERITY = {"info": mav.MAV_SEVERITY_INFO, "warning": mav.MAV_SEVERITY_WARNING,
+                   "error": mav.MAV_SEVERITY_ERROR}
+
 # SYS_STATUS: the rig's one sensor is the mocap (position and attitude: VISION_POSITION,
 # the attitude estimate from it: AHRS), the drive (MOTOR_OUTPUTS), the geofence the
 # cut-off enforces, and the pre-arm checks. No IMU, magnetometer, GPS or RC: not claimed.
 SENSORS = (mav.MAV_SYS_STATUS_SENSOR_VISION_POSITION | mav.MAV_SYS_STATUS_AHRS
            | mav.MAV_SYS_STATUS_SENSOR_MOTOR_OUTPUTS | mav.MAV_SYS_STATUS_GEOFENCE
            | mav.MAV_SYS_STATUS_PREARM_CHECK)
+# the simulated world (hil-run --world loopback): the robot's propulsion and physics run in
+# the world process; healthy while it keeps up with the wall clock
+SIMULATED_WORLD = mav.MAV_SYS_STATUS_SENSOR_PROPULSION
 # a signing refusal's STATUSTEXT is sent with every refused command; this caps a flood
 UNSIGNED_TEXTS_PER_S = 20
 # Commands a peer without a valid signature may not send while signing is on; any
@@ -761,12 +768,12 @@ class MavlinkEndpoint:
             self._send(c.position_target_local_ned_send, ms, mav.MAV_FRAME_LOCAL_NED, mask,
                        x, y, z, 0, 0, 0, 0, 0, 0, 0, 0)
         elif msgid == mav.MAVLINK_MSG_ID_SYS_STATUS:
-            enabled, health = self._sensor_bits(tm)
+            present, enabled, health = self._sensor_bits(tm)
             st = self.stats()
             garbage = st.get("rx_garbage_packets", 0)
             refused = self.signing_stats.refused
             load = int(max(0.0, min(1.0, float(tm.get("load", 0.0)))) * 1000)
-            self._send(c.sys_status_send, SENSORS, enabled, health, load, 65535, -1, -1, 0,
+            self._send(c.sys_status_send, present, enabled, health, load, 65535, -1, -1, 0,
                        min(65535, garbage + refused), min(65535, garbage), min(65535, refused),
                        0, 0)
         elif msgid == mav.MAVLINK_MSG_ID_EXTENDED_SYS_STATE:
@@ -787,10 +794,17 @@ class MavlinkEndpoint:
             self._send(c.autopilot_version_send, CAPABILITIES, _sw_version(), 0, 0, 0,
                        [0] * 8, [0] * 8, [0] * 8, 0, 0, self._uid())
 
-    def _sensor_bits(self, tm: Mapping[str, Any]) -> tuple[int, int]:
-        """SYS_STATUS (enabled, health): each bit the truth of one check, as of ``tm``."""
+    def _sensor_bits(self, tm: Mapping[str, Any]) -> tuple[int, int, int]:
+        """SYS_STATUS (present, enabled, health): each bit the truth of one check, as of
+        ``tm``. A simulated world (``world_keeps_up`` not None) is the robot's propulsion
+        and physics: PROPULSION is present, enabled, and healthy while the world keeps
+        up with the wall clock (hil.rig.world_watch)."""
         lc = self.lifecycle
-        enabled = SENSORS if tm.get("armed") else SENSORS & ~mav.MAV_SYS_STATUS_SENSOR_MOTOR_OUTPUTS
+        present = SENSORS
+        keeps_up = tm.get("world_keeps_up")
+        if keeps_up is not None:
+            present |= SIMULATED_WORLD
+        enabled = present if tm.get("armed") else present & ~mav.MAV_SYS_STATUS_SENSOR_MOTOR_OUTPUTS
         failures = prearm_failures(self.vehicle, tm, lc.prearm_tilt_deg)
         health = 0
         if tm.get("pose_fresh"):
@@ -803,7 +817,9 @@ class MavlinkEndpoint:
             health |= mav.MAV_SYS_STATUS_GEOFENCE
         if not failures and lc.state != State.CUTOFF:
             health |= mav.MAV_SYS_STATUS_PREARM_CHECK
-        return enabled, health
+        if keeps_up:
+            health |= SIMULATED_WORLD
+        return present, enabled, health
 
     def _uid(self) -> int:
         """AUTOPILOT_VERSION uid: stable per robot (a hash of its name), never 0."""
@@ -827,6 +843,8 @@ class MavlinkEndpoint:
 
     def _poll_lifecycle(self) -> None:
         lc = self.lifecycle
+        for level, text in self.vehicle.notices():  # what the vehicle found out by itself
+            self._send_text(NOTICE_SEVERITY.get(level, mav.MAV_SEVERITY_INFO), text)
         tm = self.vehicle.telemetry()
         if self._home_ned is None and lc.state != State.INIT:
             self._set_home(tm)
@@ -955,7 +973,9 @@ class MavlinkEndpoint:
         if lc.cutoff_pending:
             return  # told by poll() with the latched tick's time, once the vehicle has it
         t = f" at t={lc.cause_t:.3f}s" if lc.cause_t is not None else ""
-        self._send_text(mav.MAV_SEVERITY_CRITICAL, f"CUT-OFF: {lc.cause}{t}")
+        figures = self.vehicle.cutoff_figures()
+        self._send_text(mav.MAV_SEVERITY_CRITICAL,
+                        f"CUT-OFF: {lc.cause}{t}" + (f" ({figures})" if figures else ""))
 
     def _report(self, res: tuple[bool, str], severity_ok: int) -> None:
         ok, why = res

@@ -33,6 +33,7 @@ import copy
 import math
 import threading
 import time
+from collections import deque
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
@@ -45,6 +46,7 @@ from hil.core import histogram
 from hil.core.pacing import SLEEP
 from hil.core.recorder import C_HEAD, Recorder, flight_log_path
 from hil.daemon import params as P
+from hil.daemon.takeoff_watch import TakeoffWatch
 from hil.rig.daemon_host import (
     D_ACKS,
     D_LOG_START,
@@ -59,6 +61,7 @@ from hil.rig.daemon_host import (
     MODE_IDLE,
     SN_CAUSE,
     SN_CUT_TICK,
+    SN_DETAIL,
     SN_K,
     SN_LAST_POSE,
     SN_N,
@@ -66,6 +69,7 @@ from hil.rig.daemon_host import (
     SN_POS,
     SN_R,
     SN_REF,
+    SN_SAT_FLAGS,
     SN_TET_NS,
     SN_VEL,
     DaemonHost,
@@ -76,8 +80,9 @@ from hil.rig.loop_stages import Clock, Net, Pacing, Timing
 from hil.rig.rig import RIG_WORLDS, START_DELAY_NS, Rig, RigError
 from hil.rig.rig_loop import CTL_STOP, UNBOUNDED, Stages, new_loop_control, rig_loop
 from hil.rig.world import WC_MAX_LATE
+from hil.rig.world_watch import WW_LAG, WW_SUSTAINED, lag_summary, world_watch_rearm
 from hil.runtime import flightlog
-from hil.runtime.control.layout import controller_params
+from hil.runtime.control.layout import CS_A_HAT, controller_params
 from hil.runtime.flight import (
     BIAS_SETTLE_S,
     CLIMB_MIN_S,
@@ -87,10 +92,12 @@ from hil.runtime.flight import (
 )
 from hil.runtime.safety import (
     CAUSE_NAMES,
+    CAUSE_WORLD_LATE,
     KILL_OPERATOR,
     SI_KILL,
     TOUCHDOWN_VZ_M_S,
     TOUCHDOWN_Z_M,
+    detail_name,
     safety_params,
 )
 from hil.runtime.tick import runtime_bundle
@@ -144,6 +151,11 @@ class RigVehicle:
         self._closed = False
         self._world_late_at_close: float | None = None
         self.wc: np.ndarray | None = None  # the world process's control words, once up
+        self.watch = None  # the loop's judge of the world process's lag (off but loopback)
+        self._judged = False  # the world-late rule is on (a world process)
+        self._takeoff: TakeoffWatch | None = None  # the current take-off's judge
+        self._sat_polls = [0, 0]  # watchdog polls while flying: [with the drive saturated, all]
+        self._notices: deque[tuple[str, str]] = deque(maxlen=64)  # (level, text) to report
         self.errors: list[str] = []
         self.world_report = str(world_report) if world_report else None
 
@@ -188,6 +200,8 @@ class RigVehicle:
         self.sock, self.allow = self.rig.sock, self.rig.allow
         self.period = int(round(self.dt * 1e9))
         self.wc = self.rig.wc if self.world == "loopback" else None
+        self.watch = self.rig.world_watch()
+        self._judged = self.world == "loopback"  # the world-late rule is on
         stop = new_loop_control()
         stop[CTL_STOP] = 1
         self._loop(stop, time.monotonic_ns() + START_DELAY_NS)  # compile (or load the cache)
@@ -233,7 +247,8 @@ class RigVehicle:
         # are NaN, never zeros that read as data (the world's truth stays the world's);
         # in lockstep the world is in the loop, and its plant's state is the truth
         truth = self.rig.lockstep_truth if world is not None else np.full(32, np.nan)
-        clock = Clock(pace, Timing(self.h_wake, self.h_tet, histogram.hist_new(), self.ov))
+        clock = Clock(pace, Timing(self.h_wake, self.h_tet, histogram.hist_new(), self.ov,
+                                   self.watch))
         rig_loop((0, UNBOUNDED, 0), ctl, runtime_bundle(r), (self.coef, self.knots, 0),
                  (np.zeros((1, flightlog.LOG_N)), truth),
                  *Stages(clock=clock, net=net, world=world, host=host))
@@ -290,6 +305,8 @@ class RigVehicle:
             rec = self._rec
             if rec is not None:
                 with contextlib.suppress(Exception):
+                    rec.meta.update(self._flight_figures())
+                with contextlib.suppress(Exception):
                     rec.close()
                 self.last_log = rec.path
                 self._rec = None
@@ -299,11 +316,13 @@ class RigVehicle:
         self._flight_name = None
 
     def _watchdog(self) -> None:
-        """Touchdown after a landing; flight logs closed after a cut-off."""
+        """Touchdown after a landing; flight logs closed after a cut-off; the take-off's
+        verdict."""
         while not self._closed:
             time.sleep(0.01)
             with self._lock:
                 s = self._snap()
+                self._judge_takeoff(s)
                 if self._landing and s[SN_POS + 2] < TOUCHDOWN_Z_M \
                         and abs(s[SN_VEL + 2]) < TOUCHDOWN_VZ_M_S \
                         and s[SN_REF + 2] <= 1e-6:
@@ -319,6 +338,88 @@ class RigVehicle:
                 elif s[SN_CAUSE] != 0 and self._rec is not None:
                     time.sleep(0.06)
                     self._close_recorder()
+
+    def _judge_takeoff(self, s: np.ndarray) -> None:
+        """The take-off's verdict, reported once (reached, or failed with the figures)."""
+        if self.dctl[D_MODE] == MODE_FLY:
+            self._sat_polls[0] += int(s[SN_SAT_FLAGS] != 0)
+            self._sat_polls[1] += 1
+        w = self._takeoff
+        if w is None or w.state != "climbing":
+            return
+        if s[SN_CAUSE] != 0:
+            w.end()  # the cut-off is reported as one, with its figures
+            return
+        got = w.update(int(s[SN_K]), float(s[SN_POS + 2]))
+        if got == "reached":
+            self._notice("info", f"take-off: at {w.altitude_m:.3f} m {w.reached_s:.2f} s after "
+                                 "the command")
+        elif got == "failed":
+            self._notice("error", f"take-off to {w.altitude_m:.3f} m failed: {w.why}; "
+                                  f"{self._figures()}")
+
+    def _notice(self, level: str, text: str) -> None:
+        self._notices.append((level, text))
+        self.progress(text)
+
+    def notices(self) -> list[tuple[str, str]]:
+        """What the rig found out by itself since the last call ((level, text): level
+        "info", "warning" or "error"), for the ground station's STATUSTEXT."""
+        out = []
+        while self._notices:
+            out.append(self._notices.popleft())
+        return out
+
+    def _figures(self) -> str:
+        """The figures that tell a machine's stall from a fault of ours, in one line."""
+        from hil.core.overload import overload_summary
+
+        ov = overload_summary(self.ov)
+        wake = histogram.summary(self.h_wake)
+        parts = []
+        lag = self._lag()
+        if lag is not None:
+            parts.append(f"world {lag['lag_ms']:.1f} ms behind the wall clock (max "
+                         f"{lag['max_ms']:.1f} ms this flight)")
+        parts.append(f"loop: longest DAC hold {ov['max_hold_ms']:.1f} ms, {ov['overruns']} "
+                     f"overruns, latest wake {(wake.get('max') or 0.0) / 1e3:.1f} ms late at most")
+        sat, polls = self._sat_polls
+        if polls:
+            parts.append(f"drive saturated {100.0 * sat / polls:.0f}% of the flight")
+        cs = self.r["cs"]
+        parts.append(f"T_o_hat {cs[CS_A_HAT]:+.3f} m/s^2")
+        return "; ".join(parts)
+
+    def cutoff_figures(self) -> str:
+        """The latched cut-off's detail and the figures, for its STATUSTEXT ("" if none)."""
+        s = self._snap()
+        c = int(s[SN_CAUSE])
+        if c == 0:
+            return ""
+        detail = detail_name(c, int(s[SN_DETAIL]))
+        return (f"{detail}; " if detail else "") + self._figures()
+
+    def _flight_figures(self) -> dict[str, Any]:
+        """What the flight file's sidecar keeps of how the flight went (hil-log shows it)."""
+        from hil.core.overload import overload_summary
+
+        s = self._snap()
+        c = int(s[SN_CAUSE])
+        out: dict[str, Any] = {
+            "world_lag": self._lag(),
+            "overload": {k: v for k, v in overload_summary(self.ov).items()
+                         if k in ("max_hold_ms", "overruns", "skipped", "max_late_us")},
+            "drive_saturated_fraction": (self._sat_polls[0] / self._sat_polls[1]
+                                         if self._sat_polls[1] else None)}
+        if c != 0:
+            out["cutoff"] = {"cause": CAUSE_NAMES[c], "t_s": float(s[SN_CUT_TICK]) * self.dt,
+                             "detail": detail_name(c, int(s[SN_DETAIL])),
+                             "figures": self._figures()}
+        if self._takeoff is not None:
+            out["takeoff"] = self._takeoff.as_dict()
+            if self._takeoff.state == "failed":
+                out["takeoff"]["figures"] = self._figures()
+        return out
 
     # ------------------------------------------------------------------ Vehicle
     def pose_fresh(self) -> bool:
@@ -349,7 +450,22 @@ class RigVehicle:
                 "flight": self._flight_name, "flight_t": flight_t,
                 "flight_done": bool(self._flight_name) and not self._landing
                 and flight_t >= self._flight_s,
-                "load": float(s[SN_TET_NS]) / self.period}
+                "load": float(s[SN_TET_NS]) / self.period,
+                "world_lag_ms": int(self.watch.state[WW_LAG]) / 1e6 if self._judged else None,
+                "world_keeps_up": self.world_keeps_up(),
+                "takeoff": self._takeoff.state if self._takeoff is not None else None}
+
+    def _lag(self) -> dict[str, Any] | None:
+        """The world-late judge's figures (None without a world process)."""
+        return lag_summary(self.watch.state, self.dt) if self._judged else None
+
+    def world_keeps_up(self) -> bool | None:
+        """The simulated world is within the sustained-lag bound now (None: no world
+        process; the lockstep world and a real robot never fall behind)."""
+        if not self._judged:
+            return None
+        st = self.watch.state
+        return bool(st[WW_LAG] <= st[WW_SUSTAINED])
 
     def _driver_fault(self) -> str | None:
         """What the DAC driver's health word says, or None when it is clear."""
@@ -434,10 +550,15 @@ class RigVehicle:
             self._close_recorder()
             if self.wc is not None:
                 self.wc[WC_MAX_LATE] = 0  # the world's lateness is judged per flight
+            if self.watch is not None:
+                world_watch_rearm(self.watch.state)
+            self._sat_polls = [0, 0]
             served = self._swap_reference(fl)
             self._open_recorder("takeoff", int(self.dctl[D_LOG_START]) if served
                                 else int(self.rec_ctr[C_HEAD]))
             self._flight_k0 = int(self._snap()[SN_K])
+            self._takeoff = TakeoffWatch(altitude_m, float(s[SN_POS + 2]), self._flight_k0,
+                                         self.dt, BIAS_SETTLE_S, seg)
             self._flight_name = "takeoff"
             self.dctl[D_MODE] = MODE_FLY
             self._landed = False
@@ -454,6 +575,7 @@ class RigVehicle:
             speed = float(self.values["LND_SPEED"])
             seg = max(0.5, a[2] / max(speed, 1e-3))
             fl = self._flight_from("land", a, np.array([a[0], a[1], 0.0]), seg, after=2.0)
+            self._end_takeoff()
             self._swap_reference(fl)
             self._flight_name = "land"
             self._landing = True
@@ -466,6 +588,7 @@ class RigVehicle:
             here = self._snap()[SN_REF:SN_REF + 3].copy()
             fl = flight_from_dict({"waypoints_m": [here.tolist()], "segment_times_s": [],
                                    "hover_before_s": 0.0, "hover_after_s": 1.0}, "hold")
+            self._end_takeoff()
             self._swap_reference(fl)
             self._flight_k0 = int(self._snap()[SN_K])
             self._flight_name = "hold"
@@ -481,10 +604,19 @@ class RigVehicle:
             if d > 0.02:
                 return False, (f"{d * 100:.1f} cm from the flight's start "
                                f"{np.round(flight.start, 3).tolist()}: fly there first")
+            self._end_takeoff()
             self._swap_reference(flight)
             self._flight_k0 = int(self._snap()[SN_K])
             self._flight_name = flight.name
             return True, f"flying {flight.name}"
+
+    def last_takeoff(self) -> dict[str, Any] | None:
+        """The latest take-off's verdict (hil.daemon.takeoff_watch), None before one."""
+        return self._takeoff.as_dict() if self._takeoff is not None else None
+
+    def _end_takeoff(self) -> None:
+        if self._takeoff is not None:
+            self._takeoff.end()
 
     def cutoff(self) -> tuple[str, float] | None:
         s = self._snap()
@@ -495,8 +627,14 @@ class RigVehicle:
         with self._lock:
             if self.cutoff() is None:
                 return True, "no cut-off latched"
+            if self.cutoff()[0] == CAUSE_NAMES[CAUSE_WORLD_LATE] and \
+                    self.world_keeps_up() is False:
+                return False, (f"refused: world-late still true (the world is "
+                               f"{int(self.watch.state[WW_LAG]) / 1e6:.1f} ms behind)")
             self._go_idle()  # no controller runs against a stale reference while we re-arm
             self.si[SI_KILL] = 0  # the operator's reset is what clears a kill
+            if self.watch is not None:
+                world_watch_rearm(self.watch.state)
             amp = self._clear_amp_fault()
             self._request(D_REQ_REARM)
             if self.dctl[D_REARM_RESULT] != 1:
@@ -538,6 +676,7 @@ class RigVehicle:
         return {"wake_us": histogram.summary(self.h_wake),
                 "tet_us": histogram.summary(self.h_tet), **overload_summary(self.ov),
                 "world_max_late_ms": world_late,
+                "world_lag": self._lag(),
                 "pacing": self.plan.as_dict() if getattr(self, "plan", None) else None}
 
     def close(self) -> None:
@@ -568,4 +707,6 @@ class RigVehicle:
             rig.shutdown(stop_loop)
         finally:
             self.wc = None
+            if self.watch is not None:  # its figures stay; no view of a closed segment
+                self.watch = self.watch._replace(ticks=np.zeros(1, np.int64))
             self._close_recorder()

@@ -100,6 +100,16 @@ class Vehicle(Protocol):
         """Clear the latch; refused while the cause still holds (stale pose, outside fence)."""
         ...
 
+    def cutoff_figures(self) -> str:
+        """The latched cut-off's detail and the figures that explain it, in one line
+        ("" when none is latched or the vehicle has none): the STATUSTEXT carries it."""
+        ...
+
+    def notices(self) -> list[tuple[str, str]]:
+        """What the vehicle found out by itself since the last call, as (level, text)
+        with level "info", "warning" or "error" (a take-off that does not climb, ...)."""
+        ...
+
     def param_table(self) -> Sequence[P.ParamSpec]:
         """The parameters this vehicle exposes (normally :data:`hil.daemon.params.PARAMS`)."""
         ...
@@ -373,6 +383,12 @@ class SimulatedVehicle:
         with self._lock:
             self._advance()
             return self._cut
+
+    def cutoff_figures(self) -> str:
+        return ""  # a kinematic stand-in has no timing to report
+
+    def notices(self) -> list[tuple[str, str]]:
+        return []
 
     def reset_cutoff(self) -> tuple[bool, str]:
         with self._lock:

@@ -35,7 +35,9 @@ from hil.runtime.estimator import ES_OMEGA, ES_POS, ES_R, ES_VEL, estimator_upda
 from hil.runtime.safety import (
     SI_KILL,
     SS_CAUSE,
+    SS_DETAIL,
     SS_LAST_POSE_TICK,
+    SS_SAT_FLAGS,
     SS_SAT_RUN,
     SS_TICK,
     SS_TRACK_RUN,
@@ -89,6 +91,8 @@ SNAPSHOT = Layout("SN_", (
     ("tet_ns", 1),
     ("overruns", 1),
     ("wrench", 4),
+    ("detail", 1, "the latched cut-off's detail word (hil.runtime.safety SS_DETAIL)"),
+    ("sat_flags", 1, "the drive's masked saturation flags at the latest tick"),
 ), size=40)
 SN_SEQ = SNAPSHOT.SEQ
 SN_K = SNAPSHOT.K
@@ -104,6 +108,8 @@ SN_MODE = SNAPSHOT.MODE
 SN_TET_NS = SNAPSHOT.TET_NS
 SN_OVERRUNS = SNAPSHOT.OVERRUNS
 SN_WRENCH = SNAPSHOT.WRENCH
+SN_DETAIL = SNAPSHOT.DETAIL
+SN_SAT_FLAGS = SNAPSHOT.SAT_FLAGS
 SN_N = SNAPSHOT.size
 
 
@@ -122,6 +128,8 @@ def publish_snapshot(snap: np.ndarray, k: int, est: np.ndarray, ref: np.ndarray,
     for i in range(4):
         snap[SN_WRENCH + i] = wrench[i]
     snap[SN_CAUSE] = ss[SS_CAUSE]
+    snap[SN_DETAIL] = ss[SS_DETAIL]
+    snap[SN_SAT_FLAGS] = ss[SS_SAT_FLAGS]
     snap[SN_CUT_TICK] = ss[SS_TICK]
     snap[SN_LAST_POSE] = ss[SS_LAST_POSE_TICK]
     snap[SN_MODE] = mode

@@ -25,6 +25,7 @@ from hil.core.histogram import hist_record
 from hil.core.net import recv_nowait, source_allowed
 from hil.core.overload import OV_ADVANCE, overload_update
 from hil.core.pacing import tick_start_ns, wait_until
+from hil.rig.world_watch import WorldWatch
 from hil.runtime.safety import latch_external
 from hil.runtime.tick import POSE_N, RT_FRAME, Runtime, ingest_datagram
 
@@ -96,13 +97,16 @@ def new_replay_record(n: int, max_len: int = 2048, n_events: int = 64) -> Replay
 
 
 class Timing(NamedTuple):
-    """Wake latency, TET and pose-age histograms (hil.core.histogram), and the overload
-    rule's state (hil.core.overload)."""
+    """Wake latency, TET and pose-age histograms (hil.core.histogram), and the two
+    lateness rules: the overload rule on the loop's own ticks (hil.core.overload) and
+    the world-late rule on a simulated world process (hil.rig.world_watch; off,
+    ``world_watch_off()``, where there is none)."""
 
     wake: np.ndarray
     tet: np.ndarray
     age: np.ndarray
     ov: np.ndarray
+    world: WorldWatch
 
 
 class Clock(NamedTuple):

@@ -82,6 +82,7 @@ from hil.rig.world import (
     WC_SENT,
     WC_TICKS,
 )
+from hil.rig.world_watch import WorldWatch, lag_summary, world_watch_off
 from hil.runtime import flightlog
 from hil.runtime.control.layout import estimates_dict
 from hil.runtime.flight import Flight
@@ -120,12 +121,14 @@ class RealtimeResult:
 
 
 def _loop_args(r: dict, sock, allow, ctl, log, rec: ReplayRecord, h, ov, n_ticks, period, t0,
-               strategy, margin, after_cut, sched):
+               strategy, margin, after_cut, sched, watch: WorldWatch):
     """``rig_loop``'s arguments for a real-time flight: paced, the socket, recorded for
-    replay, the fault schedule; no world, player or host stage. The runtime does not
-    know the true state: the truth columns log zeros."""
+    replay, the fault schedule, the world process's lag judged (``watch``; off without
+    one); no world, player or host stage. The runtime does not know the true state:
+    the truth columns log zeros."""
     net = Net(sock.fileno(), r["dgram"], np.zeros(16, np.uint8), np.zeros(1, np.uint32), allow)
-    clock = Clock(Pacing(period, t0, strategy, margin), Timing(h["wake"], h["tet"], h["age"], ov))
+    clock = Clock(Pacing(period, t0, strategy, margin),
+                  Timing(h["wake"], h["tet"], h["age"], ov, watch))
     return ((0, n_ticks, after_cut), ctl, runtime_bundle(r), (r["coef"], r["knots"], 0),
             (log, np.zeros(32)), *Stages(clock=clock, net=net, rec=rec, sched=sched))
 
@@ -143,7 +146,8 @@ def warm_up(cfg: dict, flight: Flight) -> float:
         rig_loop(*_loop_args(r, sock, allowlist_array("127.0.0.1"), new_loop_control(),
                             np.zeros((1, flightlog.LOG_N)), rec, h, overload_new("count"), 0,
                             100_000, 0, 2, 0, 0, new_schedule(cfg["sim"]["dt_s"],
-                                                                FaultDefaults.from_config(cfg))))
+                                                                FaultDefaults.from_config(cfg)),
+                            world_watch_off()))
     drv.close()
     return time.perf_counter() - t0
 
@@ -295,6 +299,7 @@ def fly_realtime(cfg: dict, flight: Flight, estimates: dict | None = None,
             plan = rig.plan
             strategy, margin = plan.strategy_code, plan.margin_ns
             sock, allow = rig.sock, rig.allow
+            watch = rig.world_watch()
             rig.arm()
             say(f"flying {flight.name} for {sim_s:.1f} s in real time ...")
 
@@ -302,7 +307,7 @@ def fly_realtime(cfg: dict, flight: Flight, estimates: dict | None = None,
                 overload_start(ov, t0, period)  # a late first tick is a hold from t0
                 loop_result["rows"] = rig_loop(*_loop_args(
                     r, sock, allow, ctl, log, rec, hists, ov, n_ticks, period, t0, strategy,
-                    margin, after_cut, sched))
+                    margin, after_cut, sched, watch))
 
             wall0 = time.perf_counter()
             th = rig.start_loop(body, "hil-rt-loop")
@@ -335,7 +340,8 @@ def fly_realtime(cfg: dict, flight: Flight, estimates: dict | None = None,
         truth_np = np.array(rig.truth[: max(int(wc[WC_TICKS]), 0)])
         world_counts = {"ticks": int(wc[WC_TICKS]), "empty_reads": int(wc[WC_EMPTY]),
                         "sent": int(wc[WC_SENT]), "max_late_ms": int(wc[WC_MAX_LATE]) / 1e6,
-                        "pid": rig.world_pid}
+                        "pid": rig.world_pid,
+                        "lag": lag_summary(watch.state, dt) if rig.world == "loopback" else None}
         send_np = np.array(rig.sendtab)
         wc = None  # no view into a segment outlives the rig's cleanup
     summary = _summary(cfg, flight, r, rows, truth_np, ctl, hists, ov, rig.setup_report,

@@ -79,8 +79,9 @@ from hil.rig.world import (
     WC_T0,
     WC_TICKS,
 )
+from hil.rig.world_watch import WorldWatch, world_watch_new, world_watch_off
 from hil.runtime.flight import Flight
-from hil.runtime.safety import safety_inputs
+from hil.runtime.safety import SafetyConfig, safety_inputs
 
 WORLDS = ("loopback", "none")  # a real-time flight's worlds
 LOCKSTEP = "lockstep"  # the daemon's third: the simulated robot inside the loop itself
@@ -223,6 +224,8 @@ class Rig:
         self.lockstep_truth: np.ndarray | None = None  # its plant state (the logs' truth)
         self.segments: list[shared_memory.SharedMemory] = []
         self.wc: np.ndarray | None = None
+        self._watch: WorldWatch | None = None
+        self.watch_state: np.ndarray | None = None  # the judge's last words, after cleanup
         self.truth: np.ndarray | None = None
         self.sendtab: np.ndarray | None = None
         self._spec: dict[str, Any] = {}
@@ -245,6 +248,18 @@ class Rig:
             want = " or ".join(s.value for s in allowed)
             raise RigStateError(f"rig: cannot {op} in state {self.state.value} "
                                 f"(needs {want})")
+
+    def world_watch(self) -> WorldWatch:
+        """The loop's judge of the world process's lag (``hil.rig.world_watch``), made
+        once per configure; off without a world process (lockstep, a real robot)."""
+        if self._watch is None:
+            if self.world == "loopback" and self.wc is not None:
+                self._watch = world_watch_new(self.wc[WC_TICKS:WC_TICKS + 1],
+                                              SafetyConfig.from_config(self.cfg),
+                                              float(self.cfg["sim"]["dt_s"]))
+            else:
+                self._watch = world_watch_off()
+        return self._watch
 
     @property
     def world_pid(self) -> int | None:
@@ -543,6 +558,8 @@ class Rig:
         if self.endpoint is not None and self.board is not None:
             self.endpoint.close()  # ours (the driver's own closes with the driver): unlink
         self.wc = self.truth = self.sendtab = None  # no views into closing segments
+        lag = self._watch.state.copy() if self._watch is not None else None
+        self._watch = None
         for seg in self.segments:
             seg.close()
             with contextlib.suppress(FileNotFoundError):
@@ -553,7 +570,7 @@ class Rig:
         keep = {"outputs_safe": self.outputs_safe, "world_report": self.world_report,
                 "link_counters": self.link_counters, "proc": self.proc, "plan": self.plan,
                 "setup_report": self.setup_report, "loop_error": self.loop_error,
-                "t0_ns": self.t0_ns}
+                "t0_ns": self.t0_ns, "watch_state": lag}
         self._reset()
         for k, v in keep.items():  # the outcome stays readable after cleanup
             setattr(self, k, v)

@@ -21,6 +21,8 @@ Per tick k:
     [sched]  injected runtime faults: a stall holds the loop (paced) or the runtime
              (lockstep); a driver error sets the DAC ring's error word
     [host]   the daemon's requests, served at the tick boundary
+    [clock]  a world process's lag behind the wall clock (hil.rig.world_watch):
+             cut-off world-late
     inputs   [world] the simulated cameras, network and injected datagrams
              [net] the UDP socket through the source allowlist  [player] a recording
              [rec] each accepted datagram recorded with its tick, for replay
@@ -90,13 +92,16 @@ from hil.rig.loop_stages import (
     record_timing,
     wait_for_tick,
 )
+from hil.rig.world_watch import WW_LAG, watch_world
 from hil.runtime.fault_hooks import stall_at
 from hil.runtime.safety import (
     CAUSE_DRIVER_ERROR,
     CAUSE_KILL,
     CAUSE_OVERLOAD,
+    CAUSE_WORLD_LATE,
     SS_CAUSE,
     SS_DETAIL,
+    latch_external,
     latch_overload,
 )
 from hil.runtime.tick import Runtime, runtime_tick
@@ -258,6 +263,16 @@ def rig_loop(span: tuple, ctl: np.ndarray, R: Runtime, ref: tuple, log: tuple,
             pose_new = play_inputs(pu, R, k, row)
             e0 = pu.cursor[1]
             pu.cursor[1] = play_cutoffs(pu, ss, k, e0, EV_CUT_BEFORE_TICK)
+        if clock is not None and world is None:
+            # a world process's lag at this wake (the rule is off without one); judged
+            # only while something is driven
+            verdict = watch_world(clk.timing.world, clk.pace.t0_ns, clk.pace.period_ns, k,
+                                  start)
+            if verdict != 0 and fly_mode and ss[SS_CAUSE] == 0:
+                detail = clk.timing.world.state[WW_LAG] // 1000  # us
+                latch_external(ss, CAUSE_WORLD_LATE, k, detail)
+                if rec is not None:  # replay has no world: it gets the event
+                    record_event(ru, k, EV_CUT_BEFORE_TICK, CAUSE_WORLD_LATE, detail)
         # the tick
         cause = 0
         if alive:

@@ -79,7 +79,9 @@ WORLD_CONTROL = Layout("WC_", (
     ("pid", 1),
     ("last_fresh", 1, "last world tick that read a fresh DAC sample"),
     ("max_late", 1, "the world's own worst wake lateness, ns (a starved world stalls physics)"),
-), size=12)
+    ("late", 1, "the wake lateness of the world's latest tick, ns (hil.rig.world_watch judges "
+                "the lag live from ticks and t0)"),
+), size=16)
 WC_STOP = WORLD_CONTROL.STOP
 WC_READY = WORLD_CONTROL.READY
 WC_T0 = WORLD_CONTROL.T0
@@ -91,6 +93,7 @@ WC_TRIPPED = WORLD_CONTROL.TRIPPED
 WC_PID = WORLD_CONTROL.PID
 WC_LAST_FRESH = WORLD_CONTROL.LAST_FRESH
 WC_MAX_LATE = WORLD_CONTROL.MAX_LATE
+WC_LATE = WORLD_CONTROL.LATE
 WC_N = WORLD_CONTROL.size
 
 # truth columns (float64, shared memory)
@@ -150,6 +153,7 @@ def world_loop(n_ticks: int, pace: Pacing, dt: float, mode: int, out: WorldNet,
             break
         due = tick_start_ns(t0_ns, k, period_ns) + half
         late = wait_until(due, strategy, margin_ns) - due
+        wc[WC_LATE] = late
         if late > wc[WC_MAX_LATE]:
             wc[WC_MAX_LATE] = late
         t = k * dt

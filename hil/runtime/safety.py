@@ -67,10 +67,11 @@ CAUSE_KILL = 9
 CAUSE_DRIVER_ERROR = 10
 CAUSE_TRACKING = 11  # the robot cannot hold its reference (lost lift, starved loop, ...)
 CAUSE_TOUCHDOWN = 12  # not a fault: a flight file's landing ended on the floor (drive cut)
+CAUSE_WORLD_LATE = 13  # the simulated world ran too far behind the wall clock (hil.rig.world_watch)
 
 CAUSE_NAMES = ("none", "stale-pose", "geofence", "tilt", "rate", "non-finite",
                "actuator-limit", "overload", "max-flight-time", "kill", "driver-error",
-               "tracking-error", "touchdown")
+               "tracking-error", "touchdown", "world-late")
 
 # ``ring[H_DRIVER_ERROR]`` (drivers.dac.ring) is the DAC ring's driver-health word, any
 # backend's: a backend that fails sets non-zero error bits there (their meaning is the
@@ -196,6 +197,10 @@ class SafetyConfig:
     max_tracking_error_m: float
     tracking_error_s: float  # 0 = check off
     dac_resolution_bits: int
+    # a simulated world process behind the wall clock (hil.rig.world_watch judges it)
+    world_late_max_s: float = 0.0  # 0 = off
+    world_late_sustained_s: float = 0.0
+    world_late_sustained_for_s: float = 0.0  # 0 = off
 
     @classmethod
     def from_config(cls, cfg: dict[str, Any]) -> SafetyConfig:
@@ -218,6 +223,9 @@ class SafetyConfig:
             max_tracking_error_m=float(s["max_tracking_error_m"]),
             tracking_error_s=float(s["tracking_error_s"]),
             dac_resolution_bits=int(require(cfg, "dac.resolution_bits")),
+            world_late_max_s=float(s["world_late_max_s"]),
+            world_late_sustained_s=float(s["world_late_sustained_s"]),
+            world_late_sustained_for_s=float(s["world_late_sustained_for_s"]),
         )
         if c.actuator_sat_s < 0:
             raise ValueError("safety.actuator_sat_s must be >= 0 (0 = off)")
@@ -524,6 +532,8 @@ def detail_name(cause: int, detail: int) -> str | None:
             rest = detail & ~ERR_AMP_TRIPPED
             return "amp-tripped" + (f", code {rest}" if rest else "")
         return f"code {detail}"
+    if cause == CAUSE_WORLD_LATE:  # the detail is the lag in microseconds
+        return f"{detail / 1000:.1f} ms behind the wall clock"
     return None
 
 

@@ -34,6 +34,7 @@ from tests.support.mavlink import (
     arm_when_armable,
     first_heartbeat,
     state_of,
+    text_of,
     until,
     upload_mission,
 )
@@ -224,6 +225,26 @@ def test_arm_refused_when_pose_is_stale(tmp_path):
         c.close()
 
 
+def _climbed_or_told_why(c: Client, timeout: float) -> bool:
+    """True once LOCAL_POSITION_NED shows the robot above 6 cm or the daemon says the
+    take-off reached its height; False at the daemon's verdict that it did not (a
+    failed take-off, a cut-off) or after ``timeout`` s."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        c.pump(0.1)
+        for m in c.inbox:
+            if m.get_type() == "LOCAL_POSITION_NED" and m.z < -0.06:
+                return True
+            if m.get_type() == "STATUSTEXT":
+                t = text_of(m)
+                if t.startswith("take-off: at"):
+                    return True
+                if t.startswith(("take-off to", "CUT-OFF")):
+                    return False
+        c.inbox.clear()
+    return False
+
+
 def test_sigterm_mid_flight_leaves_outputs_safe_log_complete_exit_zero(tmp_path: Path):
     report = tmp_path / "world.json"
     c = Client()
@@ -244,11 +265,7 @@ def test_sigterm_mid_flight_leaves_outputs_safe_log_complete_exit_zero(tmp_path:
                       == mav.MAV_RESULT_ACCEPTED, 10.0, step=0.2)
         assert c.command(mav.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, 0.10) == \
             mav.MAV_RESULT_ACCEPTED
-        try:
-            c.wait("LOCAL_POSITION_NED", lambda m: m.z < -0.06, timeout=10)
-            climbed = True
-        except AssertionError:
-            pass  # judged below, from the daemon's own report of why
+        climbed = _climbed_or_told_why(c, 10.0)
         proc.send_signal(signal.SIGTERM)
         assert proc.wait(timeout=60) == 0
     finally:
@@ -258,8 +275,11 @@ def test_sigterm_mid_flight_leaves_outputs_safe_log_complete_exit_zero(tmp_path:
     w = json.loads(report.read_text())
     assert w["outputs_safe"] is True and w["final_volts"] == [0.0, 0.0, 0.0]
     if not climbed:
+        # the daemon's own verdict: a machine's measured stall skips; a take-off it saw
+        # reach its height only reached this ground station late (a starved link)
         skip_if_the_daemon_json_stalled(js)
-    assert climbed, "no LOCAL_POSITION_NED above 6 cm within 10 s of take-off"
+        climbed = (json.loads(js.read_text()).get("takeoff") or {}).get("state") == "reached"
+    assert climbed, "the take-off neither climbed above 6 cm within 10 s nor said why"
     logs = sorted(tmp_path.glob("*-takeoff.npy"))
     assert logs
     log = np.load(logs[-1])  # one numpy call

@@ -24,7 +24,15 @@ from hil.daemon.mavlink_endpoint import MavlinkEndpoint, open_link
 from hil.daemon.state import State
 from hil.daemon.vehicle import SimulatedVehicle
 from hil.runtime.safety import CAUSE_KILL
-from tests.support.mavlink import MISSION, WAIT, Client, state_of, text_of, upload_mission
+from tests.support.mavlink import (
+    MISSION,
+    WAIT,
+    Client,
+    long_text,
+    state_of,
+    text_of,
+    upload_mission,
+)
 
 
 @pytest.fixture
@@ -188,19 +196,7 @@ def test_mission_refusals(rig: Callable[..., tuple[MavlinkEndpoint, Client]]) ->
 
 def _chunked_text(c: Client, starts: str) -> str:
     """Reassemble a chunked STATUSTEXT (MAVLink 2 id/chunk_seq) that begins with ``starts``."""
-    first = c.wait("STATUSTEXT", lambda m: text_of(m).startswith(starts))
-    parts = [text_of(first)]
-    if first.id == 0:
-        return parts[0]
-    seq = 1
-    while len(parts[-1]) == 50:
-        try:
-            m = c.wait("STATUSTEXT", lambda m, s=seq: m.id == first.id and m.chunk_seq == s, 1.0)
-        except AssertionError:
-            break
-        parts.append(text_of(m))
-        seq += 1
-    return "".join(parts)
+    return long_text(c, starts)[1]
 
 
 def test_mission_request_retries_and_timeout(

@@ -137,3 +137,48 @@ def test_sigkill_leaves_the_world_to_zero_the_outputs(tmp_path: Path):
     while time.monotonic() < deadline and process_alive(w["pid"]):  # this run's world, no other
         time.sleep(0.1)
     assert not process_alive(w["pid"]), f"world process {w['pid']} outlived its grace period"
+
+
+def test_a_world_that_falls_behind_is_cut_off_world_late_and_replays(tmp_path: Path):
+    """The world process stopped (SIGSTOP) for 0.1 s mid-flight, as a starved one stops:
+    the runtime sees its lag grow and latches world-late at the first wake past the
+    20 ms bound, outputs safe; the summary names it with the lag, and the recording
+    replays the cut-off at its tick (the event is recorded: replay has no world)."""
+    import os
+    import signal
+
+    from hil.rig.replay import load_recording, replay
+
+    js, log = tmp_path / "s.json", tmp_path / "s.npz"
+    cmd = [sys.executable, "-m", "hil.cli.run", "--flight", "hover", "--duration", "4",
+           "--estimates", "none", "--json", str(js), "--log", str(log), *cli_sets()]
+    proc = subprocess.Popen(cmd, stderr=subprocess.PIPE, text=True)
+    try:
+        for line in proc.stderr:  # "flying hover for ..." once armed
+            if line.startswith("flying "):
+                break
+        time.sleep(1.5)
+        out = subprocess.run(["pgrep", "-P", str(proc.pid), "-f", "hil.rig.world"],
+                             capture_output=True, text=True)
+        pid = int(out.stdout.split()[0]) if out.stdout.strip() else None
+        if pid is not None:
+            os.kill(pid, signal.SIGSTOP)
+            time.sleep(0.1)
+            os.kill(pid, signal.SIGCONT)
+        proc.stderr.read()
+        rc = proc.wait(timeout=120)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    if rc == 2 and (why := refused_in_json(js)):
+        pytest.skip(f"pre-flight check refused on this machine: {why}")
+    assert pid is not None, "the flight's world process was not found"
+    s = json.loads(js.read_text())
+    skip_if_the_machine_stalled(s, expected_cause="world-late")
+    assert rc == 1 and s["cutoff"]["cause"] == "world-late"
+    lag_ms = float(s["cutoff"]["detail"].split(" ms")[0])
+    assert 20.0 < lag_ms < 40.0, s["cutoff"]
+    assert s["world_process"]["lag"]["max_ms"] >= 20.0
+    assert s["outputs_safe"] is True
+    rows, rep = replay(load_recording(log))
+    assert rep.identical and len(rows) == s["ticks"]

@@ -127,6 +127,22 @@ def text_of(m: Any) -> str:
     return t.decode("ascii", "replace") if isinstance(t, bytes) else str(t)
 
 
+def long_text(c: Client, starts: str, timeout: float = WAIT) -> tuple[int, str]:
+    """(severity, text) of the STATUSTEXT beginning with ``starts``, reassembled from
+    its MAVLink 2 chunks (id / chunk_seq) when it is longer than one message."""
+    first = c.wait("STATUSTEXT", lambda m: text_of(m).startswith(starts), timeout)
+    parts = [text_of(first)]
+    seq = 1
+    while first.id != 0 and len(parts[-1]) == 50:
+        try:
+            m = c.wait("STATUSTEXT", lambda m, s=seq: m.id == first.id and m.chunk_seq == s, 1.0)
+        except AssertionError:
+            break
+        parts.append(text_of(m))
+        seq += 1
+    return int(first.severity), "".join(parts)
+
+
 def state_of(m: Any) -> State:
     return State(m.custom_mode & 0xFF)
 

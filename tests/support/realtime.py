@@ -41,11 +41,14 @@ def cli_sets(*extra: str) -> list[str]:
 
 def stall_ms(summary: dict[str, Any]) -> tuple[float, float]:
     """(the runtime's longest DAC hold, the worst lateness of the world or of a DAC
-    link's own threads, e.g. the CAN drain and the board's), ms."""
+    link's own threads, e.g. the CAN drain and the board's), ms. The world's is the
+    larger of its own worst wake and the world-late judge's largest lag."""
     ov = summary.get("overload") or summary.get("stats") or {}
     world = summary.get("world_process") or {}
     hold = float(ov.get("max_hold_ms") or 0.0)
-    late = float(world.get("max_late_ms") or summary.get("world_max_late_ms") or 0.0)
+    lag = world.get("lag") or summary.get("world_lag") or {}
+    late = max(float(world.get("max_late_ms") or summary.get("world_max_late_ms") or 0.0),
+               float(lag.get("max_ms") or 0.0))
     return hold, max(late, float(summary.get("link_stall_ms") or 0.0))
 
 
@@ -83,6 +86,13 @@ def machine_stall_reason(summary: dict[str, Any], cfg: dict | None = None,
         # our own typical tick is too slow: a regression, never the machine's fault
         # (the median, since a busy or pausing machine inflates only the tail)
         return None
+    if c.get("cause") == "world-late":
+        # the simulated world fell behind the wall clock, measured: the machine starved
+        # or paused the world process (a slow world tick of ours would show on a quiet
+        # machine too, where this test then fails on it)
+        return (f"this machine stalled the world process ({c.get('detail') or ''}; world "
+                f"{late:.1f} ms late at most, runtime hold {hold:.1f} ms): cut off "
+                f"world-late at t={c.get('t_s')}")
     if _overload_no_fault_explains(c):
         return (f"this machine stalled the loop (longest DAC hold {hold:.1f} ms, world "
                 f"{late:.1f} ms late): the overload rule cut off at t={c.get('t_s')}")
@@ -143,7 +153,27 @@ def _daemon_summary(cutoff: tuple | list, stats: dict[str, Any]) -> dict[str, An
     world's lateness counts from this flight's take-off)."""
     return {"cutoff": {"cause": cutoff[0], "t_s": cutoff[1]}, "overload": stats,
             "tet_us": stats.get("tet_us"),
-            "world_max_late_ms": stats.get("world_max_late_ms") or 0.0}
+            "world_max_late_ms": stats.get("world_max_late_ms") or 0.0,
+            "world_lag": stats.get("world_lag")}
+
+
+def takeoff_failure_reason(takeoff: dict[str, Any] | None, stats: dict[str, Any],
+                           cfg: dict | None = None) -> str | None:
+    """Why a daemon take-off that did not climb could not, from the machine's measured
+    figures, or None: the world lagged past the sustained bound, or the loop held the
+    DAC for half the amplifier's watchdog or more. None also when the take-off did not
+    fail: then there is nothing to excuse."""
+    if not takeoff or takeoff.get("state") != "failed":
+        return None
+    cfg = cfg or load_config()
+    hold, late = stall_ms({"overload": stats, "world_lag": stats.get("world_lag"),
+                           "world_max_late_ms": stats.get("world_max_late_ms")})
+    watchdog_ms = 1e3 * float(cfg["amplifier"]["watchdog_timeout_s"])
+    sustained_ms = 1e3 * float(cfg["safety"]["world_late_sustained_s"])
+    if late > sustained_ms or hold >= 0.5 * watchdog_ms:
+        return (f"the take-off did not climb on this machine ({takeoff.get('why')}): the "
+                f"world lagged {late:.1f} ms at most, the loop held the DAC {hold:.1f} ms")
+    return None
 
 
 def skip_if_the_daemon_stalled(rig, expected_cause: str | None = None) -> None:
@@ -167,6 +197,8 @@ def skip_if_the_daemon_json_stalled(path, expected_cause: str | None = None) -> 
     if c:
         skip_if_the_machine_stalled(_daemon_summary(c, d.get("stats") or {}), None,
                                     expected_cause)
+    if reason := takeoff_failure_reason(d.get("takeoff"), d.get("stats") or {}):
+        pytest.skip(reason)
 
 
 def assert_outputs_safe(summary: dict[str, Any], cfg: dict | None = None) -> None:
