@@ -93,6 +93,8 @@ OVERLOAD_WORDS = Layout("OV_", (
     ("max_hold_seen", 1),
     ("last_period", 1, "absolute index of the last executed tick's period"),
     ("next_period", 1, "first absolute period whose lag is not yet in the window"),
+    ("bridge_end", 1, "the last DAC write before a re-arm: the hold across the re-arm is "
+                      "reported (never judged), 0 = none"),
 ), size=32)
 OV_POLICY = OVERLOAD_WORDS.POLICY
 OV_MAX_HOLD = OVERLOAD_WORDS.MAX_HOLD
@@ -124,6 +126,7 @@ OV_HOLD_NS = OVERLOAD_WORDS.HOLD_NS
 OV_MAX_HOLD_SEEN = OVERLOAD_WORDS.MAX_HOLD_SEEN
 OV_LAST_PERIOD = OVERLOAD_WORDS.LAST_PERIOD
 OV_NEXT_PERIOD = OVERLOAD_WORDS.NEXT_PERIOD
+OV_BRIDGE_END = OVERLOAD_WORDS.BRIDGE_END
 OV_HEADER = OVERLOAD_WORDS.size
 
 MAX_WINDOW = 10_000_000  # ticks (1000 s at 10 kHz): the ring is sized from it
@@ -199,7 +202,11 @@ def overload_reset(s: np.ndarray) -> None:
 def overload_rearm(s: np.ndarray) -> None:
     """Judge afresh from now (a new flight, a re-arm, ticks with nothing driven):
     clear the window, the latch and the worst hold/lag/error (reported per armed
-    stretch); keep the counts of overruns and skipped ticks."""
+    stretch); keep the counts of overruns and skipped ticks. The hold that spans the
+    re-arm (the DAC held what was written before it) is reported in the new stretch's
+    worst hold but not judged: a flight that starts after a stall shows it."""
+    if s[OV_PREV_END] != 0:
+        s[OV_BRIDGE_END] = s[OV_PREV_END]
     for i in range(OV_HEADER, s.shape[0]):
         s[i] = 0
     s[OV_WIN_SUM] = 0
@@ -324,6 +331,11 @@ def overload_update(
             s[OV_MAX_HOLD_SEEN] = hold
     else:
         s[OV_HOLD_NS] = period_ns
+        if s[OV_BRIDGE_END] != 0:  # across a re-arm: reported, not judged
+            bridge = end_ns - s[OV_BRIDGE_END]
+            if bridge > s[OV_MAX_HOLD_SEEN]:
+                s[OV_MAX_HOLD_SEEN] = bridge
+    s[OV_BRIDGE_END] = 0
     _account_lag(s, scheduled_ns, end_ns, period_ns)
     s[OV_PREV_END] = end_ns
 

@@ -381,8 +381,9 @@ class RigVehicle:
         if lag is not None:
             parts.append(f"world {lag['lag_ms']:.1f} ms behind the wall clock (max "
                          f"{lag['max_ms']:.1f} ms this flight)")
+        worst_wake_ms = (wake.get("max") or 0.0) / 1e3
         parts.append(f"loop: longest DAC hold {ov['max_hold_ms']:.1f} ms, {ov['overruns']} "
-                     f"overruns, latest wake {(wake.get('max') or 0.0) / 1e3:.1f} ms late at most")
+                     f"overruns, worst wake since start {worst_wake_ms:.1f} ms late")
         sat, polls = self._sat_polls
         if polls:
             parts.append(f"drive saturated {100.0 * sat / polls:.0f}% of the flight")

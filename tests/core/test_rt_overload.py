@@ -110,6 +110,19 @@ def test_rearm_clears_the_judgement_and_keeps_the_counts() -> None:
     assert O.overload_summary(s)["overruns"] == 0 and s[O.OV_MAX_HOLD] == 2 * P
 
 
+def test_the_hold_across_a_rearm_is_reported_in_the_new_stretch_not_judged() -> None:
+    """The daemon re-arms the rule when it takes a take-off's reference: a stall just
+    before it (the DAC held the idle drive's last sample, the amplifier may have
+    tripped) belongs to the flight's figures, but it is not the flight's to cut off."""
+    s = O.overload_new("skip", max_hold_ns=2 * P)
+    tick(s, 0, 0)
+    O.overload_rearm(s)
+    assert tick(s, 6, -10) == O.CONTINUE  # 6 periods after the last write: not judged
+    assert O.overload_summary(s)["max_hold_ms"] == pytest.approx(6 * P / 1e6, rel=1e-3)
+    assert tick(s, 7, -10) == O.CONTINUE  # from here holds are judged as ever
+    assert tick(s, 10, -10) == O.CUTOFF  # a 3-period hold inside the stretch is judged
+
+
 def test_two_late_ticks_separated_by_an_on_time_tick_are_two_short_holds() -> None:
     s = O.overload_new("skip", max_hold_ns=2 * P)
     assert tick(s, 0, 10) == O.SKIP

@@ -132,5 +132,8 @@ def test_a_world_that_falls_behind_cuts_off_world_late_and_says_so(tmp_path):
         assert meta["cutoff"]["detail"].endswith("ms behind the wall clock")
         assert meta["world_lag"]["max_ms"] >= 20.0
         assert until(lambda: rig.telemetry()["world_keeps_up"], 2.0)  # caught up
-        assert c.command(mav.MAV_CMD_COMPONENT_ARM_DISARM, 0) == mav.MAV_RESULT_ACCEPTED
+        # the reset, once the fall has come to rest (a tumbling robot still trips the
+        # rate or tilt check: an operator retries)
+        assert until(lambda: c.command(mav.MAV_CMD_COMPONENT_ARM_DISARM, 0)
+                     == mav.MAV_RESULT_ACCEPTED, 5.0, step=0.5)
         assert until(lambda: rig.cutoff() is None, 2.0)
