@@ -126,12 +126,12 @@ def fly_one(st: Station, alt: float, hover_s: float) -> dict[str, Any]:
         return {"end": "refused", "why": texts[-1][1] if texts else "take-off refused"}
     t_cmd = time.monotonic()
     held_since = None
-    worst = 0.0
+    errs: list[float] = []
     limit = t_cmd + 0.6 + max(1.0, 10 * alt) + 1.0 + hover_s + 5.0  # the plan, margins
     end: dict[str, Any] | None = None
     while end is None and time.monotonic() < limit:
         st.pump(0.05)
-        for _, sev, text in st.texts_since(t_cmd):
+        for sev, text in st.texts_since(t_cmd):
             if text.startswith("CUT-OFF"):
                 end = {"end": "cut-off", "why": text, "severity": sev}
             elif text.startswith("take-off to"):
@@ -142,12 +142,15 @@ def fly_one(st: Station, alt: float, hover_s: float) -> dict[str, Any]:
             if err < HOLD_M:
                 if held_since is None:
                     held_since = time.monotonic()
-                worst = max(worst, err)
+                errs.append(err)
                 if time.monotonic() - held_since >= hover_s:
-                    end = {"end": "held", "worst_err_cm": 100 * worst,
+                    # the last second of the hold: settled, not the climb's last centimetre
+                    tail = errs[-max(1, len(errs) // hover_s_int(hover_s)):]
+                    end = {"end": "held", "worst_err_cm": 100 * max(errs),
+                           "last_s_rms_cm": 100 * (sum(e * e for e in tail) / len(tail)) ** 0.5,
                            "reached_s": held_since - t_cmd}
             elif held_since is not None:
-                held_since, worst = None, 0.0
+                held_since, errs = None, []
     if end is None:
         end = {"end": "SILENT", "why": "no hold, no cut-off, no take-off verdict",
                "last_z_m": -st.last_pos.z if st.last_pos is not None else None}
@@ -159,6 +162,11 @@ def fly_one(st: Station, alt: float, hover_s: float) -> dict[str, Any]:
     time.sleep(0.5)
     end["texts"] = [t for _, t in st.texts_since(t0)]
     return end
+
+
+def hover_s_int(hover_s: float) -> int:
+    """Whole seconds in the hold (at least one): its last second is judged settled."""
+    return max(1, int(hover_s))
 
 
 def _file_figures(path: Path) -> dict[str, Any]:
@@ -237,7 +245,8 @@ def main(argv: list[str] | None = None) -> int:
         elif t["end"] == "take-off failed":
             in_file = "yes" if (f.get("takeoff") or {}).get("figures") else "NO"
         bad += t["end"] == "SILENT" or in_file == "NO"
-        detail = (f"held 5 s, worst {t['worst_err_cm']:.2f} cm, reached {t['reached_s']:.2f} s"
+        detail = (f"held {args.hover_s:g} s: reached {t['reached_s']:.2f} s after the command, "
+                  f"worst {t['worst_err_cm']:.2f} cm, last second RMS {t['last_s_rms_cm']:.3f} cm"
                   if t["end"] == "held" else t.get("why", ""))
         print(f"{i + 1:>2} {t['end']:<16} {in_file:<8} {detail}")
     ends = [t["end"] for t in out["takeoffs"]]

@@ -16,12 +16,12 @@ stopped and cannot report anything. Judged at every wake of the runtime's loop
 (``[safety]``, measured in docs/safety.md, "World lateness"):
 
 - **a gap**: the lag exceeds ``world_late_max_s`` (20 ms): a pose gap longer than
-  the one the loop flies through unchanged (a 20 ms gap changed no robot's hover or
-  1-s trajectory; 30 ms doubled the hover error, 40 ms multiplied it by eight);
+  the one the loop flies through (a 20 ms gap moved the worst robot's errors by at most
+  19 %; 30 ms multiplied the hover error by 2.6, 40 ms by nine);
 - **a sustained delay**: the lag stays above ``world_late_sustained_s`` (6 ms) for
   ``world_late_sustained_for_s`` (0.1 s, the controller's response time) without a
-  break: a pose delay the latency compensation does not know about (6 ms changed no
-  robot's error, 8 ms multiplied the hover error by ten, 10 ms cut four of five off).
+  break: a pose delay the latency compensation does not know about (6 ms left the
+  hover unchanged, 8 ms multiplied its error by nine, 10 ms cut four of five off).
 
 Statistics for telemetry and summaries (the current lag, its maximum since the rule
 was armed, and the maximum over the last ``RECENT_TICKS``) live in the same words.
