@@ -54,7 +54,16 @@ What a backend declares, so that nothing outside the registry branches on its na
   connect driver and board (for ``can``: one python-can channel per flight); None
   when the world reads ``out_buf`` itself, or nothing;
 - :meth:`counters` and :meth:`describe`: the backend's link counters for the flight
-  summary and its one-line human form.
+  summary and its one-line human form;
+- ``hardware``: the backend drives a real device (a DAQ card): it is never opened for
+  a simulated flight (lockstep), and a flight with it has no simulated world;
+- :meth:`device_io`: a card written from the loop itself hands the paced loop its
+  compiled device stage (``drivers.dac.device_io.DeviceIO``: the library's function
+  addresses, handle and channels), built at configure; the rest hand
+  ``device_io_none()`` and are drained through the ring;
+- :meth:`host_pause_tolerance_s`: how long the device keeps the robot's waveform going
+  when the host stops writing (0 for a backend that takes one sample per tick: the DAC
+  holds one value and the wings stop); the overload rule judges a hold by it.
 """
 
 from __future__ import annotations
@@ -65,6 +74,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from drivers.dac import ring
+from drivers.dac.device_io import DeviceIO, device_io_none
 from hil.core.config import shipped
 
 
@@ -155,6 +165,7 @@ class DacDriver:
     param_buf: np.ndarray | None = None
     sim_board: str | None = None
     every_ticks: int = 1
+    hardware: bool = False
 
     def __init__(self, capabilities: DacCapabilities | None = None, n_slots: int = 1024) -> None:
         self.capabilities = capabilities or DacCapabilities()
@@ -330,6 +341,16 @@ class DacDriver:
         base = ring.HDR + n_ch + (n % int(buf[ring.H_NSLOTS])) * ring.slot_words(n_ch)
         out[:] = buf[base + ring.SL_CODES : base + ring.SL_CODES + n_ch]
         return out
+
+    def device_io(self) -> DeviceIO:
+        """The compiled device stage the paced loop writes every tick (after
+        ``configure``); none by default: the ring's consumer is elsewhere."""
+        return device_io_none()
+
+    def host_pause_tolerance_s(self) -> float:
+        """How long the device rides through a host that stopped writing, keeping the
+        waveform going (0: one sample per tick, the DAC holds a value)."""
+        return 0.0
 
     def poll(self) -> int:
         """One step of the backend's Python side, when the executive drives it (lockstep).
