@@ -59,7 +59,7 @@ def test_every_mode_runs_one_loop_skeleton() -> None:
         names = _calls(fn)
         if names & {"runtime_tick", "idle_tick"}:
             tick_callers.add(f"{where}:{fn.name}")
-        if names & {"wait_for_tick", "wait_until"} and "runtime_tick" in names:
+        if names & {"wait_for_clock", "wait_for_tick", "wait_until"} and "runtime_tick" in names:
             pacers.add(f"{where}:{fn.name}")
     assert tick_callers == {"hil/rig/rig_loop.py:rig_loop"}, tick_callers
     assert pacers == {"hil/rig/rig_loop.py:rig_loop"}, pacers

@@ -33,6 +33,7 @@ from hil.core.ccall import (
     ccall_daqmx_wait_next_sample_clock,
     ccall_daqmx_write_f64,
 )
+from hil.core.clock import monotonic_ns
 from hil.core.fields import Layout
 
 IO_NONE = 0  # the ring's consumer is elsewhere (loopback world, CAN drain, null)
@@ -200,3 +201,13 @@ def device_counters(dev: DeviceIO) -> dict[str, int]:
     return {"writes": int(w[DIO_WRITES]), "errors": int(w[DIO_ERRORS]),
             "last_error": int(w[DIO_LAST_ERROR]), "warnings": int(w[DIO_WARNINGS]),
             "late": int(w[DIO_LATE]), "waits": int(w[DIO_WAITS])}
+
+
+@njit(cache=True, nogil=True)
+def measure_write_cost(dev: DeviceIO, ring: np.ndarray, out_ns: np.ndarray) -> None:
+    """Time ``out_ns.shape[0]`` back-to-back device writes (the pre-flight check, with
+    the ring disarmed: the card is written its safe codes)."""
+    for i in range(out_ns.shape[0]):
+        t0 = monotonic_ns()
+        device_output(dev, ring)
+        out_ns[i] = monotonic_ns() - t0

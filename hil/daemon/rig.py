@@ -201,6 +201,7 @@ class RigVehicle:
         self.period = int(round(self.dt * 1e9))
         self.wc = self.rig.wc if self.world == "loopback" else None
         self.watch = self.rig.world_watch()
+        self.device = self.drv.device_io()  # a card the loop writes itself, or none
         self._judged = self.world == "loopback"  # the world-late rule is on
         stop = new_loop_control()
         stop[CTL_STOP] = 1
@@ -248,7 +249,7 @@ class RigVehicle:
         # in lockstep the world is in the loop, and its plant's state is the truth
         truth = self.rig.lockstep_truth if world is not None else np.full(32, np.nan)
         clock = Clock(pace, Timing(self.h_wake, self.h_tet, histogram.hist_new(), self.ov,
-                                   self.watch))
+                                   self.watch), self.device)
         rig_loop((0, UNBOUNDED, 0), ctl, runtime_bundle(r), (self.coef, self.knots, 0),
                  (np.zeros((1, flightlog.LOG_N)), truth),
                  *Stages(clock=clock, net=net, world=world, host=host))

@@ -18,6 +18,7 @@ from typing import NamedTuple
 import numpy as np
 from numba import njit
 
+from drivers.dac.device_io import DIO_PACE, PACE_DEVICE, DeviceIO, device_wait
 from drivers.mocap.vicon_wire import VS_LAST_FRAME
 from hil.core.clock import monotonic_ns
 from hil.core.fields import Layout
@@ -110,10 +111,13 @@ class Timing(NamedTuple):
 
 
 class Clock(NamedTuple):
-    """A paced mode's time: when ticks are due and how late they ran."""
+    """A paced mode's time: when ticks are due and how late they ran, and the card the
+    paced loop writes every tick (``drivers.dac.device_io``; ``device_io_none()`` when
+    the ring's consumer is elsewhere), which may also be what paces it."""
 
     pace: Pacing
     timing: Timing
+    device: DeviceIO
 
 
 class ParsedPoses(NamedTuple):
@@ -203,6 +207,19 @@ def wait_for_tick(pace: Pacing, k: int) -> tuple[int, int]:
     """Wait until tick ``k`` is due; (due, wake) in ns."""
     due = tick_start_ns(pace.t0_ns, k, pace.period_ns)
     return due, wait_until(due, pace.strategy, pace.margin_ns)
+
+
+@njit(cache=True, nogil=True)
+def wait_for_clock(clock: Clock, ring: np.ndarray, k: int) -> tuple[int, int]:
+    """Wait for tick ``k``: on the host's clock, or on the card's sample clock when it
+    paces the loop (NI's hardware-timed single point). Then the wake is the tick's
+    start by definition, and a tick the card reports late is due a period earlier, so
+    the overload rule counts it as an overrun and judges the hold as ever. (due, wake)."""
+    if clock.device.words[DIO_PACE] == PACE_DEVICE:
+        late = device_wait(clock.device, ring)
+        wake = monotonic_ns()
+        return (wake - clock.pace.period_ns if late else wake), wake
+    return wait_for_tick(clock.pace, k)
 
 
 @njit(cache=True, nogil=True)

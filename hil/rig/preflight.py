@@ -31,6 +31,7 @@ from typing import Any
 
 import numpy as np
 
+from drivers.dac.device_io import DIO_KIND, IO_NONE, DeviceIO, measure_write_cost
 from hil.core import histogram as H
 from hil.core import overload as O
 from hil.core.pacing import STRATEGIES
@@ -288,3 +289,32 @@ def world_pacing(cfg: dict, where: Placement) -> dict[str, Any]:
     e = cfg["executive"]
     return {"strategy": e["world_strategy"], "margin_ns": int(e["margin_us"] * 1000),
             "fifo_priority": max(0, int(e["fifo_priority"]) - 1), "cpus": where.world}
+
+
+DEVICE_WRITES = 2000  # writes timed by the device check (0.2 s of ticks)
+DEVICE_SHARE = 0.5  # of the period a card's write may take at its p99
+
+
+class DeviceTooSlow(RuntimeError):
+    """The card's write does not fit the period; ``str()`` says by how much."""
+
+
+def check_device(dev: DeviceIO, ring: np.ndarray, period_ns: int, name: str
+                 ) -> dict[str, Any] | None:
+    """Time the card's own write before arming (on-demand and per-tick writes cost a bus
+    round trip each: a USB device or a slow PCI board may not fit 100 us); refuse,
+    with the figures, when its p99 exceeds half the period. None without a card."""
+    if dev.words[DIO_KIND] == IO_NONE:
+        return None
+    ns = np.zeros(DEVICE_WRITES, np.int64)
+    measure_write_cost(dev, ring, ns)
+    p50, p99, mx = (float(np.percentile(ns, q)) / 1e3 for q in (50, 99, 100))
+    out = {"writes": DEVICE_WRITES, "p50_us": p50, "p99_us": p99, "max_us": mx,
+           "limit_us": DEVICE_SHARE * period_ns / 1e3}
+    if p99 * 1e3 > DEVICE_SHARE * period_ns:
+        raise DeviceTooSlow(
+            f"refusing to arm: {name}'s write takes {p50:.0f} us (p50), {p99:.0f} us (p99), "
+            f"{mx:.0f} us (max) per tick, over half the {period_ns / 1e3:.0f} us period: "
+            "use a card with hardware-timed output, buffered write-ahead "
+            "(its timing config), or a longer sim.dt_s")
+    return out

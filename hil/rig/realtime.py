@@ -37,6 +37,7 @@ import numpy as np
 
 from drivers.dac import registry as dac_registry
 from drivers.dac.base import DacCapabilities
+from drivers.dac.device_io import DeviceIO, device_io_none
 from firmware_sim.plant import unknowns_from_config
 from firmware_sim.safe_monitor import safe_within_ticks
 from hil.core import histogram
@@ -121,14 +122,15 @@ class RealtimeResult:
 
 
 def _loop_args(r: dict, sock, allow, ctl, log, rec: ReplayRecord, h, ov, n_ticks, period, t0,
-               strategy, margin, after_cut, sched, watch: WorldWatch):
+               strategy, margin, after_cut, sched, watch: WorldWatch, device: DeviceIO):
     """``rig_loop``'s arguments for a real-time flight: paced, the socket, recorded for
     replay, the fault schedule, the world process's lag judged (``watch``; off without
-    one); no world, player or host stage. The runtime does not know the true state:
+    one), the card the loop writes (``device``; none for a ring-drained backend); no
+    world, player or host stage. The runtime does not know the true state:
     the truth columns log zeros."""
     net = Net(sock.fileno(), r["dgram"], np.zeros(16, np.uint8), np.zeros(1, np.uint32), allow)
     clock = Clock(Pacing(period, t0, strategy, margin),
-                  Timing(h["wake"], h["tet"], h["age"], ov, watch))
+                  Timing(h["wake"], h["tet"], h["age"], ov, watch), device)
     return ((0, n_ticks, after_cut), ctl, runtime_bundle(r), (r["coef"], r["knots"], 0),
             (log, np.zeros(32)), *Stages(clock=clock, net=net, rec=rec, sched=sched))
 
@@ -147,7 +149,7 @@ def warm_up(cfg: dict, flight: Flight) -> float:
                             np.zeros((1, flightlog.LOG_N)), rec, h, overload_new("count"), 0,
                             100_000, 0, 2, 0, 0, new_schedule(cfg["sim"]["dt_s"],
                                                                 FaultDefaults.from_config(cfg)),
-                            world_watch_off()))
+                            world_watch_off(), device_io_none()))
     drv.close()
     return time.perf_counter() - t0
 
@@ -300,6 +302,7 @@ def fly_realtime(cfg: dict, flight: Flight, estimates: dict | None = None,
             strategy, margin = plan.strategy_code, plan.margin_ns
             sock, allow = rig.sock, rig.allow
             watch = rig.world_watch()
+            device = rig.driver.device_io()
             rig.arm()
             say(f"flying {flight.name} for {sim_s:.1f} s in real time ...")
 
@@ -307,7 +310,7 @@ def fly_realtime(cfg: dict, flight: Flight, estimates: dict | None = None,
                 overload_start(ov, t0, period)  # a late first tick is a hold from t0
                 loop_result["rows"] = rig_loop(*_loop_args(
                     r, sock, allow, ctl, log, rec, hists, ov, n_ticks, period, t0, strategy,
-                    margin, after_cut, sched, watch))
+                    margin, after_cut, sched, watch, device))
 
             wall0 = time.perf_counter()
             th = rig.start_loop(body, "hil-rt-loop")

@@ -67,7 +67,15 @@ from hil.rig.assembly import build_runtime, build_world, lockstep_world
 from hil.rig.can_rig import board_airborne, open_with_board
 from hil.rig.lockstep_stages import LockstepWorld
 from hil.rig.placement import plan as placement_plan
-from hil.rig.preflight import PacingPlan, lockstep_pacing, plan_pacing, rt_setup, world_pacing
+from hil.rig.preflight import (
+    DeviceTooSlow,
+    PacingPlan,
+    check_device,
+    lockstep_pacing,
+    plan_pacing,
+    rt_setup,
+    world_pacing,
+)
 from hil.rig.world import (
     SEND_TAB,
     TR_N,
@@ -159,6 +167,10 @@ def open_driver(cfg: dict, world: str, sim_board: bool = True):
     """
     cls = dac_registry.driver_class(cfg["dac"]["backend"])
     cls.check_config(cfg)
+    if cls.hardware and world != "none":
+        raise RigError(f"dac.backend {cls.name!r} drives a real card, and a simulated robot "
+                       f"cannot read it (world {world!r}): fly the real robot with --world "
+                       "none, or the simulated one with the loopback backend")
     caps = DacCapabilities.from_section(cfg["dac"])
     slots = _checked("dac.ring_slots", cfg["dac"]["ring_slots"], 4, MAX_RING_SLOTS)
     if sim_board and cls.sim_board is not None:
@@ -233,6 +245,7 @@ class Rig:
         self._tmp_files: list[str] = []
         self.proc: subprocess.Popen | None = None
         self.plan: PacingPlan | None = None
+        self.device_check: dict[str, Any] | None = None  # the card's write cost, measured
         self.setup = None
         self.setup_report: dict[str, Any] = {}
         self.thread: threading.Thread | None = None
@@ -388,6 +401,17 @@ class Rig:
             poll()
             if self.plan.check is not None:
                 self.say(self.plan.check.verdict)
+            # a card the loop writes itself: does its write fit the period?
+            try:
+                self.device_check = check_device(
+                    self.driver.device_io(), self.driver.out_buf,
+                    int(round(float(self.cfg["sim"]["dt_s"]) * 1e9)), self.driver.name)
+            except DeviceTooSlow as exc:
+                raise RigError(str(exc)) from None
+            if self.device_check is not None:
+                d = self.device_check
+                self.say(f"device check: {self.driver.name}'s write {d['p50_us']:.1f} us p50, "
+                         f"{d['p99_us']:.1f} us p99 (limit {d['limit_us']:.0f} us)")
             self.setup = rt_setup(self.cfg, self.plan)
         except BaseException:
             self._wind_down(None)

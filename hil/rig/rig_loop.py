@@ -47,6 +47,7 @@ from typing import NamedTuple
 import numpy as np
 from numba import njit
 
+from drivers.dac.device_io import device_output
 from firmware_sim.faults import apply_driver_fault
 from hil.core.clock import monotonic_ns
 from hil.core.faultspec import any_injected
@@ -90,7 +91,7 @@ from hil.rig.loop_stages import (
     play_inputs,
     record_event,
     record_timing,
-    wait_for_tick,
+    wait_for_clock,
 )
 from hil.rig.world_watch import WW_LAG, watch_world
 from hil.runtime.fault_hooks import stall_at
@@ -231,7 +232,7 @@ def rig_loop(span: tuple, ctl: np.ndarray, R: Runtime, ref: tuple, log: tuple,
         due = 0
         start = 0
         if clock is not None:
-            due, start = wait_for_tick(clk.pace, k)
+            due, start = wait_for_clock(clk, R.ring, k)
         alive = True
         if sched is not None:
             if faulty:
@@ -309,6 +310,7 @@ def rig_loop(span: tuple, ctl: np.ndarray, R: Runtime, ref: tuple, log: tuple,
             world_outputs(wu, R, k, faulty)
         end = 0
         if clock is not None:
+            device_output(clk.device, R.ring)  # a card written by the loop itself
             if pose_new:
                 t_dac = monotonic_ns()
                 hist_record(clk.timing.age, t_dac - rx_pending_ns)
