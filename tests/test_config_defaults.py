@@ -191,6 +191,7 @@ def f(dt, poll_s=2e-4, *, ring_rows=1 << 16):
 def _constructors() -> list[tuple[str, Callable[[dict], Any], str, set[str]]]:
     """(label, constructor, table, keys of that table it must read)."""
     from drivers.dac.can import CanConfig
+    from drivers.dac.comedi import ComediConfig
     from drivers.dac.drive_signal import DriveParams
     from firmware_sim.actuation import ActuationConfig
     from firmware_sim.amplifier import AmplifierParams
@@ -208,6 +209,7 @@ def _constructors() -> list[tuple[str, Callable[[dict], Any], str, set[str]]]:
         ("SafetyConfig", SafetyConfig.from_config, "safety", every("safety") - {
             "outputs_safe_V", "outputs_safe_s", "post_cutoff_s"}),  # the world's checks
         ("CanConfig", CanConfig.from_config, "can", every("can")),
+        ("ComediConfig", ComediConfig.from_config, "comedi", every("comedi")),
         ("FlightLimits", FlightLimits.from_config, "limits", every("limits")),
     ]
 
