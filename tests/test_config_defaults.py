@@ -193,6 +193,7 @@ def _constructors() -> list[tuple[str, Callable[[dict], Any], str, set[str]]]:
     from drivers.dac.can import CanConfig
     from drivers.dac.comedi import ComediConfig
     from drivers.dac.drive_signal import DriveParams
+    from drivers.dac.nidaq import NidaqConfig
     from firmware_sim.actuation import ActuationConfig
     from firmware_sim.amplifier import AmplifierParams
     from hil.core.faultspec import FaultDefaults
@@ -210,6 +211,7 @@ def _constructors() -> list[tuple[str, Callable[[dict], Any], str, set[str]]]:
             "outputs_safe_V", "outputs_safe_s", "post_cutoff_s"}),  # the world's checks
         ("CanConfig", CanConfig.from_config, "can", every("can")),
         ("ComediConfig", ComediConfig.from_config, "comedi", every("comedi")),
+        ("NidaqConfig", NidaqConfig.from_config, "nidaq", every("nidaq")),
         ("FlightLimits", FlightLimits.from_config, "limits", every("limits")),
     ]
 

@@ -24,6 +24,7 @@ BUILTIN_BACKENDS: dict[str, str] = {
     "null": "drivers.dac.null:NullDac",
     "loopback": "drivers.dac.loopback:LoopbackDac",
     "can": "drivers.dac.can:CanDac",
+    "nidaq": "drivers.dac.nidaq:NidaqDac",
     "comedi": "drivers.dac.comedi:ComediDac",
 }
 

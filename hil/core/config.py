@@ -273,6 +273,13 @@ _RULES: dict[str, Rule] = {
     "can.tx_error_limit": _r(1, 10_000, "consecutive failed sends"),
     "can.bus_error_limit": _r(1, 1_000_000, "error frames"),
     "can.poll_s": _gt(0, 1.0, "s"),
+    "nidaq.device": _text(1, 64, "NI-DAQmx device name"),
+    "nidaq.channels": _text(1, 128, "NI-DAQmx physical channel (bias, left, right)"),
+    "nidaq.terminal_config": _choice("default", "RSE", "differential", "pseudo-differential"),
+    "nidaq.timing": _choice("hw_single_point", "on_demand", "write_ahead"),
+    "nidaq.write_ahead_samples": _r(2, 10_000, "samples per channel written ahead"),
+    "nidaq.watchdog_s": _r(0, 100, "s without the host before the card's outputs go safe "
+                                   "(0 = not armed)"),
     "comedi.device": _text(1, PATH_MAX, "the Comedi device file"),
     "comedi.subdevice": _r(-1, 255, "analog-output subdevice; -1 = the board's first"),
     "comedi.channels": _r(0, 65535, "channel per drive output (CR_CHAN is 16 bits)"),

@@ -243,9 +243,10 @@ def test_registry_builtins_unknown_name_and_lazy_import():
     assert registry.driver_class("null") is NullDac
     assert isinstance(registry.create("loopback", capabilities=CAPS), LoopbackDac)
     with pytest.raises(registry.UnknownDriverError) as e:
-        registry.create("nidaq")
+        registry.create("no-such-card")
     msg = str(e.value)
-    assert "'nidaq'" in msg and "loopback" in msg and "null" in msg and "hil.dac_drivers" in msg
+    assert "'no-such-card'" in msg and "loopback" in msg and "null" in msg
+    assert "hil.dac_drivers" in msg
     assert registry.BUILTIN_BACKENDS["null"] == "drivers.dac.null:NullDac"
 
 
