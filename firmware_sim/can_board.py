@@ -175,9 +175,11 @@ MAILBOX = Layout("MB_", (
     ("stop", 1),
     ("trips", 1, "loop: watchdog trips seen"),
     ("k", 1, "loop: samples synthesised"),
-    ("skipped", 1, "loop: samples a late wake skipped"),
-    ("max_skip", 1, "loop: the most samples one late wake skipped (the thread's stall)"),
-), size=12)
+    ("skipped", 1, "loop: samples a late wake made late (caught up, as the firmware's "
+                   "own clock made them)"),
+    ("max_skip", 1, "loop: the most samples one late wake caught up (the thread's stall)"),
+    ("arrived", 1, "CLOCK_MONOTONIC ns the bus side handed the latest setpoint over"),
+), size=16)
 MB_SEQ = MAILBOX.SEQ
 MB_VALUES = MAILBOX.VALUES
 MB_CMD = MAILBOX.CMD
@@ -186,6 +188,7 @@ MB_TRIPS = MAILBOX.TRIPS
 MB_K = MAILBOX.K
 MB_SKIPPED = MAILBOX.SKIPPED
 MB_MAX_SKIP = MAILBOX.MAX_SKIP
+MB_ARRIVED = MAILBOX.ARRIVED
 MB_N = MAILBOX.size
 CMD_NONE, CMD_ARM_RT, CMD_DISARM_RT = 0, 1, 2
 
@@ -206,6 +209,29 @@ def board_arm(bs: np.ndarray, out: np.ndarray) -> None:
 
 
 @njit(cache=True, nogil=True)
+def board_catch_up(bp: np.ndarray, bs: np.ndarray, out: np.ndarray, codes: np.ndarray,
+                   mb: np.ndarray, vals: np.ndarray, last_seq: float, n: int, t0_ns: int,
+                   period_ns: int, offset_ns: int) -> float:
+    """The ``n`` samples a late wake missed, made now as the firmware made them on its
+    own clock: from the setpoint it had, a setpoint handed over during the pause taking
+    effect at the sample it arrived (``MB_ARRIVED``), the watchdog counting as the real
+    board's (a host pause longer than it trips it). Returns the mailbox sequence taken."""
+    for _ in range(n):
+        k = np.int64(bs[B_K])
+        s1 = mb[MB_SEQ]
+        if (s1 != last_seq and np.int64(s1) % 2 == 0
+                and mb[MB_ARRIVED] <= t0_ns + k * period_ns + offset_ns):
+            for i in range(5):
+                vals[i] = mb[MB_VALUES + i]
+            if mb[MB_SEQ] == s1:
+                board_apply(bs, vals, np.int64(bp[BP_INTERP]))
+                last_seq = s1
+        if board_synth(bp, bs, 1, out, codes):
+            mb[MB_TRIPS] += 1.0
+    return last_seq
+
+
+@njit(cache=True, nogil=True)
 def board_rt_loop(bp: np.ndarray, bs: np.ndarray, out: np.ndarray, codes: np.ndarray,
                   mb: np.ndarray, vals: np.ndarray, t0_ns: int, period_ns: int,
                   strategy: int, margin_ns: int, offset_ns: int) -> int:
@@ -216,21 +242,30 @@ def board_rt_loop(bp: np.ndarray, bs: np.ndarray, out: np.ndarray, codes: np.nda
     DISARM through the command word, so the output ring keeps a single writer. Sample k
     is made at t0 + k period + ``offset_ns`` (after the runtime's tick, before the
     world reads it). Returns samples synthesised.
+
+    A real board's firmware has its own clock: a pause of the host does not stop its
+    waveform. This thread runs on the host, so after a late wake it makes the samples
+    the firmware would have made meanwhile (``board_catch_up``), and the world, which
+    reads them by tick stamp, sees what hardware would have done across the pause.
     """
     last_seq = mb[MB_SEQ]
     n = 0
+    nch = np.int64(out[ring.H_NCH])
+    cap = (out.shape[0] - ring.HDR - nch) // (ring.SL_CODES + nch) - 1  # ring slots
     while mb[MB_STOP] == 0.0:
         k = np.int64(bs[B_K])
-        # a late wake skips the samples it missed (firmware keeps its own clock; a burst
-        # of past samples, none of which could have heard a frame, would only starve
-        # the watchdog), counted in MB_SKIPPED
         late = (monotonic_ns() - t0_ns - offset_ns) // period_ns - k
         if late > 1:
-            bs[B_K] += late
             mb[MB_SKIPPED] += late
             if bs[B_ARMED] != 0.0:  # a stall the watchdog could see
                 mb[MB_MAX_SKIP] = max(mb[MB_MAX_SKIP], late)
-            k += late
+            if late > cap:  # older than the ring can hold: no reader can take them
+                bs[B_K] += late - cap
+                late = cap
+            last_seq = board_catch_up(bp, bs, out, codes, mb, vals, last_seq, late, t0_ns,
+                                      period_ns, offset_ns)
+            n += late
+            k = np.int64(bs[B_K])
         wait_until(t0_ns + k * period_ns + offset_ns, strategy, margin_ns)
         cmd = np.int64(mb[MB_CMD])
         if cmd == CMD_ARM_RT:
@@ -521,6 +556,7 @@ class CanBoard:
             mb = self.mb
             mb[MB_SEQ] += 1.0
             mb[MB_VALUES:MB_VALUES + 5] = v
+            mb[MB_ARRIVED] = float(time.monotonic_ns())
             mb[MB_SEQ] += 1.0
         else:
             board_apply(self.bs, v, int(self.bp[BP_INTERP]))

@@ -347,6 +347,11 @@ class DacDriver:
         ``configure``); none by default: the ring's consumer is elsewhere."""
         return device_io_none()
 
+    def arm_notes(self) -> list[str]:
+        """What the operator should know at arm about the device's own safety net (no
+        hardware watchdog, ...), one line each; none by default."""
+        return []
+
     def host_pause_tolerance_s(self) -> float:
         """How long the device rides through a host that stopped writing, keeping the
         waveform going (0: one sample per tick, the DAC holds a value)."""

@@ -130,6 +130,10 @@ class CanDac(DacDriver):
     name = "can"
     needs_voltage_path = True  # it carries the drive's waveform parameters
     sim_board = "firmware_sim.can_board:CanBoard"  # the board's firmware, simulated
+    # the longest host pause the single loop flies through with the board holding its
+    # last setpoint (measured, docs/can.md "Host pauses": stalls of 10-30 ms left the
+    # hover's errors unchanged; a pose gap of 20 ms is the world-late bound's)
+    PAUSE_SURVIVED_S = 0.02
 
     def __init__(
         self,
@@ -457,6 +461,12 @@ class CanDac(DacDriver):
             if self.state in (LifecycleState.ERROR, LifecycleState.FINALIZED):
                 return
             self._stop.wait(self.poll_s)
+
+    def host_pause_tolerance_s(self) -> float:
+        """The board synthesises the waveform from the last setpoint until its watchdog
+        (``can.watchdog_s``) zeroes it: a host pause is ridden through for that long,
+        up to what the controller survives (``PAUSE_SURVIVED_S``)."""
+        return min(float(self.config.watchdog_s), self.PAUSE_SURVIVED_S)
 
     def counters(self) -> dict[str, Any]:
         """Drain and board-link counters (for the flight summary)."""

@@ -174,15 +174,23 @@ def overload_new(
     return s
 
 
-def overload_from_config(cfg: dict) -> np.ndarray:
-    """The overload state from ``[executive]`` and the drive's wingbeat (``[drive]``)."""
+def overload_from_config(cfg: dict, pause_tolerance_s: float = 0.0) -> np.ndarray:
+    """The overload state from ``[executive]`` and the drive's wingbeat (``[drive]``).
+
+    ``pause_tolerance_s`` > 0 is a backend whose device keeps the waveform going when
+    the host stops writing (``DacDriver.host_pause_tolerance_s``: the CAN board, NI
+    write-ahead): a hold is judged against that instead of the half-wingbeat limit, and
+    late ticks shift no waveform (the device makes it), so the waveform-error limit is
+    off. A sample-per-tick DAC (0) keeps both limits as configured."""
     e = cfg["executive"]
     dt = float(cfg["sim"]["dt_s"])
+    device_waveform = pause_tolerance_s > 0
+    hold_s = pause_tolerance_s if device_waveform else float(e["overload_max_hold_s"])
     return overload_new(
         e["overload_policy"],
-        max_hold_ns=int(round(float(e["overload_max_hold_s"]) * 1e9)),
+        max_hold_ns=int(round(hold_s * 1e9)),
         window=int(round(float(e["overload_window_s"]) / dt)),
-        error_max=float(e["overload_waveform_error"]),
+        error_max=0.0 if device_waveform else float(e["overload_waveform_error"]),
         phase_step=waveform_phase_step(float(cfg["drive"]["flap_freq_hz"]), dt),
         max_count=int(e["overload_max_count"]),
     )

@@ -217,15 +217,17 @@ def build_world(cfg: dict, flight: Flight, unknowns: RobotUnknowns, estimates: d
 
 
 def lockstep_world(cfg: dict, w: dict, dgram: np.ndarray, sched: np.ndarray,
-                   record_datagrams: int = 0) -> LockstepWorld:
+                   record_datagrams: int = 0, pause_tolerance_s: float = 0.0) -> LockstepWorld:
     """``build_world``'s arrays ``w`` as the loop's in-process world stage, emitting into
     the runtime's datagram buffer ``dgram``; ``sched`` the injected faults. Lockstep
     flights and the lockstep daemon both build it here, so they fly the same world.
-    ``record_datagrams`` (at most 100000) sizes its record of the accepted datagrams."""
+    ``record_datagrams`` (at most 100000) sizes its record of the accepted datagrams;
+    ``pause_tolerance_s`` the backend's (the overload rule judges an injected stall)."""
     faults = WorldFaults(sched, new_stream(int(cfg["sim"]["seed"]), STREAM_FAULTS),
                          np.zeros(512, np.uint8), np.zeros(3), np.zeros(3))
     n_rec = min(max(0, int(record_datagrams)), MAX_RECORDED_DATAGRAMS)
     return LockstepWorld(world_bundle(w, dgram), w["emu"], faults, safe_monitor_new(),
-                         overload_from_config(cfg), int(round(cfg["sim"]["dt_s"] * 1e9)),
+                         overload_from_config(cfg, pause_tolerance_s),
+                         int(round(cfg["sim"]["dt_s"] * 1e9)),
                          float(cfg["safety"]["outputs_safe_V"]),
                          new_replay_record(n_rec, dgram.shape[0], 0))

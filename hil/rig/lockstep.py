@@ -127,7 +127,8 @@ def build(cfg: dict, flight: Flight, unknowns: RobotUnknowns, estimates: dict | 
     sched = parse_injections(list(injections), dt, FaultDefaults.from_config(cfg))
     # the compiled loop's bundles, built once: they hold the dict's own arrays, which
     # no one replaces during a flight (chunks can be 1 ms of flight apart)
-    world = lockstep_world(cfg, a, a["dgram"], sched, record_datagrams)
+    world = lockstep_world(cfg, a, a["dgram"], sched, record_datagrams,
+                           drv.host_pause_tolerance_s())
     a.update(
         driver=drv, board=board, si=safety_inputs(), sched=sched, mon=world.mon,
         ov=world.ov, post_ticks=int(round(cfg["safety"]["post_cutoff_s"] / dt)),

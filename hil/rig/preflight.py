@@ -130,14 +130,14 @@ def _fmt_wake(w: dict[str, Any]) -> str:
 
 
 def run_check(cfg: dict, cpus: list[int] | None = None, duration_s: float | None = None,
-              progress=None) -> CheckResult:
+              progress=None, pause_tolerance_s: float = 0.0) -> CheckResult:
     """Measure, choose, or refuse (see the module docstring). Runs on its own thread so
     the caller's scheduling is untouched; takes about ``executive.preflight_s``."""
     e = cfg["executive"]
     period = int(round(float(cfg["sim"]["dt_s"]) * 1e9))
     dur = float(e["preflight_s"] if duration_s is None else duration_s)
     dur = min(max(dur, MIN_CHECK_S), MAX_CHECK_S)
-    ov = O.overload_from_config(cfg)
+    ov = O.overload_from_config(cfg, pause_tolerance_s)
     limits = O.overload_summary(ov, period)["limits"]
     fifo = int(e["fifo_priority"])
     throttling = read_rt_throttling()
@@ -247,7 +247,8 @@ def check_machine(cfg: dict, duration_s: float | None = None,
     return run_check(cfg, where.runtime, duration_s, progress), where
 
 
-def plan_pacing(cfg: dict, where: Placement | None = None, progress=None) -> PacingPlan:
+def plan_pacing(cfg: dict, where: Placement | None = None, progress=None,
+                pause_tolerance_s: float = 0.0) -> PacingPlan:
     """Run the pre-flight check (unless ``preflight_s`` is 0) for the loops placed at
     ``where`` (default: ``executive``'s placement) and return the pacing to fly with;
     raises PreflightRefused when nothing holds."""
@@ -257,7 +258,8 @@ def plan_pacing(cfg: dict, where: Placement | None = None, progress=None) -> Pac
         strategy = "hybrid" if e["strategy"] == "auto" else e["strategy"]
         pacing = Pacing(strategy, float(e["margin_us"]), int(e["fifo_priority"]))
         return PacingPlan(where, pacing, None)
-    result = run_check(cfg, where.runtime, progress=progress)
+    result = run_check(cfg, where.runtime, progress=progress,
+                       pause_tolerance_s=pause_tolerance_s)
     if not result.ok:
         raise PreflightRefused(result)
     assert result.pacing is not None
@@ -299,12 +301,13 @@ class DeviceTooSlow(RuntimeError):
     """The card's write does not fit the period; ``str()`` says by how much."""
 
 
-def check_device(dev: DeviceIO, ring: np.ndarray, period_ns: int, name: str
-                 ) -> dict[str, Any] | None:
-    """Time the card's own write before arming (on-demand and per-tick writes cost a bus
-    round trip each: a USB device or a slow PCI board may not fit 100 us); refuse,
-    with the figures, when its p99 exceeds half the period. None without a card."""
-    if dev.words[DIO_KIND] == IO_NONE:
+def check_device(dev: DeviceIO, ring: np.ndarray, period_ns: int, name: str,
+                 buffered: bool = False) -> dict[str, Any] | None:
+    """Time the card's own write before arming (an on-demand write costs a bus round
+    trip: a USB device or a slow PCI board may not fit 100 us); refuse, with the
+    figures, when its p99 exceeds half the period. None without a card, or for a
+    ``buffered`` one (writes queue ahead of a task not yet started: nothing to time)."""
+    if dev.words[DIO_KIND] == IO_NONE or buffered:
         return None
     ns = np.zeros(DEVICE_WRITES, np.int64)
     measure_write_cost(dev, ring, ns)

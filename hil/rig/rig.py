@@ -57,7 +57,7 @@ from typing import Any
 import numpy as np
 
 from drivers.dac import registry as dac_registry
-from drivers.dac.base import DacCapabilities
+from drivers.dac.base import BackendConfigError, DacCapabilities
 from drivers.dac.loopback import LoopbackDac, LoopbackEndpoint
 from firmware_sim.plant import unknowns_from_config
 from hil.core.faultspec import FaultDefaults, new_schedule
@@ -195,8 +195,8 @@ def open_driver(cfg: dict, world: str, sim_board: bool = True):
         # a simulated board's backend without its board (the daemon publishes no
         # waveform parameters): the loopback DAC, the world in this process reads it
         drv = LoopbackDac(caps, n_slots=slots)
-    else:
-        drv = dac_registry.create(cfg["dac"]["backend"], capabilities=caps, n_slots=slots)
+    else:  # the configured backend, from its own config section
+        drv = cls.from_config(cfg)
     return drv, None, getattr(drv, "endpoint", None)
 
 
@@ -303,7 +303,10 @@ class Rig:
                                                                  self.sim_board)
             # a backend's own threads (the CAN drain) beside the world, below its priority
             self.driver.place_threads(self.where.world, _below(cfg, 3))
-            self.driver.configure()
+            try:
+                self.driver.configure()
+            except BackendConfigError as exc:  # what the board has not: one line, exit 2
+                raise RigError(str(exc)) from None
             r = build_runtime(cfg, flight, estimates, self.driver.out_buf,
                               self.driver.param_buf, duration_s=duration_s)
             r["si"] = safety_inputs()
@@ -317,7 +320,8 @@ class Rig:
                     raise RigError(f"vicon.bind:vicon.port {vic['bind']}:{vic['port']}: "
                                    f"cannot receive there ({exc.strerror or exc})") from None
                 self.allow = allowlist_array(vic["allowlist"])
-            self.ov = overload_from_config(cfg)
+            # a hold is judged by how long the device rides through a host pause
+            self.ov = overload_from_config(cfg, self.driver.host_pause_tolerance_s())
             if self.world == "loopback":
                 _check_shm_room((WC_N + rows * TR_N + SEND_TAB) * 8)
                 wc_shm = self._segment(WC_N * 8)
@@ -397,7 +401,8 @@ class Rig:
             if self.world == LOCKSTEP:
                 self.plan = lockstep_pacing(self.cfg, self.where)
             else:
-                self.plan = plan_pacing(self.cfg, self.where, progress=self.say)
+                self.plan = plan_pacing(self.cfg, self.where, progress=self.say,
+                                        pause_tolerance_s=self.driver.host_pause_tolerance_s())
             poll()
             if self.plan.check is not None:
                 self.say(self.plan.check.verdict)
@@ -405,7 +410,8 @@ class Rig:
             try:
                 self.device_check = check_device(
                     self.driver.device_io(), self.driver.out_buf,
-                    int(round(float(self.cfg["sim"]["dt_s"]) * 1e9)), self.driver.name)
+                    int(round(float(self.cfg["sim"]["dt_s"]) * 1e9)), self.driver.name,
+                    buffered=self.driver.host_pause_tolerance_s() > 0)
             except DeviceTooSlow as exc:
                 raise RigError(str(exc)) from None
             if self.device_check is not None:
@@ -437,9 +443,12 @@ class Rig:
 
     # ------------------------------------------------------------------ active
     def arm(self) -> None:
-        """Enable the outputs (the driver's arm; a simulated board then takes off airborne)."""
+        """Enable the outputs (the driver's arm; a simulated board then takes off
+        airborne); what the backend says of its safety net at arm is said too."""
         self._require("arm", RigState.ACTIVE)
         self.driver.arm()
+        for note in self.driver.arm_notes():
+            self.say(note)
         if self.board is not None:  # takes the ARM; the prerolled hover setpoint reached
             board_airborne(self.board, self.r["dstate"], self.driver.param_buf)
 

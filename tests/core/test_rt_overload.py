@@ -301,3 +301,20 @@ def test_starting_from_t0_accounts_the_lag_exactly_as_an_unstarted_rule(lates) -
     same = [i for i in range(a.shape[0]) if i not in (O.OV_MAX_HOLD_SEEN, O.OV_HOLD_NS)]
     assert np.array_equal(a[same], b[same])
     assert b[O.OV_MAX_HOLD_SEEN] >= a[O.OV_MAX_HOLD_SEEN]
+
+
+def test_a_device_that_keeps_the_waveform_is_judged_by_its_pause_tolerance() -> None:
+    """A sample-per-tick DAC keeps the half-wingbeat hold and the waveform-error limit;
+    a backend whose device makes the waveform itself (the CAN board, NI write-ahead)
+    is judged by how long it rides through, and late ticks shift no waveform."""
+    from hil.core.config import load_config
+
+    cfg = load_config()
+    per_tick = O.overload_summary(O.overload_from_config(cfg))["limits"]
+    assert per_tick["max_hold_ms"] == pytest.approx(4.0) and per_tick["waveform_error"]
+    device = O.overload_summary(O.overload_from_config(cfg, 0.015))["limits"]
+    assert device["max_hold_ms"] == pytest.approx(15.0) and not device["waveform_error"]
+    s = O.overload_from_config(cfg, 0.015)
+    tick(s, 0, 0)
+    assert tick(s, 100, -10) == O.CONTINUE  # a 10 ms hold: ridden through
+    assert tick(s, 300, -10) == O.CUTOFF  # a 20 ms one: past the device's tolerance

@@ -271,3 +271,68 @@ def test_threaded_mode_keeps_time():
     finally:
         board.close()
         host.bus.shutdown()
+
+
+def _armed_twin(watchdog_s: float = 0.005):
+    """A board armed on a hover setpoint, its arrays copied: (reference, twin)."""
+    ch = f"board-{next(_chan)}"
+    board = CanBoard(DP, channel=ch, watchdog_s=watchdog_s)
+    try:
+        bp, bs, out = board.bp.copy(), board.bs.copy(), board.out_buf.copy()
+    finally:
+        board.close()
+    cb.board_arm(bs, out)
+    hover = np.array([70.0, 0.0, 0.0, 0.0, 250.0])
+    cb.board_apply(bs, hover, int(bp[cb.BP_INTERP]))
+    cb.board_synth(bp, bs, 600, out, np.zeros(3, np.int64))  # bias up, on the setpoint
+    return (bp, bs.copy(), out.copy()), (bp, bs.copy(), out.copy())
+
+
+def _mailbox(seq: float, values, arrived_ns: float) -> np.ndarray:
+    mb = np.zeros(cb.MB_N)
+    mb[cb.MB_SEQ] = seq
+    mb[cb.MB_VALUES:cb.MB_VALUES + 5] = values
+    mb[cb.MB_ARRIVED] = arrived_ns
+    return mb
+
+
+def test_after_a_host_pause_the_board_makes_the_samples_its_own_clock_made():
+    """A real board's waveform does not stop for a host pause: the simulated board,
+    woken late, makes the missed samples from the setpoint it had, exactly as
+    synthesising them on time would have, each with its own tick stamp (the world
+    reads them by stamp)."""
+    (bp, bs_ref, out_ref), (_, bs, out) = _armed_twin(watchdog_s=0.2)
+    codes = np.zeros(3, np.int64)
+    cb.board_synth(bp, bs_ref, 300, out_ref, codes)  # on time: 30 ms of samples
+    mb = _mailbox(0.0, np.zeros(5), 0.0)  # nothing new handed over during the pause
+    cb.board_catch_up(bp, bs, out, codes, mb, np.zeros(5), 0.0, 300, 0, 100_000, 50_000)
+    np.testing.assert_array_equal(out, out_ref)
+    np.testing.assert_array_equal(bs, bs_ref)
+    assert out[ring.H_LAST_TICK] == bs[cb.B_K] - 1 and out[ring.H_ARMED] == 1
+
+
+def test_a_setpoint_handed_over_mid_pause_takes_effect_at_the_sample_it_arrived():
+    (bp, bs_ref, out_ref), (_, bs, out) = _armed_twin(watchdog_s=0.2)
+    codes = np.zeros(3, np.int64)
+    k0 = int(bs[cb.B_K])
+    new = np.array([80.0, 0.05, 2.0, 0.0, 250.0])
+    cb.board_synth(bp, bs_ref, 120, out_ref, codes)  # the reference: applied at k0 + 120
+    cb.board_apply(bs_ref, new, int(bp[cb.BP_INTERP]))
+    cb.board_synth(bp, bs_ref, 180, out_ref, codes)
+    period, offset = 100_000, 50_000
+    mb = _mailbox(2.0, new, (k0 + 120) * period + offset)  # arrived at sample k0 + 120
+    taken = cb.board_catch_up(bp, bs, out, codes, mb, np.zeros(5), 0.0, 300, 0, period,
+                              offset)
+    assert taken == 2.0
+    np.testing.assert_array_equal(out, out_ref)
+
+
+def test_a_host_pause_longer_than_the_watchdog_trips_the_board_as_hardware_would():
+    (bp, _, _), (_, bs, out) = _armed_twin(watchdog_s=0.2)
+    bp = bp.copy()
+    bp[cb.BP_WD_TICKS] = 50  # a 5 ms watchdog from here, a setpoint just taken
+    cb.board_apply(bs, np.array([70.0, 0.0, 0.0, 0.0, 250.0]), int(bp[cb.BP_INTERP]))
+    mb = _mailbox(0.0, np.zeros(5), 0.0)
+    cb.board_catch_up(bp, bs, out, np.zeros(3, np.int64), mb, np.zeros(5), 0.0, 80, 0,
+                      100_000, 50_000)  # 8 ms without a setpoint, watchdog 5 ms
+    assert bs[cb.B_TRIPPED] == 1.0 and out[ring.H_ARMED] == 0 and mb[cb.MB_TRIPS] == 1.0

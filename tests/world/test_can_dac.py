@@ -304,3 +304,12 @@ def test_link_threads_report_how_long_they_went_unrun(monkeypatch):
         drv.close()
         board.close()
     assert drv.counters()["stall_ms"] >= 30.0  # kept for the summary after close
+
+
+def test_the_can_backend_declares_the_host_pause_its_board_rides_through():
+    """The board keeps the waveform until its watchdog: the tolerance is the watchdog,
+    capped by what the controller was measured to survive."""
+    from drivers.dac.can import CanDac
+
+    assert CanDac(watchdog_s=0.005).host_pause_tolerance_s() == pytest.approx(0.005)
+    assert CanDac(watchdog_s=0.5).host_pause_tolerance_s() == CanDac.PAUSE_SURVIVED_S
