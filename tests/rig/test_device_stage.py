@@ -72,7 +72,7 @@ def _fly(device):
     runs), handed the card ``device``. Returns (runtime, ov, ring)."""
     cfg = load_config()
     caps = DacCapabilities.from_section(cfg["dac"])
-    drv = dac_registry.create("null", capabilities=caps)
+    drv = dac_registry.create("null", capabilities=caps, n_slots=1024)
     drv.configure()
     drv.arm()
     r = build_runtime(cfg, load_flight("hover"), None, drv.out_buf)
@@ -123,14 +123,16 @@ def test_the_card_gets_every_sample_the_tick_published_in_order():
     assert {c[0] for c in calls} == {0xBEE} and {c[2] for c in calls} == {0, 1, 2}
     got = np.array([c[3] for c in calls]).reshape(-1, 3)
     assert len(got) > N_TICKS * 0.5  # a late start skips ticks; every run tick wrote
-    # the card's last samples are the ring's last ones (the ring keeps its newest 1024);
-    # the loop stopped on its own, nothing latched: the last ticks were armed ones
+    # the card's last samples are the ring's last ones the loop published (stamped with
+    # its ticks; the driver's safe() after the loop publishes more, stamped after them)
     n_ch, n_slots = int(ring[dac_ring.H_NCH]), int(ring[dac_ring.H_NSLOTS])
     wseq = int(ring[dac_ring.H_WSEQ])
     want = []
-    for seq in range(wseq - 200, wseq):
+    for seq in range(wseq - 300, wseq):
         base = dac_ring.HDR + n_ch + (seq % n_slots) * dac_ring.slot_words(n_ch)
-        want.append(ring[base + dac_ring.SL_CODES: base + dac_ring.SL_CODES + n_ch].copy())
+        if ring[base + dac_ring.SL_TICK] < N_TICKS:
+            want.append(ring[base + dac_ring.SL_CODES: base + dac_ring.SL_CODES + n_ch].copy())
+    want = want[-200:]
     np.testing.assert_array_equal(got[-200:], np.array(want))
     del keep
 
