@@ -26,6 +26,8 @@ examples:
   hil-bench --quick --json bench.json     # under 60 s on a 2-core machine
   hil-bench                               # longer runs (4 s per pacing run, 10 s flight)
   hil-bench --quick --skip realtime       # leave a part out (its keys are null)
+  hil-bench --io-loopback                 # the bring-up test: a step and the drive
+                                          # waveform out through the DAC, read back
 
 Nothing here changes the machine: cyclictest is used if installed (Debian rt-tests)
 and reported as unavailable otherwise. SCHED_FIFO runs are bounded (<= 5 s each).
@@ -42,6 +44,17 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", type=Path, metavar="PATH", help="write the results as JSON")
     p.add_argument("--skip", action="append", default=[], choices=PARTS,
                    help="leave a part out (repeatable)")
+    p.add_argument("--io-loopback", action="store_true",
+                   help="instead of the benchmarks: the bring-up test (a step and the drive "
+                   "waveform written through the DAC at the loop's rate and read back on an "
+                   "analog input: output latency, jitter, waveform error; the loopback "
+                   "world's simulated analog input, docs/lab.md)")
+    p.add_argument("--channel", choices=("bias", "left", "right"), default="left",
+                   help="--io-loopback: the DAC channel wired back (default left)")
+    p.add_argument("--config", action="append", default=[], metavar="TOML",
+                   help="--io-loopback: rig config overlay (repeatable)")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                   help="--io-loopback: override one config key")
     return p
 
 
@@ -143,6 +156,36 @@ def format_report(res: dict[str, Any]) -> str:
     return "\n".join(lines)
 
 
+def _io_loopback(args: argparse.Namespace, progress) -> int:
+    """hil-bench --io-loopback: the bring-up test; exit 1 when its verdict fails."""
+    from drivers.dac import registry as dac_registry
+    from hil.core.config import load_config
+    from hil.rig.rig import RigError
+    from hil.tools.io_loopback import format_report as io_report
+    from hil.tools.io_loopback import run_io_loopback
+
+    cfg = load_config(args.config or None, overrides=args.set)
+    backend = cfg["dac"]["backend"]
+    if dac_registry.driver_class(backend).hardware:
+        print(f"hil-bench: error: --io-loopback reads back through the loopback world's "
+              f"simulated analog input only so far; dac.backend {backend!r} drives a real "
+              "card, whose own analog input is not read yet (docs/lab.md, Bring-up)",
+              file=sys.stderr)
+        return 2
+    try:
+        res = run_io_loopback(cfg, args.channel, progress)
+    except RigError as exc:
+        print(f"hil-bench: error: {exc}", file=sys.stderr)
+        return 2
+    print(io_report(res))
+    if args.json:
+        args.json.parent.mkdir(parents=True, exist_ok=True)
+        args.json.write_text(jsonsafe.dumps(res, indent=2) + "\n")
+        progress(f"wrote {args.json}")
+    v = res["verdict"]
+    return 0 if v["latency_within_one_tick"] and v["every_edge_seen"] else 1
+
+
 @guarded("hil-bench")
 def main(argv: list[str] | None = None) -> int:
     """Run every part, print the table, write the JSON; 0 on success."""
@@ -154,6 +197,8 @@ def main(argv: list[str] | None = None) -> int:
     def progress(msg: str) -> None:
         print(f"[{time.perf_counter() - t0:6.1f} s] {msg}", file=sys.stderr, flush=True)
 
+    if args.io_loopback:
+        return _io_loopback(args, progress)
     res = run_all(args.quick, progress, tuple(args.skip))
     print(format_report(res))
     for r in res.get("pacing") or []:

@@ -102,11 +102,14 @@ WORLD_TRUTH = Layout("TR_", (
     ("vamp", 3, "amplifier output volts (bias, left, right)"),
     ("u", 4, "the wrench the actuators produced"),
     ("tripped", 1),
+    ("dac", 3, "the simulated analog input: the DAC codes (bias, left, right) the world's "
+               "amplifier was fed at this tick, as a loopback wire to an ADC would read them"),
 ))
 TR_POS = WORLD_TRUTH.POS
 TR_VAMP = WORLD_TRUTH.VAMP
 TR_U = WORLD_TRUTH.U
 TR_TRIPPED = WORLD_TRUTH.TRIPPED
+TR_DAC = WORLD_TRUTH.DAC
 TR_N = WORLD_TRUTH.size
 
 
@@ -191,6 +194,8 @@ def world_loop(n_ticks: int, pace: Pacing, dt: float, mode: int, out: WorldNet,
         for i in range(4):
             row[TR_U + i] = u[i]
         row[TR_TRIPPED] = W.ast[AS_TRIPPED]
+        for i in range(3):
+            row[TR_DAC + i] = W.got[i]
         k += 1
         wc[WC_TICKS] = k
     return k

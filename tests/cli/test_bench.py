@@ -81,3 +81,19 @@ def test_everything_skipped_still_prints_and_writes(tmp_path: Path,
     assert res["closed_loop_ms"] is None and res["lockstep_rtf"] is None
     assert res["targets"]["pose_to_drive_p99_le_150us"]["met"] is None
     assert "skipped" in capsys.readouterr().out
+
+
+@pytest.mark.parametrize("backend", ["comedi", "nidaq"])
+def test_io_loopback_refuses_a_real_card_in_one_line(backend, capsys):
+    """A card's own analog input is not read yet: one line, exit 2, nothing opened."""
+    assert cli.main(["--io-loopback", "--set", f"dac.backend={backend}"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("hil-bench: error: --io-loopback")
+    assert backend in err[0]
+
+
+def test_io_loopback_refuses_an_unknown_channel_in_one_line(capsys):
+    with pytest.raises(SystemExit) as e:
+        cli.main(["--io-loopback", "--channel", "middle"])
+    assert e.value.code == 2
+    assert "--channel" in capsys.readouterr().err
