@@ -209,6 +209,21 @@ def board_arm(bs: np.ndarray, out: np.ndarray) -> None:
 
 
 @njit(cache=True, nogil=True)
+def board_take_setpoint(bp: np.ndarray, bs: np.ndarray, mb: np.ndarray, vals: np.ndarray,
+                        last_seq: float, by_ns: float) -> float:
+    """The mailbox's setpoint, if new, complete (seqlock) and handed over by ``by_ns``:
+    applied. Returns the sequence taken."""
+    s1 = mb[MB_SEQ]
+    if s1 != last_seq and np.int64(s1) % 2 == 0 and mb[MB_ARRIVED] <= by_ns:
+        for i in range(5):
+            vals[i] = mb[MB_VALUES + i]
+        if mb[MB_SEQ] == s1:
+            board_apply(bs, vals, np.int64(bp[BP_INTERP]))
+            return s1
+    return last_seq
+
+
+@njit(cache=True, nogil=True)
 def board_catch_up(bp: np.ndarray, bs: np.ndarray, out: np.ndarray, codes: np.ndarray,
                    mb: np.ndarray, vals: np.ndarray, last_seq: float, n: int, t0_ns: int,
                    period_ns: int, offset_ns: int) -> float:
@@ -218,14 +233,8 @@ def board_catch_up(bp: np.ndarray, bs: np.ndarray, out: np.ndarray, codes: np.nd
     board's (a host pause longer than it trips it). Returns the mailbox sequence taken."""
     for _ in range(n):
         k = np.int64(bs[B_K])
-        s1 = mb[MB_SEQ]
-        if (s1 != last_seq and np.int64(s1) % 2 == 0
-                and mb[MB_ARRIVED] <= t0_ns + k * period_ns + offset_ns):
-            for i in range(5):
-                vals[i] = mb[MB_VALUES + i]
-            if mb[MB_SEQ] == s1:
-                board_apply(bs, vals, np.int64(bp[BP_INTERP]))
-                last_seq = s1
+        last_seq = board_take_setpoint(bp, bs, mb, vals, last_seq,
+                                       t0_ns + k * period_ns + offset_ns)
         if board_synth(bp, bs, 1, out, codes):
             mb[MB_TRIPS] += 1.0
     return last_seq
@@ -275,13 +284,7 @@ def board_rt_loop(bp: np.ndarray, bs: np.ndarray, out: np.ndarray, codes: np.nda
             bs[B_ARMED] = 0.0
             ring.write_safe(out, k)
             mb[MB_CMD] = 0.0
-        s1 = mb[MB_SEQ]
-        if s1 != last_seq and np.int64(s1) % 2 == 0:
-            for i in range(5):
-                vals[i] = mb[MB_VALUES + i]
-            if mb[MB_SEQ] == s1:
-                board_apply(bs, vals, np.int64(bp[BP_INTERP]))
-                last_seq = s1
+        last_seq = board_take_setpoint(bp, bs, mb, vals, last_seq, np.inf)
         if board_synth(bp, bs, 1, out, codes):
             mb[MB_TRIPS] += 1.0
         n += 1
