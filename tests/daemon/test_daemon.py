@@ -43,6 +43,7 @@ from tests.support.realtime import (
     rt_config,
     skip_if_the_daemon_json_stalled,
     skip_if_the_daemon_stalled,
+    skip_if_the_takeoff_failed_for_the_machine,
 )
 
 pytestmark = pytest.mark.rt
@@ -124,6 +125,8 @@ def test_mission_flight_tracks_the_reference_and_lands(daemon):
         mav.MAV_RESULT_ACCEPTED
     took_off = until(lambda: abs(rig.telemetry()["pos"][2] - 0.10) < 0.003, 6.0)
     skip_if_the_daemon_stalled(rig)
+    if not took_off:
+        skip_if_the_takeoff_failed_for_the_machine(rig)
     assert took_off
     assert upload_mission(c, MISSION).type == mav.MAV_MISSION_ACCEPTED
     assert c.command(mav.MAV_CMD_MISSION_START) == mav.MAV_RESULT_ACCEPTED
@@ -187,6 +190,8 @@ def test_kill_mid_flight_cuts_off_with_statustext_and_reset_needs_a_clear_cause(
         mav.MAV_RESULT_ACCEPTED
     took_off = until(lambda: rig.telemetry()["pos"][2] > 0.05, 6.0)
     skip_if_the_daemon_stalled(rig)
+    if not took_off:
+        skip_if_the_takeoff_failed_for_the_machine(rig)
     assert took_off
     c.clear()
     assert c.command(mav.MAV_CMD_COMPONENT_ARM_DISARM, 0, 21196) == mav.MAV_RESULT_ACCEPTED

@@ -27,7 +27,11 @@ from hil.daemon.mavlink_endpoint import MavlinkEndpoint
 from hil.daemon.rig import RigVehicle
 from hil.rig.preflight import PreflightRefused
 from tests.support.mavlink import Client, arm_when_armable, long_text, until
-from tests.support.realtime import RT_SETTINGS, skip_if_the_daemon_stalled
+from tests.support.realtime import (
+    RT_SETTINGS,
+    skip_if_the_daemon_stalled,
+    skip_if_the_takeoff_failed_for_the_machine,
+)
 
 pytestmark = pytest.mark.rt  # the daemon's loop thread, wall-clock paced
 
@@ -100,8 +104,7 @@ def test_a_take_off_that_climbs_says_it_reached_its_height(tmp_path):
 
 
 def test_a_world_that_falls_behind_cuts_off_world_late_and_says_so(tmp_path):
-    fifo = [s for s in RT_SETTINGS]
-    cfg = load_config(overrides=fifo)
+    cfg = load_config(overrides=RT_SETTINGS)
     with served(cfg, tmp_path, "loopback") as (rig, c):
         sys_status = c.wait("SYS_STATUS")
         assert sys_status.onboard_control_sensors_present & mav.MAV_SYS_STATUS_SENSOR_PROPULSION
@@ -110,6 +113,8 @@ def test_a_world_that_falls_behind_cuts_off_world_late_and_says_so(tmp_path):
             mav.MAV_RESULT_ACCEPTED
         up = until(lambda: rig.telemetry()["pos"][2] > 0.05, 8.0)
         skip_if_the_daemon_stalled(rig)
+        if not up:
+            skip_if_the_takeoff_failed_for_the_machine(rig)
         assert up
         pid = rig.rig.world_pid
         os.kill(pid, signal.SIGSTOP)  # the world process stops, as a starved one would

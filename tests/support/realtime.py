@@ -184,6 +184,15 @@ def skip_if_the_daemon_stalled(rig, expected_cause: str | None = None) -> None:
         skip_if_the_machine_stalled(_daemon_summary(c, rig.stats()), rig.cfg, expected_cause)
 
 
+def skip_if_the_takeoff_failed_for_the_machine(rig) -> None:
+    """A daemon take-off that did not get where a test waited for it: skip when the
+    daemon's own verdict failed it with the machine's measured stall in the figures
+    (``takeoff_failure_reason``); a take-off still climbing or failed without such a
+    stall is left to the test's assertion."""
+    if reason := takeoff_failure_reason(rig.last_takeoff(), rig.stats(), rig.cfg):
+        pytest.skip(reason)
+
+
 def skip_if_the_daemon_json_stalled(path, expected_cause: str | None = None) -> None:
     """As above, from a hil-run daemon's --json written at exit."""
     import json
