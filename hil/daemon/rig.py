@@ -152,7 +152,7 @@ class RigVehicle:
         self._world_late_at_close: float | None = None
         self.wc: np.ndarray | None = None  # the world process's control words, once up
         self.watch = None  # the loop's judge of the world process's lag (off but loopback)
-        self._judged = False  # the world-late rule is on (a world process)
+        self._world_process = False  # a simulated world process: the world-late rule is on
         self._takeoff: TakeoffWatch | None = None  # the current take-off's judge
         self._sat_polls = [0, 0]  # watchdog polls while flying: [with the drive saturated, all]
         self._notices: deque[tuple[str, str]] = deque(maxlen=64)  # (level, text) to report
@@ -202,7 +202,7 @@ class RigVehicle:
         self.wc = self.rig.wc if self.world == "loopback" else None
         self.watch = self.rig.world_watch()
         self.device = self.drv.device_io()  # a card the loop writes itself, or none
-        self._judged = self.world == "loopback"  # the world-late rule is on
+        self._world_process = self.world == "loopback"
         stop = new_loop_control()
         stop[CTL_STOP] = 1
         self._loop(stop, time.monotonic_ns() + START_DELAY_NS)  # compile (or load the cache)
@@ -453,18 +453,19 @@ class RigVehicle:
                 "flight_done": bool(self._flight_name) and not self._landing
                 and flight_t >= self._flight_s,
                 "load": float(s[SN_TET_NS]) / self.period,
-                "world_lag_ms": int(self.watch.state[WW_LAG]) / 1e6 if self._judged else None,
+                "world_lag_ms": (int(self.watch.state[WW_LAG]) / 1e6 if self._world_process
+                                 else None),
                 "world_keeps_up": self.world_keeps_up(),
                 "takeoff": self._takeoff.state if self._takeoff is not None else None}
 
     def _lag(self) -> dict[str, Any] | None:
         """The world-late judge's figures (None without a world process)."""
-        return lag_summary(self.watch.state, self.dt) if self._judged else None
+        return lag_summary(self.watch.state, self.dt) if self._world_process else None
 
     def world_keeps_up(self) -> bool | None:
         """The simulated world is within the sustained-lag bound now (None: no world
         process; the lockstep world and a real robot never fall behind)."""
-        if not self._judged:
+        if not self._world_process:
             return None
         st = self.watch.state
         return bool(st[WW_LAG] <= st[WW_SUSTAINED])
