@@ -167,3 +167,29 @@ def test_a_card_that_paces_the_loop_is_waited_for_and_its_late_flag_is_an_overru
     assert late == waits[0] // 100
     assert ov[OV_OVERRUNS] >= late  # each late clock counted, besides the host's own
     del keep, fn_wait
+
+
+def test_a_card_whose_write_does_not_fit_the_period_is_refused_before_arming():
+    """The pre-arm device check times the card's own write (on the disarmed ring: the
+    safe codes) and refuses, with the figures, a p99 over half the period; a fast card
+    passes with its figures, a buffered one is not timed (its writes queue ahead)."""
+    from hil.rig.preflight import DeviceTooSlow, check_device
+
+    ring = dac_ring.new_ring(3, 16, [1, 2, 3])
+
+    def slow(handle, sub, chan, rng, aref, code):
+        time.sleep(40e-6)  # 3 channels: ~120 us a tick, over the 50 us half period
+        return 1
+
+    fn_slow = WRITE(slow)
+    dev = device_io_new(IO_COMEDI, 3, (0.0, 3.0), 65535)
+    dev.words[DIO_FN_WRITE] = ctypes.cast(fn_slow, ctypes.c_void_p).value
+    with pytest.raises(DeviceTooSlow, match=r"refusing to arm: card's write takes .* us \(p99\)"):
+        check_device(dev, ring, 100_000, "card")
+    assert check_device(dev, ring, 100_000, "card", buffered=True) is None
+    calls: list = []
+    fast, keep = _card(calls)
+    got = check_device(fast, ring, 10_000_000, "card")  # a 10 ms period: anything fits
+    assert got["writes"] == 2000 and got["p99_us"] <= got["limit_us"] == 5000.0
+    assert {c[3] for c in calls} == {1, 2, 3}  # only the safe codes were written
+    del fn_slow, keep
