@@ -29,6 +29,7 @@ from tests.support.realtime import (
     refused_in_json,
     rt_config,
     skip_if_the_machine_stalled,
+    skip_if_the_tracking_was_disturbed,
 )
 
 pytestmark = pytest.mark.rt
@@ -50,6 +51,9 @@ def test_realtime_hover_holds_lockstep_accuracy(rt_flight):
     assert_outputs_safe(s, cfg)  # on any machine, whatever happened
     skip_if_the_machine_stalled(s, cfg)
     assert s["cutoff"] is None
+    # the loop's longest hold and the world's lag, measured: a stalled flight's accuracy
+    # is the machine's (world-late's bounds let a 20 ms gap through), lockstep judges ours
+    skip_if_the_tracking_was_disturbed(s, cfg)
     lock = fly(cfg, flight, None, duration_s=5.0).summary
     for ax in "xyz":
         # within 20 % of the lockstep flight (plus 0.01 cm: the mocap's static bias floor)

@@ -144,6 +144,7 @@ def test_a_world_that_falls_behind_is_cut_off_world_late_and_replays(tmp_path: P
     the runtime sees its lag grow and latches world-late at the first wake past the
     20 ms bound, outputs safe; the summary names it with the lag, and the recording
     replays the cut-off at its tick (the event is recorded: replay has no world)."""
+    import contextlib
     import os
     import signal
 
@@ -153,18 +154,21 @@ def test_a_world_that_falls_behind_is_cut_off_world_late_and_replays(tmp_path: P
     cmd = [sys.executable, "-m", "hil.cli.run", "--flight", "hover", "--duration", "4",
            "--estimates", "none", "--json", str(js), "--log", str(log), *cli_sets()]
     proc = subprocess.Popen(cmd, stderr=subprocess.PIPE, text=True)
+    stopped = False
     try:
-        for line in proc.stderr:  # "flying hover for ..." once armed
+        for line in proc.stderr:  # "flying hover for ..." once armed: the world is up
             if line.startswith("flying "):
                 break
-        time.sleep(1.5)
         out = subprocess.run(["pgrep", "-P", str(proc.pid), "-f", "hil.rig.world"],
                              capture_output=True, text=True)
         pid = int(out.stdout.split()[0]) if out.stdout.strip() else None
-        if pid is not None:
-            os.kill(pid, signal.SIGSTOP)
-            time.sleep(0.1)
-            os.kill(pid, signal.SIGCONT)
+        time.sleep(1.5)
+        if pid is not None and proc.poll() is None:
+            with contextlib.suppress(ProcessLookupError):  # the flight ended before it
+                os.kill(pid, signal.SIGSTOP)
+                time.sleep(0.1)
+                os.kill(pid, signal.SIGCONT)
+                stopped = True
         proc.stderr.read()
         rc = proc.wait(timeout=120)
     finally:
@@ -174,7 +178,8 @@ def test_a_world_that_falls_behind_is_cut_off_world_late_and_replays(tmp_path: P
         pytest.skip(f"pre-flight check refused on this machine: {why}")
     assert pid is not None, "the flight's world process was not found"
     s = json.loads(js.read_text())
-    skip_if_the_machine_stalled(s, expected_cause="world-late")
+    skip_if_the_machine_stalled(s, expected_cause="world-late")  # cut off before the stop
+    assert stopped, "the flight ended before its world could be stopped, with no cut-off"
     assert rc == 1 and s["cutoff"]["cause"] == "world-late"
     lag_ms = float(s["cutoff"]["detail"].split(" ms")[0])
     assert 20.0 < lag_ms < 40.0, s["cutoff"]
