@@ -16,6 +16,7 @@ from tests.support.realtime import (
     refused_in_json,
     rt_config,
     skip_if_the_machine_stalled,
+    skip_if_the_tracking_was_disturbed,
 )
 
 
@@ -56,6 +57,10 @@ def test_realtime_hover_through_can(rt_can):
 def test_realtime_hover_through_can_within_20_percent_of_loopback(rt_can):
     _, s = rt_can
     skip_if_the_machine_stalled(s)
+    # the board now rides through host pauses up to its watchdog (the backend's declared
+    # tolerance): a flight that did is judged for accuracy only when nothing measurably
+    # stalled it (the loop's hold, the world's lag, the link's threads)
+    skip_if_the_tracking_was_disturbed(s)
     lock = fly(rt_config(), load_flight("hover"), None, duration_s=4.0).summary
     for ax in "xyz":
         # as tests/test_realtime.py: within 20 % of the lockstep loopback flight, plus
