@@ -237,7 +237,6 @@ class Rig:
         self.segments: list[shared_memory.SharedMemory] = []
         self.wc: np.ndarray | None = None
         self._watch: WorldWatch | None = None
-        self.watch_state: np.ndarray | None = None  # the judge's last words, after cleanup
         self.truth: np.ndarray | None = None
         self.sendtab: np.ndarray | None = None
         self._spec: dict[str, Any] = {}
@@ -591,7 +590,6 @@ class Rig:
         if self.endpoint is not None and self.board is not None:
             self.endpoint.close()  # ours (the driver's own closes with the driver): unlink
         self.wc = self.truth = self.sendtab = None  # no views into closing segments
-        lag = self._watch.state.copy() if self._watch is not None else None
         self._watch = None
         for seg in self.segments:
             seg.close()
@@ -603,7 +601,7 @@ class Rig:
         keep = {"outputs_safe": self.outputs_safe, "world_report": self.world_report,
                 "link_counters": self.link_counters, "proc": self.proc, "plan": self.plan,
                 "setup_report": self.setup_report, "loop_error": self.loop_error,
-                "t0_ns": self.t0_ns, "watch_state": lag}
+                "t0_ns": self.t0_ns}
         self._reset()
         for k, v in keep.items():  # the outcome stays readable after cleanup
             setattr(self, k, v)
