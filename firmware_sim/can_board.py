@@ -32,7 +32,10 @@ armed the ring is disarmed and readers get the safe codes.
 
 Two ways to run it: :meth:`CanBoard.step` / :meth:`CanBoard.step_until` (deterministic,
 no threads: process what is on the bus, then synthesise samples -- for lockstep) and
-:meth:`CanBoard.start` (its own thread, paced by the monotonic clock -- for real time).
+:meth:`CanBoard.start` (its own compiled clock thread, paced by the monotonic clock -- for
+real time; with ``frames`` that thread also takes the host loop's frames and sends the
+heartbeats, ``firmware_sim.board_rx``). The compiled state and synthesis live in
+``firmware_sim.board_core``, the clock in ``firmware_sim.board_clock``.
 """
 
 from __future__ import annotations
@@ -45,251 +48,50 @@ from typing import Any
 
 import can
 import numpy as np
-from numba import njit
 
+from drivers.dac import can_frames as CF
 from drivers.dac import can_protocol as P
 from drivers.dac import ring
 from drivers.dac import waveform as WF
 from drivers.dac.can import CanConfig
 from drivers.dac.drive_signal import DriveParams
 from drivers.dac.loopback import LoopbackEndpoint
-from drivers.dac.waveform import synth_sample
-from hil.core.clock import monotonic_ns
-from hil.core.fields import Layout
-from hil.core.pacing import wait_until
-
-# ---- board parameters (float64): the waveform's block (drivers.dac.waveform) first ----
-BOARD_PARAMS = Layout("BP_", (
-    *WF.WAVEFORM_TABLE,  # nper, vb, slew_tick, gain, dac_lo, dac_hi, code_max
-    ("bias_slew_tick", 1),
-    ("wd_ticks", 1),
-    ("interp", 1),
-))
-BP_NPER = BOARD_PARAMS.NPER
-BP_VB = BOARD_PARAMS.VB
-BP_SLEW_TICK = BOARD_PARAMS.SLEW_TICK
-BP_GAIN = BOARD_PARAMS.GAIN
-BP_DAC_LO = BOARD_PARAMS.DAC_LO
-BP_DAC_HI = BOARD_PARAMS.DAC_HI
-BP_CODE_MAX = BOARD_PARAMS.CODE_MAX
-BP_BIAS_SLEW_TICK = BOARD_PARAMS.BIAS_SLEW_TICK
-BP_WD_TICKS = BOARD_PARAMS.WD_TICKS
-BP_INTERP = BOARD_PARAMS.INTERP
-BP_LEN = BOARD_PARAMS.size
-
-# ---- board state (float64) ------------------------------------------------------------
-BOARD_STATE = Layout("B_", (
-    ("k", 1, "samples synthesised so far (the board's clock)"),
-    ("armed", 1),
-    ("since", 1, "samples since the last valid setpoint"),
-    ("tripped", 1, "watchdog tripped (latched until CLEAR_FAULT)"),
-    ("cur", 5, "V_amp, u_roll, u_pitch, u_yaw, bias (interpolated setpoint)"),
-    ("tgt", 5, "the latest valid setpoint"),
-    ("step", 5, "per-sample interpolation step"),
-    ("remain", 1, "interpolation samples left"),
-    ("vl", 1, "last left / right signal volts (slew limit)"),
-    ("vr", 1),
-    ("bias", 1, "bias volts actually output (slew-limited toward B_CUR + 4)"),
-))
-B_K = BOARD_STATE.K
-B_ARMED = BOARD_STATE.ARMED
-B_SINCE = BOARD_STATE.SINCE
-B_TRIPPED = BOARD_STATE.TRIPPED
-B_CUR = BOARD_STATE.CUR
-B_TGT = BOARD_STATE.TGT
-B_STEP = BOARD_STATE.STEP
-B_REMAIN = BOARD_STATE.REMAIN
-B_VL = BOARD_STATE.VL
-B_VR = BOARD_STATE.VR
-B_BIAS = BOARD_STATE.BIAS
-B_LEN = BOARD_STATE.size
-
-
-@njit(cache=True)
-def board_apply(bs: np.ndarray, values: np.ndarray, interp: int) -> None:
-    """A valid setpoint: ramp to ``values`` over ``interp`` samples, feed the watchdog."""
-    for i in range(5):
-        bs[B_TGT + i] = values[i]
-        bs[B_STEP + i] = (values[i] - bs[B_CUR + i]) / interp
-    bs[B_REMAIN] = interp
-    bs[B_SINCE] = 0.0
-
-
-@njit(cache=True)
-def board_synth(bp: np.ndarray, bs: np.ndarray, n: int, out: np.ndarray,
-                codes: np.ndarray) -> int:
-    """Synthesise ``n`` samples into ring ``out``; returns 1 if the watchdog tripped.
-
-    Each sample is ``drivers.dac.waveform.synth_sample`` -- the runtime's drive calls the
-    same function -- at the board's own phase ``k mod N`` with the interpolated setpoint
-    and the slew-limited bias; the clamp flags it returns have no one to go to here.
-    """
-    tripped = 0
-    nper = np.int64(bp[WF.WF_NPER])
-    db = bp[BP_BIAS_SLEW_TICK]
-    for _ in range(n):
-        k = np.int64(bs[B_K])
-        bs[B_K] += 1.0
-        if bs[B_ARMED] == 0.0:
-            continue
-        bs[B_SINCE] += 1.0
-        if bs[B_SINCE] > bp[BP_WD_TICKS]:
-            bs[B_TRIPPED] = 1.0
-            bs[B_ARMED] = 0.0
-            ring.write_safe(out, k)
-            tripped = 1
-            continue
-        # setpoint interpolation
-        if bs[B_REMAIN] > 0.0:
-            bs[B_REMAIN] -= 1.0
-            for i in range(5):
-                if bs[B_REMAIN] > 0.0:
-                    bs[B_CUR + i] += bs[B_STEP + i]
-                else:
-                    bs[B_CUR + i] = bs[B_TGT + i]
-        b = bs[B_BIAS]
-        bt = bs[B_CUR + 4]
-        if bt > b + db:
-            b += db
-        elif bt < b - db:
-            b -= db
-        else:
-            b = bt
-        bs[B_BIAS] = b
-        _, vl, vr, cb, cl, cr = synth_sample(bp, k % nper, b, bs[B_CUR], bs[B_CUR + 1],
-                                             bs[B_CUR + 2], bs[B_CUR + 3], bs[B_VL], bs[B_VR])
-        bs[B_VL] = vl
-        bs[B_VR] = vr
-        codes[WF.CH_BIAS] = cb
-        codes[WF.CH_LEFT] = cl
-        codes[WF.CH_RIGHT] = cr
-        ring.dac_write(out, codes, k)
-    return tripped
-
-
-# ---- real-time mailbox (float64): Python (bus side) -> the compiled paced loop ---------
-MAILBOX = Layout("MB_", (
-    ("seq", 1, "seqlock: odd while the bus side writes the setpoint"),
-    ("values", 5, "the latest valid setpoint"),
-    ("cmd", 1, "command word: 1 arm, 2 disarm (the loop performs it and clears it)"),
-    ("stop", 1),
-    ("trips", 1, "loop: watchdog trips seen"),
-    ("k", 1, "loop: samples synthesised"),
-    ("skipped", 1, "loop: samples a late wake made late (caught up, as the firmware's "
-                   "own clock made them)"),
-    ("max_skip", 1, "loop: the most samples one late wake caught up (the thread's stall)"),
-    ("arrived", 1, "CLOCK_MONOTONIC ns the bus side handed the latest setpoint over"),
-), size=16)
-MB_SEQ = MAILBOX.SEQ
-MB_VALUES = MAILBOX.VALUES
-MB_CMD = MAILBOX.CMD
-MB_STOP = MAILBOX.STOP
-MB_TRIPS = MAILBOX.TRIPS
-MB_K = MAILBOX.K
-MB_SKIPPED = MAILBOX.SKIPPED
-MB_MAX_SKIP = MAILBOX.MAX_SKIP
-MB_ARRIVED = MAILBOX.ARRIVED
-MB_N = MAILBOX.size
-CMD_NONE, CMD_ARM_RT, CMD_DISARM_RT = 0, 1, 2
-
-
-@njit(cache=True)
-def board_arm(bs: np.ndarray, out: np.ndarray) -> None:
-    """ARM (the state half of ``CanBoard._arm``), done by whoever writes the ring."""
-    bs[B_ARMED] = 1.0
-    bs[B_SINCE] = 0.0
-    bs[B_REMAIN] = 0.0
-    for i in range(5):
-        bs[B_CUR + i] = 0.0
-        bs[B_TGT + i] = 0.0
-    bs[B_BIAS] = 0.0
-    bs[B_VL] = 0.0
-    bs[B_VR] = 0.0
-    out[ring.H_ARMED] = 1
-
-
-@njit(cache=True, nogil=True)
-def board_take_setpoint(bp: np.ndarray, bs: np.ndarray, mb: np.ndarray, vals: np.ndarray,
-                        last_seq: float, by_ns: float) -> float:
-    """The mailbox's setpoint, if new, complete (seqlock) and handed over by ``by_ns``:
-    applied. Returns the sequence taken."""
-    s1 = mb[MB_SEQ]
-    if s1 != last_seq and np.int64(s1) % 2 == 0 and mb[MB_ARRIVED] <= by_ns:
-        for i in range(5):
-            vals[i] = mb[MB_VALUES + i]
-        if mb[MB_SEQ] == s1:
-            board_apply(bs, vals, np.int64(bp[BP_INTERP]))
-            return s1
-    return last_seq
-
-
-@njit(cache=True, nogil=True)
-def board_catch_up(bp: np.ndarray, bs: np.ndarray, out: np.ndarray, codes: np.ndarray,
-                   mb: np.ndarray, vals: np.ndarray, last_seq: float, n: int, t0_ns: int,
-                   period_ns: int, offset_ns: int) -> float:
-    """The ``n`` samples a late wake missed, made now as the firmware made them on its
-    own clock: from the setpoint it had, a setpoint handed over during the pause taking
-    effect at the sample it arrived (``MB_ARRIVED``), the watchdog counting as the real
-    board's (a host pause longer than it trips it). Returns the mailbox sequence taken."""
-    for _ in range(n):
-        k = np.int64(bs[B_K])
-        last_seq = board_take_setpoint(bp, bs, mb, vals, last_seq,
-                                       t0_ns + k * period_ns + offset_ns)
-        if board_synth(bp, bs, 1, out, codes):
-            mb[MB_TRIPS] += 1.0
-    return last_seq
-
-
-@njit(cache=True, nogil=True)
-def board_rt_loop(bp: np.ndarray, bs: np.ndarray, out: np.ndarray, codes: np.ndarray,
-                  mb: np.ndarray, vals: np.ndarray, t0_ns: int, period_ns: int,
-                  strategy: int, margin_ns: int, offset_ns: int) -> int:
-    """The board's firmware clock: one sample per tick, paced on CLOCK_MONOTONIC.
-
-    Runs ``nogil`` on its own thread so the 10 kHz synthesis never waits for Python; the
-    bus side hands it each valid setpoint through the seqlocked mailbox and its ARM /
-    DISARM through the command word, so the output ring keeps a single writer. Sample k
-    is made at t0 + k period + ``offset_ns`` (after the runtime's tick, before the
-    world reads it). Returns samples synthesised.
-
-    A real board's firmware has its own clock: a pause of the host does not stop its
-    waveform. This thread runs on the host, so after a late wake it makes the samples
-    the firmware would have made meanwhile (``board_catch_up``), and the world, which
-    reads them by tick stamp, sees what hardware would have done across the pause.
-    """
-    last_seq = mb[MB_SEQ]
-    n = 0
-    nch = np.int64(out[ring.H_NCH])
-    cap = (out.shape[0] - ring.HDR - nch) // (ring.SL_CODES + nch) - 1  # ring slots
-    while mb[MB_STOP] == 0.0:
-        k = np.int64(bs[B_K])
-        late = (monotonic_ns() - t0_ns - offset_ns) // period_ns - k
-        if late > 1:
-            mb[MB_SKIPPED] += late
-            if bs[B_ARMED] != 0.0:  # a stall the watchdog could see
-                mb[MB_MAX_SKIP] = max(mb[MB_MAX_SKIP], late)
-            if late > cap:  # older than the ring can hold: no reader can take them
-                bs[B_K] += late - cap
-                late = cap
-            last_seq = board_catch_up(bp, bs, out, codes, mb, vals, last_seq, late, t0_ns,
-                                      period_ns, offset_ns)
-            n += late
-            k = np.int64(bs[B_K])
-        wait_until(t0_ns + k * period_ns + offset_ns, strategy, margin_ns)
-        cmd = np.int64(mb[MB_CMD])
-        if cmd == CMD_ARM_RT:
-            board_arm(bs, out)
-            mb[MB_CMD] = 0.0
-        elif cmd == CMD_DISARM_RT:
-            bs[B_ARMED] = 0.0
-            ring.write_safe(out, k)
-            mb[MB_CMD] = 0.0
-        last_seq = board_take_setpoint(bp, bs, mb, vals, last_seq, np.inf)
-        if board_synth(bp, bs, 1, out, codes):
-            mb[MB_TRIPS] += 1.0
-        n += 1
-        mb[MB_K] = bs[B_K]
-    return n
+from firmware_sim import board_rx as RX
+from firmware_sim.board_clock import BoardLink, board_rt_loop
+from firmware_sim.board_core import (
+    B_ARMED,
+    B_BIAS,
+    B_CUR,
+    B_K,
+    B_LEN,
+    B_REMAIN,
+    B_SINCE,
+    B_TGT,
+    B_TRIPPED,
+    B_VL,
+    B_VR,
+    BP_BIAS_SLEW_TICK,
+    BP_INTERP,
+    BP_LEN,
+    BP_WD_TICKS,
+    CMD_ARM_RT,
+    CMD_DISARM_RT,
+    MB_AIR,
+    MB_AIR_VALUES,
+    MB_ARRIVED,
+    MB_CMD,
+    MB_MAX_SKIP,
+    MB_N,
+    MB_SEQ,
+    MB_SKIPPED,
+    MB_STOP,
+    MB_T0,
+    MB_TRIPS,
+    MB_VALUES,
+    board_airborne,
+    board_apply,
+    board_synth,
+)
 
 
 def board_params(drive: DriveParams, watchdog_s: float, interp_ticks: int,
@@ -320,11 +122,16 @@ class CanBoard:
         out: LoopbackEndpoint | np.ndarray | None = None,
         n_slots: int = 1024,
         trace: bool = False,
+        frames: tuple[np.ndarray, ...] | None = None,
         **overrides: Any,
     ) -> None:
         """``config`` (default: the shipped one, ``CanConfig.shipped()``) with ``overrides``
         of its fields (``channel=``, ``watchdog_s=``, ...); the board reads the bus keys,
-        ``rate_hz``, ``watchdog_s``, ``heartbeat_s`` and ``max_seq_gap``."""
+        ``rate_hz``, ``watchdog_s``, ``heartbeat_s`` and ``max_seq_gap``. ``frames``: the
+        compiled bus (``CanDac.sim_link``: FIFOs host loop -> board, host Python ->
+        board, board clock -> host, board Python -> host): in real time its clock thread
+        takes the host's frames in the order they were sent and sends the heartbeats,
+        and this side's frames keep their order with those."""
         c = dataclasses.replace(config if config is not None else CanConfig.shipped(),
                                 **overrides)
         interface, channel, rate_hz = c.interface, c.channel, c.rate_hz
@@ -367,9 +174,15 @@ class CanBoard:
         self.tx_failed = 0
         self.skipped = 0  # real time: samples a late thread did not synthesise (start())
         self.max_bus_gap_ns = 0  # real time: longest gap between bus-side steps while armed
-        self._sp_last: int | None = None
-        self._sp_cand: int | None = None
-        self._cmd_last: int | None = None
+        # the receive state, shared with the compiled path (firmware_sim.board_rx)
+        self.rx = RX.rx_new(self.raw_max, self.max_seq_gap, self.hb_ticks)
+        unused = np.zeros(1, np.int64)
+        self.frames = frames
+        down, host, up = frames[:3] if frames is not None else (unused, unused, unused)
+        self.link = BoardLink(self.rx, down, host, up, np.zeros(CF.FS_N, np.int64),
+                              np.zeros(5, np.int64))
+        self._seen = {"arms": 0, "disarms": 0, "clears": 0}
+        self._rej_seen = np.zeros(8, np.int64)
         self._seq = 0
         self._fault_seq = 0
         self._next_hb = 0
@@ -397,6 +210,21 @@ class CanBoard:
         """Samples synthesised so far (the board's clock)."""
         return int(self.bs[B_K])
 
+    def _rx_word(i: int):  # noqa: N805  (a property factory over self.rx)
+        def get(self) -> int | None:
+            v = int(self.rx[i])
+            return None if v < 0 else v
+
+        def put(self, v: int | None) -> None:
+            self.rx[i] = -1 if v is None else int(v)
+
+        return property(get, put)
+
+    # the SEQ state both receive paths share (None: nothing yet)
+    _sp_last = _rx_word(RX.RX_SP_LAST)
+    _sp_cand = _rx_word(RX.RX_SP_CAND)
+    _cmd_last = _rx_word(RX.RX_CMD_LAST)
+
     @property
     def bias_V(self) -> float:
         return float(self.bs[B_BIAS])
@@ -405,12 +233,29 @@ class CanBoard:
     def rx_reject(self) -> int:
         return sum(self.rejects.values())
 
+    def _total(self, name: str) -> int:
+        """A counter over both receive paths (Python's attribute + the compiled word)."""
+        word = {"rx_ok": RX.RX_OK, "ignored": RX.RX_IGNORED, "lost": RX.RX_LOST}[name]
+        return int(getattr(self, name)) + int(self.rx[word])
+
+    def _rejects_total(self) -> dict[str, int]:
+        out = dict(self.rejects)
+        for code, name in P.FAULT_NAMES.items():
+            if name in out:
+                out[name] += int(self.rx[RX.RX_REJ + code])
+        return out
+
     def setpoint(self) -> tuple[float, ...]:
         """The interpolated setpoint in use: (V_amp, u_roll, u_pitch, u_yaw, bias target)."""
         return tuple(float(x) for x in self.bs[B_CUR : B_CUR + 5])
 
     # -- bus out ---------------------------------------------------------------------
     def _send(self, can_id: int, data: bytes) -> None:
+        if self.frames is not None and self._rt:  # in order with the clock's heartbeats
+            if not CF.fifo_push(self.frames[3], time.monotonic_ns(), can_id, len(data),
+                                CF.bytes_word(data)):
+                self.tx_failed += 1
+            return
         try:
             self.bus.send(can.Message(arbitration_id=can_id, data=data, is_extended_id=False),
                           timeout=0)
@@ -421,10 +266,12 @@ class CanBoard:
         self._seq = (self._seq + 1) & 0xF
         bias_raw = min(255, int(math.floor(self.bs[B_BIAS] / P.SETPOINT_SCALE[P.RAW_BIAS] + 0.5)))
         self._send(P.ID_STATUS, P.pack_status(self._seq, self.state, bias_raw, self.faults,
-                                              self.rx_ok, self.rx_reject))
+                                              self._total("rx_ok"),
+                                              sum(self._rejects_total().values())))
 
     def _fault(self, code: int, detail: int, count: int) -> None:
         self.faults |= 1 << (code - 1)
+        self.rx[RX.RX_FAULTS] = self.faults
         last = self._last_fault_k.get(code)
         if last is not None and self.k - last < self.hb_ticks and code != P.BF_WATCHDOG:
             return  # rate limit: one FAULT frame per reason per heartbeat period
@@ -436,12 +283,14 @@ class CanBoard:
     def _reject(self, code: int, detail: int = 0) -> None:
         name = P.FAULT_NAMES[code]
         self.rejects[name] += 1
-        self._fault(code, detail, self.rejects[name])
+        self.rx[RX.RX_PY_REJ] += 1
+        self._fault(code, detail, self._rejects_total()[name])
 
     # -- state machine ---------------------------------------------------------------
     def _set_state(self, st: int) -> None:
         if st != self.state:
             self.state = st
+            self.rx[RX.RX_STATE] = st
             self._status()
 
     def _arm(self) -> None:
@@ -479,18 +328,20 @@ class CanBoard:
         ``setpoint`` (V_amp, u_roll, u_pitch, u_yaw, bias), e.g. the prerolled drive's
         waveform parameters, quantised here as a SETPOINT frame carries them, is taken as
         already reached, so a flight that starts in the air does not ramp its amplitude
-        up from zero first. Call after ARM.
+        up from zero first. Armed already: applied now; not yet (the host's loop sends
+        the ARM with its first setpoint): applied by the ARM (``board_rx``).
         """
-        self.bs[B_BIAS] = self.bp[WF.WF_VB]
-        self.bs[B_CUR + 4] = self.bs[B_TGT + 4] = self.bp[WF.WF_VB]
-        self.bs[B_VL] = self.bs[B_VR] = 0.5 * self.bp[WF.WF_VB]
+        mb = self.mb
+        mb[MB_AIR] = 0.0
         if setpoint is not None:
             values = P.setpoint_values([P.quantize(i, float(x)) for i, x in enumerate(setpoint)])
-            for i in range(5):
-                self.bs[B_CUR + i] = self.bs[B_TGT + i] = values[i]
-            self.bs[B_REMAIN] = 0.0
-            self.bs[B_SINCE] = 0.0
-            self.bs[B_BIAS] = self.bs[B_CUR + 4]
+            mb[MB_AIR_VALUES:MB_AIR_VALUES + 5] = values
+            mb[MB_AIR] = 1.0
+        if self.bs[B_ARMED] != 0.0 or self.state == P.ST_ARMED:
+            board_airborne(self.bp, self.bs, mb)
+            mb[MB_AIR] = 0.0
+        elif setpoint is None:
+            mb[MB_AIR_VALUES:MB_AIR_VALUES + 5] = 0.0
 
     # -- bus in ----------------------------------------------------------------------
     def _on_command(self, data: bytes | bytearray) -> None:
@@ -564,6 +415,7 @@ class CanBoard:
         else:
             board_apply(self.bs, v, int(self.bp[BP_INTERP]))
         self.rx_ok += 1
+        self.rx[RX.RX_PY_OK] += 1
         if self.trace is not None:
             self.trace.append((seq, self.k, time.perf_counter_ns()))
 
@@ -614,7 +466,7 @@ class CanBoard:
 
     def start(self, period_s: float = 5e-4, t0_ns: int | None = None,
               fifo_priority: int = 0, strategy: str = "sleep",
-              cpus: list[int] | None = None) -> None:
+              cpus: list[int] | None = None, wait_t0: bool = False) -> None:
         """Real time: the firmware's clock on its own compiled ``nogil`` thread.
 
         Sample k is synthesised at ``t0_ns`` + k dt + dt/4 on CLOCK_MONOTONIC (between
@@ -624,7 +476,9 @@ class CanBoard:
         hands each valid setpoint to the compiled loop through a seqlocked mailbox; it
         also sends the heartbeats and reports watchdog trips. ``fifo_priority`` > 0
         runs the compiled thread at SCHED_FIFO and the bus side one below it; ``cpus``
-        pins both threads (off the runtime's CPU, hil.rig.placement).
+        pins both threads (off the runtime's CPU, hil.rig.placement). ``wait_t0``: the
+        clock waits for :meth:`set_t0` (started before the loop picked its t0, so no
+        thread is created once the outputs are armed).
         """
         if self._thread is not None:
             return
@@ -636,9 +490,14 @@ class CanBoard:
         self.mb[MB_STOP] = 0.0
         t0 = time.monotonic_ns() if t0_ns is None else int(t0_ns)
         period_ns = int(round(self.dt * 1e9))
-        # the board's clock: sample B_K is due at t0 + B_K * period
-        self.bs[B_K] = float(max(self.bs[B_K], (time.monotonic_ns() - t0) // period_ns, 0))
+        if wait_t0:  # set_t0, before or after this
+            t0 = 0
+        else:  # the board's clock: sample B_K is due at t0 + B_K * period
+            self.bs[B_K] = float(max(self.bs[B_K], (time.monotonic_ns() - t0) // period_ns, 0))
         self._rt = True
+        if self.frames is not None:  # heartbeats from the compiled clock from here on
+            self.rx[RX.RX_HB_NEXT] = int(self.bs[B_K])
+            self.rx[RX.RX_HB_ON] = 1
         code = strategy_code(strategy)
         vals = np.zeros(5)
 
@@ -646,7 +505,7 @@ class CanBoard:
             RealtimeSetup(cpus=cpus, fifo_priority=fifo_priority or None,
                           timer_slack_ns=1).apply()
             board_rt_loop(self.bp, self.bs, self.out_buf, self._codes, self.mb, vals, t0,
-                          period_ns, code, 20_000, period_ns // 4)
+                          period_ns, code, 20_000, period_ns // 4, self.link)
 
         def run_bus() -> None:
             # below the synthesis, above ordinary threads: frames must reach the
@@ -664,8 +523,9 @@ class CanBoard:
                 last = t
                 with self._lock:
                     self.receive()
+                    self._sync_compiled()
                     now = time.monotonic()
-                    if now >= next_hb:
+                    if now >= next_hb and not self.rx[RX.RX_HB_ON]:
                         self._status()
                         next_hb = now + hb_s
                     trips = int(self.mb[MB_TRIPS])
@@ -681,6 +541,40 @@ class CanBoard:
         self._thread = threading.Thread(target=run_bus, name="can-board-bus", daemon=True)
         self._thread.start()
 
+    def set_t0(self, t0_ns: int) -> None:
+        """The flight's t0, for a clock started with ``wait_t0`` (its first sample is due
+        then)."""
+        self.mb[MB_T0] = float(t0_ns)
+
+    def _sync_compiled(self) -> None:
+        """What the compiled receive path did since the last call, told in Python: the
+        state (STATUS on a change) and a FAULT frame for each new kind of reject."""
+        rx = self.rx
+        for code in range(1, 8):
+            n = int(rx[RX.RX_REJ + code])
+            if n > self._rej_seen[code]:
+                self._rej_seen[code] = n
+                self._fault(code, int(rx[RX.RX_REJ_DETAIL + code]),
+                            self._rejects_total()[P.FAULT_NAMES[code]])
+        clears = int(rx[RX.RX_CLEARS])
+        if clears > self._seen["clears"]:
+            self._seen["clears"] = clears
+            self.faults = 0
+            rx[RX.RX_FAULTS] = 0
+            if self.state == P.ST_FAULT and self.bs[B_TRIPPED] == 0.0:
+                self._set_state(P.ST_DISARMED)
+        moved = False
+        for key, word in (("arms", RX.RX_ARMS), ("disarms", RX.RX_DISARMS)):
+            n = int(rx[word])
+            if n > self._seen[key]:
+                self._seen[key] = n
+                moved = True
+        if moved:
+            if self.bs[B_ARMED] != 0.0:
+                self._set_state(P.ST_ARMED)
+            elif self.state == P.ST_ARMED and self.bs[B_TRIPPED] == 0.0:
+                self._set_state(P.ST_DISARMED)
+
     def warm(self, realtime: bool = True) -> None:
         """Compile (or load from the cache) the synthesis, and with ``realtime`` the
         real-time loop, before any clock starts."""
@@ -691,7 +585,7 @@ class CanBoard:
         stop = np.zeros(MB_N)
         stop[MB_STOP] = 1.0
         board_rt_loop(self.bp, self.bs.copy(), ring.new_ring(3, 4, [0, 0, 0]),
-                      self._codes.copy(), stop, np.zeros(5), 0, 100_000, 2, 0, 0)
+                      self._codes.copy(), stop, np.zeros(5), 0, 100_000, 2, 0, 0, self.link)
 
     def stop(self) -> None:
         """Stop the real-time threads (outputs stay as they are; the ring is not touched)."""
@@ -716,12 +610,16 @@ class CanBoard:
         """Frame accounting (for tests and the flight summary); ``stall_ms``: the
         longest time either thread was not run while armed."""
         synth_ms = float(self.mb[MB_MAX_SKIP]) * self.dt * 1e3
-        return {"state": P.STATE_NAMES[self.state], "rx_ok": self.rx_ok,
-                "rejects": dict(self.rejects), "ignored": self.ignored, "lost": self.lost,
+        return {"state": P.STATE_NAMES[self.state], "rx_ok": self._total("rx_ok"),
+                "rejects": self._rejects_total(), "ignored": self._total("ignored"),
+                "lost": self._total("lost"),
                 "watchdog_trips": self.trips, "tx_failed": self.tx_failed, "k": self.k,
                 "skipped": self.skipped + int(self.mb[MB_SKIPPED]),
                 "max_bus_gap_ms": self.max_bus_gap_ns / 1e6, "max_synth_stall_ms": synth_ms,
-                "stall_ms": max(self.max_bus_gap_ns / 1e6, synth_ms)}
+                # with the compiled bus no frame waits for the bus thread: only the
+                # clock thread's stall is silence the watchdog hears
+                "stall_ms": synth_ms if self.frames is not None and self._rt
+                else max(self.max_bus_gap_ns / 1e6, synth_ms)}
 
     def __enter__(self) -> CanBoard:
         return self

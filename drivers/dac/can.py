@@ -11,12 +11,18 @@ drive. The tick never waits on Python:
   ``every_ticks`` ticks publishes the drive state's waveform parameters, exactly, into
   this backend's parameter ring ``param_buf`` (same seqlock layout as
   :mod:`drivers.dac.ring`, 5 channels) -- the tick knows nothing of CAN;
+* in real time the loop itself sends each new parameter sample as a SETPOINT frame,
+  from its device stage (``drivers.dac.device_io``, ``IO_CAN``: compiled codec, libc
+  ``send`` on the SocketCAN socket with ``MSG_DONTWAIT``, or the simulated bus's frame
+  FIFO), and the ARM just before the first one: a board's 5 ms watchdog then hears the
+  loop, never whether the interpreter ran a Python thread in time (a drain thread here
+  once went unrun 29-238 ms on a busy 2-vCPU host and tripped it);
 * the drain (:meth:`CanDac.poll`, on the backend's own thread in real time, called
-  between kernel chunks in lockstep) reads the newest parameters, quantises them to the
-  SETPOINT's fields (``can_protocol.encode_setpoint``), packs them with the hand codec
-  (byte-identical to cantools on ``configs/amp_board.dbc``) and sends one frame with
-  ``timeout=0`` -- it never blocks either; it also reads the board's STATUS heartbeats
-  and FAULT frames and the controller's error frames.
+  between kernel chunks in lockstep) reads the board's STATUS heartbeats and FAULT
+  frames and the controller's error frames, and tells the board DISARM when the tick
+  cut off; in lockstep it also sends the setpoints (the same quantisation,
+  ``can_protocol.encode_setpoint``, and the hand codec, byte-identical to cantools on
+  ``configs/amp_board.dbc``), so a lockstep run stays deterministic. It never blocks.
 
 Errors: bus-off / tx-timeout / missing ACK error frames, ``tx_error_limit`` failed
 sends in a row (``can.CanOperationError``: transmit buffer full, ENOBUFS, closed bus), a
@@ -43,14 +49,30 @@ from typing import Any
 import can
 import numpy as np
 
+from drivers.dac import can_frames as CF
 from drivers.dac import can_protocol as P
 from drivers.dac import ring
 from drivers.dac.base import BackendConfigError, DacCapabilities, DacDriver, LifecycleState
+from drivers.dac.device_io import (
+    DIO_ARM_PENDING,
+    DIO_CMD_SEQ,
+    DIO_CURSOR,
+    DIO_FAIL_LIMIT,
+    DIO_LAST_ERROR,
+    DIO_LAST_SEND_NS,
+    DIO_MAX_GAP_NS,
+    DIO_SEQ,
+    DIO_WRITES,
+    DeviceIO,
+    can_stage,
+    device_counters,
+    device_io_none,
+)
 from drivers.dac.waveform import PUB_ACTIVE, PUB_TARGET, new_param_ring, param_values
 from hil.core.config import require, section, shipped
 from hil.core.sched import RealtimeSetup
 
-__all__ = ["CanConfig", "CanDac"]
+__all__ = ["CanConfig", "CanDac", "sim_frames"]
 
 @dataclass(frozen=True)
 class CanConfig:
@@ -116,6 +138,12 @@ CAN_ERR_BUSOFF = 0x040
 CAN_ERR_CRTL_TX_PASSIVE = 0x20  # data[1] of a CRTL error frame
 
 
+def sim_frames() -> tuple[np.ndarray, ...]:
+    """The compiled bus of one simulated flight: frame FIFOs (host loop -> board, host
+    Python -> board, board clock -> host, board Python -> host)."""
+    return tuple(CF.fifo_new() for _ in range(4))
+
+
 class _BusFault(Exception):
     """A condition of the bus or the board that the driver turns into ERROR."""
 
@@ -143,10 +171,14 @@ class CanDac(DacDriver):
         threaded: bool = True,
         bus: can.BusABC | None = None,
         trace: bool = False,
+        frames: tuple[np.ndarray, ...] | None = None,
         **overrides: Any,
     ) -> None:
         """``config`` (default: the shipped one, :meth:`CanConfig.shipped`) with
-        ``overrides`` of its fields (``channel=``, ``poll_s=``, ...)."""
+        ``overrides`` of its fields (``channel=``, ``poll_s=``, ...). ``frames``: a
+        simulated bus's compiled link (four FIFOs, :meth:`sim_link`: the loop's and this
+        side's frames to the board, the board clock's and its Python side's back) for
+        the ``virtual`` interface in real time."""
         c = dataclasses.replace(config if config is not None else CanConfig.shipped(),
                                 **overrides)
         self.config = c
@@ -186,6 +218,9 @@ class CanDac(DacDriver):
         self._cmd_seq = 0
         self._thread: threading.Thread | None = None
         self._stop = threading.Event()
+        self.frames = frames
+        self._stage: DeviceIO | None = None  # real time: the loop's sending stage
+        self._rx_slot = np.zeros(CF.FS_N, np.int64)
         self.trace: list[tuple[int, int, int]] | None = [] if trace else None
         self._reset_counters()
         super().__init__(capabilities, n_slots=n_slots)
@@ -217,9 +252,11 @@ class CanDac(DacDriver):
         """
         c = section(cfg, "can")
         chan = str(c["channel"])
-        if c["interface"] == "virtual":
-            chan = f"{chan}-{os.getpid()}-{next(_sim_channels)}"
-        return {"channel": chan}
+        if c["interface"] != "virtual":
+            return {"channel": chan}
+        chan = f"{chan}-{os.getpid()}-{next(_sim_channels)}"
+        # and the compiled frames the loop and the board's clock exchange in real time
+        return {"channel": chan, "frames": sim_frames()}
 
     @classmethod
     def describe(cls, link: dict[str, Any]) -> str | None:
@@ -267,13 +304,52 @@ class CanDac(DacDriver):
             self.bus = can.Bus(interface=self.interface, channel=self.channel,
                                bitrate=self.bitrate, fd=self.fd)
         if self.threaded:
+            self._stage = self._build_stage()
             self._stop.clear()
             self._thread = threading.Thread(target=self._run, name="can-dac-drain", daemon=True)
             self._thread.start()
 
+    def _build_stage(self) -> DeviceIO:
+        """The loop's sending stage: the SocketCAN socket python-can opened (one socket,
+        so the Python side's DISARM and the loop's setpoints keep their order), or the
+        simulated bus's FIFO (a virtual bus with no simulated board gets one nobody
+        reads: its sends fail once it is full, as on a bus with no receiver)."""
+        limit = self.tx_error_limit
+        if self.interface == "socketcan":
+            import ctypes
+
+            sock = getattr(self.bus, "socket", None)
+            if sock is None:
+                raise BackendConfigError("can.interface", "socketcan bus without a socket")
+            send = ctypes.CDLL(None, use_errno=True).send
+            addr = ctypes.cast(send, ctypes.c_void_p).value
+            return can_stage(self.param_buf, None, fd=sock.fileno(), send_fn=int(addr),
+                             fail_limit=limit)
+        if self.interface != "virtual":
+            raise BackendConfigError(
+                "can.interface", f"{self.interface!r}: in real time the loop sends the "
+                "setpoints itself, on a SocketCAN socket ('socketcan', which PEAK, Kvaser "
+                "and most adapters offer on Linux) or on the simulated bus ('virtual')")
+        fifo = self.frames[0] if self.frames is not None else CF.fifo_new()
+        return can_stage(self.param_buf, fifo, fail_limit=limit)
+
+    def device_io(self) -> DeviceIO:
+        """Real time: the stage the loop sends its setpoints with (lockstep: none, the
+        executive's ``poll`` sends them)."""
+        if self._stage is None or self.state is LifecycleState.FINALIZED:
+            return device_io_none()
+        return self._stage
+
     def _on_arm(self) -> None:
         self._send_command(P.CMD_CLEAR_FAULT)
-        self._send_command(P.CMD_ARM)
+        st = self._stage
+        if st is None:
+            self._send_command(P.CMD_ARM)
+        else:  # the loop sends ARM with its first setpoint; nothing stale before it
+            w = st.words
+            w[DIO_CURSOR] = self.param_buf[ring.H_WSEQ]
+            w[DIO_LAST_SEND_NS] = 0
+            w[DIO_ARM_PENDING] = 1
         self._arm_tick = self._now_tick()
         self._confirmed = False
         self.bus_errors = 0
@@ -283,6 +359,13 @@ class CanDac(DacDriver):
 
     def _on_safe(self) -> None:
         """Disarm the setpoint ring, then DISARM + a zero setpoint (signal-safe: no locks)."""
+        if self._stage is not None:
+            w = self._stage.words
+            w[DIO_ARM_PENDING] = 0  # an ARM not yet sent never will be
+            if w[DIO_LAST_SEND_NS] > 0:  # the silence the board heard up to this DISARM
+                w[DIO_MAX_GAP_NS] = max(int(w[DIO_MAX_GAP_NS]),
+                                        time.monotonic_ns() - int(w[DIO_LAST_SEND_NS]))
+                w[DIO_LAST_SEND_NS] = 0
         self.param_buf[ring.H_ARMED] = 0
         ring.write_safe(self.param_buf, int(self.param_buf[ring.H_LAST_TICK]) + 1)
         if self.bus is None:
@@ -305,7 +388,7 @@ class CanDac(DacDriver):
         self._thread = None
         if self.bus is not None and self._bus_arg is None:
             self.bus.shutdown()
-        self.bus = None
+        self.bus = None  # the stage stays, for its counters; configure builds a new one
 
     def _fail(self, op: str, exc: BaseException) -> None:
         self._set_error(P.ERR_HOOK)
@@ -321,16 +404,32 @@ class CanDac(DacDriver):
 
     # -- frames ----------------------------------------------------------------------
     def _send(self, can_id: int, data: bytes) -> None:
+        if self.frames is not None and self._stage is not None:
+            # the simulated bus: this side's frames keep their order with the loop's
+            if not CF.fifo_push(self.frames[1], time.monotonic_ns(), can_id, len(data),
+                                CF.bytes_word(data)):
+                raise can.CanOperationError("simulated bus: the board's receive FIFO is full")
+            return
         msg = can.Message(arbitration_id=can_id, data=data, is_extended_id=False,
                           is_fd=self.fd)
         self.bus.send(msg, timeout=0)  # never wait: a full queue is an error, not a stall
 
+    def _next_seq(self, attr: str, word: int) -> int:
+        """The next 4-bit SEQ of a message: the stage's counter when the loop sends too
+        (one stream per message to the board), else this side's own."""
+        if self._stage is not None:
+            w = self._stage.words
+            w[word] = (int(w[word]) + 1) & 0xF
+            return int(w[word])
+        seq = (getattr(self, attr) + 1) & 0xF
+        setattr(self, attr, seq)
+        return seq
+
     def _send_command(self, cmd: int) -> None:
-        self._cmd_seq = (self._cmd_seq + 1) & 0xF
-        self._send(P.ID_COMMAND, P.pack_command(self._cmd_seq, cmd))
+        self._send(P.ID_COMMAND, P.pack_command(self._next_seq("_cmd_seq", DIO_CMD_SEQ), cmd))
 
     def _send_setpoint(self, raw: np.ndarray, tick: int) -> None:
-        self._sp_seq = (self._sp_seq + 1) & 0xF
+        self._sp_seq = self._next_seq("_sp_seq", DIO_SEQ)
         self._send(P.ID_SETPOINT, P.pack_setpoint(self._sp_seq, raw))
         if self.trace is not None:
             self.trace.append((self._sp_seq, tick, time.perf_counter_ns()))
@@ -407,8 +506,14 @@ class CanDac(DacDriver):
                 if msg is None:
                     break
                 self._on_rx(msg, now)
+            if self.frames is not None and self._stage is not None:
+                self._receive_simulated(now)
             if self.state is not LifecycleState.ACTIVE:
                 return 0
+            if self._stage is not None and self.param_buf[ring.H_DRIVER_ERROR] & P.ERR_TX:
+                w = self._stage.words
+                raise _BusFault(P.ERR_TX, f"the loop's sends failed {int(w[DIO_FAIL_LIMIT])} "
+                                          f"times in a row (last {int(w[DIO_LAST_ERROR])})")
             if self.out_buf[ring.H_ARMED] == 0 or self.param_buf[ring.H_ARMED] == 0:
                 # the tick cut off (write_safe on its ring): tell the board now
                 self.safe()
@@ -418,6 +523,8 @@ class CanDac(DacDriver):
             if self._confirmed and now - self._status_tick > self.hb_timeout_ticks:
                 raise _BusFault(P.ERR_BOARD_LOST,
                                 f"no heartbeat for {(now - self._status_tick) * self.dt_s:.3f} s")
+            if self._stage is not None:  # the loop sends the setpoints
+                return 0
             tick = -1
             while True:  # only the freshest setpoint is worth sending
                 r = ring.ring_read(self.param_buf, self._pcursor, self._praw)
@@ -445,6 +552,19 @@ class CanDac(DacDriver):
             self._bus_fault(P.ERR_BUS, f"{type(exc).__name__}: {exc}")
         return 0
 
+    def _receive_simulated(self, now: int) -> None:
+        """The simulated board's frames (its clock's and its Python side's FIFOs), in
+        the order it sent them."""
+        clock, py, slot = self.frames[2], self.frames[3], self._rx_slot
+        while True:
+            a, b = CF.fifo_head_arrival(clock), CF.fifo_head_arrival(py)
+            if min(a, b) == CF.NONE_PENDING or not CF.fifo_pop(clock if a <= b else py,
+                                                               np.inf, slot):
+                return
+            self._on_rx(can.Message(
+                arbitration_id=int(slot[CF.FS_ID]), is_extended_id=False,
+                data=CF.word_bytes(int(slot[CF.FS_WORD]), int(slot[CF.FS_DLC]))), now)
+
     def _run(self) -> None:
         if self.thread_cpus or self.thread_fifo_priority:
             RealtimeSetup(cpus=self.thread_cpus,
@@ -469,9 +589,15 @@ class CanDac(DacDriver):
         return min(float(self.config.watchdog_s), self.PAUSE_SURVIVED_S)
 
     def counters(self) -> dict[str, Any]:
-        """Drain and board-link counters (for the flight summary)."""
+        """Drain and board-link counters (for the flight summary). ``stall_ms``: the
+        longest silence the board heard while armed -- between two setpoints the loop
+        sent, or (lockstep, no stage) between two drain steps."""
+        st = self._stage
+        stage = device_counters(st) if st is not None else None
+        sent = int(st.words[DIO_WRITES]) if st is not None else self.sent
         return {
-            "sent": self.sent, "tx_failed": self.tx_failed, "bus_errors": self.bus_errors,
+            "sent": sent, "tx_failed": self.tx_failed + (stage["errors"] if stage else 0),
+            "bus_errors": self.bus_errors,
             "error": P.error_names(self.error), "last_error": self.last_error,
             "board_state": P.STATE_NAMES[self.status.state] if self.status else None,
             "board_rx_ok": self.status.rx_ok if self.status else None,
@@ -479,5 +605,6 @@ class CanDac(DacDriver):
             "board_faults": dict(self.board_faults),
             "setpoints_refused": int(self.param_buf[ring.H_REFUSED]),
             "max_poll_gap_ms": self.max_poll_gap_ns / 1e6,
-            "stall_ms": self.max_poll_gap_ns / 1e6,
+            "max_send_gap_ms": stage["max_gap_ms"] if stage else None,
+            "stall_ms": stage["max_gap_ms"] if stage else self.max_poll_gap_ns / 1e6,
         }

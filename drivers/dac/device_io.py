@@ -10,6 +10,11 @@ addresses and handle, the channels, the range) and the loop calls, every tick,
   disarmed, as every consumer must) to the card, through the library's C function
   (``hil.core.ccall``): Comedi's ``comedi_data_write`` per channel, or NI-DAQmx's
   ``DAQmxWriteAnalogF64`` with one sample per channel;
+- for the ``can`` backend (``IO_CAN``), the SETPOINT frame of each newly published
+  parameter sample (the ring here is its parameter ring): encoded and sealed in compiled
+  code (:mod:`drivers.dac.can_frames`) and sent with libc's ``send`` on the SocketCAN
+  socket, or put on a simulated bus's frame FIFO -- so a board's 5 ms watchdog hears the
+  loop, not whenever the interpreter next runs a Python thread;
 - ``device_wait``, when the card paces the loop (NI's hardware-timed single point):
   ``DAQmxWaitForNextSampleClock`` instead of sleeping on the host clock; the card's
   late flag is returned (the rig counts it as an overrun).
@@ -27,11 +32,31 @@ from typing import NamedTuple
 import numpy as np
 from numba import njit
 
-from drivers.dac.ring import H_ARMED, H_DRIVER_ERROR, H_NCH, H_NSLOTS, H_WSEQ, HDR, SL_CODES
+from drivers.dac import can_frames as CF
+from drivers.dac.can_protocol import (
+    CMD_ARM,
+    ERR_TX,
+    ID_COMMAND,
+    ID_SETPOINT,
+    N_RAW,
+    encode_setpoint,
+)
+from drivers.dac.ring import (
+    H_ARMED,
+    H_DRIVER_ERROR,
+    H_NCH,
+    H_NSLOTS,
+    H_WSEQ,
+    HDR,
+    SL_CODES,
+    ring_read,
+)
+from drivers.dac.waveform import f64_of_bits
 from hil.core.ccall import (
     ccall_comedi_data_write,
     ccall_daqmx_wait_next_sample_clock,
     ccall_daqmx_write_f64,
+    ccall_send,
 )
 from hil.core.clock import monotonic_ns
 from hil.core.fields import Layout
@@ -39,6 +64,11 @@ from hil.core.fields import Layout
 IO_NONE = 0  # the ring's consumer is elsewhere (loopback world, CAN drain, null)
 IO_COMEDI = 1  # comedi_data_write, one call per channel
 IO_NIDAQ = 2  # DAQmxWriteAnalogF64, one sample per channel
+IO_CAN = 3  # a SETPOINT frame per published parameter sample (the can backend)
+
+TX_SOCKET = 0  # CAN: send() on a SocketCAN raw socket (handle = its file descriptor)
+TX_FIFO = 1  # CAN: a simulated bus's frame FIFO (drivers.dac.can_frames)
+MSG_DONTWAIT = 0x40  # linux/socket.h: a full transmit queue fails the send, never waits
 
 PACE_HOST = 0  # the loop sleeps or spins on CLOCK_MONOTONIC
 PACE_DEVICE = 1  # the loop waits for the card's next sample clock
@@ -68,7 +98,17 @@ DEVICE_WORDS = Layout("DIO_", (
     ("warnings", 1, "NI: calls that returned a warning (> 0)"),
     ("late", 1, "sample clocks the card reported the loop late for"),
     ("waits", 1, "waits for the sample clock"),
-), size=32)
+    ("tx", 1, "CAN: TX_SOCKET | TX_FIFO"),
+    ("cursor", 2, "CAN: the parameter ring's read cursor (ring.new_cursor's two words)"),
+    ("seq", 1, "CAN: the host's SETPOINT sequence (the Python side's sends share it)"),
+    ("fail_limit", 1, "CAN: failed sends in a row that raise ERR_TX"),
+    ("fail_run", 1, "CAN: failed sends in a row now"),
+    ("last_send_ns", 1, "CAN: CLOCK_MONOTONIC ns of the newest setpoint sent"),
+    ("max_gap_ns", 1, "CAN: longest silence between two setpoints sent (what the "
+                      "board's watchdog hears)"),
+    ("arm_pending", 1, "CAN: send ARM just before the next setpoint (then 0)"),
+    ("cmd_seq", 1, "CAN: the host's COMMAND sequence (the Python side's sends share it)"),
+), size=48)
 DIO_KIND = DEVICE_WORDS.KIND
 DIO_PACE = DEVICE_WORDS.PACE
 DIO_FN_WRITE = DEVICE_WORDS.FN_WRITE
@@ -88,6 +128,15 @@ DIO_LAST_ERROR = DEVICE_WORDS.LAST_ERROR
 DIO_WARNINGS = DEVICE_WORDS.WARNINGS
 DIO_LATE = DEVICE_WORDS.LATE
 DIO_WAITS = DEVICE_WORDS.WAITS
+DIO_TX = DEVICE_WORDS.TX
+DIO_CURSOR = DEVICE_WORDS.CURSOR
+DIO_SEQ = DEVICE_WORDS.SEQ
+DIO_FAIL_LIMIT = DEVICE_WORDS.FAIL_LIMIT
+DIO_FAIL_RUN = DEVICE_WORDS.FAIL_RUN
+DIO_LAST_SEND_NS = DEVICE_WORDS.LAST_SEND_NS
+DIO_MAX_GAP_NS = DEVICE_WORDS.MAX_GAP_NS
+DIO_ARM_PENDING = DEVICE_WORDS.ARM_PENDING
+DIO_CMD_SEQ = DEVICE_WORDS.CMD_SEQ
 DIO_N = DEVICE_WORDS.size
 
 
@@ -99,11 +148,17 @@ class DeviceIO(NamedTuple):
     codes: np.ndarray  # int64[MAX_CHANNELS]: the ring's newest sample (scratch)
     range_v: np.ndarray  # float64[2]: the output range, for codes -> volts
     out: np.ndarray  # int32[2]: the C calls' out-parameters (samples written, isLate)
+    params: np.ndarray  # int64: CAN: the backend's parameter ring (else one unused word)
+    fifo: np.ndarray  # int64: CAN, TX_FIFO: the simulated bus (else one unused word)
+    frame: np.ndarray  # uint8[16]: CAN, TX_SOCKET: one struct can_frame (scratch)
+    raw: np.ndarray  # int64[8]: CAN: the SETPOINT's raw field codes (scratch)
 
 
 def device_io_new(kind: int, n_channels: int, range_v: tuple[float, float], code_max: int,
-                  pace: int = PACE_HOST) -> DeviceIO:
-    """An empty device stage of ``kind``; the backend fills in addresses and handle."""
+                  pace: int = PACE_HOST, params: np.ndarray | None = None,
+                  fifo: np.ndarray | None = None) -> DeviceIO:
+    """An empty device stage of ``kind``; the backend fills in addresses and handle
+    (``params``, ``fifo``: a CAN stage's parameter ring and simulated bus)."""
     if not 1 <= n_channels <= MAX_CHANNELS:
         raise ValueError(f"a device stage writes 1..{MAX_CHANNELS} channels, got {n_channels}")
     w = np.zeros(DIO_N, np.int64)
@@ -113,7 +168,26 @@ def device_io_new(kind: int, n_channels: int, range_v: tuple[float, float], code
     w[DIO_CODE_MAX] = code_max
     w[DIO_TIMEOUT_NS] = 10_000_000
     return DeviceIO(w, np.zeros(MAX_CHANNELS), np.zeros(MAX_CHANNELS, np.int64),
-                    np.array([float(range_v[0]), float(range_v[1])]), np.zeros(2, np.int32))
+                    np.array([float(range_v[0]), float(range_v[1])]), np.zeros(2, np.int32),
+                    params if params is not None else np.zeros(1, np.int64),
+                    fifo if fifo is not None else np.zeros(1, np.int64),
+                    np.zeros(CF.CAN_FRAME_SIZE, np.uint8), np.zeros(MAX_CHANNELS, np.int64))
+
+
+def can_stage(params: np.ndarray, fifo: np.ndarray | None, fd: int = -1, send_fn: int = 0,
+              fail_limit: int = 3) -> DeviceIO:
+    """The ``can`` backend's stage, sending from its parameter ring ``params``: frames to
+    the simulated bus ``fifo``, or (``fifo`` None) to the SocketCAN socket ``fd`` through
+    libc's ``send`` at address ``send_fn``."""
+    dev = device_io_new(IO_CAN, N_RAW, (0.0, 1.0), 1, params=params, fifo=fifo)
+    w = dev.words
+    w[DIO_TX] = TX_FIFO if fifo is not None else TX_SOCKET
+    w[DIO_HANDLE] = int(fd)
+    w[DIO_FN_WRITE] = int(send_fn)
+    w[DIO_FAIL_LIMIT] = max(1, int(fail_limit))
+    if fifo is None and (fd < 0 or send_fn == 0):
+        raise ValueError("a SocketCAN stage needs the socket's descriptor and send()")
+    return dev
 
 
 def device_io_none() -> DeviceIO:
@@ -147,10 +221,17 @@ def _failed(dev: DeviceIO, ring: np.ndarray, code: int) -> None:
 @njit(cache=True, nogil=True)
 def device_output(dev: DeviceIO, ring: np.ndarray) -> None:
     """Write the ring's newest sample (or its safe codes) to the card; a failure raises
-    ``ERR_DEVICE`` in the ring's health word."""
+    ``ERR_DEVICE`` in the ring's health word. (The ``can`` stage sends from its
+    parameter ring, ``dev.params``.)"""
     w = dev.words
     kind = w[DIO_KIND]
     if kind == IO_NONE:
+        return
+    if kind == IO_CAN:
+        if ring[H_ARMED] == 0:  # the tick cut off: no more setpoints
+            return
+        if not can_output(dev, dev.params) and dev.params[H_DRIVER_ERROR] & ERR_TX:
+            ring[H_DRIVER_ERROR] |= ERR_TX
         return
     n = min(newest_codes(ring, dev.codes), w[DIO_N_CH])
     w[DIO_WRITES] += 1
@@ -178,6 +259,69 @@ def device_output(dev: DeviceIO, ring: np.ndarray) -> None:
 
 
 @njit(cache=True, nogil=True)
+def _can_send(dev: DeviceIO, can_id: int, dlc: int, word: int, now: int) -> bool:
+    """One frame onto the stage's transport; a failure counted, ``DIO_FAIL_LIMIT`` in a
+    row raising ``ERR_TX`` in the parameter ring's health word."""
+    w = dev.words
+    if w[DIO_TX] == TX_FIFO:
+        ok = CF.fifo_push(dev.fifo, now, can_id, dlc, word)
+        r = 0 if ok else -1
+    else:
+        CF.socketcan_frame(can_id, dlc, word, dev.frame)
+        r = ccall_send(w[DIO_FN_WRITE], w[DIO_HANDLE], dev.frame.ctypes.data,
+                       CF.CAN_FRAME_SIZE, MSG_DONTWAIT)
+        ok = r == CF.CAN_FRAME_SIZE
+    if not ok:
+        w[DIO_ERRORS] += 1
+        w[DIO_LAST_ERROR] = r
+        w[DIO_FAIL_RUN] += 1
+        if w[DIO_FAIL_RUN] >= w[DIO_FAIL_LIMIT]:
+            dev.params[H_DRIVER_ERROR] |= ERR_TX
+        return False
+    w[DIO_FAIL_RUN] = 0
+    return True
+
+
+@njit(cache=True, nogil=True)
+def can_output(dev: DeviceIO, pring: np.ndarray) -> bool:
+    """The newest unsent parameter sample of ``pring`` as one SETPOINT frame; True when
+    a frame went out. Nothing is sent while the ring is disarmed (the backend's safe path
+    sends DISARM and a zero setpoint; the board's watchdog covers the rest). The ARM the
+    backend's arm asked for goes out just before the first setpoint, so the board's
+    watchdog starts with the stream, not with the host's set-up before its loop runs."""
+    w = dev.words
+    tick = -1
+    cur = w[DIO_CURSOR:DIO_CURSOR + 2]
+    vals = dev.codes
+    while True:  # only the freshest sample is worth sending
+        r = ring_read(pring, cur, vals)
+        if r < 0:
+            break
+        tick = r
+    if tick < 0 or pring[H_ARMED] == 0:
+        return False
+    now = monotonic_ns()
+    if w[DIO_ARM_PENDING] != 0:
+        cseq = (w[DIO_CMD_SEQ] + 1) & 0xF
+        w[DIO_CMD_SEQ] = cseq
+        if not _can_send(dev, ID_COMMAND, 2, CF.command_word(cseq, CMD_ARM), now):
+            return False
+        w[DIO_ARM_PENDING] = 0
+    for i in range(N_RAW):
+        dev.volts[i] = f64_of_bits(vals[i])
+    encode_setpoint(dev.volts, dev.raw)
+    seq = (w[DIO_SEQ] + 1) & 0xF
+    w[DIO_SEQ] = seq
+    if not _can_send(dev, ID_SETPOINT, 8, CF.setpoint_word(seq, dev.raw), now):
+        return False
+    if w[DIO_LAST_SEND_NS] > 0:
+        w[DIO_MAX_GAP_NS] = max(w[DIO_MAX_GAP_NS], now - w[DIO_LAST_SEND_NS])
+    w[DIO_LAST_SEND_NS] = now
+    w[DIO_WRITES] += 1
+    return True
+
+
+@njit(cache=True, nogil=True)
 def device_wait(dev: DeviceIO, ring: np.ndarray) -> bool:
     """Wait for the card's next sample clock (PACE_DEVICE); True when the card says the
     loop was late for it. A failed wait raises ``ERR_DEVICE`` and returns True."""
@@ -200,7 +344,8 @@ def device_counters(dev: DeviceIO) -> dict[str, int]:
     w = dev.words
     return {"writes": int(w[DIO_WRITES]), "errors": int(w[DIO_ERRORS]),
             "last_error": int(w[DIO_LAST_ERROR]), "warnings": int(w[DIO_WARNINGS]),
-            "late": int(w[DIO_LATE]), "waits": int(w[DIO_WAITS])}
+            "late": int(w[DIO_LATE]), "waits": int(w[DIO_WAITS]),
+            "max_gap_ms": int(w[DIO_MAX_GAP_NS]) / 1e6}
 
 
 @njit(cache=True, nogil=True)

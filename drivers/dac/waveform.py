@@ -188,6 +188,20 @@ def _f64_bits(typingctx, x):
     return sig, codegen
 
 
+@intrinsic
+def f64_of_bits(typingctx, x):
+    """The float64 whose IEEE 754 bit pattern is the int64 ``x`` (``_f64_bits`` undone):
+    how compiled code reads a parameter-ring sample."""
+    if not isinstance(x, types.Integer):
+        return None
+    sig = types.float64(types.int64)
+
+    def codegen(context, builder, signature, args):
+        return builder.bitcast(args[0], ir.DoubleType())
+
+    return sig, codegen
+
+
 @njit(cache=True)
 def publish_params(pring: np.ndarray, s: np.ndarray, k: int, raw: np.ndarray) -> int:
     """Publish the waveform parameters of state ``s`` every ``pring[H_PUB_EVERY]`` ticks.

@@ -100,3 +100,25 @@ def ccall_daqmx_wait_next_sample_clock(typingctx, fn, task, timeout, is_late):
                                 builder.inttoptr(late_, _VOIDP)])
 
     return sig, codegen
+
+
+_I64 = ir.IntType(64)
+
+
+@intrinsic
+def ccall_send(typingctx, fn, fd, buf, n, flags):
+    """``ssize_t send(int sockfd, const void *buf, size_t len, int flags)`` at address
+    ``fn`` (libc's; a SocketCAN raw socket takes one ``struct can_frame`` per call);
+    ``buf`` is an address. Returns the bytes sent, or -1 (errno not read here)."""
+    if not _all_integers(fn, fd, buf, n, flags):
+        return None
+    sig = types.int64(fn, fd, buf, n, flags)
+
+    def codegen(context, builder, signature, args):
+        fn_, fd_, buf_, n_, flags_ = _int_args(context, builder, signature, args)
+        fnty = ir.FunctionType(_I64, [_I32, _VOIDP, _I64, _I32])
+        f = builder.inttoptr(fn_, fnty.as_pointer())
+        return builder.call(f, [builder.trunc(fd_, _I32), builder.inttoptr(buf_, _VOIDP), n_,
+                                builder.trunc(flags_, _I32)])
+
+    return sig, codegen

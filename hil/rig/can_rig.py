@@ -50,11 +50,12 @@ def open_with_board(cfg: dict, threaded: bool, out=None):
 def board_airborne(board, dstate: np.ndarray, pring: np.ndarray) -> None:
     """Simulation-only airborne start of the board, after the driver armed.
 
-    The board takes the ARM off its link and starts with the prerolled drive's waveform
-    parameters -- what the tick would publish into the driver's parameter ring
-    ``pring`` now -- already reached, as the runtime's drive and the world's amplifier
-    are prerolled, so the flight does not start with a dropout while the first
-    parameters ramp in.
+    The board takes the ARM off its link (lockstep; in real time the loop sends it with
+    its first setpoint and the board does this at that ARM) and starts with the
+    prerolled drive's waveform parameters -- what the tick would publish into the
+    driver's parameter ring ``pring`` now -- already reached, as the runtime's drive and
+    the world's amplifier are prerolled, so the flight does not start with a dropout
+    while the first parameters ramp in.
     """
     board.step(0)
     board.airborne_start(state_params(dstate, pring))

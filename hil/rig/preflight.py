@@ -276,14 +276,27 @@ def lockstep_pacing(cfg: dict, where: Placement | None = None) -> PacingPlan:
 
 
 def rt_setup(cfg: dict, plan: PacingPlan) -> RealtimeSetup:
-    """The loop thread's OS settings: the plan's CPU, priority and pacing, the config's rest."""
+    """The loop thread's own OS settings: the plan's CPU, priority and pacing, the timer slack.
+
+    The process-wide ones are :func:`process_setup`'s: applied before the outputs are
+    armed, since they stop every thread of the process for a while.
+    """
     e = cfg["executive"]
     prio = int(plan.pacing.fifo_priority)
     return RealtimeSetup(cpus=plan.placement.runtime, fifo_priority=prio if prio > 0 else None,
-                         lock_memory=bool(e["mlockall"]), freeze_gc=bool(e["gc_freeze"]),
                          timer_slack_ns=int(e["timer_slack_ns"]) or None,
                          strategy=plan.pacing.strategy, margin_ns=plan.margin_ns,
                          period_ns=int(round(cfg["sim"]["dt_s"] * 1e9)))
+
+
+def process_setup(cfg: dict) -> RealtimeSetup:
+    """The process-wide settings (``mlockall``, the frozen garbage collector), applied
+    before arm: locking a few hundred MB takes ~100 ms and holds the process's memory
+    map, a full collection ~50 ms with the interpreter held. Applied after arm (as the
+    loop thread once did), that silenced a backend's host thread (the CAN drain) past
+    its board's 5 ms watchdog at every flight's start."""
+    e = cfg["executive"]
+    return RealtimeSetup(lock_memory=bool(e["mlockall"]), freeze_gc=bool(e["gc_freeze"]))
 
 
 def world_pacing(cfg: dict, where: Placement) -> dict[str, Any]:

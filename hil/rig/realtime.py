@@ -138,6 +138,10 @@ def _loop_args(r: dict, sock, allow, ctl, log, rec: ReplayRecord, h, ov, n_ticks
 def warm_up(cfg: dict, flight: Flight) -> float:
     """Compile (or load from the cache) the real-time loop; seconds spent."""
     t0 = time.perf_counter()
+    # everything the loop thread calls compiled, not only the loop: a function first
+    # compiled there (overload_start, 150 ms after a source change) made the first
+    # flight after an install start 130 ms late and cut off (overload, at t=0)
+    overload_start(overload_new("count"), 0, 100_000)
     drv = dac_registry.create("null", capabilities=DacCapabilities.from_section(cfg["dac"]))
     drv.configure()
     r = build_runtime(cfg, flight, None, drv.out_buf)

@@ -73,6 +73,7 @@ from hil.rig.preflight import (
     check_device,
     lockstep_pacing,
     plan_pacing,
+    process_setup,
     rt_setup,
     world_pacing,
 )
@@ -152,6 +153,13 @@ def _below(cfg: dict, n: int) -> int:
     """A SCHED_FIFO priority ``n`` under the loop's (0: none, as the loop's)."""
     prio = int(cfg["executive"]["fifo_priority"])
     return max(0, prio - n) if prio > 0 else 0
+
+
+def _merged(process: dict[str, Any], thread: dict[str, Any]) -> dict[str, Any]:
+    """One set-up report of the process's and the loop thread's settings."""
+    out = {**process, **thread}
+    out["warnings"] = list(process.get("warnings", ())) + list(thread.get("warnings", ()))
+    return out
 
 
 def open_driver(cfg: dict, world: str, sim_board: bool = True):
@@ -245,7 +253,9 @@ class Rig:
         self.proc: subprocess.Popen | None = None
         self.plan: PacingPlan | None = None
         self.device_check: dict[str, Any] | None = None  # the card's write cost, measured
-        self.setup = None
+        self.setup = None  # the loop thread's (rt_setup)
+        self.process_setup = None  # the process's, applied from activate to wind-down
+        self.process_report: dict[str, Any] = {}
         self.setup_report: dict[str, Any] = {}
         self.thread: threading.Thread | None = None
         self.loop_error: BaseException | None = None
@@ -418,6 +428,9 @@ class Rig:
                 self.say(f"device check: {self.driver.name}'s write {d['p50_us']:.1f} us p50, "
                          f"{d['p99_us']:.1f} us p99 (limit {d['limit_us']:.0f} us)")
             self.setup = rt_setup(self.cfg, self.plan)
+            # memory locked and collector frozen now, while nothing is armed
+            self.process_setup = process_setup(self.cfg)
+            self.process_report = self.process_setup.apply()
         except BaseException:
             self._wind_down(None)
             raise
@@ -450,6 +463,11 @@ class Rig:
             self.say(note)
         if self.board is not None:  # takes the ARM; the prerolled hover setpoint reached
             board_airborne(self.board, self.r["dstate"], self.driver.param_buf)
+            if self.world != LOCKSTEP:
+                # its threads now, their clock waiting for the loop's t0 (set_t0): no
+                # thread is created while the loop starts
+                self.board.start(period_s=5e-4, fifo_priority=_below(self.cfg, 2),
+                                 cpus=self.plan.placement.world, wait_t0=True)
 
     def start_loop(self, body: Callable[[int], Any], name: str = "hil-rt-loop",
                    on_error: Callable[[BaseException], None] | None = None
@@ -464,11 +482,13 @@ class Rig:
 
         def run() -> None:
             try:
-                self.setup_report = setup.apply()  # affinity, FIFO, mlockall: ~100 ms
+                self.setup_report = _merged(self.process_report, setup.apply())
                 # t0 after the set-up, with time for the world (polling every 1 ms) to see it
                 t0 = time.monotonic_ns() + START_DELAY_NS
                 self.t0_ns = t0
                 self.wc[WC_T0] = t0
+                if self.board is not None:
+                    self.board.set_t0(t0)
                 body(t0)
             except BaseException as exc:  # pragma: no cover - reported by the caller
                 self.loop_error = exc
@@ -482,15 +502,11 @@ class Rig:
         return self.thread
 
     def wait_started(self) -> int:
-        """Wait until the loop thread picked t0 (or ended); start the simulated board's
-        clock there. Returns t0 (0 when the thread ended first)."""
+        """Wait until the loop thread picked t0 (or ended). Returns t0 (0 when the thread
+        ended first). (A simulated board's clock, started at arm, starts at that t0.)"""
         th = self.thread
         while self.t0_ns == 0 and th is not None and th.is_alive():
             time.sleep(0.0005)
-        if self.board is not None and self.t0_ns != 0:
-            # the bus side polls every 0.5 ms; the synthesis has its own paced thread
-            self.board.start(period_s=5e-4, t0_ns=int(self.t0_ns),
-                             fifo_priority=_below(self.cfg, 2), cpus=self.plan.placement.world)
         return self.t0_ns
 
     # ------------------------------------------------------------------ deactivate
@@ -520,6 +536,9 @@ class Rig:
         if self.thread is not None:
             step(self.thread.join, LOOP_JOIN_S)
         step(self._stop_world)
+        if self.process_setup is not None:
+            step(self.process_setup.restore)
+            self.process_setup = None
         if self.board is not None and self.driver is not None:
             with contextlib.suppress(Exception):
                 self.link_counters = {"driver": self.driver.counters(),

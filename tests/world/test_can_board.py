@@ -12,7 +12,8 @@ import pytest
 from drivers.dac import can_protocol as P
 from drivers.dac import drive_signal as DS
 from drivers.dac import ring
-from firmware_sim import can_board as cb
+from firmware_sim import board_clock as clock
+from firmware_sim import board_core as cb
 from firmware_sim.can_board import CanBoard
 from hil.runtime import drive as D
 from tests.support.configs import wingbeat_config
@@ -23,6 +24,9 @@ DP = DS.DriveParams.from_config(CFG)
 DB = P.load_dbc()
 HOVER_RAW = (3500, -333, 150, 125, 200)  # 70 V, -0.0999, 3 V, 0.05, 250 V
 _chan = itertools.count()
+# a board clock with no compiled bus (its frames come through the mailbox)
+NO_LINK = clock.BoardLink(np.zeros(64, np.int64), np.zeros(1, np.int64), np.zeros(1, np.int64),
+                          np.zeros(1, np.int64), np.zeros(4, np.int64), np.zeros(5, np.int64))
 
 
 class Host:
@@ -305,7 +309,8 @@ def test_after_a_host_pause_the_board_makes_the_samples_its_own_clock_made():
     codes = np.zeros(3, np.int64)
     cb.board_synth(bp, bs_ref, 300, out_ref, codes)  # on time: 30 ms of samples
     mb = _mailbox(0.0, np.zeros(5), 0.0)  # nothing new handed over during the pause
-    cb.board_catch_up(bp, bs, out, codes, mb, np.zeros(5), 0.0, 300, 0, 100_000, 50_000)
+    clock.board_catch_up(bp, bs, out, codes, mb, np.zeros(5), 0.0, 300, 0, 100_000, 50_000,
+                         NO_LINK)
     np.testing.assert_array_equal(out, out_ref)
     np.testing.assert_array_equal(bs, bs_ref)
     assert out[ring.H_LAST_TICK] == bs[cb.B_K] - 1 and out[ring.H_ARMED] == 1
@@ -321,8 +326,8 @@ def test_a_setpoint_handed_over_mid_pause_takes_effect_at_the_sample_it_arrived(
     cb.board_synth(bp, bs_ref, 180, out_ref, codes)
     period, offset = 100_000, 50_000
     mb = _mailbox(2.0, new, (k0 + 120) * period + offset)  # arrived at sample k0 + 120
-    taken = cb.board_catch_up(bp, bs, out, codes, mb, np.zeros(5), 0.0, 300, 0, period,
-                              offset)
+    taken = clock.board_catch_up(bp, bs, out, codes, mb, np.zeros(5), 0.0, 300, 0, period,
+                              offset, NO_LINK)
     assert taken == 2.0
     np.testing.assert_array_equal(out, out_ref)
 
@@ -333,6 +338,6 @@ def test_a_host_pause_longer_than_the_watchdog_trips_the_board_as_hardware_would
     bp[cb.BP_WD_TICKS] = 50  # a 5 ms watchdog from here, a setpoint just taken
     cb.board_apply(bs, np.array([70.0, 0.0, 0.0, 0.0, 250.0]), int(bp[cb.BP_INTERP]))
     mb = _mailbox(0.0, np.zeros(5), 0.0)
-    cb.board_catch_up(bp, bs, out, np.zeros(3, np.int64), mb, np.zeros(5), 0.0, 80, 0,
-                      100_000, 50_000)  # 8 ms without a setpoint, watchdog 5 ms
+    clock.board_catch_up(bp, bs, out, np.zeros(3, np.int64), mb, np.zeros(5), 0.0, 80, 0,
+                      100_000, 50_000, NO_LINK)  # 8 ms without a setpoint, watchdog 5 ms
     assert bs[cb.B_TRIPPED] == 1.0 and out[ring.H_ARMED] == 0 and mb[cb.MB_TRIPS] == 1.0

@@ -10,11 +10,13 @@ import numpy as np
 import pytest
 from numba import njit
 
+from drivers.dac import can_frames as CF
 from drivers.dac import can_protocol as P
 from drivers.dac import drive_signal as DS
 from drivers.dac import registry, ring
 from drivers.dac.base import DacCapabilities, LifecycleState
-from drivers.dac.can import CAN_ERR_BUSOFF, CanConfig, CanDac
+from drivers.dac.can import CAN_ERR_BUSOFF, CanConfig, CanDac, sim_frames
+from drivers.dac.device_io import DIO_KIND, IO_CAN, device_output
 from drivers.dac.ring import driver_failed
 from drivers.dac.waveform import publish_params
 from firmware_sim.can_board import CanBoard
@@ -241,33 +243,61 @@ def test_bus_error_during_flight_cuts_off_with_driver_error(rig):
     assert set(causes[11:]) == {CAUSE_DRIVER_ERROR} and CAUSE_NAMES[causes[-1]] == "driver-error"
 
 
-@pytest.mark.rt
-def test_threaded_drain_against_threaded_board():
+def _threaded_pair(watchdog_s: float, heartbeat_timeout_s: float):
+    """A real-time driver and board on one virtual channel and its compiled frames."""
     ch = f"dac-{next(_chan)}"
-    # about the two threads passing frames: the stand-in tick below is Python (GIL, and
-    # a shared VM's pauses), which cannot promise the 5 ms board watchdog; the watchdogs
-    # have their own deterministic tests (lockstep poll)
-    board = CanBoard(DP, channel=ch, watchdog_s=0.2)
+    frames = sim_frames()
+    board = CanBoard(DP, channel=ch, watchdog_s=watchdog_s, frames=frames)
     drv = CanDac.from_config(CFG, channel=ch, threaded=True, poll_s=2e-4,
-                             heartbeat_timeout_s=0.5)
+                             heartbeat_timeout_s=heartbeat_timeout_s, frames=frames)
+    return drv, board
+
+
+def _python_tick(drv: CanDac, seconds: float) -> int:
+    """A Python stand-in for the 10 kHz loop: drive, DAC ring, parameters, and the
+    device stage the real loop calls every tick (which sends the setpoints)."""
     p, s = DP.to_array(), D.init_drive_state()
     volts, codes, raw = np.zeros(3), np.zeros(3, np.int64), np.zeros(5, np.int64)
+    dev = drv.device_io()
+    device_output(dev, drv.out_buf)  # compiled before the clock (nothing new: no frame)
+    t0 = time.monotonic()
+    k = 0
+    while (el := time.monotonic() - t0) < seconds:
+        while k < el / DP.dt:
+            D.drive_tick(p, s, HOVER, k, 1, volts, codes)
+            ring.dac_write(drv.out_buf, codes, k)
+            publish_params(drv.param_buf, s, k, raw)
+            device_output(dev, drv.out_buf)
+            k += 1
+        time.sleep(2e-4)
+    return k
+
+
+@pytest.mark.rt
+def test_the_loop_sends_the_setpoints_and_the_board_clock_takes_them():
+    """In real time the setpoints go from the loop's device stage straight to the board's
+    clock thread (the compiled bus): the ARM first, then one SETPOINT per parameter
+    period, every one accepted; the heartbeats come back from the board's clock."""
+    # about the stand-in tick: it is Python (GIL, a shared VM's pauses), which cannot
+    # promise the 5 ms board watchdog; the watchdogs have their own deterministic tests
+    drv, board = _threaded_pair(watchdog_s=0.2, heartbeat_timeout_s=0.5)
     try:
         board.start(period_s=5e-4)
         drv.configure().arm()
-        t0 = time.monotonic()
-        k = 0
-        while (el := time.monotonic() - t0) < 0.3:  # a Python stand-in for the 10 kHz tick
-            while k < el / DP.dt:
-                D.drive_tick(p, s, HOVER, k, 1, volts, codes)
-                ring.dac_write(drv.out_buf, codes, k)
-                publish_params(drv.param_buf, s, k, raw)
-                k += 1
-            time.sleep(2e-4)
+        assert drv.device_io().words[DIO_KIND] == IO_CAN
+        assert board.state != P.ST_ARMED  # the ARM waits for the loop's first setpoint
+        k = _python_tick(drv, 0.3)
+        deadline = time.monotonic() + 2.0
+        while drv.status is None or drv.status.state != P.ST_ARMED:
+            assert time.monotonic() < deadline, "no ARMED heartbeat from the board's clock"
+            time.sleep(0.01)
         assert drv.state is S.ACTIVE and drv.error == 0, drv.last_error
-        # only the freshest setpoint is sent: under GIL contention some are superseded
-        assert drv.sent > 50 and board.rx_ok >= drv.sent - 2 and board.rx_reject == 0
-        assert drv.status is not None and drv.status.state == P.ST_ARMED
+        c, b = drv.counters(), board.counters()
+        # one setpoint per 10 ticks published (the stage sends each new one)
+        assert k // 10 - 2 <= c["sent"] <= k // 10 + 1
+        assert b["rx_ok"] == c["sent"] and sum(b["rejects"].values()) == 0
+        assert board.state == P.ST_ARMED and b["watchdog_trips"] == 0
+        assert drv.poll() == 0  # the drain sends nothing: the loop does
     finally:
         drv.close()
         board.close()
@@ -275,35 +305,112 @@ def test_threaded_drain_against_threaded_board():
 
 
 @pytest.mark.rt
-def test_link_threads_report_how_long_they_went_unrun(monkeypatch):
-    """A drain step held up 30 ms shows as the driver's ``stall_ms`` (what the board's
-    watchdog would see as silence); the tests excuse a watchdog cut-off only on it."""
-    ch = f"dac-{next(_chan)}"
-    board = CanBoard(DP, channel=ch, watchdog_s=0.5)
-    drv = CanDac.from_config(CFG, channel=ch, threaded=True, poll_s=2e-4,
-                             heartbeat_timeout_s=1.0)
-    real_poll, held = CanDac.poll, []
-
-    def slow_poll(self):
-        if self.state is S.ACTIVE and not held:
-            held.append(1)
-            time.sleep(0.03)
-        return real_poll(self)
-
-    monkeypatch.setattr(CanDac, "poll", slow_poll)
+@pytest.mark.parametrize("watchdog_s", [0.2, 0.01])
+def test_a_silent_loop_is_what_the_link_reports_and_the_board_watchdog_trips_on(watchdog_s):
+    """The loop stopping for 30 ms shows as the driver's ``stall_ms`` (the silence the
+    board heard; the tests excuse a watchdog cut-off only on it). A board whose watchdog
+    is longer rides it through; a shorter one trips and reports it from its own clock,
+    and the driver's silence then ends at the DISARM that follows."""
+    drv, board = _threaded_pair(watchdog_s=watchdog_s, heartbeat_timeout_s=1.0)
     try:
         board.start(period_s=5e-4)
         drv.configure().arm()
-        deadline = time.monotonic() + 5.0
-        while not (held and drv.counters()["stall_ms"] >= 30.0) and time.monotonic() < deadline:
+        _python_tick(drv, 0.05)
+        time.sleep(0.03)  # the loop held: no setpoints
+        _python_tick(drv, 0.05)
+        deadline = time.monotonic() + 2.0
+        while watchdog_s < 0.03 and drv.error == 0 and time.monotonic() < deadline:
             time.sleep(0.01)
         c, b = drv.counters(), board.counters()
-        assert 30.0 <= c["stall_ms"] == c["max_poll_gap_ms"] < 5000.0
-        assert b["stall_ms"] == max(b["max_bus_gap_ms"], b["max_synth_stall_ms"]) >= 0.0
+        assert c["stall_ms"] == c["max_send_gap_ms"] < 2000.0
+        if watchdog_s > 0.03:
+            assert c["stall_ms"] >= 30.0 and drv.error == 0 and b["watchdog_trips"] == 0, (
+                c, b, list(drv.device_io().words))
+        else:
+            assert c["stall_ms"] >= watchdog_s * 1e3 and b["watchdog_trips"] >= 1, (
+                drv.last_error, b)
+            assert drv.error & P.ERR_BOARD_FAULT, drv.last_error
     finally:
         drv.close()
         board.close()
-    assert drv.counters()["stall_ms"] >= 30.0  # kept for the summary after close
+    assert drv.counters()["stall_ms"] >= c["stall_ms"]  # kept for the summary after close
+
+
+def _on_fifo(fifo: np.ndarray) -> list[tuple[int, bytes]]:
+    """The frames waiting on a simulated bus FIFO, CRC-checked: [(id, payload)]."""
+    slot, got = np.zeros(CF.FS_N, np.int64), []
+    while CF.fifo_pop(fifo, np.inf, slot):
+        data = CF.word_bytes(int(slot[CF.FS_WORD]), int(slot[CF.FS_DLC]))
+        assert P.check_frame(int(slot[CF.FS_ID]), data)
+        got.append((int(slot[CF.FS_ID]), data))
+    return got
+
+
+def test_the_stage_sends_the_arm_before_its_first_setpoint_and_nothing_once_safe():
+    """The frames on the simulated bus, decoded with the reference codec: the Python
+    side's CLEAR_FAULT at arm, then from the loop COMMAND ARM (one COMMAND sequence for
+    both sides) and SETPOINTs with consecutive SEQs; after ``safe()`` the loop sends
+    nothing and the Python side DISARM and a zero setpoint, continuing both sequences."""
+    ch = f"dac-{next(_chan)}"
+    frames = sim_frames()
+    drv = CanDac.from_config(CFG, channel=ch, threaded=True, poll_s=0.05, frames=frames,
+                             heartbeat_timeout_s=5.0)
+    try:
+        drv.configure()
+        _on_fifo(frames[1])  # configure's safe state (DISARM, zero)
+        drv.arm()
+        (cid, clear), = _on_fifo(frames[1])
+        c_seq, cmd = P.unpack_command(clear)[1:]
+        assert cid == P.ID_COMMAND and cmd == P.CMD_CLEAR_FAULT
+        assert _on_fifo(frames[0]) == []  # the ARM waits for the loop
+        dev, s, raw = drv.device_io(), D.init_drive_state(), np.zeros(5, np.int64)
+        s[D.S_BIAS] = DP.bias_V
+        for k in range(40):
+            publish_params(drv.param_buf, s, k, raw)
+            device_output(dev, drv.out_buf)
+        got = _on_fifo(frames[0])
+        assert got[0][0] == P.ID_COMMAND
+        assert P.unpack_command(got[0][1])[1:] == ((c_seq + 1) & 0xF, P.CMD_ARM)
+        seqs = [P.unpack_setpoint(d)[1] for i, d in got[1:]]
+        assert [i for i, _ in got[1:]] == [P.ID_SETPOINT] * 4
+        assert [P.seq_delta(b, a) for a, b in zip(seqs, seqs[1:], strict=False)] == [1, 1, 1]
+        assert P.unpack_setpoint(got[1][1])[2][P.RAW_BIAS] == P.quantize(P.RAW_BIAS,
+                                                                         DP.bias_V)
+        drv.safe()
+        publish_params(drv.param_buf, s, 49, raw)
+        device_output(dev, drv.out_buf)
+        assert CF.fifo_pending(frames[0]) == 0
+        (c1, disarm), (c2, zero) = _on_fifo(frames[1])
+        assert P.unpack_command(disarm)[1:] == ((c_seq + 2) & 0xF, P.CMD_DISARM)
+        assert c2 == P.ID_SETPOINT and P.unpack_setpoint(zero)[1] == (seqs[-1] + 1) & 0xF
+        assert P.unpack_setpoint(zero)[2] == (0, 0, 0, 0, 0)
+    finally:
+        drv.close()
+
+
+def test_failed_sends_from_the_loop_raise_the_error_word_and_the_drain_goes_to_error():
+    """A bus nobody takes frames from (the FIFO full, as ENOBUFS on a socket): after
+    ``tx_error_limit`` failed sends in a row the stage raises ERR_TX in both rings (the
+    tick latches driver-error) and the drain moves the driver to ERROR."""
+    ch = f"dac-{next(_chan)}"
+    frames = (CF.fifo_new(4), *sim_frames()[1:])
+    drv = CanDac.from_config(CFG, channel=ch, threaded=True, poll_s=0.01, frames=frames,
+                             heartbeat_timeout_s=5.0)
+    try:
+        drv.configure().arm()
+        dev, s, raw = drv.device_io(), D.init_drive_state(), np.zeros(5, np.int64)
+        for k in range(10 * (4 + drv.tx_error_limit + 1)):
+            publish_params(drv.param_buf, s, k, raw)
+            device_output(dev, drv.out_buf)
+        assert drv.out_buf[ring.H_DRIVER_ERROR] & P.ERR_TX
+        assert drv.param_buf[ring.H_DRIVER_ERROR] & P.ERR_TX
+        deadline = time.monotonic() + 2.0
+        while drv.state is not S.ERROR and time.monotonic() < deadline:
+            time.sleep(0.01)
+        assert drv.state is S.ERROR and "sends failed" in drv.last_error
+        assert drv.counters()["tx_failed"] >= drv.tx_error_limit
+    finally:
+        drv.close()
 
 
 def test_the_can_backend_declares_the_host_pause_its_board_rides_through():

@@ -11,7 +11,8 @@ import pytest
 from drivers.dac import drive_signal as DS
 from drivers.dac import ring
 from drivers.dac import waveform as WF
-from firmware_sim import can_board as cb
+from firmware_sim import board_core as cb
+from firmware_sim.can_board import board_params
 from hil.core.config import load_config
 from hil.runtime import drive as D
 
@@ -39,7 +40,7 @@ def _calls(node: ast.AST) -> set[str]:
 
 
 @pytest.mark.parametrize(("rel", "fn"), [("hil/runtime/drive.py", "drive_tick"),
-                                         ("firmware_sim/can_board.py", "board_synth")])
+                                         ("firmware_sim/board_core.py", "board_synth")])
 def test_drive_and_board_call_the_one_waveform(rel, fn):
     tree = _tree(rel)
     assert "synth_sample" in _calls(_function(tree, fn))
@@ -96,7 +97,7 @@ def _board_sample(bp, k, vals, b, prev):
 @pytest.mark.parametrize("variant", ["shipped", "slew", "dac_clip"])
 def test_drive_and_board_samples_are_bit_identical(variant):
     p = DP.to_array()
-    bp = cb.board_params(DP, watchdog_s=1.0, interp_ticks=1)
+    bp = board_params(DP, watchdog_s=1.0, interp_ticks=1)
     assert np.array_equal(p[:WF.WF_LEN], bp[:WF.WF_LEN])  # one block, one packer
     if variant == "slew":  # slew-limited nearly every sample
         p[WF.WF_SLEW_TICK] = bp[WF.WF_SLEW_TICK] = 0.5
