@@ -160,7 +160,9 @@ MAX_FIFO_SLOTS = 4096
 
 
 def fifo_new(n_slots: int = FIFO_SLOTS) -> np.ndarray:
-    """An empty FIFO of ``n_slots`` frames (checked: 1..MAX_FIFO_SLOTS)."""
+    """An empty FIFO of ``n_slots`` frames (checked: an int in 1..MAX_FIFO_SLOTS)."""
+    if isinstance(n_slots, bool) or not isinstance(n_slots, (int, np.integer)):
+        raise TypeError(f"a frame FIFO's slots must be an int, got {n_slots!r}")
     n = int(n_slots)
     if not 1 <= n <= MAX_FIFO_SLOTS:
         raise ValueError(f"a frame FIFO has 1..{MAX_FIFO_SLOTS} slots, got {n_slots!r}")

@@ -9,6 +9,7 @@ import can
 import numpy as np
 import pytest
 
+from drivers.dac import can_frames as CF
 from drivers.dac import can_protocol as P
 from drivers.dac import drive_signal as DS
 from drivers.dac import ring
@@ -341,3 +342,122 @@ def test_a_host_pause_longer_than_the_watchdog_trips_the_board_as_hardware_would
     clock.board_catch_up(bp, bs, out, np.zeros(3, np.int64), mb, np.zeros(5), 0.0, 80, 0,
                       100_000, 50_000, NO_LINK)  # 8 ms without a setpoint, watchdog 5 ms
     assert bs[cb.B_TRIPPED] == 1.0 and out[ring.H_ARMED] == 0 and mb[cb.MB_TRIPS] == 1.0
+
+
+def _frame_script() -> list[tuple[int, bytes]]:
+    """Every receive rule in one stream: ARM, good setpoints, a sequence gap (lost), a
+    repeat and an older frame (rejected), the two in-order frames that resynchronise, a
+    bad CRC, a short frame, an out-of-range amplitude, a replayed COMMAND, a foreign
+    ID, DISARM, then a setpoint while disarmed (ignored) and a bad command code."""
+    sp = P.pack_setpoint
+    big = (P.raw_limits(P.RAW_VAMP)[1], 0, 0, 0, 200)
+    bad_crc = bytearray(sp(4, HOVER_RAW))
+    bad_crc[3] ^= 0x10
+    return [
+        (P.ID_COMMAND, P.pack_command(1, P.CMD_ARM)),
+        (P.ID_SETPOINT, sp(1, HOVER_RAW)), (P.ID_SETPOINT, sp(2, (3000, 10, 20, 30, 200))),
+        (P.ID_SETPOINT, sp(4, HOVER_RAW)),  # gap of 2: one lost, accepted
+        (P.ID_SETPOINT, sp(4, HOVER_RAW)),  # repeat: rejected
+        (P.ID_SETPOINT, sp(2, HOVER_RAW)),  # older: rejected
+        (P.ID_SETPOINT, sp(9, HOVER_RAW)),  # far ahead: rejected (a candidate)
+        (P.ID_SETPOINT, sp(10, (3200, 5, 5, 5, 200))),  # in order after it: resync
+        (P.ID_SETPOINT, bytes(bad_crc)), (P.ID_SETPOINT, sp(11, HOVER_RAW)[:6]),
+        (P.ID_SETPOINT, sp(11, big)),  # range
+        (P.ID_COMMAND, P.pack_command(1, P.CMD_NOP)),  # replayed SEQ
+        (0x123, bytes(8)),
+        (P.ID_SETPOINT, sp(12, HOVER_RAW)),
+        (P.ID_COMMAND, P.pack_command(2, P.CMD_DISARM)),
+        (P.ID_SETPOINT, sp(13, HOVER_RAW)),
+        (P.ID_COMMAND, P.pack_command(3, 9)),
+    ]
+
+
+def test_the_compiled_receive_path_judges_every_frame_as_the_python_one_does():
+    """The board's clock thread takes the host loop's frames itself (board_rx); fed the
+    same stream, it accepts, rejects (by reason), counts and applies exactly what the
+    Python receive path does, leaving the same board state."""
+    from firmware_sim import board_rx as RX
+
+    script = _frame_script()
+    ch = f"board-{next(_chan)}"
+    host = Host(ch)
+    py = CanBoard(DP, channel=ch, watchdog_s=1.0)
+    comp = CanBoard(DP, channel=f"board-{next(_chan)}", watchdog_s=1.0)
+    try:
+        for can_id, data in script:
+            host.raw(can_id, data)
+        py.receive()
+        fifo, slot = CF.fifo_new(64), np.zeros(CF.FS_N, np.int64)
+        for i, (can_id, data) in enumerate(script):
+            assert CF.fifo_push(fifo, i, can_id, len(data), CF.bytes_word(data))
+        n = RX.board_take_frames(comp.bp, comp.bs, comp.rx, comp.mb, comp.out_buf, fifo,
+                                 CF.fifo_new(1), np.inf, slot, np.zeros(5, np.int64),
+                                 np.zeros(5))
+        assert n == len(script)
+        c = comp.rx
+        rej = {name: int(c[RX.RX_REJ + code]) for code, name in P.FAULT_NAMES.items()
+               if name != "watchdog"}
+        assert rej == py.rejects and sum(rej.values()) == 8
+        assert (int(c[RX.RX_OK]), int(c[RX.RX_LOST])) == (py.rx_ok, py.lost) == (5, 1)
+        # the foreign ID; the setpoint while disarmed (Python counts both as ignored)
+        assert int(c[RX.RX_IGNORED]) == py.ignored == 2
+        assert int(c[RX.RX_ARMS]) == 1 and int(c[RX.RX_DISARMS]) == 1
+        np.testing.assert_array_equal(comp.bs, py.bs)
+        assert comp.out_buf[ring.H_ARMED] == py.out_buf[ring.H_ARMED] == 0
+    finally:
+        py.close()
+        comp.close()
+        host.bus.shutdown()
+
+
+def test_a_watchdog_trip_refuses_the_next_arm_on_the_compiled_path_until_cleared():
+    from firmware_sim import board_rx as RX
+
+    board = CanBoard(DP, channel=f"board-{next(_chan)}", watchdog_s=0.005)
+    try:
+        bp, bs, rx, mb, out = board.bp, board.bs, board.rx, board.mb, board.out_buf
+        slot, raw, vals = np.zeros(CF.FS_N, np.int64), np.zeros(5, np.int64), np.zeros(5)
+        fifo, none = CF.fifo_new(8), CF.fifo_new(1)
+
+        def send(*frames):
+            for can_id, data in frames:
+                CF.fifo_push(fifo, 0, can_id, len(data), CF.bytes_word(data))
+            RX.board_take_frames(bp, bs, rx, mb, out, fifo, none, np.inf, slot, raw, vals)
+
+        send((P.ID_COMMAND, P.pack_command(1, P.CMD_ARM)),
+             (P.ID_SETPOINT, P.pack_setpoint(1, HOVER_RAW)))
+        assert bs[cb.B_ARMED] == 1.0
+        assert cb.board_synth(bp, bs, 80, out, np.zeros(3, np.int64)) == 1  # 8 ms silent
+        assert bs[cb.B_TRIPPED] == 1.0 and out[ring.H_ARMED] == 0
+        send((P.ID_COMMAND, P.pack_command(2, P.CMD_ARM)))
+        assert bs[cb.B_ARMED] == 0.0 and rx[RX.RX_REJ + P.BF_COMMAND] == 1
+        send((P.ID_COMMAND, P.pack_command(3, P.CMD_CLEAR_FAULT)),
+             (P.ID_COMMAND, P.pack_command(4, P.CMD_ARM)))
+        assert bs[cb.B_TRIPPED] == 0.0 and bs[cb.B_ARMED] == 1.0 and rx[RX.RX_ARMS] == 2
+    finally:
+        board.close()
+
+
+def test_the_board_clock_heartbeat_reports_its_state_and_both_paths_counts():
+    from firmware_sim import board_rx as RX
+
+    board = CanBoard(DP, channel=f"board-{next(_chan)}")
+    try:
+        bs, rx = board.bs, board.rx
+        up, slot = CF.fifo_new(4), np.zeros(CF.FS_N, np.int64)
+        rx[RX.RX_HB_ON] = 1
+        rx[RX.RX_OK], rx[RX.RX_PY_OK], rx[RX.RX_REJ + P.BF_RANGE], rx[RX.RX_PY_REJ] = 7, 2, 1, 1
+        bs[cb.B_ARMED], bs[cb.B_BIAS] = 1.0, 250.0
+        assert RX.board_heartbeat(bs, rx, up, 5)
+        assert not RX.board_heartbeat(bs, rx, up, 6)  # not due again yet
+        assert CF.fifo_pop(up, np.inf, slot) and slot[CF.FS_ID] == P.ID_STATUS
+        data = CF.word_bytes(int(slot[CF.FS_WORD]), 8)
+        st = P.unpack_status(data)
+        assert P.check_frame(P.ID_STATUS, data)
+        assert (st.state, st.bias_raw, st.rx_ok, st.rx_reject) == (P.ST_ARMED, 200, 9, 2)
+        bs[cb.B_ARMED], bs[cb.B_TRIPPED] = 0.0, 1.0
+        bs[cb.B_K] = rx[RX.RX_HB_NEXT]
+        assert RX.board_heartbeat(bs, rx, up, 7) and CF.fifo_pop(up, np.inf, slot)
+        assert P.unpack_status(CF.word_bytes(int(slot[CF.FS_WORD]), 8)).state == P.ST_FAULT
+    finally:
+        board.close()
