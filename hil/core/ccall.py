@@ -122,3 +122,52 @@ def ccall_send(typingctx, fn, fd, buf, n, flags):
                                 builder.trunc(flags_, _I32)])
 
     return sig, codegen
+
+
+@intrinsic
+def ccall_comedi_data_read(typingctx, fn, dev, subdevice, chan, rng, aref, data):
+    """``int comedi_data_read(comedi_t *it, unsigned int subdevice, unsigned int chan,
+    unsigned int range, unsigned int aref, lsampl_t *data)`` at address ``fn``; ``data``
+    is the address of one ``lsampl_t`` (an unsigned int). Returns 1 (one sample read) or
+    -1 (comedi_errno() not read here)."""
+    if not _all_integers(fn, dev, subdevice, chan, rng, aref, data):
+        return None
+    sig = types.int32(fn, dev, subdevice, chan, rng, aref, data)
+
+    def codegen(context, builder, signature, args):
+        v = _int_args(context, builder, signature, args)
+        fnty = ir.FunctionType(_I32, [_VOIDP, _I32, _I32, _I32, _I32, _VOIDP])
+        f = builder.inttoptr(v[0], fnty.as_pointer())
+        return builder.call(f, [builder.inttoptr(v[1], _VOIDP)]
+                            + [builder.trunc(x, _I32) for x in v[2:6]]
+                            + [builder.inttoptr(v[6], _VOIDP)])
+
+    return sig, codegen
+
+
+@intrinsic
+def ccall_daqmx_read_f64(typingctx, fn, task, n_samp, timeout, fill_mode, data, array_size,
+                         read):
+    """``int32 DAQmxReadAnalogF64(TaskHandle taskHandle, int32 numSampsPerChan, float64
+    timeout, bool32 fillMode, float64 readArray[], uInt32 arraySizeInSamps, int32
+    *sampsPerChanRead, bool32 *reserved)`` at address ``fn`` (``reserved`` NULL); ``data``
+    and ``read`` are addresses."""
+    if not (_all_integers(fn, task, n_samp, fill_mode, data, array_size, read)
+            and isinstance(timeout, types.Float)):
+        return None
+    sig = types.int32(fn, task, n_samp, timeout, fill_mode, data, array_size, read)
+
+    def codegen(context, builder, signature, args):
+        ints = [context.cast(builder, args[i], signature.args[i], types.int64)
+                for i in (0, 1, 2, 4, 5, 6, 7)]
+        fn_, task_, n_, fill_, data_, size_, read_ = ints
+        tmo = context.cast(builder, args[3], signature.args[3], types.float64)
+        fnty = ir.FunctionType(_I32, [_VOIDP, _I32, _F64, _I32, _VOIDP, _I32, _VOIDP,
+                                      _VOIDP])
+        f = builder.inttoptr(fn_, fnty.as_pointer())
+        return builder.call(f, [builder.inttoptr(task_, _VOIDP), builder.trunc(n_, _I32), tmo,
+                                builder.trunc(fill_, _I32), builder.inttoptr(data_, _VOIDP),
+                                builder.trunc(size_, _I32), builder.inttoptr(read_, _VOIDP),
+                                ir.Constant(_VOIDP, None)])
+
+    return sig, codegen
