@@ -63,7 +63,14 @@ What a backend declares, so that nothing outside the registry branches on its na
   ``device_io_none()`` and are drained through the ring;
 - :meth:`host_pause_tolerance_s`: how long the device keeps the robot's waveform going
   when the host stops writing (0 for a backend that takes one sample per tick: the DAC
-  holds one value and the wings stop); the overload rule judges a hold by it.
+  holds one value and the wings stop); the overload rule judges a hold by it;
+- :meth:`loopback_input`: for the bring-up test (``hil-bench --io-loopback``), the
+  card's analog input wired back from an output, as a compiled read stage
+  (``drivers.dac.analog_in.AnalogIn``), or None: this backend has no analog input to
+  read back. :meth:`check_loopback_input` refuses, before anything is opened, a config
+  that names no such input (with the key to set), and :meth:`output_delay_s` is how
+  long after the tick's write the backend says its output shows it (what the test's
+  measured latency is judged against).
 """
 
 from __future__ import annotations
@@ -74,6 +81,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from drivers.dac import ring
+from drivers.dac.analog_in import AnalogIn
 from drivers.dac.device_io import DeviceIO, device_io_none
 from hil.core.config import shipped
 
@@ -346,6 +354,26 @@ class DacDriver:
         """The compiled device stage the paced loop writes every tick (after
         ``configure``); none by default: the ring's consumer is elsewhere."""
         return device_io_none()
+
+    @classmethod
+    def check_loopback_input(cls, cfg: dict) -> None:
+        """Refuse (:class:`BackendConfigError` naming the key to set) a config whose
+        backend has no analog input wired back for the bring-up test, before anything is
+        opened; by default a backend has none."""
+        raise BackendConfigError("dac.backend", f'"{cls.name}" has no analog input to read '
+                                 "back")
+
+    def loopback_input(self) -> AnalogIn | None:
+        """The analog input wired back from an output, for the bring-up test to read from
+        the loop (after ``configure``; closed with the backend); None by default: this
+        backend has no analog input to read back."""
+        return None
+
+    def output_delay_s(self) -> float:
+        """How long after the tick's write the outputs show it, as the backend predicts
+        (0: at the write; a card that outputs at its next sample clock, or plays a queue,
+        later); what the bring-up test's measured latency is judged against."""
+        return 0.0
 
     def arm_notes(self) -> list[str]:
         """What the operator should know at arm about the device's own safety net (no

@@ -33,7 +33,15 @@ The C names and signatures are comedilib.h's (libcomedi-dev 0.11): ``comedi_open
 ``comedi_close``, ``comedi_errno``, ``comedi_strerror``, ``comedi_get_driver_name``,
 ``comedi_get_board_name``, ``comedi_get_n_subdevices``, ``comedi_get_subdevice_type``,
 ``comedi_find_subdevice_by_type``, ``comedi_get_n_channels``, ``comedi_get_maxdata``,
-``comedi_get_n_ranges``, ``comedi_get_range`` and ``comedi_data_write``.
+``comedi_get_n_ranges``, ``comedi_get_range``, ``comedi_data_write`` and
+``comedi_data_read``.
+
+For the bring-up test (``hil-bench --io-loopback``) the board's analog input wired back
+from an output is read by the loop too (:meth:`ComediDac.loopback_input`:
+``comedi_data_read``'s address in a :class:`drivers.dac.analog_in.AnalogIn`), the channel,
+subdevice (-1: the board's first analog-input one), range and reference being
+``[comedi] loopback_*``; it is checked as the outputs are (a channel past the
+subdevice's, a range past the channel's or not in volts: one line naming the key).
 """
 
 from __future__ import annotations
@@ -46,6 +54,7 @@ from dataclasses import dataclass
 from typing import Any, NamedTuple
 
 from drivers.dac import ring
+from drivers.dac.analog_in import AnalogIn, comedi_input, disable
 from drivers.dac.base import (
     BackendConfigError,
     DacCapabilities,
@@ -82,7 +91,8 @@ AREF_DIFF = 0x02  # analog ref = differential
 AREF_OTHER = 0x03  # analog ref = other (undefined)
 AREF_CODES = {"ground": AREF_GROUND, "common": AREF_COMMON, "diff": AREF_DIFF,
               "other": AREF_OTHER}
-COMEDI_SUBD_AO = 2  # enum comedi_subdevice_type: UNUSED, AI, AO, DI, DO, DIO, ...
+COMEDI_SUBD_AI = 1  # enum comedi_subdevice_type: UNUSED, AI, AO, DI, DO, DIO, ...
+COMEDI_SUBD_AO = 2
 SUBDEVICE_TYPES = ("unused", "AI", "AO", "DI", "DO", "DIO", "counter", "timer", "memory",
                    "calib", "proc", "serial", "PWM")
 UNIT_VOLT = 0  # UNIT_volt (UNIT_mA 1, UNIT_none 2)
@@ -120,6 +130,9 @@ SIGNATURES: dict[str, tuple[Any, tuple[Any, ...]]] = {
     # int comedi_data_write(comedi_t *it, unsigned int subd, unsigned int chan,
     #                       unsigned int range, unsigned int aref, lsampl_t data)
     "comedi_data_write": (_I, (_DEV, _U, _U, _U, _U, lsampl_t)),
+    # int comedi_data_read(comedi_t *it, unsigned int subd, unsigned int chan,
+    #                      unsigned int range, unsigned int aref, lsampl_t *data)
+    "comedi_data_read": (_I, (_DEV, _U, _U, _U, _U, ctypes.POINTER(lsampl_t))),
 }
 SONAME = "libcomedi.so.0"  # Debian's libcomedi0
 INSTALL = "apt-get install libcomedi0"
@@ -186,6 +199,10 @@ class ComediConfig:
     channels: tuple[int, ...]  # the board's channel per drive output: bias, left, right
     range: int  # the range index (comedi_get_range), the same on every channel
     aref: str  # analog reference: "ground" | "common" | "diff" | "other"
+    loopback_input: int  # the AI channel wired back (hil-bench --io-loopback); -1: none
+    loopback_subdevice: int  # its analog-input subdevice; -1: the board's first
+    loopback_range: int  # its range index
+    loopback_aref: str  # its analog reference, as ``aref``
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "channels", tuple(int(ch) for ch in self.channels))
@@ -203,8 +220,18 @@ class ComediConfig:
         if aref not in AREF_CODES:
             raise ConfigError("comedi.aref", f"must be one of {', '.join(AREF_CODES)}; "
                               f"got {aref!r}")
+        lb = {k: c[f"loopback_{k}"] for k in ("input", "subdevice", "range", "aref")}
+        for k, lo, hi in (("input", -1, 65535), ("subdevice", -1, 255), ("range", 0, 255)):
+            v = lb[k]  # CR_CHAN is 16 bits, CR_RANGE 8
+            if isinstance(v, bool) or not isinstance(v, int) or not lo <= v <= hi:
+                raise ConfigError(f"comedi.loopback_{k}", f"must be a whole number in "
+                                  f"[{lo}, {hi}], got {v!r}")
+        if lb["aref"] not in AREF_CODES:
+            raise ConfigError("comedi.loopback_aref", f"must be one of "
+                              f"{', '.join(AREF_CODES)}; got {lb['aref']!r}")
         return cls(device=device, subdevice=subdevice, channels=channels, range=rng,
-                   aref=aref)
+                   aref=aref, loopback_input=lb["input"], loopback_subdevice=lb["subdevice"],
+                   loopback_range=lb["range"], loopback_aref=str(lb["aref"]))
 
     @classmethod
     def shipped(cls) -> ComediConfig:
@@ -347,6 +374,53 @@ def _check_board(lib: Any, h: int, config: ComediConfig, caps: DacCapabilities) 
     return Board(h, int(s), where)
 
 
+def open_input(lib: Any, board: Board, config: ComediConfig) -> AnalogIn:
+    """The analog input ``config.loopback_*`` names on the open ``board``, checked (a
+    refusal is a :class:`BackendConfigError` naming the key, the device and what it
+    has), as the loop's read stage (``comedi_data_read``'s address)."""
+    h, where = board.handle, board.where
+    n_sub = lib.comedi_get_n_subdevices(h)
+    s, ch, r = config.loopback_subdevice, config.loopback_input, config.loopback_range
+    key = "comedi.loopback_subdevice"
+    if s < 0:
+        s = lib.comedi_find_subdevice_by_type(h, COMEDI_SUBD_AI, 0)
+        if s < 0:
+            raise BackendConfigError(key, f"comedi: {where} has no analog-input subdevice "
+                                     f"(subdevices: {_subdevices(lib, h, n_sub)})")
+    elif s >= n_sub:
+        raise BackendConfigError(key, f"comedi: {where} has {n_sub} subdevices "
+                                 f"({_subdevices(lib, h, n_sub)}); {key} = {s}")
+    elif lib.comedi_get_subdevice_type(h, s) != COMEDI_SUBD_AI:
+        raise BackendConfigError(key, f"comedi: {where} subdevice {s} is not analog input "
+                                 f"(subdevices: {_subdevices(lib, h, n_sub)})")
+    n_ch = lib.comedi_get_n_channels(h, s)
+    if not 0 <= ch < n_ch:
+        raise BackendConfigError("comedi.loopback_input", f"comedi: {where} analog-input "
+                                 f"subdevice {s} has {max(n_ch, 0)} channels (0..{n_ch - 1}); "
+                                 f"comedi.loopback_input = {ch}")
+    maxdata = int(lib.comedi_get_maxdata(h, s, ch))
+    if maxdata <= 0:
+        raise BackendConfigError("comedi.loopback_input", f"comedi: {where} subdevice {s} "
+                                 f"channel {ch} reports maxdata {maxdata}: {_strerror(lib)}")
+    n_r = lib.comedi_get_n_ranges(h, s, ch)
+    if not 0 <= r < n_r:
+        raise BackendConfigError("comedi.loopback_range", f"comedi: {where} subdevice {s} "
+                                 f"channel {ch} has {max(n_r, 0)} ranges "
+                                 f"({_ranges(lib, h, s, ch, n_r)}); comedi.loopback_range = {r}")
+    p = lib.comedi_get_range(h, s, ch, r)
+    if not p:
+        raise BackendConfigError("comedi.loopback_range", f"comedi: {where} subdevice {s} "
+                                 f"channel {ch} range {r}: {_strerror(lib)}")
+    rng = ctypes.cast(p, ctypes.POINTER(ComediRange)).contents
+    if rng.unit != UNIT_VOLT or not rng.max > rng.min:
+        raise BackendConfigError("comedi.loopback_range", f"comedi: {where} subdevice {s} "
+                                 f"channel {ch} range {_range_text(lib, h, s, ch, r)} is not "
+                                 f"in volts (ranges: {_ranges(lib, h, s, ch, n_r)})")
+    fn = ctypes.cast(lib.comedi_data_read, ctypes.c_void_p).value or 0
+    return comedi_input(fn, h, int(s), ch, r, AREF_CODES[config.loopback_aref], maxdata,
+                        (float(rng.min), float(rng.max)))
+
+
 # -- the backend -------------------------------------------------------------------------
 class ComediDac(DacDriver):
     """DAC backend whose hardware is a Comedi analog-output subdevice, written per tick."""
@@ -373,6 +447,7 @@ class ComediDac(DacDriver):
         self.lib: Any = None
         self.board: Board | None = None
         self._dev: DeviceIO | None = None
+        self._ai: AnalogIn | None = None  # the loopback input, once asked for
         self.safe_write_errors = 0
         super().__init__(capabilities, n_slots=n_slots)
         if len(c.channels) != self.capabilities.channels:
@@ -397,6 +472,14 @@ class ComediDac(DacDriver):
         lib = _library(None)
         board = open_board(lib, config, DacCapabilities.from_section(section(cfg, "dac")))
         lib.comedi_close(board.handle)
+
+    @classmethod
+    def check_loopback_input(cls, cfg: dict[str, Any]) -> None:
+        """``comedi.loopback_input`` must name the AI channel wired back (nothing opened)."""
+        if ComediConfig.from_config(cfg).loopback_input < 0:
+            raise BackendConfigError("comedi.loopback_input", "names no analog-input channel "
+                                     "(-1): set it to the board's AI channel wired back from "
+                                     "the test output (comedi_board_info lists them)")
 
     # -- hooks -----------------------------------------------------------------------
     def _on_configure(self) -> None:
@@ -466,6 +549,9 @@ class ComediDac(DacDriver):
         if dev is not None:
             dev.words[DIO_KIND] = IO_NONE
             dev.words[DIO_HANDLE] = 0
+        if self._ai is not None:  # a loop still holding it reads NaN from now
+            disable(self._ai)
+            self._ai = None
         self.board = None
         if board is not None and lib is not None and lib.comedi_close(board.handle) < 0:
             self.last_error = f"close: comedi_close({board.where}) failed: {_strerror(lib)}"
@@ -485,6 +571,18 @@ class ComediDac(DacDriver):
     def host_pause_tolerance_s(self) -> float:
         """0: one sample per tick, the DAC holds the last value and the wings stop."""
         return 0.0
+
+    def loopback_input(self) -> AnalogIn | None:
+        """The AI channel ``comedi.loopback_input`` names, checked on the open board and
+        built once (None when it names none); after close it reads NaN."""
+        if self.config.loopback_input < 0:
+            return None
+        if self._ai is None:
+            if self.board is None or self.lib is None:
+                raise DriverStateError(f"comedi: loopback_input() needs a configured "
+                                       f"driver (state {self.state.name})")
+            self._ai = open_input(self.lib, self.board, self.config)
+        return self._ai
 
     # -- observation -------------------------------------------------------------------
     def counters(self) -> dict[str, Any]:

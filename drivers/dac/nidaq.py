@@ -35,6 +35,13 @@ analog-output expiration states, a watchdog task is armed with the safe volts
 ``watchdog_s / 4``: a dead host leaves the safe volts. Where there is none, the fact is
 in :meth:`NidaqDac.arm_notes` for the rig to print at arm.
 
+The bring-up test (``hil-bench --io-loopback``) reads back the analog input wired from
+an output (``[nidaq] loopback_input``, e.g. "Dev1/ai0"): :meth:`NidaqDac.loopback_input`
+adds a second task, one AI voltage channel at ``loopback_range_V`` with no sample clock
+(on demand, started once, so each read is one conversion), which the loop reads through
+``DAQmxReadAnalogF64`` by address (``drivers.dac.analog_in``); it is closed with the
+backend. The device must have an AI range containing ``loopback_range_V``.
+
 Errors: every ``nidaqmx`` error is one line naming the device or channel and the DAQmx
 code (:class:`NidaqError`), a missing driver or package one line each, all raised at
 configure; a failed call in the loop sets ``ERR_DEVICE`` in the ring's health word.
@@ -46,6 +53,7 @@ import contextlib
 import ctypes
 import dataclasses
 import importlib.util
+import math
 import re
 import threading
 import time
@@ -56,7 +64,14 @@ from typing import Any
 import numpy as np
 
 from drivers.dac import ring
-from drivers.dac.base import BackendConfigError, DacCapabilities, DacDriver, LifecycleState
+from drivers.dac.analog_in import AnalogIn, disable, nidaq_input
+from drivers.dac.base import (
+    BackendConfigError,
+    DacCapabilities,
+    DacDriver,
+    DriverStateError,
+    LifecycleState,
+)
 from drivers.dac.device_io import (
     DIO_AUTO_START,
     DIO_FN_WAIT,
@@ -75,7 +90,7 @@ from hil.core.config import require, section, shipped
 from hil.core.sched import RealtimeSetup
 
 __all__ = ["NidaqConfig", "NidaqDac", "NidaqError", "c_function_addresses",
-           "c_late_errors_to_warnings"]
+           "c_late_errors_to_warnings", "c_read_address"]
 
 TIMINGS = ("hw_single_point", "on_demand", "write_ahead")
 # [nidaq] terminal_config -> the member of nidaqmx.constants.TerminalConfiguration (None:
@@ -84,6 +99,7 @@ TERMINALS = {"default": None, "RSE": "RSE", "differential": "DIFF",
              "pseudo-differential": "PSEUDO_DIFF"}
 SAFE_TIMEOUT_S = 0.01  # the safe write waits at most this (write_ahead: one sample's room)
 PREFILL_TIMEOUT_S = 1.0  # the write-ahead prefill, to a task that is not running
+READ_TIMEOUT_S = 0.01  # the loopback input's on-demand read waits at most this
 WATCHDOG_KICKS = 4  # watchdog resets per watchdog_s
 WATCHDOG_NOT_SUPPORTED = -200662  # nidaqmx.error_codes.DAQmxErrors.WATCHDOG_TIMER_NOT_SUPPORTED
 # nidaqmx.error_codes.DAQmxErrors: a write-ahead queue that ran dry (GEN_STOPPED_TO_PREVENT_
@@ -109,6 +125,9 @@ class NidaqConfig:
     write_ahead_samples: int  # timing = "write_ahead": samples per channel queued ahead
     watchdog_s: float  # the card's watchdog timeout; 0 = not armed
     dt_s: float  # sim.dt_s
+    loopback_input: str  # the physical AI channel wired back (hil-bench --io-loopback); "": none
+    loopback_range_v: tuple[float, float]  # its range, V
+    loopback_terminal_config: str  # its terminal configuration, a key of TERMINALS
 
     def __post_init__(self) -> None:
         if self.timing not in TIMINGS:
@@ -127,6 +146,18 @@ class NidaqConfig:
         if self.write_ahead_samples < 1 or self.watchdog_s < 0 or not self.dt_s > 0:
             raise BackendConfigError("nidaq.write_ahead_samples", "write_ahead_samples >= 1, "
                                      "watchdog_s >= 0 and sim.dt_s > 0 needed")
+        ai = self.loopback_input
+        if len(ai) > 128 or any(s in ai for s in ",:") or any(ord(x) < 32 for x in ai):
+            raise BackendConfigError("nidaq.loopback_input", f"one physical AI channel "
+                                     f"(\"Dev1/ai0\") or \"\" for none, got {ai!r:.80}")
+        lo, hi = self.loopback_range_v
+        if not (math.isfinite(lo) and math.isfinite(hi) and -1000 <= lo < hi <= 1000):
+            raise BackendConfigError("nidaq.loopback_range_V", f"needs [lo, hi] volts with "
+                                     f"-1000 <= lo < hi <= 1000, got {[lo, hi]}")
+        if self.loopback_terminal_config not in TERMINALS:
+            raise BackendConfigError("nidaq.loopback_terminal_config", "must be one of "
+                                     f"{', '.join(TERMINALS)}; got "
+                                     f"{self.loopback_terminal_config!r}")
 
     @classmethod
     def from_config(cls, cfg: dict[str, Any]) -> NidaqConfig:
@@ -141,6 +172,9 @@ class NidaqConfig:
             write_ahead_samples=int(c["write_ahead_samples"]),
             watchdog_s=float(c["watchdog_s"]),
             dt_s=float(require(cfg, "sim.dt_s")),
+            loopback_input=str(c["loopback_input"]),
+            loopback_range_v=tuple(float(v) for v in c["loopback_range_V"]),
+            loopback_terminal_config=str(c["loopback_terminal_config"]),
         )
 
     @classmethod
@@ -185,6 +219,15 @@ def c_function_addresses() -> tuple[int, int]:
     lib = lib_importer.cdll  # raises DaqNotFoundError without the driver
     return (int(ctypes.cast(lib.DAQmxWriteAnalogF64, ctypes.c_void_p).value or 0),
             int(ctypes.cast(lib.DAQmxWaitForNextSampleClock, ctypes.c_void_p).value or 0))
+
+
+def c_read_address() -> int:
+    """The address of ``DAQmxReadAnalogF64`` in NI's C library, as nidaqmx loads it; the
+    compiled loopback input calls it (``drivers.dac.analog_in``). A test seam."""
+    from nidaqmx._lib import lib_importer
+
+    lib = lib_importer.cdll  # raises DaqNotFoundError without the driver
+    return int(ctypes.cast(lib.DAQmxReadAnalogF64, ctypes.c_void_p).value or 0)
 
 
 def c_late_errors_to_warnings(handle: int) -> int:
@@ -260,6 +303,9 @@ class NidaqDac(DacDriver):
         self.threaded = bool(threaded)
         self.task: Any = None  # nidaqmx.Task
         self.watchdog: Any = None  # nidaqmx.system.watchdog.WatchdogTask, where armed
+        self.ai_task: Any = None  # nidaqmx.Task of the loopback input, once asked for
+        self._ai: AnalogIn | None = None
+        self._ai_running = False
         self._writer: Any = None  # AnalogMultiChannelWriter of the task
         self._dev: DeviceIO = device_io_none()
         self._running = False
@@ -298,6 +344,14 @@ class NidaqDac(DacDriver):
                                      f"nidaqmx: {INSTALL_PACKAGE}")
 
     @classmethod
+    def check_loopback_input(cls, cfg: dict[str, Any]) -> None:
+        """``nidaq.loopback_input`` must name the AI channel wired back (nothing opened)."""
+        if not NidaqConfig.from_config(cfg).loopback_input:
+            raise BackendConfigError("nidaq.loopback_input", "names no analog input (\"\"): set "
+                                     "it to the physical AI channel wired back from the test "
+                                     "output, e.g. \"Dev1/ai0\"")
+
+    @classmethod
     def describe(cls, link: dict[str, Any]) -> str | None:
         """The human summary line of a flight's ``{"driver": ..}`` counters."""
         d = link.get("driver") or {}
@@ -321,6 +375,61 @@ class NidaqDac(DacDriver):
     def device_io(self) -> DeviceIO:
         """The compiled device stage built at configure (none before, or after close)."""
         return self._dev
+
+    def output_delay_s(self) -> float:
+        """hw_single_point: a sample written in a tick goes out at the next sample clock,
+        one period later; write_ahead: after the samples queued ahead; on_demand: at the
+        write."""
+        c = self.config
+        return c.dt_s if c.timing == "hw_single_point" else c.latency_s
+
+    def loopback_input(self) -> AnalogIn | None:
+        """The AI channel ``nidaq.loopback_input`` names, as an on-demand task of its
+        own, built once after configure (None when it names none); closed with the
+        backend, after which it reads NaN."""
+        c = self.config
+        if not c.loopback_input:
+            return None
+        if self._ai is not None:
+            return self._ai
+        if self.task is None:
+            raise DriverStateError(f"nidaq: loopback_input() needs a configured driver "
+                                   f"(state {self.state.name})")
+        nidaqmx = _nidaqmx()
+        const = nidaqmx.constants
+        ch = c.loopback_input
+        lo, hi = c.loopback_range_v
+        name = ch.lstrip("/").split("/")[0]
+        try:
+            with self._daq(ch):
+                flat = [float(v) for v in nidaqmx.system.Device(name).ai_voltage_rngs]
+            pairs = list(zip(flat[0::2], flat[1::2], strict=False))
+            if not any(a <= lo and hi <= b for a, b in pairs):
+                have = ", ".join(f"[{a:g}, {b:g}]" for a, b in pairs) or "none"
+                raise BackendConfigError("nidaq.loopback_range_V", f"nidaq: {ch}: device "
+                                         f"{name} has no AI range containing [{lo:g}, {hi:g}] "
+                                         f"V; its AI ranges: {have} V")
+            term = TERMINALS[c.loopback_terminal_config]
+            with self._daq(ch):
+                self.ai_task = task = nidaqmx.Task()
+                chan = task.ai_channels.add_ai_voltage_chan(
+                    ch, min_val=lo, max_val=hi, units=const.VoltageUnits.VOLTS,
+                    terminal_config=const.TerminalConfiguration[term or "DEFAULT"])
+                a, b = float(chan.ai_rng_low), float(chan.ai_rng_high)  # what the card chose
+                bits = float(chan.ai_resolution)
+                # started now: each read is one conversion, no implicit start and stop
+                task.start()
+                self._ai_running = True
+                if not b > a:
+                    a, b = lo, hi
+                lsb = (b - a) / 2.0 ** bits if 1 <= bits <= 32 else math.nan
+                self._ai = nidaq_input(c_read_address(), handle_value(task._handle),
+                                       READ_TIMEOUT_S, (a, b), lsb)
+        except BaseException:
+            with contextlib.suppress(Exception):  # the first error is the one to see
+                self._release_input()
+            raise
+        return self._ai
 
     def arm_notes(self) -> list[str]:
         """Lines for the rig to print at arm: what this card does not protect against."""
@@ -565,15 +674,35 @@ class NidaqDac(DacDriver):
     def _on_close(self) -> None:
         self._release()
 
+    def _release_input(self) -> None:
+        """Stop and close the loopback input's task; a loop still holding its stage
+        reads NaN from now. Raises the first failure (after trying both)."""
+        if self._ai is not None:
+            disable(self._ai)
+        task, running = self.ai_task, self._ai_running
+        self.ai_task, self._ai, self._ai_running = None, None, False
+        if task is None:
+            return
+        try:
+            if running:
+                task.stop()
+        finally:
+            task.close()
+
     def _release(self) -> None:
-        """Stop the watchdog's resets, then stop and close the watchdog and the task;
-        the first failure raised (as one line) once everything is released."""
+        """Stop the watchdog's resets, then the loopback input's task, then stop and
+        close the watchdog and the task; the first failure raised (as one line) once
+        everything is released."""
         self._stop.set()
         t = self._kicker
         if t is not None and t is not threading.current_thread():
             t.join(timeout=1.0)
         self._kicker = None
         first: Exception | None = None
+        try:
+            self._release_input()
+        except Exception as exc:
+            first = self._mapped(exc, self.config.loopback_input or self.config.device)
         for obj, running in ((self.watchdog, self._watchdog_started), (self.task, self._running)):
             if obj is None:
                 continue

@@ -18,7 +18,9 @@ from __future__ import annotations
 
 import ctypes
 import ctypes.util
+import dataclasses
 import errno
+import math
 import os
 import re
 from pathlib import Path
@@ -27,6 +29,7 @@ import numpy as np
 import pytest
 
 from drivers.dac import comedi, registry, ring
+from drivers.dac.analog_in import AI_NONE, AIN_ERRORS, AIN_FN_READ, AIN_KIND, analog_read
 from drivers.dac.base import BackendConfigError, DacCapabilities, DriverStateError, LifecycleState
 from drivers.dac.comedi import ComediConfig, ComediDac
 from drivers.dac.device_io import (
@@ -54,7 +57,8 @@ BIPOLAR = ((-10.0, 10.0, 0), (-5.0, 5.0, 0))  # (min, max, unit): an NI M-series
 CAPS = DacCapabilities(channels=3, range_v=(-10.0, 10.0), resolution_bits=16)
 SAFE = 32768  # the code for 0 V in [-10, 10] V at 16 bits
 CONFIG = ComediConfig(device="/dev/comedi0", subdevice=-1, channels=(0, 1, 2), range=0,
-                      aref="ground")
+                      aref="ground", loopback_input=-1, loopback_subdevice=-1,
+                      loopback_range=0, loopback_aref="ground")
 
 # comedilib.h (libcomedi-dev 0.11), written out here rather than taken from the backend,
 # so that a wrong declaration there is caught by the comparison, not copied into the test
@@ -77,11 +81,14 @@ PROTOTYPES = {
                         "unsigned int, unsigned int)",
     "comedi_data_write": "int comedi_data_write(comedi_t *, unsigned int, unsigned int, "
                          "unsigned int, unsigned int, lsampl_t)",
+    "comedi_data_read": "int comedi_data_read(comedi_t *, unsigned int, unsigned int, "
+                        "unsigned int, unsigned int, lsampl_t *)",
 }
 # C type -> ctypes (lsampl_t is comedi.h's unsigned int); a returned pointer is taken as
 # an address (a CFUNCTYPE callback cannot return a char * or a struct pointer)
 C_ARG = {"comedi_t *": ctypes.c_void_p, "const char *": ctypes.c_char_p,
-         "int": ctypes.c_int, "unsigned int": ctypes.c_uint, "lsampl_t": ctypes.c_uint}
+         "int": ctypes.c_int, "unsigned int": ctypes.c_uint, "lsampl_t": ctypes.c_uint,
+         "lsampl_t *": ctypes.POINTER(ctypes.c_uint)}
 C_RET = {**C_ARG, "const char *": ctypes.c_void_p, "comedi_range *": ctypes.c_void_p}
 
 
@@ -107,12 +114,18 @@ class FakeComedi:
     """libcomedi's function table as a board: ctypes callbacks of the C signatures."""
 
     def __init__(self, subdevices=(AI, AO, DIO), n_channels=4, maxdata=65535,
-                 ranges=BIPOLAR, open_errno=0, driver=b"ni_pcimio", board=b"pci-6259"):
+                 ranges=BIPOLAR, open_errno=0, driver=b"ni_pcimio", board=b"pci-6259",
+                 ai_ranges=None):
         self.subdevices, self.n_channels, self.maxdata = list(subdevices), n_channels, maxdata
+        # an AI subdevice's ranges, when they differ from the AO's (default the same)
+        self._ai_ranges = (CRange * len(ai_ranges))(*ai_ranges) if ai_ranges else None
         self.open_errno = open_errno
         self.calls: list[tuple] = []
         self.writes: list[tuple[int, int, int, int, int, int]] = []
         self.write_result = 1  # comedi_data_write's return: 1 sample written, -1 failed
+        self.reads: list[tuple[int, int, int, int, int]] = []
+        self.read_result = 1  # comedi_data_read's: 1 sample read, -1 failed
+        self.sample = 0  # what the next comedi_data_read reads
         self.errno = 0
         self.closed: list[int] = []
         self._ranges = (CRange * len(ranges))(*ranges)
@@ -184,19 +197,32 @@ class FakeComedi:
         self.calls.append(("comedi_get_maxdata", h, s, ch))
         return self.maxdata if ch < self.n_channels else 0
 
+    def _ranges_of(self, s):
+        if self._ai_ranges is not None and self.subdevices[s] == AI:
+            return self._ai_ranges
+        return self._ranges
+
     def _comedi_get_n_ranges(self, h, s, ch):
         self.calls.append(("comedi_get_n_ranges", h, s, ch))
-        return len(self._ranges)
+        return len(self._ranges_of(s))
 
     def _comedi_get_range(self, h, s, ch, r):
         self.calls.append(("comedi_get_range", h, s, ch, r))
-        return ctypes.addressof(self._ranges[r]) if r < len(self._ranges) else None
+        ranges = self._ranges_of(s)
+        return ctypes.addressof(ranges[r]) if r < len(ranges) else None
 
     def _comedi_data_write(self, h, s, ch, r, aref, data):
         self.writes.append((h, s, ch, r, aref, data))
         if self.write_result < 0:
             return self._fail(errno.EIO)
         return self.write_result
+
+    def _comedi_data_read(self, h, s, ch, r, aref, data):
+        self.reads.append((h, s, ch, r, aref))
+        if self.read_result < 1:
+            return self._fail(errno.EIO)
+        data[0] = self.sample  # the raw sample the AI channel converted
+        return self.read_result
 
 
 def _driver(fake: FakeComedi, caps: DacCapabilities = CAPS, **config) -> ComediDac:
@@ -221,12 +247,13 @@ def test_the_backend_declares_comedilib_h_signatures():
 
 @pytest.mark.skipif(not HEADER.exists(), reason="comedilib.h not installed (libcomedi-dev)")
 def test_the_prototypes_are_the_installed_headers():
-    text = HEADER.read_text()
+    # an out-parameter is declared SWIG_OUTPUT(name) (comedi_data_read's data)
+    text = re.sub(r"SWIG_OUTPUT\((\w+)\)", r"\1", HEADER.read_text())
     for name, proto in PROTOTYPES.items():
         ret, _, args = _parse(proto)
         m = re.search(rf"([\w ]+\*?)\s*\b{name}\s*\(([^)]*)\)\s*;", text)
         assert m, name
-        params = m.group(2).replace("SWIG_OUTPUT", "").strip()
+        params = m.group(2).strip()
         got_args = [] if params == "void" else [  # each parameter without its name
             re.sub(r"\s+", " ", re.sub(r"\w+$", "", a.strip())).strip()
             for a in params.split(",")]
@@ -522,6 +549,102 @@ def test_device_io_before_configure_is_refused():
         _driver(FakeComedi()).device_io()
 
 
+# -- the loopback input (hil-bench --io-loopback) ------------------------------------------
+def test_the_loopback_input_must_be_named_before_anything_opens():
+    with pytest.raises(BackendConfigError) as e:
+        ComediDac.check_loopback_input(load_config())  # shipped: -1, none
+    assert e.value.key == "comedi.loopback_input" and "\n" not in str(e.value)
+    assert "set it to the board's AI channel" in str(e.value)
+    ComediDac.check_loopback_input(load_config(overrides=["comedi.loopback_input=2"]))
+    fake = FakeComedi()
+    d = _driver(fake).configure()
+    assert d.loopback_input() is None  # names none: nothing asked of the board
+    assert "comedi_data_read" not in fake.names() and fake.reads == []
+    with pytest.raises(DriverStateError, match="needs a configured driver"):
+        _driver(FakeComedi(), loopback_input=0).loopback_input()
+
+
+def test_the_loopback_keys_are_read_and_checked():
+    c = ComediConfig.from_config(load_config(overrides=[
+        "comedi.loopback_input=3", "comedi.loopback_subdevice=4", "comedi.loopback_range=2",
+        'comedi.loopback_aref="diff"']))
+    assert (c.loopback_input, c.loopback_subdevice, c.loopback_range, c.loopback_aref) == (
+        3, 4, 2, "diff")
+    for bad, key in (("comedi.loopback_input=-2", "comedi.loopback_input"),
+                     ("comedi.loopback_input=70000", "comedi.loopback_input"),
+                     ("comedi.loopback_subdevice=256", "comedi.loopback_subdevice"),
+                     ("comedi.loopback_range=-1", "comedi.loopback_range"),
+                     ('comedi.loopback_aref="floating"', "comedi.loopback_aref")):
+        with pytest.raises(ConfigError) as e:
+            ComediConfig.from_config(load_config(overrides=[bad]))
+        assert e.value.key == key and "\n" not in str(e.value), bad
+
+
+def test_the_loopback_input_is_read_through_comedi_data_read():
+    fake = FakeComedi()  # subdevices AI, AO, DIO
+    d = _driver(fake, loopback_input=3, loopback_range=1, loopback_aref="diff").configure()
+    fake.calls.clear()
+    ai = d.loopback_input()
+    h = HANDLE
+    assert ("comedi_find_subdevice_by_type", h, AI, 0) in fake.calls
+    for call in (("comedi_get_n_channels", h, 0), ("comedi_get_maxdata", h, 0, 3),
+                 ("comedi_get_n_ranges", h, 0, 3), ("comedi_get_range", h, 0, 3, 1)):
+        assert call in fake.calls
+    assert ai is d.loopback_input()  # built once
+    assert ai.words[AIN_FN_READ] == ctypes.cast(fake.comedi_data_read, ctypes.c_void_p).value
+    assert fake.reads == []  # nothing read until the loop reads
+    fake.sample = 49152
+    # range 1 is [-5, 5] V: comedi_to_phys's linear conversion with maxdata 65535
+    assert analog_read(ai) == pytest.approx(-5.0 + 10.0 * 49152 / 65535)
+    assert fake.reads == [(h, 0, 3, 1, comedi.AREF_DIFF)]
+    fake.read_result = -1
+    assert math.isnan(analog_read(ai)) and ai.words[AIN_ERRORS] == 1
+    d.close()
+    assert ai.words[AIN_KIND] == AI_NONE  # a loop still holding it reads nothing
+    assert math.isnan(analog_read(ai)) and len(fake.reads) == 2
+
+
+def test_an_explicit_loopback_subdevice():
+    fake = FakeComedi(subdevices=(AO, DIO, AI))
+    d = _driver(fake, loopback_input=0, loopback_subdevice=2).configure()
+    fake.sample = 1
+    analog_read(d.loopback_input())
+    assert ("comedi_get_subdevice_type", HANDLE, 2) in fake.calls
+    assert fake.reads == [(HANDLE, 2, 0, 0, 0)]
+    d.close()
+
+
+INPUT_REFUSALS = [  # (board, config, key, what the line says)
+    ({"subdevices": (AO, DIO)}, {"loopback_input": 0}, "comedi.loopback_subdevice",
+     "has no analog-input subdevice (subdevices: 0 AO, 1 DIO)"),
+    ({}, {"loopback_input": 0, "loopback_subdevice": 1}, "comedi.loopback_subdevice",
+     "subdevice 1 is not analog input (subdevices: 0 AI, 1 AO, 2 DIO)"),
+    ({}, {"loopback_input": 0, "loopback_subdevice": 5}, "comedi.loopback_subdevice",
+     "has 3 subdevices (0 AI, 1 AO, 2 DIO); comedi.loopback_subdevice = 5"),
+    ({}, {"loopback_input": 4}, "comedi.loopback_input",
+     "analog-input subdevice 0 has 4 channels (0..3); comedi.loopback_input = 4"),
+    ({}, {"loopback_input": 0, "loopback_range": 2}, "comedi.loopback_range",
+     "channel 0 has 2 ranges (0 [-10, 10] V, 1 [-5, 5] V); comedi.loopback_range = 2"),
+    ({"ai_ranges": ((4.0, 20.0, 1),)}, {"loopback_input": 0}, "comedi.loopback_range",
+     "range 0 [4, 20] mA is not in volts"),
+]
+
+
+@pytest.mark.parametrize("board, config, key, says", INPUT_REFUSALS,
+                         ids=[r[2] + "-" + r[3][:24] for r in INPUT_REFUSALS])
+def test_what_the_loopback_input_lacks_is_refused_in_one_line(board, config, key, says):
+    fake = FakeComedi(**board)
+    d = _driver(fake, **config).configure()
+    with pytest.raises(BackendConfigError) as e:
+        d.loopback_input()
+    msg = str(e.value)
+    assert e.value.key == key and msg.startswith(f"config key '{key}': comedi: ")
+    assert "\n" not in msg and "/dev/comedi0 (ni_pcimio pci-6259)" in msg and says in msg, msg
+    assert d.state is S.INACTIVE and fake.reads == []  # the outputs untouched
+    d.close()
+    assert fake.closed == [HANDLE]
+
+
 # -- on a board ----------------------------------------------------------------------------
 DEVICE = os.environ.get("HIL_COMEDI_DEVICE", "")
 needs_board = pytest.mark.skipif(not DEVICE, reason="HIL_COMEDI_DEVICE names no Comedi "
@@ -544,7 +667,8 @@ def _board_capabilities(device: str) -> tuple[DacCapabilities, ComediConfig]:
     finally:
         lib.comedi_close(h)
     return caps, ComediConfig(device=device, subdevice=-1, channels=tuple(range(n)), range=0,
-                              aref="ground")
+                              aref="ground", loopback_input=-1, loopback_subdevice=-1,
+                              loopback_range=0, loopback_aref="ground")
 
 
 @pytest.mark.hardware
@@ -565,3 +689,43 @@ def test_on_the_board_configure_arm_write_safe_close():
     finally:
         d.close()
     assert d.state is S.FINALIZED and dev.words[DIO_KIND] == IO_NONE
+
+
+LOOPBACK_INPUT = os.environ.get("HIL_COMEDI_LOOPBACK_INPUT", "")
+wired = pytest.mark.skipif(not (DEVICE and LOOPBACK_INPUT), reason="HIL_COMEDI_DEVICE and "
+                           "HIL_COMEDI_LOOPBACK_INPUT name no board and no AI channel wired "
+                           "back from its AO channel 1 (e.g. HIL_COMEDI_LOOPBACK_INPUT=0)")
+
+
+@pytest.mark.hardware
+@needs_board
+@wired
+def test_on_the_board_the_wired_input_reads_back_a_small_step():
+    """1/64 of the output range above the safe code on AO channel 1, read back on the
+    wired AI channel through the compiled path (an amplifier should be off)."""
+    caps, config = _board_capabilities(DEVICE)
+    if caps.channels < 2:
+        pytest.skip(f"{DEVICE}'s analog-output subdevice has one channel")
+    config = dataclasses.replace(config, loopback_input=int(LOOPBACK_INPUT))
+    d = ComediDac(caps, n_slots=16, config=config).configure().arm()
+    try:
+        ai = d.loopback_input()
+        dev = d.device_io()
+        step = (caps.code_max + 1) // 64
+        got = []
+        for k, dk in enumerate((0, step, 0)):
+            codes = np.array(caps.safe_codes, np.int64)
+            codes[1] += dk
+            ring.dac_write(d.out_buf, codes, k)
+            device_output(dev, d.out_buf)
+            got.append(float(np.median([analog_read(ai) for _ in range(32)])))
+        want = caps.code_to_volts(caps.safe_codes[1] + step) - caps.code_to_volts(
+            caps.safe_codes[1])
+        tol = 0.1 * want + 4 * ai.lsb_v[0]
+        assert abs((got[1] - got[0]) - want) < tol, (got, want)
+        assert abs(got[2] - got[0]) < tol, got
+        assert ai.words[AIN_ERRORS] == 0
+        d.safe()
+    finally:
+        d.close()
+    assert d.last_error is None, d.last_error

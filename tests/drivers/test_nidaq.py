@@ -28,7 +28,22 @@ import numpy as np
 import pytest
 
 from drivers.dac import registry, ring
-from drivers.dac.base import BackendConfigError, DacCapabilities, LifecycleState
+from drivers.dac.analog_in import (
+    AI_NIDAQ,
+    AI_NONE,
+    AIN_ERRORS,
+    AIN_FN_READ,
+    AIN_HANDLE,
+    AIN_KIND,
+    AIN_LAST_ERROR,
+    analog_read,
+)
+from drivers.dac.base import (
+    BackendConfigError,
+    DacCapabilities,
+    DriverStateError,
+    LifecycleState,
+)
 from drivers.dac.device_io import (
     DIO_AUTO_START,
     DIO_CODE_MAX,
@@ -597,6 +612,153 @@ def test_a_failed_c_call_raises_err_device_in_the_ring(interpreter, card):
     d.close()
 
 
+# -- the loopback input (hil-bench --io-loopback) -----------------------------------------
+AI_TASK = 0xA1A10  # the TaskHandle the double hands out for the input's task
+AI_CHAN = "Dev1/ai0"
+AI_RESOLUTION, AI_RNG_HIGH, AI_RNG_LOW = 0x1765, 0x1815, 0x1816  # nidaqmx's attribute ids
+AI_VOLTAGE_RNGS = 0x2990
+READ_F64 = ctypes.CFUNCTYPE(ctypes.c_int32, ctypes.c_void_p, ctypes.c_int32, ctypes.c_double,
+                            ctypes.c_uint32, ctypes.POINTER(ctypes.c_double), ctypes.c_uint32,
+                            ctypes.POINTER(ctypes.c_int32), ctypes.c_void_p)
+
+
+class ReadDouble:
+    """DAQmxReadAnalogF64 as a C callback: one sample of ``volts`` (a test tool)."""
+
+    def __init__(self) -> None:
+        self.reads: list[tuple] = []
+        self.volts = 0.0
+        self.code = 0
+        self._fn = READ_F64(self._on_read)
+
+    def _on_read(self, task, n, timeout, fill, data, size, read, reserved):
+        self.reads.append((task or 0, n, timeout, fill, size, reserved))
+        data[0] = self.volts
+        read[0] = 1 if self.code >= 0 else 0
+        return self.code
+
+    @property
+    def address(self) -> int:
+        return ctypes.cast(self._fn, ctypes.c_void_p).value
+
+
+@pytest.fixture
+def adc(interpreter, monkeypatch):
+    """The input's task from NI's double (its own handle, a 16-bit +-10 V channel) and
+    DAQmxReadAnalogF64 from a C double at the backend's seam."""
+    from drivers.dac import nidaq
+
+    handles = iter([TASK, AI_TASK])
+    interpreter.create_task.side_effect = lambda *a: (ctypes.c_void_p(next(handles)), True)
+    attrs = {AI_RESOLUTION: 16.0, AI_RNG_HIGH: 10.0, AI_RNG_LOW: -10.0}
+    interpreter.get_chan_attribute_double.side_effect = lambda task, ch, attr: attrs[attr]
+    double = ReadDouble()
+    monkeypatch.setattr(nidaq, "c_read_address", lambda: double.address)
+    return double
+
+
+def test_the_loopback_input_must_be_named_before_anything_opens():
+    with pytest.raises(BackendConfigError) as e:
+        NidaqDac.check_loopback_input(load_config())  # shipped: "", none
+    assert e.value.key == "nidaq.loopback_input" and "\n" not in str(e.value)
+    assert 'e.g. "Dev1/ai0"' in str(e.value)
+    NidaqDac.check_loopback_input(load_config(overrides=['nidaq.loopback_input="Dev1/ai3"']))
+
+
+def test_the_loopback_keys_are_read_and_checked():
+    cfg = load_config(overrides=['nidaq.loopback_input="PXI1Slot2/ai1"',
+                                 "nidaq.loopback_range_V=[-5.0, 5.0]",
+                                 'nidaq.loopback_terminal_config="differential"'])
+    c = NidaqConfig.from_config(cfg)
+    assert (c.loopback_input, c.loopback_range_v, c.loopback_terminal_config) == (
+        "PXI1Slot2/ai1", (-5.0, 5.0), "differential")
+    for bad, key in (('nidaq.loopback_input="Dev1/ai0:1"', "nidaq.loopback_input"),
+                     ("nidaq.loopback_range_V=[2.0, 1.0]", "nidaq.loopback_range_V"),
+                     ('nidaq.loopback_terminal_config="floating"',
+                      "nidaq.loopback_terminal_config")):
+        with pytest.raises(BackendConfigError) as e:
+            NidaqConfig.from_config(load_config(overrides=[bad]))
+        assert e.value.key == key and "\n" not in str(e.value), bad
+
+
+def test_no_loopback_input_named_is_none(interpreter, seam):
+    d = make().configure()
+    assert d.loopback_input() is None
+    interpreter.create_ai_voltage_chan.assert_not_called()
+    d.close()
+    with pytest.raises(DriverStateError, match="needs a configured driver"):
+        make(loopback_input=AI_CHAN).loopback_input()
+
+
+@pytest.mark.parametrize("terminal, member", [("default", TerminalConfiguration.DEFAULT),
+                                              ("RSE", TerminalConfiguration.RSE),
+                                              ("differential", TerminalConfiguration.DIFF)])
+def test_the_loopback_input_is_an_on_demand_task_of_its_own(interpreter, seam, adc, terminal,
+                                                            member):
+    d = make(timing="hw_single_point", loopback_input=AI_CHAN,
+             loopback_terminal_config=terminal).configure()
+    n_tasks = interpreter.create_task.call_count
+    ai = d.loopback_input()
+    assert interpreter.create_task.call_count == n_tasks + 1  # a second task
+    (h, ch, name, term, lo, hi, units, scale), = [
+        c.args for c in interpreter.create_ai_voltage_chan.call_args_list]
+    assert (h.value, ch, name, term, lo, hi, units, scale) == (
+        AI_TASK, AI_CHAN, "", member.value, -10.0, 10.0, VoltageUnits.VOLTS.value, "")
+    interpreter.get_device_attribute_double_array.assert_any_call("Dev1", AI_VOLTAGE_RNGS)
+    # no sample clock (on demand), started once so each read is one conversion
+    assert all(c.args[0].value == TASK for c in interpreter.cfg_samp_clk_timing.call_args_list)
+    assert [c.args[0].value for c in interpreter.start_task.call_args_list] == [AI_TASK]
+    assert ai is d.loopback_input() and interpreter.create_task.call_count == n_tasks + 1
+    w = ai.words
+    assert (w[AIN_KIND], w[AIN_HANDLE], w[AIN_FN_READ]) == (AI_NIDAQ, AI_TASK, adc.address)
+    assert list(ai.range_v) == [-10.0, 10.0] and ai.lsb_v[0] == pytest.approx(20.0 / 65536)
+    adc.volts = 0.75
+    assert analog_read(ai) == 0.75  # through DAQmxReadAnalogF64, by address
+    assert adc.reads == [(AI_TASK, 1, pytest.approx(0.01), 0, 1, None)]
+    adc.code = -200_279
+    assert np.isnan(analog_read(ai))
+    assert w[AIN_ERRORS] == 1 and w[AIN_LAST_ERROR] == -200_279
+    d.close()  # the input's task first, then the output's
+    assert [c.args[0].value for c in interpreter.stop_task.call_args_list] == [AI_TASK]
+    assert [c.args[0].value for c in interpreter.clear_task.call_args_list] == [AI_TASK, TASK]
+    assert w[AIN_KIND] == AI_NONE and np.isnan(analog_read(ai)) and len(adc.reads) == 2
+
+
+def test_a_device_without_the_input_range_is_refused_naming_the_key(interpreter, seam, adc):
+    ranges = {0x299B: [-10.0, 10.0], AI_VOLTAGE_RNGS: [-1.0, 1.0, -0.2, 0.2]}
+    interpreter.get_device_attribute_double_array.side_effect = lambda dev, attr: ranges[attr]
+    d = make(loopback_input=AI_CHAN).configure()
+    with pytest.raises(BackendConfigError) as e:
+        d.loopback_input()
+    msg = str(e.value)
+    assert e.value.key == "nidaq.loopback_range_V" and "\n" not in msg
+    assert "Dev1/ai0: device Dev1 has no AI range containing [-10, 10] V" in msg
+    assert "[-1, 1], [-0.2, 0.2] V" in msg
+    interpreter.create_ai_voltage_chan.assert_not_called()
+    assert d.state is S.INACTIVE
+    d.close()
+
+
+def test_a_daq_error_on_the_input_is_one_line_and_releases_its_task(interpreter, seam, adc):
+    interpreter.create_ai_voltage_chan.side_effect = DaqError(
+        "Physical channel specified does not exist on this device.\nmore", -200170)
+    d = make(loopback_input="Dev1/ai9").configure()
+    with pytest.raises(NidaqError) as e:
+        d.loopback_input()
+    assert str(e.value) == ("nidaq: Dev1/ai9: DAQmx error -200170: Physical channel "
+                            "specified does not exist on this device.")
+    assert [c.args[0].value for c in interpreter.clear_task.call_args_list] == [AI_TASK]
+    assert d.ai_task is None and d.state is S.INACTIVE  # the outputs' task untouched
+    d.close()
+
+
+@pytest.mark.parametrize("timing, delay", [("hw_single_point", 1e-4), ("on_demand", 0.0),
+                                           ("write_ahead", 20e-4)])
+def test_the_output_delay_the_backend_predicts(timing, delay):
+    d = make(timing=timing, write_ahead_samples=20)
+    assert d.output_delay_s() == pytest.approx(delay)
+
+
 # -- on a real card ---------------------------------------------------------------------
 HW_DEVICE = os.environ.get("HIL_NIDAQ_DEVICE", "")
 on_a_card = pytest.mark.skipif(
@@ -652,6 +814,47 @@ def test_on_the_card_the_watchdog_arms_or_says_it_cannot():
             assert d.kick(), d.last_error
         d.safe()
         assert d.state is S.INACTIVE, d.last_error
+    finally:
+        d.close()
+    assert d.last_error is None, d.last_error
+
+
+HW_INPUT = os.environ.get("HIL_NIDAQ_LOOPBACK_INPUT", "")
+wired = pytest.mark.skipif(
+    not (HW_DEVICE and HW_INPUT), reason="HIL_NIDAQ_DEVICE and HIL_NIDAQ_LOOPBACK_INPUT name "
+    "no card and no input wired back from its left output (export HIL_NIDAQ_DEVICE=Dev1 "
+    "HIL_NIDAQ_LOOPBACK_INPUT=Dev1/ai0 with Dev1/ao1 wired to Dev1/ai0)")
+
+
+@pytest.mark.hardware
+@on_a_card
+@wired
+def test_on_the_card_the_wired_input_reads_back_a_small_step():
+    """1/64 of the output range above the safe code on the left output, read back on the
+    wired input through the compiled path (an amplifier should be off, docs/lab.md)."""
+    caps = DacCapabilities()
+    d = NidaqDac(caps, config=hw_config(timing="on_demand", loopback_input=HW_INPUT),
+                 threaded=False).configure()
+    try:
+        ai = d.loopback_input()
+        dev = d.device_io()
+        assert ai.words[AIN_KIND] == AI_NIDAQ and ai.words[AIN_HANDLE] != 0
+        d.arm()
+        step = (caps.code_max + 1) // 64
+        got = []
+        for k, dk in enumerate((0, step, 0)):
+            codes = np.array(caps.safe_codes, np.int64)
+            codes[1] += dk
+            d.write(codes, tick=k)
+            device_output(dev, d.out_buf)
+            got.append(float(np.median([analog_read(ai) for _ in range(32)])))
+        want = caps.code_to_volts(caps.safe_codes[1] + step) - caps.code_to_volts(
+            caps.safe_codes[1])
+        tol = 0.1 * want + 4 * ai.lsb_v[0]
+        assert abs((got[1] - got[0]) - want) < tol, (got, want)
+        assert abs(got[2] - got[0]) < tol, got
+        assert ai.words[AIN_ERRORS] == 0, ai.words[AIN_LAST_ERROR]
+        d.safe()
     finally:
         d.close()
     assert d.last_error is None, d.last_error
