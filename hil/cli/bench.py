@@ -47,8 +47,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--io-loopback", action="store_true",
                    help="instead of the benchmarks: the bring-up test (a step and the drive "
                    "waveform written through the DAC at the loop's rate and read back on an "
-                   "analog input: output latency, jitter, waveform error; the loopback "
-                   "world's simulated analog input, docs/lab.md)")
+                   "analog input: output latency, jitter, waveform error; a card's backend "
+                   "reads the input its loopback_input key names, the loopback backend the "
+                   "world's simulated one, docs/lab.md)")
     p.add_argument("--channel", choices=("bias", "left", "right"), default="left",
                    help="--io-loopback: the DAC channel wired back (default left)")
     p.add_argument("--config", action="append", default=[], metavar="TOML",
@@ -158,32 +159,25 @@ def format_report(res: dict[str, Any]) -> str:
 
 def _io_loopback(args: argparse.Namespace, progress) -> int:
     """hil-bench --io-loopback: the bring-up test; exit 1 when its verdict fails."""
-    from drivers.dac import registry as dac_registry
     from hil.core.config import load_config
+    from hil.rig.preflight import PreflightRefused
     from hil.rig.rig import RigError
     from hil.tools.io_loopback import format_report as io_report
     from hil.tools.io_loopback import run_io_loopback
 
     cfg = load_config(args.config or None, overrides=args.set)
-    backend = cfg["dac"]["backend"]
-    if dac_registry.driver_class(backend).hardware:
-        print(f"hil-bench: error: --io-loopback reads back through the loopback world's "
-              f"simulated analog input only so far; dac.backend {backend!r} drives a real "
-              "card, whose own analog input is not read yet (docs/lab.md, Bring-up)",
-              file=sys.stderr)
-        return 2
-    try:
+    try:  # a card's backend reads back on the analog input its config names
         res = run_io_loopback(cfg, args.channel, progress)
-    except RigError as exc:
-        print(f"hil-bench: error: {exc}", file=sys.stderr)
+    except (RigError, PreflightRefused) as exc:
+        msg = str(exc).removeprefix("io-loopback: ")
+        print(f"hil-bench: error: --io-loopback: {msg}", file=sys.stderr)
         return 2
     print(io_report(res))
     if args.json:
         args.json.parent.mkdir(parents=True, exist_ok=True)
         args.json.write_text(jsonsafe.dumps(res, indent=2) + "\n")
         progress(f"wrote {args.json}")
-    v = res["verdict"]
-    return 0 if v["latency_within_one_tick"] and v["every_edge_seen"] else 1
+    return 0 if all(res["verdict"].values()) else 1
 
 
 @guarded("hil-bench")

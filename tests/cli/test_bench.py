@@ -84,12 +84,34 @@ def test_everything_skipped_still_prints_and_writes(tmp_path: Path,
 
 
 @pytest.mark.parametrize("backend", ["comedi", "nidaq"])
-def test_io_loopback_refuses_a_real_card_in_one_line(backend, capsys):
-    """A card's own analog input is not read yet: one line, exit 2, nothing opened."""
+def test_io_loopback_refuses_a_card_without_its_input_in_one_line(backend, capsys):
+    """A card whose config names no analog input wired back: one line naming the key to
+    set, exit 2, nothing opened."""
     assert cli.main(["--io-loopback", "--set", f"dac.backend={backend}"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
-    assert len(err) == 1 and err[0].startswith("hil-bench: error: --io-loopback")
-    assert backend in err[0]
+    assert len(err) == 1 and err[0].startswith(
+        f"hil-bench: error: --io-loopback: config key '{backend}.loopback_input': ")
+
+
+@pytest.mark.parametrize("backend, line", [
+    ("comedi", "config key 'comedi.device': comedi: cannot open /dev/comedi0"),
+    ("nidaq", "nidaq: the NI-DAQmx driver is not installed"),
+])
+def test_io_loopback_without_the_card_says_so_in_one_line(backend, line, capsys):
+    """This machine has no card (nor NI's driver): the input named, the rig's refusal
+    of the missing device is one line, exit 2."""
+    import ctypes.util
+
+    if backend == "comedi" and ctypes.util.find_library("comedi") is None:
+        line = "config key 'dac.backend': comedi: libcomedi is not installed"
+    if backend == "nidaq" and ctypes.util.find_library("nidaqmx") is not None:
+        pytest.skip("NI-DAQmx is installed here: a missing card, not a missing driver")
+    wired = "0" if backend == "comedi" else '"Dev1/ai0"'
+    assert cli.main(["--io-loopback", "--set", f"dac.backend={backend}",
+                     "--set", f"{backend}.loopback_input={wired}"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1, err
+    assert err[0].startswith(f"hil-bench: error: --io-loopback: {line}"), err[0]
 
 
 def test_io_loopback_refuses_an_unknown_channel_in_one_line(capsys):

@@ -1,18 +1,43 @@
 """hil-bench --io-loopback on the loopback world: the bring-up test measures what the
 world's simulated analog input is configured to do (it samples the DAC half a period
 after each tick), and the waveform comes back as written, within the DAC's
-quantisation of what the drive commanded."""
+quantisation of what the drive commanded.
+
+On a card the analysis is in volts with a threshold (the midpoint rule), checked here
+on synthetic read-backs (a delayed, noisy, offset copy of the pattern), and the
+compiled write-then-read loop is run against C doubles of Comedi's write and read
+joined by a simulated wire (a test tool, not a device). The card itself is in the
+``hardware`` test at the end (``HIL_COMEDI_DEVICE`` / ``HIL_NIDAQ_DEVICE`` with
+``HIL_*_LOOPBACK_INPUT``).
+"""
 
 from __future__ import annotations
 
+import ctypes
+import os
+
+import numpy as np
 import pytest
 
-from hil.tools.io_loopback import STEPS, analyse, build_pattern
+from hil.core.config import load_config
+from hil.tools.io_loopback import (
+    LEAD_TICKS,
+    STEP_TICKS,
+    STEPS,
+    TAIL_TICKS,
+    WAVE_TICKS,
+    Readback,
+    analyse,
+    analyse_readback,
+    build_pattern,
+    readback_new,
+)
 from tests.support.realtime import rt_config
 
-pytestmark = pytest.mark.rt  # the world process and the paced writer
+P_NS = 100_000  # the shipped tick
 
 
+@pytest.mark.rt  # the world process and the paced writer
 def test_the_loopback_world_reads_back_the_step_after_its_configured_delay():
     from hil.rig.preflight import PreflightRefused
     from hil.tools.io_loopback import run_io_loopback
@@ -54,3 +79,220 @@ def test_the_analysis_finds_a_delay_that_is_there():
     assert res["latency_us"]["median"] == pytest.approx(3 * 100 + 50 - 2, abs=0.01)
     assert res["verdict"]["latency_within_one_tick"] is False
     assert res["waveform"]["mismatched_samples"] > 0
+
+
+# -- a card: the volts-domain analysis ---------------------------------------------------
+def _synthetic(cfg: dict, delay_ticks: int, offset_v: float, noise_v: float
+               ) -> tuple[np.ndarray, np.ndarray, int, Readback]:
+    """The card path's pattern (with its tail of safe codes) and a read-back of it: the
+    written volts ``delay_ticks`` later, offset and noisy; each tick written 3 us after
+    it was due and read 8 us after that."""
+    safe = np.zeros(3, np.int64)
+    pat, commanded, _, wave_k0 = build_pattern(cfg, 1, safe, 65535)
+    pat = np.vstack([pat, np.tile(safe, (TAIL_TICKS, 1))])
+    commanded = np.concatenate([commanded, np.full(TAIL_TICKS, np.nan)])
+    n = len(pat)
+    lo, hi = cfg["dac"]["range_V"]
+    v = lo + (hi - lo) * pat[:, 1] / 65535
+    rb = readback_new(n)
+    rb.due_ns[:] = 1_000_000 + np.arange(n) * P_NS
+    rb.wrote_ns[:] = rb.due_ns + 3_000
+    rb.read_ns[:] = rb.wrote_ns + 8_000
+    rb.read_cost_ns[:] = 4_000
+    late = np.concatenate([np.full(delay_ticks, v[0]), v[:n - delay_ticks]])
+    rb.read_v[:] = late + offset_v + np.random.default_rng(1).normal(0.0, noise_v, n)
+    return pat, commanded, wave_k0, rb
+
+
+def test_the_volts_analysis_recovers_a_delayed_noisy_offset_copy():
+    cfg = load_config()
+    pat, commanded, wave_k0, rb = _synthetic(cfg, 3, 0.004, 0.002)
+    res = analyse_readback(cfg, pat, commanded, wave_k0, 1, rb, 3 * P_NS * 1e-9, 20.0 / 65536)
+    assert res["edges_seen"] == res["edges"] == 2 * STEPS
+    lat = res["latency_us"]
+    # the third read after each write is the first past the midpoint: 3 ticks + 8 us
+    assert lat["median"] == pytest.approx(3 * 100 + 8, abs=1e-6)
+    assert abs(lat["median"] - 300) < 100 and lat["jitter_std"] < 1e-6
+    assert res["verdict"] == {"latency_within_one_tick": True, "every_edge_seen": True}
+    wf = res["waveform"]
+    assert wf["aligned_ticks"] == 3 and wf["samples"] == WAVE_TICKS and wf["read_failed"] == 0
+    assert wf["offset_V"] == pytest.approx(0.004, abs=2e-4)
+    assert wf["rms_vs_written_V"] == pytest.approx(np.hypot(0.004, 0.002), rel=0.05)
+    q_dac = 3.0 / 65535 / np.sqrt(12)
+    assert wf["predicted_quantisation_V"] == pytest.approx(q_dac)
+    assert wf["predicted_vs_commanded_V"] == pytest.approx(np.hypot(q_dac, 20 / 65536 / 12**.5))
+    assert res["read_cost_us"] == {"p50": 4.0, "max": 4.0}
+    # the judge can fail: the same read-back against a card that predicts no delay
+    res0 = analyse_readback(cfg, pat, commanded, wave_k0, 1, rb, 0.0, 20.0 / 65536)
+    assert res0["verdict"]["latency_within_one_tick"] is False
+
+
+def test_an_edge_is_seen_at_the_first_read_past_the_midpoint():
+    cfg = load_config()
+    pat, commanded, wave_k0, rb = _synthetic(cfg, 0, 0.0, 0.0)
+    up, down = LEAD_TICKS, LEAD_TICKS + STEP_TICKS  # the first rising and falling edges
+    step = 0.75  # a quarter of the shipped 0..3 V range
+    rb.read_v[up:up + 4] = step * np.array([0.2, 0.45, 0.55, 0.9])  # a slow rise
+    rb.read_v[down:down + 3] = step * np.array([0.7, 0.5, 0.1])  # at the midpoint: crossed
+    res = analyse_readback(cfg, pat, commanded, wave_k0, 1, rb, 0.0, 20.0 / 65536)
+    lat = res["latency_us"]
+    assert res["edges_seen"] == res["edges"] == 2 * STEPS
+    assert (lat["min"], lat["median"], lat["max"]) == pytest.approx((8.0, 8.0, 208.0))
+    assert lat["mean"] == pytest.approx((38 * 8 + 208 + 108) / 40)
+
+
+def test_failed_reads_see_no_edge_and_leave_the_waveform():
+    cfg = load_config()
+    pat, commanded, wave_k0, rb = _synthetic(cfg, 0, 0.0, 0.0)
+    rb.read_v[LEAD_TICKS:LEAD_TICKS + STEP_TICKS] = np.nan  # the first edge's hold
+    rb.read_v[wave_k0 + 10:wave_k0 + 20] = np.nan
+    res = analyse_readback(cfg, pat, commanded, wave_k0, 1, rb, 0.0, 20.0 / 65536)
+    assert res["edges_seen"] == res["edges"] - 1
+    assert res["verdict"]["every_edge_seen"] is False
+    wf = res["waveform"]
+    assert wf["samples"] == WAVE_TICKS - 10 and wf["read_failed"] == STEP_TICKS + 10
+    assert wf["rms_vs_written_V"] == 0.0
+
+
+def test_a_card_without_its_input_is_refused_before_anything_opens():
+    from hil.rig.rig import RigError
+    from hil.tools.io_loopback import run_io_loopback
+
+    for backend in ("comedi", "nidaq"):
+        with pytest.raises(RigError, match=rf"^io-loopback: config key '{backend}"
+                           r"\.loopback_input': names no "):
+            run_io_loopback(load_config(overrides=[f'dac.backend="{backend}"']))
+
+
+# -- a card: the compiled loop against C doubles joined by a wire ------------------------
+HANDLE = 0x5EED0000
+C_WRITE = ctypes.CFUNCTYPE(ctypes.c_int, ctypes.c_void_p, ctypes.c_uint, ctypes.c_uint,
+                           ctypes.c_uint, ctypes.c_uint, ctypes.c_uint)
+C_READ = ctypes.CFUNCTYPE(ctypes.c_int, ctypes.c_void_p, ctypes.c_uint, ctypes.c_uint,
+                          ctypes.c_uint, ctypes.c_uint, ctypes.POINTER(ctypes.c_uint))
+
+
+class Wire:
+    """comedi_data_write and comedi_data_read as C callbacks joined by a wire from AO
+    channel 1 to AI channel 0 (a test tool, not a device): a read sees the last code
+    written to channel 1."""
+
+    def __init__(self) -> None:
+        self.level = 0
+        self.calls: list[tuple] = []
+        self._w = C_WRITE(self._write)
+        self._r = C_READ(self._read)
+
+    def _write(self, h, s, ch, r, aref, data):
+        if len(self.calls) < 40:
+            self.calls.append(("write", ch, data))
+        if ch == 1:
+            self.level = data
+        return 1
+
+    def _read(self, h, s, ch, r, aref, out):
+        if len(self.calls) < 40:
+            self.calls.append(("read", ch))
+        out[0] = self.level
+        return 1
+
+    def addresses(self) -> tuple[int, int]:
+        return (ctypes.cast(self._w, ctypes.c_void_p).value,
+                ctypes.cast(self._r, ctypes.c_void_p).value)
+
+
+@pytest.mark.rt  # the paced loop, 0.7 s on the host's clock
+def test_the_compiled_loop_writes_the_card_then_reads_the_wire():
+    import time
+
+    from drivers.dac import ring as R
+    from drivers.dac.analog_in import analog_in_counters, analog_in_none, comedi_input
+    from drivers.dac.device_io import (
+        DIO_CHAN,
+        DIO_FN_WRITE,
+        DIO_HANDLE,
+        DIO_SUBDEVICE,
+        IO_COMEDI,
+        device_io_new,
+        device_io_none,
+    )
+    from hil.core.pacing import STRATEGIES
+    from hil.rig.loop_stages import Pacing
+    from hil.tools.io_loopback import write_read_pattern
+
+    cfg = load_config()
+    safe = np.zeros(3, np.int64)
+    pat, commanded, _, wave_k0 = build_pattern(cfg, 1, safe, 65535)
+    pat = np.vstack([pat, np.tile(safe, (TAIL_TICKS, 1))])
+    commanded = np.concatenate([commanded, np.full(TAIL_TICKS, np.nan)])
+    wire = Wire()
+    fn_write, fn_read = wire.addresses()
+    dev = device_io_new(IO_COMEDI, 3, (0.0, 3.0), 65535)
+    dev.words[DIO_FN_WRITE], dev.words[DIO_HANDLE], dev.words[DIO_SUBDEVICE] = (
+        fn_write, HANDLE, 1)
+    dev.words[DIO_CHAN:DIO_CHAN + 3] = [0, 1, 2]
+    ai = comedi_input(fn_read, HANDLE, 0, 0, 0, 0, 65535, (0.0, 3.0))
+    ring = R.new_ring(3, 64, [0, 0, 0])
+    rb = readback_new(len(pat))
+    # compiled (or loaded) first, with stages of the same types that do nothing (the ring
+    # not armed yet: its write refused)
+    write_read_pattern(ring, pat[:1], Pacing(P_NS, 0, STRATEGIES["sleep"], 0), device_io_none(),
+                       analog_in_none(), readback_new(1))
+    ring[R.H_ARMED] = 1
+    t0 = time.monotonic_ns() + 2_000_000
+    write_read_pattern(ring, pat, Pacing(P_NS, t0, STRATEGIES["sleep"], 0), dev, ai, rb)
+    # each tick: the card written (three channels), then the wire read once
+    assert wire.calls[:8] == [("write", 0, 0), ("write", 1, 0), ("write", 2, 0), ("read", 0),
+                              ("write", 0, 0), ("write", 1, 0), ("write", 2, 0), ("read", 0)]
+    assert np.all(rb.wrote_ns >= rb.due_ns) and np.all(rb.read_ns > rb.wrote_ns)
+    assert analog_in_counters(ai)["reads"] == len(pat)
+    res = analyse_readback(cfg, pat, commanded, wave_k0, 1, rb, 0.0, 3.0 / 65535)
+    if res["writer_late_us"]["max"] > 4000.0:
+        pytest.skip(f"this machine stalled the loop ({res['writer_late_us']['max']:.0f} us)")
+    assert res["edges_seen"] == res["edges"] == 2 * STEPS
+    assert res["verdict"] == {"latency_within_one_tick": True, "every_edge_seen": True}
+    assert 0 < res["latency_us"]["median"] < 100  # read in the tick it was written
+    wf = res["waveform"]
+    assert wf["aligned_ticks"] == 0 and wf["samples"] == WAVE_TICKS
+    assert wf["rms_vs_written_V"] < 1e-12  # the wire carries the code exactly
+    q = wf["predicted_vs_commanded_V"]
+    assert 0.5 * q < wf["rms_vs_commanded_V"] < 1.3 * q  # the DAC's rounding; the input's is 0
+
+
+# -- on a card ---------------------------------------------------------------------------
+CARDS = {"comedi": ("HIL_COMEDI_DEVICE", "HIL_COMEDI_LOOPBACK_INPUT"),
+         "nidaq": ("HIL_NIDAQ_DEVICE", "HIL_NIDAQ_LOOPBACK_INPUT")}
+
+
+@pytest.mark.hardware
+@pytest.mark.rt
+@pytest.mark.parametrize("backend", sorted(CARDS))
+def test_on_a_card_the_wired_input_reads_back_the_pattern(backend):
+    """The bring-up test itself on a card whose left output is wired to the input the
+    variable names (``HIL_LAB_CONFIG``: the lab's config overlay, e.g. its [dac] range;
+    the amplifier off)."""
+    from hil.tools.io_loopback import run_io_loopback
+
+    dev_var, in_var = CARDS[backend]
+    device, wired = os.environ.get(dev_var, ""), os.environ.get(in_var, "")
+    if not (device and wired):
+        pytest.skip(f"{dev_var} and {in_var} name no card and no input wired back from its "
+                    "left output")
+    sets = [f'dac.backend="{backend}"', f'{backend}.device="{device}"']
+    if backend == "comedi":
+        sets.append(f"comedi.loopback_input={int(wired)}")
+    else:
+        chans = os.environ.get("HIL_NIDAQ_CHANNELS", "") or ",".join(
+            f"{device}/ao{i}" for i in range(3))
+        sets += ["nidaq.channels=[" + ", ".join(f'"{c.strip()}"' for c in chans.split(","))
+                 + "]", f'nidaq.loopback_input="{wired}"']
+    lab = os.environ.get("HIL_LAB_CONFIG", "")
+    cfg = load_config([lab] if lab else None, overrides=sets)
+    res = run_io_loopback(cfg, "left")
+    assert res["world"] == "none" and res["backend"] == backend
+    assert res["verdict"]["no_failed_io"], (res["input"], res["device"])
+    assert res["edges_seen"] == res["edges"], res["latency_us"]
+    assert res["verdict"]["latency_within_one_tick"], (res["latency_us"],
+                                                       res["configured_delay_us"])
+    lo, hi = cfg["dac"]["range_V"]
+    assert res["waveform"]["rms_vs_written_V"] < 0.01 * (hi - lo), res["waveform"]
