@@ -259,6 +259,93 @@ def test_the_compiled_loop_writes_the_card_then_reads_the_wire():
     assert 0.5 * q < wf["rms_vs_commanded_V"] < 1.3 * q  # the DAC's rounding; the input's is 0
 
 
+class WiredBoard:
+    """libcomedi's function table as a board whose AO channel 1 (0..3 V, 16 bits) is
+    wired to its AI channel 0 (+-10 V, 16 bits): a test tool standing in for the library
+    and a card, never a device. The two calls the loop makes by address are C callbacks;
+    the rest, called from Python, are plain functions of the same names."""
+
+    AI, AO = 1, 2
+    HANDLE = 0x5EED0000
+
+    def __init__(self) -> None:
+        from drivers.dac.comedi import ComediRange
+
+        self.volts = 0.0  # on the wire
+        self.writes = self.reads = 0
+        self._ranges = {self.AO: ComediRange(0.0, 3.0, 0), self.AI: ComediRange(-10.0, 10.0, 0)}
+        self._types = [self.AI, self.AO]
+        self._text = ctypes.create_string_buffer(b"wired")
+        self.comedi_data_write = C_WRITE(self._write)
+        self.comedi_data_read = C_READ(self._read)
+        self.comedi_open = lambda path: self.HANDLE
+        self.comedi_close = lambda h: 0
+        self.comedi_errno = lambda: 0
+        self.comedi_strerror = lambda n: ctypes.addressof(self._text)
+        self.comedi_get_driver_name = self.comedi_get_board_name = \
+            lambda h: ctypes.addressof(self._text)
+        self.comedi_get_n_subdevices = lambda h: len(self._types)
+        self.comedi_get_subdevice_type = lambda h, s: self._types[s]
+        self.comedi_find_subdevice_by_type = lambda h, t, start: self._types.index(t)
+        self.comedi_get_n_channels = lambda h, s: 4
+        self.comedi_get_maxdata = lambda h, s, ch: 65535
+        self.comedi_get_n_ranges = lambda h, s, ch: 1
+        self.comedi_get_range = lambda h, s, ch, r: ctypes.addressof(
+            self._ranges[self._types[s]])
+
+    def _write(self, h, s, ch, r, aref, data):
+        self.writes += 1
+        if ch == 1:
+            self.volts = 3.0 * data / 65535
+        return 1
+
+    def _read(self, h, s, ch, r, aref, out):
+        self.reads += 1
+        out[0] = min(65535, max(0, round((self.volts + 10.0) / 20.0 * 65535)))
+        return 1
+
+
+@pytest.mark.rt  # the real-time rig's loop, 0.7 s
+def test_run_io_loopback_through_a_comedi_card_double(monkeypatch):
+    """The card path end to end (world none, the pre-flight and device checks, the
+    compiled loop, the analysis, the report) with libcomedi and the card replaced by
+    :class:`WiredBoard`."""
+    from drivers.dac import comedi
+    from hil.rig.preflight import PreflightRefused
+    from hil.tools.io_loopback import format_report, run_io_loopback
+
+    board = WiredBoard()
+    monkeypatch.setattr(comedi, "load_library", lambda: board)
+    cfg = rt_config('dac.backend="comedi"', "comedi.loopback_input=0")
+    try:
+        res = run_io_loopback(cfg, "left")
+    except PreflightRefused as exc:
+        pytest.skip(f"pre-flight check refused on this machine: {exc}")
+    assert res["world"] == "none" and res["backend"] == "comedi"
+    n = res["ticks"]
+    assert n == LEAD_TICKS + 2 * STEPS * STEP_TICKS + WAVE_TICKS + TAIL_TICKS
+    assert res["input"]["reads"] == n == board.reads and res["input"]["errors"] == 0
+    assert res["input"]["range_V"] == [-10.0, 10.0]
+    assert res["device"]["errors"] == 0 and res["pacing"]["paced_by"] == "host"
+    if res["writer_late_us"]["max"] > 4000.0:
+        pytest.skip(f"this machine stalled the loop ({res['writer_late_us']['max']:.0f} us)")
+    assert res["edges_seen"] == res["edges"] == 2 * STEPS
+    assert res["configured_delay_us"] == 0.0 and res["latency_us"]["median"] < 100.0
+    assert res["verdict"] == {"latency_within_one_tick": True, "every_edge_seen": True,
+                              "no_failed_io": True}
+    wf = res["waveform"]
+    assert wf["aligned_ticks"] == 0 and wf["samples"] == WAVE_TICKS
+    q_in = 20.0 / 65535 / np.sqrt(12)  # the input's rounding of the wire's volts
+    assert wf["predicted_vs_written_V"] == pytest.approx(q_in)
+    # each reading rounded to the input's grid: off by at most half its LSB (the hover
+    # waveform repeats every wingbeat, 73 distinct codes here: its rounding errors are a
+    # few dozen fixed values, not LSB / sqrt(12)'s uniform spread)
+    assert 0 < wf["rms_vs_written_V"] <= 0.5 * 20.0 / 65535
+    report = format_report(res)
+    assert report.startswith("io-loopback through comedi, read back on its analog input")
+    assert "0 failed" in report and len(report.splitlines()) == 4
+
+
 # -- on a card ---------------------------------------------------------------------------
 CARDS = {"comedi": ("HIL_COMEDI_DEVICE", "HIL_COMEDI_LOOPBACK_INPUT"),
          "nidaq": ("HIL_NIDAQ_DEVICE", "HIL_NIDAQ_LOOPBACK_INPUT")}
