@@ -34,8 +34,7 @@ from drivers.dac.device_io import (
     can_stage,
     device_output,
 )
-from drivers.dac.waveform import new_param_ring, publish_params
-from hil.runtime import drive as D
+from drivers.dac.waveform import WS_BIAS, new_param_ring, publish_params
 from tests.support.configs import wingbeat_config
 
 CFG = wingbeat_config()
@@ -75,8 +74,8 @@ def _frames(peer: socket.socket) -> list[tuple[int, bytes]]:
 
 
 def _publish(pring: np.ndarray, dev, out_buf: np.ndarray, ticks: int) -> None:
-    s, raw = D.init_drive_state(), np.zeros(5, np.int64)
-    s[D.S_BIAS] = 100.0
+    s, raw = np.zeros(WS_BIAS + 1), np.zeros(5, np.int64)  # the waveform's words of a drive state
+    s[WS_BIAS] = 100.0
     for k in range(ticks):
         publish_params(pring, s, k, raw)
         device_output(dev, out_buf)
@@ -127,6 +126,7 @@ def test_a_socket_that_cannot_take_the_frame_fails_the_send_and_never_waits():
     assert dev.words[DIO_ERRORS] == 3 and out_buf[ring.H_DRIVER_ERROR] & P.ERR_TX
 
 
+@pytest.mark.rt
 def test_the_backend_on_socketcan_shares_one_socket_between_python_and_the_loop():
     """``interface = "socketcan"``: the stage writes on the socket python-can opened, so
     the board sees one ordered stream -- CLEAR_FAULT (Python, at arm), ARM and the
@@ -159,6 +159,7 @@ def test_the_backend_on_socketcan_shares_one_socket_between_python_and_the_loop(
     assert drv.state is LifecycleState.FINALIZED
 
 
+@pytest.mark.rt
 @pytest.mark.parametrize("interface", ["pcan", "kvaser"])
 def test_an_interface_the_loop_cannot_send_on_is_refused_at_configure(interface):
     drv = CanDac.from_config(CFG, interface=interface, bus=SocketBus(socket.socket(
@@ -169,6 +170,7 @@ def test_an_interface_the_loop_cannot_send_on_is_refused_at_configure(interface)
 
 
 @pytest.mark.hardware
+@pytest.mark.rt
 @pytest.mark.skipif(not os.environ.get("HIL_CAN_CHANNEL"),
                     reason="HIL_CAN_CHANNEL names no SocketCAN interface (e.g. can0)")
 def test_the_stage_sends_on_a_real_socketcan_interface():

@@ -346,6 +346,7 @@ def _on_fifo(fifo: np.ndarray) -> list[tuple[int, bytes]]:
     return got
 
 
+@pytest.mark.rt
 def test_the_stage_sends_the_arm_before_its_first_setpoint_and_nothing_once_safe():
     """The frames on the simulated bus, decoded with the reference codec: the Python
     side's CLEAR_FAULT at arm, then from the loop COMMAND ARM (one COMMAND sequence for
@@ -388,6 +389,7 @@ def test_the_stage_sends_the_arm_before_its_first_setpoint_and_nothing_once_safe
         drv.close()
 
 
+@pytest.mark.rt
 def test_failed_sends_from_the_loop_raise_the_error_word_and_the_drain_goes_to_error():
     """A bus nobody takes frames from (the FIFO full, as ENOBUFS on a socket): after
     ``tx_error_limit`` failed sends in a row the stage raises ERR_TX in both rings (the
