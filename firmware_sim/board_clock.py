@@ -45,7 +45,7 @@ from firmware_sim.board_rx import (
     board_take_frames,
 )
 from hil.core.clock import monotonic_ns
-from hil.core.pacing import wait_until
+from hil.core.pacing import SLEEP, wait_until
 
 
 class BoardLink(NamedTuple):
@@ -127,7 +127,7 @@ def board_rt_loop(bp: np.ndarray, bs: np.ndarray, out: np.ndarray, codes: np.nda
     """
     if t0_ns == 0:  # started before the flight's t0 was picked: wait for it
         while mb[MB_T0] == 0.0 and mb[MB_STOP] == 0.0:
-            wait_until(monotonic_ns() + 200_000, 0, 0)
+            wait_until(monotonic_ns() + 200_000, SLEEP, 0)  # never spin: it is FIFO
         t0_ns = np.int64(mb[MB_T0])
         bs[B_K] = max(bs[B_K], (monotonic_ns() - t0_ns - offset_ns) // period_ns, 0.0)
     last_seq = mb[MB_SEQ]
