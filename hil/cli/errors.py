@@ -23,6 +23,7 @@ from pathlib import Path
 from typing import Any, NoReturn
 
 from hil.core.config import ConfigError
+from hil.core.files import FileRefused, OutputFailed, write_atomic
 
 EXIT_OK, EXIT_CUTOFF, EXIT_BAD_INPUT, EXIT_INTERNAL = 0, 1, 2, 3
 DEBUG_ENV = "HIL_DEBUG"
@@ -42,6 +43,9 @@ def guarded(prog: str) -> Callable[[Callable[..., int]], Callable[..., int]]:
                 return 130
             except SystemExit:
                 raise
+            except (FileRefused, OutputFailed) as exc:  # a path the user gave: one line
+                print(f"{prog}: error: {exc}", file=sys.stderr)
+                return EXIT_BAD_INPUT
             except Exception as exc:
                 if os.environ.get(DEBUG_ENV) == "1":
                     raise
@@ -77,3 +81,42 @@ def writable(path: str | None, flag: str) -> None:
         raise ConfigError(flag, f"{p} is a directory; give a file name")
     if not p.parent.is_dir():
         raise ConfigError(flag, f"{p.parent} does not exist")
+
+
+class Outputs:
+    """The files a command writes once its work is done: each whole or not at all
+    (``hil.core.files``), one failing never stopping the others (a summary on a healthy
+    disk is still written when another disk is full), every failure one line, and the
+    exit code saying so: 2 when nothing was flown, at least 1 when a flight was fine but
+    its record was lost."""
+
+    def __init__(self, prog: str) -> None:
+        self.prog = prog
+        self.failed: list[str] = []
+
+    def write(self, path: str | Path | None, data: str | bytes) -> bool:
+        """Write one output (``None``: not asked for); False when it failed."""
+        if path is None:
+            return True
+        return self.run(lambda: write_atomic(path, data))
+
+    def run(self, save: Callable[[], Any]) -> bool:
+        """Run one saving step (a recording, an estimates store); False when it failed."""
+        try:
+            save()
+        except (OutputFailed, FileRefused) as exc:
+            self.failed.append(str(exc))
+            print(f"{self.prog}: error: {exc}", file=sys.stderr)
+            return False
+        return True
+
+    def exit_code(self, code: int, flown: bool = True) -> int:
+        """``code`` when every output was written; else 1 (at least) after a flight, 2
+        before one."""
+        if not self.failed:
+            return code
+        if not flown:
+            return EXIT_BAD_INPUT
+        print(f"{self.prog}: the flight itself ran to its end; {len(self.failed)} of its "
+              f"outputs were not written (above)", file=sys.stderr)
+        return max(code, EXIT_CUTOFF)

@@ -23,6 +23,7 @@ import numpy as np
 
 from hil.cli.errors import ArgumentParser, guarded
 from hil.core import recorder
+from hil.core.files import FileRefused, OutputFailed
 
 PROG = "hil-log"
 
@@ -156,7 +157,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         return _export(args.log, args.to, args.out)
     except (OSError, ValueError) as e:  # recorder.CorruptLog is a ValueError
         text = str(e).splitlines()[0] if str(e) else type(e).__name__
-        print(f"{PROG}: {args.log}: {text}", file=sys.stderr)
+        named = isinstance(e, (FileRefused, OutputFailed))  # their text names the file
+        print(f"{PROG}: {text}" if named else f"{PROG}: {args.log}: {text}", file=sys.stderr)
         return 2
 
 

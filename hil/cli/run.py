@@ -9,7 +9,7 @@ from pathlib import Path
 
 from drivers.dac import registry as dac_registry
 from drivers.dac.registry import available as dac_backends
-from hil.cli.errors import ArgumentParser, guarded, writable
+from hil.cli.errors import ArgumentParser, Outputs, guarded, writable
 from hil.core import jsonsafe
 from hil.core.config import ConfigError, load_config
 from hil.tools import estimates_store
@@ -159,11 +159,12 @@ def check_only(cfg: dict, args: argparse.Namespace) -> int:
     print(f"  placement: runtime on CPUs {where.runtime}, world on {where.world}")
     if res.refusal:
         print(res.refusal, file=sys.stderr)
+    out = Outputs("hil-run")
     if args.json:
-        Path(args.json).write_text(jsonsafe.dumps({"preflight": res.as_dict(),
-                                               "placement": where.as_dict()},
-                                              indent=2, default=str) + "\n")
-    return 0 if res.ok else 2
+        out.write(args.json, jsonsafe.dumps({"preflight": res.as_dict(),
+                                             "placement": where.as_dict()},
+                                            indent=2, default=str) + "\n")
+    return out.exit_code(0 if res.ok else 2, flown=False)
 
 
 def daemon(cfg: dict, args: argparse.Namespace, key: bytes | None = None) -> int:
@@ -214,12 +215,13 @@ def daemon(cfg: dict, args: argparse.Namespace, key: bytes | None = None) -> int
         rig.close()
         for s, h in old.items():
             signal.signal(s, h)
+    out = Outputs("hil-run")
     if args.json:
-        Path(args.json).write_text(jsonsafe.dumps(
+        out.write(args.json, jsonsafe.dumps(
             {"stats": rig.stats(), "last_log": str(getattr(rig, "last_log", "")),
              "cutoff": rig.cutoff(), "takeoff": rig.last_takeoff()}, indent=2,
             default=str) + "\n")
-    return 0
+    return out.exit_code(0)
 
 
 @guarded("hil-run")
@@ -298,34 +300,34 @@ def _fly_and_save(args, cfg: dict, flight, initial, store, robot: str, say,
                            pending_signal=lambda: caught[0] if caught else None)
     except FlightStopped as exc:
         print(f"hil-run: {exc}", file=sys.stderr)
+        out = Outputs("hil-run")
         if args.json:
-            Path(args.json).write_text(jsonsafe.dumps(
+            out.write(args.json, jsonsafe.dumps(
                 {"signal": exc.signal, "stopped_before_arming": True,
                  "world_process": {"pid": exc.world_pid}}, indent=2) + "\n")
-        return 0
+        return out.exit_code(0, flown=False)
     except (RealtimeError, PreflightRefused) as exc:
         print(f"hil-run: error: {exc}", file=sys.stderr)
         if args.json and isinstance(exc, PreflightRefused):
-            Path(args.json).write_text(jsonsafe.dumps({"preflight": exc.result.as_dict()},
-                                                  indent=2, default=str) + "\n")
+            Outputs("hil-run").write(args.json, jsonsafe.dumps(
+                {"preflight": exc.result.as_dict()}, indent=2, default=str) + "\n")
         return 2
     s = res.summary
-    if args.log:
-        save_recording(args.log, cfg, flight, initial, res)
+    out = Outputs("hil-run")  # each output whole or not at all; one failing, the rest kept
+    if args.log and out.run(lambda: save_recording(args.log, cfg, flight, initial, res)):
         s["log"] = str(args.log)
     if caught and s["signal"] is None:
         s["signal_after_flight"] = caught[0]  # came while the flight was being saved
     if store and s["cutoff"] is None and s["signal"] is None:
-        estimates_store.save(store, robot, s["estimates"])
+        out.run(lambda: estimates_store.save(store, robot, s["estimates"]))
     if args.json:
         Path(args.json).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.json).write_text(jsonsafe.dumps(s, indent=2, default=str) + "\n")
+        out.write(args.json, jsonsafe.dumps(s, indent=2, default=str) + "\n")
     if not args.quiet:
         print(format_summary(s))
     if s["signal"] is not None or (caught and s["cutoff"] is None):
-        return 0  # stopped by the operator: outputs safe, log complete
-    return 0 if s["cutoff"] is None else 1
-
+        return out.exit_code(0)  # stopped by the operator: outputs safe, log complete
+    return out.exit_code(0 if s["cutoff"] is None else 1)
 
 if __name__ == "__main__":
     sys.exit(main())

@@ -8,7 +8,7 @@ from pathlib import Path
 
 from drivers.dac import registry as dac_registry
 from drivers.dac.registry import available as dac_backends
-from hil.cli.errors import ArgumentParser, guarded, writable
+from hil.cli.errors import ArgumentParser, Outputs, guarded, writable
 from hil.core import jsonsafe
 from hil.core.config import ConfigError, load_config
 from hil.runtime import flightlog
@@ -130,11 +130,12 @@ def _fault_matrix(cfg: dict, args: argparse.Namespace) -> int:
     from hil.tools.fault_matrix import format_matrix, run_fault_matrix
 
     res = run_fault_matrix(cfg, progress=lambda m: print(m, file=sys.stderr, flush=True))
+    out = Outputs("hil-sim")
     if args.json:
         Path(args.json).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.json).write_text(jsonsafe.dumps(res, indent=2) + "\n")
+        out.write(args.json, jsonsafe.dumps(res, indent=2) + "\n")
     print(format_matrix(res))
-    return 0 if all(r["passed"] for r in res["rows"]) else 1
+    return out.exit_code(0 if all(r["passed"] for r in res["rows"]) else 1)
 
 
 def _table1(cfg: dict, args: argparse.Namespace) -> int:
@@ -144,11 +145,12 @@ def _table1(cfg: dict, args: argparse.Namespace) -> int:
         print("hil-sim: error: --seeds must be >= 1", file=sys.stderr)
         return 2
     res = run_table1(cfg, args.seeds, progress=lambda m: print(m, file=sys.stderr, flush=True))
+    out = Outputs("hil-sim")
     if args.json:
         Path(args.json).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.json).write_text(jsonsafe.dumps(res, indent=2) + "\n")
+        out.write(args.json, jsonsafe.dumps(res, indent=2) + "\n")
     print(format_table(res))
-    return 0
+    return out.exit_code(0)
 
 
 @guarded("hil-sim")
@@ -188,28 +190,29 @@ def main(argv: list[str] | None = None) -> int:
 
     result = fly(cfg, flight, initial, args.duration, injections=args.inject)
     s = result.summary
-    if args.log:
-        flightlog.save(args.log, result.rows)
+    out = Outputs("hil-sim")  # each output whole or not at all; one failing, the rest kept
+    if args.log and out.run(lambda: flightlog.save(args.log, result.rows)):
         s["log"] = str(args.log)
     if args.plot:
         from hil.tools.plot import PlotUnavailable, plot_flight
 
         rec = flightlog.as_records(result.rows)
         try:
-            plot_flight(rec["t"], rec["pos"], rec["ref"], args.plot,
-                        title=f"{flight.name} ({s['controller']})", window=flight.eval_window_s)
-            s["plot"] = str(args.plot)
+            if out.run(lambda: plot_flight(rec["t"], rec["pos"], rec["ref"], args.plot,
+                                           title=f"{flight.name} ({s['controller']})",
+                                           window=flight.eval_window_s)):
+                s["plot"] = str(args.plot)
         except PlotUnavailable as exc:
             print(f"hil-sim: warning: {exc}", file=sys.stderr)
-    if store and s["cutoff"] is None:
-        estimates_store.save(store, robot, s["estimates"])
+    if store and s["cutoff"] is None and out.run(
+            lambda: estimates_store.save(store, robot, s["estimates"])):
         s["estimates_file"] = str(store)
     if args.json:
         Path(args.json).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.json).write_text(jsonsafe.dumps(s, indent=2) + "\n")
+        out.write(args.json, jsonsafe.dumps(s, indent=2) + "\n")
     if not args.quiet:
         print(format_summary(s))
-    return 0 if s["cutoff"] is None else 1
+    return out.exit_code(0 if s["cutoff"] is None else 1)
 
 
 if __name__ == "__main__":

@@ -12,6 +12,7 @@ from typing import Any
 
 from hil.cli.errors import ArgumentParser, guarded
 from hil.core import jsonsafe
+from hil.core.files import write_atomic
 from hil.tools.sweep import engines, summary
 from hil.tools.sweep.results import open_store
 from hil.tools.sweep.spec import SpecError, Sweep, load_spec
@@ -103,9 +104,7 @@ def _write_summary(sweep: Sweep, out: Path, rows: dict, workers: int, engine: st
            "on_file": sum(1 for r in sweep.runs if r.run_id in rows), "complete": complete,
            "engine": engine, "workers": workers, "wall_s": wall_s, "swept": sweep.swept,
            "over": sweep.over, "metrics": sweep.metrics, "cells": cells}
-    tmp = out / "summary.json.tmp"
-    tmp.write_text(jsonsafe.dumps(doc, indent=1, default=str))
-    os.replace(tmp, out / "summary.json")
+    write_atomic(out / "summary.json", jsonsafe.dumps(doc, indent=1, default=str))
     return cells
 
 

@@ -24,6 +24,7 @@ from pathlib import Path
 from typing import Any, NamedTuple
 
 import configs
+from hil.core.files import FileRefused, read_text
 
 DEFAULT_CONFIG = configs.path("default.toml")
 
@@ -285,6 +286,16 @@ _RULES: dict[str, Rule] = {
     "comedi.channels": _r(0, 65535, "channel per drive output (CR_CHAN is 16 bits)"),
     "comedi.range": _r(0, 255, "range index (CR_RANGE is 8 bits)"),
     "comedi.aref": _choice("ground", "common", "diff", "other"),
+    "comedi.loopback_input": _r(-1, 65535, "AI channel wired back (hil-bench --io-loopback); "
+                                           "-1 = none"),
+    "comedi.loopback_subdevice": _r(-1, 255, "analog-input subdevice; -1 = the board's first"),
+    "comedi.loopback_range": _r(0, 255, "range index (CR_RANGE is 8 bits)"),
+    "comedi.loopback_aref": _choice("ground", "common", "diff", "other"),
+    "nidaq.loopback_input": _text(0, 128, "NI-DAQmx physical AI channel wired back "
+                                          "(hil-bench --io-loopback); \"\" = none"),
+    "nidaq.loopback_range_V": _r(-1000, 1000, "[lo, hi] that input's range, V"),
+    "nidaq.loopback_terminal_config": _choice("default", "RSE", "differential",
+                                              "pseudo-differential"),
     "mavlink.url": _text(1, 256, "pymavlink connection string"),
     "mavlink.sysid": _r(1, 255, "MAVLink system id"),
     "mavlink.compid": _r(1, 255, "MAVLink component id"),
@@ -379,28 +390,20 @@ def check_key(dotted: str, value: Any, name: str | None = None) -> None:
         _check_rule(label, r, value)
 
 
-def load_toml(path: str | Path) -> dict[str, Any]:
+def load_toml(path: str | Path, kind: str = "config") -> dict[str, Any]:
     """Read one TOML file, turning every way it can be unreadable into a one-line
-    ConfigError naming the file (not found, too big, not UTF-8, not TOML, nested past
-    the parser's depth)."""
+    ConfigError naming the file (not found, not a regular file, too big, not UTF-8, not
+    TOML, nested past the parser's depth); read bounded (``hil.core.files``)."""
     p = Path(path)
-    if not p.is_file():
-        raise ConfigError(str(p), "file not found")
     try:
-        size = p.stat().st_size
-        if size > MAX_TOML_BYTES:
-            raise ConfigError(str(p), f"{size} bytes is not a config file (at most "
-                              f"{MAX_TOML_BYTES})")
-        with p.open("rb") as fh:
-            return tomllib.load(fh)
+        text = read_text(p, kind, MAX_TOML_BYTES)
+        return tomllib.loads(text)
+    except FileRefused as exc:
+        raise ConfigError(str(p), exc.reason) from None
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(str(p), f"not valid TOML ({exc})") from None
-    except UnicodeDecodeError:
-        raise ConfigError(str(p), "not valid TOML (not UTF-8 text)") from None
     except RecursionError:
         raise ConfigError(str(p), "not valid TOML (nested too deeply)") from None
-    except OSError as exc:
-        raise ConfigError(str(p), f"cannot be read ({exc.strerror or exc})") from None
 
 
 def _same_type(key: str, default: Any, value: Any) -> Any:

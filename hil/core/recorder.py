@@ -61,6 +61,7 @@ import numpy as np
 from numba import njit
 
 from hil.core.config import shipped_if_none
+from hil.core.files import FileRefused, atomic_output, open_regular, read_text, write_atomic
 
 MAGIC = b"\x93NUMPY\x01\x00"
 HEADER_BYTES = 1024  # total header incl. magic; multiple of 64 (numpy's alignment)
@@ -121,11 +122,9 @@ def write_array(path: str | Path, arr: np.ndarray) -> Path:
     data = memoryview(a).cast("B")
     crc = zlib.crc32(data, crc_seed(dtype, () if structured else (width,)))
     p = Path(path)
-    tmp = p.with_name(p.name + ".part")
-    with tmp.open("wb") as fh:
+    with atomic_output(p) as fh:  # whole or not at all (a full disk leaves nothing)
         fh.write(_header(dtype, width, len(a), structured, crc))
         fh.write(data)
-    tmp.replace(p)
     return p
 
 
@@ -321,10 +320,7 @@ class Recorder:
             "meta": self.meta,
         }
         self.meta.setdefault("created", info["created"])
-        side = sidecar_path(self.path)
-        tmp = side.with_name(side.name + ".tmp")
-        tmp.write_text(json.dumps(info, indent=1, default=str))
-        os.replace(tmp, side)
+        write_atomic(sidecar_path(self.path), json.dumps(info, indent=1, default=str))
 
 
 def sidecar_path(path: str | Path) -> Path:
@@ -334,11 +330,18 @@ def sidecar_path(path: str | Path) -> Path:
 
 
 def read_sidecar(path: str | Path) -> dict[str, Any] | None:
-    """The sidecar metadata, or None when there is none (or it is unreadable, or not a
-    JSON object: it is a hint beside the log, never trusted to have a shape)."""
+    """The sidecar metadata, or None when there is none (or it is not JSON, or not a
+    JSON object: it is a hint beside the log, never trusted to have a shape). Read
+    bounded: a sidecar that is a device, a FIFO, a directory or oversized is refused
+    (``FileRefused``, one line), never read until memory runs out or waited on."""
+    side_path = sidecar_path(path)
+    if not os.path.lexists(side_path):
+        return None
     try:
-        side = json.loads(sidecar_path(path).read_text())
-    except (OSError, ValueError, RecursionError):
+        side = json.loads(read_text(side_path, "sidecar"))
+    except (ValueError, RecursionError) as exc:
+        if isinstance(exc, FileRefused):
+            raise
         return None
     return side if isinstance(side, dict) else None
 
@@ -422,7 +425,7 @@ def read(path: str | Path, recover: bool = True) -> LogFile:
     :attr:`LogFile.notes` says how many and that the checksum does not cover them.
     """
     path = Path(path)
-    with open(path, "rb") as f:
+    with open_regular(path, "recording") as f:
         size = os.fstat(f.fileno()).st_size
         head = f.read(min(size, 12 + MAX_HEADER_BYTES))
         d, offset, text = _parse_header(head, size)

@@ -31,6 +31,7 @@ from pathlib import Path
 
 from pymavlink.dialects.v20 import common as mav
 
+from hil.core.files import read_text, write_atomic
 from hil.daemon.state import Mode, State, mavlink_mode, px4_custom_mode
 from hil.runtime.safety import CAUSE_NAMES
 
@@ -77,14 +78,12 @@ def install(path: Path | None = None) -> Path:
     path = path or default_path()
     data: dict = {}
     if path.exists():
-        data = json.loads(path.read_text())
+        data = json.loads(read_text(path, "mode map"))
         if not isinstance(data, dict):
             raise ValueError(f"{path}: not a JSON object")
     data.update(pymavlink_json())
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_suffix(".json.tmp")
-    tmp.write_text(json.dumps(data, indent=1) + "\n")
-    tmp.replace(path)
+    write_atomic(path, json.dumps(data, indent=1) + "\n")
     return path
 
 

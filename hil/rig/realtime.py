@@ -50,6 +50,7 @@ from hil.core.faultspec import (
     new_schedule,
     parse_injections,
 )
+from hil.core.files import atomic_output, read_text
 from hil.core.net import allowlist_array, udp_socket
 from hil.core.overload import overload_new, overload_start, overload_summary
 from hil.core.sched import read_rt_throttling, throttle_warning
@@ -456,7 +457,7 @@ def save_recording(path: str | Path, cfg: dict, flight: Flight, estimates: dict 
     from hil.rig.replay import FORMAT_V2, recording_digest
 
     meta = {"config": cfg, "flight": str(flight.source), "flight_name": flight.name,
-            "flight_toml": Path(flight.source).read_text(), "estimates": estimates,
+            "flight_toml": read_text(flight.source, "flight"), "estimates": estimates,
             "summary": result.summary, "format": FORMAT_V2}
     arrays = {"rows": result.rows, "rec_tick": result.recording["tick"],
               "rec_len": result.recording["len"], "rec_bytes": result.recording["bytes"],
@@ -464,11 +465,9 @@ def save_recording(path: str | Path, cfg: dict, flight: Flight, estimates: dict 
     # what is hashed is what is stored: the summary as JSON will read it back
     meta = json.loads(json.dumps(meta, default=str))
     meta["sha256"] = recording_digest(arrays, meta)
-    tmp = p.with_name(p.name + ".part")
-    with tmp.open("wb") as fh:
+    with atomic_output(p) as fh:  # whole or not at all (a full disk leaves nothing)
         np.savez(fh, rows=result.rows, rec_tick=result.recording["tick"],
                  rec_len=result.recording["len"], rec_bytes=result.recording["bytes"],
                  events=result.recording["events"], meta=np.frombuffer(
                      json.dumps(meta).encode(), np.uint8))
-    tmp.replace(p)
     return p

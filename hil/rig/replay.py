@@ -25,6 +25,7 @@ import numpy as np
 
 from drivers.dac import ring as dac_ring
 from hil.core.config import DEFAULT_CONFIG, ConfigError, load_toml, overlay, validate
+from hil.core.files import FileRefused, open_regular
 from hil.rig.assembly import build_runtime
 from hil.rig.loop_stages import EV_N, RC_N, RC_N_EV, ReplayRecord, new_playback
 from hil.rig.rig_loop import UNBOUNDED, Stages, new_loop_control, rig_loop
@@ -154,9 +155,10 @@ def _read_member(zf: zipfile.ZipFile, info: zipfile.ZipInfo) -> np.ndarray:
 
 
 def _read_npz(p: Path) -> dict[str, np.ndarray]:
-    """The arrays of an ``.npz``, read as a hostile file: only the members a recording
-    has, each no bigger than it says, all together within this machine's memory."""
-    with zipfile.ZipFile(p) as zf:
+    """The arrays of an ``.npz``, read as a hostile file: a regular file of at most the
+    recording cap, only the members a recording has, each no bigger than it says, all
+    together within this machine's memory."""
+    with open_regular(p, "recording") as fh, zipfile.ZipFile(fh) as zf:
         infos = zf.infolist()
         names = [i.filename for i in infos]
         if len(infos) > len(MEMBERS) or len(set(names)) != len(names):
@@ -184,10 +186,10 @@ def load_recording(path: str | Path) -> dict:
     that is not one (truncated, bit-flipped, a header that lies, pickled objects, a
     metadata that is not a JSON object) is a :class:`RecordingError`, one line."""
     p = Path(path)
-    if not p.is_file():
-        raise RecordingError(f"{p}: no such file")
     try:
         data = _read_npz(p)
+    except FileRefused as exc:  # missing, a directory, FIFO, device, past the cap
+        raise RecordingError(str(exc)) from None
     except _ZIP_ERRORS as exc:
         text = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
         raise RecordingError(f"{p}: not a robobee-hil recording ({text:.160})") from None

@@ -332,7 +332,7 @@ def flight_from_dict(raw: dict[str, Any], name: str, source: Path | None = None)
 def load_flight(name_or_path: str) -> Flight:
     """Load a shipped flight by name (``traj_1s``) or a flight file by path."""
     p = resolve_flight(name_or_path)
-    return flight_from_dict(load_toml(p), name=p.stem, source=p)
+    return flight_from_dict(load_toml(p, "flight"), name=p.stem, source=p)
 
 
 # --------------------------------------------------------------------------- feasibility

@@ -13,6 +13,7 @@ from pathlib import Path
 from typing import Any
 
 from hil.core.config import ConfigError, FileKeyError
+from hil.core.files import FileRefused, read_bytes, write_atomic
 from hil.runtime.control.layout import check_estimates
 
 MAX_BYTES = 1 << 20  # a few hundred bytes per robot
@@ -46,11 +47,10 @@ def _check(robot: str, est: Any, path: str | Path = "(unsaved)") -> dict:
 def _read(p: Path) -> dict[str, Any]:
     """The whole store, every entry checked: a bad file is refused whole, before a flight."""
     try:
-        size = p.stat().st_size
-        if size > MAX_BYTES:
-            raise EstimatesFileError(p, "", f"{size} bytes is not an estimates file "
-                                     f"(at most {MAX_BYTES})")
-        data = json.loads(p.read_bytes())  # NaN/Infinity parse, then fail the range check
+        # bounded, regular files only; NaN/Infinity parse, then fail the range check
+        data = json.loads(read_bytes(p, "estimates", MAX_BYTES))
+    except FileRefused as exc:
+        raise EstimatesFileError(p, "", exc.reason) from None
     except (json.JSONDecodeError, UnicodeDecodeError) as exc:
         raise EstimatesFileError(p, "", f"not valid JSON ({exc})") from None
     except RecursionError:
@@ -93,7 +93,5 @@ def save(path: str | Path, robot: str, estimates: dict) -> Path:
         except EstimatesFileError:
             data = {}  # unreadable: load() refused it before the flight; start it afresh
     data[robot] = _check(robot, estimates)
-    tmp = p.with_name(p.name + ".part")
-    tmp.write_text(json.dumps(data, indent=2, sort_keys=True) + "\n")
-    tmp.replace(p)
+    write_atomic(p, json.dumps(data, indent=2, sort_keys=True) + "\n")
     return p

@@ -13,6 +13,8 @@ from typing import Any
 
 import numpy as np
 
+from hil.core.files import atomic_output
+
 FLOWN = "tab:blue"
 REFERENCE = "tab:red"
 SHADOW = "0.6"
@@ -103,5 +105,7 @@ def plot_flight(
 
     out = Path(path)
     out.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(out, dpi=110)
+    fmt = out.suffix.lstrip(".").lower() or "png"
+    with atomic_output(out) as fh:  # whole or not at all
+        fig.savefig(fh, dpi=110, format=fmt)
     return out

@@ -106,7 +106,7 @@ SIM: list[Case] = [("hil-sim", ["--set", s], says) for s, says in SIM_SET] + [
     ("hil-sim", ["--config", "{d}/cfg_deep.toml"], "nested too deeply"),
     ("hil-sim", ["--config", "{d}/cfg_unknown.toml"], "robot.colour"),
     ("hil-sim", ["--config", "{d}/cfg_type.toml"], "sim.seed"),
-    ("hil-sim", ["--config", "{d}"], "not found"),
+    ("hil-sim", ["--config", "{d}"], "is a directory"),
     ("hil-sim", ["--estimates", "{d}/est_list.json"], "JSON object"),
     ("hil-sim", ["--estimates", "{d}/est_nan.json"], "thrust_offset_m_s2"),
     ("hil-sim", ["--estimates", "{d}/est_short.json"], "torque_offset_N_m"),
@@ -128,7 +128,7 @@ SIM: list[Case] = [("hil-sim", ["--set", s], says) for s, says in SIM_SET] + [
 LOG: list[Case] = [("hil-log", ["info", f"{{d}}/log_{i:02d}.npy"], "")
                    for i in range(len(corrupt_logs.CORRUPT))] + [
     ("hil-log", ["info", "{d}/missing.npy"], "missing.npy"),
-    ("hil-log", ["info", "{d}"], "Is a directory"),
+    ("hil-log", ["info", "{d}"], "is a directory"),
     ("hil-log", ["export", "{d}/log_25.npy", "--to", "csv"], "checksum"),
     ("hil-log", ["export", "{d}/good.npy", "--to", "xls"], "--to"),
     ("hil-log", ["export", "{d}/good.npy", "--to", "csv", "--out", "{d}"], "Is a directory"),
@@ -138,8 +138,8 @@ LOG: list[Case] = [("hil-log", ["info", f"{{d}}/log_{i:02d}.npy"], "")
 
 # ---------------------------------------------------------------- hil-replay
 REPLAY: list[Case] = [
-    ("hil-replay", ["{d}/missing.npz"], "no such file"),
-    ("hil-replay", ["{d}"], "no such file"),
+    ("hil-replay", ["{d}/missing.npz"], "not found"),
+    ("hil-replay", ["{d}"], "is a directory"),
     ("hil-replay", ["{d}/rec_empty.npz"], "not a robobee-hil recording"),
     ("hil-replay", ["{d}/rec_random.npz"], "not a robobee-hil recording"),
     ("hil-replay", ["{d}/rec_truncated.npz"], "not a robobee-hil recording"),

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import json
 import math
+import os
 from typing import Any
 
 import pytest
@@ -174,5 +175,12 @@ def test_unreadable_toml_files_are_one_line_naming_the_file(tmp_path) -> None:
         with pytest.raises(C.ConfigError) as e:
             C.load_config([p])
         assert str(p) in str(e.value) and "\n" not in str(e.value), name
+    with pytest.raises(C.ConfigError, match="is a directory, not a regular file"):
+        C.load_config([tmp_path])
+    fifo = tmp_path / "pipe.toml"
+    os.mkfifo(fifo)
+    for path, what in ((fifo, "a FIFO"), ("/dev/zero", "a character device")):
+        with pytest.raises(C.ConfigError, match=f"is {what}, not a regular file"):
+            C.load_config([path])  # refused by name: never read, never waited on
     with pytest.raises(C.ConfigError, match="file not found"):
-        C.load_config([tmp_path])  # a directory
+        C.load_config([tmp_path / "absent.toml"])

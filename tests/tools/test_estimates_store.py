@@ -68,7 +68,8 @@ def test_a_good_store_round_trips_and_an_absent_robot_is_none(tmp_path: Path) ->
         E.load(tmp_path, "robobee-1")
     big = tmp_path / "big.json"
     big.write_bytes(b" " * (E.MAX_BYTES + 1))
-    with pytest.raises(E.EstimatesFileError, match="is not an estimates file"):
+    with pytest.raises(E.EstimatesFileError,
+                       match="bytes is larger than the 1048576-byte cap on estimates files"):
         E.load(big, "robobee-1")
 
 

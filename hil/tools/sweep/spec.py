@@ -161,7 +161,7 @@ def load_spec(path: str | Path, extra_sets: list[str] | None = None) -> Sweep:
     if not p.exists():
         raise SpecError(f"{p}: no such spec file")
     try:
-        raw = load_toml(p)
+        raw = load_toml(p, "spec")
     except ConfigError as exc:
         raise SpecError(f"spec {p}: {exc.detail}") from None
     try:
