@@ -155,6 +155,17 @@ def _below(cfg: dict, n: int) -> int:
     return max(0, prio - n) if prio > 0 else 0
 
 
+def with_device_delay(cfg: dict, delay_s: float) -> dict:
+    """``cfg`` with the backend's own output delay added to ``predictor.output_delay_s``
+    (the config's value is the amplifier's path; a card adds its sample clock or queue).
+    Unchanged (the same object) when there is none."""
+    if not delay_s > 0:
+        return cfg
+    pred = {**cfg["predictor"],
+            "output_delay_s": float(cfg["predictor"]["output_delay_s"]) + float(delay_s)}
+    return {**cfg, "predictor": pred}
+
+
 def _merged(process: dict[str, Any], thread: dict[str, Any]) -> dict[str, Any]:
     """One set-up report of the process's and the loop thread's settings."""
     out = {**process, **thread}
@@ -253,6 +264,7 @@ class Rig:
         self.proc: subprocess.Popen | None = None
         self.plan: PacingPlan | None = None
         self.device_check: dict[str, Any] | None = None  # the card's write cost, measured
+        self.device_delay_s = 0.0  # the backend's own output delay, compensated
         self.setup = None  # the loop thread's (rt_setup)
         self.process_setup = None  # the process's, applied from activate to wind-down
         self.process_report: dict[str, Any] = {}
@@ -316,8 +328,17 @@ class Rig:
                 self.driver.configure()
             except BackendConfigError as exc:  # what the board has not: one line, exit 2
                 raise RigError(str(exc)) from None
-            r = build_runtime(cfg, flight, estimates, self.driver.out_buf,
-                              self.driver.param_buf, duration_s=duration_s)
+            # the device's own output delay (a card's sample clock, a write-ahead queue)
+            # is compensated as the amplifier's is: the predictor spans it too
+            self.device_delay_s = float(self.driver.output_delay_s())
+            r = build_runtime(with_device_delay(cfg, self.device_delay_s), flight, estimates,
+                              self.driver.out_buf, self.driver.param_buf,
+                              duration_s=duration_s)
+            if self.device_delay_s > 0:
+                self.say(f"{self.driver.name}: the outputs show a tick's write "
+                         f"{self.device_delay_s * 1e3:.2f} ms later; the latency compensation "
+                         f"spans it (predictor.output_delay_s "
+                         f"{cfg['predictor']['output_delay_s'] * 1e3:.2f} ms + that)")
             r["si"] = safety_inputs()
             r["drive"].check_dac(self.driver.capabilities)
             self.r = r

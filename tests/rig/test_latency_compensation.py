@@ -109,3 +109,28 @@ def test_the_1s_trajectory_at_the_paper_rigs_12_ms_is_within_the_paper():
     s = _fly("traj_1s", "vicon.latency_s=0.012")
     assert s["cutoff"] is None
     assert all(s["rms_cm"][ax] <= s["paper_rms_cm"][ax] for ax in "xyz"), s["rms_cm"]
+
+
+def test_a_backends_own_output_delay_is_spanned_by_the_predictor(monkeypatch):
+    """A card that shows a tick's write later (NI's hardware-timed single point: one
+    period; its write-ahead queue: the queue) declares it (``output_delay_s``), and the
+    rig adds it to the configured amplifier delay the predictor spans."""
+    from drivers.dac.loopback import LoopbackDac
+    from hil.rig.rig import Rig, with_device_delay
+    from hil.runtime.predictor import LP_N_ROT, LP_N_TR
+
+    cfg = load_config(overrides=["vicon.port=0"])
+    dt = cfg["sim"]["dt_s"]
+    assert with_device_delay(cfg, 0.0) is cfg
+    windows = {}
+    for delay in (0.0, 0.004):
+        monkeypatch.setattr(LoopbackDac, "output_delay_s", lambda self, d=delay: d)
+        with Rig(cfg, "none") as rig:
+            rig.configure(load_flight("hover"), None, duration_s=1.0)
+            assert rig.device_delay_s == delay
+            windows[delay] = (int(rig.r["lp"][LP_N_ROT]), int(rig.r["lp"][LP_N_TR]))
+    s_rot = cfg["predictor"]["attitude_delay_scale"]
+    s_pos = cfg["predictor"]["position_delay_scale"]
+    assert windows[0.004][0] - windows[0.0][0] == pytest.approx(s_rot * 0.004 / dt, abs=1)
+    assert windows[0.004][1] - windows[0.0][1] == pytest.approx(s_pos * 0.004 / dt, abs=1)
+    assert windows[0.004][0] > windows[0.0][0]
