@@ -56,7 +56,7 @@ class BoardLink(NamedTuple):
     down: np.ndarray  # int64 frame FIFO, host loop -> board (one unused word: none)
     host: np.ndarray  # int64 frame FIFO, the host's Python side -> board
     up: np.ndarray  # int64 frame FIFO, board -> host (one unused word: none)
-    slot: np.ndarray  # int64[FS_N] scratch
+    slot: np.ndarray  # int64[FQ_N] scratch
     raw: np.ndarray  # int64[5] scratch
 
 

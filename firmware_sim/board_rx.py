@@ -193,11 +193,11 @@ def board_take_frames(bp: np.ndarray, bs: np.ndarray, rx: np.ndarray, mb: np.nda
         if min(a, b) > by_ns or not CF.fifo_pop(f, by_ns, slot):
             return n
         n += 1
-        cid = slot[CF.FS_ID]
+        cid = slot[CF.FQ_ID]
         if cid == P.ID_SETPOINT:
-            board_rx_setpoint(bp, bs, rx, slot[CF.FS_DLC], slot[CF.FS_WORD], raw, vals)
+            board_rx_setpoint(bp, bs, rx, slot[CF.FQ_DLC], slot[CF.FQ_WORD], raw, vals)
         elif cid == P.ID_COMMAND:
-            board_rx_command(bp, bs, rx, mb, out, slot[CF.FS_DLC], slot[CF.FS_WORD])
+            board_rx_command(bp, bs, rx, mb, out, slot[CF.FQ_DLC], slot[CF.FQ_WORD])
         else:
             rx[RX_IGNORED] += 1
 

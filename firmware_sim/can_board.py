@@ -179,7 +179,7 @@ class CanBoard:
         unused = np.zeros(1, np.int64)
         self.frames = frames
         down, host, up = frames[:3] if frames is not None else (unused, unused, unused)
-        self.link = BoardLink(self.rx, down, host, up, np.zeros(CF.FS_N, np.int64),
+        self.link = BoardLink(self.rx, down, host, up, np.zeros(CF.FQ_N, np.int64),
                               np.zeros(5, np.int64))
         self._seen = {"arms": 0, "disarms": 0, "clears": 0}
         self._rej_seen = np.zeros(8, np.int64)

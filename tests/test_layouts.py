@@ -35,6 +35,8 @@ VALUES: dict[tuple[str, str], str] = {
     ("drivers.dac.can_protocol", "ST_"): "board states reported in STATUS frames",
     ("drivers.dac.can_protocol", "BF_"): "board fault codes reported in STATUS frames",
     ("drivers.dac.comedi", "AREF_"): "comedi.h's analog references, comedi_data_write's aref",
+    ("drivers.dac.device_io", "IO_"): "device-stage kinds stored in DIO_KIND (which call the "
+                                      "loop makes)",
     ("firmware_sim.faults", "MAL_"): "malformed-datagram kinds (which corruption to build)",
     ("hil.core.faultspec", "F_"): "fault kinds; a kind selects its word inside the FS_ONSET "
                                   "and FS_DUR blocks, whose widths are N_FAULTS",

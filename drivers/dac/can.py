@@ -220,7 +220,7 @@ class CanDac(DacDriver):
         self._stop = threading.Event()
         self.frames = frames
         self._stage: DeviceIO | None = None  # real time: the loop's sending stage
-        self._rx_slot = np.zeros(CF.FS_N, np.int64)
+        self._rx_slot = np.zeros(CF.FQ_N, np.int64)
         self.trace: list[tuple[int, int, int]] | None = [] if trace else None
         self._reset_counters()
         super().__init__(capabilities, n_slots=n_slots)
@@ -562,8 +562,8 @@ class CanDac(DacDriver):
                                                                np.inf, slot):
                 return
             self._on_rx(can.Message(
-                arbitration_id=int(slot[CF.FS_ID]), is_extended_id=False,
-                data=CF.word_bytes(int(slot[CF.FS_WORD]), int(slot[CF.FS_DLC]))), now)
+                arbitration_id=int(slot[CF.FQ_ID]), is_extended_id=False,
+                data=CF.word_bytes(int(slot[CF.FQ_WORD]), int(slot[CF.FQ_DLC]))), now)
 
     def _run(self) -> None:
         if self.thread_cpus or self.thread_fifo_priority:

@@ -143,17 +143,17 @@ FF_CAP = FIFO_HEADER.CAP
 FF_REFUSED = FIFO_HEADER.REFUSED
 FF_HDR = FIFO_HEADER.size
 
-FIFO_SLOT = Layout("FS_", (
+FIFO_SLOT = Layout("FQ_", (
     ("arrival", 1, "CLOCK_MONOTONIC ns the frame was put on the bus"),
     ("id", 1),
     ("dlc", 1),
     ("word", 1, "the payload"),
 ))
-FS_ARRIVAL = FIFO_SLOT.ARRIVAL
-FS_ID = FIFO_SLOT.ID
-FS_DLC = FIFO_SLOT.DLC
-FS_WORD = FIFO_SLOT.WORD
-FS_N = FIFO_SLOT.size
+FQ_ARRIVAL = FIFO_SLOT.ARRIVAL
+FQ_ID = FIFO_SLOT.ID
+FQ_DLC = FIFO_SLOT.DLC
+FQ_WORD = FIFO_SLOT.WORD
+FQ_N = FIFO_SLOT.size
 
 FIFO_SLOTS = 64  # 64 ms of setpoints at 1 kHz: longer than any watchdog lets a board wait
 MAX_FIFO_SLOTS = 4096
@@ -166,7 +166,7 @@ def fifo_new(n_slots: int = FIFO_SLOTS) -> np.ndarray:
     n = int(n_slots)
     if not 1 <= n <= MAX_FIFO_SLOTS:
         raise ValueError(f"a frame FIFO has 1..{MAX_FIFO_SLOTS} slots, got {n_slots!r}")
-    f = np.zeros(FF_HDR + n * FS_N, np.int64)
+    f = np.zeros(FF_HDR + n * FQ_N, np.int64)
     f[FF_CAP] = n
     return f
 
@@ -178,11 +178,11 @@ def fifo_push(f: np.ndarray, arrival_ns: int, can_id: int, dlc: int, word: int) 
     if w - f[FF_R] >= f[FF_CAP]:
         f[FF_REFUSED] += 1
         return False
-    base = FF_HDR + (w % f[FF_CAP]) * FS_N
-    f[base + FS_ARRIVAL] = arrival_ns
-    f[base + FS_ID] = can_id
-    f[base + FS_DLC] = dlc
-    f[base + FS_WORD] = word
+    base = FF_HDR + (w % f[FF_CAP]) * FQ_N
+    f[base + FQ_ARRIVAL] = arrival_ns
+    f[base + FQ_ID] = can_id
+    f[base + FQ_DLC] = dlc
+    f[base + FQ_WORD] = word
     release_fence()
     f[FF_W] = w + 1
     return True
@@ -205,20 +205,20 @@ def fifo_head_arrival(f: np.ndarray) -> int:
     if f[FF_W] - r <= 0:
         return NONE_PENDING
     acquire_fence()
-    return f[FF_HDR + (r % f[FF_CAP]) * FS_N + FS_ARRIVAL]
+    return f[FF_HDR + (r % f[FF_CAP]) * FQ_N + FQ_ARRIVAL]
 
 
 @njit(cache=True, nogil=True)
 def fifo_pop(f: np.ndarray, by_ns: float, out: np.ndarray) -> bool:
-    """The oldest frame that arrived by ``by_ns`` into ``out`` (int64[FS_N]); False: none."""
+    """The oldest frame that arrived by ``by_ns`` into ``out`` (int64[FQ_N]); False: none."""
     r = f[FF_R]
     if f[FF_W] - r <= 0:
         return False
     acquire_fence()
-    base = FF_HDR + (r % f[FF_CAP]) * FS_N
-    if f[base + FS_ARRIVAL] > by_ns:
+    base = FF_HDR + (r % f[FF_CAP]) * FQ_N
+    if f[base + FQ_ARRIVAL] > by_ns:
         return False
-    for i in range(FS_N):
+    for i in range(FQ_N):
         out[i] = f[base + i]
     release_fence()
     f[FF_R] = r + 1

@@ -70,7 +70,7 @@ def test_socketcan_frame_is_what_python_can_writes(can_id, dlc):
 
 def test_fifo_keeps_order_refuses_when_full_and_holds_frames_not_yet_arrived():
     f = CF.fifo_new(4)
-    slot = np.zeros(CF.FS_N, np.int64)
+    slot = np.zeros(CF.FQ_N, np.int64)
     for i in range(4):
         assert CF.fifo_push(f, 100 + i, P.ID_SETPOINT, 8, i)
     assert not CF.fifo_push(f, 200, P.ID_SETPOINT, 8, 99)  # full: refused, counted
@@ -79,10 +79,10 @@ def test_fifo_keeps_order_refuses_when_full_and_holds_frames_not_yet_arrived():
     assert not CF.fifo_pop(f, 99, slot)  # not arrived by then
     got = []
     while CF.fifo_pop(f, 102, slot):
-        got.append(int(slot[CF.FS_WORD]))
+        got.append(int(slot[CF.FQ_WORD]))
     assert got == [0, 1, 2] and CF.fifo_pending(f) == 1
     assert CF.fifo_push(f, 300, P.ID_COMMAND, 2, 7)  # room again; wraps around
-    assert CF.fifo_pop(f, np.inf, slot) and slot[CF.FS_WORD] == 3
+    assert CF.fifo_pop(f, np.inf, slot) and slot[CF.FQ_WORD] == 3
     assert CF.fifo_pop(f, np.inf, slot) and list(slot) == [300, P.ID_COMMAND, 2, 7]
     assert not CF.fifo_pop(f, np.inf, slot) and CF.fifo_head_arrival(f) == CF.NONE_PENDING
 

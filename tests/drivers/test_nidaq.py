@@ -67,7 +67,7 @@ from drivers.dac.device_io import (
     device_wait,
 )
 from drivers.dac.nidaq import TIMINGS, NidaqConfig, NidaqDac, NidaqError
-from hil.core.config import load_config
+from hil.core.config import ConfigError, load_config
 
 nidaqmx = pytest.importorskip("nidaqmx")
 from nidaqmx._base_interpreter import BaseInterpreter  # noqa: E402
@@ -676,7 +676,8 @@ def test_the_loopback_keys_are_read_and_checked():
                      ("nidaq.loopback_range_V=[2.0, 1.0]", "nidaq.loopback_range_V"),
                      ('nidaq.loopback_terminal_config="floating"',
                       "nidaq.loopback_terminal_config")):
-        with pytest.raises(BackendConfigError) as e:
+        # the schema refuses some at load (ConfigError), the backend the rest
+        with pytest.raises((BackendConfigError, ConfigError)) as e:
             NidaqConfig.from_config(load_config(overrides=[bad]))
         assert e.value.key == key and "\n" not in str(e.value), bad
 

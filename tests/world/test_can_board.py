@@ -387,7 +387,7 @@ def test_the_compiled_receive_path_judges_every_frame_as_the_python_one_does():
         for can_id, data in script:
             host.raw(can_id, data)
         py.receive()
-        fifo, slot = CF.fifo_new(64), np.zeros(CF.FS_N, np.int64)
+        fifo, slot = CF.fifo_new(64), np.zeros(CF.FQ_N, np.int64)
         for i, (can_id, data) in enumerate(script):
             assert CF.fifo_push(fifo, i, can_id, len(data), CF.bytes_word(data))
         n = RX.board_take_frames(comp.bp, comp.bs, comp.rx, comp.mb, comp.out_buf, fifo,
@@ -416,7 +416,7 @@ def test_a_watchdog_trip_refuses_the_next_arm_on_the_compiled_path_until_cleared
     board = CanBoard(DP, channel=f"board-{next(_chan)}", watchdog_s=0.005)
     try:
         bp, bs, rx, mb, out = board.bp, board.bs, board.rx, board.mb, board.out_buf
-        slot, raw, vals = np.zeros(CF.FS_N, np.int64), np.zeros(5, np.int64), np.zeros(5)
+        slot, raw, vals = np.zeros(CF.FQ_N, np.int64), np.zeros(5, np.int64), np.zeros(5)
         fifo, none = CF.fifo_new(8), CF.fifo_new(1)
 
         def send(*frames):
@@ -444,20 +444,20 @@ def test_the_board_clock_heartbeat_reports_its_state_and_both_paths_counts():
     board = CanBoard(DP, channel=f"board-{next(_chan)}")
     try:
         bs, rx = board.bs, board.rx
-        up, slot = CF.fifo_new(4), np.zeros(CF.FS_N, np.int64)
+        up, slot = CF.fifo_new(4), np.zeros(CF.FQ_N, np.int64)
         rx[RX.RX_HB_ON] = 1
         rx[RX.RX_OK], rx[RX.RX_PY_OK], rx[RX.RX_REJ + P.BF_RANGE], rx[RX.RX_PY_REJ] = 7, 2, 1, 1
         bs[cb.B_ARMED], bs[cb.B_BIAS] = 1.0, 250.0
         assert RX.board_heartbeat(bs, rx, up, 5)
         assert not RX.board_heartbeat(bs, rx, up, 6)  # not due again yet
-        assert CF.fifo_pop(up, np.inf, slot) and slot[CF.FS_ID] == P.ID_STATUS
-        data = CF.word_bytes(int(slot[CF.FS_WORD]), 8)
+        assert CF.fifo_pop(up, np.inf, slot) and slot[CF.FQ_ID] == P.ID_STATUS
+        data = CF.word_bytes(int(slot[CF.FQ_WORD]), 8)
         st = P.unpack_status(data)
         assert P.check_frame(P.ID_STATUS, data)
         assert (st.state, st.bias_raw, st.rx_ok, st.rx_reject) == (P.ST_ARMED, 200, 9, 2)
         bs[cb.B_ARMED], bs[cb.B_TRIPPED] = 0.0, 1.0
         bs[cb.B_K] = rx[RX.RX_HB_NEXT]
         assert RX.board_heartbeat(bs, rx, up, 7) and CF.fifo_pop(up, np.inf, slot)
-        assert P.unpack_status(CF.word_bytes(int(slot[CF.FS_WORD]), 8)).state == P.ST_FAULT
+        assert P.unpack_status(CF.word_bytes(int(slot[CF.FQ_WORD]), 8)).state == P.ST_FAULT
     finally:
         board.close()

@@ -338,11 +338,11 @@ def test_a_silent_loop_is_what_the_link_reports_and_the_board_watchdog_trips_on(
 
 def _on_fifo(fifo: np.ndarray) -> list[tuple[int, bytes]]:
     """The frames waiting on a simulated bus FIFO, CRC-checked: [(id, payload)]."""
-    slot, got = np.zeros(CF.FS_N, np.int64), []
+    slot, got = np.zeros(CF.FQ_N, np.int64), []
     while CF.fifo_pop(fifo, np.inf, slot):
-        data = CF.word_bytes(int(slot[CF.FS_WORD]), int(slot[CF.FS_DLC]))
-        assert P.check_frame(int(slot[CF.FS_ID]), data)
-        got.append((int(slot[CF.FS_ID]), data))
+        data = CF.word_bytes(int(slot[CF.FQ_WORD]), int(slot[CF.FQ_DLC]))
+        assert P.check_frame(int(slot[CF.FQ_ID]), data)
+        got.append((int(slot[CF.FQ_ID]), data))
     return got
 
 
