@@ -293,6 +293,27 @@ def _bits(maxdata: int) -> str:
     return "not a whole number of bits"
 
 
+def _volt_range(lib: Any, h: int, s: int, ch: int, r: int, key: str,
+                where: str) -> tuple[ComediRange, int]:
+    """Range ``r`` of a channel, checked to exist and to be in volts (``key`` names the
+    config key a refusal is about); with the channel's number of ranges."""
+    n_r = lib.comedi_get_n_ranges(h, s, ch)
+    if not 0 <= r < n_r:
+        raise BackendConfigError(key, f"comedi: {where} subdevice {s} channel {ch} has "
+                                      f"{max(n_r, 0)} ranges ({_ranges(lib, h, s, ch, n_r)}); "
+                                      f"{key} = {r}")
+    p = lib.comedi_get_range(h, s, ch, r)
+    if not p:
+        raise BackendConfigError(key, f"comedi: {where} subdevice {s} channel {ch} range {r}: "
+                                      f"{_strerror(lib)}")
+    rng = ctypes.cast(p, ctypes.POINTER(ComediRange)).contents
+    if rng.unit != UNIT_VOLT:
+        raise BackendConfigError(key, f"comedi: {where} subdevice {s} channel {ch} range "
+                                      f"{_range_text(lib, h, s, ch, r)} is not in volts "
+                                      f"(ranges: {_ranges(lib, h, s, ch, n_r)})")
+    return rng, n_r
+
+
 def open_board(lib: Any, config: ComediConfig, caps: DacCapabilities) -> Board:
     """Open ``config.device`` and check the board against ``config`` and ``caps``; a
     refusal is a :class:`BackendConfigError` naming the key, the device and what it has
@@ -351,20 +372,7 @@ def _check_board(lib: Any, h: int, config: ComediConfig, caps: DacCapabilities) 
                                      f"channel {ch} has maxdata {maxdata} ({_bits(maxdata)}); "
                                      f"dac.resolution_bits = {caps.resolution_bits} needs "
                                      f"{caps.code_max}")
-        n_r = lib.comedi_get_n_ranges(h, s, ch)
-        if not 0 <= r < n_r:
-            raise BackendConfigError("comedi.range", f"comedi: {where} subdevice {s} channel "
-                                     f"{ch} has {max(n_r, 0)} ranges "
-                                     f"({_ranges(lib, h, s, ch, n_r)}); comedi.range = {r}")
-        p = lib.comedi_get_range(h, s, ch, r)
-        if not p:
-            raise BackendConfigError("comedi.range", f"comedi: {where} subdevice {s} channel "
-                                     f"{ch} range {r}: {_strerror(lib)}")
-        rng = ctypes.cast(p, ctypes.POINTER(ComediRange)).contents
-        if rng.unit != UNIT_VOLT:
-            raise BackendConfigError("comedi.range", f"comedi: {where} subdevice {s} channel "
-                                     f"{ch} range {_range_text(lib, h, s, ch, r)} is not in "
-                                     f"volts (ranges: {_ranges(lib, h, s, ch, n_r)})")
+        rng, n_r = _volt_range(lib, h, s, ch, r, "comedi.range", where)
         if not (math.isclose(rng.min, lo, abs_tol=1e-6)
                 and math.isclose(rng.max, hi, abs_tol=1e-6)):
             raise BackendConfigError("dac.range_V", f"comedi: {where} subdevice {s} channel "
@@ -402,20 +410,10 @@ def open_input(lib: Any, board: Board, config: ComediConfig) -> AnalogIn:
     if maxdata <= 0:
         raise BackendConfigError("comedi.loopback_input", f"comedi: {where} subdevice {s} "
                                  f"channel {ch} reports maxdata {maxdata}: {_strerror(lib)}")
-    n_r = lib.comedi_get_n_ranges(h, s, ch)
-    if not 0 <= r < n_r:
+    rng, _ = _volt_range(lib, h, s, ch, r, "comedi.loopback_range", where)
+    if not rng.max > rng.min:
         raise BackendConfigError("comedi.loopback_range", f"comedi: {where} subdevice {s} "
-                                 f"channel {ch} has {max(n_r, 0)} ranges "
-                                 f"({_ranges(lib, h, s, ch, n_r)}); comedi.loopback_range = {r}")
-    p = lib.comedi_get_range(h, s, ch, r)
-    if not p:
-        raise BackendConfigError("comedi.loopback_range", f"comedi: {where} subdevice {s} "
-                                 f"channel {ch} range {r}: {_strerror(lib)}")
-    rng = ctypes.cast(p, ctypes.POINTER(ComediRange)).contents
-    if rng.unit != UNIT_VOLT or not rng.max > rng.min:
-        raise BackendConfigError("comedi.loopback_range", f"comedi: {where} subdevice {s} "
-                                 f"channel {ch} range {_range_text(lib, h, s, ch, r)} is not "
-                                 f"in volts (ranges: {_ranges(lib, h, s, ch, n_r)})")
+                                 f"channel {ch} range {_range_text(lib, h, s, ch, r)} is empty")
     fn = ctypes.cast(lib.comedi_data_read, ctypes.c_void_p).value or 0
     return comedi_input(fn, h, int(s), ch, r, AREF_CODES[config.loopback_aref], maxdata,
                         (float(rng.min), float(rng.max)))
