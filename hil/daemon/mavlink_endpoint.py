@@ -127,6 +127,10 @@ FORCE_DISARM_MAGIC = 21196
 MAX_MISSION_ITEMS = 256
 STATUSTEXT_LEN = 50
 
+# messages a ground station needs to keep the link, and the longest interval allowed
+# (MAVLink's heartbeat is at least 1 Hz; QGroundControl and MAVProxy time a link out on it)
+LINK_KEEPING_S = {mav.MAVLINK_MSG_ID_HEARTBEAT: 1.0}
+
 # what MAV_CMD_REQUEST_MESSAGE answers (and SET_MESSAGE_INTERVAL streams, but
 # AUTOPILOT_VERSION: a one-off)
 _TELEMETRY_MSGS = (
@@ -1101,6 +1105,12 @@ class MavlinkEndpoint:
             us = param(p, 2, "message interval (us)", lo=-1)
             if msgid not in self._intervals:
                 return DEN, f"message {msgid} not streamed"
+            keep = LINK_KEEPING_S.get(msgid)
+            if keep is not None and (us < 0 or us * 1e-6 > keep):
+                # a ground station declares the link lost without it: no command may
+                # silence it, signed or not
+                return DEN, (f"message {msgid} keeps the link: it cannot be stopped or "
+                             f"slowed past {keep:g} s")
             if us == 0:
                 self._intervals[msgid] = self._default_intervals[msgid]
             elif us < 0:

@@ -340,6 +340,32 @@ def test_nan_means_unused_and_hostile_parameters_are_refused_with_an_ack(
     assert state_of(c.heartbeat()) == State.STANDBY  # nothing above changed the state
 
 
+def test_no_command_can_silence_or_slow_the_heartbeat(
+        rig: Callable[..., tuple[MavlinkEndpoint, Client]]) -> None:
+    """A ground station declares the link lost without HEARTBEAT: a message interval of
+    -1 (stop) or slower than 1 s is refused with the reason, and the heartbeat goes on
+    at its rate; other streams may still be stopped, and HEARTBEAT set faster or back to
+    its default."""
+    ep, c = rig()
+    hb = mav.MAVLINK_MSG_ID_HEARTBEAT
+    for us in (-1, 5e6, 1e9):
+        c.clear()
+        assert c.command(mav.MAV_CMD_SET_MESSAGE_INTERVAL, hb, us) == mav.MAV_RESULT_DENIED
+        assert "keeps the link" in c.text("keeps the link"), us
+    c.clear()
+    t0 = time.monotonic()
+    beats = 0
+    while time.monotonic() - t0 < 2.5:
+        c.heartbeat()
+        beats += 1
+    assert beats >= 2  # still about 1 Hz (the default), not stopped
+    assert c.command(mav.MAV_CMD_SET_MESSAGE_INTERVAL, hb, 5e5) == mav.MAV_RESULT_ACCEPTED
+    assert c.command(mav.MAV_CMD_SET_MESSAGE_INTERVAL, hb, 0) == mav.MAV_RESULT_ACCEPTED
+    assert c.command(mav.MAV_CMD_SET_MESSAGE_INTERVAL, mav.MAVLINK_MSG_ID_ATTITUDE,
+                     -1) == mav.MAV_RESULT_ACCEPTED
+    assert ep.stats().get("internal_errors", 0) == 0
+
+
 def test_heartbeat_follows_a_state_change_at_once(
         rig: Callable[..., tuple[MavlinkEndpoint, Client]]) -> None:
     """The armed flag reaches the ground station with the change, not up to 1 s later."""
