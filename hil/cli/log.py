@@ -23,7 +23,7 @@ import numpy as np
 
 from hil.cli.errors import ArgumentParser, guarded
 from hil.core import recorder
-from hil.core.files import FileRefused, OutputFailed
+from hil.core.files import FileRefused, OutputFailed, atomic_output, refuse_clobber
 
 PROG = "hil-log"
 
@@ -115,8 +115,11 @@ def _export(path: Path, to: str, out: Path | None) -> int:
     side = recorder.read_sidecar(path) or {}
     if to == "csv":
         out = out or path.with_suffix(".csv")
+        refuse_clobber(out, [path, recorder.sidecar_path(path)])
         names, flat = _columns(arr)
-        np.savetxt(out, flat, delimiter=",", header=",".join(names), comments="", fmt="%.17g")
+        with atomic_output(out) as fh:  # whole or not at all
+            np.savetxt(fh, flat, delimiter=",", header=",".join(names), comments="",
+                       fmt="%.17g")
     else:
         try:
             import h5py
@@ -125,7 +128,8 @@ def _export(path: Path, to: str, out: Path | None) -> int:
                   "(or export --to csv)", file=sys.stderr)
             return 2
         out = out or path.with_suffix(".h5")
-        with h5py.File(out, "w") as f:
+        refuse_clobber(out, [path, recorder.sidecar_path(path)])
+        with atomic_output(out) as fh, h5py.File(fh, "w") as f:
             if arr.dtype.names:
                 for name in arr.dtype.names:
                     f.create_dataset(name, data=np.ascontiguousarray(arr[name]))

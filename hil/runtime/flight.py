@@ -123,9 +123,9 @@ def resolve_flight(name_or_path: str) -> Path:
     looks_like_path = s.endswith(".toml") or "/" in s or "\\" in s
     if looks_like_path:
         p = Path(s)
-        if not p.is_file():
+        if not p.exists():
             raise ConfigError("flight", f"file not found: {s}")
-        return p
+        return p  # load_toml refuses a directory, FIFO or device by name
     p = configs.path("flights", s + ".toml")
     if not p.is_file():
         names = ", ".join(shipped_flights()) or "(none)"

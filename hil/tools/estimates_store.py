@@ -72,11 +72,9 @@ def load(path: str | Path, robot: str) -> dict | None:
     """The stored estimates of ``robot``, or None if the file or the robot is absent.
     Every entry of the file is checked (:class:`EstimatesFileError`, one line)."""
     p = Path(path)
-    if p.exists() and not p.is_file():
-        raise EstimatesFileError(p, "", "is not a regular file")
-    if not p.is_file():
+    if not p.exists():
         return None
-    data = _read(p)
+    data = _read(p)  # a directory, FIFO or device refused by name, unread
     if robot not in data:
         return None
     return _check(robot, data[robot], p)
