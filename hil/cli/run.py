@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import os
 import signal
 import sys
 from pathlib import Path
@@ -167,6 +168,26 @@ def check_only(cfg: dict, args: argparse.Namespace) -> int:
     return out.exit_code(0 if res.ok else 2, flown=False)
 
 
+def _check_daemon_paths(cfg: dict, args: argparse.Namespace) -> None:
+    """The daemon's files, checked at start-up, not found wrong mid-flight: the log
+    folder is a folder it can write (made if missing), the parameters file not a folder."""
+    flag = "--log-dir" if args.log_dir else "recorder.directory"
+    log_dir = Path(args.log_dir or cfg["recorder"]["directory"])
+    if log_dir.exists() and not log_dir.is_dir():
+        raise ConfigError(flag, f"{log_dir} is a file, not a folder for flight logs")
+    try:
+        log_dir.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise ConfigError(flag, f"{log_dir}: cannot be made ({exc.strerror or exc})") from None
+    if not os.access(log_dir, os.W_OK | os.X_OK):
+        raise ConfigError(flag, f"{log_dir}: not writable")
+    params = cfg["mavlink"]["params_file"]
+    if params and Path(params).is_dir():
+        raise ConfigError("mavlink.params_file", f"{params} is a directory, not a file")
+    if params and Path(params).exists() and not Path(params).is_file():
+        raise ConfigError("mavlink.params_file", f"{params} is not a regular file")
+
+
 def daemon(cfg: dict, args: argparse.Namespace, key: bytes | None = None) -> int:
     """Serve MAVLink until SIGTERM/SIGINT; every exit leaves the outputs safe."""
     import signal
@@ -191,7 +212,8 @@ def daemon(cfg: dict, args: argparse.Namespace, key: bytes | None = None) -> int
         if not args.quiet:
             print("hil-run daemon: warming up ...", file=sys.stderr, flush=True)
         rig.start()
-        ep = MavlinkEndpoint(rig, args.mavlink or m["url"], cfg=cfg, sysid=int(m["sysid"]),
+        url = args.mavlink if args.mavlink is not None else m["url"]
+        ep = MavlinkEndpoint(rig, url, cfg=cfg, sysid=int(m["sysid"]),
                              compid=int(m["compid"]), telemetry_hz=float(m["telemetry_hz"]),
                              heartbeat_hz=float(m["heartbeat_hz"]), signing_key=key,
                              params_file=m["params_file"] or None,
@@ -246,11 +268,13 @@ def main(argv: list[str] | None = None) -> int:
             from hil.daemon.mavlink_endpoint import BadUrl, check_url
             from hil.daemon.signing import KeyFileError, load_key
 
-            url_flag = "--mavlink" if args.mavlink else "mavlink.url"
-            try:  # refused before the world, the loop or a socket exists
-                check_url(args.mavlink or cfg["mavlink"]["url"])
+            url_flag = "--mavlink" if args.mavlink is not None else "mavlink.url"
+            try:  # refused before the world, the loop or a socket exists (an empty
+                # --mavlink too: it is not "the config's")
+                check_url(args.mavlink if args.mavlink is not None else cfg["mavlink"]["url"])
             except BadUrl as exc:
                 raise ConfigError(url_flag, str(exc)) from None
+            _check_daemon_paths(cfg, args)
             key_file = args.mavlink_key or cfg["mavlink"]["signing_key"]
             try:
                 key = load_key(key_file) if key_file else None
