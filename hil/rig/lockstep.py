@@ -19,6 +19,7 @@ chunks (``run_with_board``).
 
 from __future__ import annotations
 
+import copy
 import os
 import signal
 import time
@@ -357,3 +358,25 @@ def fly(cfg: dict, flight: Flight, estimates: dict | None = None,
     if link is not None:  # the driver-board link's counters, under the backend's name
         summary[a["driver"].name] = link
     return FlightResult(rows=rows, summary=summary)
+
+
+def lockstep_envelope(cfg: dict, flight: Flight, seeds: range | list[int],
+                      duration_s: float | None = None) -> dict[str, float]:
+    """The worst RMS per axis (cm) of ``flight`` flown in lockstep once per noise seed.
+
+    Why: a real-time flight meets the same seeded noise on other ticks (a pose that
+    arrives a tick later shifts every sample after it), so it is one more realisation
+    of the noise, and is judged against the spread of realisations, not one of them.
+    """
+    worst = {ax: 0.0 for ax in "xyz"}
+    for seed in seeds:
+        c = copy.deepcopy(cfg)
+        c["sim"]["seed"] = int(seed)
+        s = fly(c, flight, None, duration_s=duration_s, sha256=False).summary
+        rms = [float(s["rms_cm"][ax]) for ax in "xyz"]
+        if s["cutoff"] is not None or not np.all(np.isfinite(rms)):
+            raise ValueError(f"lockstep seed {seed}: no RMS to judge by (cut-off "
+                             f"{s['cutoff']}, window {s['eval_window_s']} s)")
+        for ax, v in zip("xyz", rms, strict=True):
+            worst[ax] = max(worst[ax], v)
+    return worst

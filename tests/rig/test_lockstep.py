@@ -6,7 +6,7 @@ from __future__ import annotations
 import pytest
 
 from hil.core.config import ConfigError, load_config
-from hil.rig.lockstep import fly
+from hil.rig.lockstep import fly, lockstep_envelope
 from hil.runtime.flight import load_flight
 from tests.support.configs import TABLE1_ROW1_SEEDS, seeded_config
 
@@ -76,3 +76,14 @@ def test_a_duration_longer_than_the_flight_holds_the_last_waypoint():
         assert s["rms_cm"][ax] <= bound
     short = fly(cfg, flight, None, duration_s=2.0).summary
     assert short["eval_window_s"][1] == 2.0 and short["cutoff"] is None
+
+
+def test_lockstep_envelope_is_the_worst_seed_per_axis():
+    cfg, flight = load_config(), load_flight("hover")
+    one = [fly(load_config(overrides=[f"sim.seed={s}"]), flight, None, duration_s=2.5)
+           .summary["rms_cm"] for s in (2, 3)]
+    env = lockstep_envelope(cfg, flight, seeds=(2, 3), duration_s=2.5)
+    assert env == {ax: max(r[ax] for r in one) for ax in "xyz"}
+    assert cfg["sim"]["seed"] == 1  # the caller's config is not changed
+    with pytest.raises(ValueError, match="no RMS"):  # a window the flight never reached
+        lockstep_envelope(cfg, flight, seeds=(2,), duration_s=0.5)
