@@ -8,10 +8,10 @@ import json
 import pytest
 
 from hil.cli.run import main as run_main
-from hil.rig.lockstep import fly
 from hil.runtime.flight import load_flight
 from tests.support.realtime import (
     assert_outputs_safe,
+    assert_within_lockstep_envelope,
     cli_sets,
     refused_in_json,
     rt_config,
@@ -54,15 +54,12 @@ def test_realtime_hover_through_can(rt_can):
 
 
 @pytest.mark.rt
-def test_realtime_hover_through_can_within_20_percent_of_loopback(rt_can):
+def test_realtime_hover_through_can_within_the_lockstep_envelope(rt_can):
     _, s = rt_can
     skip_if_the_machine_stalled(s)
     # the board now rides through host pauses up to its watchdog (the backend's declared
     # tolerance): a flight that did is judged for accuracy only when nothing measurably
     # stalled it (the loop's hold, the world's lag, the link's threads)
     skip_if_the_tracking_was_disturbed(s)
-    lock = fly(rt_config(), load_flight("hover"), None, duration_s=4.0).summary
-    for ax in "xyz":
-        # as tests/test_realtime.py: within 20 % of the lockstep loopback flight, plus
-        # 0.01 cm (the mocap's static bias floor)
-        assert s["rms_cm"][ax] <= 1.2 * lock["rms_cm"][ax] + 0.01, (ax, s["rms_cm"], lock)
+    # as tests/rig/test_realtime.py: within lockstep's noise envelope (the loopback DAC)
+    assert_within_lockstep_envelope(s, rt_config(), load_flight("hover"), duration_s=4.0)

@@ -17,12 +17,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from hil.rig.lockstep import lockstep_envelope
 from hil.rig.realtime import save_recording
 from hil.rig.replay import load_recording, replay
 from hil.runtime.flight import load_flight
 from tests.support.realtime import (
     assert_outputs_safe,
+    assert_within_lockstep_envelope,
     cli_sets,
     fly_or_skip,
     process_alive,
@@ -54,17 +54,8 @@ def test_realtime_hover_holds_lockstep_accuracy(rt_flight):
     # the loop's longest hold and the world's lag, measured: a stalled flight's accuracy
     # is the machine's (world-late's bounds let a 20 ms gap through), lockstep judges ours
     skip_if_the_tracking_was_disturbed(s, cfg)
-    # the real-time flight's noise realisation is not lockstep's (the same seeded
-    # mocap noise and turbulence meet the robot on other ticks once a pose's arrival
-    # moves by a tick), so it is judged against the envelope of five lockstep seeds
-    # (5-s hovers: X 0.041-0.061, Y 0.022-0.042, Z 0.013-0.034 cm over seeds 1-10),
-    # with half that again for what a shared host's sub-watchdog holds cost the drive
-    # (measured beside the envelope by benchmarks/bench_rt_accuracy.py); a real-time
-    # path that loses a tick of delay or drops poses doubles it
-    envelope = lockstep_envelope(cfg, flight, seeds=range(1, 6), duration_s=5.0)
+    assert_within_lockstep_envelope(s, cfg, flight, duration_s=5.0)
     for ax in "xyz":
-        bound = 1.5 * envelope[ax] + 0.01  # + the mocap's static bias floor
-        assert s["rms_cm"][ax] <= bound, (ax, s["rms_cm"], envelope)
         assert s["rms_cm"][ax] <= flight.paper_rms_cm["xyz".index(ax)]
     assert s["ticks"] > 0.9 * 50_000
     assert s["datagrams"]["received"] > 0.9 * 2500

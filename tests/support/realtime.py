@@ -115,6 +115,27 @@ def skip_if_the_tracking_was_disturbed(summary: dict[str, Any], cfg: dict | None
                     f"{hold:.1f} ms, world or link {late:.1f} ms late)")
 
 
+def assert_within_lockstep_envelope(summary: dict[str, Any], cfg: dict, flight,
+                                    duration_s: float) -> None:
+    """A real-time flight's RMS against lockstep's noise envelope, per axis.
+
+    The real-time flight meets the seeded mocap noise and turbulence on other ticks
+    (a pose that arrives a tick later shifts every sample after it), so it is one
+    more realisation of the noise and is judged against the worst of five lockstep
+    seeds (5-s hover, seeds 1-10: X 0.041-0.061, Y 0.022-0.042, Z 0.013-0.034 cm),
+    with half that again for a shared host's sub-watchdog holds (measured beside
+    the envelope by benchmarks/bench_rt_accuracy.py), plus 0.01 cm (the mocap's
+    static bias floor). A real-time path that loses a tick of delay or drops poses
+    doubles the error.
+    """
+    from hil.rig.lockstep import lockstep_envelope
+
+    envelope = lockstep_envelope(cfg, flight, seeds=range(1, 6), duration_s=duration_s)
+    for ax in "xyz":
+        bound = 1.5 * envelope[ax] + 0.01
+        assert summary["rms_cm"][ax] <= bound, (ax, summary["rms_cm"], envelope)
+
+
 def skip_if_the_machine_stalled(summary: dict[str, Any], cfg: dict | None = None,
                                 expected_cause: str | None = None) -> None:
     reason = machine_stall_reason(summary, cfg, expected_cause)
