@@ -52,9 +52,12 @@ def test_the_loopback_world_reads_back_the_step_after_its_configured_delay():
     lat = res["latency_us"]
     assert res["edges_seen"] == res["edges"] == 2 * STEPS
     # the world samples at t0 + k P + P/2: 50 us after the tick's start, less how long
-    # after its start the writer wrote (a few us; a late write reads a tick late)
+    # after its start the writer wrote (a few us). A write later than P/2 (a host's
+    # jitter: a fresh-clone run saw one 96 us late) is read at the next tick's midpoint,
+    # 50-150 us less its lateness: never more than one period after the write
     assert abs(lat["median"] - res["configured_delay_us"]) < 100.0
-    assert lat["max"] <= 50.0 + 1.0
+    assert lat["median"] <= 50.0 + 1.0
+    assert lat["max"] <= 100.0 + 1.0
     wf = res["waveform"]
     assert wf["samples"] > 0.9 * 3000  # written before their sample time
     assert wf["mismatched_samples"] == 0 and wf["rms_vs_written_V"] == 0.0
