@@ -17,7 +17,12 @@ always with the measured reason (tests/support/realtime.py).
 
 from __future__ import annotations
 
+import contextlib
 import os
+import subprocess
+from pathlib import Path
+
+import pytest
 
 from tests.support.realtime import FIFO, RT_SETTINGS
 
@@ -26,3 +31,19 @@ def pytest_report_header(config) -> list[str]:
     """What the real-time tests run with here: their skips depend on it."""
     fifo = f"SCHED_FIFO priority {FIFO}" if FIFO else "no SCHED_FIFO (not root)"
     return [f"real-time tests: {fifo}, {os.cpu_count()} CPUs, --set {' '.join(RT_SETTINGS)}"]
+
+
+@pytest.fixture
+def small_disk(tmp_path: Path):
+    """A 1 MiB tmpfs (root only): a disk that fills."""
+    mnt = tmp_path / "small"
+    mnt.mkdir()
+    r = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=1m", "tmpfs", str(mnt)],
+                       capture_output=True)
+    if r.returncode != 0:
+        pytest.skip(f"cannot mount a small tmpfs here ({r.stderr.decode().strip()[:80]})")
+    try:
+        yield mnt
+    finally:
+        with contextlib.suppress(Exception):
+            subprocess.run(["umount", str(mnt)], check=False)

@@ -7,9 +7,10 @@ CSV with one column per scalar (``pos_x``, ``wrench_0``...), or HDF5 (needs h5py
 one dataset per field and the sidecar metadata as attributes.
 
 Every log is checked before a row is printed or exported (:func:`hil.core.recorder.read`):
-a file that is not a log or fails its checksum is one line and exit 2; a torn log (its
-writer killed mid-flush, or a copy cut short) gives every complete row, with one warning
-line on stderr per thing the checksum does not cover.
+a file that is not a log or fails its checksum is one line and exit 2, and so is one
+holding anything its checksum does not cover (a legacy file without one, rows after the
+checksummed ones, a copy cut short, a writer that failed) unless ``--force`` is given:
+then every complete row is read, with one warning line on stderr per thing not checked.
 """
 
 from __future__ import annotations
@@ -47,9 +48,18 @@ def _columns(arr: np.ndarray) -> tuple[list[str], np.ndarray]:
     return names, np.hstack(cols) if cols else np.zeros((len(arr), 0))
 
 
-def _read(path: Path) -> recorder.LogFile:
-    """The checked log; each note (rows the checksum does not cover) is a warning line."""
+class Unverified(ValueError):
+    """A log holding rows or bytes its checksum does not cover, read without --force."""
+
+
+def _read(path: Path, force: bool) -> recorder.LogFile:
+    """The checked log. Anything its checksum does not vouch for refuses it, unless
+    ``force``: then each such thing is a warning line and every complete row is read."""
     rec = recorder.read(path)
+    problems = rec.unverified()
+    if problems and not force:
+        raise Unverified(f"not verified: {'; '.join(problems)} (--force reads it anyway, "
+                         "saying what was not checked)")
     for note in rec.notes:
         print(f"{PROG}: warning: {path}: {note}", file=sys.stderr)
     return rec
@@ -60,8 +70,8 @@ def _cutoff_code(value: float) -> int | None:
     return int(value) if np.isfinite(value) and float(value).is_integer() else None
 
 
-def _info(path: Path) -> int:
-    rec = _read(path)
+def _info(path: Path, force: bool) -> int:
+    rec = _read(path, force)
     arr = rec.rows
     side = recorder.read_sidecar(path) or {}
     print(f"{path}")
@@ -69,6 +79,9 @@ def _info(path: Path) -> int:
              else f" ({rec.missing} of the counted rows missing)" if rec.missing else "")
     print(f"  rows      {len(arr)}{extra}")
     print(f"  checksum  {rec.checksum}")
+    if rec.state is not None:
+        print(f"  writer    {rec.state}" + (" (killed, or still writing)"
+                                             if rec.state == "open" else ""))
     if arr.dtype.names:
         print(f"  fields    {', '.join(arr.dtype.names)}")
     else:
@@ -110,8 +123,8 @@ def _info(path: Path) -> int:
     return 0
 
 
-def _export(path: Path, to: str, out: Path | None) -> int:
-    arr = _read(path).rows
+def _export(path: Path, to: str, out: Path | None, force: bool) -> int:
+    arr = _read(path, force).rows
     side = recorder.read_sidecar(path) or {}
     if to == "csv":
         out = out or path.with_suffix(".csv")
@@ -150,15 +163,22 @@ def main(argv: Sequence[str] | None = None) -> int:
     sub = ap.add_subparsers(dest="cmd", required=True)
     p_info = sub.add_parser("info", help="summary of a log")
     p_info.add_argument("log", type=Path)
+    p_info.add_argument("--force", action="store_true",
+                        help="read a log its checksum does not fully cover (legacy, cut "
+                             "short, appended to, writer failed), saying what was not "
+                             "checked")
     p_exp = sub.add_parser("export", help="write CSV or HDF5")
     p_exp.add_argument("log", type=Path)
     p_exp.add_argument("--to", choices=("csv", "h5"), required=True)
     p_exp.add_argument("--out", type=Path, default=None)
+    p_exp.add_argument("--force", action="store_true",
+                       help="export a log its checksum does not fully cover, saying what "
+                            "was not checked")
     args = ap.parse_args(argv)
     try:
         if args.cmd == "info":
-            return _info(args.log)
-        return _export(args.log, args.to, args.out)
+            return _info(args.log, args.force)
+        return _export(args.log, args.to, args.out, args.force)
     except (OSError, ValueError) as e:  # recorder.CorruptLog is a ValueError
         text = str(e).splitlines()[0] if str(e) else type(e).__name__
         named = isinstance(e, (FileRefused, OutputFailed))  # their text names the file

@@ -18,17 +18,24 @@ data write and the header rewrite leaves complete extra rows after the counted o
 :func:`load` (``recover=True``) returns those too. (Against power loss, set
 ``fsync=True``: data is then synced before the header that counts it.)
 
-Checksum (format ``hil-recorder/2``): the header ends with a Python comment
-``# hil-recorder/2 rows=N crc32=XXXXXXXX``, the CRC-32 of the dtype and the N counted
-rows, written in the same ``pwrite`` that publishes N (numpy evaluates the header as a
-Python literal, so the comment is invisible to ``np.load``). It is a running CRC the
-writer thread extends per flushed block, never the producer: the 10 kHz tick only
-copies into the ring. Per block, not at close, because a file whose writer was killed
-never reaches its close and must still verify; CRC-32 (zlib, GB/s) rather than sha256
-because this guards against corruption (a flipped bit, a torn copy), not tampering, and
-the writer shares two cores with the loop. :func:`read` checks it before returning a
-row, and says which rows it could not vouch for (a torn tail, a file cut short, a log
-written before checksums).
+Checksum (format ``hil-recorder/3``): a ``.npy`` of version 2.0 whose header ends with
+a fixed field, ``# hil-recorder/3 rows=N crc32=XXXXXXXX state=S``, at a fixed place (the
+last bytes before the header's newline): the CRC-32 of the dtype and the N counted rows
+and the writer's state (``o`` open, ``c`` closed, ``f`` failed: the disk was full or a
+write failed, the file ends there), written in the same ``pwrite`` that publishes N
+(numpy evaluates the header as a Python literal, so the comment is invisible to
+``np.load``). The reader requires the field in every version-2.0 file: a damaged or
+missing one is a corrupt file, never "no checksum". Version 1.0 files are the legacy
+ones (``hil-recorder/2``, the same comment anywhere in the header, or none at all
+before checksums and from ``np.save``). It is a running CRC the writer thread extends
+per flushed block, never the producer: the 10 kHz tick only copies into the ring. Per
+block, not at close, because a file whose writer was killed never reaches its close
+and must still verify; CRC-32 (zlib, GB/s) rather than sha256 because this guards
+against corruption (a flipped bit, a torn copy), not tampering, and the writer shares
+two cores with the loop. :func:`read` checks it before returning a row, and says which
+rows it could not vouch for (a torn tail, a file cut short, a legacy log);
+:meth:`LogFile.unverified` lists them, and the tools refuse such a file without
+``--force``.
 
 Rows are ``width`` float64 (e.g. :data:`hil.runtime.flightlog.LOG_N`); with ``dtype`` (a
 structured dtype of the same itemsize, e.g. :data:`hil.runtime.flightlog.LOG_DTYPE`) the header
@@ -63,14 +70,17 @@ from numba import njit
 from hil.core.config import shipped_if_none
 from hil.core.files import FileRefused, atomic_output, open_regular, read_text, write_atomic
 
-MAGIC = b"\x93NUMPY\x01\x00"
+MAGIC = b"\x93NUMPY\x02\x00"  # version 2.0: this recorder's, the checksum field required
 HEADER_BYTES = 1024  # total header incl. magic; multiple of 64 (numpy's alignment)
 C_HEAD, C_TAIL, C_DROPPED = 0, 1, 2
 SIDECAR_SUFFIX = ".json"
 
 
-FORMAT = "hil-recorder/2"
-_SUM = re.compile(r"#\s*hil-recorder/(\d+)\s+rows=(\d+)\s+crc32=([0-9a-f]{8})\s*$")
+FORMAT = "hil-recorder/3"
+_SUM = re.compile(r"#\s*hil-recorder/(\d+)\s+rows=(\d+)\s+crc32=([0-9a-f]{8})\s*$")  # legacy /2
+_FIELD = re.compile(r"# hil-recorder/3 rows=(\d{20}) crc32=([0-9a-f]{8}) state=([ocf])")
+FIELD_BYTES = len("# hil-recorder/3 rows= crc32= state=") + 20 + 8 + 1
+STATES = {"o": "open", "c": "closed", "f": "failed"}
 MAX_HEADER_BYTES = 10_000  # numpy's own limit for a header it parses safely
 MAX_ROW_BYTES = 1 << 20  # a recorder row is a few hundred bytes; a bigger one is a lie
 
@@ -83,25 +93,26 @@ class CorruptLog(ValueError):
     """A file that is not a flight-recorder log, or whose checksum does not match."""
 
 
-def crc_seed(dtype: np.dtype, row_shape: tuple[int, ...]) -> int:
-    """The CRC-32 the data's running sum starts from: it covers the dtype and the row
-    shape, so a header edited to reinterpret the bytes fails the check too."""
+def crc_seed(dtype: np.dtype, row_shape: tuple[int, ...], fmt: str = FORMAT) -> int:
+    """The CRC-32 the data's running sum starts from: it covers the format, the dtype and
+    the row shape, so a header edited to reinterpret the bytes fails the check too."""
     descr = np.lib.format.dtype_to_descr(np.dtype(dtype))
-    return zlib.crc32(f"{FORMAT} {descr!r} {tuple(row_shape)!r}".encode("latin-1"))
+    return zlib.crc32(f"{fmt} {descr!r} {tuple(row_shape)!r}".encode("latin-1"))
 
 
-def _header(dtype: np.dtype, width: int, count: int, structured: bool,
-            crc: int | None = None) -> bytes:
+def _header(dtype: np.dtype, width: int, count: int, structured: bool, crc: int,
+            state: str = "o") -> bytes:
+    """The fixed-size header: the ``.npy`` dict, padding, then the checksum field at its
+    fixed place (the last ``FIELD_BYTES`` before the newline)."""
     shape = f"({count},)" if structured else f"({count}, {width})"
     descr = np.lib.format.dtype_to_descr(dtype)
     d = f"{{'descr': {descr!r}, 'fortran_order': False, 'shape': {shape}, }}"
-    if crc is not None:
-        d += f" # {FORMAT} rows={count} crc32={crc:08x}"
-    body_len = HEADER_BYTES - len(MAGIC) - 2
-    if len(d) + 1 > body_len:
+    fld = f"# {FORMAT} rows={count:020d} crc32={crc:08x} state={state}"
+    body_len = HEADER_BYTES - len(MAGIC) - 4
+    if len(d) + 1 + FIELD_BYTES + 1 > body_len:
         raise ValueError(f"dtype description too long for a {HEADER_BYTES}-byte header")
-    body = d.ljust(body_len - 1) + "\n"
-    return MAGIC + body_len.to_bytes(2, "little") + body.encode("latin-1")
+    body = d.ljust(body_len - 1 - FIELD_BYTES) + fld + "\n"
+    return MAGIC + body_len.to_bytes(4, "little") + body.encode("latin-1")
 
 
 def write_array(path: str | Path, arr: np.ndarray) -> Path:
@@ -123,7 +134,7 @@ def write_array(path: str | Path, arr: np.ndarray) -> Path:
     crc = zlib.crc32(data, crc_seed(dtype, () if structured else (width,)))
     p = Path(path)
     with atomic_output(p) as fh:  # whole or not at all (a full disk leaves nothing)
-        fh.write(_header(dtype, width, len(a), structured, crc))
+        fh.write(_header(dtype, width, len(a), structured, crc, "c"))
         fh.write(data)
     return p
 
@@ -210,6 +221,8 @@ class Recorder:
             self.ctr[C_DROPPED] = 0  # this file's drops only
         self.rows_written = 0
         self._crc = crc_seed(self.dtype, () if self.structured else (self.width,))
+        self._state = "o"  # the header's state letter: open, closed, failed
+        self.failed: str | None = None  # why the writer stopped, when a write failed
         self._closed = False
         self._lock = threading.Lock()  # serialises drains (writer thread vs close)
         self._fd = os.open(self.path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o644)
@@ -250,15 +263,40 @@ class Recorder:
 
     # ------------------------------------------------------------------ writer
     def _header(self, count: int) -> bytes:
-        return _header(self.dtype, self.width, count, self.structured, self._crc)
+        return _header(self.dtype, self.width, count, self.structured, self._crc,
+                       self._state)
 
     def _run(self) -> None:
         while not self._stop.wait(self.flush_s):
-            self._drain()
+            try:
+                self._drain()
+            except OSError as exc:  # a full disk, a yanked drive: the file ends here
+                self._fail(exc)
+                return
+
+    def _fail(self, exc: OSError) -> None:
+        """Stop writing and say so in the file itself: the header keeps counting the rows
+        that were written whole (a ``pwrite`` into its first page needs no new space on a
+        full disk) with state ``f``, and the sidecar names the cause if it can be
+        written. The producer never waits: rows queued from here on are dropped."""
+        with self._lock:
+            if self.failed is not None:
+                return
+            self.failed = (f"{exc.strerror or exc} (errno {exc.errno})" if exc.errno
+                           else str(exc) or type(exc).__name__)
+            self._state = "f"
+            try:
+                os.pwrite(self._fd, self._header(self.rows_written), 0)
+            except OSError:
+                pass  # the file is past saving; its header still says "open"
+        try:
+            self._write_sidecar(closed=False)
+        except OSError:
+            pass
 
     def _drain(self) -> int:
         with self._lock:
-            if self._closed:
+            if self._closed or self.failed is not None:
                 return 0
             head = int(self.ctr[C_HEAD])
             tail = int(self.ctr[C_TAIL])
@@ -271,16 +309,20 @@ class Recorder:
             chunks = [self.ring[i0:i0 + first]]
             if first < n:
                 chunks.append(self.ring[: n - first])
+            crc = self._crc
             for c in chunks:
                 buf = memoryview(np.ascontiguousarray(c, "<f8")).cast("B")
-                self._crc = zlib.crc32(buf, self._crc)  # the writer thread's, once a block
+                crc = zlib.crc32(buf, crc)  # the writer thread's, once a block
                 while len(buf):
                     k = os.write(self._fd, buf)
                     buf = buf[k:]
-            self.ctr[C_TAIL] = head  # slots free for the producer again
-            self.rows_written += n
             if self.fsync:
                 os.fsync(self._fd)
+            # counted only once written whole: a failed write leaves the header counting
+            # (and the sum covering) the rows before this block
+            self._crc = crc
+            self.ctr[C_TAIL] = head  # slots free for the producer again
+            self.rows_written += n
             os.pwrite(self._fd, self._header(self.rows_written), 0)
             return n
 
@@ -294,12 +336,20 @@ class Recorder:
             return self.path
         self._stop.set()
         self._thread.join(5.0)
-        self._drain()
+        try:
+            self._drain()
+            with self._lock:
+                if self.failed is None:
+                    self._state = "c"
+                    os.pwrite(self._fd, self._header(self.rows_written), 0)
+                    os.fsync(self._fd)
+        except OSError as exc:
+            self._fail(exc)
         with self._lock:
             self._closed = True
-            os.fsync(self._fd)
             os.close(self._fd)
-        self._write_sidecar(closed=True)
+        if self.failed is None:
+            self._write_sidecar(closed=True)
         return self.path
 
     def __enter__(self) -> Recorder:
@@ -315,6 +365,7 @@ class Recorder:
             "fields": list(self.dtype.names or []),
             "created": self.meta.get("created", time.strftime("%Y-%m-%dT%H:%M:%S%z")),
             "closed": closed,
+            "failed": self.failed,
             "rows": self.rows_written,
             "dropped": self.dropped,
             "meta": self.meta,
@@ -355,8 +406,28 @@ class LogFile:
     recovered: int = 0  # complete rows after the counted ones (writer killed mid-flush)
     missing: int = 0  # counted rows the file no longer holds (cut short)
     torn_bytes: int = 0  # a partial last row, dropped
-    checksum: str = "verified"  # "verified" | "absent" (older file) | "unverifiable"
+    checksum: str = "verified"  # "verified" | "absent" (legacy file) | "unverifiable"
+    state: str | None = None  # the writer's: "open", "closed", "failed" (None: legacy)
     notes: list[str] = field(default_factory=list)
+
+    def unverified(self) -> list[str]:
+        """What the checksum does not vouch for, one line each (empty: every row is
+        verified and the writer closed or was killed between two whole flushes). The
+        tools refuse a file with any of these unless told ``--force``."""
+        out = []
+        if self.checksum != "verified":
+            out.append("no checksum (a legacy log)" if self.checksum == "absent" else
+                       f"cut short: {self.missing} of its {self.counted} counted rows are "
+                       "missing, so its checksum cannot be checked")
+        if self.recovered:
+            out.append(f"{self.recovered} rows after the checksummed ones (appended, or "
+                       "a writer killed mid-flush)")
+        if self.torn_bytes:
+            out.append(f"{self.torn_bytes} bytes of a partial last row")
+        if self.state == "failed":
+            out.append("incomplete: its writer failed (a full disk or a failed write) and "
+                       "the flight went on unrecorded")
+        return out
 
 
 def _parse_header(head: bytes, size: int) -> tuple[dict[str, Any], int, str]:
@@ -383,13 +454,34 @@ def _parse_header(head: bytes, size: int) -> tuple[dict[str, Any], int, str]:
                          f"holds {size - 8 - n_len}")
     try:
         text = head[8 + n_len:offset].decode("utf-8" if major == 3 else "latin-1")
-        d = ast.literal_eval(text)
+        with warnings.catch_warnings():  # a hostile header's bad escapes: no stderr noise
+            warnings.simplefilter("ignore")
+            d = ast.literal_eval(text)
     except (UnicodeDecodeError, SyntaxError, ValueError, TypeError, MemoryError,
             RecursionError) as e:
         raise CorruptLog(f"unreadable header ({type(e).__name__})") from None
     if not isinstance(d, dict) or set(d) != {"descr", "fortran_order", "shape"}:
         raise CorruptLog("header is not a .npy header dictionary")
     return d, offset, text
+
+
+def _checksum_field(major: int, text: str) -> tuple[int, int, str | None, str] | None:
+    """(rows, crc32, writer state, format) of the header's checksum field, or None for a legacy
+    file (version 1.0) without one. Version 2.0 is this recorder's: the field must sit
+    whole at its fixed place, or the file is corrupt (so no edit of the padding can turn
+    the check off)."""
+    if major == 2:
+        m = _FIELD.fullmatch(text[-FIELD_BYTES - 1:-1]) if text.endswith("\n") else None
+        if m is None:
+            raise CorruptLog("its checksum field is missing or damaged: the header was "
+                             "edited or corrupted")
+        return int(m.group(1)), int(m.group(2), 16), STATES[m.group(3)], FORMAT
+    m = _SUM.search(text)  # hil-recorder/2: the comment anywhere in a 1.0 header
+    if m is None:
+        return None
+    if int(m.group(1)) != 2:
+        raise CorruptLog(f"checksum format hil-recorder/{m.group(1)} is unknown")
+    return int(m.group(2)), int(m.group(3), 16), None, "hil-recorder/2"
 
 
 def _check_layout(d: dict[str, Any]) -> tuple[np.dtype, tuple[int, ...], int]:
@@ -432,14 +524,15 @@ def read(path: str | Path, recover: bool = True) -> LogFile:
         dtype, shape, row_bytes = _check_layout(d)
         counted = shape[0]
         n_file, torn = divmod(size - offset, row_bytes)
-        m = _SUM.search(text)
-        if m is not None:
-            if int(m.group(1)) != 2:
-                raise CorruptLog(f"checksum format hil-recorder/{m.group(1)} is unknown")
-            if int(m.group(2)) != counted:
-                raise CorruptLog(f"the header counts {counted} rows, its checksum line "
-                                 f"{m.group(2)}: the header was edited")
-        rec = LogFile(rows=np.zeros(0), counted=counted, torn_bytes=int(torn))
+        m = _checksum_field(head[6], text)
+        if m is not None and m[0] != counted:
+            raise CorruptLog(f"the header counts {counted} rows, its checksum field "
+                             f"{m[0]}: the header was edited")
+        rec = LogFile(rows=np.zeros(0), counted=counted, torn_bytes=int(torn),
+                      state=m[2] if m is not None else None)
+        if rec.state == "failed":
+            rec.notes.append("incomplete: its writer failed (a full disk or a failed "
+                             "write); the rows it counts are the ones written whole")
         if m is None:
             rec.checksum = "absent"
             rec.notes.append("no checksum (a log written before checksums, or by np.save): "
@@ -462,7 +555,7 @@ def read(path: str | Path, recover: bool = True) -> LogFile:
             raise CorruptLog("the file changed while it was read")
         if m is not None and n_file >= counted:
             kept = memoryview(buf)[:n_keep * row_bytes]
-            if zlib.crc32(kept, crc_seed(dtype, tuple(shape[1:]))) != int(m.group(3), 16):
+            if zlib.crc32(kept, crc_seed(dtype, tuple(shape[1:]), m[3])) != m[1]:
                 raise CorruptLog(f"checksum mismatch over its {counted} rows: the data was "
                                  "corrupted or edited")
         if n_tail:

@@ -125,11 +125,12 @@ SIM: list[Case] = [("hil-sim", ["--set", s], says) for s, says in SIM_SET] + [
 ]
 
 # ---------------------------------------------------------------- hil-log
+_FLIPPED = list(corrupt_logs.CORRUPT).index("bit flipped in row 40")
 LOG: list[Case] = [("hil-log", ["info", f"{{d}}/log_{i:02d}.npy"], "")
                    for i in range(len(corrupt_logs.CORRUPT))] + [
     ("hil-log", ["info", "{d}/missing.npy"], "missing.npy"),
     ("hil-log", ["info", "{d}"], "is a directory"),
-    ("hil-log", ["export", "{d}/log_25.npy", "--to", "csv"], "checksum"),
+    ("hil-log", ["export", f"{{d}}/log_{_FLIPPED:02d}.npy", "--to", "csv"], "checksum"),
     ("hil-log", ["export", "{d}/good.npy", "--to", "xls"], "--to"),
     ("hil-log", ["export", "{d}/good.npy", "--to", "csv", "--out", "{d}"], "is a directory"),
     ("hil-log", ["export", "{d}/good.npy", "--to", "csv", "--out", "{d}/good.npy"],

@@ -96,15 +96,38 @@ def test_hil_log_refuses_every_corrupt_kind_in_one_line(
         assert not p.with_suffix(".csv").exists(), name  # nothing exported from it
 
 
+def test_hil_log_refuses_what_its_checksum_does_not_cover_without_force(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """Issue #25 item 3: a torn, cut-short, appended-to or legacy log is refused in one
+    line naming what is not covered, exit 2, and nothing is exported; --force reads it."""
+    good = corrupt_logs.write_good(tmp_path / "good.npy").read_bytes()
+    cases = corrupt_logs.build(tmp_path, corrupt_logs.TORN, good)
+    legacy = tmp_path / "legacy.npy"
+    np.save(legacy, corrupt_logs.good_rows().view(LOG_DTYPE).reshape(-1))
+    cases["legacy"] = legacy
+    appended = tmp_path / "appended.npy"
+    appended.write_bytes(good + bytes(8 * LOG_N))  # one zero row after the counted ones
+    cases["appended"] = appended
+    for name, p in cases.items():
+        for argv in (["info", str(p)], ["export", str(p), "--to", "csv"]):
+            assert hil_log.main(argv) == 2, name
+            err = capsys.readouterr().err
+            assert err.count("\n") == 1 and err.startswith(f"hil-log: {p}: not verified: ")
+            assert "--force" in err, (name, err)
+        assert not p.with_suffix(".csv").exists(), name
+        assert hil_log.main(["info", str(p), "--force"]) == 0, name
+        assert "warning" in capsys.readouterr().err, name
+
+
 def test_hil_log_recovers_a_torn_log_with_a_warning(
         tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     good = corrupt_logs.write_good(tmp_path / "good.npy").read_bytes()
     assert hil_log.main(["info", str(tmp_path / "good.npy")]) == 0
     out, err = capsys.readouterr()
-    assert "checksum  verified" in out and err == ""
+    assert "checksum  verified" in out and "writer    closed" in out and err == ""
     torn = corrupt_logs.build(tmp_path, corrupt_logs.TORN, good)
     p = torn["cut mid-row"]
-    assert hil_log.main(["info", str(p)]) == 0
+    assert hil_log.main(["info", str(p), "--force"]) == 0
     out, err = capsys.readouterr()
     assert "rows      123 (77 of the counted rows missing)" in out
     assert "checksum  unverifiable" in out
@@ -113,7 +136,7 @@ def test_hil_log_recovers_a_torn_log_with_a_warning(
                         "header counts, not verified (the checksum covers all of them)")
     assert any("torn last row (17 of" in ln for ln in lines)
     p = torn["killed mid-flush, 2 rows and a torn one"]
-    assert hil_log.main(["export", str(p), "--to", "csv"]) == 0
+    assert hil_log.main(["export", str(p), "--to", "csv", "--force"]) == 0
     assert "2 complete rows after the last checksummed flush" in capsys.readouterr().err
     back = np.loadtxt(p.with_suffix(".csv"), delimiter=",", skiprows=1)
     np.testing.assert_array_equal(back, corrupt_logs.expected_rows(200, 2))

@@ -5,10 +5,8 @@ leaves no file and no temporary behind."""
 
 from __future__ import annotations
 
-import contextlib
 import os
 import socket
-import subprocess
 import time
 from pathlib import Path
 
@@ -110,22 +108,6 @@ def test_an_output_that_cannot_be_made_names_itself(tmp_path: Path, where: str) 
         p = tmp_path / "no" / "out.json"
     with pytest.raises(OutputFailed, match=f"{p}: not written"):
         files.write_atomic(p, "{}")
-
-
-@pytest.fixture
-def small_disk(tmp_path: Path):
-    """A 1 MiB tmpfs (root only): a disk that fills."""
-    mnt = tmp_path / "small"
-    mnt.mkdir()
-    r = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=1m", "tmpfs", str(mnt)],
-                       capture_output=True)
-    if r.returncode != 0:
-        pytest.skip(f"cannot mount a small tmpfs here ({r.stderr.decode().strip()[:80]})")
-    try:
-        yield mnt
-    finally:
-        with contextlib.suppress(Exception):
-            subprocess.run(["umount", str(mnt)], check=False)
 
 
 @pytest.mark.rt  # mounts a tmpfs (a subprocess)

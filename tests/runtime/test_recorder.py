@@ -176,7 +176,9 @@ def test_every_flush_publishes_a_checksum_np_load_ignores(tmp_path: Path) -> Non
         rec.flush()
         mid = recorder.read(path)  # the writer is still open: as after a SIGKILL
         assert (mid.checksum, mid.counted, mid.notes) == ("verified", 4, [])
-        assert b"# hil-recorder/2 rows=4 crc32=" in path.read_bytes()[:recorder.HEADER_BYTES]
+        head = path.read_bytes()[:recorder.HEADER_BYTES]
+        assert b"# hil-recorder/3 rows=00000000000000000004 crc32=" in head
+        assert head.endswith(b" state=o\n")
         rec.append_many(np.arange(6.0).reshape(2, 3))
     finally:
         rec.close()
@@ -216,6 +218,34 @@ def test_torn_files_recover_every_complete_row_and_say_so(tmp_path: Path) -> Non
             assert got.checksum == "verified" and got.recovered == k
         with pytest.raises(recorder.CorruptLog) if n < corrupt_logs.ROWS else nullcontext():
             recorder.read(p, recover=False)  # cut short cannot be read as counted
+
+
+def _legacy_v2(path: Path, rows: np.ndarray) -> Path:
+    """A log as hil-recorder/2 wrote it: a .npy 1.0 header with the checksum comment
+    right after the dictionary, then padding."""
+    import zlib
+
+    a = rows.view(LOG_DTYPE).reshape(-1)
+    crc = zlib.crc32(a.tobytes(), recorder.crc_seed(a.dtype, (), "hil-recorder/2"))
+    d = (f"{{'descr': {np.lib.format.dtype_to_descr(a.dtype)!r}, 'fortran_order': False, "
+         f"'shape': ({len(a)},), }} # hil-recorder/2 rows={len(a)} crc32={crc:08x}")
+    body_len = recorder.HEADER_BYTES - 10
+    path.write_bytes(b"\x93NUMPY\x01\x00" + body_len.to_bytes(2, "little")
+                     + (d.ljust(body_len - 1) + "\n").encode("latin-1") + a.tobytes())
+    return path
+
+
+def test_a_hil_recorder_2_log_still_verifies_and_its_edits_are_caught(tmp_path: Path) -> None:
+    rows = corrupt_logs.good_rows()
+    p = _legacy_v2(tmp_path / "v2.npy", rows)
+    got = recorder.read(p)
+    assert (got.checksum, got.state, got.unverified()) == ("verified", None, [])
+    np.testing.assert_array_equal(got.rows, np.load(p))
+    data = bytearray(p.read_bytes())
+    data[recorder.HEADER_BYTES + 3] ^= 1
+    p.write_bytes(bytes(data))
+    with pytest.raises(recorder.CorruptLog, match="checksum mismatch"):
+        recorder.read(p)
 
 
 def test_a_log_without_a_checksum_loads_with_a_note(tmp_path: Path) -> None:
@@ -292,3 +322,69 @@ def test_fuzzed_logs_are_refused_cleanly_or_loaded_valid(tmp_path: Path) -> None
     print(f"fuzz: {refused} refused, {clean} clean, {noted} with notes")
     assert refused + clean + noted >= min(FUZZ_CASES, 100)
     assert refused > 0 and noted > 0  # both sides of the property were exercised
+
+
+def _field_at(data: bytes) -> int:
+    """Where the header's fixed checksum field starts."""
+    return recorder.HEADER_BYTES - 1 - recorder.FIELD_BYTES
+
+
+def test_the_checksum_field_cannot_be_edited_away(tmp_path: Path) -> None:
+    """Every byte of the fixed field, and the header's version, changed one at a time:
+    the file is refused or still verified for the original rows, never read as a file
+    without a checksum (which would only warn)."""
+    good = corrupt_logs.write_good(tmp_path / "good.npy").read_bytes()
+    want = recorder.read(tmp_path / "good.npy").rows.tobytes()
+    p = tmp_path / "edit.npy"
+    at = _field_at(good)
+    offsets = [6, 7, *range(at - 2, recorder.HEADER_BYTES)]  # version, padding, field, \n
+    for off in offsets:
+        for new in (b" ", b"#", b"0", b"f", b"x", b"\x00"):
+            if good[off:off + 1] == new:
+                continue
+            p.write_bytes(good[:off] + new + good[off + 1:])
+            try:
+                got = recorder.read(p)
+            except recorder.CorruptLog:
+                continue
+            assert got.checksum == "verified" and got.rows.tobytes() == want, (off, new)
+
+
+def test_the_field_sits_where_the_reader_requires_it(tmp_path: Path) -> None:
+    data = corrupt_logs.write_good(tmp_path / "good.npy").read_bytes()
+    assert data[:8] == recorder.MAGIC and data[6] == 2  # .npy version 2.0: this recorder's
+    field = data[_field_at(data):recorder.HEADER_BYTES - 1].decode()
+    assert field.startswith("# hil-recorder/3 rows=") and field.endswith("state=c")
+    assert np.load(tmp_path / "good.npy").shape == (corrupt_logs.ROWS,)  # numpy reads it
+
+
+def test_a_writer_that_closes_says_closed_and_one_killed_says_open(tmp_path: Path) -> None:
+    r = recorder.Recorder(tmp_path / "a.npy", width=2, flush_s=0.05)
+    r.append(np.ones(2))
+    r.flush()
+    assert recorder.read(r.path).state == "open"  # as a killed writer leaves it
+    r.close()
+    got = recorder.read(r.path)
+    assert got.state == "closed" and got.unverified() == [] and len(got.rows) == 1
+
+
+@pytest.mark.rt  # mounts a tmpfs (a subprocess)
+def test_a_full_disk_mid_flight_marks_the_file_failed(small_disk: Path) -> None:
+    """The disk fills while the recorder writes: its thread stops without a traceback,
+    says why, and the file's own header says failed (so no reader calls it verified),
+    while every row it counts still verifies."""
+    r = recorder.Recorder(small_disk / "f.npy", width=LOG_N, flush_s=0.01)
+    row = np.arange(LOG_N, dtype=np.float64)
+    t_end = time.monotonic() + 20.0
+    while r.failed is None and time.monotonic() < t_end:
+        r.append(row)
+        if r.ctr[recorder.C_HEAD] % 64 == 0:
+            time.sleep(0.001)
+    assert r.failed is not None and "No space left" in r.failed
+    r.close()
+    got = recorder.read(r.path)
+    assert got.state == "failed"
+    assert any("writer failed" in u for u in got.unverified())
+    assert 0 < got.counted <= len(got.rows)
+    np.testing.assert_array_equal(got.rows[:got.counted].view(np.float64).reshape(-1, LOG_N),
+                                  np.tile(row, (got.counted, 1)))
