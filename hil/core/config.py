@@ -314,6 +314,8 @@ _RULES: dict[str, Rule] = {
     "recorder.flush_s": _r(1e-3, 1.0, "s"),
     "recorder.fsync": _bool("fsync each flush"),
     "recorder.ring_rows": _r(64, 1 << 20, "rows; sizes the daemon's log ring"),
+    "recorder.on_failure": _choice("continue", "land",
+                                   what="what the daemon does when a flight log fails"),
 }
 
 

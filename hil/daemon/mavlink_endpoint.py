@@ -160,6 +160,9 @@ NOTICE_SEVERITY = {"info": mav.MAV_SEVERITY_INFO, "warning": mav.MAV_SEVERITY_WA
 SENSORS = (mav.MAV_SYS_STATUS_SENSOR_VISION_POSITION | mav.MAV_SYS_STATUS_AHRS
            | mav.MAV_SYS_STATUS_SENSOR_MOTOR_OUTPUTS | mav.MAV_SYS_STATUS_GEOFENCE
            | mav.MAV_SYS_STATUS_PREARM_CHECK)
+# the flight recorder (a vehicle that reports ``log_ok``): healthy unless this flight's
+# log failed to be written (a full disk); back with the next flight's file
+LOGGING = mav.MAV_SYS_STATUS_LOGGING
 # the simulated world (hil-run --world loopback): the robot's propulsion and physics run in
 # the world process; healthy while it keeps up with the wall clock
 SIMULATED_WORLD = mav.MAV_SYS_STATUS_SENSOR_PROPULSION
@@ -808,6 +811,9 @@ class MavlinkEndpoint:
         keeps_up = tm.get("world_keeps_up")
         if keeps_up is not None:
             present |= SIMULATED_WORLD
+        log_ok = tm.get("log_ok")
+        if log_ok is not None:
+            present |= LOGGING
         enabled = present if tm.get("armed") else present & ~mav.MAV_SYS_STATUS_SENSOR_MOTOR_OUTPUTS
         failures = prearm_failures(self.vehicle, tm, lc.prearm_tilt_deg)
         health = 0
@@ -823,6 +829,8 @@ class MavlinkEndpoint:
             health |= mav.MAV_SYS_STATUS_PREARM_CHECK
         if keeps_up:
             health |= SIMULATED_WORLD
+        if log_ok:
+            health |= LOGGING
         return present, enabled, health
 
     def _uid(self) -> int:

@@ -146,6 +146,7 @@ class RigVehicle:
         self._flight_s = 0.0  # the current reference's length
         self._fresh_since_k: int | None = None  # tick the pose became fresh (sampled)
         self._rec: Recorder | None = None
+        self.log_failed: str | None = None  # this flight's log failed (why), for SYS_STATUS
         self._thread: threading.Thread | None = None
         self._watch: threading.Thread | None = None
         self._closed = False
@@ -291,6 +292,7 @@ class RigVehicle:
         cut-off's latched ticks after its file closed) belong to no file."""
         self._close_recorder()
         self.log_dir.mkdir(parents=True, exist_ok=True)
+        self.log_failed = None
         rec = self.cfg["recorder"]
         self._rec = Recorder(flight_log_path(self.log_dir, name), flightlog.LOG_N,
                              dtype=flightlog.LOG_DTYPE, ring=self.rec_ring, ctr=self.rec_ctr,
@@ -339,6 +341,23 @@ class RigVehicle:
                 elif s[SN_CAUSE] != 0 and self._rec is not None:
                     time.sleep(0.06)
                     self._close_recorder()
+            self._judge_recorder()
+
+    def _judge_recorder(self) -> None:
+        """A flight log whose writer failed (a full disk): an ERROR notice once, the
+        LOGGING health bit down until the next flight's file, and a landing where
+        ``recorder.on_failure`` asks for one. The file itself says failed in its header."""
+        rec = self._rec
+        if rec is None or rec.failed is None or self.log_failed is not None:
+            return
+        self.log_failed = rec.failed
+        self._notice("error", f"flight log {rec.path.name} failed after {rec.rows_written} "
+                              f"rows: {rec.failed}; the flight goes on unrecorded"
+                     if self.cfg["recorder"]["on_failure"] == "continue" else
+                     f"flight log {rec.path.name} failed after {rec.rows_written} rows: "
+                     f"{rec.failed}; landing (recorder.on_failure)")
+        if self.cfg["recorder"]["on_failure"] == "land" and not self._landing:
+            self.land()
 
     def _judge_takeoff(self, s: np.ndarray) -> None:
         """The take-off's verdict, reported once (reached, or failed with the figures)."""
@@ -456,6 +475,7 @@ class RigVehicle:
                 "world_lag_ms": (int(self.watch.state[WW_LAG]) / 1e6 if self._world_process
                                  else None),
                 "world_keeps_up": self.world_keeps_up(),
+                "log_ok": self.log_failed is None,
                 "takeoff": self._takeoff.state if self._takeoff is not None else None}
 
     def _lag(self) -> dict[str, Any] | None:

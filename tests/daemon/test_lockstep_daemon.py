@@ -51,9 +51,9 @@ TABLE_I_TRAJ_1S_CM = (1.24, 1.01, 0.16)
 
 
 @contextlib.contextmanager
-def _served(logs: Path):
+def _served(logs: Path, *overrides: str):
     """The lockstep daemon on the shipped config, its endpoint and a ground station."""
-    cfg = load_config()  # the shipped config, as it is
+    cfg = load_config(overrides=list(overrides))  # the shipped config, or as a test asks
     rig = RigVehicle(cfg, world="lockstep", log_dir=logs)
     client = Client()
     ep = None
@@ -260,3 +260,34 @@ def test_a_host_stall_delays_the_lockstep_daemon_and_cuts_nothing_off(tmp_path: 
     log = _flight_file(out["last_log"])
     assert log["pos"][:, 2].max() > 0.095 and log["pos"][-1][2] < 0.005
     assert not np.any(log["cutoff"])
+
+
+@pytest.mark.parametrize("on_failure", ["continue", "land"])
+def test_a_full_disk_mid_flight_is_an_error_the_logging_bit_and_a_failed_file(
+        small_disk, on_failure):
+    """Issue #25 item 2: the flight log's disk fills in the air (a 1 MiB tmpfs holds
+    about 0.3 s of a 10 kHz log). The ground station gets one STATUSTEXT at ERROR
+    naming the file and the cause, SYS_STATUS's LOGGING bit goes unhealthy, the flight
+    goes on (or lands, as recorder.on_failure says), and the file says failed."""
+    with _served(small_disk, f'recorder.on_failure="{on_failure}"') as (rig, _, c):
+        assert arm_when_armable(c) == mav.MAV_RESULT_ACCEPTED
+        assert c.command(mav.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, 0.06) == \
+            mav.MAV_RESULT_ACCEPTED
+        m = c.wait("STATUSTEXT", lambda m: "flight log" in text_of(m), timeout=30.0)
+        assert m.severity == mav.MAV_SEVERITY_ERROR
+        assert "No space left" in text_of(m) or "failed" in text_of(m), text_of(m)
+        st = c.wait("SYS_STATUS", lambda m: m.onboard_control_sensors_present
+                    & mav.MAV_SYS_STATUS_LOGGING and not m.onboard_control_sensors_health
+                    & mav.MAV_SYS_STATUS_LOGGING)
+        assert st.onboard_control_sensors_health & mav.MAV_SYS_STATUS_SENSOR_MOTOR_OUTPUTS
+        assert rig.cutoff() is None  # a lost log is not a cut-off
+        if on_failure == "land":
+            assert until(lambda: rig.telemetry()["landed"], 30.0)
+        else:
+            time.sleep(0.5)
+            assert rig.telemetry()["armed"] and not rig.telemetry()["landed"]
+            assert rig.telemetry()["flight"] == "takeoff"
+        path = rig._rec.path if rig._rec is not None else rig.last_log
+    got = recorder.read(path)
+    assert got.state == "failed" and got.counted > 0
+    assert any("writer failed" in u for u in got.unverified())
