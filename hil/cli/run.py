@@ -80,6 +80,10 @@ def build_parser() -> argparse.ArgumentParser:
                    "pacing it would fly with; exit 2 if nothing holds the period")
     p.add_argument("--json", metavar="PATH", help="write the summary as JSON")
     p.add_argument("--log", metavar="PATH", help="write the flight recording (.npz) for replay")
+    p.add_argument("--log-key", metavar="FILE", default=None,
+                   help="sign the --log recording with the lab's key file (32 bytes raw or "
+                        "hex, mode 0600; HMAC-SHA256 over its digest), for tamper evidence: "
+                        "hil-replay --key FILE checks it")
     p.add_argument("--quiet", action="store_true")
     return p
 
@@ -166,6 +170,21 @@ def check_only(cfg: dict, args: argparse.Namespace) -> int:
                                              "placement": where.as_dict()},
                                             indent=2, default=str) + "\n")
     return out.exit_code(0 if res.ok else 2, flown=False)
+
+
+def _log_key(args) -> bytes | None:
+    """The --log-key, loaded before the flight (a bad key file is refused, not found out
+    after the flight with its recording unsigned)."""
+    if args.log_key is None:
+        return None
+    if not args.log:
+        raise ConfigError("--log-key", "signs the --log recording; give --log PATH too")
+    from hil.core.keys import KeyFileError, load_key
+
+    try:
+        return load_key(args.log_key)
+    except KeyFileError as exc:
+        raise ConfigError("--log-key", str(exc)) from None
 
 
 def _check_daemon_paths(cfg: dict, args: argparse.Namespace) -> None:
@@ -282,6 +301,7 @@ def main(argv: list[str] | None = None) -> int:
                 raise ConfigError("--mavlink-key" if args.mavlink_key else
                                   "mavlink.signing_key", str(exc)) from None
             return daemon(cfg, args, key)
+        log_key = _log_key(args)
         flight = load_flight(args.flight)
         check_feasible(flight, FlightLimits.from_config(cfg))
         from hil.rig.assembly import flight_ticks
@@ -307,14 +327,14 @@ def main(argv: list[str] | None = None) -> int:
     old = {sig: signal.signal(sig, lambda n, f: caught.append(signal.Signals(n).name))
            for sig in (signal.SIGINT, signal.SIGTERM)}
     try:
-        return _fly_and_save(args, cfg, flight, initial, store, robot, say, caught)
+        return _fly_and_save(args, cfg, flight, initial, store, robot, say, caught, log_key)
     finally:
         for sig, h in old.items():
             signal.signal(sig, h)
 
 
 def _fly_and_save(args, cfg: dict, flight, initial, store, robot: str, say,
-                  caught: list[str]) -> int:
+                  caught: list[str], log_key: bytes | None) -> int:
     from hil.rig.preflight import PreflightRefused
     from hil.rig.realtime import FlightStopped, RealtimeError, fly_realtime, save_recording
 
@@ -338,7 +358,8 @@ def _fly_and_save(args, cfg: dict, flight, initial, store, robot: str, say,
         return 2
     s = res.summary
     out = Outputs("hil-run")  # each output whole or not at all; one failing, the rest kept
-    if args.log and out.run(lambda: save_recording(args.log, cfg, flight, initial, res)):
+    if args.log and out.run(lambda: save_recording(args.log, cfg, flight, initial, res,
+                                                   key=log_key)):
         s["log"] = str(args.log)
     if caught and s["signal"] is None:
         s["signal_after_flight"] = caught[0]  # came while the flight was being saved

@@ -450,24 +450,27 @@ def _summary(cfg, flight, r, rows, truth, ctl, hists, ov, setup_report, jit_s, w
 
 
 def save_recording(path: str | Path, cfg: dict, flight: Flight, estimates: dict | None,
-                   result: RealtimeResult) -> Path:
-    """One file with everything replay needs: config, flight, rows, datagrams, events."""
+                   result: RealtimeResult, key: bytes | None = None) -> Path:
+    """One file with everything replay needs: config, flight, rows, datagrams, events,
+    sealed (format v3, ``hil.rig.recording_seal``): a sha256 over the arrays and the
+    canonical metadata, stored in that form; signed with ``key`` (HMAC) when given."""
+    from hil.rig.recording_seal import FORMAT_V3, canonical, digest_v3, sign
+
     p = Path(path)
     p.parent.mkdir(parents=True, exist_ok=True)
-    from hil.rig.replay import FORMAT_V2, recording_digest
-
     meta = {"config": cfg, "flight": str(flight.source), "flight_name": flight.name,
             "flight_toml": read_text(flight.source, "flight"), "estimates": estimates,
-            "summary": result.summary, "format": FORMAT_V2}
-    arrays = {"rows": result.rows, "rec_tick": result.recording["tick"],
-              "rec_len": result.recording["len"], "rec_bytes": result.recording["bytes"],
-              "events": result.recording["events"]}
-    # what is hashed is what is stored: the summary as JSON will read it back
-    meta = json.loads(json.dumps(meta, default=str))
-    meta["sha256"] = recording_digest(arrays, meta)
+            "summary": result.summary, "format": FORMAT_V3}
+    arrays = (result.rows, result.recording["tick"], result.recording["len"],
+              result.recording["bytes"], result.recording["events"])
+    # what is hashed is what is stored: the canonical JSON reads back to the same bytes
+    meta = json.loads(canonical(json.loads(json.dumps(meta, default=str))))
+    meta["sha256"] = digest_v3(arrays, meta)
+    if key is not None:
+        meta["hmac_sha256"] = sign(meta["sha256"], key)
     with atomic_output(p) as fh:  # whole or not at all (a full disk leaves nothing)
         np.savez(fh, rows=result.rows, rec_tick=result.recording["tick"],
                  rec_len=result.recording["len"], rec_bytes=result.recording["bytes"],
-                 events=result.recording["events"], meta=np.frombuffer(
-                     json.dumps(meta).encode(), np.uint8))
+                 events=result.recording["events"], meta=np.frombuffer(canonical(meta),
+                                                                       np.uint8))
     return p

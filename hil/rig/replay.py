@@ -17,7 +17,7 @@ import os
 import struct
 import zipfile
 import zlib
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -28,9 +28,18 @@ from hil.core.config import DEFAULT_CONFIG, ConfigError, load_toml, overlay, val
 from hil.core.files import FileRefused, open_regular
 from hil.rig.assembly import build_runtime
 from hil.rig.loop_stages import EV_N, RC_N, RC_N_EV, ReplayRecord, new_playback
+from hil.rig.recording_seal import (
+    FORMAT_V3,
+    SealError,
+    canonical,
+    content_digest,
+    digest_v3,
+    loads_strict,
+    signature_ok,
+)
 from hil.rig.rig_loop import UNBOUNDED, Stages, new_loop_control, rig_loop
 from hil.runtime import flightlog
-from hil.runtime.control.layout import check_estimates
+from hil.runtime.control.layout import check_estimates, estimates_dict
 from hil.runtime.flight import load_flight
 from hil.runtime.safety import safety_inputs
 from hil.runtime.tick import Runtime, runtime_bundle
@@ -48,6 +57,8 @@ class ReplayReport:
     first_diff_t_s: float | None
     fields: list[str]
     message: str
+    claims: list[str] = field(default_factory=list)  # what the summary claims, recomputed, differs
+    signature: str = "none"  # "verified", "not checked" (no key given), "none" (unsigned)
 
 
 def replay_ticks(ticks: np.ndarray, rec: ReplayRecord, R: Runtime, ref: tuple,
@@ -65,16 +76,6 @@ def replay_ticks(ticks: np.ndarray, rec: ReplayRecord, R: Runtime, ref: tuple,
                     *Stages(player=player))
 
 
-def content_digest(*arrays: np.ndarray) -> str:
-    """sha256 over the recording's arrays (shape, dtype and bytes of each)."""
-    h = hashlib.sha256()
-    for a in arrays:
-        a = np.ascontiguousarray(a)
-        h.update(f"{a.dtype.str}{a.shape}".encode())
-        h.update(a.tobytes())
-    return h.hexdigest()
-
-
 FORMAT_V2 = "robobee-hil realtime recording v2"
 
 
@@ -89,7 +90,13 @@ def recording_digest(data: dict, meta: dict) -> str:
     return h.hexdigest()
 
 
+def _arrays(data: dict) -> tuple[np.ndarray, ...]:
+    return (data["rows"], data["rec_tick"], data["rec_len"], data["rec_bytes"], data["events"])
+
+
 def _digest_ok(data: dict, meta: dict) -> bool:
+    if meta.get("format") == FORMAT_V3:
+        return meta.get("sha256") == digest_v3(_arrays(data), meta)
     if meta.get("format") == FORMAT_V2:
         return meta.get("sha256") == recording_digest(data, meta)
     return meta.get("sha256") == content_digest(  # v1: the arrays only
@@ -196,12 +203,19 @@ def load_recording(path: str | Path) -> dict:
     for key in MEMBERS:
         if key not in data:
             raise RecordingError(f"{p}: missing '{key}'")
+    raw = bytes(data.pop("meta"))
     try:
-        meta = json.loads(bytes(data.pop("meta")).decode())
+        meta = loads_strict(raw)
+    except SealError as exc:  # a key twice: which one would a reader take?
+        raise RecordingError(f"{p}: {exc}") from None
     except (ValueError, RecursionError) as exc:  # UnicodeDecodeError, JSONDecodeError
         raise RecordingError(f"{p}: its meta is not JSON ({type(exc).__name__})") from None
     if not isinstance(meta, dict):
         raise RecordingError(f"{p}: its meta is not a JSON object")
+    if meta.get("format") == FORMAT_V3 and raw != canonical(meta):
+        # every byte counts: the one form v3 writes, so no edit parses "the same"
+        raise RecordingError(f"{p}: its meta is not in the canonical form it was written in "
+                             "(edited)")
     if data["rows"].ndim != 2 or data["rows"].shape[1] != flightlog.LOG_N:
         raise RecordingError(f"{p}: rows have the wrong shape {data['rows'].shape}")
     if data["rows"].dtype != np.float64:
@@ -269,15 +283,33 @@ def check_bounds(data: dict, rec_bytes: np.ndarray, rxbuf_len: int) -> None:
         raise RecordingError("a row's time is not finite")
 
 
-def replay(data: dict) -> tuple[np.ndarray, ReplayReport]:
-    """Re-run the recording; returns the replayed rows and the comparison."""
+def _tampered(rows: np.ndarray, why: str) -> tuple[np.ndarray, ReplayReport]:
+    # checked before a byte reaches compiled code: nothing of it is replayed
+    return np.zeros_like(rows), ReplayReport(False, len(rows), None, None, [],
+                                             f"TAMPERED: {why} (nothing replayed)")
+
+
+def replay(data: dict, key: bytes | None = None,
+           force: bool = False) -> tuple[np.ndarray, ReplayReport]:
+    """Re-run the recording; returns the replayed rows and the comparison.
+
+    ``key``: the lab's key, when the recording must carry a valid signature. ``force``
+    replays a v1 recording, whose digest covers its arrays only."""
     meta = data["meta"]
+    fmt = meta.get("format")
+    if fmt not in (FORMAT_V3, FORMAT_V2) and not force:
+        raise RecordingError("an older (v1) recording: its digest covers the arrays only, "
+                             "not the config, flight or estimates it replays with; --force "
+                             "replays it anyway")
     if not _digest_ok(data, meta):
-        # checked before a byte reaches compiled code: nothing of it is replayed
-        rows = data["rows"]
-        return np.zeros_like(rows), ReplayReport(
-            False, len(rows), None, None, [], "TAMPERED: the recording's content does not "
-            "match its sha256 (nothing replayed)")
+        return _tampered(data["rows"], "the recording's content does not match its sha256")
+    signed = "hmac_sha256" in meta
+    if key is not None:
+        if not signed:
+            raise RecordingError("not signed: it carries no hmac_sha256, and a key was given")
+        if not signature_ok(meta, key):
+            return _tampered(data["rows"], "its signature does not match the key")
+    signature = "verified" if key is not None else "not checked" if signed else "none"
     check_meta(meta)
     cfg = meta["config"]
     flight = _flight_of(meta)
@@ -307,7 +339,56 @@ def replay(data: dict) -> tuple[np.ndarray, ReplayReport]:
     rec.counts[RC_N_EV] = len(data["events"])
     r["si"] = si
     replay_ticks(ticks, rec, runtime_bundle(r), (r["coef"], r["knots"], 0), out)
-    return out, compare(rows, out, dt)
+    rep = compare(rows, out, dt)
+    rep.signature = signature
+    rep.claims = check_claims(meta, data, estimates_dict(r["cs"]), flight.name)
+    if rep.claims:
+        rep.identical = False
+        rep.message += "; the summary's claims differ: " + "; ".join(rep.claims)
+    elif signature == "not checked":
+        rep.message += " (signed; the signature not checked: no key given)"
+    return out, rep
+
+
+def check_claims(meta: dict[str, Any], data: dict, estimates: dict[str, Any],
+                 flight_name: str) -> list[str]:
+    """What the summary claims that replay recomputes, each that differs in one phrase:
+    the rows (count, span, digest, hash), the datagrams recorded, the cut-off's cause,
+    the final estimates, and the config's own figures it repeats."""
+    s = meta.get("summary")
+    if not isinstance(s, dict):
+        return []
+    rows, cfg = data["rows"], meta["config"]
+    dt = cfg["sim"]["dt_s"]
+    cut = np.flatnonzero(rows[:, flightlog.L_CUTOFF] != 0) if len(rows) else []
+    code = int(rows[cut[0], flightlog.L_CUTOFF]) if len(cut) else None
+    from hil.runtime.safety import CAUSE_NAMES
+
+    want: dict[str, Any] = {
+        "ticks": len(rows), "sim_s": float(len(rows) * dt),
+        "digest": flightlog.digest(rows), "log_hash64": flightlog.log_hash64(rows),
+        "datagrams.recorded": len(data["rec_tick"]),
+        "estimates": estimates, "flight": flight_name,
+        "controller": cfg["controller"]["kind"], "seed": int(cfg["sim"]["seed"]),
+        "robot_seed": int(cfg["sim"]["robot_seed"]), "robot": cfg["robot"]["name"],
+    }
+    if code is not None and 0 <= code < len(CAUSE_NAMES):
+        want["cutoff.cause"] = CAUSE_NAMES[code]
+    out = []
+    for dotted, value in want.items():
+        got: Any = s
+        for part in dotted.split("."):
+            got = got.get(part, _ABSENT) if isinstance(got, dict) else _ABSENT
+        if got is _ABSENT:
+            continue  # not claimed
+        if json.dumps(got, sort_keys=True) != json.dumps(value, sort_keys=True):
+            out.append(f"{dotted} {json.dumps(got)[:40]} (replay: {json.dumps(value)[:40]})")
+    if code is None and isinstance(s.get("cutoff"), dict):
+        out.append("cutoff claimed, none in the rows")
+    return out
+
+
+_ABSENT = object()
 
 
 def compare(recorded: np.ndarray, replayed: np.ndarray, dt: float) -> ReplayReport:

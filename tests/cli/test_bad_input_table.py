@@ -157,6 +157,8 @@ REPLAY: list[Case] = [
     ("hil-replay", ["{d}/rec_pickle.npz"], "not a robobee-hil recording"),
     ("hil-replay", ["{d}/rec_huge_shape.npz"], "not a robobee-hil recording"),
     ("hil-replay", [], "required"),
+    ("hil-replay", ["{d}/missing.npz", "--key", "{d}/no.key"], "--key"),
+    ("hil-replay", ["{d}/missing.npz", "--key", "{d}/good.npy"], "--key"),
 ]
 
 # ---------------------------------------------------------------- hil-vicon
@@ -215,6 +217,11 @@ RUN: list[Case] = [
     ("hil-run", ["--flight", "hover", "--json", "{d}"], "is a directory"),
     ("hil-run", ["--flight", "hover", "--log", "/no/such/dir/x.npz"], "does not exist"),
     ("hil-run", ["--flight", "hover", "--world-report", "{d}"], "is a directory"),
+    ("hil-run", ["--flight", "hover", "--log-key", "{d}/no.key"], "--log-key"),
+    ("hil-run", ["--flight", "hover", "--log", "{d}/r.npz", "--log-key", "{d}/no.key"],
+     "--log-key"),
+    ("hil-run", ["--flight", "hover", "--log", "{d}/r.npz", "--log-key", "{d}/good.npy"],
+     "--log-key"),
     ("hil-run", ["--config", "{d}/cfg_binary.toml"], "not UTF-8"),
     ("hil-run", ["--dac", "nope"], "--dac"),
     ("hil-run", ["--world", "moon"], "--world"),

@@ -8,30 +8,12 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-import configs
 import hil.rig.replay as replay_mod
-from hil.core.config import load_config
-from hil.rig.replay import FORMAT_V2, RecordingError, recording_digest, replay
+from hil.rig.replay import RecordingError, replay
 from hil.runtime.flightlog import L_T, LOG_N
-
-
-def _recording(n_dgrams: int = 20, width: int = 64) -> dict:
-    cfg = load_config()
-    rows = np.zeros((30, LOG_N))
-    rows[:, L_T] = np.arange(30) * cfg["sim"]["dt_s"]
-    d = {"meta": {"config": cfg, "flight": "hover", "format": FORMAT_V2,
-                  "flight_toml": (configs.path("flights", "hover.toml")).read_text(),
-                  "flight_name": "hover", "summary": {"rms_cm": {"x": 0.1}}},
-         "rows": rows, "rec_tick": np.arange(n_dgrams, dtype=np.int64),
-         "rec_len": np.full(n_dgrams, 40, np.int64),
-         "rec_bytes": np.zeros((n_dgrams, width), np.uint8),
-         "events": np.zeros((0, 4), np.int64)}
-    return _sealed(d)
-
-
-def _sealed(d: dict) -> dict:
-    d["meta"]["sha256"] = recording_digest(d, d["meta"])
-    return d
+from tests.support.recordings import recording as _recording
+from tests.support.recordings import saved as _saved
+from tests.support.recordings import sealed as _sealed
 
 
 @pytest.mark.parametrize("edit, says", [
@@ -82,21 +64,6 @@ def test_the_recording_flies_its_own_flight_when_the_file_moved():
     data["meta"]["flight"] = "/no/longer/there.toml"
     _, rep = replay(_sealed(data))
     assert not rep.message.startswith("TAMPERED")  # it ran from the embedded text
-
-
-def _saved(tmp_path, data: dict | None = None):
-    """A recording written by hil-run's own save_recording (not a hand-made npz)."""
-    from types import SimpleNamespace
-
-    from hil.rig.realtime import save_recording
-    from hil.runtime.flight import load_flight
-
-    d = data or _recording()
-    res = SimpleNamespace(rows=d["rows"], summary=d["meta"]["summary"], recording={
-        "tick": d["rec_tick"], "len": d["rec_len"], "bytes": d["rec_bytes"],
-        "events": d["events"]})
-    return d, save_recording(tmp_path / "r.npz", d["meta"]["config"], load_flight("hover"),
-                             None, res)
 
 
 def test_a_saved_recording_loads_back_exactly(tmp_path):
