@@ -462,12 +462,18 @@ def overlay(base: dict[str, Any], extra: dict[str, Any], prefix: str = "") -> di
 
 def parse_override(text: str) -> dict[str, Any]:
     """Turn ``a.b.c=VALUE`` (VALUE in TOML syntax, bare words as strings) into a nested dict."""
+    bad = next((c for c in text if ord(c) < 0x20 and c != "\t" or ord(c) == 0x7f), None)
+    if bad is not None:  # a newline once hid a second line, and the value it refused
+        raise ConfigError(text.split("=", 1)[0].strip()[:60] or "--set",
+                          f"an override is one line: it holds the control character "
+                          f"{bad!r} (newline, NUL, ...)")
     if "=" not in text:
         raise ConfigError(text, "override must look like section.key=value")
     key, raw = text.split("=", 1)
     key = key.strip()
     try:
-        value = tomllib.loads(f"v = {raw.strip()}")["v"]
+        parsed = tomllib.loads(f"v = {raw.strip()}")
+        value = parsed["v"] if set(parsed) == {"v"} else raw.strip()
     except tomllib.TOMLDecodeError:
         value = raw.strip()
     return nested({key: value})

@@ -22,7 +22,7 @@ from typing import Any
 import numpy as np
 from numba import njit
 
-from hil.core.config import rule, section
+from hil.core.config import ConfigError, check_key, section
 from hil.core.fields import Layout
 
 # ---- fault kinds (index into the schedule's onset/duration blocks) -------------------
@@ -132,26 +132,29 @@ _PARAMS: dict[int, tuple[_Param, ...]] = {
               _Param("dur", FS_DUR + F_FLOOD, 1, "tick", "faults.flood_s")),
     F_MALFORMED: (_Param("rate", FS_MALFORMED_RATE, 1, "rate", "faults.malformed_rate_hz"),
                   _Param("dur", FS_DUR + F_MALFORMED, 1, "tick", "faults.malformed_s")),
-    F_DRIVER_ERROR: (_Param("code", FS_DRIVER_CODE, 1, ""),),
+    F_DRIVER_ERROR: (_Param("code", FS_DRIVER_CODE, 1, "", "faults.driver_error_code"),),
 }
 CODE_MAX = 2**31 - 1  # the driver-health word's error bits (any sign)
 
 
-def _upper(spec: str, p: _Param, vals: list[float], dt: float) -> None:
-    """A parameter's magnitude within its [faults] key's schema range (``flood@0.2:rate=
-    1e300`` used to be accepted and never fire); below-range values keep their own rules
-    (a duration <= 0 means "until the end")."""
+def _within_rule(spec: str, p: _Param, vals: list[float], dt: float) -> None:
+    """Every parameter within its [faults] key's schema rule, with that rule's message:
+    one set of rules for a value from the config, a sweep or ``--inject`` (a negative
+    duration, a zero rate and ``flood@0.2:rate=1e300`` were accepted and flew as no
+    fault). A duration of 0 keeps its meaning, "until the end"; ``ticks`` are judged as
+    the seconds they last."""
     if not p.bound_by:
         return
-    r = rule(p.bound_by)
-    hi, unit = r.bound[1], r.what.split(" (")[0]
-    for v in vals:
-        if p.key == "ticks" and v * dt > hi:
-            raise FaultSpecError(f"--inject {spec!r}: ticks must be at most {hi / dt:g} "
-                                 f"({hi:g} s, {p.bound_by}'s range), got {v:g}")
-        if p.key != "ticks" and abs(v) > hi:
-            raise FaultSpecError(f"--inject {spec!r}: {p.key} must be at most {hi:g} {unit} "
-                                 f"in magnitude ({p.bound_by}'s range), got {v:g}")
+    for i, v in enumerate(vals):
+        try:
+            check_key(p.bound_by, v * dt if p.key == "ticks" else v, p.key)
+        except ConfigError as exc:
+            what = p.key if p.n == 1 else f"{p.key}[{i}]"
+            if p.key == "ticks":
+                raise FaultSpecError(f"--inject {spec!r}: ticks {v:g} last {v * dt:g} s, "
+                                     f"which {exc.detail} ({p.bound_by}'s rule)") from None
+            raise FaultSpecError(f"--inject {spec!r}: {what} {exc.detail} "
+                                 f"({p.bound_by}'s rule)") from None
 
 
 def _dur_ticks(s: float, dt: float) -> int:
@@ -207,11 +210,15 @@ def add_fault(sched: np.ndarray, spec: str, dt: float) -> int:
     if sched[FS_ONSET + kind] >= 0:
         raise FaultSpecError(f"--inject {spec!r}: {name} already injected (one onset per fault)")
     params = {p.key: p for p in _PARAMS.get(kind, ())}
+    seen: set[int] = set()
     for item in (rest.split(":") if rest else []):
         key, eq, val = item.partition("=")
         key = key.strip()
         if not eq or not key:
             raise FaultSpecError(f"--inject {spec!r}: parameter {item!r} is not key=value")
+        if key in params and params[key].slot in seen:
+            raise FaultSpecError(f"--inject {spec!r}: {key} given twice (or with its "
+                                 "other name: dur and ticks are one duration)")
         if key not in params:
             allowed = ", ".join(params) or "none"
             raise FaultSpecError(f"--inject {spec!r}: {name} has no parameter {key!r} "
@@ -222,7 +229,8 @@ def add_fault(sched: np.ndarray, spec: str, dt: float) -> int:
             raise FaultSpecError(f"--inject {spec!r}: {key} needs {p.n} value(s), "
                                  f"got {len(parts)}")
         vals = [_number(spec, key, x.strip()) for x in parts]
-        _upper(spec, p, vals, dt)
+        _within_rule(spec, p, vals, dt)
+        seen.add(p.slot)
         if p.scale == "tick":
             sched[p.slot] = _dur_ticks(vals[0], dt)
         elif p.scale == "rate":

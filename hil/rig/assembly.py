@@ -84,7 +84,7 @@ def flight_ticks(cfg: dict, flight: Flight, duration_s: float | None = None) -> 
     limit = float(cfg["safety"]["max_flight_s"])
     if not (math.isfinite(sim_s) and sim_s > 0):
         raise ConfigError(what, f"must be a finite time > 0 s, got {sim_s}")
-    if sim_s > limit + 1.0:
+    if sim_s > limit:  # not even a second past it: the cut-off would end the flight there
         raise ConfigError(what, f"{sim_s:g} s outlasts safety.max_flight_s = {limit:g} s "
                           f"(the supervisor would cut it off; raise that key to fly longer)")
     starts_on_ground(cfg, flight)  # a ground start must be a take-off (refused otherwise)

@@ -27,6 +27,9 @@ FLY = ["--flight", "hover", "--estimates", "none", "--quiet", "--duration", "1"]
 # ---------------------------------------------------------------- hil-sim
 SIM_SET = [  # --set KEY=VALUE -> the key named in the line
     ("sim.seed=1.5", "sim.seed"), ("sim.seed=-1", "sim.seed"),
+    # one line each: a newline once hid the line after it, and the value it refused
+    ("sim.seed=1\nsim.dt_s=0", "one line"), ("sim.seed=1\x00", "one line"),
+    ("sim.seed=1\rx", "one line"),
     ("sim.dt_s=0", "sim.dt_s"), ("sim.dt_s=nan", "sim.dt_s"),
     ('sim.actuators="both"', "sim.actuators"), ('sim.start="mid-air"', "sim.start"),
     ('robot.name=""', "robot.name"), ("robot.mass_kg=1e308", "robot.mass_kg"),
@@ -83,6 +86,7 @@ SIM: list[Case] = [("hil-sim", ["--set", s], says) for s, says in SIM_SET] + [
     ("hil-sim", ["--duration", "inf"], "--duration"),
     ("hil-sim", ["--duration", "nan"], "--duration"),
     ("hil-sim", ["--duration", "1e12"], "max_flight_s"),
+    ("hil-sim", ["--duration", "60.5"], "max_flight_s"),  # not even a second past it
     ("hil-sim", ["--duration", "-1"], "--duration"),
     ("hil-sim", ["--duration", "soon"], "--duration"),
     ("hil-sim", ["--seed", "x"], "--seed"),
@@ -208,6 +212,9 @@ RUN: list[Case] = [
     ("hil-run", ["--flight", "hover", "--set", "vicon.occlusion_frames=0"],
      "vicon.occlusion_frames"),
     ("hil-run", ["--flight", "hover", "--duration", "inf"], "--duration"),
+    ("hil-run", ["--flight", "hover", "--duration", "61"], "max_flight_s"),
+    ("hil-run", ["--flight", "hover", "--inject", "flyaway@1:dur=-1"], "flyaway_s"),
+    ("hil-run", ["--flight", "hover", "--inject", "tilt@1:dur=1:dur=2"], "twice"),
     ("hil-run", ["--flight", "nope"], "unknown flight"),
     ("hil-run", ["--flight", "{d}/flight_1ns.toml"], "segment_times_s[0]"),
     ("hil-run", ["--flight", "hover", "--estimates", "{d}/est_nan.json"], "thrust_offset"),

@@ -62,7 +62,7 @@ def test_parse_parameters_override():
     s = FS.parse_injections([
         "teleport@1:offset=0,0.25,-0.1", "flyaway@2:force=0,-1e-3,0:dur=0.3",
         "tilt@3:torque=0,2e-6,0", "stall@4:ticks=37", "flood@0:rate=1e5:dur=0.01",
-        "malformed@0.2:rate=2500", " Driver-Error@5:code=-7 "], DT, FD)
+        "malformed@0.2:rate=2500", " Driver-Error@5:code=7 "], DT, FD)
     assert list(s[FS.FS_TELEPORT:FS.FS_TELEPORT + 3]) == [0.0, 0.25, -0.1]
     assert list(s[FS.FS_PUSH:FS.FS_PUSH + 3]) == [0.0, -1e-3, 0.0]
     assert s[FS.FS_DUR + FS.F_FLYAWAY] == 3000
@@ -70,7 +70,7 @@ def test_parse_parameters_override():
     assert s[FS.FS_DUR + FS.F_STALL] == 37
     assert s[FS.FS_FLOOD_RATE] == pytest.approx(10.0) and s[FS.FS_DUR + FS.F_FLOOD] == 100
     assert s[FS.FS_MALFORMED_RATE] == pytest.approx(0.25)
-    assert s[FS.FS_DRIVER_CODE] == -7 and s[FS.FS_ONSET + FS.F_DRIVER_ERROR] == 50000
+    assert s[FS.FS_DRIVER_CODE] == 7 and s[FS.FS_ONSET + FS.F_DRIVER_ERROR] == 50000
     s2 = FS.parse_injections(["stall@4:dur=0.002"], DT, FD)
     assert s2[FS.FS_DUR + FS.F_STALL] == 20
     s3 = FS.parse_injections([], DT, dataclasses.replace(FD, stall_s=0.001,
@@ -93,9 +93,18 @@ def test_parse_parameters_override():
     ("teleport@1:offset", "is not key=value"),
     ("teleport@1:offset=a,b,c", "offset must be a number"),
     ("stall@1:ticks=2.5", "ticks must be a whole number"),
-    ("stall@1:ticks=0", "ticks must be a whole number"),
-    ("flood@1:rate=-3", "rate must be >= 0"),
-    ("driver-error@1:code=0", "code must be a non-zero integer"),
+    ("stall@1:ticks=0", "ticks 0 last 0 s, which must be in (0, 60]"),
+    ("flood@1:rate=-3", "rate must be in (0, 1e+06]"),
+    # each parameter is held to its [faults] key's schema rule (#25 item 5)
+    ("flood@1:rate=0", "faults.flood_rate_hz's rule"),
+    ("malformed@1:rate=2e6", "faults.malformed_rate_hz's rule"),
+    ("flyaway@1:dur=-0.5", "dur must be in [0, 86400]"),
+    ("tilt@1:torque=0,2,0", "torque[1] must be in [-1, 1]"),
+    ("driver-error@1:code=0", "code must be in [1, "),
+    ("driver-error@1:code=-7", "faults.driver_error_code's rule"),
+    ("stall@1:ticks=700000", "ticks 700000 last 70 s"),
+    ("tilt@1:dur=0.1:dur=0.2", "dur given twice"),
+    ("stall@1:dur=0.1:ticks=5", "ticks given twice"),
 ])
 def test_bad_specs_give_one_line_errors(spec, msg):
     with pytest.raises(FS.FaultSpecError) as e:
