@@ -19,7 +19,7 @@ import functools
 import ipaddress
 import math
 import tomllib
-from collections.abc import Callable, Iterator, Mapping
+from collections.abc import Callable, Iterable, Iterator, Mapping
 from pathlib import Path
 from typing import Any, NamedTuple
 
@@ -444,9 +444,19 @@ def _same_type(key: str, default: Any, value: Any) -> Any:
     raise ConfigError(key, f"unsupported value {value!r}")
 
 
+def plain_copy(value: Any) -> Any:
+    """A copy of TOML/JSON-shaped data (dicts, lists, scalars): what ``copy.deepcopy``
+    gives for a config, several times faster (a sweep copies one per run)."""
+    if isinstance(value, dict):
+        return {k: plain_copy(v) for k, v in value.items()}
+    if isinstance(value, list):
+        return [plain_copy(v) for v in value]
+    return value
+
+
 def overlay(base: dict[str, Any], extra: dict[str, Any], prefix: str = "") -> dict[str, Any]:
     """Return ``base`` updated by ``extra``; unknown keys and type changes are errors."""
-    out = copy.deepcopy(base)
+    out = plain_copy(base)
     for k, v in extra.items():
         key = f"{prefix}{k}"
         if k not in out:
@@ -716,6 +726,48 @@ def validate(cfg: dict[str, Any]) -> dict[str, Any]:
         try:
             rule(cfg)
         except (KeyError, TypeError):  # a partial config: its consumers name what is missing
+            continue
+    return cfg
+
+
+def with_values(base: dict[str, Any], values: Mapping[str, Any]) -> dict[str, Any]:
+    """``base`` with each dotted key of ``values`` set, type-checked as ``overlay`` does,
+    copying only the tables on each key's path: the rest is shared with ``base``, so
+    treat the result (and ``base``) as read-only. For many configs from one (a sweep's
+    runs), with ``validate_changed``."""
+    out = dict(base)
+    for dotted, value in values.items():
+        parts = dotted.split(".")
+        cur, src = out, base
+        for i, part in enumerate(parts[:-1]):
+            sub = src.get(part) if isinstance(src, dict) else None
+            if not isinstance(sub, dict):
+                raise ConfigError(".".join(parts[:i + 1]), "unknown key" if sub is None
+                                  else "expected a table")
+            if cur.get(part) is sub:  # not yet copied on this path
+                cur[part] = dict(sub)
+            cur, src = cur[part], sub
+        leaf = parts[-1]
+        if leaf not in src:
+            raise ConfigError(dotted, "unknown key")
+        if isinstance(src[leaf], dict):
+            raise ConfigError(dotted, "is a table, not a value")
+        cur[leaf] = _same_type(dotted, src[leaf], value)
+    return out
+
+
+def validate_changed(cfg: dict[str, Any], keys: Iterable[str]) -> dict[str, Any]:
+    """``validate`` for a config that differs from an already validated one only at
+    ``keys``: those keys' rules, then every rule between keys (a sweep resolves one
+    config per run: the same checks, without re-reading the hundreds of keys that did
+    not change)."""
+    for key in keys:
+        if key in _RULES:
+            check_key(key, get(cfg, key))
+    for rule in _CROSS:
+        try:
+            rule(cfg)
+        except (KeyError, TypeError):
             continue
     return cfg
 

@@ -184,3 +184,24 @@ def test_unreadable_toml_files_are_one_line_naming_the_file(tmp_path) -> None:
             C.load_config([path])  # refused by name: never read, never waited on
     with pytest.raises(C.ConfigError, match="file not found"):
         C.load_config([tmp_path / "absent.toml"])
+
+
+def test_with_values_copies_only_the_path_and_checks_as_overlay_does():
+    from hil.core.config import ConfigError, load_config, validate_changed, with_values
+
+    base = load_config()
+    before = json.dumps(base, sort_keys=True)
+    cfg = with_values(base, {"sim.seed": 7, "vicon.latency_s": 0.006})
+    assert cfg["sim"]["seed"] == 7 and cfg["vicon"]["latency_s"] == 0.006
+    assert json.dumps(base, sort_keys=True) == before  # the base is untouched
+    assert cfg["robot"] is base["robot"] and cfg["sim"] is not base["sim"]
+    for values, says in [({"sim.nope": 1}, "unknown key"), ({"nope.x": 1}, "unknown key"),
+                         ({"sim": 1}, "table"), ({"sim.seed": 1.5}, "whole number")]:
+        with pytest.raises(ConfigError, match=says):
+            with_values(base, values)
+    with pytest.raises(ConfigError, match="vicon.latency_s"):  # its rule, as validate's
+        validate_changed(with_values(base, {"vicon.latency_s": -1.0}), ["vicon.latency_s"])
+    # a rule between keys still holds for a changed key
+    bad = with_values(base, {"recorder.ring_rows": 64})
+    with pytest.raises(ConfigError, match="recorder.ring_rows"):
+        validate_changed(bad, ["recorder.ring_rows"])

@@ -101,11 +101,53 @@ def test_seed_per_flight_gives_each_flight_fresh_noise_on_the_same_robot(tmp_pat
      "random.sim.seed"),
     ('[sweep\n', "not valid TOML"),
     ('[sweep]\nflights = ["hover"]\nseed_per_flight = -1\n', "sweep.seed_per_flight"),
+    # issue #25: non-finite bounds and parameters, names that are paths, the run cap
+    ('[sweep]\nflights = ["hover"]\n[grid]\n"vicon.latency_s" = { from = 0.002, to = inf, '
+     'step = 0.002 }\n', "must be finite"),
+    ('[sweep]\nflights = ["hover"]\n[grid]\n"vicon.latency_s" = { from = 0.002, to = 0.01, '
+     'step = nan }\n', "must be finite"),
+    ('[sweep]\nflights = ["hover"]\n[random]\n"vicon.latency_s" = { uniform = [nan, 0.01] '
+     '}\n', "random.vicon.latency_s"),
+    ('[sweep]\nflights = ["hover"]\n[random]\n"vicon.latency_s" = { normal = [0.004, -1] '
+     '}\n', "sd >= 0"),
+    ('[sweep]\nflights = ["hover"]\n[random]\n"vicon.latency_s" = { uniform = [0.01, '
+     '0.002] }\n', "lo <= hi"),
+    ('[sweep]\nname = "../../escape"\nflights = ["hover"]\n', "sweep.name"),
+    ('[sweep]\nname = "/tmp/abs"\nflights = ["hover"]\n', "sweep.name"),
+    ('[sweep]\nname = ".."\nflights = ["hover"]\n', "sweep.name"),
+    ('[sweep]\nflights = ["hover"]\n[grid]\n"sim.seed" = { from = 1, to = 20001 }\n',
+     "at most 20000"),
+    ('[sweep]\nflights = ["hover"]\nduration_s = 61.0\n', "max_flight_s"),
 ])
 def test_a_bad_spec_fails_before_any_run_naming_the_key(tmp_path, text, names):
     with pytest.raises(SpecError) as e:
         load_spec(_spec(tmp_path, text))
     assert names in str(e.value) and "\n" not in str(e.value)
+
+
+def test_a_flight_that_cannot_fly_is_refused_by_the_dry_run(tmp_path, capsys):
+    """A flight file with a non-finite waypoint used to pass --dry-run and fail every run
+    with exit 3: every flight is loaded and checked when the spec is."""
+    from hil.cli.sweep import main
+
+    fl = tmp_path / "nan.toml"
+    fl.write_text("waypoints_m = [[0.0, 0.0, 0.1], [0.0, 0.0, nan]]\nsegment_times_s = [1.0]"
+                  "\nhover_before_s = 0.5\nhover_after_s = 0.5\n")
+    spec = _spec(tmp_path, f'[sweep]\nflights = ["{fl}"]\n[grid]\n"sim.seed" = [1]\n')
+    assert main([str(spec), "--dry-run", "--out", str(tmp_path / "o")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.count("\n") == 0 and "nan.toml" in err and "finite" in err
+
+
+def test_the_largest_allowed_spec_expands_in_seconds(tmp_path):
+    """20,000 runs, every config resolved and checked: well inside a minute even on a busy
+    2-vCPU machine (about 3 s quiet; the issue measured over two minutes for the old cap)."""
+    t0 = time.monotonic()
+    sw = load_spec(_spec(tmp_path, '[sweep]\nflights = ["hover"]\n[grid]\n'
+                         '"sim.seed" = { from = 1, to = 20000 }\n'))
+    assert len(sw.runs) == 20_000 and time.monotonic() - t0 < 60.0
+    assert sw.runs[0].config["sim"]["seed"] == 1 and sw.runs[-1].config["sim"]["seed"] == 20000
+    assert sw.runs[0].config["robot"] is sw.runs[1].config["robot"]  # unswept: shared
 
 
 def test_cli_refuses_a_bad_spec_with_one_line(tmp_path, capsys):

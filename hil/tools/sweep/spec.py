@@ -34,7 +34,6 @@ config, so a result is reproducible and a repeated run is flown once.
 
 from __future__ import annotations
 
-import copy
 import hashlib
 import itertools
 import json
@@ -50,13 +49,16 @@ from hil.core.config import (
     get,
     load_config,
     load_toml,
-    nested,
-    overlay,
-    validate,
+    plain_copy,
+    validate_changed,
+    with_values,
 )
-from hil.runtime.flight import resolve_flight
+from hil.runtime.flight import load_flight, resolve_flight
 
-MAX_RUNS = 200_000  # a spec that expands past this is a mistake, not a study
+# a spec that expands past this is a mistake, not a study (20,000 lockstep flights are
+# about 10 min on two cores; the largest spec expands, every run validated, in seconds)
+MAX_RUNS = 20_000
+NAME_CHARS = frozenset("abcdefghijklmnopqrstuvwxyzABCDEFGHIJKLMNOPQRSTUVWXYZ0123456789._-")
 DEFAULT_METRICS = ("rms_cm.x", "rms_cm.y", "rms_cm.z", "max_err_cm")
 METRICS = ("rms_cm.x", "rms_cm.y", "rms_cm.z", "max_err_cm", "wall_s", "rtf")
 # [sweep]'s keys and what an absent one means (the spec's own defaults: not config keys)
@@ -109,6 +111,8 @@ def _range(key: str, v: dict[str, Any]) -> list[Any]:
     step = v.get("step", 1)
     if not all(isinstance(x, int | float) and not isinstance(x, bool) for x in (a, b, step)):
         raise SpecError(f"grid.{key}: from, to and step must be numbers")
+    if not all(math.isfinite(x) for x in (a, b, step)):
+        raise SpecError(f"grid.{key}: from, to and step must be finite")
     if not step > 0 or b < a:
         raise SpecError(f"grid.{key}: needs step > 0 and to >= from")
     n = int(math.floor((b - a) / step + 1e-9)) + 1
@@ -135,7 +139,15 @@ def _draw(key: str, dist: Any, rng: np.random.Generator) -> float | Any:
     if kind == "choice" and isinstance(arg, list) and arg:
         return arg[int(rng.integers(len(arg)))]
     if kind in ("uniform", "normal") and isinstance(arg, list) and len(arg) == 2:
+        if not all(isinstance(x, int | float) and not isinstance(x, bool)
+                   and math.isfinite(x) for x in arg):
+            raise SpecError(f"random.{key}: {kind}'s two parameters must be finite numbers, "
+                            f"got {arg!r:.60}")
         a, b = float(arg[0]), float(arg[1])
+        if kind == "uniform" and not a <= b:
+            raise SpecError(f"random.{key}: uniform = [lo, hi] needs lo <= hi")
+        if kind == "normal" and not b >= 0:
+            raise SpecError(f"random.{key}: normal = [mean, sd] needs sd >= 0")
         return float(rng.uniform(a, b) if kind == "uniform" else rng.normal(a, b))
     raise SpecError(f"random.{key}: bad {kind!r} ({arg!r})")
 
@@ -148,10 +160,37 @@ def run_id(flight: str, duration_s: float | None, estimates: str, cfg: dict) -> 
 
 
 def _resolve(base: dict, params: dict[str, Any]) -> dict:
+    """One run's config: the validated base with ``params`` laid over it, checked by the
+    swept keys' rules and every rule between keys (the rest did not change)."""
     try:
-        return validate(overlay(base, nested(params)))
+        return validate_changed(with_values(base, params), params)
     except ConfigError as exc:
         raise SpecError(str(exc)) from None
+
+
+def _check_name(name: Any) -> str:
+    """The results folder's name: one plain path component (it names a folder under
+    sweeps/, so a name with a separator or '..' would write outside it)."""
+    text = str(name)
+    if not 1 <= len(text) <= 100 or not set(text) <= NAME_CHARS or text in (".", ".."):
+        raise SpecError(f"sweep.name: {text!r:.60} must be 1-100 letters, digits, '.', '_' "
+                        "or '-' (it names the results folder under sweeps/), not a path")
+    return text
+
+
+def _check_flights(flights: list[Any], base: dict, duration_s: float | None) -> None:
+    """Every flight loads (a non-finite waypoint is refused here, not in every run) and is
+    flyable on the base config: its feasibility and its length against the rig's."""
+    from hil.rig.assembly import flight_ticks
+    from hil.runtime.flight import FlightLimits, check_feasible
+
+    for f in flights:
+        try:
+            fl = load_flight(str(f))
+            check_feasible(fl, FlightLimits.from_config(base))
+            flight_ticks(base, fl, duration_s)
+        except (ConfigError, FileNotFoundError, ValueError) as exc:
+            raise SpecError(f"sweep.flights: {f}: {exc}") from None
 
 
 def load_spec(path: str | Path, extra_sets: list[str] | None = None) -> Sweep:
@@ -215,6 +254,9 @@ def _expand(p: Path, raw: dict[str, Any], extra_sets: list[str] | None) -> Sweep
         base = load_config(overrides=[*(s["set"] or []), *(extra_sets or [])])
     except ConfigError as exc:
         raise SpecError(f"sweep.set: {exc}") from None
+    name = _check_name(s["name"] if s["name"] is not None else "".join(
+        c if c in NAME_CHARS else "_" for c in p.stem)[:100] or "sweep")
+    _check_flights(flights, base, dur or None)
 
     grid = {k: _values("grid", k, v) for k, v in raw.get("grid", {}).items()}
     zipped = {k: _values("zip", k, v) for k, v in raw.get("zip", {}).items()}
@@ -258,14 +300,14 @@ def _expand(p: Path, raw: dict[str, Any], extra_sets: list[str] | None) -> Sweep
                 for i, f in enumerate(flights):
                     cfg = cfg0
                     if per_flight and i:
-                        cfg = copy.deepcopy(cfg0)
+                        cfg = plain_copy(cfg0)
                         cfg["sim"]["seed"] = int(cfg0["sim"]["seed"]) + per_flight * i
                     rid = run_id(str(f), dur or None, estimates, cfg)
                     if rid in seen:
                         continue
                     seen.add(rid)
-                    runs.append(Run(rid, str(f), dur or None, dict(params),
-                                    copy.deepcopy(cfg)))
-    return Sweep(name=str(s["name"] or p.stem), description=str(s["description"]),
+                    # shared with the base where unswept: runner.fly_run copies
+                    runs.append(Run(rid, str(f), dur or None, dict(params), cfg))
+    return Sweep(name=name, description=str(s["description"]),
                  flights=[str(f) for f in flights], duration_s=dur or None, over=over,
                  metrics=metrics, swept=swept, runs=runs)
