@@ -88,6 +88,8 @@ from hil.runtime.flight import (
     CLIMB_MIN_S,
     CLIMB_S_PER_M,
     Flight,
+    FlightLimits,
+    check_feasible,
     flight_from_dict,
 )
 from hil.runtime.safety import (
@@ -559,14 +561,20 @@ class RigVehicle:
                 # the first flying tick would cut off for it; disarm resets it
                 return False, f"{fault}; disarm to reset it"
             top = float(self.cfg["safety"]["volume_max_m"][2])
-            if not 0.0 < altitude_m < top:
-                return False, f"altitude {altitude_m:.3f} m outside (0, {top:g}) m"
+            low = 2.0 * TOUCHDOWN_Z_M  # below it a hover reads as landed: no take-off
+            if not (math.isfinite(altitude_m) and low <= altitude_m < top):
+                return False, (f"altitude {altitude_m:.4g} m outside [{low:g}, {top:g}) m "
+                               f"(twice the touchdown height up to the geofence's top)")
             s = self._snap()
             a = s[SN_POS:SN_POS + 3].copy()
             b = np.array([a[0], a[1], altitude_m])
             seg = max(CLIMB_MIN_S, CLIMB_S_PER_M * abs(altitude_m - a[2]))
             a[2] = max(a[2], 0.0)
             fl = self._flight_from("takeoff", a, b, seg, before=BIAS_SETTLE_S)
+            try:  # the flight rules every flight file meets (speed, tilt, thrust, volume)
+                check_feasible(fl, FlightLimits.from_config(self.cfg))
+            except ValueError as exc:
+                return False, f"take-off to {altitude_m:.4g} m refused: {exc}"
             # the previous file is complete before the new reference is taken, and the new
             # file starts at the ring row the loop marks with it: each file holds exactly
             # its own flight, whatever the previous one left in the ring

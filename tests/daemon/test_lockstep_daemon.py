@@ -291,3 +291,22 @@ def test_a_full_disk_mid_flight_is_an_error_the_logging_bit_and_a_failed_file(
     got = recorder.read(path)
     assert got.state == "failed" and got.counted > 0
     assert any("writer failed" in u for u in got.unverified())
+
+
+def test_a_takeoff_to_a_height_it_cannot_hover_at_is_refused(own_daemon):
+    """Issue #25 item 6: a take-off to 1 nm was accepted. Below twice the touchdown
+    height a hover reads as landed; a non-finite or out-of-volume height flies nowhere:
+    each is refused with its reason (COMMAND_ACK DENIED from a ground station), and the
+    robot stays on its pad, armed and flyable."""
+    rig, _, c = own_daemon
+    assert arm_when_armable(c) == mav.MAV_RESULT_ACCEPTED
+    for alt in (1e-9, 0.005, math.nan, math.inf, -0.1, 10.0):
+        ok, why = rig.takeoff(alt)
+        assert not ok and "outside" in why, (alt, why)
+    assert c.command(mav.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, 1e-9) == \
+        mav.MAV_RESULT_DENIED
+    assert rig.telemetry()["flight"] is None and rig.telemetry()["armed"]
+    assert c.command(mav.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, 0.06) == \
+        mav.MAV_RESULT_ACCEPTED
+    assert until(lambda: abs(rig.telemetry()["pos"][2] - 0.06) < 0.003, 10.0)
+    _land_and_disarm(rig, c)
