@@ -310,3 +310,86 @@ def test_a_takeoff_to_a_height_it_cannot_hover_at_is_refused(own_daemon):
         mav.MAV_RESULT_ACCEPTED
     assert until(lambda: abs(rig.telemetry()["pos"][2] - 0.06) < 0.003, 10.0)
     _land_and_disarm(rig, c)
+
+
+FUZZ_S = float(__import__("os").environ.get("HIL_FUZZ_S", "60"))  # the issue's minute
+EXTREMES = (math.nan, math.inf, -math.inf, 1e38, -1e38, -1.0, 0.0, 7.0, 1e-30)
+# commands that do what they say with any parameter (a kill, a disarm): not fuzzed here
+NOT_FUZZED = {mav.MAV_CMD_DO_FLIGHTTERMINATION, mav.MAV_CMD_COMPONENT_ARM_DISARM}
+
+
+def _random_frame(rng: np.random.Generator) -> bytes:
+    """A MAVLink 2 frame of a known message id with random payload bytes and a correct
+    CRC: it parses, and its fields are whatever the bytes say (NaN, huge, negative)."""
+    from pymavlink.generator.mavcrc import x25crc
+
+    ids = sorted(mav.mavlink_map)
+    msgid = int(ids[int(rng.integers(len(ids)))])
+    cls = mav.mavlink_map[msgid]
+    payload = rng.bytes(cls.unpacker.size)
+    head = bytes([0xFD, len(payload), 0, 0, int(rng.integers(256)), 255, 190,
+                  msgid & 0xFF, (msgid >> 8) & 0xFF, msgid >> 16])
+    crc = x25crc(head[1:] + payload)
+    crc.accumulate(bytes([cls.crc_extra]))
+    return head + payload + crc.crc.to_bytes(2, "little")
+
+
+def test_a_minute_of_hostile_mavlink_leaves_the_daemon_flying(own_daemon):
+    """Issue #25: random bytes, valid frames of every message with random fields, and
+    every command with non-finite and extreme parameters. The daemon keeps its heartbeat
+    at 1 Hz, answers every command, changes no parameter, reports no internal error, and
+    then flies a normal take-off and landing."""
+    rig, ep, c = own_daemon
+    params = {spec.name: rig.get_param(spec.name) for spec in rig.param_table()}
+    addr = ep.conn.port.getsockname()
+    sock = c.conn.port
+    rng = np.random.default_rng(25)
+    beats: list[float] = []
+    t_end = time.monotonic() + FUZZ_S
+    sent = 0
+    while time.monotonic() < t_end:
+        for _ in range(20):
+            kind = int(rng.integers(3))
+            if kind == 0:
+                data = rng.bytes(int(rng.integers(1, 300)))
+            elif kind == 1:
+                data = _random_frame(rng)
+            else:  # a frame cut or with a bit flipped
+                f = bytearray(_random_frame(rng))
+                f[int(rng.integers(len(f)))] ^= 1 << int(rng.integers(8))
+                data = bytes(f[:int(rng.integers(1, len(f) + 1))])
+            sock.sendto(data, addr)
+            sent += 1
+        c.pump(0.01)  # (0.0 reads nothing: pymavlink's timeout ends before the read)
+        beats += [time.monotonic() for m in c.inbox if m.get_type() == "HEARTBEAT"]
+        c.inbox.clear()
+    gaps = np.diff(beats) if len(beats) > 1 else np.array([FUZZ_S])
+    assert len(beats) >= 0.8 * FUZZ_S and gaps.max() < 2.5, (len(beats), gaps.max())
+    # every command id the dialect knows, each with a run of extreme parameters: an ACK
+    cmds = [v for k, v in vars(mav).items() if k.startswith("MAV_CMD_") and isinstance(v, int)
+            and v not in NOT_FUZZED and v < 65536]
+    unanswered = []
+    for i, cmd in enumerate(sorted(set(cmds))):
+        p = [EXTREMES[(i + j) % len(EXTREMES)] for j in range(7)]
+        try:
+            c.command(cmd, *p)
+        except AssertionError:
+            unanswered.append(cmd)
+    assert unanswered == [], unanswered
+    # and every parameter set to each extreme: refused, unchanged
+    for name in params:
+        for v in (math.nan, math.inf, -1e38, 1e38):
+            c.mav.param_set_send(1, 1, name.encode(), v, mav.MAV_PARAM_TYPE_REAL32)
+    time.sleep(0.5)
+    after = {name: rig.get_param(name) for name in params}
+    assert after == params
+    assert ep.stats().get("internal_errors", 0) == 0, ep.stats()
+    assert rig.cutoff() is None
+    print(f"fuzz: {sent} datagrams, {len(beats)} heartbeats (largest gap {gaps.max():.2f} s), "
+          f"{len(set(cmds))} commands answered")
+    c.clear()
+    assert arm_when_armable(c) == mav.MAV_RESULT_ACCEPTED
+    assert c.command(mav.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, 0.06) == \
+        mav.MAV_RESULT_ACCEPTED
+    assert until(lambda: abs(rig.telemetry()["pos"][2] - 0.06) < 0.003, 10.0)
+    _land_and_disarm(rig, c)
