@@ -15,8 +15,9 @@ import time
 from pathlib import Path
 from typing import Any
 
-from hil.cli.errors import ArgumentParser, guarded
+from hil.cli.errors import ArgumentParser, Outputs, guarded
 from hil.core import jsonsafe
+from hil.core.config import ConfigError
 from hil.core.pacing_bench import format_table as pacing_table
 
 PARTS = ("kernel", "lockstep", "pacing", "preflight", "realtime", "closed_loop")
@@ -159,6 +160,7 @@ def format_report(res: dict[str, Any]) -> str:
 
 def _io_loopback(args: argparse.Namespace, progress) -> int:
     """hil-bench --io-loopback: the bring-up test; exit 1 when its verdict fails."""
+    from drivers.dac import registry as dac_registry
     from hil.core.config import load_config
     from hil.rig.preflight import PreflightRefused
     from hil.rig.rig import RigError
@@ -167,17 +169,44 @@ def _io_loopback(args: argparse.Namespace, progress) -> int:
 
     cfg = load_config(args.config or None, overrides=args.set)
     try:  # a card's backend reads back on the analog input its config names
+        dac_registry.driver_class(cfg["dac"]["backend"]).check_config(cfg)
         res = run_io_loopback(cfg, args.channel, progress)
+    except dac_registry.UnknownDriverError as exc:
+        print(f"hil-bench: error: dac.backend: {exc.args[0]}", file=sys.stderr)
+        return 2
     except (RigError, PreflightRefused) as exc:
         msg = str(exc).removeprefix("io-loopback: ")
         print(f"hil-bench: error: --io-loopback: {msg}", file=sys.stderr)
         return 2
     print(io_report(res))
-    if args.json:
-        args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(jsonsafe.dumps(res, indent=2) + "\n")
-        progress(f"wrote {args.json}")
-    return 0 if all(res["verdict"].values()) else 1
+    return _write_json(args.json, res, progress, 0 if all(res["verdict"].values()) else 1)
+
+
+def _check_json_path(path: Path | None) -> None:
+    """Before minutes of measuring: a --json that names a directory is refused (its
+    missing parent folders are made at the end)."""
+    if path is not None and path.is_dir():
+        raise ConfigError("--json", f"{path} is a directory; give a file name")
+
+
+def _write_json(path: Path | None, res: dict, progress, code: int) -> int:
+    """The results as JSON, whole or not at all; a failed write is one line and exit 1
+    (the measurements ran; their record was lost)."""
+    if path is None:
+        return code
+    out = Outputs("hil-bench")
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        print(f"hil-bench: error: --json {path}: {exc.strerror or exc}", file=sys.stderr)
+        return max(code, 1)
+    if out.write(path, jsonsafe.dumps(res, indent=2) + "\n"):
+        progress(f"wrote {path}")
+    if out.failed:
+        print("hil-bench: the benchmarks ran to their end; their JSON was not written",
+              file=sys.stderr)
+        return max(code, 1)
+    return code
 
 
 @guarded("hil-bench")
@@ -191,6 +220,7 @@ def main(argv: list[str] | None = None) -> int:
     def progress(msg: str) -> None:
         print(f"[{time.perf_counter() - t0:6.1f} s] {msg}", file=sys.stderr, flush=True)
 
+    _check_json_path(args.json)
     if args.io_loopback:
         return _io_loopback(args, progress)
     res = run_all(args.quick, progress, tuple(args.skip))
@@ -198,11 +228,7 @@ def main(argv: list[str] | None = None) -> int:
     for r in res.get("pacing") or []:
         for w in r.get("warnings") or []:
             print(f"warning [{r['strategy']}, fifo={r['fifo']}]: {w}", file=sys.stderr)
-    if args.json:
-        args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(jsonsafe.dumps(res, indent=2) + "\n")
-        progress(f"wrote {args.json}")
-    return 0
+    return _write_json(args.json, res, progress, 0)
 
 
 if __name__ == "__main__":

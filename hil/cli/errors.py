@@ -43,7 +43,7 @@ def guarded(prog: str) -> Callable[[Callable[..., int]], Callable[..., int]]:
                 return 130
             except SystemExit:
                 raise
-            except (FileRefused, OutputFailed) as exc:  # a path the user gave: one line
+            except (FileRefused, OutputFailed, ConfigError) as exc:  # the user's input: one line
                 print(f"{prog}: error: {exc}", file=sys.stderr)
                 return EXIT_BAD_INPUT
             except Exception as exc:

@@ -30,6 +30,14 @@ SIM_SET = [  # --set KEY=VALUE -> the key named in the line
     # one line each: a newline once hid the line after it, and the value it refused
     ("sim.seed=1\nsim.dt_s=0", "one line"), ("sim.seed=1\x00", "one line"),
     ("sim.seed=1\rx", "one line"),
+    ('recorder.on_failure="explode"', "recorder.on_failure"),
+    ('recorder.directory=""', "recorder.directory"), ("recorder.fsync=2", "recorder.fsync"),
+    ("faults.stall_s=0", "faults.stall_s"), ("faults.flyaway_s=-1", "faults.flyaway_s"),
+    ("faults.driver_error_code=0", "faults.driver_error_code"),
+    ("faults.teleport_offset_m=[0.0, 0.0, 11.0]", "faults.teleport_offset_m[2]"),
+    ("safety.max_flight_s=0", "safety.max_flight_s"),
+    ("vicon.rate_hz=1e9", "vicon.rate_hz"), ("sim.robot_seed=-3", "sim.robot_seed"),
+    ('sim.seed="1"', "sim.seed"), ("sim.seed=[1]", "sim.seed"), ("sim=1", "sim"),
     ("sim.dt_s=0", "sim.dt_s"), ("sim.dt_s=nan", "sim.dt_s"),
     ('sim.actuators="both"', "sim.actuators"), ('sim.start="mid-air"', "sim.start"),
     ('robot.name=""', "robot.name"), ("robot.mass_kg=1e308", "robot.mass_kg"),
@@ -123,6 +131,24 @@ SIM: list[Case] = [("hil-sim", ["--set", s], says) for s, says in SIM_SET] + [
     ("hil-sim", ["--inject", "nope@0.2"], "nope"),
     ("hil-sim", ["--inject", "nan@soon"], "T_S"),
     ("hil-sim", ["--inject", "stall@1:ticks=2.5"], "ticks"),
+    # each parameter held to its [faults] key's rule (#25 item 5)
+    ("hil-sim", ["--inject", "flyaway@0.2:dur=-1"], "faults.flyaway_s"),
+    ("hil-sim", ["--inject", "tilt@0.2:dur=-0.5"], "faults.tilt_s"),
+    ("hil-sim", ["--inject", "flood@0.2:rate=0"], "faults.flood_rate_hz"),
+    ("hil-sim", ["--inject", "flood@0.2:dur=-1"], "faults.flood_s"),
+    ("hil-sim", ["--inject", "malformed@0.2:rate=-1"], "faults.malformed_rate_hz"),
+    ("hil-sim", ["--inject", "malformed@0.2:dur=1e9"], "faults.malformed_s"),
+    ("hil-sim", ["--inject", "flyaway@0.2:force=0,0,5"], "force[2]"),
+    ("hil-sim", ["--inject", "tilt@0.2:torque=9,0,0"], "torque[0]"),
+    ("hil-sim", ["--inject", "teleport@0.2:offset=0,20,0"], "offset[1]"),
+    ("hil-sim", ["--inject", "driver-error@0.2:code=-1"], "faults.driver_error_code"),
+    ("hil-sim", ["--inject", "driver-error@0.2:code=1.5"], "code"),
+    ("hil-sim", ["--inject", "stall@0.2:dur=0"], "faults.stall_s"),
+    ("hil-sim", ["--inject", "stall@0.2:dur=0.01:ticks=5"], "twice"),
+    ("hil-sim", ["--inject", "flood@0.2:rate=10:rate=20"], "twice"),
+    ("hil-sim", ["--inject", "teleport@0.2:offset=0,0,0:offset=0,0,0"], "twice"),
+    ("hil-sim", ["--inject", "teleport@0.2", "--inject", "teleport@0.3"], "already injected"),
+    ("hil-sim", ["--inject", "flood@0.2:rate=nan"], "finite"),
     ("hil-sim", ["--json", "/"], "is a directory"),
     ("hil-sim", ["--log", "/no/such/dir/x.npy"], "does not exist"),
     ("hil-sim", ["--plot", "{d}"], "is a directory"),
@@ -163,6 +189,9 @@ REPLAY: list[Case] = [
     ("hil-replay", [], "required"),
     ("hil-replay", ["{d}/missing.npz", "--key", "{d}/no.key"], "--key"),
     ("hil-replay", ["{d}/missing.npz", "--key", "{d}/good.npy"], "--key"),
+    ("hil-replay", ["{d}/missing.npz", "--key", "{d}"], "--key"),
+    ("hil-replay", ["{d}/missing.npz", "--force"], "not found"),
+    ("hil-replay", ["{d}/rec_empty.npz", "--force"], "not a robobee-hil recording"),
 ]
 
 # ---------------------------------------------------------------- hil-vicon
@@ -203,6 +232,14 @@ SWEEP: list[Case] = [
     ("hil-sweep", ["{d}/sweep_ok.toml", "--set", "sim.seed=1.5"], "sim.seed"),
     ("hil-sweep", ["{d}/sweep_ok.toml", "--scheduler", "tcp://x:1"], "--scheduler"),
     ("hil-sweep", ["{d}/sweep_ok.toml", "--engine", "spark"], "--engine"),
+    ("hil-sweep", ["{d}/sweep_name_up.toml", "--dry-run"], "sweep.name"),
+    ("hil-sweep", ["{d}/sweep_name_abs.toml", "--dry-run"], "sweep.name"),
+    ("hil-sweep", ["{d}/sweep_inf.toml", "--dry-run"], "must be finite"),
+    ("hil-sweep", ["{d}/sweep_nan_dist.toml", "--dry-run"], "finite numbers"),
+    ("hil-sweep", ["{d}/sweep_neg_sd.toml", "--dry-run"], "sd >= 0"),
+    ("hil-sweep", ["{d}/sweep_nan_flight.toml", "--dry-run"], "finite"),
+    ("hil-sweep", ["{d}/sweep_too_big.toml", "--dry-run"], "at most 20000"),
+    ("hil-sweep", ["{d}/sweep_ok.toml", "--set", "sim.seed=1\nsim.dt_s=0"], "one line"),
 ]
 
 # ---------------------------------------------------------------- hil-run (never flies)
@@ -237,6 +274,10 @@ RUN: list[Case] = [
     ("hil-run", ["--mavlink", "garbage"], "--mavlink"),
     ("hil-run", ["--mavlink", ""], "--mavlink"),
     ("hil-run", ["--log-dir", "{d}/good.npy"], "is a file, not a folder"),
+    ("hil-run", ["--mavlink-key", "{d}/no.key"], "--mavlink-key"),
+    ("hil-run", ["--mavlink-key", "{d}"], "--mavlink-key"),
+    ("hil-run", ["--flight", "hover", "--estimates", "{d}"], "estimates"),
+    ("hil-run", ["--flight", "hover", "--set", "sim.seed=1\nsim.dt_s=0"], "one line"),
     ("hil-run", ["--log-dir", "/proc/no/such"], "--log-dir"),
     ("hil-run", ["--set", 'mavlink.params_file="{d}"'], "is a directory"),
     ("hil-run", ["--mavlink", "udpout:127.0.0.1:99999"], "port"),
@@ -249,9 +290,22 @@ RUN: list[Case] = [
      "missing.key"),
 ]
 
+# ---------------------------------------------------------------- hil-bench
+BENCH: list[Case] = [
+    ("hil-bench", ["--json", "{d}"], "is a directory"),
+    ("hil-bench", ["--skip", "nope"], "--skip"),
+    ("hil-bench", ["--channel", "up"], "--channel"),
+    ("hil-bench", ["--io-loopback", "--set", "sim.seed=1.5"], "sim.seed"),
+    ("hil-bench", ["--io-loopback", "--set", "sim.seed=1\nsim.dt_s=0"], "one line"),
+    ("hil-bench", ["--io-loopback", "--config", "{d}/missing.toml"], "missing.toml"),
+    ("hil-bench", ["--io-loopback", "--config", "{d}/cfg_binary.toml"], "not UTF-8"),
+    ("hil-bench", ["--io-loopback", "--set", 'dac.backend="nope"'], "nope"),
+    ("hil-bench", ["--io-loopback", "--json", "{d}"], "is a directory"),
+]
+
 MAINS = {"hil-sim": "sim", "hil-log": "log", "hil-replay": "replay", "hil-vicon": "vicon",
-         "hil-sweep": "sweep"}
-OFFLINE = SIM + LOG + REPLAY + VICON + SWEEP
+         "hil-sweep": "sweep", "hil-bench": "bench"}
+OFFLINE = SIM + LOG + REPLAY + VICON + SWEEP + BENCH
 
 
 def _write_files(d: Path) -> None:
@@ -287,6 +341,19 @@ def _write_files(d: Path) -> None:
     _write_recordings(d)
     sweep = '[sweep]\nname = "t"\nflights = ["hover"]\nduration_s = 1.0\n'
     (d / "sweep_ok.toml").write_text(sweep)
+    one = '[sweep]\nflights = ["hover"]\n'
+    (d / "sweep_name_up.toml").write_text('[sweep]\nname = "../up"\nflights = ["hover"]\n')
+    (d / "sweep_name_abs.toml").write_text('[sweep]\nname = "/etc/x"\nflights = ["hover"]\n')
+    (d / "sweep_inf.toml").write_text(one + '[grid]\n"vicon.latency_s" = { from = 0.002, '
+                                      'to = inf, step = 0.002 }\n')
+    (d / "sweep_nan_dist.toml").write_text(one + '[random]\n"vicon.latency_s" = { uniform '
+                                           '= [nan, 0.01] }\n')
+    (d / "sweep_neg_sd.toml").write_text(one + '[random]\n"vicon.latency_s" = { normal = '
+                                         '[0.004, -1.0] }\n')
+    (d / "flight_nan.toml").write_text(good.replace("[0.05, 0.0, 0.10]", "[0.05, 0.0, nan]"))
+    (d / "sweep_nan_flight.toml").write_text(f'[sweep]\nflights = ["{d}/flight_nan.toml"]\n')
+    (d / "sweep_too_big.toml").write_text(one + '[grid]\n"sim.seed" = { from = 1, to = '
+                                          '20001 }\n')
     (d / "sweep_unknown.toml").write_text(sweep + '[grid]\n"robot.nope" = [1]\n')
     (d / "sweep_range.toml").write_text(sweep + '[grid]\n"vicon.loss" = [0.1, 1.5]\n')
     (d / "sweep_cross.toml").write_text(sweep + '[grid]\n"dac.ring_slots" = [8, 1024]\n')
@@ -369,8 +436,8 @@ def _check(cmd: str, rc: int, err: str, says: str) -> None:
     assert says in lines[0], f"{says!r} not in {lines[0]!r}"
 
 
-def test_the_table_has_at_least_100_cases() -> None:
-    assert len(OFFLINE) + len(RUN) >= 100, len(OFFLINE) + len(RUN)
+def test_the_table_has_at_least_300_cases() -> None:
+    assert len(OFFLINE) + len(RUN) >= 300, len(OFFLINE) + len(RUN)
 
 
 @pytest.mark.rt  # hil-run's main is in the table (refused before it flies, but its main)
