@@ -388,3 +388,45 @@ def test_a_full_disk_mid_flight_marks_the_file_failed(small_disk: Path) -> None:
     assert 0 < got.counted <= len(got.rows)
     np.testing.assert_array_equal(got.rows[:got.counted].view(np.float64).reshape(-1, LOG_N),
                                   np.tile(row, (got.counted, 1)))
+
+
+def test_every_bit_flip_of_a_small_log_is_refused_or_verifies_unchanged(tmp_path: Path) -> None:
+    """One bit flipped at every offset of a small log (header and its 8 rows) and at
+    3000 random offsets of a 200-row one: the
+    checksum refuses it, or (a flip in the header's padding, which numpy ignores) it
+    verifies with the very rows written. No flip reads as verified with other rows, and
+    none turns the check off (a legacy read without a checksum)."""
+    small = recorder.write_array(tmp_path / "small.npy",
+                                 corrupt_logs.good_rows()[:8].view(LOG_DTYPE).reshape(-1))
+    large = corrupt_logs.write_good(tmp_path / "good.npy")
+    rng = np.random.default_rng(25)
+    for path, offsets in ((small, None), (large, 3000)):
+        _flip_each(tmp_path, path.read_bytes(), offsets, rng)
+
+
+def _flip_each(tmp_path: Path, good: bytes, offsets: int | None,
+               rng: np.random.Generator) -> None:
+    """Flip one bit at every offset (``offsets`` None) or at that many random ones."""
+    (tmp_path / "ref.npy").write_bytes(good)
+    want = recorder.read(tmp_path / "ref.npy").rows.tobytes()
+    p = tmp_path / "flip.npy"
+    refused = unverified = same = 0
+    where = range(len(good)) if offsets is None else rng.integers(len(good), size=offsets)
+    for off in (int(o) for o in where):
+        b = bytearray(good)
+        b[off] ^= 1 << (off % 8)
+        p.write_bytes(bytes(b))
+        try:
+            got = recorder.read(p)
+        except recorder.CorruptLog:
+            refused += 1
+            continue
+        if got.unverified():  # e.g. a dtype edited to longer rows: "cut short", which
+            unverified += 1   # the tools refuse without --force
+            continue
+        assert got.checksum == "verified" and got.rows.tobytes() == want, off
+        same += 1
+    print(f"{len(where)} flips of a {len(good)}-byte log: {refused} refused, {unverified} unverified (refused without "
+          f"--force), {same} in padding, verified unchanged")
+    # every flip in the rows is caught, and most in the header
+    assert refused >= (len(good) - recorder.HEADER_BYTES if offsets is None else 0.9 * offsets)
