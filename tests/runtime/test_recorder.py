@@ -426,7 +426,7 @@ def _flip_each(tmp_path: Path, good: bytes, offsets: int | None,
             continue
         assert got.checksum == "verified" and got.rows.tobytes() == want, off
         same += 1
-    print(f"{len(where)} flips of a {len(good)}-byte log: {refused} refused, {unverified} unverified (refused without "
-          f"--force), {same} in padding, verified unchanged")
+    print(f"{len(where)} flips of a {len(good)}-byte log: {refused} refused, {unverified} "
+          f"unverified (refused without --force), {same} in padding, verified unchanged")
     # every flip in the rows is caught, and most in the header
     assert refused >= (len(good) - recorder.HEADER_BYTES if offsets is None else 0.9 * offsets)
