@@ -104,7 +104,7 @@ def main(argv: list[str] | None = None) -> int:
                 say(f"{dac} run {i + 1}/{args.runs}: {f}")
                 flights.append(f)
             result["dac"][dac] = {**lock, "flights": flights}
-    fmt = lambda v: " / ".join(f"{x:.3f}" for x in v) if v else "-"  # noqa: E731
+    fmt = lambda v: " / ".join("-" if x is None else f"{x:.3f}" for x in v) if v else "-"  # noqa: E731
     print(f"{'dac':<9} {'flight':<10} {'RMS x / y / z cm':<22} {'/ seed 1':<19} "
           f"{'/ envelope':<19} {'hold ms':>7} {'skipped':>7} {'late ms':>7}  cut-off")
     for dac, d in result["dac"].items():
@@ -116,7 +116,7 @@ def main(argv: list[str] | None = None) -> int:
                 continue
             print(f"{dac:<9} {'rt ' + str(i + 1):<10} {fmt(f['rms_cm']):<22} "
                   f"{fmt(f['vs_seed1']):<19} {fmt(f['vs_envelope']):<19} "
-                  f"{f['max_hold_ms']:>7.2f} {f['skipped']:>7} {f['late_ms']:>7.2f}  "
+                  f"{f['max_hold_ms'] or 0.0:>7.2f} {f['skipped'] or 0:>7} {f['late_ms']:>7.2f}  "
                   f"{f['cutoff'] or 'none'}")
     if args.json:
         Path(args.json).write_text(json.dumps(result, indent=1) + "\n")
