@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
 import os
 import signal
 import sys
@@ -189,16 +190,26 @@ def _log_key(args) -> bytes | None:
 
 def _check_daemon_paths(cfg: dict, args: argparse.Namespace) -> None:
     """The daemon's files, checked at start-up, not found wrong mid-flight: the log
-    folder is a folder it can write (made if missing), the parameters file not a folder."""
+    folder is a folder it can write, or one it can make (made at the first flight, so a
+    start refused for another reason leaves nothing behind), the parameters file not a
+    folder."""
     flag = "--log-dir" if args.log_dir else "recorder.directory"
     log_dir = Path(args.log_dir or cfg["recorder"]["directory"])
     if log_dir.exists() and not log_dir.is_dir():
         raise ConfigError(flag, f"{log_dir} is a file, not a folder for flight logs")
+    made = []  # tried and taken back: a start refused later leaves nothing behind
     try:
-        log_dir.mkdir(parents=True, exist_ok=True)
+        for d in reversed([log_dir, *log_dir.parents]):
+            if not d.exists():
+                d.mkdir()
+                made.append(d)
     except OSError as exc:
         raise ConfigError(flag, f"{log_dir}: cannot be made ({exc.strerror or exc})") from None
-    if not os.access(log_dir, os.W_OK | os.X_OK):
+    finally:
+        for d in reversed(made):
+            with contextlib.suppress(OSError):
+                d.rmdir()
+    if log_dir.exists() and not os.access(log_dir, os.W_OK | os.X_OK):
         raise ConfigError(flag, f"{log_dir}: not writable")
     params = cfg["mavlink"]["params_file"]
     if params and Path(params).is_dir():

@@ -275,6 +275,7 @@ RUN: list[Case] = [
     ("hil-run", ["--mavlink", ""], "--mavlink"),
     ("hil-run", ["--log-dir", "{d}/good.npy"], "is a file, not a folder"),
     ("hil-run", ["--mavlink-key", "{d}/no.key"], "--mavlink-key"),
+    ("hil-run", ["--log-dir", "{d}/new/logs", "--mavlink-key", "{d}/no.key"], "--mavlink-key"),
     ("hil-run", ["--mavlink-key", "{d}"], "--mavlink-key"),
     ("hil-run", ["--flight", "hover", "--estimates", "{d}"], "estimates"),
     ("hil-run", ["--flight", "hover", "--set", "sim.seed=1\nsim.dt_s=0"], "one line"),
@@ -466,12 +467,14 @@ def test_hil_run_refuses_before_it_flies(files: Path, capsys: pytest.CaptureFixt
                                          says: str, shm_made: list[str]) -> None:
     from hil.cli import run as hil_run
 
-    tmp_before = set(os.listdir(tmp_path))
+    tmp_before, cwd_before = set(os.listdir(tmp_path)), set(os.listdir("."))
     rc = _call(hil_run.main, [*_argv(argv, files), "--quiet", "--estimates", "none"]
                if "--estimates" not in argv else [*_argv(argv, files), "--quiet"])
     _check(cmd, rc, capsys.readouterr().err, says)
     assert not _left_behind(shm_made), "shared memory left behind"
     assert set(os.listdir(tmp_path)) == tmp_before
+    # a refused daemon start makes no log folder (the shipped "flights" in the cwd)
+    assert set(os.listdir(".")) == cwd_before, set(os.listdir(".")) - cwd_before
 
 
 @pytest.mark.rt
