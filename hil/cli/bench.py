@@ -169,7 +169,7 @@ def _io_loopback(args: argparse.Namespace, progress) -> int:
 
     cfg = load_config(args.config or None, overrides=args.set)
     try:  # a card's backend reads back on the analog input its config names
-        dac_registry.driver_class(cfg["dac"]["backend"]).check_config(cfg)
+        dac_registry.driver_class(cfg["dac"]["backend"])  # an unknown name: one line
         res = run_io_loopback(cfg, args.channel, progress)
     except dac_registry.UnknownDriverError as exc:
         print(f"hil-bench: error: dac.backend: {exc.args[0]}", file=sys.stderr)

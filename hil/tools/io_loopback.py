@@ -211,7 +211,9 @@ def _analyse(cfg: dict, pattern: np.ndarray, commanded: np.ndarray, wave_k0: int
         "channel": channel, "channel_name": next(n for n, c in CHANNELS.items() if c == channel),
         "ticks": int(pattern.shape[0]),
         # how late the writer wrote (a stalled host writes late: its edges read late)
-        "writer_late_us": {"p50": float(np.median(late_us)), "max": float(late_us.max())},
+        "writer_late_us": {"p50": float(np.median(late_us)), "max": float(late_us.max()),
+                           # written after half a period: the world's sample missed it
+                           "over_half_period": float(np.mean(late_us > 0.5e6 * dt))},
         "edges": int(n_edges),
         "edges_seen": int(len(lat)),
         "latency_us": ({"median": float(np.median(lat_us)), "mean": float(lat_us.mean()),

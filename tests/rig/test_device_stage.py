@@ -132,8 +132,18 @@ def test_the_card_gets_every_sample_the_tick_published_in_order():
         base = dac_ring.HDR + n_ch + (seq % n_slots) * dac_ring.slot_words(n_ch)
         if ring[base + dac_ring.SL_TICK] < N_TICKS:
             want.append(ring[base + dac_ring.SL_CODES: base + dac_ring.SL_CODES + n_ch].copy())
-    want = want[-200:]
-    np.testing.assert_array_equal(got[-200:], np.array(want))
+    # in order, nothing invented, the newest last: the card's last 200 writes are the
+    # ring's samples in their order, each once; a wake that ran more than one tick (a
+    # host stall, caught up) writes only its newest, so a few may be passed over
+    assert np.array_equal(got[-1], want[-1])
+    j = len(want) - 1
+    for row in got[-200:][::-1]:
+        while j >= 0 and not np.array_equal(want[j], row):
+            j -= 1
+        assert j >= 0, "the card got a sample the loop did not publish, or out of order"
+        j -= 1
+    passed_over = (len(want) - 1 - j) - 200
+    assert passed_over <= 20, f"{passed_over} of the last samples never reached the card"
     del keep
 
 

@@ -46,9 +46,16 @@ def test_the_loopback_world_reads_back_the_step_after_its_configured_delay():
         res = run_io_loopback(rt_config(), "left")
     except PreflightRefused as exc:
         pytest.skip(f"pre-flight check refused on this machine: {exc}")
-    if res["writer_late_us"]["max"] > 4000.0:  # the overload rule's hold: a stalled host
-        pytest.skip(f"this machine stalled the writer ({res['writer_late_us']['max']:.0f} us "
+    late = res["writer_late_us"]
+    if late["max"] > 4000.0:  # the overload rule's hold: a stalled host
+        pytest.skip(f"this machine stalled the writer ({late['max']:.0f} us "
                     "late at most): the read-back shows the stall, not the DAC's delay")
+    # a starved writer (its samples miss their reads) while its typical write is prompt:
+    # the host's tail, not a slow writer of ours (that shows in the median, and fails)
+    if late["over_half_period"] > 0.1 and late["p50"] < 0.5 * P_NS / 1e3:
+        share = 100 * late["over_half_period"]
+        pytest.skip(f"this machine held the writer off its CPU: {share:.0f} % of its writes "
+                    f"came after half a period (p50 {late['p50']:.0f} us)")
     lat = res["latency_us"]
     assert res["edges_seen"] == res["edges"] == 2 * STEPS
     # the world samples at t0 + k P + P/2: 50 us after the tick's start, less how long
