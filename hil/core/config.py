@@ -722,6 +722,11 @@ def validate(cfg: dict[str, Any]) -> dict[str, Any]:
                 _check_rule(f"{key}[{i}]", rule, v)
         else:
             _check_rule(key, rule, value)
+    return _check_cross(cfg)
+
+
+def _check_cross(cfg: dict[str, Any]) -> dict[str, Any]:
+    """The rules between keys; ``cfg`` unchanged when they pass."""
     for rule in _CROSS:
         try:
             rule(cfg)
@@ -764,12 +769,7 @@ def validate_changed(cfg: dict[str, Any], keys: Iterable[str]) -> dict[str, Any]
     for key in keys:
         if key in _RULES:
             check_key(key, get(cfg, key))
-    for rule in _CROSS:
-        try:
-            rule(cfg)
-        except (KeyError, TypeError):
-            continue
-    return cfg
+    return _check_cross(cfg)
 
 
 def load_config(

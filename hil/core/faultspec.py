@@ -134,7 +134,6 @@ _PARAMS: dict[int, tuple[_Param, ...]] = {
                   _Param("dur", FS_DUR + F_MALFORMED, 1, "tick", "faults.malformed_s")),
     F_DRIVER_ERROR: (_Param("code", FS_DRIVER_CODE, 1, "", "faults.driver_error_code"),),
 }
-CODE_MAX = 2**31 - 1  # the driver-health word's error bits (any sign)
 
 
 def _within_rule(spec: str, p: _Param, vals: list[float], dt: float) -> None:
@@ -240,10 +239,8 @@ def add_fault(sched: np.ndarray, spec: str, dt: float) -> int:
         elif p.n == 1:
             if key == "ticks" and (vals[0] < 1 or vals[0] != int(vals[0])):
                 raise FaultSpecError(f"--inject {spec!r}: ticks must be a whole number >= 1")
-            if key == "code" and (vals[0] == 0 or vals[0] != int(vals[0])
-                                  or abs(vals[0]) > CODE_MAX):
-                raise FaultSpecError(f"--inject {spec!r}: code must be a non-zero integer "
-                                     f"of at most {CODE_MAX} in magnitude")
+            if key == "code" and vals[0] != int(vals[0]):  # its range: the rule above
+                raise FaultSpecError(f"--inject {spec!r}: code must be a whole number")
             sched[p.slot] = vals[0]
         else:
             sched[p.slot:p.slot + p.n] = vals

@@ -353,12 +353,11 @@ class RigVehicle:
         if rec is None or rec.failed is None or self.log_failed is not None:
             return
         self.log_failed = rec.failed
+        land = self.cfg["recorder"]["on_failure"] == "land"
+        then = "landing (recorder.on_failure)" if land else "the flight goes on unrecorded"
         self._notice("error", f"flight log {rec.path.name} failed after {rec.rows_written} "
-                              f"rows: {rec.failed}; the flight goes on unrecorded"
-                     if self.cfg["recorder"]["on_failure"] == "continue" else
-                     f"flight log {rec.path.name} failed after {rec.rows_written} rows: "
-                     f"{rec.failed}; landing (recorder.on_failure)")
-        if self.cfg["recorder"]["on_failure"] == "land" and not self._landing:
+                              f"rows: {rec.failed}; {then}")
+        if land and not self._landing:
             self.land()
 
     def _judge_takeoff(self, s: np.ndarray) -> None:

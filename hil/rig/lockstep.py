@@ -19,7 +19,6 @@ chunks (``run_with_board``).
 
 from __future__ import annotations
 
-import copy
 import os
 import signal
 import time
@@ -38,6 +37,7 @@ from firmware_sim.amplifier import AS_TRIPPED
 from firmware_sim.plant import RobotUnknowns, unknowns_from_config
 from firmware_sim.safe_monitor import outputs_safe, safe_within_ticks
 from firmware_sim.vicon_emulator import stats_dict
+from hil.core.config import plain_copy
 from hil.core.faultspec import FaultDefaults, check_within, injected, parse_injections
 from hil.rig.assembly import (
     build_runtime,
@@ -370,7 +370,7 @@ def lockstep_envelope(cfg: dict, flight: Flight, seeds: range | list[int],
     """
     worst = {ax: 0.0 for ax in "xyz"}
     for seed in seeds:
-        c = copy.deepcopy(cfg)
+        c = plain_copy(cfg)
         c["sim"]["seed"] = int(seed)
         s = fly(c, flight, None, duration_s=duration_s, sha256=False).summary
         rms = [float(s["rms_cm"][ax]) for ax in "xyz"]

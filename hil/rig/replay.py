@@ -41,7 +41,7 @@ from hil.rig.rig_loop import UNBOUNDED, Stages, new_loop_control, rig_loop
 from hil.runtime import flightlog
 from hil.runtime.control.layout import check_estimates, estimates_dict
 from hil.runtime.flight import load_flight
-from hil.runtime.safety import safety_inputs
+from hil.runtime.safety import CAUSE_NAMES, safety_inputs
 from hil.runtime.tick import Runtime, runtime_bundle
 
 
@@ -362,8 +362,6 @@ def check_claims(meta: dict[str, Any], data: dict, estimates: dict[str, Any],
     dt = cfg["sim"]["dt_s"]
     cut = np.flatnonzero(rows[:, flightlog.L_CUTOFF] != 0) if len(rows) else []
     code = int(rows[cut[0], flightlog.L_CUTOFF]) if len(cut) else None
-    from hil.runtime.safety import CAUSE_NAMES
-
     want: dict[str, Any] = {
         "ticks": len(rows), "sim_s": float(len(rows) * dt),
         "digest": flightlog.digest(rows), "log_hash64": flightlog.log_hash64(rows),

@@ -15,6 +15,7 @@ from __future__ import annotations
 import contextlib
 import json
 import math
+import os
 import signal
 import subprocess
 import sys
@@ -312,7 +313,7 @@ def test_a_takeoff_to_a_height_it_cannot_hover_at_is_refused(own_daemon):
     _land_and_disarm(rig, c)
 
 
-FUZZ_S = float(__import__("os").environ.get("HIL_FUZZ_S", "60"))  # the minute
+FUZZ_S = float(os.environ.get("HIL_FUZZ_S", "60"))  # the minute
 EXTREMES = (math.nan, math.inf, -math.inf, 1e38, -1e38, -1.0, 0.0, 7.0, 1e-30)
 # commands that do what they say with any parameter (a kill, a disarm): not fuzzed here
 NOT_FUZZED = {mav.MAV_CMD_DO_FLIGHTTERMINATION, mav.MAV_CMD_COMPONENT_ARM_DISARM}

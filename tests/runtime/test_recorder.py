@@ -324,7 +324,7 @@ def test_fuzzed_logs_are_refused_cleanly_or_loaded_valid(tmp_path: Path) -> None
     assert refused > 0 and noted > 0  # both sides of the property were exercised
 
 
-def _field_at(data: bytes) -> int:
+def _field_at() -> int:
     """Where the header's fixed checksum field starts."""
     return recorder.HEADER_BYTES - 1 - recorder.FIELD_BYTES
 
@@ -336,7 +336,7 @@ def test_the_checksum_field_cannot_be_edited_away(tmp_path: Path) -> None:
     good = corrupt_logs.write_good(tmp_path / "good.npy").read_bytes()
     want = recorder.read(tmp_path / "good.npy").rows.tobytes()
     p = tmp_path / "edit.npy"
-    at = _field_at(good)
+    at = _field_at()
     offsets = [6, 7, *range(at - 2, recorder.HEADER_BYTES)]  # version, padding, field, \n
     for off in offsets:
         for new in (b" ", b"#", b"0", b"f", b"x", b"\x00"):
@@ -353,7 +353,7 @@ def test_the_checksum_field_cannot_be_edited_away(tmp_path: Path) -> None:
 def test_the_field_sits_where_the_reader_requires_it(tmp_path: Path) -> None:
     data = corrupt_logs.write_good(tmp_path / "good.npy").read_bytes()
     assert data[:8] == recorder.MAGIC and data[6] == 2  # .npy version 2.0: this recorder's
-    field = data[_field_at(data):recorder.HEADER_BYTES - 1].decode()
+    field = data[_field_at():recorder.HEADER_BYTES - 1].decode()
     assert field.startswith("# hil-recorder/3 rows=") and field.endswith("state=c")
     assert np.load(tmp_path / "good.npy").shape == (corrupt_logs.ROWS,)  # numpy reads it
 
