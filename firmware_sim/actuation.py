@@ -24,13 +24,12 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Any
 
 import numpy as np
 from numba import njit
 
 from hil.core import rng
-from hil.core.config import require, section
+from hil.core.config import RigConfig, require, section
 from hil.core.fields import Layout
 
 ACTUATOR_PARAMS = Layout("AC_", (
@@ -129,7 +128,7 @@ class ActuationConfig:
     robot_seed: int
 
     @classmethod
-    def from_config(cls, cfg: dict[str, Any]) -> ActuationConfig:
+    def from_config(cls, cfg: RigConfig) -> ActuationConfig:
         """From a full loaded config; a missing key is a ``ConfigError`` naming it."""
         a = section(cfg, "actuation")
         f = [float(x) for x in a["factors"]]
@@ -142,7 +141,7 @@ class ActuationConfig:
         )
 
 
-def actuation_params_from_config(cfg: dict[str, Any], seed: int | None = None) -> np.ndarray:
+def actuation_params_from_config(cfg: RigConfig, seed: int | None = None) -> np.ndarray:
     """From a full config: nominal map of ``DriveParams``, factors per ``robot.unknowns_from``."""
     from drivers.dac.drive_signal import DriveParams
 

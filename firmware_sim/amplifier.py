@@ -12,13 +12,12 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Any
 
 import numpy as np
 from numba import njit
 
 from drivers.dac.ring import ERR_AMP_TRIPPED, H_DRIVER_ERROR
-from hil.core.config import require, section
+from hil.core.config import RigConfig, require, section
 from hil.core.fields import Layout
 
 AMPLIFIER_PARAMS = Layout("A_", (
@@ -102,7 +101,7 @@ class AmplifierParams:
     n_channels: int = 3
 
     @classmethod
-    def from_config(cls, cfg: dict[str, Any]) -> AmplifierParams:
+    def from_config(cls, cfg: RigConfig) -> AmplifierParams:
         """From a full loaded config (``sim.dt_s``, ``[amplifier]``, ``[dac]``); a missing
         key is a ``ConfigError`` naming it."""
         a, q = section(cfg, "amplifier"), section(cfg, "dac")
@@ -128,7 +127,7 @@ class AmplifierParams:
         )  # fmt: skip
 
 
-def amplifier_params_from_config(cfg: dict[str, Any]) -> np.ndarray:
+def amplifier_params_from_config(cfg: RigConfig) -> np.ndarray:
     """Parameter array from a full config (``sim.dt_s``, ``[amplifier]``, ``[dac]``)."""
     return AmplifierParams.from_config(cfg).to_array()
 

@@ -92,6 +92,7 @@ from firmware_sim.board_core import (
     board_apply,
     board_synth,
 )
+from hil.core.config import RigConfig
 
 
 def board_params(drive: DriveParams, watchdog_s: float, interp_ticks: int,
@@ -199,7 +200,7 @@ class CanBoard:
         self._trips_seen = 0
 
     @classmethod
-    def from_config(cls, cfg: dict[str, Any], **overrides: Any) -> CanBoard:
+    def from_config(cls, cfg: RigConfig, **overrides: Any) -> CanBoard:
         """From a full config: the drive's waveform constants and the ``[can]`` section;
         ``overrides`` are constructor arguments (``out=``) or ``CanConfig`` fields."""
         return cls(DriveParams.from_config(cfg), config=CanConfig.from_config(cfg), **overrides)

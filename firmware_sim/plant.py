@@ -26,6 +26,7 @@ from typing import Any
 import numpy as np
 from numba import njit
 
+from hil.core.config import RigConfig
 from hil.core.fields import Layout
 from hil.core.rng import new_stream, uniform
 from hil.core.rotation import orthonormal_frame
@@ -120,7 +121,7 @@ class RobotUnknowns:
         }
 
 
-def draw_unknowns(cfg: dict, robot_seed: int) -> RobotUnknowns:
+def draw_unknowns(cfg: RigConfig, robot_seed: int) -> RobotUnknowns:
     """Per-robot fabrication errors of realistic size, reproducible from ``robot_seed``."""
     draw = cfg["robot"]["unknowns_draw"]
     s = new_stream(robot_seed, STREAM_UNKNOWNS)
@@ -139,7 +140,7 @@ def draw_unknowns(cfg: dict, robot_seed: int) -> RobotUnknowns:
     return RobotUnknowns(eps_x, eps_y, (taus[0], taus[1], taus[2]), t_o)
 
 
-def unknowns_from_config(cfg: dict) -> RobotUnknowns:
+def unknowns_from_config(cfg: RigConfig) -> RobotUnknowns:
     """The unknowns written in ``[robot.unknowns]``, or drawn from ``sim.robot_seed``."""
     if cfg["robot"]["unknowns_from"] == "config":
         u = cfg["robot"]["unknowns"]
@@ -149,7 +150,7 @@ def unknowns_from_config(cfg: dict) -> RobotUnknowns:
     return draw_unknowns(cfg, int(cfg["sim"]["robot_seed"]))
 
 
-def true_scales(cfg: dict) -> dict[str, Any]:
+def true_scales(cfg: RigConfig) -> dict[str, Any]:
     """The simulated robot's true mass, inertia and thrust lag as multiples of the
     controller's nominal ``[robot]``: ``[plant.truth]``'s fixed scales times a per-robot
     draw (uniform within +-``*_draw_frac``, from ``sim.robot_seed``; a 0 fraction draws
@@ -167,7 +168,7 @@ def true_scales(cfg: dict) -> dict[str, Any]:
     return {"mass": mass, "inertia": inertia, "thrust_lag": lag}
 
 
-def plant_params(cfg: dict, unknowns: RobotUnknowns) -> np.ndarray:
+def plant_params(cfg: RigConfig, unknowns: RobotUnknowns) -> np.ndarray:
     """Pack the plant's true parameters for compiled code: the controller's nominal
     robot times ``true_scales``, the unknowns, the unmodelled terms."""
     r, pl = cfg["robot"], cfg["plant"]
@@ -199,7 +200,7 @@ def plant_params(cfg: dict, unknowns: RobotUnknowns) -> np.ndarray:
     return p
 
 
-def gust_table(cfg: dict) -> np.ndarray:
+def gust_table(cfg: RigConfig) -> np.ndarray:
     """Turbulent air as a sum of sines per axis (stateless, so lockstep and the world
     process agree bit for bit): ``GUST_SINES`` log-spaced 0.3-8 Hz, amplitudes falling
     as f^(-5/6) (a Kolmogorov velocity spectrum) scaled to the configured RMS, phases

@@ -9,6 +9,7 @@ from typing import Any
 import numpy as np
 from numba import njit
 
+from hil.core.config import RigConfig
 from hil.core.fields import Layout
 
 SAFE_MONITOR = Layout("MON_", (
@@ -73,7 +74,7 @@ def outputs_safe(mon: np.ndarray, within_ticks: int, threshold: float) -> dict[s
             "observed_ticks": int(mon[MON_TICKS])}
 
 
-def safe_within_ticks(cfg: dict, amp_tripped: bool = False, runtime_dead: bool = False) -> int:
+def safe_within_ticks(cfg: RigConfig, amp_tripped: bool = False, runtime_dead: bool = False) -> int:
     """How many ticks the outputs may take to go safe after the reference tick.
 
     A cut-off: the drive ramps them down within ``safety.outputs_safe_s``. If the

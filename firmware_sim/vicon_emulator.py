@@ -37,7 +37,7 @@ from drivers.mocap.vicon_wire import (
     matrix_to_euler_xyz,
     name_bytes,
 )
-from hil.core.config import Section, shipped
+from hil.core.config import shipped
 from hil.core.fields import Layout
 from hil.core.rng import new_stream, normal, uniform
 
@@ -299,7 +299,7 @@ def emulator_from_config(
     Every emulator key must be there (a missing one is a ``ConfigError`` naming it);
     ``names`` defaults to the table's ``object``; ``seed`` is the run's noise seed.
     """
-    v = section if isinstance(section, Section) else Section(section, "vicon")
+    v = section
     kw = {k: v[k] for k in _CONFIG_KEYS}
     if names is None:
         names = [v["object"]]

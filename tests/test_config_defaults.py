@@ -20,6 +20,7 @@ from typing import Any
 import pytest
 
 from hil.core import config as C
+from tests.support.configs import missing
 
 ROOT = Path(__file__).resolve().parents[1]
 PACKAGES = ("hil", "drivers", "firmware_sim")
@@ -224,18 +225,18 @@ def test_from_config_names_each_missing_key(label, make, table, keys) -> None:
     make(cfg)  # the shipped config is complete
     read = set()
     for key in SHIPPED[table]:
-        partial = {**cfg, table: {k: v for k, v in cfg[table].items() if k != key}}
         try:
-            make(partial)
+            make(missing(cfg, f"{table}.{key}"))
         except C.ConfigError as exc:
             assert exc.key == f"{table}.{key}", (label, str(exc))
             assert f"'{table}.{key}'" in str(exc) and "missing" in str(exc)
             assert "configs/default.toml" in str(exc)
             read.add(key)
     assert keys <= read, f"{label} does not read {sorted(keys - read)} of [{table}]"
-    without = {k: v for k, v in cfg.items() if k != table}
     with pytest.raises(C.ConfigError, match=rf"'{table}'.*missing"):
-        make(without)
+        make(missing(cfg, table))
+    with pytest.raises(TypeError, match="must be a RigConfig"):  # and never a raw dict
+        make(cfg.plain())
 
 
 def test_require_section_and_shipped() -> None:

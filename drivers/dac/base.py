@@ -83,7 +83,7 @@ import numpy as np
 from drivers.dac import ring
 from drivers.dac.analog_in import AnalogIn
 from drivers.dac.device_io import DeviceIO, device_io_none
-from hil.core.config import shipped
+from hil.core.config import RigConfig, shipped
 
 
 class LifecycleState(enum.Enum):
@@ -187,13 +187,13 @@ class DacDriver:
 
     # -- config --------------------------------------------------------------------
     @classmethod
-    def from_config(cls, cfg: dict, **overrides) -> DacDriver:
+    def from_config(cls, cfg: RigConfig, **overrides) -> DacDriver:
         """From a full config: ``[dac]`` capabilities and ring size; kwargs on top."""
         return cls(DacCapabilities.from_section(cfg["dac"]),
                    n_slots=int(cfg["dac"]["ring_slots"]), **overrides)
 
     @classmethod
-    def check_config(cls, cfg: dict) -> None:
+    def check_config(cls, cfg: RigConfig) -> None:
         """Refuse a configuration this backend cannot run (:class:`BackendConfigError`)."""
         if cls.needs_voltage_path and cfg["sim"]["actuators"] != "volts":
             raise BackendConfigError(
@@ -201,7 +201,7 @@ class DacDriver:
                 'sim.actuators = "volts"')
 
     @classmethod
-    def sim_link(cls, cfg: dict) -> dict:
+    def sim_link(cls, cfg: RigConfig) -> dict:
         """Constructor kwargs shared by this driver and its simulated board (``sim_board``)."""
         return {}
 
@@ -356,7 +356,7 @@ class DacDriver:
         return device_io_none()
 
     @classmethod
-    def check_loopback_input(cls, cfg: dict) -> None:
+    def check_loopback_input(cls, cfg: RigConfig) -> None:
         """Refuse (:class:`BackendConfigError` naming the key to set) a config whose
         backend has no analog input wired back for the bring-up test, before anything is
         opened; by default a backend has none."""

@@ -69,7 +69,7 @@ from drivers.dac.device_io import (
     device_io_none,
 )
 from drivers.dac.waveform import PUB_ACTIVE, PUB_TARGET, new_param_ring, param_values
-from hil.core.config import require, section, shipped
+from hil.core.config import RigConfig, require, section, shipped
 from hil.core.sched import RealtimeSetup
 
 __all__ = ["CanConfig", "CanDac", "sim_frames"]
@@ -95,7 +95,7 @@ class CanConfig:
     setpoint_source: str  # "target" with drive.update = "smooth", else "active"
 
     @classmethod
-    def from_config(cls, cfg: dict[str, Any]) -> CanConfig:
+    def from_config(cls, cfg: RigConfig) -> CanConfig:
         """From a full loaded config (``[can]``, ``sim.dt_s``, ``drive.update``).
 
         With the drive's ``smooth`` update rule the setpoints carry the drive's targets
@@ -227,7 +227,7 @@ class CanDac(DacDriver):
 
     # -- config --------------------------------------------------------------------
     @classmethod
-    def from_config(cls, cfg: dict[str, Any], **overrides: Any) -> CanDac:
+    def from_config(cls, cfg: RigConfig, **overrides: Any) -> CanDac:
         """From a full config: ``[dac]`` capabilities, ``[can]`` bus and rates; ``overrides``
         are constructor arguments (``threaded=``) or :class:`CanConfig` fields."""
         caps = DacCapabilities.from_section(section(cfg, "dac"))
@@ -235,7 +235,7 @@ class CanDac(DacDriver):
                    config=CanConfig.from_config(cfg), **overrides)
 
     @classmethod
-    def check_config(cls, cfg: dict[str, Any]) -> None:
+    def check_config(cls, cfg: RigConfig) -> None:
         """The voltage path (as every parameter backend), and an interface on this machine."""
         super().check_config(cfg)
         if section(cfg, "can")["interface"] == "udp_multicast":
@@ -243,7 +243,7 @@ class CanDac(DacDriver):
                                      "leaves this machine); use virtual or socketcan")
 
     @classmethod
-    def sim_link(cls, cfg: dict[str, Any]) -> dict[str, Any]:
+    def sim_link(cls, cfg: RigConfig) -> dict[str, Any]:
         """The bus channel of one simulated flight, for driver and board alike.
 
         On python-can's ``virtual`` interface every bus of a channel name in the process

@@ -79,7 +79,7 @@ from drivers.dac.device_io import (
     DeviceIO,
     device_io_new,
 )
-from hil.core.config import ConfigError, require, section, shipped
+from hil.core.config import ConfigError, RigConfig, require, section, shipped
 
 __all__ = ["ComediConfig", "ComediDac", "ComediLibrary", "ComediLibraryError",
            "ComediLibraryMissing", "load_library"]
@@ -208,7 +208,7 @@ class ComediConfig:
         object.__setattr__(self, "channels", tuple(int(ch) for ch in self.channels))
 
     @classmethod
-    def from_config(cls, cfg: dict[str, Any]) -> ComediConfig:
+    def from_config(cls, cfg: RigConfig) -> ComediConfig:
         """From a full loaded config; a missing key is a ``ConfigError`` naming it."""
         c = section(cfg, "comedi")
         device, subdevice = str(c["device"]), int(c["subdevice"])
@@ -454,7 +454,7 @@ class ComediDac(DacDriver):
 
     # -- config --------------------------------------------------------------------
     @classmethod
-    def from_config(cls, cfg: dict[str, Any], **overrides: Any) -> ComediDac:
+    def from_config(cls, cfg: RigConfig, **overrides: Any) -> ComediDac:
         """From a full config: ``[dac]`` capabilities and ring size, ``[comedi]`` device;
         ``overrides`` are constructor arguments (``lib=``) or :class:`ComediConfig` fields."""
         caps = DacCapabilities.from_section(section(cfg, "dac"))
@@ -462,7 +462,7 @@ class ComediDac(DacDriver):
                    config=ComediConfig.from_config(cfg), **overrides)
 
     @classmethod
-    def check_config(cls, cfg: dict[str, Any]) -> None:
+    def check_config(cls, cfg: RigConfig) -> None:
         """The voltage path, libcomedi installed, and a board that has what ``[comedi]``
         and ``[dac]`` ask for (opened, checked and closed again; nothing written)."""
         super().check_config(cfg)
@@ -472,7 +472,7 @@ class ComediDac(DacDriver):
         lib.comedi_close(board.handle)
 
     @classmethod
-    def check_loopback_input(cls, cfg: dict[str, Any]) -> None:
+    def check_loopback_input(cls, cfg: RigConfig) -> None:
         """``comedi.loopback_input`` must name the AI channel wired back (nothing opened)."""
         if ComediConfig.from_config(cfg).loopback_input < 0:
             raise BackendConfigError("comedi.loopback_input", "names no analog-input channel "

@@ -21,7 +21,7 @@ from typing import Any
 import numpy as np
 
 from drivers.dac import waveform as WF
-from hil.core.config import require, section
+from hil.core.config import RigConfig, require, section
 from hil.core.fields import Layout
 
 # ---- actuator mode: DAC codes through the amplifier, or the ideal wrench --------------
@@ -132,7 +132,7 @@ class DriveParams:
         return math.sqrt(self.thrust_max / self.c_T)
 
     @classmethod
-    def from_config(cls, cfg: dict[str, Any]) -> DriveParams:
+    def from_config(cls, cfg: RigConfig) -> DriveParams:
         """From a full loaded config (``sim``, ``robot``, ``drive``, ``amplifier``, ``dac``).
 
         A missing key is a ``ConfigError`` naming it (defaults: configs/default.toml).

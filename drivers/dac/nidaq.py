@@ -86,7 +86,7 @@ from drivers.dac.device_io import (
     device_io_new,
     device_io_none,
 )
-from hil.core.config import require, section, shipped
+from hil.core.config import RigConfig, require, section, shipped
 from hil.core.sched import RealtimeSetup
 
 __all__ = ["NidaqConfig", "NidaqDac", "NidaqError", "c_function_addresses",
@@ -160,7 +160,7 @@ class NidaqConfig:
                                      f"{self.loopback_terminal_config!r}")
 
     @classmethod
-    def from_config(cls, cfg: dict[str, Any]) -> NidaqConfig:
+    def from_config(cls, cfg: RigConfig) -> NidaqConfig:
         """From a full loaded config (``[nidaq]``, ``sim.dt_s``); a missing key is a
         ``ConfigError`` naming it."""
         c = section(cfg, "nidaq")
@@ -324,14 +324,14 @@ class NidaqDac(DacDriver):
 
     # -- config --------------------------------------------------------------------
     @classmethod
-    def from_config(cls, cfg: dict[str, Any], **overrides: Any) -> NidaqDac:
+    def from_config(cls, cfg: RigConfig, **overrides: Any) -> NidaqDac:
         """From a full config: ``[dac]`` capabilities and ring, ``[nidaq]`` the card."""
         caps = DacCapabilities.from_section(section(cfg, "dac"))
         return cls(caps, n_slots=int(require(cfg, "dac.ring_slots")),
                    config=NidaqConfig.from_config(cfg), **overrides)
 
     @classmethod
-    def check_config(cls, cfg: dict[str, Any]) -> None:
+    def check_config(cls, cfg: RigConfig) -> None:
         """The voltage path, a ``[nidaq]`` table this backend can run (3 channels), and
         the ``nidaqmx`` package (refused before anything is built)."""
         super().check_config(cfg)
@@ -344,7 +344,7 @@ class NidaqDac(DacDriver):
                                      f"nidaqmx: {INSTALL_PACKAGE}")
 
     @classmethod
-    def check_loopback_input(cls, cfg: dict[str, Any]) -> None:
+    def check_loopback_input(cls, cfg: RigConfig) -> None:
         """``nidaq.loopback_input`` must name the AI channel wired back (nothing opened)."""
         if not NidaqConfig.from_config(cfg).loopback_input:
             raise BackendConfigError("nidaq.loopback_input", "names no analog input (\"\"): set "

@@ -13,7 +13,7 @@ from drivers.dac import registry as dac_registry
 from drivers.dac.registry import available as dac_backends
 from hil.cli.errors import ArgumentParser, Outputs, guarded, writable
 from hil.core import jsonsafe
-from hil.core.config import ConfigError, load_config
+from hil.core.config import ConfigError, RigConfig, load_config
 from hil.tools import estimates_store
 
 EPILOG = """\
@@ -149,7 +149,7 @@ def overload_line(ov: dict | None) -> str:
             f"(limit {err})")
 
 
-def check_only(cfg: dict, args: argparse.Namespace) -> int:
+def check_only(cfg: RigConfig, args: argparse.Namespace) -> int:
     """hil-run --check: the pre-flight check alone."""
     from hil.rig.preflight import check_machine
 
@@ -188,7 +188,7 @@ def _log_key(args) -> bytes | None:
         raise ConfigError("--log-key", str(exc)) from None
 
 
-def _check_daemon_paths(cfg: dict, args: argparse.Namespace) -> None:
+def _check_daemon_paths(cfg: RigConfig, args: argparse.Namespace) -> None:
     """The daemon's files, checked at start-up, not found wrong mid-flight: the log
     folder is a folder it can write, or one it can make (made at the first flight, so a
     start refused for another reason leaves nothing behind), the parameters file not a
@@ -218,7 +218,7 @@ def _check_daemon_paths(cfg: dict, args: argparse.Namespace) -> None:
         raise ConfigError("mavlink.params_file", f"{params} is not a regular file")
 
 
-def daemon(cfg: dict, args: argparse.Namespace, key: bytes | None = None) -> int:
+def daemon(cfg: RigConfig, args: argparse.Namespace, key: bytes | None = None) -> int:
     """Serve MAVLink until SIGTERM/SIGINT; every exit leaves the outputs safe."""
     import signal
     import threading
@@ -344,7 +344,7 @@ def main(argv: list[str] | None = None) -> int:
             signal.signal(sig, h)
 
 
-def _fly_and_save(args, cfg: dict, flight, initial, store, robot: str, say,
+def _fly_and_save(args, cfg: RigConfig, flight, initial, store, robot: str, say,
                   caught: list[str], log_key: bytes | None) -> int:
     from hil.rig.preflight import PreflightRefused
     from hil.rig.realtime import FlightStopped, RealtimeError, fly_realtime, save_recording

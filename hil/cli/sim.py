@@ -10,7 +10,7 @@ from drivers.dac import registry as dac_registry
 from drivers.dac.registry import available as dac_backends
 from hil.cli.errors import ArgumentParser, Outputs, guarded, writable
 from hil.core import jsonsafe
-from hil.core.config import ConfigError, load_config
+from hil.core.config import ConfigError, RigConfig, load_config
 from hil.runtime import flightlog
 from hil.tools import estimates_store
 
@@ -126,7 +126,7 @@ def format_summary(s: dict) -> str:
     return "\n".join(lines)
 
 
-def _fault_matrix(cfg: dict, args: argparse.Namespace) -> int:
+def _fault_matrix(cfg: RigConfig, args: argparse.Namespace) -> int:
     from hil.tools.fault_matrix import format_matrix, run_fault_matrix
 
     res = run_fault_matrix(cfg, progress=lambda m: print(m, file=sys.stderr, flush=True))
@@ -138,7 +138,7 @@ def _fault_matrix(cfg: dict, args: argparse.Namespace) -> int:
     return out.exit_code(0 if all(r["passed"] for r in res["rows"]) else 1)
 
 
-def _table1(cfg: dict, args: argparse.Namespace) -> int:
+def _table1(cfg: RigConfig, args: argparse.Namespace) -> int:
     from hil.tools.table1 import format_table, run_table1
 
     if args.seeds < 1:

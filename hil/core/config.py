@@ -14,7 +14,6 @@ See docs/configuration.md.
 
 from __future__ import annotations
 
-import copy
 import functools
 import ipaddress
 import math
@@ -501,7 +500,7 @@ def nested(values: Mapping[str, Any]) -> dict[str, Any]:
     return out
 
 
-def get(cfg: dict[str, Any], dotted: str) -> Any:
+def get(cfg: Mapping[str, Any], dotted: str) -> Any:
     """Value at a dotted key."""
     cur: Any = cfg
     for part in dotted.split("."):
@@ -511,29 +510,52 @@ def get(cfg: dict[str, Any], dotted: str) -> Any:
 
 _MISSING = ("missing from the config (every key is in configs/default.toml: "
             "build the config with hil.core.config.load_config())")
+_UNCHECKED = ("a config read by the rig must be a RigConfig, which only load_config(), "
+              "validate() and RigConfig.replace() make (every key checked): got {kind}")
 
 
-def require(cfg: Mapping[str, Any], dotted: str) -> Any:
-    """Value at a dotted key of a full config; a missing key is a ConfigError naming it."""
-    cur: Any = cfg
-    for part in dotted.split("."):
-        if not isinstance(cur, Mapping) or part not in cur:
-            raise ConfigError(dotted, _MISSING)
-        cur = cur[part]
-    return cur
+def _out(value: Any, name: str) -> Any:
+    """What a checked config hands out: a read-only view of a table, a copy of a list
+    (so a caller's edit cannot reach the checked value), a scalar as it is."""
+    if isinstance(value, dict):
+        return Section._of(value, name)
+    if isinstance(value, list):
+        return plain_copy(value)
+    return value
 
 
-class Section(Mapping[str, Any]):
-    """Read-only view of one table whose item access names the dotted key when missing."""
+class _CheckedView(Mapping[str, Any]):
+    """Read-only mapping over checked data; made only from inside this module."""
 
-    def __init__(self, data: Mapping[str, Any], name: str) -> None:
-        self._data, self._name = data, name
+    __slots__ = ("_data", "_name")
+    _data: dict[str, Any]
+    _name: str
+
+    def __init__(self, *_args: Any, **_kw: Any) -> None:
+        raise TypeError(_UNCHECKED.format(kind=f"a {type(self).__name__} built by hand"))
+
+    @classmethod
+    def _of(cls, data: dict[str, Any], name: str = ""):  # noqa: ANN206 - the subclass
+        obj = object.__new__(cls)
+        object.__setattr__(obj, "_data", data)
+        object.__setattr__(obj, "_name", name)
+        return obj
+
+    def _dotted(self, key: str) -> str:
+        return f"{self._name}.{key}" if self._name else key
 
     def __getitem__(self, key: str) -> Any:
-        if key not in self._data:
-            raise ConfigError(f"{self._name}.{key}", _MISSING)
-        v = self._data[key]
-        return Section(v, f"{self._name}.{key}") if isinstance(v, Mapping) else v
+        try:
+            v = self._data[key]
+        except (KeyError, TypeError):
+            raise ConfigError(self._dotted(str(key)), _MISSING) from None
+        return _out(v, self._dotted(key))
+
+    def get(self, key: str, default: Any = None) -> Any:
+        return self[key] if key in self._data else default
+
+    def __contains__(self, key: object) -> bool:
+        return key in self._data
 
     def __iter__(self) -> Iterator[str]:
         return iter(self._data)
@@ -541,25 +563,87 @@ class Section(Mapping[str, Any]):
     def __len__(self) -> int:
         return len(self._data)
 
+    def __setattr__(self, name: str, value: Any) -> None:
+        raise TypeError(f"a checked config is read-only ({type(self).__name__}): "
+                        "change it with RigConfig.replace()")
+
+    def __copy__(self):  # noqa: ANN204 - read-only: a copy is the same object
+        return self
+
+    def __deepcopy__(self, memo: dict):  # noqa: ANN204
+        return self
+
+    def __reduce__(self):  # noqa: ANN204 - pickled to a sweep's workers and back
+        return (type(self)._of, (self._data, self._name))
+
+    def plain(self) -> dict[str, Any]:
+        """A mutable copy as plain dicts and lists (JSON, TOML, a test's edit to validate
+        again)."""
+        return plain_copy(self._data)
+
+    def __repr__(self) -> str:
+        return f"{type(self).__name__}({self._name or 'config'}: {len(self._data)} keys)"
+
+
+class Section(_CheckedView):
+    """A read-only table of a RigConfig (``cfg["vicon"]``, ``section(cfg, "robot")``):
+    every value in it has passed the schema; a missing key names its dotted path."""
+
+    __slots__ = ()
+
+
+class RigConfig(_CheckedView):
+    """The rig's configuration, parsed and checked once at the edge: every key of the
+    schema present with the shipped value's type, within its rule, and the rules between
+    keys holding. ``section`` and ``require`` read nothing else, so no module sees an
+    unchecked value; it is read-only (tables as Section views, lists as copies) and
+    changed only through ``replace``, which checks what changed."""
+
+    __slots__ = ()
+
+    def replace(self, values: Mapping[str, Any]) -> RigConfig:
+        """This config with each dotted key of ``values`` set: the keys' types and rules,
+        then the rules between keys, checked; shares the unchanged tables (a sweep makes
+        thousands)."""
+        data = with_values(self._data, {k: plain_copy(v) for k, v in values.items()})
+        return RigConfig._of(validate_changed(data, values))
+
+
+def _checked(cfg: Any, what: str) -> _CheckedView:
+    if not isinstance(cfg, _CheckedView):
+        raise TypeError(_UNCHECKED.format(kind=type(cfg).__name__) + f" (reading {what})")
+    return cfg
+
+
+def require(cfg: Mapping[str, Any], dotted: str) -> Any:
+    """Value at a dotted key of a checked config (a RigConfig or one of its sections); a
+    missing key is a ConfigError naming it, an unchecked dict a TypeError."""
+    cur: Any = _checked(cfg, dotted)
+    for part in dotted.split("."):
+        if not isinstance(cur, _CheckedView) or part not in cur:
+            raise ConfigError(dotted, _MISSING)
+        cur = cur[part]
+    return cur
+
 
 def section(cfg: Mapping[str, Any], name: str) -> Section:
-    """The table ``name`` (dotted for a subtable) of a full config, read strictly."""
+    """The table ``name`` (dotted for a subtable) of a checked config, read-only."""
     table = require(cfg, name)
-    if not isinstance(table, Mapping):
+    if not isinstance(table, Section):
         raise ConfigError(name, "expected a table")
-    return Section(table, name)
+    return table
 
 
 @functools.cache
-def _shipped() -> dict[str, Any]:
+def _shipped() -> RigConfig:
     return load_config()
 
 
 def shipped(dotted: str | None = None) -> Any:
     """The shipped default (``configs/default.toml``) at a dotted key, or the whole shipped
     config, for callers without a config (tools, tests, a constructor argument left out).
-    A fresh copy each call."""
-    return copy.deepcopy(_shipped() if dotted is None else require(_shipped(), dotted))
+    Read-only, like every RigConfig: ``shipped().replace({...})`` for a variant."""
+    return _shipped() if dotted is None else require(_shipped(), dotted)
 
 
 def shipped_if_none(value: Any, dotted: str) -> Any:
@@ -708,21 +792,48 @@ def _post_cutoff(cfg: Mapping[str, Any]) -> None:
                           "would stop the world before the outputs-safe check is due")
 
 
-def validate(cfg: dict[str, Any]) -> dict[str, Any]:
-    """Check every key against its rule (range, choice, format), then the rules between
-    keys; return ``cfg`` unchanged when it passes. A key the config lacks is skipped
-    here (``require`` names it where it is read)."""
+@functools.cache
+def _defaults() -> dict[str, Any]:
+    """configs/default.toml as read: the schema's shape (never handed out, never changed)."""
+    return load_toml(DEFAULT_CONFIG)
+
+
+def _conform(default: dict[str, Any], cfg: Any, prefix: str) -> dict[str, Any]:
+    """A fresh copy of ``cfg`` with the shipped config's shape: every key present, none
+    unknown, each value of the shipped value's type; a ConfigError naming the first that
+    is not."""
+    if not isinstance(cfg, Mapping):
+        raise ConfigError(prefix.rstrip(".") or "config", "expected a table")
+    for k in cfg:
+        if k not in default:
+            raise ConfigError(f"{prefix}{k}", "unknown key")
+    out: dict[str, Any] = {}
+    for k, d in default.items():
+        key = f"{prefix}{k}"
+        if k not in cfg:
+            raise ConfigError(key, _MISSING)
+        v = cfg[k]
+        out[k] = (_conform(d, v, f"{key}.") if isinstance(d, dict)
+                  else plain_copy(_same_type(key, d, v)))
+    return out
+
+
+def validate(cfg: Mapping[str, Any]) -> RigConfig:
+    """Parse and check a whole config once: its shape (every key, none unknown, the
+    shipped types), every key against its rule (range, choice, format), then the rules
+    between keys; the checked, read-only RigConfig (a copy: later edits to ``cfg`` do
+    not reach it)."""
+    if isinstance(cfg, RigConfig):
+        return cfg
+    data = _conform(_defaults(), cfg, "")
     for key, rule in _RULES.items():
-        try:
-            value = get(cfg, key)
-        except (KeyError, TypeError):
-            continue
+        value = get(data, key)
         if isinstance(value, list):
             for i, v in enumerate(value):
                 _check_rule(f"{key}[{i}]", rule, v)
         else:
             _check_rule(key, rule, value)
-    return _check_cross(cfg)
+    return RigConfig._of(_check_cross(data))
 
 
 def _check_cross(cfg: dict[str, Any]) -> dict[str, Any]:
@@ -774,9 +885,10 @@ def validate_changed(cfg: dict[str, Any], keys: Iterable[str]) -> dict[str, Any]
 
 def load_config(
     user_files: list[str | Path] | None = None, overrides: list[str] | None = None
-) -> dict[str, Any]:
-    """Defaults, then each user file, then each ``key=value`` override; validated."""
-    cfg = load_toml(DEFAULT_CONFIG)
+) -> RigConfig:
+    """Defaults, then each user file, then each ``key=value`` override; checked once
+    (``validate``) into the RigConfig the rig reads."""
+    cfg = plain_copy(_defaults())
     for f in user_files or []:
         cfg = overlay(cfg, load_toml(f))
     for o in overrides or []:

@@ -17,12 +17,11 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Any
 
 import numpy as np
 from numba import njit
 
-from hil.core.config import ConfigError, check_key, section
+from hil.core.config import ConfigError, RigConfig, check_key, section
 from hil.core.fields import Layout
 
 # ---- fault kinds (index into the schedule's onset/duration blocks) -------------------
@@ -83,7 +82,7 @@ class FaultDefaults:
     driver_error_code: int
 
     @classmethod
-    def from_config(cls, cfg: dict[str, Any]) -> FaultDefaults:
+    def from_config(cls, cfg: RigConfig) -> FaultDefaults:
         """From a full loaded config; a missing key is a ``ConfigError`` naming it."""
         f = section(cfg, "faults")
 

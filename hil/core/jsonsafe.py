@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import math
+from collections.abc import Mapping
 from typing import Any
 
 
@@ -12,7 +13,7 @@ def finite(obj: Any) -> Any:
     """``obj`` with every non-finite float (NumPy's too) replaced by None."""
     if isinstance(obj, float):
         return obj if math.isfinite(obj) else None
-    if isinstance(obj, dict):
+    if isinstance(obj, Mapping):  # a dict, or a checked config's read-only view
         return {k: finite(v) for k, v in obj.items()}
     if isinstance(obj, list | tuple):
         return [finite(v) for v in obj]
@@ -24,3 +25,14 @@ def finite(obj: Any) -> Any:
 def dumps(obj: Any, **kwargs: Any) -> str:
     """``json.dumps`` of :func:`finite` ``obj``, refusing anything non-finite left."""
     return json.dumps(finite(obj), allow_nan=False, **kwargs)
+
+
+def default(obj: Any) -> Any:
+    """``json.dumps(..., default=default)``: a checked config (any Mapping) as the table it
+    is, a NumPy scalar as its number, anything else as its ``str`` (a path, an enum) -
+    never a config's repr in place of its keys (a digest or run id would ignore them)."""
+    if isinstance(obj, Mapping):
+        return dict(obj)
+    if hasattr(obj, "item") and hasattr(obj, "dtype") and getattr(obj, "ndim", 1) == 0:
+        return obj.item()
+    return str(obj)

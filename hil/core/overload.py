@@ -40,6 +40,7 @@ import math
 import numpy as np
 from numba import njit
 
+from hil.core.config import RigConfig
 from hil.core.fields import Layout
 
 # Action codes returned by ``overload_update``.
@@ -174,7 +175,7 @@ def overload_new(
     return s
 
 
-def overload_from_config(cfg: dict, pause_tolerance_s: float = 0.0) -> np.ndarray:
+def overload_from_config(cfg: RigConfig, pause_tolerance_s: float = 0.0) -> np.ndarray:
     """The overload state from ``[executive]`` and the drive's wingbeat (``[drive]``).
 
     ``pause_tolerance_s`` > 0 is a backend whose device keeps the waveform going when

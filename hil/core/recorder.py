@@ -67,6 +67,7 @@ from typing import Any
 import numpy as np
 from numba import njit
 
+from hil.core import jsonsafe
 from hil.core.config import shipped_if_none
 from hil.core.files import FileRefused, atomic_output, open_regular, read_text, write_atomic
 
@@ -371,7 +372,7 @@ class Recorder:
             "meta": self.meta,
         }
         self.meta.setdefault("created", info["created"])
-        write_atomic(sidecar_path(self.path), json.dumps(info, indent=1, default=str))
+        write_atomic(sidecar_path(self.path), json.dumps(info, indent=1, default=jsonsafe.default))
 
 
 def sidecar_path(path: str | Path) -> Path:

@@ -413,7 +413,7 @@ class MavlinkEndpoint:
         self.url = url
         self.sysid, self.compid = int(sysid), int(compid)
         self.limits = limits if limits is not None else (
-            FlightLimits.from_config(dict(cfg)) if cfg is not None else FlightLimits.shipped())
+            FlightLimits.from_config(cfg) if cfg is not None else FlightLimits.shipped())
         self.cfg = cfg
         self.params_file = Path(params_file) if params_file is not None else None
         self.mission_timeout_s = float(mission_timeout_s)

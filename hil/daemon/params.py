@@ -59,7 +59,15 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from hil.core.config import ConfigError, FileKeyError, load_toml, require, shipped
+from hil.core.config import (
+    ConfigError,
+    FileKeyError,
+    RigConfig,
+    load_toml,
+    nested,
+    require,
+    shipped,
+)
 
 MAX_NAME = 16  # MAVLink param_id is char[16], not necessarily NUL-terminated
 
@@ -177,9 +185,9 @@ def check_value(name: str, value: float, current: Mapping[str, float]) -> tuple[
     return True, "ok"
 
 
-def to_overlay(values: Mapping[str, float], base_cfg: Mapping[str, Any] | None = None
-               ) -> dict[str, Any]:
-    """Nested dict of the dotted keys for ``values`` (list keys rebuilt whole)."""
+def to_flat(values: Mapping[str, float], base_cfg: Mapping[str, Any] | None = None
+            ) -> dict[str, Any]:
+    """The dotted config keys for ``values`` (list keys rebuilt whole from ``base_cfg``)."""
     flat: dict[str, Any] = {}
     for p in PARAMS:
         if p.name not in values:
@@ -191,35 +199,23 @@ def to_overlay(values: Mapping[str, float], base_cfg: Mapping[str, Any] | None =
             if p.key not in flat:
                 try:
                     flat[p.key] = [float(x) for x in _get(base_cfg or {}, p.key)]
-                except (KeyError, TypeError):
+                except (KeyError, TypeError, ConfigError):
                     n = 1 + max(q.index or 0 for q in PARAMS if q.key == p.key)
                     flat[p.key] = [0.0] * n
             flat[p.key][p.index] = v
-    nested: dict[str, Any] = {}
-    for key, v in flat.items():
-        cur = nested
-        parts = key.split(".")
-        for part in parts[:-1]:
-            cur = cur.setdefault(part, {})
-        cur[parts[-1]] = v
-    return nested
+    return flat
 
 
-def apply_to_config(cfg: dict[str, Any], values: Mapping[str, float]) -> dict[str, Any]:
-    """A deep copy of ``cfg`` with the parameter values written to their keys."""
-    import copy
+def to_overlay(values: Mapping[str, float], base_cfg: Mapping[str, Any] | None = None
+               ) -> dict[str, Any]:
+    """Nested dict of the dotted keys for ``values`` (a config overlay's shape)."""
+    return nested(to_flat(values, base_cfg))
 
-    out = copy.deepcopy(cfg)
 
-    def merge(dst: dict[str, Any], src: Mapping[str, Any]) -> None:
-        for k, v in src.items():
-            if isinstance(v, dict):
-                merge(dst.setdefault(k, {}), v)
-            else:
-                dst[k] = v
-
-    merge(out, to_overlay(values, cfg))
-    return out
+def apply_to_config(cfg: RigConfig, values: Mapping[str, float]) -> RigConfig:
+    """``cfg`` with the parameter values written to their keys, through the config's own
+    rules (``RigConfig.replace``: a ConfigError names a value they refuse)."""
+    return cfg.replace(to_flat(values, cfg))
 
 
 def _toml_value(v: Any) -> str:

@@ -29,7 +29,6 @@ Every flight (takeoff to touchdown, or to a cut-off) is recorded by a crash-safe
 from __future__ import annotations
 
 import contextlib
-import copy
 import math
 import threading
 import time
@@ -43,6 +42,7 @@ import numpy as np
 from drivers.dac.base import LifecycleState
 from drivers.dac.ring import ERR_AMP_TRIPPED, H_DRIVER_ERROR
 from hil.core import histogram
+from hil.core.config import ConfigError, RigConfig, validate
 from hil.core.pacing import SLEEP
 from hil.core.recorder import C_HEAD, Recorder, flight_log_path
 from hil.daemon import params as P
@@ -124,15 +124,13 @@ def _quat_euler(rot: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 class RigVehicle:
     """The executive as a Vehicle; ``start()`` it, ``close()`` it (every exit path)."""
 
-    def __init__(self, cfg: dict, world: str = "loopback", log_dir: str | Path = "flights",
+    def __init__(self, cfg: RigConfig, world: str = "loopback", log_dir: str | Path = "flights",
                  pad: Sequence[float] = (0.0, 0.0, 0.0), max_hours: float = 4.0,
                  world_report: str | Path | None = None, progress=None) -> None:
         if world not in RIG_WORLDS:
             raise RigError(f"unknown world {world!r}; use {', '.join(RIG_WORLDS)}")
         self.progress = progress or (lambda m: None)
-        self.cfg = copy.deepcopy(cfg)
-        self.cfg["sim"]["start"] = "ground"
-        self.cfg["sim"]["actuators"] = "volts"
+        self.cfg = validate(cfg).replace({"sim.start": "ground", "sim.actuators": "volts"})
         self.world = world
         self.log_dir = Path(log_dir)
         self.pad = np.asarray(pad, np.float64)
@@ -686,7 +684,10 @@ class RigVehicle:
             if not ok:
                 return False, why
             values = {**self.values, name: float(value)}
-            cfg = P.apply_to_config(copy.deepcopy(self.cfg), values)
+            try:  # the config's own rules too: the same ones a --set meets
+                cfg = P.apply_to_config(self.cfg, values)
+            except ConfigError as exc:
+                return False, f"{name}: {exc.detail} ({exc.key})"
             self.pend_cp[:] = controller_params(cfg, self.dt)
             self.pend_sp[:] = safety_params(cfg, self.dt, float(cfg["safety"]["max_flight_s"]))
             if not self._request(D_REQ_PARAMS):

@@ -29,7 +29,7 @@ from firmware_sim.plant import PX_N, PX_POS, PX_R, RobotUnknowns, plant_init, pl
 from firmware_sim.safe_monitor import safe_monitor_new
 from firmware_sim.stages import World, world_bundle
 from firmware_sim.vicon_emulator import emulator_from_config
-from hil.core.config import ConfigError
+from hil.core.config import ConfigError, RigConfig
 from hil.core.overload import overload_from_config
 from hil.core.rng import new_stream
 from hil.rig.lockstep_stages import LockstepWorld
@@ -60,11 +60,11 @@ STREAM_FAULTS = 40  # hil.core.rng stream of the injected bad datagrams
 MAX_RECORDED_DATAGRAMS = 100_000
 
 
-def actuator_mode(cfg: dict) -> int:
+def actuator_mode(cfg: RigConfig) -> int:
     return ACT_VOLTS if cfg["sim"]["actuators"] == "volts" else ACT_WRENCH
 
 
-def _hover_wrench(cfg: dict, estimates: dict | None) -> np.ndarray:
+def _hover_wrench(cfg: RigConfig, estimates: dict | None) -> np.ndarray:
     t_o = estimates["thrust_offset_m_s2"] if estimates else 0.0
     return np.array([cfg["robot"]["gravity_m_s2"] + t_o, 0.0, 0.0, 0.0])
 
@@ -72,7 +72,7 @@ def _hover_wrench(cfg: dict, estimates: dict | None) -> np.ndarray:
 MAX_LOG_BYTES = 4 << 30  # the per-tick log of one flight (a 60 s flight's is 190 MB)
 
 
-def flight_ticks(cfg: dict, flight: Flight, duration_s: float | None = None) -> int:
+def flight_ticks(cfg: RigConfig, flight: Flight, duration_s: float | None = None) -> int:
     """The ticks of ``flight`` (for ``duration_s``, else its own length), refused
     (ConfigError, one line) when that is not a finite positive time, outlasts the
     supervisor's safety.max_flight_s, would need a per-tick log larger than this
@@ -103,7 +103,7 @@ def flight_time_limit_s(flight: Flight, duration_s: float | None = None) -> floa
     return float(asked) + 1.0
 
 
-def starts_on_ground(cfg: dict, flight: Flight) -> bool:
+def starts_on_ground(cfg: RigConfig, flight: Flight) -> bool:
     """A take-off flight starts on the floor; so does any flight under ``sim.start =
     "ground"``, which must then be one (an airborne first waypoint would drop the robot
     from there: refused with the fix)."""
@@ -119,7 +119,7 @@ def starts_on_ground(cfg: dict, flight: Flight) -> bool:
     return False
 
 
-def build_runtime(cfg: dict, flight: Flight, estimates: dict | None, ring: np.ndarray,
+def build_runtime(cfg: RigConfig, flight: Flight, estimates: dict | None, ring: np.ndarray,
                   pring: np.ndarray | None = None, duration_s: float | None = None) -> dict:
     """The target side at t = 0: airborne at the first waypoint, level, trimmed to hover.
 
@@ -186,7 +186,7 @@ def world_preroll(n: int, dp: np.ndarray, dstate: np.ndarray, wrench: np.ndarray
         actuation_step(W.actp, W.acts, W.vamp, k, W.u, W.rec)
 
 
-def build_world(cfg: dict, flight: Flight, unknowns: RobotUnknowns, estimates: dict | None,
+def build_world(cfg: RigConfig, flight: Flight, unknowns: RobotUnknowns, estimates: dict | None,
                 world_ring: np.ndarray) -> dict:
     """The physics side at t = 0: the robot hovering at the first waypoint.
 
@@ -216,7 +216,7 @@ def build_world(cfg: dict, flight: Flight, unknowns: RobotUnknowns, estimates: d
     return w
 
 
-def lockstep_world(cfg: dict, w: dict, dgram: np.ndarray, sched: np.ndarray,
+def lockstep_world(cfg: RigConfig, w: dict, dgram: np.ndarray, sched: np.ndarray,
                    record_datagrams: int = 0, pause_tolerance_s: float = 0.0) -> LockstepWorld:
     """``build_world``'s arrays ``w`` as the loop's in-process world stage, emitting into
     the runtime's datagram buffer ``dgram``; ``sched`` the injected faults. Lockstep

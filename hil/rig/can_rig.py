@@ -20,14 +20,15 @@ import numpy as np
 
 from drivers.dac import registry as dac_registry
 from drivers.dac.waveform import state_params
+from hil.core.config import RigConfig
 
 
-def has_board(cfg: dict) -> bool:
+def has_board(cfg: RigConfig) -> bool:
     """Does the configured backend fly through a simulated board of its own?"""
     return dac_registry.driver_class(cfg["dac"]["backend"]).sim_board is not None
 
 
-def open_with_board(cfg: dict, threaded: bool, out=None):
+def open_with_board(cfg: RigConfig, threaded: bool, out=None):
     """The configured backend's driver and its simulated board, connected.
 
     The driver is UNCONFIGURED, the board not started; ``threaded=False`` leaves the

@@ -15,6 +15,7 @@ from typing import Any
 
 import numpy as np
 
+from hil.core.config import RigConfig
 from hil.core.faultspec import F_STALL, FS_DUR, injected
 
 
@@ -58,7 +59,7 @@ DETECTION: tuple[Detection, ...] = (
 DETECTION_BY_FAULT = {d.fault: d for d in DETECTION}
 
 
-def expected_ticks(fault: str, cfg: dict, sched: np.ndarray | None = None
+def expected_ticks(fault: str, cfg: RigConfig, sched: np.ndarray | None = None
                    ) -> tuple[int, int] | None:
     """Expected (lo, hi) ticks from onset to cut-off under ``cfg``; None if not fixed.
 

@@ -37,7 +37,7 @@ from firmware_sim.amplifier import AS_TRIPPED
 from firmware_sim.plant import RobotUnknowns, unknowns_from_config
 from firmware_sim.safe_monitor import outputs_safe, safe_within_ticks
 from firmware_sim.vicon_emulator import stats_dict
-from hil.core.config import plain_copy
+from hil.core.config import RigConfig, validate
 from hil.core.faultspec import FaultDefaults, check_within, injected, parse_injections
 from hil.rig.assembly import (
     build_runtime,
@@ -75,7 +75,7 @@ class FlightResult:
     summary: dict[str, Any]
 
 
-def open_dac(cfg: dict):
+def open_dac(cfg: RigConfig):
     """The configured DAC driver (configured, armed), the ring the world reads, the board.
 
     A backend with a simulated board (``DacDriver.sim_board``): the world reads the
@@ -102,7 +102,7 @@ def open_dac(cfg: dict):
     return drv, world_ring, None
 
 
-def build(cfg: dict, flight: Flight, unknowns: RobotUnknowns, estimates: dict | None,
+def build(cfg: RigConfig, flight: Flight, unknowns: RobotUnknowns, estimates: dict | None,
           injections: list[str] | tuple[str, ...] = (), duration_s: float | None = None,
           record_datagrams: int = 0) -> dict:
     """Every array of one lockstep flight, at t = 0 (airborne at the first waypoint).
@@ -205,14 +205,13 @@ def run_with_board(a: dict, k0: int, n: int, log: np.ndarray,
     return int(ctl[CTL_ROWS])
 
 
-def warm_up(cfg: dict, flight: Flight) -> float:
+def warm_up(cfg: RigConfig, flight: Flight) -> float:
     """Compile (or load from cache) the kernel once per process; returns seconds spent."""
     if not _warm["done"]:
         t0 = time.perf_counter()
         for actuators in ("wrench", "volts"):
             # the kernel's types do not depend on the backend: compile on loopback
-            c = {**cfg, "sim": {**cfg["sim"], "actuators": actuators},
-                 "dac": {**cfg["dac"], "backend": LoopbackDac.name}}
+            c = cfg.replace({"sim.actuators": actuators, "dac.backend": LoopbackDac.name})
             a = build(c, flight, unknowns_from_config(c), None)
             run(a, 0, 2, np.zeros((2, flightlog.LOG_N)))
             a["driver"].close()
@@ -269,7 +268,7 @@ def rms_in_window(rows: np.ndarray, window: tuple[float, float]) -> tuple[np.nda
     return np.sqrt(out[:3] / (b - a)), float(out[3])
 
 
-def fly(cfg: dict, flight: Flight, estimates: dict | None = None,
+def fly(cfg: RigConfig, flight: Flight, estimates: dict | None = None,
         duration_s: float | None = None, injections: list[str] | tuple[str, ...] = (),
         chunk_hook: Callable[[dict, int], None] | None = None,
         sha256: bool = True) -> FlightResult:
@@ -360,7 +359,7 @@ def fly(cfg: dict, flight: Flight, estimates: dict | None = None,
     return FlightResult(rows=rows, summary=summary)
 
 
-def lockstep_envelope(cfg: dict, flight: Flight, seeds: range | list[int],
+def lockstep_envelope(cfg: RigConfig, flight: Flight, seeds: range | list[int],
                       duration_s: float | None = None) -> dict[str, float]:
     """The worst RMS per axis (cm) of ``flight`` flown in lockstep once per noise seed.
 
@@ -370,8 +369,7 @@ def lockstep_envelope(cfg: dict, flight: Flight, seeds: range | list[int],
     """
     worst = {ax: 0.0 for ax in "xyz"}
     for seed in seeds:
-        c = plain_copy(cfg)
-        c["sim"]["seed"] = int(seed)
+        c = validate(cfg).replace({"sim.seed": int(seed)})
         s = fly(c, flight, None, duration_s=duration_s, sha256=False).summary
         rms = [float(s["rms_cm"][ax]) for ax in "xyz"]
         if s["cutoff"] is not None or not np.all(np.isfinite(rms)):

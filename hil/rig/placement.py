@@ -35,10 +35,10 @@ def allowed_cpus() -> list[int]:
         return list(range(os.cpu_count() or 1))
 
 
-def plan(executive: dict, cpus_allowed: list[int] | None = None) -> Placement:
+def plan(executive: Section, cpus_allowed: list[int] | None = None) -> Placement:
     """The placement for ``[executive]`` on a machine allowing ``cpus_allowed``."""
     allowed = sorted(cpus_allowed if cpus_allowed is not None else allowed_cpus())
-    e = executive if isinstance(executive, Section) else Section(executive, "executive")
+    e = executive
     explicit = [int(c) for c in e["cpus"]]
     if explicit:
         bad = [c for c in explicit if c not in allowed]

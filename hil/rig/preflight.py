@@ -34,6 +34,7 @@ import numpy as np
 from drivers.dac.device_io import DIO_KIND, IO_NONE, DeviceIO, measure_write_cost
 from hil.core import histogram as H
 from hil.core import overload as O
+from hil.core.config import RigConfig
 from hil.core.pacing import STRATEGIES
 from hil.core.pacing_bench import run_paced
 from hil.core.sched import RealtimeSetup, read_rt_throttling
@@ -129,7 +130,7 @@ def _fmt_wake(w: dict[str, Any]) -> str:
     return f"p50 {f('p50')} / p99 {f('p99')} / p99.9 {f('p999')} / max {f('max')} us"
 
 
-def run_check(cfg: dict, cpus: list[int] | None = None, duration_s: float | None = None,
+def run_check(cfg: RigConfig, cpus: list[int] | None = None, duration_s: float | None = None,
               progress=None, pause_tolerance_s: float = 0.0) -> CheckResult:
     """Measure, choose, or refuse (see the module docstring). Runs on its own thread so
     the caller's scheduling is untouched; takes about ``executive.preflight_s``."""
@@ -240,14 +241,14 @@ class PacingPlan:
                 "preflight": self.check.as_dict() if self.check else None}
 
 
-def check_machine(cfg: dict, duration_s: float | None = None,
+def check_machine(cfg: RigConfig, duration_s: float | None = None,
                   progress=None) -> tuple[CheckResult, Placement]:
     """The check as a flight would run it, on the CPU the placement gives the loop."""
     where = placement_plan(cfg["executive"])
     return run_check(cfg, where.runtime, duration_s, progress), where
 
 
-def plan_pacing(cfg: dict, where: Placement | None = None, progress=None,
+def plan_pacing(cfg: RigConfig, where: Placement | None = None, progress=None,
                 pause_tolerance_s: float = 0.0) -> PacingPlan:
     """Run the pre-flight check (unless ``preflight_s`` is 0) for the loops placed at
     ``where`` (default: ``executive``'s placement) and return the pacing to fly with;
@@ -266,7 +267,7 @@ def plan_pacing(cfg: dict, where: Placement | None = None, progress=None,
     return PacingPlan(where, result.pacing, result)
 
 
-def lockstep_pacing(cfg: dict, where: Placement | None = None) -> PacingPlan:
+def lockstep_pacing(cfg: RigConfig, where: Placement | None = None) -> PacingPlan:
     """The pacing of a loop that steps its own world (the lockstep daemon): plain sleep
     to each deadline, no ``SCHED_FIFO`` and no check. Its robot runs on the loop's
     virtual time, so how late a tick wakes does not matter to the flight; the loop
@@ -275,7 +276,7 @@ def lockstep_pacing(cfg: dict, where: Placement | None = None) -> PacingPlan:
     return PacingPlan(where, Pacing("sleep", float(cfg["executive"]["margin_us"]), 0), None)
 
 
-def rt_setup(cfg: dict, plan: PacingPlan) -> RealtimeSetup:
+def rt_setup(cfg: RigConfig, plan: PacingPlan) -> RealtimeSetup:
     """The loop thread's own OS settings: the plan's CPU, priority and pacing, the timer slack.
 
     The process-wide ones are :func:`process_setup`'s: applied before the outputs are
@@ -289,7 +290,7 @@ def rt_setup(cfg: dict, plan: PacingPlan) -> RealtimeSetup:
                          period_ns=int(round(cfg["sim"]["dt_s"] * 1e9)))
 
 
-def process_setup(cfg: dict) -> RealtimeSetup:
+def process_setup(cfg: RigConfig) -> RealtimeSetup:
     """The process-wide settings (``mlockall``, the frozen garbage collector), applied
     before arm: locking a few hundred MB takes ~100 ms and holds the process's memory
     map, a full collection ~50 ms with the interpreter held. Applied after arm (as the
@@ -299,7 +300,7 @@ def process_setup(cfg: dict) -> RealtimeSetup:
     return RealtimeSetup(lock_memory=bool(e["mlockall"]), freeze_gc=bool(e["gc_freeze"]))
 
 
-def world_pacing(cfg: dict, where: Placement) -> dict[str, Any]:
+def world_pacing(cfg: RigConfig, where: Placement) -> dict[str, Any]:
     """The world process's spec entries for pacing: its strategy, CPUs and priority."""
     e = cfg["executive"]
     return {"strategy": e["world_strategy"], "margin_ns": int(e["margin_us"] * 1000),

@@ -40,7 +40,8 @@ from drivers.dac.base import DacCapabilities
 from drivers.dac.device_io import DeviceIO, device_io_none
 from firmware_sim.plant import unknowns_from_config
 from firmware_sim.safe_monitor import safe_within_ticks
-from hil.core import histogram
+from hil.core import histogram, jsonsafe
+from hil.core.config import RigConfig
 from hil.core.faultspec import (
     FAULT_KIND,
     FS_ONSET,
@@ -136,7 +137,7 @@ def _loop_args(r: dict, sock, allow, ctl, log, rec: ReplayRecord, h, ov, n_ticks
             (log, np.zeros(32)), *Stages(clock=clock, net=net, rec=rec, sched=sched))
 
 
-def warm_up(cfg: dict, flight: Flight) -> float:
+def warm_up(cfg: RigConfig, flight: Flight) -> float:
     """Compile (or load from the cache) the real-time loop; seconds spent."""
     t0 = time.perf_counter()
     # everything the loop thread calls compiled, not only the loop: a function first
@@ -182,7 +183,7 @@ def pose_to_drive(frames: np.ndarray, dac_ns: np.ndarray, sendtab: np.ndarray) -
             "max": float(lat.max()), "count": int(len(lat))}
 
 
-def _safe_after_cut(cfg: dict, truth: np.ndarray, cut_tick: int) -> dict:
+def _safe_after_cut(cfg: RigConfig, truth: np.ndarray, cut_tick: int) -> dict:
     """From the world's record: did every amplifier output go below the threshold within
     ``outputs_safe_s`` of the cut-off (the amplifier's own ramp, if it had tripped) and
     stay there?"""
@@ -199,7 +200,7 @@ def _safe_after_cut(cfg: dict, truth: np.ndarray, cut_tick: int) -> dict:
             "safe_after_ticks": after if after < len(v) else None}
 
 
-def measure_closed_loop(cfg: dict, flight_name: str = "hover", step_m: float = 0.005,
+def measure_closed_loop(cfg: RigConfig, flight_name: str = "hover", step_m: float = 0.005,
                         onset_s: float = 1.5, progress=None) -> dict:
     """Closed-loop latency of the rig: a step in what the cameras see -> the actuators.
 
@@ -232,7 +233,7 @@ def _recording(n_ticks: int, rate_per_tick: float, max_len: int = 2048) -> Repla
     return new_replay_record(int(n_ticks * rate_per_tick) + 64, max_len)
 
 
-def fly_realtime(cfg: dict, flight: Flight, estimates: dict | None = None,
+def fly_realtime(cfg: RigConfig, flight: Flight, estimates: dict | None = None,
                  duration_s: float | None = None, world: str = "loopback",
                  progress=None, stop_event: threading.Event | None = None,
                  injections: list[str] | tuple[str, ...] = (),
@@ -449,7 +450,7 @@ def _summary(cfg, flight, r, rows, truth, ctl, hists, ov, setup_report, jit_s, w
     }
 
 
-def save_recording(path: str | Path, cfg: dict, flight: Flight, estimates: dict | None,
+def save_recording(path: str | Path, cfg: RigConfig, flight: Flight, estimates: dict | None,
                    result: RealtimeResult, key: bytes | None = None) -> Path:
     """One file with everything replay needs: config, flight, rows, datagrams, events,
     sealed (format v3, ``hil.rig.recording_seal``): a sha256 over the arrays and the
@@ -464,7 +465,7 @@ def save_recording(path: str | Path, cfg: dict, flight: Flight, estimates: dict 
     arrays = (result.rows, result.recording["tick"], result.recording["len"],
               result.recording["bytes"], result.recording["events"])
     # what is hashed is what is stored: the canonical JSON reads back to the same bytes
-    meta = json.loads(canonical(json.loads(json.dumps(meta, default=str))))
+    meta = json.loads(canonical(json.loads(json.dumps(meta, default=jsonsafe.default))))
     meta["sha256"] = digest_v3(arrays, meta)
     if key is not None:
         meta["hmac_sha256"] = sign(meta["sha256"], key)

@@ -24,7 +24,8 @@ from typing import Any
 import numpy as np
 
 from drivers.dac import ring as dac_ring
-from hil.core.config import DEFAULT_CONFIG, ConfigError, load_toml, overlay, validate
+from hil.core import jsonsafe
+from hil.core.config import ConfigError, RigConfig, validate
 from hil.core.files import FileRefused, open_regular
 from hil.rig.assembly import build_runtime
 from hil.rig.loop_stages import EV_N, RC_N, RC_N_EV, ReplayRecord, new_playback
@@ -86,7 +87,7 @@ def recording_digest(data: dict, meta: dict) -> str:
     h = hashlib.sha256(content_digest(data["rows"], data["rec_tick"], data["rec_len"],
                                       data["rec_bytes"], data["events"]).encode())
     body = {k: v for k, v in meta.items() if k != "sha256"}
-    h.update(json.dumps(body, sort_keys=True, default=str).encode())
+    h.update(json.dumps(body, sort_keys=True, default=jsonsafe.default).encode())
     return h.hexdigest()
 
 
@@ -229,27 +230,15 @@ def load_recording(path: str | Path) -> dict:
     return data
 
 
-def _leaves(d: dict[str, Any], prefix: str = "") -> set[str]:
-    out: set[str] = set()
-    for k, v in d.items():
-        out |= _leaves(v, f"{prefix}{k}.") if isinstance(v, dict) else {f"{prefix}{k}"}
-    return out
-
-
-def check_meta(meta: dict[str, Any]) -> None:
+def check_meta(meta: dict[str, Any]) -> RigConfig:
     """What replay builds from the metadata, checked as any input is (the sha256 is no
     signature: a re-hashed edit gets this far): the config complete and within the
-    schema, the estimates well formed, the asked duration a number."""
+    schema, the estimates well formed, the asked duration a number; the config checked."""
     cfg = meta.get("config")
     if not isinstance(cfg, dict):
         raise RecordingError("the recorded config is not a table")
     try:
-        shipped = load_toml(DEFAULT_CONFIG)
-        overlay(shipped, cfg)  # unknown keys, wrong types
-        missing = sorted(_leaves(shipped) - _leaves(cfg))
-        if missing:
-            raise ConfigError(missing[0], "missing from the recorded config")
-        validate(cfg)
+        checked = validate(cfg)  # every key, none unknown, the types, the rules
         if meta.get("estimates") is not None:
             check_estimates(meta["estimates"])
     except ConfigError as exc:
@@ -262,6 +251,7 @@ def check_meta(meta: dict[str, Any]) -> None:
     for key in ("flight_toml", "flight_name", "flight"):
         if key in meta and not isinstance(meta[key], str):
             raise RecordingError(f"the recorded {key} is not text")
+    return checked
 
 
 def check_bounds(data: dict, rec_bytes: np.ndarray, rxbuf_len: int) -> None:
@@ -310,8 +300,7 @@ def replay(data: dict, key: bytes | None = None,
         if not signature_ok(meta, key):
             return _tampered(data["rows"], "its signature does not match the key")
     signature = "verified" if key is not None else "not checked" if signed else "none"
-    check_meta(meta)
-    cfg = meta["config"]
+    cfg = check_meta(meta)
     flight = _flight_of(meta)
     dt = cfg["sim"]["dt_s"]
     out_ring = dac_ring.new_ring(3, 64, [0, 0, 0])

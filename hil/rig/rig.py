@@ -60,6 +60,7 @@ from drivers.dac import registry as dac_registry
 from drivers.dac.base import BackendConfigError, DacCapabilities
 from drivers.dac.loopback import LoopbackDac, LoopbackEndpoint
 from firmware_sim.plant import unknowns_from_config
+from hil.core.config import RigConfig
 from hil.core.faultspec import FaultDefaults, new_schedule
 from hil.core.net import allowlist_array, udp_socket
 from hil.core.overload import overload_from_config
@@ -149,21 +150,20 @@ def _check_shm_room(n_bytes: int) -> None:
                        f"{free / 1e6:.0f} MB free (shorten the flight)")
 
 
-def _below(cfg: dict, n: int) -> int:
+def _below(cfg: RigConfig, n: int) -> int:
     """A SCHED_FIFO priority ``n`` under the loop's (0: none, as the loop's)."""
     prio = int(cfg["executive"]["fifo_priority"])
     return max(0, prio - n) if prio > 0 else 0
 
 
-def with_device_delay(cfg: dict, delay_s: float) -> dict:
+def with_device_delay(cfg: RigConfig, delay_s: float) -> RigConfig:
     """``cfg`` with the backend's own output delay added to ``predictor.output_delay_s``
     (the config's value is the amplifier's path; a card adds its sample clock or queue).
     Unchanged (the same object) when there is none."""
     if not delay_s > 0:
         return cfg
-    pred = {**cfg["predictor"],
-            "output_delay_s": float(cfg["predictor"]["output_delay_s"]) + float(delay_s)}
-    return {**cfg, "predictor": pred}
+    return cfg.replace({"predictor.output_delay_s":
+                        float(cfg["predictor"]["output_delay_s"]) + float(delay_s)})
 
 
 def _merged(process: dict[str, Any], thread: dict[str, Any]) -> dict[str, Any]:
@@ -173,7 +173,7 @@ def _merged(process: dict[str, Any], thread: dict[str, Any]) -> dict[str, Any]:
     return out
 
 
-def open_driver(cfg: dict, world: str, sim_board: bool = True):
+def open_driver(cfg: RigConfig, world: str, sim_board: bool = True):
     """The configured DAC backend, UNCONFIGURED: ``(driver, board, endpoint)``.
 
     ``world`` is where the codes go: ``"lockstep"`` (this process, no threads),
@@ -229,7 +229,7 @@ class Rig:
     file, read at deactivate, removed at cleanup).
     """
 
-    def __init__(self, cfg: dict, world: str = "loopback", *, progress=None,
+    def __init__(self, cfg: RigConfig, world: str = "loopback", *, progress=None,
                  sim_board: bool = True, world_report: str | Path | None = None) -> None:
         if world not in RIG_WORLDS:
             raise RigError(f"unknown world {world!r}; use {', '.join(RIG_WORLDS)}")
@@ -368,7 +368,7 @@ class Rig:
                     os.close(fd)
                     self._tmp_files.append(self._report)
                 self._spec = {
-                    "config": cfg, **(world_flight or {"flight": str(flight.source)}),
+                    "config": cfg.plain(), **(world_flight or {"flight": str(flight.source)}),
                     "estimates": estimates, "unknowns": unknowns_from_config(cfg).as_dict(),
                     "ring": self.endpoint.name, "wc": wc_shm.name, "truth": tr_shm.name,
                     "n_ticks": rows, "world_ticks": world_ticks, "dest_host": "127.0.0.1",

@@ -60,6 +60,7 @@ from firmware_sim.vicon_emulator import (
     release,
 )
 from hil.core.clock import monotonic_ns
+from hil.core.config import RigConfig, validate
 from hil.core.fields import Layout
 from hil.core.net import send_to, sockaddr_in, udp_socket
 from hil.core.pacing import tick_start_ns, wait_until
@@ -207,7 +208,7 @@ def _shm_array(name: str, shape: tuple[int, ...], dtype) -> tuple[shared_memory.
     return shm, np.ndarray(shape, dtype, shm.buf)
 
 
-def _write_report(spec: dict, cfg: dict, wc: np.ndarray, truth: np.ndarray) -> None:
+def _write_report(spec: dict, cfg: RigConfig, wc: np.ndarray, truth: np.ndarray) -> None:
     """The world's own verdict, for when nobody is left to ask it (the runtime was killed).
 
     Outputs are safe when, from some tick after the last fresh DAC update on, every
@@ -302,7 +303,7 @@ def _run(spec: dict, parent: int, flying: threading.Event) -> int:
     from hil.rig.assembly import build_world
     from hil.runtime.flight import load_flight
 
-    cfg = spec["config"]
+    cfg = validate(spec["config"])  # this process's edge: checked again, as any file read
     if spec.get("flight_dict"):
         from hil.runtime.flight import flight_from_dict
 

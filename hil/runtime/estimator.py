@@ -20,6 +20,7 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
+from hil.core.config import RigConfig
 from hil.core.fields import Layout
 from hil.core.rotation import orthonormal_frame
 
@@ -69,7 +70,7 @@ def butterworth3_discrete(cutoff_hz: float, dt: float) -> tuple[np.ndarray, np.n
     return np.ascontiguousarray(e[:3, :3]), np.ascontiguousarray(e[:3, 3])
 
 
-def estimator_params(cfg: dict, dt: float) -> np.ndarray:
+def estimator_params(cfg: RigConfig, dt: float) -> np.ndarray:
     """Filter matrices packed as float64[2, 12]: row 0 position, row 1 rotation (Ad | Bd)."""
     e = cfg["estimator"]
     out = np.zeros((2, 12))

@@ -20,7 +20,15 @@ from typing import Any
 import numpy as np
 
 import configs
-from hil.core.config import ConfigError, FileKeyError, load_toml, require, section, shipped
+from hil.core.config import (
+    ConfigError,
+    FileKeyError,
+    RigConfig,
+    load_toml,
+    require,
+    section,
+    shipped,
+)
 from hil.runtime.min_snap import plan_min_snap
 from hil.runtime.trajectory import constant_reference, sample_reference
 
@@ -382,7 +390,7 @@ class FlightLimits:
     volume_m: tuple[tuple[float, float], ...]
 
     @classmethod
-    def from_config(cls, cfg: dict[str, Any]) -> FlightLimits:
+    def from_config(cls, cfg: RigConfig) -> FlightLimits:
         """From a full loaded rig config; a missing key is a ``ConfigError`` naming it.
 
         The planning limits ``[limits]`` (tilt, rate) are about half the safety cut-offs

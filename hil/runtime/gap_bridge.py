@@ -22,6 +22,7 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
+from hil.core.config import RigConfig
 from hil.core.fields import Layout
 from hil.core.rotation import rotate_body
 from hil.runtime.estimator import ES_ACC, ES_OMEGA, ES_VEL
@@ -49,7 +50,7 @@ GS_OMEGA = GAP_STATE.OMEGA
 GS_N = GAP_STATE.size
 
 
-def gap_params(cfg: dict, dt: float) -> np.ndarray:
+def gap_params(cfg: RigConfig, dt: float) -> np.ndarray:
     """``[estimator] bridge_gaps`` and the camera's frame period."""
     e, v = cfg["estimator"], cfg["vicon"]
     gp = np.zeros(GP_N)

@@ -31,7 +31,7 @@ import math
 import numpy as np
 from numba import njit
 
-from hil.core.config import ConfigError, section
+from hil.core.config import ConfigError, RigConfig, section
 from hil.core.fields import Layout
 from hil.core.rotation import rotate_body
 from hil.runtime.estimator import (
@@ -87,7 +87,7 @@ def filter_group_delay_s(cutoff_hz: float) -> float:
     return 2.0 / (2.0 * math.pi * cutoff_hz)
 
 
-def delays_s(cfg: dict) -> dict[str, float]:
+def delays_s(cfg: RigConfig) -> dict[str, float]:
     """The loop's delays the predictor spans, s: ``d_in`` per channel group (transport,
     half the jitter, half a camera frame, the filter's group delay) and ``d_out`` (the
     drive's command-to-thrust delay; none with the ideal wrench actuators)."""
@@ -99,7 +99,7 @@ def delays_s(cfg: dict) -> dict[str, float]:
             "d_out": float(p["output_delay_s"]) if volts else 0.0}
 
 
-def predictor_params(cfg: dict, dt: float) -> np.ndarray:
+def predictor_params(cfg: RigConfig, dt: float) -> np.ndarray:
     """Pack ``[predictor]`` (and the controller's model) for the tick."""
     p, r = section(cfg, "predictor"), cfg["robot"]
     d = delays_s(cfg)

@@ -34,7 +34,7 @@ import numpy as np
 from numba import njit
 
 from drivers.dac.ring import H_DRIVER_ERROR
-from hil.core.config import require, section
+from hil.core.config import RigConfig, require, section
 from hil.core.fields import Layout
 from hil.core.overload import OV_CAUSE
 from hil.runtime.drive import (
@@ -203,7 +203,7 @@ class SafetyConfig:
     world_late_sustained_for_s: float = 0.0  # 0 = off
 
     @classmethod
-    def from_config(cls, cfg: dict[str, Any]) -> SafetyConfig:
+    def from_config(cls, cfg: RigConfig) -> SafetyConfig:
         """From a full loaded config; a missing key is a ``ConfigError`` naming it."""
         s = section(cfg, "safety")
 
@@ -254,7 +254,7 @@ class SafetyConfig:
         return p
 
 
-def safety_params(cfg: dict, dt: float, max_flight_s: float,
+def safety_params(cfg: RigConfig, dt: float, max_flight_s: float,
                   land_from_s: float | None = None) -> np.ndarray:
     """Pack ``[safety]`` (plus the flight's own maximum time and landing) for compiled code."""
     return SafetyConfig.from_config(cfg).to_array(dt, max_flight_s, land_from_s)

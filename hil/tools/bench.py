@@ -34,6 +34,7 @@ from typing import Any
 import numpy as np
 
 from drivers.dac.drive_signal import ACT_VOLTS
+from hil.core.config import RigConfig
 from hil.rig.loop_stages import ParsedPoses, new_playback
 from hil.rig.rig_loop import UNBOUNDED, Stages, new_loop_control, rig_loop
 from hil.runtime.tick import RT_FRAME, runtime_bundle
@@ -66,7 +67,7 @@ def kernel_config(overrides: list[str] | None = None) -> dict:
     return load_config(overrides=["sim.actuators=\"volts\"", *(overrides or [])])
 
 
-def record_kernel_inputs(cfg: dict, flight_name: str, n_ticks: int) -> dict[str, np.ndarray]:
+def record_kernel_inputs(cfg: RigConfig, flight_name: str, n_ticks: int) -> dict[str, np.ndarray]:
     """Fly ``n_ticks`` of a lockstep flight one tick at a time and record its inputs.
 
     Per tick: the parsed pose the runtime held (``pose``, 12 floats), whether it was
@@ -98,7 +99,7 @@ def record_kernel_inputs(cfg: dict, flight_name: str, n_ticks: int) -> dict[str,
     return {"poses": poses, "pose_new": pose_new, "frames": frames, "lockstep_rows": log}
 
 
-def _fresh_runtime(cfg: dict, flight_name: str):
+def _fresh_runtime(cfg: RigConfig, flight_name: str):
     """A runtime at t = 0 writing into an armed in-process loopback ring; (arrays, driver)."""
     from drivers.dac.base import DacCapabilities
     from drivers.dac.loopback import LoopbackDac
@@ -113,7 +114,7 @@ def _fresh_runtime(cfg: dict, flight_name: str):
     return r, drv
 
 
-def run_kernel(cfg: dict, flight_name: str, inputs: dict[str, np.ndarray],
+def run_kernel(cfg: RigConfig, flight_name: str, inputs: dict[str, np.ndarray],
                n_ticks: int | None = None) -> tuple[dict[str, np.ndarray], int]:
     """Play the inputs through ``rig_loop`` once from a fresh runtime; (outputs, wall ns
     of the loop call).

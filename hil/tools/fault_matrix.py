@@ -10,10 +10,10 @@ error kept. The table in docs/safety.md is this command's output.
 
 from __future__ import annotations
 
-import copy
 from collections.abc import Callable
 from typing import Any
 
+from hil.core.config import RigConfig
 from hil.rig.fault_expectations import DETECTION, expected_ticks
 from hil.rig.lockstep import fly
 from hil.runtime.flight import load_flight
@@ -22,7 +22,7 @@ ONSET_S = 1.5
 DURATION_S = 3.0
 
 
-def run_fault_matrix(cfg: dict, progress: Callable[[str], None] | None = None,
+def run_fault_matrix(cfg: RigConfig, progress: Callable[[str], None] | None = None,
                      flight_name: str = "hover") -> dict[str, Any]:
     """Fly each fault class once; returns ``{"rows": [...], "onset_s", "flight"}``."""
     flight = load_flight(flight_name)
@@ -30,7 +30,7 @@ def run_fault_matrix(cfg: dict, progress: Callable[[str], None] | None = None,
     for i, det in enumerate(DETECTION):
         if progress:
             progress(f"[{i + 1}/{len(DETECTION)}] {det.fault} ...")
-        c = copy.deepcopy(cfg)
+        c = cfg
         s = fly(c, flight, None, duration_s=DURATION_S,
                 injections=[f"{det.fault}@{ONSET_S}"]).summary
         cut = s["cutoff"]

@@ -56,6 +56,7 @@ from drivers.dac.device_io import (
 )
 from drivers.dac.ring import dac_write
 from hil.core.clock import monotonic_ns
+from hil.core.config import RigConfig
 from hil.core.pacing import STRATEGIES, tick_start_ns, wait_until
 from hil.rig.assembly import build_runtime
 from hil.rig.loop_stages import Pacing
@@ -125,7 +126,7 @@ def write_read_pattern(ring: np.ndarray, pattern: np.ndarray, pace: Pacing, dev:
         rb.read_cost_ns[k] = t1 - t
 
 
-def build_pattern(cfg: dict, channel: int, safe: np.ndarray, code_max: int
+def build_pattern(cfg: RigConfig, channel: int, safe: np.ndarray, code_max: int
                   ) -> tuple[np.ndarray, np.ndarray, int, int]:
     """(codes per tick, the drive's commanded DAC volts per tick (NaN off the
     waveform), the step's code, the first waveform tick)."""
@@ -155,7 +156,7 @@ def _edges(pattern: np.ndarray, channel: int, start: int, stop: int) -> list[int
     return [start + i for i in np.flatnonzero(np.diff(c) != 0) + 1]
 
 
-def _dac_volts(cfg: dict, codes: np.ndarray) -> np.ndarray:
+def _dac_volts(cfg: RigConfig, codes: np.ndarray) -> np.ndarray:
     lo, hi = (float(v) for v in cfg["dac"]["range_V"])
     code_max = (1 << int(cfg["dac"]["resolution_bits"])) - 1
     return lo + (hi - lo) * np.asarray(codes, np.float64) / code_max
@@ -180,7 +181,7 @@ def _edge_latencies(pattern: np.ndarray, channel: int, wrote_v: np.ndarray,
     return lat, ticks
 
 
-def _analyse(cfg: dict, pattern: np.ndarray, commanded: np.ndarray, wave_k0: int,
+def _analyse(cfg: RigConfig, pattern: np.ndarray, commanded: np.ndarray, wave_k0: int,
              channel: int, *, due_ns: np.ndarray, wrote_ns: np.ndarray, read_v: np.ndarray,
              read_ns: np.ndarray, delay_ns: float, align: int | None, keep: np.ndarray
              ) -> dict[str, Any]:
@@ -235,7 +236,7 @@ def _analyse(cfg: dict, pattern: np.ndarray, commanded: np.ndarray, wave_k0: int
     return out
 
 
-def analyse(cfg: dict, pattern: np.ndarray, commanded: np.ndarray, wave_k0: int,
+def analyse(cfg: RigConfig, pattern: np.ndarray, commanded: np.ndarray, wave_k0: int,
             channel: int, wrote_ns: np.ndarray, read: np.ndarray, t0_ns: int
             ) -> dict[str, Any]:
     """The loopback world's read-back (``read``: the codes the world fed its amplifier,
@@ -260,7 +261,7 @@ def analyse(cfg: dict, pattern: np.ndarray, commanded: np.ndarray, wave_k0: int,
     return out
 
 
-def analyse_readback(cfg: dict, pattern: np.ndarray, commanded: np.ndarray, wave_k0: int,
+def analyse_readback(cfg: RigConfig, pattern: np.ndarray, commanded: np.ndarray, wave_k0: int,
                      channel: int, rb: Readback, delay_s: float, input_lsb_v: float
                      ) -> dict[str, Any]:
     """A card's read-back (``rb``, from ``write_read_pattern``) in volts: the latency of
@@ -294,7 +295,7 @@ def _pad() -> Any:
                              "hover_before_s": 0.0, "hover_after_s": 1.0}, "pad")
 
 
-def run_io_loopback(cfg: dict, channel: str = "left", progress=None) -> dict[str, Any]:
+def run_io_loopback(cfg: RigConfig, channel: str = "left", progress=None) -> dict[str, Any]:
     """The whole test, with the flight's pacing: through a hardware backend's card and
     its wired analog input, or else on the loopback world; the result dict. A card whose
     config names no input is refused (:class:`RigError`, one line naming the key)."""
@@ -302,7 +303,7 @@ def run_io_loopback(cfg: dict, channel: str = "left", progress=None) -> dict[str
     if channel not in CHANNELS:
         raise ValueError(f"--channel {channel!r}: one of {', '.join(CHANNELS)}")
     ch = CHANNELS[channel]
-    cfg = {**cfg, "sim": {**cfg["sim"], "actuators": "volts"}}
+    cfg = cfg.replace({"sim.actuators": "volts"})
     cls = dac_registry.driver_class(cfg["dac"]["backend"])
     if not cls.hardware:
         return _on_the_loopback_world(cfg, ch, channel, say)
@@ -313,7 +314,7 @@ def run_io_loopback(cfg: dict, channel: str = "left", progress=None) -> dict[str
     return _on_a_card(cfg, ch, channel, say)
 
 
-def _on_a_card(cfg: dict, ch: int, channel: str, say) -> dict[str, Any]:
+def _on_a_card(cfg: RigConfig, ch: int, channel: str, say) -> dict[str, Any]:
     """The card written by the paced loop and its wired input read after each write (no
     simulated world: the rig's world ``none``)."""
     dt = float(cfg["sim"]["dt_s"])
@@ -377,7 +378,7 @@ def _on_a_card(cfg: dict, ch: int, channel: str, say) -> dict[str, Any]:
     return res
 
 
-def _on_the_loopback_world(cfg: dict, ch: int, channel: str, say) -> dict[str, Any]:
+def _on_the_loopback_world(cfg: RigConfig, ch: int, channel: str, say) -> dict[str, Any]:
     """The loopback world's simulated analog input (what it fed its amplifier)."""
     dt = float(cfg["sim"]["dt_s"])
     period = int(round(dt * 1e9))

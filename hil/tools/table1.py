@@ -13,7 +13,6 @@ flight's window (the manoeuvre plus 0.5 s either side, as in the paper).
 
 from __future__ import annotations
 
-import copy
 import math
 import time
 from collections.abc import Callable, Sequence
@@ -21,6 +20,7 @@ from typing import Any
 
 import numpy as np
 
+from hil.core.config import RigConfig
 from hil.rig import lockstep
 from hil.runtime.flight import load_flight
 
@@ -30,16 +30,13 @@ AXES = ("x", "y", "z")
 _PROBE_S = 0.02  # seconds flown by the dispatch probe
 
 
-def _cfg_for(cfg: dict, controller: str, seed: int, row: int = 0) -> dict:
-    """A copy of ``cfg`` set up for one flight of the table (row ``row`` of the paper)."""
-    c = copy.deepcopy(cfg)
-    c["controller"]["kind"] = controller
-    c["sim"]["seed"] = 100 * int(row) + int(seed)
-    c["sim"]["robot_seed"] = int(seed)
-    return c
+def _cfg_for(cfg: RigConfig, controller: str, seed: int, row: int = 0) -> RigConfig:
+    """``cfg`` set up for one flight of the table (row ``row`` of the paper)."""
+    return cfg.replace({"controller.kind": controller, "sim.seed": 100 * int(row) + int(seed),
+                        "sim.robot_seed": int(seed)})
 
 
-def kernel_dispatches(cfg: dict) -> bool:
+def kernel_dispatches(cfg: RigConfig) -> bool:
     """True when the lockstep kernel really flies the cascaded controller.
 
     A kernel that ignores ``controller.kind`` would silently fill the cascaded rows
@@ -81,7 +78,7 @@ def _meets(row: dict[str, Any]) -> bool:
     return all(row["rms_cm"][ax] is not None and row["rms_cm"][ax] <= paper[ax] for ax in AXES)
 
 
-def run_table1(cfg: dict, seeds: int = 3, progress: Callable[[str], None] | None = None,
+def run_table1(cfg: RigConfig, seeds: int = 3, progress: Callable[[str], None] | None = None,
                flights: Sequence[str] = PAPER_FLIGHTS,
                controllers: Sequence[str] = CONTROLLERS) -> dict[str, Any]:
     """Fly ``flights`` x ``controllers`` x seeds 1..``seeds``; return the table as a dict.

@@ -23,7 +23,7 @@ def _kind(v: Any) -> type:
     return bool if isinstance(v, bool) else int if isinstance(v, int) else type(v)
 
 
-def _assert_valid(cfg: dict[str, Any], shipped: dict[str, Any], where: str = "") -> None:
+def _assert_valid(cfg: Any, shipped: dict[str, Any], where: str = "") -> None:
     """Every shipped key present with its shipped type (a float key may hold an int the
     overlay widened), and the schema passes on the result."""
     for k, v in shipped.items():
@@ -36,7 +36,9 @@ def _assert_valid(cfg: dict[str, Any], shipped: dict[str, Any], where: str = "")
             assert isinstance(cfg[k], list), f"{where}{k}"
         else:
             assert _kind(cfg[k]) is _kind(v), f"{where}{k}: {cfg[k]!r}"
-    C.validate(cfg)
+    if not where:  # the whole config, as plain data, passes the schema again
+        assert isinstance(cfg, C.RigConfig)
+        C.validate(cfg.plain())
 
 
 def test_fuzzed_rig_files_are_refused_in_one_line_or_load_valid(tmp_path: Path) -> None:

@@ -186,22 +186,61 @@ def test_unreadable_toml_files_are_one_line_naming_the_file(tmp_path) -> None:
         C.load_config([tmp_path / "absent.toml"])
 
 
-def test_with_values_copies_only_the_path_and_checks_as_overlay_does():
-    from hil.core.config import ConfigError, load_config, validate_changed, with_values
+def test_replace_shares_all_but_the_path_and_checks_as_overlay_does():
+    from hil.core.config import ConfigError, RigConfig, load_config
 
     base = load_config()
-    before = json.dumps(base, sort_keys=True)
-    cfg = with_values(base, {"sim.seed": 7, "vicon.latency_s": 0.006})
+    before = json.dumps(base.plain(), sort_keys=True)
+    cfg = base.replace({"sim.seed": 7, "vicon.latency_s": 0.006})
+    assert isinstance(cfg, RigConfig)
     assert cfg["sim"]["seed"] == 7 and cfg["vicon"]["latency_s"] == 0.006
-    assert json.dumps(base, sort_keys=True) == before  # the base is untouched
-    assert cfg["robot"] is base["robot"] and cfg["sim"] is not base["sim"]
+    assert json.dumps(base.plain(), sort_keys=True) == before  # the base is untouched
+    assert cfg._data["robot"] is base._data["robot"] and cfg._data["sim"] is not base._data["sim"]
     for values, says in [({"sim.nope": 1}, "unknown key"), ({"nope.x": 1}, "unknown key"),
                          ({"sim": 1}, "table"), ({"sim.seed": 1.5}, "whole number")]:
         with pytest.raises(ConfigError, match=says):
-            with_values(base, values)
+            base.replace(values)
     with pytest.raises(ConfigError, match="vicon.latency_s"):  # its rule, as validate's
-        validate_changed(with_values(base, {"vicon.latency_s": -1.0}), ["vicon.latency_s"])
+        base.replace({"vicon.latency_s": -1.0})
     # a rule between keys still holds for a changed key
-    bad = with_values(base, {"recorder.ring_rows": 64})
     with pytest.raises(ConfigError, match="recorder.ring_rows"):
-        validate_changed(bad, ["recorder.ring_rows"])
+        base.replace({"recorder.ring_rows": 64})
+
+
+def test_a_checked_config_is_the_only_kind_read_and_it_cannot_be_edited():
+    """Deliver 5: parsed and checked once at the edge; a raw dict never reaches a reader,
+    a checked one cannot be changed behind its checks, and a list handed out is a copy."""
+    from hil.core.config import RigConfig, Section, load_config, require, section, validate
+
+    cfg = load_config()
+    raw = cfg.plain()
+    for read in (lambda c: require(c, "sim.dt_s"), lambda c: section(c, "robot")):
+        with pytest.raises(TypeError, match="must be a RigConfig"):
+            read(raw)
+    with pytest.raises(TypeError, match="built by hand"):
+        RigConfig(raw)
+    with pytest.raises(TypeError, match="built by hand"):
+        Section(raw["robot"], "robot")
+    with pytest.raises(TypeError):
+        cfg["sim"]["seed"] = 2  # type: ignore[index]
+    with pytest.raises(TypeError, match="read-only"):
+        cfg._data = raw  # type: ignore[misc]
+    inertia = cfg["robot"]["inertia_kg_m2"]
+    inertia[0] = 1e9
+    assert require(cfg, "robot.inertia_kg_m2")[0] < 1.0
+    # validate is the only door: a whole config, every key, nothing unknown, a copy
+    del raw["robot"]["mass_kg"]
+    with pytest.raises(C.ConfigError, match="robot.mass_kg': missing"):
+        validate(raw)
+    raw = cfg.plain()
+    raw["robot"]["spare"] = 1
+    with pytest.raises(C.ConfigError, match="robot.spare': unknown key"):
+        validate(raw)
+    raw = cfg.plain()
+    raw["robot"]["mass_kg"] = -1.0
+    with pytest.raises(C.ConfigError, match="robot.mass_kg"):
+        validate(raw)
+    raw["robot"]["mass_kg"] = 1e-4
+    checked = validate(raw)
+    raw["robot"]["mass_kg"] = -1.0
+    assert checked["robot"]["mass_kg"] == 1e-4

@@ -13,6 +13,7 @@ from hypothesis import strategies as st
 from hil.daemon.mavlink_endpoint import attitude_to_ned, position_to_ned, rates_to_frd
 from hil.daemon.missions import MissionItem, flight_table, ned_to_zup
 from hil.daemon.params import PARAMS
+from tests.support.configs import missing
 
 T = np.diag([1.0, -1.0, -1.0])  # z-up world/body  ->  NED world / FRD body
 
@@ -84,8 +85,7 @@ def test_param_table_matches_config_and_saves_as_overlay(tmp_path: Path) -> None
     from hil.core.config import ConfigError
 
     with pytest.raises(ConfigError, match=r"'mavlink\.land_speed_m_s'.*missing"):
-        P.initial_values({**cfg, "mavlink": {k: v for k, v in cfg["mavlink"].items()
-                                             if k != "land_speed_m_s"}})
+        P.initial_values(missing(cfg, "mavlink.land_speed_m_s"))
     vals["SL_LAMBDA1"] = 30.0
     vals["SL_KTAU_Y"] = 5e-8
     path = P.save(tmp_path / "p.toml", vals, cfg)

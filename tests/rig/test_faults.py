@@ -26,6 +26,7 @@ from hil.runtime import fault_hooks as FH
 from hil.runtime import safety as S
 from hil.runtime.drive import S_BIAS, drive_tick, init_drive_state
 from hil.runtime.estimator import ES_N, ES_POS, ES_R
+from tests.support.configs import missing, with_table
 
 CFG = load_config()
 DT = CFG["sim"]["dt_s"]
@@ -51,11 +52,10 @@ def test_parse_every_fault_name_with_defaults():
 def test_fault_defaults_come_from_the_config_and_name_a_missing_key():
     assert FD.stall_s == CFG["faults"]["stall_s"] and FD.driver_error_code == 1
     for key in ("stall_s", "teleport_offset_m"):
-        cfg = {**CFG, "faults": {k: v for k, v in CFG["faults"].items() if k != key}}
         with pytest.raises(ConfigError, match=rf"'faults\.{key}'.*missing"):
-            FS.FaultDefaults.from_config(cfg)
+            FS.FaultDefaults.from_config(missing(CFG, f"faults.{key}"))
     with pytest.raises(ConfigError, match=r"'faults'.*missing"):
-        FS.FaultDefaults.from_config({k: v for k, v in CFG.items() if k != "faults"})
+        FS.FaultDefaults.from_config(missing(CFG, "faults"))
 
 
 def test_parse_parameters_override():
@@ -303,7 +303,7 @@ def test_safe_monitor():
 
 def _rig():
     """Drive + ring + amplifier from the default config, flapping at hover, armed."""
-    cfg = {**CFG, "sim": {**CFG["sim"], "actuators": "volts"}}
+    cfg = with_table(CFG, "sim", actuators="volts")
     drive = DriveParams.from_config(cfg)
     dp = drive.to_array()
     ds = init_drive_state()

@@ -20,7 +20,7 @@ import pytest
 import hil.rig.rig as rig_mod
 from drivers.dac import ring
 from drivers.dac.base import LifecycleState
-from hil.core.config import ConfigError, load_config
+from hil.core.config import ConfigError, RigConfig, load_config
 from hil.rig.rig import MAX_TRUTH_ROWS, Rig, RigError, RigState, RigStateError
 from hil.rig.world import WC_STOP, WC_TICKS
 from hil.runtime.flight import load_flight
@@ -170,8 +170,9 @@ def test_the_truth_record_size_is_checked_before_anything_is_made(hover, monkeyp
 def test_the_ring_size_from_config_is_checked(hover):
     with pytest.raises(ConfigError, match="dac.ring_slots"):  # the schema refuses it ...
         _cfg("dac.ring_slots=1099511627776")
-    cfg = _cfg()
-    cfg["dac"]["ring_slots"] = 1 << 40  # ... and the rig, in a dict that bypassed it
+    data = _cfg().plain()
+    data["dac"]["ring_slots"] = 1 << 40  # ... and the rig, in a config built past it
+    cfg = RigConfig._of(data)  # on purpose (no tool can)
     with pytest.raises(RigError, match="dac.ring_slots"):
         Rig(cfg, world="none").configure(hover)
 

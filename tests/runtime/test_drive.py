@@ -12,15 +12,14 @@ from hypothesis import strategies as st
 from drivers.dac import drive_signal as DS
 from hil.core.config import ConfigError, load_config
 from hil.runtime import drive as D
+from tests.support.configs import missing, with_table
 
 CFG = load_config()
 G = 9.81
 
 
 def make(update: str = "wingbeat", **drive):
-    cfg = dict(CFG)
-    cfg["drive"] = {**CFG["drive"], "update": update, **drive}
-    dp = DS.DriveParams.from_config(cfg)
+    dp = DS.DriveParams.from_config(with_table(CFG, "drive", update=update, **drive))
     return dp, dp.to_array()
 
 
@@ -222,21 +221,17 @@ def test_dac_codes_through_the_gain():
 
 
 def test_config_rejects_a_bias_the_dac_cannot_reach():
-    cfg = dict(CFG)
-    cfg["drive"] = {**CFG["drive"], "bias_V": 350.0, "hover_amp_V": 100.0}
-    with pytest.raises(ValueError, match="bias"):
-        DS.DriveParams.from_config(cfg)
+    with pytest.raises(ValueError, match="bias"):  # the schema's rule, or the drive's
+        DS.DriveParams.from_config(with_table(CFG, "drive", bias_V=350.0, hover_amp_V=100.0))
 
 
 def test_from_config_names_a_missing_key():
     """No fallback: a config without a key is an error naming it (defaults: the TOML)."""
     for table, key in (("drive", "update"), ("amplifier", "gain_V_per_V"), ("dac", "range_V")):
-        cfg = dict(CFG)
-        cfg[table] = {k: v for k, v in CFG[table].items() if k != key}
         with pytest.raises(ConfigError, match=rf"'{table}\.{key}'.*missing"):
-            DS.DriveParams.from_config(cfg)
+            DS.DriveParams.from_config(missing(CFG, f"{table}.{key}"))
     with pytest.raises(ConfigError, match=r"'sim\.dt_s'.*missing"):
-        DS.DriveParams.from_config({**CFG, "sim": {}})
+        DS.DriveParams.from_config(missing(CFG, "sim.dt_s"))
 
 
 def test_drive_refuses_a_dac_it_was_not_built_for():

@@ -21,6 +21,7 @@ from hil.runtime.flight import (
     peaks,
     shipped_flights,
 )
+from tests.support.configs import missing
 
 TABLE_I = {
     "hover": (0.72, 0.70, 0.15),
@@ -342,21 +343,17 @@ def test_plot_writes_png(tmp_path: Path) -> None:
 
 
 def test_limits_from_config_names_a_missing_key() -> None:
-    cfg = load_config()
-    del cfg["limits"]["tilt_max_rad"]
     with pytest.raises(ConfigError, match=r"'limits\.tilt_max_rad'.*missing"):
-        FlightLimits.from_config(cfg)
-    cfg = load_config()
-    del cfg["safety"]
+        FlightLimits.from_config(missing(load_config(), "limits.tilt_max_rad"))
     with pytest.raises(ConfigError, match=r"'safety'.*missing"):
-        FlightLimits.from_config(cfg)
+        FlightLimits.from_config(missing(load_config(), "safety"))
     assert FlightLimits.shipped() == FlightLimits.from_config(load_config())
 
 
 def test_limits_from_config_sections() -> None:
-    cfg = load_config()
-    cfg["limits"] = {"tilt_max_rad": 0.2, "rate_max_rad_s": 3.0}
-    cfg["safety"] = {"volume_min_m": [-0.1, -0.1, 0.0], "volume_max_m": [0.1, 0.1, 0.2]}
+    cfg = load_config().replace({
+        "limits.tilt_max_rad": 0.2, "limits.rate_max_rad_s": 3.0,
+        "safety.volume_min_m": [-0.1, -0.1, 0.0], "safety.volume_max_m": [0.1, 0.1, 0.2]})
     lim = FlightLimits.from_config(cfg)
     assert lim.tilt_max_rad == 0.2 and lim.rate_max_rad_s == 3.0
     assert lim.volume_m == ((-0.1, 0.1), (-0.1, 0.1), (0.0, 0.2))

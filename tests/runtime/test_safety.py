@@ -15,14 +15,14 @@ from hil.core.config import ConfigError, load_config
 from hil.runtime import safety as S
 from hil.runtime.drive import SAT_BIAS, SAT_NONFINITE, SAT_RAIL, SAT_SLEW, SAT_THRUST_LO, SAT_U_ROLL
 from hil.runtime.estimator import ES_N, ES_OMEGA, ES_POS, ES_R
+from tests.support.configs import missing, with_table
 
 DT = 1e-4
 CFG = load_config()
 
 
 def params(**safety) -> np.ndarray:
-    cfg = {**CFG, "safety": {**CFG["safety"], **safety}}
-    return S.safety_params(cfg, DT, 10.0)
+    return S.safety_params(with_table(CFG, "safety", **safety), DT, 10.0)
 
 
 def good_est() -> np.ndarray:
@@ -317,7 +317,7 @@ def test_unmasked_flags_and_disabled_check():
         assert outs(ss, k, SAT_RAIL, sp) == 0
     assert [outs(ss, 10 + k, SAT_THRUST_LO, sp) for k in range(10)][-1] == S.CAUSE_ACTUATOR
     assert ss[S.SS_TICK] == 19
-    with pytest.raises(ValueError, match="unknown flag 'rial'"):
+    with pytest.raises(ValueError, match="'rial'"):  # the schema's choice names it first
         params(actuator_sat_flags=["rial"])
     with pytest.raises(ValueError, match="actuator_sat_s"):
         params(actuator_sat_s=-1.0)
@@ -354,11 +354,10 @@ def test_shipped_saturation_rule_and_a_missing_key_is_named():
     assert int(sp[S.SP_SAT_MASK]) == S.sat_mask(CFG["safety"]["actuator_sat_flags"])
     # no fallback: a [safety] table without a key is an error naming it
     for key in ("actuator_sat_s", "tracking_error_s", "stale_pose_s"):
-        cfg = {**CFG, "safety": {k: v for k, v in CFG["safety"].items() if k != key}}
         with pytest.raises(ConfigError, match=rf"'safety\.{key}'.*missing"):
-            S.safety_params(cfg, DT, 10.0)
+            S.safety_params(missing(CFG, f"safety.{key}"), DT, 10.0)
     with pytest.raises(ConfigError, match=r"'dac\.resolution_bits'.*missing"):
-        S.SafetyConfig.from_config({**CFG, "dac": {}})
+        S.SafetyConfig.from_config(missing(CFG, "dac.resolution_bits"))
 
 
 def test_signal_handlers_set_the_kill_word():

@@ -24,22 +24,20 @@ from firmware_sim.plant import (
 from hil.core.config import load_config
 from hil.runtime.control.layout import CD_N, CW_N, controller_params
 from hil.runtime.estimator import ES_ACC, ES_N, ES_OMEGA, ES_OMEGA_DOT, ES_POS, ES_R, ES_VEL
+from tests.support.configs import with_table
 
 DT = 1e-4
 
 
 def ideal_config(**adapt) -> dict:
-    cfg = load_config()
-    cfg["adaptation"].update(adapt)
-    return cfg
+    return with_table(load_config(), "adaptation", **adapt)
 
 
 def ideal_plant_params(cfg: dict, t_o: float, eps: tuple[float, float],
                        tau_o: tuple[float, float, float]) -> np.ndarray:
     from firmware_sim.plant import RobotUnknowns, plant_params
 
-    cfg = {**cfg, "plant": {**cfg["plant"], "drag_N_s_m": 0.0, "flap_oscillation": False,
-                            "ground": False}}
+    cfg = with_table(cfg, "plant", drag_N_s_m=0.0, flap_oscillation=False, ground=False)
     p = plant_params(cfg, RobotUnknowns(eps[0], eps[1], tau_o, t_o))
     assert p.shape == (PP_N,)
     return p

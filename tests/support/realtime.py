@@ -130,6 +130,8 @@ def assert_within_lockstep_envelope(summary: dict[str, Any], cfg: dict, flight,
     """
     from hil.rig.lockstep import lockstep_envelope
 
+    assert summary["cutoff"] is None, ("cut off, with no stall to explain it",
+                                       summary["cutoff"])
     envelope = lockstep_envelope(cfg, flight, seeds=range(1, 6), duration_s=duration_s)
     for ax in "xyz":
         bound = 1.5 * envelope[ax] + 0.01

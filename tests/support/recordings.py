@@ -15,7 +15,7 @@ def recording(n_dgrams: int = 20, width: int = 64) -> dict:
     cfg = load_config()
     rows = np.zeros((30, LOG_N))
     rows[:, L_T] = np.arange(30) * cfg["sim"]["dt_s"]
-    d = {"meta": {"config": cfg, "flight": "hover", "format": FORMAT_V2,
+    d = {"meta": {"config": cfg.plain(), "flight": "hover", "format": FORMAT_V2,
                   "flight_toml": (configs.path("flights", "hover.toml")).read_text(),
                   "flight_name": "hover", "summary": {"rms_cm": {"x": 0.1}}},
          "rows": rows, "rec_tick": np.arange(n_dgrams, dtype=np.int64),

@@ -50,10 +50,8 @@ def _rot_y(a: float) -> np.ndarray:
 def _step(pos=(0.0, 0.0, 0.1), rot=None, omega=(0.0, 0.0, 0.0), hovering=True,
           ref_pos=(0.0, 0.0, 0.1), gains=None):
     """One cascaded tick from a hand-built estimate; returns (wrench, work, diag)."""
-    cfg = cascaded_config()
-    if gains:
-        cfg["controller"]["cascaded"].update(gains)
-    cfg["controller"]["kind"] = "cascaded"
+    cfg = cascaded_config().replace({"controller.kind": "cascaded", **{
+        f"controller.cascaded.{k}": v for k, v in (gains or {}).items()}})
     cp = controller_params(cfg, cfg["sim"]["dt_s"])
     cs = controller_state()
     cs[38] = G  # last thrust command: hover
@@ -163,9 +161,8 @@ def test_closed_loop_hover_is_stable_and_tight(dispatching: None) -> None:
     """Cold-start 5 s hover with default latency, noise and drag: no cut-off, RMS in bounds,
     and the torque and thrust offsets learned as the single loop learns them (the
     adaptation is shared, so the comparison is not about trim)."""
-    cfg = cascaded_config()
-    cfg["controller"]["kind"] = "cascaded"
-    cfg["sim"]["seed"] = cfg["sim"]["robot_seed"] = 1
+    cfg = cascaded_config().replace(
+        {"controller.kind": "cascaded", "sim.seed": 1, "sim.robot_seed": 1})
     res = hil.rig.lockstep.fly(cfg, load_flight("hover"))
     s = res.summary
     assert s["controller"] == "cascaded"
@@ -179,7 +176,7 @@ def test_closed_loop_hover_is_stable_and_tight(dispatching: None) -> None:
     for got, true in zip(est["torque_offset_N_m"], truth["torque_offset_N_m"], strict=True):
         assert abs(got - true) < 0.2 * abs(true) + 2e-8
     # the same robot flown by the single loop: a different flight, the same offsets learned
-    cfg["controller"]["kind"] = "single_loop"
+    cfg = cfg.replace({"controller.kind": "single_loop"})
     ref = hil.rig.lockstep.fly(cfg, load_flight("hover")).summary
     assert ref["digest"] != s["digest"]
     sl = ref["estimates"]

@@ -147,7 +147,7 @@ def test_the_largest_allowed_spec_expands_in_seconds(tmp_path):
                          '"sim.seed" = { from = 1, to = 20000 }\n'))
     assert len(sw.runs) == 20_000 and time.monotonic() - t0 < 60.0
     assert sw.runs[0].config["sim"]["seed"] == 1 and sw.runs[-1].config["sim"]["seed"] == 20000
-    assert sw.runs[0].config["robot"] is sw.runs[1].config["robot"]  # unswept: shared
+    assert sw.runs[0].config._data["robot"] is sw.runs[1].config._data["robot"]  # shared
 
 
 def test_cli_refuses_a_bad_spec_with_one_line(tmp_path, capsys):

@@ -32,7 +32,7 @@ from drivers.dac.loopback import LoopbackDac
 from firmware_sim import actuation as X
 from firmware_sim import amplifier as A
 from hil.runtime import drive as D
-from tests.support.configs import wingbeat_config
+from tests.support.configs import wingbeat_config, with_table
 
 # the shipped config; this file's drive tests latch at wingbeat boundaries
 CFG = wingbeat_config()
@@ -53,7 +53,7 @@ def world(bandwidth_hz=3000.0, factors=(1.0, 1.0, 1.0, 1.0), **amp):
 
 
 def armed_drive(update="wingbeat"):
-    cfg = dict(CFG, drive={**CFG["drive"], "update": update})
+    cfg = with_table(CFG, "drive", update=update)
     p = DS.DriveParams.from_config(cfg).to_array()
     s = D.init_drive_state()
     s[D.S_BIAS] = s[D.S_V_BIAS] = p[DS.P_VB]

@@ -32,7 +32,7 @@ from hil.runtime.safety import (
     safety_state,
     supervise,
 )
-from tests.support.configs import wingbeat_config
+from tests.support.configs import missing, wingbeat_config, with_table
 
 S = LifecycleState
 # the shipped config; this file's drive latches at wingbeat boundaries (setpoints: active)
@@ -110,18 +110,16 @@ def test_registry_line_and_config(monkeypatch):
     caps = DacCapabilities()
     drv = registry.create("can", capabilities=caps, n_slots=64, channel="reg", threaded=False)
     assert isinstance(drv, CanDac) and drv.every_ticks == 10 and drv.rate_hz == 1000.0
-    cfg = {**CFG, "can": {**CFG["can"], "rate_hz": 2000.0, "channel": "cfg"}}
+    cfg = with_table(CFG, "can", rate_hz=2000.0, channel="cfg")
     d2 = CanDac.from_config(cfg, threaded=False)
     assert d2.every_ticks == 5 and d2.channel == "cfg"
     with pytest.raises(ValueError, match="udp_multicast"):
         CanDac(interface="udp_multicast")
     # no silent fallback: a [can] table without a key names it
-    partial = {**CFG, "can": {k: v for k, v in CFG["can"].items() if k != "poll_s"}}
     with pytest.raises(ConfigError, match=r"'can\.poll_s'.*missing"):
-        CanDac.from_config(partial, threaded=False)
+        CanDac.from_config(missing(CFG, "can.poll_s"), threaded=False)
     with pytest.raises(ConfigError, match=r"'dac\.ring_slots'.*missing"):
-        CanDac.from_config({**CFG, "dac": {k: v for k, v in CFG["dac"].items()
-                                           if k != "ring_slots"}}, threaded=False)
+        CanDac.from_config(missing(CFG, "dac.ring_slots"), threaded=False)
     # without a config: the shipped values, with the drive's shipped smooth rule
     shipped = CanConfig.shipped()
     assert shipped == CanConfig.from_config(load_config())

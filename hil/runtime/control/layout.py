@@ -10,7 +10,7 @@ from typing import Any
 
 import numpy as np
 
-from hil.core.config import ConfigError, check_key, section
+from hil.core.config import ConfigError, RigConfig, check_key, section
 from hil.core.fields import Layout
 
 # --- parameters (float64[CP_N]) --------------------------------------------------
@@ -158,7 +158,7 @@ CSAT_THRUST = 1
 CSAT_TORQUE = 2
 
 
-def controller_params(cfg: dict, dt: float) -> np.ndarray:
+def controller_params(cfg: RigConfig, dt: float) -> np.ndarray:
     """Pack ``[robot]``, ``[controller]`` and ``[adaptation]`` for compiled code."""
     r, c, a = section(cfg, "robot"), section(cfg, "controller"), section(cfg, "adaptation")
     s = c["single_loop"]

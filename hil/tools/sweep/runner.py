@@ -13,7 +13,7 @@ import time
 import traceback
 from typing import Any
 
-from hil.core.config import plain_copy
+from hil.core.config import RigConfig
 from hil.tools.sweep.spec import Run
 
 
@@ -24,7 +24,7 @@ def _flight(name: str):
     return load_flight(name)
 
 
-def warm(cfg: dict, flight: str) -> float:
+def warm(cfg: RigConfig, flight: str) -> float:
     """Compile (or load from the cache) the lockstep loop in this process; seconds."""
     import numpy as np
 
@@ -49,7 +49,7 @@ def run_one(run: Run) -> dict[str, Any]:
                            "params": run.params, "pid": os.getpid()}
     t0 = time.perf_counter()
     try:
-        s = fly(plain_copy(run.config), _flight(run.flight), None, duration_s=run.duration_s,
+        s = fly(run.config, _flight(run.flight), None, duration_s=run.duration_s,
                 sha256=False).summary
     except Exception as exc:  # recorded, and the sweep goes on
         row.update(error=f"{type(exc).__name__}: {exc}",

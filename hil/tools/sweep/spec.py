@@ -44,15 +44,8 @@ from typing import Any
 
 import numpy as np
 
-from hil.core.config import (
-    ConfigError,
-    get,
-    load_config,
-    load_toml,
-    plain_copy,
-    validate_changed,
-    with_values,
-)
+from hil.core import jsonsafe
+from hil.core.config import ConfigError, RigConfig, get, load_config, load_toml
 from hil.runtime.flight import load_flight, resolve_flight
 
 # a spec that expands past this is a mistake, not a study (20,000 lockstep flights are
@@ -152,18 +145,18 @@ def _draw(key: str, dist: Any, rng: np.random.Generator) -> float | Any:
     raise SpecError(f"random.{key}: bad {kind!r} ({arg!r})")
 
 
-def run_id(flight: str, duration_s: float | None, estimates: str, cfg: dict) -> str:
+def run_id(flight: str, duration_s: float | None, estimates: str, cfg: RigConfig) -> str:
     """sha256 of everything a run depends on (hex, 16 digits)."""
     blob = json.dumps({"flight": flight, "duration_s": duration_s, "estimates": estimates,
-                       "config": cfg}, sort_keys=True, default=str)
+                       "config": cfg}, sort_keys=True, default=jsonsafe.default)
     return hashlib.sha256(blob.encode()).hexdigest()[:16]
 
 
-def _resolve(base: dict, params: dict[str, Any]) -> dict:
+def _resolve(base: RigConfig, params: dict[str, Any]) -> RigConfig:
     """One run's config: the validated base with ``params`` laid over it, checked by the
     swept keys' rules and every rule between keys (the rest did not change)."""
     try:
-        return validate_changed(with_values(base, params), params)
+        return base.replace(params)
     except ConfigError as exc:
         raise SpecError(str(exc)) from None
 
@@ -178,7 +171,7 @@ def _check_name(name: Any) -> str:
     return text
 
 
-def _check_flights(flights: list[Any], base: dict, duration_s: float | None) -> None:
+def _check_flights(flights: list[Any], base: RigConfig, duration_s: float | None) -> None:
     """Every flight loads (a non-finite waypoint is refused here, not in every run) and is
     flyable on the base config: its feasibility and its length against the rig's."""
     from hil.rig.assembly import flight_ticks
@@ -300,13 +293,13 @@ def _expand(p: Path, raw: dict[str, Any], extra_sets: list[str] | None) -> Sweep
                 for i, f in enumerate(flights):
                     cfg = cfg0
                     if per_flight and i:
-                        cfg = plain_copy(cfg0)
-                        cfg["sim"]["seed"] = int(cfg0["sim"]["seed"]) + per_flight * i
+                        cfg = _resolve(
+                            cfg0, {"sim.seed": int(cfg0["sim"]["seed"]) + per_flight * i})
                     rid = run_id(str(f), dur or None, estimates, cfg)
                     if rid in seen:
                         continue
                     seen.add(rid)
-                    # shared with the base where unswept: runner.fly_run copies
+                    # read-only, shared with the base where unswept
                     runs.append(Run(rid, str(f), dur or None, dict(params), cfg))
     return Sweep(name=name, description=str(s["description"]),
                  flights=[str(f) for f in flights], duration_s=dur or None, over=over,
