@@ -4,7 +4,9 @@
 cleanly (or was killed and the log ends at its last flush) and any cut-off recorded.
 ``hil-log export LOG --to csv|h5 [--out PATH]`` writes a file MATLAB or pandas reads:
 CSV with one column per scalar (``pos_x``, ``wrench_0``...), or HDF5 (needs h5py) with
-one dataset per field and the sidecar metadata as attributes.
+one dataset per field and the sidecar metadata as attributes. ``--to mcap`` (needs the
+``scope`` extra) writes a flight log as the live scope's topics and 3-D scene, for
+Foxglove and PlotJuggler (docs/scope.md).
 
 Every log is checked before a row is printed or exported (:func:`hil.core.recorder.read`):
 a file that is not a log or fails its checksum is one line and exit 2, and so is one
@@ -123,9 +125,45 @@ def _info(path: Path, force: bool) -> int:
     return 0
 
 
-def _export(path: Path, to: str, out: Path | None, force: bool) -> int:
+def _export_mcap(path: Path, arr: np.ndarray, out: Path | None, args) -> int:
+    from hil.core.config import load_config
+    from hil.runtime.flight import load_flight
+    from hil.scope.address import EXTRA_HINT
+    from hil.scope.mcap_export import export_mcap, rows_of
+
+    try:
+        import foxglove  # noqa: F401
+    except ImportError:
+        print(f"{PROG}: export --to mcap: {EXTRA_HINT}", file=sys.stderr)
+        return 2
+    cfg = load_config(args.config, args.set)
+    rows = rows_of(arr)
+    rate = args.rate
+    if rate == "full":
+        rate_hz = 1.0 / float(cfg["sim"]["dt_s"])
+    elif rate is None:
+        rate_hz = None
+    else:
+        try:
+            rate_hz = float(rate)
+        except ValueError:
+            raise ValueError(f"--rate must be a number of Hz or 'full', got {rate!r:.20}"
+                             ) from None
+        cfg.replace({"scope.rate_hz": rate_hz})  # its rule, as a --set's
+    waypoints = load_flight(args.flight).waypoints if args.flight else np.zeros((0, 3))
+    out = out or path.with_suffix(".mcap")
+    refuse_clobber(out, [path, recorder.sidecar_path(path)])
+    counts = export_mcap(rows, cfg, waypoints, out, rate_hz)
+    print(f"{out}: {len(rows)} rows as {counts['messages']} messages on "
+          f"{sum(1 for v in counts['per_topic'].values() if v)} topics")
+    return 0
+
+
+def _export(path: Path, to: str, out: Path | None, force: bool, args=None) -> int:
     arr = _read(path, force).rows
     side = recorder.read_sidecar(path) or {}
+    if to == "mcap":
+        return _export_mcap(path, arr, out, args)
     if to == "csv":
         out = out or path.with_suffix(".csv")
         refuse_clobber(out, [path, recorder.sidecar_path(path)])
@@ -167,9 +205,19 @@ def main(argv: Sequence[str] | None = None) -> int:
                         help="read a log its checksum does not fully cover (legacy, cut "
                              "short, appended to, writer failed), saying what was not "
                              "checked")
-    p_exp = sub.add_parser("export", help="write CSV or HDF5")
+    p_exp = sub.add_parser("export", help="write CSV, HDF5 or MCAP")
     p_exp.add_argument("log", type=Path)
-    p_exp.add_argument("--to", choices=("csv", "h5"), required=True)
+    p_exp.add_argument("--to", choices=("csv", "h5", "mcap"), required=True)
+    p_exp.add_argument("--rate", default=None, metavar="HZ|full",
+                       help="--to mcap: messages per topic per second, min/max/last over "
+                            "each window (default: scope.rate_hz); 'full' = every row")
+    p_exp.add_argument("--flight", default=None, metavar="NAME|PATH",
+                       help="--to mcap: the flight whose waypoints the 3-D view draws")
+    p_exp.add_argument("--config", action="append", default=[], metavar="TOML",
+                       help="--to mcap: the rig config the flight flew with (its geofence "
+                            "and tick period; default: the shipped one)")
+    p_exp.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                       help="--to mcap: one config key, as hil-sim's --set")
     p_exp.add_argument("--out", type=Path, default=None)
     p_exp.add_argument("--force", action="store_true",
                        help="export a log its checksum does not fully cover, saying what "
@@ -178,7 +226,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         if args.cmd == "info":
             return _info(args.log, args.force)
-        return _export(args.log, args.to, args.out, args.force)
+        return _export(args.log, args.to, args.out, args.force, args)
     except (OSError, ValueError) as e:  # recorder.CorruptLog is a ValueError
         text = str(e).splitlines()[0] if str(e) else type(e).__name__
         named = isinstance(e, (FileRefused, OutputFailed))  # their text names the file

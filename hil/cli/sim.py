@@ -12,6 +12,7 @@ from hil.cli.errors import ArgumentParser, Outputs, guarded, writable
 from hil.core import jsonsafe
 from hil.core.config import ConfigError, RigConfig, load_config
 from hil.runtime import flightlog
+from hil.scope.address import scope_address
 from hil.tools import estimates_store
 
 EPILOG = """\
@@ -73,6 +74,12 @@ def build_parser() -> argparse.ArgumentParser:
                    "matrix (detection condition, ticks to cut-off, outcome); --json writes it")
     p.add_argument("--seeds", type=int, default=3,
                    help="with --table1: seeds per row and controller (default 3)")
+    p.add_argument("--scope", nargs="?", const="", default=None, metavar="ADDR:PORT",
+                   help="serve the flight live on the Foxglove WebSocket protocol (needs the "
+                   "'scope' extra), paced to the wall clock; default address [scope] bind "
+                   "and port, 127.0.0.1:8765 (docs/scope.md)")
+    p.add_argument("--scope-linger", type=float, default=0.0, metavar="S",
+                   help="with --scope: keep serving S seconds after the flight (default 0)")
     p.add_argument("--quiet", action="store_true", help="print nothing but errors")
     return p
 
@@ -182,14 +189,34 @@ def main(argv: list[str] | None = None) -> int:
         store = None if args.estimates == "none" else Path(
             args.estimates or estimates_store.default_path())
         initial = estimates_store.load(store, robot) if store else None
+        scope_at = None if args.scope is None else scope_address(args.scope, cfg,
+                                                                 args.scope_linger)
     except (ConfigError, ValueError, dac_registry.UnknownDriverError) as exc:
         print(f"hil-sim: error: {exc}", file=sys.stderr)
         return 2
 
     from hil.rig.lockstep import fly
 
-    result = fly(cfg, flight, initial, args.duration, injections=args.inject)
+    say = (lambda m: None) if args.quiet else print
+    scope = pacer = None
+    if scope_at is not None:
+        from hil.scope.live import LiveScope, ScopeUnavailable, WallPacer
+
+        try:
+            scope = LiveScope(cfg, flight, *scope_at, say=say)
+        except ScopeUnavailable as exc:
+            print(f"hil-sim: error: {exc}", file=sys.stderr)
+            return 2
+        pacer = WallPacer(scope, cfg["sim"]["dt_s"], round(0.01 / cfg["sim"]["dt_s"]))
+    try:
+        result = fly(cfg, flight, initial, args.duration, injections=args.inject,
+                     pace=pacer, pace_ticks=pacer.chunk_ticks if pacer else 0)
+    finally:
+        if scope is not None:
+            scope_counts = scope.finish(args.scope_linger)
     s = result.summary
+    if scope is not None:
+        s["scope"] = {**scope_counts, "behind_s": pacer.behind_s}
     out = Outputs("hil-sim")  # each output whole or not at all; one failing, the rest kept
     if args.log and out.run(lambda: flightlog.save(args.log, result.rows)):
         s["log"] = str(args.log)

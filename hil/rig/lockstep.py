@@ -176,6 +176,38 @@ def run(a: dict, k0: int, n: int, log: np.ndarray) -> int:
         restore()
 
 
+def run_paced(a: dict, n: int, log: np.ndarray, pace: Callable[[np.ndarray, int], None],
+              every: int) -> int:
+    """``run`` in chunks of ``every`` ticks, ``pace(log, rows)`` after each; stops when
+    the kernel is done (log full, or the post-cut-off ticks run). Rows written."""
+    ctl, k = a["loop_ctl"], 0
+    every = max(1, int(every))
+    while k < n:
+        m = min(every, n - k)
+        run(a, k, m, log)
+        k += m
+        rows = int(ctl[CTL_ROWS])
+        if ctl[CTL_POST_LEFT] == 0 or rows >= log.shape[0]:
+            return rows
+        pace(log, rows)
+    return int(ctl[CTL_ROWS])
+
+
+def _pacing_hook(chunk_hook, pace, log: np.ndarray, every: int):
+    """A board flight's chunk hook that also paces every ``every`` ticks."""
+    due = [max(1, int(every))]
+
+    def hook(a: dict, k: int) -> None:
+        if chunk_hook is not None:
+            chunk_hook(a, k)
+        rows = int(a["loop_ctl"][CTL_ROWS])
+        if rows >= due[0]:
+            pace(log, rows)
+            due[0] = rows + max(1, int(every))
+
+    return hook
+
+
 def run_with_board(a: dict, k0: int, n: int, log: np.ndarray,
                    chunk_hook: Callable[[dict, int], None] | None = None) -> int:
     """Lockstep through the backend's simulated board: ``n`` ticks from ``k0``.
@@ -271,7 +303,9 @@ def rms_in_window(rows: np.ndarray, window: tuple[float, float]) -> tuple[np.nda
 def fly(cfg: RigConfig, flight: Flight, estimates: dict | None = None,
         duration_s: float | None = None, injections: list[str] | tuple[str, ...] = (),
         chunk_hook: Callable[[dict, int], None] | None = None,
-        sha256: bool = True) -> FlightResult:
+        sha256: bool = True,
+        pace: Callable[[np.ndarray, int], None] | None = None,
+        pace_ticks: int = 0) -> FlightResult:
     """Fly one lockstep flight; ``estimates`` are the initial adaptive estimates (or None).
 
     ``sha256`` False leaves the summary's ``digest`` None (a sweep identifies its runs'
@@ -279,6 +313,10 @@ def fly(cfg: RigConfig, flight: Flight, estimates: dict | None = None,
 
     ``chunk_hook``: through a simulated board (the ``can`` backend), called before every
     drain period's chunk (``run_with_board``).
+
+    ``pace(log, rows)``: called after every ``pace_ticks`` ticks with the rows written so
+    far (the live scope's wall-clock pacing, ``hil.scope.live.WallPacer``); the flight's
+    rows are the same as without it (the kernel resumes where it stopped).
     """
     sim_s = flight.duration_s if duration_s is None else float(duration_s)
     n = flight_ticks(cfg, flight, duration_s)
@@ -292,9 +330,15 @@ def fly(cfg: RigConfig, flight: Flight, estimates: dict | None = None,
     t0 = time.perf_counter()
     try:
         if a["board"] is not None:
-            done = run_with_board(a, 0, n, log, chunk_hook)
+            hook = chunk_hook if pace is None else _pacing_hook(chunk_hook, pace, log,
+                                                                pace_ticks)
+            done = run_with_board(a, 0, n, log, hook)
+        elif pace is not None:
+            done = run_paced(a, n, log, pace, pace_ticks)
         else:
             done = run(a, 0, n, log)
+        if pace is not None:
+            pace(log, done)
     finally:
         link = None
         if a["board"] is not None:

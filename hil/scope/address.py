@@ -1,0 +1,40 @@
+"""``--scope [ADDR:PORT]`` checked before a flight starts, without importing the SDK:
+the address by the config's own rules, the SDK present, the linger a sane time."""
+
+from __future__ import annotations
+
+import importlib.util
+import math
+from typing import Any
+
+from hil.core.config import ConfigError, RigConfig
+
+MAX_LINGER_S = 3600.0
+EXTRA_HINT = "the scope needs Foxglove's SDK: pip install -e '.[scope]'"
+
+
+def scope_address(text: str | None, cfg: RigConfig, linger_s: float = 0.0) -> tuple[str, int]:
+    """(host, port) of ``--scope`` (ADDR, :PORT or ADDR:PORT; empty: ``[scope]``'s bind
+    and port), checked by the rules of ``scope.bind`` and ``scope.port``; a ValueError
+    in one line when the address, the linger or the SDK is not right."""
+    if not (math.isfinite(linger_s) and 0.0 <= linger_s <= MAX_LINGER_S):
+        raise ValueError(f"--scope-linger must be in [0, {MAX_LINGER_S:g}] s, got {linger_s}")
+    host, port = str(cfg["scope"]["bind"]), int(cfg["scope"]["port"])
+    text = (text or "").strip()
+    if text:
+        h, sep, p = text.rpartition(":")
+        if not sep:
+            h, p = text, ""
+        values: dict[str, Any] = {}
+        if h:
+            values["scope.bind"] = h
+        if p:
+            if not p.isdigit():
+                raise ConfigError("scope.port", f"--scope's port must be a number, got "
+                                  f"{p!r:.20}")
+            values["scope.port"] = int(p)
+        checked = cfg.replace(values)["scope"]
+        host, port = str(checked["bind"]), int(checked["port"])
+    if importlib.util.find_spec("foxglove") is None:
+        raise ValueError(EXTRA_HINT)
+    return host, port
