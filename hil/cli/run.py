@@ -14,6 +14,7 @@ from drivers.dac.registry import available as dac_backends
 from hil.cli.errors import ArgumentParser, Outputs, guarded, writable
 from hil.core import jsonsafe
 from hil.core.config import ConfigError, RigConfig, load_config
+from hil.scope.address import ScopeUnavailable, scope_address
 from hil.tools import estimates_store
 
 EPILOG = """\
@@ -85,6 +86,12 @@ def build_parser() -> argparse.ArgumentParser:
                    help="sign the --log recording with the lab's key file (32 bytes raw or "
                         "hex, mode 0600; HMAC-SHA256 over its digest), for tamper evidence: "
                         "hil-replay --key FILE checks it")
+    p.add_argument("--scope", nargs="?", const="", default=None, metavar="ADDR:PORT",
+                   help="with --flight: serve the flight live on the Foxglove WebSocket "
+                   "protocol (needs the 'scope' extra); default [scope] bind and port, "
+                   "127.0.0.1:8765 (docs/scope.md)")
+    p.add_argument("--scope-linger", type=float, default=0.0, metavar="S",
+                   help="with --scope: keep serving S seconds after the flight (default 0)")
     p.add_argument("--quiet", action="store_true")
     return p
 
@@ -237,8 +244,13 @@ def daemon(cfg: RigConfig, args: argparse.Namespace, key: bytes | None = None) -
     say = (lambda m: None) if args.quiet else (lambda m: print(m, file=sys.stderr, flush=True))
     rig = RigVehicle(cfg, world=args.world, log_dir=args.log_dir or cfg["recorder"]["directory"],
                      world_report=args.world_report, progress=say)
-    ep = None
+    ep = scope = None
     try:
+        if args.scope is not None:
+            from hil.scope.daemon_scope import DaemonScope
+
+            scope = DaemonScope(cfg, *scope_address(args.scope, cfg), say=say)
+            rig.scope_tap = scope.tap
         if not args.quiet:
             print("hil-run daemon: warming up ...", file=sys.stderr, flush=True)
         rig.start()
@@ -251,6 +263,8 @@ def daemon(cfg: RigConfig, args: argparse.Namespace, key: bytes | None = None) -
                              mission_retries=int(m["mission_retries"]), auto_boot=False)
         ep.start()
         ep.call(lambda lc: lc.boot()).result(timeout=5)
+        if scope is not None:
+            scope.attach(ep)
         if not args.quiet:
             print(f"hil-run daemon: serving MAVLink on {ep.url}", file=sys.stderr, flush=True)
         while not stop.is_set():
@@ -258,13 +272,15 @@ def daemon(cfg: RigConfig, args: argparse.Namespace, key: bytes | None = None) -
             if rig.errors:
                 print(f"hil-run: error: {rig.errors[0]}", file=sys.stderr)
                 return 1
-    except (RigError, PreflightRefused) as exc:
+    except (RigError, PreflightRefused, ScopeUnavailable) as exc:
         print(f"hil-run: error: {exc}", file=sys.stderr)
         return 2
     finally:
         if ep is not None:
             ep.stop()
         rig.close()
+        if scope is not None:
+            scope.close()
         for s, h in old.items():
             signal.signal(s, h)
     out = Outputs("hil-run")
@@ -294,6 +310,8 @@ def main(argv: list[str] | None = None) -> int:
             raise ConfigError("--world", "lockstep is the daemon's (no --flight); a "
                               "lockstep flight is hil-sim's: hil-sim --flight "
                               f"{args.flight}")
+        if args.scope is not None:
+            scope_address(args.scope, cfg, args.scope_linger)  # refused before anything
         if args.flight is None:
             from hil.daemon.mavlink_endpoint import BadUrl, check_url
             from hil.daemon.signing import KeyFileError, load_key
@@ -349,10 +367,21 @@ def _fly_and_save(args, cfg: RigConfig, flight, initial, store, robot: str, say,
     from hil.rig.preflight import PreflightRefused
     from hil.rig.realtime import FlightStopped, RealtimeError, fly_realtime, save_recording
 
+    scope = None
+    if args.scope is not None:
+        from hil.scope.live import LiveScope
+
+        try:
+            scope = LiveScope(cfg, flight, *scope_address(args.scope, cfg, args.scope_linger),
+                              say=say)
+        except (ScopeUnavailable, ValueError) as exc:
+            print(f"hil-run: error: {exc}", file=sys.stderr)
+            return 2
     try:
         res = fly_realtime(cfg, flight, initial, args.duration, world=args.world, progress=say,
                            injections=args.inject, world_report_path=args.world_report,
-                           pending_signal=lambda: caught[0] if caught else None)
+                           pending_signal=lambda: caught[0] if caught else None,
+                           watch_rows=scope.feed if scope is not None else None)
     except FlightStopped as exc:
         print(f"hil-run: {exc}", file=sys.stderr)
         out = Outputs("hil-run")
@@ -367,7 +396,11 @@ def _fly_and_save(args, cfg: RigConfig, flight, initial, store, robot: str, say,
             Outputs("hil-run").write(args.json, jsonsafe.dumps(
                 {"preflight": exc.result.as_dict()}, indent=2, default=str) + "\n")
         return 2
+    finally:
+        scope_counts = scope.finish(args.scope_linger) if scope is not None else None
     s = res.summary
+    if scope_counts is not None:
+        s["scope"] = scope_counts
     out = Outputs("hil-run")  # each output whole or not at all; one failing, the rest kept
     if args.log and out.run(lambda: save_recording(args.log, cfg, flight, initial, res,
                                                    key=log_key)):

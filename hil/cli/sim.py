@@ -12,7 +12,7 @@ from hil.cli.errors import ArgumentParser, Outputs, guarded, writable
 from hil.core import jsonsafe
 from hil.core.config import ConfigError, RigConfig, load_config
 from hil.runtime import flightlog
-from hil.scope.address import scope_address
+from hil.scope.address import ScopeUnavailable, scope_address
 from hil.tools import estimates_store
 
 EPILOG = """\
@@ -200,7 +200,7 @@ def main(argv: list[str] | None = None) -> int:
     say = (lambda m: None) if args.quiet else print
     scope = pacer = None
     if scope_at is not None:
-        from hil.scope.live import LiveScope, ScopeUnavailable, WallPacer
+        from hil.scope.live import LiveScope, WallPacer
 
         try:
             scope = LiveScope(cfg, flight, *scope_at, say=say)

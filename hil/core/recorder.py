@@ -59,7 +59,7 @@ import threading
 import time
 import warnings
 import zlib
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -189,6 +189,7 @@ class Recorder:
         ring: np.ndarray | None = None,
         ctr: np.ndarray | None = None,
         start: int | None = None,
+        tap: Callable[[np.ndarray, int], None] | None = None,
     ) -> None:
         # left out (None): the shipped [recorder] values (configs/default.toml)
         ring_rows = shipped_if_none(ring_rows, "recorder.ring_rows")
@@ -221,6 +222,10 @@ class Recorder:
             self.ctr[C_TAIL] = min(max(int(start), tail), head)
             self.ctr[C_DROPPED] = 0  # this file's drops only
         self.rows_written = 0
+        # called with each block of rows once written (rows, index of the first): a
+        # host-side reader such as the live scope
+        self.tap = tap
+        self.tap_error: str | None = None
         self._crc = crc_seed(self.dtype, () if self.structured else (self.width,))
         self._state = "o"  # the header's state letter: open, closed, failed
         self.failed: str | None = None  # why the writer stopped, when a write failed
@@ -296,36 +301,53 @@ class Recorder:
             pass
 
     def _drain(self) -> int:
-        with self._lock:
-            if self._closed or self.failed is not None:
-                return 0
-            head = int(self.ctr[C_HEAD])
-            tail = int(self.ctr[C_TAIL])
-            n = head - tail
-            if n <= 0:
-                return 0
-            slots = self.ring.shape[0]
-            i0 = tail % slots
-            first = min(n, slots - i0)
-            chunks = [self.ring[i0:i0 + first]]
-            if first < n:
-                chunks.append(self.ring[: n - first])
-            crc = self._crc
-            for c in chunks:
-                buf = memoryview(np.ascontiguousarray(c, "<f8")).cast("B")
-                crc = zlib.crc32(buf, crc)  # the writer thread's, once a block
-                while len(buf):
-                    k = os.write(self._fd, buf)
-                    buf = buf[k:]
-            if self.fsync:
-                os.fsync(self._fd)
-            # counted only once written whole: a failed write leaves the header counting
-            # (and the sum covering) the rows before this block
-            self._crc = crc
-            self.ctr[C_TAIL] = head  # slots free for the producer again
-            self.rows_written += n
-            os.pwrite(self._fd, self._header(self.rows_written), 0)
-            return n
+        with self._lock:  # the tap inside too: its blocks arrive in order, whoever drains
+            n, tapped = self._drain_locked()
+            if tapped is not None:
+                self._tap(tapped, self.rows_written - n)
+        return n
+
+    def _tap(self, rows: np.ndarray, first: int) -> None:
+        """Hand written rows to ``tap`` (the live scope), which may never stop the
+        recorder: its first exception switches it off, kept in ``tap_error``."""
+        try:
+            self.tap(rows, first)
+        except Exception as exc:
+            self.tap, self.tap_error = None, f"{type(exc).__name__}: {exc}"
+
+    def _drain_locked(self) -> tuple[int, np.ndarray | None]:
+        """Write what is queued (the caller holds the lock); (rows, the tap's copy)."""
+        if self._closed or self.failed is not None:
+            return 0, None
+        head = int(self.ctr[C_HEAD])
+        tail = int(self.ctr[C_TAIL])
+        n = head - tail
+        if n <= 0:
+            return 0, None
+        slots = self.ring.shape[0]
+        i0 = tail % slots
+        first = min(n, slots - i0)
+        chunks = [self.ring[i0:i0 + first]]
+        if first < n:
+            chunks.append(self.ring[: n - first])
+        crc = self._crc
+        for c in chunks:
+            buf = memoryview(np.ascontiguousarray(c, "<f8")).cast("B")
+            crc = zlib.crc32(buf, crc)  # the writer thread's, once a block
+            while len(buf):
+                k = os.write(self._fd, buf)
+                buf = buf[k:]
+        if self.fsync:
+            os.fsync(self._fd)
+        # counted only once written whole: a failed write leaves the header counting
+        # (and the sum covering) the rows before this block
+        self._crc = crc
+        # the tap's copy, taken before the producer may reuse the slots
+        tapped = np.concatenate(chunks) if self.tap is not None else None
+        self.ctr[C_TAIL] = head  # slots free for the producer again
+        self.rows_written += n
+        os.pwrite(self._fd, self._header(self.rows_written), 0)
+        return n, tapped
 
     def flush(self) -> int:
         """Write what is queued now (from any thread); returns rows written."""

@@ -101,6 +101,7 @@ from pymavlink.dialects.v20 import common as mav
 from hil.core.config import require, shipped, shipped_if_none
 from hil.daemon import params as P
 from hil.daemon import signing
+from hil.daemon.commands import RigCommands
 from hil.daemon.missions import (
     INT_SCALE,
     MissionError,
@@ -447,6 +448,9 @@ class MavlinkEndpoint:
         self._after_ack: list[int] = []  # messages a request asked for, sent after its ACK
         self._next_send: dict[int, float] = {}
         self._param_queue: collections.deque[int] = collections.deque()
+        # the commands and parameters, shared with every other front end (the scope)
+        self.commands = RigCommands(self.lifecycle)
+        self.commands.param_listeners.append(self._announce_param)
         self._text_queue: collections.deque[tuple[int, str]] = collections.deque(maxlen=64)
         self._calls: collections.deque[tuple[Callable[[Lifecycle], Any], Future]] = (
             collections.deque())
@@ -1072,27 +1076,25 @@ class MavlinkEndpoint:
         def res(r: tuple[bool, str], refused: int = DEN) -> tuple[int, str]:
             return (ACC if r[0] else refused), r[1]
 
+        cmds = self.commands  # the checks and the actions; here only MAVLink's encoding
         if command == mav.MAV_CMD_COMPONENT_ARM_DISARM:
             arm = param(p, 1, "arm/disarm", integer=True, lo=0, hi=1)
             if arm == 1:
-                return res(lc.arm())
+                return res(cmds.arm())
             if param(p, 2, "arm/disarm (force)", default=0, integer=True) == FORCE_DISARM_MAGIC:
-                return res(lc.kill())
+                return res(cmds.kill())
             if lc.state == State.CUTOFF:
-                return res(lc.reset(), TMP)
-            return res(lc.disarm())
+                return res(cmds.reset(), TMP)
+            return res(cmds.disarm())
         if command == mav.MAV_CMD_DO_FLIGHTTERMINATION:
             if param(p, 1, "flight termination", lo=0, hi=1) > 0.5:
-                return res(lc.kill())
+                return res(cmds.kill())
             return DEN, "flight termination: param1 must be 1"
         if command == mav.MAV_CMD_NAV_TAKEOFF:
-            alt = param(p, 7, "takeoff (altitude, m)")
-            if not alt > 0:
-                return DEN, f"takeoff: param7 (altitude, m) must be > 0, got {alt:g}"
-            return res(lc.takeoff(float(alt)))
+            return res(cmds.takeoff(param(p, 7, "takeoff (altitude, m)")))
         if command in (mav.MAV_CMD_NAV_LAND, mav.MAV_CMD_DO_LAND_START):
             # DO_LAND_START is what MAVProxy's `land` sends (ArduPilot: "start landing")
-            return res(lc.land())
+            return res(cmds.land())
         if command == mav.MAV_CMD_MISSION_START:
             return self._start_mission()
         if command == mav.MAV_CMD_DO_SET_MODE:
@@ -1161,10 +1163,10 @@ class MavlinkEndpoint:
                 values = dict(self._defaults)
             bad = []
             for name, v in values.items():
-                ok, why = self.vehicle.set_param(name, v)
+                ok, why = self.commands.set_param(name, v)
                 if not ok:
                     bad.append(why)
-            self._param_queue.extend(range(len(self.vehicle.param_table())))
+            self._param_queue.extend(range(len(self.vehicle.param_table())))  # resync all
             if bad:
                 return DEN, "params: " + "; ".join(bad)
             return ACC, "params loaded" if action == 0 else "params reset to defaults"
@@ -1218,10 +1220,17 @@ class MavlinkEndpoint:
         if i is None:
             self._send_text(mav.MAV_SEVERITY_WARNING, f"unknown parameter {name}")
             return
-        ok, why = self.vehicle.set_param(name, float(m.param_value))
+        ok, why = self.commands.set_param(name, float(m.param_value))
         if not ok:
             self._send_text(mav.MAV_SEVERITY_WARNING, f"param set refused: {why}")
-        self._param_value(i)  # the value now in effect (unchanged when refused)
+            self._param_value(i)  # the value in effect, unchanged (a set: the listener)
+
+    def _announce_param(self, name: str) -> None:
+        """A set from any front end: PARAM_VALUE to every ground station, as the protocol
+        wants after a change."""
+        i = self._index_of(name)
+        if i is not None:
+            self._param_queue.append(i)
 
     # ------------------------------------------------------------------ missions
     def _mission_ack(self, src: tuple[int, int], result: int, mission_type: int = 0) -> None:

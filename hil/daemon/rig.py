@@ -33,7 +33,7 @@ import math
 import threading
 import time
 from collections import deque
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -130,6 +130,8 @@ class RigVehicle:
         if world not in RIG_WORLDS:
             raise RigError(f"unknown world {world!r}; use {', '.join(RIG_WORLDS)}")
         self.progress = progress or (lambda m: None)
+        # each flight's recorder hands its written rows here (the daemon's live scope)
+        self.scope_tap: Callable[[np.ndarray, int], None] | None = None
         self.cfg = validate(cfg).replace({"sim.start": "ground", "sim.actuators": "volts"})
         self.world = world
         self.log_dir = Path(log_dir)
@@ -298,7 +300,8 @@ class RigVehicle:
                              dtype=flightlog.LOG_DTYPE, ring=self.rec_ring, ctr=self.rec_ctr,
                              start=start, flush_s=float(rec["flush_s"]),
                              fsync=bool(rec["fsync"]),
-                             meta={"flight": name, "robot": self.cfg["robot"]["name"]})
+                             meta={"flight": name, "robot": self.cfg["robot"]["name"]},
+                             tap=self.scope_tap)
 
     def _close_recorder(self) -> None:
         """Close the flight's file; ``_rec`` is None only once it is closed and

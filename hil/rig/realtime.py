@@ -66,6 +66,7 @@ from hil.rig.rig_loop import (
     CTL_N_EV,
     CTL_N_REC,
     CTL_REC_FULL,
+    CTL_ROWS,
     CTL_RX,
     CTL_RX_DENIED,
     CTL_STOP,
@@ -238,7 +239,9 @@ def fly_realtime(cfg: RigConfig, flight: Flight, estimates: dict | None = None,
                  progress=None, stop_event: threading.Event | None = None,
                  injections: list[str] | tuple[str, ...] = (),
                  world_report_path: str | Path | None = None,
-                 pending_signal: Callable[[], str | None] | None = None) -> RealtimeResult:
+                 pending_signal: Callable[[], str | None] | None = None,
+                 watch_rows: Callable[[np.ndarray, int], None] | None = None
+                 ) -> RealtimeResult:
     """Fly ``flight`` in real time; see the module docstring for the sequence.
 
     ``pending_signal`` reports a SIGINT/SIGTERM the caller caught before this flight
@@ -248,6 +251,9 @@ def fly_realtime(cfg: RigConfig, flight: Flight, estimates: dict | None = None,
     ``injections`` are ``--inject FAULT@T_S`` specs: the world applies the pose, plant
     and network faults, the runtime loop the stall and the driver error, and a timer
     sends this process the real SIGTERM/SIGINT/SIGKILL at its onset.
+
+    ``watch_rows(log, rows)``: told every 50 ms, on this (the main) thread, how many log
+    rows the loop has finished (the live scope's feed; it reads them on its own thread).
     """
     if world not in WORLDS:
         raise RealtimeError(f"unknown world {world!r}; use loopback or none")
@@ -329,6 +335,8 @@ def fly_realtime(cfg: RigConfig, flight: Flight, estimates: dict | None = None,
                 timers.append(tm)
             while th.is_alive():
                 th.join(0.05)
+                if watch_rows is not None:
+                    watch_rows(log, int(ctl[CTL_ROWS]))
                 if stop_event is not None and stop_event.is_set():
                     ctl[CTL_STOP] = 1
                 if (code := rig.world_exited()) is not None and "world_died" not in loop_result:
@@ -345,6 +353,8 @@ def fly_realtime(cfg: RigConfig, flight: Flight, estimates: dict | None = None,
             raise rig.loop_error
         n_rows = int(loop_result.get("rows", ctl[CTL_TICKS]))
         rows = log[:n_rows]
+        if watch_rows is not None:
+            watch_rows(log, n_rows)
         wc = rig.wc
         truth_np = np.array(rig.truth[: max(int(wc[WC_TICKS]), 0)])
         world_counts = {"ticks": int(wc[WC_TICKS]), "empty_reads": int(wc[WC_EMPTY]),

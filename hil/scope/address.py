@@ -13,6 +13,10 @@ MAX_LINGER_S = 3600.0
 EXTRA_HINT = "the scope needs Foxglove's SDK: pip install -e '.[scope]'"
 
 
+class ScopeUnavailable(RuntimeError):
+    """The scope's server could not start (the port is taken, the address is not ours)."""
+
+
 def scope_address(text: str | None, cfg: RigConfig, linger_s: float = 0.0) -> tuple[str, int]:
     """(host, port) of ``--scope`` (ADDR, :PORT or ADDR:PORT; empty: ``[scope]``'s bind
     and port), checked by the rules of ``scope.bind`` and ``scope.port``; a ValueError

@@ -18,10 +18,7 @@ import numpy as np
 
 from hil.core.config import RigConfig
 from hil.runtime.flight import Flight
-
-
-class ScopeUnavailable(RuntimeError):
-    """The scope's server could not start (the port is taken, the address is not ours)."""
+from hil.scope.address import ScopeUnavailable
 
 
 class LiveScope:

@@ -57,31 +57,63 @@ class ScopePublisher:
         self.per_topic = dict.fromkeys((*TOPICS, SCENE_TOPIC, TF_TOPIC), 0)
         self.scene_sent = 0
         self._arena_sent = False
+        self._buf: np.ndarray | None = None  # push's rows not yet sent by every topic
+        self._base = 0
         self.messages = 0
         sf = cfg["safety"]
         self._arena = (np.asarray(sf["volume_min_m"]), np.asarray(sf["volume_max_m"]),
                        np.asarray(waypoints, float).reshape(-1, 3))
 
+    def restart(self, t0_ns: int) -> None:
+        """A new flight (the daemon's next file): its ticks count from 0 again."""
+        self.t0_ns = int(t0_ns)
+        self.sent = dict.fromkeys(TOPICS, 0)
+        self.scene_sent = 0
+        self._arena_sent = False
+        self._buf, self._base = None, 0
+
     def log_time(self, t_s: float) -> int:
         return self.t0_ns + int(round(t_s * 1e9))
 
     def publish(self, log: np.ndarray, upto: int) -> int:
-        """Send the whole windows below row ``upto``; the messages sent."""
+        """Send the whole windows below row ``upto`` of a whole flight's ``log``; the
+        messages sent."""
+        return self._publish(log, upto, 0)
+
+    def push(self, rows: np.ndarray, k_first: int) -> int:
+        """The streaming form (the daemon's recorder hands over what it wrote): ``rows``
+        are ticks ``k_first...``, each chunk following the last; only the rows a window
+        still needs are kept. The messages sent."""
+        if self._buf is None:
+            self._buf, self._base = np.array(rows, np.float64), int(k_first)
+        elif k_first != self._base + len(self._buf):
+            raise ValueError(f"rows from tick {k_first} do not follow tick "
+                             f"{self._base + len(self._buf) - 1}")
+        else:
+            self._buf = np.concatenate([self._buf, rows])
+        n = self._publish(self._buf, self._base + len(self._buf), self._base)
+        keep = min(min(self.sent.values()), self.scene_sent)
+        if keep > self._base:
+            self._buf = self._buf[keep - self._base:]
+            self._base = keep
+        return n
+
+    def _publish(self, log: np.ndarray, upto: int, base: int) -> int:
         n0 = self.messages
         for topic, ch in self.channels.items():
             every, k0 = self.every[topic], self.sent[topic]
             k1 = k0 + (upto - k0) // every * every
             if k1 <= k0:
                 continue
-            for msg in windows(BY_TOPIC[topic], log, k0, k1, every):
+            for msg in windows(BY_TOPIC[topic], log, k0, k1, every, base):
                 ch.log(json.dumps(msg, allow_nan=False), log_time=self.log_time(msg["t"]))
                 self.messages += 1
                 self.per_topic[topic] += 1
             self.sent[topic] = k1
-        self._scene(log, upto)
+        self._scene(log, upto, base)
         return self.messages - n0
 
-    def _scene(self, log: np.ndarray, upto: int) -> None:
+    def _scene(self, log: np.ndarray, upto: int, base: int) -> None:
         if not self._arena_sent and upto > 0:
             self._arena_sent = True
             self.scene_ch.log(scene.arena(self.log_time(0.0), *self._arena),
@@ -90,7 +122,7 @@ class ScopePublisher:
             self.per_topic[SCENE_TOPIC] += 1
         k = self.scene_sent + self.scene_every - 1
         while k < upto:
-            row = log[k]
+            row = log[k - base]
             t_ns = self.log_time(float(row[FL.L_T]))
             update, tf = scene.robot(t_ns, row)
             self.scene_ch.log(update, log_time=t_ns)

@@ -95,16 +95,17 @@ def _num(v: float) -> float | None:
     return float(v) if math.isfinite(v) else None  # JSON has no NaN: a gap is null
 
 
-def windows(sig: Signal, log: np.ndarray, k0: int, k1: int, every: int
+def windows(sig: Signal, log: np.ndarray, k0: int, k1: int, every: int, base: int = 0
             ) -> Iterator[dict[str, Any]]:
-    """Messages for the whole windows of ``every`` ticks inside rows ``[k0, k1)``, windows
-    aligned to multiples of ``every`` from tick 0; ``k0`` must be such a multiple."""
-    if every < 1 or k0 % every:
+    """Messages for the whole windows of ``every`` ticks inside ticks ``[k0, k1)``, windows
+    aligned to multiples of ``every`` from tick 0; ``k0`` must be such a multiple.
+    ``log[i]`` is tick ``base + i`` (a stream's buffer holds its newest rows only)."""
+    if every < 1 or k0 % every or k0 < base:
         raise ValueError(f"window of {every} ticks does not start at tick {k0}")
     m = (k1 - k0) // every
     if m <= 0:
         return
-    rows = log[k0:k0 + m * every]
+    rows = log[k0 - base:k0 - base + m * every]
     v = values_of(sig, rows).reshape(m, every, len(sig.names))
     if every > 1:
         with warnings.catch_warnings():  # a window of only gaps is null, not a warning

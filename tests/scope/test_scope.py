@@ -185,6 +185,11 @@ def test_the_clis_refuse_bad_scope_input_in_one_line(tmp_path: Path, capsys):
         assert sim_main(["--duration", "0.1", "--estimates", "none", *argv]) == 2
         err = capsys.readouterr().err
         assert says in err and err.count("\n") == 1, err
+    from hil.cli.run import main as run_main
+
+    assert run_main(["--scope"]) == 2  # the daemon's scope is not built: said, not ignored
+    err = capsys.readouterr().err
+    assert "--scope" in err and err.count("\n") == 1, err
     other = tmp_path / "daemon.npy"  # a recorder log of another layout
     recorder.write_array(other, np.zeros(3, dtype=[("t", "f8"), ("x", "f8")]))
     assert log_main(["export", str(other), "--to", "mcap"]) == 2
@@ -197,3 +202,34 @@ def test_the_clis_refuse_bad_scope_input_in_one_line(tmp_path: Path, capsys):
         err = capsys.readouterr().err
         assert says in err and err.count("\n") == 1, (rate, err)
     assert not list(tmp_path.glob("*.mcap")) and not list(tmp_path.glob(".*.part"))
+
+
+@pytest.mark.rt
+def test_a_realtime_flight_is_seen_equal_to_its_rows():
+    """The real 10 kHz loop against the world process, the scope fed from the main
+    thread: whatever this machine does to the flight (a stall may cut it off), every
+    message is its row. Timing belongs to hil-bench."""
+    from hil.scope.live import LiveScope
+    from tests.support.realtime import fly_or_skip, rt_config
+
+    cfg = rt_config().replace({"scope.backlog": 65536})
+    flight = load_flight("hover")
+    scope = LiveScope(cfg, flight, "127.0.0.1", 0)
+    try:
+        client = ScopeClient(scope.port, topics=["/pose/true", "/command/wrench", "/error"])
+        time.sleep(0.3)
+        res = fly_or_skip(cfg, flight, None, duration_s=1.5, watch_rows=scope.feed)
+    finally:
+        counts = scope.close()
+    time.sleep(0.5)
+    client.close()
+    assert counts["error"] is None
+    rows = res.rows
+    for topic in ("/pose/true", "/command/wrench", "/error"):
+        sig, got = BY_TOPIC[topic], client.messages[topic]
+        assert len(got) == counts["per_topic"][topic] > 0
+        assert counts["per_topic"][topic] == len(rows) // 200  # every whole window, sent
+        vals = values_of(sig, rows)
+        for _t, payload in got:
+            m = json.loads(payload)
+            assert [m["last"][n] for n in sig.names] == list(vals[m["tick"]]), topic

@@ -16,6 +16,8 @@ from websockets.sync.client import connect
 
 SUBPROTOCOL = "foxglove.sdk.v1"
 OP_MESSAGE_DATA = 0x01
+OP_SERVICE_CALL = 0x02  # client -> server: u32 service, u32 call, u32 len, encoding, payload
+OP_SERVICE_REPLY = 0x03  # server -> client, the same layout
 
 
 class ScopeClient:
@@ -30,6 +32,9 @@ class ScopeClient:
         self.server_info: dict[str, Any] = {}
         self.channels: dict[int, dict[str, Any]] = {}
         self.other: list[dict[str, Any]] = []
+        self.services: dict[str, int] = {}
+        self.replies: dict[int, bytes] = {}
+        self._calls = 0
         deadline = time.monotonic() + timeout_s
         while not (self.server_info and self.channels):
             if time.monotonic() > deadline:
@@ -60,6 +65,9 @@ class ScopeClient:
         elif m.get("op") == "advertise":
             for ch in m["channels"]:
                 self.channels[int(ch["id"])] = ch
+        elif m.get("op") == "advertiseServices":
+            for sv in m["services"]:
+                self.services[sv["name"]] = int(sv["id"])
         else:
             self.other.append(m)
 
@@ -76,6 +84,45 @@ class ScopeClient:
             elif msg and msg[0] == OP_MESSAGE_DATA:
                 sub, t_ns = struct.unpack_from("<IQ", msg, 1)
                 self.messages[self.by_sub[sub]].append((t_ns, bytes(msg[13:])))
+            elif msg and msg[0] == OP_SERVICE_REPLY:
+                _sid, call, n = struct.unpack_from("<III", msg, 1)
+                self.replies[call] = bytes(msg[13 + n:])
+
+    def wait_op(self, op: str, pred=lambda m: True, timeout_s: float = 10.0) -> dict[str, Any]:
+        """The first text message ``op`` that ``pred`` accepts (taken from ``other``)."""
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            for i, m in enumerate(list(self.other)):
+                if m.get("op") == op and pred(m):
+                    del self.other[i]
+                    return m
+            time.sleep(0.02)
+        raise TimeoutError(f"no {op} from the scope in {timeout_s} s")
+
+    def get_parameters(self, names: list[str], req: str = "get") -> dict[str, Any]:
+        self.ws.send(json.dumps({"op": "getParameters", "parameterNames": names, "id": req}))
+        m = self.wait_op("parameterValues", lambda m: m.get("id") == req)
+        return {p["name"]: p.get("value") for p in m["parameters"]}
+
+    def set_parameters(self, values: dict[str, float], req: str = "set") -> dict[str, Any]:
+        self.ws.send(json.dumps({"op": "setParameters", "id": req, "parameters": [
+            {"name": k, "value": v, "type": "float64"} for k, v in values.items()]}))
+        m = self.wait_op("parameterValues", lambda m: m.get("id") == req)
+        return {p["name"]: p.get("value") for p in m["parameters"]}
+
+    def call(self, service: str, args: dict[str, Any], timeout_s: float = 10.0
+             ) -> dict[str, Any]:
+        """A service call, JSON both ways; the decoded reply."""
+        self._calls += 1
+        call, enc = self._calls, b"json"
+        self.ws.send(struct.pack("<BIII", OP_SERVICE_CALL, self.services[service], call,
+                                 len(enc)) + enc + json.dumps(args).encode())
+        deadline = time.monotonic() + timeout_s
+        while call not in self.replies:
+            if time.monotonic() > deadline:
+                raise TimeoutError(f"no reply to {service}")
+            time.sleep(0.02)
+        return json.loads(self.replies.pop(call))
 
     def _stall(self) -> None:
         """A client that never reads: the server's queue for it fills."""
