@@ -14,7 +14,7 @@ from drivers.dac.registry import available as dac_backends
 from hil.cli.errors import ArgumentParser, Outputs, guarded, writable
 from hil.core import jsonsafe
 from hil.core.config import ConfigError, RigConfig, load_config
-from hil.scope.address import ScopeUnavailable, scope_address
+from hil.scope.address import ScopeUnavailable, add_scope_arguments, scope_address
 from hil.tools import estimates_store
 
 EPILOG = """\
@@ -86,12 +86,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="sign the --log recording with the lab's key file (32 bytes raw or "
                         "hex, mode 0600; HMAC-SHA256 over its digest), for tamper evidence: "
                         "hil-replay --key FILE checks it")
-    p.add_argument("--scope", nargs="?", const="", default=None, metavar="ADDR:PORT",
-                   help="with --flight: serve the flight live on the Foxglove WebSocket "
-                   "protocol (needs the 'scope' extra); default [scope] bind and port, "
-                   "127.0.0.1:8765 (docs/scope.md)")
-    p.add_argument("--scope-linger", type=float, default=0.0, metavar="S",
-                   help="with --scope: keep serving S seconds after the flight (default 0)")
+    add_scope_arguments(p, "serve the flight live (the daemon: each flight, its parameters "
+                        "and commands)")
     p.add_argument("--quiet", action="store_true")
     return p
 

@@ -12,7 +12,7 @@ from hil.cli.errors import ArgumentParser, Outputs, guarded, writable
 from hil.core import jsonsafe
 from hil.core.config import ConfigError, RigConfig, load_config
 from hil.runtime import flightlog
-from hil.scope.address import ScopeUnavailable, scope_address
+from hil.scope.address import ScopeUnavailable, add_scope_arguments, scope_address
 from hil.tools import estimates_store
 
 EPILOG = """\
@@ -74,12 +74,7 @@ def build_parser() -> argparse.ArgumentParser:
                    "matrix (detection condition, ticks to cut-off, outcome); --json writes it")
     p.add_argument("--seeds", type=int, default=3,
                    help="with --table1: seeds per row and controller (default 3)")
-    p.add_argument("--scope", nargs="?", const="", default=None, metavar="ADDR:PORT",
-                   help="serve the flight live on the Foxglove WebSocket protocol (needs the "
-                   "'scope' extra), paced to the wall clock; default address [scope] bind "
-                   "and port, 127.0.0.1:8765 (docs/scope.md)")
-    p.add_argument("--scope-linger", type=float, default=0.0, metavar="S",
-                   help="with --scope: keep serving S seconds after the flight (default 0)")
+    add_scope_arguments(p, "serve the flight live, paced to the wall clock")
     p.add_argument("--quiet", action="store_true", help="print nothing but errors")
     return p
 

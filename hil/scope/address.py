@@ -3,6 +3,7 @@ the address by the config's own rules, the SDK present, the linger a sane time."
 
 from __future__ import annotations
 
+import argparse
 import importlib.util
 import math
 from typing import Any
@@ -11,6 +12,15 @@ from hil.core.config import ConfigError, RigConfig
 
 MAX_LINGER_S = 3600.0
 EXTRA_HINT = "the scope needs Foxglove's SDK: pip install -e '.[scope]'"
+
+
+def add_scope_arguments(p: argparse.ArgumentParser, what: str) -> None:
+    """``--scope [ADDR:PORT]`` and ``--scope-linger S``, the same for every tool."""
+    p.add_argument("--scope", nargs="?", const="", default=None, metavar="ADDR:PORT",
+                   help=f"{what} on the Foxglove WebSocket protocol (needs the 'scope' "
+                   "extra); default [scope] bind and port, 127.0.0.1:8765 (docs/scope.md)")
+    p.add_argument("--scope-linger", type=float, default=0.0, metavar="S",
+                   help="with --scope: keep serving S seconds after the flight (default 0)")
 
 
 class ScopeUnavailable(RuntimeError):
