@@ -233,3 +233,30 @@ def test_a_realtime_flight_is_seen_equal_to_its_rows():
         for _t, payload in got:
             m = json.loads(payload)
             assert [m["last"][n] for n in sig.names] == list(vals[m["tick"]]), topic
+
+
+def test_the_shipped_layout_is_the_generated_one_and_names_only_sent_topics():
+    import configs
+    from hil.scope.layout import LAYOUT_FILE, layout_json
+
+    shipped = configs.path(*LAYOUT_FILE).read_text()
+    assert shipped == layout_json(), "regenerate: python -m hil.scope.layout > " \
+        "configs/foxglove/hil.json"
+    panels, paths = [], []
+
+    def walk(node):
+        if isinstance(node, dict):
+            if node.get("type") == "panel":
+                panels.append(node["panelType"])
+                paths.extend(p["value"] for p in node.get("config", {}).get("paths", []))
+            for v in node.values():
+                walk(v)
+        elif isinstance(node, list):
+            for v in node:
+                walk(v)
+
+    walk(json.loads(shipped))
+    assert {"ThreeDee", "Parameters", "Plot"} <= set(panels)
+    for value in paths:  # /topic.part.field: a topic the scope sends, a field it has
+        topic, part, field = value.rsplit(".", 2)
+        assert part in ("last", "min", "max") and field in BY_TOPIC[topic].names, value
