@@ -14,7 +14,7 @@ from drivers.dac.registry import available as dac_backends
 from hil.cli.errors import ArgumentParser, Outputs, guarded, writable
 from hil.core import jsonsafe
 from hil.core.config import ConfigError, RigConfig, load_config
-from hil.scope.address import ScopeUnavailable, add_scope_arguments, scope_address
+from hil.scope.address import ScopeUnavailable, add_scope_arguments, is_mcap, scope_address
 from hil.tools import estimates_store
 
 EPILOG = """\
@@ -81,7 +81,9 @@ def build_parser() -> argparse.ArgumentParser:
                    "wake latency with the configured pacing, print the verdict and the "
                    "pacing it would fly with; exit 2 if nothing holds the period")
     p.add_argument("--json", metavar="PATH", help="write the summary as JSON")
-    p.add_argument("--log", metavar="PATH", help="write the flight recording (.npz) for replay")
+    p.add_argument("--log", metavar="PATH", help="write the flight recording (.npz) for "
+                   "replay; PATH.mcap: the flight as the scope's topics, for Foxglove and "
+                   "PlotJuggler (needs the 'scope' extra)")
     p.add_argument("--log-key", metavar="FILE", default=None,
                    help="sign the --log recording with the lab's key file (32 bytes raw or "
                         "hex, mode 0600; HMAC-SHA256 over its digest), for tamper evidence: "
@@ -183,6 +185,9 @@ def _log_key(args) -> bytes | None:
         return None
     if not args.log:
         raise ConfigError("--log-key", "signs the --log recording; give --log PATH too")
+    if is_mcap(args.log):
+        raise ConfigError("--log-key", "signs a recording, not an MCAP export (--log "
+                          "FILE.npz for replay)")
     from hil.core.keys import KeyFileError, load_key
 
     try:
@@ -300,6 +305,7 @@ def main(argv: list[str] | None = None) -> int:
         for path, flag in ((args.json, "--json"), (args.log, "--log"),
                            (args.world_report, "--world-report")):
             writable(path, flag)  # before anything is built: the flight would not save
+        is_mcap(args.log)  # an MCAP export without the SDK: refused now, not after it
         if args.check:
             return check_only(cfg, args)
         if args.world == "lockstep" and args.flight is not None:
@@ -398,8 +404,13 @@ def _fly_and_save(args, cfg: RigConfig, flight, initial, store, robot: str, say,
     if scope_counts is not None:
         s["scope"] = scope_counts
     out = Outputs("hil-run")  # each output whole or not at all; one failing, the rest kept
-    if args.log and out.run(lambda: save_recording(args.log, cfg, flight, initial, res,
-                                                   key=log_key)):
+    if is_mcap(args.log):
+        from hil.scope.mcap_export import export_mcap
+
+        if out.run(lambda: export_mcap(res.rows, cfg, flight.waypoints, args.log)):
+            s["log"] = str(args.log)
+    elif args.log and out.run(lambda: save_recording(args.log, cfg, flight, initial, res,
+                                                     key=log_key)):
         s["log"] = str(args.log)
     if caught and s["signal"] is None:
         s["signal_after_flight"] = caught[0]  # came while the flight was being saved

@@ -12,7 +12,7 @@ from hil.cli.errors import ArgumentParser, Outputs, guarded, writable
 from hil.core import jsonsafe
 from hil.core.config import ConfigError, RigConfig, load_config
 from hil.runtime import flightlog
-from hil.scope.address import ScopeUnavailable, add_scope_arguments, scope_address
+from hil.scope.address import ScopeUnavailable, add_scope_arguments, is_mcap, scope_address
 from hil.tools import estimates_store
 
 EPILOG = """\
@@ -59,7 +59,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                    help="override one config key, e.g. --set vicon.latency_s=0.008")
     p.add_argument("--json", metavar="PATH", help="write the summary as JSON")
-    p.add_argument("--log", metavar="PATH", help="write the per-tick log (.npy)")
+    p.add_argument("--log", metavar="PATH", help="write the per-tick log (.npy); PATH.mcap: "
+                   "the flight as the scope's topics, for Foxglove and PlotJuggler (needs "
+                   "the 'scope' extra)")
     p.add_argument("--plot", metavar="PATH.png",
                    help="draw the paper's Fig. 6/7 layout (needs the 'plot' extra)")
     p.add_argument("--table1", action="store_true",
@@ -179,6 +181,7 @@ def main(argv: list[str] | None = None) -> int:
         check_within(sched, n, cfg["sim"]["dt_s"])
         writable(args.json, "--json")
         writable(args.log, "--log")
+        is_mcap(args.log)  # without the SDK: refused before the flight
         writable(args.plot, "--plot")
         robot = cfg["robot"]["name"]
         store = None if args.estimates == "none" else Path(
@@ -213,7 +216,12 @@ def main(argv: list[str] | None = None) -> int:
     if scope is not None:
         s["scope"] = {**scope_counts, "behind_s": pacer.behind_s}
     out = Outputs("hil-sim")  # each output whole or not at all; one failing, the rest kept
-    if args.log and out.run(lambda: flightlog.save(args.log, result.rows)):
+    if is_mcap(args.log):
+        from hil.scope.mcap_export import export_mcap
+
+        if out.run(lambda: export_mcap(result.rows, cfg, flight.waypoints, args.log)):
+            s["log"] = str(args.log)
+    elif args.log and out.run(lambda: flightlog.save(args.log, result.rows)):
         s["log"] = str(args.log)
     if args.plot:
         from hil.tools.plot import PlotUnavailable, plot_flight

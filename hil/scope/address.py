@@ -23,6 +23,16 @@ def add_scope_arguments(p: argparse.ArgumentParser, what: str) -> None:
                    help="with --scope: keep serving S seconds after the flight (default 0)")
 
 
+def is_mcap(path: str | None) -> bool:
+    """``--log FILE.mcap``: the flight as the scope's topics (an export), not its own
+    format; refused early without the SDK."""
+    if path is None or not str(path).lower().endswith(".mcap"):
+        return False
+    if importlib.util.find_spec("foxglove") is None:
+        raise ValueError(f"--log {str(path)[:60]}: {EXTRA_HINT}")
+    return True
+
+
 class ScopeUnavailable(RuntimeError):
     """The scope's server could not start (the port is taken, the address is not ours)."""
 

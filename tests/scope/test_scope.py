@@ -260,3 +260,19 @@ def test_the_shipped_layout_is_the_generated_one_and_names_only_sent_topics():
     for value in paths:  # /topic.part.field: a topic the scope sends, a field it has
         topic, part, field = value.rsplit(".", 2)
         assert part in ("last", "min", "max") and field in BY_TOPIC[topic].names, value
+
+
+def test_hil_sim_log_mcap_is_the_flight_as_the_scope_sends_it(tmp_path: Path):
+    from mcap.reader import make_reader
+
+    from hil.cli.sim import main as sim_main
+
+    out = tmp_path / "f.mcap"
+    assert sim_main(["--duration", "0.2", "--estimates", "none", "--quiet", "--log",
+                     str(out)]) == 0
+    with out.open("rb") as fh:
+        summary = make_reader(fh).get_summary()
+    counts = {c.topic: summary.statistics.channel_message_counts[c.id]
+              for c in summary.channels.values()}
+    assert set(counts) == {*TOPICS, SCENE_TOPIC, TF_TOPIC}
+    assert all(counts[t] == 10 for t in TOPICS)  # 0.2 s at 50 Hz
