@@ -221,6 +221,7 @@ class Recorder:
             # never before what an earlier recorder took, never past what exists
             self.ctr[C_TAIL] = min(max(int(start), tail), head)
             self.ctr[C_DROPPED] = 0  # this file's drops only
+        self.first_index = int(self.ctr[C_TAIL])  # the ring index of this file's row 0
         self.rows_written = 0
         # called with each block of rows once written (rows, index of the first): a
         # host-side reader such as the live scope
@@ -348,6 +349,14 @@ class Recorder:
         self.rows_written += n
         os.pwrite(self._fd, self._header(self.rows_written), 0)
         return n, tapped
+
+    def note(self, key: str, entry: Any) -> None:
+        """Append ``entry`` to the list ``meta[key]`` and write the sidecar now (events a
+        reader needs beside the rows, e.g. a parameter set with its tick)."""
+        with self._lock:
+            self.meta.setdefault(key, []).append(entry)
+            if not self._closed:
+                self._write_sidecar(closed=False)
 
     def flush(self) -> int:
         """Write what is queued now (from any thread); returns rows written."""

@@ -52,6 +52,8 @@ from hil.rig.daemon_host import (
     D_LOG_START,
     D_MODE,
     D_N,
+    D_PARAMS_ROW,
+    D_PARAMS_TICK,
     D_PEND_NSEG,
     D_REARM_RESULT,
     D_REQ_PARAMS,
@@ -697,7 +699,19 @@ class RigVehicle:
                 return False, "the loop did not take the parameters"
             self.values = values
             self.cfg = cfg
+            self._note_param(name, float(value))
             return True, "applied at a tick boundary"
+
+    def _note_param(self, name: str, value: float) -> None:
+        """A set during a flight goes into its log's sidecar with the tick it took effect
+        at and that tick's row in the file (written at once: a crash keeps it)."""
+        rec = self._rec
+        if rec is None:
+            return
+        row = int(self.dctl[D_PARAMS_ROW]) - rec.first_index
+        with contextlib.suppress(OSError):  # the log's own failure is reported elsewhere
+            rec.note("params", {"tick": int(self.dctl[D_PARAMS_TICK]), "row": row,
+                                "name": name, "value": value})
 
     # ------------------------------------------------------------------ shutdown
     def stats(self) -> dict[str, Any]:

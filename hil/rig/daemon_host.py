@@ -59,6 +59,8 @@ DAEMON_CONTROL = Layout("D_", (
     ("k_start", 1, "tick the active flight started (max-flight-time, reference time 0)"),
     ("log_start", 1, "loop: the recorder ring's head when the active reference was taken, "
                      "i.e. the ring index of that reference's first row"),
+    ("params_tick", 1, "loop: the tick the latest parameters were applied at"),
+    ("params_row", 1, "loop: the recorder ring's head then (that tick's row)"),
 ), size=16)
 D_MODE = DAEMON_CONTROL.MODE
 D_REQ_REF = DAEMON_CONTROL.REQ_REF
@@ -70,6 +72,8 @@ D_NSEG = DAEMON_CONTROL.NSEG
 D_PEND_NSEG = DAEMON_CONTROL.PEND_NSEG
 D_K_START = DAEMON_CONTROL.K_START
 D_LOG_START = DAEMON_CONTROL.LOG_START
+D_PARAMS_TICK = DAEMON_CONTROL.PARAMS_TICK
+D_PARAMS_ROW = DAEMON_CONTROL.PARAMS_ROW
 D_N = DAEMON_CONTROL.size
 
 MODE_IDLE = 0
@@ -180,6 +184,8 @@ def serve_requests(dctl: np.ndarray, k: int, R: Runtime, pend: Pending, ov: np.n
             R.cp[i] = pend.pend_cp[i]
         for i in range(R.sp.shape[0]):
             R.sp[i] = pend.pend_sp[i]
+        dctl[D_PARAMS_TICK] = k
+        dctl[D_PARAMS_ROW] = log_ctr[C_HEAD]
         dctl[D_REQ_PARAMS] = 0
         dctl[D_ACKS] += 1
     if dctl[D_REQ_REARM] == 1:

@@ -28,6 +28,10 @@ from tests.support.mavlink import Client, until  # noqa: E402
 pytestmark = pytest.mark.rt  # the daemon's loop thread, paced
 
 
+def cfg_dt() -> float:
+    return float(load_config()["sim"]["dt_s"])
+
+
 @contextlib.contextmanager
 def _daemon_with_scope(logs: Path):
     cfg = load_config().replace({"scope.backlog": 65536})
@@ -93,6 +97,9 @@ def test_parameters_and_commands_from_the_scope_meet_the_ground_station_rules(tm
             assert armed["ok"], armed
             assert fx.call("takeoff", {"altitude_m": 0.06})["ok"]
             assert until(lambda: abs(rig.telemetry()["pos"][2] - 0.06) < 0.003, 15.0)
+            in_flight = rig.get_param("SL_LAMBDA1") * 0.95  # a set in the air: logged
+            assert fx.set_parameters({"SL_LAMBDA1": in_flight}, req="air")["SL_LAMBDA1"] \
+                == pytest.approx(in_flight)
             assert fx.call("land", {})["ok"]
             assert until(lambda: rig.telemetry()["pos"][2] < 0.005 and rig._rec is None,
                          20.0)
@@ -101,6 +108,11 @@ def test_parameters_and_commands_from_the_scope_meet_the_ground_station_rules(tm
             fx.close()
         log = recorder.load(rig.last_log)
         rows = np.ascontiguousarray(log).view(np.float64).reshape(len(log), -1)
+        noted = recorder.read_sidecar(rig.last_log)["meta"]["params"]
+        assert [(p["name"], p["value"]) for p in noted] == [("SL_LAMBDA1", in_flight)]
+        row = noted[0]["row"]
+        assert 0 <= row < len(rows)  # the tick it took effect at is that row's
+        assert round(float(log["t"][row]) / cfg_dt()) == noted[0]["tick"]
         for topic in ("/pose/true", "/command/wrench"):
             sig, got = BY_TOPIC[topic], fx.messages[topic]
             assert len(got) >= len(rows) // 200 - 1 > 0, (topic, len(got), len(rows))
