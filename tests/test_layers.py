@@ -6,6 +6,8 @@ layer never import each other.
     layer 2  runtime   hil.runtime  (what the target computer runs)   } side by side,
              world     firmware_sim (the simulated robot and its rig)  } never each other
     layer 3  rig       hil.rig      (the only place that composes runtime and world)
+             scope     hil.scope    (the live scope and MCAP: flight-log rows out; beside
+                                     the rig, never importing it)
     layer 4  daemon    hil.daemon   } side by side: the daemon never imports a tool
              tools     hil.tools    } and a tool never imports the daemon
     layer 5  cli       hil.cli      (the console scripts; may start the daemon or a tool)

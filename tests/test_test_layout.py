@@ -36,8 +36,8 @@ TESTS = Path(__file__).resolve().parent
 ROOT = TESTS.parent
 
 # tests/<dir> -> the layer (tests/test_layers.py's table) whose code it tests
-DIR_LAYER = {"core": 0, "drivers": 1, "runtime": 2, "world": 2, "rig": 3, "daemon": 4,
-             "tools": 4, "cli": 5}
+DIR_LAYER = {"core": 0, "drivers": 1, "runtime": 2, "world": 2, "rig": 3, "scope": 3,
+             "daemon": 4, "tools": 4, "cli": 5}
 SUPPORT = "support"
 TOP = {  # repository-wide checks, not one layer's
     "test_config_defaults.py": "one source of defaults, across every package",

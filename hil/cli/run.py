@@ -248,7 +248,7 @@ def daemon(cfg: RigConfig, args: argparse.Namespace, key: bytes | None = None) -
     ep = scope = None
     try:
         if args.scope is not None:
-            from hil.scope.daemon_scope import DaemonScope
+            from hil.daemon.scope_service import DaemonScope
 
             scope = DaemonScope(cfg, *scope_address(args.scope, cfg), say=say)
             rig.scope_tap = scope.tap

@@ -175,6 +175,7 @@ def test_mcap_export_reads_back_every_channel_and_row(tmp_path: Path):
             assert [m["last"][n] for n in sig.names] == list(vals[m["tick"]]), sig.topic
 
 
+@pytest.mark.rt  # names hil-run's main (it refuses here before starting anything)
 def test_the_clis_refuse_bad_scope_input_in_one_line(tmp_path: Path, capsys):
     from hil.cli.log import main as log_main
     from hil.cli.sim import main as sim_main
@@ -187,9 +188,10 @@ def test_the_clis_refuse_bad_scope_input_in_one_line(tmp_path: Path, capsys):
         assert says in err and err.count("\n") == 1, err
     from hil.cli.run import main as run_main
 
-    assert run_main(["--scope"]) == 2  # the daemon's scope is not built: said, not ignored
-    err = capsys.readouterr().err
-    assert "--scope" in err and err.count("\n") == 1, err
+    for argv in (["--scope", ":99999"], ["--flight", "hover", "--scope", "0.0.0.0.1"]):
+        assert run_main(argv) == 2  # refused before a loop, a world or a socket exists
+        err = capsys.readouterr().err
+        assert "scope." in err and err.count("\n") == 1, err
     other = tmp_path / "daemon.npy"  # a recorder log of another layout
     recorder.write_array(other, np.zeros(3, dtype=[("t", "f8"), ("x", "f8")]))
     assert log_main(["export", str(other), "--to", "mcap"]) == 2

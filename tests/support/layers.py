@@ -19,6 +19,7 @@ LAYERS: tuple[tuple[str, int, str], ...] = (
     ("hil.runtime", 2, "runtime"),
     ("firmware_sim", 2, "world"),
     ("hil.rig", 3, "rig"),
+    ("hil.scope", 3, "scope"),
     ("hil.daemon", 4, "daemon"),
     ("hil.tools", 4, "tools"),
     ("hil.cli", 5, "cli"),

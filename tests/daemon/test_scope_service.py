@@ -20,7 +20,8 @@ from hil.core import recorder  # noqa: E402
 from hil.core.config import load_config  # noqa: E402
 from hil.daemon.mavlink_endpoint import MavlinkEndpoint  # noqa: E402
 from hil.daemon.rig import RigVehicle  # noqa: E402
-from hil.scope.daemon_scope import DaemonScope  # noqa: E402
+from hil.daemon.scope_service import DaemonScope  # noqa: E402
+from hil.daemon.state import State  # noqa: E402
 from hil.scope.signals import BY_TOPIC, values_of  # noqa: E402
 from tests.support.foxglove_client import ScopeClient  # noqa: E402
 from tests.support.mavlink import Client, until  # noqa: E402
@@ -130,9 +131,8 @@ def test_the_scope_kill_needs_no_ground_station(tmp_path):
             assert until(lambda: "kill" in fx.services, 10.0)
             reply = fx.call("kill", {})
             assert reply["ok"], reply
-            assert until(lambda: rig.cutoff() is not None, 5.0)
-            assert "kill" in str(rig.cutoff())
-            assert fx.call("nope" if "nope" in fx.services else "reset", {})["ok"] in (
-                True, False)  # answered, whatever the lifecycle says
+            assert "kill" in reply["message"]
+            assert until(lambda: ep.lifecycle.state == State.CUTOFF, 5.0)
+            assert ep.lifecycle.cause == "kill"
         finally:
             fx.close()
