@@ -13,6 +13,7 @@ other client: the endpoint's thread runs whether or not a ground station is conn
 
 from __future__ import annotations
 
+import collections
 import json
 import threading
 import time
@@ -63,7 +64,7 @@ class DaemonScope(ServerListener):
         self.endpoint: Any = None  # the MavlinkEndpoint, once it runs (attach)
         self._lock = threading.Lock()
         self.publisher = ScopePublisher(cfg, np.zeros((0, 3)), self.context)
-        self.errors: list[str] = []
+        self.errors: collections.deque[str] = collections.deque(maxlen=100)  # newest refusals
         services = [Service(name, schema=ServiceSchema(
             f"hil.{name}", request=_TAKEOFF if name == "takeoff" else _EMPTY,
             response=_REPLY), handler=self._service) for name in RigCommands.COMMANDS]
