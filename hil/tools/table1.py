@@ -60,14 +60,32 @@ def aggregate(per_seed: Sequence[dict[str, Any]]) -> dict[str, Any]:
     than averaged; any cut-off fails the row.
     """
     ok = [p for p in per_seed if p["cutoff"] is None]
-    out: dict[str, Any] = {"rms_cm": {}, "rms_cm_std": {}, "rms_cm_max": {}}
+    out: dict[str, Any] = {"rms_cm": {}, "rms_cm_std": {}, "rms_cm_max": {}, "rms_cm_p95": {}}
     for ax in AXES:
         v = np.array([p["rms_cm"][ax] for p in ok], dtype=float)
         fin = v.size > 0 and bool(np.all(np.isfinite(v)))
         out["rms_cm"][ax] = _num(float(np.mean(v))) if fin else None
         out["rms_cm_std"][ax] = _num(float(np.std(v))) if fin else None
         out["rms_cm_max"][ax] = _num(float(np.max(v))) if fin else None
+        out["rms_cm_p95"][ax] = _num(float(np.percentile(v, 95))) if fin else None
     out["cutoffs"] = len(per_seed) - len(ok)
+    return out
+
+
+def robot_verdicts(per_seed: Sequence[dict[str, Any]], paper: dict[str, float] | None
+                   ) -> list[dict[str, Any]]:
+    """Each robot (seed) against the paper's cells: the axes it exceeds, or its cut-off.
+    Why: a mean within the paper can hide robots outside it; the paper flew each."""
+    out = []
+    for p in per_seed:
+        if p["cutoff"] is not None:
+            fails = ["cut-off " + str(p["cutoff"].get("cause"))]
+        elif paper is None:
+            fails = []
+        else:
+            fails = [ax for ax in AXES if not (p["rms_cm"][ax] is not None and math.isfinite(
+                p["rms_cm"][ax]) and p["rms_cm"][ax] <= paper[ax])]
+        out.append({"robot_seed": p["robot_seed"], "seed": p["seed"], "fails": fails})
     return out
 
 
@@ -116,6 +134,9 @@ def run_table1(cfg: RigConfig, seeds: int = 3, progress: Callable[[str], None] |
                                    "controller": ctrl, **aggregate(per_seed),
                                    "paper_rms_cm": paper, "seeds": seeds}
             row["meets_paper"] = _meets(row)
+            row["robots"] = robot_verdicts(per_seed, paper)
+            row["every_robot_meets_paper"] = paper is not None and not any(
+                r["fails"] for r in row["robots"])
             row["per_seed"] = per_seed
             rows.append(row)
     cas = _cfg_for(cfg, "cascaded", 1)["controller"]["cascaded"]
@@ -131,15 +152,33 @@ def _cell(row: dict[str, Any], ax: str) -> str:
     return f"{ours:>12s} ({'--' if paper is None else f'{paper:.2f}'})"
 
 
+def _worst(row: dict[str, Any]) -> str:
+    w = row["rms_cm_max"]
+    return " ".join("--" if w[ax] is None else f"{w[ax]:.3f}" for ax in AXES)
+
+
 def format_table(result: dict[str, Any]) -> str:
-    """Our mean ± std beside the paper's value per cell; one line per row and controller."""
+    """Our mean ± std beside the paper's value per cell; one line per row and controller,
+    the verdict on the mean and robot by robot, then which robots fail which cells."""
     head = (f"{'flight':<10s} {'controller':<12s} {'X cm (paper)':>19s} {'Y cm (paper)':>19s} "
-            f"{'Z cm (paper)':>19s} {'cut':>4s}  meets")
-    lines = [f"Table I, RMS position error (cm), mean ± std over {result['seeds']} seed(s)",
+            f"{'Z cm (paper)':>19s} {'cut':>4s}  mean  robots  worst X Y Z")
+    lines = [f"Table I, RMS position error (cm), mean ± std over {result['seeds']} robot(s)"
+             " (each seed its own robot); 'robots': how many are within every cell",
              head, "-" * len(head)]
+    failing = []
     for row in result["rows"]:
         cells = " ".join(f"{_cell(row, ax):>19s}" for ax in AXES)
+        robots = row.get("robots", [])
+        within = sum(not r["fails"] for r in robots)
         lines.append(f"{row['flight']:<10s} {row['controller']:<12s} {cells} "
-                     f"{row['cutoffs']:>4d}  {'yes' if row['meets_paper'] else 'NO'}")
+                     f"{row['cutoffs']:>4d}  {'yes' if row['meets_paper'] else 'NO ':<4s}"
+                     f"  {within}/{len(robots):<4d}  {_worst(row)}")
+        for r in robots:
+            if r["fails"]:
+                failing.append(f"  {row['flight']} {row['controller']}: robot "
+                               f"{r['robot_seed']} exceeds {', '.join(r['fails'])}")
+    if failing:
+        lines.append("robots outside the paper's cells:")
+        lines.extend(failing)
     lines.append(f"wall {result['wall_s']:.1f} s")
     return "\n".join(lines)
