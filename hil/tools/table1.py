@@ -78,14 +78,16 @@ def robot_verdicts(per_seed: Sequence[dict[str, Any]], paper: dict[str, float] |
     Why: a mean within the paper can hide robots outside it; the paper flew each."""
     out = []
     for p in per_seed:
-        if p["cutoff"] is not None:
+        if p.get("cutoff") is not None:
             fails = ["cut-off " + str(p["cutoff"].get("cause"))]
         elif paper is None:
             fails = []
         else:
-            fails = [ax for ax in AXES if not (p["rms_cm"][ax] is not None and math.isfinite(
-                p["rms_cm"][ax]) and p["rms_cm"][ax] <= paper[ax])]
-        out.append({"robot_seed": p["robot_seed"], "seed": p["seed"], "fails": fails})
+            rms = p.get("rms_cm") or {}
+            fails = [ax for ax in AXES if not (rms.get(ax) is not None and math.isfinite(
+                rms[ax]) and rms[ax] <= paper[ax])]
+        out.append({"robot_seed": p.get("robot_seed"), "seed": p.get("seed"),
+                    "fails": fails})
     return out
 
 

@@ -190,6 +190,15 @@ def test_summary_does_not_depend_on_the_order_runs_finished(tmp_path):
     assert [c["runs"] for c in a] == [4, 4] and a[0]["cutoffs"] == 1
     assert a[0]["metrics"]["rms_cm.x"]["max"] == pytest.approx(0.103)  # cut-off not averaged
     assert "single_loop" in summary.table(sw, a)
+    # each run against the paper's cells (#27): the mean hides no robot outside them
+    hover = [c for c in a if c["flight"] == "hover"]
+    for c in hover:
+        assert c["paper"]["paper_rms_cm"]["z"] == 0.15
+        fails = [v["fails"] for v in c["paper"]["failing"]]
+        assert c["paper"]["within"] + len(fails) == c["runs"]
+        assert all(f == ["z"] or f == ["cut-off tilt"] for f in fails), fails
+    if hover:
+        assert "runs outside the paper's Table I cells" in summary.table(sw, a)
 
 
 # ---- the engines -------------------------------------------------------------------

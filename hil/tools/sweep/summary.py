@@ -37,8 +37,36 @@ def _stats(v: Sequence[float]) -> dict[str, float | None]:
             "p95": float(np.percentile(a, 95)), "max": float(np.max(a))}
 
 
+def _paper_cells(flight: str) -> dict[str, float] | None:
+    """The paper's Table I cell of a flight (None: not one of the paper's)."""
+    from hil.runtime.flight import load_flight
+
+    try:
+        f = load_flight(flight)
+    except (OSError, ValueError):
+        return None
+    return dict(zip("xyz", f.paper_rms_cm, strict=True)) if f.paper_rms_cm else None
+
+
+def _against_paper(rs: list[dict[str, Any]], paper: dict[str, float] | None
+                   ) -> dict[str, Any] | None:
+    """Each run (robot) against the paper's cells: how many are within every cell, and
+    which fail which (a mean within the paper hides no robot outside it)."""
+    if paper is None:
+        return None
+    from hil.tools.table1 import robot_verdicts
+
+    flown = [r for r in rs if r.get("error") is None]
+    verdicts = robot_verdicts(flown, paper)
+    verdicts += [{"robot_seed": r.get("robot_seed"), "seed": r.get("seed"),
+                  "fails": ["error"]} for r in rs if r.get("error") is not None]
+    return {"paper_rms_cm": paper, "within": sum(not v["fails"] for v in verdicts),
+            "failing": [v for v in verdicts if v["fails"]]}
+
+
 def summarize(sweep: Sweep, rows: dict[str, dict[str, Any]]) -> list[dict[str, Any]]:
-    """One entry per cell of ``sweep`` (in spec order) over the rows of its runs."""
+    """One entry per cell of ``sweep`` (in spec order) over the rows of its runs; for a
+    flight of the paper's Table I, each run judged against its cells too."""
     cells: dict[tuple, list[dict[str, Any]]] = {}
     for run in sweep.runs:
         cells.setdefault(_cell_key(sweep, run.flight, run.params), [])
@@ -47,7 +75,10 @@ def summarize(sweep: Sweep, rows: dict[str, dict[str, Any]]) -> list[dict[str, A
         if row is not None:
             cells[_cell_key(sweep, run.flight, run.params)].append(row)
     out = []
+    papers: dict[str, dict[str, float] | None] = {}
     for key, rs in cells.items():
+        if key[0] not in papers:
+            papers[key[0]] = _paper_cells(key[0])
         ok = [r for r in rs if r.get("error") is None and r.get("cutoff") is None]
         causes: dict[str, int] = {}
         for r in rs:
@@ -60,6 +91,7 @@ def summarize(sweep: Sweep, rows: dict[str, dict[str, Any]]) -> list[dict[str, A
             "errors": sum(1 for r in rs if r.get("error") is not None),
             "metrics": {m: _stats([x for r in ok if (x := metric(r, m)) is not None])
                         for m in sweep.metrics},
+            "paper": _against_paper(rs, papers[key[0]]),
         })
     return out
 
@@ -71,11 +103,13 @@ def _fmt(v: float | None) -> str:
 def table(sweep: Sweep, cells: list[dict[str, Any]]) -> str:
     """The per-cell table as text (metric: mean ± std, p95, max)."""
     keys = [k for k in sweep.swept if k not in sweep.over]
-    head = ["flight", *keys, "runs", "cut", "err", *sweep.metrics]
+    head = ["flight", *keys, "runs", "cut", "err", "in paper", *sweep.metrics]
     lines = []
     for c in cells:
+        paper = c.get("paper")
         vals = [c["flight"], *(str(c["params"].get(k)) for k in keys), str(c["runs"]),
-                str(c["cutoffs"]), str(c["errors"])]
+                str(c["cutoffs"]), str(c["errors"]),
+                "-" if paper is None else f"{paper['within']}/{c['runs']}"]
         for m in sweep.metrics:
             s = c["metrics"][m]
             vals.append(f"{_fmt(s['mean'])}±{_fmt(s['std'])} (p95 {_fmt(s['p95'])}, "
@@ -84,7 +118,16 @@ def table(sweep: Sweep, cells: list[dict[str, Any]]) -> str:
     widths = [max(len(h), *(len(r[i]) for r in lines)) if lines else len(h)
               for i, h in enumerate(head)]
     fmt = "  ".join(f"{{:{w}s}}" for w in widths)
-    return "\n".join([fmt.format(*head), *(fmt.format(*r) for r in lines)])
+    out = [fmt.format(*head), *(fmt.format(*r) for r in lines)]
+    failing = []
+    for c in cells:
+        where = " ".join([c["flight"], *(f"{k}={c['params'].get(k)}" for k in keys)])
+        for v in (c.get("paper") or {}).get("failing", []):
+            failing.append(f"  {where}: robot {v['robot_seed']} (seed {v['seed']}) exceeds "
+                           f"{', '.join(v['fails'])}")
+    if failing:
+        out += ["runs outside the paper's Table I cells:", *failing]
+    return "\n".join(out)
 
 
 def plot(sweep: Sweep, cells: list[dict[str, Any]], directory,
