@@ -278,3 +278,18 @@ def test_hil_sim_log_mcap_is_the_flight_as_the_scope_sends_it(tmp_path: Path):
               for c in summary.channels.values()}
     assert set(counts) == {*TOPICS, SCENE_TOPIC, TF_TOPIC}
     assert all(counts[t] == 10 for t in TOPICS)  # 0.2 s at 50 Hz
+
+
+def test_without_the_sdk_the_scope_and_an_mcap_log_are_refused_naming_the_extra(monkeypatch):
+    import importlib.util
+
+    from hil.scope import address
+
+    real = importlib.util.find_spec
+    monkeypatch.setattr(address.importlib.util, "find_spec",
+                        lambda name, *a: None if name == "foxglove" else real(name, *a))
+    with pytest.raises(ValueError, match=r"pip install -e '\.\[scope\]'"):
+        scope_address("", load_config())
+    with pytest.raises(ValueError, match=r"--log f\.mcap: .*\[scope\]"):
+        address.is_mcap("f.mcap")
+    assert address.is_mcap("f.npz") is False and address.is_mcap(None) is False
