@@ -10,6 +10,7 @@ the table to stdout.
 from __future__ import annotations
 
 import argparse
+import math
 import sys
 import time
 from pathlib import Path
@@ -29,6 +30,7 @@ examples:
   hil-bench --quick --skip realtime       # leave a part out (its keys are null)
   hil-bench --io-loopback                 # the bring-up test: a step and the drive
                                           # waveform out through the DAC, read back
+  hil-bench --scope-cost --runs 3         # real-time hovers without / with the scope
 
 Nothing here changes the machine: cyclictest is used if installed (Debian rt-tests)
 and reported as unavailable otherwise. SCHED_FIFO runs are bounded (<= 5 s each).
@@ -51,6 +53,17 @@ def build_parser() -> argparse.ArgumentParser:
                    "analog input: output latency, jitter, waveform error; a card's backend "
                    "reads the input its loopback_input key names, the loopback backend the "
                    "world's simulated one, docs/lab.md)")
+    p.add_argument("--scope-cost", action="store_true",
+                   help="instead of the benchmarks: real-time hovers side by side without "
+                   "and with the live scope and a client on every channel (TET p99, wake "
+                   "p99.9, overruns, skipped; medians and ratios; needs the 'scope' extra, "
+                   "docs/scope.md)")
+    p.add_argument("--runs", type=int, default=3, metavar="N",
+                   help="--scope-cost: pairs of flights (1..20, default 3; --quick: 1)")
+    p.add_argument("--duration", type=float, default=10.0, metavar="S",
+                   help="--scope-cost: seconds per flight (1..120, default 10; --quick: 2)")
+    p.add_argument("--full-rate", default="/command/wrench,/error", metavar="TOPICS",
+                   help="--scope-cost: topics sent every tick (default %(default)s)")
     p.add_argument("--channel", choices=("bias", "left", "right"), default="left",
                    help="--io-loopback: the DAC channel wired back (default left)")
     p.add_argument("--config", action="append", default=[], metavar="TOML",
@@ -182,6 +195,28 @@ def _io_loopback(args: argparse.Namespace, progress) -> int:
     return _write_json(args.json, res, progress, 0 if all(res["verdict"].values()) else 1)
 
 
+def _scope_cost(args: argparse.Namespace, progress) -> int:
+    """hil-bench --scope-cost: pairs of real-time hovers without and with the scope."""
+    import tempfile
+
+    from hil.core.config import load_config
+    from hil.scope.address import scope_address
+    from hil.scope.publisher import full_rate_topics
+    from hil.tools.scope_cost import format_scope_cost, run_scope_cost
+
+    runs, duration = (1, 2.0) if args.quick else (args.runs, args.duration)
+    if not 1 <= runs <= 20:
+        raise ConfigError("--runs", f"must be in [1, 20], got {runs}")
+    if not (math.isfinite(duration) and 1.0 <= duration <= 120.0):
+        raise ConfigError("--duration", f"must be in [1, 120] s, got {duration}")
+    scope_address("", load_config())  # the SDK is there
+    full_rate_topics(args.full_rate)  # each a topic the scope sends
+    with tempfile.TemporaryDirectory() as tmp:
+        res = run_scope_cost(runs, duration, args.full_rate, Path(tmp), progress)
+    print(format_scope_cost(res))
+    return _write_json(args.json, res, progress, 0)
+
+
 def _check_json_path(path: Path | None) -> None:
     """Before minutes of measuring: a --json that names a directory is refused (its
     missing parent folders are made at the end)."""
@@ -223,6 +258,12 @@ def main(argv: list[str] | None = None) -> int:
     _check_json_path(args.json)
     if args.io_loopback:
         return _io_loopback(args, progress)
+    if args.scope_cost:
+        try:
+            return _scope_cost(args, progress)
+        except (ConfigError, ValueError) as exc:
+            print(f"hil-bench: error: {exc}", file=sys.stderr)
+            return 2
     res = run_all(args.quick, progress, tuple(args.skip))
     print(format_report(res))
     for r in res.get("pacing") or []:

@@ -22,8 +22,8 @@ from hil.daemon.mavlink_endpoint import MavlinkEndpoint  # noqa: E402
 from hil.daemon.rig import RigVehicle  # noqa: E402
 from hil.daemon.scope_service import DaemonScope  # noqa: E402
 from hil.daemon.state import State  # noqa: E402
+from hil.scope.client import ScopeClient  # noqa: E402
 from hil.scope.signals import BY_TOPIC, values_of  # noqa: E402
-from tests.support.foxglove_client import ScopeClient  # noqa: E402
 from tests.support.mavlink import Client, until  # noqa: E402
 
 pytestmark = pytest.mark.rt  # the daemon's loop thread, paced

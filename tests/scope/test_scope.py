@@ -20,10 +20,10 @@ from hil.rig.lockstep import fly  # noqa: E402
 from hil.runtime import flightlog as FL  # noqa: E402
 from hil.runtime.flight import load_flight  # noqa: E402
 from hil.scope.address import scope_address  # noqa: E402
+from hil.scope.client import ScopeClient  # noqa: E402
 from hil.scope.publisher import SCENE_TOPIC, TF_TOPIC, full_rate_topics  # noqa: E402
 from hil.scope.scene import tilt_quaternion  # noqa: E402
 from hil.scope.signals import BY_TOPIC, SIGNALS, TOPICS, values_of, windows  # noqa: E402
-from tests.support.foxglove_client import ScopeClient  # noqa: E402
 
 FLIGHT_S = 1.0
 
@@ -293,3 +293,32 @@ def test_without_the_sdk_the_scope_and_an_mcap_log_are_refused_naming_the_extra(
     with pytest.raises(ValueError, match=r"--log f\.mcap: .*\[scope\]"):
         address.is_mcap("f.mcap")
     assert address.is_mcap("f.npz") is False and address.is_mcap(None) is False
+
+
+def test_scope_cost_medians_and_ratios_from_the_flights():
+    from hil.tools.scope_cost import format_scope_cost
+
+    res = {"medians": {"tet_p99_us": {"without": 10.0, "with": 9.5, "ratio": 0.95},
+                       "overruns": {"without": None, "with": 2, "ratio": None}}}
+    text = format_scope_cost(res)
+    assert "0.95" in text and "tet_p99_us" in text and text.count("\n") == 2
+
+
+@pytest.mark.rt  # two real-time hovers (hil-bench spawns hil-run)
+def test_hil_bench_scope_cost_flies_both_and_reports_both(tmp_path: Path, capsys):
+    from hil.cli.bench import main as bench_main
+
+    out = tmp_path / "cost.json"
+    assert bench_main(["--scope-cost", "--quick", "--json", str(out)]) == 0
+    res = json.loads(out.read_text())
+    flown = [f for f in res["flights"] if not f.get("refused")]
+    if len(flown) < 2:
+        pytest.skip(f"the pre-flight check refused this machine: {res['flights']}")
+    with_scope = [f for f in flown if f["scope"]]
+    assert with_scope and all(f["received"] == f["sent"] > 0 for f in with_scope)
+    assert set(res["medians"]) == {"tet_p99_us", "wake_p999_us", "overruns", "skipped"}
+    capsys.readouterr()  # the flights' progress
+    for argv in (["--runs", "0"], ["--duration", "nan"], ["--full-rate", "/nope"]):
+        assert bench_main(["--scope-cost", *argv]) == 2
+        err = capsys.readouterr().err
+        assert err.count("\n") == 1 and "error" in err, err

@@ -1,8 +1,10 @@
-"""A Foxglove WebSocket protocol client of the tests' own (``foxglove.sdk.v1``, the
-subprotocol the SDK's server speaks), written from the protocol's spec with the
-``websockets`` package: it reads ``serverInfo`` and ``advertise``, subscribes to
-channels and collects ``MessageData`` frames (opcode 1: u32 subscription id, u64 log
-time ns, payload), as Foxglove's app does. Nothing of the server's code is used."""
+"""A Foxglove WebSocket protocol client of our own (``foxglove.sdk.v1``, the subprotocol
+the SDK's server speaks), written from the protocol's spec with the ``websockets``
+package: it reads ``serverInfo`` and ``advertise``, subscribes to channels, collects
+``MessageData`` frames (opcode 1: u32 subscription id, u64 log time ns, payload), gets
+and sets parameters and calls services, as Foxglove's app does. Nothing of the SDK's
+server is used, so the tests and ``hil-bench --scope-cost`` check the server from the
+outside."""
 
 from __future__ import annotations
 
