@@ -83,6 +83,24 @@ def test_full_rate_names_and_the_address_are_checked_by_the_config_rules():
             scope_address("", cfg, linger)
 
 
+def _delivered(scope, client, timeout_s: float = 20.0) -> None:
+    """Wait until the client has what the scope's thread sent of the finished flight
+    (stopping the server drops what is still queued for a client: a viewer who wants
+    the end on screen gives --scope-linger)."""
+    from tests.support.mavlink import until
+
+    pub = scope.publisher
+
+    def caught_up() -> bool:
+        rows = scope._rows  # the flight's last feed: every whole window of it sent ...
+        done = rows > 0 and rows - pub.scene_sent < pub.scene_every and all(
+            rows - pub.sent[t] < pub.every[t] for t in pub.sent)
+        sent = pub.counts()["per_topic"]  # ... and received
+        return done and all(len(v) >= sent[t] for t, v in client.messages.items())
+
+    assert until(caught_up, timeout_s), "the client never received what was sent"
+
+
 def _paced_flight(cfg, client_kw: dict | None = None):
     """A lockstep hover paced to the wall clock with the live scope, a client subscribed
     to every channel before the first tick; (result, scope counts, client, wall s)."""
@@ -97,6 +115,8 @@ def _paced_flight(cfg, client_kw: dict | None = None):
         t0 = time.monotonic()
         res = fly(cfg, flight, None, FLIGHT_S, pace=pacer, pace_ticks=100)
         wall = time.monotonic() - t0
+        if client_kw is None:  # a reading client: delivered before the server stops
+            _delivered(scope, client)
     finally:
         counts = scope.close()
     return res, counts, client, wall
@@ -221,6 +241,7 @@ def test_a_realtime_flight_is_seen_equal_to_its_rows():
         client = ScopeClient(scope.port, topics=["/pose/true", "/command/wrench", "/error"])
         time.sleep(0.3)
         res = fly_or_skip(cfg, flight, None, duration_s=1.5, watch_rows=scope.feed)
+        _delivered(scope, client)
     finally:
         counts = scope.close()
     time.sleep(0.5)
